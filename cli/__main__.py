@@ -1,0 +1,5 @@
+import sys
+
+from evade.cli.main import main
+
+sys.exit(main())

@@ -1,0 +1,104 @@
+"""The ``evade`` command.
+
+Exit codes: 0 ok; 1 runtime error (bad or damaged input); 2 usage or configuration error (bad
+option, profile key, gates file); 3 quality gates failed; 4 some drives of a batch failed.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import sys
+
+import click
+
+from evade import __version__
+from evade.cli.common import Ctx
+from evade.errors import EvadeError
+
+# command name -> "module:attribute"; modules are imported only when the command runs, so
+# `evade --help` stays fast.
+COMMANDS: dict[str, str] = {
+    "info": "evade.cli.info:info",
+    "import": "evade.cli.import_cmd:import_cmd",
+    "profile": "evade.cli.profile_cmd:profile",
+    "simulate": "evade.cli.simulate:simulate",
+    "replay": "evade.cli.replay:replay",
+    "report": "evade.cli.report:report",
+    "tune-covariances": "evade.cli.tune:tune_covariances",
+    "batch": "evade.cli.batch:batch",
+}
+
+HELP = """Decode, replay and evaluate recorded evasion-manoeuvre test drives.
+
+\b
+Typical session:
+  evade info drive.mcap                 what is in the drive, is it sane?
+  evade import drive.mcap -o tables/    every canonical table as Parquet
+  evade replay drive.mcap -o run/       navigation -> state estimation -> MPC, metrics, report
+  evade report run/ other_run/          compare runs side by side
+  evade simulate sample_logs/scenarios/dlc_manual_1g.toml -o drive.mcap
+
+\b
+Exit codes: 0 ok, 1 runtime error, 2 usage/configuration error,
+            3 quality gates failed, 4 some drives of a batch failed.
+"""
+
+
+class LazyGroup(click.Group):
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return [name for name, target in COMMANDS.items() if importlib.util.find_spec(target.split(":")[0])]
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        target = COMMANDS.get(name)
+        if target is None:
+            return None
+        module, attr = target.split(":")
+        if importlib.util.find_spec(module) is None:
+            return None
+        return getattr(importlib.import_module(module), attr)
+
+
+@click.group(cls=LazyGroup, help=HELP, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, "--version", prog_name="evade")
+@click.option("-v", "--verbose", count=True, help="More diagnostics on stderr (repeatable).")
+@click.option("-q", "--quiet", is_flag=True, help="Only errors on stderr.")
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable JSON on stdout.")
+@click.option("--debug", is_flag=True, help="Show Python tracebacks for errors.")
+@click.pass_context
+def cli(ctx: click.Context, verbose: int, quiet: bool, as_json: bool, debug: bool) -> None:
+    ctx.obj = Ctx(json=as_json, verbosity=-1 if quiet else verbose, debug=debug)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import importlib.util  # noqa: F401  (used by LazyGroup)
+
+    debug = "--debug" in (argv if argv is not None else sys.argv[1:])
+    try:
+        cli.main(args=argv, prog_name="evade", standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        return exc.exit_code
+    except click.Abort:
+        click.echo("evade: aborted", err=True)
+        return 1
+    except click.ClickException as exc:
+        exc.show()
+        return 2
+    except EvadeError as exc:
+        if debug:
+            raise
+        click.echo(f"evade: error: {exc}", err=True)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        click.echo("evade: interrupted", err=True)
+        return 130
+    except Exception as exc:  # a bug: one line unless --debug
+        if debug:
+            raise
+        click.echo(f"evade: internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)", err=True)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
