@@ -1,0 +1,473 @@
+"""OxTS NCOM (the RT3003 reference): 72-byte packets <-> the canonical ``reference`` table.
+
+Byte layout, scale factors and the decoding rules follow OxTS' published decoder
+(OxfordTechnicalSolutions/NCOMdecoder, ``nav/NComRxC.c``: enum ``PacketIndexes``, the unit
+``#define``s, ``PktStatus``, ``UpdateNav`` and ``DecodeExtra0``) and the NCOM manual::
+
+    byte  field                         type    unit / scale             NComRxC.c
+    0     sync 0xE7                     u8                               NCOM_SYNC, PI_SYNC
+    1     time in the GPS minute        u16     1 ms                     PI_TIME, TIME2SEC
+    3     acceleration x (y @6, z @9)   i24     1e-4 m/s^2               PI_ACCEL_X, ACC2MPS2
+    12    angular rate x (y @15, z @18) i24     1e-5 rad/s               PI_ANG_RATE_X, RATE2RPS
+    21    navigation status             u8                               PI_INS_NAV_MODE
+    22    checksum 1 = sum(bytes 1..21)  mod 256                         PI_CHECKSUM_1, PCSR_CHECKSUM_1_*
+    23    latitude                      f64     rad                      PI_POS_LAT
+    31    longitude                     f64     rad                      PI_POS_LON
+    39    altitude                      f32     m                        PI_POS_ALT
+    43    velocity north (east @46, down @49)  i24  1e-4 m/s             PI_VEL_N, VEL2MPS
+    52    heading (pitch @55, roll @58) i24     1e-6 rad                 PI_ORIEN_H, ANG2RAD
+    61    checksum 2 = sum(bytes 1..60)  mod 256                         PI_CHECKSUM_2
+    62    status channel number         u8                               PI_CHANNEL_INDEX
+    63    status channel, 8 bytes (batch B)                              PI_CHANNEL_STATUS
+    71    checksum 3 = sum(bytes 1..70)  mod 256                         PI_CHECKSUM_3, PktStatus
+
+All multi-byte fields are little-endian; an i24 of -8388608 (``INV_INT_24``) means "invalid".
+Checksum k is the 8-bit sum of every byte after the sync up to the byte before it (the
+``PacketChecksumRanges`` of NComRxC.c are the incremental ranges [1,22), [22,61), [61,71) of one
+running sum, so checksum 2 covers bytes 1..60 including checksum 1).
+
+Navigation status (``UpdateNav``): 1 raw IMU (accelerations and rates only, no time), 2 initialising
+(time and approximate navigation), 3 locking, 4 locked (real-time), 10 status only, 20-22 trigger
+packets (batch A at an input-trigger time, not part of the regular stream); anything else carries
+no data. Time: the packet holds the milliseconds in the GPS minute; the minute itself (minutes since
+the GPS epoch 1980-01-06) is status channel 0, bytes 63..66 (``DecodeExtra0``: i32, accepted when
+the navigation status is >= 2). Between channel-0 packets the minute advances when the milliseconds
+wrap (``UpdateNav``: ms < 2000 after > 2000), so GPS time = minute * 60 + ms / 1000 at any packet
+rate. Packets before the first channel 0 get NaN GPS time, never a guessed one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Iterable
+
+import numpy as np
+import pandas as pd
+from numba import njit
+
+from evade.schema import TABLES
+
+PACKET_LENGTH = 72  # NOUTPUT_PACKET_LENGTH
+SYNC = 0xE7  # NCOM_SYNC
+
+# Packet indexes (NComRxC.c, enum PacketIndexes)
+PI_TIME = 1
+PI_ACCEL_X, PI_ACCEL_Y, PI_ACCEL_Z = 3, 6, 9
+PI_ANG_RATE_X, PI_ANG_RATE_Y, PI_ANG_RATE_Z = 12, 15, 18
+PI_INS_NAV_MODE = 21
+PI_CHECKSUM_1 = 22
+PI_POS_LAT, PI_POS_LON, PI_POS_ALT = 23, 31, 39
+PI_VEL_N, PI_VEL_E, PI_VEL_D = 43, 46, 49
+PI_ORIEN_H, PI_ORIEN_P, PI_ORIEN_R = 52, 55, 58
+PI_CHECKSUM_2 = 61
+PI_CHANNEL_INDEX = 62
+PI_CHANNEL_STATUS = 63
+PI_CHECKSUM_3 = 71
+
+# Scale factors (NComRxC.c #defines), SI units
+TIME2SEC = 1e-3  # 1 ms
+ACC2MPS2 = 1e-4  # 0.1 mm/s^2
+RATE2RPS = 1e-5  # 0.01 mrad/s
+VEL2MPS = 1e-4  # 0.1 mm/s
+ANG2RAD = 1e-6  # 0.001 mrad
+POSA2M = 1e-3  # status channel 3: position accuracy, 1 mm
+VELA2MPS = 1e-3  # status channel 4: velocity accuracy, 1 mm/s
+ANGA2RAD = 1e-5  # status channel 5: orientation accuracy, 0.01 mrad
+TIMECYCLE_MS = 60000  # one GPS minute in ms (TIMECYCLE)
+NCOM_COUNT_TOO_OLD = 150  # status channels 3-5: byte 6 is the age; >= 150 means invalid
+INV_INT_24 = -8388608
+POS_INT_24 = 8388607
+
+# Navigation status values (NComRxC.h, NAVIGATION_STATUS_*)
+NAV_RAWIMU, NAV_INIT, NAV_LOCKING, NAV_LOCKED = 1, 2, 3, 4
+NAV_STATUSONLY = 10
+NAV_TRIGGERS = (20, 21, 22)
+REGULAR_NAV = (NAV_RAWIMU, NAV_INIT, NAV_LOCKING, NAV_LOCKED)
+# statuses whose status channel UpdateNav decodes (everything else returns before DecodeStatusMsg)
+STATUS_DECODED_NAV = REGULAR_NAV + (NAV_STATUSONLY,) + NAV_TRIGGERS
+
+# Beyond this logger-time gap between two timed packets the minute wraps can no longer be
+# counted (the RT sends continuously; a gap of a minute would hide a wrap): wait for channel 0.
+MAX_WRAP_GAP_S = 30.0
+
+REFERENCE_COLUMNS = list(TABLES["reference"]) + ["gps_time_s"]
+
+
+@dataclasses.dataclass
+class NcomResult:
+    table: pd.DataFrame  # canonical `reference` + gps_time_s, one row per regular packet
+    counts: dict[str, int]
+    problems: dict[str, int]
+    # decoded status channels: 0 (gps_minute, num_sats, pos/vel/att mode), 3 (position
+    # accuracy), 4 (velocity accuracy), 5 (orientation accuracy); each with t and gps_time_s
+    status: dict[int, pd.DataFrame]
+
+
+# ---------------------------------------------------------------------------------------------
+# byte-level helpers (vectorised over packets: `pk` is an (N, 72) uint8 array)
+
+
+def _u16(pk: np.ndarray, i: int) -> np.ndarray:
+    return pk[:, i].astype(np.int64) | (pk[:, i + 1].astype(np.int64) << 8)
+
+
+def _i32(pk: np.ndarray, i: int) -> np.ndarray:
+    return np.ascontiguousarray(pk[:, i:i + 4]).view("<i4")[:, 0].astype(np.int64)
+
+
+def _i24(pk: np.ndarray, i: int) -> np.ndarray:
+    """Little-endian two's-complement 24-bit integers (cast_3_byte_to_int32)."""
+    v = (pk[:, i].astype(np.int64) | (pk[:, i + 1].astype(np.int64) << 8)
+         | (pk[:, i + 2].astype(np.int64) << 16))
+    return v - ((v & 0x800000) << 1)
+
+
+def _scaled_i24(pk: np.ndarray, i: int, scale: float) -> np.ndarray:
+    """An i24 field in SI units, NaN where it holds the invalid marker INV_INT_24."""
+    v = _i24(pk, i)
+    out = v * scale
+    out[v == INV_INT_24] = np.nan
+    return out
+
+
+def _f64(pk: np.ndarray, i: int) -> np.ndarray:
+    return np.ascontiguousarray(pk[:, i:i + 8]).view("<f8")[:, 0].copy()
+
+
+def _f32(pk: np.ndarray, i: int) -> np.ndarray:
+    return np.ascontiguousarray(pk[:, i:i + 4]).view("<f4")[:, 0].astype(np.float64)
+
+
+def packet_checksum(packet: np.ndarray | bytes, stop: int) -> int:
+    """8-bit sum of bytes 1 .. stop-1 (checksum 1: stop=22, 2: stop=61, 3: stop=71)."""
+    b = np.frombuffer(bytes(packet), dtype=np.uint8) if isinstance(packet, (bytes, bytearray)) else packet
+    return int(np.sum(b[1:stop], dtype=np.int64) & 0xFF)
+
+
+# ---------------------------------------------------------------------------------------------
+# framing
+
+
+@njit(cache=True)
+def _select_packets(cand: np.ndarray, n_bytes: int) -> np.ndarray:
+    """Greedy in-order choice of non-overlapping packet starts among candidate positions
+    (the PktStatus/RemoveFromBuffer loop of NComRxC.c: a packet consumes 72 bytes, anything else
+    is skipped one byte at a time)."""
+    out = np.empty(cand.size, dtype=np.int64)
+    k = 0
+    next_free = 0
+    for p in cand:
+        if p >= next_free and p + PACKET_LENGTH <= n_bytes:
+            out[k] = p
+            k += 1
+            next_free = p + PACKET_LENGTH
+    return out[:k]
+
+
+def _frame(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+    """Find the packets in a byte stream.
+
+    Returns (starts, full): packet start offsets and whether checksum 3 holds (False: only
+    checksums 1 and 2 hold, batch A is usable but the status channel is not), plus the problems.
+    """
+    n = buf.size
+    problems = {"bad_checksum": 0, "resyncs": 0, "garbage_bytes": 0, "truncated_bytes": 0,
+                "batch_b_discarded": 0}
+    if n < PACKET_LENGTH:
+        if n and buf[0] == SYNC:
+            problems["truncated_bytes"] = int(n)
+        else:
+            problems["garbage_bytes"] = int(n)
+            problems["resyncs"] = int(n > 0)
+        return np.empty(0, np.int64), np.empty(0, bool), problems
+    cs = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(buf, dtype=np.int64, out=cs[1:])
+    p = np.flatnonzero(buf[: n - PACKET_LENGTH + 1] == SYNC)
+
+    def ok(stop: int) -> np.ndarray:  # checksum over bytes 1..stop-1 stored at byte `stop`
+        return ((cs[p + stop] - cs[p + 1]) & 0xFF) == buf[p + stop]
+
+    c1, c2, c3 = ok(PI_CHECKSUM_1), ok(PI_CHECKSUM_2), ok(PI_CHECKSUM_3)
+    # Batch A alone is trusted only when checksums 1 and 2 hold and the next packet (or the end of
+    # the data) follows exactly 72 bytes later, so a corrupted status channel does not cost the
+    # navigation data of the packet.
+    nxt = p + PACKET_LENGTH
+    nxt_sync = np.zeros(p.size, bool)
+    inside = nxt < n
+    nxt_sync[inside] = buf[nxt[inside]] == SYNC
+    nxt_sync[nxt == n] = True
+    partial = c1 & c2 & ~c3 & nxt_sync
+    cand = p[c3 | partial]
+    starts = _select_packets(cand, n)
+    full = np.isin(starts, p[c3])
+    problems["batch_b_discarded"] = int((~full).sum())
+
+    # bytes not covered by a packet: runs between packets are resyncs; a run that starts with a
+    # sync byte is a packet that failed its checksums; an incomplete packet at the very end is
+    # truncation, not garbage
+    covered_end = starts + PACKET_LENGTH
+    gap_start = np.concatenate([[0], covered_end])
+    gap_end = np.concatenate([starts, [n]])
+    gap_len = gap_end - gap_start
+    tail = gap_len[-1]
+    if tail and tail < PACKET_LENGTH and buf[gap_start[-1]] == SYNC:
+        problems["truncated_bytes"] = int(tail)
+        gap_len[-1] = 0
+    has_gap = gap_len > 0
+    problems["garbage_bytes"] = int(gap_len.sum())
+    problems["resyncs"] = int(has_gap.sum())
+    problems["bad_checksum"] = int((buf[gap_start[has_gap]] == SYNC).sum())
+    return starts, full, problems
+
+
+def _concat_chunks(chunks: Iterable[tuple[float, bytes]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All chunk bytes as one stream, with the end offset and logger time of each chunk."""
+    parts: list[bytes] = []
+    ends: list[int] = []
+    times: list[float] = []
+    total = 0
+    for t, data in chunks:
+        if not data:
+            continue
+        parts.append(bytes(data))
+        total += len(data)
+        ends.append(total)
+        times.append(float(t))
+    buf = np.frombuffer(b"".join(parts), dtype=np.uint8)
+    return buf, np.asarray(ends, dtype=np.int64), np.asarray(times, dtype=np.float64)
+
+
+# ---------------------------------------------------------------------------------------------
+# time
+
+
+def gps_minutes(nav: np.ndarray, ms: np.ndarray, timed: np.ndarray, anchor_minute: np.ndarray,
+                t_log: np.ndarray) -> tuple[np.ndarray, int]:
+    """GPS minute of every packet (NaN where unknown), from the status-channel-0 anchors and the
+    millisecond wraps in between (UpdateNav, DecodeExtra0).
+
+    nav, ms, t_log: per packet; timed: packets whose ms field is a time (regular, status >= 2);
+    anchor_minute: minute from channel 0 where present, else NaN. Returns (minute, jumps) where
+    jumps counts channel-0 minutes that disagree with the minute counted from the previous one.
+    """
+    n = ms.size
+    minute = np.full(n, np.nan)
+    if n == 0:
+        return minute, 0
+    tidx = np.flatnonzero(timed)
+    wrap = np.zeros(n, dtype=np.int64)
+    brk = np.zeros(n, dtype=bool)
+    if tidx.size > 1:
+        prev, cur = tidx[:-1], tidx[1:]
+        wrap[cur] = (ms[cur] < 2000) & (ms[prev] > 2000)  # "Check if seconds have wrapped"
+        brk[cur] = (t_log[cur] - t_log[prev]) > MAX_WRAP_GAP_S
+    w = np.cumsum(wrap)  # wraps up to and including each packet
+    is_anchor = np.isfinite(anchor_minute)
+    # events that set the chain: anchors (known minute) and breaks (unknown)
+    ev = is_anchor | brk
+    ev_val = np.where(is_anchor, anchor_minute, np.nan)
+    last = np.maximum.accumulate(np.where(ev, np.arange(n), -1))
+    have = last >= 0
+    idx = np.where(have, last, 0)
+    minute[have] = ev_val[idx[have]] + (w[have] - w[idx[have]])
+    # consistency: an anchor that follows a known chain should confirm it
+    jumps = 0
+    a = np.flatnonzero(is_anchor)
+    if a.size > 1:
+        prev_ev = np.concatenate([[-1], last[:-1]])[a]  # chain state just before the anchor
+        ok_prev = prev_ev >= 0
+        pred = ev_val[prev_ev[ok_prev]] + (w[a[ok_prev]] - w[prev_ev[ok_prev]])
+        jumps = int(np.sum(np.isfinite(pred) & (pred != anchor_minute[a[ok_prev]])))
+    return minute, jumps
+
+
+# ---------------------------------------------------------------------------------------------
+# decoder
+
+
+def decode_ncom(chunks: Iterable[tuple[float, bytes]]) -> NcomResult:
+    """Decode NCOM chunks ``(t_log_s, bytes)`` (any split, any packet rate) into the reference table.
+
+    Never raises on damaged bytes: they are skipped and counted in ``problems``.
+    """
+    buf, chunk_end, chunk_t = _concat_chunks(chunks)
+    starts, full, problems = _frame(buf)
+    n = starts.size
+    pk = buf[starts[:, None] + np.arange(PACKET_LENGTH)] if n else np.zeros((0, PACKET_LENGTH), np.uint8)
+    # a packet is available at the logger when its last byte has arrived
+    ci = np.searchsorted(chunk_end, starts + PACKET_LENGTH - 1, side="right")
+    t_log = chunk_t[np.minimum(ci, max(chunk_t.size - 1, 0))] if n else np.empty(0)
+
+    nav = pk[:, PI_INS_NAV_MODE].astype(np.int64)
+    ms = _u16(pk, PI_TIME)
+    chan = pk[:, PI_CHANNEL_INDEX].astype(np.int64)
+    status_ok = full & np.isin(nav, STATUS_DECODED_NAV)
+    regular = np.isin(nav, REGULAR_NAV)
+    timed = regular & (nav > NAV_RAWIMU)
+    is_ch0 = status_ok & (chan == 0) & (nav >= NAV_INIT)
+    anchor = np.full(n, np.nan)
+    anchor[is_ch0] = _i32(pk[is_ch0], PI_CHANNEL_STATUS)
+    minute, jumps = gps_minutes(nav, ms, timed, anchor, t_log)
+    gps_time = np.where(timed, minute * 60.0 + ms * TIME2SEC, np.nan)
+
+    r = pk[regular]
+    navd = nav[regular] >= NAV_INIT  # position, velocity, orientation decoded from status 2 on
+    cols: dict[str, np.ndarray] = {"t": t_log[regular]}
+    nan = np.full(r.shape[0], np.nan)
+    cols["lat"] = np.where(navd, _f64(r, PI_POS_LAT), nan)
+    cols["lon"] = np.where(navd, _f64(r, PI_POS_LON), nan)
+    cols["height"] = np.where(navd, _f32(r, PI_POS_ALT), nan)
+    cols["vel_n"] = np.where(navd, _scaled_i24(r, PI_VEL_N, VEL2MPS), nan)
+    cols["vel_e"] = np.where(navd, _scaled_i24(r, PI_VEL_E, VEL2MPS), nan)
+    cols["vel_d"] = np.where(navd, _scaled_i24(r, PI_VEL_D, VEL2MPS), nan)
+    cols["roll"] = np.where(navd, _scaled_i24(r, PI_ORIEN_R, ANG2RAD), nan)
+    cols["pitch"] = np.where(navd, _scaled_i24(r, PI_ORIEN_P, ANG2RAD), nan)
+    cols["heading"] = np.where(navd, _scaled_i24(r, PI_ORIEN_H, ANG2RAD), nan)
+    cols["f_x"] = _scaled_i24(r, PI_ACCEL_X, ACC2MPS2)
+    cols["f_y"] = _scaled_i24(r, PI_ACCEL_Y, ACC2MPS2)
+    cols["f_z"] = _scaled_i24(r, PI_ACCEL_Z, ACC2MPS2)
+    cols["w_x"] = _scaled_i24(r, PI_ANG_RATE_X, RATE2RPS)
+    cols["w_y"] = _scaled_i24(r, PI_ANG_RATE_Y, RATE2RPS)
+    cols["w_z"] = _scaled_i24(r, PI_ANG_RATE_Z, RATE2RPS)
+    cols["nav_status"] = nav[regular].astype(np.int16)
+    cols["gps_time_s"] = gps_time[regular]
+    table = pd.DataFrame(cols, columns=REFERENCE_COLUMNS)
+
+    status = _decode_status(pk, status_ok, chan, t_log, np.where(np.isfinite(minute), minute * 60.0 + ms * TIME2SEC, np.nan))
+
+    counts: dict[str, int] = {"packets": int(n), "rows": int(len(table))}
+    for v, k in zip(*np.unique(nav, return_counts=True)):
+        counts[f"nav_status_{int(v)}"] = int(k)
+    for v, k in zip(*np.unique(chan[status_ok], return_counts=True)):
+        counts[f"status_channel_{int(v)}"] = int(k)
+    counts["trigger_packets"] = int(np.isin(nav, NAV_TRIGGERS).sum())
+    problems["no_gps_minute"] = int(np.sum(timed & ~np.isfinite(minute)))
+    problems["minute_jumps"] = jumps
+    problems["no_data_packets"] = int(np.sum(~np.isin(nav, STATUS_DECODED_NAV)))
+    return NcomResult(table=table, counts=counts, problems=problems, status=status)
+
+
+def _decode_status(pk: np.ndarray, ok: np.ndarray, chan: np.ndarray, t_log: np.ndarray,
+                   gps_time: np.ndarray) -> dict[int, pd.DataFrame]:
+    """Status channels 0, 3, 4, 5 (DecodeExtra0, DecodeExtra3-5) as tables."""
+    out: dict[int, pd.DataFrame] = {}
+    sel = ok & (chan == 0)
+    if sel.any():
+        s = pk[sel]
+        b = PI_CHANNEL_STATUS
+
+        def mode(i: int) -> np.ndarray:  # bit 7 set = not valid
+            v = s[:, b + i].astype(np.int16)
+            return np.where(v & 0x80, -1, v)
+
+        out[0] = pd.DataFrame({"t": t_log[sel], "gps_time_s": gps_time[sel],
+                               "gps_minute": _i32(s, b), "num_sats": mode(4), "pos_mode": mode(5),
+                               "vel_mode": mode(6), "att_mode": mode(7)})
+    for ch, scale, names in ((3, POSA2M, ("acc_n", "acc_e", "acc_d")),
+                             (4, VELA2MPS, ("acc_vel_n", "acc_vel_e", "acc_vel_d")),
+                             (5, ANGA2RAD, ("acc_heading", "acc_pitch", "acc_roll"))):
+        sel = ok & (chan == ch)
+        if not sel.any():
+            continue
+        s = pk[sel]
+        b = PI_CHANNEL_STATUS
+        valid = s[:, b + 6] < NCOM_COUNT_TOO_OLD
+        d = {"t": t_log[sel], "gps_time_s": gps_time[sel], "age": s[:, b + 6].astype(np.int16)}
+        for k, name in enumerate(names):
+            d[name] = np.where(valid, _u16(s, b + 2 * k) * scale, np.nan)
+        out[ch] = pd.DataFrame(d)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# encoder (for the simulator)
+
+
+def _put_i24(pk: np.ndarray, i: int, value: np.ndarray, scale: float) -> None:
+    v = np.asarray(value, dtype=np.float64) / scale
+    q = np.where(np.isfinite(v), np.clip(np.rint(np.nan_to_num(v)), -POS_INT_24, POS_INT_24), INV_INT_24)
+    q = q.astype(np.int64) & 0xFFFFFF
+    pk[:, i] = q & 0xFF
+    pk[:, i + 1] = (q >> 8) & 0xFF
+    pk[:, i + 2] = (q >> 16) & 0xFF
+
+
+def _put_bytes(pk: np.ndarray, i: int, arr: np.ndarray) -> None:
+    raw = np.ascontiguousarray(arr).view(np.uint8).reshape(arr.shape[0], -1)
+    pk[:, i:i + raw.shape[1]] = raw
+
+
+def _col(df: pd.DataFrame, name: str, default: float = np.nan) -> np.ndarray:
+    return df[name].to_numpy(np.float64) if name in df else np.full(len(df), default)
+
+
+def wrap_pi(angle: np.ndarray) -> np.ndarray:
+    """Angle in [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def encode_ncom(df: pd.DataFrame, status_cycle: tuple[int, ...] = (0, 3, 4, 5)) -> list[bytes]:
+    """One valid NCOM packet per row of a reference-like table.
+
+    Needs ``gps_time_s`` (s since the GPS epoch) and the canonical reference columns (NaN is sent
+    as the invalid marker); ``nav_status`` defaults to 4 (locked); optional ``num_sats`` and the
+    accuracy columns of :class:`NcomResult.status` (``acc_n`` ... ``acc_roll``) fill status
+    channels 0, 3, 4 and 5, which are sent in turn (``status_cycle``) so that channel 0 (the GPS
+    minute) comes every ``len(status_cycle)`` packets; missing accuracies are sent as too old.
+    """
+    n = len(df)
+    pk = np.zeros((n, PACKET_LENGTH), dtype=np.uint8)
+    if n == 0:
+        return []
+    pk[:, 0] = SYNC
+    gps_ms = np.rint(df["gps_time_s"].to_numpy(np.float64) / TIME2SEC).astype(np.int64)
+    minute, ms = np.divmod(gps_ms, TIMECYCLE_MS)
+    pk[:, PI_TIME] = ms & 0xFF
+    pk[:, PI_TIME + 1] = (ms >> 8) & 0xFF
+    for col, i in (("f_x", PI_ACCEL_X), ("f_y", PI_ACCEL_Y), ("f_z", PI_ACCEL_Z)):
+        _put_i24(pk, i, _col(df, col), ACC2MPS2)
+    for col, i in (("w_x", PI_ANG_RATE_X), ("w_y", PI_ANG_RATE_Y), ("w_z", PI_ANG_RATE_Z)):
+        _put_i24(pk, i, _col(df, col), RATE2RPS)
+    nav = _col(df, "nav_status", NAV_LOCKED)
+    pk[:, PI_INS_NAV_MODE] = np.nan_to_num(nav, nan=0).astype(np.uint8)
+    _put_bytes(pk, PI_POS_LAT, _col(df, "lat").astype("<f8")[:, None])
+    _put_bytes(pk, PI_POS_LON, _col(df, "lon").astype("<f8")[:, None])
+    _put_bytes(pk, PI_POS_ALT, _col(df, "height").astype("<f4")[:, None])
+    for col, i in (("vel_n", PI_VEL_N), ("vel_e", PI_VEL_E), ("vel_d", PI_VEL_D)):
+        _put_i24(pk, i, _col(df, col), VEL2MPS)
+    _put_i24(pk, PI_ORIEN_H, wrap_pi(_col(df, "heading")), ANG2RAD)
+    _put_i24(pk, PI_ORIEN_P, _col(df, "pitch"), ANG2RAD)
+    _put_i24(pk, PI_ORIEN_R, wrap_pi(_col(df, "roll")), ANG2RAD)
+
+    chan = np.asarray(status_cycle, dtype=np.uint8)[np.arange(n) % len(status_cycle)]
+    pk[:, PI_CHANNEL_INDEX] = chan
+    b = PI_CHANNEL_STATUS
+    s0 = chan == 0
+    if s0.any():
+        sub = pk[s0]
+        _put_bytes(sub, b, minute[s0].astype("<i4")[:, None])
+        sats = _col(df, "num_sats")[s0]
+        sub[:, b + 4] = np.where(np.isfinite(sats), np.clip(np.nan_to_num(sats), 0, 127), 0x80).astype(np.uint8)
+        sub[:, b + 5:b + 8] = 0x80  # position/velocity/attitude modes: not given
+        pk[s0] = sub
+    for ch, scale, names in ((3, POSA2M, ("acc_n", "acc_e", "acc_d")),
+                             (4, VELA2MPS, ("acc_vel_n", "acc_vel_e", "acc_vel_d")),
+                             (5, ANGA2RAD, ("acc_heading", "acc_pitch", "acc_roll"))):
+        sel = chan == ch
+        if not sel.any():
+            continue
+        sub = pk[sel]
+        vals = np.column_stack([_col(df, nm)[sel] for nm in names])
+        given = np.all(np.isfinite(vals), axis=1)
+        q = np.clip(np.rint(np.nan_to_num(vals) / scale), 0, 0xFFFF).astype("<u2")
+        _put_bytes(sub, b, q)
+        sub[:, b + 6] = np.where(given, 0, 0xFF)  # age of the estimate (>= 150: invalid)
+        pk[sel] = sub
+
+    # checksums: 8-bit running sum of bytes after the sync (PktStatus, PacketChecksumRanges)
+    cs = np.cumsum(pk[:, 1:PI_CHECKSUM_1], axis=1, dtype=np.int64)[:, -1]
+    pk[:, PI_CHECKSUM_1] = cs & 0xFF
+    pk[:, PI_CHECKSUM_2] = np.sum(pk[:, 1:PI_CHECKSUM_2], axis=1, dtype=np.int64) & 0xFF
+    pk[:, PI_CHECKSUM_3] = np.sum(pk[:, 1:PI_CHECKSUM_3], axis=1, dtype=np.int64) & 0xFF
+    flat = pk.tobytes()
+    return [flat[i:i + PACKET_LENGTH] for i in range(0, len(flat), PACKET_LENGTH)]
