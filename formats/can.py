@@ -1,0 +1,772 @@
+"""CAN: DBC databases, socketcan records and CAN log files <-> per-message signal tables.
+
+Everything here works on whole columns. Frames are kept in a :class:`Frames` container of numpy
+columns; :func:`decode` groups them by arbitration id and extracts every DBC signal of one message
+from all of its frames at once (numpy bit arithmetic, no per-frame Python), which is what makes a
+drive with millions of CAN frames decodable in seconds. cantools is used to *read* DBC files (its
+``Message``/``Signal`` objects describe the layout); it is not used to decode frames.
+
+Bit layout (DBC semantics, as cantools and Vector define them)
+    Intel (``@1``, little endian): ``start`` is the least significant bit, counted LSB-first
+    through the payload (bit ``8*k + j`` is bit ``j`` of byte ``k``).
+    Motorola (``@0``, big endian): ``start`` is the most significant bit in the same "sawtooth"
+    numbering; the signal then runs towards less significant bits, byte by byte, i.e. it occupies
+    consecutive positions in network (MSB-first) numbering ``8*k + 7 - j``.
+    Physical value = raw * scale + offset. Signals may be signed (two's complement), IEEE floats
+    (32/64 bit) and up to 64 bits long; CAN FD payloads up to 64 bytes.
+
+Multiplexing: a multiplexed signal is selected where the *raw* value of its multiplexer signal is
+one of its ``multiplexer_ids`` (and, for nested multiplexing, where the multiplexer itself is
+selected); elsewhere its column is NaN. cantools compares the *scaled* multiplexer value instead;
+the two agree for every multiplexer with scale 1 and offset 0, which is what DBC tools write.
+
+Socketcan records (DRIVE-FORMAT: a ``/can/<bus>`` message holds one or more of them)
+    ``struct can_frame``   16 bytes: u32 can_id, u8 len, u8 pad, u8 res0, u8 len8_dlc, u8 data[8]
+    ``struct canfd_frame`` 72 bytes: u32 can_id, u8 len, u8 flags, u8 res0, u8 res1, u8 data[64]
+    ``can_id`` is in little-endian byte order (the host order of every x86/ARM Linux logger) and
+    carries the flags CAN_EFF_FLAG (bit 31, 29-bit id), CAN_RTR_FLAG (bit 30, remote request) and
+    CAN_ERR_FLAG (bit 29, error frame).
+
+    Record length rule: a payload is read as a sequence of records from offset 0. The record at
+    the current offset is a 72-byte ``canfd_frame`` if
+      (a) the whole payload length is a multiple of 72 but not of 16 (a pure CAN FD payload, also
+          from writers that do not set CANFD_FDF), or
+      (b) its ``len`` byte is greater than 8 (impossible for a classic frame), or
+      (c) its flags byte has CANFD_FDF (0x04) set (the kernel's mark for FD frames; written by
+          :func:`to_socketcan`),
+    and a 16-byte ``can_frame`` otherwise. A record that would run past the end of the payload is
+    not decoded: its bytes are counted as ``truncated_bytes``. A canfd_frame with ``len`` > 64 is
+    counted as ``bad_length`` and skipped; a standard-id frame with id bits above 0x7FF as
+    ``bad_id`` and skipped.
+
+What :func:`decode` skips is counted in the RunLog (``can.*`` counters) and summarised in one
+warning per kind: error frames, remote frames, frames whose id is not in the DBC, and frames
+shorter than their DBC message (never decoded from padding).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from evade.errors import DataError, FormatError
+from evade.runlog import RunLog
+
+try:  # the record walk over concatenated payloads is sequential; numba makes it fast
+    from numba import njit
+except ImportError:  # pragma: no cover - numba is a declared dependency
+    def njit(*args, **kwargs):
+        if args and callable(args[0]):
+            return args[0]
+        return lambda f: f
+
+STAGE = "formats.can"
+
+# linux/can.h
+CAN_EFF_FLAG = 0x80000000
+CAN_RTR_FLAG = 0x40000000
+CAN_ERR_FLAG = 0x20000000
+CAN_SFF_MASK = 0x000007FF
+CAN_EFF_MASK = 0x1FFFFFFF
+CANFD_BRS = 0x01
+CANFD_ESI = 0x02
+CANFD_FDF = 0x04
+CAN_MTU = 16
+CANFD_MTU = 72
+CAN_MAX_DLEN = 8
+CANFD_MAX_DLEN = 64
+
+_U64_ALL = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+# --------------------------------------------------------------------------------------------
+# DBC
+
+
+def load_dbc(path_or_text: str | os.PathLike | bytes, name: str | None = None):
+    """Load a DBC database with cantools (``strict=False``: real DBCs have overlapping signals).
+
+    ``path_or_text`` is a path, or the DBC text itself (``str`` containing a newline, or
+    ``bytes``, e.g. an MCAP attachment). ``name`` names the source in errors (defaults to the path,
+    or ``"vehicle.dbc"`` for text). Raises :class:`FormatError` with one line naming the file and
+    the line/column cantools could not parse.
+    """
+    import cantools
+
+    text: str | None = None
+    if isinstance(path_or_text, bytes):
+        text = _decode_dbc_bytes(path_or_text)
+        name = name or "vehicle.dbc"
+    elif isinstance(path_or_text, str) and ("\n" in path_or_text or "\r" in path_or_text):
+        text = path_or_text
+        name = name or "vehicle.dbc"
+    else:
+        path = Path(path_or_text)
+        name = name or str(path)
+        try:
+            raw = path.read_bytes()
+        except FileNotFoundError:
+            raise FormatError(f"{name}: DBC file not found") from None
+        except OSError as exc:
+            raise FormatError(f"{name}: cannot read DBC file ({exc.strerror or exc})") from None
+        text = _decode_dbc_bytes(raw)
+    try:
+        db = cantools.database.load_string(text, database_format="dbc", strict=False)
+    except Exception as exc:  # cantools raises several types (ParseError, UnsupportedDatabase...)
+        raise FormatError(f"{name}: not a valid DBC file: {_one_line(exc)}") from None
+    if not db.messages:
+        raise FormatError(f"{name}: DBC file defines no messages (expected BO_ entries)")
+    for message in db.messages:
+        for signal in message.signals:
+            if signal.is_float and signal.length not in (32, 64):
+                raise FormatError(f"{name}: signal {message.name}.{signal.name}: float signals "
+                                  f"must be 32 or 64 bits long, got {signal.length}")
+            if signal.length > 64 or signal.length < 1:
+                raise FormatError(f"{name}: signal {message.name}.{signal.name}: length "
+                                  f"{signal.length} bits (expected 1..64)")
+            if _byte_span(signal)[1] >= CANFD_MAX_DLEN:
+                raise FormatError(f"{name}: signal {message.name}.{signal.name} (start bit "
+                                  f"{signal.start}, {signal.length} bits) ends beyond byte 63 of "
+                                  "a CAN FD payload")
+    return db
+
+
+def _decode_dbc_bytes(raw: bytes) -> str:
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return raw.decode("cp1252", errors="replace")  # cantools' default for DBC files
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text if text else type(exc).__name__
+
+
+def dbc_signal_units(db) -> dict[str, dict[str, str]]:
+    """``{message name: {signal name: unit}}`` (empty string where the DBC gives none), for the
+    Arrow field metadata of decoded tables."""
+    return {m.name: {s.name: (s.unit or "") for s in m.signals} for m in db.messages}
+
+
+def _resolve_message(db, message):
+    if hasattr(message, "signals") and hasattr(message, "frame_id"):
+        return message
+    try:
+        if isinstance(message, (int, np.integer)):
+            return db.get_message_by_frame_id(int(message))
+        return db.get_message_by_name(str(message))
+    except KeyError:
+        names = ", ".join(sorted(m.name for m in db.messages)[:10])
+        raise DataError(f"message {message!r} is not in the DBC (it has e.g. {names})") from None
+
+
+# --------------------------------------------------------------------------------------------
+# Frames
+
+
+@dataclasses.dataclass
+class Frames:
+    """CAN frames as numpy columns (one row per frame).
+
+    ``t`` float64 [s], ``can_id`` uint32 (without flag bits), ``is_extended``/``is_fd``/
+    ``is_error``/``is_remote`` bool, ``dlc`` uint8 = payload length in bytes (for remote frames the
+    requested length), ``data`` (N, 64) uint8, zero beyond ``dlc``. ``problems`` counts what the
+    reader could not turn into frames (``truncated_bytes``, ``bad_length``, ``bad_id``, ...).
+    """
+
+    t: np.ndarray
+    can_id: np.ndarray
+    is_extended: np.ndarray
+    is_fd: np.ndarray
+    is_error: np.ndarray
+    is_remote: np.ndarray
+    dlc: np.ndarray
+    data: np.ndarray
+    problems: dict[str, int] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.t = np.asarray(self.t, dtype=np.float64).reshape(-1)
+        n = self.t.shape[0]
+        self.can_id = np.asarray(self.can_id, dtype=np.uint32).reshape(-1)
+        self.is_extended = np.asarray(self.is_extended, dtype=bool).reshape(-1)
+        self.is_fd = np.asarray(self.is_fd, dtype=bool).reshape(-1)
+        self.is_error = np.asarray(self.is_error, dtype=bool).reshape(-1)
+        self.is_remote = np.asarray(self.is_remote, dtype=bool).reshape(-1)
+        self.dlc = np.asarray(self.dlc, dtype=np.uint8).reshape(-1)
+        data = np.asarray(self.data, dtype=np.uint8)
+        if data.ndim != 2 or data.shape[1] > CANFD_MAX_DLEN:
+            raise ValueError(f"Frames.data must be (N, <=64) uint8, got shape {data.shape}")
+        if data.shape[1] < CANFD_MAX_DLEN:
+            data = np.pad(data, ((0, 0), (0, CANFD_MAX_DLEN - data.shape[1])))
+        self.data = data
+        for col in ("can_id", "is_extended", "is_fd", "is_error", "is_remote", "dlc", "data"):
+            if getattr(self, col).shape[0] != n:
+                raise ValueError(f"Frames.{col} has {getattr(self, col).shape[0]} rows, t has {n}")
+        self.problems = dict(self.problems)
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    @classmethod
+    def empty(cls) -> Frames:
+        z = np.zeros(0)
+        return cls(z, z, z, z, z, z, z, np.zeros((0, CANFD_MAX_DLEN), np.uint8))
+
+    def take(self, index) -> Frames:
+        """Rows selected by a boolean mask or an index array (problems are kept)."""
+        return Frames(self.t[index], self.can_id[index], self.is_extended[index],
+                      self.is_fd[index], self.is_error[index], self.is_remote[index],
+                      self.dlc[index], self.data[index], dict(self.problems))
+
+    @classmethod
+    def concat(cls, parts: Iterable[Frames]) -> Frames:
+        parts = list(parts)
+        if not parts:
+            return cls.empty()
+        problems: dict[str, int] = {}
+        for p in parts:
+            for k, v in p.problems.items():
+                problems[k] = problems.get(k, 0) + v
+        cat = lambda col: np.concatenate([getattr(p, col) for p in parts])  # noqa: E731
+        return cls(cat("t"), cat("can_id"), cat("is_extended"), cat("is_fd"), cat("is_error"),
+                   cat("is_remote"), cat("dlc"), cat("data"), problems)
+
+    def payload(self, i: int) -> bytes:
+        """The data bytes of frame ``i`` (``dlc`` long; empty for remote frames)."""
+        return b"" if self.is_remote[i] else bytes(self.data[i, : self.dlc[i]])
+
+
+# --------------------------------------------------------------------------------------------
+# socketcan records
+
+
+@njit(cache=True)
+def _walk_records(buf, starts, ends):  # pragma: no cover - compiled
+    """Split concatenated payloads into records by the record length rule of the module
+    docstring. Returns record offsets, is-FD flags and problem counters."""
+    n_max = 0
+    for p in range(starts.shape[0]):
+        n_max += (ends[p] - starts[p]) // CAN_MTU + 1
+    rec_off = np.empty(n_max, np.int64)
+    rec_fd = np.empty(n_max, np.bool_)
+    rec_payload = np.empty(n_max, np.int64)
+    n = 0
+    truncated_bytes = 0
+    for p in range(starts.shape[0]):
+        s = starts[p]
+        e = ends[p]
+        size = e - s
+        all_fd = size % CANFD_MTU == 0 and size % CAN_MTU != 0
+        o = s
+        while o < e:
+            if e - o < 8:  # not even the header of a record
+                truncated_bytes += e - o
+                break
+            length = buf[o + 4]
+            flags = buf[o + 5]
+            fd = all_fd or length > CAN_MAX_DLEN or (flags & CANFD_FDF) != 0
+            mtu = CANFD_MTU if fd else CAN_MTU
+            if o + mtu > e:
+                truncated_bytes += e - o
+                break
+            rec_off[n] = o
+            rec_fd[n] = fd
+            rec_payload[n] = p
+            n += 1
+            o += mtu
+    return rec_off[:n], rec_fd[:n], rec_payload[:n], truncated_bytes
+
+
+def parse_socketcan(payloads: Iterable[tuple[float, bytes]]) -> Frames:
+    """Socketcan payloads ``(t_log_s, bytes)`` -> :class:`Frames` (one row per record, ``t`` the
+    payload's time). Damaged records are skipped and counted in ``Frames.problems``; random bytes
+    never raise."""
+    ts: list[float] = []
+    chunks: list[bytes] = []
+    for t, data in payloads:
+        ts.append(float(t))
+        chunks.append(bytes(data))
+    problems = {"truncated_bytes": 0, "bad_length": 0, "bad_id": 0}
+    if not chunks:
+        f = Frames.empty()
+        f.problems = problems
+        return f
+    lengths = np.fromiter((len(c) for c in chunks), dtype=np.int64, count=len(chunks))
+    ends = np.cumsum(lengths)
+    starts = ends - lengths
+    buf = np.frombuffer(b"".join(chunks) + bytes(CANFD_MTU), dtype=np.uint8)
+    rec_off, rec_fd, rec_payload, truncated = _walk_records(buf, starts, ends)
+    problems["truncated_bytes"] = int(truncated)
+
+    # header fields of all records at once
+    raw_id = (buf[rec_off].astype(np.uint32) | (buf[rec_off + 1].astype(np.uint32) << 8)
+              | (buf[rec_off + 2].astype(np.uint32) << 16) | (buf[rec_off + 3].astype(np.uint32) << 24))
+    length = buf[rec_off + 4].astype(np.int64)
+    is_extended = (raw_id & CAN_EFF_FLAG) != 0
+    is_remote = (raw_id & CAN_RTR_FLAG) != 0
+    is_error = (raw_id & CAN_ERR_FLAG) != 0
+    can_id = np.where(is_extended | is_error, raw_id & CAN_EFF_MASK, raw_id & CAN_SFF_MASK)
+    bad_id = ~is_extended & ~is_error & ((raw_id & CAN_EFF_MASK) > CAN_SFF_MASK)
+    bad_len = np.where(rec_fd, length > CANFD_MAX_DLEN, length > CAN_MAX_DLEN)
+    problems["bad_length"] = int(bad_len.sum())
+    problems["bad_id"] = int((bad_id & ~bad_len).sum())
+    keep = ~(bad_len | bad_id)
+    rec_off, rec_fd, rec_payload = rec_off[keep], rec_fd[keep], rec_payload[keep]
+    length, can_id = length[keep], can_id[keep]
+    is_extended, is_remote, is_error = is_extended[keep], is_remote[keep], is_error[keep]
+
+    # data bytes: classic records carry 8, FD records 64; zero everything beyond len
+    data = buf[(rec_off + 8)[:, None] + np.arange(CANFD_MAX_DLEN)[None, :]]
+    data[np.arange(CANFD_MAX_DLEN)[None, :] >= np.where(is_remote, 0, length)[:, None]] = 0
+    t = np.asarray(ts, dtype=np.float64)[rec_payload]
+    return Frames(t, can_id, is_extended, rec_fd, is_error, is_remote, length, data, problems)
+
+
+def to_socketcan(frames: Frames) -> list[tuple[float, bytes]]:
+    """Frames -> socketcan payloads, one per distinct ``t`` (ascending), records in frame order.
+
+    Classic frames become 16-byte ``can_frame`` records, FD frames 72-byte ``canfd_frame``
+    records with CANFD_FDF set, so :func:`parse_socketcan` reads them back unambiguously."""
+    n = len(frames)
+    if n == 0:
+        return []
+    raw_id = frames.can_id.astype(np.uint32) & np.uint32(CAN_EFF_MASK)
+    raw_id = raw_id | np.where(frames.is_extended, CAN_EFF_FLAG, 0).astype(np.uint32)
+    raw_id = raw_id | np.where(frames.is_remote, CAN_RTR_FLAG, 0).astype(np.uint32)
+    raw_id = raw_id | np.where(frames.is_error, CAN_ERR_FLAG, 0).astype(np.uint32)
+    rec = np.zeros((n, CANFD_MTU), np.uint8)
+    rec[:, 0:4] = raw_id.astype("<u4").view(np.uint8).reshape(n, 4)
+    rec[:, 4] = frames.dlc
+    rec[:, 8:] = frames.data
+    is_fd = frames.is_fd | (frames.dlc > CAN_MAX_DLEN)
+    rec[:, 5] = np.where(is_fd, CANFD_FDF, 0)
+    mtu = np.where(is_fd, CANFD_MTU, CAN_MTU)
+    order = np.argsort(frames.t, kind="stable")
+    rec, mtu, t = rec[order], mtu[order], frames.t[order]
+    flat = rec[np.arange(CANFD_MTU)[None, :] < mtu[:, None]].tobytes()
+    ends = np.cumsum(mtu)
+    group_start = np.flatnonzero(np.r_[True, t[1:] != t[:-1]])
+    group_end = np.r_[group_start[1:], n]
+    byte_start = np.r_[0, ends][group_start]
+    byte_end = ends[group_end - 1]
+    return [(float(t[a]), flat[b0:b1])
+            for a, b0, b1 in zip(group_start, byte_start, byte_end)]
+
+
+# --------------------------------------------------------------------------------------------
+# CAN log files (python-can readers)
+
+_LOG_SUFFIXES = (".log", ".asc", ".blf", ".trc")
+
+
+def read_can_log(path: str | os.PathLike) -> Frames:
+    """A candump ``.log``, Vector ``.asc``/``.blf`` or PCAN ``.trc`` file (optionally ``.gz``)
+    -> :class:`Frames`, read with python-can's ``can.LogReader``. ``t`` is the file's timestamp
+    [s]. Raises :class:`FormatError` naming the file for missing, unsupported or unreadable files.
+    """
+    import can
+
+    path = Path(path)
+    suffixes = [s.lower() for s in path.suffixes]
+    kind = suffixes[-2] if suffixes and suffixes[-1] == ".gz" and len(suffixes) > 1 else (
+        suffixes[-1] if suffixes else "")
+    if kind not in _LOG_SUFFIXES:
+        raise FormatError(f"{path}: unsupported CAN log type {kind or '(no suffix)'!r} "
+                          f"(expected one of {', '.join(_LOG_SUFFIXES)}, optionally .gz)")
+    if not path.is_file():
+        raise FormatError(f"{path}: CAN log file not found")
+    t, ids, ext, fd, err, rtr, dlc, payloads = [], [], [], [], [], [], [], []
+    index = 0
+    try:
+        reader = can.LogReader(path)
+        with reader:
+            for index, msg in enumerate(reader):
+                n = min(len(msg.data), CANFD_MAX_DLEN)
+                t.append(msg.timestamp)
+                ids.append(msg.arbitration_id)
+                ext.append(msg.is_extended_id)
+                fd.append(msg.is_fd)
+                err.append(msg.is_error_frame)
+                rtr.append(msg.is_remote_frame)
+                dlc.append(min(msg.dlc, CANFD_MAX_DLEN) if msg.is_remote_frame else n)
+                payloads.append(bytes(msg.data[:n]).ljust(CANFD_MAX_DLEN, b"\0"))
+    except FormatError:
+        raise
+    except Exception as exc:
+        raise FormatError(f"{path}: cannot read CAN log after {index} messages: "
+                          f"{_one_line(exc)}") from None
+    if not t:
+        frames = Frames.empty()
+        return frames
+    data = np.frombuffer(b"".join(payloads), np.uint8).reshape(-1, CANFD_MAX_DLEN).copy()
+    can_id = np.asarray(ids, dtype=np.int64)
+    if (can_id < 0).any() or (can_id > CAN_EFF_MASK).any():
+        raise FormatError(f"{path}: arbitration id out of range 0..0x1FFFFFFF")
+    return Frames(np.asarray(t, float), can_id, ext, fd, err, rtr, dlc, data)
+
+
+# --------------------------------------------------------------------------------------------
+# signal layout
+
+
+def _network_msb(signal) -> int:
+    """Position of the signal's first bit in the bit order the signal runs in: the LSB position
+    (LSB-first numbering) for Intel, the MSB position in network (MSB-first) numbering for
+    Motorola (cantools.database.utils.start_bit)."""
+    if signal.byte_order == "big_endian":
+        return 8 * (signal.start // 8) + (7 - signal.start % 8)
+    return signal.start
+
+
+def _byte_span(signal) -> tuple[int, int]:
+    """First and last payload byte the signal occupies."""
+    first = _network_msb(signal)
+    last = first + signal.length - 1
+    return first // 8, last // 8
+
+
+def _segments(signal) -> list[tuple[int, int, int, int]]:
+    """The signal as (byte, bit shift in byte, number of bits, shift in the raw value) pieces:
+    raw |= ((data[byte] >> bit_shift) & (2**nbits - 1)) << value_shift."""
+    first = _network_msb(signal)
+    last = first + signal.length - 1
+    out = []
+    for k in range(first // 8, last // 8 + 1):
+        lo, hi = max(first, 8 * k), min(last, 8 * k + 7)
+        nbits = hi - lo + 1
+        if signal.byte_order == "big_endian":  # network numbering: 8k + j is bit 7 - j
+            out.append((k, 7 - (hi - 8 * k), nbits, last - hi))
+        else:
+            out.append((k, lo - 8 * k, nbits, lo - first))
+    return out
+
+
+def _window(signal, width: int) -> tuple[int, int] | None:
+    """(first byte, right shift) to read the signal from one 64-bit word of 8 payload bytes
+    starting at that byte (little-endian word for Intel, big-endian word for Motorola), or None
+    if the signal spans more than 8 bytes (e.g. an unaligned 64-bit signal). ``width`` is the
+    number of payload bytes available (>= 8)."""
+    b0, b1 = _byte_span(signal)
+    w0 = min(b0, width - 8)
+    if b1 - w0 >= 8:
+        return None
+    first = _network_msb(signal) - 8 * w0
+    if signal.byte_order == "big_endian":
+        return w0, 64 - first - signal.length
+    return w0, first
+
+
+def _mask(length: int) -> np.uint64:
+    return _U64_ALL if length >= 64 else np.uint64((1 << length) - 1)
+
+
+class _Words:
+    """64-bit words of 8 payload bytes, per start byte and byte order, built on first use."""
+
+    def __init__(self, data: np.ndarray) -> None:
+        self.data = data
+        self.cache: dict[tuple[int, bool], np.ndarray] = {}
+
+    def get(self, start: int, big_endian: bool) -> np.ndarray:
+        key = (start, big_endian)
+        word = self.cache.get(key)
+        if word is None:
+            raw = np.ascontiguousarray(self.data[:, start:start + 8])
+            word = raw.view(">u8" if big_endian else "<u8").reshape(-1).astype(np.uint64)
+            self.cache[key] = word
+        return word
+
+
+def _extract_raw(words: _Words, signal) -> np.ndarray:
+    """Raw (unsigned) bit field of one signal from all frames, uint64."""
+    win = _window(signal, words.data.shape[1])
+    mask = _mask(signal.length)
+    if win is not None:
+        start, shift = win
+        word = words.get(start, signal.byte_order == "big_endian")
+        return (word >> np.uint64(shift)) & mask if shift else word & mask
+    data = words.data
+    raw = np.zeros(data.shape[0], np.uint64)
+    for byte, bit_shift, nbits, value_shift in _segments(signal):
+        piece = (data[:, byte] >> np.uint8(bit_shift)) & np.uint8((1 << nbits) - 1)
+        raw |= piece.astype(np.uint64) << np.uint64(value_shift)
+    return raw
+
+
+def _raw_to_signed(raw: np.ndarray, length: int) -> np.ndarray:
+    """Two's complement of a ``length``-bit field: (raw ^ s) - s with s = 2**(length-1)."""
+    if length >= 64:
+        return raw.view(np.int64)
+    s = np.int64(1 << (length - 1))
+    return (raw.astype(np.int64) ^ s) - s
+
+
+def _is_integer_conversion(signal) -> bool:
+    """True if raw*scale+offset is an integer for every raw value and fits int64 (cantools'
+    LinearIntegerConversion; these signals keep an integer dtype)."""
+    if signal.is_float:
+        return False
+    scale, offset = float(signal.scale), float(signal.offset)
+    if not (scale.is_integer() and offset.is_integer()):
+        return False
+    if scale == 1 and offset == 0:
+        return True
+    return signal.length + math.log2(max(abs(scale), 1)) < 62 and abs(offset) < 2 ** 62
+
+
+def _physical(raw: np.ndarray, signal) -> np.ndarray:
+    """raw bit field -> physical value: IEEE float, or (signed) integer * scale + offset."""
+    if signal.is_float:
+        if signal.length == 32:
+            value = raw.astype(np.uint32).view(np.float32).astype(np.float64)
+        else:
+            value = raw.view(np.float64)
+        return value * signal.scale + signal.offset if (signal.scale != 1 or signal.offset != 0) else value
+    value = _raw_to_signed(raw, signal.length) if signal.is_signed else raw
+    if _is_integer_conversion(signal):
+        if signal.scale == 1 and signal.offset == 0:
+            return value if (signal.is_signed or signal.length == 64) else value.astype(np.int64)
+        return value.astype(np.int64) * np.int64(signal.scale) + np.int64(signal.offset)
+    return value.astype(np.float64) * float(signal.scale) + float(signal.offset)
+
+
+def _selection_masks(message, raws: Mapping[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
+    """Rows in which each multiplexed signal is selected (nested multiplexers included)."""
+    by_name = {s.name: s for s in message.signals}
+    masks: dict[str, np.ndarray] = {}
+
+    def selected(name: str, depth: int = 0) -> np.ndarray | None:
+        signal = by_name[name]
+        if signal.multiplexer_signal is None or depth > len(by_name):
+            return None
+        if name in masks:
+            return masks[name]
+        mux = signal.multiplexer_signal
+        sel = np.isin(raws[mux], np.asarray(signal.multiplexer_ids or [], dtype=np.uint64))
+        parent = selected(mux, depth + 1)
+        if parent is not None:
+            sel &= parent
+        masks[name] = sel
+        return sel
+
+    for s in message.signals:
+        if s.multiplexer_signal is not None and s.multiplexer_signal in by_name:
+            selected(s.name)
+    return masks
+
+
+def message_width(message) -> int:
+    """Payload bytes needed to read every signal of a message: its DBC length, or more where the
+    DBC places signals beyond it (real DBCs do, e.g. vw_pq's Lenkhilfe_1), at least 8."""
+    last = max((_byte_span(s)[1] for s in message.signals), default=0)
+    return min(CANFD_MAX_DLEN, max(8, int(message.length), last + 1))
+
+
+def decode_message_frames(message, data: np.ndarray, dlc: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """All signals of one DBC message from the payloads of all its frames at once.
+
+    ``data`` is (N, >=8) uint8, ``dlc`` the frames' payload lengths (default: all of ``data``).
+    Returns ``{signal name: column}``: integer dtype for unscaled/integer-scaled signals
+    (value-table codes stay integers), float64 otherwise; multiplexed signals are float64 with NaN
+    where their multiplexer value does not select them, and so are signals the DBC places beyond
+    the message length, NaN in frames too short to hold them."""
+    n = data.shape[0]
+    width = max(8, min(CANFD_MAX_DLEN, data.shape[1]), message_width(message))
+    if data.shape[1] < width:
+        data = np.pad(data, ((0, 0), (0, width - data.shape[1])))
+    words = _Words(data)
+    raws = {s.name: _extract_raw(words, s) for s in message.signals}
+    masks = _selection_masks(message, raws, n)
+    out: dict[str, np.ndarray] = {}
+    for s in message.signals:
+        value = _physical(raws[s.name], s)
+        sel = masks.get(s.name)
+        last_byte = _byte_span(s)[1]
+        if last_byte >= message.length:  # beyond the DBC length: only where the frame holds it
+            inside = (np.asarray(dlc) > last_byte) if dlc is not None else np.full(n, data.shape[1] > last_byte)
+            sel = inside if sel is None else (sel & inside)
+        if sel is not None:
+            value = value.astype(np.float64)
+            value[~sel] = np.nan
+        out[s.name] = value
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# decode
+
+
+def decode(db, frames: Frames, log: RunLog | None = None, source: str = "") -> dict[str, pd.DataFrame]:
+    """Frames -> ``{DBC message name: DataFrame}`` with ``t`` and one column per signal
+    (physical units of the DBC; value tables kept as integer codes; multiplexed signals NaN where
+    not selected). Rows keep the frames' order. Error and remote frames, frames with ids not in
+    the DBC and frames shorter than their DBC message are skipped and counted in ``log``
+    (``source`` names the bus/channel in the warnings). ``df.attrs`` holds ``frame_id``,
+    ``is_extended`` and ``units``."""
+    log = log if log is not None else RunLog()
+    where = f"{source}: " if source else ""
+    for key, value in sorted(frames.problems.items()):
+        if value:
+            log.count(f"can.{key}", int(value))
+            log.warning(STAGE, f"{where}{value} {key.replace('_', ' ')} in socketcan records "
+                        "(skipped)", key=f"can.{key}")
+    n = len(frames)
+    if n == 0:
+        return {}
+    special = frames.is_error | frames.is_remote
+    n_err, n_rtr = int(frames.is_error.sum()), int((frames.is_remote & ~frames.is_error).sum())
+    if n_err:
+        log.count("can.error_frames", n_err)
+        log.warning(STAGE, f"{where}{n_err} error frames skipped", key="can.error_frames")
+    if n_rtr:
+        log.count("can.remote_frames", n_rtr)
+        log.warning(STAGE, f"{where}{n_rtr} remote frames skipped", key="can.remote_frames")
+
+    key = frames.can_id.astype(np.int64) | (frames.is_extended.astype(np.int64) << 32)
+    key = np.where(special, -1, key)
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    bounds = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1], True])
+    messages = {(int(m.frame_id) | (int(bool(m.is_extended_frame)) << 32)): m for m in db.messages}
+    tables: dict[str, pd.DataFrame] = {}
+    unknown_frames, unknown_ids, short = 0, set(), {}
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        k = int(sorted_key[a])
+        if k < 0:
+            continue
+        idx = order[a:b]
+        message = messages.get(k)
+        if message is None:
+            unknown_frames += b - a
+            unknown_ids.add(k)
+            continue
+        full = frames.dlc[idx] >= message.length
+        if not full.all():
+            short[message.name] = int((~full).sum())
+            idx = idx[full]
+            if idx.size == 0:
+                continue
+        width = message_width(message)
+        beyond = [s.name for s in message.signals if _byte_span(s)[1] >= message.length]
+        if beyond:
+            log.warning(STAGE, f"{where}DBC message {message.name} ({message.length} bytes) places "
+                        f"{len(beyond)} signals beyond its length ({', '.join(beyond[:4])}"
+                        f"{', ...' if len(beyond) > 4 else ''}): decoded where the frame holds "
+                        "them, NaN elsewhere", key="can.signals_beyond_dbc_length")
+        signals = decode_message_frames(message, frames.data[idx, :width], frames.dlc[idx])
+        df = pd.DataFrame({"t": frames.t[idx], **signals})
+        df.attrs.update(frame_id=int(message.frame_id), is_extended=bool(message.is_extended_frame),
+                        units={s.name: (s.unit or "") for s in message.signals})
+        tables[message.name] = df
+    if unknown_frames:
+        log.count("can.unknown_id_frames", unknown_frames)
+        ids = ", ".join(_format_id(k) for k in sorted(unknown_ids)[:8])
+        more = f" (+{len(unknown_ids) - 8} more)" if len(unknown_ids) > 8 else ""
+        log.warning(STAGE, f"{where}{unknown_frames} frames with {len(unknown_ids)} ids not in the "
+                    f"DBC skipped: {ids}{more}", key="can.unknown_id_frames")
+    for name, count in short.items():
+        log.count("can.short_frames", count)
+        log.warning(STAGE, f"{where}{count} frames of {name} shorter than its DBC length "
+                    f"{db.get_message_by_name(name).length} bytes skipped", key="can.short_frames")
+    return tables
+
+
+def _format_id(key: int) -> str:
+    can_id, ext = key & 0xFFFFFFFF, key >> 32
+    return f"0x{can_id:08X}x" if ext else f"0x{can_id:03X}"
+
+
+# --------------------------------------------------------------------------------------------
+# encode
+
+
+def _raw_limits(signal) -> tuple[int, int]:
+    if signal.is_signed:
+        return -(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1
+    return 0, (1 << signal.length) - 1
+
+
+def _physical_to_raw(signal, value: np.ndarray) -> np.ndarray:
+    """Physical values -> raw bit fields (uint64): clipped to the DBC [min|max] (when the DBC
+    gives a range), (value - offset) / scale rounded half-to-even like cantools, clipped to what
+    the bits can hold. NaN becomes the signal's initial raw value (0 if the DBC gives none)."""
+    value = np.asarray(value, dtype=np.float64)
+    lo, hi = signal.minimum, signal.maximum
+    if lo is not None and hi is not None and hi > lo:
+        value = np.clip(value, lo, hi)
+    initial = signal.raw_initial if isinstance(signal.raw_initial, (int, float)) else 0
+    if signal.is_float:
+        value = np.where(np.isnan(value), float(initial), (value - signal.offset) / signal.scale)
+        if signal.length == 32:
+            return value.astype(np.float32).view(np.uint32).astype(np.uint64)
+        return value.view(np.uint64)
+    rmin, rmax = _raw_limits(signal)
+    nan = np.isnan(value)
+    if _is_integer_conversion(signal) and float(signal.scale) == 1.0:
+        raw = np.round(value - float(signal.offset))
+    else:
+        raw = np.round((value - float(signal.offset)) / float(signal.scale))
+    raw = np.where(nan, float(initial), raw)
+    if signal.length <= 52:
+        raw = np.clip(raw, rmin, rmax).astype(np.int64)
+        return raw.astype(np.uint64) & _mask(signal.length)
+    # long fields: clip in float, convert carefully (floats cannot hold every 64-bit value)
+    raw = np.clip(raw, float(rmin), float(np.nextafter(float(rmax) + 1.0, 0.0)))
+    if signal.is_signed:
+        return raw.astype(np.int64).view(np.uint64) & _mask(signal.length)
+    return raw.astype(np.uint64) & _mask(signal.length)
+
+
+def _place_raw(data: np.ndarray, signal, raw: np.ndarray, rows: np.ndarray | None) -> None:
+    """OR one signal's raw fields into the payload bytes (inverse of _extract_raw)."""
+    for byte, bit_shift, nbits, value_shift in _segments(signal):
+        piece = ((raw >> np.uint64(value_shift)) & np.uint64((1 << nbits) - 1)).astype(np.uint8)
+        piece = piece << np.uint8(bit_shift)
+        if rows is None:
+            data[:, byte] |= piece
+        else:
+            data[rows, byte] |= piece[rows]
+
+
+def encode(db, message, t, signals: Mapping[str, Any]) -> Frames:
+    """Pack physical signal columns into frames of one DBC message (the inverse of
+    :func:`decode`; used by the simulator to write its CAN buses).
+
+    ``message`` is a name, frame id or cantools Message; ``t`` the frame times [s];
+    ``signals`` maps signal names to arrays (or scalars) in the DBC's physical units. Values are
+    clipped to the DBC range, rounded and clipped to the bit field; signals not given, and NaN
+    values, take the DBC initial value (else 0). A multiplexed signal is written only in frames
+    whose multiplexer value selects it. Raises :class:`DataError` for unknown signals or columns
+    of the wrong length."""
+    msg = _resolve_message(db, message)
+    t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+    n = t.shape[0]
+    by_name = {s.name: s for s in msg.signals}
+    unknown = sorted(set(signals) - set(by_name))
+    if unknown:
+        raise DataError(f"encode {msg.name}: signals not in the DBC message: {', '.join(unknown)}")
+    raws: dict[str, np.ndarray] = {}
+    for s in msg.signals:
+        value = signals.get(s.name, np.nan)
+        value = np.asarray(value, dtype=np.float64)
+        if value.ndim == 0:
+            value = np.full(n, float(value))
+        if value.shape != (n,):
+            raise DataError(f"encode {msg.name}.{s.name}: {value.shape[0] if value.ndim else 1} "
+                            f"values for {n} frame times")
+        raws[s.name] = _physical_to_raw(s, value)
+    masks = _selection_masks(msg, raws, n)
+    length = int(msg.length)
+    data = np.zeros((n, CANFD_MAX_DLEN), np.uint8)
+    for s in msg.signals:
+        _place_raw(data, s, raws[s.name], masks.get(s.name))
+    is_fd = np.full(n, bool(getattr(msg, "is_fd", False)) or length > CAN_MAX_DLEN)
+    return Frames(t, np.full(n, msg.frame_id), np.full(n, bool(msg.is_extended_frame)), is_fd,
+                  np.zeros(n, bool), np.zeros(n, bool), np.full(n, length), data)
