@@ -525,7 +525,8 @@ def _physical(raw: np.ndarray, signal) -> np.ndarray:
     """raw bit field -> physical value: IEEE float, or (signed) integer * scale + offset."""
     if signal.is_float:
         if signal.length == 32:
-            value = raw.astype(np.uint32).view(np.float32).astype(np.float64)
+            with np.errstate(invalid="ignore"):  # signalling NaN payloads stay NaN
+                value = raw.astype(np.uint32).view(np.float32).astype(np.float64)
         else:
             value = raw.view(np.float64)
         return value * signal.scale + signal.offset if (signal.scale != 1 or signal.offset != 0) else value
