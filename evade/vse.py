@@ -1,0 +1,714 @@
+"""Vehicle state estimator of ch. 4: an EKF on the two-track model with tyre-force adaptation.
+
+State x = [v_x, v_y, psi', theta_Fx, theta_Fy] (4.19)-(4.21) at CG, vehicle frame forward-left-up.
+Inputs u = [delta, v^w_fl, v^w_fr, v^w_rl, v^w_rr, a_x, a_y] (4.22); measurements
+y = [a_x, a_y, psi', v_CG, theta_Fx, theta_Fy] (4.23)-(4.28), where a_x, a_y, psi', v_CG are the
+navigation filter's outputs transferred to CG (4.1)-(4.5; nav columns a_x_cg, a_y_cg,
+yaw_rate_cg, v_cg) and the theta rows are virtual measurements that hold an adaptation state
+while it is judged locally unobservable (4.27)-(4.28).
+
+Per 100 Hz step: RK4 prediction of the state (4.36) and the covariance with the linearised model
+(4.37, Q_k = Q/T_s, G_k = T_s df/dw); local observability of the adaptation states from the
+condition numbers of three linearised observability matrices (4.42)-(4.47, Table D.2); update
+with the cross-covariance S_k of input and measurement noise on a_x and a_y (4.38)-(4.40,
+D.3-D.4). The Jacobians are analytic (forward-mode chain rule through the tyre model).
+
+Bad input pauses the estimator and it re-initialises when the input is good again (ch. 4.6.1:
+off below a speed threshold): low speed, wheel-speed dropouts or implausible wheel speeds,
+reverse driving, a steering angle out of range, missing navigation outputs, a diverged state.
+Rows where it is paused have ``active`` false, the reason in ``inactive_reason`` and NaN
+estimates; every pause is in the run log with its time span and reason. The adaptation states
+survive a pause (the road does not change because the car stopped); v_x, v_y, psi' and P restart.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+from numba import njit
+
+from evade.errors import DataError
+from evade.runlog import RunLog
+from evade.tyre import (free_rolling_speed, friction_ellipse_factor, friction_ellipse_factor_slope,
+                        pacejka_normalized, pacejka_normalized_slope, slip_angle, slip_angle_partials,
+                        slip_ratio, slip_ratio_partials, tyre_params, wheel_hub_velocity,
+                        wheel_loads, wheel_loads_partials, wheel_longitudinal_speed, WHEELS)
+from evade.vehicle import two_track_body_forces, two_track_derivatives, two_track_yaw_moment
+
+STAGE = "vse"
+NX, NU, NW, NY = 5, 7, 9, 6
+# indices into z = [x (5), u (7)] for the Jacobians
+VX, VY, YR, THX, THY, DEL, VW0, AX, AY = 0, 1, 2, 3, 4, 5, 6, 10, 11
+NZ = 12
+
+REASONS = ("", "low speed", "wheel speed dropout", "wheel speed implausible", "reverse driving",
+           "steering angle out of range", "navigation outputs missing", "estimator diverged")
+R_OK, R_LOW_SPEED, R_WHEEL_DROPOUT, R_WHEEL_IMPLAUSIBLE, R_REVERSE, R_STEER, R_NAV, R_DIVERGED = range(8)
+
+# indices into the packed parameter vector (see pack_parameters)
+P_M, P_JZ, P_LF, P_LR, P_TWF, P_TWR, P_HCG, P_G, P_MU, P_FLOOR, P_TRAVEL = range(11)
+
+
+# --------------------------------------------------------------------------------------------
+# Estimator model (4.6)-(4.17), (4.23)-(4.26) with analytic partials
+# --------------------------------------------------------------------------------------------
+
+@njit(cache=True)
+def _lever(par, i):
+    """(forward, left) position of wheel i relative to CG and whether it is steered."""
+    if i == 0:
+        return par[P_LF], par[P_TWF] / 2.0, 1.0
+    if i == 1:
+        return par[P_LF], -par[P_TWF] / 2.0, 1.0
+    if i == 2:
+        return -par[P_LR], par[P_TWR] / 2.0, 0.0
+    return -par[P_LR], -par[P_TWR] / 2.0, 0.0
+
+
+@njit(cache=True)
+def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy):
+    """Tyre slips and forces of the four wheels (4.9)-(4.15); with ``jac`` their gradients over z.
+
+    fx, fy, alpha, lam: (4,) outputs; dfx, dfy: (4, 12) gradients over z = [x, u].
+    """
+    v_x, v_y, r, th_x, th_y = x[0], x[1], x[2], x[3], x[4]
+    delta, a_x, a_y = u[0], u[5], u[6]
+    mu, floor = par[P_MU], par[P_FLOOR]
+    fz = wheel_loads(par[P_M], par[P_G], par[P_LF], par[P_LR], par[P_TWF], par[P_TWR], par[P_HCG], a_x, a_y)
+    if jac:
+        dfz_ax, dfz_ay = wheel_loads_partials(par[P_M], par[P_G], par[P_LF], par[P_LR], par[P_TWF],
+                                              par[P_TWR], par[P_HCG], a_x, a_y)
+    for i in range(4):
+        lx, ly, steered = _lever(par, i)
+        steer = steered * delta
+        hx, hy = wheel_hub_velocity(v_x, v_y, r, lx, ly)
+        a = slip_angle(hx, hy, steer)                                       # (2.14)-(2.15)
+        v_free = free_rolling_speed(hx, hy, steer)                          # (2.9)-(2.10)
+        vw = u[1 + i]
+        if par[P_TRAVEL] > 0.5:
+            vwx = wheel_longitudinal_speed(vw, a)                           # (4.11)
+        else:
+            vwx = vw
+        lm = slip_ratio(vwx, v_free)                                        # (4.10)
+        b_x, c_x, e_x, b_y, c_y, e_y = tp[0, i], tp[1, i], tp[2, i], tp[3, i], tp[4, i], tp[5, i]
+        f_x = pacejka_normalized(lm, b_x, c_x, e_x)
+        f_y = pacejka_normalized(a, b_y, c_y, e_y)
+        g = friction_ellipse_factor(f_x, floor)
+        fz_i = fz[i]
+        alpha[i] = a
+        lam[i] = lm
+        fx[i] = th_x * mu * fz_i * f_x                                      # (4.9)
+        fy[i] = th_y * mu * fz_i * f_y * g                                  # (4.14), (4.15)
+        if jac:
+            # slip angle gradient (2.11) through the hub velocity
+            da_hx, da_hy = slip_angle_partials(hx, hy)
+            ga = np.zeros(NZ)
+            ga[VX] = da_hx
+            ga[VY] = da_hy
+            ga[YR] = -ly * da_hx + lx * da_hy
+            ga[DEL] = steered
+            # free rolling speed gradient (2.9)-(2.10)
+            cs, sn = math.cos(steer), math.sin(steer)
+            gvf = np.zeros(NZ)
+            gvf[VX] = cs
+            gvf[VY] = sn
+            gvf[YR] = -ly * cs + lx * sn
+            gvf[DEL] = steered * (-hx * sn + hy * cs)
+            # wheel speed along the wheel axis (4.11)
+            gvw = np.zeros(NZ)
+            if par[P_TRAVEL] > 0.5:
+                gvw[VW0 + i] = math.cos(a)
+                gvw += -vw * math.sin(a) * ga
+            else:
+                gvw[VW0 + i] = 1.0
+            dl_vw, dl_vf = slip_ratio_partials(vwx, v_free)
+            gl = dl_vw * gvw + dl_vf * gvf
+            # forces (4.9), (4.14), (4.15)
+            gfz = np.zeros(NZ)
+            gfz[AX] = dfz_ax[i]
+            gfz[AY] = dfz_ay[i]
+            dfx_dl = pacejka_normalized_slope(lm, b_x, c_x, e_x)
+            dfy_da = pacejka_normalized_slope(a, b_y, c_y, e_y)
+            dg = friction_ellipse_factor_slope(f_x, floor)
+            for j in range(NZ):
+                dfx[i, j] = th_x * mu * (fz_i * dfx_dl * gl[j] + f_x * gfz[j])
+                dfy[i, j] = th_y * mu * (gfz[j] * f_y * g + fz_i * dfy_da * ga[j] * g
+                                         + fz_i * f_y * dg * dfx_dl * gl[j])
+            dfx[i, THX] += mu * fz_i * f_x
+            dfy[i, THY] += mu * fz_i * f_y * g
+
+
+@njit(cache=True)
+def model_eval(x, u, par, tp, jac, fdot, hval, dfz, dhz, alpha, lam):
+    """State derivative f (4.18) and measurement model h (4.23)-(4.28) at (x, u).
+
+    fdot (5,), hval (6,); with ``jac`` also df/dz (5, 12) and dh/dz (6, 12) over z = [x, u].
+    alpha, lam (4,) receive the tyre slip angles and slip ratios.
+    """
+    fx = np.empty(4)
+    fy = np.empty(4)
+    dfx = np.zeros((4, NZ))
+    dfy = np.zeros((4, NZ))
+    tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy)
+    v_x, v_y, r = x[0], x[1], x[2]
+    delta = u[0]
+    m, jz = par[P_M], par[P_JZ]
+    d = two_track_derivatives(v_x, v_y, r, delta, fx[0], fx[1], fx[2], fx[3], fy[0], fy[1], fy[2], fy[3],
+                              m, jz, par[P_LF], par[P_LR], par[P_TWF], par[P_TWR])   # (4.6)-(4.8)
+    f_xb, f_yb = two_track_body_forces(delta, fx[0], fx[1], fx[2], fx[3], fy[0], fy[1], fy[2], fy[3])
+    fdot[0], fdot[1], fdot[2] = d[0], d[1], d[2]
+    fdot[3] = 0.0                                                            # (4.16)
+    fdot[4] = 0.0                                                            # (4.17)
+    hval[0] = f_xb / m                                                       # (4.23)
+    hval[1] = f_yb / m                                                       # (4.24)
+    hval[2] = r                                                              # (4.25)
+    hval[3] = math.sqrt(v_x * v_x + v_y * v_y)                               # (4.26)
+    hval[4] = x[3]                                                           # (4.27)
+    hval[5] = x[4]                                                           # (4.28)
+    if not jac:
+        return
+    for a in range(NX):
+        for j in range(NZ):
+            dfz[a, j] = 0.0
+    for a in range(NY):
+        for j in range(NZ):
+            dhz[a, j] = 0.0
+    cs, sn = math.cos(delta), math.sin(delta)
+    for i in range(4):
+        lx, ly, steered = _lever(par, i)
+        c_i = cs if steered > 0.5 else 1.0
+        s_i = sn if steered > 0.5 else 0.0
+        # gradient of the wheel force in the body frame; yaw moment = lx F_y,b - ly F_x,b ((4.8) corrected)
+        for j in range(NZ):
+            gbx = c_i * dfx[i, j] - s_i * dfy[i, j]
+            gby = s_i * dfx[i, j] + c_i * dfy[i, j]
+            dfz[0, j] += gbx / m
+            dfz[1, j] += gby / m
+            dfz[2, j] += (lx * gby - ly * gbx) / jz
+        if steered > 0.5:
+            gbx_d = -fx[i] * sn - fy[i] * cs
+            gby_d = fx[i] * cs - fy[i] * sn
+            dfz[0, DEL] += gbx_d / m
+            dfz[1, DEL] += gby_d / m
+            dfz[2, DEL] += (lx * gby_d - ly * gbx_d) / jz
+    for j in range(NZ):
+        dhz[0, j] = dfz[0, j]
+        dhz[1, j] = dfz[1, j]
+    # kinematic terms of (4.6)-(4.7)
+    dfz[0, VY] += r
+    dfz[0, YR] += v_y
+    dfz[1, VX] += -r
+    dfz[1, YR] += -v_x
+    dhz[2, YR] = 1.0
+    v = math.sqrt(v_x * v_x + v_y * v_y)
+    dhz[3, VX] = v_x / v
+    dhz[3, VY] = v_y / v
+    dhz[4, THX] = 1.0
+    dhz[5, THY] = 1.0
+
+
+@njit(cache=True)
+def _deriv(x, u, par, tp):
+    f = np.empty(NX)
+    h = np.empty(NY)
+    dummy = np.empty((1, 1))
+    al = np.empty(4)
+    la = np.empty(4)
+    model_eval(x, u, par, tp, False, f, h, dummy, dummy, al, la)
+    return f
+
+
+@njit(cache=True)
+def rk4_step(x, u, par, tp, dt):
+    """Explicit fourth-order Runge-Kutta integration of f over dt with u held (4.36)."""
+    k1 = _deriv(x, u, par, tp)
+    k2 = _deriv(x + 0.5 * dt * k1, u, par, tp)
+    k3 = _deriv(x + 0.5 * dt * k2, u, par, tp)
+    k4 = _deriv(x + dt * k3, u, par, tp)
+    return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+# --------------------------------------------------------------------------------------------
+# Discretisation (4.34)-(4.37), observability (4.42)-(4.47), update (4.38)-(4.40)
+# --------------------------------------------------------------------------------------------
+
+@njit(cache=True)
+def discrete_transition(a_c, dt):
+    """F_k = I + A T_s + (A T_s)^2 / 2 of the linearised model (4.34)."""
+    ad = a_c * dt
+    return np.eye(NX) + ad + 0.5 * (ad @ ad)
+
+
+@njit(cache=True)
+def noise_input_matrix(dfz, dt):
+    """G_k = T_s [df/du, df/dw_theta] (4.34): inputs (4.31) and the random walks (4.16)-(4.17)."""
+    g = np.zeros((NX, NW))
+    for a in range(NX):
+        for j in range(NU):
+            g[a, j] = dfz[a, NX + j] * dt
+    g[3, 7] = dt
+    g[4, 8] = dt
+    return g
+
+
+@njit(cache=True)
+def observability_condition(h, f):
+    """cond(O_LTI) (4.43) of O_LTI = [H; H F; ...; H F^(n-1)] (4.42), from the eigenvalues of O^T O."""
+    n = f.shape[0]
+    oto = np.zeros((n, n))
+    hf = h.copy()
+    for _ in range(n):
+        oto += hf.T @ hf
+        hf = hf @ f
+    ev = np.linalg.eigvalsh(oto)
+    if ev[0] <= 0.0:
+        return np.inf
+    return math.sqrt(ev[-1] / ev[0])
+
+
+@njit(cache=True)
+def assess_observability(h_full, f, c_fxfy, c_fx, c_fy):
+    """Local observability of theta_Fx, theta_Fy (4.44)-(4.47).
+
+    Returns (obs_fx, obs_fy, cond_fxfy/c_fxfy, cond_fx/c_fx, cond_fy/c_fy): the three condition
+    numbers of case 1 (both observable: rows a_x, a_y, psi', v_CG), case 2 (theta_Fy held: plus
+    its virtual row) and case 3 (theta_Fx held), normalised by their thresholds (4.45).
+    """
+    h4 = h_full[0:4, :]
+    h_fx = np.vstack((h4, h_full[5:6, :]))     # theta_Fx observable, theta_Fy held
+    h_fy = np.vstack((h4, h_full[4:5, :]))     # theta_Fy observable, theta_Fx held
+    n_fxfy = observability_condition(h4, f) / c_fxfy
+    n_fx = observability_condition(h_fx, f) / c_fx
+    n_fy = observability_condition(h_fy, f) / c_fy
+    if n_fxfy <= 1.0:                                          # (4.44)
+        return True, True, n_fxfy, n_fx, n_fy
+    obs_fx = n_fx < n_fy and n_fx <= 1.0                       # (4.46)
+    obs_fy = n_fy <= n_fx and n_fy <= 1.0                      # (4.47), ties go to theta_Fy
+    return obs_fx, obs_fy, n_fxfy, n_fx, n_fy
+
+
+@njit(cache=True)
+def kalman_update_cross(x, p, innov, h, r, g, s):
+    """EKF update with cross-covariance S_k = E[w v^T] of input and measurement noise (4.38)-(4.40)."""
+    gs = g @ s
+    k_num = p @ h.T + gs
+    s_innov = h @ p @ h.T + r + h @ gs + gs.T @ h.T
+    k = np.linalg.solve(s_innov.T, k_num.T).T                 # (4.38)
+    x_new = x + k @ innov                                      # (4.39)
+    p_new = (np.eye(x.shape[0]) - k @ h) @ p - k @ gs.T        # (4.40)
+    p_new = 0.5 * (p_new + p_new.T)
+    return x_new, p_new
+
+
+@njit(cache=True)
+def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, theta0):
+    """The estimator over all steps. Returns the per-step outputs (see run_vse)."""
+    n = t.shape[0]
+    adaptive = cfg[0] > 0.5
+    c_fxfy, c_fx, c_fy = cfg[1], cfg[2], cfg[3]
+    th_min, th_max, v_off = cfg[4], cfg[5], cfg[6]
+    xs = np.full((n, NX), np.nan)
+    sig = np.full((n, NX), np.nan)
+    conds = np.full((n, 3), np.nan)
+    obs = np.zeros((n, 2), dtype=np.bool_)
+    alph = np.full((n, 4), np.nan)
+    lams = np.full((n, 4), np.nan)
+    innov_out = np.full((n, 4), np.nan)
+    active = np.zeros(n, dtype=np.bool_)
+    diverged = np.zeros(n, dtype=np.bool_)
+    x = np.zeros(NX)
+    p = np.zeros((NX, NX))
+    g = np.zeros((NX, NW))
+    theta = theta0.copy()
+    hold = np.full(2, np.nan)
+    theta_var = np.array([p0_diag[3], p0_diag[4]])
+    running = False
+    fdot = np.empty(NX)
+    hval = np.empty(NY)
+    dfz = np.zeros((NX, NZ))
+    dhz = np.zeros((NY, NZ))
+    al = np.empty(4)
+    la = np.empty(4)
+    for k in range(n):
+        if not valid[k]:
+            running = False
+            continue
+        u = u_all[k]
+        y = y_all[k]
+        if not running:
+            # (re-)initialisation: v_x from v_CG, v_y = 0, psi' measured, theta kept
+            x[0] = y[3]
+            x[1] = 0.0
+            x[2] = y[2]
+            x[3] = theta[0]
+            x[4] = theta[1]
+            p[:, :] = 0.0
+            for a in range(3):
+                p[a, a] = p0_diag[a]
+            p[3, 3] = theta_var[0]
+            p[4, 4] = theta_var[1]
+            g[:, :] = 0.0
+            hold[:] = np.nan
+            running = True
+        else:
+            dt = t[k] - t[k - 1]
+            u_prev = u_all[k - 1]
+            # prediction (4.36)-(4.37), linearised at the previous posterior
+            model_eval(x, u_prev, par, tp, True, fdot, hval, dfz, dhz, al, la)
+            f_k = discrete_transition(dfz[:, 0:NX], dt)
+            g = noise_input_matrix(dfz, dt)
+            q_k = q_c / dt
+            x = rk4_step(x, u_prev, par, tp, dt)
+            p = f_k @ p @ f_k.T + g @ q_k @ g.T
+        # linearisation at the prior with the current input
+        model_eval(x, u, par, tp, True, fdot, hval, dfz, dhz, al, la)
+        dt_obs = t[k] - t[k - 1] if k > 0 else 0.01
+        f_obs = discrete_transition(dfz[:, 0:NX], dt_obs)
+        h_full = dhz[:, 0:NX].copy()
+        o_fx, o_fy, n_fxfy, n_fx, n_fy = assess_observability(h_full, f_obs, c_fxfy, c_fx, c_fy)
+        if not adaptive:
+            o_fx = False
+            o_fy = False
+        # virtual measurements (4.27)-(4.28): hold the value a state had when it became unobservable
+        if o_fx:
+            hold[0] = np.nan
+        elif np.isnan(hold[0]):
+            hold[0] = x[3]
+        if o_fy:
+            hold[1] = np.nan
+        elif np.isnan(hold[1]):
+            hold[1] = x[4]
+        rows = np.empty(NY, dtype=np.int64)
+        m = 4
+        for a in range(4):
+            rows[a] = a
+        if not o_fx:
+            rows[m] = 4
+            m += 1
+        if not o_fy:
+            rows[m] = 5
+            m += 1
+        idx = rows[:m]
+        y_meas = np.empty(m)
+        h_pred = np.empty(m)
+        hm = np.empty((m, NX))
+        rm = np.zeros((m, m))
+        sm = np.empty((NW, m))
+        for a in range(m):
+            row = idx[a]
+            if row < 4:
+                y_meas[a] = y[row]
+            else:
+                y_meas[a] = hold[row - 4]
+            h_pred[a] = hval[row]
+            hm[a, :] = h_full[row, :]
+            rm[a, a] = r_diag[row]
+            sm[:, a] = s_c[:, row]
+        innov = y_meas - h_pred
+        x, p = kalman_update_cross(x, p, innov, hm, rm, g, sm)
+        x[3] = min(max(x[3], th_min), th_max)
+        x[4] = min(max(x[4], th_min), th_max)
+        ok = True
+        for a in range(NX):
+            if not np.isfinite(x[a]) or not np.isfinite(p[a, a]) or p[a, a] < 0.0:
+                ok = False
+        if not ok or x[0] < 0.5 * v_off:
+            diverged[k] = True
+            running = False
+            continue
+        theta[0] = x[3]
+        theta[1] = x[4]
+        theta_var[0] = p[3, 3]
+        theta_var[1] = p[4, 4]
+        model_eval(x, u, par, tp, False, fdot, hval, dfz, dhz, al, la)
+        xs[k] = x
+        for a in range(NX):
+            sig[k, a] = math.sqrt(p[a, a])
+        conds[k, 0] = n_fx
+        conds[k, 1] = n_fy
+        conds[k, 2] = n_fxfy
+        obs[k, 0] = o_fx
+        obs[k, 1] = o_fy
+        alph[k] = al
+        lams[k] = la
+        innov_out[k] = innov[0:4]
+        active[k] = True
+    return xs, sig, conds, obs, alph, lams, innov_out, active, diverged
+
+
+# --------------------------------------------------------------------------------------------
+# Parameters from the profile
+# --------------------------------------------------------------------------------------------
+
+def pack_parameters(profile) -> tuple[np.ndarray, np.ndarray]:
+    """(par, tp): vehicle/tyre parameters for the compiled model (Table B.1, [tyre], [vse])."""
+    v, t = profile["vehicle"], profile["tyre"]
+    par = np.array([v["mass_kg"], v["yaw_inertia_kgm2"], v["l_f_m"], v["l_r_m"], v["track_front_m"],
+                    v["track_rear_m"], v["h_cg_m"], v["gravity_mps2"], t["mu"], t["ellipse_floor"],
+                    1.0 if profile["vse"]["wheel_speed_along_travel"] else 0.0], dtype=np.float64)
+    return par, tyre_params(profile).as_array()
+
+
+def noise_matrices(profile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous Q (D.1), R (D.2) diagonal and the cross-covariance S (D.3)-(D.4) of Table D.1.
+
+    S is returned per unit 1/sqrt(T_s): with Q_k = Q/T_s, sigma_Qk = sigma_Q / sqrt(T_s), so
+    S_k = S / sqrt(T_s) (see :func:`cross_covariance`).
+    """
+    c = profile["vse"]
+    sq = np.array([c["sigma_q_steer_rad"]] + [c["sigma_q_wheel_speed_mps"]] * 4
+                  + [c["sigma_q_a_x_mps2"], c["sigma_q_a_y_mps2"], c["sigma_q_theta_fx"], c["sigma_q_theta_fy"]])
+    sr = np.array([c["sigma_r_a_x_mps2"], c["sigma_r_a_y_mps2"], c["sigma_r_yaw_rate_radps"],
+                   c["sigma_r_v_cg_mps"], c["sigma_r_theta_fx"], c["sigma_r_theta_fy"]])
+    s = np.zeros((NW, NY))
+    s[5, 0] = sq[5] * sr[0]          # (D.3) without the 1/sqrt(T_s) of sigma_Qk
+    s[6, 1] = sq[6] * sr[1]          # (D.4)
+    return np.diag(sq**2), sr**2, s
+
+
+def cross_covariance(s_unit: np.ndarray, dt: float) -> np.ndarray:
+    """S_k = E[w_k v_k^T] with sigma_Qk = sigma_Q / sqrt(T_s), sigma_Rk = sigma_R (D.3)-(D.4)."""
+    return s_unit / math.sqrt(dt)
+
+
+def estimator_model(x, u, profile) -> dict[str, np.ndarray]:
+    """f (4.18), h (4.23)-(4.28), A = df/dx, B = df/du, H = dh/dx, D = dh/du, slips at (x, u).
+
+    x = [v_x, v_y, psi', theta_Fx, theta_Fy], u = [delta, v^w_fl..rr, a_x, a_y] (4.22).
+    """
+    par, tp = pack_parameters(profile)
+    f = np.empty(NX)
+    h = np.empty(NY)
+    dfz = np.zeros((NX, NZ))
+    dhz = np.zeros((NY, NZ))
+    al = np.empty(4)
+    la = np.empty(4)
+    model_eval(np.asarray(x, float), np.asarray(u, float), par, tp, True, f, h, dfz, dhz, al, la)
+    return {"f": f, "h": h, "A": dfz[:, :NX], "B": dfz[:, NX:], "H": dhz[:, :NX], "D": dhz[:, NX:],
+            "alpha": al, "lambda": la}
+
+
+# --------------------------------------------------------------------------------------------
+# Inputs: alignment and plausibility
+# --------------------------------------------------------------------------------------------
+
+NAV_INPUTS = ("a_x_cg", "a_y_cg", "yaw_rate_cg", "v_cg")
+VEHICLE_INPUTS = ("steer_angle", "wheel_speed_fl", "wheel_speed_fr", "wheel_speed_rl", "wheel_speed_rr")
+
+
+def align_to(t_grid: np.ndarray, t_src: np.ndarray, values: np.ndarray, max_gap_s: float) -> np.ndarray:
+    """Linear interpolation of ``values`` onto ``t_grid``; NaN where the bracketing samples are
+    further apart than ``max_gap_s`` or outside the source span (never extrapolated or bridged)."""
+    good = np.isfinite(t_src) & np.isfinite(values)
+    ts, vs = t_src[good], values[good]
+    out = np.full(t_grid.shape, np.nan)
+    if ts.size < 2:
+        return out
+    order = np.argsort(ts, kind="stable")
+    ts, vs = ts[order], vs[order]
+    j = np.searchsorted(ts, t_grid, side="right")
+    inside = (j > 0) & (j < ts.size)
+    inside |= (j == ts.size) & (t_grid == ts[-1])
+    jj = np.clip(j, 1, ts.size - 1)
+    t0, t1 = ts[jj - 1], ts[jj]
+    gap_ok = (t1 - t0) <= max_gap_s
+    w = np.where(t1 > t0, (t_grid - t0) / np.where(t1 > t0, t1 - t0, 1.0), 0.0)
+    val = vs[jj - 1] + w * (vs[jj] - vs[jj - 1])
+    ok = inside & gap_ok
+    out[ok] = val[ok]
+    return out
+
+
+@njit(cache=True)
+def speed_hysteresis(v_cg, v_off, v_on):
+    """True where the speed gate is open: closes below v_off, opens again above v_on (ch. 4.6.1)."""
+    n = v_cg.shape[0]
+    out = np.zeros(n, dtype=np.bool_)
+    on = False
+    for k in range(n):
+        v = v_cg[k]
+        if not np.isfinite(v):
+            on = False
+        elif on and v < v_off:
+            on = False
+        elif not on and v > v_on:
+            on = True
+        out[k] = on
+    return out
+
+
+def input_reasons(t: np.ndarray, u: np.ndarray, y: np.ndarray, nav: pd.DataFrame, profile) -> np.ndarray:
+    """Per-step reason code (REASONS) why the estimator must not run; 0 where the input is good."""
+    c = profile["vse"]
+    n = t.size
+    reason = np.zeros(n, dtype=np.int64)
+
+    def mark(mask, code):
+        sel = mask & (reason == R_OK)
+        reason[sel] = code
+
+    nav_missing = ~np.all(np.isfinite(y), axis=1)
+    if "mode" in nav.columns:
+        nav_missing |= nav["mode"].astype(str).to_numpy() == "init"
+    mark(nav_missing, R_NAV)
+    v_cg = y[:, 3]
+    mark(~speed_hysteresis(np.where(nav_missing, np.nan, v_cg), c["v_off_mps"], c["v_on_mps"]), R_LOW_SPEED)
+    if {"vel_n_cg", "vel_e_cg", "yaw"}.issubset(nav.columns):
+        yaw = nav["yaw"].to_numpy(float)
+        v_long = nav["vel_n_cg"].to_numpy(float) * np.cos(yaw) + nav["vel_e_cg"].to_numpy(float) * np.sin(yaw)
+        mark(v_long < 0.0, R_REVERSE)
+    wheels = u[:, 1:5]
+    mark(~np.all(np.isfinite(wheels), axis=1), R_WHEEL_DROPOUT)
+    mark(np.any(wheels < 0.0, axis=1), R_REVERSE)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rel = np.abs(wheels - v_cg[:, None]) / v_cg[:, None]
+    mark(np.any(rel > c["wheel_speed_max_rel_dev"], axis=1), R_WHEEL_IMPLAUSIBLE)
+    steer = u[:, 0]
+    mark(~np.isfinite(steer), R_STEER)
+    mark(np.abs(np.nan_to_num(steer)) > c["steer_max_rad"], R_STEER)
+    return reason
+
+
+def _log_pauses(t: np.ndarray, reason: np.ndarray, log: RunLog) -> None:
+    """One run-log event per paused interval: when and why (low speed is info, the rest warnings)."""
+    if reason.size == 0:
+        return
+    change = np.flatnonzero(np.diff(reason) != 0) + 1
+    starts = np.concatenate([[0], change])
+    ends = np.concatenate([change, [reason.size]])
+    max_events = 50
+    shown: dict[int, int] = {}
+    for s, e in zip(starts, ends):
+        code = int(reason[s])
+        if code == R_OK:
+            continue
+        log.count(f"vse.paused.{REASONS[code].replace(' ', '_')}", int(e - s))
+        shown[code] = shown.get(code, 0) + 1
+        if shown[code] > max_events:
+            continue
+        t0, t1 = float(t[s]), float(t[e - 1])
+        resume = f", re-initialised at t={t[e]:.3f}s" if e < t.size else ", not resumed before the end"
+        msg = f"estimator paused {t0:.3f}-{t1:.3f}s ({e - s} steps): {REASONS[code]}{resume}"
+        if code == R_LOW_SPEED:
+            log.info(STAGE, msg, t=t0, key="vse_low_speed")
+        else:
+            log.warning(STAGE, msg, t=t0, key=f"vse_{REASONS[code].replace(' ', '_')}")
+    for code, cnt in shown.items():
+        if cnt > max_events:
+            log.warning(STAGE, f"{cnt - max_events} further pauses for '{REASONS[code]}' not listed",
+                        key=f"vse_{REASONS[code].replace(' ', '_')}")
+
+
+# --------------------------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------------------------
+
+def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: RunLog,
+            progress: Callable[[float], None] | None = None) -> pd.DataFrame:
+    """Replay the vehicle state estimator on a drive (vse.parquet rows, one per nav step).
+
+    ``tables["vehicle"]`` (wheel speeds [m/s], steer_angle [rad]) is interpolated onto nav's t;
+    nav supplies a_x_cg, a_y_cg, yaw_rate_cg, v_cg (4.1)-(4.5) and, for the reverse check,
+    vel_n_cg, vel_e_cg, yaw. Columns: t, v_x, v_y, yaw_rate, theta_fx, theta_fy, cond_fx, cond_fy,
+    cond_fxy (condition numbers normalised by their Table D.2 thresholds, (4.45)), obs_fx, obs_fy,
+    alpha_fl..rr, lambda_fl..rr, innov_a_x, innov_a_y, innov_yaw_rate, innov_v_cg, active,
+    inactive_reason, sigma_v_x, sigma_v_y, sigma_yaw_rate, sigma_theta_fx, sigma_theta_fy.
+    Estimates are NaN exactly where ``active`` is false.
+    """
+    if "vehicle" not in tables or tables["vehicle"] is None or len(tables["vehicle"]) == 0:
+        raise DataError("vse: no 'vehicle' table (wheel speeds, steer_angle) in the drive; "
+                        "check the [signals] mapping of the profile")
+    veh = tables["vehicle"]
+    missing = [c for c in ("t",) + VEHICLE_INPUTS if c not in veh.columns]
+    if missing:
+        raise DataError(f"vse: vehicle table lacks column(s) {', '.join(missing)}; "
+                        "expected t, steer_angle, wheel_speed_fl/fr/rl/rr")
+    missing = [c for c in ("t",) + NAV_INPUTS if c not in nav.columns]
+    if missing:
+        raise DataError(f"vse: nav table lacks CG output column(s) {', '.join(missing)} (4.1)-(4.5)")
+    c = profile["vse"]
+    t = nav["t"].to_numpy(np.float64)
+    if t.size > 1 and not np.all(np.diff(t) > 0):
+        raise DataError("vse: nav 't' is not strictly increasing")
+    tv = veh["t"].to_numpy(np.float64)
+    u = np.empty((t.size, NU))
+    u[:, 0] = align_to(t, tv, veh["steer_angle"].to_numpy(np.float64), c["input_max_gap_s"])
+    for i, w in enumerate(WHEELS):
+        u[:, 1 + i] = align_to(t, tv, veh[f"wheel_speed_{w}"].to_numpy(np.float64), c["input_max_gap_s"])
+    u[:, 5] = nav["a_x_cg"].to_numpy(np.float64)
+    u[:, 6] = nav["a_y_cg"].to_numpy(np.float64)
+    y = np.column_stack([nav["a_x_cg"], nav["a_y_cg"], nav["yaw_rate_cg"], nav["v_cg"]]).astype(np.float64)
+
+    reason = input_reasons(t, u, y, nav, profile)
+    valid = reason == R_OK
+
+    par, tp = pack_parameters(profile)
+    q_c, r_diag, s_unit = noise_matrices(profile)
+    dt_nom = float(np.median(np.diff(t))) if t.size > 1 else 0.01
+    s_c = cross_covariance(s_unit, dt_nom)
+    p0 = np.array([c["sigma_p0_v_x_mps"], c["sigma_p0_v_y_mps"], c["sigma_p0_yaw_rate_radps"],
+                   c["sigma_p0_theta_fx"], c["sigma_p0_theta_fy"]]) ** 2
+    cfg = np.array([1.0 if c["adaptive"] else 0.0, c["cond_threshold_fxfy"], c["cond_threshold_fx"],
+                    c["cond_threshold_fy"], c["theta_min"], c["theta_max"], c["v_off_mps"]])
+    theta0 = np.ones(2)
+    xs, sig, conds, obs, alph, lams, innov, active, diverged = _run_loop(
+        t, u, y, valid, par, tp, q_c, r_diag, s_c, p0, cfg, theta0)
+    reason[diverged] = R_DIVERGED
+    _log_pauses(t, reason, log)
+    if diverged.any():
+        log.count("vse.diverged_steps", int(diverged.sum()))
+    if progress is not None:
+        progress(1.0)
+
+    out = {"t": t, "v_x": xs[:, 0], "v_y": xs[:, 1], "yaw_rate": xs[:, 2],
+           "theta_fx": xs[:, 3], "theta_fy": xs[:, 4],
+           "cond_fx": conds[:, 0], "cond_fy": conds[:, 1], "cond_fxy": conds[:, 2],
+           "obs_fx": obs[:, 0], "obs_fy": obs[:, 1]}
+    for i, w in enumerate(WHEELS):
+        out[f"alpha_{w}"] = alph[:, i]
+    for i, w in enumerate(WHEELS):
+        out[f"lambda_{w}"] = lams[:, i]
+    for i, name in enumerate(("a_x", "a_y", "yaw_rate", "v_cg")):
+        out[f"innov_{name}"] = innov[:, i]
+    out["active"] = active
+    out["inactive_reason"] = np.array(REASONS, dtype=object)[reason]
+    for i, name in enumerate(("v_x", "v_y", "yaw_rate", "theta_fx", "theta_fy")):
+        out[f"sigma_{name}"] = sig[:, i]
+    return pd.DataFrame(out)
+
+
+# --------------------------------------------------------------------------------------------
+# Correvit reference at CG
+# --------------------------------------------------------------------------------------------
+
+def correvit_at_cg(correvit_df: pd.DataFrame, nav: pd.DataFrame, profile) -> pd.DataFrame:
+    """The Correvit velocities transferred to CG on nav's time base: columns t, v_x, v_y.
+
+    The sensor (at mounting.r_imu_correvit_b_m, yaw misalignment correvit_yaw_misalignment_rad,
+    positive left) measures v_s in its own axes; rotated into the vehicle frame (forward-left)
+    and moved to CG as a rigid body, v_CG = v_s + omega x r_s,CG with omega = psi' e_z (nav's
+    yaw_rate_cg). Rows outside the Correvit's span or across gaps > vse.input_max_gap_s are NaN.
+    """
+    for col in ("t", "v_long", "v_lat"):
+        if col not in correvit_df.columns:
+            raise DataError(f"correvit table lacks column '{col}'; expected t, v_long, v_lat")
+    if "yaw_rate_cg" not in nav.columns:
+        raise DataError("nav table lacks 'yaw_rate_cg' needed to move the Correvit velocity to CG")
+    m = profile["mounting"]
+    t = nav["t"].to_numpy(np.float64)
+    gap = profile["vse"]["input_max_gap_s"]
+    tc = correvit_df["t"].to_numpy(np.float64)
+    v_long = align_to(t, tc, correvit_df["v_long"].to_numpy(np.float64), gap)
+    v_lat = align_to(t, tc, correvit_df["v_lat"].to_numpy(np.float64), gap)
+    mis = float(m["correvit_yaw_misalignment_rad"])
+    # sensor axes -> vehicle axes (forward-left): rotate by the misalignment
+    v_sx = v_long * math.cos(mis) - v_lat * math.sin(mis)
+    v_sy = v_long * math.sin(mis) + v_lat * math.cos(mis)
+    # lever arm sensor -> CG, b-frame (FRD) -> vehicle frame (FLU)
+    r_b = np.asarray(m["r_imu_cg_b_m"], float) - np.asarray(m["r_imu_correvit_b_m"], float)
+    r_x, r_y = r_b[0], -r_b[1]
+    yaw_rate = nav["yaw_rate_cg"].to_numpy(np.float64)
+    return pd.DataFrame({"t": t, "v_x": v_sx - yaw_rate * r_y, "v_y": v_sy + yaw_rate * r_x})
