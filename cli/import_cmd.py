@@ -1,0 +1,115 @@
+"""``evade import``: a drive (or a bare UBX / CAN log) -> one Parquet file per table."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from evade.cli.common import Ctx, drive_options, emit, parse_dbc_overrides, pass_ctx, progress, show_runlog
+from evade.errors import ConfigError
+
+
+def _sniff(path: Path) -> str:
+    ext = path.suffix.lower()
+    if ext == ".mcap":
+        return "mcap"
+    if ext in (".ubx",):
+        return "ubx"
+    if ext in (".asc", ".blf", ".trc") or path.name.endswith(".asc.gz"):
+        return "can"
+    head = path.read_bytes()[:4096]
+    if head.startswith(b"\x89MCAP"):
+        return "mcap"
+    if head.lstrip().startswith(b"(") or b"can0" in head or b"vcan" in head:
+        return "can"
+    if b"\xb5\x62" in head:
+        return "ubx"
+    raise ConfigError(f"{path}: cannot tell the format (not MCAP, UBX or a CAN log); give --format")
+
+
+@click.command("import")
+@click.argument("source", type=click.Path(exists=True, dir_okay=False))
+@click.option("-o", "--output", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Directory for the Parquet files (created).")
+@click.option("--raw", is_flag=True, help="Also write every decoded UBX message type and CAN message as its own table.")
+@click.option("--format", "fmt", type=click.Choice(["auto", "mcap", "ubx", "can"]), default="auto", show_default=True,
+              help="Input format; auto looks at the extension and the first bytes.")
+@click.option("--row-group", default=65536, show_default=True, help="Rows per Parquet row group.")
+@drive_options
+@pass_ctx
+def import_cmd(ctx: Ctx, source: str, out_dir: str, raw: bool, fmt: str, row_group: int, dbcs: tuple[str, ...],
+               profiles: tuple[str, ...], sets: tuple[str, ...]) -> None:
+    """Decode SOURCE into tidy Parquet tables in OUTPUT.
+
+    \b
+    From an MCAP drive: one file per canonical table the drive has (gnss, pps, imu, vehicle,
+    commands, reference, correvit; truth for simulated drives), SI units, logger-clock times
+    plus a `utc` column, units and frames in the Arrow field metadata. A UBX-only drive gives
+    gnss and nothing fails. With --raw, also ubx_<CLASS_ID>.parquet and can_<bus>_<message>.parquet.
+
+    \b
+    From a bare log: a UBX capture gives gnss and the raw message tables; a CAN log (candump
+    .log, Vector .asc/.blf, PCAN .trc) with --dbc BUS=FILE gives one table per DBC message.
+
+    \b
+    Examples:
+      evade import sample_logs/dlc_manual_1g.mcap -o tables/
+      evade import trace.asc --dbc vehicle=vw_pq.dbc -o tables/
+    """
+    from evade.formats import parquet as pq_fmt
+
+    src = Path(source)
+    out = Path(out_dir)
+    kind = _sniff(src) if fmt == "auto" else fmt
+    written: dict[str, int] = {}
+    if kind == "mcap":
+        from evade.formats.drive import open_drive
+
+        with progress(ctx, "decoding") as bar:
+            d = open_drive(src, profiles=profiles, sets=sets, dbc_overrides=parse_dbc_overrides(dbcs), raw=raw, progress=bar)
+        tables = dict(d.tables)
+        if d.truth is not None:
+            tables["truth"] = d.truth
+        tables.update(d.raw)
+        log = d.log
+    elif kind == "ubx":
+        from evade.formats import ubx
+        from evade.runlog import RunLog
+
+        log = RunLog()
+        res = ubx.decode_ubx([(0.0, src.read_bytes())])
+        tables = {}
+        gnss = ubx.gnss_table(res)
+        if len(gnss):
+            tables["gnss"] = gnss
+            log.info("import", "bare UBX file: no logger clock; t_avail and t_valid are NaN, use itow")
+        for msg, df in res.messages.items():
+            tables[f"ubx_{msg.replace('-', '_')}"] = df
+        for k, v in res.problems.items():
+            if v:
+                log.warning("formats.ubx", f"{src}: {v} {k.replace('_', ' ')}")
+    else:
+        from evade.formats import can
+        from evade.runlog import RunLog
+
+        over = parse_dbc_overrides(dbcs)
+        if len(over) != 1:
+            raise ConfigError(f"{src}: a CAN log needs exactly one --dbc BUS=FILE (got {len(over)})")
+        (bus, dbc_path), = over.items()
+        if not Path(dbc_path).is_file():
+            raise ConfigError(f"--dbc {bus}={dbc_path}: no such file")
+        log = RunLog()
+        db = can.load_dbc(Path(dbc_path).read_text(encoding="utf-8", errors="replace"), name=dbc_path)
+        frames = can.read_can_log(src)
+        tables = {f"can_{bus}_{m}": df for m, df in can.decode(db, frames, log).items()}
+    if not tables:
+        raise ConfigError(f"{src}: nothing decodable (no known channel, message or mapped signal); run `evade info`")
+    out.mkdir(parents=True, exist_ok=True)
+    for name, df in tables.items():
+        pq_fmt.write_table(df, out / f"{name}.parquet", table=name.split("_")[0] if name.startswith(("ubx_", "can_")) else name,
+                           row_group_size=row_group)
+        written[name] = len(df)
+    emit(ctx, {"output": str(out), "tables": written},
+         "\n".join(f"{out / (n + '.parquet')}  {r} rows" for n, r in written.items()))
+    show_runlog(ctx, log)

@@ -1,0 +1,67 @@
+"""``evade info DRIVE``: the pre-flight check a user runs before anything else."""
+
+from __future__ import annotations
+
+import click
+
+from evade.cli.common import Ctx, drive_options, emit, parse_dbc_overrides, pass_ctx, progress, show_runlog
+
+
+@click.command("info")
+@click.argument("drive", type=click.Path(dir_okay=False))
+@drive_options
+@pass_ctx
+def info(ctx: Ctx, drive: str, dbcs: tuple[str, ...], profiles: tuple[str, ...], sets: tuple[str, ...]) -> None:
+    """Show what DRIVE (an MCAP recording) holds and whether it is sane.
+
+    \b
+    Lists channels with message counts, the canonical tables that decode from them with rates
+    and time spans, attachments (DBCs, profile, truth), the GNSS time-sync quality (pulses used,
+    residuals, clock drift, GNSS delay) and every decode problem (damaged frames, unknown ids,
+    a truncated file). Exit code 1 when the file cannot be read at all.
+
+    \b
+    Example:
+      evade info sample_logs/dlc_manual_1g.mcap
+      evade --json info drive.mcap | jq .time_sync
+    """
+    from evade.formats.drive import open_drive
+
+    with progress(ctx, "decoding") as bar:
+        d = open_drive(drive, profiles=profiles, sets=sets, dbc_overrides=parse_dbc_overrides(dbcs), progress=bar)
+    data = dict(d.info)
+    data["warnings"] = [e.format() for e in d.log.warnings()]
+    data["counters"] = dict(d.log.counters)
+    emit(ctx, data, _text(data))
+    if not ctx.json:
+        show_runlog(ctx, d.log)
+
+
+def _text(i: dict) -> str:
+    lines = [f"{i['file']}  ({i['size_bytes'] / 1e6:.2f} MB, {i['duration_s']:.1f} s)"]
+    md = i.get("metadata", {}).get("evade.drive")
+    if md:
+        lines.append("  drive: " + ", ".join(f"{k}={v}" for k, v in md.items()))
+    lines.append("channels:")
+    for c in i["channels"]:
+        lines.append(f"  {c['topic']:<22} {c['encoding']:<10} {c.get('schema') or '':<24} {c['messages']:>9} msgs")
+    lines.append("tables:")
+    for name, t in i["tables"].items():
+        span = f"{t['start_s']:.2f}..{t['end_s']:.2f} s" if t["start_s"] is not None else "-"
+        lines.append(f"  {name:<10} {t['rows']:>9} rows  {t['rate_hz']:>7.2f} Hz  {span}")
+    lines.append("attachments: " + (", ".join(i["attachments"]) or "none"))
+    ts = i.get("time_sync")
+    if ts:
+        lines.append("time sync: " + ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}" for k, v in ts.items()))
+    probs = {}
+    for src in ("ubx", "ncom"):
+        for k, v in (i.get(src, {}) or {}).get("problems", {}).items():
+            if v:
+                probs[f"{src}.{k}"] = v
+    for k, v in (i.get("container") or {}).items():
+        if v:
+            probs[f"mcap.{k}"] = v
+    for k, v in i.get("counters", {}).items():
+        probs[k] = v
+    lines.append("problems: " + (", ".join(f"{k}={v}" for k, v in probs.items()) if probs else "none"))
+    return "\n".join(lines)

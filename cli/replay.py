@@ -1,0 +1,51 @@
+"""``evade replay DRIVE -o RUN``: the thesis pipeline replayed offline on one drive."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from evade.cli.common import Ctx, drive_options, emit, parse_dbc_overrides, pass_ctx, progress, show_runlog
+
+
+@click.command("replay")
+@click.argument("drive", type=click.Path(exists=True, dir_okay=False))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False), default=None,
+              help="Run directory to write (default: runs/<drive name>).")
+@click.option("--stages", default="nav,vse,control", show_default=True,
+              help="Comma-separated stages to run; later stages need the earlier ones.")
+@click.option("--no-report", is_flag=True, help="Do not write report.md/report.html and plots.")
+@drive_options
+@pass_ctx
+def replay(ctx: Ctx, drive: str, out_dir: str | None, stages: str, no_report: bool, dbcs: tuple[str, ...],
+           profiles: tuple[str, ...], sets: tuple[str, ...]) -> None:
+    """Replay navigation filter -> vehicle state estimator -> MPC on DRIVE, open loop.
+
+    \b
+    Writes the run directory: nav.parquet, vse.parquet, control.parquet, metrics.json (every
+    figure of the report, keys in docs/metrics.md), run.toml (effective profile, evade version,
+    input hash, command line), run.log, and report.md / report.html with plots unless --no-report.
+    The reference is the OxTS solution (and the simulator's truth on simulated drives) over the
+    manoeuvre window.
+
+    \b
+    Examples:
+      evade replay sample_logs/dlc_manual_1g.mcap -o runs/dlc
+      evade replay drive.mcap -o runs/dr --set nav.maneuver_mode=dr
+      evade replay drive.mcap -o runs/na --set vse.adaptive=false --stages nav,vse
+    """
+    stage_list = tuple(s.strip() for s in stages.split(",") if s.strip())
+    out = Path(out_dir) if out_dir else Path("runs") / Path(drive).stem
+    from evade.cli.jobs import replay_drive
+
+    with progress(ctx, "replaying") as bar:
+        metrics, log = replay_drive(drive, out, profiles=profiles, sets=sets, dbc_overrides=parse_dbc_overrides(dbcs),
+                               stages=stage_list, report=not no_report, command_line=" ".join(["evade"] + sys.argv[1:]),
+                               progress_cb=bar)
+    from evade.reports.tables import summary_lines
+
+    emit(ctx, {"run": str(out), "metrics": {k: metrics.get(k) for k in ("window", "nav", "vse", "control")}},
+         "\n".join([f"run directory: {out}"] + summary_lines(metrics)))
+    show_runlog(ctx, log)

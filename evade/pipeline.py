@@ -1,0 +1,149 @@
+"""The replay: canonical tables of one drive -> navigation -> state estimation -> control.
+
+Each stage is a function of tables that returns a table (see docs/dev/interfaces.md); this module
+only orders them, decides the evaluation window, and puts the references (OxTS, Correvit, the
+simulator's truth) into the frames the metrics compare in. It never opens a file.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import pandas as pd
+
+from evade.errors import DataError
+from evade.profile import Profile
+from evade.runlog import RunLog
+
+STAGES = ("nav", "vse", "control")
+
+
+@dataclass
+class ReplayResult:
+    nav: pd.DataFrame | None = None
+    vse: pd.DataFrame | None = None
+    control: pd.DataFrame | None = None
+    references: dict[str, pd.DataFrame] = field(default_factory=dict)
+    window: tuple[float, float, str] = (float("nan"), float("nan"), "none")
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+    drive_seconds: float = 0.0
+    missing: dict[str, str] = field(default_factory=dict)  # stage -> why it did not run
+
+    def tables(self) -> dict[str, pd.DataFrame]:
+        return {k: v for k, v in (("nav", self.nav), ("vse", self.vse), ("control", self.control)) if v is not None}
+
+
+def maneuver_window(tables: Mapping[str, pd.DataFrame], profile: Profile, log: RunLog) -> tuple[float, float, str]:
+    """(t0, t1, source): the first contiguous span of the manoeuvre flag, or the whole drive."""
+    margin = profile["replay"]["window_margin_s"]
+    cmd = tables.get("commands")
+    if profile["replay"]["window"] == "maneuver" and cmd is not None and "maneuver_active" in cmd and cmd["maneuver_active"].any():
+        t = cmd["t"].to_numpy()
+        flag = cmd["maneuver_active"].to_numpy(bool)
+        i0 = int(np.argmax(flag))
+        rest = np.flatnonzero(~flag[i0:])
+        i1 = i0 + int(rest[0]) - 1 if len(rest) else len(flag) - 1
+        if flag.sum() > i1 - i0 + 1:
+            log.info("pipeline", "the manoeuvre flag has several spans; the first one is the evaluation window")
+        return float(t[i0] - margin), float(t[i1] + margin), "maneuver flag"
+    imu = tables.get("imu")
+    base = imu if imu is not None else next(iter(tables.values()), None)
+    if base is None or not len(base):
+        return float("nan"), float("nan"), "none"
+    tcol = "t" if "t" in base else "t_valid"
+    if profile["replay"]["window"] == "maneuver":
+        log.warning("pipeline", "no manoeuvre flag in the drive: the whole drive is the evaluation window",
+                    key="no_maneuver_flag")
+    return float(base[tcol].iloc[0]), float(base[tcol].iloc[-1]), "whole drive"
+
+
+def wheel_speed_baseline(vehicle: pd.DataFrame) -> pd.DataFrame:
+    """The raw-sensor baseline for v_x: the mean of the four wheel speeds."""
+    cols = [c for c in ("wheel_speed_fl", "wheel_speed_fr", "wheel_speed_rl", "wheel_speed_rr") if c in vehicle]
+    return pd.DataFrame({"t": vehicle["t"].to_numpy(), "v_x": vehicle[cols].mean(axis=1).to_numpy()})
+
+
+def _timed(result: ReplayResult, stage: str, fn: Callable[[], Any]) -> Any:
+    t0 = time.perf_counter()
+    out = fn()
+    result.stage_seconds[stage] = time.perf_counter() - t0
+    return out
+
+
+def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profile: Profile, log: RunLog,
+           stages: tuple[str, ...] = STAGES, progress: Callable[..., None] | None = None,
+           cached: Mapping[str, pd.DataFrame] | None = None) -> ReplayResult:
+    """Run the requested stages in order. ``cached`` may hold results of earlier stages (e.g. the
+    navigation table when only the estimator is being tuned) which are then used as they are."""
+    unknown = [s for s in stages if s not in STAGES]
+    if unknown:
+        raise DataError(f"unknown stage(s) {', '.join(unknown)}; expected some of {', '.join(STAGES)}")
+    cached = dict(cached or {})
+    result = ReplayResult()
+    result.window = maneuver_window(tables, profile, log)
+    imu = tables.get("imu")
+    if imu is not None and len(imu) > 1:
+        result.drive_seconds = float(imu["t"].iloc[-1] - imu["t"].iloc[0])
+
+    need_nav = any(s in stages for s in STAGES)
+    if "nav" in cached:
+        result.nav = cached["nav"]
+    elif need_nav:
+        if imu is None or "gnss" not in tables:
+            why = "the drive has no " + " and no ".join(x for x, ok in (("imu", imu is not None), ("gnss", "gnss" in tables)) if not ok) + " table"
+            if "nav" in stages:
+                raise DataError(f"navigation needs IMU and GNSS data: {why} (check the profile's [signals.imu_*] mapping and `evade info`)")
+            result.missing["nav"] = why
+        else:
+            from evade import nav as nav_stage
+
+            result.nav = _timed(result, "nav", lambda: nav_stage.run_nav(tables, profile, log, progress=progress))
+
+    if result.nav is not None:
+        from evade import nav as nav_stage
+
+        t0 = result.window[0]
+        if "reference" in tables and np.isfinite(t0):
+            result.references["ref_m"] = nav_stage.reference_m_frame(tables["reference"], t0, profile)
+        if truth is not None and np.isfinite(t0):
+            result.references["truth_m"] = nav_stage.truth_m_frame(truth, t0)
+    if truth is not None:
+        result.references["truth"] = truth
+
+    if "vse" in cached:
+        result.vse = cached["vse"]
+    elif "vse" in stages or "control" in stages:
+        if result.nav is None:
+            result.missing["vse"] = "no navigation solution"
+        elif "vehicle" not in tables:
+            result.missing["vse"] = "the drive has no vehicle table (wheel speeds, steering angle)"
+            log.warning("pipeline", "state estimation skipped: " + result.missing["vse"], key="vse_skipped")
+        else:
+            from evade import vse as vse_stage
+
+            result.vse = _timed(result, "vse", lambda: vse_stage.run_vse(tables, result.nav, profile, log, progress=progress))
+    if result.nav is not None and "correvit" in tables:
+        from evade import vse as vse_stage
+
+        ref = vse_stage.correvit_at_cg(tables["correvit"], result.nav, profile)
+        if "yaw_rate" not in ref and "reference" in tables and "w_z" in tables["reference"]:
+            oxts = tables["reference"]  # the Correvit has no yaw rate: the OxTS' (FRD -> FLU, (4.3))
+            ref = ref.assign(yaw_rate=np.interp(ref["t"], oxts["t"], -oxts["w_z"], left=np.nan, right=np.nan))
+        result.references["correvit_cg"] = ref
+    if "vehicle" in tables:
+        result.references["wheel_speed_vx"] = wheel_speed_baseline(tables["vehicle"])
+
+    if "control" in stages:
+        if result.nav is None or result.vse is None:
+            result.missing["control"] = "needs the navigation and state-estimation results"
+        else:
+            from evade import control as control_stage
+
+            result.control = _timed(result, "control", lambda: control_stage.run_open_loop(
+                tables, result.nav, result.vse, profile, log, progress=progress))
+    for stage, why in result.missing.items():
+        log.info("pipeline", f"stage {stage} not run: {why}")
+    return result

@@ -1,0 +1,341 @@
+"""A recorded drive, decoded: the MCAP of DRIVE-FORMAT.md -> canonical tables.
+
+:func:`open_drive` streams the MCAP once, hands each channel's bytes to its decoder (UBX, CAN
+through the bus' DBC, NCOM), maps the GNSS validity times onto the logger clock through the time
+pulse, turns the profile's ``[signals]`` into the canonical ``imu``, ``vehicle``, ``commands`` and
+``correvit`` tables, and reports what it found and what it had to skip (``Drive.info``,
+``Drive.log``). Only tables the drive actually carries are returned: a UBX-only drive gives
+``gnss`` (and ``pps``) and nothing fails.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import pandas as pd
+
+from evade import timesync
+from evade.errors import ConfigError, DataError, EvadeError, FormatError, ProfileError
+from evade.profile import UNIT_TO_SI, Profile, load_profile
+from evade.runlog import RunLog
+from evade.schema import CANONICAL_SIGNALS
+from evade.formats import can as can_fmt
+from evade.formats import mcap as mcap_fmt
+from evade.formats import ncom as ncom_fmt
+from evade.formats import ubx as ubx_fmt
+
+STAGE = "formats.drive"
+# Frames are decoded in blocks of this many so that a one-hour drive never holds its raw bytes,
+# parsed frames and decoded signals all at once.
+CAN_BLOCK_FRAMES = 200_000
+
+
+@dataclass
+class Drive:
+    path: Path
+    profile: Profile
+    tables: dict[str, pd.DataFrame]
+    truth: pd.DataFrame | None
+    raw: dict[str, pd.DataFrame]
+    info: dict[str, Any]
+    log: RunLog
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+
+
+def read_profile_attachment(path: str | Path) -> str | None:
+    """The drive's ``profile.toml`` attachment as text (None when it has none)."""
+    reader = mcap_fmt.DriveReader(path)
+    data = reader.attachments.get("profile.toml")
+    return data.decode("utf-8") if data is not None else None
+
+
+def _load_dbcs(reader: Any, buses: set[str], overrides: Mapping[str, str], log: RunLog) -> dict[str, Any]:
+    dbcs: dict[str, Any] = {}
+    for bus in sorted(buses | set(overrides)):
+        if bus in overrides:
+            p = Path(overrides[bus])
+            if not p.is_file():
+                raise ConfigError(f"--dbc {bus}={p}: no such file")
+            dbcs[bus] = can_fmt.load_dbc(p.read_text(encoding="utf-8", errors="replace"), name=str(p))
+            log.info(STAGE, f"bus '{bus}': DBC from {p} (command line)")
+        elif f"{bus}.dbc" in reader.attachments:
+            text = reader.attachments[f"{bus}.dbc"].decode("utf-8", errors="replace")
+            dbcs[bus] = can_fmt.load_dbc(text, name=f"{reader.path}:{bus}.dbc")
+    return dbcs
+
+
+def _signal_to_si(values: np.ndarray, sign: np.ndarray | None, spec: Mapping[str, Any]) -> np.ndarray:
+    """DBC physical value -> canonical SI value: factor, offset, sign bit, unit, lookup table."""
+    v = values.astype(np.float64) * spec["factor"] + spec["offset"]
+    if sign is not None:
+        v = np.where(sign.astype(np.float64) > 0.5, -v, v)
+    v = v * UNIT_TO_SI[spec["unit"]]
+    if spec["lut_in"]:
+        lut_in = np.asarray(spec["lut_in"], dtype=float)
+        lut_out = np.asarray(spec["lut_out"], dtype=float)
+        v = np.interp(v, lut_in, lut_out, left=np.nan, right=np.nan)
+    return v
+
+
+def _aligned(t_base: np.ndarray, t_src: np.ndarray, values: np.ndarray, tol: float) -> np.ndarray:
+    """The latest ``values`` at or just before each ``t_base`` within ``tol`` (sample and hold of a
+    CAN signal sent in another message of the same cycle); NaN where there is none."""
+    if len(t_src) == 0:
+        return np.full(len(t_base), np.nan)
+    idx = np.searchsorted(t_src, t_base + 1e-9, side="right") - 1
+    ok = idx >= 0
+    out = np.full(len(t_base), np.nan)
+    sel = idx[ok]
+    near = (t_base[ok] - t_src[sel]) <= tol
+    vals = values[sel].astype(np.float64)
+    out[ok] = np.where(near, vals, np.nan)
+    return out
+
+
+def _canonical_from_signals(profile: Profile, decoded: Mapping[str, Mapping[str, pd.DataFrame]],
+                            dbcs: Mapping[str, Any], log: RunLog) -> dict[str, pd.DataFrame]:
+    """The profile's [signals] -> canonical CAN-borne tables (imu, vehicle, commands, correvit)."""
+    by_table: dict[str, list[tuple[str, str, dict[str, Any]]]] = defaultdict(list)
+    for name, spec in profile["signals"].items():
+        table, column = CANONICAL_SIGNALS[name]
+        by_table[table].append((name, column, spec))
+    out: dict[str, pd.DataFrame] = {}
+    for table, entries in by_table.items():
+        present = []
+        for name, column, spec in entries:
+            bus, msg, sig = spec["bus"], spec["message"], spec["signal"]
+            if bus not in dbcs:
+                continue  # the bus is absent from this drive (checked by the caller)
+            db = dbcs[bus]
+            try:
+                message = db.get_message_by_name(msg)
+            except KeyError:
+                raise ProfileError(f"signals.{name}: message '{msg}' is not in the DBC of bus '{bus}'"
+                                   f" ({_close(msg, [m.name for m in db.messages])})") from None
+            names = [s.name for s in message.signals]
+            for s in (sig, spec["sign_signal"]):
+                if s and s not in names:
+                    raise ProfileError(f"signals.{name}: signal '{s}' is not in message '{msg}' of bus "
+                                       f"'{bus}' ({_close(s, names)})")
+            df = decoded.get(bus, {}).get(msg)
+            if df is None or df.empty:
+                log.warning(STAGE, f"signals.{name}: no '{msg}' frames on /can/{bus}; column {table}.{column} missing",
+                            key="signal_missing")
+                continue
+            present.append((name, column, spec, df))
+        if not present:
+            continue
+        # time base: the message of the first mapped signal (e.g. IMU_Accel for imu)
+        base_df = present[0][3]
+        t_base = base_df["t"].to_numpy(np.float64)
+        period = float(np.median(np.diff(t_base))) if len(t_base) > 2 else 0.01
+        cols: dict[str, np.ndarray] = {"t": t_base}
+        for name, column, spec, df in present:
+            raw = df[spec["signal"]].to_numpy()
+            sign = df[spec["sign_signal"]].to_numpy() if spec["sign_signal"] else None
+            si = _signal_to_si(raw, sign, spec)
+            if df is base_df:
+                cols[column] = si
+            else:
+                cols[column] = _aligned(t_base, df["t"].to_numpy(np.float64), si, tol=0.6 * period)
+        frame = pd.DataFrame(cols)
+        if table == "commands" and "maneuver_active" in frame:
+            frame["maneuver_active"] = frame["maneuver_active"].fillna(0).to_numpy() > 0.5
+        value_cols = [c for c in frame.columns if c not in ("t", "maneuver_active")]
+        bad = frame[value_cols].isna().any(axis=1).to_numpy() if value_cols else np.zeros(len(frame), bool)
+        if table == "imu" and bad.any():
+            log.warning(STAGE, f"imu: {int(bad.sum())} samples dropped (a signal missing in their cycle)",
+                        key="imu_incomplete")
+            frame = frame.loc[~bad].reset_index(drop=True)
+        elif bad.any():
+            log.count(f"{table}.incomplete_rows", int(bad.sum()))
+        out[table] = frame
+    return out
+
+
+def _close(name: str, options: list[str]) -> str:
+    import difflib
+
+    m = difflib.get_close_matches(name, options, n=1, cutoff=0.5)
+    return f"did you mean '{m[0]}'?" if m else f"{len(options)} candidates"
+
+
+def _rate_hz(t: np.ndarray) -> float:
+    if len(t) < 2:
+        return 0.0
+    return float((len(t) - 1) / (t[-1] - t[0])) if t[-1] > t[0] else 0.0
+
+
+def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), sets: tuple[str, ...] | list[str] = (),
+               dbc_overrides: Mapping[str, str] | None = None, raw: bool = False,
+               progress: Callable[..., None] | None = None, tables: tuple[str, ...] | None = None) -> Drive:
+    """Decode the drive at ``path`` into canonical tables. See the module docstring."""
+    path = Path(path)
+    log = RunLog()
+    if not path.exists():
+        raise ConfigError(f"{path}: no such file")
+    reader = mcap_fmt.DriveReader(path)
+    attach = reader.attachments
+    prof_text = attach["profile.toml"].decode("utf-8", errors="replace") if "profile.toml" in attach else None
+    profile = load_profile(profiles, attachment=prof_text, sets=sets)
+    if prof_text is None:
+        log.info(STAGE, "the drive has no profile.toml attachment; using the built-in defaults")
+
+    channels = reader.channels
+    buses = {c.topic.split("/", 2)[2] for c in channels
+             if c.topic.startswith("/can/") and c.message_encoding == "socketcan"}
+    dbcs = _load_dbcs(reader, buses, dict(dbc_overrides or {}), log)
+    mapped_buses = {spec["bus"] for spec in profile["signals"].values()}
+    for bus in sorted(buses):
+        if bus not in dbcs:
+            if bus in mapped_buses:
+                raise ConfigError(f"{path}: channel /can/{bus} has no DBC (no attachment '{bus}.dbc');"
+                                  f" give one with --dbc {bus}=FILE")
+            log.warning(STAGE, f"channel /can/{bus}: no DBC attached and no profile signal on it; skipped",
+                        key="bus_without_dbc")
+
+    ubx_chunks: list[tuple[float, bytes]] = []
+    ncom_chunks: list[tuple[float, bytes]] = []
+    pps_t: list[float] = []
+    can_blocks: dict[str, list[tuple[float, bytes]]] = defaultdict(list)
+    can_frames_in_block: dict[str, int] = defaultdict(int)
+    decoded_parts: dict[str, dict[str, list[pd.DataFrame]]] = defaultdict(lambda: defaultdict(list))
+    can_counts: dict[str, int] = defaultdict(int)
+    skipped: dict[str, int] = defaultdict(int)
+
+    def flush_can(bus: str) -> None:
+        chunk = can_blocks.pop(bus, [])
+        can_frames_in_block[bus] = 0
+        if not chunk or bus not in dbcs:
+            return
+        frames = can_fmt.parse_socketcan(chunk)
+        can_counts[bus] += len(frames.t)
+        for msg, df in can_fmt.decode(dbcs[bus], frames, log).items():
+            decoded_parts[bus][msg].append(df)
+
+    total = reader.message_count_estimate() if hasattr(reader, "message_count_estimate") else None
+    n = 0
+    for ch, log_time_ns, data in reader.iter_messages():
+        n += 1
+        if progress is not None and n % 20000 == 0:
+            progress(n, total, "reading")
+        t = log_time_ns * 1e-9
+        enc = ch.message_encoding
+        if ch.topic == "/gnss/ubx" or enc == "ubx":
+            ubx_chunks.append((t, data))
+        elif ch.topic == "/gnss/pps":
+            pps_t.append(t)
+        elif enc == "socketcan":
+            bus = ch.topic.split("/", 2)[2] if ch.topic.startswith("/can/") else ch.topic.strip("/")
+            if bus not in dbcs:
+                skipped[ch.topic] += 1
+                continue
+            can_blocks[bus].append((t, data))
+            can_frames_in_block[bus] += max(1, len(data) // 16)
+            if can_frames_in_block[bus] >= CAN_BLOCK_FRAMES:
+                flush_can(bus)
+        elif enc == "ncom" or ch.topic == "/oxts/ncom":
+            ncom_chunks.append((t, data))
+        else:
+            skipped[ch.topic] += 1
+    for bus in list(can_blocks):
+        flush_can(bus)
+
+    out_tables: dict[str, pd.DataFrame] = {}
+    raw_tables: dict[str, pd.DataFrame] = {}
+    info: dict[str, Any] = {"file": str(path), "size_bytes": path.stat().st_size}
+
+    # GNSS and time base
+    clock = None
+    if ubx_chunks:
+        res = ubx_fmt.decode_ubx(ubx_chunks)
+        del ubx_chunks
+        gnss = ubx_fmt.gnss_table(res)
+        tim_tp = res.messages.get("TIM-TP")
+        clock = timesync.fit_clock(tim_tp, np.asarray(pps_t, dtype=np.float64), profile, log,
+                                   messages=res.messages) if tim_tp is not None and len(pps_t) else None
+        if tim_tp is None or not len(pps_t):
+            log.warning(STAGE, "no time pulses (TIM-TP and /gnss/pps) in the drive: GNSS delay assumed constant "
+                        f"{profile['time']['gnss_delay_fallback_s']} s (time.gnss_delay_fallback_s)",
+                        key="no_pps")
+        if len(gnss):
+            out_tables["gnss"] = timesync.assign_t_valid(gnss, clock, profile, log)
+        if tim_tp is not None and len(pps_t):
+            out_tables["pps"] = timesync.pps_table(tim_tp, np.asarray(pps_t), clock)
+        info["ubx"] = {"counts": dict(res.counts), "problems": dict(res.problems)}
+        info["time_sync"] = clock.quality() if clock is not None else {"mode": "constant delay",
+                                                                       "delay_s": profile["time"]["gnss_delay_fallback_s"]}
+        for msg, df in res.messages.items():
+            if raw:
+                raw_tables[f"ubx_{msg.replace('-', '_')}"] = df
+        for bad in ("bad_checksum", "bad_length", "truncated_bytes"):
+            if res.problems.get(bad):
+                log.warning("formats.ubx", f"/gnss/ubx: {res.problems[bad]} {bad.replace('_', ' ')}", key=f"ubx_{bad}")
+
+    # CAN
+    decoded: dict[str, dict[str, pd.DataFrame]] = {}
+    for bus, msgs in decoded_parts.items():
+        decoded[bus] = {m: pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0]
+                        for m, parts in msgs.items()}
+        if raw:
+            for m, df in decoded[bus].items():
+                raw_tables[f"can_{bus}_{m}"] = df
+    decoded_parts.clear()
+    out_tables.update(_canonical_from_signals(profile, decoded, dbcs, log))
+    info["can"] = {bus: {"frames": can_counts[bus], "messages": {m: len(df) for m, df in decoded.get(bus, {}).items()}}
+                   for bus in sorted(buses)}
+
+    # OxTS reference
+    if ncom_chunks:
+        nres = ncom_fmt.decode_ncom(ncom_chunks)
+        del ncom_chunks
+        if len(nres.table):
+            out_tables["reference"] = nres.table
+        info["ncom"] = {"counts": dict(nres.counts), "problems": dict(nres.problems)}
+        for k, v in nres.problems.items():
+            if v:
+                log.warning("formats.ncom", f"/oxts/ncom: {v} {k.replace('_', ' ')}", key=f"ncom_{k}")
+
+    if clock is not None:
+        for name, df in out_tables.items():
+            tcol = {"gnss": "t_valid", "pps": "t_log"}.get(name, "t")
+            if tcol in df and len(df):
+                df["utc"] = pd.to_datetime(clock.utc_ns(df[tcol].to_numpy(np.float64)), utc=True)
+
+    truth = None
+    if "truth.parquet" in attach:
+        import pyarrow.parquet as pq
+
+        truth = pq.read_table(io.BytesIO(attach["truth.parquet"])).to_pandas()
+
+    if tables is not None:
+        out_tables = {k: v for k, v in out_tables.items() if k in tables}
+
+    for topic, k in skipped.items():
+        log.info(STAGE, f"channel {topic}: {k} messages skipped (not part of the drive layout or no decoder)",
+                 key="foreign_channel")
+    info["channels"] = [
+        {"topic": c.topic, "encoding": c.message_encoding, "schema": c.schema_name, "messages": c.count}
+        for c in channels
+    ]
+    info["tables"] = {name: {"rows": len(df), "rate_hz": round(_rate_hz(df[{"gnss": "t_valid", "pps": "t_log"}.get(name, "t")].to_numpy()), 2),
+                             "start_s": float(df[{"gnss": "t_valid", "pps": "t_log"}.get(name, "t")].min()) if len(df) else None,
+                             "end_s": float(df[{"gnss": "t_valid", "pps": "t_log"}.get(name, "t")].max()) if len(df) else None}
+                      for name, df in out_tables.items()}
+    times = [v for tinfo in info["tables"].values() for v in (tinfo["start_s"], tinfo["end_s"]) if v is not None]
+    info["duration_s"] = (max(times) - min(times)) if times else 0.0
+    info["attachments"] = sorted(attach)
+    info["metadata"] = reader.metadata
+    info["container"] = dict(reader.problems)
+    if reader.problems.get("truncated_bytes"):
+        log.warning("formats.mcap", f"{path}: truncated, {reader.problems['truncated_bytes']} bytes at the end "
+                    "could not be read", key="mcap_truncated")
+    info["profile"] = {"sources": list(profile.sources), "hash": profile.hash()}
+    return Drive(path=path, profile=profile, tables=out_tables, truth=truth, raw=raw_tables, info=info,
+                 log=log, metadata=reader.metadata)

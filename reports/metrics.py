@@ -1,0 +1,214 @@
+"""The figures behind every table: error statistics of an estimate against a reference.
+
+Errors are always taken on the estimate's time base (the reference interpolated onto the
+estimate's timestamps, never the other way round), over a window (the manoeuvre by default), with
+the reference named. :func:`compute` turns a replay result into the content of ``metrics.json``;
+the keys are documented in docs/metrics.md and read by users' CI scripts.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping
+
+import numpy as np
+import pandas as pd
+
+from evade import __version__
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angle difference folded into [-pi, pi)."""
+    return (np.asarray(a, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def interp_onto(t_est: np.ndarray, t_ref: np.ndarray, ref: np.ndarray, angle: bool = False) -> np.ndarray:
+    """Reference values at the estimate's timestamps (linear; NaN outside the reference's span
+    and across reference gaps larger than 5 sample periods)."""
+    t_ref = np.asarray(t_ref, dtype=float)
+    ref = np.asarray(ref, dtype=float)
+    ok = np.isfinite(t_ref) & np.isfinite(ref)
+    t_ref, ref = t_ref[ok], ref[ok]
+    out = np.full(len(t_est), np.nan)
+    if len(t_ref) < 2:
+        return out
+    vals = np.unwrap(ref) if angle else ref
+    out = np.interp(t_est, t_ref, vals, left=np.nan, right=np.nan)
+    dt = np.diff(t_ref)
+    gap_limit = 5.0 * float(np.median(dt))
+    idx = np.clip(np.searchsorted(t_ref, t_est) - 1, 0, len(dt) - 1)
+    out[dt[idx] > gap_limit] = np.nan
+    return wrap_angle(out) if angle else out
+
+
+def window_mask(t: np.ndarray, window: tuple[float, float] | None) -> np.ndarray:
+    t = np.asarray(t, dtype=float)
+    if window is None or not all(np.isfinite(window[:2])):
+        return np.isfinite(t)
+    return (t >= window[0]) & (t <= window[1])
+
+
+def error_stats(err: np.ndarray) -> dict[str, float | int | None]:
+    """max |e|, RMSE, mean, 95th percentile of |e|, sample count (NaNs ignored)."""
+    e = np.asarray(err, dtype=float)
+    e = e[np.isfinite(e)]
+    if len(e) == 0:
+        return {"max": None, "rmse": None, "mean": None, "p95": None, "n": 0}
+    a = np.abs(e)
+    return {"max": float(a.max()), "rmse": float(math.sqrt(np.mean(e * e))), "mean": float(e.mean()),
+            "p95": float(np.percentile(a, 95)), "n": int(len(e))}
+
+
+def step_max(ex: np.ndarray, ey: np.ndarray | None = None) -> float | None:
+    """Largest change of the (horizontal) error between consecutive samples: the position jumps
+    the thesis bounds by 0.1 m (ch. 3.2)."""
+    dx = np.diff(np.asarray(ex, dtype=float))
+    d = np.abs(dx) if ey is None else np.hypot(dx, np.diff(np.asarray(ey, dtype=float)))
+    d = d[np.isfinite(d)]
+    return float(d.max()) if len(d) else None
+
+
+def compare(est: pd.DataFrame, ref: pd.DataFrame, pairs: Mapping[str, tuple[str, str, bool]],
+            window: tuple[float, float] | None, t_est: str = "t", t_ref: str = "t") -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Per quantity (name -> (estimate column, reference column, is_angle)) the error stats on the
+    estimate's time base within the window; also returns the error arrays."""
+    t = est[t_est].to_numpy(float)
+    m = window_mask(t, window)
+    out: dict[str, Any] = {}
+    errs: dict[str, np.ndarray] = {}
+    for name, (ce, cr, angle) in pairs.items():
+        if ce not in est or cr not in ref:
+            continue
+        r = interp_onto(t[m], ref[t_ref].to_numpy(float), ref[cr].to_numpy(float), angle=angle)
+        e = est[ce].to_numpy(float)[m] - r
+        e = wrap_angle(e) if angle else e
+        errs[name] = e
+        out[name] = error_stats(e)
+    return out, errs
+
+
+NAV_PAIRS = {
+    "pos_x": ("x_m", "x_m", False),
+    "pos_y": ("y_m", "y_m", False),
+    "vel_n": ("vel_n_cg", "vel_n", False),
+    "vel_e": ("vel_e_cg", "vel_e", False),
+    "yaw": ("yaw", "yaw", True),
+}
+
+
+def nav_metrics(nav: pd.DataFrame, ref: pd.DataFrame, window: tuple[float, float] | None) -> dict[str, Any]:
+    """Table 3.1: m-frame position x, y, horizontal, largest step; n-frame velocity; yaw."""
+    stats, errs = compare(nav, ref, NAV_PAIRS, window)
+    if "pos_x" in errs and "pos_y" in errs:
+        stats["pos_hor"] = error_stats(np.hypot(errs["pos_x"], errs["pos_y"]))
+        stats["pos_step_max"] = step_max(errs["pos_x"], errs["pos_y"])
+    if "vel_n" in errs and "vel_e" in errs:
+        stats["vel_hor"] = error_stats(np.hypot(errs["vel_n"], errs["vel_e"]))
+    return stats
+
+
+VSE_PAIRS = {"vx": ("v_x", "v_x", False), "vy": ("v_y", "v_y", False), "yaw_rate": ("yaw_rate", "yaw_rate", False)}
+
+
+def vse_metrics(vse: pd.DataFrame, ref: pd.DataFrame, window: tuple[float, float] | None) -> dict[str, Any]:
+    est = vse[vse["active"]] if "active" in vse else vse
+    stats, _ = compare(est, ref, VSE_PAIRS, window)
+    return stats
+
+
+def _at_end(df: pd.DataFrame, col: str, window: tuple[float, float] | None) -> float | None:
+    if col not in df:
+        return None
+    m = window_mask(df["t"].to_numpy(float), window)
+    v = df[col].to_numpy(float)[m]
+    v = v[np.isfinite(v)]
+    return float(v[-1]) if len(v) else None
+
+
+def _window(result: Any) -> tuple[float, float] | None:
+    t0, t1, _ = result.window
+    return (t0, t1) if np.isfinite(t0) and np.isfinite(t1) else None
+
+
+def compute(result: Any, log: Any = None, tables: Mapping[str, pd.DataFrame] | None = None) -> dict[str, Any]:
+    """metrics.json for a replay result (see docs/metrics.md)."""
+    win = _window(result)
+    out: dict[str, Any] = {
+        "evade_version": __version__,
+        "window": {"t0": result.window[0] if win else None, "t1": result.window[1] if win else None,
+                   "source": result.window[2]},
+        "stages": {},
+        "missing": dict(result.missing),
+    }
+    for stage, sec in result.stage_seconds.items():
+        out["stages"][stage] = {"seconds": sec,
+                                "real_time_factor": (result.drive_seconds / sec) if sec > 0 else None}
+    refs = result.references
+    if result.nav is not None:
+        sec: dict[str, Any] = {}
+        primary = "ref_m" if "ref_m" in refs else ("truth_m" if "truth_m" in refs else None)
+        if primary:
+            sec = nav_metrics(result.nav, refs[primary], win)
+            sec["reference"] = "oxts" if primary == "ref_m" else "truth"
+        else:
+            sec["reference"] = None
+        if "truth_m" in refs and primary != "truth_m":
+            sec["vs_truth"] = nav_metrics(result.nav, refs["truth_m"], win)
+        if "gnss_m" in refs and primary:
+            sec["baseline_gnss"] = nav_metrics(refs["gnss_m"], refs[primary], win)
+        if "gnss_update" in result.nav:
+            sec["gnss_updates"] = int(result.nav["gnss_update"].sum())
+        if "gated" in result.nav:
+            sec["gnss_rejected"] = int(result.nav["gated"].sum())
+        out["nav"] = sec
+    if result.vse is not None:
+        sec = {}
+        if "correvit_cg" in refs:
+            sec = vse_metrics(result.vse, refs["correvit_cg"], win)
+            sec["reference"] = "correvit"
+        elif "truth" in refs:
+            sec = vse_metrics(result.vse, refs["truth"], win)
+            sec["reference"] = "truth"
+        else:
+            sec["reference"] = None
+        if "truth" in refs and sec.get("reference") != "truth":
+            sec["vs_truth"] = vse_metrics(result.vse, refs["truth"], win)
+        if "wheel_speed_vx" in refs and sec.get("reference"):
+            ref_name = "correvit_cg" if sec["reference"] == "correvit" else "truth"
+            sec["baseline_wheel_speed"] = compare(refs["wheel_speed_vx"], refs[ref_name],
+                                                  {"vx": ("v_x", "v_x", False)}, win)[0]
+        sec["theta_fx"] = _at_end(result.vse, "theta_fx", win)
+        sec["theta_fy"] = _at_end(result.vse, "theta_fy", win)
+        out["vse"] = sec
+    if result.control is not None:
+        out["control"] = control_metrics(result.control, refs, win)
+    return out
+
+
+def control_metrics(ctl: pd.DataFrame, refs: Mapping[str, pd.DataFrame], win: tuple[float, float] | None) -> dict[str, Any]:
+    """Table 6.3: lateral deviation (against the estimate and, where known, the reference/truth),
+    velocity tracking, accelerations, slip-constraint violation, solver timing and failures."""
+    m = window_mask(ctl["t"].to_numpy(float), win)
+    c = ctl[m]
+    sec: dict[str, Any] = {}
+    if "dy" in c:
+        sec["dy"] = error_stats(c["dy"].to_numpy(float))
+    for col, key in (("dy_true", "dy_true"), ("dy_ref", "dy_ref")):
+        if col in c:
+            sec[key] = error_stats(c[col].to_numpy(float))
+    if "v_ref" in c and "v_cg" in c:
+        sec["v_cg"] = error_stats((c["v_cg"] - c["v_ref"]).to_numpy(float))
+    for col, key in (("a_y", "a_y_peak"), ("a_hor", "a_hor_peak")):
+        if col in c and len(c):
+            sec[key] = float(np.nanmax(np.abs(c[col].to_numpy(float))))
+    if "slip_violation" in c and len(c):
+        sec["slip_violation_max"] = float(np.nanmax(c["slip_violation"].to_numpy(float)))
+    if "solve_ms" in c and len(c):
+        s = c["solve_ms"].to_numpy(float)
+        s = s[np.isfinite(s)]
+        if len(s):
+            sec["solve_ms"] = {"median": float(np.median(s)), "p99": float(np.percentile(s, 99)), "max": float(s.max())}
+    if "status" in c:
+        sec["qp_failures"] = int((c["status"].astype(str) != "solved").sum())
+    sec["steps"] = int(len(c))
+    return sec

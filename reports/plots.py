@@ -1,0 +1,286 @@
+"""The thesis' figures for the user's drive (matplotlib, headless, fixed style).
+
+Each function takes run tables (and optionally several runs for overlays) and returns a Figure
+whose axes carry labelled series with units; :func:`all_figures` decides which apply to a run.
+File names are deterministic: ``<key>.png``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from evade.reports.metrics import interp_onto, window_mask, wrap_angle  # noqa: E402
+
+DEG = 180.0 / math.pi
+STYLE = {
+    "figure.figsize": (8.0, 5.0), "figure.dpi": 100, "axes.grid": True, "grid.alpha": 0.3,
+    "axes.titlesize": 11, "axes.labelsize": 10, "legend.fontsize": 8, "lines.linewidth": 1.2,
+    "savefig.bbox": "tight", "font.family": "DejaVu Sans",
+}
+REF_STYLE = {"color": "k", "linestyle": "--", "linewidth": 1.0}
+
+
+RunData = Mapping[str, Any]  # {"label": str, "tables": {...}, "references": {...}, "metrics": {...}}
+
+
+def _window(run: RunData) -> tuple[float, float] | None:
+    w = run["metrics"].get("window", {}) if run.get("metrics") else {}
+    return (w["t0"], w["t1"]) if w.get("t0") is not None else None
+
+
+def _rel_t(t: np.ndarray, run: RunData) -> np.ndarray:
+    w = _window(run)
+    return t - (w[0] if w else t[0])
+
+
+def _shade_outages(ax: Any, nav: pd.DataFrame, t0: float) -> None:
+    """Shade GNSS outages (no GNSS update for > 1 s) on a time axis."""
+    if "gnss_update" not in nav:
+        return
+    t = nav["t"].to_numpy(float)
+    tu = t[nav["gnss_update"].to_numpy(bool)]
+    if len(tu) < 2:
+        return
+    gaps = np.flatnonzero(np.diff(tu) > 1.0)
+    for i, g in enumerate(gaps):
+        ax.axvspan(tu[g] - t0, tu[g + 1] - t0, color="tab:red", alpha=0.08, label="GNSS outage" if i == 0 else None)
+
+
+def _new(nrows: int = 1, title: str = "") -> tuple[Figure, Any]:
+    with plt.rc_context(STYLE):
+        fig, axes = plt.subplots(nrows, 1, sharex=nrows > 1, figsize=(8.0, 2.6 * nrows + 1.0), squeeze=False)
+    fig.suptitle(title)
+    return fig, axes[:, 0]
+
+
+def position_m_frame(runs: Sequence[RunData]) -> Figure | None:
+    """Fig. 3.10-3.12: m-frame position estimate vs reference, and its error."""
+    fig, (ax, axe) = _new(2, "Position in the m-frame (CG)")
+    drawn = False
+    for run in runs:
+        nav, ref = run["tables"].get("nav"), run["references"].get("ref_m", run["references"].get("truth_m"))
+        if nav is None or "x_m" not in nav:
+            continue
+        m = window_mask(nav["t"].to_numpy(float), _window(run)) & np.isfinite(nav["x_m"].to_numpy(float))
+        ax.plot(nav["x_m"][m], nav["y_m"][m], label=f"{run['label']} estimate")
+        if ref is not None and "x_m" in ref:
+            t = nav["t"].to_numpy(float)[m]
+            ex = nav["x_m"].to_numpy(float)[m] - interp_onto(t, ref["t"], ref["x_m"])
+            ey = nav["y_m"].to_numpy(float)[m] - interp_onto(t, ref["t"], ref["y_m"])
+            axe.plot(_rel_t(t, run), np.hypot(ex, ey), label=f"{run['label']} horizontal error")
+            if "sigma_pos_n" in nav and "sigma_pos_e" in nav:
+                s = np.hypot(nav["sigma_pos_n"].to_numpy(float)[m], nav["sigma_pos_e"].to_numpy(float)[m])
+                axe.plot(_rel_t(t, run), 3 * s, ":", label=f"{run['label']} 3σ")
+        drawn = True
+    ref_run = runs[0]
+    ref = ref_run["references"].get("ref_m", ref_run["references"].get("truth_m"))
+    if ref is not None and "x_m" in ref:
+        m = window_mask(ref["t"].to_numpy(float), _window(ref_run))
+        ax.plot(ref["x_m"][m], ref["y_m"][m], label="reference", **REF_STYLE)
+    if not drawn:
+        plt.close(fig)
+        return None
+    ax.set_xlabel("x^m [m]"); ax.set_ylabel("y^m [m]"); ax.legend(loc="best")
+    axe.set_xlabel("time in window [s]"); axe.set_ylabel("horizontal error [m]"); axe.legend(loc="best")
+    return fig
+
+
+def velocity_yaw_errors(runs: Sequence[RunData]) -> Figure | None:
+    """Fig. 3.13-3.14: n-frame velocity and yaw errors, heading-aiding flag."""
+    fig, axes = _new(3, "Velocity and yaw errors")
+    drawn = False
+    for run in runs:
+        nav, ref = run["tables"].get("nav"), run["references"].get("ref_m", run["references"].get("truth_m"))
+        if nav is None or ref is None:
+            continue
+        t = nav["t"].to_numpy(float)
+        m = window_mask(t, _window(run))
+        tr = _rel_t(t[m], run)
+        for ax, (ce, cr, lab) in zip(axes[:2], (("vel_n_cg", "vel_n", "v_n"), ("vel_e_cg", "vel_e", "v_e"))):
+            if ce in nav and cr in ref:
+                ax.plot(tr, nav[ce].to_numpy(float)[m] - interp_onto(t[m], ref["t"], ref[cr]), label=f"{run['label']} {lab} error")
+                ax.set_ylabel(f"{lab} error [m/s]")
+        if "yaw" in nav and "yaw" in ref:
+            e = wrap_angle(nav["yaw"].to_numpy(float)[m] - interp_onto(t[m], ref["t"], ref["yaw"], angle=True))
+            axes[2].plot(tr, e * DEG, label=f"{run['label']} yaw error")
+        if "course_aiding" in nav:
+            axes[2].fill_between(tr, 0, nav["course_aiding"].to_numpy(float)[m] * 0.1, step="post", alpha=0.2,
+                                 label=f"{run['label']} heading aiding active")
+        _shade_outages(axes[0], nav, (_window(run) or (t[0],))[0])
+        drawn = True
+    if not drawn:
+        plt.close(fig)
+        return None
+    axes[2].set_ylabel("yaw error [deg]"); axes[2].set_xlabel("time in window [s]")
+    for ax in axes:
+        ax.legend(loc="best")
+    return fig
+
+
+def vse_states(runs: Sequence[RunData]) -> Figure | None:
+    """Fig. 4.6, 4.8, 4.10: v_x, v_y, yaw rate vs the Correvit (and truth)."""
+    fig, axes = _new(3, "Vehicle state estimate vs reference")
+    drawn = False
+    for run in runs:
+        vse = run["tables"].get("vse")
+        if vse is None:
+            continue
+        t = vse["t"].to_numpy(float)
+        m = window_mask(t, _window(run))
+        for ax, col, unit, k in zip(axes, ("v_x", "v_y", "yaw_rate"), ("m/s", "m/s", "deg/s"), (1, 1, DEG)):
+            if col in vse:
+                ax.plot(_rel_t(t[m], run), vse[col].to_numpy(float)[m] * k, label=f"{run['label']} estimate")
+            ax.set_ylabel(f"{col} [{unit}]")
+        drawn = True
+    run = runs[0]
+    ref = run["references"].get("correvit_cg")
+    if ref is not None:
+        t = ref["t"].to_numpy(float)
+        m = window_mask(t, _window(run))
+        for ax, col, k in zip(axes, ("v_x", "v_y", "yaw_rate"), (1, 1, DEG)):
+            if col in ref:
+                ax.plot(_rel_t(t[m], run), ref[col].to_numpy(float)[m] * k, label="Correvit at CG" if col != "yaw_rate" else "OxTS", **REF_STYLE)
+    if not drawn:
+        plt.close(fig)
+        return None
+    axes[-1].set_xlabel("time in window [s]")
+    for ax in axes:
+        ax.legend(loc="best")
+    return fig
+
+
+def vse_adaptation(runs: Sequence[RunData]) -> Figure | None:
+    """Fig. 4.7, 4.9, 4.11: adaptation states with observability flags."""
+    fig, axes = _new(2, "Adaptation states and observability")
+    drawn = False
+    for run in runs:
+        vse = run["tables"].get("vse")
+        if vse is None or "theta_fy" not in vse:
+            continue
+        t = vse["t"].to_numpy(float)
+        m = window_mask(t, _window(run))
+        tr = _rel_t(t[m], run)
+        for ax, th, ob in zip(axes, ("theta_fx", "theta_fy"), ("obs_fx", "obs_fy")):
+            ax.plot(tr, vse[th].to_numpy(float)[m], label=f"{run['label']} {th}")
+            if ob in vse:
+                ax.fill_between(tr, 0, vse[ob].to_numpy(float)[m], step="post", alpha=0.15, label=f"{run['label']} {ob} observable")
+            ax.set_ylabel(f"{th} [-]")
+        drawn = True
+    if not drawn:
+        plt.close(fig)
+        return None
+    axes[-1].set_xlabel("time in window [s]")
+    for ax in axes:
+        ax.legend(loc="best")
+    return fig
+
+
+def control_inputs(runs: Sequence[RunData]) -> Figure | None:
+    """Fig. 6.2, 6.4, 6.6, 6.9, 6.11: control input and lateral deviation."""
+    fig, axes = _new(3, "Control input and lateral deviation")
+    drawn = False
+    for run in runs:
+        c = run["tables"].get("control")
+        if c is None:
+            continue
+        t = c["t"].to_numpy(float)
+        tr = _rel_t(t, run)
+        if "steer_angle_ref" in c:
+            axes[0].plot(tr, c["steer_angle_ref"].to_numpy(float) * DEG, label=f"{run['label']} δ_ref")
+        if "accel_ref" in c:
+            axes[1].plot(tr, c["accel_ref"].to_numpy(float), label=f"{run['label']} a_x,ref")
+        for col, lab in (("dy", "Δy (estimate)"), ("dy_true", "Δy (truth)"), ("dy_ref", "Δy (reference)")):
+            if col in c:
+                axes[2].plot(tr, c[col].to_numpy(float), label=f"{run['label']} {lab}")
+        drawn = True
+    if not drawn:
+        plt.close(fig)
+        return None
+    axes[0].set_ylabel("steering angle [deg]"); axes[1].set_ylabel("a_x,ref [m/s^2]")
+    axes[2].set_ylabel("lateral deviation [m]"); axes[2].set_xlabel("time in window [s]")
+    for ax in axes:
+        ax.legend(loc="best")
+    return fig
+
+
+def slip_angles(runs: Sequence[RunData]) -> Figure | None:
+    """Fig. 6.3, 6.5, 6.7, 6.10, 6.12: tyre slip angles against their limits, accelerations."""
+    fig, axes = _new(2, "Tyre slip angles and accelerations")
+    drawn = False
+    for run in runs:
+        c = run["tables"].get("control")
+        if c is None:
+            continue
+        tr = _rel_t(c["t"].to_numpy(float), run)
+        for col in ("alpha_f", "alpha_r"):
+            if col in c:
+                axes[0].plot(tr, c[col].to_numpy(float) * DEG, label=f"{run['label']} {col}")
+        for col in ("alpha_max", "alpha_min"):
+            if col in c:
+                axes[0].plot(tr, c[col].to_numpy(float) * DEG, color="tab:red", linestyle=":", label=f"{col} limit")
+        for col in ("a_y", "a_x", "a_hor"):
+            if col in c:
+                axes[1].plot(tr, c[col].to_numpy(float), label=f"{run['label']} {col}")
+        drawn = True
+    if not drawn:
+        plt.close(fig)
+        return None
+    axes[0].set_ylabel("slip angle [deg]"); axes[1].set_ylabel("acceleration [m/s^2]")
+    axes[1].set_xlabel("time in window [s]")
+    for ax in axes:
+        ax.legend(loc="best")
+    return fig
+
+
+def top_view(runs: Sequence[RunData]) -> Figure | None:
+    """Top view of path, reference and estimate over the manoeuvre."""
+    with plt.rc_context(STYLE):
+        fig, ax = plt.subplots()
+    drawn = False
+    for run in runs:
+        nav = run["tables"].get("nav")
+        if nav is not None and "x_m" in nav:
+            ok = np.isfinite(nav["x_m"].to_numpy(float))
+            ax.plot(nav["x_m"][ok], nav["y_m"][ok], label=f"{run['label']} estimate")
+            drawn = True
+        c = run["tables"].get("control")
+        if c is not None and "path_y" in c and "x_m" in c:
+            ax.plot(c["x_m"], c["path_y"], color="tab:green", label="path")
+    ref = runs[0]["references"].get("ref_m", runs[0]["references"].get("truth_m"))
+    if ref is not None and "x_m" in ref:
+        ok = np.isfinite(ref["x_m"].to_numpy(float))
+        ax.plot(ref["x_m"][ok], ref["y_m"][ok], label="reference", **REF_STYLE)
+    if not drawn:
+        plt.close(fig)
+        return None
+    ax.set_xlabel("x^m [m]"); ax.set_ylabel("y^m [m]"); ax.set_title("Top view (m-frame)"); ax.legend(loc="best")
+    return fig
+
+
+FIGURES: dict[str, Callable[[Sequence[RunData]], Figure | None]] = {
+    "position_m_frame": position_m_frame,
+    "velocity_yaw_errors": velocity_yaw_errors,
+    "vse_states": vse_states,
+    "vse_adaptation": vse_adaptation,
+    "control_inputs": control_inputs,
+    "slip_angles": slip_angles,
+    "top_view": top_view,
+}
+
+
+def all_figures(runs: Sequence[RunData]) -> dict[str, Figure]:
+    out = {}
+    for key, fn in FIGURES.items():
+        fig = fn(runs)
+        if fig is not None:
+            out[key] = fig
+    return out

@@ -1,0 +1,190 @@
+"""Tables in the layout of the thesis, from metrics.json content of one or several runs.
+
+Navigation (Table 3.1), vehicle state estimation (ch. 4.7) and control (Table 6.3), each with the
+raw-sensor baseline beside the filter where the run has one; rendered as Markdown, CSV or JSON.
+Units at the edge: position in m, velocity in m/s, angles in deg, yaw rate in deg/s.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+DEG = 180.0 / math.pi
+
+
+@dataclass
+class Table:
+    key: str
+    title: str
+    columns: list[str]
+    rows: list[list[Any]] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    def to_markdown(self) -> str:
+        def fmt(v: Any) -> str:
+            if v is None or (isinstance(v, float) and not math.isfinite(v)):
+                return "–"
+            if isinstance(v, float):
+                return f"{v:.3f}"
+            return str(v)
+
+        lines = [f"**{self.title}**", "", "| " + " | ".join(self.columns) + " |",
+                 "| " + " | ".join("---" if i == 0 else "---:" for i in range(len(self.columns))) + " |"]
+        lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in self.rows]
+        lines += [""] + [f"_{n}_" for n in self.notes]
+        return "\n".join(lines).rstrip() + "\n"
+
+    def to_csv(self) -> str:
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(self.columns)
+        w.writerows(self.rows)
+        return buf.getvalue()
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"key": self.key, "title": self.title, "columns": self.columns, "rows": self.rows, "notes": self.notes}
+
+
+def _get(m: Mapping[str, Any], *path: str) -> Any:
+    node: Any = m
+    for p in path:
+        if not isinstance(node, Mapping) or p not in node:
+            return None
+        node = node[p]
+    return node
+
+
+def _scaled(v: Any, k: float) -> Any:
+    return v * k if isinstance(v, (int, float)) and v is not None else None
+
+
+NAV_ROWS = [  # (label, metric key, unit scale, unit)
+    ("x^m position", "pos_x", 1.0, "m"),
+    ("y^m position", "pos_y", 1.0, "m"),
+    ("horizontal position", "pos_hor", 1.0, "m"),
+    ("v_n velocity", "vel_n", 1.0, "m/s"),
+    ("v_e velocity", "vel_e", 1.0, "m/s"),
+    ("horizontal velocity", "vel_hor", 1.0, "m/s"),
+    ("yaw angle", "yaw", DEG, "deg"),
+]
+VSE_ROWS = [
+    ("v_x", "vx", 1.0, "m/s"),
+    ("v_y", "vy", 1.0, "m/s"),
+    ("yaw rate", "yaw_rate", DEG, "deg/s"),
+]
+
+
+def _error_table(key: str, title: str, section: str, rows_spec: Sequence[tuple[str, str, float, str]],
+                 runs: Sequence[tuple[str, Mapping[str, Any]]], extra: Sequence[tuple[str, str]] = ()) -> Table:
+    """Rows: quantities; columns per run (and per comparison in ``extra``): max |e| and RMSE."""
+    cols = ["quantity", "unit"]
+    sources: list[tuple[str, str | None]] = []  # (run label, sub-key)
+    for label, m in runs:
+        ref = _get(m, section, "reference")
+        sources.append((label, None))
+        cols += [f"{label} max ({ref or 'no reference'})", f"{label} RMSE"]
+        for sub, sub_label in extra:
+            if _get(m, section, sub) is not None:
+                sources.append((label, sub))
+                cols += [f"{label} {sub_label} max", f"{label} {sub_label} RMSE"]
+    t = Table(key, title, cols)
+    lookup = dict(runs)
+    for qlabel, mkey, scale, unit in rows_spec:
+        row: list[Any] = [qlabel, unit]
+        for label, sub in sources:
+            node = _get(lookup[label], section, *((sub,) if sub else ()), mkey) or {}
+            row += [_scaled(node.get("max"), scale), _scaled(node.get("rmse"), scale)]
+        t.rows.append(row)
+    return t
+
+
+def nav_table(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> Table:
+    t = _error_table("nav", "Navigation performance over the evaluation window (cf. Table 3.1)", "nav", NAV_ROWS, runs,
+                     extra=(("vs_truth", "vs truth"), ("baseline_gnss", "GNSS only")))
+    step = ["largest position step", "m"]
+    for label, m in runs:
+        n_cols = 2 + 2 * sum(1 for sub in ("vs_truth", "baseline_gnss") if _get(m, "nav", sub) is not None)
+        step += [_get(m, "nav", "pos_step_max")] + [None] * (n_cols - 1)
+    t.rows.append(step)
+    t.notes.append("m-frame position at CG (origin at CG at manoeuvre start), n-frame velocity at CG, yaw wrapped to ±180°.")
+    return t
+
+
+def vse_table(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> Table:
+    t = _error_table("vse", "Vehicle state estimation over the evaluation window (cf. ch. 4.7)", "vse", VSE_ROWS, runs,
+                     extra=(("vs_truth", "vs truth"), ("baseline_wheel_speed", "wheel speeds")))
+    for name in ("theta_fx", "theta_fy"):
+        row: list[Any] = [f"{name} at window end", "-"]
+        for label, m in runs:
+            n_cols = 2 + 2 * sum(1 for sub in ("vs_truth", "baseline_wheel_speed") if _get(m, "vse", sub) is not None)
+            row += [_get(m, "vse", name)] + [None] * (n_cols - 1)
+        t.rows.append(row)
+    t.notes.append("Reference: Correvit transferred to CG (yaw rate from the OxTS), or the simulator's truth.")
+    return t
+
+
+def control_table(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> Table:
+    cols = ["quantity", "unit"] + [label for label, _ in runs]
+    t = Table("control", "Control performance over the manoeuvre (cf. Table 6.3)", cols)
+    spec = [
+        ("lateral deviation max (estimate)", ("dy", "max"), "m"),
+        ("lateral deviation RMSE (estimate)", ("dy", "rmse"), "m"),
+        ("lateral deviation max (truth)", ("dy_true", "max"), "m"),
+        ("lateral deviation RMSE (truth)", ("dy_true", "rmse"), "m"),
+        ("lateral deviation max (reference)", ("dy_ref", "max"), "m"),
+        ("velocity error max", ("v_cg", "max"), "m/s"),
+        ("velocity error RMSE", ("v_cg", "rmse"), "m/s"),
+        ("peak lateral acceleration", ("a_y_peak",), "m/s^2"),
+        ("peak horizontal acceleration", ("a_hor_peak",), "m/s^2"),
+        ("slip-constraint violation max", ("slip_violation_max",), "deg"),
+        ("solve time median", ("solve_ms", "median"), "ms"),
+        ("solve time p99", ("solve_ms", "p99"), "ms"),
+        ("QP failures", ("qp_failures",), "-"),
+    ]
+    for label, path, unit in spec:
+        vals = [_get(m, "control", *path) for _, m in runs]
+        if all(v is None for v in vals):
+            continue
+        if unit == "deg":
+            vals = [_scaled(v, DEG) for v in vals]
+        t.rows.append([label, unit] + vals)
+    return t
+
+
+def all_tables(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> list[Table]:
+    out = []
+    if any("nav" in m for _, m in runs):
+        out.append(nav_table(runs))
+    if any("vse" in m for _, m in runs):
+        out.append(vse_table(runs))
+    if any("control" in m for _, m in runs):
+        out.append(control_table(runs))
+    return out
+
+
+def summary_lines(metrics: Mapping[str, Any]) -> list[str]:
+    """A few lines for the terminal after a replay."""
+    lines = []
+    w = metrics.get("window", {})
+    if w.get("t0") is not None:
+        lines.append(f"window: {w['t0']:.2f}..{w['t1']:.2f} s ({w.get('source')})")
+    nav = metrics.get("nav")
+    if nav and nav.get("pos_hor"):
+        lines.append(f"nav vs {nav.get('reference')}: horizontal position max {nav['pos_hor']['max']:.3f} m, "
+                     f"RMSE {nav['pos_hor']['rmse']:.3f} m, step {nav.get('pos_step_max') or float('nan'):.3f} m, "
+                     f"yaw RMSE {(nav.get('yaw') or {}).get('rmse', float('nan')) * DEG:.3f} deg")
+    vse = metrics.get("vse")
+    if vse and vse.get("vy"):
+        lines.append(f"vse vs {vse.get('reference')}: v_x RMSE {vse['vx']['rmse']:.3f} m/s, v_y RMSE "
+                     f"{vse['vy']['rmse']:.3f} m/s, theta_Fx {vse.get('theta_fx')}, theta_Fy {vse.get('theta_fy')}")
+    ctl = metrics.get("control")
+    if ctl and ctl.get("dy"):
+        lines.append(f"control: |dy| max {ctl['dy']['max']:.3f} m, RMSE {ctl['dy']['rmse']:.3f} m, "
+                     f"solve median {(ctl.get('solve_ms') or {}).get('median', float('nan')):.3f} ms")
+    for stage, why in (metrics.get("missing") or {}).items():
+        lines.append(f"{stage}: not run ({why})")
+    return lines
