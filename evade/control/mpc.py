@@ -1,0 +1,273 @@
+"""The LTV-MPC core of ch. 5.2.4 / 5.3.4: linearise, discretise exactly, condense, solve.
+
+At each step k the nonlinear prediction model is linearised at (x_k, u_{k-1}, kappa_k) (5.17,
+5.44) into ``x_dot = A x + B u + E z + g`` (g = f0 - A x0 - B u0 - E z0 makes it affine in the
+absolute variables). It is discretised exactly with the matrix exponential of the augmented
+matrix (zero-order hold on u and z), giving (5.15)/(5.42) ``x+ = Ad x + Bd u + Ed z + Gd``.
+
+The QP is condensed over the input moves: with ``u_{k+j} = u_{k-1} + sum_{i<=min(j,Hu-1)} du_i``
+every output is ``y_j = y_free_j + sum_q S_{j-q} du_q`` where ``S_i = sum_{p<i} C Ad^p Bd`` is the
+step response; the free response and S are one recursion over the horizon (numba). Decision
+variables ``v = [du_0 .. du_{Hu-1}, eps_f, eps_r]`` (27 for the steering-only problem).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+from scipy.linalg import expm
+
+from evade.control.qp import QP, QPResult
+
+
+@dataclass(frozen=True)
+class MpcSetup:
+    """Horizons, weights and bounds of one CFTOC (5.18)-(5.19) / (5.46)-(5.47)."""
+
+    n_state: int
+    n_input: int
+    n_output: int                 # tracked outputs (dy [, v_CG])
+    prediction_horizon: int       # H_p
+    control_horizon: int          # H_u
+    sample_time_s: float          # T_s
+    q: tuple[float, ...]          # (5.18a) / (5.48), per output
+    q_terminal: tuple[float, ...]  # (5.18b) / (5.49)
+    r: tuple[float, ...]          # (5.18c) / (5.50), per input
+    rho: tuple[float, float]      # (5.18d) rho_f, rho_r
+    slack_quadratic: float        # regularisation of the slack Hessian (not in the thesis)
+    u_min: tuple[float, ...]      # (5.19f) / (5.47f)
+    u_max: tuple[float, ...]      # (5.19g)
+    du_min: tuple[float, ...]     # (5.19d)
+    du_max: tuple[float, ...]     # (5.19e)
+
+
+@dataclass
+class Linearisation:
+    """Continuous-time affine model at the operating point plus the slip angle rows."""
+
+    a: np.ndarray        # (n, n)
+    b: np.ndarray        # (n, m)
+    e: np.ndarray        # (n,)
+    g: np.ndarray        # (n,) affine term
+    c_out: np.ndarray    # (ny, n) output rows (5.16)/(5.43)
+    pi_out: np.ndarray   # (ny,)
+    c_alpha: np.ndarray  # (2, n) linearised slip angles alpha ~ c_alpha x + pi_alpha
+    pi_alpha: np.ndarray  # (2,)
+
+
+@dataclass
+class MpcSolution:
+    u: np.ndarray                  # input to apply u_k
+    du_plan: np.ndarray            # (Hu, m)
+    slack: np.ndarray              # (2,) eps_f, eps_r
+    y_pred: np.ndarray             # (Hp, ny) predicted outputs for the plan
+    alpha_pred: np.ndarray         # (Hp, 2) predicted slip angles for the plan
+    active: dict[str, bool]        # constraint groups active in the plan
+    result: QPResult
+    failed: bool                   # solver failed: the shifted previous plan was applied
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+
+def affine_term(f0: np.ndarray, a: np.ndarray, b: np.ndarray, e: np.ndarray,
+                x0: np.ndarray, u0: np.ndarray, z0: float) -> np.ndarray:
+    """g of the affine linearisation f ~ A x + B u + E z + g (absolute variables, cf. Gamma in 5.15)."""
+    return f0 - a @ x0 - b @ u0 - e * z0
+
+
+def discretise_affine(a: np.ndarray, b: np.ndarray, e: np.ndarray, g: np.ndarray, ts: float
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Exact ZOH discretisation: expm(T_s [[A, B, E, g], [0, 0, 0, 0]]) -> Ad, Bd, Ed, Gd (5.15)."""
+    n, m = b.shape
+    aug = np.zeros((n + m + 2, n + m + 2))
+    aug[:n, :n] = a
+    aug[:n, n:n + m] = b
+    aug[:n, n + m] = e
+    aug[:n, n + m + 1] = g
+    phi = expm(aug * ts)
+    return phi[:n, :n], phi[:n, n:n + m], phi[:n, n + m].copy(), phi[:n, n + m + 1].copy()
+
+
+@njit(cache=True)
+def _free_and_step_response(ad, bd, ed, gd, x0, u_prev, z, cz, piz):
+    """Free response y_free_j (j=1..Hp) and step responses S_i = sum_{p<i} Cz Ad^p Bd (i=0..Hp)."""
+    hp = z.shape[0]
+    n = ad.shape[0]
+    m = bd.shape[1]
+    p = cz.shape[0]
+    yf = np.empty((hp, p))
+    s = np.zeros((hp + 1, p, m))
+    x = x0.copy()
+    const = bd @ u_prev + gd
+    ab = bd.copy()
+    for j in range(hp):
+        xn = ad @ x + const + ed * z[j]
+        x = xn
+        yf[j] = cz @ x + piz
+        s[j + 1] = s[j] + cz @ ab
+        ab = ad @ ab
+    return yf, s
+
+
+@njit(cache=True)
+def _toeplitz(s, hp, hu):
+    """Theta[(j, row), (q, col)] = S_{j+1-q} for j+1 > q, the condensed prediction matrix."""
+    p = s.shape[1]
+    m = s.shape[2]
+    th = np.zeros((hp * p, hu * m))
+    for j in range(hp):
+        for q in range(hu):
+            i = j + 1 - q
+            if i >= 1:
+                for r in range(p):
+                    for c in range(m):
+                        th[j * p + r, q * m + c] = s[i, r, c]
+    return th
+
+
+def condense(ad, bd, ed, gd, x0, u_prev, kappa, c_z, pi_z, hu):
+    """(free outputs (Hp, p), Theta (Hp*p, Hu*m)) for the stacked outputs C_z x + pi_z."""
+    c = np.ascontiguousarray
+    yf, s = _free_and_step_response(c(ad), c(bd), c(ed), c(gd), c(x0, dtype=float), c(u_prev, dtype=float),
+                                    c(kappa, dtype=float), c(c_z), c(pi_z))
+    return yf, _toeplitz(s, kappa.shape[0], hu)
+
+
+class LtvMpc:
+    """One condensed CFTOC, re-linearised every step; the solver is any backend of evade.control.qp."""
+
+    def __init__(self, setup: MpcSetup, solver) -> None:
+        self.setup = setup
+        self.solver = solver
+        hp, hu, m, ny = setup.prediction_horizon, setup.control_horizon, setup.n_input, setup.n_output
+        self.n_du = hu * m
+        self.n_var = self.n_du + 2
+        # weights stacked over the horizon: Q for j=1..Hp-1, Q_Hp at j=Hp
+        qbar = np.tile(np.asarray(setup.q, float), hp)
+        qbar[-ny:] = setup.q_terminal
+        self.qbar = qbar
+        self.rbar = np.tile(np.asarray(setup.r, float), hu)
+        # u_{k+j} - u_{k-1} = L du (block lower triangular of identities)
+        self.l_sum = np.kron(np.tril(np.ones((hu, hu))), np.eye(m))
+        # constraint matrix: [L 0; Theta_a -S; Theta_a +S] with S selecting the axle's slack
+        sel = np.tile(np.eye(2), (hp, 1))
+        self.sel = sel
+        n_rows = self.n_du + 4 * hp
+        pattern = np.zeros((n_rows, self.n_var), dtype=bool)
+        pattern[:self.n_du, :self.n_du] = self.l_sum != 0
+        tri = np.zeros((hp * 2, self.n_du), dtype=bool)
+        for j in range(hp):
+            tri[2 * j:2 * j + 2, :min(j + 1, hu) * m] = True
+        pattern[self.n_du:self.n_du + 2 * hp, :self.n_du] = tri
+        pattern[self.n_du + 2 * hp:, :self.n_du] = tri
+        pattern[self.n_du:self.n_du + 2 * hp, self.n_du:] = sel != 0
+        pattern[self.n_du + 2 * hp:, self.n_du:] = sel != 0
+        self.a_pattern = pattern
+        self.du_plan = np.zeros((hu, m))
+        self.n_failures = 0
+
+    def linear_cost(self, theta_y, y_free, y_ref):
+        """H and f of (5.18)/(5.46) in 1/2 v'Hv + f'v form."""
+        s = self.setup
+        h = np.zeros((self.n_var, self.n_var))
+        wt = theta_y.T * self.qbar
+        h[:self.n_du, :self.n_du] = 2.0 * (wt @ theta_y + np.diag(self.rbar))
+        h[self.n_du:, self.n_du:] = 2.0 * s.slack_quadratic * np.eye(2)
+        f = np.zeros(self.n_var)
+        f[:self.n_du] = 2.0 * wt @ (y_free.ravel() - y_ref.ravel())
+        f[self.n_du:] = s.rho
+        return h, f
+
+    def build_qp(self, lin: Linearisation, x0, u_prev, kappa, y_ref, alpha_min, alpha_max):
+        """Discretise, condense and assemble the QP; returns (qp, y_free, theta, timing)."""
+        s = self.setup
+        hp, hu, ny = s.prediction_horizon, s.control_horizon, s.n_output
+        t0 = time.perf_counter()
+        ad, bd, ed, gd = discretise_affine(lin.a, lin.b, lin.e, lin.g, s.sample_time_s)
+        t1 = time.perf_counter()
+        c_z = np.vstack([lin.c_out, lin.c_alpha])
+        pi_z = np.concatenate([lin.pi_out, lin.pi_alpha])
+        yf, theta = condense(ad, bd, ed, gd, x0, u_prev, kappa, c_z, pi_z, hu)
+        p = ny + 2
+        rows = np.arange(hp * p).reshape(hp, p)
+        th_y = theta[rows[:, :ny].ravel()]
+        th_a = theta[rows[:, ny:].ravel()]
+        y_free = yf[:, :ny]
+        a_free = yf[:, ny:].ravel()
+        h, f = self.linear_cost(th_y, y_free, y_ref)
+        n_du = self.n_du
+        a = np.zeros((n_du + 4 * hp, self.n_var))
+        a[:n_du, :n_du] = self.l_sum
+        a[n_du:n_du + 2 * hp, :n_du] = th_a
+        a[n_du:n_du + 2 * hp, n_du:] = -self.sel
+        a[n_du + 2 * hp:, :n_du] = th_a
+        a[n_du + 2 * hp:, n_du:] = self.sel
+        amax = np.tile(alpha_max, hp)
+        amin = np.tile(alpha_min, hp)
+        u_prev = np.asarray(u_prev, float)
+        lower = np.concatenate([np.tile(np.asarray(s.u_min) - u_prev, hu),   # (5.19f)
+                                np.full(2 * hp, -np.inf),
+                                amin - a_free])                                  # (5.19h), (5.19j)
+        upper = np.concatenate([np.tile(np.asarray(s.u_max) - u_prev, hu),   # (5.19g)
+                                amax - a_free,                                   # (5.19i), (5.19k)
+                                np.full(2 * hp, np.inf)])
+        lb = np.concatenate([np.tile(s.du_min, hu), [0.0, 0.0]])   # (5.19d), (5.19l)
+        ub = np.concatenate([np.tile(s.du_max, hu), [np.inf, np.inf]])  # (5.19e)
+        qp = QP(h, f, a, lower, upper, lb, ub, self.a_pattern)
+        t2 = time.perf_counter()
+        timing = {"discretise_ms": (t1 - t0) * 1e3, "condense_ms": (t2 - t1) * 1e3}
+        return qp, (y_free, th_y, a_free, th_a), timing
+
+    def warm_guess(self) -> np.ndarray:
+        """The previous plan shifted by one step (last move repeated as zero), slacks zero."""
+        shifted = np.vstack([self.du_plan[1:], np.zeros((1, self.setup.n_input))])
+        return np.concatenate([shifted.ravel(), [0.0, 0.0]])
+
+    def step(self, lin: Linearisation, x0, u_prev, kappa, y_ref, alpha_min, alpha_max) -> MpcSolution:
+        s = self.setup
+        hp, hu, m, ny = s.prediction_horizon, s.control_horizon, s.n_input, s.n_output
+        qp, (y_free, th_y, a_free, th_a), timing = self.build_qp(lin, x0, u_prev, kappa, y_ref,
+                                                                  alpha_min, alpha_max)
+        guess = self.warm_guess()
+        res = self.solver.solve(qp, warm=guess)
+        timing["solve_ms"] = res.solve_ms
+        if res.ok and np.all(np.isfinite(res.x)):
+            v = res.x
+            failed = False
+        else:
+            # failure: apply the previous plan, shifted (counted by the caller via .failed)
+            v = guess
+            failed = True
+            self.n_failures += 1
+        du = v[:self.n_du]
+        # box the moves exactly (active-set solvers satisfy them to round-off, OSQP to eps)
+        du = np.clip(du, np.tile(s.du_min, hu), np.tile(s.du_max, hu))
+        self.du_plan = du.reshape(hu, m)
+        slack = np.maximum(v[self.n_du:], 0.0)
+        u = np.asarray(u_prev, float) + self.du_plan[0]
+        u = np.clip(u, s.u_min, s.u_max)
+        y_pred = (y_free.ravel() + th_y @ du).reshape(hp, ny)
+        alpha_pred = (a_free + th_a @ du).reshape(hp, 2)
+        active = self._active(qp, v, alpha_pred, alpha_min, alpha_max, slack)
+        return MpcSolution(u, self.du_plan.copy(), slack, y_pred, alpha_pred, active, res, failed, timing)
+
+    def _active(self, qp: QP, v, alpha_pred, alpha_min, alpha_max, slack) -> dict[str, bool]:
+        s = self.setup
+        hu, m = s.control_horizon, s.n_input
+        tol_u = 1e-7
+        du = v[:self.n_du].reshape(hu, m)
+        rows = qp.a[:self.n_du] @ v
+        u_act = (np.abs(rows - qp.lower[:self.n_du]) < tol_u) | (np.abs(rows - qp.upper[:self.n_du]) < tol_u)
+        tol_a = 1e-6
+        out = {}
+        for c in range(m):
+            out[f"rate_{c}"] = bool(np.any((np.abs(du[:, c] - s.du_min[c]) < tol_u)
+                                           | (np.abs(du[:, c] - s.du_max[c]) < tol_u)))
+            out[f"limit_{c}"] = bool(np.any(u_act.reshape(hu, m)[:, c]))
+        for i, axle in enumerate(("front", "rear")):
+            out[f"alpha_{axle}"] = bool(slack[i] > 1e-9 or np.any(alpha_pred[:, i] >= alpha_max[i] - tol_a)
+                                        or np.any(alpha_pred[:, i] <= alpha_min[i] + tol_a))
+        return out
