@@ -308,15 +308,16 @@ def offset_llh(lat: np.ndarray, lon: np.ndarray, height: np.ndarray,
     return lat2, lon2, height - d_n[:, 2]
 
 
-def gauss_markov(white: np.ndarray, x0: np.ndarray, dt: float, tau: float, sigma: float) -> np.ndarray:
+def gauss_markov(white: np.ndarray, x0: np.ndarray, dt: float, tau: float, sigma) -> np.ndarray:
     """First-order Gauss-Markov process sampled at ``dt``: x_k = phi x_(k-1) + sigma sqrt(1-phi^2) w_k,
-    phi = exp(-dt/tau), stationary standard deviation ``sigma``. ``white`` (N, m) are N(0,1) draws,
-    ``x0`` (m,) the state before the first sample. Returns (N, m)."""
+    phi = exp(-dt/tau), stationary standard deviation ``sigma`` (scalar or one per column).
+    ``white`` (N, m) are N(0,1) draws, ``x0`` (m,) the state before the first sample. Returns (N, m)."""
     phi = math.exp(-dt / tau)
-    q = sigma * math.sqrt(1.0 - phi * phi)
+    q = np.asarray(sigma, dtype=np.float64) * math.sqrt(1.0 - phi * phi)
     if white.shape[0] == 0:
         return np.zeros((0,) + white.shape[1:])
-    y, _ = lfilter([q], [1.0, -phi], white, axis=0, zi=(phi * np.asarray(x0, dtype=np.float64))[None, :])
+    y, _ = lfilter([1.0], [1.0, -phi], white * q, axis=0,
+                   zi=(phi * np.asarray(x0, dtype=np.float64))[None, :])
     return y
 
 
@@ -348,7 +349,7 @@ def gps_to_utc_fields(week: np.ndarray, tow: np.ndarray) -> dict[str, np.ndarray
 # --------------------------------------------------------------------------------------------
 
 _CHANNELS = ("imu_white", "imu_bias", "imu_walk", "gnss_pos", "gnss_vel", "gnss_course", "gnss_delay",
-             "gnss_jump", "gnss_misc", "pps", "vehicle", "oxts_pos", "oxts_white", "correvit", "phase")
+             "gnss_jump", "gnss_misc", "pps", "vehicle", "oxts_pos", "oxts_white", "correvit", "phase", "pps_qerr")
 
 
 def _mounting(scenario: Any) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -582,9 +583,8 @@ class SensorSuite:
         c = self.cfg["oxts"]
         n = len(s["t_sim"])
         dt = 1.0 / c["rate_hz"]
-        err = gauss_markov(self.rng["oxts_pos"].normal(0.0, 1.0, (n, 3)), self.oxts_err / np.array(
-            [c["pos_sigma_h_m"] or 1.0, c["pos_sigma_h_m"] or 1.0, c["pos_sigma_v_m"] or 1.0]), dt, c["pos_tau_s"], 1.0)
-        err = err * np.array([c["pos_sigma_h_m"], c["pos_sigma_h_m"], c["pos_sigma_v_m"]])
+        sig = np.array([c["pos_sigma_h_m"], c["pos_sigma_h_m"], c["pos_sigma_v_m"]])
+        err = gauss_markov(self.rng["oxts_pos"].normal(0.0, 1.0, (n, 3)), self.oxts_err, dt, c["pos_tau_s"], sig)
         if n:
             self.oxts_err = err[-1].copy()
         d_n = np.einsum("nij,j->ni", s["R"], self.d_oxts)
@@ -616,8 +616,7 @@ class SensorSuite:
         dt = 1.0 / c["rate_hz"]
         sig = np.array([c["pos_sigma_h_m"], c["pos_sigma_h_m"], c["pos_sigma_v_m"]])
         # position error: first-order Gauss-Markov per axis (north, east, down) ...
-        unit = np.where(sig > 0, sig, 1.0)
-        err = gauss_markov(self.rng["gnss_pos"].normal(0.0, 1.0, (n, 3)), self.gnss_err / unit, dt, c["pos_tau_s"], 1.0) * sig
+        err = gauss_markov(self.rng["gnss_pos"].normal(0.0, 1.0, (n, 3)), self.gnss_err, dt, c["pos_tau_s"], sig)
         # ... plus occasional jumps (a Poisson process), which then decay with the error
         u = self.rng["gnss_jump"].uniform(size=(n, 3))
         jump = u[:, 0] < (1.0 - math.exp(-c["jump_rate_per_s"] * dt))
@@ -695,7 +694,7 @@ class SensorSuite:
             nxt[wrap] -= WEEK_S
             wk[wrap] += 1
             m = int(whole.sum())
-            qerr = self.rng["pps"].normal(0.0, c["pps_qerr_s"], m)
+            qerr = self.rng["pps_qerr"].normal(0.0, c["pps_qerr_s"], m)
             self._pending_tp.append(pd.DataFrame({
                 "towMS": nxt, "towSubMS": np.zeros(m), "qErr": qerr, "week": wk,
                 "flags": np.full(m, 0x01, dtype=np.int64),   # time base: GPS
