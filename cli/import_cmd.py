@@ -107,8 +107,13 @@ def import_cmd(ctx: Ctx, source: str, out_dir: str, raw: bool, fmt: str, row_gro
         raise ConfigError(f"{src}: nothing decodable (no known channel, message or mapped signal); run `evade info`")
     out.mkdir(parents=True, exist_ok=True)
     for name, df in tables.items():
-        pq_fmt.write_table(df, out / f"{name}.parquet", table=name.split("_")[0] if name.startswith(("ubx_", "can_")) else name,
-                           row_group_size=row_group)
+        schema_name = name.split("_")[0] if name.startswith(("ubx_", "can_")) else name
+        if len(df) == 0:
+            pq_fmt.write_table(df, out / f"{name}.parquet", table=schema_name)
+        else:
+            with pq_fmt.TableWriter(out / f"{name}.parquet", table=schema_name) as w:
+                for i in range(0, len(df), row_group):
+                    w.write(df.iloc[i:i + row_group])
         written[name] = len(df)
     emit(ctx, {"output": str(out), "tables": written},
          "\n".join(f"{out / (n + '.parquet')}  {r} rows" for n, r in written.items()))
