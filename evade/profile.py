@@ -252,7 +252,12 @@ class Profile:
         return node
 
     def overlay(self, doc: Mapping[str, Any], source: str) -> "Profile":
-        """A new profile with ``doc`` validated and merged on top."""
+        """A new profile with ``doc`` validated and merged on top. A ``[signals.X]`` entry that
+        names only some keys (e.g. ``signal``) keeps the others from the entry it overrides."""
+        if isinstance(doc.get("signals"), Mapping):
+            doc = dict(doc)
+            doc["signals"] = {n: ({**self.data["signals"].get(n, {}), **e} if isinstance(e, Mapping) else e)
+                              for n, e in doc["signals"].items()}
         valid = _validate(doc, default_data(), key_docs(), source)
         return Profile(deep_merge(self.data, valid), self.sources + (source,))
 

@@ -74,3 +74,9 @@ def test_parse_set_values():
     assert parse_set("nav.delay_mode=reprocess") == {"nav": {"delay_mode": "reprocess"}}
     with pytest.raises(ProfileError):
         parse_set("novalue")
+
+
+def test_partial_signal_override_keeps_the_rest_of_the_entry():
+    p = defaults().with_set(["signals.wheel_speed_fl.signal=Radgeschw__VR_4_1"])
+    e = p["signals"]["wheel_speed_fl"]
+    assert e["signal"] == "Radgeschw__VR_4_1" and e["message"] == "Bremse_3" and e["unit"] == "km/h"
