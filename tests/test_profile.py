@@ -65,8 +65,10 @@ def test_signal_mapping_validation():
         defaults().overlay({"signals": {"wheel_speed_xx": {"bus": "a", "message": "b", "signal": "c", "unit": "km/h"}}}, "x")
     with pytest.raises(ProfileError, match="unit = 'kmh'"):
         defaults().overlay({"signals": {"wheel_speed_fl": {"bus": "a", "message": "b", "signal": "c", "unit": "kmh"}}}, "x")
-    with pytest.raises(ProfileError, match="lacks 'unit'"):
-        defaults().overlay({"signals": {"wheel_speed_fl": {"bus": "a", "message": "b", "signal": "c"}}}, "x")
+    with pytest.raises(ProfileError, match="must be a table"):
+        defaults().overlay({"signals": {"wheel_speed_fl": "Bremse_3"}}, "x")
+    with pytest.raises(ProfileError, match="unknown key 'signals.wheel_speed_fl.scale'"):
+        defaults().overlay({"signals": {"wheel_speed_fl": {"scale": 2.0}}}, "x")
 
 
 def test_parse_set_values():
