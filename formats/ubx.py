@@ -37,6 +37,7 @@ import pandas as pd
 
 from evade.errors import DataError
 from evade.schema import TABLES
+from evade.timesync import utc_to_gps_seconds
 
 SYNC1, SYNC2 = 0xB5, 0x62
 # Largest payload accepted as plausible. The largest periodic M8/F9 outputs (RXM-RAWX with 64
@@ -510,7 +511,6 @@ def _table_from_records(name: str, rec: np.ndarray, t_avail: np.ndarray, offset:
 # --------------------------------------------------------------------------------------------
 # the canonical gnss table
 # --------------------------------------------------------------------------------------------
-_GPS_EPOCH = np.datetime64("1980-01-06T00:00:00", "s")
 _WEEK_S = 604800
 # Leap seconds GPS - UTC assumed only to find the GPS week from a NAV-PVT UTC date when no
 # NAV-SOL/NAV-TIMEGPS week is present; an error of a few seconds does not change the week
@@ -533,17 +533,6 @@ def _lookup(keys: np.ndarray, src_keys: np.ndarray, src_vals: np.ndarray, fill) 
     m = found.notna().to_numpy()
     out[m] = found.to_numpy()[m]
     return out
-
-
-def utc_to_gps_seconds(year, month, day, hour, minute, sec, nano_s) -> np.ndarray:
-    """UTC calendar fields -> seconds since the GPS epoch 1980-01-06 (UTC scale, no leap seconds);
-    NaN where the date is not a valid calendar date."""
-    df = pd.DataFrame({"year": np.asarray(year), "month": np.asarray(month), "day": np.asarray(day),
-                       "hour": np.asarray(hour), "minute": np.asarray(minute),
-                       "second": np.asarray(sec)})
-    dt = pd.to_datetime(df, errors="coerce", utc=False)
-    out = (dt - pd.Timestamp("1980-01-06")).dt.total_seconds().to_numpy(np.float64)
-    return out + np.asarray(nano_s, np.float64)
 
 
 def _week_from_utc(pvt: pd.DataFrame) -> np.ndarray:
@@ -688,6 +677,8 @@ def _encode(name: str, df: pd.DataFrame, required: tuple[str, ...]) -> list[byte
             continue
         if field in df.columns:
             x = df[field].to_numpy(np.float64)
+            if name == "NAV-PVT" and field in _PVT_EXTENDED:   # NaN from the 84-byte form
+                x = np.nan_to_num(x, nan=0.0)
         elif any(b[1] == field and b[0] in df.columns for b in bits):
             x = np.zeros(n)
             for column, src, shift, width in bits:
