@@ -284,6 +284,7 @@ class DriveReader:
         # every pass re-measures the damage (a pass may run more than once)
         p.update(truncated_bytes=0, missing_bytes=0, lost_messages_estimate=0, unterminated=False, bad_chunks=0)
         p.pop("recovered_from_cut_chunk", None)
+        p.pop("lost_estimate_basis", None)
         msgs_read = 0
         msg_bytes = 0  # file bytes of the chunks/messages read, for the density estimate
         with open(self.path, "rb") as f:
@@ -354,10 +355,17 @@ class DriveReader:
         chunk (or, if not even its header survived, its declared length times the file's
         messages per byte so far)."""
         p = self._problems
+        by_density = int(np.ceil(declared_length * density)) if density > 0 else 0
         try:
             head, recs = _parse_chunk_body(body, partial=True)
         except Exception:
-            p["lost_messages_estimate"] += int(np.ceil(declared_length * density)) if density > 0 else 1
+            head, recs = None, None
+        if recs is None or (not recs.messages and by_density):
+            # nothing decodable (zstd yields whole blocks only): scale by the chunks read before
+            p["lost_messages_estimate"] += by_density or 1
+            p["lost_estimate_basis"] = "file density" if by_density else "none (lower bound)"
+            if recs is not None:
+                self._register(recs)
             return
         self._register(recs)
         missing = head["uncompressed_size"] - recs.complete_bytes
@@ -365,10 +373,10 @@ class DriveReader:
         if missing > 0:
             if n_ok:
                 p["lost_messages_estimate"] += int(np.ceil(missing * n_ok / recs.complete_bytes))
-            elif density > 0:
-                p["lost_messages_estimate"] += int(np.ceil(declared_length * density))
+                p["lost_estimate_basis"] = "cut chunk"
             else:
                 p["lost_messages_estimate"] += 1
+                p["lost_estimate_basis"] = "none (lower bound)"
         p["recovered_from_cut_chunk"] = n_ok
         yield "messages", self._select(recs.messages, wanted)
 
