@@ -383,11 +383,11 @@ def read_can_log(path: str | os.PathLike) -> Frames:
     if not path.is_file():
         raise FormatError(f"{path}: CAN log file not found")
     t, ids, ext, fd, err, rtr, dlc, payloads = [], [], [], [], [], [], [], []
-    index = 0
+    count = 0
     try:
         reader = can.LogReader(path)
         with reader:
-            for index, msg in enumerate(reader):
+            for msg in reader:
                 n = min(len(msg.data), CANFD_MAX_DLEN)
                 t.append(msg.timestamp)
                 ids.append(msg.arbitration_id)
@@ -397,10 +397,11 @@ def read_can_log(path: str | os.PathLike) -> Frames:
                 rtr.append(msg.is_remote_frame)
                 dlc.append(min(msg.dlc, CANFD_MAX_DLEN) if msg.is_remote_frame else n)
                 payloads.append(bytes(msg.data[:n]).ljust(CANFD_MAX_DLEN, b"\0"))
+                count += 1
     except FormatError:
         raise
     except Exception as exc:
-        raise FormatError(f"{path}: cannot read CAN log after {index} messages: "
+        raise FormatError(f"{path}: cannot read CAN log after {count} messages: "
                           f"{_one_line(exc)}") from None
     if not t:
         frames = Frames.empty()
