@@ -242,7 +242,12 @@ DEG = math.pi / 180.0
 KPH = 1.0 / 3.6
 BAR = 1.0e5
 GPS_EPOCH = np.datetime64("1980-01-06T00:00:00", "ns")
-GPS_UTC_LEAP_S = 18          # GPS - UTC since 2017 (NAV-PVT's UTC fields)
+# GPS - UTC leap seconds [s] from the GPS time [s since the GPS epoch] they took effect (IERS)
+GPS_UTC_LEAPS = ((0.0, 0), (46828800.0, 1), (78364801.0, 2), (109900802.0, 3), (173059203.0, 4),
+                 (252028804.0, 5), (315187205.0, 6), (346723206.0, 7), (393984007.0, 8),
+                 (425520008.0, 9), (457056009.0, 10), (504489610.0, 11), (551750411.0, 12),
+                 (599184012.0, 13), (820108813.0, 14), (914803214.0, 15), (1025136015.0, 16),
+                 (1119744016.0, 17), (1167264017.0, 18))
 NAV_PVT_FRAME_BYTES = 100    # 6 header + 92 payload + 2 checksum
 TIM_TP_FRAME_BYTES = 24      # 6 + 16 + 2
 WEEK_S = 604800.0
@@ -282,7 +287,9 @@ def dcm_b_to_n(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarr
 def specific_force_at_point_b(f_cg_b: np.ndarray, w_b: np.ndarray, wdot_b: np.ndarray,
                               d_b: np.ndarray) -> np.ndarray:
     """Specific force at a point ``d_b`` from CG on the rigid body (b-frame):
-    f_P = f_CG + wdot x d + w x (w x d) (the lever-arm terms of the rigid-body acceleration)."""
+    f_P = f_CG + wdot x d + w x (w x d) (the lever-arm terms of the rigid-body acceleration).
+    The plant's w_b is w_ib (with earth rate, ~7e-5 rad/s); its effect on the lever-arm terms is
+    below 1e-8 m/s^2 and is not separated out."""
     d = np.broadcast_to(d_b, f_cg_b.shape)
     return f_cg_b + np.cross(wdot_b, d) + np.cross(w_b, np.cross(w_b, d))
 
@@ -332,9 +339,17 @@ def wrap_pi(a: np.ndarray) -> np.ndarray:
     return (np.asarray(a) + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def gps_utc_leap_s(gps_s: np.ndarray) -> np.ndarray:
+    """GPS - UTC [s] at GPS time ``gps_s`` (s since the GPS epoch)."""
+    starts = np.array([s for s, _ in GPS_UTC_LEAPS])
+    leaps = np.array([n for _, n in GPS_UTC_LEAPS])
+    return leaps[np.searchsorted(starts, np.asarray(gps_s, dtype=np.float64), side="right") - 1]
+
+
 def gps_to_utc_fields(week: np.ndarray, tow: np.ndarray) -> dict[str, np.ndarray]:
-    """NAV-PVT's UTC date and time fields for GPS week/time of week (leap seconds 18)."""
-    ns = np.round((week.astype(np.float64) * WEEK_S + tow - GPS_UTC_LEAP_S) * 1e9).astype(np.int64)
+    """NAV-PVT's UTC date and time fields for GPS week/time of week (with the leap seconds then)."""
+    gps_s = week.astype(np.float64) * WEEK_S + tow
+    ns = np.round((gps_s - gps_utc_leap_s(gps_s)) * 1e9).astype(np.int64)
     utc = pd.DatetimeIndex(GPS_EPOCH + ns.astype("timedelta64[ns]"))
     # u-blox rounds the UTC time to the nearest second and gives the rest in 'nano' (may be < 0)
     rounded = utc.round("s")
@@ -697,8 +712,8 @@ class SensorSuite:
             qerr = self.rng["pps_qerr"].normal(0.0, c["pps_qerr_s"], m)
             self._pending_tp.append(pd.DataFrame({
                 "towMS": nxt, "towSubMS": np.zeros(m), "qErr": qerr, "week": wk,
-                "flags": np.full(m, 0x01, dtype=np.int64),   # time base: GPS
-                "refInfo": np.zeros(m, dtype=np.int64),
+                "flags": np.full(m, 0x02, dtype=np.int64),   # timeBase 0 = GNSS, utc = 1 (UTC known)
+                "refInfo": np.zeros(m, dtype=np.int64),     # timeRefGnss 0 = GPS
                 "t_avail": t_avail[whole] + TIM_TP_FRAME_BYTES * 10.0 / c["baud"],
             }))
 
