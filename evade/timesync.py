@@ -208,8 +208,14 @@ class ClockMap:
     offsets: np.ndarray          # offset at the knots [s]
     leap_s: int
     leap_source: str
-    quality: dict[str, Any]
+    stats: dict[str, Any]        # see quality()
     pairs: pd.DataFrame          # t_log, tow_pulse, week, residual_s, used (one row per pair)
+
+    def quality(self) -> dict[str, Any]:
+        """Fit quality for ``evade info``: pulses used/rejected/paired, edges_unpaired, residual
+        rms/max [s], drift [ppm] (mean and per-segment min/max), span [s], leap seconds and their
+        source, and after :func:`assign_t_valid` the GNSS delay (3.42) mean/min/max [s]."""
+        return dict(self.stats)
 
     # ---------------------------------------------------------------- maps
     def _knot_log(self) -> np.ndarray:
@@ -340,7 +346,7 @@ def fit_clock(tim_tp_df: pd.DataFrame, pps_t_log, profile, log: RunLog, *,
     pt, pw = split_week(x, week0, tow0)
     pairs = pd.DataFrame({"t_log": y, "tow_pulse": pt, "week": pw, "residual_s": resid, "used": used})
     clock = ClockMap(week0=week0, tow0=tow0, rate0=rate0, knots=knots, offsets=offs, leap_s=leap,
-                     leap_source=leap_src, quality=quality, pairs=pairs)
+                     leap_source=leap_src, stats=quality, pairs=pairs)
     if n_rej:
         log.count("timesync.pps_rejected", n_rej)
         bad = y[~used]
@@ -366,7 +372,7 @@ def assign_t_valid(gnss_df: pd.DataFrame, clock: ClockMap | None, profile, log: 
 
     With a clock: t_valid = clock.log_from_gps(itow, week). Without: t_valid = t_avail -
     time.gnss_delay_fallback_s, and a run-log warning says so. Delay statistics (3.42) go into
-    ``clock.quality`` (delay_mean_s, delay_min_s, delay_max_s)."""
+    ``clock.quality()`` (delay_mean_s, delay_min_s, delay_max_s)."""
     out = gnss_df.copy()
     if len(out) == 0:
         out["t_valid"] = np.zeros(0)
@@ -382,7 +388,7 @@ def assign_t_valid(gnss_df: pd.DataFrame, clock: ClockMap | None, profile, log: 
     delay = gnss_delay_s(out["t_avail"], out["t_valid"])
     ok = np.isfinite(delay)
     if ok.any():
-        clock.quality.update(delay_mean_s=float(np.mean(delay[ok])), delay_min_s=float(np.min(delay[ok])),
+        clock.stats.update(delay_mean_s=float(np.mean(delay[ok])), delay_min_s=float(np.min(delay[ok])),
                              delay_max_s=float(np.max(delay[ok])))
         if np.mean(delay[ok]) <= 0 or np.mean(delay[ok]) > 1.0:
             log.warning(STAGE, f"implausible mean GNSS delay t_avail - t_valid = "
@@ -425,7 +431,7 @@ def sync_quality(clock: ClockMap | None, profile) -> dict[str, Any]:
     """What ``evade info`` prints about the time base."""
     if clock is None:
         return {"mode": "constant delay", "gnss_delay_fallback_s": float(profile["time"]["gnss_delay_fallback_s"])}
-    return dict(clock.quality)
+    return clock.quality()
 
 
 # --------------------------------------------------------------------------------------------

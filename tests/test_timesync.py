@@ -75,7 +75,7 @@ def test_clock_recovers_t_valid_across_week_rollover(drive):
     clock = timesync.fit_clock(drive.res.messages["TIM-TP"], drive.pps, prof, log,
                                messages=drive.res.messages)
     assert clock is not None
-    q = clock.quality
+    q = clock.quality()
     assert q["pulses_rejected"] == 2                   # the 5 ms outlier and the spurious edge
     assert q["edges_unpaired"] == 1                    # the edge whose TIM-TP is missing
     assert q["pulses_used"] == 600 - 1 - 1 - 1         # minus missing pulse, missing TIM-TP, outlier
@@ -85,7 +85,7 @@ def test_clock_recovers_t_valid_across_week_rollover(drive):
     g = timesync.assign_t_valid(drive.gnss, clock, prof, log)
     err = g["t_valid"].to_numpy() - drive.t_valid_true
     assert np.max(np.abs(err)) < 1e-6                  # target 1 ms; the fit reaches jitter level
-    assert clock.quality["delay_mean_s"] == pytest.approx(0.18, abs=0.005)
+    assert clock.quality()["delay_mean_s"] == pytest.approx(0.18, abs=0.005)
     # the week rolls over inside the drive, and the map is invertible there
     assert set(drive.gnss["week"]) == {-1}
     tow, week = clock.gps_from_log(g["t_valid"].to_numpy())
@@ -99,8 +99,8 @@ def test_piecewise_fit_follows_a_changing_drift():
     clock = timesync.fit_clock(d.res.messages["TIM-TP"], d.pps, prof, RunLog())
     err = timesync.assign_t_valid(d.gnss, clock, prof, RunLog())["t_valid"] - d.t_valid_true
     assert np.max(np.abs(err)) < 5e-6
-    assert clock.quality["drift_ppm_min"] == pytest.approx(15.0, abs=0.3)
-    assert clock.quality["drift_ppm_max"] == pytest.approx(25.0, abs=0.3)
+    assert clock.quality()["drift_ppm_min"] == pytest.approx(15.0, abs=0.3)
+    assert clock.quality()["drift_ppm_max"] == pytest.approx(25.0, abs=0.3)
     # one straight line cannot: the drift wander integrates to ~3 ms
     one_line = prof.overlay({"time": {"pps_fit_segment_s": 1e7}}, "test")
     clock1 = timesync.fit_clock(d.res.messages["TIM-TP"], d.pps, one_line, RunLog())
@@ -133,7 +133,7 @@ def test_implausible_delay_is_reported(drive):
     early = drive.gnss.assign(t_avail=drive.gnss["t_avail"] - 0.5)   # "available before valid"
     timesync.assign_t_valid(early, clock, defaults(), log)
     assert [e.key for e in log.warnings()] == ["gnss_delay_implausible"]
-    assert clock.quality["delay_mean_s"] == pytest.approx(-0.32, abs=0.005)
+    assert clock.quality()["delay_mean_s"] == pytest.approx(-0.32, abs=0.005)
 
 
 def test_utc_ns_and_inverse(drive):
@@ -153,11 +153,11 @@ def test_pps_table(drive):
     pps = timesync.pps_table(drive.res.messages["TIM-TP"], drive.pps, clock)
     assert list(pps.columns) == ["t_log", "tow_pulse", "week"] and len(pps) == drive.pps.size
     good = pps["week"] >= 0
-    assert good.sum() == clock.quality["pulses_used"]
+    assert good.sum() == clock.quality()["pulses_used"]
     np.testing.assert_allclose(clock.log_from_gps(pps["tow_pulse"][good], pps["week"][good]),
                                pps["t_log"][good], atol=2e-7)
     raw = timesync.pps_table(drive.res.messages["TIM-TP"], drive.pps, None)
-    assert (raw["week"] >= 0).sum() == clock.quality["pulses_paired"]
+    assert (raw["week"] >= 0).sum() == clock.quality()["pulses_paired"]
 
 
 def test_online_clock_causal(drive):
