@@ -443,10 +443,12 @@ def decode_ubx(chunks: Iterable[tuple[float, bytes]] | bytes, *, max_payload: in
         total += len(data)
         chunk_end.append(total)
         chunk_t.append(t)
-        pending.append(data)
-        pending_n += len(data)
-        if pending_n >= block_bytes:
-            scan(final=False)
+        for a in range(0, len(data), block_bytes):   # a huge chunk is scanned in blocks too
+            piece = data[a:a + block_bytes]
+            pending.append(piece)
+            pending_n += len(piece)
+            if pending_n >= block_bytes:
+                scan(final=False)
     scan(final=True)
 
     ends = np.asarray(chunk_end, np.int64)

@@ -227,3 +227,28 @@ def test_announced_pulse_in_other_gnss_time_bases():
     np.testing.assert_allclose(tow[:4], [114.0, 100.0, 100.0, 604808.0 - WEEK])
     np.testing.assert_array_equal(week[:4], [2356, 1924, 2000, 2301])
     assert log.counters["timesync.tim_tp_unusable"] == 1
+
+
+def _pvt_with_utc(week: int, tows: np.ndarray, leap: int) -> pd.DataFrame:
+    """NAV-PVT rows whose UTC fields are computed with the standard library (independent of
+    evade): UTC = GPS epoch + week + tow - leap, rounded to the second with the rest in nano."""
+    rows = []
+    for tow in tows:
+        utc = dt.datetime(1980, 1, 6) + dt.timedelta(weeks=int(week), seconds=float(tow) - leap)
+        r = (utc + dt.timedelta(microseconds=500_000)).replace(microsecond=0)
+        rows.append({"iTOW": tow, "year": r.year, "month": r.month, "day": r.day, "hour": r.hour,
+                     "min": r.minute, "sec": r.second, "nano": (utc - r).total_seconds(),
+                     "validDate": 1, "validTime": 1, "fullyResolved": 1, "lat": 0.9, "lon": 0.1,
+                     "height": 100.0, "velN": 0.0, "velE": 0.0, "velD": 0.0})
+    return pd.DataFrame(rows)
+
+
+def test_leap_seconds_and_week_from_nav_pvt_utc_fields():
+    tows = np.array([0.4, 86400.0, 604799.8])
+    res = ubx.decode_ubx(b"".join(ubx.encode_nav_pvt(_pvt_with_utc(2300, tows, 18))))
+    log = RunLog()
+    assert timesync.leap_seconds(res.messages, defaults(), log) == (18, "NAV-PVT")
+    g = ubx.gnss_table(res)
+    np.testing.assert_array_equal(g["week"], [2300, 2300, 2300])   # even 0.4 s after the rollover
+    res17 = ubx.decode_ubx(b"".join(ubx.encode_nav_pvt(_pvt_with_utc(1800, tows, 16))))
+    assert timesync.leap_seconds(res17.messages, defaults(), log)[0] == 16

@@ -368,3 +368,13 @@ def test_valid_frames_in_garbage_and_random_chunks_are_all_recovered(parts, cuts
     assert not missing or res.n_frames > len(expected) - len(missing), (missing, res.counts)
     assert res.counts.get("NAV-PVT", 0) >= len(expected) - len(missing)
     assert res.problems["garbage_bytes"] >= 0
+
+
+def test_one_huge_chunk_is_scanned_in_blocks(shared_data):
+    data = (shared_data / "ubx" / "gpsd" / "u-blox-m8t-time.log").read_bytes()
+    a = ubx.decode_ubx([(5.0, data)])
+    b = ubx.decode_ubx([(5.0, data)], block_bytes=1000)
+    assert a.counts == b.counts and a.problems == b.problems
+    for name in a.messages:
+        pd.testing.assert_frame_equal(a.messages[name], b.messages[name])
+    assert (b.messages["TIM-TP"]["t_avail"] == 5.0).all()
