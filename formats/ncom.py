@@ -130,6 +130,13 @@ def _scaled_i24(pk: np.ndarray, i: int, scale: float) -> np.ndarray:
     return out
 
 
+def _member(byte_values: np.ndarray, values: tuple[int, ...]) -> np.ndarray:
+    """byte_values (0..255) in `values`, by table lookup."""
+    table = np.zeros(256, dtype=bool)
+    table[list(values)] = True
+    return table[byte_values]
+
+
 def _f64(pk: np.ndarray, i: int) -> np.ndarray:
     return np.ascontiguousarray(pk[:, i:i + 8]).view("<f8")[:, 0].copy()
 
@@ -149,16 +156,40 @@ def packet_checksum(packet: np.ndarray | bytes, stop: int) -> int:
 
 
 @njit(cache=True)
+def _checksums_ok(buf: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """For packet starts `pos`: bit 0/1/2 set when checksum 1/2/3 holds (PktStatus: 8-bit sum of
+    the bytes after the sync up to the byte before the checksum)."""
+    out = np.zeros(pos.size, dtype=np.uint8)
+    for k in range(pos.size):
+        p = pos[k]
+        s = 0
+        for i in range(1, PI_CHECKSUM_1):
+            s += buf[p + i]
+        flags = 1 if (s & 0xFF) == buf[p + PI_CHECKSUM_1] else 0
+        for i in range(PI_CHECKSUM_1, PI_CHECKSUM_2):
+            s += buf[p + i]
+        if (s & 0xFF) == buf[p + PI_CHECKSUM_2]:
+            flags |= 2
+        for i in range(PI_CHECKSUM_2, PI_CHECKSUM_3):
+            s += buf[p + i]
+        if (s & 0xFF) == buf[p + PI_CHECKSUM_3]:
+            flags |= 4
+        out[k] = flags
+    return out
+
+
+@njit(cache=True)
 def _select_packets(cand: np.ndarray, n_bytes: int) -> np.ndarray:
     """Greedy in-order choice of non-overlapping packet starts among candidate positions
     (the PktStatus/RemoveFromBuffer loop of NComRxC.c: a packet consumes 72 bytes, anything else
-    is skipped one byte at a time)."""
+    is skipped one byte at a time). Returns indexes into `cand`."""
     out = np.empty(cand.size, dtype=np.int64)
     k = 0
     next_free = 0
-    for p in cand:
+    for j in range(cand.size):
+        p = cand[j]
         if p >= next_free and p + PACKET_LENGTH <= n_bytes:
-            out[k] = p
+            out[k] = j
             k += 1
             next_free = p + PACKET_LENGTH
     return out[:k]
@@ -180,14 +211,9 @@ def _frame(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
             problems["garbage_bytes"] = int(n)
             problems["resyncs"] = int(n > 0)
         return np.empty(0, np.int64), np.empty(0, bool), problems
-    cs = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(buf, dtype=np.int64, out=cs[1:])
     p = np.flatnonzero(buf[: n - PACKET_LENGTH + 1] == SYNC)
-
-    def ok(stop: int) -> np.ndarray:  # checksum over bytes 1..stop-1 stored at byte `stop`
-        return ((cs[p + stop] - cs[p + 1]) & 0xFF) == buf[p + stop]
-
-    c1, c2, c3 = ok(PI_CHECKSUM_1), ok(PI_CHECKSUM_2), ok(PI_CHECKSUM_3)
+    flags = _checksums_ok(buf, p)
+    c3 = (flags & 4) != 0
     # Batch A alone is trusted only when checksums 1 and 2 hold and the next packet (or the end of
     # the data) follows exactly 72 bytes later, so a corrupted status channel does not cost the
     # navigation data of the packet.
@@ -196,10 +222,12 @@ def _frame(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
     inside = nxt < n
     nxt_sync[inside] = buf[nxt[inside]] == SYNC
     nxt_sync[nxt == n] = True
-    partial = c1 & c2 & ~c3 & nxt_sync
-    cand = p[c3 | partial]
-    starts = _select_packets(cand, n)
-    full = np.isin(starts, p[c3])
+    partial = ((flags & 3) == 3) & ~c3 & nxt_sync
+    ok = c3 | partial
+    cand = p[ok]
+    sel = _select_packets(cand, n)
+    starts = cand[sel]
+    full = c3[ok][sel]
     problems["batch_b_discarded"] = int((~full).sum())
 
     # bytes not covered by a packet: runs between packets are resyncs; a run that starts with a
@@ -222,19 +250,13 @@ def _frame(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
 
 def _concat_chunks(chunks: Iterable[tuple[float, bytes]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All chunk bytes as one stream, with the end offset and logger time of each chunk."""
-    parts: list[bytes] = []
-    ends: list[int] = []
-    times: list[float] = []
-    total = 0
-    for t, data in chunks:
-        if not data:
-            continue
-        parts.append(bytes(data))
-        total += len(data)
-        ends.append(total)
-        times.append(float(t))
-    buf = np.frombuffer(b"".join(parts), dtype=np.uint8)
-    return buf, np.asarray(ends, dtype=np.int64), np.asarray(times, dtype=np.float64)
+    chunks = chunks if isinstance(chunks, list) else list(chunks)
+    m = len(chunks)
+    times = np.fromiter((c[0] for c in chunks), dtype=np.float64, count=m)
+    datas = [c[1] for c in chunks]
+    ends = np.cumsum(np.fromiter(map(len, datas), dtype=np.int64, count=m))
+    buf = np.frombuffer(b"".join(datas), dtype=np.uint8)
+    return buf, ends, times
 
 
 # ---------------------------------------------------------------------------------------------
@@ -301,8 +323,8 @@ def decode_ncom(chunks: Iterable[tuple[float, bytes]]) -> NcomResult:
     nav = pk[:, PI_INS_NAV_MODE].astype(np.int64)
     ms = _u16(pk, PI_TIME)
     chan = pk[:, PI_CHANNEL_INDEX].astype(np.int64)
-    status_ok = full & np.isin(nav, STATUS_DECODED_NAV)
-    regular = np.isin(nav, REGULAR_NAV)
+    status_ok = full & _member(nav, STATUS_DECODED_NAV)
+    regular = _member(nav, REGULAR_NAV)
     timed = regular & (nav > NAV_RAWIMU)
     is_ch0 = status_ok & (chan == 0) & (nav >= NAV_INIT)
     anchor = np.full(n, np.nan)
@@ -336,14 +358,14 @@ def decode_ncom(chunks: Iterable[tuple[float, bytes]]) -> NcomResult:
     status = _decode_status(pk, status_ok, chan, t_log, np.where(np.isfinite(minute), minute * 60.0 + ms * TIME2SEC, np.nan))
 
     counts: dict[str, int] = {"packets": int(n), "rows": int(len(table))}
-    for v, k in zip(*np.unique(nav, return_counts=True)):
-        counts[f"nav_status_{int(v)}"] = int(k)
-    for v, k in zip(*np.unique(chan[status_ok], return_counts=True)):
-        counts[f"status_channel_{int(v)}"] = int(k)
-    counts["trigger_packets"] = int(np.isin(nav, NAV_TRIGGERS).sum())
+    for name, values in (("nav_status", nav), ("status_channel", chan[status_ok])):
+        hist = np.bincount(values, minlength=256)
+        for v in np.flatnonzero(hist):
+            counts[f"{name}_{int(v)}"] = int(hist[v])
+    counts["trigger_packets"] = int(_member(nav, NAV_TRIGGERS).sum())
     problems["no_gps_minute"] = int(np.sum(timed & ~np.isfinite(minute)))
     problems["minute_jumps"] = jumps
-    problems["no_data_packets"] = int(np.sum(~np.isin(nav, STATUS_DECODED_NAV)))
+    problems["no_data_packets"] = int(np.sum(~_member(nav, STATUS_DECODED_NAV)))
     return NcomResult(table=table, counts=counts, problems=problems, status=status)
 
 
