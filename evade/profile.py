@@ -107,6 +107,7 @@ def default_data() -> dict[str, Any]:
         data.update(doc if section in doc else {section: doc})
     for section in SECTIONS:
         data.setdefault(section, {})
+    data["signals"] = {n: _validate_signal(n, e, "evade/defaults/signals.toml") for n, e in data["signals"].items()}
     return data
 
 

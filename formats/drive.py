@@ -260,10 +260,6 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
         tim_tp = res.messages.get("TIM-TP")
         clock = timesync.fit_clock(tim_tp, np.asarray(pps_t, dtype=np.float64), profile, log,
                                    messages=res.messages) if tim_tp is not None and len(pps_t) else None
-        if tim_tp is None or not len(pps_t):
-            log.warning(STAGE, "no time pulses (TIM-TP and /gnss/pps) in the drive: GNSS delay assumed constant "
-                        f"{profile['time']['gnss_delay_fallback_s']} s (time.gnss_delay_fallback_s)",
-                        key="no_pps")
         if len(gnss):
             out_tables["gnss"] = timesync.assign_t_valid(gnss, clock, profile, log)
         if tim_tp is not None and len(pps_t):

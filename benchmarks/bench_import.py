@@ -1,0 +1,108 @@
+"""Benchmark: `evade import` of a one-hour drive (~2.5 M CAN frames, 18 k NAV-PVT, 360 k NCOM).
+
+Writes a synthetic one-hour drive in the DRIVE-FORMAT layout with evade's own encoders (sample
+vehicle DBCs), then runs `evade import` on it in a fresh process and prints wall time and peak
+memory (max RSS of that process). Targets (issue 2): <= 60 s and <= 500 MB on the 2-core machine.
+
+    python benchmarks/bench_import.py [--minutes 60] [--keep DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+
+def make_drive(path: Path, minutes: float) -> dict:
+    from evade.formats import can as can_fmt
+    from evade.formats import mcap as mcap_fmt
+    from evade.formats import ncom as ncom_fmt
+    from evade.formats import ubx as ubx_fmt
+    from evade.formats.simdrive import dbc_text
+
+    rng = np.random.default_rng(0)
+    dur = minutes * 60.0
+    t100 = np.arange(0.0, dur, 0.01) + 100.0
+    n = len(t100)
+    dbs = {bus: can_fmt.load_dbc(dbc_text(bus), name=bus) for bus in ("vehicle", "imu", "testrig")}
+    w = mcap_fmt.DriveWriter(path)
+    counts = {"can_frames": 0}
+    for bus, msgs in {
+        "imu": {"IMU_Accel": {"AccelX": rng.normal(0, 1, n), "AccelY": rng.normal(0, 1, n), "AccelZ": rng.normal(-9.81, 0.1, n)},
+                "IMU_Rate": {"RateX": rng.normal(0, 1, n), "RateY": rng.normal(0, 1, n), "RateZ": rng.normal(0, 5, n)}},
+        "vehicle": {"Bremse_3": {s: np.full(n, 55.0) + rng.normal(0, 0.1, n) for s in
+                                 ("Radgeschw__VL_4_1", "Radgeschw__VR_4_1", "Radgeschw__HL_4_1", "Radgeschw__HR_4_1")},
+                    "Lenkhilfe_3": {"LH3_BLW": np.abs(rng.normal(0, 30, n)), "LH3_BLWSign": (rng.random(n) > 0.5).astype(float)},
+                    "Bremse_5": {"BR5_Bremsdruck": np.abs(rng.normal(0, 5, n))}},
+        "testrig": {"Testrig_Cmd": {"SteerAngleRef": rng.normal(0, 2, n), "AccelRef": rng.normal(0, 1, n),
+                                    "ManeuverActive": np.zeros(n)},
+                    "Correvit": {"VLong": np.full(n, 15.0), "VLat": rng.normal(0, 0.1, n)}},
+    }.items():
+        parts = [can_fmt.encode(dbs[bus], m, t100, sig) for m, sig in msgs.items()]
+        frames = can_fmt.Frames.concat(parts)
+        counts["can_frames"] += len(frames.t)
+        ch = w.add_channel(f"/can/{bus}", "socketcan")
+        payloads = can_fmt.to_socketcan(frames)
+        for t, data in payloads:
+            w.write(ch, int(round(t * 1e9)), data)
+        w.attach(f"{bus}.dbc", dbc_text(bus).encode())
+    t5 = np.arange(0.0, dur, 0.2) + 100.0
+    pvt = pd.DataFrame({"iTOW": 300000.0 + t5 - 100.0, "lat": np.full(len(t5), 0.88), "lon": np.full(len(t5), 0.106),
+                        "height": np.full(len(t5), 200.0), "velN": np.full(len(t5), 15.0), "velE": np.zeros(len(t5)),
+                        "velD": np.zeros(len(t5)), "fixType": np.full(len(t5), 3), "numSV": np.full(len(t5), 9),
+                        "gnssFixOK": np.ones(len(t5), bool), "hAcc": np.full(len(t5), 2.0), "vAcc": np.full(len(t5), 3.0),
+                        "sAcc": np.full(len(t5), 0.1), "headAcc": np.full(len(t5), 0.01)})
+    ch = w.add_channel("/gnss/ubx", "ubx")
+    for t, frame in zip(t5 + 0.18, ubx_fmt.encode_nav_pvt(pvt)):
+        w.write(ch, int(round(t * 1e9)), frame)
+    counts["nav_pvt"] = len(t5)
+    ref = pd.DataFrame({"t": t100, "gps_time_s": 300000.0 + t100 - 100.0, "lat": np.full(n, 0.88), "lon": np.full(n, 0.106),
+                        "height": np.full(n, 200.0), "vel_n": np.full(n, 15.0), "vel_e": np.zeros(n), "vel_d": np.zeros(n),
+                        "roll": np.zeros(n), "pitch": np.zeros(n), "heading": np.zeros(n), "f_x": np.zeros(n),
+                        "f_y": np.zeros(n), "f_z": np.full(n, -9.81), "w_x": np.zeros(n), "w_y": np.zeros(n),
+                        "w_z": np.zeros(n), "nav_status": np.full(n, 4)})
+    ch = w.add_channel("/oxts/ncom", "ncom")
+    for t, pkt in zip(t100, ncom_fmt.encode_ncom(ref)):
+        w.write(ch, int(round(t * 1e9)), pkt)
+    counts["ncom"] = n
+    w.close()
+    return counts
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--minutes", type=float, default=60.0)
+    ap.add_argument("--keep", type=Path, default=None)
+    args = ap.parse_args()
+    work = args.keep or Path(tempfile.mkdtemp(prefix="evade-bench-import-"))
+    work.mkdir(parents=True, exist_ok=True)
+    drive = work / "hour.mcap"
+    if not drive.exists():
+        t0 = time.perf_counter()
+        counts = make_drive(drive, args.minutes)
+        print(f"wrote {drive} ({drive.stat().st_size / 1e6:.0f} MB) in {time.perf_counter() - t0:.1f} s: {counts}")
+    code = ("import resource,sys,time;from evade.cli.main import main;t=time.perf_counter();"
+            "rc=main(['-q','import',sys.argv[1],'-o',sys.argv[2]]);"
+            "print('RESULT',rc,time.perf_counter()-t,resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024)")
+    out = subprocess.run([sys.executable, "-c", code, str(drive), str(work / "tables")], capture_output=True, text=True)
+    line = [l for l in out.stdout.splitlines() if l.startswith("RESULT")]
+    if not line:
+        print(out.stdout, out.stderr)
+        raise SystemExit(1)
+    _, rc, secs, mb = line[0].split()
+    print(f"evade import: exit {rc}, {float(secs):.1f} s wall, peak RSS {float(mb):.0f} MB "
+          f"(targets: <= 60 s, <= 500 MB); tables: {sorted(p.name for p in (work / 'tables').glob('*.parquet'))}")
+
+
+if __name__ == "__main__":
+    main()
