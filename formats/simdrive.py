@@ -184,7 +184,10 @@ def write_drive(out: Any, scenario: Any, path: str | os.PathLike, profile_text: 
 
     streams: Mapping[str, Any] = out.streams
     profile = _scenario_profile(scenario)
-    seed = seed if seed is not None else getattr(out, "seed", None)
+    if seed is None:
+        seed = getattr(out, "seed", None)
+    if seed is None:
+        seed = (getattr(out, "info", None) or {}).get("seed")
     steer = profile["signals"].get("steer_angle", {})
     tables = canonical_tables(streams, np.asarray(steer.get("lut_in", [])), np.asarray(steer.get("lut_out", [])))
     cfg = sensor_config(getattr(scenario, "sensors", None) or {}, source=getattr(scenario, "source", "scenario"))

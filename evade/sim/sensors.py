@@ -754,23 +754,30 @@ class SensorSuite:
 
 def canonical_tables(streams: Mapping[str, Any], lut_in: np.ndarray | None = None,
                      lut_out: np.ndarray | None = None) -> dict[str, pd.DataFrame]:
-    """See :meth:`SensorSuite.canonical`; ``lut_in``/``lut_out`` the bevel -> wheel angle table [rad]."""
+    """See :meth:`SensorSuite.canonical`; ``lut_in``/``lut_out`` the bevel -> wheel angle table [rad].
+    Streams that are absent or empty give empty tables with the canonical columns."""
+    from evade.schema import TABLES
+
+    def get(name: str, cols) -> pd.DataFrame | None:
+        df = streams.get(name)
+        if df is None or len(df) == 0 or not set(cols) <= set(df.columns):
+            return None
+        return df.reset_index(drop=True)
+
     out: dict[str, pd.DataFrame] = {}
-    if "imu" in streams:
-        out["imu"] = streams["imu"][["t", "f_x", "f_y", "f_z", "w_x", "w_y", "w_z"]].reset_index(drop=True)
-    if "vehicle" in streams:
-        v = streams["vehicle"]
+    imu = get("imu", ["t", "f_x"])
+    if imu is not None:
+        out["imu"] = imu[["t", "f_x", "f_y", "f_z", "w_x", "w_y", "w_z"]]
+    v = get("vehicle", ["t", "steer_bevel_deg"])
+    if v is not None:
         bevel = v["steer_bevel_deg"].to_numpy(np.float64) * DEG
-        if lut_in is not None and len(lut_in) >= 2:
-            delta = np.interp(bevel, lut_in, lut_out)
-        else:
-            delta = bevel
+        delta = np.interp(bevel, lut_in, lut_out) if lut_in is not None and len(lut_in) >= 2 else bevel
         out["vehicle"] = pd.DataFrame({
             "t": v["t"].to_numpy(),
             **{f"wheel_speed_{w}": v[f"wheel_speed_{w}_kph"].to_numpy() * KPH for w in ("fl", "fr", "rl", "rr")},
             "steer_angle": delta, "brake_pressure": v["brake_pressure_bar"].to_numpy() * BAR})
-    if "gnss_pvt" in streams and len(streams["gnss_pvt"]):
-        p = streams["gnss_pvt"]
+    p = get("gnss_pvt", ["iTOW", "t_valid"])
+    if p is not None:
         out["gnss"] = pd.DataFrame({
             "t_valid": p["t_valid"].to_numpy(), "t_avail": p["t_avail"].to_numpy(),
             "itow": p["iTOW"].to_numpy(), "week": p["week"].to_numpy(),
@@ -780,14 +787,21 @@ def canonical_tables(streams: Mapping[str, Any], lut_in: np.ndarray | None = Non
             "s_acc": p["sAcc"].to_numpy(), "course_acc": p["headAcc"].to_numpy(),
             "fix_type": p["fixType"].to_numpy(), "num_sv": p["numSV"].to_numpy(),
             "valid": (p["flags"].to_numpy().astype(np.int64) & 1) == 1})
-    if "pps" in streams and len(streams["pps"]):
-        out["pps"] = streams["pps"][["t_log", "tow_pulse", "week"]].reset_index(drop=True)
-    if "commands" in streams:
-        out["commands"] = streams["commands"][["t", "steer_angle_ref", "accel_ref", "maneuver_active"]].reset_index(drop=True)
-    if "reference" in streams:
-        out["reference"] = streams["reference"].reset_index(drop=True)
-    if "correvit" in streams:
-        out["correvit"] = streams["correvit"][["t", "v_long", "v_lat"]].reset_index(drop=True)
+    pps = get("pps", ["t_log"])
+    if pps is not None:
+        out["pps"] = pps[["t_log", "tow_pulse", "week"]]
+    cmd = get("commands", ["t"])
+    if cmd is not None:
+        out["commands"] = cmd[["t", "steer_angle_ref", "accel_ref", "maneuver_active"]]
+    ref = get("reference", ["t"])
+    if ref is not None:
+        out["reference"] = ref
+    cor = get("correvit", ["t"])
+    if cor is not None:
+        out["correvit"] = cor[["t", "v_long", "v_lat"]]
+    for name in ("imu", "vehicle", "gnss", "pps", "commands", "reference", "correvit"):
+        if name not in out:
+            out[name] = pd.DataFrame({c: pd.Series(dtype=float) for c in TABLES[name]})
     return out
 
 
