@@ -194,6 +194,8 @@ def _parse_chunk_body(body: bytes, partial: bool) -> tuple[dict[str, Any], _Chun
     head = {"message_start_time": start, "message_end_time": end, "uncompressed_size": usize,
             "compression": compression, "compressed_size": dlen}
     raw = _decompress(compression, data, usize, partial=partial)
+    if not partial and (len(raw) != usize or (_crc and zlib.crc32(raw) != _crc)):
+        raise FormatError("chunk CRC/size mismatch")
     return head, _ChunkRecords(raw)
 
 
@@ -517,7 +519,8 @@ class DriveReader:
             source = (m for kind, item in self._records() if kind == "messages" for m in item)
         for cid, log_time, data in source:
             ci = info_for(cid)
-            if ci is None:
+            if ci is None:  # its Channel record was in a damaged chunk
+                self._problems["unknown_channel_messages"] = self._problems.get("unknown_channel_messages", 0) + 1
                 continue
             if topic_set is not None and ci.topic not in topic_set:
                 continue

@@ -193,6 +193,27 @@ def test_lost_message_estimate_of_a_cut_chunk_is_close(tmp_path):
     assert abs(n + r.problems["lost_messages_estimate"] - 50_000) <= 50
 
 
+@pytest.mark.parametrize("drop_summary", [False, True])
+def test_corrupted_chunk_is_skipped_and_counted(drive, tmp_path, drop_summary):
+    path, written = drive
+    with open(path, "rb") as f:
+        summ = make_reader(f).get_summary()
+    chunks = sorted(summ.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    bad = chunks[1]
+    data = bytearray(path.read_bytes())
+    mid = bad.chunk_start_offset + bad.chunk_length // 2
+    data[mid:mid + 8] = bytes(8)  # damage inside the compressed records
+    if drop_summary:
+        data = data[: chunks[-1].chunk_start_offset + chunks[-1].chunk_length]
+    p = tmp_path / "damaged.mcap"
+    p.write_bytes(bytes(data))
+    r = fm.DriveReader(p)
+    got = [(c.topic, t, d) for c, t, d in r.iter_messages()]
+    assert r.problems["bad_chunks"] == 1
+    lost = [m for m in written if bad.message_start_time <= m[1] <= bad.message_end_time]
+    assert got == [m for m in sorted(written, key=lambda m: m[1]) if m not in lost]
+
+
 def test_not_an_mcap_raises_format_error_naming_the_file(tmp_path):
     bad = tmp_path / "notes.mcap"
     bad.write_bytes(b"PK\x03\x04 this is a zip file")
