@@ -20,9 +20,11 @@ def test_defaults_parse_and_every_key_is_documented_with_a_unit():
 
 
 def test_profile_init_text_round_trips_to_the_defaults():
-    doc = tomllib.loads(defaults_toml())
+    text = defaults_toml()
     for section in SECTIONS:
-        assert doc.get(section, {}) == defaults()[section], section
+        assert defaults().overlay(tomllib.loads(text), "init")[section] == defaults()[section], section
+    doc = tomllib.loads(text)
+    assert {s for s in SECTIONS if defaults()[s]} <= set(doc)
 
 
 def test_table_b1_values():
