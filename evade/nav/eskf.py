@@ -1,0 +1,415 @@
+"""Loosely coupled error-state Kalman filter (ch. 3.5, 3.6, app. C.4).
+
+Error state (3.27), 15 entries::
+
+    dx[0:3]   delta p^n   position error in the local n-frame, NED [m]           (3.24)
+    dx[3:6]   delta v^n   velocity error, NED [m/s]
+    dx[6:9]   delta eps   attitude error [rad]                                  (3.25)
+    dx[9:12]  delta b_a   accelerometer bias error [m/s^2]
+    dx[12:15] delta b_w   gyro bias error [rad/s]
+
+Error definition (fixed by the correction of ch. 3.6.1, which *subtracts* the estimate):
+estimate = truth + error, i.e. ``lat^ = lat + dp_n/(R_n+h)``, ``lon^ = lon + dp_e/((R_e+h)cos lat)``,
+``h^ = h - dp_d`` (height up), ``v^ = v + dv``, ``R^_b^n = (I + [d eps x]) R_b^n`` (so that
+(3.56)-(3.58) remove it), ``b^ = b + db``. The blocks of the garbled (3.26)/(C.11)/(C.12)/(C.15)
+follow from this definition; tests/nav/test_eskf.py checks every block against finite
+differences of the mechanisation (evade.nav.ins.state_derivative).
+
+Process noise w = [n_a, n_w, n_ba, n_bw] (3.28) with the continuous covariance Q of Table C.1.
+Discretisation as in the thesis: F_k = I + F T_s, G_k = G T_s and Q_k = Q / T_s (3.38, C.5), so
+that G_k Q_k G_k^T = G Q G^T T_s, i.e. the table's standard deviations are noise densities
+(per sqrt(Hz)).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from evade.geo import (dcm_from_quat, earth_rate_n, normal_gravity_dh, quat_from_rotvec, quat_mul,
+                       quat_normalise, radii_of_curvature, skew, transport_rate_n, wrap_pi)
+from evade.nav.ins import compensate_imu, mechanise
+
+N_ERR = 15
+E_POS, E_VEL, E_ATT, E_BA, E_BW = 0, 3, 6, 9, 12
+
+
+@njit(cache=True)
+def position_error_matrix(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
+    """F_p,p (C.13), completed with the v_d and meridian-convergence terms of the same order.
+
+    (C.13) keeps d(dp_n)/d(dp_d) = v_n/(R_n+h), d(dp_e)/d(dp_n) = v_e tan/(R_n+h) and
+    d(dp_e)/d(dp_d) = v_e/(R_e+h); the terms -v_d/(R_n+h), -v_d/(R_e+h) - v_n tan/(R_n+h) that
+    come from differentiating the radii-scaled position error are added (a few 1e-6 1/s).
+    """
+    r_n, r_e = radii_of_curvature(lat)
+    rn, re = r_n + height, r_e + height
+    t = math.tan(lat)
+    f = np.zeros((3, 3))
+    f[0, 0] = -vel_n[2] / rn
+    f[0, 2] = vel_n[0] / rn
+    f[1, 0] = vel_n[1] * t / rn
+    f[1, 1] = -vel_n[2] / re - vel_n[0] * t / rn
+    f[1, 2] = vel_n[1] / re
+    return f
+
+
+@njit(cache=True)
+def earth_rate_lat_matrix(lat: float) -> np.ndarray:
+    """F_1 = d omega_ie^n / d(lat, lon, h) (C.22)."""
+    f = np.zeros((3, 3))
+    f[0, 0] = -7.292115e-5 * math.sin(lat)
+    f[2, 0] = -7.292115e-5 * math.cos(lat)
+    return f
+
+
+@njit(cache=True)
+def transport_rate_pos_matrix(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
+    """F_2 = d omega_en^n / d(lat, lon, h) (C.23, garbled in the text; height up).
+
+    The radii are held constant (their latitude derivative is of order e^2 and is dropped as in [28]).
+    """
+    r_n, r_e = radii_of_curvature(lat)
+    rn, re = r_n + height, r_e + height
+    c = math.cos(lat)
+    f = np.zeros((3, 3))
+    f[0, 2] = -vel_n[1] / (re * re)
+    f[1, 2] = vel_n[0] / (rn * rn)
+    f[2, 0] = -vel_n[1] / (re * c * c)
+    f[2, 2] = vel_n[1] * math.tan(lat) / (re * re)
+    return f
+
+
+@njit(cache=True)
+def ned_to_geodetic_error_matrix(lat: float, height: float) -> np.ndarray:
+    """F_3: d(lat, lon, h) / d(dp^n) (C.24); third entry -1 because evade's height points up."""
+    r_n, r_e = radii_of_curvature(lat)
+    f = np.zeros((3, 3))
+    f[0, 0] = 1.0 / (r_n + height)
+    f[1, 1] = 1.0 / ((r_e + height) * math.cos(lat))
+    f[2, 2] = -1.0
+    return f
+
+
+@njit(cache=True)
+def transport_rate_vel_matrix(lat: float, height: float) -> np.ndarray:
+    """F_4 = d omega_en^n / d v^n (C.25)."""
+    r_n, r_e = radii_of_curvature(lat)
+    f = np.zeros((3, 3))
+    f[0, 1] = 1.0 / (r_e + height)
+    f[1, 0] = -1.0 / (r_n + height)
+    f[2, 1] = -math.tan(lat) / (r_e + height)
+    return f
+
+
+@njit(cache=True)
+def error_state_matrix(x: np.ndarray, f_star_b: np.ndarray, w_star_b: np.ndarray) -> np.ndarray:
+    """System matrix F of the continuous error model (3.26), (C.11)-(C.25).
+
+    Rows/blocks (error definition in the module docstring):
+      dp_dot   = F_pp dp + dv                                                     (C.13)
+      dv_dot   = F_vp dp + F_vv dv - [R f* x] deps - R db_a                      (C.14)-(C.16)
+      deps_dot = F_ep dp + F_ev dv + F_ee deps - R db_w                          (C.17)-(C.19)
+    with F_vv = -(2[w_ie x] + [w_en x]) + [v x] F_4 (ERRATA for C.15), F_vp = [v x](2F_1+F_2)F_3
+    plus the vertical gravity gradient (not in C.14; -2g/R for the height channel).
+    """
+    lat, height = x[0], x[2]
+    v = x[3:6].copy()
+    r = dcm_from_quat(x[6:10].copy())
+    w_ie = earth_rate_n(lat)
+    w_en = transport_rate_n(lat, height, v)
+    f1 = earth_rate_lat_matrix(lat)
+    f2 = transport_rate_pos_matrix(lat, height, v)
+    f3 = ned_to_geodetic_error_matrix(lat, height)
+    f4 = transport_rate_vel_matrix(lat, height)
+    sv = skew(v)
+    F = np.zeros((15, 15))
+    F[0:3, 0:3] = position_error_matrix(lat, height, v)
+    F[0:3, 3:6] = np.eye(3)
+    F[3:6, 0:3] = sv @ (2.0 * f1 + f2) @ f3
+    F[5, 2] += -normal_gravity_dh(lat, height)      # dg_d = dg/dh * dh, dh = -dp_d
+    F[3:6, 3:6] = -(2.0 * skew(w_ie) + skew(w_en)) + sv @ f4
+    F[3:6, 6:9] = -skew(r @ f_star_b)
+    F[3:6, 9:12] = -r
+    F[6:9, 0:3] = -(f1 + f2) @ f3
+    F[6:9, 3:6] = -f4
+    F[6:9, 6:9] = -skew(w_ie + w_en)
+    F[6:9, 12:15] = -r
+    return F
+
+
+@njit(cache=True)
+def noise_input_matrix(x: np.ndarray) -> np.ndarray:
+    """G of (3.26)/(3.36): maps w = [n_a, n_w, n_ba, n_bw] (3.28) into the error rates."""
+    r = dcm_from_quat(x[6:10].copy())
+    G = np.zeros((15, 12))
+    G[3:6, 0:3] = r
+    G[6:9, 3:6] = r
+    G[9:12, 6:9] = np.eye(3)
+    G[12:15, 9:12] = np.eye(3)
+    return G
+
+
+@njit(cache=True)
+def propagate_covariance(P: np.ndarray, F: np.ndarray, G: np.ndarray, q_psd: np.ndarray,
+                         dt: float) -> np.ndarray:
+    """P_k^- = F_k P F_k^T + G_k Q_k G_k^T (3.38) with F_k = I + F dt, G_k = G dt, Q_k = Q/dt.
+
+    F has non-zero rows only for position, velocity and attitude (the biases are random walks), so
+    only those 9 rows of F_k P and 9 columns of (F_k P) F_k^T are computed; the result is
+    symmetrised.
+    """
+    n = 15
+    phi = np.eye(n) + F * dt
+    a = P.copy()
+    for i in range(9):
+        for j in range(n):
+            s = 0.0
+            for k in range(n):
+                s += phi[i, k] * P[k, j]
+            a[i, j] = s
+    out = a.copy()
+    for i in range(n):
+        for j in range(9):
+            s = 0.0
+            for k in range(n):
+                s += a[i, k] * phi[j, k]
+            out[i, j] = s
+    # G Q G^T dt, G block-diagonal with rotations (velocity, attitude) and identities (biases)
+    gq = np.zeros((15, 12))
+    for i in range(15):
+        for j in range(12):
+            gq[i, j] = G[i, j] * q_psd[j]
+    for i in range(15):
+        for j in range(15):
+            s = 0.0
+            for k in range(12):
+                s += gq[i, k] * G[j, k]
+            out[i, j] += s * dt
+    for i in range(n):
+        for j in range(i + 1, n):
+            m = 0.5 * (out[i, j] + out[j, i])
+            out[i, j] = m
+            out[j, i] = m
+    return out
+
+
+# ---------------------------------------------------------------- measurements (3.29)-(3.35), (3.47)-(3.51)
+
+@njit(cache=True)
+def antenna_position_residual(x: np.ndarray, r_imu_ant_b: np.ndarray, lat_a: float, lon_a: float,
+                              height_a: float, vel_ant_n: np.ndarray, tau_s: float) -> np.ndarray:
+    """Position residual dp_A^n = (IMU position - measured antenna position) in NED + R_b^n r_A (3.34).
+
+    ``tau_s`` = t_valid - t_k >= 0 extrapolates the prediction from the filter step t_k to the
+    measurement's validity time with the antenna velocity (refinement of the thesis: without it
+    the mean half-step mismatch is 0.07 m at 14 m/s).
+    """
+    r_n, r_e = radii_of_curvature(x[0])
+    r = dcm_from_quat(x[6:10].copy())
+    d = np.empty(3)
+    d[0] = (x[0] - lat_a) * (r_n + x[2])
+    d[1] = (x[1] - lon_a) * (r_e + x[2]) * math.cos(x[0])
+    d[2] = -(x[2] - height_a)
+    return d + r @ r_imu_ant_b + vel_ant_n * tau_s
+
+
+@njit(cache=True)
+def antenna_velocity(x: np.ndarray, w_star_b: np.ndarray, r_imu_ant_b: np.ndarray) -> np.ndarray:
+    """Antenna velocity v^n + R_b^n (w* x r_A) (3.35)."""
+    r = dcm_from_quat(x[6:10].copy())
+    return x[3:6] + r @ np.cross(w_star_b, r_imu_ant_b)
+
+
+@njit(cache=True)
+def antenna_velocity_residual(x: np.ndarray, w_star_b: np.ndarray, r_imu_ant_b: np.ndarray,
+                              vel_meas_n: np.ndarray, acc_n: np.ndarray, tau_s: float) -> np.ndarray:
+    """Velocity residual dv_A^n = v^n + R_b^n (w* x r_A) - v~_A^n (3.35), extrapolated by acc*tau."""
+    return antenna_velocity(x, w_star_b, r_imu_ant_b) + acc_n * tau_s - vel_meas_n
+
+
+@njit(cache=True)
+def yaw_of(x: np.ndarray) -> float:
+    r = dcm_from_quat(x[6:10].copy())
+    return math.atan2(r[1, 0], r[0, 0])
+
+
+@njit(cache=True)
+def course_residual(x: np.ndarray, course: float) -> float:
+    """Yaw residual d psi = psi^ - psi~_course (3.51), wrapped to [-pi, pi)."""
+    return wrap_pi(yaw_of(x) - course)
+
+
+@njit(cache=True)
+def position_jacobian(x: np.ndarray, r_imu_ant_b: np.ndarray) -> np.ndarray:
+    """Rows of H for the antenna position: [I 0 H_p,eps 0 0], H_p,eps = -[R r_A x] (3.31), (C.26)."""
+    r = dcm_from_quat(x[6:10].copy())
+    H = np.zeros((3, 15))
+    H[0:3, 0:3] = np.eye(3)
+    H[0:3, 6:9] = -skew(r @ r_imu_ant_b)
+    return H
+
+
+@njit(cache=True)
+def velocity_jacobian(x: np.ndarray, w_star_b: np.ndarray, r_imu_ant_b: np.ndarray) -> np.ndarray:
+    """Rows of H for the antenna velocity: [0 I H_v,eps 0 H_v,bw] (3.31), (C.27)-(C.29)."""
+    r = dcm_from_quat(x[6:10].copy())
+    H = np.zeros((3, 15))
+    H[0:3, 3:6] = np.eye(3)
+    H[0:3, 6:9] = -skew(r @ np.cross(w_star_b, r_imu_ant_b))
+    H[0:3, 12:15] = r @ skew(r_imu_ant_b)
+    return H
+
+
+@njit(cache=True)
+def course_jacobian(x: np.ndarray) -> np.ndarray:
+    """Row of H for the course-aided yaw (3.49), (3.50).
+
+    (3.50) gives [0 0 1] for the attitude error; with the n-frame attitude error the exact
+    derivative of the yaw is [tan(theta)cos(psi), tan(theta)sin(psi), 1], which reduces to it for
+    a level car and is used here.
+    """
+    r = dcm_from_quat(x[6:10].copy())
+    c2 = r[0, 0] ** 2 + r[1, 0] ** 2
+    H = np.zeros((1, 15))
+    H[0, 6] = -r[2, 0] * r[0, 0] / c2
+    H[0, 7] = -r[2, 0] * r[1, 0] / c2
+    H[0, 8] = 1.0
+    return H
+
+
+@njit(cache=True)
+def innovation_nis(P: np.ndarray, H: np.ndarray, R: np.ndarray, dy: np.ndarray) -> float:
+    """Normalised innovation squared dy^T (H P H^T + R)^-1 dy, the chi-square gate statistic."""
+    S = H @ P @ H.T + R
+    return float(dy @ np.linalg.solve(S, dy))
+
+
+@njit(cache=True)
+def kalman_update(P: np.ndarray, H: np.ndarray, R: np.ndarray, dy: np.ndarray,
+                  C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Measurement update (3.39)-(3.41) in Joseph form; with C != P the delayed form (3.43)-(3.45).
+
+    K = C H^T (H C H^T + R)^-1, dx = K dy, P+ = (I - K H) P (I - K H)^T + K R K^T, symmetrised.
+    For C = P this is (3.39)-(3.41); the sub-optimal delayed update passes C = P (3.46) as well but
+    H and dy from the validity time.
+    """
+    S = H @ C @ H.T + R
+    K = np.linalg.solve(S, H @ C).T
+    dx = K @ dy
+    ikh = np.eye(P.shape[0]) - K @ H
+    Pn = ikh @ P @ ikh.T + K @ R @ K.T
+    Pn = 0.5 * (Pn + Pn.T)
+    return dx, Pn
+
+
+@njit(cache=True)
+def correct_state(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
+    """A posteriori state from the estimated error (3.52)-(3.60) (height up: h+ = h- + dp_d)."""
+    out = x.copy()
+    r_n, r_e = radii_of_curvature(x[0])
+    out[0] = x[0] - dx[0] / (r_n + x[2])                         # (3.52)
+    out[1] = x[1] - dx[1] / ((r_e + x[2]) * math.cos(x[0]))      # (3.53)
+    out[2] = x[2] + dx[2]                                        # (3.54), height up
+    out[3:6] = x[3:6] - dx[3:6]                                  # (3.55)
+    qc = quat_from_rotvec(-dx[6:9])                              # (3.56), (3.57)
+    out[6:10] = quat_normalise(quat_mul(qc, x[6:10].copy()))     # (3.58)
+    out[10:13] = x[10:13] - dx[9:12]                             # (3.59)
+    out[13:16] = x[13:16] - dx[12:15]                            # (3.60)
+    return out
+
+
+# ---------------------------------------------------------------- the propagation loop
+
+@njit(cache=True)
+def nav_step(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
+             q_psd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """INS step (ch. 3.4) and covariance prediction (3.38) from sample u0 to u1 (u = [f_b, w_b])."""
+    f_s, w_s = compensate_imu(u0[0:3].copy(), u0[3:6].copy(), x)
+    F = error_state_matrix(x, f_s, w_s)
+    G = noise_input_matrix(x)
+    Pn = propagate_covariance(P, F, G, q_psd, dt)
+    xn = mechanise(x, u0[0:3].copy(), u0[3:6].copy(), u1[0:3].copy(), u1[3:6].copy(), dt)
+    return xn, Pn
+
+
+@njit(cache=True)
+def nav_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
+                 q_psd: np.ndarray, dt_nominal: float) -> tuple[np.ndarray, np.ndarray]:
+    """Propagate over one IMU interval; an interval longer than 1.5 nominal periods (a small IMU
+    gap) is split into nominal sub-steps with the input interpolated linearly."""
+    n_sub = 1
+    if dt > 1.5 * dt_nominal:
+        n_sub = int(math.ceil(dt / dt_nominal - 1e-9))
+    h = dt / n_sub
+    ua = u0.copy()
+    for s in range(n_sub):
+        ub = u0 + (u1 - u0) * ((s + 1.0) / n_sub)
+        x, P = nav_step(x, P, ua, ub, h, q_psd)
+        ua = ub
+    return x, P
+
+
+@njit(cache=True)
+def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: float,
+                    t: np.ndarray, u: np.ndarray, q_psd: np.ndarray, dt_nominal: float,
+                    gap_max_s: float, k0: int, buf_t: np.ndarray, buf_x: np.ndarray,
+                    buf_P: np.ndarray, buf_u: np.ndarray, out_x: np.ndarray,
+                    out_sig: np.ndarray) -> tuple[int, int]:
+    """Run the filter over IMU samples t[i], u[i] (i = 0..n-1), starting from state (x, P) at
+    t_prev with input u_prev. x and P are updated in place; each sample's state, covariance and
+    input go into the ring buffer slot (k0 + i) % len(buf_t), its state and sigmas into out_x/out_sig.
+
+    Returns (n_done, n_gaps): stops before a sample whose interval is <= 0 (skipped by the caller)
+    or > gap_max_s (re-initialisation), n_gaps counts the small gaps bridged by sub-steps.
+    """
+    n = t.shape[0]
+    nb = buf_t.shape[0]
+    up = u_prev.copy()
+    tp = t_prev
+    xc = x.copy()
+    Pc = P.copy()
+    gaps = 0
+    i = 0
+    while i < n:
+        dt = t[i] - tp
+        if dt <= 0.0 or dt > gap_max_s:
+            break
+        if dt > 1.5 * dt_nominal:
+            gaps += 1
+        ui = u[i].copy()
+        xc, Pc = nav_interval(xc, Pc, up, ui, dt, q_psd, dt_nominal)
+        slot = (k0 + i) % nb
+        buf_t[slot] = t[i]
+        buf_x[slot] = xc
+        buf_P[slot] = Pc
+        buf_u[slot] = ui
+        out_x[i] = xc
+        for j in range(15):
+            out_sig[i, j] = math.sqrt(max(Pc[j, j], 0.0))
+        up = ui
+        tp = t[i]
+        i += 1
+    x[:] = xc
+    P[:, :] = Pc
+    return i, gaps
+
+
+@njit(cache=True)
+def repropagate(k_from: int, k_to: int, q_psd: np.ndarray, dt_nominal: float,
+                buf_t: np.ndarray, buf_x: np.ndarray, buf_P: np.ndarray, buf_u: np.ndarray) -> None:
+    """Full reprocessing (ch. 3.5.2.1): re-run mechanisation and covariance prediction from the
+    (updated) ring-buffer slot k_from to k_to with the stored IMU samples, overwriting the buffer."""
+    nb = buf_t.shape[0]
+    s0 = k_from % nb
+    xc = buf_x[s0].copy()
+    Pc = buf_P[s0].copy()
+    for k in range(k_from + 1, k_to + 1):
+        sp = (k - 1) % nb
+        s = k % nb
+        xc, Pc = nav_interval(xc, Pc, buf_u[sp].copy(), buf_u[s].copy(), buf_t[s] - buf_t[sp],
+                              q_psd, dt_nominal)
+        buf_x[s] = xc
+        buf_P[s] = Pc

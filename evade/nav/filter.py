@@ -1,0 +1,548 @@
+"""The navigation filter of ch. 3 as one object (streaming) and as a replay over canonical tables.
+
+:class:`NavigationFilter` runs INS mechanisation and covariance prediction per IMU sample
+(numba kernels of evade.nav.eskf), initialises from GNSS velocity heading and accelerometer
+levelling, and processes GNSS epochs with lever arm, course aiding, chi-square gate, the delay mode
+of ``nav.delay_mode`` and the operating mode (nominal / LWM / DR, ch. 3.7.2) selected by the
+manoeuvre flag. :func:`run_nav` replays a drive and returns the ``nav.parquet`` table.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import pandas as pd
+from scipy.stats import chi2
+
+from evade.errors import DataError
+from evade.geo import (dcm_from_euler, dcm_from_quat, earth_rate_n, geodetic_add_ned, normal_gravity,
+                       quat_from_dcm)
+from evade.nav.delay import StateBuffer, buffer_capacity
+from evade.nav.eskf import (antenna_position_residual, antenna_velocity, antenna_velocity_residual,
+                            course_jacobian, course_residual, correct_state, innovation_nis,
+                            kalman_update, position_jacobian, propagate_block, velocity_jacobian)
+from evade.nav.maneuver import cg_outputs, dcm_b_n_rows, to_m_frame
+from evade.runlog import RunLog
+
+STAGE = "nav"
+ERR_NAMES = ("pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "roll", "pitch", "yaw",
+             "bias_f_x", "bias_f_y", "bias_f_z", "bias_w_x", "bias_w_y", "bias_w_z")
+
+
+def process_noise_psd(nav: Mapping[str, Any]) -> np.ndarray:
+    """Diagonal of Q (C.30): [n_a, n_w, n_ba, n_bw] variances per axis (Table C.1)."""
+    return np.repeat([nav["sigma_acc_noise"] ** 2, nav["sigma_gyro_noise"] ** 2,
+                      nav["sigma_acc_bias_noise"] ** 2, nav["sigma_gyro_bias_noise"] ** 2], 3).astype(float)
+
+
+def initial_covariance(nav: Mapping[str, Any], static_aligned: bool) -> np.ndarray:
+    """P_0 from the profile's init_sigma_* keys (the thesis does not state its P_0)."""
+    sig = np.concatenate([nav["init_sigma_pos_m"], [nav["init_sigma_vel_mps"]] * 3, nav["init_sigma_att_rad"],
+                          [nav["init_sigma_acc_bias"]] * 3,
+                          [nav["init_sigma_gyro_bias_static" if static_aligned else "init_sigma_gyro_bias"]] * 3])
+    return np.diag(np.asarray(sig, float) ** 2)
+
+
+def level_attitude(f_mean_b: np.ndarray, a_kin_b: np.ndarray) -> tuple[float, float]:
+    """(roll, pitch) from the mean specific force minus the kinematic acceleration (levelling):
+    f^b = a^b - g^b with g^b = g[-sin(theta), sin(phi)cos(theta), cos(phi)cos(theta)] (3.5)."""
+    fx, fy, fz = f_mean_b - a_kin_b
+    roll = math.atan2(-fy, -fz)
+    pitch = math.atan2(fx, math.hypot(fy, fz))
+    return roll, pitch
+
+
+class NavigationFilter:
+    """Streaming navigation filter: ``on_imu(t, f_b, w_b)``, ``on_gnss(row)``, ``state``.
+
+    ``set_maneuver(active)`` switches the operating mode (ch. 3.7.2). GNSS rows are mappings with the
+    canonical ``gnss`` columns (t_valid, t_avail, lat, lon, height, vel_n/e/d, course, h_acc, v_acc,
+    s_acc, course_acc, fix_type, num_sv, valid); each must be passed once all IMU samples up to its
+    t_avail have been passed.
+    """
+
+    def __init__(self, profile: Any, log: RunLog | None = None) -> None:
+        nav = profile["nav"]
+        self.cfg = nav
+        self.log = log if log is not None else RunLog()
+        self.r_ant_b = np.asarray(profile["mounting"]["r_imu_antenna_b_m"], float)
+        self.dt_nominal = float(nav["sample_time_s"])
+        self.q_psd = process_noise_psd(nav)
+        self.buf = StateBuffer(buffer_capacity(nav["delay_buffer_s"], self.dt_nominal))
+        self.gate = {m: float(chi2.ppf(nav["gate_probability"], m)) for m in (1, 2, 3)}
+        self.delay_mode = nav["delay_mode"]
+        self.initialised = False
+        self.x = np.zeros(16)
+        self.P = np.zeros((15, 15))
+        self.t = -math.inf
+        self.u: np.ndarray | None = None
+        self.k = -1                    # global index of the newest propagated sample
+        self.maneuver = False
+        self.n_fed = 0                 # IMU rows passed in (incl. skipped), for run_nav's row index
+        self._win_t = np.zeros(0)
+        self._win_u = np.zeros((0, 6))
+        self._static_since: float | None = None
+        self._static_bias_w: np.ndarray | None = None
+        self._speed_hist: list[tuple[float, float]] = []      # (t_valid, horizontal speed), init window
+        self._last_gnss_t: float | None = None
+        self._consecutive_rejects = 0
+        self._last_applied_t_valid = -math.inf
+
+    # ------------------------------------------------------------------ state
+    @property
+    def mode(self) -> str:
+        if not self.initialised:
+            return "init"
+        if self.maneuver and self.cfg["maneuver_mode"] in ("lwm", "dr"):
+            return self.cfg["maneuver_mode"]
+        return "nominal"
+
+    @property
+    def state(self) -> dict[str, Any]:
+        return {"t": self.t, "x": self.x.copy(), "P": self.P.copy(), "mode": self.mode,
+                "initialised": self.initialised}
+
+    def set_maneuver(self, active: bool) -> None:
+        self.maneuver = bool(active)
+
+    # ------------------------------------------------------------------ IMU
+    def on_imu(self, t: float, f_b, w_b) -> None:
+        u = np.concatenate([np.asarray(f_b, float), np.asarray(w_b, float)])[None, :]
+        self.feed_imu(np.array([float(t)]), u)
+
+    def feed_imu(self, t: np.ndarray, u: np.ndarray, out_x: np.ndarray | None = None,
+                 out_sig: np.ndarray | None = None) -> None:
+        """Propagate over IMU samples t (n,), u (n, 6) = [f_x, f_y, f_z, w_x, w_y, w_z] (b-frame).
+
+        Rows of out_x/out_sig (when given) receive the state and sigmas after each sample; rows
+        before the initialisation are left untouched (NaN in run_nav).
+        """
+        n = len(t)
+        t = np.ascontiguousarray(t, float)
+        u = np.ascontiguousarray(u, float)
+        if out_x is None:
+            out_x = np.full((n, 16), np.nan)
+            out_sig = np.full((n, 15), np.nan)
+        i = 0
+        while i < n:
+            if not self.initialised:
+                self._window_add(t[i:], u[i:])
+                self.t, self.u = float(t[-1]), u[-1].copy()
+                self.n_fed += n - i
+                return
+            n_done, gaps = propagate_block(self.x, self.P, self.u, self.t, t[i:], u[i:], self.q_psd,
+                                           self.dt_nominal, self.cfg["imu_gap_max_s"], self.k + 1,
+                                           self.buf.t, self.buf.x, self.buf.P, self.buf.u,
+                                           out_x[i:], out_sig[i:])
+            if gaps:
+                self.log.count("nav.imu_gaps_bridged", gaps)
+            if n_done:
+                self.k += n_done
+                self.buf.k = self.k
+                self.t, self.u = float(t[i + n_done - 1]), u[i + n_done - 1].copy()
+                self.n_fed += n_done
+                i += n_done
+            if i >= n:
+                break
+            dt = t[i] - self.t
+            if dt <= 0.0:
+                self.log.count("nav.imu_non_monotonic")
+                out_x[i] = self.x
+                out_sig[i] = np.sqrt(np.maximum(np.diag(self.P), 0.0))
+                self.n_fed += 1
+                i += 1
+            else:
+                self.log.warning(STAGE, f"IMU gap of {dt:.3f} s (> nav.imu_gap_max_s = "
+                                 f"{self.cfg['imu_gap_max_s']} s): re-initialising", t=float(t[i]),
+                                 key="imu_gap_reinit")
+                self.log.count("nav.reinit")
+                self.initialised = False
+                self._win_t, self._win_u = np.zeros(0), np.zeros((0, 6))
+                self._static_since = None
+                self._speed_hist = []
+
+    def _window_add(self, t: np.ndarray, u: np.ndarray) -> None:
+        keep_from = t[-1] - self.cfg["init_window_s"]
+        wt = np.concatenate([self._win_t, t])
+        wu = np.concatenate([self._win_u, u])
+        sel = wt >= keep_from
+        self._win_t, self._win_u = wt[sel], wu[sel]
+
+    # ------------------------------------------------------------------ GNSS
+    def _gnss_usable(self, row: Mapping[str, Any]) -> bool:
+        cfg = self.cfg
+        vals = [row.get(c, np.nan) for c in ("t_avail", "lat", "lon", "height", "vel_n", "vel_e", "vel_d")]
+        if not all(np.isfinite(v) for v in vals):
+            return False
+        if "valid" in row and not bool(row["valid"]):
+            return False
+        if "fix_type" in row and np.isfinite(row["fix_type"]) and row["fix_type"] < cfg["gnss_min_fix_type"]:
+            return False
+        if "num_sv" in row and np.isfinite(row["num_sv"]) and row["num_sv"] < cfg["gnss_min_num_sv"]:
+            return False
+        return True
+
+    def on_gnss(self, row: Mapping[str, Any]) -> dict[str, Any] | None:
+        """Process one GNSS epoch; returns its innovations/NIS/gate report (None when not used)."""
+        t_avail = float(row["t_avail"])
+        t_valid = float(row.get("t_valid", np.nan))
+        if not np.isfinite(t_valid):
+            t_valid = t_avail
+        if not self._gnss_usable(row):
+            self.log.count("nav.gnss_unusable")
+            return None
+        if self._last_gnss_t is not None and t_valid - self._last_gnss_t > self.cfg["gnss_outage_s"]:
+            self.log.warning(STAGE, f"GNSS outage of {t_valid - self._last_gnss_t:.2f} s (no usable epoch): "
+                             "inertial navigation only", t=self._last_gnss_t, key="gnss_outage")
+        self._last_gnss_t = t_valid
+        speed = math.hypot(row["vel_n"], row["vel_e"])
+        if not self.initialised:
+            self._speed_hist = [h for h in self._speed_hist if h[0] >= t_valid - self.cfg["init_window_s"]]
+            self._speed_hist.append((t_valid, speed))
+            self._try_initialise(row, t_valid, speed)
+            return None
+        mode = self.mode
+        if mode == "dr":
+            self.log.count("nav.gnss_discarded_dr")
+            return None
+        # the state the measurement refers to
+        if self.delay_mode == "ignore":
+            k_v, t_kv, x_v, P_v, u_v, tau = self.k, self.t, self.x.copy(), self.P.copy(), self.u.copy(), 0.0
+        else:
+            k_v = self.buf.find(t_valid)
+            if k_v is None:
+                self.log.count("nav.gnss_too_old")
+                return None
+            if self.delay_mode == "reprocess" and t_valid < self._last_applied_t_valid:
+                # re-propagation would drop the later update already in the buffer
+                self.log.count("nav.gnss_out_of_order")
+                return None
+            t_kv, x_v, P_v, u_v = self.buf.get(k_v)
+            tau = max(0.0, t_valid - t_kv)
+        blocks = self._measurement_blocks(row, x_v, u_v, tau, mode)
+        C = self.P if self.delay_mode == "approx" else P_v          # (3.46): C_k,k-n = P_k^-
+        report = self._gate_and_update(blocks, k_v, x_v, P_v, C, t_valid)
+        report["t_valid"], report["t_avail"] = t_valid, t_avail
+        return report
+
+    def _noise(self, row: Mapping[str, Any], mode: str) -> tuple[np.ndarray, np.ndarray, float]:
+        """Standard deviations (position NED [3], velocity [3], course) of R_nom or R_lw (Table C.2)."""
+        c = self.cfg
+        if mode == "lwm":
+            return (np.asarray(c["sigma_pos_lw_m"], float), np.full(3, c["sigma_vel_lw_mps"]),
+                    c["sigma_course_lw_rad"])
+        sp = np.asarray(c["sigma_pos_nom_m"], float)
+        sv = np.full(3, c["sigma_vel_nom_mps"])
+        sc = c["sigma_course_nom_rad"]
+        if c["gnss_noise"] == "receiver":
+            h, v, s, ca = (float(row.get(k, np.nan)) for k in ("h_acc", "v_acc", "s_acc", "course_acc"))
+            if np.isfinite(h) and np.isfinite(v):
+                sp = np.array([max(h, c["receiver_min_pos_m"])] * 2 + [max(v, c["receiver_min_pos_m"])])
+            if np.isfinite(s):
+                sv = np.full(3, max(s, c["receiver_min_vel_mps"]))
+            if np.isfinite(ca):
+                sc = max(ca, c["receiver_min_course_rad"])
+        return sp, sv, sc
+
+    def _measurement_blocks(self, row, x_v, u_v, tau, mode):
+        """[(name, dy, H, R)] for position (3.34), velocity (3.35) and, when driving straight, the
+        course (3.47)-(3.51)."""
+        sp, sv, sc = self._noise(row, mode)
+        w_s = u_v[3:6] - x_v[13:16]
+        f_s = u_v[0:3] - x_v[10:13]
+        r_bn = dcm_from_quat(x_v[6:10].copy())
+        v_ant = antenna_velocity(x_v, w_s, self.r_ant_b)
+        # kinematic acceleration (3.16 without Coriolis), only for the sub-step extrapolation
+        acc_n = r_bn @ f_s + np.array([0.0, 0.0, normal_gravity(x_v[0], x_v[2])])
+        blocks = [
+            ("pos", antenna_position_residual(x_v, self.r_ant_b, float(row["lat"]), float(row["lon"]),
+                                              float(row["height"]), v_ant, tau),
+             position_jacobian(x_v, self.r_ant_b), np.diag(sp ** 2)),
+            ("vel", antenna_velocity_residual(x_v, w_s, self.r_ant_b,
+                                              np.array([row["vel_n"], row["vel_e"], row["vel_d"]], float),
+                                              acc_n, tau),
+             velocity_jacobian(x_v, w_s, self.r_ant_b), np.diag(sv ** 2)),
+        ]
+        course = float(row.get("course", np.nan))
+        if self.cfg["course_aiding"] and np.isfinite(course):
+            yaw_rate_n = float((r_bn @ w_s)[2])
+            v_hor = math.hypot(x_v[3], x_v[4])                                    # (3.48)
+            forward = float((r_bn.T @ x_v[3:6])[0]) > 0.0
+            if (abs(yaw_rate_n) <= self.cfg["course_yaw_rate_max_rad_s"]
+                    and v_hor >= self.cfg["course_speed_min_mps"] and forward):   # (3.47), (3.50)
+                blocks.append(("course", np.array([course_residual(x_v, course)]),
+                               course_jacobian(x_v), np.array([[sc ** 2]])))
+        return blocks
+
+    def _gate_and_update(self, blocks, k_v, x_v, P_v, C, t_valid) -> dict[str, Any]:
+        report: dict[str, Any] = {"innov": {}, "gated": False, "nis": np.nan, "course_aided": False}
+        used = []
+        for name, dy, H, R in blocks:
+            report["innov"][name] = dy
+            nis = innovation_nis(C, H, R, dy)
+            if nis > self.gate[len(dy)]:
+                if name == "pos":
+                    self._consecutive_rejects += 1
+                    if self._consecutive_rejects > self.cfg["gate_max_consecutive"]:
+                        self.log.warning(STAGE, f"{self._consecutive_rejects} consecutive GNSS positions "
+                                         "rejected by the gate: accepting (filter assumed off)", t=t_valid,
+                                         key="gate_forced")
+                        self._consecutive_rejects = 0
+                        used.append((dy, H, R))
+                        continue
+                report["gated"] = True
+                self.log.count(f"nav.gnss_rejected_{name}")
+                continue
+            if name == "pos":
+                self._consecutive_rejects = 0
+            if name == "course":
+                report["course_aided"] = True
+                self.log.count("nav.course_updates")
+            used.append((dy, H, R))
+        if not used:
+            return report
+        dy = np.concatenate([b[0] for b in used])
+        H = np.vstack([b[1] for b in used])
+        m = len(dy)
+        R = np.zeros((m, m))
+        i = 0
+        for b in used:
+            n = len(b[0])
+            R[i:i + n, i:i + n] = b[2]
+            i += n
+        report["nis"] = innovation_nis(C, H, R, dy)
+        self.log.count("nav.gnss_updates")
+        if self.delay_mode == "reprocess":
+            dx, Pn = kalman_update(P_v, H, R, dy, P_v)
+            self.buf.put(k_v, correct_state(x_v, dx), Pn)
+            self.buf.reprocess_from(k_v, self.q_psd, self.dt_nominal)
+            _, self.x[:], self.P[:, :], _ = self.buf.get(self.k)
+        else:   # ignore: H, dy from now; approx (3.43)-(3.45): H, dy from k-n, gain with C = P_k^-
+            dx, Pn = kalman_update(self.P, H, R, dy, self.P)
+            self.x[:] = correct_state(self.x, dx)
+            self.P[:, :] = Pn
+            self.buf.put(self.k, self.x, self.P)
+        self._last_applied_t_valid = t_valid
+        report["updated"] = True
+        return report
+
+    # ------------------------------------------------------------------ initialisation
+    def _try_initialise(self, row: Mapping[str, Any], t_valid: float, speed: float) -> None:
+        cfg = self.cfg
+        if len(self._win_t) < 2 or self.u is None or self.t < t_valid:
+            return
+        covered = self._win_t[-1] - self._win_t[0]
+        if speed < cfg["static_speed_mps"]:
+            if self._static_since is None:
+                self._static_since = t_valid
+            if t_valid - self._static_since >= cfg["init_window_s"] and covered >= 0.8 * cfg["init_window_s"]:
+                self._static_alignment(float(row["lat"]))
+            return
+        self._static_since = None
+        if speed < cfg["init_speed_mps"] or covered < 0.5 * cfg["init_window_s"]:
+            return
+        f_mean = self._win_u[:, 0:3].mean(axis=0)
+        w_mean = self._win_u[:, 3:6].mean(axis=0)
+        bias_w = self._static_bias_w if self._static_bias_w is not None else np.zeros(3)
+        a_x = 0.0                                             # slope of the GNSS speed over the window
+        if len(self._speed_hist) >= 3:
+            ht, hv = np.array(self._speed_hist).T
+            a_x = float(np.polyfit(ht - ht.mean(), hv, 1)[0])
+        a_y = speed * (w_mean[2] - bias_w[2])                 # centripetal, FRD (right positive)
+        roll, pitch = level_attitude(f_mean, np.array([a_x, a_y, 0.0]))
+        yaw = math.atan2(row["vel_e"], row["vel_n"])          # GNSS velocity heading
+        r_bn = dcm_from_euler(roll, pitch, yaw)
+        v_ant = np.array([row["vel_n"], row["vel_e"], row["vel_d"]], float)
+        v_imu = v_ant - r_bn @ np.cross(w_mean - bias_w, self.r_ant_b)
+        d_ned = -r_bn @ self.r_ant_b + v_imu * (self.t - t_valid)
+        lat, lon, h = geodetic_add_ned(float(row["lat"]), float(row["lon"]), float(row["height"]), d_ned)
+        x = np.zeros(16)
+        x[0:3] = lat, lon, h
+        x[3:6] = v_imu
+        x[6:10] = quat_from_dcm(r_bn)
+        x[13:16] = bias_w
+        static = self._static_bias_w is not None
+        self.x = x
+        self.P = initial_covariance(cfg, static)
+        self.k += 1
+        self.buf.reset(self.k, self.t, self.x, self.P, self.u)
+        self.initialised = True
+        self._last_applied_t_valid = -math.inf
+        self._consecutive_rejects = 0
+        self.log.info(STAGE, f"initialised from GNSS heading {math.degrees(yaw):.1f} deg at "
+                      f"{speed:.1f} m/s, levelled roll {math.degrees(roll):.2f} deg, pitch "
+                      f"{math.degrees(pitch):.2f} deg" + (", gyro bias from static alignment" if static else ""),
+                      t=self.t, key="init")
+
+    def _static_alignment(self, lat: float) -> None:
+        """Standing still: levelling and gyro bias = mean rate - earth rate's vertical component."""
+        f_mean = self._win_u[:, 0:3].mean(axis=0)
+        w_mean = self._win_u[:, 3:6].mean(axis=0)
+        roll, pitch = level_attitude(f_mean, np.zeros(3))
+        r_bn = dcm_from_euler(roll, pitch, 0.0)
+        w_ie_vertical = np.array([0.0, 0.0, earth_rate_n(lat)[2]])
+        first = self._static_bias_w is None
+        self._static_bias_w = w_mean - r_bn.T @ w_ie_vertical
+        if first:
+            self.log.info(STAGE, f"static alignment: roll {math.degrees(roll):.2f} deg, pitch "
+                          f"{math.degrees(pitch):.2f} deg, gyro bias {np.degrees(self._static_bias_w).round(4)} deg/s; "
+                          "waiting for motion to take the heading", t=self.t, key="static_alignment")
+
+
+def quat_to_euler_rows(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(roll, pitch, yaw) rows from quaternion rows (C.8), yaw in (-pi, pi]."""
+    a, b, c, d = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    r20 = 2.0 * (b * d - a * c)
+    r21 = 2.0 * (c * d + a * b)
+    r22 = a * a - b * b - c * c + d * d
+    r10 = 2.0 * (b * c + a * d)
+    r00 = a * a + b * b - c * c - d * d
+    return np.arctan2(r21, r22), -np.arcsin(np.clip(r20, -1.0, 1.0)), np.arctan2(r10, r00)
+
+
+# ---------------------------------------------------------------------- replay
+
+def _maneuver_flag(commands: pd.DataFrame | None, t: np.ndarray, log: RunLog) -> np.ndarray:
+    if commands is None or len(commands) == 0 or "maneuver_active" not in commands:
+        log.warning(STAGE, "no manoeuvre flag (commands.maneuver_active) in the drive: the whole drive "
+                    "is run in nominal mode and no m-frame is produced", key="no_maneuver_flag")
+        return np.zeros(len(t), bool)
+    c = commands.sort_values("t")
+    ct = c["t"].to_numpy(float)
+    cv = c["maneuver_active"].to_numpy()
+    cv = np.where(pd.isna(cv), False, cv).astype(bool)
+    idx = np.searchsorted(ct, t, side="right") - 1
+    flag = np.where(idx >= 0, cv[np.clip(idx, 0, None)], False)
+    return flag.astype(bool)
+
+
+def _imu_arrays(imu: pd.DataFrame | None, log: RunLog) -> tuple[np.ndarray, np.ndarray]:
+    if imu is None or len(imu) == 0:
+        raise DataError("nav: the drive has no 'imu' table (no IMU channel decoded; check the imu_* "
+                        "entries of [signals] and the IMU bus' DBC): the navigation filter needs it")
+    cols = ["t", "f_x", "f_y", "f_z", "w_x", "w_y", "w_z"]
+    missing = [c for c in cols if c not in imu]
+    if missing:
+        raise DataError(f"nav: imu table lacks column(s) {', '.join(missing)}; expected {', '.join(cols)}")
+    df = imu[cols].sort_values("t", kind="stable")
+    arr = df.to_numpy(float)
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        log.warning(STAGE, f"{int(bad.sum())} IMU rows with non-finite values skipped", key="imu_nonfinite")
+        log.count("nav.imu_nonfinite", int(bad.sum()))
+        arr = arr[~bad]
+    if len(arr) < 2:
+        raise DataError("nav: the imu table has fewer than 2 usable rows")
+    return arr[:, 0].copy(), np.ascontiguousarray(arr[:, 1:7])
+
+
+def _gnss_rows(gnss: pd.DataFrame | None, profile: Any, log: RunLog) -> list[dict[str, Any]]:
+    if gnss is None or len(gnss) == 0:
+        raise DataError("nav: the drive has no 'gnss' table (no UBX NAV-PVT / POSLLH+VELNED decoded): "
+                        "the navigation filter cannot be initialised without GNSS")
+    g = gnss.copy()
+    if "t_valid" not in g or g["t_valid"].isna().all():
+        delay = profile["time"]["gnss_delay_fallback_s"]
+        log.warning(STAGE, f"GNSS rows carry no t_valid: assuming a constant delay of {delay} s "
+                    "(time.gnss_delay_fallback_s)", key="gnss_no_t_valid")
+        g["t_valid"] = g["t_avail"] - delay
+    g = g.sort_values("t_avail", kind="stable")
+    return g.to_dict("records")
+
+
+def run_nav(tables: Mapping[str, pd.DataFrame], profile: Any, log: RunLog,
+            progress: Callable[[int, int, str], None] | None = None) -> pd.DataFrame:
+    """Replay the navigation filter over a drive's canonical tables -> the nav.parquet table
+    (columns in docs/dev/interfaces.md, one row per IMU sample)."""
+    t, u = _imu_arrays(tables.get("imu"), log)
+    rows = _gnss_rows(tables.get("gnss"), profile, log)
+    flag = _maneuver_flag(tables.get("commands"), t, log)
+    n = len(t)
+    nf = NavigationFilter(profile, log)
+    out_x = np.full((n, 16), np.nan)
+    out_sig = np.full((n, 15), np.nan)
+    innov = np.full((n, 7), np.nan)
+    nis = np.full(n, np.nan)
+    gated = np.zeros(n, bool)
+    upd = np.zeros(n, bool)
+    course = np.zeros(n, bool)
+    t_avail = np.array([r["t_avail"] for r in rows], float)
+    ends = np.searchsorted(t, t_avail, side="right")
+    i = 0
+    for j, row in enumerate(rows):
+        e = int(ends[j])
+        if e > i:
+            nf.feed_imu(t[i:e], u[i:e], out_x[i:e], out_sig[i:e])
+            i = e
+        if i == 0:
+            continue
+        nf.set_maneuver(bool(flag[i - 1]))
+        rep = nf.on_gnss(row)
+        if rep is not None:
+            r = i - 1
+            gated[r] |= rep["gated"]
+            if rep.get("updated"):
+                upd[r] = True
+                nis[r] = rep["nis"]
+                course[r] = rep["course_aided"]
+            for name, sl in (("pos", slice(0, 3)), ("vel", slice(3, 6)), ("course", slice(6, 7))):
+                if name in rep["innov"]:
+                    innov[r, sl] = rep["innov"][name]
+        if progress is not None and j % 500 == 0:
+            progress(i, n, "nav")
+    if i < n:
+        nf.feed_imu(t[i:], u[i:], out_x[i:], out_sig[i:])
+    if progress is not None:
+        progress(n, n, "nav")
+    if not nf.initialised and np.isnan(out_x[:, 0]).all():
+        log.warning(STAGE, "the navigation filter never initialised (GNSS never showed a valid fix at "
+                    f"speed >= nav.init_speed_mps = {profile['nav']['init_speed_mps']} m/s)", key="never_initialised")
+    return nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profile, log)
+
+
+def nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profile, log) -> pd.DataFrame:
+    """Assemble nav.parquet: states, sigmas, modes, innovations, CG and m-frame outputs."""
+    init = np.isfinite(out_x[:, 0])
+    roll, pitch, yaw = quat_to_euler_rows(np.nan_to_num(out_x[:, 6:10], nan=0.0))
+    for a in (roll, pitch, yaw):
+        a[~init] = np.nan
+    mm = profile["nav"]["maneuver_mode"]
+    mode = np.where(~init, "init", np.where(flag & (mm in ("lwm", "dr")), mm, "nominal"))
+    df = pd.DataFrame({"t": t, "lat": out_x[:, 0], "lon": out_x[:, 1], "height": out_x[:, 2],
+                       "vel_n": out_x[:, 3], "vel_e": out_x[:, 4], "vel_d": out_x[:, 5],
+                       "roll": roll, "pitch": pitch, "yaw": yaw})
+    for j, c in enumerate(("bias_f_x", "bias_f_y", "bias_f_z", "bias_w_x", "bias_w_y", "bias_w_z")):
+        df[c] = out_x[:, 10 + j]
+    for j, c in enumerate(ERR_NAMES):
+        df[f"sigma_{c}"] = out_sig[:, j]
+    df["mode"] = pd.Categorical(mode, categories=["init", "nominal", "lwm", "dr"])
+    df["maneuver_active"] = flag
+    df["gnss_update"] = upd
+    df["course_aided"] = course
+    for j, c in enumerate(("innov_pos_n", "innov_pos_e", "innov_pos_d", "innov_vel_n", "innov_vel_e",
+                           "innov_vel_d", "innov_course")):
+        df[c] = innov[:, j]
+    df["nis"] = nis
+    df["gated"] = gated
+    r_bn = dcm_b_n_rows(np.nan_to_num(roll), np.nan_to_num(pitch), np.nan_to_num(yaw))
+    cg = cg_outputs(u[:, 0:3], u[:, 3:6], np.nan_to_num(out_x[:, 10:13]), np.nan_to_num(out_x[:, 13:16]),
+                    out_x[:, 3:6], r_bn, profile["mounting"]["r_imu_cg_b_m"])
+    for c, v in cg.items():
+        v = v.copy()
+        v[~init] = np.nan
+        df[c] = v
+    x_m, y_m, yaw_m = (np.full(len(t), np.nan) for _ in range(3))
+    starts = np.flatnonzero(flag & init & ~np.concatenate([[False], (flag & init)[:-1]]))
+    r_cg = profile["mounting"]["r_imu_cg_b_m"]
+    bounds = list(starts) + [len(t)]
+    for s, e in zip(bounds[:-1], bounds[1:]):
+        sl = slice(s, e)
+        xm, ym, ywm = to_m_frame(t[sl], out_x[sl, 0], out_x[sl, 1], out_x[sl, 2], roll[sl], pitch[sl],
+                                 yaw[sl], t[s], r_cg)
+        x_m[sl], y_m[sl], yaw_m[sl] = xm, ym, ywm
+        log.info(STAGE, f"manoeuvre start: m-frame origin at CG, heading {math.degrees(yaw[s]):.1f} deg",
+                 t=float(t[s]), key="maneuver_start")
+    df["x_m"], df["y_m"], df["yaw_m"] = x_m, y_m, yaw_m
+    return df

@@ -1,0 +1,195 @@
+"""Manoeuvre frame and outputs at CG (ch. 3.7.1, ch. 4.2).
+
+The m-frame (forward-left-up) has its origin at CG at manoeuvre start and its x-axis along the
+vehicle's longitudinal axis then (3.63)-(3.75). The same transformation is applied to the
+navigation solution (IMU point), the OxTS reference (its measurement point) and the simulator's
+truth (CG), so that the metrics compare like with like.
+
+All functions here are vectorised numpy over rows.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from evade.geo import radii_of_curvature, wrap_angle
+
+
+def dcm_b_n_rows(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """R_b^n for every row, shape (n, 3, 3) (the ZYX sequence of evade.geo.dcm_from_euler)."""
+    cr, sr = np.cos(roll), np.sin(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    r = np.empty((len(roll), 3, 3))
+    r[:, 0, 0] = cy * cp
+    r[:, 0, 1] = cy * sp * sr - sy * cr
+    r[:, 0, 2] = cy * sp * cr + sy * sr
+    r[:, 1, 0] = sy * cp
+    r[:, 1, 1] = sy * sp * sr + cy * cr
+    r[:, 1, 2] = sy * sp * cr - cy * sr
+    r[:, 2, 0] = -sp
+    r[:, 2, 1] = cp * sr
+    r[:, 2, 2] = cp * cr
+    return r
+
+
+def ned_from_origin(lat, lon, height, lat0: float, lon0: float, height0: float) -> np.ndarray:
+    """r^n from the origin to each position in the local n-frame at the origin (3.69)-(3.72), (n, 3)."""
+    r_n, r_e = radii_of_curvature(lat0)
+    return np.column_stack([(np.asarray(lat) - lat0) * (r_n + height0),                  # (3.70)
+                            (np.asarray(lon) - lon0) * (r_e + height0) * np.cos(lat0),   # (3.71)
+                            -(np.asarray(height) - height0)])                            # (3.72), height up
+
+
+def maneuver_start_index(t: np.ndarray, t0: float) -> int:
+    """First row at or after the manoeuvre start t0 (ValueError when t0 is after the last row)."""
+    i0 = int(np.searchsorted(t, t0, side="left"))
+    if i0 >= len(t):
+        raise ValueError(f"manoeuvre start t0={t0:.3f}s is after the last sample t={t[-1]:.3f}s")
+    return i0
+
+
+def to_m_frame(t, lat, lon, height, roll, pitch, yaw, t0: float, r_b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x_m, y_m, yaw_m) of the point at ``r_b`` (b-frame vector from the measured point to CG) for
+    every row, in the m-frame fixed at the first row at or after t0 (3.63)-(3.75); NaN before t0.
+
+    yaw_m = psi_0 - psi (3.74) is wrapped to (-pi, pi] rather than [0, 2pi) as (3.75) does, so that
+    it is continuous around 0, where it lives during a manoeuvre.
+    """
+    t = np.asarray(t, float)
+    lat, lon, height = (np.asarray(a, float) for a in (lat, lon, height))
+    roll, pitch, yaw = (np.asarray(a, float) for a in (roll, pitch, yaw))
+    r_b = np.asarray(r_b, float)
+    i0 = maneuver_start_index(t, t0)
+    r_bn = dcm_b_n_rows(roll, pitch, yaw)
+    lever_n = r_bn @ r_b                                              # R_b^n r_IMU,CG^b
+    r_imu = ned_from_origin(lat, lon, height, lat[i0], lon[i0], height[i0])
+    r_cg = r_imu + lever_n - lever_n[i0]                              # (3.65)-(3.68)
+    psi0 = yaw[i0]
+    c, s = np.cos(psi0), np.sin(psi0)
+    # R_n^m: rotation by -psi_0 about z^n, then 180 deg about the new x-axis (3.73)
+    x_m = c * r_cg[:, 0] + s * r_cg[:, 1]
+    y_m = s * r_cg[:, 0] - c * r_cg[:, 1]
+    yaw_m = wrap_angle(psi0 - yaw)                                    # (3.74)
+    for a in (x_m, y_m, yaw_m):
+        a[:i0] = np.nan
+    return x_m, y_m, yaw_m
+
+
+def body_rate_from_euler(t: np.ndarray, roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """omega_nb^b from numerically differentiated Euler angles, (n, 3) [rad/s] (earth rate neglected)."""
+    t = np.asarray(t, float)
+    if len(t) < 2:
+        return np.zeros((len(t), 3))
+    dr = np.gradient(roll, t)
+    dp = np.gradient(pitch, t)
+    dy = np.gradient(np.unwrap(yaw), t)
+    sr, cr = np.sin(roll), np.cos(roll)
+    sp, cp = np.sin(pitch), np.cos(pitch)
+    return np.column_stack([dr - sp * dy, cr * dp + sr * cp * dy, -sr * dp + cr * cp * dy])
+
+
+def move_velocity(vel_n: np.ndarray, r_bn: np.ndarray, w_b: np.ndarray, r_b: np.ndarray) -> np.ndarray:
+    """Velocity of the point at r_b from the velocity of the reference point: v + R_b^n (w x r) (4.4)."""
+    return vel_n + np.einsum("nij,nj->ni", r_bn, np.cross(w_b, r_b))
+
+
+def cg_outputs(f_b: np.ndarray, w_b: np.ndarray, bias_f: np.ndarray, bias_w: np.ndarray,
+               vel_n: np.ndarray, r_bn: np.ndarray, r_imu_cg_b) -> dict[str, np.ndarray]:
+    """Navigation outputs at CG in the vehicle frame (4.1)-(4.5) for every row.
+
+    f* and w* are the bias-compensated IMU samples (3.61), (3.62); (4.1) neglects the angular
+    acceleration term as the thesis does.
+    """
+    r = np.asarray(r_imu_cg_b, float)
+    f_s = f_b - bias_f
+    w_s = w_b - bias_w
+    f_cg = f_s + np.cross(w_s, np.cross(w_s, r))                     # (4.1)
+    v_cg_n = move_velocity(vel_n, r_bn, w_s, r)                       # (4.4)
+    return {
+        "a_x_cg": f_cg[:, 0],                                         # (4.2)
+        "a_y_cg": -f_cg[:, 1],                                        # (4.2)
+        "yaw_rate_cg": -w_s[:, 2],                                    # (4.3)
+        "vel_n_cg": v_cg_n[:, 0],
+        "vel_e_cg": v_cg_n[:, 1],
+        "v_cg": np.hypot(v_cg_n[:, 0], v_cg_n[:, 1]),                 # (4.5)
+    }
+
+
+def _frame_table(t, lat, lon, height, roll, pitch, yaw, vel_n, w_b, t0, r_point_cg_b,
+                 r_point_imu_b) -> pd.DataFrame:
+    r_bn = dcm_b_n_rows(roll, pitch, yaw)
+    x_m, y_m, yaw_m = to_m_frame(t, lat, lon, height, roll, pitch, yaw, t0, r_point_cg_b)
+    v_imu = move_velocity(vel_n, r_bn, w_b, np.asarray(r_point_imu_b, float))
+    v_cg = move_velocity(vel_n, r_bn, w_b, np.asarray(r_point_cg_b, float))
+    return pd.DataFrame({"t": t, "x_m": x_m, "y_m": y_m, "yaw_m": yaw_m,
+                         "vel_n": v_imu[:, 0], "vel_e": v_imu[:, 1], "yaw": wrap_angle(yaw),
+                         "vel_n_cg": v_cg[:, 0], "vel_e_cg": v_cg[:, 1]})
+
+
+def reference_m_frame(reference_df: pd.DataFrame, t0: float, profile: Any) -> pd.DataFrame:
+    """The OxTS reference (measured at mounting.r_imu_oxts_b_m, axes as the IMU's) through the
+    same m-frame transformation as the navigation solution.
+
+    Columns t, x_m, y_m, yaw_m (CG, m-frame), vel_n, vel_e (moved to the IMU point with the OxTS
+    rates, comparable with nav.vel_n), yaw (n-frame), vel_n_cg, vel_e_cg (at CG).
+    """
+    m = profile["mounting"]
+    r_imu_oxts = np.asarray(m["r_imu_oxts_b_m"], float)
+    r_imu_cg = np.asarray(m["r_imu_cg_b_m"], float)
+    df = reference_df.sort_values("t")
+    w_b = df[["w_x", "w_y", "w_z"]].to_numpy(float)
+    vel = df[["vel_n", "vel_e", "vel_d"]].to_numpy(float)
+    return _frame_table(df["t"].to_numpy(float), df["lat"].to_numpy(float), df["lon"].to_numpy(float),
+                        df["height"].to_numpy(float), df["roll"].to_numpy(float),
+                        df["pitch"].to_numpy(float), df["heading"].to_numpy(float), vel, w_b, t0,
+                        r_imu_cg - r_imu_oxts, -r_imu_oxts)
+
+
+def truth_m_frame(truth_df: pd.DataFrame, t0: float, profile: Any = None) -> pd.DataFrame:
+    """The simulator's truth (at CG) through the same m-frame transformation.
+
+    Same columns as :func:`reference_m_frame`; vel_n, vel_e are moved from CG to the IMU point
+    (mounting.r_imu_cg_b_m of ``profile``, the defaults when None) with body rates from the
+    differentiated truth attitude.
+    """
+    if profile is None:
+        from evade.profile import defaults
+        profile = defaults()
+    r_imu_cg = np.asarray(profile["mounting"]["r_imu_cg_b_m"], float)
+    df = truth_df.sort_values("t")
+    t = df["t"].to_numpy(float)
+    roll, pitch, yaw = (df[c].to_numpy(float) for c in ("roll", "pitch", "yaw"))
+    w_b = body_rate_from_euler(t, roll, pitch, yaw)
+    vel = df[["vel_n", "vel_e", "vel_d"]].to_numpy(float)
+    return _frame_table(t, df["lat"].to_numpy(float), df["lon"].to_numpy(float),
+                        df["height"].to_numpy(float), roll, pitch, yaw, vel, w_b, t0,
+                        np.zeros(3), -r_imu_cg)
+
+
+def truth_at_imu(truth_df: pd.DataFrame, profile: Any) -> pd.DataFrame:
+    """The truth moved from CG to the IMU: t, lat, lon, height, vel_n/e/d, roll, pitch, yaw, biases
+    (for NEES of the navigation filter)."""
+    r_cg_imu = -np.asarray(profile["mounting"]["r_imu_cg_b_m"], float)
+    df = truth_df.sort_values("t")
+    t = df["t"].to_numpy(float)
+    roll, pitch, yaw = (df[c].to_numpy(float) for c in ("roll", "pitch", "yaw"))
+    r_bn = dcm_b_n_rows(roll, pitch, yaw)
+    d_n = r_bn @ r_cg_imu
+    lat, lon, h = df["lat"].to_numpy(float), df["lon"].to_numpy(float), df["height"].to_numpy(float)
+    r_n, r_e = radii_of_curvature(lat)
+    out = pd.DataFrame({"t": t,
+                        "lat": lat + d_n[:, 0] / (r_n + h),
+                        "lon": lon + d_n[:, 1] / ((r_e + h) * np.cos(lat)),
+                        "height": h - d_n[:, 2]})
+    w_b = body_rate_from_euler(t, roll, pitch, yaw)
+    v = move_velocity(df[["vel_n", "vel_e", "vel_d"]].to_numpy(float), r_bn, w_b, r_cg_imu)
+    out["vel_n"], out["vel_e"], out["vel_d"] = v[:, 0], v[:, 1], v[:, 2]
+    out["roll"], out["pitch"], out["yaw"] = roll, pitch, yaw
+    for c in ("bias_f_x", "bias_f_y", "bias_f_z", "bias_w_x", "bias_w_y", "bias_w_z"):
+        if c in df:
+            out[c] = df[c].to_numpy(float)
+    return out
