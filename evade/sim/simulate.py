@@ -1,0 +1,406 @@
+"""The simulation loop: drivers/controller -> ECU (EPS interface, PI deceleration controller, ABS)
+-> actuators -> plant, integrated with classic RK4 at a fixed step (2 ms by default), and the
+sensor models fed with blocks of plant rows.
+
+Open loop (no controller), the compiled loop runs long blocks (``[sim] block_s``) and the sensor
+suite consumes each block. Closed loop, the loop stops every ``controller.sample_time_s``; the
+sensor rows produced since the last call are handed to ``controller.step(t_log, batch)``, whose
+``(steer_angle_ref, accel_ref, maneuver_active)`` are applied to the actuators until the next call
+while ``maneuver_active`` is true (otherwise the drivers drive, as on the real car where the driver
+takes over before and after the intervention). ``batch`` also carries ``trigger``: the driver's
+manoeuvre trigger of the scenario window (t, maneuver_trigger), which is how the controller knows
+when to engage.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Callable, NamedTuple, Protocol
+
+import numpy as np
+import pandas as pd
+from numba import njit
+
+from evade.sim import plant as pl
+from evade.sim.actuators import (abs_factor_update, booster_dead_time_s, delay_push, delay_read,
+                                 drive_torque_limit, pi_deceleration_controller)
+from evade.sim.drivers import (path_nearest_index, path_point_ahead, preview_steering, speed_controller,
+                               speed_reference)
+from evade.sim.plant import (COL, N_AUX, N_COLS, NU, NX, PLANT_COLUMNS, PlantParams, X_DELTA, X_DIST,
+                             X_OMEGA, X_PB, X_PE, X_PN, X_VX, X_YAW, plant_derivative, plant_output_row,
+                             slip_ratio_2_8)
+
+
+class LoopParams(NamedTuple):
+    """Discrete-time parameters of the loop (ECU, drivers, manoeuvre logic), SI units."""
+
+    dt: float
+    n_ecu: int                       # plant steps per ECU/driver task (10 ms)
+    n_eps: int                       # plant steps per EPS interface sample (20 ms, 50 Hz)
+    eps_delay_steps: int             # transport delay of the EPS [steps]
+    eps_activation_delay_s: float    # hold time when the autonomous steering is engaged
+    steer_limit_rad: float
+    booster_dead_init_s: float
+    booster_dead_built_s: float
+    booster_built_pa: float
+    pi_gain_ff: float                # static pressure per deceleration [Pa/(m/s^2)]
+    pi_kp: float
+    pi_ki: float
+    p_max_pa: float
+    abs_enabled: bool
+    abs_slip: float
+    abs_dump: float
+    abs_rise: float
+    abs_v_min: float
+    torque_max_nm: float
+    power_max_w: float
+    preview_time_s: float
+    preview_min_m: float
+    understeer_gain: float
+    speed_kp: float
+    speed_ki: float
+    accel_min: float
+    accel_max: float
+    brake_threshold: float
+    resist_ff_n: float               # driver's feed-forward of the resistances at standstill [N]
+    resist_ff_quad: float            # ... and its quadratic speed term [N/(m/s)^2]
+    coast_in_maneuver: bool
+    maneuver_duration_s: float
+    trigger_station_m: float
+    speed_relative_to_maneuver: bool
+    yaw0: float
+    path_closed: bool
+    path_window: int
+
+
+# indices of the discrete state (ds)
+D_T, D_STEP, D_IDX, D_TRIG_T = 0, 1, 2, 3
+D_STEER_REF, D_ACCEL_REF, D_ACTIVE, D_TRIGGER = 4, 5, 6, 7
+D_P_REF, D_T_DEM, D_PI_INT, D_SPD_INT = 8, 9, 10, 11
+D_ABS = 12                       # 12..15
+D_AX, D_AY = 16, 17
+D_STEER_HEAD, D_BRAKE_HEAD = 18, 19
+D_EXT_SINCE, D_DELTA_HOLD, D_EPS_CMD, D_PREV_EXT = 20, 21, 22, 23
+N_DS = 24
+
+
+@njit(cache=True)
+def _mu_at(x: float, y: float, mu0: float, mu_x: np.ndarray, mu_v: np.ndarray, patches: np.ndarray) -> float:
+    mu = np.interp(x, mu_x, mu_v) if mu_x.shape[0] > 0 else mu0
+    for k in range(patches.shape[0]):
+        if patches[k, 0] <= x <= patches[k, 1] and patches[k, 2] <= y <= patches[k, 3]:
+            mu = patches[k, 4]
+    return mu
+
+
+@njit(cache=True)
+def _grade_at(dist: float, gs: np.ndarray, gr: np.ndarray) -> tuple[float, float]:
+    n = gs.shape[0]
+    if n == 0:
+        return 0.0, 0.0
+    if n == 1:
+        return gr[0], 0.0
+    if dist <= gs[0]:
+        return gr[0], 0.0
+    if dist >= gs[n - 1]:
+        return gr[n - 1], 0.0
+    j = min(max(np.searchsorted(gs, dist) - 1, 0), n - 2)
+    slope = (gr[j + 1] - gr[j]) / (gs[j + 1] - gs[j])
+    return gr[j] + slope * (dist - gs[j]), slope
+
+
+@njit(cache=True)
+def run_steps(x: np.ndarray, ds: np.ndarray, steer_buf: np.ndarray, brake_buf: np.ndarray,
+              p: PlantParams, lp: LoopParams, path_s: np.ndarray, path_x: np.ndarray, path_y: np.ndarray,
+              speed_t: np.ndarray, speed_v: np.ndarray, mu0: float, mu_x: np.ndarray, mu_v: np.ndarray,
+              patches: np.ndarray, grade_s: np.ndarray, grade_r: np.ndarray, n_steps: int,
+              ext_steer: float, ext_accel: float, ext_active: bool, out: np.ndarray) -> None:
+    """Advance the simulation by ``n_steps`` plant steps, writing one PLANT_COLUMNS row per step
+    (the state at the start of the step) into ``out``. ``x``, ``ds`` and the delay lines are
+    updated in place."""
+    dt = lp.dt
+    u = np.zeros(NU)
+    mu4 = np.ones(4)
+    a_prev = np.zeros(2)
+    k1 = np.zeros(NX)
+    k2 = np.zeros(NX)
+    k3 = np.zeros(NX)
+    k4 = np.zeros(NX)
+    aux = np.zeros(N_AUX)
+    aux_s = np.zeros(N_AUX)
+    xs = np.zeros(NX)
+    c0, s0 = math.cos(lp.yaw0), math.sin(lp.yaw0)
+    wheelbase = p.l_f_m + p.l_r_m
+    rw = p.wheel_radius_m
+    for k in range(n_steps):
+        t = ds[D_T]
+        step = int(ds[D_STEP])
+        # position and heading in the g-frame (x along the initial heading, y left)
+        gx = c0 * x[X_PN] + s0 * x[X_PE]
+        gy = s0 * x[X_PN] - c0 * x[X_PE]
+        gh = -(x[X_YAW] - lp.yaw0)
+        vx = x[X_VX]
+        if step % lp.n_ecu == 0:
+            # ---- driver, manoeuvre trigger and ECU tasks (100 Hz) ----
+            idx = path_nearest_index(gx, gy, int(ds[D_IDX]), path_x, path_y, lp.path_closed, lp.path_window)
+            ds[D_IDX] = idx
+            if ds[D_TRIG_T] < 0.0 and path_s[idx] >= lp.trigger_station_m and t > 0.0:
+                ds[D_TRIG_T] = t
+            trig_t = ds[D_TRIG_T]
+            trigger = trig_t >= 0.0 and t - trig_t < lp.maneuver_duration_s
+            ds[D_TRIGGER] = 1.0 if trigger else 0.0
+            look = max(lp.preview_min_m, lp.preview_time_s * abs(vx))
+            tx, ty = path_point_ahead(idx, look, path_s, path_x, path_y, lp.path_closed)
+            steer_drv = preview_steering(gx, gy, gh, vx, tx, ty, wheelbase, lp.understeer_gain)
+            if lp.speed_relative_to_maneuver:
+                t_rel = t - trig_t if trig_t >= 0.0 else -1e9
+            else:
+                t_rel = t
+            v_ref, a_ff = speed_reference(t_rel, speed_t, speed_v)
+            coast = lp.coast_in_maneuver and trigger
+            autonomous = ext_active or coast
+            if autonomous:
+                ds[D_SPD_INT] = 0.0
+            a_drv, ds[D_SPD_INT] = speed_controller(vx, v_ref, a_ff, ds[D_SPD_INT], lp.n_ecu * dt, lp.speed_kp,
+                                                    lp.speed_ki, lp.accel_min, lp.accel_max)
+            if ext_active:
+                steer_ref, accel_ref, active = ext_steer, ext_accel, 1.0
+            else:
+                steer_ref = steer_drv
+                accel_ref = min(a_drv, 0.0) if coast else a_drv
+                active = 1.0 if trigger else 0.0
+            steer_ref = min(max(steer_ref, -lp.steer_limit_rad), lp.steer_limit_rad)
+            ds[D_STEER_REF], ds[D_ACCEL_REF], ds[D_ACTIVE] = steer_ref, accel_ref, active
+            # longitudinal: engine for positive demands (drivers only), brake booster for decelerations
+            if autonomous:
+                ds[D_T_DEM] = 0.0
+                a_brake = accel_ref if accel_ref < 0.0 else 0.0
+            else:
+                f_res = lp.resist_ff_n + lp.resist_ff_quad * vx * vx
+                t_lim = drive_torque_limit(vx, lp.torque_max_nm, lp.power_max_w, rw)
+                ds[D_T_DEM] = min(max((p.mass_kg * accel_ref + f_res) * rw, 0.0), t_lim)
+                a_brake = accel_ref if accel_ref < lp.brake_threshold else 0.0
+            ds[D_P_REF], ds[D_PI_INT] = pi_deceleration_controller(a_brake, ds[D_AX], ds[D_PI_INT], lp.n_ecu * dt,
+                                                                   lp.pi_gain_ff, lp.pi_kp, lp.pi_ki, lp.p_max_pa)
+            if lp.abs_enabled:
+                for i in range(4):
+                    v_free = aux[pl.A_VXW + i] if k > 0 else vx
+                    slip = slip_ratio_2_8(x[X_OMEGA + i] * rw, v_free)
+                    ds[D_ABS + i] = abs_factor_update(ds[D_ABS + i], slip, lp.abs_slip, lp.abs_dump, lp.abs_rise,
+                                                      vx, lp.abs_v_min)
+        # ---- EPS interface (50 Hz sample-and-hold, activation delay, transport delay) ----
+        if ext_active and ds[D_PREV_EXT] < 0.5:
+            ds[D_EXT_SINCE] = t
+            ds[D_DELTA_HOLD] = x[X_DELTA]
+        ds[D_PREV_EXT] = 1.0 if ext_active else 0.0
+        if ext_active:
+            if step % lp.n_eps == 0:
+                ds[D_EPS_CMD] = ds[D_STEER_REF]
+            steer_in = ds[D_EPS_CMD] if t - ds[D_EXT_SINCE] >= lp.eps_activation_delay_s else ds[D_DELTA_HOLD]
+            head = delay_push(steer_buf, int(ds[D_STEER_HEAD]), steer_in)
+            u[pl.U_DELTA_IN] = delay_read(steer_buf, head, lp.eps_delay_steps)
+        else:
+            head = delay_push(steer_buf, int(ds[D_STEER_HEAD]), ds[D_STEER_REF])
+            u[pl.U_DELTA_IN] = ds[D_STEER_REF]
+        ds[D_STEER_HEAD] = head
+        # ---- brake booster dead time (long until pressure is built) ----
+        head = delay_push(brake_buf, int(ds[D_BRAKE_HEAD]), ds[D_P_REF])
+        ds[D_BRAKE_HEAD] = head
+        tau = booster_dead_time_s(x[X_PB], lp.booster_built_pa, lp.booster_dead_init_s, lp.booster_dead_built_s)
+        u[pl.U_P_IN] = delay_read(brake_buf, head, int(round(tau / dt)))
+        u[pl.U_T_DEM] = ds[D_T_DEM]
+        for i in range(4):
+            u[pl.U_ABS + i] = ds[D_ABS + i]
+        # ---- road under the wheels ----
+        ch, sh = math.cos(gh), math.sin(gh)
+        for i in range(4):
+            wx = p.l_f_m if i < 2 else -p.l_r_m
+            wy = 0.5 * (p.track_front_m if i < 2 else p.track_rear_m) * (1.0 if i % 2 == 0 else -1.0)
+            mu4[i] = _mu_at(gx + ch * wx - sh * wy, gy + sh * wx + ch * wy, mu0, mu_x, mu_v, patches)
+        mu_cg = _mu_at(gx, gy, mu0, mu_x, mu_v, patches)
+        grade, slope = _grade_at(x[X_DIST], grade_s, grade_r)
+        a_prev[0], a_prev[1] = ds[D_AX], ds[D_AY]
+        # ---- RK4 ----
+        plant_derivative(x, p, u, mu4, grade, slope, a_prev, k1, aux)
+        plant_output_row(x, k1, aux, p, mu_cg, t, ds[D_STEER_REF], ds[D_ACCEL_REF], ds[D_ACTIVE], ds[D_TRIGGER],
+                         out[k])
+        for j in range(NX):
+            xs[j] = x[j] + 0.5 * dt * k1[j]
+        plant_derivative(xs, p, u, mu4, grade, slope, a_prev, k2, aux_s)
+        for j in range(NX):
+            xs[j] = x[j] + 0.5 * dt * k2[j]
+        plant_derivative(xs, p, u, mu4, grade, slope, a_prev, k3, aux_s)
+        for j in range(NX):
+            xs[j] = x[j] + dt * k3[j]
+        plant_derivative(xs, p, u, mu4, grade, slope, a_prev, k4, aux_s)
+        for j in range(NX):
+            x[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+        ds[D_AX], ds[D_AY] = aux[pl.A_AX], aux[pl.A_AY]
+        ds[D_T] = t + dt
+        ds[D_STEP] = step + 1
+
+
+# ---------------------------------------------------------------------------------------------
+# Python side
+# ---------------------------------------------------------------------------------------------
+class Controller(Protocol):
+    """A closed-loop controller (e.g. the MPC) driving the simulated car (docs/dev/interfaces.md)."""
+
+    sample_time_s: float
+
+    def step(self, t_log: float, sensors: dict[str, pd.DataFrame]) -> tuple[float, float, bool]:
+        """New sensor rows since the last call -> (steer_angle_ref rad, accel_ref m/s^2,
+        maneuver_active)."""
+        ...
+
+
+@dataclass
+class SimOutput:
+    """Result of :func:`simulate`."""
+
+    truth: pd.DataFrame                      # schema.TRUTH columns at the truth rate, t = t_log
+    streams: dict[str, pd.DataFrame]         # sensor streams (SensorSuite), concatenated
+    plant: pd.DataFrame | None = None        # full-rate PLANT_COLUMNS rows (keep_plant=True)
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+class Simulation:
+    """The stateful simulator of one scenario: advance it block by block."""
+
+    def __init__(self, scen: Any) -> None:
+        self.scen = scen
+        self.p: PlantParams = scen.plant_params
+        self.lp: LoopParams = scen.loop_params
+        road = scen.road
+        self.road_arrays = (road.path.s, road.path.x, road.path.y)
+        self.speed = (np.asarray(scen.speed_t, dtype=np.float64), np.asarray(scen.speed_v, dtype=np.float64))
+        self.mu = (float(road.mu_default), road.mu_x, road.mu_x_value, road.mu_patches)
+        self.grade = (road.grade_s, road.grade_rad)
+        o = scen.origin
+        self.x = pl.initial_state(o["lat"], o["lon"], o["height"], o["yaw"], scen.initial_speed, self.p)
+        self.ds = np.zeros(N_DS)
+        self.ds[D_TRIG_T] = -1.0
+        self.ds[D_ABS:D_ABS + 4] = 1.0
+        self.ds[D_PREV_EXT] = 0.0
+        nbuf = int(math.ceil(max(self.lp.booster_dead_init_s, self.lp.booster_dead_built_s,
+                                 self.lp.eps_delay_steps * self.lp.dt) / self.lp.dt)) + 4
+        self.steer_buf = np.zeros(nbuf)
+        self.brake_buf = np.zeros(nbuf)
+        self.clock = scen.clock
+
+    @property
+    def t_sim(self) -> float:
+        return float(self.ds[D_T])
+
+    def advance(self, n_steps: int, ext: tuple[float, float, bool] | None = None) -> pd.DataFrame:
+        """Run ``n_steps`` plant steps; returns their PLANT_COLUMNS rows as a DataFrame."""
+        out = np.empty((n_steps, N_COLS))
+        es, ea, act = ext if ext is not None else (0.0, 0.0, False)
+        run_steps(self.x, self.ds, self.steer_buf, self.brake_buf, self.p, self.lp, *self.road_arrays,
+                  *self.speed, *self.mu, *self.grade, n_steps, float(es), float(ea), bool(act), out)
+        return plant_frame(out, self.clock)
+
+
+def plant_frame(out: np.ndarray, clock: Any) -> pd.DataFrame:
+    """PLANT_COLUMNS DataFrame from compiled rows, with the clock columns filled in."""
+    df = pd.DataFrame(out, columns=list(PLANT_COLUMNS), copy=False)
+    t = out[:, COL["t_sim"]]
+    tow, week = clock.gps(t)
+    df["t_gps"] = tow
+    df["week"] = week
+    df["t_log"] = clock.t_log(t)
+    df["maneuver_active"] = out[:, COL["maneuver_active"]] > 0.5
+    df["maneuver_trigger"] = out[:, COL["maneuver_trigger"]] > 0.5
+    return df
+
+
+def truth_from_plant(block: pd.DataFrame, decimation: int, phase: int) -> pd.DataFrame:
+    """Every ``decimation``-th plant row (starting at ``phase`` within the block) in the columns of
+    schema.TRUTH (t = logger clock); the bias columns are joined later from the sensor suite."""
+    from evade.schema import TRUTH
+    rows = block.iloc[phase::decimation]
+    cols = {"t": rows["t_log"].to_numpy()}
+    for c in TRUTH:
+        if c == "t" or c.startswith("bias_"):
+            continue
+        cols[c] = rows[c].to_numpy()
+    return pd.DataFrame(cols)
+
+
+def _attach_biases(truth: pd.DataFrame, bias: pd.DataFrame | None) -> pd.DataFrame:
+    """IMU bias columns of the truth table, interpolated from the sensor suite's imu_bias stream."""
+    from evade.schema import TRUTH
+    names = [c for c in TRUTH if c.startswith("bias_")]
+    for c in names:
+        if bias is not None and len(bias) and c in bias.columns:
+            truth[c] = np.interp(truth["t_sim_"].to_numpy(), bias["t_sim"].to_numpy(), bias[c].to_numpy())
+        else:
+            truth[c] = np.nan
+    return truth
+
+
+def _concat(parts: dict[str, list[pd.DataFrame]]) -> dict[str, pd.DataFrame]:
+    return {k: pd.concat([d for d in v if d is not None and len(d)] or [v[0]], ignore_index=True)
+            for k, v in parts.items() if v}
+
+
+def simulate(scen: Any, seed: int | None = None, controller: Controller | None = None,
+             progress: Callable[[float, float], None] | None = None, keep_plant: bool = False,
+             sensors: bool = True) -> SimOutput:
+    """Simulate the scenario; the same seed gives identical output.
+
+    ``controller`` closes the loop at its own sample time (see the module docstring); without one,
+    autonomous scenarios are driven by the preview driver. ``progress(t_sim, duration)`` is called
+    after each block. ``sensors=False`` runs the plant alone (no streams, NaN bias columns)."""
+    seed = scen.seed if seed is None else int(seed)
+    sim = Simulation(scen)
+    dt = scen.dt_s
+    n_total = int(round(scen.duration_s / dt)) + 1
+    decim = max(int(round(1.0 / (scen.truth_rate_hz * dt))), 1)
+    suite = None
+    if sensors:
+        from evade.sim.sensors import SensorSuite
+        suite = SensorSuite(scen.sensors, scen, np.random.default_rng(seed))
+    truth_parts: list[pd.DataFrame] = []
+    plant_parts: list[pd.DataFrame] = []
+    stream_parts: dict[str, list[pd.DataFrame]] = {}
+    done = 0
+    if controller is None:
+        n_block = max(int(round(scen.block_s / dt)), 1)
+        ctrl_steps = None
+    else:
+        ctrl_steps = max(int(round(float(controller.sample_time_s) / dt)), 1)
+        n_block = ctrl_steps
+    ext: tuple[float, float, bool] | None = None
+    while done < n_total:
+        n = min(n_block, n_total - done)
+        block = sim.advance(n, ext)
+        phase = (-done) % decim
+        tb = truth_from_plant(block, decim, phase)
+        tb["t_sim_"] = block["t_sim"].to_numpy()[phase::decim]
+        truth_parts.append(tb)
+        if keep_plant:
+            plant_parts.append(block)
+        batch: dict[str, pd.DataFrame] = {}
+        if suite is not None:
+            batch = suite.sample(block)
+            for k, v in batch.items():
+                stream_parts.setdefault(k, []).append(v)
+        done += n
+        if controller is not None:
+            batch = dict(batch)
+            batch["trigger"] = block.loc[:, ["t_log", "maneuver_trigger"]].rename(columns={"t_log": "t"})
+            t_now = float(block["t_log"].iloc[-1])
+            steer, accel, active = controller.step(t_now, batch)
+            ext = (float(steer), float(accel), bool(active))
+        if progress is not None:
+            progress(sim.t_sim, scen.duration_s)
+    truth = pd.concat(truth_parts, ignore_index=True)
+    streams = _concat(stream_parts)
+    truth = _attach_biases(truth, streams.get("imu_bias"))
+    truth = truth.drop(columns=["t_sim_"])
+    plant_df = pd.concat(plant_parts, ignore_index=True) if keep_plant else None
+    info = {"seed": seed, "dt_s": dt, "steps": n_total, "controller": type(controller).__name__ if controller else None,
+            "trigger_t_sim": float(sim.ds[D_TRIG_T]), "scenario": scen.name}
+    return SimOutput(truth=truth, streams=streams, plant=plant_df, info=info)
