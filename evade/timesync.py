@@ -410,9 +410,11 @@ def pps_table(tim_tp_df: pd.DataFrame, pps_t_log, clock: ClockMap | None, profil
     week = np.full(edges.size, -1, np.int64)
     if clock is not None:
         used = clock.pairs[clock.pairs["used"]]
-        idx = np.searchsorted(edges, used["t_log"].to_numpy())
-        tow[idx] = used["tow_pulse"].to_numpy()
-        week[idx] = used["week"].to_numpy()
+        t_used = used["t_log"].to_numpy()
+        idx = np.clip(np.searchsorted(edges, t_used), 0, max(edges.size - 1, 0))
+        same = (edges.size > 0) & (edges[idx] == t_used) if edges.size else np.zeros(0, bool)
+        tow[idx[same]] = used["tow_pulse"].to_numpy()[same]
+        week[idx[same]] = used["week"].to_numpy()[same]
     elif tim_tp_df is not None and len(tim_tp_df) and edges.size:
         if profile is None:
             from evade.profile import defaults

@@ -11,7 +11,8 @@ with the 8-bit Fletcher checksum over class..payload (u-blox 8 / M8 Receiver Des
 1. :func:`_scan_frames` (numba) walks the bytes once: at every ``B5 62`` it checks the length
    bound and the checksum; a good frame is recorded and skipped over, a bad one is counted and
    the scan resumes at the byte after its sync (so a valid frame hidden behind a damaged header or
-   a spurious ``B5 62`` inside NMEA text is still found);
+   a spurious ``B5 62`` is still found); interleaved NMEA sentences and RTCM 3 frames with valid
+   checksums are recognised and skipped (counted, not decoded);
 2. the payloads of one message type are gathered into a 2-D ``uint8`` array with one fancy index;
 3. that array is viewed with a numpy structured dtype (little endian, packed) and scaled to SI.
 
@@ -247,25 +248,117 @@ def _empty_table(name: str) -> pd.DataFrame:
 # --------------------------------------------------------------------------------------------
 # the scan (numba): sync, length bound, Fletcher checksum, resync after the bad sync byte
 # --------------------------------------------------------------------------------------------
-@numba.njit(cache=True)
-def _scan_frames(buf, final, max_payload, starts, lengths):  # pragma: no cover - compiled
-    """Walk ``buf`` once. Returns (n_frames, resume, bad_checksum, bad_length, tail_start).
+# Interleaved foreign protocols are recognised only to account for their bytes (they are not
+# decoded): NMEA 0183 sentences "$...*hh\r\n" (or "\n") of printable ASCII with a valid XOR
+# checksum, and
+# RTCM 3 frames (0xD3, 6 zero bits, 10-bit length, CRC-24Q). Neither can contain a UBX sync.
+NMEA_MAX_BYTES = 1024         # beyond the standard's 82 characters: u-blox PUBX,03 reaches ~430
+_CRC24Q_POLY = 0x1864CFB
 
-    Good frames are written to ``starts``/``lengths`` (payload length). In non-final mode the
-    scan stops at the first frame that is not complete yet and returns its position as
-    ``resume`` (the caller carries ``buf[resume:]`` into the next block). In final mode such a
-    frame is skipped like a bad one; ``tail_start`` is the first of those after the last good
-    frame (the truncated tail), and the ones before a later good frame count as bad_length.
+# indices of the statistics vector returned by _scan_frames
+_S_RESUME, _S_BAD_CK, _S_BAD_LEN, _S_TAIL, _S_NMEA_N, _S_NMEA_B, _S_RTCM_N, _S_RTCM_B = range(8)
+
+
+@numba.njit(cache=True)
+def _hex_value(c):  # pragma: no cover - compiled
+    if 48 <= c <= 57:
+        return c - 48
+    if 65 <= c <= 70:
+        return c - 55
+    if 97 <= c <= 102:
+        return c - 87
+    return -1
+
+
+@numba.njit(cache=True)
+def _nmea_end(buf, i, n):  # pragma: no cover - compiled
+    """End (exclusive) of a valid NMEA sentence starting at buf[i] == '$'; 0 if none, -1 if the
+    buffer ends before it could be decided."""
+    limit = min(n, i + NMEA_MAX_BYTES)
+    x = 0
+    j = i + 1
+    while j < limit:
+        c = buf[j]
+        if c == 0x2A:           # '*'
+            break
+        if c < 0x20 or c > 0x7E:
+            return 0
+        x ^= c
+        j += 1
+    if j >= limit:
+        return -1 if limit == n and n - i < NMEA_MAX_BYTES else 0
+    if j + 4 > n:
+        return -1
+    hi, lo = _hex_value(buf[j + 1]), _hex_value(buf[j + 2])
+    if hi < 0 or lo < 0 or hi * 16 + lo != x:
+        return 0
+    if buf[j + 3] == 0x0A:
+        return j + 4
+    if buf[j + 3] != 0x0D:
+        return 0
+    if j + 5 > n:
+        return -1
+    return j + 5 if buf[j + 4] == 0x0A else 0
+
+
+@numba.njit(cache=True)
+def _rtcm3_end(buf, i, n):  # pragma: no cover - compiled
+    """End (exclusive) of a valid RTCM 3 frame at buf[i] == 0xD3; 0 if none, -1 if undecided."""
+    if i + 3 > n:
+        return -1
+    if buf[i + 1] & 0xFC:
+        return 0
+    length = ((np.int64(buf[i + 1]) & 0x03) << 8) | np.int64(buf[i + 2])
+    end = i + 3 + length + 3
+    if end > n:
+        return -1
+    crc = 0
+    for k in range(i, end - 3):
+        crc ^= np.int64(buf[k]) << 16
+        for _ in range(8):
+            crc <<= 1
+            if crc & 0x1000000:
+                crc ^= _CRC24Q_POLY
+    crc &= 0xFFFFFF
+    got = (np.int64(buf[end - 3]) << 16) | (np.int64(buf[end - 2]) << 8) | np.int64(buf[end - 1])
+    return end if crc == got else 0
+
+
+@numba.njit(cache=True)
+def _scan_frames(buf, final, max_payload, starts, lengths, stats):  # pragma: no cover - compiled
+    """Walk ``buf`` once; returns the number of good UBX frames written to starts/lengths
+    (payload length) and fills ``stats`` (see the _S_* indices).
+
+    In non-final mode the scan stops at the first frame (UBX, NMEA or RTCM) that is not complete
+    yet and reports its position as resume (the caller carries ``buf[resume:]`` into the next
+    block). In final mode such a UBX frame is skipped like a bad one; the tail is the first of
+    them after the last good frame (the truncated tail), and the ones before a later good frame
+    count as bad_length.
     """
     n = buf.shape[0]
     i = 0
     nf = 0
-    bad_ck = 0
-    bad_len = 0
     tail = -1
     n_incomplete = 0
     while i < n:
-        if buf[i] != SYNC1:
+        b0 = buf[i]
+        if b0 == 0x24 or b0 == 0xD3:
+            end = _nmea_end(buf, i, n) if b0 == 0x24 else _rtcm3_end(buf, i, n)
+            if end > 0:
+                if b0 == 0x24:
+                    stats[_S_NMEA_N] += 1
+                    stats[_S_NMEA_B] += end - i
+                else:
+                    stats[_S_RTCM_N] += 1
+                    stats[_S_RTCM_B] += end - i
+                i = end
+                continue
+            if end < 0 and not final:
+                stats[_S_RESUME] = i
+                return nf
+            i += 1
+            continue
+        if b0 != SYNC1:
             i += 1
             continue
         incomplete = False
@@ -279,7 +372,7 @@ def _scan_frames(buf, final, max_payload, starts, lengths):  # pragma: no cover 
         else:
             length = np.int64(buf[i + 4]) | (np.int64(buf[i + 5]) << 8)
             if length > max_payload:
-                bad_len += 1
+                stats[_S_BAD_LEN] += 1
                 i += 1
                 continue
             end = i + _OVERHEAD + length
@@ -295,22 +388,25 @@ def _scan_frames(buf, final, max_payload, starts, lengths):  # pragma: no cover 
                     starts[nf] = i
                     lengths[nf] = length
                     nf += 1
-                    bad_len += n_incomplete
+                    stats[_S_BAD_LEN] += n_incomplete
                     n_incomplete = 0
                     tail = -1
                     i = end
                     continue
-                bad_ck += 1
+                stats[_S_BAD_CK] += 1
                 i += 1
                 continue
         if incomplete:
             if not final:
-                return nf, i, bad_ck, bad_len, -1
+                stats[_S_RESUME] = i
+                return nf
             if tail < 0:
                 tail = i
             n_incomplete += 1
             i += 1
-    return nf, n, bad_ck, bad_len, tail
+    stats[_S_RESUME] = n
+    stats[_S_TAIL] = tail
+    return nf
 
 
 def fletcher_checksum(body: np.ndarray) -> np.ndarray:
@@ -335,7 +431,10 @@ class UbxResult:
     messages: dict[str, pd.DataFrame]   # the 8 decoded message types (empty tables when absent)
     counts: dict[str, int]              # good frames by "CLS-ID" name (unknown ids as "0xCC-0xII")
     problems: dict[str, int]            # bad_checksum, bad_length, unexpected_length,
-                                        # unknown_frames, garbage_bytes, truncated_bytes
+                                        # unknown_frames, garbage_bytes (bytes that are neither
+                                        # UBX, NMEA nor RTCM 3), truncated_bytes (UBX tail)
+    other: dict[str, int] = dataclasses.field(default_factory=dict)  # nmea_sentences, nmea_bytes,
+                                        # rtcm3_frames, rtcm3_bytes (interleaved, not decoded)
     n_bytes: int = 0                    # length of the concatenated stream
 
     @property
@@ -352,6 +451,7 @@ class _Collector:
         self.bad_checksum = 0
         self.bad_length = 0
         self.unexpected_length = 0
+        self.foreign = np.zeros(4, np.int64)   # NMEA sentences, NMEA bytes, RTCM3 frames, bytes
         self.records: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {
             name: [] for name in _LAYOUTS}
 
@@ -424,9 +524,13 @@ def decode_ubx(chunks: Iterable[tuple[float, bytes]] | bytes, *, max_payload: in
             cap = need
             starts = np.empty(cap, np.int64)
             lengths = np.empty(cap, np.int64)
-        nf, resume, bck, blen, tail = _scan_frames(buf, final, max_payload, starts, lengths)
-        col.bad_checksum += bck
-        col.bad_length += blen
+        stats = np.zeros(8, np.int64)
+        stats[_S_TAIL] = -1
+        nf = _scan_frames(buf, final, max_payload, starts, lengths, stats)
+        resume, tail = int(stats[_S_RESUME]), int(stats[_S_TAIL])
+        col.bad_checksum += int(stats[_S_BAD_CK])
+        col.bad_length += int(stats[_S_BAD_LEN])
+        col.foreign += stats[_S_NMEA_N:]
         col.add_block(buf, carry_base, starts[:nf].copy(), lengths[:nf].copy())
         if final:
             tail_bytes = buf.size - tail if tail >= 0 else 0
@@ -479,10 +583,12 @@ def decode_ubx(chunks: Iterable[tuple[float, bytes]] | bytes, *, max_payload: in
         "bad_length": col.bad_length,
         "unexpected_length": col.unexpected_length,
         "unknown_frames": unknown,
-        "garbage_bytes": total - col.frame_bytes - tail_bytes,
+        "garbage_bytes": total - col.frame_bytes - int(col.foreign[1] + col.foreign[3]) - tail_bytes,
         "truncated_bytes": int(tail_bytes),
     }
-    return UbxResult(messages=messages, counts=counts, problems=problems, n_bytes=total)
+    other = {"nmea_sentences": int(col.foreign[0]), "nmea_bytes": int(col.foreign[1]),
+             "rtcm3_frames": int(col.foreign[2]), "rtcm3_bytes": int(col.foreign[3])}
+    return UbxResult(messages=messages, counts=counts, problems=problems, other=other, n_bytes=total)
 
 
 def _bits(raw: np.ndarray, shift: int, width: int) -> np.ndarray:

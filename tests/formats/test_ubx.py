@@ -378,3 +378,21 @@ def test_one_huge_chunk_is_scanned_in_blocks(shared_data):
     for name in a.messages:
         pd.testing.assert_frame_equal(a.messages[name], b.messages[name])
     assert (b.messages["TIM-TP"]["t_avail"] == 5.0).all()
+
+
+def test_interleaved_nmea_and_rtcm3_are_recognised_like_pyubx2(shared_data):
+    from pyubx2 import NMEA_PROTOCOL, RTCM3_PROTOCOL
+    total = Counter()
+    for path in ubx_files(shared_data):
+        data = path.read_bytes()
+        res = ubx.decode_ubx(random_chunks(data, np.random.default_rng(4)))
+        n = Counter()
+        for raw, msg in UBXReader(io.BytesIO(data), protfilter=NMEA_PROTOCOL | RTCM3_PROTOCOL,
+                                  quitonerror=0):
+            if msg is not None:
+                n["nmea" if raw[:1] == b"$" else "rtcm3"] += 1
+        assert res.other["nmea_sentences"] == n["nmea"], path.name
+        assert res.other["rtcm3_frames"] == n["rtcm3"], path.name
+        total.update(n)
+        assert res.problems["garbage_bytes"] >= 0      # no byte counted twice
+    assert total["nmea"] > 1000 and total["rtcm3"] > 10
