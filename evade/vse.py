@@ -78,6 +78,10 @@ def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy):
     delta, a_x, a_y = u[0], u[5], u[6]
     mu, floor = par[P_MU], par[P_FLOOR]
     fz = wheel_loads(par[P_M], par[P_G], par[P_LF], par[P_LR], par[P_TWF], par[P_TWR], par[P_HCG], a_x, a_y)
+    ga = np.zeros(NZ)
+    gvf = np.zeros(NZ)
+    gvw = np.zeros(NZ)
+    gfz = np.zeros(NZ)
     if jac:
         dfz_ax, dfz_ay = wheel_loads_partials(par[P_M], par[P_G], par[P_LF], par[P_LR], par[P_TWF],
                                               par[P_TWR], par[P_HCG], a_x, a_y)
@@ -105,20 +109,20 @@ def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy):
         if jac:
             # slip angle gradient (2.11) through the hub velocity
             da_hx, da_hy = slip_angle_partials(hx, hy)
-            ga = np.zeros(NZ)
+            ga[:] = 0.0
             ga[VX] = da_hx
             ga[VY] = da_hy
             ga[YR] = -ly * da_hx + lx * da_hy
             ga[DEL] = steered
             # free rolling speed gradient (2.9)-(2.10)
             cs, sn = math.cos(steer), math.sin(steer)
-            gvf = np.zeros(NZ)
+            gvf[:] = 0.0
             gvf[VX] = cs
             gvf[VY] = sn
             gvf[YR] = -ly * cs + lx * sn
             gvf[DEL] = steered * (-hx * sn + hy * cs)
             # wheel speed along the wheel axis (4.11)
-            gvw = np.zeros(NZ)
+            gvw[:] = 0.0
             if par[P_TRAVEL] > 0.5:
                 gvw[VW0 + i] = math.cos(a)
                 gvw += -vw * math.sin(a) * ga
@@ -127,7 +131,7 @@ def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy):
             dl_vw, dl_vf = slip_ratio_partials(vwx, v_free)
             gl = dl_vw * gvw + dl_vf * gvf
             # forces (4.9), (4.14), (4.15)
-            gfz = np.zeros(NZ)
+            gfz[:] = 0.0
             gfz[AX] = dfz_ax[i]
             gfz[AY] = dfz_ay[i]
             dfx_dl = pacejka_normalized_slope(lm, b_x, c_x, e_x)
@@ -150,8 +154,9 @@ def model_eval(x, u, par, tp, jac, fdot, hval, dfz, dhz, alpha, lam):
     """
     fx = np.empty(4)
     fy = np.empty(4)
-    dfx = np.zeros((4, NZ))
-    dfy = np.zeros((4, NZ))
+    nd = 4 if jac else 0
+    dfx = np.zeros((nd, NZ))
+    dfy = np.zeros((nd, NZ))
     tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy)
     v_x, v_y, r = x[0], x[1], x[2]
     delta = u[0]
@@ -236,10 +241,59 @@ def rk4_step(x, u, par, tp, dt):
 # --------------------------------------------------------------------------------------------
 
 @njit(cache=True)
+def _mm(a, b):
+    """a @ b for small matrices (explicit loops: no BLAS call overhead at 5x5)."""
+    n, k = a.shape
+    m = b.shape[1]
+    out = np.zeros((n, m))
+    for i in range(n):
+        for l in range(k):
+            ail = a[i, l]
+            if ail != 0.0:
+                for j in range(m):
+                    out[i, j] += ail * b[l, j]
+    return out
+
+
+@njit(cache=True)
+def _solve_spd_right(b, s):
+    """b s^-1 for a symmetric positive definite s (Cholesky), i.e. the gain of (4.38)."""
+    m = s.shape[0]
+    low = np.zeros((m, m))
+    for i in range(m):
+        for j in range(i + 1):
+            acc = s[i, j]
+            for k in range(j):
+                acc -= low[i, k] * low[j, k]
+            if i == j:
+                if acc <= 0.0:
+                    return np.full(b.shape, np.nan)
+                low[i, i] = math.sqrt(acc)
+            else:
+                low[i, j] = acc / low[j, j]
+    n = b.shape[0]
+    out = np.empty((n, m))
+    z = np.empty(m)
+    for r in range(n):
+        # solve s x = b[r] (s symmetric): L z = b[r], L^T x = z
+        for i in range(m):
+            acc = b[r, i]
+            for k in range(i):
+                acc -= low[i, k] * z[k]
+            z[i] = acc / low[i, i]
+        for i in range(m - 1, -1, -1):
+            acc = z[i]
+            for k in range(i + 1, m):
+                acc -= low[k, i] * out[r, k]
+            out[r, i] = acc / low[i, i]
+    return out
+
+
+@njit(cache=True)
 def discrete_transition(a_c, dt):
     """F_k = I + A T_s + (A T_s)^2 / 2 of the linearised model (4.34)."""
     ad = a_c * dt
-    return np.eye(NX) + ad + 0.5 * (ad @ ad)
+    return np.eye(NX) + ad + 0.5 * _mm(ad, ad)
 
 
 @njit(cache=True)
@@ -255,34 +309,111 @@ def noise_input_matrix(dfz, dt):
 
 
 @njit(cache=True)
-def observability_condition(h, f):
-    """cond(O_LTI) (4.43) of O_LTI = [H; H F; ...; H F^(n-1)] (4.42), from the eigenvalues of O^T O."""
+def symmetric_eigenvalue_extremes(a):
+    """(smallest, largest) eigenvalue of a small symmetric matrix by cyclic Jacobi rotations.
+
+    For the 5x5 Gramians of the observability test this is several times faster than LAPACK.
+    """
+    n = a.shape[0]
+    m = a.copy()
+    for _sweep in range(50):
+        off = 0.0
+        diag = 0.0
+        for i in range(n):
+            diag += m[i, i] * m[i, i]
+            for j in range(i + 1, n):
+                off += m[i, j] * m[i, j]
+        if off <= 1e-22 * diag:            # off-diagonal below 1e-11 of the diagonal
+            break
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq = m[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (m[q, q] - m[p, p]) / (2.0 * apq)
+                tt = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(tt * tt + 1.0)
+                s = tt * c
+                for k in range(n):
+                    mkp, mkq = m[k, p], m[k, q]
+                    m[k, p] = c * mkp - s * mkq
+                    m[k, q] = s * mkp + c * mkq
+                for k in range(n):
+                    mpk, mqk = m[p, k], m[q, k]
+                    m[p, k] = c * mpk - s * mqk
+                    m[q, k] = s * mpk + c * mqk
+    lo = m[0, 0]
+    hi = m[0, 0]
+    for i in range(1, n):
+        lo = min(lo, m[i, i])
+        hi = max(hi, m[i, i])
+    return lo, hi
+
+
+@njit(cache=True)
+def observability_row_gramians(h, f):
+    """Per measurement row r: sum_j (h_r F^j)^T (h_r F^j), j = 0..n-1, shape (rows, n, n).
+
+    The Gramian O^T O of O_LTI = [H; H F; ...; H F^(n-1)] (4.42) for any choice of rows of H is
+    the sum of these, so the three observability cases share one pass over the powers of F.
+    """
     n = f.shape[0]
-    oto = np.zeros((n, n))
+    rows = h.shape[0]
+    gram = np.zeros((rows, n, n))
     hf = h.copy()
-    for _ in range(n):
-        oto += hf.T @ hf
-        hf = hf @ f
-    ev = np.linalg.eigvalsh(oto)
-    if ev[0] <= 0.0:
+    tmp = np.empty((rows, n))
+    for power in range(n):
+        for r in range(rows):
+            for i in range(n):
+                hi = hf[r, i]
+                for j in range(i, n):
+                    gram[r, i, j] += hi * hf[r, j]
+        if power == n - 1:
+            break
+        for r in range(rows):
+            for j in range(n):
+                acc = 0.0
+                for k in range(n):
+                    acc += hf[r, k] * f[k, j]
+                tmp[r, j] = acc
+        hf[:, :] = tmp
+    for r in range(rows):
+        for i in range(n):
+            for j in range(i):
+                gram[r, i, j] = gram[r, j, i]
+    return gram
+
+
+@njit(cache=True)
+def condition_from_gramian(oto):
+    """cond(O) = sqrt(lambda_max / lambda_min) of O^T O (4.43); inf when O is rank deficient."""
+    lo, hi = symmetric_eigenvalue_extremes(oto)
+    if lo <= 0.0 or lo <= hi * 1e-30:
         return np.inf
-    return math.sqrt(ev[-1] / ev[0])
+    return math.sqrt(hi / lo)
+
+
+@njit(cache=True)
+def observability_condition(h, f):
+    """cond(O_LTI) (4.43) of O_LTI = [H; H F; ...; H F^(n-1)] (4.42)."""
+    gram = observability_row_gramians(h, f)
+    return condition_from_gramian(gram.sum(axis=0))
 
 
 @njit(cache=True)
 def assess_observability(h_full, f, c_fxfy, c_fx, c_fy):
     """Local observability of theta_Fx, theta_Fy (4.44)-(4.47).
 
-    Returns (obs_fx, obs_fy, cond_fxfy/c_fxfy, cond_fx/c_fx, cond_fy/c_fy): the three condition
-    numbers of case 1 (both observable: rows a_x, a_y, psi', v_CG), case 2 (theta_Fy held: plus
-    its virtual row) and case 3 (theta_Fx held), normalised by their thresholds (4.45).
+    ``h_full``: the six rows of H (4.23)-(4.28). Returns (obs_fx, obs_fy, cond_fxfy/c_fxfy,
+    cond_fx/c_fx, cond_fy/c_fy): the condition numbers of case 1 (both observable: rows a_x,
+    a_y, psi', v_CG), case 2 (only theta_Fx: plus the virtual row holding theta_Fy) and case 3
+    (only theta_Fy: plus the row holding theta_Fx), normalised by their thresholds (4.45).
     """
-    h4 = h_full[0:4, :]
-    h_fx = np.vstack((h4, h_full[5:6, :]))     # theta_Fx observable, theta_Fy held
-    h_fy = np.vstack((h4, h_full[4:5, :]))     # theta_Fy observable, theta_Fx held
-    n_fxfy = observability_condition(h4, f) / c_fxfy
-    n_fx = observability_condition(h_fx, f) / c_fx
-    n_fy = observability_condition(h_fy, f) / c_fy
+    gram = observability_row_gramians(h_full, f)
+    g4 = gram[0] + gram[1] + gram[2] + gram[3]
+    n_fxfy = condition_from_gramian(g4) / c_fxfy
+    n_fx = condition_from_gramian(g4 + gram[5]) / c_fx
+    n_fy = condition_from_gramian(g4 + gram[4]) / c_fy
     if n_fxfy <= 1.0:                                          # (4.44)
         return True, True, n_fxfy, n_fx, n_fy
     obs_fx = n_fx < n_fy and n_fx <= 1.0                       # (4.46)
@@ -293,12 +424,15 @@ def assess_observability(h_full, f, c_fxfy, c_fx, c_fy):
 @njit(cache=True)
 def kalman_update_cross(x, p, innov, h, r, g, s):
     """EKF update with cross-covariance S_k = E[w v^T] of input and measurement noise (4.38)-(4.40)."""
-    gs = g @ s
-    k_num = p @ h.T + gs
-    s_innov = h @ p @ h.T + r + h @ gs + gs.T @ h.T
-    k = np.linalg.solve(s_innov.T, k_num.T).T                 # (4.38)
-    x_new = x + k @ innov                                      # (4.39)
-    p_new = (np.eye(x.shape[0]) - k @ h) @ p - k @ gs.T        # (4.40)
+    gs = _mm(g, s)
+    ht = h.T.copy()
+    k_num = _mm(p, ht) + gs
+    hgs = _mm(h, gs)
+    s_innov = _mm(_mm(h, p), ht) + r + hgs + hgs.T
+    s_innov = 0.5 * (s_innov + s_innov.T)
+    k = _solve_spd_right(k_num, s_innov)                      # (4.38)
+    x_new = x + _mm(k, innov.reshape(-1, 1))[:, 0]            # (4.39)
+    p_new = _mm(np.eye(x.shape[0]) - _mm(k, h), p) - _mm(k, gs.T.copy())   # (4.40)
     p_new = 0.5 * (p_new + p_new.T)
     return x_new, p_new
 
@@ -362,7 +496,7 @@ def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, t
             g = noise_input_matrix(dfz, dt)
             q_k = q_c / dt
             x = rk4_step(x, u_prev, par, tp, dt)
-            p = f_k @ p @ f_k.T + g @ q_k @ g.T
+            p = _mm(_mm(f_k, p), f_k.T.copy()) + _mm(_mm(g, q_k), g.T.copy())   # (4.37)
         # linearisation at the prior with the current input
         model_eval(x, u, par, tp, True, fdot, hval, dfz, dhz, al, la)
         dt_obs = t[k] - t[k - 1] if k > 0 else 0.01

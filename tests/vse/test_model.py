@@ -1,0 +1,149 @@
+"""Estimator model (4.6)-(4.28): analytic Jacobians against finite differences; update and
+observability algebra against independent formulations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evade import vse
+from evade.profile import defaults
+
+PROF = defaults()
+
+# (x, u) operating points: x = [v_x, v_y, psi', theta_Fx, theta_Fy], u = [delta, v^w x4, a_x, a_y]
+LINEAR = [
+    ([20.0, 0.1, 0.05, 1.0, 1.0], [0.01, 20.05, 20.1, 20.0, 20.1, 0.2, 1.0]),
+    ([15.0, -0.2, -0.1, 0.9, 1.1], [-0.02, 15.0, 14.9, 15.1, 15.05, -0.5, -1.5]),
+]
+SATURATED = [   # slip angles and slip ratios beyond alpha_max = 7 deg and lambda_max = 0.2
+    ([18.0, -1.0, 0.8, 1.0, 0.8], [0.25, 18.0, 19.0, 23.0, 24.0, 3.0, 9.5]),
+    ([25.0, 3.0, -0.4, 1.1, 0.6], [-0.1, 19.0, 18.5, 19.5, 19.0, -9.0, -9.0]),
+]
+
+
+def _stack(m):
+    return np.vstack([np.hstack([m["A"], m["B"]]), np.hstack([m["H"], m["D"]])])
+
+
+def _fd_jacobian(x, u):
+    z = np.concatenate([x, u]).astype(float)
+    cols = []
+    for j in range(z.size):
+        h = 1e-6 * max(1.0, abs(z[j]))
+        zp, zm = z.copy(), z.copy()
+        zp[j] += h
+        zm[j] -= h
+        a, b = vse.estimator_model(zp[:5], zp[5:], PROF), vse.estimator_model(zm[:5], zm[5:], PROF)
+        cols.append((np.concatenate([a["f"], a["h"]]) - np.concatenate([b["f"], b["h"]])) / (2 * h))
+    return np.array(cols).T
+
+
+@pytest.mark.parametrize("x,u", LINEAR + SATURATED)
+def test_jacobians_match_finite_differences(x, u):
+    m = vse.estimator_model(x, u, PROF)
+    jac, fd = _stack(m), _fd_jacobian(x, u)
+    np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
+
+
+def test_operating_points_cover_both_tyre_regions():
+    alpha_max, lambda_max = PROF["tyre"]["alpha_max_rad"], PROF["tyre"]["lambda_max"]
+    for x, u in LINEAR:
+        m = vse.estimator_model(x, u, PROF)
+        assert np.all(np.abs(m["alpha"]) < 0.3 * alpha_max) and np.all(np.abs(m["lambda"]) < 0.3 * lambda_max)
+    sat = [vse.estimator_model(x, u, PROF) for x, u in SATURATED]
+    assert any(np.any(np.abs(m["alpha"]) > alpha_max) for m in sat)
+    assert any(np.any(np.abs(m["lambda"]) > lambda_max) for m in sat)
+
+
+def test_adaptation_states_scale_the_forces(slip_wheel_speeds):
+    x = [20.0, 0.3, 0.3, 1.0, 1.0]
+    u = [0.1, *slip_wheel_speeds(x, 0.1, [0.0] * 4, PROF), 0.0, 6.0]     # lambda = 0: F_x = 0
+    m1 = vse.estimator_model(x, u, PROF)
+    m2 = vse.estimator_model([*x[:3], 1.0, 0.5], u, PROF)
+    assert abs(m1["h"][1]) > 3.0
+    assert m2["h"][1] == pytest.approx(0.5 * m1["h"][1], rel=1e-12)      # (4.14), (4.24)
+    u2 = [0.1, *slip_wheel_speeds(x, 0.1, [0.05] * 4, PROF), 0.0, 6.0]
+    m3 = vse.estimator_model(x, u2, PROF)
+    m4 = vse.estimator_model([*x[:3], 0.5, 1.0], u2, PROF)
+    # theta_Fx scales the longitudinal forces (4.9): the part of a_x they make halves
+    fy_part = m1["h"][0]
+    assert m4["h"][0] - fy_part * 1.0 == pytest.approx(0.5 * (m3["h"][0] - fy_part), rel=0.05)
+    assert m1["f"][3] == 0.0 and m1["f"][4] == 0.0       # random walks (4.16)-(4.17)
+
+
+def test_rk4_converges_with_fourth_order():
+    x = np.array([20.0, 0.5, 0.3, 1.0, 1.0])
+    u = np.array([0.05, 20.2, 20.6, 20.1, 20.5, 0.5, 6.0])
+    par, tp = vse.pack_parameters(PROF)
+    ref = x.copy()
+    for _ in range(1000):
+        ref = vse.rk4_step(ref, u, par, tp, 1e-4)
+    errs = []
+    for n in (5, 10):
+        y = x.copy()
+        for _ in range(n):
+            y = vse.rk4_step(y, u, par, tp, 0.1 / n)
+        errs.append(np.abs(y - ref).max())
+    assert errs[0] / errs[1] == pytest.approx(16.0, rel=0.3)
+
+
+def test_cross_covariance_update_is_gaussian_conditioning():
+    """(4.38)-(4.40) equal conditioning the joint Gaussian of (x_k, y_k) when w_(k-1) and v_k
+    are correlated: Cov(x, y) = P H^T + G S, Cov(y) = H P H^T + R + H G S + S^T G^T H^T."""
+    rng = np.random.default_rng(3)
+    for m in (4, 5, 6):
+        a = rng.normal(size=(5, 5))
+        p = a @ a.T + 0.1 * np.eye(5)
+        h = rng.normal(size=(m, 5))
+        g = rng.normal(size=(5, 9)) * 0.1
+        r = np.diag(rng.uniform(0.5, 2.0, m))
+        s = np.zeros((9, m))
+        s[5, 0], s[6, 1] = 0.3, -0.2
+        x = rng.normal(size=5)
+        innov = rng.normal(size=m)
+        cxy = p @ h.T + g @ s
+        cyy = h @ p @ h.T + r + h @ g @ s + s.T @ g.T @ h.T
+        x_ref = x + cxy @ np.linalg.solve(cyy, innov)
+        p_ref = p - cxy @ np.linalg.solve(cyy, cxy.T)
+        x_new, p_new = vse.kalman_update_cross(x, p, innov, h, r, g, s)
+        np.testing.assert_allclose(x_new, x_ref, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(p_new, p_ref, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(p_new, p_new.T)
+
+
+def test_noise_matrices_follow_table_d1():
+    q, r, s = vse.noise_matrices(PROF)
+    assert q.shape == (9, 9) and r.shape == (6,) and s.shape == (9, 6)
+    assert np.sqrt(q[8, 8]) == pytest.approx(1e-2) and np.sqrt(r[3]) == pytest.approx(1e-2)
+    sk = vse.cross_covariance(s, 0.01)
+    # (D.3): sigma_Qk,ax sigma_Rk,ax with Q_k = Q/T_s
+    assert sk[5, 0] == pytest.approx(0.5 / np.sqrt(0.01) * 0.5)
+    assert np.count_nonzero(sk) == 2
+
+
+def test_observability_condition_matches_svd():
+    x, u = [20.0, 0.4, 0.3, 1.0, 1.0], [0.05, 20.3, 20.8, 20.6, 21.2, 1.2, 6.0]
+    m = vse.estimator_model(x, u, PROF)
+    f = vse.discrete_transition(m["A"], 0.01)
+    for rows in ([0, 1, 2, 3], [0, 1, 2, 3, 5], [0, 1, 2, 3, 4]):
+        h = m["H"][rows]
+        o = np.vstack([h @ np.linalg.matrix_power(f, j) for j in range(5)])      # (4.42)
+        assert vse.observability_condition(np.ascontiguousarray(h), f) == pytest.approx(np.linalg.cond(o), rel=1e-6)
+
+
+def test_theta_fx_unobservable_without_longitudinal_force(slip_wheel_speeds):
+    """No longitudinal slip: the theta_Fx column of O vanishes and (4.44), (4.46) fail; with
+    drive slip the same operating point has theta_Fx observable."""
+    x = np.array([20.0, 0.4, 0.3, 1.0, 1.0])
+    c = PROF["vse"]
+    for lam, expect_fx in ((0.0, False), (0.04, True)):
+        vw = slip_wheel_speeds(x, 0.05, [lam] * 4, PROF)
+        m = vse.estimator_model(x, [0.05, *vw, 1.0, 6.0], PROF)
+        assert np.allclose(m["lambda"], lam, atol=1e-12)
+        f = vse.discrete_transition(m["A"], 0.01)
+        obs_fx, obs_fy, n_fxfy, n_fx, n_fy = vse.assess_observability(
+            m["H"].copy(), f, c["cond_threshold_fxfy"], c["cond_threshold_fx"], c["cond_threshold_fy"])
+        assert obs_fx is expect_fx
+        if not expect_fx:
+            assert n_fx > 1e3 and n_fxfy > 1e3
