@@ -469,30 +469,40 @@ def _mask(length: int) -> np.uint64:
 
 
 class _Words:
-    """64-bit words of 8 payload bytes, per start byte and byte order, built on first use."""
+    """64-bit words of 8 payload bytes, per start byte and byte order, built on first use.
 
-    def __init__(self, data: np.ndarray) -> None:
+    ``le0`` may hand in the little-endian word of bytes 0..7 (built once for all frames by
+    :func:`decode`); the big-endian word is its byte swap (value-wise, on any host)."""
+
+    def __init__(self, data: np.ndarray | None, le0: np.ndarray | None = None) -> None:
         self.data = data
         self.cache: dict[tuple[int, bool], np.ndarray] = {}
+        if le0 is not None:
+            self.cache[(0, False)] = le0
 
     def get(self, start: int, big_endian: bool) -> np.ndarray:
         key = (start, big_endian)
         word = self.cache.get(key)
         if word is None:
-            raw = np.ascontiguousarray(self.data[:, start:start + 8])
-            word = raw.view(">u8" if big_endian else "<u8").reshape(-1).astype(np.uint64)
+            if big_endian and (start, False) in self.cache:
+                word = self.cache[(start, False)].byteswap()
+            else:
+                raw = np.ascontiguousarray(self.data[:, start:start + 8])
+                word = raw.view(">u8" if big_endian else "<u8").reshape(-1).astype(np.uint64)
             self.cache[key] = word
         return word
 
 
-def _extract_raw(words: _Words, signal) -> np.ndarray:
-    """Raw (unsigned) bit field of one signal from all frames, uint64."""
-    win = _window(signal, words.data.shape[1])
-    mask = _mask(signal.length)
+def _extract_raw(words: _Words, signal, width: int) -> np.ndarray:
+    """Raw (unsigned) bit field of one signal from all frames, uint64 (a new array)."""
+    win = _window(signal, width)
     if win is not None:
         start, shift = win
         word = words.get(start, signal.byte_order == "big_endian")
-        return (word >> np.uint64(shift)) & mask if shift else word & mask
+        raw = word >> np.uint64(shift) if shift else word.copy()
+        if shift + signal.length < 64:
+            raw &= _mask(signal.length)
+        return raw
     data = words.data
     raw = np.zeros(data.shape[0], np.uint64)
     for byte, bit_shift, nbits, value_shift in _segments(signal):
@@ -502,11 +512,14 @@ def _extract_raw(words: _Words, signal) -> np.ndarray:
 
 
 def _raw_to_signed(raw: np.ndarray, length: int) -> np.ndarray:
-    """Two's complement of a ``length``-bit field: (raw ^ s) - s with s = 2**(length-1)."""
-    if length >= 64:
-        return raw.view(np.int64)
-    s = np.int64(1 << (length - 1))
-    return (raw.astype(np.int64) ^ s) - s
+    """Two's complement of a ``length``-bit field: (raw ^ s) - s with s = 2**(length-1).
+    Works in place on ``raw`` (returned as an int64 view)."""
+    value = raw.view(np.int64)
+    if length < 64:
+        s = np.int64(1 << (length - 1))
+        value ^= s
+        value -= s
+    return value
 
 
 def _is_integer_conversion(signal) -> bool:
@@ -523,7 +536,8 @@ def _is_integer_conversion(signal) -> bool:
 
 
 def _physical(raw: np.ndarray, signal) -> np.ndarray:
-    """raw bit field -> physical value: IEEE float, or (signed) integer * scale + offset."""
+    """raw bit field -> physical value: IEEE float, or (signed) integer * scale + offset.
+    Consumes ``raw`` (may reuse its memory)."""
     if signal.is_float:
         if signal.length == 32:
             with np.errstate(invalid="ignore"):  # signalling NaN payloads stay NaN
@@ -531,12 +545,22 @@ def _physical(raw: np.ndarray, signal) -> np.ndarray:
         else:
             value = raw.view(np.float64)
         return value * signal.scale + signal.offset if (signal.scale != 1 or signal.offset != 0) else value
-    value = _raw_to_signed(raw, signal.length) if signal.is_signed else raw
+    if signal.is_signed:
+        value = _raw_to_signed(raw, signal.length)
+    elif signal.length < 64:
+        value = raw.view(np.int64)  # fits: no copy
+    else:
+        value = raw
     if _is_integer_conversion(signal):
-        if signal.scale == 1 and signal.offset == 0:
-            return value if (signal.is_signed or signal.length == 64) else value.astype(np.int64)
-        return value.astype(np.int64) * np.int64(signal.scale) + np.int64(signal.offset)
-    return value.astype(np.float64) * float(signal.scale) + float(signal.offset)
+        if signal.scale != 1:
+            value *= np.int64(signal.scale)
+        if signal.offset != 0:
+            value += np.int64(signal.offset)
+        return value
+    out = np.multiply(value, float(signal.scale), dtype=np.float64)
+    if signal.offset != 0:
+        out += float(signal.offset)
+    return out
 
 
 def _selection_masks(message, raws: Mapping[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
@@ -571,32 +595,116 @@ def message_width(message) -> int:
     return min(CANFD_MAX_DLEN, max(8, int(message.length), last + 1))
 
 
-def decode_message_frames(message, data: np.ndarray, dlc: np.ndarray | None = None) -> dict[str, np.ndarray]:
+@njit(cache=True)
+def _decode_window_fields(le, be, shift, mask, sign, is_signed, big, is_int, iscale, ioffset,
+                          fscale, foffset, dest, out_i, out_f):  # pragma: no cover - compiled
+    """Fused extraction and scaling of the integer fields that fit one 64-bit word (the numpy
+    path _extract_raw + _physical in one pass per signal): raw = (word >> shift) & mask, two's
+    complement via (raw ^ s) - s, then raw * scale + offset (int64 or float64, in this order of
+    rounding, as cantools computes it)."""
+    n = le.shape[0]
+    for j in range(shift.shape[0]):
+        words = be if big[j] else le
+        sh = shift[j]
+        m = mask[j]
+        sb = sign[j]
+        d = dest[j]
+        for r in range(n):
+            raw = (words[r] >> sh) & m
+            if is_signed[j]:
+                v = np.int64(raw ^ sb) - np.int64(sb)
+            else:
+                v = np.int64(raw)
+            if is_int[j]:
+                out_i[d, r] = v * iscale[j] + ioffset[j]
+            else:
+                out_f[d, r] = v * fscale[j] + foffset[j]
+
+
+def _fused(signal, width: int) -> bool:
+    """Signals the fused kernel handles: integer fields inside one 64-bit word whose value fits
+    int64 (everything but IEEE floats, > 8-byte spans and unsigned 64-bit fields)."""
+    return (not signal.is_float and _window(signal, width) is not None
+            and (signal.is_signed or signal.length < 64))
+
+
+def _decode_fused(signals, words: _Words, width: int, n: int) -> dict[str, np.ndarray]:
+    k = len(signals)
+    shift = np.empty(k, np.uint64)
+    mask = np.empty(k, np.uint64)
+    sign = np.zeros(k, np.uint64)
+    is_signed = np.empty(k, np.bool_)
+    big = np.empty(k, np.bool_)
+    is_int = np.empty(k, np.bool_)
+    iscale = np.zeros(k, np.int64)
+    ioffset = np.zeros(k, np.int64)
+    fscale = np.zeros(k, np.float64)
+    foffset = np.zeros(k, np.float64)
+    dest = np.empty(k, np.int64)
+    n_int = n_float = 0
+    for j, s in enumerate(signals):
+        w0, shift[j] = _window(s, width)
+        if w0 != 0:
+            raise AssertionError("fused decode reads bytes 0..7 only")
+        mask[j] = _mask(s.length)
+        is_signed[j] = s.is_signed
+        if s.is_signed and s.length < 64:
+            sign[j] = np.uint64(1 << (s.length - 1))
+        big[j] = s.byte_order == "big_endian"
+        is_int[j] = _is_integer_conversion(s)
+        if is_int[j]:
+            iscale[j], ioffset[j], dest[j] = int(s.scale), int(s.offset), n_int
+            n_int += 1
+        else:
+            fscale[j], foffset[j], dest[j] = float(s.scale), float(s.offset), n_float
+            n_float += 1
+    le = words.get(0, False)
+    be = words.get(0, True) if big.any() else le
+    out_i = np.empty((n_int, n), np.int64)
+    out_f = np.empty((n_float, n), np.float64)
+    _decode_window_fields(le, be, shift, mask, sign, is_signed, big, is_int, iscale, ioffset,
+                          fscale, foffset, dest, out_i, out_f)
+    return {s.name: (out_i if is_int[j] else out_f)[dest[j]] for j, s in enumerate(signals)}
+
+
+def decode_message_frames(message, data: np.ndarray | None, dlc: np.ndarray | None = None,
+                          le0: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """All signals of one DBC message from the payloads of all its frames at once.
 
-    ``data`` is (N, >=8) uint8, ``dlc`` the frames' payload lengths (default: all of ``data``).
-    Returns ``{signal name: column}``: integer dtype for unscaled/integer-scaled signals
-    (value-table codes stay integers), float64 otherwise; multiplexed signals are float64 with NaN
-    where their multiplexer value does not select them, and so are signals the DBC places beyond
-    the message length, NaN in frames too short to hold them."""
-    n = data.shape[0]
-    width = max(8, min(CANFD_MAX_DLEN, data.shape[1]), message_width(message))
-    if data.shape[1] < width:
-        data = np.pad(data, ((0, 0), (0, width - data.shape[1])))
-    words = _Words(data)
-    raws = {s.name: _extract_raw(words, s) for s in message.signals}
+    ``data`` is (N, >=8) uint8, ``dlc`` the frames' payload lengths (default: all of ``data``);
+    ``le0`` optionally the frames' bytes 0..7 as little-endian uint64 words, which is all an
+    8-byte message needs (``data`` may then be None). Returns ``{signal name: column}``: int64
+    for unscaled/integer-scaled signals (value-table codes stay integers; uint64 for unsigned
+    64-bit fields), float64 otherwise; multiplexed signals are float64 with NaN where their
+    multiplexer value does not select them, and so are signals the DBC places beyond the message
+    length, NaN in frames too short to hold them."""
+    width = message_width(message)
+    if data is not None:
+        if data.shape[1] < width:
+            data = np.pad(data, ((0, 0), (0, width - data.shape[1])))
+        n = data.shape[0]
+    elif le0 is not None and width == 8:
+        n = le0.shape[0]
+    else:
+        raise ValueError("decode_message_frames needs data (or le0 for messages up to 8 bytes)")
+    words = _Words(data, le0)
+    # 8-byte messages (classic CAN): the fused kernel; otherwise numpy per signal
+    fused = [s for s in message.signals if width == 8 and _fused(s, width)]
+    values = _decode_fused(fused, words, width, n) if fused else {}
+    multiplexers = {s.multiplexer_signal for s in message.signals if s.multiplexer_signal}
+    raws = {s.name: _extract_raw(words, s, width) for s in message.signals
+            if s.name not in values or s.name in multiplexers}
     masks = _selection_masks(message, raws, n)
     out: dict[str, np.ndarray] = {}
     for s in message.signals:
-        value = _physical(raws[s.name], s)
+        value = values[s.name] if s.name in values else _physical(raws[s.name], s)
         sel = masks.get(s.name)
         last_byte = _byte_span(s)[1]
         if last_byte >= message.length:  # beyond the DBC length: only where the frame holds it
-            inside = (np.asarray(dlc) > last_byte) if dlc is not None else np.full(n, data.shape[1] > last_byte)
+            inside = (np.asarray(dlc) > last_byte) if dlc is not None else np.full(n, width > last_byte)
             sel = inside if sel is None else (sel & inside)
         if sel is not None:
-            value = value.astype(np.float64)
-            value[~sel] = np.nan
+            value = np.where(sel, value, np.nan)
         out[s.name] = value
     return out
 
@@ -631,23 +739,22 @@ def decode(db, frames: Frames, log: RunLog | None = None, source: str = "") -> d
         log.count("can.remote_frames", n_rtr)
         log.warning(STAGE, f"{where}{n_rtr} remote frames skipped", key="can.remote_frames")
 
-    key = frames.can_id.astype(np.int64) | (frames.is_extended.astype(np.int64) << 32)
-    key = np.where(special, -1, key)
-    order = np.argsort(key, kind="stable")
-    sorted_key = key[order]
-    bounds = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1], True])
-    messages = {(int(m.frame_id) | (int(bool(m.is_extended_frame)) << 32)): m for m in db.messages}
+    # message index of every frame (-1: unknown id, -2: error/remote), by table lookup
+    messages = list(db.messages)
+    index = _message_index(messages, frames)
+    index[special] = -2
+    counts = np.bincount(index + 2, minlength=len(messages) + 2)
+    order = np.argsort(index, kind="stable")  # radix sort on int16
+    bounds = np.r_[0, np.cumsum(counts)]
+    le0 = None
+    if any(message_width(m) == 8 for m in messages):
+        le0 = np.ascontiguousarray(frames.data[:, :8]).view("<u8").reshape(-1).astype(np.uint64)
     tables: dict[str, pd.DataFrame] = {}
-    unknown_frames, unknown_ids, short = 0, set(), {}
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        k = int(sorted_key[a])
-        if k < 0:
-            continue
-        idx = order[a:b]
-        message = messages.get(k)
-        if message is None:
-            unknown_frames += b - a
-            unknown_ids.add(k)
+    unknown_frames = int(counts[1])
+    short = {}
+    for k, message in enumerate(messages):
+        idx = order[bounds[k + 2]:bounds[k + 3]]
+        if idx.size == 0:
             continue
         full = frames.dlc[idx] >= message.length
         if not full.all():
@@ -662,11 +769,20 @@ def decode(db, frames: Frames, log: RunLog | None = None, source: str = "") -> d
                         f"{len(beyond)} signals beyond its length ({', '.join(beyond[:4])}"
                         f"{', ...' if len(beyond) > 4 else ''}): decoded where the frame holds "
                         "them, NaN elsewhere", key="can.signals_beyond_dbc_length")
-        signals = decode_message_frames(message, frames.data[idx, :width], frames.dlc[idx])
-        df = pd.DataFrame({"t": frames.t[idx], **signals})
+        if width == 8:
+            signals = decode_message_frames(message, None, frames.dlc[idx], le0=le0[idx])
+        else:
+            signals = decode_message_frames(message, frames.data[idx, :width], frames.dlc[idx])
+        # fresh columns owned by nobody else: no copy, no block consolidation
+        df = pd.DataFrame({"t": frames.t[idx], **signals}, copy=False)
         df.attrs.update(frame_id=int(message.frame_id), is_extended=bool(message.is_extended_frame),
                         units={s.name: (s.unit or "") for s in message.signals})
         tables[message.name] = df
+    unknown_ids = set()
+    if unknown_frames:
+        unk = index == -1
+        unknown_ids = set(np.unique(frames.can_id[unk].astype(np.int64)
+                                    | (frames.is_extended[unk].astype(np.int64) << 32)).tolist())
     if unknown_frames:
         log.count("can.unknown_id_frames", unknown_frames)
         ids = ", ".join(_format_id(k) for k in sorted(unknown_ids)[:8])
@@ -678,6 +794,28 @@ def decode(db, frames: Frames, log: RunLog | None = None, source: str = "") -> d
         log.warning(STAGE, f"{where}{count} frames of {name} shorter than its DBC length "
                     f"{db.get_message_by_name(name).length} bytes skipped", key="can.short_frames")
     return tables
+
+
+def _message_index(messages, frames: Frames) -> np.ndarray:
+    """Index into ``messages`` of each frame's (id, IDE) pair, -1 where the DBC has none (int16).
+    Standard ids through a 2048-entry table, extended ids through the few distinct ids present."""
+    dtype = np.int16 if len(messages) < 2**15 - 2 else np.int32
+    index = np.full(len(frames), -1, dtype)
+    std_table = np.full(CAN_SFF_MASK + 1, -1, dtype)
+    ext_ids: dict[int, int] = {}
+    for k, m in enumerate(messages):
+        if m.is_extended_frame:
+            ext_ids[int(m.frame_id)] = k
+        elif m.frame_id <= CAN_SFF_MASK:
+            std_table[m.frame_id] = k
+    ext = frames.is_extended
+    std = ~ext
+    index[std] = std_table[frames.can_id[std] & CAN_SFF_MASK]
+    if ext.any() and ext_ids:
+        ids, inverse = np.unique(frames.can_id[ext], return_inverse=True)
+        lookup = np.array([ext_ids.get(int(i), -1) for i in ids], dtype)
+        index[ext] = lookup[inverse]
+    return index
 
 
 def _format_id(key: int) -> str:

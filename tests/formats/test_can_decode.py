@@ -223,12 +223,12 @@ def test_short_unknown_error_remote_frames_are_counted_and_skipped(vw_pq):
 # --- synthetic DBC: CAN FD 64-byte payloads, Motorola/Intel, signed, floats, 64-bit, nested mux ----
 
 @st.composite
-def signal_layouts(draw):
-    """A random signal inside a 64-byte payload: byte order, start, length, sign, scale."""
+def signal_layouts(draw, nbytes=64):
+    """A random signal inside an ``nbytes`` payload: byte order, start, length, sign, scale."""
     big = draw(st.booleans())
     is_float = draw(st.integers(0, 9)) == 0
     length = draw(st.sampled_from([32, 64])) if is_float else draw(st.integers(1, 64))
-    first = draw(st.integers(0, 64 * 8 - length))          # network/LSB-first position
+    first = draw(st.integers(0, nbytes * 8 - length))      # network/LSB-first position
     if big:
         start = 8 * (first // 8) + 7 - first % 8             # DBC sawtooth MSB position
     else:
@@ -255,19 +255,30 @@ def dbc_text(layouts, length=64, frame_id=0x123) -> str:
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(layouts=st.lists(signal_layouts(), min_size=1, max_size=12), seed=st.integers(0, 2**32 - 1))
 def test_fd_64_byte_random_layouts_equal_cantools(layouts, seed):
-    db = can.load_dbc(dbc_text(layouts))
+    check_random_layouts(layouts, seed, 64)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(layouts=st.lists(signal_layouts(8), min_size=1, max_size=12), seed=st.integers(0, 2**32 - 1))
+def test_classic_8_byte_random_layouts_equal_cantools(layouts, seed):
+    """8-byte messages take the fused (numba) path: the same oracle must hold."""
+    check_random_layouts(layouts, seed, 8)
+
+
+def check_random_layouts(layouts, seed, nbytes):
+    db = can.load_dbc(dbc_text(layouts, length=nbytes))
     msg = db.messages[0]
     rng = np.random.default_rng(seed)
-    data = random_payloads(rng, 64, 64)
+    data = random_payloads(rng, 64, nbytes)
     frames = frames_for(msg, data)
-    frames.is_fd[:] = True
+    frames.is_fd[:] = nbytes > 8
     table = can.decode(db, frames, RunLog())["FdTest"]
     # random layouts overlap, which cantools cannot unpack in one message: one oracle per signal
     oracles = {s.name: single_signal_oracle(msg, s) for s in msg.signals}
     cols = {name: table[name].to_numpy() for name in oracles}
     for i in range(data.shape[0]):
         for s in msg.signals:
-            expected = oracles[s.name].decode(bytes(data[i]), decode_choices=False)[s.name]
+            expected = oracles[s.name].decode(bytes(data[i, :nbytes]), decode_choices=False)[s.name]
             ours = cols[s.name][i]
             if s.is_float:
                 np.testing.assert_equal(ours, expected)  # NaN == NaN, inf == inf, bit-exact
