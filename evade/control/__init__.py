@@ -1,0 +1,157 @@
+"""Chapter 5-6: path planning, disturbance estimation and LTV-MPC vehicle control.
+
+- :func:`run_open_loop` replays the control chain on a drive's estimates (control.parquet);
+- :func:`controllers` lists the controller variants ``evade simulate --controller NAME`` offers
+  (built by :func:`evade.closed_loop.make_controller`; this package never imports evade.sim).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+
+from evade.errors import DataError
+from evade.runlog import RunLog
+
+STAGE = "control"
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """A closed-loop controller variant."""
+
+    kind: str                 # "lateral" | "combined"
+    adaptive: bool            # steering-only: theta_Fy in the prediction model
+    chain: str                # "estimators": nav + VSE on simulated sensors; "truth": truth + noise
+    mu_factor: float = 1.0    # distortion of the controller's tyre model (ch. 6.2.2)
+    stiffness_factor: float = 1.0
+    description: str = ""
+
+
+def controllers() -> dict[str, ControllerSpec]:
+    """Registry of closed-loop controller variants (name -> spec)."""
+    specs = {
+        "lateral": ControllerSpec("lateral", False, "estimators", description=(
+            "steering-only LTV-MPC (Table 6.1) on the navigation filter and VSE")),
+        "lateral-adaptive": ControllerSpec("lateral", True, "estimators", description=(
+            "steering-only LTV-MPC using the VSE's theta_Fy (5.8)")),
+        "lateral-distorted": ControllerSpec("lateral", False, "estimators", 2.5, 1.5, description=(
+            "steering-only, controller model mu x2.5, c_alpha x1.5, theta_Fy = 1 (ch. 6.2.2, nominal)")),
+        "lateral-distorted-adaptive": ControllerSpec("lateral", True, "estimators", 2.5, 1.5, description=(
+            "steering-only, controller model mu x2.5, c_alpha x1.5, adaptive (ch. 6.2.2)")),
+        "combined": ControllerSpec("combined", False, "estimators", description=(
+            "steering/braking LTV-MPC (Table 6.2) with the velocity reference of ch. 6.3.1")),
+    }
+    for name in list(specs):
+        s = specs[name]
+        specs[name + "-truth"] = ControllerSpec(s.kind, s.adaptive, "truth", s.mu_factor, s.stiffness_factor,
+                                                s.description + "; fed by the simulator's truth + noise")
+    return specs
+
+
+def _window(nav: pd.DataFrame, commands: pd.DataFrame | None) -> tuple[float, float]:
+    """Manoeuvre window: where nav has m-frame coordinates (NaN before start), cut by the commands flag."""
+    if not {"t", "x_m", "y_m", "yaw_m"} <= set(nav.columns):
+        raise DataError("control: nav table lacks t, x_m, y_m, yaw_m (m-frame CG pose, ch. 3.7.1)")
+    ok = np.isfinite(nav["x_m"].to_numpy(float))
+    if not ok.any():
+        return math.nan, math.nan
+    t = nav["t"].to_numpy(float)[ok]
+    t0, t1 = float(t[0]), float(t[-1])
+    if commands is not None and "maneuver_active" in commands and len(commands):
+        act = commands["maneuver_active"].to_numpy(bool)
+        tc = commands["t"].to_numpy(float)
+        if act.any():
+            t1 = min(t1, float(tc[act][-1]))
+    return t0, t1
+
+
+def _interp(t_grid, t, values):
+    return np.interp(t_grid, t, values, left=np.nan, right=np.nan)
+
+
+def run_open_loop(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, vse: pd.DataFrame, profile,
+                  log: RunLog, progress: Callable[[float], None] | None = None,
+                  controller: str | None = None, backend: str | None = None) -> pd.DataFrame:
+    """Replay planner, disturbance estimator and MPC on the recorded estimates (control.parquet).
+
+    During the manoeuvre window the chain runs at the planner rate (ch. 6.1) on nav's x_m, y_m,
+    yaw_m, a_x_cg and the VSE's v_x, v_y, yaw_rate, theta_fy, with the CAN steering angle of
+    ``tables["vehicle"]``. Where the drive recorded commands, ``recorded_steer_angle_ref`` and
+    ``recorded_accel_ref`` are added for comparison with the recomputed ones.
+    """
+    from evade.control.chain import ControlChain, Estimates
+
+    commands = tables.get("commands")
+    t0, t1 = _window(nav, commands)
+    chain = ControlChain(profile, controller=controller, backend=backend, log=log)
+    if not np.isfinite(t0):
+        log.warning(STAGE, "no manoeuvre in the drive (nav has no m-frame coordinates): control not run",
+                    key="control_no_maneuver")
+        return pd.DataFrame({"t": pd.Series(dtype=float)})
+    missing = [c for c in ("t", "v_x", "v_y", "yaw_rate") if c not in vse.columns]
+    if missing:
+        raise DataError(f"control: vse table lacks {', '.join(missing)}")
+    veh = tables.get("vehicle")
+    if veh is None or "steer_angle" not in veh:
+        raise DataError("control: no vehicle.steer_angle in the drive (the MPC state delta, 5.12)")
+    ts = chain.sample_time_s
+    grid = np.arange(t0, t1 + 1e-9, ts)
+    tn = nav["t"].to_numpy(float)
+    yaw = nav["yaw_m"].to_numpy(float)
+    fin = np.isfinite(yaw)
+    yaw_u = np.full_like(yaw, np.nan)
+    yaw_u[fin] = np.unwrap(yaw[fin])
+    cols = {
+        "x_m": _interp(grid, tn, nav["x_m"].to_numpy(float)),
+        "y_m": _interp(grid, tn, nav["y_m"].to_numpy(float)),
+        "yaw_m": _interp(grid, tn, yaw_u),
+        "a_x": (_interp(grid, tn, nav["a_x_cg"].to_numpy(float)) if "a_x_cg" in nav else np.zeros(grid.size)),
+    }
+    tv = vse["t"].to_numpy(float)
+    for c in ("v_x", "v_y", "yaw_rate"):
+        cols[c] = _interp(grid, tv, vse[c].to_numpy(float))
+    theta = (_interp(grid, tv, vse["theta_fy"].to_numpy(float)) if "theta_fy" in vse else np.ones(grid.size))
+    cols["theta_fy"] = np.where(np.isfinite(theta), theta, 1.0)
+    cols["steer_angle"] = _interp(grid, veh["t"].to_numpy(float), veh["steer_angle"].to_numpy(float))
+    rows = []
+    started = False
+    n_skipped = 0
+    for k, t in enumerate(grid):
+        vals = {c: float(v[k]) for c, v in cols.items()}
+        if not all(math.isfinite(vals[c]) for c in ("x_m", "y_m", "yaw_m", "v_x", "v_y", "yaw_rate", "steer_angle")):
+            n_skipped += 1
+            continue
+        est = Estimates(float(t), **vals)
+        if not started:
+            chain.start(est)
+            started = True
+        row = chain.step(est)
+        if row is not None:
+            rows.append(row)
+        elif chain.finished:
+            break
+        if progress is not None and k % 50 == 0:
+            progress(k / max(grid.size, 1))
+    if n_skipped:
+        log.count("control.skipped_samples", n_skipped)
+        log.warning(STAGE, f"{n_skipped} planner steps skipped: estimates missing (NaN)", key="control_skipped")
+    df = pd.DataFrame(rows)
+    if len(df) and commands is not None and len(commands):
+        tc = commands["t"].to_numpy(float)
+        idx = np.searchsorted(tc, df["t"].to_numpy(float), side="right") - 1
+        valid = idx >= 0
+        for c in ("steer_angle_ref", "accel_ref"):
+            if c in commands:
+                rec = np.full(len(df), np.nan)
+                rec[valid] = commands[c].to_numpy(float)[idx[valid]]
+                df["recorded_" + c] = rec
+    if progress is not None:
+        progress(1.0)
+    if chain.n_failures:
+        log.warning(STAGE, f"{chain.n_failures} QP failures (shifted previous plan applied)", key="qp_failures")
+    return df

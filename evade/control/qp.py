@@ -156,7 +156,7 @@ class OsqpSolver:
             self._prob.update(q=qp.f, l=lo, u=up, Px=qp.h[rp, cp], Ax=full_a[ra, ca])
             if warm is not None and self.warm_start_enabled:
                 self._prob.warm_start(x=warm)
-        res = self._prob.solve()
+        res = self._prob.solve(raise_error=False)
         ms = (time.perf_counter() - t0) * 1e3
         info = res.info
         ok = info.status_val in (1, 2)   # solved, solved inaccurate

@@ -1,0 +1,129 @@
+import numpy as np
+import pytest
+
+from evade.control.combined import (combined_model_from_profile, combined_rhs, ellipse_reduction,
+                                    longitudinal_axle_forces)
+from evade.control.lateral import lateral_model_from_profile, lateral_rhs
+from evade.control.slip_limits import (magic_formula_normalised, magic_formula_slope, slip_angle_limits,
+                                       xi_alpha_bound)
+from evade.profile import defaults
+
+P = defaults()
+
+
+def fd_jacobians(fn, x, u, z, model, h=1e-6):
+    n, m = x.size, u.size
+    a = np.zeros((n, n))
+    b = np.zeros((n, m))
+    for i in range(n):
+        d = np.zeros(n)
+        d[i] = h
+        a[:, i] = (fn(x + d, u, z, model)[0] - fn(x - d, u, z, model)[0]) / (2 * h)
+    for i in range(m):
+        d = np.zeros(m)
+        d[i] = h
+        b[:, i] = (fn(x, u + d, z, model)[0] - fn(x, u - d, z, model)[0]) / (2 * h)
+    e = (fn(x, u, z + h, model)[0] - fn(x, u, z - h, model)[0]) / (2 * h)
+    return a, b, e
+
+
+LAT_POINTS = [
+    np.array([15.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+    np.array([15.0, 0.4, 0.3, 0.05, 0.05, 0.2, 0.01]),
+    np.array([14.0, -0.8, -0.5, -0.09, -0.1, -0.4, -0.05]),   # beyond the front peak slip
+    np.array([10.0, 1.2, 0.6, 0.2, 0.3, 1.0, 0.1]),
+]
+
+
+@pytest.mark.parametrize("x", LAT_POINTS)
+@pytest.mark.parametrize("theta", [1.0, 0.6])
+def test_lateral_jacobians_match_finite_differences(x, theta):
+    model = lateral_model_from_profile(P)
+    u, z = np.array([0.07]), 0.02
+    fn = lambda xx, uu, zz, mm: lateral_rhs(xx, uu, zz, mm, theta)
+    f, a, b, e = fn(x, u, z, model)
+    an, bn, en = fd_jacobians(fn, x, u, z, model)
+    np.testing.assert_allclose(a, an, atol=1e-6 * max(1, np.abs(a).max()))
+    np.testing.assert_allclose(b, bn, atol=1e-7)
+    np.testing.assert_allclose(e, en, atol=1e-6)
+
+
+COMB_POINTS = [
+    np.array([20.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+    np.array([18.0, 0.4, 0.3, 0.05, -5.0, 0.05, 0.2, 0.01]),
+    np.array([15.0, -0.5, -0.4, -0.08, -3.0, -0.1, -0.3, 0.02]),
+    np.array([16.0, 0.3, 0.2, 0.04, -11.0, 0.02, 0.1, 0.0]),   # |F_x| beyond mu F_z (5.36 branch)
+]
+
+
+@pytest.mark.parametrize("x", COMB_POINTS)
+def test_combined_jacobians_match_finite_differences(x):
+    model = combined_model_from_profile(P)
+    u, z = np.array([0.07, -4.0]), -0.015
+    f, a, b, e = combined_rhs(x, u, z, model)
+    an, bn, en = fd_jacobians(combined_rhs, x, u, z, model)
+    np.testing.assert_allclose(a, an, atol=1e-6 * max(1, np.abs(a).max()))
+    np.testing.assert_allclose(b, bn, atol=1e-7)
+    np.testing.assert_allclose(e, en, atol=1e-6)
+
+
+def test_combined_reduces_to_lateral_without_braking():
+    lat, comb = lateral_model_from_profile(P), combined_model_from_profile(P)
+    xl = np.array([15.0, 0.4, 0.3, 0.05, 0.05, 0.2, 0.01])
+    xc = np.insert(xl, 4, 0.0)
+    fl = lateral_rhs(xl, np.array([0.07]), 0.02, lat)[0]
+    fc = combined_rhs(xc, np.array([0.07, 0.0]), 0.02, comb)[0]
+    np.testing.assert_allclose(np.delete(fc, 4), fl, rtol=1e-12, atol=1e-12)
+
+
+def test_brake_forces_reproduce_deceleration():
+    # (5.28): m a_x,br = F_x,f cos(delta) + F_x,r, with the ideal distribution (5.29), (5.32)
+    m, i_br = 2098.0, 1.36 / 2.71
+    for delta in (0.0, 0.1, -0.2):
+        fxf, fxr, *_ = longitudinal_axle_forces(-6.0, delta, m, i_br)
+        assert fxf * np.cos(delta) + fxr == pytest.approx(m * -6.0, rel=1e-12)
+        assert fxf / (fxf + fxr) == pytest.approx(i_br, rel=1e-12)
+    red, _ = ellipse_reduction(2.0e4, 1.0e4, 1.05)   # beyond the limit: ratio 1/xi
+    assert red == pytest.approx(np.sqrt(1 - 1 / 1.05 ** 2))
+
+
+def test_magic_formula_peak_and_slope():
+    model = lateral_model_from_profile(P)
+    tyre = model.tyre_front
+    a = np.linspace(0.0, 0.3, 30001)
+    f = magic_formula_normalised(a, tyre)
+    assert a[np.argmax(f)] == pytest.approx(P["tyre"]["alpha_max_rad"], abs=2e-5)
+    assert f.max() == pytest.approx(1.0, abs=1e-9)
+    # slope at the origin times mu F_z is the axle cornering stiffness (2.23), (2.24)
+    k0 = model.peak_force_front() * magic_formula_slope(0.0, tyre)
+    assert k0 == pytest.approx(2 * P["tyre"]["cornering_stiffness_front_npr"], rel=1e-12)
+
+
+def test_slip_limits_regions():
+    model = lateral_model_from_profile(P)
+    tyre, fmax = model.tyre_front, model.peak_force_front()
+    xi = 0.95
+    # at the origin the tangent is the cornering stiffness: alpha_LIN = mu F_z / c_alpha (5.55)
+    lo, hi = slip_angle_limits(0.0, fmax, tyre, xi)
+    assert hi == pytest.approx(fmax / (2 * P["tyre"]["cornering_stiffness_front_npr"]), rel=1e-12)
+    assert lo == pytest.approx(-hi, rel=1e-12)
+    # near the peak the tangent is flat: xi alpha_PMF wins (5.53)
+    lo, hi = slip_angle_limits(0.12, fmax, tyre, xi)
+    assert lo == pytest.approx(-xi * tyre.alpha_peak)
+    assert hi == pytest.approx(xi * tyre.alpha_peak)
+    # unstable region (5.56)
+    assert slip_angle_limits(0.2, fmax, tyre, xi) == (pytest.approx(-xi * tyre.alpha_peak),
+                                                      pytest.approx(xi * tyre.alpha_peak))
+
+
+def test_xi_alpha_bound_makes_c_delta_vanish():
+    model = lateral_model_from_profile(P)
+    tyre = model.tyre_front
+    dmax = P["mpc"]["lateral"]["steer_max_rad"]
+    xi = xi_alpha_bound(tyre, dmax)
+    a0 = xi * tyre.alpha_peak
+    c = magic_formula_slope(a0, tyre) * np.cos(dmax) - magic_formula_normalised(a0, tyre) * np.sin(dmax)
+    assert abs(c) < 1e-9                      # (E.2)
+    assert 0.5 < xi < 1.0
+    below = 0.99 * a0
+    assert magic_formula_slope(below, tyre) * np.cos(dmax) - magic_formula_normalised(below, tyre) * np.sin(dmax) > 0
