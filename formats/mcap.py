@@ -26,8 +26,9 @@ import json
 import os
 import struct
 import zlib
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
@@ -228,7 +229,7 @@ class DriveReader:
         self._last: dict[int, int] = {}
         self._attachment_info: list[AttachmentInfo] = []
         self._metadata: dict[str, dict[str, str]] | None = None
-        self._attachments: dict[str, bytes] | None = None
+        self._attachments: Attachments | None = None
         self._converters: dict[int, Any] = {}
         self._load_summary()
 
@@ -392,7 +393,9 @@ class DriveReader:
     def _select(messages: list[tuple[int, int, bytes]], wanted: set[int] | None) -> list[tuple[int, int, bytes]]:
         if wanted is not None:
             messages = [m for m in messages if m[0] in wanted]
-        messages.sort(key=lambda m: m[1])  # stable: equal times keep file order
+        times = [m[1] for m in messages]
+        if any(b < a for a, b in zip(times, times[1:])):
+            messages.sort(key=lambda m: m[1])  # stable: equal times keep file order
         return messages
 
     # ---------------------------------------------------------------- public properties
@@ -461,20 +464,15 @@ class DriveReader:
         return list(self._attachment_info)
 
     @property
-    def attachments(self) -> dict[str, bytes]:
-        """All attachments by name (read once, on first access)."""
+    def attachments(self) -> "Attachments":
+        """All attachments by name: a read-only mapping that reads each one from the file when it
+        is first looked up (a drive's truth.parquet can be large)."""
         if self._attachments is None:
-            out: dict[str, bytes] = {}
-            with open(self.path, "rb") as f:
-                for info in self.attachment_info:
-                    rec = self._record_at(f, info.offset, Opcode.ATTACHMENT, Attachment)
-                    if rec is not None:
-                        out[rec.name] = rec.data
-            self._attachments = out
-        return dict(self._attachments)
+            self._attachments = Attachments(self)
+        return self._attachments
 
     def read_attachment(self, name: str) -> bytes:
-        for info in self.attachment_info:
+        for info in reversed(self.attachment_info):  # a repeated name: the last one wins
             if info.name == name:
                 with open(self.path, "rb") as f:
                     rec = self._record_at(f, info.offset, Opcode.ATTACHMENT, Attachment)
@@ -634,6 +632,34 @@ class DriveReader:
             first.setdefault(cid, lt)
             last[cid] = lt
         return {cid: (first[cid], last[cid]) for cid in first}
+
+
+class Attachments(Mapping):
+    """Read-only name -> bytes view of a drive's attachments, read on first access of each."""
+
+    def __init__(self, reader: DriveReader) -> None:
+        self._reader = reader
+        self._names = list(dict.fromkeys(a.name for a in reader.attachment_info))
+        self._cache: dict[str, bytes] = {}
+
+    def __getitem__(self, name: str) -> bytes:
+        if name not in self._cache:
+            if name not in self._names:
+                raise KeyError(name)
+            self._cache[name] = self._reader.read_attachment(name)
+        return self._cache[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._names)
+
+    def __len__(self) -> int:
+        return len(self._names)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._names
+
+    def __repr__(self) -> str:
+        return f"Attachments({self._names})"
 
 
 def summary(path: str | os.PathLike) -> dict[str, Any]:
