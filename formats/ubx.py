@@ -490,8 +490,7 @@ def _as_chunks(chunks) -> Iterator[tuple[float, bytes]]:
     if isinstance(chunks, (bytes, bytearray, memoryview)):
         yield (math.nan, bytes(chunks))
         return
-    for t, data in chunks:
-        yield (float(t), data)
+    yield from chunks
 
 
 def decode_ubx(chunks: Iterable[tuple[float, bytes]] | bytes, *, max_payload: int = MAX_PAYLOAD,
@@ -503,7 +502,7 @@ def decode_ubx(chunks: Iterable[tuple[float, bytes]] | bytes, *, max_payload: in
     """
     col = _Collector()
     chunk_end: list[int] = []     # global exclusive end offset of each chunk
-    chunk_t: list[float] = []
+    chunk_t: list[float] = []      # t_log of each chunk (converted to float64 at the end)
     pending: list[bytes] = []
     pending_n = 0
     carry = np.zeros(0, np.uint8)
@@ -541,13 +540,21 @@ def decode_ubx(chunks: Iterable[tuple[float, bytes]] | bytes, *, max_payload: in
 
     tail_bytes = 0
     for t, data in _as_chunks(chunks):
-        data = bytes(data)
-        if not data:
+        if type(data) is not bytes:      # a caller's reused bytearray/memoryview: keep a copy
+            data = bytes(data)
+        size = len(data)
+        if not size:
             continue
-        total += len(data)
+        total += size
         chunk_end.append(total)
         chunk_t.append(t)
-        for a in range(0, len(data), block_bytes):   # a huge chunk is scanned in blocks too
+        if size < block_bytes:
+            pending.append(data)
+            pending_n += size
+            if pending_n >= block_bytes:
+                scan(final=False)
+            continue
+        for a in range(0, size, block_bytes):   # a huge chunk is scanned in blocks too
             piece = data[a:a + block_bytes]
             pending.append(piece)
             pending_n += len(piece)
