@@ -648,7 +648,7 @@ def align_to(t_grid: np.ndarray, t_src: np.ndarray, values: np.ndarray, max_gap_
     inside |= (j == ts.size) & (t_grid == ts[-1])
     jj = np.clip(j, 1, ts.size - 1)
     t0, t1 = ts[jj - 1], ts[jj]
-    gap_ok = (t1 - t0) <= max_gap_s
+    gap_ok = ((t1 - t0) <= max_gap_s) | (t_grid == t0)      # a sample exactly on the grid is kept
     w = np.where(t1 > t0, (t_grid - t0) / np.where(t1 > t0, t1 - t0, 1.0), 0.0)
     val = vs[jj - 1] + w * (vs[jj] - vs[jj - 1])
     ok = inside & gap_ok
