@@ -307,6 +307,15 @@ def gps_minutes(nav: np.ndarray, ms: np.ndarray, timed: np.ndarray, anchor_minut
 # decoder
 
 
+def _gather_packets(buf: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """(n, 72) uint8 packets at ``starts``, gathered column by column: an (n, 72) index array
+    would cost 8 bytes per byte of a one-hour drive's NCOM (about 200 MB for 360 k packets)."""
+    pk = np.empty((starts.size, PACKET_LENGTH), np.uint8)
+    for j in range(PACKET_LENGTH):
+        pk[:, j] = buf[starts + j]
+    return pk
+
+
 def decode_ncom(chunks: Iterable[tuple[float, bytes]]) -> NcomResult:
     """Decode NCOM chunks ``(t_log_s, bytes)`` (any split, any packet rate) into the reference table.
 
@@ -315,7 +324,7 @@ def decode_ncom(chunks: Iterable[tuple[float, bytes]]) -> NcomResult:
     buf, chunk_end, chunk_t = _concat_chunks(chunks)
     starts, full, problems = _frame(buf)
     n = starts.size
-    pk = buf[starts[:, None] + np.arange(PACKET_LENGTH)] if n else np.zeros((0, PACKET_LENGTH), np.uint8)
+    pk = _gather_packets(buf, starts)
     # a packet is available at the logger when its last byte has arrived
     ci = np.searchsorted(chunk_end, starts + PACKET_LENGTH - 1, side="right")
     t_log = chunk_t[np.minimum(ci, max(chunk_t.size - 1, 0))] if n else np.empty(0)
