@@ -1,0 +1,209 @@
+"""The closed loop: the simulator's plant driven by the control chain (ch. 6 in simulation).
+
+This runner is the only place that knows both sides: it is handed a scenario (``evade.sim``) and
+builds a controller object for ``evade.sim.simulate(scen, seed, controller=...)`` around
+:class:`evade.control.chain.ControlChain`; neither package imports the other.
+
+Chains
+- ``*-truth`` variants: the chain is fed by the simulated OxTS RT3003 reference (the simulator's
+  truth plus the reference sensor's noise, at the OxTS measurement point, transformed to CG and
+  the m-frame with :func:`evade.nav.reference_m_frame`), in place of navigation filter and VSE.
+  This mirrors the thesis' "OxTS-based" runs (ch. 6.2.1.2, 6.3.3), except that v_x, v_y and the
+  yaw rate also come from the OxTS. theta_Fy for the adaptive variant is then the surrogate
+  :func:`theta_fy_surrogate` (measured / predicted lateral force, low-passed), not the VSE's.
+- the other variants need the streaming navigation filter and VSE (``evade.nav.NavigationFilter``
+  and a VSE stream API); until both exist :func:`make_controller` says so.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from evade.control import ControllerSpec, controllers
+from evade.control.chain import ControlChain, Estimates
+from evade.control.lateral import lateral_axle_forces, lateral_model_from_profile
+from evade.control.path import plan
+from evade.errors import ConfigError
+from evade.runlog import RunLog
+
+
+def _profile_of(scen: Any, profile=None):
+    if profile is not None:
+        return profile
+    prof = getattr(scen, "profile", None)
+    if prof is not None and hasattr(prof, "data"):
+        return prof
+    from evade.profile import defaults
+    return defaults()
+
+
+def theta_fy_surrogate(a_y_meas: float, x: np.ndarray, model, mass_kg: float) -> float | None:
+    """theta_Fy with which the nominal model's lateral force matches the measured one:
+    m a_y / (F_y,f cos(delta) + F_y,r) (cf. (5.8), (4.x)); None where the force is too small."""
+    fyf, fyr = lateral_axle_forces(x, model, 1.0)
+    f_model = fyf * math.cos(x[3]) + fyr
+    if abs(f_model) < 1.0 * mass_kg:      # |a_y| < 1 m/s^2: not observable, hold
+        return None
+    return float(np.clip(mass_kg * a_y_meas / f_model, 0.2, 1.5))
+
+
+@dataclass
+class TruthChainController:
+    """Controller protocol object of evade.sim: (t_log, sensor batch) -> (delta_ref, a_x,ref, active)."""
+
+    profile: Any
+    spec: ControllerSpec
+    backend: str | None = None
+    theta_time_constant_s: float = 0.3
+    log: RunLog = field(default_factory=RunLog)
+
+    def __post_init__(self) -> None:
+        model = lateral_model_from_profile(self.profile, self.spec.mu_factor, self.spec.stiffness_factor)
+        self.chain = ControlChain(self.profile, self.spec.kind, backend=self.backend, adaptive=self.spec.adaptive,
+                                  log=self.log, lateral_model=model)
+        self.model = model
+        self.sample_time_s = self.chain.sample_time_s
+        sig = self.profile["signals"].get("steer_angle", {})
+        self._lut = (np.asarray(sig.get("lut_in", []), float), np.asarray(sig.get("lut_out", []), float))
+        self.t0: float | None = None
+        self._origin: pd.DataFrame | None = None
+        self._ref_tail: pd.DataFrame | None = None
+        self.steer_angle = 0.0
+        self.theta_fy = 1.0
+        self.rows: list[dict] = []
+        self.out = (0.0, 0.0, False)
+
+    def _steer_angle(self, vehicle: pd.DataFrame | None) -> None:
+        if vehicle is None or len(vehicle) == 0:
+            return
+        if "steer_angle" in vehicle:
+            self.steer_angle = float(vehicle["steer_angle"].iloc[-1])
+            return
+        bevel = math.radians(float(vehicle["steer_bevel_deg"].iloc[-1]))
+        lut_in, lut_out = self._lut
+        self.steer_angle = float(np.interp(bevel, lut_in, lut_out)) if lut_in.size >= 2 else bevel
+
+    def _trigger_time(self, trig: pd.DataFrame | None) -> float | None:
+        if trig is None or len(trig) == 0:
+            return None
+        on = trig["maneuver_trigger"].to_numpy(bool)
+        return float(trig["t"].to_numpy(float)[on][0]) if on.any() else None
+
+    def step(self, t_log: float, batch: dict[str, pd.DataFrame]) -> tuple[float, float, bool]:
+        self._steer_angle(batch.get("vehicle"))
+        ref = batch.get("reference")
+        if self.chain.finished:
+            return 0.0, 0.0, False
+        if self.t0 is None:
+            t_trig = self._trigger_time(batch.get("trigger"))
+            if t_trig is None or ref is None or len(ref) == 0:
+                return 0.0, 0.0, False
+            after = ref[ref["t"] >= t_trig]
+            if len(after) == 0:
+                return 0.0, 0.0, False
+            self.t0 = float(after["t"].iloc[0])
+            self._origin = after.iloc[:1]
+        if ref is None or len(ref) == 0:
+            return self.out
+        from evade.nav import reference_m_frame
+        rows = ref[ref["t"] >= self.t0]
+        if len(rows) == 0:
+            return self.out
+        mf = reference_m_frame(pd.concat([self._origin, rows], ignore_index=True), self.t0, self.profile)
+        last = mf.iloc[-1]
+        raw = rows.iloc[-1]
+        psi = float(last["yaw"])
+        vn, ve = float(last["vel_n_cg"]), float(last["vel_e_cg"])
+        v_x = vn * math.cos(psi) + ve * math.sin(psi)
+        v_y = vn * math.sin(psi) - ve * math.cos(psi)      # FLU: positive to the left
+        yaw_rate = -float(raw["w_z"])                      # FRD -> FLU (4.3)
+        a_x = float(raw["f_x"])
+        a_y = -float(raw["f_y"])
+        x = np.array([v_x, v_y, yaw_rate, self.steer_angle, 0.0, 0.0, 0.0])
+        if self.spec.adaptive:
+            th = theta_fy_surrogate(a_y, x, self.model, self.model.mass_kg)
+            if th is not None:
+                k = self.sample_time_s / (self.theta_time_constant_s + self.sample_time_s)
+                self.theta_fy += k * (th - self.theta_fy)
+        est = Estimates(float(last["t"]), float(last["x_m"]), float(last["y_m"]), float(last["yaw_m"]),
+                        v_x, v_y, yaw_rate, self.steer_angle, self.theta_fy, a_x)
+        if not self.chain.active and not self.chain.finished:
+            self.chain.start(est)
+        row = self.chain.step(est)
+        if row is not None:
+            row["t_log"] = t_log
+            self.rows.append(row)
+            self.out = (row["steer_angle_ref"], row["accel_ref"], True)
+        elif not self.chain.active:
+            self.out = (0.0, 0.0, False)
+        # steering/braking: between controller steps the last command is held (ZOH)
+        return self.out
+
+    def table(self) -> pd.DataFrame:
+        return pd.DataFrame(self.rows)
+
+
+def make_controller(name: str, scen: Any = None, seed: int = 0, profile=None, backend: str | None = None):
+    """The controller object for ``evade simulate --controller NAME`` (names: evade.control.controllers())."""
+    specs = controllers()
+    if name not in specs:
+        raise ConfigError(f"--controller {name}: unknown; choose one of {', '.join(specs)}")
+    spec = specs[name]
+    prof = _profile_of(scen, profile)
+    if spec.chain == "truth":
+        return TruthChainController(prof, spec, backend=backend)
+    import evade.nav as nav
+    if not hasattr(nav, "NavigationFilter"):
+        raise ConfigError(f"--controller {name}: the estimator chain needs the streaming navigation filter "
+                          f"(evade.nav.NavigationFilter), not available yet; use --controller {name}-truth")
+    raise ConfigError(f"--controller {name}: the streaming VSE is not available yet; use --controller {name}-truth")
+
+
+def run(scenario: Any, controller: str | Any, seed: int = 0, profile=None, backend: str | None = None):
+    """Simulate ``scenario`` closed-loop -> (SimOutput, control table of the chain)."""
+    from evade.sim import simulate
+    ctl = make_controller(controller, scenario, seed, profile, backend) if isinstance(controller, str) else controller
+    out = simulate(scenario, seed=seed, controller=ctl)
+    return out, ctl.table()
+
+
+def closed_loop_metrics(out, control: pd.DataFrame, profile, speed_reference: bool = False) -> dict[str, float]:
+    """Path-following figures of Table 6.3 against the simulator's truth over the controller's window."""
+    from evade.control.path import path_from_profile
+    from evade.control.speed_profile import SpeedProfile
+    from evade.nav import truth_m_frame
+    if len(control) == 0:
+        return {"n": 0}
+    t0, t1 = float(control["t"].iloc[0]), float(control["t"].iloc[-1])
+    truth = out.truth
+    tm = truth_m_frame(truth, t0, profile)
+    win = (tm["t"] >= t0) & (tm["t"] <= t1)
+    path = path_from_profile(profile)
+    dy = np.array([plan(path, r.x_m, r.y_m, r.yaw_m, 15.0, 0.02, 1).dy
+                   for r in tm.loc[win, ["x_m", "y_m", "yaw_m"]].itertuples()])
+    tw = truth[(truth["t"] >= t0) & (truth["t"] <= t1)]
+    alpha_f = 0.5 * (tw["alpha_fl"] + tw["alpha_fr"]).abs()
+    alpha_r = 0.5 * (tw["alpha_rl"] + tw["alpha_rr"]).abs()
+    res = {
+        "n": int(win.sum()), "t0": t0, "t1": t1,
+        "dy_max_m": float(np.abs(dy).max()), "dy_rmse_m": float(np.sqrt(np.mean(dy ** 2))),
+        "a_y_peak_mps2": float(tw["a_y"].abs().max()),
+        "a_h_peak_mps2": float(np.hypot(tw["a_x"], tw["a_y"]).max()),
+        "alpha_front_max_rad": float(alpha_f.max()), "alpha_rear_max_rad": float(alpha_r.max()),
+        "alpha_limit_rad": float(profile["tyre"]["alpha_max_rad"]),
+        "qp_failures": int(control["failed"].sum()), "solve_ms_median": float(control["solve_ms"].median()),
+        "step_ms_median": float(control["step_ms"].median()), "step_ms_p99": float(control["step_ms"].quantile(0.99)),
+        "dy_est_max_m": float(control["dy"].abs().max()),
+    }
+    if speed_reference:
+        v0 = float(np.hypot(tw["v_x"].iloc[0], tw["v_y"].iloc[0]))
+        sp = SpeedProfile.from_profile(profile, v0)
+        v = np.hypot(tw["v_x"], tw["v_y"]).to_numpy()
+        ev = v - sp.reference(tw["t"].to_numpy() - t0)
+        res.update(v_err_max_mps=float(np.abs(ev).max()), v_rmse_mps=float(np.sqrt(np.mean(ev ** 2))))
+    return res
