@@ -596,29 +596,14 @@ def message_width(message) -> int:
 
 
 @njit(cache=True)
-def _decode_window_fields(le, be, shift, mask, sign, is_signed, big, is_int, iscale, ioffset,
-                          fscale, foffset, dest, out_i, out_f):  # pragma: no cover - compiled
-    """Fused extraction and scaling of the integer fields that fit one 64-bit word (the numpy
-    path _extract_raw + _physical in one pass per signal): raw = (word >> shift) & mask, two's
-    complement via (raw ^ s) - s, then raw * scale + offset (int64 or float64, in this order of
-    rounding, as cantools computes it)."""
-    n = le.shape[0]
-    for j in range(shift.shape[0]):
-        words = be if big[j] else le
-        sh = shift[j]
-        m = mask[j]
-        sb = sign[j]
-        d = dest[j]
-        for r in range(n):
-            raw = (words[r] >> sh) & m
-            if is_signed[j]:
-                v = np.int64(raw ^ sb) - np.int64(sb)
-            else:
-                v = np.int64(raw)
-            if is_int[j]:
-                out_i[d, r] = v * iscale[j] + ioffset[j]
-            else:
-                out_f[d, r] = v * fscale[j] + foffset[j]
+def _scaled_field(words, shift, mask, sign, scale, offset, out):  # pragma: no cover - compiled
+    """One integer field of every frame in one pass: raw = (word >> shift) & mask, two's
+    complement (raw ^ sign) - sign (sign = 2**(length-1), or 0 for unsigned and 64-bit fields),
+    then raw * scale + offset (the order of rounding of cantools). ``out`` int64 or float64;
+    the numpy equivalent is _extract_raw + _physical."""
+    s = np.int64(sign)
+    for r in range(words.shape[0]):
+        out[r] = (np.int64(((words[r] >> shift) & mask) ^ sign) - s) * scale + offset
 
 
 def _fused(signal, width: int) -> bool:
@@ -628,43 +613,19 @@ def _fused(signal, width: int) -> bool:
             and (signal.is_signed or signal.length < 64))
 
 
-def _decode_fused(signals, words: _Words, width: int, n: int) -> dict[str, np.ndarray]:
-    k = len(signals)
-    shift = np.empty(k, np.uint64)
-    mask = np.empty(k, np.uint64)
-    sign = np.zeros(k, np.uint64)
-    is_signed = np.empty(k, np.bool_)
-    big = np.empty(k, np.bool_)
-    is_int = np.empty(k, np.bool_)
-    iscale = np.zeros(k, np.int64)
-    ioffset = np.zeros(k, np.int64)
-    fscale = np.zeros(k, np.float64)
-    foffset = np.zeros(k, np.float64)
-    dest = np.empty(k, np.int64)
-    n_int = n_float = 0
-    for j, s in enumerate(signals):
-        w0, shift[j] = _window(s, width)
-        if w0 != 0:
-            raise AssertionError("fused decode reads bytes 0..7 only")
-        mask[j] = _mask(s.length)
-        is_signed[j] = s.is_signed
-        if s.is_signed and s.length < 64:
-            sign[j] = np.uint64(1 << (s.length - 1))
-        big[j] = s.byte_order == "big_endian"
-        is_int[j] = _is_integer_conversion(s)
-        if is_int[j]:
-            iscale[j], ioffset[j], dest[j] = int(s.scale), int(s.offset), n_int
-            n_int += 1
-        else:
-            fscale[j], foffset[j], dest[j] = float(s.scale), float(s.offset), n_float
-            n_float += 1
-    le = words.get(0, False)
-    be = words.get(0, True) if big.any() else le
-    out_i = np.empty((n_int, n), np.int64)
-    out_f = np.empty((n_float, n), np.float64)
-    _decode_window_fields(le, be, shift, mask, sign, is_signed, big, is_int, iscale, ioffset,
-                          fscale, foffset, dest, out_i, out_f)
-    return {s.name: (out_i if is_int[j] else out_f)[dest[j]] for j, s in enumerate(signals)}
+def _decode_fused(signal, words: _Words, width: int) -> np.ndarray:
+    start, shift = _window(signal, width)
+    word = words.get(start, signal.byte_order == "big_endian")
+    sign = 1 << (signal.length - 1) if (signal.is_signed and signal.length < 64) else 0
+    if _is_integer_conversion(signal):
+        out = np.empty(word.shape[0], np.int64)
+        _scaled_field(word, np.uint64(shift), _mask(signal.length), np.uint64(sign),
+                      np.int64(signal.scale), np.int64(signal.offset), out)
+    else:
+        out = np.empty(word.shape[0], np.float64)
+        _scaled_field(word, np.uint64(shift), _mask(signal.length), np.uint64(sign),
+                      float(signal.scale), float(signal.offset), out)
+    return out
 
 
 def decode_message_frames(message, data: np.ndarray | None, dlc: np.ndarray | None = None,
@@ -688,9 +649,7 @@ def decode_message_frames(message, data: np.ndarray | None, dlc: np.ndarray | No
     else:
         raise ValueError("decode_message_frames needs data (or le0 for messages up to 8 bytes)")
     words = _Words(data, le0)
-    # 8-byte messages (classic CAN): the fused kernel; otherwise numpy per signal
-    fused = [s for s in message.signals if width == 8 and _fused(s, width)]
-    values = _decode_fused(fused, words, width, n) if fused else {}
+    values = {s.name: _decode_fused(s, words, width) for s in message.signals if _fused(s, width)}
     multiplexers = {s.multiplexer_signal for s in message.signals if s.multiplexer_signal}
     raws = {s.name: _extract_raw(words, s, width) for s in message.signals
             if s.name not in values or s.name in multiplexers}
