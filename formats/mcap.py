@@ -129,7 +129,14 @@ def ros2_can_to_socketcan(msg: Any) -> bytes:
     return _CAN_FRAME.pack(can_id, min(int(msg.dlc), 8), 0, 0, 0, data)
 
 
+# A chunk claiming more than this many times its compressed size is damaged (zstd's maximum
+# ratio is far below it for real data); refusing it avoids allocating a bogus size.
+MAX_CHUNK_RATIO = 4096
+
+
 def _decompress(compression: str, data: bytes, uncompressed_size: int, partial: bool = False) -> bytes:
+    if uncompressed_size > MAX_CHUNK_RATIO * max(len(data), 64):
+        raise FormatError(f"chunk claims {uncompressed_size} bytes uncompressed from {len(data)}")
     if compression == "":
         return bytes(data)
     if compression == "zstd":
@@ -145,6 +152,20 @@ def _decompress(compression: str, data: bytes, uncompressed_size: int, partial: 
             return lz4.frame.LZ4FrameDecompressor().decompress(data)
         return lz4.frame.decompress(data)
     raise FormatError(f"unsupported chunk compression {compression!r}")
+
+
+def _attachment_header(f: Any, offset: int) -> AttachmentInfo | None:
+    """Name, media type, size and log_time of the attachment record at `offset`, without its data."""
+    try:
+        f.seek(offset + 9)
+        log_time, _create, name_len = struct.unpack("<QQI", f.read(20))
+        name = f.read(name_len).decode("utf-8", errors="replace")
+        (media_len,) = struct.unpack("<I", f.read(4))
+        media = f.read(media_len).decode("utf-8", errors="replace")
+        (size,) = struct.unpack("<Q", f.read(8))
+    except struct.error:
+        return None
+    return AttachmentInfo(name, media, size, log_time, offset)
 
 
 def _read_record(body: bytes | memoryview, cls: type) -> Any:
@@ -240,6 +261,9 @@ class DriveReader:
                 summary = SeekingReader(f).get_summary()
         except Exception:  # no footer (truncated or still being written), damaged summary
             summary = None
+        if summary is not None and not self._summary_fits(summary):
+            self._problems["bad_summary"] = True  # indexes point outside the file: scan instead
+            summary = None
         if summary is None or not summary.chunk_indexes and summary.statistics is None:
             self._problems["no_summary"] = True
             return
@@ -253,6 +277,14 @@ class DriveReader:
             self._counts_known = True
         self._attachment_info = [AttachmentInfo(a.name, a.media_type, a.data_size, a.log_time, a.offset)
                                  for a in summary.attachment_indexes]
+
+    def _summary_fits(self, summary: Any) -> bool:
+        size = self.size
+        ok = all(len(MAGIC) <= c.chunk_start_offset and c.chunk_start_offset + c.chunk_length <= size
+                 and c.message_start_time <= c.message_end_time for c in summary.chunk_indexes)
+        ok &= all(len(MAGIC) <= a.offset and a.offset + a.length <= size for a in summary.attachment_indexes)
+        ok &= all(len(MAGIC) <= m.offset and m.offset + m.length <= size for m in summary.metadata_indexes)
+        return bool(ok)
 
     def _scan(self) -> None:
         """One pass over the records (no usable summary): channels, counts, times, attachments,
@@ -315,12 +347,16 @@ class DriveReader:
                         density = msgs_read / msg_bytes if msg_bytes else 0.0
                         yield from self._partial_chunk(f.read(avail), length, density, wanted)
                     return
-                if op == Opcode.ATTACHMENT and not collect:
-                    f.seek(length, io.SEEK_CUR)
+                if op == Opcode.ATTACHMENT:
+                    # only the header: the data (e.g. a large truth.parquet) is read on demand
+                    if collect:
+                        info = _attachment_header(f, pos)
+                        if info is not None:
+                            self._attachment_info.append(info)
+                    f.seek(pos + 9 + length)
                     pos += 9 + length
                     continue
                 body = f.read(length)
-                rec_pos = pos
                 pos += 9 + length
                 if op == Opcode.CHUNK:
                     try:
@@ -333,23 +369,27 @@ class DriveReader:
                     msg_bytes += 9 + length
                     yield "messages", self._select(recs.messages, wanted)
                 elif op == Opcode.MESSAGE:
+                    if length < 22:
+                        p["bad_records"] = p.get("bad_records", 0) + 1
+                        continue
                     cid, _seq, log_time, _pub = _MSG_HDR.unpack_from(body, 0)
                     msgs_read += 1
                     msg_bytes += 9 + length
                     if wanted is None or cid in wanted:
                         yield "messages", [(cid, log_time, bytes(body[22:]))]
-                elif op == Opcode.CHANNEL:
-                    ch = _read_record(body, Channel)
-                    self._channels.setdefault(ch.id, ch)
-                elif op == Opcode.SCHEMA:
-                    sc = _read_record(body, Schema)
-                    self._schemas.setdefault(sc.id, sc)
-                elif op == Opcode.ATTACHMENT:
-                    a = _read_record(body, Attachment)
-                    self._attachment_info.append(AttachmentInfo(a.name, a.media_type, len(a.data),
-                                                                a.log_time, rec_pos))
-                elif op == Opcode.METADATA:
-                    yield "metadata", _read_record(body, Metadata)
+                elif op in (Opcode.CHANNEL, Opcode.SCHEMA, Opcode.METADATA):
+                    try:
+                        rec = _read_record(body, {Opcode.CHANNEL: Channel, Opcode.SCHEMA: Schema,
+                                                  Opcode.METADATA: Metadata}[op])
+                    except Exception:  # malformed record body
+                        p["bad_records"] = p.get("bad_records", 0) + 1
+                        continue
+                    if op == Opcode.CHANNEL:
+                        self._channels.setdefault(rec.id, rec)
+                    elif op == Opcode.SCHEMA:
+                        self._schemas.setdefault(rec.id, rec)
+                    else:
+                        yield "metadata", rec
 
     def _partial_chunk(self, body: bytes, declared_length: int, density: float,
                        wanted: set[int] | None) -> Iterator[tuple[str, Any]]:
@@ -452,8 +492,13 @@ class DriveReader:
                 self._metadata = {}
                 with open(self.path, "rb") as f:
                     for mi in self._summary.metadata_indexes:
-                        rec = self._record_at(f, mi.offset, Opcode.METADATA, Metadata)
-                        if rec is not None:
+                        try:
+                            rec = self._record_at(f, mi.offset, Opcode.METADATA, Metadata)
+                        except (FormatError, OSError, ValueError):
+                            rec = None
+                        if rec is None:
+                            self._problems["bad_records"] = self._problems.get("bad_records", 0) + 1
+                        else:
                             self._metadata[rec.name] = dict(rec.metadata)
         return dict(self._metadata or {})
 
@@ -481,6 +526,8 @@ class DriveReader:
         raise KeyError(f"{self.path}: no attachment {name!r}")
 
     def _record_at(self, f: Any, offset: int, opcode: int, cls: type) -> Any:
+        if not len(MAGIC) <= offset < self.size:
+            raise FormatError(f"{self.path}: offset {offset}: {Opcode(opcode).name} record outside the file")
         f.seek(offset)
         hdr = f.read(9)
         if len(hdr) < 9:
@@ -489,7 +536,10 @@ class DriveReader:
         if op != opcode or offset + 9 + length > self.size:
             raise FormatError(f"{self.path}: offset {offset}: expected {Opcode(opcode).name} record "
                               f"(summary index does not match the file)")
-        return _read_record(f.read(length), cls)
+        try:
+            return _read_record(f.read(length), cls)
+        except Exception:
+            raise FormatError(f"{self.path}: offset {offset}: damaged {Opcode(opcode).name} record") from None
 
     # ---------------------------------------------------------------- messages
     def iter_messages(self, topics: Iterable[str] | None = None,
@@ -562,9 +612,9 @@ class DriveReader:
                 yield cid, lt, data
 
     def _load_chunk(self, f: Any, ci: Any, wanted: set[int] | None) -> list[tuple[int, int, bytes]]:
-        f.seek(ci.chunk_start_offset)
-        raw = f.read(ci.chunk_length)
         try:
+            f.seek(ci.chunk_start_offset)
+            raw = f.read(ci.chunk_length)
             op, length = _REC_HDR.unpack_from(raw, 0)
             if op != Opcode.CHUNK or len(raw) < 9 + length:
                 raise ValueError("not a chunk")
@@ -603,6 +653,12 @@ class DriveReader:
         if self._summary is None or not self._chunk_indexed:
             self._scan()
             return {cid: (self._first[cid], self._last[cid]) for cid in self._first}
+        try:
+            return self._times_from_message_indexes()
+        except (OSError, ValueError, struct.error):  # damaged index: read the messages instead
+            return self._times_by_reading()
+
+    def _times_from_message_indexes(self) -> dict[int, tuple[int, int]]:
         first: dict[int, int] = {}
         last: dict[int, int] = {}
         rec_dtype = np.dtype([("t", "<u8"), ("o", "<u8")])
@@ -611,6 +667,8 @@ class DriveReader:
                 if not ci.message_index_offsets:
                     return self._times_by_reading()
                 for cid, off in ci.message_index_offsets.items():
+                    if not 0 < off < self.size:
+                        raise ValueError("message index offset outside the file")
                     f.seek(off)
                     hdr = f.read(9 + 6)
                     op, length = _REC_HDR.unpack_from(hdr, 0)
@@ -619,6 +677,8 @@ class DriveReader:
                     (n_bytes,) = struct.unpack_from("<I", hdr, 11)
                     if n_bytes == 0:
                         continue
+                    if n_bytes % 16 or off + 15 + n_bytes > self.size:
+                        raise ValueError("damaged message index")
                     t = np.frombuffer(f.read(n_bytes), dtype=rec_dtype)["t"]
                     lo, hi = int(t.min()), int(t.max())
                     first[cid] = min(first.get(cid, lo), lo)

@@ -359,3 +359,29 @@ def test_truncated_rosbag_never_raises(shared_data, tmp_path):
         n = sum(1 for _ in r.iter_messages(include_foreign=True))
         assert n <= 1246 and r.problems["no_summary"]
         assert sum(max(c.count, 0) for c in r.channels) == n
+
+
+def test_random_damage_never_raises_anything_but_format_error(tmp_path):
+    src = tmp_path / "src.mcap"
+    make_drive(src, seconds=4, chunk_size=8000)
+    data = src.read_bytes()
+    rng = np.random.default_rng(11)
+    format_errors = 0
+    for it in range(150):
+        d = bytearray(data)
+        for _ in range(int(rng.integers(1, 6))):
+            d[int(rng.integers(0, len(d)))] = int(rng.integers(0, 256))
+        if it % 3 == 0:
+            d = d[: int(rng.integers(8, len(d)))]
+        p = tmp_path / "damaged.mcap"
+        p.write_bytes(bytes(d))
+        try:
+            r = fm.DriveReader(p)
+            n = sum(1 for _ in r.iter_messages())
+            assert n <= len(data)
+            r.channels, r.metadata, r.problems, fm.summary(p)
+            dict(r.attachments)
+        except FormatError as e:  # bad magic, or an attachment record that is damaged
+            assert str(p) in str(e)
+            format_errors += 1
+    assert format_errors < 30
