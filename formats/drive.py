@@ -200,6 +200,18 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
             log.warning(STAGE, f"channel /can/{bus}: no DBC attached and no profile signal on it; skipped",
                         key="bus_without_dbc")
 
+    needed_ids: dict[str, np.ndarray] = {}
+    for name, spec in profile["signals"].items():
+        db = dbcs.get(spec["bus"])
+        if db is None:
+            continue
+        try:
+            fid = db.get_message_by_name(spec["message"]).frame_id
+        except KeyError:
+            continue  # reported with the signal's name in _canonical_from_signals
+        needed_ids[spec["bus"]] = np.union1d(needed_ids.get(spec["bus"], np.empty(0, np.uint32)),
+                                             np.array([fid], np.uint32))
+
     ubx_chunks: list[tuple[float, bytes]] = []
     ncom_chunks: list[tuple[float, bytes]] = []
     pps_t: list[float] = []
@@ -215,8 +227,11 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
         if not chunk or bus not in dbcs:
             return
         frames = can_fmt.parse_socketcan(chunk)
+        del chunk
         can_counts[bus] += len(frames.t)
-        for msg, df in can_fmt.decode(dbcs[bus], frames, log).items():
+        if not raw:  # only the messages the profile maps: a one-hour drive stays within memory
+            frames = frames.take(np.isin(frames.can_id, needed_ids.get(bus, np.empty(0, np.uint32))))
+        for msg, df in can_fmt.decode(dbcs[bus], frames, log, source=f"/can/{bus}").items():
             decoded_parts[bus][msg].append(df)
 
     total = reader.message_count_estimate() if hasattr(reader, "message_count_estimate") else None
