@@ -447,6 +447,12 @@ class DriveReader:
     def channels(self) -> list[ChannelInfo]:
         if self._summary is None:
             self._scan()
+        elif not self._first and self._chunk_indexed:
+            try:  # cheap with message indexes; without them the times stay unknown here
+                for cid, (lo, hi) in self._times_from_message_indexes().items():
+                    self._first[cid], self._last[cid] = lo, hi
+            except (OSError, ValueError, struct.error):
+                pass
         return [self._info(cid) for cid in sorted(self._channels)]
 
     def _info(self, cid: int) -> ChannelInfo:
@@ -665,7 +671,7 @@ class DriveReader:
         with open(self.path, "rb") as f:
             for ci in self._summary.chunk_indexes:
                 if not ci.message_index_offsets:
-                    return self._times_by_reading()
+                    raise ValueError("chunk without message index")
                 for cid, off in ci.message_index_offsets.items():
                     if not 0 < off < self.size:
                         raise ValueError("message index offset outside the file")
@@ -673,7 +679,7 @@ class DriveReader:
                     hdr = f.read(9 + 6)
                     op, length = _REC_HDR.unpack_from(hdr, 0)
                     if op != Opcode.MESSAGE_INDEX:
-                        return self._times_by_reading()
+                        raise ValueError("not a message index")
                     (n_bytes,) = struct.unpack_from("<I", hdr, 11)
                     if n_bytes == 0:
                         continue

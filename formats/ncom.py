@@ -364,7 +364,7 @@ def decode_ncom(chunks: Iterable[tuple[float, bytes]]) -> NcomResult:
     cols["gps_time_s"] = gps_time[regular]
     table = pd.DataFrame(cols, columns=REFERENCE_COLUMNS)
 
-    status = _decode_status(pk, status_ok, chan, t_log, np.where(np.isfinite(minute), minute * 60.0 + ms * TIME2SEC, np.nan))
+    status = _decode_status(pk, status_ok, chan, t_log, gps_time)
 
     counts: dict[str, int] = {"packets": int(n), "rows": int(len(table))}
     for name, values in (("nav_status", nav), ("status_channel", chan[status_ok])):
