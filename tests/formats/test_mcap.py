@@ -385,3 +385,26 @@ def test_random_damage_never_raises_anything_but_format_error(tmp_path):
             assert str(p) in str(e)
             format_errors += 1
     assert format_errors < 30
+
+
+def test_channel_times_with_and_without_message_indexes(drive, tmp_path):
+    path, written = drive
+    first = {}
+    last = {}
+    for topic, t, _ in written:
+        first.setdefault(topic, t)
+        first[topic] = min(first[topic], t)
+        last[topic] = max(last.get(topic, t), t)
+    for c in fm.DriveReader(path).channels:  # from the message indexes
+        assert (c.first_log_time_ns, c.last_log_time_ns) == (first[c.topic], last[c.topic])
+    p = tmp_path / "chunk_index_only.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f, index_types=IndexType.CHUNK, chunk_size=4000)
+        w.start()
+        cid = w.register_channel("/gnss/ubx", "ubx", 0)
+        for k in range(300):
+            w.add_message(cid, 5000 + 7 * k, bytes(50), 5000 + 7 * k)
+        w.finish()
+    s = fm.summary(p)  # falls back to reading the messages for the times
+    (c,) = s["channels"]
+    assert (c["first_s"], c["last_s"], c["count"]) == (5000e-9, (5000 + 7 * 299) * 1e-9, 300)
