@@ -169,6 +169,7 @@ class PlantParams(NamedTuple):
     relax_long_m: float
     relax_lat_m: float
     relax_v_min_mps: float
+    relax_v_low_mps: float
     # resistances
     rolling_resistance: float
     cd_area_m2: float
@@ -262,11 +263,16 @@ def weight_g_yk(kappa: float, tan_alpha: float, rby1: float, rby2: float, rby3: 
 
 @njit(cache=True)
 def slip_relaxation_rate(slip_state: float, slip_velocity: float, v_roll: float, sigma: float,
-                         v_min: float) -> float:
+                         v_min: float, v_low: float) -> float:
     """First-order contact-patch lag sigma s' + |V_x| s = -V_s (Pacejka 2012, eq. 7.11):
-    the transient slip s follows -V_s/|V_x| with the relaxation length sigma. Below v_min the
-    rolling speed is floored so the patch stays damped near standstill."""
-    return (-slip_velocity - max(abs(v_roll), v_min) * slip_state) / sigma
+    the transient slip s follows -V_s/|V_x| with the relaxation length sigma.
+
+    Low-speed treatment: the rolling speed is floored at v_min, and the relaxation length shrinks
+    linearly below v_low (to 20 %), so near standstill the transient slip follows the (floored)
+    kinematic slip within a few hundredths of a second and a sliding tyre's force fades as the
+    sliding stops, instead of a 'wound-up' patch pushing the stopped car backwards."""
+    sigma_eff = sigma * max(min(abs(v_roll) / v_low, 1.0), 0.2)
+    return (-slip_velocity - max(abs(v_roll), v_min) * slip_state) / sigma_eff
 
 
 def peak_curvature(stiffness: float, shape_c: float, d_peak: float, slip_peak: float) -> float:
@@ -366,8 +372,10 @@ def plant_derivative(x: np.ndarray, p: PlantParams, u: np.ndarray, mu4: np.ndarr
         kap = x[X_KAPPA + i]
         tal = x[X_ALPHA + i]
         # transient slips (relaxation lengths)
-        dx[X_KAPPA + i] = slip_relaxation_rate(kap, vxw - omega * rw, vxw, p.relax_long_m, p.relax_v_min_mps)
-        dx[X_ALPHA + i] = slip_relaxation_rate(tal, vyw, vxw, p.relax_lat_m, p.relax_v_min_mps)
+        dx[X_KAPPA + i] = slip_relaxation_rate(kap, vxw - omega * rw, vxw, p.relax_long_m, p.relax_v_min_mps,
+                                               p.relax_v_low_mps)
+        dx[X_ALPHA + i] = slip_relaxation_rate(tal, vyw, vxw, p.relax_lat_m, p.relax_v_min_mps,
+                                               p.relax_v_low_mps)
         # tyre forces in the wheel frame: pure slip weighted for combined slip
         fz0 = p.fz_nominal_front_n if front else p.fz_nominal_rear_n
         fx0 = longitudinal_force_pure(kap, fz[i], fz0, mu4[i], p.c_lambda_front_n if front else p.c_lambda_rear_n,
@@ -457,9 +465,11 @@ def slip_ratio_2_8(v_wheel: float, v_free: float) -> float:
     when braking; 0 when both speeds are below 0.1 m/s (undefined at rest)."""
     if abs(v_wheel) < 0.1 and abs(v_free) < 0.1:
         return 0.0
+    if abs(v_wheel) < 1e-9 or abs(v_free) < 1e-9:
+        return -1.0 if abs(v_wheel) < abs(v_free) else 1.0    # locked / spinning on the spot
     if v_wheel - v_free >= 0.0:
         return 1.0 - v_free / v_wheel
-    return v_wheel / v_free - 1.0 if v_free > 1e-9 else -1.0
+    return v_wheel / v_free - 1.0
 
 
 @njit(cache=True)

@@ -66,6 +66,8 @@ class LoopParams(NamedTuple):
     resist_ff_n: float               # driver's feed-forward of the resistances at standstill [N]
     resist_ff_quad: float            # ... and its quadratic speed term [N/(m/s)^2]
     coast_in_maneuver: bool
+    stop_speed: float                # below this speed with v_ref = 0 the driver holds the brake [m/s]
+    hold_accel: float                # deceleration demand that holds the car at standstill [m/s^2]
     maneuver_duration_s: float
     trigger_station_m: float
     speed_relative_to_maneuver: bool
@@ -130,6 +132,7 @@ def run_steps(x: np.ndarray, ds: np.ndarray, steer_buf: np.ndarray, brake_buf: n
     aux = np.zeros(N_AUX)
     aux_s = np.zeros(N_AUX)
     xs = np.zeros(NX)
+    omega_old = np.zeros(4)
     c0, s0 = math.cos(lp.yaw0), math.sin(lp.yaw0)
     wheelbase = p.l_f_m + p.l_r_m
     rw = p.wheel_radius_m
@@ -158,12 +161,16 @@ def run_steps(x: np.ndarray, ds: np.ndarray, steer_buf: np.ndarray, brake_buf: n
             else:
                 t_rel = t
             v_ref, a_ff = speed_reference(t_rel, speed_t, speed_v)
+            stop = v_ref <= 0.0 and abs(vx) < lp.stop_speed
             coast = lp.coast_in_maneuver and trigger
             autonomous = ext_active or coast
             if autonomous:
                 ds[D_SPD_INT] = 0.0
             a_drv, ds[D_SPD_INT] = speed_controller(vx, v_ref, a_ff, ds[D_SPD_INT], lp.n_ecu * dt, lp.speed_kp,
                                                     lp.speed_ki, lp.accel_min, lp.accel_max)
+            if stop:                      # standstill requested: hold the car on the brake
+                a_drv = min(a_drv, lp.hold_accel)
+                ds[D_SPD_INT] = 0.0
             if ext_active:
                 steer_ref, accel_ref, active = ext_steer, ext_accel, 1.0
             else:
@@ -234,8 +241,21 @@ def run_steps(x: np.ndarray, ds: np.ndarray, steer_buf: np.ndarray, brake_buf: n
         for j in range(NX):
             xs[j] = x[j] + dt * k3[j]
         plant_derivative(xs, p, u, mu4, grade, slope, a_prev, k4, aux_s)
+        for j in range(4):
+            omega_old[j] = x[X_OMEGA + j]
         for j in range(NX):
             x[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+        # brake stiction: a wheel whose brake can hold it against the other torques sticks at 0
+        # (locked wheel while braking, held wheel at standstill) instead of creeping
+        for i in range(4):
+            front = i < 2
+            k_b = p.brake_gain_front_nmppa if front else p.brake_gain_rear_nmppa
+            capacity = k_b * x[X_PB] * u[pl.U_ABS + i]
+            split = p.drive_split_front if front else 1.0 - p.drive_split_front
+            other = 0.5 * split * x[pl.X_TDRIVE] - rw * aux[pl.A_FXW + i]
+            om = x[X_OMEGA + i]
+            if capacity > abs(other) and (abs(om) < p.omega_eps_radps or om * omega_old[i] < 0.0):
+                x[X_OMEGA + i] = 0.0
         ds[D_AX], ds[D_AY] = aux[pl.A_AX], aux[pl.A_AY]
         ds[D_T] = t + dt
         ds[D_STEP] = step + 1
