@@ -350,18 +350,28 @@ def gps_to_utc_fields(week: np.ndarray, tow: np.ndarray) -> dict[str, np.ndarray
     """NAV-PVT's UTC date and time fields for GPS week/time of week (with the leap seconds then)."""
     gps_s = week.astype(np.float64) * WEEK_S + tow
     ns = np.round((gps_s - gps_utc_leap_s(gps_s)) * 1e9).astype(np.int64)
-    utc = pd.DatetimeIndex(GPS_EPOCH + ns.astype("timedelta64[ns]"))
     # u-blox rounds the UTC time to the nearest second and gives the rest in 'nano' (may be < 0)
-    rounded = utc.round("s")
-    nano = (np.asarray(utc.asi8) - np.asarray(rounded.asi8)) * 1e-9
-    return {"year": np.asarray(rounded.year), "month": np.asarray(rounded.month),
-            "day": np.asarray(rounded.day), "hour": np.asarray(rounded.hour),
-            "min": np.asarray(rounded.minute), "sec": np.asarray(rounded.second), "nano": nano}
+    whole_ns = np.floor_divide(ns + 500_000_000, 1_000_000_000) * 1_000_000_000
+    nano = (ns - whole_ns) * 1e-9
+    t = GPS_EPOCH + whole_ns.astype("timedelta64[ns]")
+    day = t.astype("datetime64[D]")
+    month = t.astype("datetime64[M]")
+    year = t.astype("datetime64[Y]")
+    sod = ((t - day) // np.timedelta64(1, "s")).astype(np.int64)
+    return {"year": year.astype(np.int64) + 1970, "month": (month - year).astype(np.int64) + 1,
+            "day": (day - month.astype("datetime64[D]")).astype(np.int64) + 1,
+            "hour": sod // 3600, "min": (sod // 60) % 60, "sec": sod % 60, "nano": nano}
 
 
 # --------------------------------------------------------------------------------------------
 # The suite
 # --------------------------------------------------------------------------------------------
+
+# plant columns the sensors read (evade.sim.plant.PLANT_COLUMNS)
+_NEEDED = ("t_sim", "t_gps", "t_log", "lat", "lon", "height", "vel_n", "vel_e", "vel_d", "roll", "pitch", "yaw",
+           "w_b_x", "w_b_y", "w_b_z", "wdot_b_x", "wdot_b_y", "wdot_b_z", "f_b_x", "f_b_y", "f_b_z",
+           "steer_angle", "steer_angle_ref", "accel_ref", "brake_pressure", "maneuver_active",
+           "wheel_speed_fl", "wheel_speed_fr", "wheel_speed_rl", "wheel_speed_rr")
 
 _CHANNELS = ("imu_white", "imu_bias", "imu_walk", "gnss_pos", "gnss_vel", "gnss_course", "gnss_delay",
              "gnss_jump", "gnss_misc", "pps", "vehicle", "oxts_pos", "oxts_white", "correvit", "phase", "pps_qerr")
@@ -437,20 +447,12 @@ class SensorSuite:
         self.oxts_err = self.rng["oxts_pos"].normal(0.0, 1.0, 3) * np.array(
             [o["pos_sigma_h_m"], o["pos_sigma_h_m"], o["pos_sigma_v_m"]])
         self.num_sv = int(g["num_sv"])
-        self._prev: pd.DataFrame | None = None
+        self._prev: tuple[np.ndarray, int] | None = None
         self._gps0: tuple[int, float] | None = None   # (week0, 0) reference of the GPS axis
-        self._pending_pvt: list[pd.DataFrame] = []
-        self._pending_tp: list[pd.DataFrame] = []
+        self._pending: dict[str, dict[str, np.ndarray]] = {}   # stream -> columns not yet at the logger
         self._last_avail = -math.inf
 
     # -- helpers ---------------------------------------------------------------------------
-    def _gps_axis(self, blk: pd.DataFrame) -> np.ndarray:
-        """Continuous GPS seconds since the start week (no time-of-week wrap)."""
-        week = blk["week"].to_numpy(np.int64)
-        if self._gps0 is None:
-            self._gps0 = (int(week[0]), 0.0)
-        return (week - self._gps0[0]) * WEEK_S + blk["t_gps"].to_numpy(np.float64)
-
     @staticmethod
     def _interp(x: np.ndarray, blk: dict[str, np.ndarray], xs: np.ndarray, cols) -> dict[str, np.ndarray]:
         out = {}
@@ -459,15 +461,19 @@ class SensorSuite:
         return out
 
     def _block_arrays(self, block: pd.DataFrame) -> dict[str, np.ndarray]:
+        """The plant columns the sensors need, as float arrays, with the last row of the previous
+        block prepended (so that samples between two blocks interpolate)."""
+        m = block[list(_NEEDED)].to_numpy(dtype=np.float64)
+        week = block["week"].to_numpy(np.int64)
         if self._prev is not None:
-            blk = pd.concat([self._prev, block], ignore_index=True)
-        else:
-            blk = block.reset_index(drop=True)
-        self._prev = block.iloc[[-1]]
-        a = {c: blk[c].to_numpy(np.float64) for c in blk.columns if c != "maneuver_active"}
-        a["maneuver_active"] = blk["maneuver_active"].to_numpy().astype(np.float64)
+            m = np.vstack([self._prev[0][None, :], m])
+            week = np.r_[self._prev[1], week]
+        self._prev = (m[-1].copy(), int(week[-1]))
+        a = dict(zip(_NEEDED, m.T))
         a["yaw"] = np.unwrap(a["yaw"])
-        a["gps"] = self._gps_axis(blk)
+        if self._gps0 is None:
+            self._gps0 = (int(week[0]), 0.0)
+        a["gps"] = (week - self._gps0[0]) * WEEK_S + a["t_gps"]   # continuous GPS seconds
         return a
 
     def _state_at(self, a: dict[str, np.ndarray], x: np.ndarray, xs: np.ndarray) -> dict[str, np.ndarray]:
@@ -678,7 +684,7 @@ class SensorSuite:
         tow = gps_abs - (week - week0) * WEEK_S
         tow = np.round(tow * 1000.0) / 1000.0  # iTOW is integer milliseconds
         utc = gps_to_utc_fields(week, tow)
-        pvt = pd.DataFrame({
+        pvt = {
             "iTOW": tow, **utc,
             "valid": np.full(n, 0x07, dtype=np.int64),     # validDate | validTime | fullyResolved
             "tAcc": np.full(n, 20e-9),
@@ -698,8 +704,8 @@ class SensorSuite:
             "pDOP": np.full(n, 1.6),
             "headVeh": np.zeros(n), "magDec": np.zeros(n), "magAcc": np.zeros(n),
             "week": week, "t_valid": t_valid, "t_avail": t_avail,
-        })
-        self._pending_pvt.append(pvt)
+        }
+        self._queue("gnss_pvt", pvt)
         # TIM-TP follows the NAV-PVT of each full second and announces the next pulse
         whole = np.abs(tow - np.round(tow)) < 1e-6
         if whole.any():
@@ -710,31 +716,35 @@ class SensorSuite:
             wk[wrap] += 1
             m = int(whole.sum())
             qerr = self.rng["pps_qerr"].normal(0.0, c["pps_qerr_s"], m)
-            self._pending_tp.append(pd.DataFrame({
+            self._queue("tim_tp", {
                 "towMS": nxt, "towSubMS": np.zeros(m), "qErr": qerr, "week": wk,
                 "flags": np.full(m, 0x02, dtype=np.int64),   # timeBase 0 = GNSS, utc = 1 (UTC known)
                 "refInfo": np.zeros(m, dtype=np.int64),     # timeRefGnss 0 = GPS
                 "t_avail": t_avail[whole] + TIM_TP_FRAME_BYTES * 10.0 / c["baud"],
-            }))
+            })
+
+    def _queue(self, name: str, cols: dict[str, np.ndarray]) -> None:
+        n = len(cols["t_avail"])
+        cols = {k: (np.full(n, v) if np.ndim(v) == 0 else np.asarray(v)) for k, v in cols.items()}
+        old = self._pending.get(name)
+        self._pending[name] = cols if old is None else {k: np.concatenate([old[k], cols[k]]) for k in cols}
 
     def _release(self, t_log_now: float) -> tuple[pd.DataFrame, pd.DataFrame]:
+        """The queued GNSS rows that have reached the logger by ``t_log_now``."""
         out = []
-        for name in ("_pending_pvt", "_pending_tp"):
-            pend = [p for p in getattr(self, name) if len(p)]
-            if not pend:
+        for name in ("gnss_pvt", "tim_tp"):
+            cols = self._pending.get(name)
+            if cols is None:
                 out.append(pd.DataFrame())
-                setattr(self, name, [])
                 continue
-            df = pd.concat(pend, ignore_index=True)
-            ready = df["t_avail"].to_numpy() <= t_log_now
-            out.append(df[ready].reset_index(drop=True))
-            setattr(self, name, [df[~ready].reset_index(drop=True)])
+            ready = cols["t_avail"] <= t_log_now
+            out.append(pd.DataFrame({k: v[ready] for k, v in cols.items()}) if ready.any() else pd.DataFrame())
+            self._pending[name] = {k: v[~ready] for k, v in cols.items()}
         return out[0], out[1]
 
     def pending(self) -> dict[str, pd.DataFrame]:
         """GNSS rows measured but not yet at the logger (lost when the drive ends)."""
-        return {"gnss_pvt": pd.concat(self._pending_pvt, ignore_index=True) if self._pending_pvt else pd.DataFrame(),
-                "tim_tp": pd.concat(self._pending_tp, ignore_index=True) if self._pending_tp else pd.DataFrame()}
+        return {name: pd.DataFrame(self._pending.get(name, {})) for name in ("gnss_pvt", "tim_tp")}
 
     def _pps(self, a: dict[str, np.ndarray], gs: np.ndarray) -> pd.DataFrame:
         c = self.cfg["gnss"]
