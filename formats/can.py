@@ -284,24 +284,55 @@ def _walk_records(buf, starts, ends):  # pragma: no cover - compiled
     return rec_off[:n], rec_fd[:n], rec_payload[:n], truncated_bytes
 
 
+_FIRST_BYTES_U64 = np.frombuffer(b"".join(b"\xff" * k + b"\x00" * (8 - k) for k in range(9)),
+                                 dtype=np.uint64)  # word masks keeping the first k bytes in memory
+
+
+def _gather_data(buf: np.ndarray, rec_off: np.ndarray, rec_fd: np.ndarray,
+                 keep: np.ndarray) -> np.ndarray:
+    """(N, 64) data bytes of the records at ``rec_off`` (8 from a can_frame, 64 from a
+    canfd_frame), zero from byte ``keep`` on. Records start at multiples of 8 whenever the
+    payloads do (16 and 72 are), so the bytes are moved as 64-bit words; else byte by byte."""
+    n = rec_off.shape[0]
+    n_words = CANFD_MAX_DLEN // 8
+    if n and not (rec_off % 8).any() and buf.shape[0] % 8 == 0:
+        words = buf.view(np.uint64)
+        base = (rec_off + 8) // 8
+        data = np.zeros((n, n_words), np.uint64)
+        data[:, 0] = words[base]
+        fd = np.flatnonzero(rec_fd)
+        if fd.size:
+            data[fd, 1:] = words[base[fd, None] + np.arange(1, n_words)[None, :]]
+        valid = np.clip(keep[:, None] - 8 * np.arange(n_words)[None, :], 0, 8)
+        data &= _FIRST_BYTES_U64[valid]
+        return data.view(np.uint8).reshape(n, CANFD_MAX_DLEN)  # the same bytes on any host
+    data = np.zeros((n, CANFD_MAX_DLEN), np.uint8)
+    data[:, :8] = buf[(rec_off + 8)[:, None] + np.arange(8)[None, :]]
+    fd = np.flatnonzero(rec_fd)
+    if fd.size:
+        data[fd, 8:] = buf[(rec_off[fd] + 16)[:, None] + np.arange(CANFD_MAX_DLEN - 8)[None, :]]
+    data[np.arange(CANFD_MAX_DLEN)[None, :] >= keep[:, None]] = 0
+    return data
+
+
 def parse_socketcan(payloads: Iterable[tuple[float, bytes]]) -> Frames:
     """Socketcan payloads ``(t_log_s, bytes)`` -> :class:`Frames` (one row per record, ``t`` the
     payload's time). Damaged records are skipped and counted in ``Frames.problems``; random bytes
     never raise."""
-    ts: list[float] = []
-    chunks: list[bytes] = []
-    for t, data in payloads:
-        ts.append(float(t))
-        chunks.append(bytes(data))
+    pairs = payloads if isinstance(payloads, list) else list(payloads)
+    ts = [p[0] for p in pairs]
+    chunks = [p[1] for p in pairs]  # bytes-like (bytes, bytearray, memoryview)
     problems = {"truncated_bytes": 0, "bad_length": 0, "bad_id": 0}
     if not chunks:
         f = Frames.empty()
         f.problems = problems
         return f
-    lengths = np.fromiter((len(c) for c in chunks), dtype=np.int64, count=len(chunks))
+    lengths = np.fromiter(map(len, chunks), dtype=np.int64, count=len(chunks))
     ends = np.cumsum(lengths)
     starts = ends - lengths
-    buf = np.frombuffer(b"".join(chunks) + bytes(CANFD_MTU), dtype=np.uint8)
+    total = int(ends[-1])
+    pad = CANFD_MTU + (-(total + CANFD_MTU)) % 8   # room for a last record's data; whole words
+    buf = np.frombuffer(b"".join(chunks) + bytes(pad), dtype=np.uint8)
     rec_off, rec_fd, rec_payload, truncated = _walk_records(buf, starts, ends)
     problems["truncated_bytes"] = int(truncated)
 
@@ -322,9 +353,7 @@ def parse_socketcan(payloads: Iterable[tuple[float, bytes]]) -> Frames:
     length, can_id = length[keep], can_id[keep]
     is_extended, is_remote, is_error = is_extended[keep], is_remote[keep], is_error[keep]
 
-    # data bytes: classic records carry 8, FD records 64; zero everything beyond len
-    data = buf[(rec_off + 8)[:, None] + np.arange(CANFD_MAX_DLEN)[None, :]]
-    data[np.arange(CANFD_MAX_DLEN)[None, :] >= np.where(is_remote, 0, length)[:, None]] = 0
+    data = _gather_data(buf, rec_off, rec_fd, np.where(is_remote, 0, length))
     t = np.asarray(ts, dtype=np.float64)[rec_payload]
     return Frames(t, can_id, is_extended, rec_fd, is_error, is_remote, length, data, problems)
 
