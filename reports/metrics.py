@@ -90,8 +90,8 @@ def compare(est: pd.DataFrame, ref: pd.DataFrame, pairs: Mapping[str, tuple[str,
 NAV_PAIRS = {
     "pos_x": ("x_m", "x_m", False),
     "pos_y": ("y_m", "y_m", False),
-    "vel_n": ("vel_n_cg", "vel_n", False),
-    "vel_e": ("vel_e_cg", "vel_e", False),
+    "vel_n": ("vel_n_cg", "vel_n_cg", False),
+    "vel_e": ("vel_e_cg", "vel_e_cg", False),
     "yaw": ("yaw", "yaw", True),
 }
 

@@ -55,16 +55,21 @@ def _shade_outages(ax: Any, nav: pd.DataFrame, t0: float) -> None:
         ax.axvspan(tu[g] - t0, tu[g + 1] - t0, color="tab:red", alpha=0.08, label="GNSS outage" if i == 0 else None)
 
 
-def _new(nrows: int = 1, title: str = "") -> tuple[Figure, Any]:
+def _legend(ax: Any) -> None:
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best")
+
+
+def _new(nrows: int = 1, title: str = "", sharex: bool = True) -> tuple[Figure, Any]:
     with plt.rc_context(STYLE):
-        fig, axes = plt.subplots(nrows, 1, sharex=nrows > 1, figsize=(8.0, 2.6 * nrows + 1.0), squeeze=False)
+        fig, axes = plt.subplots(nrows, 1, sharex=sharex and nrows > 1, figsize=(8.0, 2.6 * nrows + 1.0), squeeze=False)
     fig.suptitle(title)
     return fig, axes[:, 0]
 
 
 def position_m_frame(runs: Sequence[RunData]) -> Figure | None:
     """Fig. 3.10-3.12: m-frame position estimate vs reference, and its error."""
-    fig, (ax, axe) = _new(2, "Position in the m-frame (CG)")
+    fig, (ax, axe) = _new(2, "Position in the m-frame (CG)", sharex=False)
     drawn = False
     for run in runs:
         nav, ref = run["tables"].get("nav"), run["references"].get("ref_m", run["references"].get("truth_m"))
@@ -89,8 +94,8 @@ def position_m_frame(runs: Sequence[RunData]) -> Figure | None:
     if not drawn:
         plt.close(fig)
         return None
-    ax.set_xlabel("x^m [m]"); ax.set_ylabel("y^m [m]"); ax.legend(loc="best")
-    axe.set_xlabel("time in window [s]"); axe.set_ylabel("horizontal error [m]"); axe.legend(loc="best")
+    ax.set_xlabel("x^m [m]"); ax.set_ylabel("y^m [m]"); _legend(ax)
+    axe.set_xlabel("time in window [s]"); axe.set_ylabel("horizontal error [m]"); _legend(axe)
     return fig
 
 
@@ -105,7 +110,7 @@ def velocity_yaw_errors(runs: Sequence[RunData]) -> Figure | None:
         t = nav["t"].to_numpy(float)
         m = window_mask(t, _window(run))
         tr = _rel_t(t[m], run)
-        for ax, (ce, cr, lab) in zip(axes[:2], (("vel_n_cg", "vel_n", "v_n"), ("vel_e_cg", "vel_e", "v_e"))):
+        for ax, (ce, cr, lab) in zip(axes[:2], (("vel_n_cg", "vel_n_cg", "v_n"), ("vel_e_cg", "vel_e_cg", "v_e"))):
             if ce in nav and cr in ref:
                 ax.plot(tr, nav[ce].to_numpy(float)[m] - interp_onto(t[m], ref["t"], ref[cr]), label=f"{run['label']} {lab} error")
                 ax.set_ylabel(f"{lab} error [m/s]")
@@ -122,7 +127,7 @@ def velocity_yaw_errors(runs: Sequence[RunData]) -> Figure | None:
         return None
     axes[2].set_ylabel("yaw error [deg]"); axes[2].set_xlabel("time in window [s]")
     for ax in axes:
-        ax.legend(loc="best")
+        _legend(ax)
     return fig
 
 
@@ -154,7 +159,7 @@ def vse_states(runs: Sequence[RunData]) -> Figure | None:
         return None
     axes[-1].set_xlabel("time in window [s]")
     for ax in axes:
-        ax.legend(loc="best")
+        _legend(ax)
     return fig
 
 
@@ -180,7 +185,7 @@ def vse_adaptation(runs: Sequence[RunData]) -> Figure | None:
         return None
     axes[-1].set_xlabel("time in window [s]")
     for ax in axes:
-        ax.legend(loc="best")
+        _legend(ax)
     return fig
 
 
@@ -208,7 +213,7 @@ def control_inputs(runs: Sequence[RunData]) -> Figure | None:
     axes[0].set_ylabel("steering angle [deg]"); axes[1].set_ylabel("a_x,ref [m/s^2]")
     axes[2].set_ylabel("lateral deviation [m]"); axes[2].set_xlabel("time in window [s]")
     for ax in axes:
-        ax.legend(loc="best")
+        _legend(ax)
     return fig
 
 
@@ -237,7 +242,7 @@ def slip_angles(runs: Sequence[RunData]) -> Figure | None:
     axes[0].set_ylabel("slip angle [deg]"); axes[1].set_ylabel("acceleration [m/s^2]")
     axes[1].set_xlabel("time in window [s]")
     for ax in axes:
-        ax.legend(loc="best")
+        _legend(ax)
     return fig
 
 
@@ -262,7 +267,7 @@ def top_view(runs: Sequence[RunData]) -> Figure | None:
     if not drawn:
         plt.close(fig)
         return None
-    ax.set_xlabel("x^m [m]"); ax.set_ylabel("y^m [m]"); ax.set_title("Top view (m-frame)"); ax.legend(loc="best")
+    ax.set_xlabel("x^m [m]"); ax.set_ylabel("y^m [m]"); ax.set_title("Top view (m-frame)"); _legend(ax)
     return fig
 
 
