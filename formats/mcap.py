@@ -197,7 +197,7 @@ class _ChunkRecords:
                 if length < 22:
                     break
                 cid, _seq, log_time, _pub = unpack_msg(buf, off + 9)
-                append((cid, log_time, bytes(mv[off + 31:end])))
+                append((cid, log_time, buf[off + 31:end]))
             elif op == Opcode.CHANNEL:
                 self.channels.append(_read_record(mv[off + 9:end], Channel))
             elif op == Opcode.SCHEMA:
@@ -554,14 +554,22 @@ class DriveReader:
         order with each chunk sorted). cdr CAN frames/NCOM are converted; foreign channels are
         skipped (counted in problems["foreign_messages_skipped"]) unless include_foreign."""
         topic_set = set([topics] if isinstance(topics, str) else topics) if topics is not None else None
-        infos: dict[int, ChannelInfo] = {}
         self._problems["foreign_messages_skipped"] = 0
+        # per channel: (info, action) with action 0 pass, 1 convert cdr, 2 foreign, 3 not wanted
+        plan: dict[int, tuple[ChannelInfo, int]] = {}
 
-        def info_for(cid: int) -> ChannelInfo | None:
-            ci = infos.get(cid)
-            if ci is None and cid in self._channels:
-                ci = infos[cid] = self._info(cid)
-            return ci
+        def plan_for(cid: int) -> tuple[ChannelInfo, int] | None:
+            if cid not in self._channels:
+                return None
+            ci = self._info(cid)
+            if topic_set is not None and ci.topic not in topic_set:
+                action = 3
+            elif not ci.supported:
+                action = 0 if include_foreign else 2
+            else:
+                action = 1 if ci.source_encoding == "cdr" else 0
+            plan[cid] = (ci, action)
+            return plan[cid]
 
         if self._summary is not None and self._chunk_indexed:
             wanted = None
@@ -569,27 +577,22 @@ class DriveReader:
                 wanted = {cid for cid, ch in self._channels.items() if ch.topic in topic_set}
             source = self._indexed_messages(wanted)
         else:
-            wanted = None
             source = (m for kind, item in self._records() if kind == "messages" for m in item)
+        get = plan.get
         for cid, log_time, data in source:
-            ci = info_for(cid)
-            if ci is None:  # its Channel record was in a damaged chunk
+            entry = get(cid) or plan_for(cid)
+            if entry is None:  # its Channel record was in a damaged chunk
                 self._problems["unknown_channel_messages"] = self._problems.get("unknown_channel_messages", 0) + 1
                 continue
-            if topic_set is not None and ci.topic not in topic_set:
-                continue
-            if not ci.supported:
-                if include_foreign:
-                    yield ci, log_time, data
-                else:
-                    self._problems["foreign_messages_skipped"] += 1
-                continue
-            if ci.source_encoding == "cdr":
+            ci, action = entry
+            if action == 0:
+                yield ci, log_time, data
+            elif action == 1:
                 out = self._convert_cdr(ci, data)
-                if out is None:
-                    continue
-                data = out
-            yield ci, log_time, data
+                if out is not None:
+                    yield ci, log_time, out
+            elif action == 2:
+                self._problems["foreign_messages_skipped"] += 1
 
     def _indexed_messages(self, wanted: set[int] | None) -> Iterator[tuple[int, int, bytes]]:
         """Messages through the chunk indexes, merged in log-time order (a chunk is loaded only

@@ -279,7 +279,8 @@ def _msgdef(main: str) -> str:
     return main + SEP + "MSG: std_msgs/Header\n" + HEADER_MSG + SEP + "MSG: builtin_interfaces/Time\n" + TIME_MSG
 
 
-def test_ros2_can_frame_and_ncom_are_converted(tmp_path):
+@pytest.mark.parametrize("ncom_msg", [NCOM_MSG, NCOM_MSG.replace("byte[72]", "uint8[72]")])
+def test_ros2_can_frame_and_ncom_are_converted(tmp_path, ncom_msg):
     from mcap_ros2.writer import Writer as Ros2Writer
 
     p = tmp_path / "ros2.mcap"
@@ -293,7 +294,7 @@ def test_ros2_can_frame_and_ncom_are_converted(tmp_path):
     with open(p, "wb") as f:
         w = Ros2Writer(f)
         s_can = w.register_msgdef("can_msgs/msg/Frame", _msgdef(FRAME_MSG))
-        s_ncom = w.register_msgdef("oxts_msgs/msg/Ncom", _msgdef(NCOM_MSG))
+        s_ncom = w.register_msgdef("oxts_msgs/msg/Ncom", _msgdef(ncom_msg))
         s_str = w.register_msgdef("std_msgs/msg/String", "string data\n")
         hdr = {"stamp": {"sec": 999, "nanosec": 5}, "frame_id": "can0"}
         for k, (i, ext, rtr, err, dlc, data) in enumerate(frames):
