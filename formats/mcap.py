@@ -208,7 +208,7 @@ class _ChunkRecords:
 
 def _parse_chunk_body(body: bytes, partial: bool) -> tuple[dict[str, Any], _ChunkRecords]:
     """Chunk record body -> header fields and its records (as many as are complete)."""
-    start, end, usize, _crc = _CHUNK_FIXED.unpack_from(body, 0)
+    start, end, usize, crc = _CHUNK_FIXED.unpack_from(body, 0)
     (clen,) = struct.unpack_from("<I", body, 28)
     compression = bytes(body[32:32 + clen]).decode("utf-8", errors="replace")
     (dlen,) = struct.unpack_from("<Q", body, 32 + clen)
@@ -216,7 +216,7 @@ def _parse_chunk_body(body: bytes, partial: bool) -> tuple[dict[str, Any], _Chun
     head = {"message_start_time": start, "message_end_time": end, "uncompressed_size": usize,
             "compression": compression, "compressed_size": dlen}
     raw = _decompress(compression, data, usize, partial=partial)
-    if not partial and (len(raw) != usize or (_crc and zlib.crc32(raw) != _crc)):
+    if not partial and (len(raw) != usize or (crc and zlib.crc32(raw) != crc)):
         raise FormatError("chunk CRC/size mismatch")
     return head, _ChunkRecords(raw)
 
@@ -349,7 +349,7 @@ class DriveReader:
                     return
                 if op == Opcode.ATTACHMENT:
                     # only the header: the data (e.g. a large truth.parquet) is read on demand
-                    if collect:
+                    if collect and self._summary is None:  # else the summary listed them
                         info = _attachment_header(f, pos)
                         if info is not None:
                             self._attachment_info.append(info)
