@@ -389,3 +389,13 @@ def test_dbc_signal_units(vw_pq):
     assert set(units) == {m.name for m in vw_pq.messages}
     msg = vw_pq.get_message_by_name("Bremse_3")
     assert units["Bremse_3"] == {s.name: (s.unit or "") for s in msg.signals}
+
+
+def test_dbc_from_attachment_bytes_and_impossible_signal(shared_data):
+    raw = (shared_data / "dbc/opendbc/vw_pq.dbc").read_bytes()   # as an MCAP attachment holds it
+    db = can.load_dbc(raw, name="vehicle.dbc")
+    assert len(db.messages) == 86
+    assert db.get_message_by_name("Bremse_3").frame_id == 0x4A0
+    text = 'VERSION ""\n\nBU_: X\n\nBO_ 5 Big: 64 X\n SG_ beyond : 600|16@1+ (1,0) [0|0] "" X\n'
+    with pytest.raises(FormatError, match=r"big.dbc: signal Big.beyond .* beyond byte 63"):
+        can.load_dbc(text, name="big.dbc")
