@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
-from scipy.linalg import expm
 
 from evade.control.qp import QP, QPResult
 
@@ -78,6 +77,50 @@ def affine_term(f0: np.ndarray, a: np.ndarray, b: np.ndarray, e: np.ndarray,
     return f0 - a @ x0 - b @ u0 - e * z0
 
 
+@njit(cache=True)
+def _matmul(a, b):
+    """Small dense product with explicit loops (no BLAS threads for 10x10 matrices)."""
+    n, k = a.shape
+    m = b.shape[1]
+    out = np.zeros((n, m))
+    for i in range(n):
+        for p in range(k):
+            aip = a[i, p]
+            if aip != 0.0:
+                for j in range(m):
+                    out[i, j] += aip * b[p, j]
+    return out
+
+
+@njit(cache=True)
+def expm_small(a):
+    """Matrix exponential by scaling and squaring with a degree-16 Taylor polynomial.
+
+    After scaling ||A||_1 2^-s <= 0.25 the truncation error is below 0.25^17/17! ~ 1e-25 relative,
+    i.e. exact to round-off; checked against scipy.linalg.expm in the tests.
+    """
+    n = a.shape[0]
+    norm = 0.0
+    for j in range(n):
+        c = 0.0
+        for i in range(n):
+            c += abs(a[i, j])
+        norm = max(norm, c)
+    s = 0
+    while norm > 0.25:
+        norm *= 0.5
+        s += 1
+    scale = 0.5 ** s
+    x = a * scale
+    # Horner: I + X (I + X/2 (I + X/3 (...)))
+    res = np.eye(n)
+    for k in range(16, 0, -1):
+        res = np.eye(n) + _matmul(x, res) / k
+    for _ in range(s):
+        res = _matmul(res, res)
+    return res
+
+
 def discretise_affine(a: np.ndarray, b: np.ndarray, e: np.ndarray, g: np.ndarray, ts: float
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Exact ZOH discretisation: expm(T_s [[A, B, E, g], [0, 0, 0, 0]]) -> Ad, Bd, Ed, Gd (5.15)."""
@@ -87,28 +130,38 @@ def discretise_affine(a: np.ndarray, b: np.ndarray, e: np.ndarray, g: np.ndarray
     aug[:n, n:n + m] = b
     aug[:n, n + m] = e
     aug[:n, n + m + 1] = g
-    phi = expm(aug * ts)
-    return phi[:n, :n], phi[:n, n:n + m], phi[:n, n + m].copy(), phi[:n, n + m + 1].copy()
+    phi = expm_small(aug * ts)
+    return phi[:n, :n].copy(), phi[:n, n:n + m].copy(), phi[:n, n + m].copy(), phi[:n, n + m + 1].copy()
+
+
+@njit(cache=True)
+def _matvec(a, x):
+    n, k = a.shape
+    out = np.zeros(n)
+    for i in range(n):
+        acc = 0.0
+        for p in range(k):
+            acc += a[i, p] * x[p]
+        out[i] = acc
+    return out
 
 
 @njit(cache=True)
 def _free_and_step_response(ad, bd, ed, gd, x0, u_prev, z, cz, piz):
     """Free response y_free_j (j=1..Hp) and step responses S_i = sum_{p<i} Cz Ad^p Bd (i=0..Hp)."""
     hp = z.shape[0]
-    n = ad.shape[0]
     m = bd.shape[1]
     p = cz.shape[0]
     yf = np.empty((hp, p))
     s = np.zeros((hp + 1, p, m))
     x = x0.copy()
-    const = bd @ u_prev + gd
+    const = _matvec(bd, u_prev) + gd
     ab = bd.copy()
     for j in range(hp):
-        xn = ad @ x + const + ed * z[j]
-        x = xn
-        yf[j] = cz @ x + piz
-        s[j + 1] = s[j] + cz @ ab
-        ab = ad @ ab
+        x = _matvec(ad, x) + const + ed * z[j]
+        yf[j] = _matvec(cz, x) + piz
+        s[j + 1] = s[j] + _matmul(cz, ab)
+        ab = _matmul(ad, ab)
     return yf, s
 
 

@@ -174,3 +174,12 @@ def test_failure_applies_shifted_previous_plan():
     assert sol.failed and ctl.mpc.n_failures == 1
     np.testing.assert_allclose(sol.du_plan[:-1, 0], first.du_plan[1:, 0])
     assert sol.u[0] == pytest.approx(first.u[0] + first.du_plan[1, 0])
+
+
+def test_numba_expm_matches_scipy():
+    from scipy.linalg import expm
+    from evade.control.mpc import expm_small
+    rng = np.random.default_rng(3)
+    for scale in (0.01, 1.0, 30.0):
+        a = rng.normal(size=(10, 10)) * scale
+        np.testing.assert_allclose(expm_small(a), expm(a), rtol=1e-11, atol=1e-12 * np.abs(expm(a)).max())
