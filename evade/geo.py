@@ -259,3 +259,34 @@ def wrap_angle(a):
 def wrap_pi(a: float) -> float:
     """Wrap a scalar to [-pi, pi)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+# Small fixed-size products written out: inside numba kernels ``@`` on 3x3 arrays goes through BLAS
+# with a call overhead that dominates a 3x3 product.
+
+@njit(cache=True)
+def mat_vec3(r: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """r @ v for a 3x3 matrix."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = r[i, 0] * v[0] + r[i, 1] * v[1] + r[i, 2] * v[2]
+    return out
+
+
+@njit(cache=True)
+def mat_t_vec3(r: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """r.T @ v for a 3x3 matrix."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = r[0, i] * v[0] + r[1, i] * v[1] + r[2, i] * v[2]
+    return out
+
+
+@njit(cache=True)
+def mat_mul3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b for 3x3 matrices."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+    return out

@@ -28,8 +28,8 @@ import math
 import numpy as np
 from numba import njit
 
-from evade.geo import (dcm_from_quat, earth_rate_n, normal_gravity_dh, quat_from_rotvec, quat_mul,
-                       quat_normalise, radii_of_curvature, skew, transport_rate_n, wrap_pi)
+from evade.geo import (dcm_from_quat, earth_rate_n, mat_mul3, mat_vec3, normal_gravity_dh, quat_from_rotvec,
+                       quat_mul, quat_normalise, radii_of_curvature, skew, transport_rate_n, wrap_pi)
 from evade.nav.ins import compensate_imu, mechanise
 
 N_ERR = 15
@@ -105,6 +105,13 @@ def transport_rate_vel_matrix(lat: float, height: float) -> np.ndarray:
 
 
 @njit(cache=True)
+def _put3(F: np.ndarray, i0: int, j0: int, m: np.ndarray, scale: float) -> None:
+    for i in range(3):
+        for j in range(3):
+            F[i0 + i, j0 + j] = scale * m[i, j]
+
+
+@njit(cache=True)
 def error_state_matrix(x: np.ndarray, f_star_b: np.ndarray, w_star_b: np.ndarray) -> np.ndarray:
     """System matrix F of the continuous error model (3.26), (C.11)-(C.25).
 
@@ -126,17 +133,19 @@ def error_state_matrix(x: np.ndarray, f_star_b: np.ndarray, w_star_b: np.ndarray
     f4 = transport_rate_vel_matrix(lat, height)
     sv = skew(v)
     F = np.zeros((15, 15))
-    F[0:3, 0:3] = position_error_matrix(lat, height, v)
-    F[0:3, 3:6] = np.eye(3)
-    F[3:6, 0:3] = sv @ (2.0 * f1 + f2) @ f3
+    _put3(F, 0, 0, position_error_matrix(lat, height, v), 1.0)                 # (C.13)
+    F[0, 3] = 1.0
+    F[1, 4] = 1.0
+    F[2, 5] = 1.0
+    _put3(F, 3, 0, mat_mul3(sv, mat_mul3(2.0 * f1 + f2, f3)), 1.0)            # (C.14)
     F[5, 2] += -normal_gravity_dh(lat, height)      # dg_d = dg/dh * dh, dh = -dp_d
-    F[3:6, 3:6] = -(2.0 * skew(w_ie) + skew(w_en)) + sv @ f4
-    F[3:6, 6:9] = -skew(r @ f_star_b)
-    F[3:6, 9:12] = -r
-    F[6:9, 0:3] = -(f1 + f2) @ f3
-    F[6:9, 3:6] = -f4
-    F[6:9, 6:9] = -skew(w_ie + w_en)
-    F[6:9, 12:15] = -r
+    _put3(F, 3, 3, -(2.0 * skew(w_ie) + skew(w_en)) + mat_mul3(sv, f4), 1.0)  # (C.15), ERRATA
+    _put3(F, 3, 6, skew(mat_vec3(r, f_star_b)), -1.0)                          # (C.16)
+    _put3(F, 3, 9, r, -1.0)
+    _put3(F, 6, 0, mat_mul3(f1 + f2, f3), -1.0)                                # (C.17)
+    _put3(F, 6, 3, f4, -1.0)                                                   # (C.18)
+    _put3(F, 6, 6, skew(w_ie + w_en), -1.0)                                    # (C.19)
+    _put3(F, 6, 12, r, -1.0)
     return F
 
 
@@ -157,37 +166,44 @@ def propagate_covariance(P: np.ndarray, F: np.ndarray, G: np.ndarray, q_psd: np.
                          dt: float) -> np.ndarray:
     """P_k^- = F_k P F_k^T + G_k Q_k G_k^T (3.38) with F_k = I + F dt, G_k = G dt, Q_k = Q/dt.
 
-    F has non-zero rows only for position, velocity and attitude (the biases are random walks), so
-    only those 9 rows of F_k P and 9 columns of (F_k P) F_k^T are computed; the result is
-    symmetrised.
+    Written out as P + dt (F P + P F^T) + dt^2 F P F^T + dt G Q G^T, using that only the first 9
+    rows of F (position, velocity, attitude) are non-zero (the biases are random walks) and
+    skipping its zero entries; the result is symmetrised.
     """
     n = 15
-    phi = np.eye(n) + F * dt
-    a = P.copy()
+    fp = np.zeros((9, n))                      # F P, rows 0..8
+    for i in range(9):
+        for k in range(n):
+            a = F[i, k]
+            if a != 0.0:
+                for j in range(n):
+                    fp[i, j] += a * P[k, j]
+    fpf = np.zeros((9, 9))                     # F P F^T
+    for j in range(9):
+        for k in range(n):
+            a = F[j, k]
+            if a != 0.0:
+                for i in range(9):
+                    fpf[i, j] += fp[i, k] * a
+    out = P.copy()
     for i in range(9):
         for j in range(n):
-            s = 0.0
-            for k in range(n):
-                s += phi[i, k] * P[k, j]
-            a[i, j] = s
-    out = a.copy()
-    for i in range(n):
+            out[i, j] += dt * fp[i, j]
+            out[j, i] += dt * fp[i, j]
         for j in range(9):
-            s = 0.0
-            for k in range(n):
-                s += a[i, k] * phi[j, k]
-            out[i, j] = s
-    # G Q G^T dt, G block-diagonal with rotations (velocity, attitude) and identities (biases)
-    gq = np.zeros((15, 12))
-    for i in range(15):
-        for j in range(12):
-            gq[i, j] = G[i, j] * q_psd[j]
-    for i in range(15):
-        for j in range(15):
-            s = 0.0
-            for k in range(12):
-                s += gq[i, k] * G[j, k]
-            out[i, j] += s * dt
+            out[i, j] += dt * dt * fpf[i, j]
+    # dt G Q G^T: G = blockdiag(0, R, R, I, I) (noise_input_matrix)
+    for blk in range(2):
+        r0 = 3 + 3 * blk
+        c0 = 3 * blk
+        for i in range(3):
+            for j in range(3):
+                s = 0.0
+                for k in range(3):
+                    s += G[r0 + i, c0 + k] * q_psd[c0 + k] * G[r0 + j, c0 + k]
+                out[r0 + i, r0 + j] += s * dt
+    for i in range(6):
+        out[9 + i, 9 + i] += G[9 + i, 6 + i] * G[9 + i, 6 + i] * q_psd[6 + i] * dt
     for i in range(n):
         for j in range(i + 1, n):
             m = 0.5 * (out[i, j] + out[j, i])

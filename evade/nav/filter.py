@@ -107,6 +107,19 @@ class NavigationFilter:
     def set_maneuver(self, active: bool) -> None:
         self.maneuver = bool(active)
 
+    def initialise(self, x: np.ndarray, P: np.ndarray) -> None:
+        """Start filtering from a given state (layout of evade.nav.ins) and covariance at the time
+        of the newest IMU sample (instead of the automatic GNSS/levelling initialisation)."""
+        if self.u is None:
+            raise ValueError("NavigationFilter.initialise: pass at least one IMU sample first")
+        self.x = np.asarray(x, float).copy()
+        self.P = np.asarray(P, float).copy()
+        self.k += 1
+        self.buf.reset(self.k, self.t, self.x, self.P, self.u)
+        self.initialised = True
+        self._last_applied_t_valid = -math.inf
+        self._consecutive_rejects = 0
+
     # ------------------------------------------------------------------ IMU
     def on_imu(self, t: float, f_b, w_b) -> None:
         u = np.concatenate([np.asarray(f_b, float), np.asarray(w_b, float)])[None, :]
@@ -338,7 +351,7 @@ class NavigationFilter:
             if self._static_since is None:
                 self._static_since = t_valid
             if t_valid - self._static_since >= cfg["init_window_s"] and covered >= 0.8 * cfg["init_window_s"]:
-                self._static_alignment(float(row["lat"]))
+                self._static_alignment(float(row["lat"]), t_valid)
             return
         self._static_since = None
         if speed < cfg["init_speed_mps"] or covered < 0.5 * cfg["init_window_s"]:
@@ -364,22 +377,20 @@ class NavigationFilter:
         x[6:10] = quat_from_dcm(r_bn)
         x[13:16] = bias_w
         static = self._static_bias_w is not None
-        self.x = x
-        self.P = initial_covariance(cfg, static)
-        self.k += 1
-        self.buf.reset(self.k, self.t, self.x, self.P, self.u)
-        self.initialised = True
-        self._last_applied_t_valid = -math.inf
-        self._consecutive_rejects = 0
+        self.initialise(x, initial_covariance(cfg, static))
         self.log.info(STAGE, f"initialised from GNSS heading {math.degrees(yaw):.1f} deg at "
                       f"{speed:.1f} m/s, levelled roll {math.degrees(roll):.2f} deg, pitch "
                       f"{math.degrees(pitch):.2f} deg" + (", gyro bias from static alignment" if static else ""),
                       t=self.t, key="init")
 
-    def _static_alignment(self, lat: float) -> None:
-        """Standing still: levelling and gyro bias = mean rate - earth rate's vertical component."""
-        f_mean = self._win_u[:, 0:3].mean(axis=0)
-        w_mean = self._win_u[:, 3:6].mean(axis=0)
+    def _static_alignment(self, lat: float, t_valid: float) -> None:
+        """Standing still: levelling and gyro bias = mean rate - earth rate's vertical component,
+        over the window's samples up to the standing epoch's validity time."""
+        sel = self._win_t <= t_valid
+        if sel.sum() < 2:
+            return
+        f_mean = self._win_u[sel, 0:3].mean(axis=0)
+        w_mean = self._win_u[sel, 3:6].mean(axis=0)
         roll, pitch = level_attitude(f_mean, np.zeros(3))
         r_bn = dcm_from_euler(roll, pitch, 0.0)
         w_ie_vertical = np.array([0.0, 0.0, earth_rate_n(lat)[2]])

@@ -20,8 +20,8 @@ import math
 import numpy as np
 from numba import njit
 
-from evade.geo import (dcm_from_quat, earth_rate_n, normal_gravity, quat_from_rotvec, quat_mul,
-                       quat_normalise, radii_of_curvature, transport_rate_n)
+from evade.geo import (dcm_from_quat, earth_rate_n, mat_t_vec3, mat_vec3, normal_gravity, quat_from_rotvec,
+                       quat_mul, quat_normalise, radii_of_curvature, transport_rate_n)
 
 N_STATE = 16
 I_POS, I_VEL, I_Q, I_BA, I_BW = 0, 3, 6, 10, 13
@@ -49,7 +49,7 @@ def velocity_rate(lat: float, height: float, vel_n: np.ndarray, r_b_n: np.ndarra
                   f_star_b: np.ndarray) -> np.ndarray:
     """v_dot^n = R_b^n f* - (2 omega_ie^n + omega_en^n) x v^n + g^n (3.16)."""
     w = 2.0 * earth_rate_n(lat) + transport_rate_n(lat, height, vel_n)
-    a = r_b_n @ f_star_b
+    a = mat_vec3(r_b_n, f_star_b)
     a[0] -= w[1] * vel_n[2] - w[2] * vel_n[1]
     a[1] -= w[2] * vel_n[0] - w[0] * vel_n[2]
     a[2] -= w[0] * vel_n[1] - w[1] * vel_n[0]
@@ -65,12 +65,33 @@ def attitude_increment(r_b_n: np.ndarray, lat: float, height: float, vel_n: np.n
     Integral of w* (trapezoid, exact for the linear rate) plus the coning term (w0 x w1) dt^2/12 of
     Bortz's equation, minus the rotation of the n-frame R_b^n,T (omega_ie + omega_en) dt (3.12).
     """
-    w_in_b = r_b_n.T @ (earth_rate_n(lat) + transport_rate_n(lat, height, vel_n))
+    w_in_b = mat_t_vec3(r_b_n, earth_rate_n(lat) + transport_rate_n(lat, height, vel_n))
     d = 0.5 * (w0_star + w1_star) * dt - w_in_b * dt
     d[0] += (w0_star[1] * w1_star[2] - w0_star[2] * w1_star[1]) * dt * dt / 12.0
     d[1] += (w0_star[2] * w1_star[0] - w0_star[0] * w1_star[2]) * dt * dt / 12.0
     d[2] += (w0_star[0] * w1_star[1] - w0_star[1] * w1_star[0]) * dt * dt / 12.0
     return d
+
+
+@njit(cache=True)
+def _pv_rate(lat: float, height: float, v: np.ndarray, r_b_n: np.ndarray, f_s: np.ndarray,
+             r_n: float, r_e: float, tan_lat: float, cos_lat: float, w_ie: np.ndarray, g: float,
+             kp: np.ndarray, kv: np.ndarray) -> None:
+    """(3.16)-(3.19) into kp, kv with the step's radii, earth rate and gravity held fixed."""
+    rn = r_n + height
+    re = r_e + height
+    kp[0] = v[0] / rn                                   # (3.17)
+    kp[1] = v[1] / (re * cos_lat)                       # (3.18)
+    kp[2] = -v[2]                                       # (3.19), height up
+    w0 = 2.0 * w_ie[0] + v[1] / re                      # 2 w_ie + w_en (C.20), (C.21)
+    w1 = -v[0] / rn
+    w2 = 2.0 * w_ie[2] - v[1] * tan_lat / re
+    for i in range(3):
+        kv[i] = r_b_n[i, 0] * f_s[0] + r_b_n[i, 1] * f_s[1] + r_b_n[i, 2] * f_s[2]
+    kv[0] -= w1 * v[2] - w2 * v[1]                      # (3.16)
+    kv[1] -= w2 * v[0] - w0 * v[2]
+    kv[2] -= w0 * v[1] - w1 * v[0]
+    kv[2] += g
 
 
 @njit(cache=True)
@@ -80,13 +101,19 @@ def mechanise(x: np.ndarray, f0_b: np.ndarray, w0_b: np.ndarray, f1_b: np.ndarra
 
     Attitude by (3.13)-(3.15): q_k = q_{k-1} o r_k with r_k from the orientation-vector increment;
     velocity and position by classical RK4 of (3.16)-(3.19) with the attitude at the start, middle
-    and end of the step. Biases are random walks (3.8), (3.9): constant over the step.
+    and end of the step. Biases are random walks (3.8), (3.9): constant over the step. The radii,
+    earth rate and gravity are evaluated once per step (their change over 10 ms is below 1e-9
+    relative); the transport rate follows the velocity of each RK stage.
     """
     f0s, w0s = compensate_imu(f0_b, w0_b, x)
     f1s, w1s = compensate_imu(f1_b, w1_b, x)
     fms = 0.5 * (f0s + f1s)
     wms = 0.5 * (w0s + w1s)
     lat, height = x[0], x[2]
+    r_n, r_e = radii_of_curvature(lat)
+    tan_lat, cos_lat = math.tan(lat), math.cos(lat)
+    w_ie = earth_rate_n(lat)
+    g = normal_gravity(lat, height)
     v0 = x[3:6].copy()
     q0 = x[6:10].copy()
     r0 = dcm_from_quat(q0)
@@ -99,23 +126,27 @@ def mechanise(x: np.ndarray, f0_b: np.ndarray, w0_b: np.ndarray, f1_b: np.ndarra
     r1 = dcm_from_quat(q1)
     # RK4 of position and velocity
     p0 = x[0:3].copy()
-    kp1 = position_rate(p0[0], p0[2], v0)
-    kv1 = velocity_rate(p0[0], p0[2], v0, r0, f0s)
-    p = p0 + 0.5 * dt * kp1
-    v = v0 + 0.5 * dt * kv1
-    kp2 = position_rate(p[0], p[2], v)
-    kv2 = velocity_rate(p[0], p[2], v, r_mid, fms)
-    p = p0 + 0.5 * dt * kp2
-    v = v0 + 0.5 * dt * kv2
-    kp3 = position_rate(p[0], p[2], v)
-    kv3 = velocity_rate(p[0], p[2], v, r_mid, fms)
-    p = p0 + dt * kp3
-    v = v0 + dt * kv3
-    kp4 = position_rate(p[0], p[2], v)
-    kv4 = velocity_rate(p[0], p[2], v, r1, f1s)
+    kp = np.empty((4, 3))
+    kv = np.empty((4, 3))
+    p = p0.copy()
+    v = v0.copy()
+    for stage in range(4):
+        if stage == 0:
+            r, fs = r0, f0s
+        elif stage == 3:
+            r, fs = r1, f1s
+        else:
+            r, fs = r_mid, fms
+        _pv_rate(p[0], p[2], v, r, fs, r_n, r_e, tan_lat, cos_lat, w_ie, g, kp[stage], kv[stage])
+        h = dt if stage == 2 else 0.5 * dt
+        if stage < 3:
+            for i in range(3):
+                p[i] = p0[i] + h * kp[stage, i]
+                v[i] = v0[i] + h * kv[stage, i]
     out = x.copy()
-    out[0:3] = p0 + dt / 6.0 * (kp1 + 2.0 * kp2 + 2.0 * kp3 + kp4)
-    out[3:6] = v0 + dt / 6.0 * (kv1 + 2.0 * kv2 + 2.0 * kv3 + kv4)
+    for i in range(3):
+        out[i] = p0[i] + dt / 6.0 * (kp[0, i] + 2.0 * kp[1, i] + 2.0 * kp[2, i] + kp[3, i])
+        out[3 + i] = v0[i] + dt / 6.0 * (kv[0, i] + 2.0 * kv[1, i] + 2.0 * kv[2, i] + kv[3, i])
     out[6:10] = q1
     return out
 
