@@ -1,0 +1,189 @@
+"""open_drive on a drive written from known values: every table comes back as written.
+
+The tiny drive of tests/cli/conftest.py is built with the project's writers from values chosen
+there (UBX byte stream with split/merged frames, NMEA and garbage; CAN through the sample DBCs;
+NCOM; one time pulse per second on a logger clock 30 ppm fast). The oracle is what was written:
+CAN signals within half their DBC resolution, GNSS fields within the UBX integer scaling, NCOM
+fields within the NCOM scaling, and t_valid from the clock the drive was built on.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from evade.formats.drive import open_drive
+from evade.formats.simdrive import dbc_text
+
+
+def _load_builders():
+    name = "evade_tests_cli_conftest"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "cli" / "conftest.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[name]
+
+
+B = _load_builders()
+DEG = math.pi / 180.0
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    return B.write_tiny_drive(tmp_path_factory.mktemp("rt") / "tiny.mcap")
+
+
+@pytest.fixture(scope="module")
+def drive(written):
+    return open_drive(written.path)
+
+
+def test_tables_present_profile_applied_nothing_skipped(drive, written):
+    assert set(drive.tables) == {"gnss", "pps", "imu", "vehicle", "commands", "correvit", "reference"}
+    assert drive.truth is None
+    assert drive.profile["time"]["gnss_delay_fallback_s"] == 0.2            # from the attached profile.toml
+    assert any("attachment" in s for s in drive.profile.sources)
+    assert [e.format() for e in drive.log.warnings()] == []
+    assert drive.metadata["evade.drive"]["vehicle"] == "tiny test car"
+    assert drive.info["attachments"] == ["imu.dbc", "profile.toml", "testrig.dbc", "vehicle.dbc"]
+    assert drive.info["ubx"]["counts"] == {"NAV-PVT": 30, "TIM-TP": 4}
+    # the only bytes the UBX decoder could not place are the garbage the builder mixed in
+    assert drive.info["ubx"]["problems"]["garbage_bytes"] == written.extra["ubx_filler"]["garbage_bytes"] > 0
+    assert drive.info["ubx"]["problems"]["bad_checksum"] == 0
+
+
+def test_gnss_within_ubx_scaling(drive, written):
+    g, want = drive.tables["gnss"], written.gnss
+    assert len(g) == len(want) == 30
+    np.testing.assert_allclose(g["itow"], want["itow"], rtol=0, atol=1e-9)            # ms
+    np.testing.assert_allclose(g["t_avail"], want["t_avail"], rtol=0, atol=1e-9)      # chunk completing the frame
+    for c in ("lat", "lon"):
+        np.testing.assert_allclose(g[c], want[c], rtol=0, atol=0.5e-7 * DEG + 1e-15, err_msg=c)    # 1e-7 deg
+    for c in ("height", "vel_n", "vel_e", "vel_d", "h_acc", "v_acc", "s_acc"):
+        np.testing.assert_allclose(g[c], want[c], rtol=0, atol=0.5e-3 + 1e-12, err_msg=c)          # mm, mm/s
+    for c in ("course", "course_acc"):
+        np.testing.assert_allclose(g[c], want[c], rtol=0, atol=0.5e-5 * DEG + 1e-15, err_msg=c)    # 1e-5 deg
+    for c in ("week", "fix_type", "num_sv", "valid"):
+        assert (g[c].to_numpy() == want[c].to_numpy()).all(), c
+
+
+def test_t_valid_through_the_time_pulse(drive, written):
+    g = drive.tables["gnss"]
+    # the pulses are exact, so the clock map is exact: far inside the 1 ms the estimators need
+    err = np.abs(g["t_valid"].to_numpy() - written.gnss["t_valid"].to_numpy())
+    assert err.max() < 1e-6, err.max()
+    ts = drive.info["time_sync"]
+    assert ts["pulses_used"] == 4 and ts["pulses_rejected"] == 0 and ts["edges_unpaired"] == 0
+    assert ts["drift_ppm"] == pytest.approx(B.DRIFT * 1e6, abs=1e-3)
+    assert ts["leap_s"] == B.LEAP_S and ts["leap_source"] == "NAV-PVT"
+    delay = written.gnss["t_avail"] - written.gnss["t_valid"]
+    assert ts["delay_mean_s"] == pytest.approx(delay.mean(), abs=1e-6)
+    # utc: GPS time of the solution minus the leap seconds
+    gps_ns = np.rint((B.GPS_WEEK * B.WEEK_S + g["itow"].to_numpy() - B.LEAP_S) * 1e9).astype(np.int64)
+    want_utc = pd.Timestamp("1980-01-06", tz="UTC").value + gps_ns
+    assert str(g["utc"].dtype) == "datetime64[ns, UTC]"
+    assert np.abs(g["utc"].astype("int64").to_numpy() - want_utc).max() < 1000   # 1 us
+
+
+def test_pps_table(drive, written):
+    p, want = drive.tables["pps"], written.pps
+    np.testing.assert_allclose(p["t_log"], want["t_log"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(p["tow_pulse"], want["tow_pulse"], rtol=0, atol=1e-9)
+    assert (p["week"].to_numpy() == B.GPS_WEEK).all()
+
+
+@pytest.mark.parametrize("table", ["imu", "vehicle", "commands", "correvit"])
+def test_can_tables_within_dbc_quantisation(drive, written, table):
+    got, want = drive.tables[table], written.tables[table]
+    assert len(got) == len(want) == 300
+    np.testing.assert_allclose(got["t"], want["t"], rtol=0, atol=1e-9)
+    for c, q in written.quant[table].items():
+        if want[c].dtype == bool:
+            assert (got[c].to_numpy() == want[c].to_numpy()).all(), c
+            assert got[c].dtype == bool
+        else:
+            np.testing.assert_allclose(got[c], want[c], rtol=0, atol=q + 1e-9, err_msg=f"{table}.{c}")
+    # the steering angle goes through sign bit and lookup table: both signs present
+    if table == "vehicle":
+        assert (got["steer_angle"] > 0.05).any() and (got["steer_angle"] < -0.05).any()
+
+
+def test_can_frame_counts(drive):
+    can = drive.info["can"]
+    assert can["imu"]["frames"] == 600 and can["testrig"]["frames"] == 600
+    assert can["vehicle"]["frames"] == 900 + 30          # plus the unknown id 0x7FF every 10th cycle
+    assert can["vehicle"]["messages"] == {"Bremse_3": 300, "Lenkhilfe_3": 300, "Bremse_5": 300}
+
+
+def test_reference_within_ncom_scaling(drive, written):
+    r, want = drive.tables["reference"], written.reference
+    assert len(r) == len(want) == 300
+    np.testing.assert_allclose(r["t"], want["t"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(r["gps_time_s"], want["gps_time_s"], rtol=0, atol=1e-6)
+    for c in ("lat", "lon"):
+        np.testing.assert_allclose(r[c], want[c], rtol=0, atol=1e-15)                       # float64
+    np.testing.assert_allclose(r["height"], want["height"], rtol=1e-7)                         # float32
+    tol = {"vel_n": 0.5e-4, "vel_e": 0.5e-4, "vel_d": 0.5e-4, "f_x": 0.5e-4, "f_y": 0.5e-4, "f_z": 0.5e-4,
+           "w_x": 0.5e-5, "w_y": 0.5e-5, "w_z": 0.5e-5, "roll": 0.5e-6, "pitch": 0.5e-6, "heading": 0.5e-6}
+    for c, atol in tol.items():
+        np.testing.assert_allclose(r[c], want[c], rtol=0, atol=atol + 1e-12, err_msg=c)
+    assert (r["nav_status"] == 4).all()
+    # reference rows carry utc too: the GPS time of their logger time (clock map) minus the leap seconds
+    utc_s = (r["utc"].astype("int64").to_numpy() - pd.Timestamp("1980-01-06", tz="UTC").value) * 1e-9
+    gps_s = B.GPS_WEEK * B.WEEK_S + B.TOW0_S + (want["t"].to_numpy() - B.LOG0_S) / (1 + B.DRIFT)
+    np.testing.assert_allclose(utc_s, gps_s - B.LEAP_S, rtol=0, atol=1e-6)
+
+
+def test_raw_tables(written):
+    d = open_drive(written.path, raw=True)
+    pvt = d.raw["ubx_NAV_PVT"]
+    np.testing.assert_allclose(pvt["iTOW"], written.pvt["iTOW"], atol=1e-9)
+    np.testing.assert_allclose(pvt["numSV"], written.pvt["numSV"])
+    assert len(d.raw["ubx_TIM_TP"]) == 4
+    phys = written.extra["can_phys"]
+    for bus, msgs in phys.items():
+        for m, sigs in msgs.items():
+            df = d.raw[f"can_{bus}_{m}"]
+            for s, v in sigs.items():
+                np.testing.assert_allclose(df[s], v, atol=1e-9, err_msg=f"{bus}.{m}.{s}")
+    # canonical tables are the same with or without --raw
+    for name, df in open_drive(written.path).tables.items():
+        pd.testing.assert_frame_equal(d.tables[name], df, check_exact=True)
+
+
+def test_dbc_override_and_profile_set(written, tmp_path):
+    dbc = tmp_path / "my_vehicle.dbc"
+    dbc.write_text(dbc_text("vehicle"), encoding="utf-8")
+    d = open_drive(written.path, dbc_overrides={"vehicle": str(dbc)}, sets=("time.gnss_delay_fallback_s=0.3",),
+                   tables=("vehicle", "gnss"))
+    assert set(d.tables) == {"vehicle", "gnss"}
+    assert d.profile["time"]["gnss_delay_fallback_s"] == 0.3
+    assert any(str(dbc) in e.message for e in d.log.events)
+    np.testing.assert_allclose(d.tables["vehicle"]["brake_pressure"], written.tables["vehicle"]["brake_pressure"],
+                               atol=0.05e5 + 1e-9)
+
+
+def test_without_pulses_constant_delay_from_the_profile(tmp_path):
+    w = B.write_tiny_drive(tmp_path / "nopps.mcap", parts=("ubx",), dbc_attachments={})
+    d = open_drive(w.path)
+    assert set(d.tables) == {"gnss"}
+    np.testing.assert_allclose(d.tables["gnss"]["t_valid"], w.gnss["t_avail"] - 0.2, atol=1e-9)
+    assert "utc" not in d.tables["gnss"]          # no pulse: the logger clock is not on GPS time
+    assert any(e.key == "gnss_delay_fallback" for e in d.log.warnings())
+
+
+def test_ubx_only_drive(tmp_path):
+    w = B.write_tiny_drive(tmp_path / "ubx.mcap", parts=("ubx", "pps"), dbc_attachments={}, profile_text=None)
+    d = open_drive(w.path)
+    assert set(d.tables) == {"gnss", "pps"}
+    assert np.abs(d.tables["gnss"]["t_valid"] - w.gnss["t_valid"]).max() < 1e-6
+    assert d.info["can"] == {}
+    assert any("built-in defaults" in e.message for e in d.log.events)
