@@ -103,6 +103,10 @@ delay_max_s = 0.20
 baud = 115200.0
 # Satellites used, mean (assumption) [-]
 num_sv = 9
+# Start of a GNSS outage (e.g. under a bridge), simulation time (assumption; see outage_duration_s) [s]
+outage_start_s = 0.0
+# Duration of the outage, 0 = none: NAV-PVT reports no fix (fixType 0, gnssFixOK 0) while time pulses go on [s]
+outage_duration_s = 0.0
 # Time-pulse edge jitter at the logger, 1 sigma (Table 2.2: 30 ns 2 sigma, plus logger input capture) [s]
 pps_jitter_s = 1.0e-6
 # Time-pulse quantisation error reported in TIM-TP qErr, 1 sigma (u-blox: a few ns) [s]
@@ -684,23 +688,26 @@ class SensorSuite:
         tow = gps_abs - (week - week0) * WEEK_S
         tow = np.round(tow * 1000.0) / 1000.0  # iTOW is integer milliseconds
         utc = gps_to_utc_fields(week, tow)
+        # an outage: the receiver keeps sending epochs, flagged as no fix with hopeless accuracies
+        out_ = (s["t_sim"] >= c["outage_start_s"]) & (s["t_sim"] < c["outage_start_s"] + c["outage_duration_s"])
+        h_acc = np.where(out_, 1.0e3, c["pos_sigma_h_m"] * (1.0 + 0.05 * misc[:, 0]))
         pvt = {
             "iTOW": tow, **utc,
             "valid": np.full(n, 0x07, dtype=np.int64),     # validDate | validTime | fullyResolved
             "tAcc": np.full(n, 20e-9),
-            "fixType": np.full(n, 3, dtype=np.int64),       # 3D fix
-            "flags": np.full(n, 0x03, dtype=np.int64),      # gnssFixOK | diffSoln (EGNOS)
+            "fixType": np.where(out_, 0, 3).astype(np.int64),      # 3D fix (0: no fix)
+            "flags": np.where(out_, 0x00, 0x03).astype(np.int64),  # gnssFixOK | diffSoln (EGNOS)
             "flags2": np.zeros(n, dtype=np.int64),
-            "numSV": sv,
+            "numSV": np.where(out_, np.minimum(sv, 2), sv),
             "lon": lon, "lat": lat, "height": h,
             "hMSL": h - 47.0,                               # a constant geoid separation
-            "hAcc": c["pos_sigma_h_m"] * (1.0 + 0.05 * misc[:, 0]),
-            "vAcc": c["pos_sigma_v_m"] * (1.0 + 0.05 * misc[:, 1]),
+            "hAcc": h_acc,
+            "vAcc": np.where(out_, 1.5e3, c["pos_sigma_v_m"] * (1.0 + 0.05 * misc[:, 1])),
             "velN": v[:, 0], "velE": v[:, 1], "velD": v[:, 2],
             "gSpeed": np.hypot(v[:, 0], v[:, 1]),
             "headMot": np.mod(course, 2.0 * math.pi),
-            "sAcc": c["vel_noise_mps"] * (1.0 + 0.05 * misc[:, 2]),
-            "headAcc": sig_course,
+            "sAcc": np.where(out_, 20.0, c["vel_noise_mps"] * (1.0 + 0.05 * misc[:, 2])),
+            "headAcc": np.where(out_, math.pi, sig_course),
             "pDOP": np.full(n, 1.6),
             "headVeh": np.zeros(n), "magDec": np.zeros(n), "magAcc": np.zeros(n),
             "week": week, "t_valid": t_valid, "t_avail": t_avail,

@@ -380,3 +380,17 @@ def test_canonical_tables_have_the_schema_columns(long_drive):
         assert list(TABLES[name]) == [c for c in can[name].columns if c in TABLES[name]], name
         assert set(TABLES[name]) <= set(can[name].columns), name
     assert can["gnss"]["valid"].all()
+
+
+def test_gnss_outage_flags_epochs_without_fix():
+    blk = kinematic_circle_block(30.0, rate_hz=100.0)
+    out = run(blk, {"gnss": {"outage_start_s": 10.0, "outage_duration_s": 5.0}})
+    p = out["gnss_pvt"]
+    t_sim = np.interp(p["t_valid"], blk["t_log"], blk["t_sim"])
+    inside = (t_sim >= 10.0 - 1e-9) & (t_sim < 15.0 - 1e-9)
+    assert inside.sum() == 25
+    assert (p["fixType"][inside] == 0).all() and (p["flags"][inside] & 1 == 0).all()
+    assert (p["fixType"][~inside] == 3).all() and (p["hAcc"][~inside] < 3.0).all()
+    assert len(out["pps"]) == 31               # the time pulse goes on
+    can = SensorSuite({}, None, np.random.default_rng(0)).canonical(out)["gnss"]
+    assert (~can["valid"][inside]).all() and can["valid"][~inside].all()
