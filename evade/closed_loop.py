@@ -148,6 +148,96 @@ class TruthChainController:
         return pd.DataFrame(self.rows)
 
 
+class NavChainController(TruthChainController):
+    """The chain on simulated sensors: IMU and u-blox NAV-PVT through the streaming navigation
+    filter (evade.nav.NavigationFilter, LWM mode during the manoeuvre), CG outputs (4.1)-(4.5) and
+    the m-frame (3.63)-(3.75) as in run_nav. There is no streaming VSE yet: v_x, v_y are the nav's
+    CG velocity in the vehicle frame and psi_dot the bias-compensated gyro (4.3); theta_Fy for the
+    adaptive variant is the surrogate of :func:`theta_fy_surrogate`. GNSS rows carry the
+    simulator's true t_valid (a perfect time-pulse mapping)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        from evade.nav import NavigationFilter
+        self.nav = NavigationFilter(self.profile, self.log)
+        self._origin_state: tuple | None = None
+        self.r_imu_cg = np.asarray(self.profile["mounting"]["r_imu_cg_b_m"], float)
+        self._last_u: np.ndarray | None = None
+
+    def _feed(self, batch: dict[str, pd.DataFrame]) -> None:
+        from evade.sim.sensors import canonical_tables
+        lut_in, lut_out = self._lut
+        tabs = canonical_tables(batch, lut_in, lut_out)
+        imu = tabs["imu"]
+        if len(imu):
+            arr = imu[["t", "f_x", "f_y", "f_z", "w_x", "w_y", "w_z"]].to_numpy(float)
+            self.nav.feed_imu(arr[:, 0], arr[:, 1:7])
+            self._last_u = arr[-1, 1:7]
+        gnss = tabs["gnss"]
+        if len(gnss):
+            for row in gnss.sort_values("t_avail").to_dict("records"):
+                if row["t_avail"] <= self.nav.t + 1e-9:
+                    self.nav.on_gnss(row)
+        veh = tabs["vehicle"]
+        if len(veh):
+            self.steer_angle = float(veh["steer_angle"].iloc[-1])
+
+    def _pose(self):
+        """(t, lat, lon, h, roll, pitch, yaw, vel_n_cg, vel_e_cg, yaw_rate_cg, a_x_cg, a_y_cg) now."""
+        from evade.nav.filter import quat_to_euler_rows
+        from evade.nav.maneuver import cg_outputs, dcm_b_n_rows
+        x = self.nav.x
+        roll, pitch, yaw = (float(a[0]) for a in quat_to_euler_rows(x[None, 6:10]))
+        u = self._last_u
+        r_bn = dcm_b_n_rows(np.array([roll]), np.array([pitch]), np.array([yaw]))
+        cg = cg_outputs(u[None, 0:3], u[None, 3:6], x[None, 10:13], x[None, 13:16], x[None, 3:6], r_bn,
+                        self.r_imu_cg)
+        return (self.nav.t, x[0], x[1], x[2], roll, pitch, yaw, float(cg["vel_n_cg"][0]),
+                float(cg["vel_e_cg"][0]), float(cg["yaw_rate_cg"][0]), float(cg["a_x_cg"][0]),
+                float(cg["a_y_cg"][0]))
+
+    def step(self, t_log: float, batch: dict[str, pd.DataFrame]) -> tuple[float, float, bool]:
+        from evade.nav.maneuver import to_m_frame
+        self._feed(batch)
+        if self.chain.finished or not self.nav.initialised or self._last_u is None:
+            return (0.0, 0.0, False) if not self.chain.active else self.out
+        pose = self._pose()
+        if self._origin_state is None:
+            t_trig = self._trigger_time(batch.get("trigger"))
+            if t_trig is None:
+                return 0.0, 0.0, False
+            self.nav.set_maneuver(True)
+            self._origin_state = pose
+            self.t0 = pose[0]
+        o = self._origin_state
+        cols = [np.array([o[i], pose[i]]) for i in range(7)]
+        x_m, y_m, yaw_m = to_m_frame(*cols, o[0], self.r_imu_cg)
+        psi, vn, ve = pose[6], pose[7], pose[8]
+        v_x = vn * math.cos(psi) + ve * math.sin(psi)
+        v_y = vn * math.sin(psi) - ve * math.cos(psi)
+        yaw_rate, a_x, a_y = pose[9], pose[10], pose[11]
+        x = np.array([v_x, v_y, yaw_rate, self.steer_angle, 0.0, 0.0, 0.0])
+        if self.spec.adaptive:
+            th = theta_fy_surrogate(a_y, x, self.model, self.model.mass_kg)
+            if th is not None:
+                k = self.sample_time_s / (self.theta_time_constant_s + self.sample_time_s)
+                self.theta_fy += k * (th - self.theta_fy)
+        est = Estimates(pose[0], float(x_m[1]), float(y_m[1]), float(yaw_m[1]), v_x, v_y, yaw_rate,
+                        self.steer_angle, self.theta_fy, a_x)
+        if not self.chain.active and not self.chain.finished:
+            self.chain.start(est)
+        row = self.chain.step(est)
+        if row is not None:
+            row["t_log"] = t_log
+            row["nav_mode"] = self.nav.mode
+            self.rows.append(row)
+            self.out = (row["steer_angle_ref"], row["accel_ref"], True)
+        elif not self.chain.active:
+            self.out = (0.0, 0.0, False)
+            self.nav.set_maneuver(False)
+        return self.out
+
+
 def make_controller(name: str, scen: Any = None, seed: int = 0, profile=None, backend: str | None = None):
     """The controller object for ``evade simulate --controller NAME`` (names: evade.control.controllers())."""
     specs = controllers()
@@ -157,11 +247,7 @@ def make_controller(name: str, scen: Any = None, seed: int = 0, profile=None, ba
     prof = _profile_of(scen, profile)
     if spec.chain == "truth":
         return TruthChainController(prof, spec, backend=backend)
-    import evade.nav as nav
-    if not hasattr(nav, "NavigationFilter"):
-        raise ConfigError(f"--controller {name}: the estimator chain needs the streaming navigation filter "
-                          f"(evade.nav.NavigationFilter), not available yet; use --controller {name}-truth")
-    raise ConfigError(f"--controller {name}: the streaming VSE is not available yet; use --controller {name}-truth")
+    return NavChainController(prof, spec, backend=backend)
 
 
 def run(scenario: Any, controller: str | Any, seed: int = 0, profile=None, backend: str | None = None):

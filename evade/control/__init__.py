@@ -26,7 +26,7 @@ class ControllerSpec:
 
     kind: str                 # "lateral" | "combined"
     adaptive: bool            # steering-only: theta_Fy in the prediction model
-    chain: str                # "estimators": nav + VSE on simulated sensors; "truth": truth + noise
+    chain: str                # "nav": navigation filter on simulated sensors; "truth": OxTS reference
     mu_factor: float = 1.0    # distortion of the controller's tyre model (ch. 6.2.2)
     stiffness_factor: float = 1.0
     description: str = ""
@@ -35,15 +35,15 @@ class ControllerSpec:
 def controllers() -> dict[str, ControllerSpec]:
     """Registry of closed-loop controller variants (name -> spec)."""
     specs = {
-        "lateral": ControllerSpec("lateral", False, "estimators", description=(
-            "steering-only LTV-MPC (Table 6.1) on the navigation filter and VSE")),
-        "lateral-adaptive": ControllerSpec("lateral", True, "estimators", description=(
+        "lateral": ControllerSpec("lateral", False, "nav", description=(
+            "steering-only LTV-MPC (Table 6.1) on the navigation filter (simulated IMU + u-blox)")),
+        "lateral-adaptive": ControllerSpec("lateral", True, "nav", description=(
             "steering-only LTV-MPC using the VSE's theta_Fy (5.8)")),
-        "lateral-distorted": ControllerSpec("lateral", False, "estimators", 2.5, 1.5, description=(
+        "lateral-distorted": ControllerSpec("lateral", False, "nav", 2.5, 1.5, description=(
             "steering-only, controller model mu x2.5, c_alpha x1.5, theta_Fy = 1 (ch. 6.2.2, nominal)")),
-        "lateral-distorted-adaptive": ControllerSpec("lateral", True, "estimators", 2.5, 1.5, description=(
+        "lateral-distorted-adaptive": ControllerSpec("lateral", True, "nav", 2.5, 1.5, description=(
             "steering-only, controller model mu x2.5, c_alpha x1.5, adaptive (ch. 6.2.2)")),
-        "combined": ControllerSpec("combined", False, "estimators", description=(
+        "combined": ControllerSpec("combined", False, "nav", description=(
             "steering/braking LTV-MPC (Table 6.2) with the velocity reference of ch. 6.3.1")),
     }
     for name in list(specs):
