@@ -339,6 +339,16 @@ def course_noise_sigma_rad(speed: np.ndarray, sigma_rad: float, speed_ref: float
     return np.minimum(sigma_rad * np.maximum(1.0, grow), math.pi)
 
 
+def interp_linear_ends(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
+    """Piecewise-linear table lookup, continued linearly beyond the first and last segment."""
+    x = np.asarray(x, dtype=np.float64)
+    out = np.interp(x, xp, fp)
+    lo, hi = x < xp[0], x > xp[-1]
+    out[lo] = fp[0] + (x[lo] - xp[0]) * (fp[1] - fp[0]) / (xp[1] - xp[0])
+    out[hi] = fp[-1] + (x[hi] - xp[-1]) * (fp[-1] - fp[-2]) / (xp[-1] - xp[-2])
+    return out
+
+
 def wrap_pi(a: np.ndarray) -> np.ndarray:
     return (np.asarray(a) + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -522,14 +532,14 @@ class SensorSuite:
         n = len(s["t_sim"])
         dt = 1.0 / c["rate_hz"]
         f = specific_force_at_point_b(s["f"], s["w"], s["wdot"], self.d_imu)
-        # bias random walk b_k = b_(k-1) + sigma_rw sqrt(dt) n_k (3.9, as corrected in ERRATA)
+        # bias random walk (3.8), (3.9 as corrected in ERRATA): b_k = b_(k-1) + sigma_rw sqrt(dt) n_k
         walk = self.rng["imu_walk"].normal(0.0, 1.0, (n, 6)) * math.sqrt(dt)
         bf = self.bias_f + np.cumsum(walk[:, :3] * c["accel_bias_walk_mps2_rts"], axis=0)
         bw = self.bias_w + np.cumsum(walk[:, 3:] * c["gyro_bias_walk_dps_rts"] * DEG, axis=0)
         if n:
             self.bias_f, self.bias_w = bf[-1].copy(), bw[-1].copy()
         white = self.rng["imu_white"].normal(0.0, 1.0, (n, 6))
-        # measurement model (3.8): f~ = f + b_a + n_a, w~ = w + b_w + n_w
+        # sensor error model (3.6), (3.7): f~ = f + b_a + n_a, w~ = w + b_w + n_w
         f_meas = quantise(f + bf + white[:, :3] * c["accel_noise_mps2"], LSB["accel_mps2"])
         w_meas = quantise((s["w"] + bw) / DEG + white[:, 3:] * c["gyro_noise_dps"], LSB["rate_dps"]) * DEG
         t = s["t_log"] + c["latency_s"]
@@ -545,23 +555,13 @@ class SensorSuite:
         lookup table bevel -> wheel (ch. 2.2.2.1, Fig. 2.9); linear beyond its ends."""
         if self.lut_in.size < 2:
             return np.asarray(delta, dtype=np.float64)
-        x, y = self.lut_out, self.lut_in
-        out = np.interp(delta, x, y)
-        lo, hi = delta < x[0], delta > x[-1]
-        out[lo] = y[0] + (delta[lo] - x[0]) * (y[1] - y[0]) / (x[1] - x[0])
-        out[hi] = y[-1] + (delta[hi] - x[-1]) * (y[-1] - y[-2]) / (x[-1] - x[-2])
-        return out
+        return interp_linear_ends(delta, self.lut_out, self.lut_in)
 
     def wheel_angle_from_bevel(self, bevel: np.ndarray) -> np.ndarray:
         """Front wheel angle [rad] from the EPS bevel angle [rad] through the lookup table."""
         if self.lut_in.size < 2:
             return np.asarray(bevel, dtype=np.float64)
-        x, y = self.lut_in, self.lut_out
-        out = np.interp(bevel, x, y)
-        lo, hi = bevel < x[0], bevel > x[-1]
-        out[lo] = y[0] + (bevel[lo] - x[0]) * (y[1] - y[0]) / (x[1] - x[0])
-        out[hi] = y[-1] + (bevel[hi] - x[-1]) * (y[-1] - y[-2]) / (x[-1] - x[-2])
-        return out
+        return interp_linear_ends(bevel, self.lut_in, self.lut_out)
 
     def _vehicle(self, a: dict[str, np.ndarray], ts: np.ndarray) -> pd.DataFrame:
         c = self.cfg["vehicle"]
