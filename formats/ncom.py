@@ -308,12 +308,12 @@ def gps_minutes(nav: np.ndarray, ms: np.ndarray, timed: np.ndarray, anchor_minut
 
 
 def _gather_packets(buf: np.ndarray, starts: np.ndarray) -> np.ndarray:
-    """(n, 72) uint8 packets at ``starts``, gathered column by column: an (n, 72) index array
-    would cost 8 bytes per byte of a one-hour drive's NCOM (about 200 MB for 360 k packets)."""
-    pk = np.empty((starts.size, PACKET_LENGTH), np.uint8)
-    for j in range(PACKET_LENGTH):
-        pk[:, j] = buf[starts + j]
-    return pk
+    """(n, 72) uint8 packets at ``starts``, without an (n, 72) index array (8 bytes per byte of a
+    one-hour drive's NCOM, about 200 MB for 360 k packets)."""
+    if starts.size == 0:
+        return np.zeros((0, PACKET_LENGTH), np.uint8)
+    # rows of a zero-copy (len - 71, 72) window view: one contiguous 72-byte copy per packet
+    return np.lib.stride_tricks.sliding_window_view(buf, PACKET_LENGTH)[starts]
 
 
 def decode_ncom(chunks: Iterable[tuple[float, bytes]]) -> NcomResult:
