@@ -798,7 +798,9 @@ def _message_index(messages, frames: Frames) -> np.ndarray:
             std_table[m.frame_id] = k
     ext = frames.is_extended
     std = ~ext
-    index[std] = std_table[frames.can_id[std] & CAN_SFF_MASK]
+    std_ids = frames.can_id[std]
+    # an 11-bit frame claiming a larger id matches nothing (never masked onto another message)
+    index[std] = np.where(std_ids <= CAN_SFF_MASK, std_table[np.minimum(std_ids, CAN_SFF_MASK)], -1)
     if ext.any() and ext_ids:
         ids, inverse = np.unique(frames.can_id[ext], return_inverse=True)
         lookup = np.array([ext_ids.get(int(i), -1) for i in ids], dtype)

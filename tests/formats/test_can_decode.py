@@ -207,6 +207,7 @@ def test_short_unknown_error_remote_frames_are_counted_and_skipped(vw_pq):
     rtr[10:14] = True                # 4 remote frames
     ext = np.zeros(n, bool)
     ext[14] = True                   # extended id 0x4A0 is not the standard-id message 0x4A0
+    ids[7] = msg.frame_id | 0x800    # an "11-bit" id above 0x7FF must not alias 0x4A0
     frames = can.Frames(np.arange(n) * 0.01, ids, ext, np.zeros(n, bool), err, rtr, dlc, data)
     log = RunLog()
     table = can.decode(vw_pq, frames, log, source="/can/vehicle")["Bremse_3"]
