@@ -2,9 +2,12 @@
 
 Everything here works on whole columns. Frames are kept in a :class:`Frames` container of numpy
 columns; :func:`decode` groups them by arbitration id and extracts every DBC signal of one message
-from all of its frames at once (numpy bit arithmetic, no per-frame Python), which is what makes a
-drive with millions of CAN frames decodable in seconds. cantools is used to *read* DBC files (its
-``Message``/``Signal`` objects describe the layout); it is not used to decode frames.
+from all of its frames at once: each frame's payload is read as 64-bit words, and each signal is
+one shift, mask, sign extension and scaling over all frames (a small numba kernel per signal; a
+numpy path for IEEE floats, unsigned 64-bit fields and fields spanning more than 8 bytes). No
+per-frame Python, which is what makes a drive with millions of CAN frames decodable in seconds.
+cantools is used to *read* DBC files (its ``Message``/``Signal`` objects describe the layout);
+it is not used to decode frames (the tests use it as the oracle).
 
 Bit layout (DBC semantics, as cantools and Vector define them)
     Intel (``@1``, little endian): ``start`` is the least significant bit, counted LSB-first
@@ -34,14 +37,18 @@ Socketcan records (DRIVE-FORMAT: a ``/can/<bus>`` message holds one or more of t
       (b) its ``len`` byte is greater than 8 (impossible for a classic frame), or
       (c) its flags byte has CANFD_FDF (0x04) set (the kernel's mark for FD frames; written by
           :func:`to_socketcan`),
-    and a 16-byte ``can_frame`` otherwise. A record that would run past the end of the payload is
+    and a 16-byte ``can_frame`` otherwise. (So a payload that is a multiple of 144 bytes holding
+    canfd_frames with len <= 8 and without CANFD_FDF reads as can_frames: write FDF, as the kernel
+    and python-can do.) A record that would run past the end of the payload is
     not decoded: its bytes are counted as ``truncated_bytes``. A canfd_frame with ``len`` > 64 is
     counted as ``bad_length`` and skipped; a standard-id frame with id bits above 0x7FF as
     ``bad_id`` and skipped.
 
 What :func:`decode` skips is counted in the RunLog (``can.*`` counters) and summarised in one
 warning per kind: error frames, remote frames, frames whose id is not in the DBC, and frames
-shorter than their DBC message (never decoded from padding).
+shorter than their DBC message (never decoded from padding). Signals a DBC places beyond its
+message length (real DBCs do, e.g. vw_pq's Lenkhilfe_1) are decoded where the frame is long
+enough and NaN elsewhere, with a warning.
 """
 
 from __future__ import annotations
