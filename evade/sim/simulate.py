@@ -117,10 +117,11 @@ def run_steps(x: np.ndarray, ds: np.ndarray, steer_buf: np.ndarray, brake_buf: n
               p: PlantParams, lp: LoopParams, path_s: np.ndarray, path_x: np.ndarray, path_y: np.ndarray,
               speed_t: np.ndarray, speed_v: np.ndarray, mu0: float, mu_x: np.ndarray, mu_v: np.ndarray,
               patches: np.ndarray, grade_s: np.ndarray, grade_r: np.ndarray, n_steps: int,
-              ext_steer: float, ext_accel: float, ext_active: bool, out: np.ndarray) -> None:
+              ext_steer: float, ext_accel: float, ext_active: bool, closed_loop: bool, out: np.ndarray) -> None:
     """Advance the simulation by ``n_steps`` plant steps, writing one PLANT_COLUMNS row per step
     (the state at the start of the step) into ``out``. ``x``, ``ds`` and the delay lines are
-    updated in place."""
+    updated in place. With ``closed_loop`` the manoeuvre flag is the controller's (``ext_active``);
+    otherwise it follows the driver's trigger window."""
     dt = lp.dt
     u = np.zeros(NU)
     mu4 = np.ones(4)
@@ -176,7 +177,7 @@ def run_steps(x: np.ndarray, ds: np.ndarray, steer_buf: np.ndarray, brake_buf: n
             else:
                 steer_ref = steer_drv
                 accel_ref = min(a_drv, 0.0) if coast else a_drv
-                active = 1.0 if trigger else 0.0
+                active = 1.0 if (trigger and not closed_loop) else 0.0
             steer_ref = min(max(steer_ref, -lp.steer_limit_rad), lp.steer_limit_rad)
             ds[D_STEER_REF], ds[D_ACCEL_REF], ds[D_ACTIVE] = steer_ref, accel_ref, active
             # longitudinal: engine for positive demands (drivers only), brake booster for decelerations
@@ -308,6 +309,7 @@ class Simulation:
         self.steer_buf = np.zeros(nbuf)
         self.brake_buf = np.zeros(nbuf)
         self.clock = scen.clock
+        self.closed_loop = False       # set by simulate() when a controller closes the loop
 
     @property
     def t_sim(self) -> float:
@@ -318,7 +320,8 @@ class Simulation:
         out = np.empty((n_steps, N_COLS))
         es, ea, act = ext if ext is not None else (0.0, 0.0, False)
         run_steps(self.x, self.ds, self.steer_buf, self.brake_buf, self.p, self.lp, *self.road_arrays,
-                  *self.speed, *self.mu, *self.grade, n_steps, float(es), float(ea), bool(act), out)
+                  *self.speed, *self.mu, *self.grade, n_steps, float(es), float(ea), bool(act),
+                  self.closed_loop, out)
         return plant_frame(out, self.clock)
 
 
@@ -375,6 +378,7 @@ def simulate(scen: Any, seed: int | None = None, controller: Controller | None =
     after each block. ``sensors=False`` runs the plant alone (no streams, NaN bias columns)."""
     seed = scen.seed if seed is None else int(seed)
     sim = Simulation(scen)
+    sim.closed_loop = controller is not None
     dt = scen.dt_s
     n_total = int(round(scen.duration_s / dt)) + 1
     decim = max(int(round(1.0 / (scen.truth_rate_hz * dt))), 1)
@@ -411,7 +415,7 @@ def simulate(scen: Any, seed: int | None = None, controller: Controller | None =
         if controller is not None:
             batch = dict(batch)
             batch["trigger"] = block.loc[:, ["t_log", "maneuver_trigger"]].rename(columns={"t_log": "t"})
-            t_now = float(block["t_log"].iloc[-1])
+            t_now = float(sim.clock.t_log(sim.t_sim))          # the controller acts now, at the block's end
             steer, accel, active = controller.step(t_now, batch)
             ext = (float(steer), float(accel), bool(active))
         if progress is not None:
