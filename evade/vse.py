@@ -297,14 +297,17 @@ def discrete_transition(a_c, dt):
 
 
 @njit(cache=True)
-def noise_input_matrix(dfz, dt):
-    """G_k = T_s [df/du, df/dw_theta] (4.34): inputs (4.31) and the random walks (4.16)-(4.17)."""
+def noise_input_matrix(dfz, dt, theta_per_step):
+    """G_k of (4.34): T_s df/du for the input noise (4.31), and for the random walks (4.16)-(4.17)
+    either T_s (continuous white noise: theta variance T_s sigma^2 per step with Q_k = Q/T_s) or
+    sqrt(T_s) (``theta_per_step``: sigma_Q,theta is the std of the random walk per step)."""
     g = np.zeros((NX, NW))
     for a in range(NX):
         for j in range(NU):
             g[a, j] = dfz[a, NX + j] * dt
-    g[3, 7] = dt
-    g[4, 8] = dt
+    g_theta = math.sqrt(dt) if theta_per_step else dt
+    g[3, 7] = g_theta
+    g[4, 8] = g_theta
     return g
 
 
@@ -444,6 +447,7 @@ def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, t
     adaptive = cfg[0] > 0.5
     c_fxfy, c_fx, c_fy = cfg[1], cfg[2], cfg[3]
     th_min, th_max, v_off = cfg[4], cfg[5], cfg[6]
+    theta_per_step = cfg[7] > 0.5
     xs = np.full((n, NX), np.nan)
     sig = np.full((n, NX), np.nan)
     conds = np.full((n, 3), np.nan)
@@ -493,7 +497,7 @@ def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, t
             # prediction (4.36)-(4.37), linearised at the previous posterior
             model_eval(x, u_prev, par, tp, True, fdot, hval, dfz, dhz, al, la)
             f_k = discrete_transition(dfz[:, 0:NX], dt)
-            g = noise_input_matrix(dfz, dt)
+            g = noise_input_matrix(dfz, dt, theta_per_step)
             q_k = q_c / dt
             x = rk4_step(x, u_prev, par, tp, dt)
             p = _mm(_mm(f_k, p), f_k.T.copy()) + _mm(_mm(g, q_k), g.T.copy())   # (4.37)
@@ -786,7 +790,8 @@ def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: Ru
     p0 = np.array([c["sigma_p0_v_x_mps"], c["sigma_p0_v_y_mps"], c["sigma_p0_yaw_rate_radps"],
                    c["sigma_p0_theta_fx"], c["sigma_p0_theta_fy"]]) ** 2
     cfg = np.array([1.0 if c["adaptive"] else 0.0, c["cond_threshold_fxfy"], c["cond_threshold_fx"],
-                    c["cond_threshold_fy"], c["theta_min"], c["theta_max"], c["v_off_mps"]])
+                    c["cond_threshold_fy"], c["theta_min"], c["theta_max"], c["v_off_mps"],
+                    1.0 if c["theta_random_walk"] == "per_step" else 0.0])
     theta0 = np.ones(2)
     xs, sig, conds, obs, alph, lams, innov, active, diverged = _run_loop(
         t, u, y, valid, par, tp, q_c, r_diag, s_c, p0, cfg, theta0)
