@@ -312,8 +312,8 @@ def junit_xml(rows: Sequence[Mapping[str, Any]], gate_results: Mapping[str, list
         results = gate_results.get(row["run"], [])
         failures = sum(1 for g in results if not g.passed)
         errors = 1 if row["status"] != "ok" else 0
-        parts.append(f"<testsuite name={quoteattr(name)} tests={len(results) + 1} failures={failures} errors={errors} "
-                     f"time=\"{row.get('seconds', 0):.3f}\">")
+        parts.append(f'<testsuite name={quoteattr(name)} tests="{len(results) + 1}" failures="{failures}" '
+                     f'errors="{errors}" time="{row.get("seconds", 0):.3f}">')
         parts.append("<properties>" + "".join(
             f"<property name={quoteattr(k)} value={quoteattr(str(v))}/>" for k, v in sorted((row.get("metrics") or {}).items()))
             + f"<property name=\"drive\" value={quoteattr(row['drive'])}/></properties>")
