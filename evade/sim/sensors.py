@@ -630,6 +630,14 @@ class SensorSuite:
             "f_x": f[:, 0], "f_y": f[:, 1], "f_z": f[:, 2], "w_x": w[:, 0], "w_y": w[:, 1], "w_z": w[:, 2],
             "nav_status": np.full(n, int(c["nav_status"]), dtype=np.int64),
             "gps_time_s": gps0 + s["gps"],
+            # the RT3003's own accuracy estimates (NCOM status channels 0, 3, 4, 5)
+            "num_sats": np.full(n, 12, dtype=np.int64),
+            "acc_n": np.full(n, c["pos_sigma_h_m"]), "acc_e": np.full(n, c["pos_sigma_h_m"]),
+            "acc_d": np.full(n, c["pos_sigma_v_m"]),
+            **{f"acc_vel_{a}": np.full(n, c["vel_noise_mps"]) for a in "ned"},
+            "acc_heading": np.full(n, c["heading_noise_deg"] * DEG),
+            "acc_pitch": np.full(n, c["roll_pitch_noise_deg"] * DEG),
+            "acc_roll": np.full(n, c["roll_pitch_noise_deg"] * DEG),
         })
 
     def _gnss(self, s: dict[str, np.ndarray]) -> None:
@@ -812,7 +820,7 @@ def canonical_tables(streams: Mapping[str, Any], lut_in: np.ndarray | None = Non
         out["commands"] = cmd[["t", "steer_angle_ref", "accel_ref", "maneuver_active"]]
     ref = get("reference", ["t"])
     if ref is not None:
-        out["reference"] = ref
+        out["reference"] = ref[[*TABLES["reference"], "gps_time_s"]]
     cor = get("correvit", ["t"])
     if cor is not None:
         out["correvit"] = cor[["t", "v_long", "v_lat"]]

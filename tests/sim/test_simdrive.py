@@ -164,6 +164,10 @@ def test_ncom_round_trip(drive):
         if c == "heading":
             d = (d + math.pi) % (2 * math.pi) - math.pi
         assert np.abs(d).max() <= tol, c
+    # the RT3003's accuracy estimates in the status channels
+    acc = res.status[3]
+    np.testing.assert_allclose(acc["acc_n"].dropna(), 0.02, atol=1e-3)
+    np.testing.assert_allclose(res.status[5]["acc_heading"].dropna(), 0.1 * DEG, atol=1e-5)
 
 
 def test_truth_lines_up_with_the_sensors(drive):
