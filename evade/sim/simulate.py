@@ -4,7 +4,8 @@ sensor models fed with blocks of plant rows.
 
 Open loop (no controller), the compiled loop runs long blocks (``[sim] block_s``) and the sensor
 suite consumes each block. Closed loop, the loop stops every ``controller.sample_time_s``; the
-sensor rows produced since the last call are handed to ``controller.step(t_log, batch)``, whose
+sensor rows produced since the last call, as canonical tables (``SensorSuite.canonical``: imu,
+gnss with t_valid/t_avail, vehicle, pps, ...), are handed to ``controller.step(t_log, batch)``, whose
 ``(steer_angle_ref, accel_ref, maneuver_active)`` are applied to the actuators until the next call
 while ``maneuver_active`` is true (otherwise the drivers drive, as on the real car where the driver
 takes over before and after the intervention). ``batch`` also carries ``trigger``: the driver's
@@ -413,7 +414,9 @@ def simulate(scen: Any, seed: int | None = None, controller: Controller | None =
                 stream_parts.setdefault(k, []).append(v)
         done += n
         if controller is not None:
-            batch = dict(batch)
+            # the controller sees canonical tables (schema.TABLES) as a perfect decoder with a
+            # perfect time sync would give them, plus the driver's trigger
+            batch = suite.canonical(batch) if suite is not None else {}
             batch["trigger"] = block.loc[:, ["t_log", "maneuver_trigger"]].rename(columns={"t_log": "t"})
             t_now = float(sim.clock.t_log(sim.t_sim))          # the controller acts now, at the block's end
             steer, accel, active = controller.step(t_now, batch)

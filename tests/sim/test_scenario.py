@@ -154,7 +154,9 @@ def test_closed_loop_controller_is_called_at_its_sample_time_and_drives() -> Non
     t = np.array([c[0] for c in ctl.calls])
     assert len(ctl.calls) == pytest.approx(16.0 / 0.02, abs=2)
     assert np.allclose(np.diff(t)[:-1], 0.02 * (1 + scen.clock.drift_ppm * 1e-6), atol=1e-9)
-    assert {"imu", "vehicle", "gnss_pvt", "trigger"} <= set(ctl.calls[-1][1])
+    batch = ctl.calls[-1][1]
+    assert {"imu", "vehicle", "gnss", "pps", "trigger"} <= set(batch)      # canonical tables
+    assert {"t_valid", "t_avail"} <= set(batch["gnss"].columns) and {"f_x", "w_z"} <= set(batch["imu"].columns)
     p = out.plant
     on = p[p.maneuver_active]
     assert len(on) > 0 and on.accel_ref.eq(-3.0).all()
