@@ -28,6 +28,21 @@ def _sniff(path: Path) -> str:
     raise ConfigError(f"{path}: cannot tell the format (not MCAP, UBX or a CAN log); give --format")
 
 
+def _raw_utc_column(name: str, df, log):
+    """formats.parquet writes any column named ``utc`` as timestamp[ns, UTC]; in a raw message table
+    ``utc`` is a field of the message (TIM-TP's flags bit "UTC available", or a DBC signal), so it
+    is written as ``utc_flag`` instead of failing the import."""
+    if "utc" not in df.columns:
+        return df
+    import pandas as pd
+
+    if pd.api.types.is_datetime64_any_dtype(df["utc"].dtype):
+        return df
+    log.info("import", f"{name}: message field 'utc' written as column 'utc_flag' (the name utc is the "
+             "timestamp column of evade tables)", key="raw_utc_renamed")
+    return df.rename(columns={"utc": "utc_flag"})
+
+
 @click.command("import")
 @click.argument("source", type=click.Path(exists=True, dir_okay=False))
 @click.option("-o", "--output", "out_dir", required=True, type=click.Path(file_okay=False),
@@ -108,6 +123,8 @@ def import_cmd(ctx: Ctx, source: str, out_dir: str, raw: bool, fmt: str, row_gro
     out.mkdir(parents=True, exist_ok=True)
     for name, df in tables.items():
         schema_name = name.split("_")[0] if name.startswith(("ubx_", "can_")) else name
+        if schema_name in ("ubx", "can"):
+            df = _raw_utc_column(name, df, log)
         if len(df) == 0:
             pq_fmt.write_table(df, out / f"{name}.parquet", table=schema_name)
         else:
