@@ -44,7 +44,8 @@ def _text(i: dict) -> str:
         lines.append("  drive: " + ", ".join(f"{k}={v}" for k, v in md.items()))
     lines.append("channels:")
     for c in i["channels"]:
-        lines.append(f"  {c['topic']:<22} {c['encoding']:<10} {c.get('schema') or '':<24} {c['messages']:>9} msgs")
+        skipped = "" if c.get("supported", True) else "  (skipped: no decoder)"
+        lines.append(f"  {c['topic']:<22} {c['encoding']:<10} {c.get('schema') or '':<24} {c['messages']:>9} msgs{skipped}")
     lines.append("tables:")
     for name, t in i["tables"].items():
         span = f"{t['start_s']:.2f}..{t['end_s']:.2f} s" if t["start_s"] is not None else "-"

@@ -183,6 +183,11 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
     reader = mcap_fmt.DriveReader(path)
     attach = reader.attachments
     prof_text = attach["profile.toml"].decode("utf-8", errors="replace") if "profile.toml" in attach else None
+    if prof_text is not None:
+        try:  # an error in the attachment names the drive it came from
+            load_profile(attachment=prof_text)
+        except ProfileError as exc:
+            raise ProfileError(f"{path}: {exc}") from None
     profile = load_profile(profiles, attachment=prof_text, sets=sets)
     if prof_text is None:
         log.info(STAGE, "the drive has no profile.toml attachment; using the built-in defaults")
@@ -261,6 +266,12 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
             skipped[ch.topic] += 1
     for bus in list(can_blocks):
         flush_can(bus)
+    cut = reader.problems
+    if n == 0 and cut.get("truncated_bytes"):
+        size = path.stat().st_size
+        raise FormatError(f"{path}: truncated: the file ends at byte {size} inside the record at offset "
+                          f"{size - cut['truncated_bytes']} ({cut.get('missing_bytes', 0)} bytes missing) and no "
+                          "message could be read")
 
     out_tables: dict[str, pd.DataFrame] = {}
     raw_tables: dict[str, pd.DataFrame] = {}
@@ -332,7 +343,8 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
         log.info(STAGE, f"channel {topic}: {k} messages skipped (not part of the drive layout or no decoder)",
                  key="foreign_channel")
     info["channels"] = [
-        {"topic": c.topic, "encoding": c.message_encoding, "schema": c.schema_name, "messages": c.count}
+        {"topic": c.topic, "encoding": c.message_encoding, "schema": c.schema_name, "messages": c.count,
+         "supported": bool(getattr(c, "supported", True))}
         for c in channels
     ]
     info["tables"] = {name: {"rows": len(df), "rate_hz": round(_rate_hz(df[{"gnss": "t_valid", "pps": "t_log"}.get(name, "t")].to_numpy()), 2),
@@ -345,8 +357,15 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
     info["metadata"] = reader.metadata
     info["container"] = dict(reader.problems)
     if reader.problems.get("truncated_bytes"):
-        log.warning("formats.mcap", f"{path}: truncated, {reader.problems['truncated_bytes']} bytes at the end "
-                    "could not be read", key="mcap_truncated")
+        p = reader.problems
+        log.warning("formats.mcap", f"{path}: truncated: the file ends inside the record at offset "
+                    f"{info['size_bytes'] - p['truncated_bytes']} ({p.get('missing_bytes', 0)} bytes missing); its "
+                    f"{p['truncated_bytes']} bytes could not be read, about {p.get('lost_messages_estimate', 0)} "
+                    "messages lost", key="mcap_truncated")
+    for c in channels:
+        if not getattr(c, "supported", True):
+            log.info(STAGE, f"channel {c.topic} ({c.message_encoding or 'no encoding'}"
+                     f"{', ' + c.schema_name if c.schema_name else ''}): no decoder, skipped", key="foreign_channel")
     info["profile"] = {"sources": list(profile.sources), "hash": profile.hash()}
     return Drive(path=path, profile=profile, tables=out_tables, truth=truth, raw=raw_tables, info=info,
                  log=log, metadata=reader.metadata)
