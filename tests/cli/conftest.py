@@ -245,17 +245,25 @@ def _reference(t0: float, duration_s: float) -> pd.DataFrame:
 def write_tiny_drive(path: str | Path, *, duration_s: float = 3.0, seed: int = 0,
                      parts: tuple[str, ...] = ("ubx", "pps", "can", "ncom"),
                      dbc_attachments: dict[str, str] | None = None, profile_text: str | None = PROFILE_TOML,
-                     extra_channels: tuple[tuple[str, str], ...] = (), unknown_can_frames: bool = True) -> TinyDrive:
+                     extra_channels: tuple[tuple[str, str], ...] = (), unknown_can_frames: bool = True,
+                     chunk_size: int = 4 * 2**20, attachments_last: bool = False) -> TinyDrive:
     """Write the tiny drive to ``path`` and return what was written (see the module docstring).
 
     ``dbc_attachments`` (bus -> DBC text) replaces the sample DBCs attached as <bus>.dbc;
-    ``extra_channels`` adds (topic, message_encoding) channels with a few opaque messages."""
+    ``extra_channels`` adds (topic, message_encoding) channels with a few opaque messages. Messages
+    are written in log-time order, as a logger writes them (``chunk_size``: of the MCAP chunks),
+    after the attachments (DBCs, profile) and the metadata, or before them (``attachments_last``)."""
     path = Path(path)
     rng = np.random.default_rng(seed)
     pvt, tp, pps = _gnss_streams(duration_s, rng)
     out = TinyDrive(path=path, gnss=None, pvt=None, pps=None, tables={}, quant={}, reference=None)
     dbcs_text = {bus: dbc_text(bus) for bus in BUSES} if dbc_attachments is None else dict(dbc_attachments)
-    with mcap_fmt.DriveWriter(path) as w:
+    records: list[tuple[int, int, int, bytes]] = []   # (log_time_ns, order, channel id, data)
+
+    def put(cid: int, t_s: float, data: bytes) -> None:
+        records.append((int(round(t_s * 1e9)), len(records), cid, data))
+
+    with mcap_fmt.DriveWriter(path, chunk_size=chunk_size) as w:
         if "ubx" in parts:
             frames = list(zip(pvt["t_avail_sent"], ubx_fmt.encode_nav_pvt(pvt)))
             n_pvt = len(frames)
@@ -267,7 +275,7 @@ def write_tiny_drive(path: str | Path, *, duration_s: float = 3.0, seed: int = 0
             stamp_by_frame[order] = stamp
             cid = w.channel("/gnss/ubx")
             for t, data in chunks:
-                w.write(cid, int(round(t * 1e9)), data)
+                put(cid, t, data)
             out.ubx_bytes = b"".join(c for _, c in chunks)
             out.pvt = pvt.assign(t_avail=stamp_by_frame[:n_pvt])
             out.gnss = pd.DataFrame({
@@ -279,7 +287,7 @@ def write_tiny_drive(path: str | Path, *, duration_s: float = 3.0, seed: int = 0
         if "pps" in parts:
             cid = w.channel("/gnss/pps")
             for t in pps["t_log"]:
-                w.write(cid, int(round(t * 1e9)), b"{}")
+                put(cid, t, b"{}")
             out.pps = pps
         if "can" in parts:
             tables, phys, quant = _can_streams(LOG0_S - 0.3, duration_s, rng)
@@ -295,7 +303,7 @@ def write_tiny_drive(path: str | Path, *, duration_s: float = 3.0, seed: int = 0
                                                   np.zeros((len(t[::10]), 64), np.uint8)))
                 cid = w.channel(f"/can/{bus}")
                 for tt, data in can_fmt.to_socketcan(can_fmt.Frames.concat(parts_f)):
-                    w.write(cid, int(round(tt * 1e9)), data)
+                    put(cid, tt, data)
             out.extra["can_phys"] = phys
         if "ncom" in parts:
             ref = _reference(LOG0_S, duration_s)
@@ -306,21 +314,30 @@ def write_tiny_drive(path: str | Path, *, duration_s: float = 3.0, seed: int = 0
             while i < len(packets):
                 k = 2 if i % 5 == 1 and i + 1 < len(packets) else 1
                 tt = float(ref["t"].iloc[i + k - 1])
-                w.write(cid, int(round(tt * 1e9)), b"".join(packets[i:i + k]))
+                put(cid, tt, b"".join(packets[i:i + k]))
                 t_done[i:i + k] = tt
                 i += k
             out.reference = ref.assign(t=t_done)
         for topic, enc in extra_channels:
             cid = w.add_channel(topic, enc, schema_name="test.Opaque", schema_encoding="")
             for j in range(5):
-                w.write(cid, int((LOG0_S + j * 0.5) * 1e9), bytes([j]) * 10)
-        for bus, text in dbcs_text.items():
-            w.attach(f"{bus}.dbc", text.encode("utf-8"))
-        if profile_text is not None:
-            w.attach("profile.toml", profile_text.encode("utf-8"))
-        w.add_metadata("evade.drive", {"vehicle": "tiny test car", "scenario": "tiny", "date": "2026-01-07",
-                                       "simulated": "false"})
+                put(cid, LOG0_S + j * 0.5, bytes([j]) * 10)
+        if not attachments_last:
+            _attach(w, dbcs_text, profile_text)
+        for t_ns, _, cid, data in sorted(records):
+            w.write(cid, t_ns, data)
+        if attachments_last:
+            _attach(w, dbcs_text, profile_text)
     return out
+
+
+def _attach(w: mcap_fmt.DriveWriter, dbcs_text: dict[str, str], profile_text: str | None) -> None:
+    for bus, text in dbcs_text.items():
+        w.attach(f"{bus}.dbc", text.encode("utf-8"))
+    if profile_text is not None:
+        w.attach("profile.toml", profile_text.encode("utf-8"))
+    w.add_metadata("evade.drive", {"vehicle": "tiny test car", "scenario": "tiny", "date": "2026-01-07",
+                                   "simulated": "false"})
 
 
 # --------------------------------------------------------------------------------------------
@@ -396,3 +413,13 @@ def run_subprocess(*args: str, cwd: Path | None = None) -> CliResult:
     p = subprocess.run([sys.executable, "-m", "evade.cli", *map(str, args)], capture_output=True, text=True,
                        cwd=cwd, timeout=300)
     return CliResult(p.returncode, p.stdout, p.stderr)
+
+
+@pytest.fixture(scope="session")
+def builders():
+    """This file's helpers for tests that build their own variants (test modules cannot import a
+    conftest under pytest's importlib mode)."""
+    import types
+
+    return types.SimpleNamespace(write_tiny_drive=write_tiny_drive, run_subprocess=run_subprocess,
+                                 dbc_text=dbc_text, PROFILE_TOML=PROFILE_TOML)
