@@ -1,0 +1,93 @@
+"""Validation on the simulator's sinusoidal manoeuvre at about +-1 g (ch. 4.7.2.2, 4.7.3).
+
+The simulator (evade.sim) has its own plant and tyre model; the estimator never imports it. The
+estimator's navigation inputs here are the truth at CG with sensor-like noise (what a perfect
+navigation filter would deliver, (4.1)-(4.5)); wheel speeds and the steering angle come from the
+simulated CAN sensors. References: the simulated Correvit, moved to CG by correvit_at_cg.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from evade import vse
+from evade.profile import defaults
+from evade.runlog import RunLog
+
+sim = pytest.importorskip("evade.sim")
+SCENARIO = "sine_manual_1g"
+
+
+@pytest.fixture(scope="module")
+def drive(repo_root):
+    from evade.sim.sensors import SensorSuite
+    path = repo_root / "sample_logs" / "scenarios" / f"{SCENARIO}.toml"
+    if not path.exists():
+        pytest.skip(f"{path} not present")
+    scen = sim.load_scenario(path.read_text(), source=path.name)
+    out = sim.simulate(scen, seed=6)
+    tr = out.truth
+    can = SensorSuite(scen.sensors, scen, np.random.default_rng(0)).canonical(out.streams)
+    rng = np.random.default_rng(1)
+    n = len(tr)
+    nav = pd.DataFrame({
+        "t": tr["t"], "a_x_cg": tr["a_x"] + rng.normal(0, 0.05, n), "a_y_cg": tr["a_y"] + rng.normal(0, 0.05, n),
+        "yaw_rate_cg": tr["yaw_rate"] + rng.normal(0, 1e-3, n),
+        "v_cg": np.hypot(tr["v_x"], tr["v_y"]) + rng.normal(0, 0.01, n),
+        "vel_n_cg": tr["vel_n"], "vel_e_cg": tr["vel_e"], "yaw": tr["yaw"], "mode": "nominal"})
+    window = (nav["t"] >= tr["t"][tr["maneuver_active"]].min()) & (nav["t"] <= tr["t"][tr["maneuver_active"]].max())
+    corr = vse.correvit_at_cg(can["correvit"], nav, defaults())
+    return {"vehicle": can["vehicle"]}, nav, corr, tr, window
+
+
+def _distorted(profile):
+    t = profile["tyre"]
+    return profile.overlay({"tyre": {"mu": 2 * t["mu"],
+                                     "cornering_stiffness_front_npr": 1.5 * t["cornering_stiffness_front_npr"],
+                                     "cornering_stiffness_rear_npr": 1.5 * t["cornering_stiffness_rear_npr"]}},
+                           "ch. 4.7.3 distortion")
+
+
+def _rmse(a, b, sel):
+    return float(np.sqrt(np.nanmean(((np.asarray(a) - np.asarray(b))[sel]) ** 2)))
+
+
+def test_manoeuvre_reaches_the_handling_limits(drive):
+    _, nav, corr, tr, window = drive
+    assert tr["a_y"].abs().max() > 7.5
+    # the Correvit reference at CG agrees with the truth
+    v_y_true = np.interp(nav["t"], tr["t"], tr["v_y"])
+    assert _rmse(corr["v_y"], v_y_true, window) < 0.05
+
+
+def test_nominal_tracks_correvit(drive):
+    tables, nav, corr, _, window = drive
+    out = vse.run_vse(tables, nav, defaults(), RunLog())
+    sel = window & out["active"]
+    assert sel.sum() > 0.99 * window.sum()
+    assert _rmse(out["v_x"], corr["v_x"], sel) <= 0.10
+    assert _rmse(out["v_y"], corr["v_y"], sel) <= 0.15
+    assert out.loc[sel, "theta_fx"].between(0.9, 1.1).all()
+    assert out.loc[sel, "theta_fy"].between(0.9, 1.1).all()
+
+
+def test_adaptation_compensates_distorted_tyres(drive):
+    """mu x2, cornering stiffness x1.5 (ch. 4.7.3): the adaptive filter's v_y error is at least
+    halved against the non-adaptive one and theta_Fy settles near 1/1.5 .. 1/2."""
+    tables, nav, corr, _, window = drive
+    dist = _distorted(defaults())
+    # condition-number threshold for theta_Fy tuned for this implementation's O_LTI (Table D.2: 150)
+    tuned = {"cond_threshold_fy": 300.0}
+    fixed = vse.run_vse(tables, nav, dist.overlay({"vse": {**tuned, "adaptive": False}}, "t"), RunLog())
+    adapt = vse.run_vse(tables, nav, dist.overlay({"vse": tuned}, "t"), RunLog())
+    sel = window & adapt["active"] & fixed["active"]
+    e_fixed = _rmse(fixed["v_y"], corr["v_y"], sel)
+    e_adapt = _rmse(adapt["v_y"], corr["v_y"], sel)
+    assert e_fixed > 0.2                       # the distortion matters
+    assert e_adapt <= 0.5 * e_fixed
+    t = adapt["t"][sel]
+    late = sel & (adapt["t"] > t.min() + 0.5 * (t.max() - t.min()))
+    assert adapt.loc[late, "theta_fy"].between(0.45, 0.7).all()
+    assert adapt.loc[sel, "theta_fx"].between(0.95, 1.05).all()   # longitudinal tyre data undistorted
