@@ -62,22 +62,35 @@ def _load(scenario: str, duration: float | None) -> Any:
 
 
 @click.command("simulate")
-@click.argument("scenario", type=click.Path(exists=True, dir_okay=False))
-@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Drive MCAP to write.")
+@click.argument("scenario", required=False, type=click.Path(exists=True, dir_okay=False))
+@click.option("-o", "--output", type=click.Path(dir_okay=False), help="Drive MCAP to write (required).")
 @click.option("--seed", type=int, default=None, help="Random seed (default: the scenario's); same seed, same bytes.")
 @click.option("--controller", default=None, metavar="NAME",
               help="Closed-loop controller (see --list-controllers); default: the scenario's driver.")
 @click.option("--duration", type=float, default=None, metavar="S", help="Override the scenario's duration [s].")
 @click.option("--list-controllers", is_flag=True, help="List the controllers on offer and exit.")
+@click.option("--sensor-defaults", is_flag=True,
+              help="Print the keys of a scenario's [sensors] section with their data-sheet defaults and exit.")
 @pass_ctx
-def simulate(ctx: Ctx, scenario: str, output: str, seed: int | None, controller: str | None,
-             duration: float | None, list_controllers: bool) -> None:
+def simulate(ctx: Ctx, scenario: str | None, output: str | None, seed: int | None, controller: str | None,
+             duration: float | None, list_controllers: bool, sensor_defaults: bool) -> None:
     """Simulate SCENARIO (a scenario TOML, e.g. sample_logs/scenarios/dlc_manual_1g.toml) and write
     the drive to OUTPUT in the recorded-drive layout, with DBCs, profile and truth attached."""
+    if sensor_defaults:
+        from evade.sim.sensors import SENSOR_DEFAULTS, SENSOR_SCHEMA, sensor_key_docs
+        docs = sensor_key_docs()
+        data = {f"sensors.{dev}.{k}": {"default": v, "doc": docs[f"{dev}.{k}"]}
+                for dev, keys in SENSOR_SCHEMA.items() for k, v in keys.items()}
+        text = "\n".join(f"[sensors.{ln[1:]}" if ln.startswith("[") else ln for ln in SENSOR_DEFAULTS.splitlines())
+        emit(ctx, data, text)
+        return
     if list_controllers:
         names = controller_names()
         emit(ctx, names, "\n".join(f"{k:28s} {v}" for k, v in names.items()))
         return
+    if scenario is None or output is None:
+        raise click.UsageError("expected SCENARIO and -o/--output, e.g. "
+                               "evade simulate sample_logs/scenarios/dlc_manual_1g.toml -o drive.mcap")
     from evade.formats.simdrive import write_drive
     from evade.sim import simulate as run_sim
 

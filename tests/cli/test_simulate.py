@@ -51,7 +51,7 @@ def test_unknown_controller_is_a_usage_error_listing_the_choices(evade, scenario
 
 
 def test_list_controllers_is_dynamic(evade, scenario, tmp_path):
-    r = evade("--json", "simulate", scenario, "-o", tmp_path / "x.mcap", "--list-controllers")
+    r = evade("--json", "simulate", "--list-controllers")
     assert r.code == 0
     names = json.loads(r.out)
     assert "driver" in names
@@ -70,3 +70,20 @@ def test_bad_duration_and_bad_sensor_key(evade, scenario, tmp_path):
     r = evade("simulate", bad, "-o", tmp_path / "x.mcap", "--duration", "1")
     assert r.code == 2
     assert "sensors.gnss.pos_sigma_hm" in r.err and "did you mean 'pos_sigma_h_m'" in r.err
+
+
+def test_sensor_defaults_are_printed_as_a_valid_sensors_section(evade, scenario, tmp_path):
+    import tomllib
+    from evade.sim.sensors import sensor_config
+    r = evade("simulate", "--sensor-defaults")
+    assert r.code == 0
+    doc = tomllib.loads(r.out)
+    assert sensor_config(doc["sensors"]) == sensor_config({})
+    assert "# Horizontal position error" in r.out and "(Table 2.2" in r.out
+    r = evade("--json", "simulate", "--sensor-defaults")
+    assert json.loads(r.out)["sensors.imu.accel_noise_mps2"]["default"] == 0.02
+
+
+def test_missing_scenario_or_output_is_a_usage_error(evade, scenario):
+    r = evade("simulate", scenario)
+    assert r.code == 2 and "-o/--output" in r.err
