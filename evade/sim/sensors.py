@@ -117,6 +117,8 @@ pps_qerr_s = 5.0e-9
 rate_hz = 100.0
 # Wheel speed white noise, 1 sigma (assumption; tooth-wheel jitter) [m/s]
 wheel_speed_noise_mps = 0.01
+# Slowest wheel speed the ABS sensor detects; slower wheels read 0 (assumption; active sensors) [km/h]
+wheel_speed_min_kph = 0.5
 # EPS bevel angle white noise, 1 sigma (assumption; below the 0.15 deg resolution) [deg]
 steer_bevel_noise_deg = 0.05
 # Brake pressure white noise, 1 sigma (assumption) [bar]
@@ -570,10 +572,11 @@ class SensorSuite:
         white = self.rng["vehicle"].normal(0.0, 1.0, (n, 6))
         out: dict[str, np.ndarray] = {"t": np.interp(ts, x, a["t_log"]) + c["latency_s"]}
         for i, w in enumerate(("fl", "fr", "rl", "rr")):
-            v = np.interp(ts, x, a[f"wheel_speed_{w}"]) + white[:, i] * c["wheel_speed_noise_mps"]
-            kph = np.clip(quantise(np.abs(v) / KPH, LSB["wheel_speed_kph"]), 0.0,
-                          RAW_MAX["wheel_speed_kph"] * LSB["wheel_speed_kph"])
-            out[f"wheel_speed_{w}_kph"] = kph  # the VW signal is an unsigned magnitude
+            v_true = np.interp(ts, x, a[f"wheel_speed_{w}"])
+            v = np.abs(v_true + white[:, i] * c["wheel_speed_noise_mps"])   # an unsigned magnitude
+            v[np.abs(v_true) < c["wheel_speed_min_kph"] * KPH] = 0.0           # no pulses: standstill
+            out[f"wheel_speed_{w}_kph"] = np.clip(quantise(v / KPH, LSB["wheel_speed_kph"]), 0.0,
+                                                  RAW_MAX["wheel_speed_kph"] * LSB["wheel_speed_kph"])
         delta = np.interp(ts, x, a["steer_angle"])
         bevel_deg = self.bevel_from_wheel_angle(delta) / DEG + white[:, 4] * c["steer_bevel_noise_deg"]
         lim = RAW_MAX["bevel_deg"] * LSB["bevel_deg"]

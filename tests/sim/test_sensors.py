@@ -394,3 +394,9 @@ def test_gnss_outage_flags_epochs_without_fix():
     assert len(out["pps"]) == 31               # the time pulse goes on
     can = SensorSuite({}, None, np.random.default_rng(0)).canonical(out)["gnss"]
     assert (~can["valid"][inside]).all() and can["valid"][~inside].all()
+
+
+def test_wheel_speeds_read_zero_at_standstill():
+    blk = kinematic_circle_block(5.0, rate_hz=100.0, speed_mps=0.0)
+    veh = run(blk)["vehicle"]
+    assert (veh[[f"wheel_speed_{w}_kph" for w in ("fl", "fr", "rl", "rr")]].to_numpy() == 0.0).all()
