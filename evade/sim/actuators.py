@@ -59,16 +59,18 @@ def booster_dead_time_s(pressure_pa: float, built_pa: float, dead_init_s: float,
 
 @njit(cache=True)
 def pi_deceleration_controller(a_ref: float, a_meas: float, integ: float, dt: float, gain_ff: float,
-                               kp: float, ki: float, p_max: float) -> tuple[float, float]:
+                               kp: float, ki: float, p_max: float, integrate: bool) -> tuple[float, float]:
     """Low-level PI deceleration controller (Fig. 2.11): a_x,ref -> p_bc,ref [Pa].
 
     Feed-forward of the static pressure for the demanded deceleration plus PI on the deceleration
-    error; the integrator is clamped (anti-windup) and reset when no deceleration is demanded.
+    error; the integrator is clamped, held while ``integrate`` is false (the booster is still in
+    its dead time: integrating then only winds up) and reset when no deceleration is demanded.
     Returns (p_ref, integrator)."""
     if a_ref >= 0.0:
         return 0.0, 0.0
     err = a_meas - a_ref                       # > 0: decelerating less than demanded
-    integ = min(max(integ + ki * err * dt, -p_max), p_max)
+    if integrate:
+        integ = min(max(integ + ki * err * dt, -p_max), p_max)
     p = gain_ff * (-a_ref) + kp * err + integ
     return min(max(p, 0.0), p_max), integ
 
@@ -83,6 +85,17 @@ def abs_factor_update(factor: float, slip: float, slip_threshold: float, dump: f
     if slip < -slip_threshold:
         return max(factor - dump, 0.0)
     if slip > -0.5 * slip_threshold:
+        return min(factor + rise, 1.0)
+    return factor
+
+
+@njit(cache=True)
+def traction_factor_update(factor: float, slip: float, slip_threshold: float, cut: float, rise: float) -> float:
+    """One 100 Hz step of traction control (ESC, which cannot be switched off on the test car):
+    the drive torque share is cut while a driven wheel's slip exceeds the threshold."""
+    if slip > slip_threshold:
+        return max(factor - cut, 0.0)
+    if slip < 0.5 * slip_threshold:
         return min(factor + rise, 1.0)
     return factor
 

@@ -25,7 +25,7 @@ from numba import njit
 
 from evade.sim import plant as pl
 from evade.sim.actuators import (abs_factor_update, booster_dead_time_s, delay_push, delay_read,
-                                 drive_torque_limit, pi_deceleration_controller)
+                                 drive_torque_limit, pi_deceleration_controller, traction_factor_update)
 from evade.sim.drivers import (path_nearest_index, path_point_ahead, preview_steering, speed_controller,
                                speed_reference)
 from evade.sim.plant import (COL, N_AUX, N_COLS, NU, NX, PLANT_COLUMNS, PlantParams, X_DELTA, X_DIST,
@@ -54,6 +54,10 @@ class LoopParams(NamedTuple):
     abs_dump: float
     abs_rise: float
     abs_v_min: float
+    tcs_enabled: bool
+    tcs_slip: float
+    tcs_cut: float
+    tcs_rise: float
     torque_max_nm: float
     power_max_w: float
     preview_time_s: float
@@ -85,7 +89,8 @@ D_ABS = 12                       # 12..15
 D_AX, D_AY = 16, 17
 D_STEER_HEAD, D_BRAKE_HEAD = 18, 19
 D_EXT_SINCE, D_DELTA_HOLD, D_EPS_CMD, D_PREV_EXT = 20, 21, 22, 23
-N_DS = 24
+D_TCS = 24                       # traction control torque share
+N_DS = 25
 
 
 @njit(cache=True)
@@ -190,14 +195,20 @@ def run_steps(x: np.ndarray, ds: np.ndarray, steer_buf: np.ndarray, brake_buf: n
                 t_lim = drive_torque_limit(vx, lp.torque_max_nm, lp.power_max_w, rw)
                 ds[D_T_DEM] = min(max((p.mass_kg * accel_ref + f_res) * rw, 0.0), t_lim)
                 a_brake = accel_ref if accel_ref < lp.brake_threshold else 0.0
-            ds[D_P_REF], ds[D_PI_INT] = pi_deceleration_controller(a_brake, ds[D_AX], ds[D_PI_INT], lp.n_ecu * dt,
-                                                                   lp.pi_gain_ff, lp.pi_kp, lp.pi_ki, lp.p_max_pa)
-            if lp.abs_enabled:
-                for i in range(4):
-                    v_free = aux[pl.A_VXW + i] if k > 0 else vx
-                    slip = slip_ratio_2_8(x[X_OMEGA + i] * rw, v_free)
+            ds[D_P_REF], ds[D_PI_INT] = pi_deceleration_controller(
+                a_brake, ds[D_AX], ds[D_PI_INT], lp.n_ecu * dt, lp.pi_gain_ff, lp.pi_kp, lp.pi_ki, lp.p_max_pa,
+                x[X_PB] >= lp.booster_built_pa)
+            slip_max = 0.0
+            for i in range(4):
+                v_free = aux[pl.A_VXW + i] if k > 0 else vx
+                slip = slip_ratio_2_8(x[X_OMEGA + i] * rw, v_free)
+                slip_max = max(slip_max, slip)
+                if lp.abs_enabled:
                     ds[D_ABS + i] = abs_factor_update(ds[D_ABS + i], slip, lp.abs_slip, lp.abs_dump, lp.abs_rise,
                                                       vx, lp.abs_v_min)
+            if lp.tcs_enabled:
+                ds[D_TCS] = traction_factor_update(ds[D_TCS], slip_max, lp.tcs_slip, lp.tcs_cut, lp.tcs_rise)
+            ds[D_T_DEM] *= ds[D_TCS]
         # ---- EPS interface (50 Hz sample-and-hold, activation delay, transport delay) ----
         if ext_active and ds[D_PREV_EXT] < 0.5:
             ds[D_EXT_SINCE] = t
@@ -304,6 +315,7 @@ class Simulation:
         self.ds = np.zeros(N_DS)
         self.ds[D_TRIG_T] = -1.0
         self.ds[D_ABS:D_ABS + 4] = 1.0
+        self.ds[D_TCS] = 1.0
         self.ds[D_PREV_EXT] = 0.0
         nbuf = int(math.ceil(max(self.lp.booster_dead_init_s, self.lp.booster_dead_built_s,
                                  self.lp.eps_delay_steps * self.lp.dt) / self.lp.dt)) + 4
