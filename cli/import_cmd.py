@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from evade.cli.common import Ctx, drive_options, emit, parse_dbc_overrides, pass_ctx, progress, show_runlog
-from evade.errors import ConfigError
+from evade.errors import ConfigError, DataError, FormatError
 
 
 def _sniff(path: Path) -> str:
@@ -86,25 +86,35 @@ def import_cmd(ctx: Ctx, source: str, out_dir: str, raw: bool, fmt: str, row_gro
         tables = dict(d.tables)
         if d.truth is not None:
             tables["truth"] = d.truth
-        tables.update(d.raw)
+        tables.update({k: v for k, v in d.raw.items() if len(v)})   # raw: the message types the drive has
         log = d.log
     elif kind == "ubx":
         from evade.formats import ubx
         from evade.runlog import RunLog
 
         log = RunLog()
-        res = ubx.decode_ubx([(0.0, src.read_bytes())])
+        res = ubx.decode_ubx(src.read_bytes())        # one bytes object: no logger clock, t_avail NaN
+        if res.n_frames == 0:
+            raise FormatError(f"{src}: no UBX frame in {res.n_bytes} bytes ({res.other.get('nmea_sentences', 0)} "
+                              f"NMEA sentences, {res.problems.get('garbage_bytes', 0)} unrecognised bytes)")
         tables = {}
         gnss = ubx.gnss_table(res)
         if len(gnss):
             tables["gnss"] = gnss
             log.info("import", "bare UBX file: no logger clock; t_avail and t_valid are NaN, use itow")
         for msg, df in res.messages.items():
-            tables[f"ubx_{msg.replace('-', '_')}"] = df
+            if len(df):
+                tables[f"ubx_{msg.replace('-', '_')}"] = df
+        if not tables:
+            seen = ", ".join(f"{k} x{v}" for k, v in sorted(res.counts.items(), key=lambda kv: -kv[1])[:5])
+            raise DataError(f"{src}: {res.n_frames} UBX frames ({seen}) but none of the types evade decodes "
+                            f"({', '.join(res.messages)})")
         for k, v in res.problems.items():
             if v:
                 log.warning("formats.ubx", f"{src}: {v} {k.replace('_', ' ')}")
     else:
+        import numpy as np
+
         from evade.formats import can
         from evade.runlog import RunLog
 
@@ -113,11 +123,19 @@ def import_cmd(ctx: Ctx, source: str, out_dir: str, raw: bool, fmt: str, row_gro
             raise ConfigError(f"{src}: a CAN log needs exactly one --dbc BUS=FILE (got {len(over)})")
         (bus, dbc_path), = over.items()
         if not Path(dbc_path).is_file():
-            raise ConfigError(f"--dbc {bus}={dbc_path}: no such file")
+            raise ConfigError(f"--dbc {bus}={dbc_path}: " + ("not a file (expected a DBC file)"
+                                                             if Path(dbc_path).exists() else "no such file"))
         log = RunLog()
-        db = can.load_dbc(Path(dbc_path).read_text(encoding="utf-8", errors="replace"), name=dbc_path)
+        db = can.load_dbc(Path(dbc_path).read_bytes(), name=dbc_path)   # bytes: load_dbc falls back to cp1252
         frames = can.read_can_log(src)
+        if len(frames) == 0:
+            raise FormatError(f"{src}: no CAN frame in the file (expected candump -L .log, Vector .asc/.blf "
+                              "or PCAN .trc lines)")
         tables = {f"can_{bus}_{m}": df for m, df in can.decode(db, frames, log).items()}
+        if not tables:
+            ids = ", ".join(f"0x{i:X}" for i in np.unique(frames.can_id)[:8])
+            raise DataError(f"{src}: none of the {len(frames)} frames (ids {ids}"
+                            f"{', ...' if len(np.unique(frames.can_id)) > 8 else ''}) is a message of {dbc_path}")
     if not tables:
         raise ConfigError(f"{src}: nothing decodable (no known channel, message or mapped signal); run `evade info`")
     out.mkdir(parents=True, exist_ok=True)
