@@ -61,12 +61,11 @@ def _load_dbcs(reader: Any, buses: set[str], overrides: Mapping[str, str], log: 
         if bus in overrides:
             p = Path(overrides[bus])
             if not p.is_file():
-                raise ConfigError(f"--dbc {bus}={p}: no such file")
-            dbcs[bus] = can_fmt.load_dbc(p.read_text(encoding="utf-8", errors="replace"), name=str(p))
+                raise ConfigError(f"--dbc {bus}={p}: " + ("not a file (expected a DBC file)" if p.exists() else "no such file"))
+            dbcs[bus] = can_fmt.load_dbc(p.read_bytes(), name=str(p))   # bytes: load_dbc falls back to cp1252
             log.info(STAGE, f"bus '{bus}': DBC from {p} (command line)")
         elif f"{bus}.dbc" in reader.attachments:
-            text = reader.attachments[f"{bus}.dbc"].decode("utf-8", errors="replace")
-            dbcs[bus] = can_fmt.load_dbc(text, name=f"{reader.path}:{bus}.dbc")
+            dbcs[bus] = can_fmt.load_dbc(bytes(reader.attachments[f"{bus}.dbc"]), name=f"{reader.path}:{bus}.dbc")
     return dbcs
 
 
