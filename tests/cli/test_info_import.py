@@ -129,6 +129,7 @@ def test_import_raw_writes_per_message_tables(tiny_drive, evade, tmp_path):
     assert r.code == 0, r.err
     names = {p.stem for p in out.glob("*.parquet")}
     assert CANONICAL <= names
+    assert "ubx_NAV_POSLLH" not in names                    # no empty tables for types the drive lacks
     assert {"ubx_NAV_PVT", "ubx_TIM_TP", "can_vehicle_Bremse_3", "can_vehicle_Lenkhilfe_3", "can_vehicle_Bremse_5",
             "can_imu_IMU_Accel", "can_imu_IMU_Rate", "can_testrig_Testrig_Cmd", "can_testrig_Correvit"} <= names
     pvt = pq.read_table(out / "ubx_NAV_PVT.parquet").to_pandas()
@@ -185,7 +186,13 @@ def test_bare_ubx_capture_nav_pvt(shared_data, evade, tmp_path):
     np.testing.assert_allclose(g["lon"], [m.lon * DEG for m in oracle], atol=1e-9)
     np.testing.assert_allclose(g["height"], [m.height * 1e-3 for m in oracle], atol=1e-6)
     np.testing.assert_allclose(g["itow"], [m.iTOW * 1e-3 for m in oracle], atol=1e-9)
-    assert g["t_valid"].isna().all()                       # a bare capture has no logger clock
+    # a bare capture has no logger clock: no time is invented
+    assert g["t_valid"].isna().all() and g["t_avail"].isna().all()
+    # the GPS week from the NAV-PVT UTC date (oracle: pyubx2's date fields; GPS - UTC = 18 s in 2017)
+    import pandas as pd
+    m = oracle[0]
+    utc = pd.Timestamp(year=m.year, month=m.month, day=m.day, hour=m.hour, minute=m.min, second=m.second)
+    assert g["week"].iloc[0] == int(((utc - pd.Timestamp("1980-01-06")).total_seconds() + 18) // 604800)
 
 
 def test_bare_ubx_capture_timing_receiver(shared_data, evade, tmp_path):
@@ -197,6 +204,9 @@ def test_bare_ubx_capture_timing_receiver(shared_data, evade, tmp_path):
     assert doc["tables"]["gnss"] == 151 and doc["tables"]["ubx_TIM_TP"] == 152
     tp = pq.read_table(tmp_path / "t" / "ubx_TIM_TP.parquet").to_pandas()
     assert "utc_flag" in tp and set(tp["utc_flag"].unique()) <= {False, True}
+    # only the message types the capture holds (it has no NAV-PVT)
+    assert set(doc["tables"]) == {"gnss", "ubx_NAV_POSLLH", "ubx_NAV_STATUS", "ubx_NAV_TIMEUTC", "ubx_NAV_TIMEGPS",
+                                  "ubx_TIM_TP"}
 
 
 ISSUE_1256_DBC = """VERSION ""
