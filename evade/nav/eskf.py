@@ -429,3 +429,85 @@ def repropagate(k_from: int, k_to: int, q_psd: np.ndarray, dt_nominal: float,
                               q_psd, dt_nominal)
         buf_x[s] = xc
         buf_P[s] = Pc
+
+
+# ---------------------------------------------------------------- one GNSS epoch
+
+@njit(cache=True)
+def gnss_update(x_v: np.ndarray, C: np.ndarray, u_v: np.ndarray, r_ant_b: np.ndarray,
+                meas: np.ndarray, tau_s: float, sig_pos: np.ndarray, sig_vel: np.ndarray,
+                sig_course: float, course_on: bool, course_yaw_rate_max: float,
+                course_speed_min: float, gravity_acc: float, gate1: float, gate3: float,
+                force_pos: bool):
+    """Residuals, Jacobians, chi-square gate and the Joseph update of one GNSS epoch.
+
+    ``x_v``, ``u_v``: state and raw IMU sample at the filter step the measurement refers to;
+    ``C``: the covariance used for gain and update (P_k-n for reprocess/ignore, P_k for the
+    sub-optimal update (3.46)); ``meas`` = [lat, lon, height, v_n, v_e, v_d, course].
+    Blocks: antenna position (3.34), antenna velocity (3.35), course (3.47)-(3.51) when driving
+    straight. Each block whose NIS exceeds its gate is rejected (the position block is accepted
+    anyway when ``force_pos``). Returns (dx, P+, innov[7], nis_blocks[3], accepted[3], nis, n_used)
+    with NaN innovations/NIS for blocks not formed.
+    """
+    w_s = u_v[3:6] - x_v[13:16]
+    f_s = u_v[0:3] - x_v[10:13]
+    r_bn = dcm_from_quat(x_v[6:10].copy())
+    v_ant = antenna_velocity(x_v, w_s, r_ant_b)
+    acc_n = mat_vec3(r_bn, f_s)
+    acc_n[2] += gravity_acc
+    innov = np.full(7, np.nan)
+    nis_b = np.full(3, np.nan)
+    acc = np.zeros(3, np.int64)
+    H_all = np.zeros((7, 15))
+    R_all = np.zeros(7)
+    dy_all = np.zeros(7)
+    # position (3.34), (C.26)
+    dy = antenna_position_residual(x_v, r_ant_b, meas[0], meas[1], meas[2], v_ant, tau_s)
+    H = position_jacobian(x_v, r_ant_b)
+    R = np.diag(sig_pos * sig_pos)
+    innov[0:3] = dy
+    nis_b[0] = innovation_nis(C, H, R, dy)
+    m = 0
+    if nis_b[0] <= gate3 or force_pos:
+        acc[0] = 1
+        H_all[0:3] = H
+        R_all[0:3] = sig_pos * sig_pos
+        dy_all[0:3] = dy
+        m = 3
+    # velocity (3.35), (C.27)-(C.29)
+    dy = antenna_velocity_residual(x_v, w_s, r_ant_b, meas[3:6].copy(), acc_n, tau_s)
+    H = velocity_jacobian(x_v, w_s, r_ant_b)
+    R = np.diag(sig_vel * sig_vel)
+    innov[3:6] = dy
+    nis_b[1] = innovation_nis(C, H, R, dy)
+    if nis_b[1] <= gate3:
+        acc[1] = 1
+        H_all[m:m + 3] = H
+        R_all[m:m + 3] = sig_vel * sig_vel
+        dy_all[m:m + 3] = dy
+        m += 3
+    # course (3.47)-(3.51): straight driving, fast enough, forward
+    if course_on and np.isfinite(meas[6]):
+        yaw_rate_n = r_bn[2, 0] * w_s[0] + r_bn[2, 1] * w_s[1] + r_bn[2, 2] * w_s[2]
+        v_hor = math.sqrt(x_v[3] ** 2 + x_v[4] ** 2)                                # (3.48)
+        v_fwd = r_bn[0, 0] * x_v[3] + r_bn[1, 0] * x_v[4] + r_bn[2, 0] * x_v[5]
+        if abs(yaw_rate_n) <= course_yaw_rate_max and v_hor >= course_speed_min and v_fwd > 0.0:
+            dyc = np.array([course_residual(x_v, meas[6])])
+            Hc = course_jacobian(x_v)
+            Rc = np.array([[sig_course * sig_course]])
+            innov[6] = dyc[0]
+            nis_b[2] = innovation_nis(C, Hc, Rc, dyc)
+            if nis_b[2] <= gate1:
+                acc[2] = 1
+                H_all[m] = Hc[0]
+                R_all[m] = sig_course * sig_course
+                dy_all[m] = dyc[0]
+                m += 1
+    if m == 0:
+        return np.zeros(15), C.copy(), innov, nis_b, acc, np.nan, 0
+    Hm = H_all[0:m].copy()
+    Rm = np.diag(R_all[0:m].copy())
+    dym = dy_all[0:m].copy()
+    nis = innovation_nis(C, Hm, Rm, dym)
+    dx, Pn = kalman_update(C, Hm, Rm, dym, C)
+    return dx, Pn, innov, nis_b, acc, nis, m

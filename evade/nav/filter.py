@@ -17,12 +17,10 @@ import pandas as pd
 from scipy.stats import chi2
 
 from evade.errors import DataError
-from evade.geo import (dcm_from_euler, dcm_from_quat, earth_rate_n, geodetic_add_ned, normal_gravity,
+from evade.geo import (dcm_from_euler, earth_rate_n, geodetic_add_ned, normal_gravity,
                        quat_from_dcm)
 from evade.nav.delay import StateBuffer, buffer_capacity
-from evade.nav.eskf import (antenna_position_residual, antenna_velocity, antenna_velocity_residual,
-                            course_jacobian, course_residual, correct_state, innovation_nis,
-                            kalman_update, position_jacobian, propagate_block, velocity_jacobian)
+from evade.nav.eskf import correct_state, gnss_update, propagate_block
 from evade.nav.maneuver import cg_outputs, dcm_b_n_rows, to_m_frame
 from evade.runlog import RunLog
 
@@ -186,14 +184,18 @@ class NavigationFilter:
     # ------------------------------------------------------------------ GNSS
     def _gnss_usable(self, row: Mapping[str, Any]) -> bool:
         cfg = self.cfg
-        vals = [row.get(c, np.nan) for c in ("t_avail", "lat", "lon", "height", "vel_n", "vel_e", "vel_d")]
-        if not all(np.isfinite(v) for v in vals):
+        for c in ("t_avail", "lat", "lon", "height", "vel_n", "vel_e", "vel_d"):
+            v = row.get(c)
+            if v is None or not math.isfinite(v):
+                return False
+        valid = row.get("valid")
+        if valid is not None and not bool(valid):
             return False
-        if "valid" in row and not bool(row["valid"]):
+        fix = row.get("fix_type")
+        if fix is not None and math.isfinite(fix) and fix < cfg["gnss_min_fix_type"]:
             return False
-        if "fix_type" in row and np.isfinite(row["fix_type"]) and row["fix_type"] < cfg["gnss_min_fix_type"]:
-            return False
-        if "num_sv" in row and np.isfinite(row["num_sv"]) and row["num_sv"] < cfg["gnss_min_num_sv"]:
+        nsv = row.get("num_sv")
+        if nsv is not None and math.isfinite(nsv) and nsv < cfg["gnss_min_num_sv"]:
             return False
         return True
 
@@ -234,10 +236,54 @@ class NavigationFilter:
                 return None
             t_kv, x_v, P_v, u_v = self.buf.get(k_v)
             tau = max(0.0, t_valid - t_kv)
-        blocks = self._measurement_blocks(row, x_v, u_v, tau, mode)
-        C = self.P if self.delay_mode == "approx" else P_v          # (3.46): C_k,k-n = P_k^-
-        report = self._gate_and_update(blocks, k_v, x_v, P_v, C, t_valid)
+        report = self._update(row, mode, k_v, x_v, P_v, u_v, tau, t_valid)
         report["t_valid"], report["t_avail"] = t_valid, t_avail
+        return report
+
+    def _update(self, row, mode, k_v, x_v, P_v, u_v, tau, t_valid) -> dict[str, Any]:
+        """Gate and update (evade.nav.eskf.gnss_update), then apply per delay mode."""
+        cfg = self.cfg
+        sp, sv, sc = self._noise(row, mode)
+        meas = np.array([row["lat"], row["lon"], row["height"], row["vel_n"], row["vel_e"], row["vel_d"],
+                         row.get("course", np.nan)], float)
+        C = self.P if self.delay_mode == "approx" else P_v          # (3.46): C_k,k-n = P_k^-
+        force = self._consecutive_rejects >= cfg["gate_max_consecutive"]
+        dx, Pn, innov, nis_b, acc, nis, m = gnss_update(
+            x_v, C, u_v, self.r_ant_b, meas, tau, sp, sv, sc, cfg["course_aiding"],
+            cfg["course_yaw_rate_max_rad_s"], cfg["course_speed_min_mps"], normal_gravity(x_v[0], x_v[2]),
+            self.gate[1], self.gate[3], force)
+        report: dict[str, Any] = {"innov": innov, "nis": nis, "gated": False, "updated": m > 0,
+                                  "course_aided": bool(acc[2])}
+        if nis_b[0] > self.gate[3]:
+            if force:
+                self.log.warning(STAGE, f"{self._consecutive_rejects} consecutive GNSS positions rejected by the "
+                                 "gate: accepting this one (the filter, not the receiver, is assumed off)",
+                                 t=t_valid, key="gate_forced")
+                self._consecutive_rejects = 0
+            else:
+                self._consecutive_rejects += 1
+        else:
+            self._consecutive_rejects = 0
+        for j, name in enumerate(("pos", "vel", "course")):
+            if np.isfinite(nis_b[j]) and not acc[j]:
+                report["gated"] = True
+                self.log.count(f"nav.gnss_rejected_{name}")
+        if acc[2]:
+            self.log.count("nav.course_updates")
+        if m == 0:
+            return report
+        self.log.count("nav.gnss_updates")
+        if self.delay_mode == "reprocess":
+            self.buf.put(k_v, correct_state(x_v, dx), Pn)
+            self.buf.reprocess_from(k_v, self.q_psd, self.dt_nominal)
+            s = self.buf.slot(self.k)
+            self.x[:] = self.buf.x[s]
+            self.P[:, :] = self.buf.P[s]
+        else:   # ignore: H, dy from now; approx (3.43)-(3.45): H, dy from k-n, gain with C = P_k^-
+            self.x[:] = correct_state(self.x, dx)
+            self.P[:, :] = Pn
+            self.buf.put(self.k, self.x, self.P)
+        self._last_applied_t_valid = t_valid
         return report
 
     def _noise(self, row: Mapping[str, Any], mode: str) -> tuple[np.ndarray, np.ndarray, float]:
@@ -258,88 +304,6 @@ class NavigationFilter:
             if np.isfinite(ca):
                 sc = max(ca, c["receiver_min_course_rad"])
         return sp, sv, sc
-
-    def _measurement_blocks(self, row, x_v, u_v, tau, mode):
-        """[(name, dy, H, R)] for position (3.34), velocity (3.35) and, when driving straight, the
-        course (3.47)-(3.51)."""
-        sp, sv, sc = self._noise(row, mode)
-        w_s = u_v[3:6] - x_v[13:16]
-        f_s = u_v[0:3] - x_v[10:13]
-        r_bn = dcm_from_quat(x_v[6:10].copy())
-        v_ant = antenna_velocity(x_v, w_s, self.r_ant_b)
-        # kinematic acceleration (3.16 without Coriolis), only for the sub-step extrapolation
-        acc_n = r_bn @ f_s + np.array([0.0, 0.0, normal_gravity(x_v[0], x_v[2])])
-        blocks = [
-            ("pos", antenna_position_residual(x_v, self.r_ant_b, float(row["lat"]), float(row["lon"]),
-                                              float(row["height"]), v_ant, tau),
-             position_jacobian(x_v, self.r_ant_b), np.diag(sp ** 2)),
-            ("vel", antenna_velocity_residual(x_v, w_s, self.r_ant_b,
-                                              np.array([row["vel_n"], row["vel_e"], row["vel_d"]], float),
-                                              acc_n, tau),
-             velocity_jacobian(x_v, w_s, self.r_ant_b), np.diag(sv ** 2)),
-        ]
-        course = float(row.get("course", np.nan))
-        if self.cfg["course_aiding"] and np.isfinite(course):
-            yaw_rate_n = float((r_bn @ w_s)[2])
-            v_hor = math.hypot(x_v[3], x_v[4])                                    # (3.48)
-            forward = float((r_bn.T @ x_v[3:6])[0]) > 0.0
-            if (abs(yaw_rate_n) <= self.cfg["course_yaw_rate_max_rad_s"]
-                    and v_hor >= self.cfg["course_speed_min_mps"] and forward):   # (3.47), (3.50)
-                blocks.append(("course", np.array([course_residual(x_v, course)]),
-                               course_jacobian(x_v), np.array([[sc ** 2]])))
-        return blocks
-
-    def _gate_and_update(self, blocks, k_v, x_v, P_v, C, t_valid) -> dict[str, Any]:
-        report: dict[str, Any] = {"innov": {}, "gated": False, "nis": np.nan, "course_aided": False}
-        used = []
-        for name, dy, H, R in blocks:
-            report["innov"][name] = dy
-            nis = innovation_nis(C, H, R, dy)
-            if nis > self.gate[len(dy)]:
-                if name == "pos":
-                    self._consecutive_rejects += 1
-                    if self._consecutive_rejects > self.cfg["gate_max_consecutive"]:
-                        self.log.warning(STAGE, f"{self._consecutive_rejects} consecutive GNSS positions "
-                                         "rejected by the gate: accepting (filter assumed off)", t=t_valid,
-                                         key="gate_forced")
-                        self._consecutive_rejects = 0
-                        used.append((dy, H, R))
-                        continue
-                report["gated"] = True
-                self.log.count(f"nav.gnss_rejected_{name}")
-                continue
-            if name == "pos":
-                self._consecutive_rejects = 0
-            if name == "course":
-                report["course_aided"] = True
-                self.log.count("nav.course_updates")
-            used.append((dy, H, R))
-        if not used:
-            return report
-        dy = np.concatenate([b[0] for b in used])
-        H = np.vstack([b[1] for b in used])
-        m = len(dy)
-        R = np.zeros((m, m))
-        i = 0
-        for b in used:
-            n = len(b[0])
-            R[i:i + n, i:i + n] = b[2]
-            i += n
-        report["nis"] = innovation_nis(C, H, R, dy)
-        self.log.count("nav.gnss_updates")
-        if self.delay_mode == "reprocess":
-            dx, Pn = kalman_update(P_v, H, R, dy, P_v)
-            self.buf.put(k_v, correct_state(x_v, dx), Pn)
-            self.buf.reprocess_from(k_v, self.q_psd, self.dt_nominal)
-            _, self.x[:], self.P[:, :], _ = self.buf.get(self.k)
-        else:   # ignore: H, dy from now; approx (3.43)-(3.45): H, dy from k-n, gain with C = P_k^-
-            dx, Pn = kalman_update(self.P, H, R, dy, self.P)
-            self.x[:] = correct_state(self.x, dx)
-            self.P[:, :] = Pn
-            self.buf.put(self.k, self.x, self.P)
-        self._last_applied_t_valid = t_valid
-        report["updated"] = True
-        return report
 
     # ------------------------------------------------------------------ initialisation
     def _try_initialise(self, row: Mapping[str, Any], t_valid: float, speed: float) -> None:
@@ -498,9 +462,7 @@ def run_nav(tables: Mapping[str, pd.DataFrame], profile: Any, log: RunLog,
                 upd[r] = True
                 nis[r] = rep["nis"]
                 course[r] = rep["course_aided"]
-            for name, sl in (("pos", slice(0, 3)), ("vel", slice(3, 6)), ("course", slice(6, 7))):
-                if name in rep["innov"]:
-                    innov[r, sl] = rep["innov"][name]
+            innov[r] = rep["innov"]
         if progress is not None and j % 500 == 0:
             progress(i, n, "nav")
     if i < n:

@@ -188,12 +188,13 @@ def test_nees_against_truth_in_chi_square_band(trajectory_cls, drive_factory):
         nees = ((e / sig) ** 2).sum(axis=1)
         nees_means.append(nees.mean())
     mean = float(np.mean(nees_means))
-    # effective independent samples: one per GNSS epoch is generous for correlated errors
-    n_eff = 3 * 60 * 10
-    lo, hi = chi2.ppf(0.025, 9 * n_eff) / n_eff, chi2.ppf(0.975, 9 * n_eff) / n_eff
     print(f"mean diagonal NEES (9 dof) = {mean:.2f}, per seed {np.round(nees_means, 2)}")
-    # the diagonal NEES ignores correlations; allow the band widened by the time correlation
-    assert 0.5 * 9 < mean < 1.6 * 9, (mean, lo, hi)
+    # every seed's mean inside the 95 % band of one chi-square(9) sample, and the overall mean
+    # within 35 % of 9 (the errors are strongly time-correlated, so the band of the mean of
+    # N independent samples does not apply; 7.2 was measured: slightly conservative)
+    lo, hi = chi2.ppf(0.025, 9), chi2.ppf(0.975, 9)
+    assert all(lo < m < hi for m in nees_means), nees_means
+    assert 0.65 * 9 < mean < 1.35 * 9, mean
 
 
 def test_modes_lwm_dr_and_no_flag(delayed_drive):
