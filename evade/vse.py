@@ -69,19 +69,17 @@ def _lever(par, i):
 
 
 @njit(cache=True)
-def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy):
+def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy, work):
     """Tyre slips and forces of the four wheels (4.9)-(4.15); with ``jac`` their gradients over z.
 
-    fx, fy, alpha, lam: (4,) outputs; dfx, dfy: (4, 12) gradients over z = [x, u].
+    fx, fy, alpha, lam: (4,) outputs; dfx, dfy: (4, 12) gradients over z = [x, u];
+    work: (4, 12) scratch (no allocation in the per-step path).
     """
     v_x, v_y, r, th_x, th_y = x[0], x[1], x[2], x[3], x[4]
     delta, a_x, a_y = u[0], u[5], u[6]
     mu, floor = par[P_MU], par[P_FLOOR]
     fz = wheel_loads(par[P_M], par[P_G], par[P_LF], par[P_LR], par[P_TWF], par[P_TWR], par[P_HCG], a_x, a_y)
-    ga = np.zeros(NZ)
-    gvf = np.zeros(NZ)
-    gvw = np.zeros(NZ)
-    gfz = np.zeros(NZ)
+    ga, gvf, gvw, gfz = work[0], work[1], work[2], work[3]
     if jac:
         dfz_ax, dfz_ay = wheel_loads_partials(par[P_M], par[P_G], par[P_LF], par[P_LR], par[P_TWF],
                                               par[P_TWR], par[P_HCG], a_x, a_y)
@@ -146,18 +144,23 @@ def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy):
 
 
 @njit(cache=True)
-def model_eval(x, u, par, tp, jac, fdot, hval, dfz, dhz, alpha, lam):
+def new_workspace():
+    """Scratch array for model_eval: rows 0-3 dF_x/dz, 4-7 dF_y/dz, 8-11 work, 12 F_x, 13 F_y."""
+    return np.zeros((14, NZ))
+
+
+@njit(cache=True)
+def model_eval(x, u, par, tp, jac, fdot, hval, dfz, dhz, alpha, lam, ws):
     """State derivative f (4.18) and measurement model h (4.23)-(4.28) at (x, u).
 
     fdot (5,), hval (6,); with ``jac`` also df/dz (5, 12) and dh/dz (6, 12) over z = [x, u].
-    alpha, lam (4,) receive the tyre slip angles and slip ratios.
+    alpha, lam (4,) receive the tyre slip angles and slip ratios; ws from new_workspace().
     """
-    fx = np.empty(4)
-    fy = np.empty(4)
-    nd = 4 if jac else 0
-    dfx = np.zeros((nd, NZ))
-    dfy = np.zeros((nd, NZ))
-    tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy)
+    dfx = ws[0:4]
+    dfy = ws[4:8]
+    fx = ws[12, 0:4]
+    fy = ws[13, 0:4]
+    tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy, ws[8:12])
     v_x, v_y, r = x[0], x[1], x[2]
     delta = u[0]
     m, jz = par[P_M], par[P_JZ]
@@ -216,24 +219,30 @@ def model_eval(x, u, par, tp, jac, fdot, hval, dfz, dhz, alpha, lam):
 
 
 @njit(cache=True)
-def _deriv(x, u, par, tp):
-    f = np.empty(NX)
+def rk4_step(x, u, par, tp, dt, ws=None):
+    """Explicit fourth-order Runge-Kutta integration of f over dt with u held (4.36)."""
+    if ws is None:
+        ws = new_workspace()
+    k = np.empty((5, NX))            # k1..k4 and the stage state
     h = np.empty(NY)
-    dummy = np.empty((1, 1))
     al = np.empty(4)
     la = np.empty(4)
-    model_eval(x, u, par, tp, False, f, h, dummy, dummy, al, la)
-    return f
-
-
-@njit(cache=True)
-def rk4_step(x, u, par, tp, dt):
-    """Explicit fourth-order Runge-Kutta integration of f over dt with u held (4.36)."""
-    k1 = _deriv(x, u, par, tp)
-    k2 = _deriv(x + 0.5 * dt * k1, u, par, tp)
-    k3 = _deriv(x + 0.5 * dt * k2, u, par, tp)
-    k4 = _deriv(x + dt * k3, u, par, tp)
-    return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    dummy = np.empty((1, 1))
+    xs = k[4]
+    model_eval(x, u, par, tp, False, k[0], h, dummy, dummy, al, la, ws)
+    for a in range(NX):
+        xs[a] = x[a] + 0.5 * dt * k[0, a]
+    model_eval(xs, u, par, tp, False, k[1], h, dummy, dummy, al, la, ws)
+    for a in range(NX):
+        xs[a] = x[a] + 0.5 * dt * k[1, a]
+    model_eval(xs, u, par, tp, False, k[2], h, dummy, dummy, al, la, ws)
+    for a in range(NX):
+        xs[a] = x[a] + dt * k[2, a]
+    model_eval(xs, u, par, tp, False, k[3], h, dummy, dummy, al, la, ws)
+    out = np.empty(NX)
+    for a in range(NX):
+        out[a] = x[a] + dt / 6.0 * (k[0, a] + 2.0 * k[1, a] + 2.0 * k[2, a] + k[3, a])
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -470,6 +479,7 @@ def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, t
     dhz = np.zeros((NY, NZ))
     al = np.empty(4)
     la = np.empty(4)
+    ws = new_workspace()
     for k in range(n):
         if not valid[k]:
             running = False
@@ -495,14 +505,14 @@ def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, t
             dt = t[k] - t[k - 1]
             u_prev = u_all[k - 1]
             # prediction (4.36)-(4.37), linearised at the previous posterior
-            model_eval(x, u_prev, par, tp, True, fdot, hval, dfz, dhz, al, la)
+            model_eval(x, u_prev, par, tp, True, fdot, hval, dfz, dhz, al, la, ws)
             f_k = discrete_transition(dfz[:, 0:NX], dt)
             g = noise_input_matrix(dfz, dt, theta_per_step)
             q_k = q_c / dt
-            x = rk4_step(x, u_prev, par, tp, dt)
+            x = rk4_step(x, u_prev, par, tp, dt, ws)
             p = _mm(_mm(f_k, p), f_k.T.copy()) + _mm(_mm(g, q_k), g.T.copy())   # (4.37)
         # linearisation at the prior with the current input
-        model_eval(x, u, par, tp, True, fdot, hval, dfz, dhz, al, la)
+        model_eval(x, u, par, tp, True, fdot, hval, dfz, dhz, al, la, ws)
         dt_obs = t[k] - t[k - 1] if k > 0 else 0.01
         f_obs = discrete_transition(dfz[:, 0:NX], dt_obs)
         h_full = dhz[:, 0:NX].copy()
@@ -561,7 +571,7 @@ def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, t
         theta[1] = x[4]
         theta_var[0] = p[3, 3]
         theta_var[1] = p[4, 4]
-        model_eval(x, u, par, tp, False, fdot, hval, dfz, dhz, al, la)
+        model_eval(x, u, par, tp, False, fdot, hval, dfz, dhz, al, la, ws)
         xs[k] = x
         for a in range(NX):
             sig[k, a] = math.sqrt(p[a, a])
@@ -624,7 +634,7 @@ def estimator_model(x, u, profile) -> dict[str, np.ndarray]:
     dhz = np.zeros((NY, NZ))
     al = np.empty(4)
     la = np.empty(4)
-    model_eval(np.asarray(x, float), np.asarray(u, float), par, tp, True, f, h, dfz, dhz, al, la)
+    model_eval(np.asarray(x, float), np.asarray(u, float), par, tp, True, f, h, dfz, dhz, al, la, new_workspace())
     return {"f": f, "h": h, "A": dfz[:, :NX], "B": dfz[:, NX:], "H": dhz[:, :NX], "D": dhz[:, NX:],
             "alpha": al, "lambda": la}
 

@@ -1,0 +1,106 @@
+"""Speed of the vehicle state estimator (ch. 4) at 100 Hz: time per step and real-time factor.
+
+Input: the simulated +-1 g sinusoidal manoeuvre (sample_logs/scenarios/sine_manual_1g.toml,
+32 s), tiled to a longer drive; navigation inputs from the truth at CG plus noise. Prints the
+best of several rounds for run_vse (alignment, checks, the compiled loop, the output table) and
+for the compiled loop alone. Target (issue): real-time factor >= 500 on one core (~20 us/step).
+
+    python benchmarks/bench_vse.py [--repeat 5] [--tile 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from evade import vse
+from evade.profile import defaults
+from evade.runlog import RunLog
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _drive(tile: int):
+    from evade.sim import load_scenario, simulate
+    from evade.sim.sensors import SensorSuite
+    path = ROOT / "sample_logs" / "scenarios" / "sine_manual_1g.toml"
+    scen = load_scenario(path.read_text(), source=path.name)
+    out = simulate(scen, seed=6)
+    tr = out.truth
+    veh = SensorSuite(scen.sensors, scen, np.random.default_rng(0)).canonical(out.streams)["vehicle"]
+    rng = np.random.default_rng(1)
+    n = len(tr)
+    nav = pd.DataFrame({
+        "t": tr["t"], "a_x_cg": tr["a_x"] + rng.normal(0, 0.05, n), "a_y_cg": tr["a_y"] + rng.normal(0, 0.05, n),
+        "yaw_rate_cg": tr["yaw_rate"] + rng.normal(0, 1e-3, n),
+        "v_cg": np.hypot(tr["v_x"], tr["v_y"]) + rng.normal(0, 0.01, n),
+        "vel_n_cg": tr["vel_n"], "vel_e_cg": tr["vel_e"], "yaw": tr["yaw"], "mode": "nominal"})
+    span = float(nav["t"].iloc[-1] - nav["t"].iloc[0]) + 0.01
+    navs, vehs = [], []
+    for k in range(tile):
+        navs.append(nav.assign(t=nav["t"] + k * span))
+        vehs.append(veh.assign(t=veh["t"] + k * span))
+    return {"vehicle": pd.concat(vehs, ignore_index=True)}, pd.concat(navs, ignore_index=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--tile", type=int, default=10, help="copies of the 32 s manoeuvre")
+    args = ap.parse_args()
+    tables, nav = _drive(args.tile)
+    prof = defaults()
+    n = len(nav)
+    drive_s = float(nav["t"].iloc[-1] - nav["t"].iloc[0])
+    t0 = time.perf_counter()
+    vse.run_vse(tables, nav, prof, RunLog())          # compile / load the numba cache
+    first = time.perf_counter() - t0
+    best = cpu_best = np.inf
+    for _ in range(args.repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = vse.run_vse(tables, nav, prof, RunLog())
+        best = min(best, time.perf_counter() - t0)
+        cpu_best = min(cpu_best, time.process_time() - c0)
+    # the compiled loop alone, on the same inputs
+    t = nav["t"].to_numpy(float)
+    u = np.empty((n, vse.NU))
+    veh = tables["vehicle"]
+    u[:, 0] = vse.align_to(t, veh["t"].to_numpy(float), veh["steer_angle"].to_numpy(float), 0.05)
+    for i, w in enumerate(("fl", "fr", "rl", "rr")):
+        u[:, 1 + i] = vse.align_to(t, veh["t"].to_numpy(float), veh[f"wheel_speed_{w}"].to_numpy(float), 0.05)
+    u[:, 5], u[:, 6] = nav["a_x_cg"], nav["a_y_cg"]
+    y = nav[["a_x_cg", "a_y_cg", "yaw_rate_cg", "v_cg"]].to_numpy(float)
+    valid = vse.input_reasons(t, u, y, nav, prof) == 0
+    par, tp = vse.pack_parameters(prof)
+    q, r, s = vse.noise_matrices(prof)
+    c = prof["vse"]
+    p0 = np.array([c["sigma_p0_v_x_mps"], c["sigma_p0_v_y_mps"], c["sigma_p0_yaw_rate_radps"],
+                   c["sigma_p0_theta_fx"], c["sigma_p0_theta_fy"]]) ** 2
+    cfg = np.array([1.0, c["cond_threshold_fxfy"], c["cond_threshold_fx"], c["cond_threshold_fy"],
+                    c["theta_min"], c["theta_max"], c["v_off_mps"], 1.0])
+    loop = cpu_loop = np.inf
+    for _ in range(args.repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        vse._run_loop(t, u, y, valid, par, tp, q, r, vse.cross_covariance(s, 0.01), p0, cfg, np.ones(2))
+        loop = min(loop, time.perf_counter() - t0)
+        cpu_loop = min(cpu_loop, time.process_time() - c0)
+    active = int(out["active"].sum())
+    print(f"vse: {n} steps ({drive_s:.0f} s of drive at 100 Hz), {active} active")
+    print(f"  first call (numba cache load/compile): {first:.2f} s")
+    for name, wall, cpu in (("run_vse", best, cpu_best), ("compiled loop alone", loop, cpu_loop)):
+        print(f"  {name:20s} best of {args.repeat}: wall {wall / n * 1e6:6.2f} us/step "
+              f"(real-time factor {drive_s / wall:4.0f}x), CPU {cpu / n * 1e6:6.2f} us/step "
+              f"(real-time factor {drive_s / cpu:4.0f}x)")
+    try:
+        import os
+        print(f"  load average while measuring: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    except OSError:
+        pass
+
+
+if __name__ == "__main__":
+    main()
