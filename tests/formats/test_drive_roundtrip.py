@@ -187,3 +187,69 @@ def test_ubx_only_drive(tmp_path):
     assert np.abs(d.tables["gnss"]["t_valid"] - w.gnss["t_valid"]).max() < 1e-6
     assert d.info["can"] == {}
     assert any("built-in defaults" in e.message for e in d.log.events)
+
+
+def test_real_vw_pq_dbc_decodes_the_vehicle_bus_alike(written, shared_data):
+    """The sample vehicle DBC has the VW PQ layouts of Bremse_3/Lenkhilfe_3/Bremse_5: opendbc's
+    real vw_pq.dbc given with --dbc decodes the same vehicle table."""
+    d = open_drive(written.path, dbc_overrides={"vehicle": str(shared_data / "dbc" / "opendbc" / "vw_pq.dbc")},
+                   tables=("vehicle",))
+    want = written.tables["vehicle"]
+    for c, q in written.quant["vehicle"].items():
+        np.testing.assert_allclose(d.tables["vehicle"][c], want[c], rtol=0, atol=q + 1e-9, err_msg=c)
+
+
+# ROS 2 message definitions (ros-drivers/ros_canopen can_msgs/msg/Frame, oxts_ros2_driver
+# oxts_msgs/msg/Ncom, std_msgs/Header, builtin_interfaces/Time)
+_SEP = "=" * 80 + "\n"
+_HDR = (_SEP + "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n"
+        + _SEP + "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n")
+_FRAME = "std_msgs/Header header\nuint32 id\nbool is_rtr\nbool is_extended\nbool is_error\nuint8 dlc\nuint8[8] data\n" + _HDR
+_NCOM = "std_msgs/Header header\nuint8[72] raw_packet\n" + _HDR
+
+
+def test_ros2_recording_with_dbcs_on_the_command_line(written, tmp_path):
+    """A ROS 2 recording (cdr can_msgs/Frame on /can/<bus>, oxts_msgs/Ncom) without attachments:
+    the DBCs come from --dbc, the profile from the defaults; the tables are the same."""
+    mcap_ros2 = pytest.importorskip("mcap_ros2.writer")
+    from evade.formats import can as can_fmt
+    from evade.formats import ncom as ncom_fmt
+
+    path = tmp_path / "ros2.mcap"
+    msgs = []
+    t_can = written.tables["imu"]["t"].to_numpy()
+    for bus, m in written.extra["can_phys"].items():
+        db = can_fmt.load_dbc(dbc_text(bus), name=bus)
+        for name, sig in m.items():
+            fr = can_fmt.encode(db, name, t_can, sig)
+            for i in range(len(fr)):
+                msgs.append((int(round(fr.t[i] * 1e9)), f"/can/{bus}", "can",
+                             {"id": int(fr.can_id[i]), "is_rtr": False, "is_extended": bool(fr.is_extended[i]),
+                              "is_error": False, "dlc": int(fr.dlc[i]), "data": bytes(fr.data[i, :8])}))
+    ref = written.reference
+    for t, pkt in zip(ref["t"].to_numpy(), ncom_fmt.encode_ncom(ref)):
+        msgs.append((int(round(t * 1e9)), "/oxts/ncom", "ncom", {"raw_packet": pkt}))
+    with open(path, "wb") as f:
+        w = mcap_ros2.Writer(f)
+        schema = {"can": w.register_msgdef("can_msgs/msg/Frame", _FRAME),
+                  "ncom": w.register_msgdef("oxts_msgs/msg/Ncom", _NCOM)}
+        hdr = {"stamp": {"sec": 0, "nanosec": 0}, "frame_id": "x"}
+        for t_ns, topic, kind, body in sorted(msgs, key=lambda m: m[0]):
+            w.write_message(topic, schema[kind], {"header": hdr, **body}, log_time=t_ns, publish_time=t_ns)
+        w.finish()
+    dbc_files = {}
+    for bus in ("vehicle", "imu", "testrig"):
+        p = tmp_path / f"{bus}.dbc"
+        p.write_text(dbc_text(bus), encoding="utf-8")
+        dbc_files[bus] = str(p)
+    d = open_drive(path, dbc_overrides=dbc_files)
+    assert set(d.tables) == {"imu", "vehicle", "commands", "correvit", "reference"}
+    for table in ("imu", "vehicle", "commands", "correvit"):
+        got, want = d.tables[table], written.tables[table]
+        np.testing.assert_allclose(got["t"], want["t"], atol=1e-9)
+        for c, q in written.quant[table].items():
+            np.testing.assert_allclose(got[c].astype(float), want[c].astype(float), rtol=0, atol=q + 1e-9,
+                                       err_msg=f"{table}.{c}")
+    r = d.tables["reference"]
+    np.testing.assert_allclose(r["vel_e"], ref["vel_e"], atol=0.5e-4 + 1e-12)
+    np.testing.assert_allclose(r["t"], ref["t"], atol=1e-9)
