@@ -13,7 +13,7 @@ from typing import Any, Mapping, Sequence
 
 import click
 
-from evade.cli.common import Ctx, emit, pass_ctx
+from evade.cli.common import Ctx, diag, emit, pass_ctx
 from evade.errors import ConfigError, EvadeError
 
 STAGE_OF = {"nav": ("nav",), "vse": ("nav", "vse"), "disturbance": ("nav", "vse", "control")}
@@ -22,22 +22,30 @@ DEFAULT_OBJECTIVE = {
     "vse": "vse.vy.rmse",                         # ch. 4.7: the quantity no series sensor measures
     "disturbance": "control.dy.rmse",
 }
+# --objective consistency: every normalised error squared per dimension pulled towards 1
+CONSISTENCY_OBJECTIVE = {
+    "nav": "abs(log(consistency.nav.nees_pos)) + abs(log(consistency.nav.nis))",
+    "vse": "abs(log(consistency.vse.nees_vy))",
+}
 _KEY_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)+")
 
 
 class Objective:
-    """A safe arithmetic expression over metric keys (+ - * / **, numbers, min/max/abs/sqrt)."""
+    """A safe arithmetic expression over metric keys (+ - * / **, numbers, min/max/abs/sqrt/log).
+    A key whose value is missing (None) or a math error (log of 0) makes the value NaN."""
 
-    FUNCS = {"min": min, "max": max, "abs": abs, "sqrt": math.sqrt}
+    FUNCS = {"min": min, "max": max, "abs": abs, "sqrt": math.sqrt, "log": math.log}
 
     def __init__(self, expr: str) -> None:
         from evade.cli.jobs import METRIC_KEY
+        from evade.tuning import CONSISTENCY_KEYS
 
         self.expr = expr
         self.keys = sorted(set(_KEY_RE.findall(expr)))
         for k in self.keys:
-            if not METRIC_KEY.match(k):
-                raise ConfigError(f"--objective {expr!r}: unknown metric key '{k}' (see docs/metrics.md)")
+            if not METRIC_KEY.match(k) and k not in CONSISTENCY_KEYS:
+                raise ConfigError(f"--objective {expr!r}: unknown metric key '{k}' (metric keys: docs/metrics.md; "
+                                  f"consistency keys: {', '.join(CONSISTENCY_KEYS)})")
         if not self.keys:
             raise ConfigError(f"--objective {expr!r}: names no metric key, e.g. nav.pos_hor.rmse")
         code = expr
@@ -54,7 +62,7 @@ class Objective:
             if not isinstance(node, allowed) or (isinstance(node, ast.Name) and node.id not in self.FUNCS
                                                  and node.id not in self.names.values()):
                 raise ConfigError(f"--objective {expr!r}: only metric keys, numbers, + - * / ** and "
-                                  f"min/max/abs/sqrt are allowed")
+                                  f"min/max/abs/sqrt/log are allowed")
         self.code = compile(tree, "<objective>", "eval")
 
     def __call__(self, values: Mapping[str, Any]) -> float:
@@ -62,7 +70,10 @@ class Objective:
         for k, n in self.names.items():
             v = values.get(k)
             env[n] = float("nan") if v is None else float(v)
-        return float(eval(self.code, {"__builtins__": {}}, env))  # noqa: S307 - validated AST
+        try:
+            return float(eval(self.code, {"__builtins__": {}}, env))  # noqa: S307 - validated AST
+        except (ValueError, ZeroDivisionError, OverflowError):
+            return float("nan")
 
 
 # -------------------------------------------------------------- per-worker evaluation of one drive
@@ -72,14 +83,15 @@ _CACHED: dict[tuple, dict] = {}
 
 def evaluate_drive(drive: str, profiles: Sequence[str], sets: Sequence[str], overlay: Mapping[str, Any],
                    stage: str) -> dict[str, Any]:
-    """Metric values of one drive replayed with ``overlay``; the stages before ``stage`` are
-    computed once per worker with the base profile and reused."""
+    """Metric values (and consistency keys) of one drive replayed with ``overlay`` ({dotted profile
+    key: value}); the stages before ``stage`` are computed once per worker with the base profile
+    and reused."""
     from evade import pipeline
     from evade.cli.jobs import metric_values
     from evade.formats.drive import open_drive
-    from evade.profile import parse_set, deep_merge
     from evade.reports import metrics as metrics_mod
     from evade.runlog import RunLog
+    from evade.tuning import consistency_metrics
 
     key = (drive, tuple(profiles), tuple(sets))
     if key not in _DRIVES:
@@ -89,46 +101,27 @@ def evaluate_drive(drive: str, profiles: Sequence[str], sets: Sequence[str], ove
     if key not in _CACHED and stage != "nav":
         base = pipeline.replay(d.tables, d.truth, d.profile, RunLog(), stages=stages[:-1] if stage == "vse" else ("nav", "vse"))
         _CACHED[key] = {k: v for k, v in (("nav", base.nav), ("vse", base.vse if stage == "disturbance" else None)) if v is not None}
-    doc: dict[str, Any] = {}
+    doc: dict[str, dict[str, Any]] = {}
     for k, v in overlay.items():
-        doc = deep_merge(doc, parse_set(f"{k}={v!r}" if not isinstance(v, str) else f"{k}={v}"))
+        section, _, name = k.rpartition(".")
+        doc.setdefault(section, {})[name] = v
     prof = d.profile.overlay(doc, "tuning")
     res = pipeline.replay(d.tables, d.truth, prof, RunLog(), stages=stages, cached=_CACHED.get(key))
-    return metric_values(metrics_mod.compute(res))
-
-
-def _parse_param(text: str, profile: Any) -> Any:
-    from evade.tuning import Param, default_bounds
-
-    key, _, rng = text.partition("=")
-    key = key.strip()
-    try:
-        start = profile.get(key)
-    except EvadeError:
-        raise ConfigError(f"--param {text!r}: unknown profile key '{key}' (see `evade profile show --doc`)") from None
-    if isinstance(start, bool) or not isinstance(start, (int, float)):
-        raise ConfigError(f"--param {text!r}: '{key}' = {start!r} is not a scalar number")
-    log = start > 0
-    if rng:
-        try:
-            lo, hi = (float(x) for x in rng.split(":"))
-        except ValueError:
-            raise ConfigError(f"--param {text!r}: expected KEY=LO:HI, e.g. nav.sigma_pos_lw_m=0.1:100") from None
-    else:
-        lo, hi = default_bounds(float(start), log)
-    if not lo <= start <= hi:
-        raise ConfigError(f"--param {text!r}: bounds {lo:g}:{hi:g} do not contain the start value {start:g}")
-    if log and lo <= 0:
-        log = False
-    return Param(key, lo, hi, float(start), log)
+    values = metric_values(metrics_mod.compute(res))
+    values.update(consistency_metrics(res, prof))
+    return values
 
 
 @click.command("tune-covariances")
 @click.argument("drives", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False))
 @click.option("--stage", type=click.Choice(sorted(STAGE_OF)), required=True, help="The stage whose parameters are tuned.")
 @click.option("--param", "params", multiple=True, required=True, metavar="KEY[=LO:HI]",
-              help="Profile key to tune (repeatable); variances/std devs are searched in log space; default bounds x/100..x100.")
-@click.option("--objective", default=None, help="Expression over metric keys, averaged over drives (default per stage).")
+              help="Profile key to tune (repeatable). Positive values are searched in log space; default bounds "
+                   "start/100..start*100. A list-valued key (e.g. nav.sigma_pos_lw_m) is tuned as one scale "
+                   "factor on the whole vector (start 1, LO:HI bound the factor); KEY[i]=LO:HI tunes element i.")
+@click.option("--objective", default=None,
+              help="Expression over metric keys, averaged over drives (default per stage); 'consistency' for "
+                   "the NEES/NIS objective (consistency.* keys, see the description).")
 @click.option("--validate", "validation", multiple=True, type=click.Path(exists=True, dir_okay=False),
               help="Held-out drives: reported before/after, not optimised on.")
 @click.option("-o", "--output", "out_path", required=True, type=click.Path(dir_okay=False), help="Overlay TOML to write.")
@@ -136,8 +129,10 @@ def _parse_param(text: str, profile: Any) -> Any:
 @click.option("--set", "sets", multiple=True, metavar="SECTION.KEY=VALUE", help="Base profile override.")
 @click.option("--method", type=click.Choice(["auto", "nelder-mead", "powell", "differential-evolution"]), default="auto",
               show_default=True)
-@click.option("--max-evals", default=60, show_default=True, help="Objective evaluations (each replays every drive).")
-@click.option("--jobs", "-j", default=2, show_default=True, help="Worker processes replaying drives in parallel.")
+@click.option("--max-evals", default=60, show_default=True, type=click.IntRange(1),
+              help="Objective evaluations (each replays every drive).")
+@click.option("--jobs", "-j", default=2, show_default=True, type=click.IntRange(1),
+              help="Worker processes replaying drives in parallel.")
 @click.option("--seed", default=0, show_default=True)
 @pass_ctx
 def tune_covariances(ctx: Ctx, drives: tuple[str, ...], stage: str, params: tuple[str, ...], objective: str | None,
@@ -148,8 +143,17 @@ def tune_covariances(ctx: Ctx, drives: tuple[str, ...], stage: str, params: tupl
     \b
     The objective is computed from each drive's replay metrics and averaged over the drives;
     by default the thesis' criteria for the stage (nav: horizontal RMSE + max, vse: v_y RMSE).
-    Stages before the tuned one are replayed once and cached. The run is resumable: the trace
-    (OUTPUT.trace.jsonl) is read back and its evaluations are not repeated.
+    Besides the keys of docs/metrics.md it may use the consistency keys (mean normalised error
+    squared per dimension, ideal 1; NEES needs a simulated drive's truth):
+      consistency.nav.nis, .nis_nominal, .nis_lwm   GNSS innovations (R_nom / R_lw)
+      consistency.nav.nees_pos, .nees_pos_window    horizontal position vs truth
+      consistency.vse.nees_vy                       v_y vs truth
+    '--objective consistency' is abs(log(NEES)) + abs(log(NIS)) (nav) or abs(log(NEES v_y)) (vse).
+
+    \b
+    Stages before the tuned one are replayed once and cached. Every drive is replayed with the
+    start values first: a drive that fails is excluded and named in the report. The run is
+    resumable: the trace (OUTPUT.trace.jsonl) is read back and its evaluations are not repeated.
 
     \b
     Writes OUTPUT (an overlay with only the tuned keys, commented), OUTPUT.report.md
@@ -158,86 +162,186 @@ def tune_covariances(ctx: Ctx, drives: tuple[str, ...], stage: str, params: tupl
     \b
     Example:
       evade tune-covariances d1.mcap d2.mcap d3.mcap --stage nav \\
-          --param nav.sigma_pos_lw_m --param nav.sigma_pos_nom_m --validate d4.mcap -o nav_tuned.toml
+          --param nav.sigma_pos_lw_m --param nav.sigma_pos_nom_m=0.1:10 --validate d4.mcap -o nav_tuned.toml
     """
     from evade.profile import load_profile
-    from evade.tuning import Param, optimise, overlay_toml
+    from evade.tuning import check_params, optimise, overlay_toml, parse_param, profile_values
 
     base = load_profile(profiles, sets=sets)
-    plist = [_parse_param(p, base) for p in params]
+    plist = [parse_param(p, base) for p in params]
+    check_params(plist)
+    if objective is not None and objective.strip() == "consistency":
+        if stage not in CONSISTENCY_OBJECTIVE:
+            raise ConfigError(f"--objective consistency: not defined for stage {stage}; "
+                              f"write an expression over metric keys")
+        objective = CONSISTENCY_OBJECTIVE[stage]
     obj = Objective(objective or DEFAULT_OBJECTIVE[stage])
+    both = sorted(set(drives) & set(validation))
+    if both:
+        raise ConfigError(f"--validate {both[0]}: also a tuning drive; held-out drives must not be tuned on")
     out = Path(out_path)
+    if not out.parent.is_dir():
+        raise ConfigError(f"-o {out}: directory {out.parent} does not exist")
     trace_path = out.with_name(out.name + ".trace.jsonl")
-    memo: dict[tuple, float] = {}
-    if trace_path.exists():
-        for line in trace_path.read_text().splitlines():
-            rec = json.loads(line)
-            if rec.get("objective_expr") == obj.expr and sorted(rec["values"]) == sorted(p.key for p in plist):
-                memo[tuple(round(rec["values"][p.key], 12) for p in plist)] = rec["objective"]
-        if memo and ctx.verbosity >= 0:
-            click.echo(f"resuming: {len(memo)} evaluations read from {trace_path}", err=True)
-    pool = cf.ProcessPoolExecutor(max_workers=max(1, jobs))
+    memo = _read_trace(trace_path, obj, plist, list(drives))
+    if memo:
+        diag(ctx, f"resuming: {len(memo)} evaluations read from {trace_path}")
     all_drives = list(drives) + list(validation)
+    start_vals = {p.key: p.start for p in plist}
+    pool = cf.ProcessPoolExecutor(max_workers=jobs)
     try:
         def per_drive(values: Mapping[str, float], which: Sequence[str]) -> dict[str, dict]:
-            futs = {d: pool.submit(evaluate_drive, d, list(profiles), list(sets), dict(values), stage) for d in which}
+            prof_vals = profile_values(plist, values)
+            futs = {d: pool.submit(evaluate_drive, d, list(profiles), list(sets), prof_vals, stage) for d in which}
             res = {}
-            for d, f in futs.items():
+            for d, fut in futs.items():
                 try:
-                    res[d] = f.result()
+                    res[d] = fut.result()
                 except Exception as exc:  # noqa: BLE001 - reported, drive excluded
-                    res[d] = {"error": f"{type(exc).__name__}: {exc}"}
+                    res[d] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0]}
             return res
 
-        start_vals = {p.key: p.start for p in plist}
+        diag(ctx, f"replaying {len(all_drives)} drive(s) with the start values ...")
         before = per_drive(start_vals, all_drives)
         bad = {d: r["error"] for d, r in before.items() if "error" in r}
+        for d, r in before.items():
+            if d not in bad and not math.isfinite(obj(r)):
+                missing = [k for k in obj.keys if r.get(k) is None]
+                bad[d] = f"objective undefined (no value for {', '.join(missing) or 'the expression'})"
         good = [d for d in drives if d not in bad]
         for d, why in bad.items():
-            click.echo(f"excluded {d}: {why}", err=True)
+            diag(ctx, f"excluded {d}: {why}")
         if not good:
-            raise EvadeError("no drive could be replayed: " + "; ".join(f"{d}: {w}" for d, w in bad.items()))
+            raise EvadeError("no tuning drive could be replayed: " + "; ".join(f"{d}: {w}" for d, w in bad.items()))
+        start_objective = _mean(obj(before[d]) for d in good)
 
         def f(values: Mapping[str, float]) -> float:
             res = per_drive(values, good)
-            scores = [obj(r) for r in res.values() if "error" not in r]
-            val = float(sum(scores) / len(scores)) if scores else float("inf")
-            with trace_path.open("a") as fh:
-                fh.write(json.dumps({"values": dict(values), "objective": val, "objective_expr": obj.expr,
+            scores = [obj(r) if "error" not in r else float("nan") for r in res.values()]
+            val = _mean(scores) if all(math.isfinite(x) for x in scores) else float("inf")
+            with trace_path.open("a", encoding="utf-8") as fh:
+                fh.write(json.dumps({"values": dict(values), "profile_values": profile_values(plist, values),
+                                     "objective": val, "objective_expr": obj.expr, "drives": good,
+                                     "per_drive": {d: obj(r) if "error" not in r else None for d, r in res.items()},
                                      "time": time.time()}) + "\n")
             return val
 
-        def progress_cb(ev, best) -> None:
-            if ctx.verbosity >= 0:
-                click.echo(f"eval {ev.index + 1}/{max_evals}: {ev.objective:.5g}  best {best.objective:.5g} "
-                           + " ".join(f"{k}={v:.4g}" for k, v in best.values.items()), err=True)
-
-        result = optimise(f, plist, method=method, max_evals=max_evals, seed=seed, callback=progress_cb, memo=memo)
+        with _TuneProgress(ctx, max_evals, start_objective) as show:
+            result = optimise(f, plist, method=method, max_evals=max_evals, seed=seed, callback=show, memo=memo)
         after = per_drive(result.best.values, [d for d in all_drives if d not in bad])
     finally:
         pool.shutdown()
-    comments = {k: f"tuned by evade tune-covariances ({result.method}, {result.evaluations} evaluations, objective "
-                   f"'{obj.expr}' over {len(good)} drives); default {next(p.start for p in plist if p.key == k):g}"
-                for k in result.best.values}
+    best_profile = profile_values(plist, result.best.values)
+    start_profile = profile_values(plist, start_vals)
+    comments = {}
+    for k, v in best_profile.items():
+        scale = next((f"; scale factor {result.best.values[p.key]:.4g} on the start vector" for p in plist
+                      if p.is_scale and p.profile_key == k), "")
+        comments[k] = (f"tuned by evade tune-covariances ({result.method}, {result.evaluations} evaluations, "
+                       f"seed {seed}, objective '{obj.expr}' {start_objective:.5g} -> {result.best.objective:.5g} "
+                       f"over {', '.join(Path(d).name for d in good)}); start {_fmt(start_profile[k])}{scale}")
     tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(overlay_toml(result.best.values, comments), encoding="utf-8")
+    tmp.write_text(overlay_toml(best_profile, comments), encoding="utf-8")
     tmp.replace(out)
-    lines = [f"# tune-covariances: stage {stage}", "", f"objective: `{obj.expr}` (mean over drives)", "",
-             "| drive | set | objective before | objective after |", "|---|---|---:|---:|"]
-    for d in all_drives:
-        if d in bad:
-            lines.append(f"| {d} | excluded | {bad[d]} | |")
-            continue
-        role = "validation" if d in validation else "tuning"
-        lines.append(f"| {d} | {role} | {obj(before[d]):.5g} | {obj(after[d]):.5g} |")
-    out.with_name(out.name + ".report.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    report = _report(stage, obj, plist, start_profile, best_profile, result, all_drives, validation, bad, before, after)
+    out.with_name(out.name + ".report.md").write_text(report, encoding="utf-8")
     _trace_plot(result, out.with_name(out.name + ".trace.png"))
-    emit(ctx, {"overlay": str(out), "best": result.best.values, "objective": result.best.objective,
-               "evaluations": result.evaluations, "excluded": bad,
+    emit(ctx, {"overlay": str(out), "best": best_profile, "objective_start": start_objective,
+               "objective": result.best.objective, "evaluations": result.evaluations, "method": result.method,
+               "excluded": bad,
                "before": {d: obj(r) for d, r in before.items() if "error" not in r},
                "after": {d: obj(r) for d, r in after.items() if "error" not in r}},
-         f"wrote {out}: objective {obj(before[good[0]]) if len(good) == 1 else '':}"
-         f" best {result.best.objective:.5g} after {result.evaluations} evaluations")
+         f"wrote {out}: objective {start_objective:.5g} -> {result.best.objective:.5g} after "
+         f"{result.evaluations} evaluations" + (f"; excluded {', '.join(bad)}" if bad else ""))
+
+
+def _mean(xs: Any) -> float:
+    xs = list(xs)
+    return float(sum(xs) / len(xs)) if xs else float("nan")
+
+
+def _fmt(v: Any) -> str:
+    return "[" + ", ".join(f"{x:.4g}" for x in v) + "]" if isinstance(v, list) else f"{v:.4g}"
+
+
+def _read_trace(path: Path, obj: Objective, plist: Sequence[Any], drives: Sequence[str]) -> dict[tuple, float]:
+    """Earlier evaluations of the same objective, parameters and drives (resume)."""
+    memo: dict[tuple, float] = {}
+    if not path.exists():
+        return memo
+    keys = sorted(p.key for p in plist)
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line cut by an interrupted run
+        if (rec.get("objective_expr") == obj.expr and sorted(rec.get("values", {})) == keys
+                and sorted(rec.get("drives", drives)) == sorted(drives)):
+            memo[tuple(round(rec["values"][p.key], 12) for p in plist)] = rec["objective"]
+    return memo
+
+
+class _TuneProgress:
+    """Callback of optimise(): a rich bar (evaluations, last and best objective) on an interactive
+    stderr, else one line per evaluation (unless -q)."""
+
+    def __init__(self, ctx: Ctx, total: int, start: float) -> None:
+        self.ctx, self.total, self.start = ctx, total, start
+        self._p = None
+
+    def __enter__(self) -> "_TuneProgress":
+        if self.ctx.show_progress:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._p = Progress(TextColumn("tuning"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                               TextColumn("{task.fields[info]}"), console=Console(stderr=True))
+            self._p.__enter__()
+            self._task = self._p.add_task("tuning", total=self.total, info=f"start {self.start:.5g}")
+        return self
+
+    def __call__(self, ev: Any, best: Any) -> None:
+        info = (f"last {ev.objective:.5g}  best {best.objective:.5g} (start {self.start:.5g}) "
+                + " ".join(f"{k}={v:.4g}" for k, v in best.values.items()))
+        if self._p is not None:
+            self._p.update(self._task, completed=min(ev.index + 1, self.total), info=info)
+        elif self.ctx.verbosity >= 0 and not self.ctx.json:
+            click.echo(f"eval {ev.index + 1}/{self.total}: {info}", err=True)
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._p is not None:
+            self._p.__exit__(*exc)
+
+
+def _report(stage: str, obj: Objective, plist: Sequence[Any], start: Mapping[str, Any], best: Mapping[str, Any],
+            result: Any, all_drives: Sequence[str], validation: Sequence[str], bad: Mapping[str, str],
+            before: Mapping[str, dict], after: Mapping[str, dict]) -> str:
+    keys = [k for k in obj.keys]
+    lines = [f"# tune-covariances: stage {stage}", "",
+             f"objective: `{obj.expr}` (mean over the tuning drives); {result.method}, "
+             f"{result.evaluations} evaluations", "", "| parameter | start | tuned |", "|---|---|---|"]
+    lines += [f"| {k} | {_fmt(start[k])} | {_fmt(best[k])} |" for k in best]
+    head = " | ".join(f"{k} before | {k} after" for k in keys)
+    lines += ["", f"| drive | set | objective before | objective after | {head} |",
+              "|---|---|---:|---:|" + "---:|" * (2 * len(keys))]
+
+    def g(r: Mapping[str, Any], k: str) -> str:
+        v = r.get(k)
+        return "" if v is None else f"{v:.5g}"
+
+    for d in all_drives:
+        role = "validation" if d in validation else "tuning"
+        if d in bad:
+            lines.append(f"| {d} | {role}, excluded | {bad[d]} | |" + " |" * (2 * len(keys)))
+            continue
+        a = after.get(d, {})
+        oa = f"{obj(a):.5g}" if "error" not in a and a else a.get("error", "")
+        cols = " | ".join(f"{g(before[d], k)} | {g(a, k)}" for k in keys)
+        lines.append(f"| {d} | {role} | {obj(before[d]):.5g} | {oa} | {cols} |")
+    if bad:
+        lines += ["", "Excluded drives (failed to replay with the start values, or the objective is undefined):"]
+        lines += [f"- {d}: {why}" for d, why in bad.items()]
+    return "\n".join(lines) + "\n"
 
 
 def _trace_plot(result: Any, path: Path) -> None:

@@ -11,20 +11,39 @@ is memoised by its parameter vector, so a resumed run replays its own trace for 
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
+import pandas as pd
 from scipy import optimize
+
+from evade.errors import ConfigError, EvadeError
 
 
 @dataclass(frozen=True)
 class Param:
-    key: str            # dotted profile key, e.g. "nav.sigma_pos_lw_m"
+    """One searched variable. A scalar profile key is searched as its value. A list-valued key
+    (e.g. nav.sigma_pos_lw_m = [10, 10, 10]) is searched either as one common scale factor on the
+    whole vector (``key`` = the profile key, ``vector`` = its start list, ``index`` None; start 1)
+    or, written ``KEY[i]``, as its element i alone (``index`` = i)."""
+
+    key: str            # dotted profile key, e.g. "nav.sigma_pos_lw_m", or "nav.sigma_pos_nom_m[2]"
     lo: float
     hi: float
     start: float
     log: bool = True    # search log10(value): right for variances and standard deviations
+    vector: tuple[float, ...] | None = None   # start value of a list-valued profile key
+    index: int | None = None                  # element of ``vector`` searched (None: scale factor)
+
+    @property
+    def profile_key(self) -> str:
+        return self.key.partition("[")[0]
+
+    @property
+    def is_scale(self) -> bool:
+        return self.vector is not None and self.index is None
 
     def to_unit(self, value: float) -> float:
         if self.log:
@@ -59,6 +78,100 @@ class TuneResult:
     trace: list[Evaluation] = field(default_factory=list)
     method: str = ""
     evaluations: int = 0
+
+
+def profile_values(params: Sequence[Param], values: Mapping[str, float]) -> dict[str, Any]:
+    """The profile entries for searched values: scalars as they are, a scale factor times its
+    start vector, an element ``KEY[i]`` put into its vector (several elements of one key combine)."""
+    out: dict[str, Any] = {}
+    for p in params:
+        v = float(values[p.key])
+        if p.vector is None:
+            out[p.key] = v
+        elif p.index is None:
+            out[p.profile_key] = [v * x for x in p.vector]
+        else:
+            vec = out.setdefault(p.profile_key, list(p.vector))
+            vec[p.index] = v
+    return out
+
+
+def parse_param(text: str, profile: Any) -> Param:
+    """``KEY``, ``KEY=LO:HI``, ``KEY[i]`` or ``KEY[i]=LO:HI`` against a profile -> Param. A
+    list-valued KEY without [i] is searched as a common scale factor on its vector (start 1,
+    LO:HI bounds on the factor, default 0.01:100). ConfigError naming the key for anything else."""
+    spec, _, rng = text.partition("=")
+    spec = spec.strip()
+    m = re.fullmatch(r"([A-Za-z_][\w.]*)(?:\[(\d+)\])?", spec)
+    if not m or "." not in m.group(1):
+        raise ConfigError(f"--param {text!r}: expected SECTION.KEY[=LO:HI] or SECTION.KEY[i][=LO:HI], "
+                          f"e.g. nav.sigma_pos_lw_m=0.1:10")
+    key, idx = m.group(1), (int(m.group(2)) if m.group(2) is not None else None)
+    try:
+        value = profile.get(key)
+    except EvadeError:
+        section = key.partition(".")[0]
+        hint = ""
+        try:
+            import difflib
+
+            names = [f"{section}.{k}" for k in profile[section]]
+            close = difflib.get_close_matches(key, names, n=1, cutoff=0.6)
+            hint = f" (did you mean '{close[0]}'?)" if close else ""
+        except Exception:  # noqa: BLE001 - no such section: no hint
+            pass
+        raise ConfigError(f"--param {text!r}: unknown profile key '{key}'{hint} "
+                          f"(see `evade profile show --doc`)") from None
+
+    def is_num(x: Any) -> bool:
+        return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+    vector = None
+    if isinstance(value, list):
+        if not value or not all(is_num(x) for x in value):
+            raise ConfigError(f"--param {text!r}: '{key}' = {value!r} is not a list of numbers")
+        vector = tuple(float(x) for x in value)
+        if idx is not None:
+            if idx >= len(vector):
+                raise ConfigError(f"--param {text!r}: '{key}' has {len(vector)} elements, index {idx} is out of range")
+            start = vector[idx]
+        else:
+            start = 1.0   # the scale factor on the whole vector
+    elif idx is not None:
+        raise ConfigError(f"--param {text!r}: '{key}' = {value!r} is not a list, drop the [{idx}]")
+    elif is_num(value):
+        start = float(value)
+    else:
+        raise ConfigError(f"--param {text!r}: '{key}' = {value!r} is not a number")
+    log = start > 0 and (vector is None or idx is not None or all(x > 0 for x in vector))
+    if rng:
+        try:
+            lo, hi = (float(x) for x in rng.split(":"))
+        except ValueError:
+            raise ConfigError(f"--param {text!r}: expected KEY=LO:HI with two numbers, e.g. nav.sigma_pos_lw_m=0.1:100") from None
+    else:
+        lo, hi = default_bounds(start, log)
+    what = "the scale factor 1 of the whole vector" if vector is not None and idx is None else f"the start value {start:g}"
+    if not lo < hi:
+        raise ConfigError(f"--param {text!r}: empty bounds {lo:g}:{hi:g} (LO must be below HI)")
+    if not lo <= start <= hi:
+        raise ConfigError(f"--param {text!r}: bounds {lo:g}:{hi:g} do not contain {what} (the base profile's {key})")
+    if log and lo <= 0:
+        log = False
+    return Param(spec, lo, hi, start, log, vector, idx)
+
+
+def check_params(params: Sequence[Param]) -> None:
+    """Each searched variable once; a list key either scaled as a whole or tuned by element."""
+    seen: dict[str, str] = {}
+    for p in params:
+        if p.key in seen:
+            raise ConfigError(f"--param {p.key}: given twice")
+        seen[p.key] = p.key
+    scaled = {p.profile_key for p in params if p.is_scale}
+    for p in params:
+        if p.index is not None and p.profile_key in scaled:
+            raise ConfigError(f"--param {p.key}: '{p.profile_key}' is also tuned as a whole (scale factor); use one or the other")
 
 
 def choose_method(n_params: int) -> str:
@@ -119,8 +232,15 @@ def optimise(objective: Callable[[dict[str, float]], float], params: Sequence[Pa
     return TuneResult(best=best[0], trace=trace, method=method, evaluations=len(trace))
 
 
-def overlay_toml(values: Mapping[str, float], comments: Mapping[str, str]) -> str:
-    """The tuned keys as a profile overlay, each with a comment saying where it came from."""
+def _toml_value(v: Any) -> str:
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(float(v)) if isinstance(v, float) else repr(v)
+
+
+def overlay_toml(values: Mapping[str, Any], comments: Mapping[str, str]) -> str:
+    """The tuned keys (profile values: numbers or lists of numbers) as a profile overlay, each with
+    a comment saying where it came from."""
     by_section: dict[str, list[tuple[str, float]]] = {}
     for key, v in values.items():
         section, _, name = key.rpartition(".")
@@ -132,6 +252,96 @@ def overlay_toml(values: Mapping[str, float], comments: Mapping[str, str]) -> st
             c = comments.get(f"{section}.{name}")
             if c:
                 lines.append(f"# {c}")
-            lines.append(f"{name} = {v!r}")
+            lines.append(f"{name} = {_toml_value(v)}")
         lines.append("")
     return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ consistency (NEES / NIS) metrics
+# A consistent filter's normalised errors are chi-square distributed with the dimension as mean;
+# per dimension the ideal value is 1 (Bar-Shalom, ch. 5.4). Too small: the noise is over-stated
+# (the filter ignores information); too large: under-stated (overconfident). These keys are
+# computed here, not in reports.metrics, because they exist for tuning.
+CONSISTENCY_KEYS = {
+    "consistency.nav.nis": "mean NIS per measurement dimension of the accepted GNSS updates [-]",
+    "consistency.nav.nis_nominal": "the same in nominal mode (R_nom) [-]",
+    "consistency.nav.nis_lwm": "the same in low-weight mode (R_lw) [-]",
+    "consistency.nav.nees_pos": "mean horizontal-position NEES per dimension against the truth, after init [-]",
+    "consistency.nav.nees_pos_window": "the same within the manoeuvre window [-]",
+    "consistency.vse.nees_vy": "mean v_y NEES against the truth, estimator active, in the window [-]",
+}
+
+
+def nis_per_dof(nav: pd.DataFrame, mode: str | None = None) -> float | None:
+    """Mean of NIS / m over the GNSS epochs whose blocks were all accepted, m = the number of
+    measurement components formed (finite innovations: position 3, velocity 3, course 0-1)."""
+    if "nis" not in nav or "gnss_update" not in nav:
+        return None
+    sel = nav["gnss_update"].to_numpy(bool) & np.isfinite(nav["nis"].to_numpy(float))
+    if "gated" in nav:
+        sel &= ~nav["gated"].to_numpy(bool)
+    if mode is not None and "mode" in nav:
+        sel &= (nav["mode"] == mode).to_numpy()
+    innov = nav[[c for c in nav.columns if c.startswith("innov_")]].to_numpy(float)[sel]
+    dof = np.isfinite(innov).sum(axis=1)
+    nis = nav["nis"].to_numpy(float)[sel]
+    ok = dof > 0
+    return float(np.mean(nis[ok] / dof[ok])) if ok.any() else None
+
+
+def horizontal_error_n_m(nav: pd.DataFrame, truth_imu: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """North and east position error of the IMU point [m], truth interpolated onto nav's times
+    (meridian and prime-vertical radii at the truth's latitude, (3.17)-(3.18))."""
+    from evade.geo import radii_of_curvature
+
+    t = nav["t"].to_numpy(float)
+    tt = truth_imu["t"].to_numpy(float)
+    lat_t = np.interp(t, tt, truth_imu["lat"].to_numpy(float), left=np.nan, right=np.nan)
+    lon_t = np.interp(t, tt, truth_imu["lon"].to_numpy(float), left=np.nan, right=np.nan)
+    h_t = np.interp(t, tt, truth_imu["height"].to_numpy(float), left=np.nan, right=np.nan)
+    r_n, r_e = radii_of_curvature(lat_t)
+    d_n = (nav["lat"].to_numpy(float) - lat_t) * (r_n + h_t)
+    d_e = (nav["lon"].to_numpy(float) - lon_t) * (r_e + h_t) * np.cos(lat_t)
+    return d_n, d_e
+
+
+def nees_per_dof(errors: Sequence[np.ndarray], sigmas: Sequence[np.ndarray], sel: np.ndarray) -> float | None:
+    """Mean diagonal NEES sum_i (e_i / sigma_i)^2 / n over the selected rows (correlations between
+    the components ignored, as the nav table carries only the covariance diagonal)."""
+    e = np.column_stack(errors)[sel]
+    s = np.column_stack(sigmas)[sel]
+    q = ((e / s) ** 2).sum(axis=1) / e.shape[1]
+    q = q[np.isfinite(q)]
+    return float(q.mean()) if len(q) else None
+
+
+def consistency_metrics(result: Any, profile: Any) -> dict[str, float | None]:
+    """The CONSISTENCY_KEYS of a replay result (None where the drive lacks what they need: NEES
+    needs the simulator's truth)."""
+    out: dict[str, float | None] = dict.fromkeys(CONSISTENCY_KEYS)
+    nav, vse = result.nav, result.vse
+    truth = result.references.get("truth")
+    t0, t1 = result.window[0], result.window[1]
+    if nav is not None and len(nav):
+        out["consistency.nav.nis"] = nis_per_dof(nav)
+        out["consistency.nav.nis_nominal"] = nis_per_dof(nav, "nominal")
+        out["consistency.nav.nis_lwm"] = nis_per_dof(nav, "lwm")
+        if truth is not None and {"sigma_pos_n", "sigma_pos_e"} <= set(nav.columns):
+            from evade.nav.maneuver import truth_at_imu
+
+            d_n, d_e = horizontal_error_n_m(nav, truth_at_imu(truth, profile))
+            sig = (nav["sigma_pos_n"].to_numpy(float), nav["sigma_pos_e"].to_numpy(float))
+            after_init = (nav["mode"] != "init").to_numpy() if "mode" in nav else np.ones(len(nav), bool)
+            out["consistency.nav.nees_pos"] = nees_per_dof((d_n, d_e), sig, after_init)
+            if np.isfinite(t0) and np.isfinite(t1):
+                t = nav["t"].to_numpy(float)
+                out["consistency.nav.nees_pos_window"] = nees_per_dof((d_n, d_e), sig, after_init & (t >= t0) & (t <= t1))
+    if vse is not None and len(vse) and truth is not None and "sigma_v_y" in vse:
+        t = vse["t"].to_numpy(float)
+        ref = np.interp(t, truth["t"].to_numpy(float), truth["v_y"].to_numpy(float), left=np.nan, right=np.nan)
+        sel = vse["active"].to_numpy(bool) if "active" in vse else np.ones(len(vse), bool)
+        if np.isfinite(t0) and np.isfinite(t1):
+            sel &= (t >= t0) & (t <= t1)
+        out["consistency.vse.nees_vy"] = nees_per_dof((vse["v_y"].to_numpy(float) - ref,),
+                                                      (vse["sigma_v_y"].to_numpy(float),), sel)
+    return out
