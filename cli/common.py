@@ -51,7 +51,10 @@ def show_runlog(ctx: Ctx, log: RunLog) -> None:
 def emit(ctx: Ctx, data: Any, text: str | None = None) -> None:
     """Write the command's result on stdout: JSON with --json, else ``text`` (or pretty JSON)."""
     if ctx.json or text is None:
-        click.echo(json.dumps(data, indent=2, sort_keys=False, default=_json_default))
+        from evade.formats.rundir import json_safe
+
+        # strict JSON: NaN/inf become null (jq and other strict readers reject NaN)
+        click.echo(json.dumps(json_safe(data), indent=2, sort_keys=False, default=_json_default, allow_nan=False))
     else:
         click.echo(text)
 

@@ -42,7 +42,30 @@ def _atomic_text(path: Path, text: str) -> None:
 
 
 def write_json(path: Path, data: Any) -> None:
-    _atomic_text(path, json.dumps(data, indent=2, sort_keys=False, default=_default) + "\n")
+    _atomic_text(path, json.dumps(json_safe(data), indent=2, sort_keys=False, default=_default, allow_nan=False) + "\n")
+
+
+def json_safe(o: Any) -> Any:
+    """``o`` with every NaN/inf (Python or numpy float) as None and numpy scalars/arrays as plain
+    Python values: json.dumps would write NaN/Infinity, which strict readers (jq, browsers,
+    other languages) reject."""
+    import math
+
+    import numpy as np
+
+    if isinstance(o, dict):
+        return {k: json_safe(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [json_safe(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return [json_safe(v) for v in o.tolist()]
+    if isinstance(o, (bool, np.bool_)):
+        return bool(o)
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, (float, np.floating)):
+        return float(o) if math.isfinite(o) else None
+    return o
 
 
 def _default(o: Any) -> Any:
