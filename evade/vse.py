@@ -45,8 +45,11 @@ VX, VY, YR, THX, THY, DEL, VW0, AX, AY = 0, 1, 2, 3, 4, 5, 6, 10, 11
 NZ = 12
 
 REASONS = ("", "low speed", "wheel speed dropout", "wheel speed implausible", "reverse driving",
-           "steering angle out of range", "navigation outputs missing", "estimator diverged")
-R_OK, R_LOW_SPEED, R_WHEEL_DROPOUT, R_WHEEL_IMPLAUSIBLE, R_REVERSE, R_STEER, R_NAV, R_DIVERGED = range(8)
+           "steering angle out of range", "navigation outputs missing", "estimator diverged",
+           "outside the vehicle CAN data")
+(R_OK, R_LOW_SPEED, R_WHEEL_DROPOUT, R_WHEEL_IMPLAUSIBLE, R_REVERSE, R_STEER, R_NAV, R_DIVERGED,
+ R_NO_VEHICLE) = range(9)
+INFO_REASONS = (R_LOW_SPEED, R_NO_VEHICLE)     # normal operation: logged as info, not as warnings
 
 # indices into the packed parameter vector (see pack_parameters)
 P_M, P_JZ, P_LF, P_LR, P_TWF, P_TWR, P_HCG, P_G, P_MU, P_FLOOR, P_TRAVEL = range(11)
@@ -688,7 +691,8 @@ def speed_hysteresis(v_cg, v_off, v_on):
     return out
 
 
-def input_reasons(t: np.ndarray, u: np.ndarray, y: np.ndarray, nav: pd.DataFrame, profile) -> np.ndarray:
+def input_reasons(t: np.ndarray, u: np.ndarray, y: np.ndarray, nav: pd.DataFrame, profile,
+                  t_vehicle: np.ndarray | None = None) -> np.ndarray:
     """Per-step reason code (REASONS) why the estimator must not run; 0 where the input is good."""
     c = profile["vse"]
     n = t.size
@@ -697,6 +701,11 @@ def input_reasons(t: np.ndarray, u: np.ndarray, y: np.ndarray, nav: pd.DataFrame
     def mark(mask, code):
         sel = mask & (reason == R_OK)
         reason[sel] = code
+
+    if t_vehicle is not None:
+        tv = t_vehicle[np.isfinite(t_vehicle)]
+        if tv.size:
+            mark((t < tv.min()) | (t > tv.max()), R_NO_VEHICLE)
 
     nav_missing = ~np.all(np.isfinite(y), axis=1)
     if "mode" in nav.columns:
@@ -740,8 +749,8 @@ def _log_pauses(t: np.ndarray, reason: np.ndarray, log: RunLog) -> None:
         t0, t1 = float(t[s]), float(t[e - 1])
         resume = f", re-initialised at t={t[e]:.3f}s" if e < t.size else ", not resumed before the end"
         msg = f"estimator paused {t0:.3f}-{t1:.3f}s ({e - s} steps): {REASONS[code]}{resume}"
-        if code == R_LOW_SPEED:
-            log.info(STAGE, msg, t=t0, key="vse_low_speed")
+        if code in INFO_REASONS:
+            log.info(STAGE, msg, t=t0, key=f"vse_{REASONS[code].replace(' ', '_')}")
         else:
             log.warning(STAGE, msg, t=t0, key=f"vse_{REASONS[code].replace(' ', '_')}")
     for code, cnt in shown.items():
@@ -790,7 +799,7 @@ def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: Ru
     u[:, 6] = nav["a_y_cg"].to_numpy(np.float64)
     y = np.column_stack([nav["a_x_cg"], nav["a_y_cg"], nav["yaw_rate_cg"], nav["v_cg"]]).astype(np.float64)
 
-    reason = input_reasons(t, u, y, nav, profile)
+    reason = input_reasons(t, u, y, nav, profile, tv)
     valid = reason == R_OK
 
     par, tp = pack_parameters(profile)
