@@ -223,6 +223,11 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
     can_frames_in_block: dict[str, int] = defaultdict(int)
     decoded_parts: dict[str, dict[str, list[pd.DataFrame]]] = defaultdict(lambda: defaultdict(list))
     can_counts: dict[str, int] = defaultdict(int)
+    # (id | IDE << 32) of every DBC message per bus, and what the mapped-only decode skips unseen
+    dbc_keys = {bus: np.array(sorted(int(m.frame_id) | (int(bool(m.is_extended_frame)) << 32) for m in db.messages),
+                              np.int64) for bus, db in dbcs.items()}
+    unknown_frames: dict[str, int] = defaultdict(int)
+    unknown_ids: dict[str, set[int]] = defaultdict(set)
     skipped: dict[str, int] = defaultdict(int)
 
     def flush_can(bus: str) -> None:
@@ -234,6 +239,12 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
         del chunk
         can_counts[bus] += len(frames.t)
         if not raw:  # only the messages the profile maps: a one-hour drive stays within memory
+            # ids the DBC does not know are counted here, as decode() counts them with --raw
+            key = frames.can_id.astype(np.int64) | (frames.is_extended.astype(np.int64) << 32)
+            unk = ~np.isin(key, dbc_keys[bus]) & ~frames.is_error & ~frames.is_remote
+            if unk.any():
+                unknown_frames[bus] += int(unk.sum())
+                unknown_ids[bus].update(np.unique(key[unk]).tolist())
             frames = frames.take(np.isin(frames.can_id, needed_ids.get(bus, np.empty(0, np.uint32))))
         for msg, df in can_fmt.decode(dbcs[bus], frames, log, source=f"/can/{bus}").items():
             decoded_parts[bus][msg].append(df)
@@ -308,8 +319,15 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
             for m, df in decoded[bus].items():
                 raw_tables[f"can_{bus}_{m}"] = df
     decoded_parts.clear()
+    for bus, n_unk in sorted(unknown_frames.items()):
+        ids = sorted(unknown_ids[bus])
+        shown = ", ".join(can_fmt._format_id(k) for k in ids[:8])   # as decode() writes them
+        log.count("can.unknown_id_frames", n_unk)
+        log.warning("formats.can", f"/can/{bus}: {n_unk} frames with {len(ids)} ids not in the DBC skipped: {shown}"
+                    f"{f' (+{len(ids) - 8} more)' if len(ids) > 8 else ''}", key="can.unknown_id_frames")
     out_tables.update(_canonical_from_signals(profile, decoded, dbcs, log))
-    info["can"] = {bus: {"frames": can_counts[bus], "messages": {m: len(df) for m, df in decoded.get(bus, {}).items()}}
+    info["can"] = {bus: {"frames": can_counts[bus], "messages": {m: len(df) for m, df in decoded.get(bus, {}).items()},
+                         "unknown_id_frames": unknown_frames.get(bus, 0)}
                    for bus in sorted(buses)}
 
     # OxTS reference

@@ -68,7 +68,8 @@ def test_truncated_mcap_reads_what_is_readable(chunked_drive, evade, tmp_path):
     r = evade("info", cut)
     assert r.code == 0, r.err
     warn = [ln for ln in r.err_lines if ln.startswith("[warning] formats.mcap:")]
-    assert len(warn) == 1 and len(r.err_lines) <= 2, r.err        # + the UBX frame cut with it
+    # + the UBX frame cut with it and the unknown CAN id of the drive
+    assert len(warn) == 1 and len(r.err_lines) <= 3, r.err
     assert str(cut) in warn[0] and re.search(r"offset \d+", warn[0]) and "bytes missing" in warn[0]
     assert re.search(r"about [1-9]\d* messages lost", warn[0])
     d = open_drive(cut)
@@ -117,7 +118,7 @@ def test_truncated_mcap_that_lost_its_dbcs(builders, evade, tmp_path):
 # --------------------------------------------------------------------------------------------
 def test_unknown_encoding_is_listed_and_skipped(builders, evade, tmp_path):
     d = builders.write_tiny_drive(tmp_path / "enc.mcap", extra_channels=(("/camera/front", "protobuf"),
-                                                                         ("/diag", "json")))
+                                                                         ("/diag", "json")), unknown_can_frames=False)
     r = evade("info", d.path)
     assert r.code == 0 and r.err_lines == [], r.err
     listed = {ln.split()[0]: ln for ln in r.out.splitlines() if ln.startswith("  /")}

@@ -39,7 +39,8 @@ def _table_lines(out: str) -> dict[str, tuple[int, float]]:
 def test_info_text(tiny_drive, evade):
     r = evade("info", tiny_drive.path)
     assert r.code == 0, r.err
-    assert r.err_lines == []                               # a clean drive: nothing to warn about
+    # the one thing to warn about: the id the vehicle DBC does not know
+    assert r.err_lines == ["[warning] formats.can: /can/vehicle: 30 frames with 1 ids not in the DBC skipped: 0x7FF"]
     tables = _table_lines(r.out)
     assert tables == {"gnss": (30, 10.0), "pps": (4, 1.0), "vehicle": (300, 100.0), "imu": (300, 100.0),
                       "commands": (300, 100.0), "correvit": (300, 100.0), "reference": (300, 100.0)}
@@ -48,7 +49,7 @@ def test_info_text(tiny_drive, evade):
     assert "attachments: imu.dbc, profile.toml, testrig.dbc, vehicle.dbc" in r.out
     sync = next(ln for ln in r.out.splitlines() if ln.startswith("time sync:"))
     assert "mode=time pulse" in sync and "pulses_used=4" in sync and "drift_ppm=30" in sync
-    assert "problems: ubx.garbage_bytes=10" in r.out
+    assert "problems: ubx.garbage_bytes=10, can.unknown_id_frames=30" in r.out
 
 
 def test_info_json_on_stdout_only(tiny_drive, evade):
@@ -61,7 +62,8 @@ def test_info_json_on_stdout_only(tiny_drive, evade):
     assert data["time_sync"]["pulses_used"] == 4 and data["time_sync"]["leap_s"] == 18
     assert {c["topic"] for c in data["channels"]} >= {"/gnss/ubx", "/oxts/ncom"}
     assert data["metadata"]["evade.drive"]["scenario"] == "tiny"
-    assert data["warnings"] == []
+    assert data["warnings"] == ["[warning] formats.can: /can/vehicle: 30 frames with 1 ids not in the DBC skipped: 0x7FF"]
+    assert data["counters"] == {"can.unknown_id_frames": 30}
 
 
 def test_info_json_in_a_fresh_process(builders, tmp_path):

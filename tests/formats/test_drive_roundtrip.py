@@ -51,7 +51,10 @@ def test_tables_present_profile_applied_nothing_skipped(drive, written):
     assert drive.truth is None
     assert drive.profile["time"]["gnss_delay_fallback_s"] == 0.2            # from the attached profile.toml
     assert any("attachment" in s for s in drive.profile.sources)
-    assert [e.format() for e in drive.log.warnings()] == []
+    # the only warning: the id the vehicle DBC does not know (every 10th cycle), counted as --raw counts it
+    assert [e.format() for e in drive.log.warnings()] == [
+        "[warning] formats.can: /can/vehicle: 30 frames with 1 ids not in the DBC skipped: 0x7FF"]
+    assert drive.log.counters["can.unknown_id_frames"] == 30
     assert drive.metadata["evade.drive"]["vehicle"] == "tiny test car"
     assert drive.info["attachments"] == ["imu.dbc", "profile.toml", "testrig.dbc", "vehicle.dbc"]
     assert drive.info["ubx"]["counts"] == {"NAV-PVT": 30, "TIM-TP": 4}
@@ -121,6 +124,7 @@ def test_can_frame_counts(drive):
     assert can["imu"]["frames"] == 600 and can["testrig"]["frames"] == 600
     assert can["vehicle"]["frames"] == 900 + 30          # plus the unknown id 0x7FF every 10th cycle
     assert can["vehicle"]["messages"] == {"Bremse_3": 300, "Lenkhilfe_3": 300, "Bremse_5": 300}
+    assert [can[b]["unknown_id_frames"] for b in ("vehicle", "imu", "testrig")] == [30, 0, 0]
 
 
 def test_reference_within_ncom_scaling(drive, written):
