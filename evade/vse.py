@@ -764,7 +764,7 @@ def _log_pauses(t: np.ndarray, reason: np.ndarray, log: RunLog) -> None:
 # --------------------------------------------------------------------------------------------
 
 def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: RunLog,
-            progress: Callable[[float], None] | None = None) -> pd.DataFrame:
+            progress: Callable[[int, int, str], None] | None = None) -> pd.DataFrame:
     """Replay the vehicle state estimator on a drive (vse.parquet rows, one per nav step).
 
     ``tables["vehicle"]`` (wheel speeds [m/s], steer_angle [rad]) is interpolated onto nav's t;
@@ -773,7 +773,8 @@ def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: Ru
     cond_fxy (condition numbers normalised by their Table D.2 thresholds, (4.45)), obs_fx, obs_fy,
     alpha_fl..rr, lambda_fl..rr, innov_a_x, innov_a_y, innov_yaw_rate, innov_v_cg, active,
     inactive_reason, sigma_v_x, sigma_v_y, sigma_yaw_rate, sigma_theta_fx, sigma_theta_fy.
-    Estimates are NaN exactly where ``active`` is false.
+    Estimates are NaN exactly where ``active`` is false. ``progress(done, total, "vse")`` is
+    called before and after the compiled loop (a 30 s drive takes well under a second).
     """
     if "vehicle" not in tables or tables["vehicle"] is None or len(tables["vehicle"]) == 0:
         raise DataError("vse: no 'vehicle' table (wheel speeds, steer_angle) in the drive; "
@@ -812,6 +813,8 @@ def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: Ru
                     c["cond_threshold_fy"], c["theta_min"], c["theta_max"], c["v_off_mps"],
                     1.0 if c["theta_random_walk"] == "per_step" else 0.0])
     theta0 = np.ones(2)
+    if progress is not None:
+        progress(0, t.size, STAGE)
     xs, sig, conds, obs, alph, lams, innov, active, diverged = _run_loop(
         t, u, y, valid, par, tp, q_c, r_diag, s_c, p0, cfg, theta0)
     reason[diverged] = R_DIVERGED
@@ -819,7 +822,7 @@ def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: Ru
     if diverged.any():
         log.count("vse.diverged_steps", int(diverged.sum()))
     if progress is not None:
-        progress(1.0)
+        progress(t.size, t.size, STAGE)
 
     out = {"t": t, "v_x": xs[:, 0], "v_y": xs[:, 1], "yaw_rate": xs[:, 2],
            "theta_fx": xs[:, 3], "theta_fy": xs[:, 4],

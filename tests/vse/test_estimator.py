@@ -29,7 +29,9 @@ def _rmse(a, b):
 def test_tracks_noise_free_truth(sine_truth):
     tables, nav = _inputs(sine_truth)
     log = RunLog()
-    out = vse.run_vse(tables, nav, defaults(), log)
+    calls = []
+    out = vse.run_vse(tables, nav, defaults(), log, progress=lambda i, n, stage: calls.append((i, n, stage)))
+    assert calls[0] == (0, len(nav), "vse") and calls[-1] == (len(nav), len(nav), "vse")
     assert out["active"].all() and not log.warnings()
     assert list(out.columns[:6]) == ["t", "v_x", "v_y", "yaw_rate", "theta_fx", "theta_fy"]
     assert sine_truth["a_y"].abs().max() > 7.0                   # the manoeuvre is dynamic
