@@ -49,13 +49,16 @@ def synthetic_drive(minutes: float, gnss_hz: float, seed: int = 0) -> dict[str, 
     return {"imu": imu, "gnss": gnss, "commands": commands}
 
 
-def time_run(tables, profile, repeat: int) -> float:
-    best = math.inf
+def time_run(tables, profile, repeat: int) -> tuple[float, float]:
+    """Best wall-clock and best CPU (process) time of ``repeat`` runs [s]. On a shared machine the
+    CPU time is the figure to compare with the one-core target."""
+    best_wall = best_cpu = math.inf
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         run_nav(tables, profile, RunLog())
-        best = min(best, time.perf_counter() - t0)
-    return best
+        best_wall = min(best_wall, time.perf_counter() - t0)
+        best_cpu = min(best_cpu, time.process_time() - c0)
+    return best_wall, best_cpu
 
 
 def main() -> None:
@@ -66,16 +69,17 @@ def main() -> None:
     ap.add_argument("--sim", action="store_true", help="also time the simulated dlc_manual_1g drive")
     args = ap.parse_args()
     prof = defaults()
-    print(f"{'drive':<28} {'delay_mode':<10} {'wall [s]':>9} {'RTF [x]':>9} {'us/IMU':>8}")
+    print(f"{'drive':<28} {'delay_mode':<10} {'wall [s]':>9} {'RTF wall':>9} {'cpu [s]':>8} {'RTF cpu':>8} "
+          f"{'us/IMU cpu':>10}")
     for hz in args.gnss_hz:
         tables = synthetic_drive(args.minutes, hz)
         run_nav(tables, prof, RunLog())       # numba cache load / compile
         n = len(tables["imu"])
         dur = float(tables["imu"]["t"].iloc[-1] - tables["imu"]["t"].iloc[0])
         for mode in ("ignore", "approx", "reprocess"):
-            wall = time_run(tables, prof.with_set([f"nav.delay_mode={mode}"]), args.repeat)
+            wall, cpu = time_run(tables, prof.with_set([f"nav.delay_mode={mode}"]), args.repeat)
             print(f"{f'synthetic {args.minutes:g} min, GNSS {hz:g} Hz':<28} {mode:<10} {wall:9.3f} {dur / wall:9.0f} "
-                  f"{wall / n * 1e6:8.1f}")
+                  f"{cpu:8.3f} {dur / cpu:8.0f} {cpu / n * 1e6:10.1f}")
     if args.sim:
         from evade.sim import load_scenario, simulate
         from evade.sim.sensors import canonical_tables
@@ -86,8 +90,9 @@ def main() -> None:
         n = len(tables["imu"])
         dur = float(tables["imu"]["t"].iloc[-1] - tables["imu"]["t"].iloc[0])
         for mode in ("ignore", "approx", "reprocess"):
-            wall = time_run(tables, prof.with_set([f"nav.delay_mode={mode}"]), max(args.repeat, 5))
-            print(f"{'sim dlc_manual_1g (24 s)':<28} {mode:<10} {wall:9.3f} {dur / wall:9.0f} {wall / n * 1e6:8.1f}")
+            wall, cpu = time_run(tables, prof.with_set([f"nav.delay_mode={mode}"]), max(args.repeat, 5))
+            print(f"{'sim dlc_manual_1g (24 s)':<28} {mode:<10} {wall:9.3f} {dur / wall:9.0f} {cpu:8.3f} "
+                  f"{dur / cpu:8.0f} {cpu / n * 1e6:10.1f}")
 
 
 if __name__ == "__main__":

@@ -166,9 +166,18 @@ def propagate_covariance(P: np.ndarray, F: np.ndarray, G: np.ndarray, q_psd: np.
                          dt: float) -> np.ndarray:
     """P_k^- = F_k P F_k^T + G_k Q_k G_k^T (3.38) with F_k = I + F dt, G_k = G dt, Q_k = Q/dt.
 
-    Written out as P + dt (F P + P F^T) + dt^2 F P F^T + dt G Q G^T, using that only the first 9
-    rows of F (position, velocity, attitude) are non-zero (the biases are random walks) and
-    skipping its zero entries; the result is symmetrised.
+    G is that of :func:`noise_input_matrix` (rotations for the IMU noise, identities for the bias
+    noise), whose rotation blocks are passed on to :func:`propagate_covariance_rot`.
+    """
+    return propagate_covariance_rot(P, F, G[3:6, 0:3].copy(), G[6:9, 3:6].copy(), q_psd, dt)
+
+
+@njit(cache=True)
+def propagate_covariance_rot(P: np.ndarray, F: np.ndarray, r_acc: np.ndarray, r_gyro: np.ndarray,
+                             q_psd: np.ndarray, dt: float) -> np.ndarray:
+    """(3.38) written out as P + dt (F P + P F^T) + dt^2 F P F^T + dt G Q G^T, using that only the
+    first 9 rows of F (position, velocity, attitude) are non-zero (the biases are random walks),
+    skipping its zero entries, and G = blockdiag(0, r_acc, r_gyro, I, I); symmetrised.
     """
     n = 15
     fp = np.zeros((9, n))                      # F P, rows 0..8
@@ -192,18 +201,18 @@ def propagate_covariance(P: np.ndarray, F: np.ndarray, G: np.ndarray, q_psd: np.
             out[j, i] += dt * fp[i, j]
         for j in range(9):
             out[i, j] += dt * dt * fpf[i, j]
-    # dt G Q G^T: G = blockdiag(0, R, R, I, I) (noise_input_matrix)
     for blk in range(2):
+        r = r_acc if blk == 0 else r_gyro
         r0 = 3 + 3 * blk
         c0 = 3 * blk
         for i in range(3):
             for j in range(3):
                 s = 0.0
                 for k in range(3):
-                    s += G[r0 + i, c0 + k] * q_psd[c0 + k] * G[r0 + j, c0 + k]
+                    s += r[i, k] * q_psd[c0 + k] * r[j, k]
                 out[r0 + i, r0 + j] += s * dt
     for i in range(6):
-        out[9 + i, 9 + i] += G[9 + i, 6 + i] * G[9 + i, 6 + i] * q_psd[6 + i] * dt
+        out[9 + i, 9 + i] += q_psd[6 + i] * dt
     for i in range(n):
         for j in range(i + 1, n):
             m = 0.5 * (out[i, j] + out[j, i])
@@ -345,8 +354,8 @@ def nav_step(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: f
     """INS step (ch. 3.4) and covariance prediction (3.38) from sample u0 to u1 (u = [f_b, w_b])."""
     f_s, w_s = compensate_imu(u0[0:3].copy(), u0[3:6].copy(), x)
     F = error_state_matrix(x, f_s, w_s)
-    G = noise_input_matrix(x)
-    Pn = propagate_covariance(P, F, G, q_psd, dt)
+    r = dcm_from_quat(x[6:10].copy())          # G of noise_input_matrix: blockdiag(0, R, R, I, I)
+    Pn = propagate_covariance_rot(P, F, r, r, q_psd, dt)
     xn = mechanise(x, u0[0:3].copy(), u0[3:6].copy(), u1[0:3].copy(), u1[3:6].copy(), dt)
     return xn, Pn
 

@@ -424,7 +424,14 @@ def _gnss_rows(gnss: pd.DataFrame | None, profile: Any, log: RunLog) -> list[dic
                     "(time.gnss_delay_fallback_s)", key="gnss_no_t_valid")
         g["t_valid"] = g["t_avail"] - delay
     g = g.sort_values("t_avail", kind="stable")
-    return g.to_dict("records")
+    # plain floats/bools for the per-epoch code (decoders may hand nullable or integer dtypes)
+    for c in g.columns:
+        if c == "valid":
+            g[c] = g[c].astype("boolean").fillna(False).astype(bool)
+        elif pd.api.types.is_numeric_dtype(g[c]):
+            g[c] = pd.to_numeric(g[c], errors="coerce").astype(float)
+    keep = [c for c in g.columns if c == "valid" or pd.api.types.is_float_dtype(g[c])]
+    return g[keep].to_dict("records")
 
 
 def run_nav(tables: Mapping[str, pd.DataFrame], profile: Any, log: RunLog,

@@ -58,18 +58,25 @@ def velocity_rate(lat: float, height: float, vel_n: np.ndarray, r_b_n: np.ndarra
 
 
 @njit(cache=True)
-def attitude_increment(r_b_n: np.ndarray, lat: float, height: float, vel_n: np.ndarray,
-                       w0_star: np.ndarray, w1_star: np.ndarray, dt: float) -> np.ndarray:
+def navigation_frame_rate_b(r_b_n: np.ndarray, lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
+    """Rotation rate of the n-frame in body axes, R_b^n,T (omega_ie^n + omega_en^n) (3.12)."""
+    return mat_t_vec3(r_b_n, earth_rate_n(lat) + transport_rate_n(lat, height, vel_n))
+
+
+@njit(cache=True)
+def attitude_increment(w_in_b: np.ndarray, w0_star: np.ndarray, w1_star: np.ndarray, dt: float) -> np.ndarray:
     """Orientation-vector increment over one step (3.13) for a rate linear in time.
 
     Integral of w* (trapezoid, exact for the linear rate) plus the coning term (w0 x w1) dt^2/12 of
-    Bortz's equation, minus the rotation of the n-frame R_b^n,T (omega_ie + omega_en) dt (3.12).
+    Bortz's equation, minus the rotation of the n-frame w_in_b dt (3.12).
     """
-    w_in_b = mat_t_vec3(r_b_n, earth_rate_n(lat) + transport_rate_n(lat, height, vel_n))
-    d = 0.5 * (w0_star + w1_star) * dt - w_in_b * dt
-    d[0] += (w0_star[1] * w1_star[2] - w0_star[2] * w1_star[1]) * dt * dt / 12.0
-    d[1] += (w0_star[2] * w1_star[0] - w0_star[0] * w1_star[2]) * dt * dt / 12.0
-    d[2] += (w0_star[0] * w1_star[1] - w0_star[1] * w1_star[0]) * dt * dt / 12.0
+    d = np.empty(3)
+    for i in range(3):
+        d[i] = (0.5 * (w0_star[i] + w1_star[i]) - w_in_b[i]) * dt
+    k = dt * dt / 12.0
+    d[0] += (w0_star[1] * w1_star[2] - w0_star[2] * w1_star[1]) * k
+    d[1] += (w0_star[2] * w1_star[0] - w0_star[0] * w1_star[2]) * k
+    d[2] += (w0_star[0] * w1_star[1] - w0_star[1] * w1_star[0]) * k
     return d
 
 
@@ -118,10 +125,9 @@ def mechanise(x: np.ndarray, f0_b: np.ndarray, w0_b: np.ndarray, f1_b: np.ndarra
     q0 = x[6:10].copy()
     r0 = dcm_from_quat(q0)
     # attitude at mid-step and end of step (3.13)-(3.15)
-    q_mid = quat_normalise(quat_mul(q0, quat_from_rotvec(
-        attitude_increment(r0, lat, height, v0, w0s, wms, 0.5 * dt))))
-    q1 = quat_normalise(quat_mul(q0, quat_from_rotvec(
-        attitude_increment(r0, lat, height, v0, w0s, w1s, dt))))
+    w_in_b = navigation_frame_rate_b(r0, lat, height, v0)
+    q_mid = quat_normalise(quat_mul(q0, quat_from_rotvec(attitude_increment(w_in_b, w0s, wms, 0.5 * dt))))
+    q1 = quat_normalise(quat_mul(q0, quat_from_rotvec(attitude_increment(w_in_b, w0s, w1s, dt))))
     r_mid = dcm_from_quat(q_mid)
     r1 = dcm_from_quat(q1)
     # RK4 of position and velocity
