@@ -5,7 +5,12 @@ Input: the simulated +-1 g sinusoidal manoeuvre (sample_logs/scenarios/sine_manu
 best of several rounds for run_vse (alignment, checks, the compiled loop, the output table) and
 for the compiled loop alone. Target (issue): real-time factor >= 500 on one core (~20 us/step).
 
-    python benchmarks/bench_vse.py [--repeat 5] [--tile 10]
+    python benchmarks/bench_vse.py [--repeat 5] [--tile 10] [--validate]
+
+``--validate`` also prints the accuracy figures of ch. 4.7 on the same manoeuvre: RMSE of v_x,
+v_y against the Correvit at CG and the theta ranges, nominal and with the ch. 4.7.3 tyre
+distortion (mu x2, cornering stiffness x1.5), adaptive and not; once with ideal navigation
+inputs (truth at CG plus noise) and once with evade.nav.run_nav on the simulated sensors.
 """
 
 from __future__ import annotations
@@ -25,13 +30,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _drive(tile: int):
-    from evade.sim import load_scenario, simulate
-    from evade.sim.sensors import SensorSuite
-    path = ROOT / "sample_logs" / "scenarios" / "sine_manual_1g.toml"
-    scen = load_scenario(path.read_text(), source=path.name)
-    out = simulate(scen, seed=6)
-    tr = out.truth
-    veh = SensorSuite(scen.sensors, scen, np.random.default_rng(0)).canonical(out.streams)["vehicle"]
+    tr, can = _simulate()
+    veh = can["vehicle"]
     rng = np.random.default_rng(1)
     n = len(tr)
     nav = pd.DataFrame({
@@ -47,10 +47,71 @@ def _drive(tile: int):
     return {"vehicle": pd.concat(vehs, ignore_index=True)}, pd.concat(navs, ignore_index=True)
 
 
+def _simulate():
+    from evade.sim import load_scenario, simulate
+    from evade.sim.sensors import SensorSuite
+    path = ROOT / "sample_logs" / "scenarios" / "sine_manual_1g.toml"
+    scen = load_scenario(path.read_text(), source=path.name)
+    out = simulate(scen, seed=6)
+    return out.truth, SensorSuite(scen.sensors, scen, np.random.default_rng(0)).canonical(out.streams)
+
+
+def validate(threshold_fy: float | None = None) -> None:
+    """Accuracy on the +-1 g sine (ch. 4.7.2.2, 4.7.3)."""
+    tr, can = _simulate()
+    prof = defaults()
+    if threshold_fy is not None:
+        prof = prof.overlay({"vse": {"cond_threshold_fy": threshold_fy}}, "--threshold-fy")
+    t = prof["tyre"]
+    dist = prof.overlay({"tyre": {"mu": 2 * t["mu"],
+                                  "cornering_stiffness_front_npr": 1.5 * t["cornering_stiffness_front_npr"],
+                                  "cornering_stiffness_rear_npr": 1.5 * t["cornering_stiffness_rear_npr"]}}, "ch. 4.7.3")
+    rng = np.random.default_rng(1)
+    n = len(tr)
+    ideal = pd.DataFrame({
+        "t": tr["t"], "a_x_cg": tr["a_x"] + rng.normal(0, 0.05, n), "a_y_cg": tr["a_y"] + rng.normal(0, 0.05, n),
+        "yaw_rate_cg": tr["yaw_rate"] + rng.normal(0, 1e-3, n),
+        "v_cg": np.hypot(tr["v_x"], tr["v_y"]) + rng.normal(0, 0.01, n),
+        "vel_n_cg": tr["vel_n"], "vel_e_cg": tr["vel_e"], "yaw": tr["yaw"], "mode": "nominal"})
+    navs = {"ideal CG inputs": ideal}
+    try:
+        from evade.nav import run_nav
+        navs["evade.nav.run_nav"] = run_nav(can, prof, RunLog())
+    except Exception as exc:  # the benchmark reports what it could not run
+        print(f"  (nav not run: {exc})")
+    t_on, t_off = tr["t"][tr["maneuver_active"]].min(), tr["t"][tr["maneuver_active"]].max()
+    thr = prof["vse"]["cond_threshold_fy"]
+    print(f"validation on sine_manual_1g (max |a_y| {tr['a_y'].abs().max():.2f} m/s^2), window "
+          f"{t_on - tr['t'].iloc[0]:.1f}-{t_off - tr['t'].iloc[0]:.1f} s, c_Fy,thld = {thr:g}")
+    for label, nav in navs.items():
+        corr = vse.correvit_at_cg(can["correvit"], nav, prof)
+        win = ((nav["t"] >= t_on) & (nav["t"] <= t_off)).to_numpy()
+        res = {}
+        for name, p in (("nominal", prof), ("distorted, non-adaptive", dist.overlay({"vse": {"adaptive": False}}, "x")),
+                        ("distorted, adaptive", dist)):
+            o = vse.run_vse({"vehicle": can["vehicle"]}, nav, p, RunLog())
+            w = win & o["active"].to_numpy()
+            ex = np.sqrt(np.nanmean((o["v_x"] - corr["v_x"]).to_numpy()[w] ** 2))
+            ey = np.sqrt(np.nanmean((o["v_y"] - corr["v_y"]).to_numpy()[w] ** 2))
+            res[name] = ey
+            tw = o["t"].to_numpy()[w]
+            late = w & (o["t"].to_numpy() > tw.min() + 0.5 * (tw.max() - tw.min()))
+            print(f"  [{label}] {name:24s} v_x {ex:.3f} v_y {ey:.3f} m/s | theta_fx "
+                  f"[{o['theta_fx'][w].min():.3f}, {o['theta_fx'][w].max():.3f}] theta_fy "
+                  f"[{o['theta_fy'][w].min():.3f}, {o['theta_fy'][w].max():.3f}], 2nd half "
+                  f"[{o['theta_fy'][late].min():.3f}, {o['theta_fy'][late].max():.3f}] | obs_fy "
+                  f"{o['obs_fy'][w].mean():.0%} obs_fx {o['obs_fx'][w].mean():.0%}")
+        print(f"  [{label}] adaptive v_y RMSE {1 - res['distorted, adaptive'] / res['distorted, non-adaptive']:.0%} "
+              f"below non-adaptive")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--tile", type=int, default=10, help="copies of the 32 s manoeuvre")
+    ap.add_argument("--validate", action="store_true", help="also print the accuracy figures")
+    ap.add_argument("--threshold-fy", type=float, default=None,
+                    help="override vse.cond_threshold_fy for --validate (Table D.2: 150)")
     args = ap.parse_args()
     tables, nav = _drive(args.tile)
     prof = defaults()
@@ -100,6 +161,8 @@ def main() -> None:
         print(f"  load average while measuring: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     except OSError:
         pass
+    if args.validate:
+        validate(args.threshold_fy)
 
 
 if __name__ == "__main__":
