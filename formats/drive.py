@@ -82,18 +82,29 @@ def _signal_to_si(values: np.ndarray, sign: np.ndarray | None, spec: Mapping[str
     return v
 
 
-def _aligned(t_base: np.ndarray, t_src: np.ndarray, values: np.ndarray, tol: float) -> np.ndarray:
-    """The latest ``values`` at or just before each ``t_base`` within ``tol`` (sample and hold of a
-    CAN signal sent in another message of the same cycle); NaN where there is none."""
-    if len(t_src) == 0:
-        return np.full(len(t_base), np.nan)
-    idx = np.searchsorted(t_src, t_base + 1e-9, side="right") - 1
-    ok = idx >= 0
+def _aligned(t_base: np.ndarray, t_src: np.ndarray, values: np.ndarray, period: float) -> np.ndarray:
+    """``values`` of another message at each ``t_base`` (the base message's times, cycle ``period``).
+
+    The messages of one bus cycle follow each other on the bus, a fraction of a millisecond apart
+    and in either order, so the sample of the same cycle is the nearest one within half a period,
+    before or after. Where there is none (a slower message), the latest earlier sample is held for
+    up to 1.5 of that message's own period. NaN where neither exists (the signal is missing)."""
+    n = len(t_src)
     out = np.full(len(t_base), np.nan)
-    sel = idx[ok]
-    near = (t_base[ok] - t_src[sel]) <= tol
-    vals = values[sel].astype(np.float64)
-    out[ok] = np.where(near, vals, np.nan)
+    if n == 0:
+        return out
+    src_period = float(np.median(np.diff(t_src))) if n > 2 else period
+    j = np.searchsorted(t_src, t_base, side="left")          # first source sample at or after t_base
+    has_prev, has_next = j > 0, j < n
+    prev, nxt = np.clip(j - 1, 0, n - 1), np.clip(j, 0, n - 1)
+    d_prev = np.where(has_prev, t_base - t_src[prev], np.inf)
+    d_next = np.where(has_next, t_src[nxt] - t_base, np.inf)
+    nearest = np.where(d_next <= d_prev, nxt, prev)
+    same_cycle = np.minimum(d_prev, d_next) <= 0.5 * period
+    held = d_prev <= max(0.6 * period, 1.5 * src_period)
+    idx = np.where(same_cycle, nearest, prev)
+    ok = same_cycle | held
+    out[ok] = values[idx[ok]].astype(np.float64)
     return out
 
 
@@ -142,7 +153,7 @@ def _canonical_from_signals(profile: Profile, decoded: Mapping[str, Mapping[str,
             if df is base_df:
                 cols[column] = si
             else:
-                cols[column] = _aligned(t_base, df["t"].to_numpy(np.float64), si, tol=0.6 * period)
+                cols[column] = _aligned(t_base, df["t"].to_numpy(np.float64), si, period)
         frame = pd.DataFrame(cols)
         if table == "commands" and "maneuver_active" in frame:
             frame["maneuver_active"] = frame["maneuver_active"].fillna(0).to_numpy() > 0.5

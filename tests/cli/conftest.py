@@ -246,11 +246,14 @@ def write_tiny_drive(path: str | Path, *, duration_s: float = 3.0, seed: int = 0
                      parts: tuple[str, ...] = ("ubx", "pps", "can", "ncom"),
                      dbc_attachments: dict[str, str] | None = None, profile_text: str | None = PROFILE_TOML,
                      extra_channels: tuple[tuple[str, str], ...] = (), unknown_can_frames: bool = True,
-                     chunk_size: int = 4 * 2**20, attachments_last: bool = False) -> TinyDrive:
+                     chunk_size: int = 4 * 2**20, attachments_last: bool = False,
+                     frame_spacing_s: float = 0.25e-3) -> TinyDrive:
     """Write the tiny drive to ``path`` and return what was written (see the module docstring).
 
     ``dbc_attachments`` (bus -> DBC text) replaces the sample DBCs attached as <bus>.dbc;
-    ``extra_channels`` adds (topic, message_encoding) channels with a few opaque messages. Messages
+    ``extra_channels`` adds (topic, message_encoding) channels with a few opaque messages;
+    ``frame_spacing_s`` is the gap between the CAN messages of one cycle (0.25 ms: an 8-byte frame
+    at 500 kbit/s; 0: all messages of a cycle in one socketcan payload). Messages
     are written in log-time order, as a logger writes them (``chunk_size``: of the MCAP chunks),
     after the attachments (DBCs, profile) and the metadata, or before them (``attachments_last``)."""
     path = Path(path)
@@ -293,18 +296,30 @@ def write_tiny_drive(path: str | Path, *, duration_s: float = 3.0, seed: int = 0
             tables, phys, quant = _can_streams(LOG0_S - 0.3, duration_s, rng)
             out.tables, out.quant = tables, quant
             t = tables["imu"]["t"].to_numpy()
+            # the messages of one cycle follow each other on the bus (frame_spacing_s apart): the
+            # k-th message of a bus arrives k * frame_spacing_s after the cycle start
+            offsets = {}
             for bus, msgs in phys.items():
                 db = can_fmt.load_dbc(dbc_text(bus), name=f"{bus}.dbc")
-                parts_f = [can_fmt.encode(db, m, t, sig) for m, sig in msgs.items()]
+                parts_f = []
+                for k, (m, sig) in enumerate(msgs.items()):
+                    offsets[m] = k * frame_spacing_s
+                    parts_f.append(can_fmt.encode(db, m, t + offsets[m], sig))
                 if unknown_can_frames and bus == "vehicle":   # an id the DBC does not know, every 10th cycle
-                    parts_f.append(can_fmt.Frames(t[::10], np.full(len(t[::10]), 0x7FF), np.zeros(len(t[::10]), bool),
-                                                  np.zeros(len(t[::10]), bool), np.zeros(len(t[::10]), bool),
-                                                  np.zeros(len(t[::10]), bool), np.full(len(t[::10]), 8),
-                                                  np.zeros((len(t[::10]), 64), np.uint8)))
+                    tu = t[::10] + len(msgs) * frame_spacing_s
+                    parts_f.append(can_fmt.Frames(tu, np.full(len(tu), 0x7FF), np.zeros(len(tu), bool),
+                                                  np.zeros(len(tu), bool), np.zeros(len(tu), bool),
+                                                  np.zeros(len(tu), bool), np.full(len(tu), 8),
+                                                  np.zeros((len(tu), 64), np.uint8)))
                 cid = w.channel(f"/can/{bus}")
                 for tt, data in can_fmt.to_socketcan(can_fmt.Frames.concat(parts_f)):
                     put(cid, tt, data)
+            # a canonical table is on the time base of its first message (imu: IMU_Accel, ...)
+            for table, first in (("vehicle", "Bremse_3"), ("imu", "IMU_Accel"), ("commands", "Testrig_Cmd"),
+                                 ("correvit", "Correvit")):
+                tables[table]["t"] = t + offsets[first]
             out.extra["can_phys"] = phys
+            out.extra["can_offsets"] = offsets
         if "ncom" in parts:
             ref = _reference(LOG0_S, duration_s)
             packets = ncom_fmt.encode_ncom(ref)

@@ -88,9 +88,24 @@ def test_truncated_mcap_reads_what_is_readable(chunked_drive, evade, tmp_path):
     assert json.loads(r.out)["tables"]["imu"] == len(d.tables["imu"])
 
 
+def _first_chunk_offset(data: bytes) -> int:
+    """Offset of the first Chunk record (opcode 0x06) of an MCAP file."""
+    import struct
+
+    pos = 8
+    while pos + 9 <= len(data):
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if op == 0x06:
+            return pos
+        pos += 9 + length
+    raise AssertionError("no chunk")
+
+
 def test_truncated_mcap_with_nothing_readable(tiny_drive, evade, tmp_path):
-    # the tiny drive holds all its messages in one chunk: cut inside it, nothing is left
-    cut = _cut(tiny_drive.path, tmp_path / "cut.mcap", 0.5)
+    # cut 100 bytes into the first chunk (after the attachments): no message is left
+    data = tiny_drive.path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:_first_chunk_offset(data) + 100])
     for cmd in (("info", cut), ("import", cut, "-o", tmp_path / "o")):
         line = assert_one_line_error(evade(*cmd), 1, str(cut), "truncated", "no message could be read")
         assert re.search(r"offset \d+", line) and re.search(r"ends at byte \d+", line)

@@ -221,11 +221,11 @@ def test_ros2_recording_with_dbcs_on_the_command_line(written, tmp_path):
 
     path = tmp_path / "ros2.mcap"
     msgs = []
-    t_can = written.tables["imu"]["t"].to_numpy()
+    t_can = written.tables["imu"]["t"].to_numpy()       # cycle starts (IMU_Accel is first on its bus)
     for bus, m in written.extra["can_phys"].items():
         db = can_fmt.load_dbc(dbc_text(bus), name=bus)
         for name, sig in m.items():
-            fr = can_fmt.encode(db, name, t_can, sig)
+            fr = can_fmt.encode(db, name, t_can + written.extra["can_offsets"][name], sig)
             for i in range(len(fr)):
                 msgs.append((int(round(fr.t[i] * 1e9)), f"/can/{bus}", "can",
                              {"id": int(fr.can_id[i]), "is_rtr": False, "is_extended": bool(fr.is_extended[i]),
@@ -257,3 +257,41 @@ def test_ros2_recording_with_dbcs_on_the_command_line(written, tmp_path):
     r = d.tables["reference"]
     np.testing.assert_allclose(r["vel_e"], ref["vel_e"], atol=0.5e-4 + 1e-12)
     np.testing.assert_allclose(r["t"], ref["t"], atol=1e-9)
+
+
+@pytest.mark.parametrize("spacing_s", [0.0, 0.25e-3, 2.4e-3])        # up to 4.8 ms for a bus' 3rd message
+def test_messages_of_one_cycle_arrive_apart(tmp_path, spacing_s):
+    """On a real bus the messages of a cycle arrive one after the other (0.25 ms per 8-byte frame
+    at 500 kbit/s, more with other traffic). Each canonical row takes the signals of its own cycle:
+    none is dropped, none is taken from the previous cycle."""
+    w = B.write_tiny_drive(tmp_path / "d.mcap", parts=("can",), frame_spacing_s=spacing_s, profile_text=None)
+    d = open_drive(w.path)
+    assert not [e for e in d.log.warnings() if e.key == "imu_incomplete"]
+    for table in ("imu", "vehicle", "commands", "correvit"):
+        got, want = d.tables[table], w.tables[table]
+        assert len(got) == len(want) == 300, table
+        for c, q in w.quant[table].items():
+            np.testing.assert_allclose(got[c].astype(float), want[c].astype(float), rtol=0, atol=q + 1e-9,
+                                       err_msg=f"{table}.{c} at {spacing_s * 1e3} ms spacing")
+
+
+def test_slower_message_is_held(tmp_path):
+    """A signal in a message sent at half the base rate is held until its next sample."""
+    from evade.formats import mcap as mcap_fmt
+    from evade.formats import can as can_fmt
+
+    db = can_fmt.load_dbc(dbc_text("imu"), name="imu.dbc")
+    t = 10.0 + np.arange(200) * 0.01
+    acc = {"AccelX": np.round(np.sin(t) / 0.001) * 0.001, "AccelY": np.zeros(200), "AccelZ": np.full(200, -9.81)}
+    rate = {"RateX": np.round(np.arange(100) * 0.1 / 0.01) * 0.01, "RateY": np.zeros(100), "RateZ": np.zeros(100)}
+    frames = can_fmt.Frames.concat([can_fmt.encode(db, "IMU_Accel", t, acc),
+                                    can_fmt.encode(db, "IMU_Rate", t[::2] + 0.3e-3, rate)])
+    path = tmp_path / "slow.mcap"
+    with mcap_fmt.DriveWriter(path) as wr:
+        cid = wr.channel("/can/imu")
+        for tt, data in can_fmt.to_socketcan(frames):
+            wr.write(cid, int(round(tt * 1e9)), data)
+        wr.attach("imu.dbc", dbc_text("imu").encode())
+    imu = open_drive(path).tables["imu"]
+    assert len(imu) == 200
+    np.testing.assert_allclose(imu["w_x"].to_numpy(), np.repeat(rate["RateX"], 2) * DEG, atol=1e-9)
