@@ -9,6 +9,8 @@ Public API (docs/dev/interfaces.md, section evade.nav)::
 """
 
 from evade.nav.filter import NavigationFilter, run_nav
-from evade.nav.maneuver import reference_m_frame, to_m_frame, truth_at_imu, truth_m_frame
+from evade.nav.maneuver import (maneuver_origin_time, reference_m_frame, to_m_frame, truth_at_imu,
+                                truth_m_frame)
 
-__all__ = ["NavigationFilter", "run_nav", "reference_m_frame", "truth_m_frame", "truth_at_imu", "to_m_frame"]
+__all__ = ["NavigationFilter", "run_nav", "maneuver_origin_time", "reference_m_frame", "truth_m_frame",
+           "truth_at_imu", "to_m_frame"]

@@ -44,38 +44,54 @@ def ned_from_origin(lat, lon, height, lat0: float, lon0: float, height0: float) 
                             -(np.asarray(height) - height0)])                            # (3.72), height up
 
 
-def maneuver_start_index(t: np.ndarray, t0: float) -> int:
-    """First row at or after the manoeuvre start t0 (ValueError when t0 is after the last row)."""
-    i0 = int(np.searchsorted(t, t0, side="left"))
-    if i0 >= len(t):
-        raise ValueError(f"manoeuvre start t0={t0:.3f}s is after the last sample t={t[-1]:.3f}s")
-    return i0
+def maneuver_origin_time(nav) -> float:
+    """t0 of the (first) m-frame of a nav table: the time of its first row with a finite x_m (NaN
+    when the drive has no manoeuvre). Pass this to reference_m_frame/truth_m_frame so that all
+    m-frames share the origin time exactly (at 17 m/s, 10 ms are 0.17 m)."""
+    x = np.asarray(nav["x_m"], float)
+    ok = np.flatnonzero(np.isfinite(x))
+    return float(np.asarray(nav["t"], float)[ok[0]]) if len(ok) else float("nan")
+
+
+def _at_time(t: np.ndarray, a: np.ndarray, t0: float, angle: bool = False) -> float:
+    """a(t0), linear between samples (angles unwrapped first)."""
+    v = np.unwrap(a) if angle else a
+    return float(np.interp(t0, t, v))
 
 
 def to_m_frame(t, lat, lon, height, roll, pitch, yaw, t0: float, r_b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(x_m, y_m, yaw_m) of the point at ``r_b`` (b-frame vector from the measured point to CG) for
-    every row, in the m-frame fixed at the first row at or after t0 (3.63)-(3.75); NaN before t0.
+    every row, in the m-frame whose origin is CG at time t0 (3.63)-(3.75); NaN before t0.
 
-    yaw_m = psi_0 - psi (3.74) is wrapped to (-pi, pi] rather than [0, 2pi) as (3.75) does, so that
-    it is continuous around 0, where it lives during a manoeuvre.
+    The pose at t0 is interpolated linearly between the samples around it (exact when t0 is a
+    sample time, as for the navigation solution itself), so tables sampled at other instants get
+    the same origin. yaw_m = psi_0 - psi (3.74) is wrapped to (-pi, pi] rather than [0, 2pi) as
+    (3.75) does, so that it is continuous around 0, where it lives during a manoeuvre.
     """
     t = np.asarray(t, float)
     lat, lon, height = (np.asarray(a, float) for a in (lat, lon, height))
     roll, pitch, yaw = (np.asarray(a, float) for a in (roll, pitch, yaw))
     r_b = np.asarray(r_b, float)
-    i0 = maneuver_start_index(t, t0)
+    if not (t[0] <= t0 <= t[-1]):
+        raise ValueError(f"manoeuvre start t0={t0:.3f}s is outside the samples [{t[0]:.3f}, {t[-1]:.3f}] s")
+    ok = np.isfinite(lat) & np.isfinite(yaw)
+    tt = t[ok]
+    lat0, lon0, h0 = (_at_time(tt, a[ok], t0) for a in (lat, lon, height))
+    roll0, pitch0 = _at_time(tt, roll[ok], t0, True), _at_time(tt, pitch[ok], t0, True)
+    psi0 = _at_time(tt, yaw[ok], t0, True)
     r_bn = dcm_b_n_rows(roll, pitch, yaw)
     lever_n = r_bn @ r_b                                              # R_b^n r_IMU,CG^b
-    r_imu = ned_from_origin(lat, lon, height, lat[i0], lon[i0], height[i0])
-    r_cg = r_imu + lever_n - lever_n[i0]                              # (3.65)-(3.68)
-    psi0 = yaw[i0]
+    lever0 = dcm_b_n_rows(np.array([roll0]), np.array([pitch0]), np.array([psi0]))[0] @ r_b
+    r_imu = ned_from_origin(lat, lon, height, lat0, lon0, h0)
+    r_cg = r_imu + lever_n - lever0                                   # (3.65)-(3.68)
     c, s = np.cos(psi0), np.sin(psi0)
     # R_n^m: rotation by -psi_0 about z^n, then 180 deg about the new x-axis (3.73)
     x_m = c * r_cg[:, 0] + s * r_cg[:, 1]
     y_m = s * r_cg[:, 0] - c * r_cg[:, 1]
     yaw_m = wrap_angle(psi0 - yaw)                                    # (3.74)
+    before = t < t0
     for a in (x_m, y_m, yaw_m):
-        a[:i0] = np.nan
+        a[before] = np.nan
     return x_m, y_m, yaw_m
 
 

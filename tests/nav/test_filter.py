@@ -333,3 +333,23 @@ def test_m_frame_of_truth_is_the_analytic_path(trajectory_cls, drive_factory):
     x_m, y_m, _ = to_m_frame(t, tr["lat"], tr["lon"], tr["height"], tr["roll"], tr["pitch"], tr["yaw"], 1.0,
                              np.zeros(3))
     np.testing.assert_allclose(x_m[100:], m["x_m"].to_numpy()[100:])
+
+
+def test_m_frame_origin_is_interpolated_at_t0(trajectory_cls):
+    """Two tables of the same motion sampled at different instants share the origin at t0."""
+    traj = trajectory_cls(speed=17.0, lat_amp=3.0, lat_t0=2.0, lat_period=3.0)
+    t0 = 1.5
+    out = []
+    for shift in (0.0, 0.0047):
+        t = np.arange(0, 6.0, 0.01) + shift
+        tr = traj.truth(t)
+        x_m, y_m, yaw_m = to_m_frame(t, tr["lat"], tr["lon"], tr["height"], tr["roll"], tr["pitch"], tr["yaw"],
+                                     t0, np.array([1.44, 0.05, 0.10]))
+        out.append((t, x_m, y_m, yaw_m))
+    (ta, xa, ya, wa), (tb, xb, yb, wb) = out
+    sel = ta > 2.0
+    np.testing.assert_allclose(np.interp(ta[sel], tb, xb), xa[sel], atol=3e-3)   # 17 m/s: linear interp of the samples
+    np.testing.assert_allclose(np.interp(ta[sel], tb, yb), ya[sel], atol=3e-3)
+    assert np.isnan(xb[tb < t0]).all() and np.isfinite(xb[tb >= t0]).all()
+    from evade.nav import maneuver_origin_time
+    assert maneuver_origin_time(pd.DataFrame({"t": tb, "x_m": xb})) == pytest.approx(tb[tb >= t0][0])
