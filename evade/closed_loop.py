@@ -163,24 +163,26 @@ class NavChainController(TruthChainController):
         self._origin_state: tuple | None = None
         self.r_imu_cg = np.asarray(self.profile["mounting"]["r_imu_cg_b_m"], float)
         self._last_u: np.ndarray | None = None
+        self._pending: list[dict] = []
 
     def _feed(self, batch: dict[str, pd.DataFrame]) -> None:
-        from evade.sim.sensors import canonical_tables
-        lut_in, lut_out = self._lut
-        tabs = canonical_tables(batch, lut_in, lut_out)
-        imu = tabs["imu"]
-        if len(imu):
+        if "gnss" in batch or "gnss_pvt" not in batch:
+            tabs = batch                       # the simulator hands canonical tables
+        else:                                  # raw sensor streams: convert them
+            from evade.sim.sensors import canonical_tables
+            tabs = canonical_tables(batch, *self._lut)
+        imu = tabs.get("imu")
+        if imu is not None and len(imu):
             arr = imu[["t", "f_x", "f_y", "f_z", "w_x", "w_y", "w_z"]].to_numpy(float)
             self.nav.feed_imu(arr[:, 0], arr[:, 1:7])
             self._last_u = arr[-1, 1:7]
-        gnss = tabs["gnss"]
-        if len(gnss):
-            for row in gnss.sort_values("t_avail").to_dict("records"):
-                if row["t_avail"] <= self.nav.t + 1e-9:
-                    self.nav.on_gnss(row)
-        veh = tabs["vehicle"]
-        if len(veh):
-            self.steer_angle = float(veh["steer_angle"].iloc[-1])
+        gnss = tabs.get("gnss")
+        if gnss is not None and len(gnss):
+            self._pending.extend(gnss.sort_values("t_avail").to_dict("records"))
+        # a GNSS row is passed once the IMU samples up to its t_avail have been (filter contract)
+        while self._pending and self._pending[0]["t_avail"] <= self.nav.t + 1e-9:
+            self.nav.on_gnss(self._pending.pop(0))
+        self._steer_angle(tabs.get("vehicle"))
 
     def _pose(self):
         """(t, lat, lon, h, roll, pitch, yaw, vel_n_cg, vel_e_cg, yaw_rate_cg, a_x_cg, a_y_cg) now."""
