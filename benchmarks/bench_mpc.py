@@ -3,6 +3,8 @@
 Prints median and p99 over a replay of states from a steering-only and a steering/braking double
 lane change on the controller's own model (no simulator), after a warm-up that compiles numba.
 Targets (docs/control.md): steering-only median <= 1 ms, p99 <= 2 ms; combined median <= 1.5 ms.
+The thread CPU time p99 is printed beside the wall-clock p99: on a loaded machine the difference
+is time the process was preempted, not work of the MPC.
 
     /work/venv/bin/python benchmarks/bench_mpc.py [--steps N]
 """
@@ -35,19 +37,21 @@ def states_lateral(n: int) -> list[tuple[np.ndarray, float, np.ndarray]]:
 def bench(label, fn, states, warm=20):
     for s in states[:warm]:
         fn(*s)
-    ts = []
+    ts, cpu = [], []
     parts = []
     for s in states:
+        c0 = time.thread_time()
         t0 = time.perf_counter()
         cs = fn(*s)
         ts.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.thread_time() - c0) * 1e3)
         parts.append(cs.timing_ms)
     ts = np.array(ts)
     keys = ("linearise_ms", "discretise_ms", "condense_ms", "solve_ms")
     med = {k: np.median([p[k] for p in parts]) for k in keys}
     split = ", ".join(f"{k[:-3]} {v:.3f}" for k, v in med.items())
     print(f"{label:<34} median {np.median(ts):6.3f} ms  p99 {np.percentile(ts, 99):6.3f} ms  "
-          f"max {ts.max():6.2f} ms   [{split}]")
+          f"max {ts.max():6.2f} ms | thread CPU p99 {np.percentile(cpu, 99):6.3f} ms  [{split}]")
 
 
 def main() -> None:
@@ -66,6 +70,28 @@ def main() -> None:
     for backend in ("daqp", "quadprog", "osqp"):
         ctl = SteeringBrakingController(prof, backend=backend)
         bench(f"steering/braking Hp=25 Hu=15 {backend}", lambda x, u, k, v: ctl.step(x, u, k, v), comb_states)
+    # accuracy of OSQP at its default tolerances against the exact active-set solution
+    from evade.control.qp import make_solver
+    ctl = SteeringController(prof)
+    exact = make_solver("daqp")
+    for polish in (True, False):
+        osqp_cfg = dict(prof["mpc"]["solver"], osqp_polish=polish)
+        osqp = make_solver("osqp", osqp_cfg)
+        dev, t_osqp, warm = [], [], None
+        for x, u, k in lat_states:
+            lin, alpha = ctl.linearise(x, np.array([u]), k[0], 1.0)
+            a_min, a_max = ctl.limits(alpha, 1.0)
+            qp, *_ = ctl.mpc.build_qp(lin, x, np.array([u]), k, np.zeros((50, 1)), a_min, a_max)
+            r_ex = exact.solve(qp)
+            r_os = osqp.solve(qp, warm=warm)
+            warm = np.concatenate([r_os.x[1:25], [0.0], r_os.x[25:]]) if r_os.ok else None
+            if r_ex.ok and r_os.ok:
+                dev.append(abs(r_os.x[0] - r_ex.x[0]))
+                t_osqp.append(r_os.solve_ms)
+        dev = np.degrees(dev)
+        print(f"OSQP eps 1e-3 polish={polish!s:<5}: first steering move vs DAQP max {dev.max():.3f} deg, "
+              f"p99 {np.percentile(dev, 99):.3f} deg (rate limit 0.6 deg); solve median "
+              f"{np.median(t_osqp):.3f} ms p99 {np.percentile(t_osqp, 99):.3f} ms")
     # the condensing alone against a plain numpy construction of the same matrices
     ctl = SteeringController(prof)
     x, u, k = lat_states[0]
