@@ -247,13 +247,15 @@ def write_tiny_drive(path: str | Path, *, duration_s: float = 3.0, seed: int = 0
                      dbc_attachments: dict[str, str] | None = None, profile_text: str | None = PROFILE_TOML,
                      extra_channels: tuple[tuple[str, str], ...] = (), unknown_can_frames: bool = True,
                      chunk_size: int = 4 * 2**20, attachments_last: bool = False,
-                     frame_spacing_s: float = 0.25e-3) -> TinyDrive:
+                     frame_spacing_s: float = 0.25e-3, pps_jitter_s: float = 0.0,
+                     pps_late: tuple[int, float] | None = None) -> TinyDrive:
     """Write the tiny drive to ``path`` and return what was written (see the module docstring).
 
     ``dbc_attachments`` (bus -> DBC text) replaces the sample DBCs attached as <bus>.dbc;
     ``extra_channels`` adds (topic, message_encoding) channels with a few opaque messages;
     ``frame_spacing_s`` is the gap between the CAN messages of one cycle (0.25 ms: an 8-byte frame
-    at 500 kbit/s; 0: all messages of a cycle in one socketcan payload). Messages
+    at 500 kbit/s; 0: all messages of a cycle in one socketcan payload); ``pps_jitter_s`` (1 sigma)
+    and ``pps_late`` ((edge index, delay)) disturb the logger's stamps of the pulse edges. Messages
     are written in log-time order, as a logger writes them (``chunk_size``: of the MCAP chunks),
     after the attachments (DBCs, profile) and the metadata, or before them (``attachments_last``)."""
     path = Path(path)
@@ -289,9 +291,13 @@ def write_tiny_drive(path: str | Path, *, duration_s: float = 3.0, seed: int = 0
                 "fix_type": pvt["fixType"], "num_sv": pvt["numSV"], "valid": pvt["gnssFixOK"].astype(bool)})
         if "pps" in parts:
             cid = w.channel("/gnss/pps")
-            for t in pps["t_log"]:
+            # the logger stamps each edge with white jitter; pps_late adds a late stamp (index, s)
+            stamped = pps["t_log"].to_numpy() + rng.normal(0.0, pps_jitter_s, len(pps))
+            if pps_late is not None:
+                stamped[pps_late[0]] += pps_late[1]
+            for t in stamped:
                 put(cid, t, b"{}")
-            out.pps = pps
+            out.pps = pps.assign(t_log_stamped=stamped)
         if "can" in parts:
             tables, phys, quant = _can_streams(LOG0_S - 0.3, duration_s, rng)
             out.tables, out.quant = tables, quant

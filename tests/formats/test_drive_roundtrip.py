@@ -295,3 +295,20 @@ def test_slower_message_is_held(tmp_path):
     imu = open_drive(path).tables["imu"]
     assert len(imu) == 200
     np.testing.assert_allclose(imu["w_x"].to_numpy(), np.repeat(rate["RateX"], 2) * DEG, atol=1e-9)
+
+
+def test_t_valid_with_pulse_jitter_and_a_late_edge(tmp_path):
+    """20 s with 20 us stamp jitter on every edge and one edge stamped 5 ms late (a busy logger):
+    the late edge is rejected and t_valid stays within 1 ms (in fact within the jitter)."""
+    w = B.write_tiny_drive(tmp_path / "j.mcap", duration_s=20.0, parts=("ubx", "pps"), dbc_attachments={},
+                           pps_jitter_s=20e-6, pps_late=(7, 5e-3))
+    d = open_drive(w.path)
+    err = np.abs(d.tables["gnss"]["t_valid"].to_numpy() - w.gnss["t_valid"].to_numpy())
+    assert err.max() < 1e-3
+    assert err.max() < 5 * 20e-6 and err.max() > 0                       # the jitter averages, not vanishes
+    ts = d.info["time_sync"]
+    assert ts["pulses_rejected"] == 1 and ts["pulses_used"] == 20
+    assert ts["drift_ppm"] == pytest.approx(B.DRIFT * 1e6, abs=5.0)
+    p = d.tables["pps"]
+    np.testing.assert_allclose(p["t_log"], np.sort(w.pps["t_log_stamped"]), atol=1e-9)
+    assert np.isnan(p["tow_pulse"].iloc[7]) and p["tow_pulse"].drop(index=7).notna().all()
