@@ -33,10 +33,20 @@ start_station_m = 100.0
 """
 
 
-def run(duration_s: float, sensors: bool) -> float:
+class IdleController:
+    """Closes the loop at the MPC's sample time but never engages: measures the loop's own cost
+    (0.02 s blocks, sensor sampling and canonical tables per call), not a controller's."""
+
+    sample_time_s = 0.02
+
+    def step(self, t_log, sensors):
+        return 0.0, 0.0, False
+
+
+def run(duration_s: float, sensors: bool, controller=None) -> float:
     scen = load_scenario(CIRCUIT.format(duration=duration_s), "bench_circuit.toml")
     t0 = time.perf_counter()
-    simulate(scen, seed=0, sensors=sensors)
+    simulate(scen, seed=0, sensors=sensors, controller=controller)
     return time.perf_counter() - t0
 
 
@@ -54,6 +64,10 @@ def main() -> None:
         wall = run(dur, sensors=True)
         print(f"with sensors : {dur:7.0f} s simulated in {wall:7.2f} s wall -> real-time factor {dur / wall:7.1f}"
               f"  (1 h in {3600.0 / (dur / wall):6.1f} s)")
+        dur_cl = min(dur, 120.0)
+        wall = run(dur_cl, sensors=True, controller=IdleController())
+        print(f"closed loop  : {dur_cl:7.0f} s simulated in {wall:7.2f} s wall -> real-time factor {dur_cl / wall:7.1f}"
+              f"  (50 Hz controller calls with sensors, controller cost excluded)")
 
 
 if __name__ == "__main__":

@@ -356,6 +356,21 @@ def _check_consistency(d: dict[str, dict[str, Any]], where: str) -> None:
         fail("'actuators.steer_time_constant_s' must exceed 'actuators.steer_delay_s' + 0.01 s")
 
 
+def scenario_template() -> str:
+    """Every section and key of a scenario with its default and documentation, as commented TOML
+    (a starting point for a user's own scenario; ``[sensors]`` keys: evade.sim.sensors)."""
+    lines = ["# evade scenario: every key is optional; units in brackets. g-frame: origin at CG at the",
+             "# start, x along the initial heading, y left. [sensors] and [profile] are passed on verbatim."]
+    for section, keys in _schema().items():
+        lines.append(f"\n[{section}]")
+        for key, (default, doc) in keys.items():
+            lines.append(f"# {doc}")
+            value = ("true" if default else "false") if isinstance(default, bool) else (
+                f'"{default}"' if isinstance(default, str) else repr(default))
+            lines.append(f"{key} = {value}")
+    return "\n".join(lines) + "\n"
+
+
 def second_order_t63(zeta: float) -> float:
     """omega_n t at which the unit step response of w^2/(s^2 + 2 zeta w s + w^2) reaches 63.2 %."""
     tau = np.linspace(0.0, 10.0, 100001)

@@ -330,38 +330,69 @@ class Simulation:
 
     def advance(self, n_steps: int, ext: tuple[float, float, bool] | None = None) -> pd.DataFrame:
         """Run ``n_steps`` plant steps; returns their PLANT_COLUMNS rows as a DataFrame."""
+        return plant_frame(self.advance_rows(n_steps, ext), self.clock)
+
+    def advance_rows(self, n_steps: int, ext: tuple[float, float, bool] | None = None) -> np.ndarray:
+        """Like :meth:`advance`, the raw (n_steps, N_COLS) rows (clock columns not yet filled)."""
         out = np.empty((n_steps, N_COLS))
         es, ea, act = ext if ext is not None else (0.0, 0.0, False)
         run_steps(self.x, self.ds, self.steer_buf, self.brake_buf, self.p, self.lp, *self.road_arrays,
                   *self.speed, *self.mu, *self.grade, n_steps, float(es), float(ea), bool(act),
                   self.closed_loop, out)
-        return plant_frame(out, self.clock)
+        return out
+
+
+_PLANT_INDEX = pd.Index(list(PLANT_COLUMNS))
 
 
 def plant_frame(out: np.ndarray, clock: Any) -> pd.DataFrame:
-    """PLANT_COLUMNS DataFrame from compiled rows, with the clock columns filled in."""
-    df = pd.DataFrame(out, columns=list(PLANT_COLUMNS), copy=False)
+    """PLANT_COLUMNS DataFrame from compiled rows, with the clock columns filled in (in place in
+    ``out``); ``week`` is int64 and the two flags bool, the rest float64."""
     t = out[:, COL["t_sim"]]
     tow, week = clock.gps(t)
-    df["t_gps"] = tow
+    out[:, COL["t_gps"]] = tow
+    out[:, COL["t_log"]] = clock.t_log(t)
+    df = pd.DataFrame(out, columns=_PLANT_INDEX, copy=False)
     df["week"] = week
-    df["t_log"] = clock.t_log(t)
     df["maneuver_active"] = out[:, COL["maneuver_active"]] > 0.5
     df["maneuver_trigger"] = out[:, COL["maneuver_trigger"]] > 0.5
     return df
 
 
-def truth_from_plant(block: pd.DataFrame, decimation: int, phase: int) -> pd.DataFrame:
-    """Every ``decimation``-th plant row (starting at ``phase`` within the block) in the columns of
-    schema.TRUTH (t = logger clock); the bias columns are joined later from the sensor suite."""
+def truth_columns() -> list[str]:
+    """schema.TRUTH columns that come from the plant (all but t and the IMU biases)."""
     from evade.schema import TRUTH
-    rows = block.iloc[phase::decimation]
-    cols = {"t": rows["t_log"].to_numpy()}
-    for c in TRUTH:
-        if c == "t" or c.startswith("bias_"):
-            continue
-        cols[c] = rows[c].to_numpy()
-    return pd.DataFrame(cols)
+    return [c for c in TRUTH if c != "t" and not c.startswith("bias_")]
+
+
+def truth_from_rows(rows: np.ndarray, clock: Any, decimation: int, phase: int) -> np.ndarray:
+    """Every ``decimation``-th plant row (from ``phase``) as columns [t_sim, t_log, t_gps, *truth
+    columns]: the truth table is the plant output sampled (not averaged) at the truth rate."""
+    sel = rows[phase::decimation]
+    t = sel[:, COL["t_sim"]]
+    tow, _ = clock.gps(t)
+    idx = [COL[c] for c in truth_columns()]
+    out = np.empty((len(sel), 3 + len(idx)))
+    out[:, 0] = t
+    out[:, 1] = clock.t_log(t)
+    out[:, 3:] = sel[:, idx]
+    out[:, 2] = tow
+    return out
+
+
+def truth_frame(parts: list[np.ndarray]) -> pd.DataFrame:
+    """The truth table (schema.TRUTH order, t = logger clock) from :func:`truth_from_rows` parts;
+    the bias columns are attached afterwards. Keeps ``t_sim_`` for that."""
+    from evade.schema import TRUTH
+    arr = np.concatenate(parts) if parts else np.empty((0, 3 + len(truth_columns())))
+    cols = {"t": arr[:, 1]}
+    for j, c in enumerate(truth_columns()):
+        cols[c] = arr[:, 3 + j]
+    cols["t_gps"] = arr[:, 2]
+    df = pd.DataFrame({c: cols[c] for c in TRUTH if not c.startswith("bias_")})
+    df["maneuver_active"] = df["maneuver_active"] > 0.5
+    df["t_sim_"] = arr[:, 0]
+    return df
 
 
 def _attach_biases(truth: pd.DataFrame, bias: pd.DataFrame | None) -> pd.DataFrame:
@@ -399,7 +430,7 @@ def simulate(scen: Any, seed: int | None = None, controller: Controller | None =
     if sensors:
         from evade.sim.sensors import SensorSuite
         suite = SensorSuite(scen.sensors, scen, np.random.default_rng(seed))
-    truth_parts: list[pd.DataFrame] = []
+    truth_parts: list[np.ndarray] = []
     plant_parts: list[pd.DataFrame] = []
     stream_parts: dict[str, list[pd.DataFrame]] = {}
     done = 0
@@ -410,13 +441,12 @@ def simulate(scen: Any, seed: int | None = None, controller: Controller | None =
         ctrl_steps = max(int(round(float(controller.sample_time_s) / dt)), 1)
         n_block = ctrl_steps
     ext: tuple[float, float, bool] | None = None
+    next_report = 0.0
     while done < n_total:
         n = min(n_block, n_total - done)
-        block = sim.advance(n, ext)
-        phase = (-done) % decim
-        tb = truth_from_plant(block, decim, phase)
-        tb["t_sim_"] = block["t_sim"].to_numpy()[phase::decim]
-        truth_parts.append(tb)
+        rows = sim.advance_rows(n, ext)
+        block = plant_frame(rows, sim.clock)
+        truth_parts.append(truth_from_rows(rows, sim.clock, decim, (-done) % decim))
         if keep_plant:
             plant_parts.append(block)
         batch: dict[str, pd.DataFrame] = {}
@@ -429,13 +459,15 @@ def simulate(scen: Any, seed: int | None = None, controller: Controller | None =
             # the controller sees canonical tables (schema.TABLES) as a perfect decoder with a
             # perfect time sync would give them, plus the driver's trigger
             batch = suite.canonical(batch) if suite is not None else {}
-            batch["trigger"] = block.loc[:, ["t_log", "maneuver_trigger"]].rename(columns={"t_log": "t"})
+            batch["trigger"] = pd.DataFrame({"t": rows[:, COL["t_log"]],
+                                             "maneuver_trigger": rows[:, COL["maneuver_trigger"]] > 0.5})
             t_now = float(sim.clock.t_log(sim.t_sim))          # the controller acts now, at the block's end
             steer, accel, active = controller.step(t_now, batch)
             ext = (float(steer), float(accel), bool(active))
-        if progress is not None:
-            progress(sim.t_sim, scen.duration_s)
-    truth = pd.concat(truth_parts, ignore_index=True)
+        if progress is not None and (sim.t_sim >= next_report or done >= n_total):
+            progress(min(sim.t_sim, scen.duration_s), scen.duration_s)
+            next_report = sim.t_sim + 1.0            # at most once per simulated second
+    truth = truth_frame(truth_parts)
     streams = _concat(stream_parts)
     truth = _attach_biases(truth, streams.get("imu_bias"))
     truth = truth.drop(columns=["t_sim_"])
