@@ -390,6 +390,13 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
                     f"{info['size_bytes'] - p['truncated_bytes']} ({p.get('missing_bytes', 0)} bytes missing); its "
                     f"{p['truncated_bytes']} bytes could not be read, about {p.get('lost_messages_estimate', 0)} "
                     "messages lost", key="mcap_truncated")
+    damage = {"bad_chunks": "damaged chunks (CRC, size or compression) skipped with their messages",
+              "bad_records": "malformed records skipped", "bad_cdr": "ROS 2 (cdr) messages that do not decode skipped",
+              "bad_summary": "summary section inconsistent with the file (read by scanning instead)"}
+    for k, what in damage.items():
+        if reader.problems.get(k):
+            v = reader.problems[k]
+            log.warning("formats.mcap", f"{path}: {'' if v is True else f'{v} '}{what}", key=f"mcap_{k}")
     for c in channels:
         if not getattr(c, "supported", True):
             log.info(STAGE, f"channel {c.topic} ({c.message_encoding or 'no encoding'}"

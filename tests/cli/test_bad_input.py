@@ -111,6 +111,39 @@ def test_truncated_mcap_with_nothing_readable(tiny_drive, evade, tmp_path):
         assert re.search(r"offset \d+", line) and re.search(r"ends at byte \d+", line)
 
 
+def _chunks(data: bytes) -> list[tuple[int, int]]:
+    """(offset, length) of every Chunk record (opcode 0x06) before the summary."""
+    import struct
+
+    out, pos = [], 8
+    while pos + 9 <= len(data):
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if op == 0x0F:                   # DataEnd
+            break
+        if op == 0x06:
+            out.append((pos, length))
+        pos += 9 + length
+    return out
+
+
+def test_damaged_chunk_is_skipped_and_reported(chunked_drive, evade, tmp_path):
+    """One flipped byte in the middle of a chunk: that chunk is lost (its CRC fails), the rest is
+    read, exit 0, and the loss is a warning naming the file, not only a counter in the JSON."""
+    data = bytearray(chunked_drive.path.read_bytes())
+    pos, length = _chunks(bytes(data))[3]
+    data[pos + 9 + length // 2] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    r = evade("info", bad)
+    assert r.code == 0, r.err
+    assert [ln for ln in r.err_lines if ln.startswith("[warning] formats.mcap:") and str(bad) in ln
+            and "1 damaged chunks" in ln]
+    d, full = open_drive(bad), open_drive(chunked_drive.path)
+    assert d.info["container"]["bad_chunks"] == 1
+    for name in ("imu", "vehicle", "reference"):
+        assert 0.8 * len(full.tables[name]) < len(d.tables[name]) < len(full.tables[name])
+
+
 def test_truncated_mcap_that_lost_its_dbcs(builders, evade, tmp_path):
     """A logger that attaches at the end and was cut: the DBCs are gone; the error says which
     channel needs one and how to give it, and with --dbc the readable part decodes."""
