@@ -197,7 +197,9 @@ def tune_covariances(ctx: Ctx, drives: tuple[str, ...], stage: str, params: tupl
             for d, fut in futs.items():
                 try:
                     res[d] = fut.result()
-                except Exception as exc:  # noqa: BLE001 - reported, drive excluded
+                except EvadeError as exc:  # reported, drive excluded
+                    res[d] = {"error": str(exc).splitlines()[0]}
+                except Exception as exc:  # noqa: BLE001 - a bug in a stage: reported, drive excluded
                     res[d] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0]}
             return res
 
@@ -221,12 +223,12 @@ def tune_covariances(ctx: Ctx, drives: tuple[str, ...], stage: str, params: tupl
             val = _mean(scores) if all(math.isfinite(x) for x in scores) else float("inf")
             with trace_path.open("a", encoding="utf-8") as fh:
                 fh.write(json.dumps({"values": dict(values), "profile_values": profile_values(plist, values),
-                                     "objective": val, "objective_expr": obj.expr, "drives": good,
+                                     "objective": val, "objective_expr": obj.expr, "drives": list(drives), "used": good,
                                      "per_drive": {d: obj(r) if "error" not in r else None for d, r in res.items()},
                                      "time": time.time()}) + "\n")
             return val
 
-        with _TuneProgress(ctx, max_evals, start_objective) as show:
+        with _TuneProgress(ctx, max_evals, start_objective, plist) as show:
             result = optimise(f, plist, method=method, max_evals=max_evals, seed=seed, callback=show, memo=memo)
         after = per_drive(result.best.values, [d for d in all_drives if d not in bad])
     finally:
@@ -264,6 +266,10 @@ def _fmt(v: Any) -> str:
     return "[" + ", ".join(f"{x:.4g}" for x in v) + "]" if isinstance(v, list) else f"{v:.4g}"
 
 
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
 def _read_trace(path: Path, obj: Objective, plist: Sequence[Any], drives: Sequence[str]) -> dict[tuple, float]:
     """Earlier evaluations of the same objective, parameters and drives (resume)."""
     memo: dict[tuple, float] = {}
@@ -285,8 +291,9 @@ class _TuneProgress:
     """Callback of optimise(): a rich bar (evaluations, last and best objective) on an interactive
     stderr, else one line per evaluation (unless -q)."""
 
-    def __init__(self, ctx: Ctx, total: int, start: float) -> None:
+    def __init__(self, ctx: Ctx, total: int, start: float, plist: Sequence[Any]) -> None:
         self.ctx, self.total, self.start = ctx, total, start
+        self.scale = {p.key for p in plist if p.is_scale}
         self._p = None
 
     def __enter__(self) -> "_TuneProgress":
@@ -302,7 +309,7 @@ class _TuneProgress:
 
     def __call__(self, ev: Any, best: Any) -> None:
         info = (f"last {ev.objective:.5g}  best {best.objective:.5g} (start {self.start:.5g}) "
-                + " ".join(f"{k}={v:.4g}" for k, v in best.values.items()))
+                + " ".join(f"{k}={'x' if k in self.scale else ''}{v:.4g}" for k, v in best.values.items()))
         if self._p is not None:
             self._p.update(self._task, completed=min(ev.index + 1, self.total), info=info)
         elif self.ctx.verbosity >= 0 and not self.ctx.json:
@@ -316,13 +323,13 @@ class _TuneProgress:
 def _report(stage: str, obj: Objective, plist: Sequence[Any], start: Mapping[str, Any], best: Mapping[str, Any],
             result: Any, all_drives: Sequence[str], validation: Sequence[str], bad: Mapping[str, str],
             before: Mapping[str, dict], after: Mapping[str, dict]) -> str:
-    keys = [k for k in obj.keys]
+    keys = [] if obj.expr.strip() in obj.keys else list(obj.keys)   # a lone key is the objective column
     lines = [f"# tune-covariances: stage {stage}", "",
              f"objective: `{obj.expr}` (mean over the tuning drives); {result.method}, "
              f"{result.evaluations} evaluations", "", "| parameter | start | tuned |", "|---|---|---|"]
     lines += [f"| {k} | {_fmt(start[k])} | {_fmt(best[k])} |" for k in best]
-    head = " | ".join(f"{k} before | {k} after" for k in keys)
-    lines += ["", f"| drive | set | objective before | objective after | {head} |",
+    head = "".join(f" {k} before | {k} after |" for k in keys)
+    lines += ["", f"| drive | set | objective before | objective after |{head}",
               "|---|---|---:|---:|" + "---:|" * (2 * len(keys))]
 
     def g(r: Mapping[str, Any], k: str) -> str:
@@ -332,12 +339,12 @@ def _report(stage: str, obj: Objective, plist: Sequence[Any], start: Mapping[str
     for d in all_drives:
         role = "validation" if d in validation else "tuning"
         if d in bad:
-            lines.append(f"| {d} | {role}, excluded | {bad[d]} | |" + " |" * (2 * len(keys)))
+            lines.append(f"| {d} | {role}, excluded | {_cell(bad[d])} | |" + "  |" * (2 * len(keys)))
             continue
         a = after.get(d, {})
-        oa = f"{obj(a):.5g}" if "error" not in a and a else a.get("error", "")
-        cols = " | ".join(f"{g(before[d], k)} | {g(a, k)}" for k in keys)
-        lines.append(f"| {d} | {role} | {obj(before[d]):.5g} | {oa} | {cols} |")
+        oa = f"{obj(a):.5g}" if "error" not in a and a else _cell(a.get("error", ""))
+        cols = "".join(f" {g(before[d], k)} | {g(a, k)} |" for k in keys)
+        lines.append(f"| {d} | {role} | {obj(before[d]):.5g} | {oa} |{cols}")
     if bad:
         lines += ["", "Excluded drives (failed to replay with the start values, or the objective is undefined):"]
         lines += [f"- {d}: {why}" for d, why in bad.items()]

@@ -339,7 +339,7 @@ def consistency_metrics(result: Any, profile: Any) -> dict[str, float | None]:
     if vse is not None and len(vse) and truth is not None and "sigma_v_y" in vse:
         t = vse["t"].to_numpy(float)
         ref = np.interp(t, truth["t"].to_numpy(float), truth["v_y"].to_numpy(float), left=np.nan, right=np.nan)
-        sel = vse["active"].to_numpy(bool) if "active" in vse else np.ones(len(vse), bool)
+        sel = vse["active"].to_numpy(bool).copy() if "active" in vse else np.ones(len(vse), bool)
         if np.isfinite(t0) and np.isfinite(t1):
             sel &= (t >= t0) & (t <= t1)
         out["consistency.vse.nees_vy"] = nees_per_dof((vse["v_y"].to_numpy(float) - ref,),

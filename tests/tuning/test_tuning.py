@@ -63,3 +63,108 @@ def test_overlay_applied_on_a_profile_changes_exactly_its_keys():
     tuned = base.overlay(tomllib.loads(text), "overlay.toml")
     changed = {(s, k) for s in base.data for k in base[s] if base[s][k] != tuned[s][k]}
     assert changed == {("vehicle", "mass_kg"), ("tyre", "mu")}
+
+
+# ------------------------------------------------------------------ list-valued keys, parsing
+from evade.errors import ConfigError  # noqa: E402
+from evade.tuning import check_params, nees_per_dof, nis_per_dof, parse_param, profile_values  # noqa: E402
+
+
+def test_list_key_is_one_scale_factor_on_the_whole_vector():
+    prof = defaults()
+    p = parse_param("nav.sigma_pos_nom_m", prof)
+    assert (p.start, p.lo, p.hi, p.log, p.is_scale) == (1.0, 0.01, 100.0, True, True)
+    assert p.vector == tuple(prof["nav"]["sigma_pos_nom_m"])
+    vals = profile_values([p], {"nav.sigma_pos_nom_m": 3.0})
+    assert vals == {"nav.sigma_pos_nom_m": [3.0 * x for x in prof["nav"]["sigma_pos_nom_m"]]}
+
+
+def test_list_elements_combine_into_one_vector_and_the_overlay_changes_only_that_key():
+    prof = defaults()
+    ps = [parse_param("nav.sigma_pos_nom_m[2]=0.1:10", prof), parse_param("nav.sigma_pos_nom_m[0]", prof),
+          parse_param("nav.sigma_vel_nom_mps", prof)]
+    check_params(ps)
+    assert ps[0].start == prof["nav"]["sigma_pos_nom_m"][2] and not ps[0].is_scale
+    vals = profile_values(ps, {"nav.sigma_pos_nom_m[2]": 4.0, "nav.sigma_pos_nom_m[0]": 0.25, "nav.sigma_vel_nom_mps": 0.1})
+    nom = list(prof["nav"]["sigma_pos_nom_m"])
+    nom[0], nom[2] = 0.25, 4.0
+    assert vals == {"nav.sigma_pos_nom_m": nom, "nav.sigma_vel_nom_mps": 0.1}
+    tuned = prof.overlay(tomllib.loads(overlay_toml(vals, {})), "overlay.toml")
+    changed = {(s, k) for s in prof.data for k in prof[s] if prof[s][k] != tuned[s][k]}
+    assert changed == {("nav", "sigma_pos_nom_m"), ("nav", "sigma_vel_nom_mps")}
+    assert tuned["nav"]["sigma_pos_nom_m"] == nom
+
+
+@pytest.mark.parametrize("spec, message", [
+    ("nav.sigma_pos_lw", "unknown profile key 'nav.sigma_pos_lw' (did you mean 'nav.sigma_pos_lw_m'?)"),
+    ("nosuch.key", "unknown profile key 'nosuch.key'"),
+    ("nav.sigma_pos_lw_m=2:5", "bounds 2:5 do not contain the scale factor 1"),
+    ("nav.sigma_pos_nom_m[0]=0.6:5", "bounds 0.6:5 do not contain the start value 0.5"),
+    ("nav.sigma_pos_nom_m[3]", "has 3 elements, index 3 is out of range"),
+    ("nav.sigma_vel_nom_mps[0]", "is not a list"),
+    ("nav.maneuver_mode", "is not a number"),
+    ("nav.sigma_vel_nom_mps=1:x", "expected KEY=LO:HI"),
+    ("nav.sigma_vel_nom_mps=1:0.01", "empty bounds"),
+    ("sigma", "expected SECTION.KEY"),
+])
+def test_bad_param_specs_are_one_line_config_errors(spec, message):
+    with pytest.raises(ConfigError) as exc:
+        parse_param(spec, defaults())
+    assert message in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_a_list_key_cannot_be_scaled_and_tuned_by_element_at_once():
+    prof = defaults()
+    with pytest.raises(ConfigError, match="also tuned as a whole"):
+        check_params([parse_param("nav.sigma_pos_lw_m", prof), parse_param("nav.sigma_pos_lw_m[1]", prof)])
+    with pytest.raises(ConfigError, match="given twice"):
+        check_params([parse_param("nav.sigma_vel_lw_mps", prof)] * 2)
+
+
+def test_scale_factor_search_recovers_a_vector_10x_off():
+    # objective: log distance of the scaled vector to a target that is the start vector / 10
+    prof = defaults()
+    p = parse_param("nav.sigma_pos_lw_m", prof)
+    target = [x / 10.0 for x in p.vector]
+
+    def f(v):
+        vec = profile_values([p], v)["nav.sigma_pos_lw_m"]
+        return sum((math.log10(a) - math.log10(b)) ** 2 for a, b in zip(vec, target))
+
+    res = optimise(f, [p], max_evals=60)
+    assert res.best.values["nav.sigma_pos_lw_m"] == pytest.approx(0.1, rel=0.02)
+
+
+# ------------------------------------------------------------------ consistency statistics
+def test_nis_per_dof_of_chi_square_samples_is_one_and_ignores_gated_epochs():
+    import numpy as np
+    import pandas as pd
+
+    rng = np.random.default_rng(4)
+    n = 4000
+    dof = rng.choice([6, 7], n)
+    nis = np.array([rng.chisquare(k) for k in dof])
+    innov = np.where(np.arange(7)[None, :] < dof[:, None], 1.0, np.nan)
+    nav = pd.DataFrame({f"innov_{i}": innov[:, i] for i in range(7)})
+    nav["nis"] = nis
+    nav["gnss_update"] = True
+    nav["gated"] = False
+    nav["mode"] = np.where(np.arange(n) < n // 2, "nominal", "lwm")
+    nav.loc[5, ["nis", "gated"]] = [1e6, True]  # a rejected outlier does not count
+    assert nis_per_dof(nav) == pytest.approx(1.0, abs=0.03)
+    # scaled innovations (noise understated 2x in std) show up as NIS 4x in one mode only
+    nav.loc[nav["mode"] == "lwm", "nis"] *= 4.0
+    assert nis_per_dof(nav, "nominal") == pytest.approx(1.0, abs=0.04)
+    assert nis_per_dof(nav, "lwm") == pytest.approx(4.0, rel=0.04)
+
+
+def test_nees_per_dof_of_gaussian_errors_with_their_sigma_is_one():
+    import numpy as np
+
+    rng = np.random.default_rng(5)
+    sig = rng.uniform(0.1, 2.0, (5000, 2))
+    err = rng.normal(0.0, 1.0, sig.shape) * sig
+    sel = np.ones(len(sig), bool)
+    assert nees_per_dof((err[:, 0], err[:, 1]), (sig[:, 0], sig[:, 1]), sel) == pytest.approx(1.0, abs=0.04)
+    # the same errors with sigma stated 3x too small: NEES 9
+    assert nees_per_dof((err[:, 0], err[:, 1]), (sig[:, 0] / 3, sig[:, 1] / 3), sel) == pytest.approx(9.0, rel=0.04)
