@@ -152,10 +152,12 @@ def test_chi_square_gate_rejects_and_counts_a_20_m_outlier(delayed_drive):
     ok = nav["mode"] != "init"
     # the rejected position leaves the solution as good as without the outlier (velocity still used)
     assert np.nanmax(np.hypot(dn - dn0, de - de0)[ok]) < 0.05
-    # without the gate the outlier would have pulled the solution by decimetres
+    # without the gate (probability 1) the outlier pulls the solution by decimetres (0.32 m measured)
     log2 = RunLog()
-    nav2 = run_nav(bad_tables, prof.with_set(["nav.gate_probability=0.999999999999"]), log2)
-    assert log2.counters["nav.gnss_rejected_pos"] == 1   # 20 m at sigma 0.5 m is beyond any sane gate
+    nav2 = run_nav(bad_tables, prof.with_set(["nav.gate_probability=1.0"]), log2)
+    assert log2.counters["nav.gnss_rejected_pos"] == 0 and not nav2["gated"].any()
+    dn2, de2 = horizontal_error(nav2, truth)
+    assert np.nanmax(np.hypot(dn2 - dn0, de2 - de0)[ok]) > 0.2
 
 
 def test_nees_against_truth_in_chi_square_band(trajectory_cls, drive_factory):
