@@ -73,7 +73,7 @@ def validate(threshold_fy: float | None = None) -> None:
         "yaw_rate_cg": tr["yaw_rate"] + rng.normal(0, 1e-3, n),
         "v_cg": np.hypot(tr["v_x"], tr["v_y"]) + rng.normal(0, 0.01, n),
         "vel_n_cg": tr["vel_n"], "vel_e_cg": tr["vel_e"], "yaw": tr["yaw"], "mode": "nominal"})
-    navs = {"ideal CG inputs": ideal}
+    navs = {"ideal CG inputs": ideal}      # truth at CG: includes the angular-acceleration term
     try:
         from evade.nav import run_nav
         navs["evade.nav.run_nav"] = run_nav(can, prof, RunLog())
@@ -84,6 +84,9 @@ def validate(threshold_fy: float | None = None) -> None:
     print(f"validation on sine_manual_1g (max |a_y| {tr['a_y'].abs().max():.2f} m/s^2), window "
           f"{t_on - tr['t'].iloc[0]:.1f}-{t_off - tr['t'].iloc[0]:.1f} s, c_Fy,thld = {thr:g}")
     for label, nav in navs.items():
+        ideal_inputs = label.startswith("ideal")
+        over = {"vse": {"accel_without_angular_acceleration": not ideal_inputs}}
+        prof, dist = prof.overlay(over, "inputs"), dist.overlay(over, "inputs")
         corr = vse.correvit_at_cg(can["correvit"], nav, prof)
         win = ((nav["t"] >= t_on) & (nav["t"] <= t_off)).to_numpy()
         res = {}

@@ -52,7 +52,8 @@ REASONS = ("", "low speed", "wheel speed dropout", "wheel speed implausible", "r
 INFO_REASONS = (R_LOW_SPEED, R_NO_VEHICLE)     # normal operation: logged as info, not as warnings
 
 # indices into the packed parameter vector (see pack_parameters)
-P_M, P_JZ, P_LF, P_LR, P_TWF, P_TWR, P_HCG, P_G, P_MU, P_FLOOR, P_TRAVEL = range(11)
+(P_M, P_JZ, P_LF, P_LR, P_TWF, P_TWR, P_HCG, P_G, P_MU, P_FLOOR, P_TRAVEL,
+ P_TAN_AX, P_TAN_AY) = range(13)
 
 
 # --------------------------------------------------------------------------------------------
@@ -173,8 +174,10 @@ def model_eval(x, u, par, tp, jac, fdot, hval, dfz, dhz, alpha, lam, ws):
     fdot[0], fdot[1], fdot[2] = d[0], d[1], d[2]
     fdot[3] = 0.0                                                            # (4.16)
     fdot[4] = 0.0                                                            # (4.17)
-    hval[0] = f_xb / m                                                       # (4.23)
-    hval[1] = f_yb / m                                                       # (4.24)
+    # (4.23)-(4.24); plus, when the CG accelerations were transferred by (4.1) without the
+    # angular-acceleration term, the missing -(psi'' e_z x r_IMU,CG) with psi'' = f_3
+    hval[0] = f_xb / m + par[P_TAN_AX] * d[2]                                # (4.23)
+    hval[1] = f_yb / m + par[P_TAN_AY] * d[2]                                # (4.24)
     hval[2] = r                                                              # (4.25)
     hval[3] = math.sqrt(v_x * v_x + v_y * v_y)                               # (4.26)
     hval[4] = x[3]                                                           # (4.27)
@@ -206,8 +209,8 @@ def model_eval(x, u, par, tp, jac, fdot, hval, dfz, dhz, alpha, lam, ws):
             dfz[1, DEL] += gby_d / m
             dfz[2, DEL] += (lx * gby_d - ly * gbx_d) / jz
     for j in range(NZ):
-        dhz[0, j] = dfz[0, j]
-        dhz[1, j] = dfz[1, j]
+        dhz[0, j] = dfz[0, j] + par[P_TAN_AX] * dfz[2, j]
+        dhz[1, j] = dfz[1, j] + par[P_TAN_AY] * dfz[2, j]
     # kinematic terms of (4.6)-(4.7)
     dfz[0, VY] += r
     dfz[0, YR] += v_y
@@ -597,9 +600,17 @@ def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, t
 def pack_parameters(profile) -> tuple[np.ndarray, np.ndarray]:
     """(par, tp): vehicle/tyre parameters for the compiled model (Table B.1, [tyre], [vse])."""
     v, t = profile["vehicle"], profile["tyre"]
+    tan_ax = tan_ay = 0.0
+    if profile["vse"]["accel_without_angular_acceleration"]:
+        # lever arm IMU -> CG in the vehicle frame (FLU); the acceleration at the IMU differs from
+        # CG by -(psi'' e_z x r) = psi'' (r_y, -r_x) beyond the centripetal part (4.1) moves
+        r_b = np.asarray(profile["mounting"]["r_imu_cg_b_m"], float)
+        r_x, r_y = r_b[0], -r_b[1]
+        tan_ax, tan_ay = r_y, -r_x
     par = np.array([v["mass_kg"], v["yaw_inertia_kgm2"], v["l_f_m"], v["l_r_m"], v["track_front_m"],
                     v["track_rear_m"], v["h_cg_m"], v["gravity_mps2"], t["mu"], t["ellipse_floor"],
-                    1.0 if profile["vse"]["wheel_speed_along_travel"] else 0.0], dtype=np.float64)
+                    1.0 if profile["vse"]["wheel_speed_along_travel"] else 0.0, tan_ax, tan_ay],
+                   dtype=np.float64)
     return par, tyre_params(profile).as_array()
 
 

@@ -33,7 +33,10 @@ def wheel_speeds_for_slip(x, delta, lam_cmd, profile):
 
 
 def simulate_truth(profile, duration_s, steer_fn, slip_fn, v0, dt=0.002, out_dt=0.01):
-    """-> DataFrame t, v_x, v_y, yaw_rate, a_x, a_y, steer_angle, wheel_speed_* at out_dt."""
+    """-> DataFrame t, v_x, v_y, yaw_rate, a_x, a_y, steer_angle, wheel_speed_* at out_dt.
+
+    a_x, a_y are the true kinematic accelerations at CG: (4.23)-(4.24) as printed."""
+    profile = profile.overlay({"vse": {"accel_without_angular_acceleration": False}}, "truth at CG")
     n_sub = int(round(out_dt / dt))
     x = np.array([v0, 0.0, 0.0, 1.0, 1.0])
     a = np.zeros(2)

@@ -22,6 +22,11 @@ def _inputs(truth):
     return {"vehicle": veh}, nav
 
 
+def _prof(**vse_keys):
+    """Defaults for inputs that are the truth at CG (they include the angular-acceleration term)."""
+    return defaults().overlay({"vse": {"accel_without_angular_acceleration": False, **vse_keys}}, "test")
+
+
 def _rmse(a, b):
     return float(np.sqrt(np.nanmean((np.asarray(a) - np.asarray(b)) ** 2)))
 
@@ -30,7 +35,7 @@ def test_tracks_noise_free_truth(sine_truth):
     tables, nav = _inputs(sine_truth)
     log = RunLog()
     calls = []
-    out = vse.run_vse(tables, nav, defaults(), log, progress=lambda i, n, stage: calls.append((i, n, stage)))
+    out = vse.run_vse(tables, nav, _prof(), log, progress=lambda i, n, stage: calls.append((i, n, stage)))
     assert calls[0] == (0, len(nav), "vse") and calls[-1] == (len(nav), len(nav), "vse")
     assert out["active"].all() and not log.warnings()
     assert list(out.columns[:6]) == ["t", "v_x", "v_y", "yaw_rate", "theta_fx", "theta_fy"]
@@ -45,7 +50,7 @@ def test_tracks_noise_free_truth(sine_truth):
 
 def test_theta_fx_observable_only_with_longitudinal_excitation(sine_truth):
     tables, nav = _inputs(sine_truth)
-    out = vse.run_vse(tables, nav, defaults(), RunLog())
+    out = vse.run_vse(tables, nav, _prof(), RunLog())
     t = out["t"] - 100.0
     slip = (t > 3.1) & (t < 4.4) | (t > 5.1) & (t < 5.9) | (t > 7.1) & (t < 7.9)
     calm = (t > 1.2) & (t < 2.9) | (t > 8.2)
@@ -56,7 +61,7 @@ def test_theta_fx_observable_only_with_longitudinal_excitation(sine_truth):
 
 def test_non_adaptive_freezes_theta(sine_truth):
     tables, nav = _inputs(sine_truth)
-    prof = defaults().overlay({"vse": {"adaptive": False}}, "test")
+    prof = _prof(adaptive=False)
     out = vse.run_vse(tables, nav, prof, RunLog())
     assert not out["obs_fx"].any() and not out["obs_fy"].any()
     np.testing.assert_allclose(out["theta_fx"], 1.0, atol=1e-6)
@@ -73,7 +78,7 @@ def test_bad_input_pauses_and_reinitialises(sine_truth):
     nav.loc[(t > 6.0) & (t < 6.5), "v_cg"] = 1.0                       # "standing" (speed gate)
     nav.loc[(t > 8.0) & (t < 8.3), ["vel_n_cg"]] *= -1.0               # reverse driving
     log = RunLog()
-    out = vse.run_vse({"vehicle": veh}, nav, defaults(), log)
+    out = vse.run_vse({"vehicle": veh}, nav, _prof(), log)
     reasons = out["inactive_reason"]
     assert set(reasons[(t > 2.06) & (t < 2.44)]) == {"wheel speed dropout"}
     assert set(reasons[(t > 4.01) & (t < 4.19)]) == {"steering angle out of range"}

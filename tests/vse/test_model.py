@@ -9,7 +9,8 @@ import pytest
 from evade import vse
 from evade.profile import defaults
 
-PROF = defaults()
+PROF = defaults()       # accel_without_angular_acceleration = true: h_1, h_2 include -psi'' x r
+PROF_CG = PROF.overlay({"vse": {"accel_without_angular_acceleration": False}}, "test")   # (4.23)-(4.24)
 
 # (x, u) operating points: x = [v_x, v_y, psi', theta_Fx, theta_Fy], u = [delta, v^w x4, a_x, a_y]
 LINEAR = [
@@ -26,7 +27,7 @@ def _stack(m):
     return np.vstack([np.hstack([m["A"], m["B"]]), np.hstack([m["H"], m["D"]])])
 
 
-def _fd_jacobian(x, u):
+def _fd_jacobian(x, u, prof=PROF):
     z = np.concatenate([x, u]).astype(float)
     cols = []
     for j in range(z.size):
@@ -34,16 +35,27 @@ def _fd_jacobian(x, u):
         zp, zm = z.copy(), z.copy()
         zp[j] += h
         zm[j] -= h
-        a, b = vse.estimator_model(zp[:5], zp[5:], PROF), vse.estimator_model(zm[:5], zm[5:], PROF)
+        a, b = vse.estimator_model(zp[:5], zp[5:], prof), vse.estimator_model(zm[:5], zm[5:], prof)
         cols.append((np.concatenate([a["f"], a["h"]]) - np.concatenate([b["f"], b["h"]])) / (2 * h))
     return np.array(cols).T
 
 
+@pytest.mark.parametrize("prof", [PROF, PROF_CG], ids=["h_with_tangential", "h_as_printed"])
 @pytest.mark.parametrize("x,u", LINEAR + SATURATED)
-def test_jacobians_match_finite_differences(x, u):
-    m = vse.estimator_model(x, u, PROF)
-    jac, fd = _stack(m), _fd_jacobian(x, u)
+def test_jacobians_match_finite_differences(x, u, prof):
+    m = vse.estimator_model(x, u, prof)
+    jac, fd = _stack(m), _fd_jacobian(x, u, prof)
     np.testing.assert_allclose(jac, fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
+
+
+def test_measurement_model_adds_the_missing_tangential_acceleration():
+    """h_2(with) - h_2(as printed) = -r_x psi'' with psi'' = f_3 (IMU behind CG, r_x = 1.44 m)."""
+    x, u = SATURATED[0]
+    with_t, as_printed = vse.estimator_model(x, u, PROF), vse.estimator_model(x, u, PROF_CG)
+    r = PROF["mounting"]["r_imu_cg_b_m"]
+    assert with_t["h"][1] - as_printed["h"][1] == pytest.approx(-r[0] * as_printed["f"][2])
+    assert with_t["h"][0] - as_printed["h"][0] == pytest.approx(-r[1] * as_printed["f"][2])
+    np.testing.assert_array_equal(with_t["f"], as_printed["f"])
 
 
 def test_operating_points_cover_both_tyre_regions():
@@ -59,13 +71,13 @@ def test_operating_points_cover_both_tyre_regions():
 def test_adaptation_states_scale_the_forces(slip_wheel_speeds):
     x = [20.0, 0.3, 0.3, 1.0, 1.0]
     u = [0.1, *slip_wheel_speeds(x, 0.1, [0.0] * 4, PROF), 0.0, 6.0]     # lambda = 0: F_x = 0
-    m1 = vse.estimator_model(x, u, PROF)
-    m2 = vse.estimator_model([*x[:3], 1.0, 0.5], u, PROF)
+    m1 = vse.estimator_model(x, u, PROF_CG)
+    m2 = vse.estimator_model([*x[:3], 1.0, 0.5], u, PROF_CG)
     assert abs(m1["h"][1]) > 3.0
     assert m2["h"][1] == pytest.approx(0.5 * m1["h"][1], rel=1e-12)      # (4.14), (4.24)
     u2 = [0.1, *slip_wheel_speeds(x, 0.1, [0.05] * 4, PROF), 0.0, 6.0]
-    m3 = vse.estimator_model(x, u2, PROF)
-    m4 = vse.estimator_model([*x[:3], 0.5, 1.0], u2, PROF)
+    m3 = vse.estimator_model(x, u2, PROF_CG)
+    m4 = vse.estimator_model([*x[:3], 0.5, 1.0], u2, PROF_CG)
     # theta_Fx scales the longitudinal forces (4.9): the part of a_x they make halves
     fy_part = m1["h"][0]
     assert m4["h"][0] - fy_part * 1.0 == pytest.approx(0.5 * (m3["h"][0] - fy_part), rel=0.05)

@@ -42,6 +42,11 @@ def drive(repo_root):
     return {"vehicle": can["vehicle"]}, nav, corr, tr, window
 
 
+def _prof(**vse_keys):
+    """Defaults for navigation inputs that are the truth at CG (angular-acceleration term included)."""
+    return defaults().overlay({"vse": {"accel_without_angular_acceleration": False, **vse_keys}}, "test")
+
+
 def _distorted(profile):
     t = profile["tyre"]
     return profile.overlay({"tyre": {"mu": 2 * t["mu"],
@@ -64,7 +69,7 @@ def test_manoeuvre_reaches_the_handling_limits(drive):
 
 def test_nominal_tracks_correvit(drive):
     tables, nav, corr, _, window = drive
-    out = vse.run_vse(tables, nav, defaults(), RunLog())
+    out = vse.run_vse(tables, nav, _prof(), RunLog())
     sel = window & out["active"]
     assert sel.sum() > 0.99 * window.sum()
     assert _rmse(out["v_x"], corr["v_x"], sel) <= 0.10
@@ -77,7 +82,7 @@ def test_adaptation_compensates_distorted_tyres(drive):
     """mu x2, cornering stiffness x1.5 (ch. 4.7.3): the adaptive filter's v_y error is at least
     halved against the non-adaptive one and theta_Fy settles near 1/1.5 .. 1/2."""
     tables, nav, corr, _, window = drive
-    dist = _distorted(defaults())
+    dist = _distorted(_prof())
     # condition-number threshold for theta_Fy tuned for this implementation's O_LTI (Table D.2: 150)
     tuned = {"cond_threshold_fy": 300.0}
     fixed = vse.run_vse(tables, nav, dist.overlay({"vse": {**tuned, "adaptive": False}}, "t"), RunLog())
