@@ -138,6 +138,22 @@ def test_brake_dead_time_is_0_2_s_first_then_0_1_s() -> None:
     p = blk.brake_pressure.to_numpy()
     second = t[np.argmax(p > p_before + 0.05e5)]
     assert 0.09 <= second <= 0.13
+    # deceleration response once the pressure is built: the 0.1 s delay + T_ax ~ 0.15 s of (2.35),
+    # well damped (the PI design of Fig. 2.11 maximises damping)
+    a = blk.a_x.to_numpy()
+    t63 = t[np.argmax(a <= a[0] + (-4.0 - a[0]) * (1 - math.exp(-1)))]
+    assert 0.15 <= t63 <= 0.3
+    assert a.min() > -4.0 * 1.15
+
+
+def test_ackermann_geometry() -> None:
+    from evade.sim.plant import ackermann_angles
+    l, tw, delta = 2.71, 1.55, 0.2
+    left, right = ackermann_angles(delta, 1.0, l, tw)
+    radius = l / math.tan(delta)                               # turn radius of the axle centre
+    assert math.tan(left) == pytest.approx(l / (radius - tw / 2))
+    assert math.tan(right) == pytest.approx(l / (radius + tw / 2))
+    assert ackermann_angles(delta, 0.0, l, tw) == (delta, delta)
 
 
 def test_specific_force_and_rates_are_consistent_with_the_motion() -> None:
