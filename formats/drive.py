@@ -207,6 +207,18 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
              if c.topic.startswith("/can/") and c.message_encoding == "socketcan"}
     dbcs = _load_dbcs(reader, buses, dict(dbc_overrides or {}), log)
     mapped_buses = {spec["bus"] for spec in profile["signals"].values()}
+    if buses:  # a bus the profile maps but the drive lacks: legitimate (no test rig), or a typo
+        import difflib
+
+        for bus in sorted(mapped_buses - buses - set(dbc_overrides or {})):
+            names = sorted(n for n, spec in profile["signals"].items() if spec["bus"] == bus)
+            close = difflib.get_close_matches(bus, sorted(buses), n=1, cutoff=0.6)
+            msg = (f"signals.{names[0]}{f' (+{len(names) - 1} more)' if len(names) > 1 else ''}: bus '{bus}' is not "
+                   f"in the drive (CAN channels: {', '.join('/can/' + b for b in sorted(buses))})")
+            if close:
+                log.warning(STAGE, f"{msg}; did you mean bus = '{close[0]}'?", key="signal_bus_absent")
+            else:
+                log.info(STAGE, msg, key="signal_bus_absent")
     for bus in sorted(buses):
         if bus not in dbcs:
             if bus in mapped_buses:

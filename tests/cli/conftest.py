@@ -248,14 +248,15 @@ def write_tiny_drive(path: str | Path, *, duration_s: float = 3.0, seed: int = 0
                      extra_channels: tuple[tuple[str, str], ...] = (), unknown_can_frames: bool = True,
                      chunk_size: int = 4 * 2**20, attachments_last: bool = False,
                      frame_spacing_s: float = 0.25e-3, pps_jitter_s: float = 0.0,
-                     pps_late: tuple[int, float] | None = None) -> TinyDrive:
+                     pps_late: tuple[int, float] | None = None, can_buses: tuple[str, ...] = BUSES) -> TinyDrive:
     """Write the tiny drive to ``path`` and return what was written (see the module docstring).
 
     ``dbc_attachments`` (bus -> DBC text) replaces the sample DBCs attached as <bus>.dbc;
     ``extra_channels`` adds (topic, message_encoding) channels with a few opaque messages;
     ``frame_spacing_s`` is the gap between the CAN messages of one cycle (0.25 ms: an 8-byte frame
     at 500 kbit/s; 0: all messages of a cycle in one socketcan payload); ``pps_jitter_s`` (1 sigma)
-    and ``pps_late`` ((edge index, delay)) disturb the logger's stamps of the pulse edges. Messages
+    and ``pps_late`` ((edge index, delay)) disturb the logger's stamps of the pulse edges;
+    ``can_buses``: the buses recorded. Messages
     are written in log-time order, as a logger writes them (``chunk_size``: of the MCAP chunks),
     after the attachments (DBCs, profile) and the metadata, or before them (``attachments_last``)."""
     path = Path(path)
@@ -306,6 +307,8 @@ def write_tiny_drive(path: str | Path, *, duration_s: float = 3.0, seed: int = 0
             # k-th message of a bus arrives k * frame_spacing_s after the cycle start
             offsets = {}
             for bus, msgs in phys.items():
+                if bus not in can_buses:
+                    continue
                 db = can_fmt.load_dbc(dbc_text(bus), name=f"{bus}.dbc")
                 parts_f = []
                 for k, (m, sig) in enumerate(msgs.items()):
@@ -323,7 +326,10 @@ def write_tiny_drive(path: str | Path, *, duration_s: float = 3.0, seed: int = 0
             # a canonical table is on the time base of its first message (imu: IMU_Accel, ...)
             for table, first in (("vehicle", "Bremse_3"), ("imu", "IMU_Accel"), ("commands", "Testrig_Cmd"),
                                  ("correvit", "Correvit")):
-                tables[table]["t"] = t + offsets[first]
+                if first in offsets:
+                    tables[table]["t"] = t + offsets[first]
+                else:
+                    del tables[table]
             out.extra["can_phys"] = phys
             out.extra["can_offsets"] = offsets
         if "ncom" in parts:

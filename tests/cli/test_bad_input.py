@@ -352,3 +352,23 @@ def test_parquet_keeps_a_boolean_utc_field(tmp_path):
     df = pd.DataFrame({"towMS": [1.0, 2.0], "utc": [True, False]})
     write_table(df, tmp_path / "tp.parquet", table="ubx")
     assert read_table(tmp_path / "tp.parquet")["utc"].tolist() == [True, False]
+
+
+def test_profile_bus_misspelled(builders, evade, tmp_path):
+    """A [signals] bus the drive does not have: a warning with the close match (a typo), the
+    tables of the other buses decode; a bus that is simply absent (no test rig) is only info."""
+    d = builders.write_tiny_drive(tmp_path / "bus.mcap", unknown_can_frames=False, profile_text=(
+        '[signals.imu_f_x]\nbus = "imu_"\n'))
+    r = evade("info", d.path)
+    assert r.code == 0, r.err
+    assert r.err_lines == ["[warning] formats.drive: signals.imu_f_x: bus 'imu_' is not in the drive (CAN channels: "
+                           "/can/imu, /can/testrig, /can/vehicle); did you mean bus = 'imu'?"]
+    doc = json.loads(evade("--json", "info", d.path).out)
+    assert "f_x" not in [c for c in open_drive(d.path).tables["imu"].columns]
+    assert doc["tables"]["vehicle"]["rows"] == 300
+    # no test rig on this drive: commands and correvit are absent, and that is no warning
+    d = builders.write_tiny_drive(tmp_path / "norig.mcap", unknown_can_frames=False, can_buses=("vehicle", "imu"),
+                                  dbc_attachments={b: builders.dbc_text(b) for b in ("vehicle", "imu")})
+    r = evade("-v", "info", d.path)
+    assert r.code == 0 and not [ln for ln in r.err_lines if ln.startswith("[warning]")], r.err
+    assert [ln for ln in r.err_lines if "bus 'testrig' is not in the drive" in ln]
