@@ -131,7 +131,7 @@ class TruthChainController:
                 k = self.sample_time_s / (self.theta_time_constant_s + self.sample_time_s)
                 self.theta_fy += k * (th - self.theta_fy)
         est = Estimates(float(last["t"]), float(last["x_m"]), float(last["y_m"]), float(last["yaw_m"]),
-                        v_x, v_y, yaw_rate, self.steer_angle, self.theta_fy, a_x)
+                        v_x, v_y, yaw_rate, self.steer_angle, self.theta_fy, a_x, a_y)
         if not self.chain.active and not self.chain.finished:
             self.chain.start(est)
         row = self.chain.step(est)
@@ -225,7 +225,7 @@ class NavChainController(TruthChainController):
                 k = self.sample_time_s / (self.theta_time_constant_s + self.sample_time_s)
                 self.theta_fy += k * (th - self.theta_fy)
         est = Estimates(pose[0], float(x_m[1]), float(y_m[1]), float(yaw_m[1]), v_x, v_y, yaw_rate,
-                        self.steer_angle, self.theta_fy, a_x)
+                        self.steer_angle, self.theta_fy, a_x, a_y)
         if not self.chain.active and not self.chain.finished:
             self.chain.start(est)
         row = self.chain.step(est)
@@ -257,7 +257,23 @@ def run(scenario: Any, controller: str | Any, seed: int = 0, profile=None, backe
     from evade.sim import simulate
     ctl = make_controller(controller, scenario, seed, profile, backend) if isinstance(controller, str) else controller
     out = simulate(scenario, seed=seed, controller=ctl)
-    return out, ctl.table()
+    table = ctl.table()
+    if len(table):
+        table["dy_true"] = true_displacement(out.truth, table["t"].to_numpy(float), ctl.chain, ctl.profile)
+    return out, table
+
+
+def true_displacement(truth: pd.DataFrame, t: np.ndarray, chain: ControlChain, profile) -> np.ndarray:
+    """dy of the simulator's true CG pose in the same m-frame (origin at t[0]) at the times t."""
+    from evade.nav import truth_m_frame
+    tm = truth_m_frame(truth, float(t[0]), profile)
+    ok = np.isfinite(tm["x_m"].to_numpy(float))
+    tt = tm["t"].to_numpy(float)[ok]
+    xs = np.interp(t, tt, tm["x_m"].to_numpy(float)[ok])
+    ys = np.interp(t, tt, tm["y_m"].to_numpy(float)[ok])
+    ps = np.interp(t, tt, np.unwrap(tm["yaw_m"].to_numpy(float)[ok]))
+    return np.array([plan(chain.path, xs[i], ys[i], ps[i], 1.0, chain.ctrl.sample_time_s, 1, *chain.newton).dy
+                     for i in range(t.size)])
 
 
 def closed_loop_metrics(out, control: pd.DataFrame, profile, speed_reference: bool = False) -> dict[str, float]:
@@ -284,7 +300,7 @@ def closed_loop_metrics(out, control: pd.DataFrame, profile, speed_reference: bo
         "a_h_peak_mps2": float(np.hypot(tw["a_x"], tw["a_y"]).max()),
         "alpha_front_max_rad": float(alpha_f.max()), "alpha_rear_max_rad": float(alpha_r.max()),
         "alpha_limit_rad": float(profile["tyre"]["alpha_max_rad"]),
-        "qp_failures": int(control["failed"].sum()), "solve_ms_median": float(control["solve_ms"].median()),
+        "qp_failures": int((control["status"] != "solved").sum()), "solve_ms_median": float(control["solve_ms"].median()),
         "step_ms_median": float(control["step_ms"].median()), "step_ms_p99": float(control["step_ms"].quantile(0.99)),
         "dy_est_max_m": float(control["dy"].abs().max()),
     }

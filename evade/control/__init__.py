@@ -74,6 +74,25 @@ def _interp(t_grid, t, values):
     return np.interp(t_grid, t, values, left=np.nan, right=np.nan)
 
 
+def reference_displacement(reference: pd.DataFrame, t0: float, t: np.ndarray, chain, profile) -> np.ndarray:
+    """dy of the OxTS reference position (same m-frame transformation as nav, (5.60)-(5.63)) at t."""
+    from evade.control.path import plan
+    from evade.nav import reference_m_frame
+    rm = reference_m_frame(reference, t0, profile)
+    ok = np.isfinite(rm["x_m"].to_numpy(float))
+    if ok.sum() < 2:
+        return np.full(t.size, np.nan)
+    tr = rm["t"].to_numpy(float)[ok]
+    xs = np.interp(t, tr, rm["x_m"].to_numpy(float)[ok], left=np.nan, right=np.nan)
+    ys = np.interp(t, tr, rm["y_m"].to_numpy(float)[ok], left=np.nan, right=np.nan)
+    ps = np.interp(t, tr, np.unwrap(rm["yaw_m"].to_numpy(float)[ok]), left=np.nan, right=np.nan)
+    out = np.full(t.size, np.nan)
+    for i in range(t.size):
+        if np.isfinite(xs[i]) and np.isfinite(ps[i]):
+            out[i] = plan(chain.path, xs[i], ys[i], ps[i], 1.0, chain.ctrl.sample_time_s, 1, *chain.newton).dy
+    return out
+
+
 def run_open_loop(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, vse: pd.DataFrame, profile,
                   log: RunLog, progress: Callable[[float], None] | None = None,
                   controller: str | None = None, backend: str | None = None) -> pd.DataFrame:
@@ -111,6 +130,7 @@ def run_open_loop(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, vse: pd.Da
         "y_m": _interp(grid, tn, nav["y_m"].to_numpy(float)),
         "yaw_m": _interp(grid, tn, yaw_u),
         "a_x": (_interp(grid, tn, nav["a_x_cg"].to_numpy(float)) if "a_x_cg" in nav else np.zeros(grid.size)),
+        "a_y": (_interp(grid, tn, nav["a_y_cg"].to_numpy(float)) if "a_y_cg" in nav else np.full(grid.size, np.nan)),
     }
     tv = vse["t"].to_numpy(float)
     for c in ("v_x", "v_y", "yaw_rate"):
@@ -123,7 +143,8 @@ def run_open_loop(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, vse: pd.Da
     n_skipped = 0
     for k, t in enumerate(grid):
         vals = {c: float(v[k]) for c, v in cols.items()}
-        if not all(math.isfinite(vals[c]) for c in ("x_m", "y_m", "yaw_m", "v_x", "v_y", "yaw_rate", "steer_angle")):
+        if not all(math.isfinite(vals[c]) for c in ("x_m", "y_m", "yaw_m", "v_x", "v_y", "yaw_rate", "steer_angle",
+                                                    "a_x")):
             n_skipped += 1
             continue
         est = Estimates(float(t), **vals)
@@ -150,6 +171,9 @@ def run_open_loop(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, vse: pd.Da
                 rec = np.full(len(df), np.nan)
                 rec[valid] = commands[c].to_numpy(float)[idx[valid]]
                 df["recorded_" + c] = rec
+    ref = tables.get("reference")
+    if len(df) and ref is not None and len(ref) and {"lat", "lon", "heading"} <= set(ref.columns):
+        df["dy_ref"] = reference_displacement(ref, t0, df["t"].to_numpy(float), chain, profile)
     if progress is not None:
         progress(1.0)
     if chain.n_failures:

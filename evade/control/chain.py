@@ -37,6 +37,7 @@ class Estimates:
     steer_angle: float      # measured wheel steering angle (CAN)
     theta_fy: float = 1.0   # VSE adaptation state (4.x)
     a_x: float = 0.0        # longitudinal acceleration at CG (for 5.45)
+    a_y: float = math.nan   # lateral acceleration at CG (logged only)
 
 
 class ControlChain:
@@ -121,7 +122,8 @@ class ControlChain:
         t_rel = est.t - self.t0
         row = {"t": est.t, "dy": pl.dy, "dpsi": pl.dpsi, "dy_est": xd[1], "dpsi_est": xd[0], "d_dy": xd[2],
                "kappa": float(pl.kappa[0]), "x_bar": pl.x_bar, "newton_iterations": pl.newton_iterations,
-               "v_cg": v_cg, "theta_fy": est.theta_fy}
+               "v_cg": v_cg, "theta_fy": est.theta_fy, "x_m": est.x_m, "y_m": est.y_m, "yaw_m": est.yaw_m,
+               "v_x": est.v_x, "v_y": est.v_y, "yaw_rate": est.yaw_rate}
         if self.kind == "lateral":
             x = np.array([est.v_x, est.v_y, est.yaw_rate, est.steer_angle, xd[0], xd[1], xd[2]])
             cs = self.ctrl.step(x, float(self.u_prev[0]), pl.kappa, est.theta_fy)
@@ -160,7 +162,12 @@ class ControlChain:
             active_steer_rate=sol.active["rate_0"], active_steer_limit=sol.active["limit_0"],
             active_accel_rate=sol.active.get("rate_1", False), active_accel_limit=sol.active.get("limit_1", False),
             active_alpha_front=sol.active["alpha_front"], active_alpha_rear=sol.active["alpha_rear"],
-            status=sol.result.status, failed=sol.failed, iterations=sol.result.iterations,
+            slip_violation=max(0.0, float(cs.alpha[0] - cs.alpha_max[0]), float(cs.alpha_min[0] - cs.alpha[0]),
+                               float(cs.alpha[1] - cs.alpha_max[1]), float(cs.alpha_min[1] - cs.alpha[1])),
+            a_x=est.a_x, a_y=est.a_y, a_hor=math.hypot(est.a_x, est.a_y),
+            # status: "solved" or "failed:<backend status>"; solver_status: the backend's own word
+            status="failed:" + sol.result.status if sol.failed else "solved", solver_status=sol.result.status,
+            failed=sol.failed, iterations=sol.result.iterations,
             solve_ms=sol.result.solve_ms, step_ms=cs.step_ms,
         )
         self.last_row = row

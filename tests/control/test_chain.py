@@ -80,7 +80,7 @@ def test_double_lane_change_on_the_model_plant(model_loop):
     rows, log = model_loop(prof, chain, 15.5, 8.0)
     dy = np.array([r["dy"] for r in rows])
     assert np.abs(dy).max() < 0.15
-    assert all(r["status"] == "optimal" for r in rows)
+    assert all(r["status"] == "solved" and r["solver_status"] == "optimal" for r in rows)
     assert max(abs(r["alpha_front"]) for r in rows) < P_ALPHA
     assert rows[-1]["x_bar"] > 60
 
@@ -104,7 +104,8 @@ def test_open_loop_replay_reproduces_the_recorded_commands(model_loop):
     out = run_open_loop({"vehicle": vehicle, "commands": commands}, nav, vse, prof, runlog)
     for col in ("t", "dy", "dpsi", "steer_angle_ref", "accel_ref", "v_ref", "v_cg", "slack_front", "slack_rear",
                 "alpha_front", "alpha_pred_front", "alpha_min_front", "alpha_max_rear", "status", "iterations",
-                "solve_ms", "d_dy", "kappa", "recorded_steer_angle_ref", "active_steer_rate"):
+                "solve_ms", "d_dy", "kappa", "recorded_steer_angle_ref", "active_steer_rate", "slip_violation",
+                "a_hor", "step_ms"):
         assert col in out.columns, col
     n = min(len(out), len(rows))
     assert n > 150
