@@ -235,3 +235,33 @@ patches = [{x_min_m = 60.0, x_max_m = 80.0, y_min_m = -5.0, y_max_m = 0.5, mu = 
     on_patch = blk[(blk.t_sim > 60.0 / 15.0 + 0.3) & (blk.t_sim < 80.0 / 15.0 - 0.3)]
     assert (on_patch.mu == 0.2).all()                          # CG and right wheels on the patch
     assert blk.mu.iloc[0] == 1.0
+
+
+def test_steady_load_transfer_matches_the_quasi_static_form() -> None:
+    # in steady cornering the roll DOF and the roll centres together transfer about m a_y h_CG
+    # (the quasi-static (2.29)); the roll angle is the spring balance of the sprung mass
+    sim = _sim(15.0, **{"plant.rolling_resistance": 0.0, "plant.cd_area_m2": 0.0})
+    blk = sim.advance(3000, (0.05, 0.0, True))
+    last = blk.iloc[-1]
+    p = sim.p
+    g = normal_gravity(last.lat, last.height)
+    assert last.a_y > 3.0
+    moment = ((last.fz_fr - last.fz_fl) * p.track_front_m + (last.fz_rr - last.fz_rl) * p.track_rear_m) / 2
+    assert moment / (p.mass_kg * last.a_y * p.h_cg_m) == pytest.approx(1.0, abs=0.12)
+    ms = p.sprung_mass_fraction * p.mass_kg
+    h_roll = p.h_cg_m - 0.5 * (p.roll_centre_front_m + p.roll_centre_rear_m)
+    assert last.roll == pytest.approx(ms * h_roll * last.a_y / (p.roll_stiffness_nmprad - ms * g * h_roll), rel=0.02)
+    assert last.roll > 0                                   # left turn: the body leans right (FRD roll > 0)
+
+
+def test_mu_split_braking_yaws_towards_the_grippy_side() -> None:
+    text = STRAIGHT.format(v=20.0) + """
+[friction]
+mu = 1.0
+patches = [{x_min_m = 0.0, x_max_m = 5000.0, y_min_m = -10.0, y_max_m = -0.1, mu = 0.15}]
+"""
+    sim = Simulation(load_scenario(text, "split.toml", {"actuators.abs_enabled": True}))
+    sim.advance(250)
+    blk = sim.advance(500, (0.0, -6.0, True))               # right wheels on ice, steering held
+    assert blk.mu.iloc[-1] == 1.0
+    assert blk.yaw_rate.iloc[-1] > 0.02                    # turns left, towards the high-mu side
