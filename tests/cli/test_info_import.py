@@ -275,3 +275,52 @@ def test_bare_candump_log_with_thinkcity_dbc(shared_data, evade, tmp_path):
         np.testing.assert_allclose(df[s], v, atol=1e-9, err_msg=f"{name}.{s}")
     # messages shorter than their DBC length are reported, one line each, as warnings
     assert all(ln.startswith("[warning] formats.can:") for ln in r.err_lines)
+
+
+def _dbc_for_ids(src) -> tuple[str, dict[str, tuple[int, bool]]]:
+    """A DBC with one message per (id, IDE) of a log (python-can reads the ids): a byte signal at
+    byte 0 and a 16-bit little-endian signed one at bytes 1-2 when the frames are long enough."""
+    seen: dict[tuple[int, bool], int] = {}
+    with pycan.LogReader(str(src)) as reader:
+        for m in reader:
+            if m.is_error_frame or m.is_remote_frame or len(m.data) == 0:
+                continue
+            key = (m.arbitration_id, m.is_extended_id)
+            seen[key] = min(seen.get(key, 64), len(m.data))
+    lines = ['VERSION ""', "", "BS_:", "", "BU_: ECU", ""]
+    names = {}
+    for (i, ext), n in sorted(seen.items()):
+        name = f"M_{i:X}{'x' if ext else ''}"
+        names[name] = (i, ext)
+        length = min(n, 8)
+        lines.append(f"BO_ {i | (0x80000000 if ext else 0)} {name}: {length} ECU")
+        lines.append(' SG_ B0 : 0|8@1+ (1,0) [0|255] "" ECU')
+        if length >= 3:
+            lines.append(' SG_ W12 : 8|16@1- (0.5,-3) [-16387|16380.5] "" ECU')
+        lines.append("")
+    return "\n".join(lines) + "\n", names
+
+
+@pytest.mark.parametrize("name", ["issue_1256.asc", "logfile.asc", "test_CanFdMessage.asc", "test_CanMessage.trc",
+                                  "test_CanMessage_V2_1.trc", "issue_1905.blf",
+                                  "test_CanMessage.asc.gz", "test_CanFdMessage64.asc"])
+def test_bare_can_logs_of_every_reader(shared_data, evade, tmp_path, name):
+    """Vector .asc/.blf, PCAN .trc, gzip: each message decodes as cantools decodes python-can's
+    frames (extended ids, CAN FD, error and remote frames skipped)."""
+    src = shared_data / "can" / "python-can" / name
+    text, names = _dbc_for_ids(src)
+    dbc = tmp_path / "ids.dbc"
+    dbc.write_text(text, encoding="utf-8")
+    out = tmp_path / "o"
+    r = evade("--json", "import", src, "--dbc", f"log={dbc}", "-o", out)
+    assert r.code == 0, r.err
+    doc = json.loads(r.out)
+    assert set(doc["tables"]) == {f"can_log_{n}" for n in names}
+    db = cantools.database.load_string(text)
+    for n in names:
+        df = pq.read_table(out / f"can_log_{n}.parquet").to_pandas()
+        t, sig = _cantools_oracle(src, db, n)
+        assert len(df) == len(t) > 0, n
+        np.testing.assert_allclose(df["t"], t, atol=1e-6)
+        for s, v in sig.items():
+            np.testing.assert_allclose(df[s], v, atol=1e-9, err_msg=f"{name}: {n}.{s}")
