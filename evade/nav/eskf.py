@@ -388,7 +388,8 @@ def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: fl
     input go into the ring buffer slot (k0 + i) % len(buf_t), its state and sigmas into out_x/out_sig.
 
     Returns (n_done, n_gaps): stops before a sample whose interval is <= 0 (skipped by the caller)
-    or > gap_max_s (re-initialisation), n_gaps counts the small gaps bridged by sub-steps.
+    or > gap_max_s (re-initialisation), n_gaps counts the small gaps (>= 2 missing samples)
+    bridged by sub-steps.
     """
     n = t.shape[0]
     nb = buf_t.shape[0]
@@ -402,7 +403,7 @@ def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: fl
         dt = t[i] - tp
         if dt <= 0.0 or dt > gap_max_s:
             break
-        if dt > 1.5 * dt_nominal:
+        if dt > 2.5 * dt_nominal:        # at least two samples missing (not timestamp jitter)
             gaps += 1
         ui = u[i].copy()
         xc, Pc = nav_interval(xc, Pc, up, ui, dt, q_psd, dt_nominal)

@@ -443,6 +443,11 @@ def run_nav(tables: Mapping[str, pd.DataFrame], profile: Any, log: RunLog,
     flag = _maneuver_flag(tables.get("commands"), t, log)
     n = len(t)
     nf = NavigationFilter(profile, log)
+    dt_med = float(np.median(np.diff(t)))
+    if abs(dt_med / nf.dt_nominal - 1.0) > 0.2:
+        log.info(STAGE, f"IMU sample interval {dt_med * 1e3:.2f} ms differs from nav.sample_time_s = "
+                 f"{nf.dt_nominal * 1e3:.2f} ms: using the drive's for gap detection", key="imu_rate")
+        nf.dt_nominal = dt_med
     out_x = np.full((n, 16), np.nan)
     out_sig = np.full((n, 15), np.nan)
     innov = np.full((n, 7), np.nan)
