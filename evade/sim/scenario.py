@@ -352,6 +352,18 @@ def _check_consistency(d: dict[str, dict[str, Any]], where: str) -> None:
     for key in ("mass_kg", "yaw_inertia_kgm2", "wheel_radius_m", "wheel_inertia_kgm2", "relax_long_m", "relax_lat_m"):
         if d["plant"][key] <= 0:
             fail(f"'plant.{key}' must be > 0")
+    pl = d["plant"]
+    for key in ("sprung_mass_fraction", "drive_split_front", "roll_stiffness_front_share", "ackermann"):
+        lo = 0.0 if key != "sprung_mass_fraction" else 1e-6
+        if not lo <= pl[key] <= 1.0:
+            fail(f"'plant.{key}' = {pl[key]} must be in [{lo:g}, 1]")
+    h_roll = pl["h_cg_m"] - 0.5 * (pl["roll_centre_front_m"] + pl["roll_centre_rear_m"])
+    if pl["roll_stiffness_nmprad"] <= pl["sprung_mass_fraction"] * pl["mass_kg"] * 9.81 * max(h_roll, 0.0):
+        fail("'plant.roll_stiffness_nmprad' must exceed m_s g h_roll, or the body falls over")
+    if not 1.0 < pl["shape_cx"] < 2.0 or not 1.0 < pl["shape_cy"] < 2.0:
+        fail("'plant.shape_cx' and 'plant.shape_cy' must be in (1, 2) for a force peak")
+    if d["maneuver"]["duration_s"] <= 0.0:
+        fail("'maneuver.duration_s' must be > 0")
     if d["actuators"]["steer_time_constant_s"] <= d["actuators"]["steer_delay_s"] + 0.01:
         fail("'actuators.steer_time_constant_s' must exceed 'actuators.steer_delay_s' + 0.01 s")
 
