@@ -400,8 +400,9 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
         p = reader.problems
         log.warning("formats.mcap", f"{path}: truncated: the file ends inside the record at offset "
                     f"{info['size_bytes'] - p['truncated_bytes']} ({p.get('missing_bytes', 0)} bytes missing); its "
-                    f"{p['truncated_bytes']} bytes could not be read, about {p.get('lost_messages_estimate', 0)} "
-                    "messages lost", key="mcap_truncated")
+                    f"{p['truncated_bytes']} bytes could not be read, "
+                    + (f"about {p['lost_messages_estimate']} messages lost" if p.get("lost_messages_estimate")
+                       else "no message lost (an index or summary record)"), key="mcap_truncated")
     damage = {"bad_chunks": "damaged chunks (CRC, size or compression) skipped with their messages",
               "bad_records": "malformed records skipped", "bad_cdr": "ROS 2 (cdr) messages that do not decode skipped",
               "bad_summary": "summary section inconsistent with the file (read by scanning instead)"}

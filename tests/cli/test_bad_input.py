@@ -372,3 +372,18 @@ def test_profile_bus_misspelled(builders, evade, tmp_path):
     r = evade("-v", "info", d.path)
     assert r.code == 0 and not [ln for ln in r.err_lines if ln.startswith("[warning]")], r.err
     assert [ln for ln in r.err_lines if "bus 'testrig' is not in the drive" in ln]
+
+
+def test_truncated_in_the_index_loses_no_message(tiny_drive, evade, tmp_path):
+    """Cut after the data (in the message indexes / summary): every message is read, and the
+    warning says that nothing was lost."""
+    data = tiny_drive.path.read_bytes()
+    pos, length = _chunks(data)[-1]
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:pos + 9 + length + 40])
+    r = evade("--json", "info", cut)
+    assert r.code == 0, r.err
+    doc = json.loads(r.out)
+    assert any("no message lost" in w for w in doc["warnings"])
+    full = json.loads(evade("--json", "info", tiny_drive.path).out)
+    assert doc["tables"] == full["tables"]
