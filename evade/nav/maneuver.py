@@ -59,9 +59,12 @@ def _at_time(t: np.ndarray, a: np.ndarray, t0: float, angle: bool = False) -> fl
     return float(np.interp(t0, t, v))
 
 
-def to_m_frame(t, lat, lon, height, roll, pitch, yaw, t0: float, r_b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def to_m_frame(t, lat, lon, height, roll, pitch, yaw, t0: float, r_b,
+               keep_before: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(x_m, y_m, yaw_m) of the point at ``r_b`` (b-frame vector from the measured point to CG) for
-    every row, in the m-frame whose origin is CG at time t0 (3.63)-(3.75); NaN before t0.
+    every row, in the m-frame whose origin is CG at time t0 (3.63)-(3.75); NaN before t0 except
+    for the last ``keep_before`` rows before it (references keep one, so that they can be
+    interpolated onto the navigation solution's t0).
 
     The pose at t0 is interpolated linearly between the samples around it (exact when t0 is a
     sample time, as for the navigation solution itself), so tables sampled at other instants get
@@ -90,6 +93,9 @@ def to_m_frame(t, lat, lon, height, roll, pitch, yaw, t0: float, r_b) -> tuple[n
     y_m = s * r_cg[:, 0] - c * r_cg[:, 1]
     yaw_m = wrap_angle(psi0 - yaw)                                    # (3.74)
     before = t < t0
+    if keep_before > 0:
+        idx = np.flatnonzero(before)
+        before[idx[-keep_before:]] = False
     for a in (x_m, y_m, yaw_m):
         a[before] = np.nan
     return x_m, y_m, yaw_m
@@ -138,7 +144,7 @@ def cg_outputs(f_b: np.ndarray, w_b: np.ndarray, bias_f: np.ndarray, bias_w: np.
 def _frame_table(t, lat, lon, height, roll, pitch, yaw, vel_n, w_b, t0, r_point_cg_b,
                  r_point_imu_b) -> pd.DataFrame:
     r_bn = dcm_b_n_rows(roll, pitch, yaw)
-    x_m, y_m, yaw_m = to_m_frame(t, lat, lon, height, roll, pitch, yaw, t0, r_point_cg_b)
+    x_m, y_m, yaw_m = to_m_frame(t, lat, lon, height, roll, pitch, yaw, t0, r_point_cg_b, keep_before=1)
     v_imu = move_velocity(vel_n, r_bn, w_b, np.asarray(r_point_imu_b, float))
     v_cg = move_velocity(vel_n, r_bn, w_b, np.asarray(r_point_cg_b, float))
     return pd.DataFrame({"t": t, "x_m": x_m, "y_m": y_m, "yaw_m": yaw_m,
@@ -150,7 +156,8 @@ def reference_m_frame(reference_df: pd.DataFrame, t0: float, profile: Any) -> pd
     """The OxTS reference (measured at mounting.r_imu_oxts_b_m, axes as the IMU's) through the
     same m-frame transformation as the navigation solution.
 
-    Columns t, x_m, y_m, yaw_m (CG, m-frame), vel_n, vel_e (moved to the IMU point with the OxTS
+    Columns t, x_m, y_m, yaw_m (CG, m-frame; NaN before t0 but for the last row before it),
+    vel_n, vel_e (moved to the IMU point with the OxTS
     rates, comparable with nav.vel_n), yaw (n-frame), vel_n_cg, vel_e_cg (at CG).
     """
     m = profile["mounting"]

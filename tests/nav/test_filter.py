@@ -325,7 +325,8 @@ def test_m_frame_of_truth_is_the_analytic_path(trajectory_cls, drive_factory):
                        "vel_n": tr["vel"][:, 0], "vel_e": tr["vel"][:, 1], "vel_d": tr["vel"][:, 2],
                        "roll": tr["roll"], "pitch": tr["pitch"], "yaw": tr["yaw"]})
     m = truth_m_frame(df, 1.0)
-    assert m["x_m"].iloc[:100].isna().all()
+    assert m["x_m"].iloc[:99].isna().all()      # NaN before t0 but for the last row before it
+    assert m["x_m"].iloc[99] == pytest.approx(-0.15, abs=1e-3)
     i = 150                                     # 0.5 s after t0, straight: 7.5 m ahead
     assert m["x_m"].iloc[i] == pytest.approx(7.5, abs=1e-3) and abs(m["y_m"].iloc[i]) < 1e-3
     i = 350                                     # lateral bump of traj (right positive) -> y_m negative
