@@ -1,0 +1,58 @@
+"""Closed-loop figures of Table 6.3 on the simulator (evade.sim), against truth.
+
+    /work/venv/bin/python benchmarks/closed_loop_figures.py [--seeds 0 1 2]
+
+Runs the steering-only double lane change (15.5 m/s), the distorted-tyre pair (ch. 6.2.2, 15.9
+m/s, nominal vs adaptive) and the steering/braking evasion (20 m/s) with the OxTS-fed ('-truth')
+and the navigation-filter-fed chains; prints max/RMSE of the true lateral deviation, the
+estimate the controller saw, velocity tracking, peaks, slip angles, solver figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from evade.closed_loop import closed_loop_metrics, run
+from evade.profile import defaults
+from evade.sim import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+SCEN = ROOT / "tests" / "control" / "scenarios"
+
+CASES = [
+    ("dlc_15p5_mpc.toml", "lateral-truth", {}),
+    ("dlc_15p5_mpc.toml", "lateral", {}),
+    ("dlc_15p9_mpc.toml", "lateral-distorted-truth", {}),
+    ("dlc_15p9_mpc.toml", "lateral-distorted-adaptive-truth", {}),
+    ("evasion_20_braking_mpc.toml", "combined-truth", {"path": {"end_x_m": 150.0}}),
+    ("evasion_20_braking_mpc.toml", "combined", {"path": {"end_x_m": 150.0}}),
+]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--only", default=None, help="run only controller names containing this")
+    args = ap.parse_args()
+    print(f"{'scenario':<28} {'controller':<34} seed  dy_max  dy_rmse  est_max  v_rmse  a_y_pk  a_h_pk "
+          f"af_max  ar_max  fail  step_med  wall")
+    for scen_name, ctl, overlay in CASES:
+        if args.only and args.only not in ctl:
+            continue
+        scen = load_scenario((SCEN / scen_name).read_text(), source=scen_name)
+        prof = defaults().overlay(overlay, "figures") if overlay else defaults()
+        for seed in args.seeds:
+            t0 = time.time()
+            out, table = run(scen, ctl, seed=seed, profile=prof)
+            m = closed_loop_metrics(out, table, prof, speed_reference=ctl.startswith("combined"))
+            v = f"{m['v_rmse_mps']:6.2f}" if "v_rmse_mps" in m else "     -"
+            print(f"{scen_name:<28} {ctl:<34} {seed:>4}  {m['dy_max_m']:6.3f}  {m['dy_rmse_m']:7.3f}  "
+                  f"{m['dy_est_max_m']:7.3f}  {v}  {m['a_y_peak_mps2']:6.2f}  {m['a_h_peak_mps2']:6.2f} "
+                  f"{m['alpha_front_max_rad']:7.4f} {m['alpha_rear_max_rad']:7.4f}  {m['qp_failures']:>4}  "
+                  f"{m['step_ms_median']:8.3f}  {time.time() - t0:4.0f}s", flush=True)
+
+
+if __name__ == "__main__":
+    main()
