@@ -473,5 +473,7 @@ def simulate(scen: Any, seed: int | None = None, controller: Controller | None =
     truth = truth.drop(columns=["t_sim_"])
     plant_df = pd.concat(plant_parts, ignore_index=True) if keep_plant else None
     info = {"seed": seed, "dt_s": dt, "steps": n_total, "controller": type(controller).__name__ if controller else None,
-            "trigger_t_sim": float(sim.ds[D_TRIG_T]), "scenario": scen.name}
+            "trigger_t_sim": float(sim.ds[D_TRIG_T]),
+            "trigger_t_log": float(sim.clock.t_log(sim.ds[D_TRIG_T])) if sim.ds[D_TRIG_T] >= 0 else None,
+            "scenario": scen.name}
     return SimOutput(truth=truth, streams=streams, plant=plant_df, info=info)
