@@ -8,10 +8,16 @@ yaw_rate_cg, v_cg) and the theta rows are virtual measurements that hold an adap
 while it is judged locally unobservable (4.27)-(4.28).
 
 Per 100 Hz step: RK4 prediction of the state (4.36) and the covariance with the linearised model
-(4.37, Q_k = Q/T_s, G_k = T_s df/dw); local observability of the adaptation states from the
+(4.37, Q_k = Q/T_s, G_k = T_s df/du for the input noise; the random walks of theta per
+vse.theta_random_walk); local observability of the adaptation states from the
 condition numbers of three linearised observability matrices (4.42)-(4.47, Table D.2); update
 with the cross-covariance S_k of input and measurement noise on a_x and a_y (4.38)-(4.40,
 D.3-D.4). The Jacobians are analytic (forward-mode chain rule through the tyre model).
+
+(4.1) moves the IMU's specific force to CG with the centripetal term only; with the IMU 1.44 m
+behind CG the neglected angular-acceleration term reaches several m/s^2 in a sine manoeuvre. With
+vse.accel_without_angular_acceleration (default, matching evade.nav) the measurement model
+h_1, h_2 carries that term, psi'' e_z x r_IMU,CG with psi'' = f_3, instead of the printed (4.23)-(4.24).
 
 Bad input pauses the estimator and it re-initialises when the input is good again (ch. 4.6.1:
 off below a speed threshold): low speed, wheel-speed dropouts or implausible wheel speeds,

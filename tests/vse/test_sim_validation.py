@@ -96,3 +96,31 @@ def test_adaptation_compensates_distorted_tyres(drive):
     late = sel & (adapt["t"] > t.min() + 0.5 * (t.max() - t.min()))
     assert adapt.loc[late, "theta_fy"].between(0.45, 0.7).all()
     assert adapt.loc[sel, "theta_fx"].between(0.95, 1.05).all()   # longitudinal tyre data undistorted
+
+
+def test_nominal_with_the_navigation_filter(drive, repo_root):
+    """The full chain: evade.nav.run_nav on the simulated IMU/GNSS, its CG outputs (4.1)-(4.5)
+    (without the angular-acceleration term, which the estimator's default measurement model adds)."""
+    nav_mod = pytest.importorskip("evade.nav")
+    from evade.sim.sensors import SensorSuite
+    path = repo_root / "sample_logs" / "scenarios" / f"{SCENARIO}.toml"
+    scen = sim.load_scenario(path.read_text(), source=path.name)
+    out = sim.simulate(scen, seed=6)
+    can = SensorSuite(scen.sensors, scen, np.random.default_rng(0)).canonical(out.streams)
+    prof = defaults()
+    nav = nav_mod.run_nav(can, prof, RunLog())
+    tr = out.truth
+    window = ((nav["t"] >= tr["t"][tr["maneuver_active"]].min())
+              & (nav["t"] <= tr["t"][tr["maneuver_active"]].max())).to_numpy()
+    corr = vse.correvit_at_cg(can["correvit"], nav, prof)
+    log = RunLog()
+    est = vse.run_vse({"vehicle": can["vehicle"]}, nav, prof, log)
+    sel = window & est["active"].to_numpy()
+    assert sel.sum() > 0.99 * window.sum()
+    assert _rmse(est["v_x"], corr["v_x"], sel) <= 0.10
+    assert _rmse(est["v_y"], corr["v_y"], sel) <= 0.15
+    assert est.loc[sel, "theta_fx"].between(0.9, 1.1).all()
+    assert est.loc[sel, "theta_fy"].between(0.9, 1.1).all()
+    # while the navigation filter initialises, the estimator waits and says so
+    if (nav["mode"] == "init").any():
+        assert (est.loc[nav["mode"] == "init", "inactive_reason"] == "navigation outputs missing").all()
