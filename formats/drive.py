@@ -133,6 +133,12 @@ def _canonical_from_signals(profile: Profile, decoded: Mapping[str, Mapping[str,
                 if s and s not in names:
                     raise ProfileError(f"signals.{name}: signal '{s}' is not in message '{msg}' of bus "
                                        f"'{bus}' ({_close(s, names)})")
+            dbc_unit = message.get_signal_by_name(sig).unit or ""
+            known = _DBC_UNITS.get(dbc_unit.strip().lower())
+            if known is not None and UNIT_TO_SI[known] != UNIT_TO_SI[spec["unit"]]:
+                log.warning(STAGE, f"signals.{name}.unit = '{spec['unit']}' but the DBC of bus '{bus}' gives "
+                            f"'{dbc_unit}' for {msg}.{sig}; converted as '{spec['unit']}' (fix the one that is wrong)",
+                            key="signal_unit_mismatch")
             df = decoded.get(bus, {}).get(msg)
             if df is None or df.empty:
                 log.warning(STAGE, f"signals.{name}: no '{msg}' frames on /can/{bus}; column {table}.{column} missing",
@@ -167,6 +173,14 @@ def _canonical_from_signals(profile: Profile, decoded: Mapping[str, Mapping[str,
             log.count(f"{table}.incomplete_rows", int(bad.sum()))
         out[table] = frame
     return out
+
+
+# DBC unit strings (lower case) -> the profile's unit names, to catch a profile unit that
+# contradicts the DBC (km/h read as m/s is a factor 3.6); unknown or empty DBC units are not checked
+_DBC_UNITS = {"m/s": "m/s", "km/h": "km/h", "kph": "km/h", "kmh": "km/h", "rad": "rad", "deg": "deg",
+              "\u00b0": "deg", "degree": "deg", "degrees": "deg", "rad/s": "rad/s", "deg/s": "deg/s",
+              "\u00b0/s": "deg/s", "m/s^2": "m/s^2", "m/s2": "m/s^2", "m/s\u00b2": "m/s^2", "m/s/s": "m/s^2",
+              "g": "g", "pa": "Pa", "bar": "bar"}
 
 
 def _close(name: str, options: list[str]) -> str:

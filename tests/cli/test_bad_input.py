@@ -6,6 +6,7 @@ as far as it goes and reported, not refused."""
 from __future__ import annotations
 
 import json
+import math
 import re
 
 import numpy as np
@@ -387,3 +388,16 @@ def test_truncated_in_the_index_loses_no_message(tiny_drive, evade, tmp_path):
     assert any("no message lost" in w for w in doc["warnings"])
     full = json.loads(evade("--json", "info", tiny_drive.path).out)
     assert doc["tables"] == full["tables"]
+
+
+def test_profile_unit_contradicting_the_dbc(builders, evade, tmp_path):
+    """signals.<name>.unit is the DBC signal's unit: one that contradicts the DBC is a warning
+    naming both (the drive still decodes, as the profile says)."""
+    d = builders.write_tiny_drive(tmp_path / "unit.mcap", unknown_can_frames=False,
+                                  profile_text='[signals.imu_w_z]\nunit = "rad/s"\n')
+    r = evade("info", d.path)
+    assert r.code == 0, r.err
+    assert r.err_lines == ["[warning] formats.drive: signals.imu_w_z.unit = 'rad/s' but the DBC of bus 'imu' gives "
+                           "'deg/s' for IMU_Rate.RateZ; converted as 'rad/s' (fix the one that is wrong)"]
+    w_z = open_drive(d.path).tables["imu"]["w_z"].to_numpy()
+    np.testing.assert_allclose(w_z * math.pi / 180.0, d.tables["imu"]["w_z"], atol=0.005 * math.pi / 180 + 1e-9)
