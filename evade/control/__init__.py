@@ -171,6 +171,11 @@ def run_open_loop(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, vse: pd.Da
                 rec = np.full(len(df), np.nan)
                 rec[valid] = commands[c].to_numpy(float)[idx[valid]]
                 df["recorded_" + c] = rec
+        diff = (df["steer_angle_ref"] - df.get("recorded_steer_angle_ref", np.nan)).to_numpy(float)
+        if np.isfinite(diff).any():
+            log.info(STAGE, f"recomputed vs recorded steer_angle_ref: RMS {math.degrees(np.sqrt(np.nanmean(diff ** 2))):.3f}"
+                            f" deg, max {math.degrees(np.nanmax(np.abs(diff))):.3f} deg over {np.isfinite(diff).sum()} steps",
+                     key="control_vs_recorded")
     ref = tables.get("reference")
     if len(df) and ref is not None and len(ref) and {"lat", "lon", "heading"} <= set(ref.columns):
         df["dy_ref"] = reference_displacement(ref, t0, df["t"].to_numpy(float), chain, profile)

@@ -47,6 +47,8 @@ class ControlChain:
         self.kind = controller or profile["mpc"]["controller"]
         self.log = log or RunLog()
         self.path = path_from_profile(profile)
+        self.path_table_end = (float(profile["path"]["table_x_m"][-1]) if profile["path"]["kind"] == "table"
+                               else math.inf)
         pcfg = profile["path"]
         self.newton = (pcfg["newton_tol_m"], pcfg["newton_max_iter"])
         self.de = DisturbanceEstimator.from_profile(profile)
@@ -104,7 +106,9 @@ class ControlChain:
         if not self.active:
             return None
         v_cg = math.hypot(est.v_x, est.v_y)
-        if est.x_m >= self.path.x_end_m:
+        # steering-only: ends behind the path (path.end_x_m); steering/braking: by the stop logic
+        x_end = self.path.x_end_m if self.kind == "lateral" else self.path_table_end
+        if est.x_m >= x_end:
             self.stop(est.t, f"x^m = {est.x_m:.1f} m passed path.end_x_m")
             return None
         if v_cg < self.min_speed:

@@ -52,7 +52,7 @@ def test_adaptive_controller_recovers_a_distorted_tyre_model():
 
 def test_steering_braking_evasion_to_standstill():
     scen = scenario("evasion_20_braking_mpc.toml")
-    prof = defaults().overlay({"path": {"end_x_m": 150.0}}, "test: run to the stop logic")
+    prof = defaults()
     out, ctl = run(scen, "combined-truth", seed=0, profile=prof)
     m = closed_loop_metrics(out, ctl, prof, speed_reference=True)
     assert m["v_rmse_mps"] <= 1.0

@@ -127,3 +127,24 @@ def test_xi_alpha_bound_makes_c_delta_vanish():
     assert 0.5 < xi < 1.0
     below = 0.99 * a0
     assert magic_formula_slope(below, tyre) * np.cos(dmax) - magic_formula_normalised(below, tyre) * np.sin(dmax) > 0
+
+
+@pytest.mark.parametrize("x", LAT_POINTS)
+def test_slip_angle_and_output_rows_match_finite_differences(x):
+    from evade.control.combined import combined_outputs, combined_slip_angles
+    from evade.control.lateral import lateral_slip_angles
+    lat, comb = lateral_model_from_profile(P), combined_model_from_profile(P)
+    h = 1e-6
+    alpha, ga = lateral_slip_angles(x, lat)
+    num = np.column_stack([(lateral_slip_angles(x + h * e, lat)[0] - lateral_slip_angles(x - h * e, lat)[0]) / (2 * h)
+                           for e in np.eye(x.size)])
+    np.testing.assert_allclose(ga, num, atol=1e-7)
+    xc = np.insert(x, 4, -2.0)
+    xc[0] = max(xc[0], 1.0)
+    _, gc = combined_slip_angles(xc, comb)
+    y, c, pi = combined_outputs(xc)
+    num = np.column_stack([(combined_outputs(xc + h * e)[0] - combined_outputs(xc - h * e)[0]) / (2 * h)
+                           for e in np.eye(xc.size)])
+    np.testing.assert_allclose(c, num, atol=1e-7)
+    np.testing.assert_allclose(c @ xc + pi, y, atol=1e-12)
+    np.testing.assert_allclose(np.delete(gc, 4, axis=1), ga, atol=1e-12)
