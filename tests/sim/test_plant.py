@@ -265,3 +265,16 @@ patches = [{x_min_m = 0.0, x_max_m = 5000.0, y_min_m = -10.0, y_max_m = -0.1, mu
     blk = sim.advance(500, (0.0, -6.0, True))               # right wheels on ice, steering held
     assert blk.mu.iloc[-1] == 1.0
     assert blk.yaw_rate.iloc[-1] > 0.02                    # turns left, towards the high-mu side
+
+
+def test_relaxation_length_delays_the_lateral_response() -> None:
+    # the contact patch needs ~sigma/v to build the side force: a longer relaxation length
+    # delays a_y after a steering step (the estimators' tyre model is static)
+    def t_half(sigma: float) -> float:
+        sim = _sim(20.0, **{"plant.relax_lat_m": sigma})
+        sim.advance(500, (0.0, 0.0, True))
+        blk = sim.advance(1000, (0.02, 0.0, True))
+        a = blk.a_y.to_numpy()
+        return float(blk.t_sim.to_numpy()[np.argmax(a >= 0.5 * a[-1])] - blk.t_sim.iloc[0])
+    short, long = t_half(0.05), t_half(0.8)
+    assert long - short > 0.5 * (0.8 - 0.05) / 20.0
