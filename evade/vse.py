@@ -347,7 +347,7 @@ def symmetric_eigenvalue_extremes(a):
             diag += m[i, i] * m[i, i]
             for j in range(i + 1, n):
                 off += m[i, j] * m[i, j]
-        if off <= 1e-22 * diag:            # off-diagonal below 1e-11 of the diagonal
+        if off <= 1e-16 * diag:            # off-diagonal below 1e-8 of the diagonal (cond to ~1e-6)
             break
         for p in range(n - 1):
             for q in range(p + 1, n):
@@ -489,6 +489,10 @@ def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, t
     hval = np.empty(NY)
     dfz = np.zeros((NX, NZ))
     dhz = np.zeros((NY, NZ))
+    dfz_post = np.zeros((NX, NZ))     # linearisation at the last posterior, for the next prediction
+    dhz_post = np.zeros((NY, NZ))
+    fdot_post = np.empty(NX)
+    hval_post = np.empty(NY)
     al = np.empty(4)
     la = np.empty(4)
     ws = new_workspace()
@@ -516,10 +520,9 @@ def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, t
         else:
             dt = t[k] - t[k - 1]
             u_prev = u_all[k - 1]
-            # prediction (4.36)-(4.37), linearised at the previous posterior
-            model_eval(x, u_prev, par, tp, True, fdot, hval, dfz, dhz, al, la, ws)
-            f_k = discrete_transition(dfz[:, 0:NX], dt)
-            g = noise_input_matrix(dfz, dt, theta_per_step)
+            # prediction (4.36)-(4.37), linearised at the previous posterior (dfz_post)
+            f_k = discrete_transition(dfz_post[:, 0:NX], dt)
+            g = noise_input_matrix(dfz_post, dt, theta_per_step)
             q_k = q_c / dt
             x = rk4_step(x, u_prev, par, tp, dt, ws)
             p = _mm(_mm(f_k, p), f_k.T.copy()) + _mm(_mm(g, q_k), g.T.copy())   # (4.37)
@@ -583,7 +586,8 @@ def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, t
         theta[1] = x[4]
         theta_var[0] = p[3, 3]
         theta_var[1] = p[4, 4]
-        model_eval(x, u, par, tp, False, fdot, hval, dfz, dhz, al, la, ws)
+        # slips for the output and the linearisation for the next prediction, at the posterior
+        model_eval(x, u, par, tp, True, fdot_post, hval_post, dfz_post, dhz_post, al, la, ws)
         xs[k] = x
         for a in range(NX):
             sig[k, a] = math.sqrt(p[a, a])
