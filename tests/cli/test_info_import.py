@@ -324,3 +324,30 @@ def test_bare_can_logs_of_every_reader(shared_data, evade, tmp_path, name):
         np.testing.assert_allclose(df["t"], t, atol=1e-6)
         for s, v in sig.items():
             np.testing.assert_allclose(df[s], v, atol=1e-9, err_msg=f"{name}: {n}.{s}")
+
+
+def _ubx_files():
+    from pathlib import Path
+
+    base = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "ubx"
+    return sorted(p for p in base.glob("*/*") if p.is_file() and p.name not in ("LICENSE", "COPYING"))
+
+
+@pytest.mark.parametrize("src", _ubx_files(), ids=lambda p: p.name)
+def test_every_shared_ubx_capture_imports_or_says_why(shared_data, evade, tmp_path, src):
+    """Every real capture (damaged ones included): exit 0 with gnss rows equal to pyubx2's NAV-PVT
+    count (when it has NAV-PVT), or one line saying what the file holds; never a crash."""
+    pyubx2 = pytest.importorskip("pyubx2")
+    r = evade("--json", "import", src, "-o", tmp_path / "o")
+    assert "Traceback" not in r.err and "internal error" not in r.err, r.err
+    if r.code != 0:
+        errors = [ln for ln in r.err_lines if ln.startswith("evade: error:")]
+        assert r.code in (1, 2) and len(errors) == 1 and str(src) in errors[0], r.err
+        return
+    doc = json.loads(r.out)
+    with open(src, "rb") as f:
+        n_pvt = sum(1 for _, m in pyubx2.UBXReader(f, protfilter=pyubx2.UBX_PROTOCOL, quitonerror=0)
+                    if m is not None and m.identity == "NAV-PVT")
+    if n_pvt:
+        assert doc["tables"]["gnss"] == doc["tables"]["ubx_NAV_PVT"] == n_pvt
+    assert all(n > 0 for n in doc["tables"].values())
