@@ -181,11 +181,23 @@ def compute(result: Any, log: Any = None, tables: Mapping[str, pd.DataFrame] | N
         sec["theta_fy"] = _at_end(result.vse, "theta_fy", win)
         out["vse"] = sec
     if result.control is not None:
-        out["control"] = control_metrics(result.control, refs, win)
+        out["control"] = control_metrics(result.control, refs, win, nav=result.nav)
     return out
 
 
-def control_metrics(ctl: pd.DataFrame, refs: Mapping[str, pd.DataFrame], win: tuple[float, float] | None) -> dict[str, Any]:
+def slip_violation(ctl: pd.DataFrame) -> np.ndarray:
+    """Excess of the front/rear slip angle over its operating-point limits (5.52-5.56), >= 0 [rad]."""
+    v = np.zeros(len(ctl))
+    for axle in ("front", "rear"):
+        a, lo, hi = (f"alpha_{axle}", f"alpha_min_{axle}", f"alpha_max_{axle}")
+        if a in ctl and lo in ctl and hi in ctl:
+            al = ctl[a].to_numpy(float)
+            v = np.fmax(v, np.fmax(al - ctl[hi].to_numpy(float), ctl[lo].to_numpy(float) - al))
+    return np.maximum(v, 0.0)
+
+
+def control_metrics(ctl: pd.DataFrame, refs: Mapping[str, pd.DataFrame], win: tuple[float, float] | None,
+                    nav: pd.DataFrame | None = None) -> dict[str, Any]:
     """Table 6.3: lateral deviation (against the estimate and, where known, the reference/truth),
     velocity tracking, accelerations, slip-constraint violation, solver timing and failures."""
     m = window_mask(ctl["t"].to_numpy(float), win)
@@ -198,17 +210,21 @@ def control_metrics(ctl: pd.DataFrame, refs: Mapping[str, pd.DataFrame], win: tu
             sec[key] = error_stats(c[col].to_numpy(float))
     if "v_ref" in c and "v_cg" in c:
         sec["v_cg"] = error_stats((c["v_cg"] - c["v_ref"]).to_numpy(float))
-    for col, key in (("a_y", "a_y_peak"), ("a_hor", "a_hor_peak")):
-        if col in c and len(c):
-            sec[key] = float(np.nanmax(np.abs(c[col].to_numpy(float))))
-    if "slip_violation" in c and len(c):
-        sec["slip_violation_max"] = float(np.nanmax(c["slip_violation"].to_numpy(float)))
+    if nav is not None and {"a_x_cg", "a_y_cg"} <= set(nav) and len(c):
+        n = nav[window_mask(nav["t"].to_numpy(float), (float(c["t"].iloc[0]), float(c["t"].iloc[-1])))]
+        if len(n):
+            sec["a_y_peak"] = float(np.nanmax(np.abs(n["a_y_cg"].to_numpy(float))))
+            sec["a_hor_peak"] = float(np.nanmax(np.hypot(n["a_x_cg"].to_numpy(float), n["a_y_cg"].to_numpy(float))))
+    if len(c) and any(f"alpha_max_{a}" in c for a in ("front", "rear")):
+        sec["slip_violation_max"] = float(np.nanmax(slip_violation(c)))
     if "solve_ms" in c and len(c):
         s = c["solve_ms"].to_numpy(float)
         s = s[np.isfinite(s)]
         if len(s):
             sec["solve_ms"] = {"median": float(np.median(s)), "p99": float(np.percentile(s, 99)), "max": float(s.max())}
-    if "status" in c:
+    if "failed" in c:
+        sec["qp_failures"] = int(c["failed"].astype(bool).sum())
+    elif "status" in c:
         sec["qp_failures"] = int((c["status"].astype(str) != "solved").sum())
     sec["steps"] = int(len(c))
     return sec

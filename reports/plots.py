@@ -200,7 +200,11 @@ def control_inputs(runs: Sequence[RunData]) -> Figure | None:
         t = c["t"].to_numpy(float)
         tr = _rel_t(t, run)
         if "steer_angle_ref" in c:
-            axes[0].plot(tr, c["steer_angle_ref"].to_numpy(float) * DEG, label=f"{run['label']} δ_ref")
+            axes[0].plot(tr, c["steer_angle_ref"].to_numpy(float) * DEG, label=f"{run['label']} δ_ref (MPC)")
+        if "recorded_steer_angle_ref" in c and np.isfinite(c["recorded_steer_angle_ref"].to_numpy(float)).any():
+            axes[0].plot(tr, c["recorded_steer_angle_ref"].to_numpy(float) * DEG, label=f"{run['label']} δ_ref (recorded)", **REF_STYLE)
+        if "steer_angle" in c:
+            axes[0].plot(tr, c["steer_angle"].to_numpy(float) * DEG, ":", label=f"{run['label']} δ (measured)")
         if "accel_ref" in c:
             axes[1].plot(tr, c["accel_ref"].to_numpy(float), label=f"{run['label']} a_x,ref")
         for col, lab in (("dy", "Δy (estimate)"), ("dy_true", "Δy (truth)"), ("dy_ref", "Δy (reference)")):
@@ -226,15 +230,23 @@ def slip_angles(runs: Sequence[RunData]) -> Figure | None:
         if c is None:
             continue
         tr = _rel_t(c["t"].to_numpy(float), run)
-        for col in ("alpha_f", "alpha_r"):
-            if col in c:
-                axes[0].plot(tr, c[col].to_numpy(float) * DEG, label=f"{run['label']} {col}")
-        for col in ("alpha_max", "alpha_min"):
-            if col in c:
-                axes[0].plot(tr, c[col].to_numpy(float) * DEG, color="tab:red", linestyle=":", label=f"{col} limit")
-        for col in ("a_y", "a_x", "a_hor"):
-            if col in c:
-                axes[1].plot(tr, c[col].to_numpy(float), label=f"{run['label']} {col}")
+        for axle, color in (("front", "tab:blue"), ("rear", "tab:orange")):
+            if f"alpha_{axle}" in c:
+                axes[0].plot(tr, c[f"alpha_{axle}"].to_numpy(float) * DEG, color=color, label=f"{run['label']} α_{axle}")
+            for lim in ("min", "max"):
+                col = f"alpha_{lim}_{axle}"
+                if col in c:
+                    axes[0].plot(tr, c[col].to_numpy(float) * DEG, color=color, linestyle=":",
+                                 label=f"α_{axle} limits" if lim == "max" else None)
+        nav = run["tables"].get("nav")
+        if nav is not None and {"a_x_cg", "a_y_cg"} <= set(nav):
+            t = nav["t"].to_numpy(float)
+            m = (t >= c["t"].iloc[0]) & (t <= c["t"].iloc[-1])
+            tn = _rel_t(t[m], run)
+            ax_, ay_ = nav["a_x_cg"].to_numpy(float)[m], nav["a_y_cg"].to_numpy(float)[m]
+            axes[1].plot(tn, ax_, label=f"{run['label']} a_x")
+            axes[1].plot(tn, ay_, label=f"{run['label']} a_y")
+            axes[1].plot(tn, np.hypot(ax_, ay_), label=f"{run['label']} horizontal")
         drawn = True
     if not drawn:
         plt.close(fig)
