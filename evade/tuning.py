@@ -222,7 +222,9 @@ def optimise(objective: Callable[[dict[str, float]], float], params: Sequence[Pa
         optimize.minimize(f, x0, method="Nelder-Mead", bounds=bounds,
                           options={"maxfev": max_evals, "initial_simplex": simplex, "xatol": 1e-3, "fatol": 1e-6})
     elif method == "powell":
-        optimize.minimize(f, x0, method="Powell", bounds=bounds, options={"maxfev": max_evals, "xtol": 1e-3})
+        # line searches to 1 % of the box: the replay objectives are noisy below that, and a few
+        # evaluations per direction let every parameter move within a small budget
+        optimize.minimize(f, x0, method="Powell", bounds=bounds, options={"maxfev": max_evals, "xtol": 1e-2, "ftol": 1e-4})
     elif method == "differential-evolution":
         popsize = max(2, max_evals // (10 * len(params)) or 2)
         optimize.differential_evolution(f, bounds, seed=seed, maxiter=max(1, max_evals // (popsize * len(params)) - 1),
