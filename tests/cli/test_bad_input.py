@@ -401,3 +401,16 @@ def test_profile_unit_contradicting_the_dbc(builders, evade, tmp_path):
                            "'deg/s' for IMU_Rate.RateZ; converted as 'rad/s' (fix the one that is wrong)"]
     w_z = open_drive(d.path).tables["imu"]["w_z"].to_numpy()
     np.testing.assert_allclose(w_z * math.pi / 180.0, d.tables["imu"]["w_z"], atol=0.005 * math.pi / 180 + 1e-9)
+
+
+@pytest.mark.parametrize("name", ["cdr_test_0.mcap", "talker.mcap", "wbag_0.mcap"])
+def test_foreign_rosbag2_recordings(shared_data, evade, tmp_path, name):
+    """Real ROS 2 recordings with only foreign channels: info lists each as skipped (exit 0), import
+    says in one line that nothing decodes."""
+    src = shared_data / "mcap" / "rosbag2" / name
+    r = evade("--json", "info", src)
+    assert r.code == 0, r.err
+    doc = json.loads(r.out)
+    assert doc["channels"] and not any(c["supported"] for c in doc["channels"]) and doc["tables"] == {}
+    assert doc["container"]["foreign_messages_skipped"] > 0
+    assert_one_line_error(evade("import", src, "-o", tmp_path / "o"), 2, str(src), "nothing decodable")
