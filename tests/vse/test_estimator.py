@@ -77,6 +77,7 @@ def test_bad_input_pauses_and_reinitialises(sine_truth):
     veh.loc[(t > 4.0) & (t < 4.2), "steer_angle"] = 1.5                # out of range
     nav.loc[(t > 6.0) & (t < 6.5), "v_cg"] = 1.0                       # "standing" (speed gate)
     nav.loc[(t > 8.0) & (t < 8.3), ["vel_n_cg"]] *= -1.0               # reverse driving
+    veh.loc[(t > 9.0) & (t < 9.2), "wheel_speed_fr"] = 0.0             # stuck sensor while moving
     log = RunLog()
     out = vse.run_vse({"vehicle": veh}, nav, _prof(), log)
     reasons = out["inactive_reason"]
@@ -84,18 +85,20 @@ def test_bad_input_pauses_and_reinitialises(sine_truth):
     assert set(reasons[(t > 4.01) & (t < 4.19)]) == {"steering angle out of range"}
     assert set(reasons[(t > 6.01) & (t < 6.49)]) == {"low speed"}
     assert set(reasons[(t > 8.01) & (t < 8.29)]) == {"reverse driving"}
+    assert set(reasons[(t > 9.02) & (t < 9.18)]) == {"wheel speed implausible"}
     inactive = ~out["active"]
     # NaN exactly where inactive, finite where active
     est = out[["v_x", "v_y", "yaw_rate", "theta_fx", "theta_fy"]]
     assert est[inactive].isna().all().all() and est[~inactive].notna().all().all()
     assert (reasons[~inactive] == "").all() and (reasons[inactive] != "").all()
     msgs = [e.message for e in log.events]
-    for why in ("wheel speed dropout", "steering angle out of range", "low speed", "reverse driving"):
+    for why in ("wheel speed dropout", "steering angle out of range", "low speed", "reverse driving",
+                "wheel speed implausible"):
         assert any(why in m and "re-initialised" in m for m in msgs), why
     # after each pause the estimator restarts and tracks again within a short time
-    for t_back in (2.8, 4.5, 6.8, 8.6):
-        sel = (t > t_back) & (t < t_back + 0.5)
-        assert out.loc[sel, "active"].all()
+    for t_back in (2.8, 4.5, 6.8, 8.6, 9.4):
+        sel = (t > t_back) & (t < t_back + 0.35)
+        assert out.loc[sel, "active"].all(), (t_back, set(out.loc[sel, "inactive_reason"]))
         assert _rmse(out.loc[sel, "v_y"], sine_truth.loc[sel, "v_y"]) < 0.1
 
 
