@@ -105,23 +105,28 @@ def skew(a: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def quat_mul(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
-    """Quaternion product q1 o q2 (C.6), (C.7)."""
+def quat_mul_into(q1: np.ndarray, q2: np.ndarray, out: np.ndarray) -> None:
+    """out = q1 o q2 (C.6), (C.7); ``out`` must not alias the inputs."""
     a1, b1, c1, d1 = q1[0], q1[1], q1[2], q1[3]
     a2, b2, c2, d2 = q2[0], q2[1], q2[2], q2[3]
-    out = np.empty(4)
     out[0] = a1 * a2 - b1 * b2 - c1 * c2 - d1 * d2
     out[1] = b1 * a2 + a1 * b2 - d1 * c2 + c1 * d2
     out[2] = c1 * a2 + d1 * b2 + a1 * c2 - b1 * d2
     out[3] = d1 * a2 - c1 * b2 + b1 * c2 + a1 * d2
+
+
+@njit(cache=True)
+def quat_mul(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Quaternion product q1 o q2 (C.6), (C.7)."""
+    out = np.empty(4)
+    quat_mul_into(q1, q2, out)
     return out
 
 
 @njit(cache=True)
-def quat_from_rotvec(sigma: np.ndarray) -> np.ndarray:
-    """Unit quaternion of the orientation vector sigma ((3.4), (3.14), (C.5)); series near zero."""
+def quat_from_rotvec_into(sigma: np.ndarray, out: np.ndarray) -> None:
+    """out = unit quaternion of the orientation vector sigma ((3.4), (3.14), (C.5)); series near 0."""
     angle = math.sqrt(sigma[0] ** 2 + sigma[1] ** 2 + sigma[2] ** 2)
-    out = np.empty(4)
     out[0] = math.cos(0.5 * angle)
     if angle > 1e-8:
         k = math.sin(0.5 * angle) / angle
@@ -130,6 +135,13 @@ def quat_from_rotvec(sigma: np.ndarray) -> np.ndarray:
     out[1] = k * sigma[0]
     out[2] = k * sigma[1]
     out[3] = k * sigma[2]
+
+
+@njit(cache=True)
+def quat_from_rotvec(sigma: np.ndarray) -> np.ndarray:
+    """Unit quaternion of the orientation vector sigma ((3.4), (3.14), (C.5))."""
+    out = np.empty(4)
+    quat_from_rotvec_into(sigma, out)
     return out
 
 
@@ -140,10 +152,16 @@ def quat_normalise(q: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def dcm_from_quat(q: np.ndarray) -> np.ndarray:
-    """R_i^j(q_i^j) (C.8)."""
+def quat_normalise_inplace(q: np.ndarray) -> None:
+    n = math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+    for i in range(4):
+        q[i] /= n
+
+
+@njit(cache=True)
+def dcm_from_quat_into(q: np.ndarray, r: np.ndarray) -> None:
+    """r = R_i^j(q_i^j) (C.8)."""
     a, b, c, d = q[0], q[1], q[2], q[3]
-    r = np.empty((3, 3))
     r[0, 0] = a * a + b * b - c * c - d * d
     r[0, 1] = 2.0 * (b * c - a * d)
     r[0, 2] = 2.0 * (b * d + a * c)
@@ -153,6 +171,13 @@ def dcm_from_quat(q: np.ndarray) -> np.ndarray:
     r[2, 0] = 2.0 * (b * d - a * c)
     r[2, 1] = 2.0 * (c * d + a * b)
     r[2, 2] = a * a - b * b - c * c + d * d
+
+
+@njit(cache=True)
+def dcm_from_quat(q: np.ndarray) -> np.ndarray:
+    """R_i^j(q_i^j) (C.8)."""
+    r = np.empty((3, 3))
+    dcm_from_quat_into(q, r)
     return r
 
 

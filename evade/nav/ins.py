@@ -20,8 +20,9 @@ import math
 import numpy as np
 from numba import njit
 
-from evade.geo import (dcm_from_quat, earth_rate_n, mat_t_vec3, mat_vec3, normal_gravity, quat_from_rotvec,
-                       quat_mul, quat_normalise, radii_of_curvature, transport_rate_n)
+from evade.geo import (dcm_from_quat, dcm_from_quat_into, earth_rate_n, mat_t_vec3, normal_gravity,
+                       quat_from_rotvec_into, quat_mul, quat_mul_into, quat_normalise_inplace,
+                       radii_of_curvature, transport_rate_n)
 
 N_STATE = 16
 I_POS, I_VEL, I_Q, I_BA, I_BW = 0, 3, 6, 10, 13
@@ -34,27 +35,28 @@ def compensate_imu(f_b: np.ndarray, w_b: np.ndarray, x: np.ndarray) -> tuple[np.
 
 
 @njit(cache=True)
-def position_rate(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
-    """(lat_dot, lon_dot, height_dot) from the NED velocity ((3.17)-(3.19), height up)."""
-    r_n, r_e = radii_of_curvature(lat)
-    out = np.empty(3)
-    out[0] = vel_n[0] / (r_n + height)
-    out[1] = vel_n[1] / ((r_e + height) * math.cos(lat))
-    out[2] = -vel_n[2]
-    return out
+def position_velocity_rate(height: float, v: np.ndarray, r_b_n: np.ndarray, f_s: np.ndarray,
+                           r_n: float, r_e: float, tan_lat: float, cos_lat: float, w_ie: np.ndarray,
+                           g: float, kp: np.ndarray, kv: np.ndarray) -> None:
+    """Position and velocity rates into kp, kv, for radii, earth rate and gravity given.
 
-
-@njit(cache=True)
-def velocity_rate(lat: float, height: float, vel_n: np.ndarray, r_b_n: np.ndarray,
-                  f_star_b: np.ndarray) -> np.ndarray:
-    """v_dot^n = R_b^n f* - (2 omega_ie^n + omega_en^n) x v^n + g^n (3.16)."""
-    w = 2.0 * earth_rate_n(lat) + transport_rate_n(lat, height, vel_n)
-    a = mat_vec3(r_b_n, f_star_b)
-    a[0] -= w[1] * vel_n[2] - w[2] * vel_n[1]
-    a[1] -= w[2] * vel_n[0] - w[0] * vel_n[2]
-    a[2] -= w[0] * vel_n[1] - w[1] * vel_n[0]
-    a[2] += normal_gravity(lat, height)
-    return a
+    kp = (lat_dot, lon_dot, height_dot) (3.17)-(3.19) (height up);
+    kv = R_b^n f* - (2 omega_ie^n + omega_en^n) x v^n + g^n (3.16), omega_en^n of (C.21).
+    """
+    rn = r_n + height
+    re = r_e + height
+    kp[0] = v[0] / rn                                   # (3.17)
+    kp[1] = v[1] / (re * cos_lat)                       # (3.18)
+    kp[2] = -v[2]                                       # (3.19), height up
+    w0 = 2.0 * w_ie[0] + v[1] / re                      # 2 w_ie + w_en (C.20), (C.21)
+    w1 = 2.0 * w_ie[1] - v[0] / rn
+    w2 = 2.0 * w_ie[2] - v[1] * tan_lat / re
+    for i in range(3):
+        kv[i] = r_b_n[i, 0] * f_s[0] + r_b_n[i, 1] * f_s[1] + r_b_n[i, 2] * f_s[2]
+    kv[0] -= w1 * v[2] - w2 * v[1]                      # (3.16)
+    kv[1] -= w2 * v[0] - w0 * v[2]
+    kv[2] -= w0 * v[1] - w1 * v[0]
+    kv[2] += g
 
 
 @njit(cache=True)
@@ -64,41 +66,27 @@ def navigation_frame_rate_b(r_b_n: np.ndarray, lat: float, height: float, vel_n:
 
 
 @njit(cache=True)
-def attitude_increment(w_in_b: np.ndarray, w0_star: np.ndarray, w1_star: np.ndarray, dt: float) -> np.ndarray:
-    """Orientation-vector increment over one step (3.13) for a rate linear in time.
+def attitude_increment_into(w_in_b: np.ndarray, w0_star: np.ndarray, w1_star: np.ndarray, dt: float,
+                            d: np.ndarray) -> None:
+    """Orientation-vector increment over one step (3.13) for a rate linear in time, into d.
 
     Integral of w* (trapezoid, exact for the linear rate) plus the coning term (w0 x w1) dt^2/12 of
     Bortz's equation, minus the rotation of the n-frame w_in_b dt (3.12).
     """
-    d = np.empty(3)
     for i in range(3):
         d[i] = (0.5 * (w0_star[i] + w1_star[i]) - w_in_b[i]) * dt
     k = dt * dt / 12.0
     d[0] += (w0_star[1] * w1_star[2] - w0_star[2] * w1_star[1]) * k
     d[1] += (w0_star[2] * w1_star[0] - w0_star[0] * w1_star[2]) * k
     d[2] += (w0_star[0] * w1_star[1] - w0_star[1] * w1_star[0]) * k
-    return d
 
 
 @njit(cache=True)
-def _pv_rate(lat: float, height: float, v: np.ndarray, r_b_n: np.ndarray, f_s: np.ndarray,
-             r_n: float, r_e: float, tan_lat: float, cos_lat: float, w_ie: np.ndarray, g: float,
-             kp: np.ndarray, kv: np.ndarray) -> None:
-    """(3.16)-(3.19) into kp, kv with the step's radii, earth rate and gravity held fixed."""
-    rn = r_n + height
-    re = r_e + height
-    kp[0] = v[0] / rn                                   # (3.17)
-    kp[1] = v[1] / (re * cos_lat)                       # (3.18)
-    kp[2] = -v[2]                                       # (3.19), height up
-    w0 = 2.0 * w_ie[0] + v[1] / re                      # 2 w_ie + w_en (C.20), (C.21)
-    w1 = -v[0] / rn
-    w2 = 2.0 * w_ie[2] - v[1] * tan_lat / re
-    for i in range(3):
-        kv[i] = r_b_n[i, 0] * f_s[0] + r_b_n[i, 1] * f_s[1] + r_b_n[i, 2] * f_s[2]
-    kv[0] -= w1 * v[2] - w2 * v[1]                      # (3.16)
-    kv[1] -= w2 * v[0] - w0 * v[2]
-    kv[2] -= w0 * v[1] - w1 * v[0]
-    kv[2] += g
+def attitude_update_into(q0: np.ndarray, d: np.ndarray, r: np.ndarray, q: np.ndarray) -> None:
+    """q = q0 o r(d), normalised ((3.14), (3.15)); r is scratch for the increment quaternion."""
+    quat_from_rotvec_into(d, r)
+    quat_mul_into(q0, r, q)
+    quat_normalise_inplace(q)
 
 
 @njit(cache=True)
@@ -110,50 +98,57 @@ def mechanise(x: np.ndarray, f0_b: np.ndarray, w0_b: np.ndarray, f1_b: np.ndarra
     velocity and position by classical RK4 of (3.16)-(3.19) with the attitude at the start, middle
     and end of the step. Biases are random walks (3.8), (3.9): constant over the step. The radii,
     earth rate and gravity are evaluated once per step (their change over 10 ms is below 1e-9
-    relative); the transport rate follows the velocity of each RK stage.
+    relative); the transport rate follows the velocity of each RK stage. Written with scratch
+    arrays (no temporaries): this is the hot loop of the replay.
     """
-    f0s, w0s = compensate_imu(f0_b, w0_b, x)
-    f1s, w1s = compensate_imu(f1_b, w1_b, x)
-    fms = 0.5 * (f0s + f1s)
-    wms = 0.5 * (w0s + w1s)
+    ws = np.empty((3, 3))     # w0*, w1*, w_mid* (3.11)
+    fs = np.empty((3, 3))     # f0*, f_mid*, f1* (3.10)
+    for i in range(3):
+        ws[0, i] = w0_b[i] - x[13 + i]
+        ws[1, i] = w1_b[i] - x[13 + i]
+        ws[2, i] = 0.5 * (ws[0, i] + ws[1, i])
+        fs[0, i] = f0_b[i] - x[10 + i]
+        fs[2, i] = f1_b[i] - x[10 + i]
+        fs[1, i] = 0.5 * (fs[0, i] + fs[2, i])
     lat, height = x[0], x[2]
     r_n, r_e = radii_of_curvature(lat)
     tan_lat, cos_lat = math.tan(lat), math.cos(lat)
     w_ie = earth_rate_n(lat)
     g = normal_gravity(lat, height)
-    v0 = x[3:6].copy()
-    q0 = x[6:10].copy()
-    r0 = dcm_from_quat(q0)
-    # attitude at mid-step and end of step (3.13)-(3.15)
-    w_in_b = navigation_frame_rate_b(r0, lat, height, v0)
-    q_mid = quat_normalise(quat_mul(q0, quat_from_rotvec(attitude_increment(w_in_b, w0s, wms, 0.5 * dt))))
-    q1 = quat_normalise(quat_mul(q0, quat_from_rotvec(attitude_increment(w_in_b, w0s, w1s, dt))))
-    r_mid = dcm_from_quat(q_mid)
-    r1 = dcm_from_quat(q1)
-    # RK4 of position and velocity
-    p0 = x[0:3].copy()
+    # attitude at the start, middle and end of the step (3.13)-(3.15)
+    q = np.empty((3, 4))
+    R = np.empty((3, 3, 3))
+    for i in range(4):
+        q[0, i] = x[6 + i]
+    dcm_from_quat_into(q[0], R[0])
+    w_in_b = navigation_frame_rate_b(R[0], lat, height, x[3:6])
+    d = np.empty(3)
+    rq = np.empty(4)
+    attitude_increment_into(w_in_b, ws[0], ws[2], 0.5 * dt, d)
+    attitude_update_into(q[0], d, rq, q[1])
+    attitude_increment_into(w_in_b, ws[0], ws[1], dt, d)
+    attitude_update_into(q[0], d, rq, q[2])
+    dcm_from_quat_into(q[1], R[1])
+    dcm_from_quat_into(q[2], R[2])
+    # RK4 of position and velocity (3.16)-(3.19); stage inputs: start, mid, mid, end
     kp = np.empty((4, 3))
     kv = np.empty((4, 3))
-    p = p0.copy()
-    v = v0.copy()
-    for stage in range(4):
-        if stage == 0:
-            r, fs = r0, f0s
-        elif stage == 3:
-            r, fs = r1, f1s
-        else:
-            r, fs = r_mid, fms
-        _pv_rate(p[0], p[2], v, r, fs, r_n, r_e, tan_lat, cos_lat, w_ie, g, kp[stage], kv[stage])
-        h = dt if stage == 2 else 0.5 * dt
-        if stage < 3:
+    p = x[0:3].copy()
+    v = x[3:6].copy()
+    for st in range(4):
+        k = 0 if st == 0 else (2 if st == 3 else 1)
+        position_velocity_rate(p[2], v, R[k], fs[k], r_n, r_e, tan_lat, cos_lat, w_ie, g, kp[st], kv[st])
+        if st < 3:
+            h = dt if st == 2 else 0.5 * dt
             for i in range(3):
-                p[i] = p0[i] + h * kp[stage, i]
-                v[i] = v0[i] + h * kv[stage, i]
+                p[i] = x[i] + h * kp[st, i]
+                v[i] = x[3 + i] + h * kv[st, i]
     out = x.copy()
     for i in range(3):
-        out[i] = p0[i] + dt / 6.0 * (kp[0, i] + 2.0 * kp[1, i] + 2.0 * kp[2, i] + kp[3, i])
-        out[3 + i] = v0[i] + dt / 6.0 * (kv[0, i] + 2.0 * kv[1, i] + 2.0 * kv[2, i] + kv[3, i])
-    out[6:10] = q1
+        out[i] = x[i] + dt / 6.0 * (kp[0, i] + 2.0 * kp[1, i] + 2.0 * kp[2, i] + kp[3, i])
+        out[3 + i] = x[3 + i] + dt / 6.0 * (kv[0, i] + 2.0 * kv[1, i] + 2.0 * kv[2, i] + kv[3, i])
+    for i in range(4):
+        out[6 + i] = q[2, i]
     return out
 
 
@@ -169,9 +164,14 @@ def state_derivative(x: np.ndarray, f_b: np.ndarray, w_b: np.ndarray) -> np.ndar
     v = x[3:6].copy()
     q = x[6:10].copy()
     r = dcm_from_quat(q)
+    r_n, r_e = radii_of_curvature(lat)
     out = np.zeros(16)
-    out[0:3] = position_rate(lat, height, v)
-    out[3:6] = velocity_rate(lat, height, v, r, fs)
+    kp = np.empty(3)
+    kv = np.empty(3)
+    position_velocity_rate(height, v, r, fs, r_n, r_e, math.tan(lat), math.cos(lat), earth_rate_n(lat),
+                           normal_gravity(lat, height), kp, kv)
+    out[0:3] = kp
+    out[3:6] = kv
     w_in = earth_rate_n(lat) + transport_rate_n(lat, height, v)
     qw = np.zeros(4)
     qw[1:4] = ws
