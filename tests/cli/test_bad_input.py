@@ -414,3 +414,19 @@ def test_foreign_rosbag2_recordings(shared_data, evade, tmp_path, name):
     assert doc["channels"] and not any(c["supported"] for c in doc["channels"]) and doc["tables"] == {}
     assert doc["container"]["foreign_messages_skipped"] > 0
     assert_one_line_error(evade("import", src, "-o", tmp_path / "o"), 2, str(src), "nothing decodable")
+
+
+def test_mapped_message_never_sent(builders, evade, tmp_path, tiny_drive):
+    """A signal mapped to a DBC message the drive never carries: a warning naming the signal, the
+    message and the channel; the column is absent, the rest of the table decodes."""
+    dbc = tmp_path / "vehicle_plus.dbc"
+    dbc.write_text(builders.dbc_text("vehicle") + '\nBO_ 1440 Bremse_2: 8 Bremse\n'
+                   ' SG_ BR2_Druck : 16|12@1+ (0.1,0) [0|409.5] "bar" Logger\n', encoding="utf-8")
+    prof = tmp_path / "p.toml"
+    prof.write_text('[signals.brake_pressure]\nmessage = "Bremse_2"\nsignal = "BR2_Druck"\n', encoding="utf-8")
+    r = evade("--json", "info", "--dbc", f"vehicle={dbc}", "--profile", prof, tiny_drive.path)
+    assert r.code == 0, r.err
+    doc = json.loads(r.out)
+    assert [w for w in doc["warnings"] if "signals.brake_pressure" in w and "Bremse_2" in w and "/can/vehicle" in w]
+    d = open_drive(tiny_drive.path, dbc_overrides={"vehicle": str(dbc)}, profiles=[str(prof)])
+    assert "brake_pressure" not in d.tables["vehicle"] and len(d.tables["vehicle"]) == 300
