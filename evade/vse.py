@@ -52,10 +52,10 @@ NZ = 12
 
 REASONS = ("", "low speed", "wheel speed dropout", "wheel speed implausible", "reverse driving",
            "steering angle out of range", "navigation outputs missing", "estimator diverged",
-           "outside the vehicle CAN data")
+           "outside the vehicle CAN data", "navigation filter initialising")
 (R_OK, R_LOW_SPEED, R_WHEEL_DROPOUT, R_WHEEL_IMPLAUSIBLE, R_REVERSE, R_STEER, R_NAV, R_DIVERGED,
- R_NO_VEHICLE) = range(9)
-INFO_REASONS = (R_LOW_SPEED, R_NO_VEHICLE)     # normal operation: logged as info, not as warnings
+ R_NO_VEHICLE, R_NAV_INIT) = range(10)
+INFO_REASONS = (R_LOW_SPEED, R_NO_VEHICLE, R_NAV_INIT)   # normal operation: info, not warnings
 
 # indices into the packed parameter vector (see pack_parameters)
 (P_M, P_JZ, P_LF, P_LR, P_TWF, P_TWR, P_HCG, P_G, P_MU, P_FLOOR, P_TRAVEL,
@@ -730,7 +730,9 @@ def input_reasons(t: np.ndarray, u: np.ndarray, y: np.ndarray, nav: pd.DataFrame
 
     nav_missing = ~np.all(np.isfinite(y), axis=1)
     if "mode" in nav.columns:
-        nav_missing |= nav["mode"].astype(str).to_numpy() == "init"
+        nav_init = nav["mode"].to_numpy() == "init"
+        mark(nav_init, R_NAV_INIT)
+        nav_missing |= nav_init
     mark(nav_missing, R_NAV)
     v_cg = y[:, 3]
     mark(~speed_hysteresis(np.where(nav_missing, np.nan, v_cg), c["v_off_mps"], c["v_on_mps"]), R_LOW_SPEED)

@@ -123,4 +123,4 @@ def test_nominal_with_the_navigation_filter(drive, repo_root):
     assert est.loc[sel, "theta_fy"].between(0.9, 1.1).all()
     # while the navigation filter initialises, the estimator waits and says so
     if (nav["mode"] == "init").any():
-        assert (est.loc[nav["mode"] == "init", "inactive_reason"] == "navigation outputs missing").all()
+        assert (est.loc[nav["mode"] == "init", "inactive_reason"] == "navigation filter initialising").all()
