@@ -151,7 +151,9 @@ def tune_covariances(ctx: Ctx, drives: tuple[str, ...], stage: str, params: tupl
     '--objective consistency' is abs(log(NEES)) + abs(log(NIS)) (nav) or abs(log(NEES v_y)) (vse).
 
     \b
-    Stages before the tuned one are replayed once and cached. Every drive is replayed with the
+    Start values come from the base profile (defaults, --profile, --set), not from a profile
+    attached to a drive: every drive is replayed with the same tuned keys. Stages before the
+    tuned one are replayed once and cached. Every drive is replayed with the
     start values first: a drive that fails is excluded and named in the report. The run is
     resumable: the trace (OUTPUT.trace.jsonl) is read back and its evaluations are not repeated.
 
@@ -301,18 +303,19 @@ class _TuneProgress:
             from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-            self._p = Progress(TextColumn("tuning"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+            self._p = Progress(TextColumn("tuning"), BarColumn(bar_width=20), MofNCompleteColumn(), TimeElapsedColumn(),
                                TextColumn("{task.fields[info]}"), console=Console(stderr=True))
             self._p.__enter__()
             self._task = self._p.add_task("tuning", total=self.total, info=f"start {self.start:.5g}")
         return self
 
     def __call__(self, ev: Any, best: Any) -> None:
-        info = (f"last {ev.objective:.5g}  best {best.objective:.5g} (start {self.start:.5g}) "
-                + " ".join(f"{k}={'x' if k in self.scale else ''}{v:.4g}" for k, v in best.values.items()))
+        info = f"best {best.objective:.5g} (start {self.start:.5g}, last {ev.objective:.5g})"
         if self._p is not None:
             self._p.update(self._task, completed=min(ev.index + 1, self.total), info=info)
-        elif self.ctx.verbosity >= 0 and not self.ctx.json:
+            return
+        info += " at " + " ".join(f"{k}={'x' if k in self.scale else ''}{v:.4g}" for k, v in best.values.items())
+        if self.ctx.verbosity >= 0 and not self.ctx.json:
             click.echo(f"eval {ev.index + 1}/{self.total}: {info}", err=True)
 
     def __exit__(self, *exc: Any) -> None:
