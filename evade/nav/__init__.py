@@ -38,9 +38,35 @@ receiver's accuracies (nav.gnss_noise = "receiver") and R_lw velocity 0.2 m/s me
 position and yaw (tests/nav/test_sim_validation.py prints the comparison).
 """
 
-from evade.nav.filter import NavigationFilter, run_nav
-from evade.nav.maneuver import (maneuver_origin_time, reference_m_frame, to_m_frame, truth_at_imu,
-                                truth_m_frame)
+import hashlib
+from pathlib import Path
+
+
+def _drop_stale_numba_cache() -> None:
+    """numba's cache=True only checks the source file of each cached function, but the kernels of
+    eskf.py inline functions of evade/geo.py and ins.py: when any of the three changes, drop the
+    cached kernels of this package (best effort; read-only installs keep theirs)."""
+    here = Path(__file__).resolve().parent
+    try:
+        stamp = hashlib.sha256(b"".join(p.read_bytes() for p in (here.parent / "geo.py", here / "ins.py",
+                                                                 here / "eskf.py"))).hexdigest()[:16]
+        cache = here / "__pycache__"
+        mark = cache / "numba_sources.stamp"
+        if mark.is_file() and mark.read_text() == stamp:
+            return
+        for f in [*cache.glob("*.nbi"), *cache.glob("*.nbc")]:
+            f.unlink(missing_ok=True)
+        cache.mkdir(exist_ok=True)
+        mark.write_text(stamp)
+    except OSError:
+        pass
+
+
+_drop_stale_numba_cache()
+
+from evade.nav.filter import NavigationFilter, run_nav  # noqa: E402
+from evade.nav.maneuver import (maneuver_origin_time, reference_m_frame, to_m_frame,  # noqa: E402
+                                truth_at_imu, truth_m_frame)
 
 __all__ = ["NavigationFilter", "run_nav", "maneuver_origin_time", "reference_m_frame", "truth_m_frame",
            "truth_at_imu", "to_m_frame"]
