@@ -389,8 +389,11 @@ def _maneuver_flag(commands: pd.DataFrame | None, t: np.ndarray, log: RunLog) ->
     cv = c["maneuver_active"].to_numpy()
     cv = np.where(pd.isna(cv), False, cv).astype(bool)
     idx = np.searchsorted(ct, t, side="right") - 1
-    flag = np.where(idx >= 0, cv[np.clip(idx, 0, None)], False)
-    return flag.astype(bool)
+    flag = np.where(idx >= 0, cv[np.clip(idx, 0, None)], False).astype(bool)
+    if not flag.any():
+        log.info(STAGE, "the manoeuvre flag is never set in this drive: nominal mode throughout, no m-frame",
+                 key="no_maneuver")
+    return flag
 
 
 def _imu_arrays(imu: pd.DataFrame | None, log: RunLog) -> tuple[np.ndarray, np.ndarray]:
