@@ -42,7 +42,7 @@ from evade.tyre import (free_rolling_speed, friction_ellipse_factor, friction_el
                         pacejka_normalized, pacejka_normalized_slope, slip_angle, slip_angle_partials,
                         slip_ratio, slip_ratio_partials, tyre_params, wheel_hub_velocity,
                         wheel_loads, wheel_loads_partials, wheel_longitudinal_speed, WHEELS)
-from evade.vehicle import two_track_body_forces, two_track_derivatives, two_track_yaw_moment
+from evade.vehicle import two_track_body_forces, two_track_derivatives
 
 STAGE = "vse"
 NX, NU, NW, NY = 5, 7, 9, 6

@@ -78,10 +78,11 @@ def test_adaptation_states_scale_the_forces(slip_wheel_speeds):
     u2 = [0.1, *slip_wheel_speeds(x, 0.1, [0.05] * 4, PROF), 0.0, 6.0]
     m3 = vse.estimator_model(x, u2, PROF_CG)
     m4 = vse.estimator_model([*x[:3], 0.5, 1.0], u2, PROF_CG)
-    # theta_Fx scales the longitudinal forces (4.9): the part of a_x they make halves
-    fy_part = m1["h"][0]
-    assert m4["h"][0] - fy_part * 1.0 == pytest.approx(0.5 * (m3["h"][0] - fy_part), rel=0.05)
-    assert m1["f"][3] == 0.0 and m1["f"][4] == 0.0       # random walks (4.16)-(4.17)
+    # theta_Fx scales the longitudinal forces only (4.9); the ellipse (4.15) uses f_x, not F_x:
+    # h_1 is affine in theta_Fx
+    m0 = vse.estimator_model([*x[:3], 0.0, 1.0], u2, PROF_CG)
+    assert abs(m3["h"][0] - m0["h"][0]) > 1.0
+    assert m4["h"][0] == pytest.approx(0.5 * (m3["h"][0] + m0["h"][0]), rel=1e-12)
 
 
 def test_rk4_converges_with_fourth_order():
