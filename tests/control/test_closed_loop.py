@@ -56,7 +56,7 @@ def test_steering_braking_evasion_to_standstill():
     out, ctl = run(scen, "combined-truth", seed=0, profile=prof)
     m = closed_loop_metrics(out, ctl, prof, speed_reference=True)
     assert m["v_rmse_mps"] <= 1.0
-    assert m["dy_max_m"] <= 0.45 and m["dy_rmse_m"] <= 0.21
+    assert m["dy_max_m"] <= 0.41 and m["dy_rmse_m"] <= 0.20
     assert ctl["accel_ref"].max() <= 0.5           # only decelerations are demanded (+ 5.51 term)
     assert ctl["v_cg"].iloc[-1] < 2.5              # ends by the stop logic (v < 2 m/s)
     assert ctl["stop_logic"].any()
