@@ -111,8 +111,16 @@ def run_demo(stage: str, work: Path, args: argparse.Namespace) -> dict:
         "tuned": held_out_metric(held, stage, {**default_vals, **res["best"]}, m),
     }
     fig["tuned_vs_default"] = fig["tuned"] / fig["default"]
+    from evade.cli.tune import DEFAULT_OBJECTIVE, Objective, evaluate_drive
+
+    obj = Objective(DEFAULT_OBJECTIVE[stage])
+    fig["objective_default"] = sum(obj(evaluate_drive(str(x), [], [], default_vals, stage)) for x in tune) / len(tune)
     return {"stage": stage, "metric": m, "unit": d["unit"], "fig": fig, "wall_s": wall, "res": res,
             "default_vals": default_vals, "start_vals": start_vals, "report": str(out) + ".report.md"}
+
+
+def _fmt(v) -> str:
+    return "[" + ", ".join(f"{x:.4g}" for x in v) + "]" if isinstance(v, list) else f"{v:.4g}"
 
 
 def main() -> None:
@@ -131,10 +139,11 @@ def main() -> None:
         f, res = r["fig"], r["res"]
         print(f"== {stage}: {len(res['before']) - 1} tuning drives, {res['evaluations']} evaluations ({res['method']}), "
               f"wall {r['wall_s']:.1f} s (jobs {args.jobs}); report {r['report']}")
-        print(f"   objective on the tuning drives: start {res['objective_start']:.4g} -> tuned {res['objective']:.4g}")
+        print(f"   objective on the tuning drives: start {res['objective_start']:.4g} -> tuned {res['objective']:.4g} "
+              f"(default profile {f['objective_default']:.4g})")
         for k, v in res["best"].items():
             print(f"   {k}: default {r['default_vals'][k]}  start {r['start_vals'].get(k, r['default_vals'][k])}  "
-                  f"tuned {json.dumps(v) if not isinstance(v, float) else f'{v:.4g}'}")
+                  f"tuned {_fmt(v)}")
         print(f"   held-out {r['metric']} [{r['unit']}]: default {f['default']:.4f}  start (off) {f['start']:.4f}  "
               f"tuned {f['tuned']:.4f}  tuned/default {f['tuned_vs_default']:.3f} "
               f"-> {'within' if f['tuned_vs_default'] <= 1.10 else 'NOT within'} 10 % of the default")

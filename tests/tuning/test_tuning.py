@@ -168,3 +168,60 @@ def test_nees_per_dof_of_gaussian_errors_with_their_sigma_is_one():
     assert nees_per_dof((err[:, 0], err[:, 1]), (sig[:, 0], sig[:, 1]), sel) == pytest.approx(1.0, abs=0.04)
     # the same errors with sigma stated 3x too small: NEES 9
     assert nees_per_dof((err[:, 0], err[:, 1]), (sig[:, 0] / 3, sig[:, 1] / 3), sel) == pytest.approx(9.0, rel=0.04)
+
+
+def test_horizontal_error_matches_an_ecef_oracle():
+    """North/east error of nav against the truth: the radii-of-curvature form against the ECEF
+    difference rotated into the truth's local NED frame (independent WGS84 computation)."""
+    import numpy as np
+    import pandas as pd
+
+    from evade.tuning import horizontal_error_n_m
+
+    a, f = 6378137.0, 1 / 298.257223563
+    e2 = f * (2 - f)
+
+    def ecef(lat, lon, h):
+        n = a / np.sqrt(1 - e2 * np.sin(lat) ** 2)
+        return np.column_stack([(n + h) * np.cos(lat) * np.cos(lon), (n + h) * np.cos(lat) * np.sin(lon),
+                                (n * (1 - e2) + h) * np.sin(lat)])
+
+    rng = np.random.default_rng(7)
+    t = np.arange(50) * 0.01
+    truth = pd.DataFrame({"t": t, "lat": np.radians(50.78 + 1e-5 * t), "lon": np.radians(6.07 + 2e-5 * t),
+                          "height": 180.0 + t})
+    nav = truth.copy()
+    nav["lat"] += rng.normal(0, 3e-7, len(t))     # ~2 m
+    nav["lon"] += rng.normal(0, 3e-7, len(t))
+    d_n, d_e = horizontal_error_n_m(nav, truth)
+    diff = ecef(nav["lat"].to_numpy(), nav["lon"].to_numpy(), nav["height"].to_numpy()) - \
+        ecef(truth["lat"].to_numpy(), truth["lon"].to_numpy(), truth["height"].to_numpy())
+    lat, lon = truth["lat"].to_numpy(), truth["lon"].to_numpy()
+    north = np.column_stack([-np.sin(lat) * np.cos(lon), -np.sin(lat) * np.sin(lon), np.cos(lat)])
+    east = np.column_stack([-np.sin(lon), np.cos(lon), np.zeros_like(lon)])
+    assert np.abs(d_n - (diff * north).sum(axis=1)).max() < 1e-3
+    assert np.abs(d_e - (diff * east).sum(axis=1)).max() < 1e-3
+    assert np.abs(d_n).max() > 0.5   # the offsets are metres, not nothing
+
+
+def test_consistency_keys_on_a_simulated_drive_replay():
+    """On the sample drive (simulated, with truth): every key is a positive finite number and NIS
+    moves the right way when R_nom is inflated 10x (innovations normalised by a larger S)."""
+    from pathlib import Path
+
+    from evade import pipeline
+    from evade.formats.drive import open_drive
+    from evade.runlog import RunLog
+    from evade.tuning import CONSISTENCY_KEYS, consistency_metrics
+
+    d = open_drive(Path(__file__).resolve().parents[2] / "sample_logs" / "sine_manual_1g.mcap")
+    res = pipeline.replay(d.tables, d.truth, d.profile, RunLog(), stages=("nav", "vse"))
+    c = consistency_metrics(res, d.profile)
+    assert set(c) == set(CONSISTENCY_KEYS)
+    assert all(v is not None and 0 < v < 1e9 for v in c.values()), c
+    inflated = d.profile.with_set(["nav.sigma_pos_nom_m=[5.0, 5.0, 10.0]"])
+    res2 = pipeline.replay(d.tables, d.truth, inflated, RunLog(), stages=("nav",))
+    c2 = consistency_metrics(res2, inflated)
+    assert c2["consistency.nav.nis_nominal"] < c["consistency.nav.nis_nominal"]
+    assert c2["consistency.nav.nees_pos"] < c["consistency.nav.nees_pos"]
+    assert c2["consistency.vse.nees_vy"] is None   # no estimator run
