@@ -548,11 +548,17 @@ class DriveReader:
             raise FormatError(f"{self.path}: offset {offset}: damaged {Opcode(opcode).name} record") from None
 
     # ---------------------------------------------------------------- messages
-    def iter_messages(self, topics: Iterable[str] | None = None,
-                      include_foreign: bool = False) -> Iterator[tuple[ChannelInfo, int, bytes]]:
+    def iter_messages(self, topics: Iterable[str] | None = None, include_foreign: bool = False,
+                      log_time_order: bool = True) -> Iterator[tuple[ChannelInfo, int, bytes]]:
         """(channel, log_time_ns, data) in log-time order (with a summary; without one, in file
         order with each chunk sorted). cdr CAN frames/NCOM are converted; foreign channels are
-        skipped (counted in problems["foreign_messages_skipped"]) unless include_foreign."""
+        skipped (counted in problems["foreign_messages_skipped"]) unless include_foreign.
+
+        ``log_time_order=False`` yields in file order, each chunk sorted by log time, also with a
+        summary: no merge across chunks, so at most one chunk's messages are held (the merge of
+        a file whose chunks overlap in time holds every message of the overlapping chunks;
+        a drive written one channel after the other overlaps all of them). A channel's messages
+        still come in log-time order whenever the writer did not interleave its chunks."""
         topic_set = set([topics] if isinstance(topics, str) else topics) if topics is not None else None
         self._problems["foreign_messages_skipped"] = 0
         # per channel: (info, action) with action 0 pass, 1 convert cdr, 2 foreign, 3 not wanted
@@ -571,11 +577,16 @@ class DriveReader:
             plan[cid] = (ci, action)
             return plan[cid]
 
-        if self._summary is not None and self._chunk_indexed:
+        if self._summary is not None and self._chunk_indexed and log_time_order:
             wanted = None
             if topic_set is not None:
                 wanted = {cid for cid, ch in self._channels.items() if ch.topic in topic_set}
             source = self._indexed_messages(wanted)
+        elif self._summary is not None and self._chunk_indexed:
+            wanted = None
+            if topic_set is not None:
+                wanted = {cid for cid, ch in self._channels.items() if ch.topic in topic_set}
+            source = self._file_order_messages(wanted)
         else:
             source = (m for kind, item in self._records() if kind == "messages" for m in item)
         get = plan.get
@@ -619,6 +630,17 @@ class DriveReader:
             while heap:
                 lt, _, _, cid, data = heapq.heappop(heap)
                 yield cid, lt, data
+
+    def _file_order_messages(self, wanted: set[int] | None) -> Iterator[tuple[int, int, bytes]]:
+        """Messages through the chunk indexes, chunk by chunk in file order (no merge)."""
+        chunks = [c for c in self._summary.chunk_indexes
+                  if wanted is None or not c.message_index_offsets or wanted & set(c.message_index_offsets)]
+        chunks.sort(key=lambda c: c.chunk_start_offset)
+        with open(self.path, "rb") as f:
+            for ci in chunks:
+                msgs = self._load_chunk(f, ci, wanted)
+                yield from msgs
+                del msgs
 
     def _load_chunk(self, f: Any, ci: Any, wanted: set[int] | None) -> list[tuple[int, int, bytes]]:
         try:
@@ -768,7 +790,9 @@ class DriveWriter:
     attachments carry create_time/log_time 0 unless given).
     """
 
-    def __init__(self, path: str | os.PathLike, chunk_size: int = 4 * 2**20,
+    # 256 KiB chunks: a file cut anywhere (a logger losing power) keeps all but its last chunk;
+    # with 4 MiB chunks a whole simulated drive was one chunk and any cut lost everything.
+    def __init__(self, path: str | os.PathLike, chunk_size: int = 256 * 2**10,
                  compression: str = "zstd", library: str | None = None) -> None:
         self.path = Path(path)
         self._tmp = self.path.with_name(f".{self.path.name}.tmp{os.getpid()}")
