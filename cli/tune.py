@@ -172,6 +172,7 @@ def tune_covariances(ctx: Ctx, drives: tuple[str, ...], stage: str, params: tupl
     base = load_profile(profiles, sets=sets)
     plist = [parse_param(p, base) for p in params]
     check_params(plist)
+    _check_stage(plist, stage)
     if objective is not None and objective.strip() == "consistency":
         if stage not in CONSISTENCY_OBJECTIVE:
             raise ConfigError(f"--objective consistency: not defined for stage {stage}; "
@@ -257,6 +258,23 @@ def tune_covariances(ctx: Ctx, drives: tuple[str, ...], stage: str, params: tupl
                "after": {d: obj(r) for d, r in after.items() if "error" not in r}},
          f"wrote {out}: objective {start_objective:.5g} -> {result.best.objective:.5g} after "
          f"{result.evaluations} evaluations" + (f"; excluded {', '.join(bad)}" if bad else ""))
+
+
+# sections read only by one stage: a key of a stage that is cached (before the tuned one) or not run
+_STAGE_SECTIONS = {"nav": "nav", "vse": "vse", "disturbance": "disturbance", "mpc": "disturbance"}
+
+
+def _check_stage(plist: Sequence[Any], stage: str) -> None:
+    """A key read only by another stage would be tuned for nothing: ConfigError naming it."""
+    order = ["nav", "vse", "disturbance"]
+    for p in plist:
+        owner = _STAGE_SECTIONS.get(p.profile_key.partition(".")[0])
+        if owner is None or owner == stage:
+            continue
+        why = ("is replayed once with the base profile and cached" if order.index(owner) < order.index(stage)
+               else "is not run")
+        raise ConfigError(f"--param {p.key}: has no effect with --stage {stage} (the {owner} stage {why}); "
+                          f"use --stage {owner}")
 
 
 def _mean(xs: Any) -> float:

@@ -77,6 +77,9 @@ def test_tune_writes_overlay_report_trace_and_resumes(evade, tmp_path):
     (["--param", "nav.sigma_pos_lw_m", "--objective", "open('x')"], "names no metric key"),
     (["--param", "nav.sigma_pos_lw_m", "--objective", "nav.pos_hor.rmse; 1"], "not an arithmetic expression"),
     (["--param", "nav.sigma_pos_lw_m", "--validate", DLC], "also a tuning drive"),
+    (["--param", "vse.sigma_q_theta_fy"], "has no effect with --stage nav (the vse stage is not run)"),
+    (["--param", "nav.sigma_pos_lw_m", "--objective", "consistency", "--param", "nav.sigma_pos_nom_m[0]",
+      "--param", "nav.sigma_pos_lw_m[1]"], "also tuned as a whole"),
 ])
 def test_usage_errors_are_one_line_exit_2_before_any_replay(evade, tmp_path, extra, needle):
     code, out, err = evade("tune-covariances", DLC, "--stage", "nav", *extra, "-o", tmp_path / "o.toml")
