@@ -24,7 +24,6 @@ import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
-from evade.geo import radii_of_curvature
 from evade.nav import reference_m_frame, run_nav, truth_at_imu, truth_m_frame
 from evade.profile import defaults
 from evade.runlog import RunLog
