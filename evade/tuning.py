@@ -6,6 +6,11 @@ what a value costs (replaying drives). Variances and standard deviations are sea
 space. Nelder-Mead (bounded, through the unit-box transform) for up to three parameters,
 Powell for a few more, differential evolution for many; all with a fixed seed. Every evaluation
 is memoised by its parameter vector, so a resumed run replays its own trace for free.
+
+List-valued keys (the GNSS noise vectors R_nom, R_lw of Table C.2) are searched as one scale
+factor on the whole vector, which keeps the thesis' north/east/down ratios, or element by element
+(``KEY[i]``). The consistency keys (NIS of the GNSS innovations, NEES against a simulated drive's
+truth, per dimension) give an objective that needs no judgement of which error matters.
 """
 
 from __future__ import annotations
