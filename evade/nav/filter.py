@@ -451,6 +451,7 @@ def run_nav(tables: Mapping[str, pd.DataFrame], profile: Any, log: RunLog,
         log.info(STAGE, f"IMU sample interval {dt_med * 1e3:.2f} ms differs from nav.sample_time_s = "
                  f"{nf.dt_nominal * 1e3:.2f} ms: using the drive's for gap detection", key="imu_rate")
         nf.dt_nominal = dt_med
+        nf.buf = StateBuffer(buffer_capacity(profile["nav"]["delay_buffer_s"], dt_med))
     out_x = np.full((n, 16), np.nan)
     out_sig = np.full((n, 15), np.nan)
     innov = np.full((n, 7), np.nan)
