@@ -327,19 +327,31 @@ def parse_socketcan(payloads: Iterable[tuple[float, bytes]]) -> Frames:
     payload's time). Damaged records are skipped and counted in ``Frames.problems``; random bytes
     never raise."""
     pairs = payloads if isinstance(payloads, list) else list(payloads)
-    ts = [p[0] for p in pairs]
     chunks = [p[1] for p in pairs]  # bytes-like (bytes, bytearray, memoryview)
-    problems = {"truncated_bytes": 0, "bad_length": 0, "bad_id": 0}
     if not chunks:
+        return parse_socketcan_buffer(b"", np.empty(0, np.int64), np.empty(0))
+    ts = np.fromiter((p[0] for p in pairs), dtype=np.float64, count=len(pairs))
+    lengths = np.fromiter(map(len, chunks), dtype=np.int64, count=len(chunks))
+    return parse_socketcan_buffer(b"".join(chunks), np.cumsum(lengths), ts)
+
+
+def parse_socketcan_buffer(buf: bytes | bytearray, ends: np.ndarray, times: np.ndarray) -> Frames:
+    """:func:`parse_socketcan` of payloads given as one buffer (the payloads back to back), the
+    end offset of each payload in it and each payload's time [s]: the form a reader collects
+    without a Python object per message (``buf`` is not modified)."""
+    ends = np.asarray(ends, dtype=np.int64)
+    ts = np.asarray(times, dtype=np.float64)
+    problems = {"truncated_bytes": 0, "bad_length": 0, "bad_id": 0}
+    if ends.size == 0:
         f = Frames.empty()
         f.problems = problems
         return f
-    lengths = np.fromiter(map(len, chunks), dtype=np.int64, count=len(chunks))
-    ends = np.cumsum(lengths)
-    starts = ends - lengths
+    starts = np.r_[0, ends[:-1]]
     total = int(ends[-1])
     pad = CANFD_MTU + (-(total + CANFD_MTU)) % 8   # room for a last record's data; whole words
-    buf = np.frombuffer(b"".join(chunks) + bytes(pad), dtype=np.uint8)
+    padded = np.zeros(total + pad, dtype=np.uint8)
+    padded[:total] = np.frombuffer(buf, dtype=np.uint8, count=total)
+    buf = padded
     rec_off, rec_fd, rec_payload, truncated = _walk_records(buf, starts, ends)
     problems["truncated_bytes"] = int(truncated)
 
@@ -361,7 +373,7 @@ def parse_socketcan(payloads: Iterable[tuple[float, bytes]]) -> Frames:
     is_extended, is_remote, is_error = is_extended[keep], is_remote[keep], is_error[keep]
 
     data = _gather_data(buf, rec_off, rec_fd, np.where(is_remote, 0, length))
-    t = np.asarray(ts, dtype=np.float64)[rec_payload]
+    t = ts[rec_payload]
     return Frames(t, can_id, is_extended, rec_fd, is_error, is_remote, length, data, problems)
 
 
@@ -437,8 +449,12 @@ def read_can_log(path: str | os.PathLike) -> Frames:
     except FormatError:
         raise
     except Exception as exc:
-        raise FormatError(f"{path}: cannot read CAN log after {count} messages: "
-                          f"{_one_line(exc)}") from None
+        if count == 0:
+            raise FormatError(f"{path}: cannot read CAN log: {_one_line(exc)}") from None
+        # a log cut mid-line (the logger stopped while writing): keep what was read, count the rest
+        unreadable = 1
+    else:
+        unreadable = 0
     if not t:
         frames = Frames.empty()
         return frames
@@ -446,7 +462,10 @@ def read_can_log(path: str | os.PathLike) -> Frames:
     can_id = np.asarray(ids, dtype=np.int64)
     if (can_id < 0).any() or (can_id > CAN_EFF_MASK).any():
         raise FormatError(f"{path}: arbitration id out of range 0..0x1FFFFFFF")
-    return Frames(np.asarray(t, float), can_id, ext, fd, err, rtr, dlc, data)
+    frames = Frames(np.asarray(t, float), can_id, ext, fd, err, rtr, dlc, data)
+    if unreadable:
+        frames.problems["unreadable_tail"] = unreadable
+    return frames
 
 
 # --------------------------------------------------------------------------------------------

@@ -59,7 +59,7 @@ def to_arrow(df: pd.DataFrame, table: str, extra_meta: Mapping[str, Any] | None 
     arrays, fields = [], []
     for col in df.columns:
         name = str(col)
-        if name == "utc":
+        if name == "utc" and not pd.api.types.is_bool_dtype(df[col].dtype):
             arr = _utc_array(df[col])
         else:
             arr = pa.Array.from_pandas(df[col])

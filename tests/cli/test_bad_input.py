@@ -328,9 +328,6 @@ def test_dbc_in_cp1252(evade, tmp_path, shared_data):
 # --------------------------------------------------------------------------------------------
 # bugs in components owned by others (strict xfail: they fail today; fix, then drop the mark)
 # --------------------------------------------------------------------------------------------
-@pytest.mark.xfail(strict=True, reason="formats.can.read_can_log: a candump log whose last line is cut (a "
-                   "logger stopped mid-write) raises FormatError and loses every frame instead of skipping "
-                   "and counting the damaged line in Frames.problems")
 def test_candump_log_with_a_cut_last_line_reads_the_rest(shared_data, tmp_path):
     from evade.formats.can import read_can_log
 
@@ -342,9 +339,6 @@ def test_candump_log_with_a_cut_last_line_reads_the_rest(shared_data, tmp_path):
     assert len(frames) == 100 and sum(frames.problems.values()) >= 1
 
 
-@pytest.mark.xfail(strict=True, reason="formats.parquet.to_arrow converts every column named 'utc' to a "
-                   "timestamp, so a boolean 'utc' column (UBX TIM-TP flags bit 'UTC available' in the raw "
-                   "tables) raises TypeError; evade import works around it by renaming to utc_flag")
 def test_parquet_keeps_a_boolean_utc_field(tmp_path):
     import pandas as pd
 
