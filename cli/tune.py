@@ -250,7 +250,7 @@ def tune_covariances(ctx: Ctx, drives: tuple[str, ...], stage: str, params: tupl
     tmp.replace(out)
     report = _report(stage, obj, plist, start_profile, best_profile, result, all_drives, validation, bad, before, after)
     out.with_name(out.name + ".report.md").write_text(report, encoding="utf-8")
-    _trace_plot(result, out.with_name(out.name + ".trace.png"))
+    _trace_plot(result, out.with_name(out.name + ".trace.png"), obj.expr)
     emit(ctx, {"overlay": str(out), "best": best_profile, "objective_start": start_objective,
                "objective": result.best.objective, "evaluations": result.evaluations, "method": result.method,
                "excluded": bad,
@@ -372,7 +372,7 @@ def _report(stage: str, obj: Objective, plist: Sequence[Any], start: Mapping[str
     return "\n".join(lines) + "\n"
 
 
-def _trace_plot(result: Any, path: Path) -> None:
+def _trace_plot(result: Any, path: Path, expr: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -380,10 +380,12 @@ def _trace_plot(result: Any, path: Path) -> None:
     import numpy as np
 
     vals = np.array([e.objective for e in result.trace])
+    vals[vals >= 1e12] = np.nan      # failed replays (the optimiser's wall) are not drawn
+    n = np.arange(1, len(vals) + 1)
     fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(np.arange(1, len(vals) + 1), vals, ".", label="evaluation")
-    ax.plot(np.arange(1, len(vals) + 1), np.minimum.accumulate(vals), "-", label="best so far")
-    ax.set_xlabel("evaluation [-]"); ax.set_ylabel("objective [metric units]"); ax.set_yscale("log" if (vals > 0).all() else "linear")
-    ax.grid(alpha=0.3); ax.legend(); ax.set_title("tune-covariances trace")
+    ax.plot(n, vals, ".", label="evaluation")
+    ax.plot(n, np.fmin.accumulate(vals), "-", label="best so far")
+    ax.set_xlabel("evaluation [-]"); ax.set_ylabel(f"{expr} (mean over drives)"); ax.set_yscale("log" if (vals[np.isfinite(vals)] > 0).all() else "linear")
+    ax.grid(alpha=0.3); ax.legend(); ax.set_title(f"tune-covariances trace ({result.method})")
     fig.savefig(path, bbox_inches="tight", dpi=100, metadata={"Software": None})
     plt.close(fig)
