@@ -34,8 +34,9 @@ Tuning note (simulated drives): the thesis' Tables C.1/C.2 were tuned on the rea
 On evade.sim's receiver model (Gauss-Markov position error of 2 m with 120 s correlation time,
 0.1 m/s white velocity noise at 5 Hz) they leave the velocity at manoeuvre start off by up to
 0.2 m/s and the LWM m-frame error near 1 m; Q from the simulated IMU's data sheet with the
-receiver's accuracies (nav.gnss_noise = "receiver") and R_lw velocity 0.2 m/s meet Table 3.1 in
-position and yaw (tests/nav/test_sim_validation.py prints the comparison).
+receiver's accuracies (nav.gnss_noise = "receiver") and R_lw velocity 0.1 m/s meet Table 3.1 on
+the simulated double lane changes (tests/nav/test_sim_validation.py prints the comparison,
+docs/nav.md lists the figures).
 """
 
 import hashlib

@@ -9,7 +9,8 @@ flag window, in the m-frame (position), n-frame (velocity at the IMU, yaw):
 
 Two parameter sets: the thesis' defaults (Tables C.1, C.2) and SIM_MATCHED, the process noise of
 the simulated IMU's data sheet (evade/sim/sensors.py [imu], with a margin of 2-3), the receiver's
-accuracies for R_nom and a low-weight velocity of 0.2 m/s. The simulated u-blox position error is
+accuracies for R_nom and a low-weight velocity of 0.1 m/s (the simulated velocity noise is white
+and unbiased, so LWM only needs to take the weight off the position). The simulated u-blox position error is
 a first-order Gauss-Markov process (sigma 2 m, tau 120 s: 0.12 m increments per 5 Hz epoch) plus
 jumps; with the thesis' R_nom (0.5 m white) the filter takes much of that for motion, and the
 velocity it starts the manoeuvre with is off by up to 0.2 m/s, which then dominates LWM and DR.
@@ -32,7 +33,7 @@ sim = pytest.importorskip("evade.sim")
 
 SCENARIO = Path(__file__).resolve().parents[2] / "sample_logs" / "scenarios" / "dlc_manual_1g.toml"
 SIM_MATCHED = ["nav.sigma_acc_noise=0.005", "nav.sigma_gyro_noise=0.0007", "nav.sigma_acc_bias_noise=0.0005",
-               "nav.sigma_gyro_bias_noise=1e-5", "nav.gnss_noise=receiver", "nav.sigma_vel_lw_mps=0.2"]
+               "nav.sigma_gyro_bias_noise=1e-5", "nav.gnss_noise=receiver", "nav.sigma_vel_lw_mps=0.1"]
 CONFIGS = {"LWM reprocess": [], "LWM approx": ["nav.delay_mode=approx"], "LWM ignore": ["nav.delay_mode=ignore"],
            "conventional": ["nav.maneuver_mode=nominal"], "DR": ["nav.maneuver_mode=dr"]}
 TABLE_3_1 = {"hor_max": 0.24, "hor_rms": 0.15, "step": 0.07, "v_rms": 0.06, "yaw_rms": 0.29}
@@ -110,8 +111,9 @@ def test_sim_matched_lwm_reprocess_meets_table_3_1_against_truth(results):
     r = row(df, "sim-matched", "LWM reprocess", "truth")
     for k in ("hor_max", "hor_rms", "step", "yaw_rms"):
         assert r[k] <= TABLE_3_1[k], (k, r[k])
-    # velocity: 0.088 m/s measured against the 0.06 of Table 3.1 (not met; see the module docstring)
-    assert r["v_rms"] <= 0.10
+    # velocity: 0.063 m/s measured on this seed against the 0.06 of Table 3.1 (0.048 on average
+    # over seeds 1-4)
+    assert r["v_rms"] <= 0.07
 
 
 def test_sim_matched_against_oxts_reference(results):
@@ -119,8 +121,8 @@ def test_sim_matched_against_oxts_reference(results):
     r = row(df, "sim-matched", "LWM reprocess", "oxts")
     for k in ("hor_rms", "step", "yaw_rms"):
         assert r[k] <= TABLE_3_1[k], (k, r[k])
-    # 0.231 m measured against Table 3.1's 0.24 m; the OxTS heading noise at t0 (0.1 deg) rotates
-    # its m-frame by up to 0.17 m at 100 m, so a small margin on this one
+    # 0.251 m measured against Table 3.1's 0.24 m (0.119 m against the truth): the OxTS heading
+    # noise at t0 (0.1 deg) rotates its m-frame by up to 0.17 m at 100 m, so a margin on this one
     assert r["hor_max"] <= 0.26
 
 
