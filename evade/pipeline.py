@@ -105,11 +105,15 @@ def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profi
     if result.nav is not None:
         from evade import nav as nav_stage
 
-        t0 = result.window[0]
+        # the origin time of the navigation solution's own m-frame, so that every m-frame shares it
+        # exactly (10 ms are 0.17 m at 17 m/s); the window start when the drive has no manoeuvre
+        t0 = nav_stage.maneuver_origin_time(result.nav)
+        if not np.isfinite(t0):
+            t0 = result.window[0]
         if "reference" in tables and np.isfinite(t0):
             result.references["ref_m"] = nav_stage.reference_m_frame(tables["reference"], t0, profile)
         if truth is not None and np.isfinite(t0):
-            result.references["truth_m"] = nav_stage.truth_m_frame(truth, t0)
+            result.references["truth_m"] = nav_stage.truth_m_frame(truth, t0, profile)
     if truth is not None:
         result.references["truth"] = truth
 

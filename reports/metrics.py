@@ -90,8 +90,9 @@ def compare(est: pd.DataFrame, ref: pd.DataFrame, pairs: Mapping[str, tuple[str,
 NAV_PAIRS = {
     "pos_x": ("x_m", "x_m", False),
     "pos_y": ("y_m", "y_m", False),
-    "vel_n": ("vel_n_cg", "vel_n_cg", False),
-    "vel_e": ("vel_e_cg", "vel_e_cg", False),
+    # n-frame velocity at the IMU, as in Table 3.1 (the reference tables carry it moved there)
+    "vel_n": ("vel_n", "vel_n", False),
+    "vel_e": ("vel_e", "vel_e", False),
     "yaw": ("yaw", "yaw", True),
 }
 

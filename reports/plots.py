@@ -110,7 +110,7 @@ def velocity_yaw_errors(runs: Sequence[RunData]) -> Figure | None:
         t = nav["t"].to_numpy(float)
         m = window_mask(t, _window(run))
         tr = _rel_t(t[m], run)
-        for ax, (ce, cr, lab) in zip(axes[:2], (("vel_n_cg", "vel_n_cg", "v_n"), ("vel_e_cg", "vel_e_cg", "v_e"))):
+        for ax, (ce, cr, lab) in zip(axes[:2], (("vel_n", "vel_n", "v_n"), ("vel_e", "vel_e", "v_e"))):
             if ce in nav and cr in ref:
                 ax.plot(tr, nav[ce].to_numpy(float)[m] - interp_onto(t[m], ref["t"], ref[cr]), label=f"{run['label']} {lab} error")
                 ax.set_ylabel(f"{lab} error [m/s]")

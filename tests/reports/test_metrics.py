@@ -14,9 +14,9 @@ from evade.reports import metrics as M
 def _frames(offset=0.0, shift=0.0, n=1001):
     t = np.linspace(0.0, 10.0, n)
     ref = pd.DataFrame({"t": t, "x_m": 2.0 * t, "y_m": np.sin(t), "yaw": np.full(n, math.pi - 0.01),
-                        "vel_n_cg": np.ones(n), "vel_e_cg": np.zeros(n)})
+                        "vel_n": np.ones(n), "vel_e": np.zeros(n)})
     est = pd.DataFrame({"t": t, "x_m": 2.0 * (t - shift) + offset, "y_m": np.sin(t - shift),
-                        "yaw": np.full(n, -math.pi + 0.01), "vel_n_cg": np.ones(n) + 0.1, "vel_e_cg": np.zeros(n)})
+                        "yaw": np.full(n, -math.pi + 0.01), "vel_n": np.ones(n) + 0.1, "vel_e": np.zeros(n)})
     return est, ref
 
 

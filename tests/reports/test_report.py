@@ -18,9 +18,9 @@ from evade.reports.tables import all_tables
 def _run(tmp_path, name="run_a", offset=0.1, stages=("nav", "vse")):
     t = np.arange(0.0, 20.0, 0.01)
     ref = pd.DataFrame({"t": t, "x_m": 15 * (t - 10), "y_m": np.sin(t), "yaw": np.zeros_like(t),
-                        "vel_n_cg": np.full_like(t, 15.0), "vel_e_cg": np.zeros_like(t)})
+                        "vel_n": np.full_like(t, 15.0), "vel_e": np.zeros_like(t)})
     nav = pd.DataFrame({"t": t, "x_m": ref.x_m + offset, "y_m": ref.y_m, "yaw": np.full_like(t, 0.001),
-                        "vel_n_cg": ref.vel_n_cg + 0.02, "vel_e_cg": ref.vel_e_cg, "gnss_update": (np.arange(len(t)) % 20) == 0,
+                        "vel_n": ref.vel_n + 0.02, "vel_e": ref.vel_e, "gnss_update": (np.arange(len(t)) % 20) == 0,
                         "sigma_pos_n": np.full_like(t, 0.05), "sigma_pos_e": np.full_like(t, 0.05)})
     vse = pd.DataFrame({"t": t, "v_x": np.full_like(t, 15.05), "v_y": 0.1 * np.sin(t), "yaw_rate": np.zeros_like(t),
                         "theta_fx": np.ones_like(t), "theta_fy": np.ones_like(t), "obs_fx": t > 5, "obs_fy": t > 8,
