@@ -34,12 +34,12 @@ CASES = [
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
-    ap.add_argument("--only", default=None, help="run only controller names containing this")
+    ap.add_argument("--names", nargs="+", default=None, help="run only these controller names")
     args = ap.parse_args()
     print(f"{'scenario':<28} {'controller':<34} seed  dy_max  dy_rmse  est_max  v_rmse  a_y_pk  a_h_pk "
           f"af_max  ar_max  fail  step_med  wall")
     for scen_name, ctl, overlay in CASES:
-        if args.only and args.only not in ctl:
+        if args.names and ctl not in args.names:
             continue
         scen = load_scenario((SCEN / scen_name).read_text(), source=scen_name)
         prof = defaults().overlay(overlay, "figures") if overlay else defaults()

@@ -11,8 +11,11 @@ Chains
   This mirrors the thesis' "OxTS-based" runs (ch. 6.2.1.2, 6.3.3), except that v_x, v_y and the
   yaw rate also come from the OxTS. theta_Fy for the adaptive variant is then the surrogate
   :func:`theta_fy_surrogate` (measured / predicted lateral force, low-passed), not the VSE's.
-- the other variants need the streaming navigation filter and VSE (``evade.nav.NavigationFilter``
-  and a VSE stream API); until both exist :func:`make_controller` says so.
+- the plain names run the whole chain of Fig. 5.2 on the simulated sensors: the streaming
+  navigation filter (evade.nav.NavigationFilter) on the IMU and u-blox rows, and the VSE. evade.vse
+  has no streaming API yet, so :meth:`NavChainController._vse_now` replays ``run_vse`` causally over
+  everything received so far at each controller step and takes its last row (the same numbers a
+  streaming VSE would give; O(N^2) in the drive length, fine for the ~20 s scenarios).
 """
 
 from __future__ import annotations
@@ -61,6 +64,7 @@ class TruthChainController:
     backend: str | None = None
     theta_time_constant_s: float = 0.3
     log: RunLog = field(default_factory=RunLog)
+    use_vse: bool = True   # NavChainController: replay evade.vse causally (else nav velocities)
 
     def __post_init__(self) -> None:
         model = lateral_model_from_profile(self.profile, self.spec.mu_factor, self.spec.stiffness_factor)
@@ -151,10 +155,10 @@ class TruthChainController:
 class NavChainController(TruthChainController):
     """The chain on simulated sensors: IMU and u-blox NAV-PVT through the streaming navigation
     filter (evade.nav.NavigationFilter, LWM mode during the manoeuvre), CG outputs (4.1)-(4.5) and
-    the m-frame (3.63)-(3.75) as in run_nav. There is no streaming VSE yet: v_x, v_y are the nav's
-    CG velocity in the vehicle frame and psi_dot the bias-compensated gyro (4.3); theta_Fy for the
-    adaptive variant is the surrogate of :func:`theta_fy_surrogate`. GNSS rows carry the
-    simulator's true t_valid (a perfect time-pulse mapping)."""
+    the m-frame (3.63)-(3.75) as in run_nav; v_x, v_y, psi_dot and theta_Fy from the VSE replayed
+    causally (``use_vse``; while the VSE is inactive: the nav's CG velocity in the vehicle frame,
+    the bias-compensated gyro (4.3) and the surrogate of :func:`theta_fy_surrogate`). GNSS rows
+    carry the simulator's true t_valid (a perfect time-pulse mapping)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -164,6 +168,46 @@ class NavChainController(TruthChainController):
         self.r_imu_cg = np.asarray(self.profile["mounting"]["r_imu_cg_b_m"], float)
         self._last_u: np.ndarray | None = None
         self._pending: list[dict] = []
+        self._hist_nav: list[pd.DataFrame] = []
+        self._hist_veh: list[pd.DataFrame] = []
+        self.vse_ms: list[float] = []
+
+    def _nav_rows(self, arr: np.ndarray, out_x: np.ndarray) -> pd.DataFrame:
+        """The nav.parquet CG columns the VSE reads (4.1)-(4.5), for the IMU rows just propagated."""
+        from evade.nav.filter import quat_to_euler_rows
+        from evade.nav.maneuver import cg_outputs, dcm_b_n_rows
+        init = np.isfinite(out_x[:, 0])
+        roll, pitch, yaw = quat_to_euler_rows(np.nan_to_num(out_x[:, 6:10], nan=0.0))
+        r_bn = dcm_b_n_rows(roll, pitch, yaw)
+        cg = cg_outputs(arr[:, 1:4], arr[:, 4:7], np.nan_to_num(out_x[:, 10:13]), np.nan_to_num(out_x[:, 13:16]),
+                        out_x[:, 3:6], r_bn, self.r_imu_cg)
+        df = pd.DataFrame({"t": arr[:, 0], **{k: np.where(init, v, np.nan) for k, v in cg.items()},
+                           "yaw": np.where(init, yaw, np.nan)})
+        df["mode"] = np.where(init, "nominal", "init")
+        return df
+
+    def _vse_now(self) -> dict[str, float] | None:
+        """The VSE (evade.vse.run_vse) replayed causally over everything received so far; its last
+        row is what a streaming VSE would output now (a deterministic filter on the same inputs)."""
+        import time
+        from evade.vse import run_vse
+        if not self._hist_nav or not self._hist_veh:
+            return None
+        t0 = time.perf_counter()
+        nav = pd.concat(self._hist_nav, ignore_index=True)
+        veh = pd.concat(self._hist_veh, ignore_index=True)
+        self._hist_nav, self._hist_veh = [nav], [veh]
+        out = run_vse({"vehicle": veh}, nav, self.profile, RunLog())
+        self.vse_ms.append((time.perf_counter() - t0) * 1e3)
+        # the newest IMU rows may lie past the newest CAN row (the VSE pauses there): the newest
+        # active estimate not older than two vehicle samples
+        act = out["active"].to_numpy(bool) & np.isfinite(out["v_x"].to_numpy(float))
+        if not act.any():
+            return None
+        last = out[act].iloc[-1]
+        if float(out["t"].iloc[-1]) - float(last["t"]) > 0.025:
+            return None
+        return {c: float(last[c]) for c in ("v_x", "v_y", "yaw_rate", "theta_fy")}
 
     def _feed(self, batch: dict[str, pd.DataFrame]) -> None:
         if "gnss" in batch or "gnss_pvt" not in batch:
@@ -174,8 +218,15 @@ class NavChainController(TruthChainController):
         imu = tabs.get("imu")
         if imu is not None and len(imu):
             arr = imu[["t", "f_x", "f_y", "f_z", "w_x", "w_y", "w_z"]].to_numpy(float)
-            self.nav.feed_imu(arr[:, 0], arr[:, 1:7])
+            out_x = np.full((len(arr), 16), np.nan)
+            out_sig = np.full((len(arr), 15), np.nan)
+            self.nav.feed_imu(arr[:, 0], arr[:, 1:7], out_x, out_sig)
             self._last_u = arr[-1, 1:7]
+            if self.use_vse:
+                self._hist_nav.append(self._nav_rows(arr, out_x))
+        veh = tabs.get("vehicle")
+        if self.use_vse and veh is not None and len(veh):
+            self._hist_veh.append(veh)
         gnss = tabs.get("gnss")
         if gnss is not None and len(gnss):
             self._pending.extend(gnss.sort_values("t_avail").to_dict("records"))
@@ -218,12 +269,17 @@ class NavChainController(TruthChainController):
         v_x = vn * math.cos(psi) + ve * math.sin(psi)
         v_y = vn * math.sin(psi) - ve * math.cos(psi)
         yaw_rate, a_x, a_y = pose[9], pose[10], pose[11]
-        x = np.array([v_x, v_y, yaw_rate, self.steer_angle, 0.0, 0.0, 0.0])
-        if self.spec.adaptive:
-            th = theta_fy_surrogate(a_y, x, self.model, self.model.mass_kg)
-            if th is not None:
-                k = self.sample_time_s / (self.theta_time_constant_s + self.sample_time_s)
-                self.theta_fy += k * (th - self.theta_fy)
+        vse = self._vse_now() if self.use_vse else None
+        if vse is not None:
+            # the chain of Fig. 5.2: v_x, v_y, psi_dot and theta_Fy from the vehicle state estimator
+            v_x, v_y, yaw_rate, self.theta_fy = vse["v_x"], vse["v_y"], vse["yaw_rate"], vse["theta_fy"]
+        else:
+            x = np.array([v_x, v_y, yaw_rate, self.steer_angle, 0.0, 0.0, 0.0])
+            if self.spec.adaptive:
+                th = theta_fy_surrogate(a_y, x, self.model, self.model.mass_kg)
+                if th is not None:
+                    k = self.sample_time_s / (self.theta_time_constant_s + self.sample_time_s)
+                    self.theta_fy += k * (th - self.theta_fy)
         est = Estimates(pose[0], float(x_m[1]), float(y_m[1]), float(yaw_m[1]), v_x, v_y, yaw_rate,
                         self.steer_angle, self.theta_fy, a_x, a_y)
         if not self.chain.active and not self.chain.finished:
@@ -232,6 +288,7 @@ class NavChainController(TruthChainController):
         if row is not None:
             row["t_log"] = t_log
             row["nav_mode"] = self.nav.mode
+            row["vse_used"] = vse is not None
             self.rows.append(row)
             self.out = (row["steer_angle_ref"], row["accel_ref"], True)
         elif not self.chain.active:

@@ -36,7 +36,7 @@ def controllers() -> dict[str, ControllerSpec]:
     """Registry of closed-loop controller variants (name -> spec)."""
     specs = {
         "lateral": ControllerSpec("lateral", False, "nav", description=(
-            "steering-only LTV-MPC (Table 6.1) on the navigation filter (simulated IMU + u-blox)")),
+            "steering-only LTV-MPC (Table 6.1) on the navigation filter and VSE (simulated sensors)")),
         "lateral-adaptive": ControllerSpec("lateral", True, "nav", description=(
             "steering-only LTV-MPC using the VSE's theta_Fy (5.8)")),
         "lateral-distorted": ControllerSpec("lateral", False, "nav", 2.5, 1.5, description=(
