@@ -179,8 +179,9 @@ def summary_lines(metrics: Mapping[str, Any]) -> list[str]:
                      f"yaw RMSE {(nav.get('yaw') or {}).get('rmse', float('nan')) * DEG:.3f} deg")
     vse = metrics.get("vse")
     if vse and vse.get("vy"):
+        th = lambda v: "–" if v is None else f"{v:.3f}"  # noqa: E731
         lines.append(f"vse vs {vse.get('reference')}: v_x RMSE {vse['vx']['rmse']:.3f} m/s, v_y RMSE "
-                     f"{vse['vy']['rmse']:.3f} m/s, theta_Fx {vse.get('theta_fx')}, theta_Fy {vse.get('theta_fy')}")
+                     f"{vse['vy']['rmse']:.3f} m/s, theta_Fx {th(vse.get('theta_fx'))}, theta_Fy {th(vse.get('theta_fy'))}")
     ctl = metrics.get("control")
     if ctl and ctl.get("dy"):
         lines.append(f"control: |dy| max {ctl['dy']['max']:.3f} m, RMSE {ctl['dy']['rmse']:.3f} m, "
