@@ -33,7 +33,48 @@ from evade.formats import ubx as ubx_fmt
 STAGE = "formats.drive"
 # Frames are decoded in blocks of this many so that a one-hour drive never holds its raw bytes,
 # parsed frames and decoded signals all at once.
-CAN_BLOCK_FRAMES = 200_000
+CAN_BLOCK_FRAMES = 100_000
+
+
+class _Payloads:
+    """One channel's message payloads as they arrive, back to back in one bytearray with the end
+    offset and logger time of each (no Python object per message: a one-hour drive has millions)."""
+
+    __slots__ = ("buf", "ends", "times", "ordered", "_last")
+
+    def __init__(self) -> None:
+        from array import array
+
+        self.buf = bytearray()
+        self.ends = array("q")
+        self.times = array("d")
+        self.ordered = True  # log times never went backwards
+        self._last = -np.inf
+
+    def append(self, t: float, data: bytes) -> None:
+        self.buf += data
+        self.ends.append(len(self.buf))
+        self.times.append(t)
+        if t < self._last:
+            self.ordered = False
+        self._last = t
+
+    def __len__(self) -> int:
+        return len(self.ends)
+
+    def arrays(self) -> tuple[bytearray, np.ndarray, np.ndarray]:
+        """(buf, ends, times) in log-time order (a stable sort when the file had them out of
+        order, as a log-time-ordered reading would have given them)."""
+        ends = np.frombuffer(self.ends, dtype=np.int64) if len(self.ends) else np.empty(0, np.int64)
+        times = np.frombuffer(self.times, dtype=np.float64) if len(self.times) else np.empty(0)
+        if self.ordered:
+            return self.buf, ends, times
+        order = np.argsort(times, kind="stable")
+        starts = np.r_[0, ends[:-1]]
+        mv = memoryview(self.buf)
+        buf = bytearray().join(mv[starts[k]:ends[k]] for k in order)
+        lengths = (ends - starts)[order]
+        return buf, np.cumsum(lengths), times[order]
 
 
 @dataclass
@@ -183,6 +224,30 @@ _DBC_UNITS = {"m/s": "m/s", "km/h": "km/h", "kph": "km/h", "kmh": "km/h", "rad":
               "g": "g", "pa": "Pa", "bar": "bar"}
 
 
+def _concat_parts(parts: list[pd.DataFrame]) -> pd.DataFrame:
+    """The decoded blocks of one CAN message as one table, in log-time order, built column by
+    column so that the blocks are freed as their columns are joined (pd.concat would hold all
+    blocks and the result at once)."""
+    if len(parts) == 1:
+        df = parts[0]
+    else:
+        attrs = dict(parts[0].attrs)
+        cols: dict[str, np.ndarray] = {}
+        for c in list(parts[0].columns):
+            cols[c] = np.concatenate([p[c].to_numpy() for p in parts])
+            for p in parts:
+                del p[c]
+        del parts
+        df = pd.DataFrame(cols, copy=False)
+        df.attrs.update(attrs)
+    t = df["t"].to_numpy()
+    if len(t) > 1 and (np.diff(t) < 0).any():  # the file had this bus out of log-time order
+        attrs = dict(df.attrs)
+        df = df.iloc[np.argsort(t, kind="stable")].reset_index(drop=True)
+        df.attrs.update(attrs)
+    return df
+
+
 def _close(name: str, options: list[str]) -> str:
     import difflib
 
@@ -254,9 +319,9 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
                                              np.array([fid], np.uint32))
 
     ubx_chunks: list[tuple[float, bytes]] = []
-    ncom_chunks: list[tuple[float, bytes]] = []
+    ncom_payloads = _Payloads()
     pps_t: list[float] = []
-    can_blocks: dict[str, list[tuple[float, bytes]]] = defaultdict(list)
+    can_blocks: dict[str, _Payloads] = defaultdict(_Payloads)
     can_frames_in_block: dict[str, int] = defaultdict(int)
     decoded_parts: dict[str, dict[str, list[pd.DataFrame]]] = defaultdict(lambda: defaultdict(list))
     can_counts: dict[str, int] = defaultdict(int)
@@ -268,11 +333,11 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
     skipped: dict[str, int] = defaultdict(int)
 
     def flush_can(bus: str) -> None:
-        chunk = can_blocks.pop(bus, [])
+        chunk = can_blocks.pop(bus, None)
         can_frames_in_block[bus] = 0
-        if not chunk or bus not in dbcs:
+        if chunk is None or not len(chunk) or bus not in dbcs:
             return
-        frames = can_fmt.parse_socketcan(chunk)
+        frames = can_fmt.parse_socketcan_buffer(*chunk.arrays())
         del chunk
         can_counts[bus] += len(frames.t)
         if not raw:  # only the messages the profile maps: a one-hour drive stays within memory
@@ -288,7 +353,9 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
 
     total = reader.message_count_estimate() if hasattr(reader, "message_count_estimate") else None
     n = 0
-    for ch, log_time_ns, data in reader.iter_messages():
+    # file order: no merge of chunks across channels (every channel is decoded on its own; a
+    # channel whose messages come out of log-time order is sorted below)
+    for ch, log_time_ns, data in reader.iter_messages(log_time_order=False):
         n += 1
         if progress is not None and n % 20000 == 0:
             progress(n, total, "reading")
@@ -303,12 +370,12 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
             if bus not in dbcs:
                 skipped[ch.topic] += 1
                 continue
-            can_blocks[bus].append((t, data))
+            can_blocks[bus].append(t, data)
             can_frames_in_block[bus] += max(1, len(data) // 16)
             if can_frames_in_block[bus] >= CAN_BLOCK_FRAMES:
                 flush_can(bus)
         elif enc == "ncom" or ch.topic == "/oxts/ncom":
-            ncom_chunks.append((t, data))
+            ncom_payloads.append(t, data)
         else:
             skipped[ch.topic] += 1
     for bus in list(can_blocks):
@@ -327,6 +394,8 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
     # GNSS and time base
     clock = None
     if ubx_chunks:
+        if any(b[0] < a[0] for a, b in zip(ubx_chunks, ubx_chunks[1:])):
+            ubx_chunks.sort(key=lambda c: c[0])  # stable: the serial stream in log-time order
         res = ubx_fmt.decode_ubx(ubx_chunks)
         del ubx_chunks
         gnss = ubx_fmt.gnss_table(res)
@@ -350,8 +419,9 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
     # CAN
     decoded: dict[str, dict[str, pd.DataFrame]] = {}
     for bus, msgs in decoded_parts.items():
-        decoded[bus] = {m: pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0]
-                        for m, parts in msgs.items()}
+        decoded[bus] = {}
+        for m in list(msgs):
+            decoded[bus][m] = _concat_parts(msgs.pop(m))   # the blocks go as the message is joined
         if raw:
             for m, df in decoded[bus].items():
                 raw_tables[f"can_{bus}_{m}"] = df
@@ -366,11 +436,15 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
     info["can"] = {bus: {"frames": can_counts[bus], "messages": {m: len(df) for m, df in decoded.get(bus, {}).items()},
                          "unknown_id_frames": unknown_frames.get(bus, 0)}
                    for bus in sorted(buses)}
+    del decoded  # the canonical tables hold what is needed (raw_tables the rest with --raw)
 
     # OxTS reference
-    if ncom_chunks:
-        nres = ncom_fmt.decode_ncom(ncom_chunks)
-        del ncom_chunks
+    if len(ncom_payloads):
+        dec = ncom_fmt.NcomDecoder()       # decodes block by block
+        dec.feed_buffer(*ncom_payloads.arrays())
+        del ncom_payloads
+        nres = dec.finish()
+        del dec
         if len(nres.table):
             out_tables["reference"] = nres.table
         info["ncom"] = {"counts": dict(nres.counts), "problems": dict(nres.problems)}

@@ -195,59 +195,6 @@ def _select_packets(cand: np.ndarray, n_bytes: int) -> np.ndarray:
     return out[:k]
 
 
-def _frame(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
-    """Find the packets in a byte stream.
-
-    Returns (starts, full): packet start offsets and whether checksum 3 holds (False: only
-    checksums 1 and 2 hold, batch A is usable but the status channel is not), plus the problems.
-    """
-    n = buf.size
-    problems = {"bad_checksum": 0, "resyncs": 0, "garbage_bytes": 0, "truncated_bytes": 0,
-                "batch_b_discarded": 0}
-    if n < PACKET_LENGTH:
-        if n and buf[0] == SYNC:
-            problems["truncated_bytes"] = int(n)
-        else:
-            problems["garbage_bytes"] = int(n)
-            problems["resyncs"] = int(n > 0)
-        return np.empty(0, np.int64), np.empty(0, bool), problems
-    p = np.flatnonzero(buf[: n - PACKET_LENGTH + 1] == SYNC)
-    flags = _checksums_ok(buf, p)
-    c3 = (flags & 4) != 0
-    # Batch A alone is trusted only when checksums 1 and 2 hold and the next packet (or the end of
-    # the data) follows exactly 72 bytes later, so a corrupted status channel does not cost the
-    # navigation data of the packet.
-    nxt = p + PACKET_LENGTH
-    nxt_sync = np.zeros(p.size, bool)
-    inside = nxt < n
-    nxt_sync[inside] = buf[nxt[inside]] == SYNC
-    nxt_sync[nxt == n] = True
-    partial = ((flags & 3) == 3) & ~c3 & nxt_sync
-    ok = c3 | partial
-    cand = p[ok]
-    sel = _select_packets(cand, n)
-    starts = cand[sel]
-    full = c3[ok][sel]
-    problems["batch_b_discarded"] = int((~full).sum())
-
-    # bytes not covered by a packet: runs between packets are resyncs; a run that starts with a
-    # sync byte is a packet that failed its checksums; an incomplete packet at the very end is
-    # truncation, not garbage
-    covered_end = starts + PACKET_LENGTH
-    gap_start = np.concatenate([[0], covered_end])
-    gap_end = np.concatenate([starts, [n]])
-    gap_len = gap_end - gap_start
-    tail = gap_len[-1]
-    if tail and tail < PACKET_LENGTH and buf[gap_start[-1]] == SYNC:
-        problems["truncated_bytes"] = int(tail)
-        gap_len[-1] = 0
-    has_gap = gap_len > 0
-    problems["garbage_bytes"] = int(gap_len.sum())
-    problems["resyncs"] = int(has_gap.sum())
-    problems["bad_checksum"] = int((buf[gap_start[has_gap]] == SYNC).sum())
-    return starts, full, problems
-
-
 def _concat_chunks(chunks: Iterable[tuple[float, bytes]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All chunk bytes as one stream, with the end offset and logger time of each chunk."""
     chunks = chunks if isinstance(chunks, list) else list(chunks)
@@ -272,18 +219,44 @@ def gps_minutes(nav: np.ndarray, ms: np.ndarray, timed: np.ndarray, anchor_minut
     anchor_minute: minute from channel 0 where present, else NaN. Returns (minute, jumps) where
     jumps counts channel-0 minutes that disagree with the minute counted from the previous one.
     """
+    minute, jumps, _ = _minute_chain(ms, timed, anchor_minute, t_log, MinuteCarry())
+    return minute, jumps
+
+
+@dataclasses.dataclass(frozen=True)
+class MinuteCarry:
+    """The GPS-minute chain at the end of the packets decoded so far (what the next block of a
+    stream needs): the chain's minute at the last packet (NaN: no channel-0 minute yet, or the
+    chain broke at a logger gap), and the ms field and logger time of the last timed packet
+    (for the wrap and gap tests against the block's first timed packet)."""
+
+    minute: float = np.nan
+    prev_ms: int | None = None
+    prev_t_log: float = np.nan
+
+
+def _minute_chain(ms: np.ndarray, timed: np.ndarray, anchor_minute: np.ndarray, t_log: np.ndarray,
+                  carry: MinuteCarry) -> tuple[np.ndarray, int, MinuteCarry]:
+    """:func:`gps_minutes` of one block of a stream that continues ``carry``; returns the
+    minutes, the jumps and the carry for the next block. The carry acts as an event just before
+    the block's first packet: the minute of the chain there."""
     n = ms.size
-    minute = np.full(n, np.nan)
     if n == 0:
-        return minute, 0
+        return np.full(0, np.nan), 0, carry
     tidx = np.flatnonzero(timed)
     wrap = np.zeros(n, dtype=np.int64)
     brk = np.zeros(n, dtype=bool)
-    if tidx.size > 1:
-        prev, cur = tidx[:-1], tidx[1:]
-        wrap[cur] = (ms[cur] < 2000) & (ms[prev] > 2000)  # "Check if seconds have wrapped"
-        brk[cur] = (t_log[cur] - t_log[prev]) > MAX_WRAP_GAP_S
-    w = np.cumsum(wrap)  # wraps up to and including each packet
+    if tidx.size:
+        if carry.prev_ms is not None:
+            cur = tidx
+            prev_ms = np.concatenate([[carry.prev_ms], ms[tidx[:-1]]])
+            prev_t = np.concatenate([[carry.prev_t_log], t_log[tidx[:-1]]])
+        else:
+            cur = tidx[1:]
+            prev_ms, prev_t = ms[tidx[:-1]], t_log[tidx[:-1]]
+        wrap[cur] = (ms[cur] < 2000) & (prev_ms > 2000)  # "Check if seconds have wrapped"
+        brk[cur] = (t_log[cur] - prev_t) > MAX_WRAP_GAP_S
+    w = np.cumsum(wrap)  # wraps up to and including each packet (since the block's start)
     is_anchor = np.isfinite(anchor_minute)
     # events that set the chain: anchors (known minute) and breaks (unknown)
     ev = is_anchor | brk
@@ -291,16 +264,19 @@ def gps_minutes(nav: np.ndarray, ms: np.ndarray, timed: np.ndarray, anchor_minut
     last = np.maximum.accumulate(np.where(ev, np.arange(n), -1))
     have = last >= 0
     idx = np.where(have, last, 0)
-    minute[have] = ev_val[idx[have]] + (w[have] - w[idx[have]])
+    # before the block's first event: the carried chain (NaN when there is none)
+    minute = np.where(have, ev_val[idx] + (w - w[idx]), carry.minute + w)
     # consistency: an anchor that follows a known chain should confirm it
-    jumps = 0
     a = np.flatnonzero(is_anchor)
-    if a.size > 1:
-        prev_ev = np.concatenate([[-1], last[:-1]])[a]  # chain state just before the anchor
-        ok_prev = prev_ev >= 0
-        pred = ev_val[prev_ev[ok_prev]] + (w[a[ok_prev]] - w[prev_ev[ok_prev]])
-        jumps = int(np.sum(np.isfinite(pred) & (pred != anchor_minute[a[ok_prev]])))
-    return minute, jumps
+    prev_ev = np.concatenate([[-1], last[:-1]])[a]  # chain state just before the anchor
+    pe = np.maximum(prev_ev, 0)
+    pred = np.where(prev_ev >= 0, ev_val[pe] + (w[a] - w[pe]), carry.minute + w[a])
+    jumps = int(np.sum(np.isfinite(pred) & (pred != anchor_minute[a])))
+    if tidx.size:
+        carry = MinuteCarry(float(minute[-1]), int(ms[tidx[-1]]), float(t_log[tidx[-1]]))
+    else:
+        carry = MinuteCarry(float(minute[-1]), carry.prev_ms, carry.prev_t_log)
+    return minute, jumps, carry
 
 
 # ---------------------------------------------------------------------------------------------
@@ -319,63 +295,218 @@ def _gather_packets(buf: np.ndarray, starts: np.ndarray) -> np.ndarray:
 def decode_ncom(chunks: Iterable[tuple[float, bytes]]) -> NcomResult:
     """Decode NCOM chunks ``(t_log_s, bytes)`` (any split, any packet rate) into the reference table.
 
-    Never raises on damaged bytes: they are skipped and counted in ``problems``.
-    """
-    buf, chunk_end, chunk_t = _concat_chunks(chunks)
-    starts, full, problems = _frame(buf)
-    n = starts.size
-    pk = _gather_packets(buf, starts)
-    # a packet is available at the logger when its last byte has arrived
-    ci = np.searchsorted(chunk_end, starts + PACKET_LENGTH - 1, side="right")
-    t_log = chunk_t[np.minimum(ci, max(chunk_t.size - 1, 0))] if n else np.empty(0)
+    Never raises on damaged bytes: they are skipped and counted in ``problems``. The stream is
+    decoded in blocks by :class:`NcomDecoder` (memory bounded by the block, not the drive)."""
+    dec = NcomDecoder()
+    dec.feed(chunks)
+    return dec.finish()
 
-    nav = pk[:, PI_INS_NAV_MODE].astype(np.int64)
-    ms = _u16(pk, PI_TIME)
-    chan = pk[:, PI_CHANNEL_INDEX].astype(np.int64)
-    status_ok = full & _member(nav, STATUS_DECODED_NAV)
-    regular = _member(nav, REGULAR_NAV)
-    timed = regular & (nav > NAV_RAWIMU)
-    is_ch0 = status_ok & (chan == 0) & (nav >= NAV_INIT)
-    anchor = np.full(n, np.nan)
-    anchor[is_ch0] = _i32(pk[is_ch0], PI_CHANNEL_STATUS)
-    minute, jumps = gps_minutes(nav, ms, timed, anchor, t_log)
-    gps_time = np.where(timed, minute * 60.0 + ms * TIME2SEC, np.nan)
 
-    r = pk[regular]
-    navd = nav[regular] >= NAV_INIT  # position, velocity, orientation decoded from status 2 on
-    cols: dict[str, np.ndarray] = {"t": t_log[regular]}
-    nan = np.full(r.shape[0], np.nan)
-    cols["lat"] = np.where(navd, _f64(r, PI_POS_LAT), nan)
-    cols["lon"] = np.where(navd, _f64(r, PI_POS_LON), nan)
-    cols["height"] = np.where(navd, _f32(r, PI_POS_ALT), nan)
-    cols["vel_n"] = np.where(navd, _scaled_i24(r, PI_VEL_N, VEL2MPS), nan)
-    cols["vel_e"] = np.where(navd, _scaled_i24(r, PI_VEL_E, VEL2MPS), nan)
-    cols["vel_d"] = np.where(navd, _scaled_i24(r, PI_VEL_D, VEL2MPS), nan)
-    cols["roll"] = np.where(navd, _scaled_i24(r, PI_ORIEN_R, ANG2RAD), nan)
-    cols["pitch"] = np.where(navd, _scaled_i24(r, PI_ORIEN_P, ANG2RAD), nan)
-    cols["heading"] = np.where(navd, _scaled_i24(r, PI_ORIEN_H, ANG2RAD), nan)
-    cols["f_x"] = _scaled_i24(r, PI_ACCEL_X, ACC2MPS2)
-    cols["f_y"] = _scaled_i24(r, PI_ACCEL_Y, ACC2MPS2)
-    cols["f_z"] = _scaled_i24(r, PI_ACCEL_Z, ACC2MPS2)
-    cols["w_x"] = _scaled_i24(r, PI_ANG_RATE_X, RATE2RPS)
-    cols["w_y"] = _scaled_i24(r, PI_ANG_RATE_Y, RATE2RPS)
-    cols["w_z"] = _scaled_i24(r, PI_ANG_RATE_Z, RATE2RPS)
-    cols["nav_status"] = nav[regular].astype(np.int16)
-    cols["gps_time_s"] = gps_time[regular]
-    table = pd.DataFrame(cols, columns=REFERENCE_COLUMNS)
+# problems in the order decode_ncom has always reported them
+_PROBLEM_KEYS = ("bad_checksum", "resyncs", "garbage_bytes", "truncated_bytes", "batch_b_discarded",
+                 "no_gps_minute", "minute_jumps", "no_data_packets")
 
-    status = _decode_status(pk, status_ok, chan, t_log, gps_time)
 
-    counts: dict[str, int] = {"packets": int(n), "rows": int(len(table))}
-    for name, values in (("nav_status", nav), ("status_channel", chan[status_ok])):
-        hist = np.bincount(values, minlength=256)
-        for v in np.flatnonzero(hist):
-            counts[f"{name}_{int(v)}"] = int(hist[v])
-    counts["trigger_packets"] = int(_member(nav, NAV_TRIGGERS).sum())
-    problems["no_gps_minute"] = int(np.sum(timed & ~np.isfinite(minute)))
-    problems["minute_jumps"] = jumps
-    problems["no_data_packets"] = int(np.sum(~_member(nav, STATUS_DECODED_NAV)))
-    return NcomResult(table=table, counts=counts, problems=problems, status=status)
+class NcomDecoder:
+    """Streaming :func:`decode_ncom`: :meth:`feed` the chunks in stream order, split anywhere
+    (across packets, inside a packet, inside garbage), then :meth:`finish`; the result equals
+    ``decode_ncom`` of all chunks at once.
+
+    Each block is framed up to the last candidate packet whose following byte has arrived (the
+    batch-A-only rule looks at it); the unframed tail, the GPS-minute chain (:class:`MinuteCarry`)
+    and an unfinished run of skipped bytes carry over to the next block. ``block_bytes`` bounds
+    the bytes decoded at once (the columns of one block are a few times its size)."""
+
+    def __init__(self, block_bytes: int = PACKET_LENGTH * 32768) -> None:
+        self.block_bytes = max(int(block_bytes), 2 * PACKET_LENGTH)
+        self._pend = np.empty(0, np.uint8)  # stream bytes from absolute offset self._base on
+        self._base = 0
+        self._chunk_end = np.empty(0, np.int64)  # absolute end offsets of chunks not yet consumed
+        self._chunk_t = np.empty(0, np.float64)
+        self._total = 0  # stream bytes fed
+        self._carry = MinuteCarry()
+        self._gap_len = 0  # the current run of bytes outside packets (continues into the next block)
+        self._gap_sync = False  # ... and whether it starts with a sync byte
+        self._problems = dict.fromkeys(_PROBLEM_KEYS, 0)
+        self._nav_hist = np.zeros(256, np.int64)
+        self._chan_hist = np.zeros(256, np.int64)
+        self._n_packets = 0
+        self._triggers = 0
+        self._columns: dict[str, list[np.ndarray]] = {c: [] for c in REFERENCE_COLUMNS}
+        self._status: dict[int, list[pd.DataFrame]] = {}
+        self._finished = False
+
+    def feed(self, chunks: Iterable[tuple[float, bytes]]) -> None:
+        """Chunks ``(t_log_s, bytes)`` in stream order."""
+        buf, ends, times = _concat_chunks(chunks)
+        self.feed_buffer(buf, ends, times)
+
+    def feed_buffer(self, buf: np.ndarray | bytes, ends: np.ndarray, times: np.ndarray) -> None:
+        """Chunks given as one byte buffer, each chunk's end offset in it (cumulative) and its
+        logger time [s] (the columnar form of :meth:`feed`)."""
+        if self._finished:
+            raise RuntimeError("NcomDecoder.feed after finish")
+        buf = np.frombuffer(buf, np.uint8) if isinstance(buf, (bytes, bytearray, memoryview)) else buf
+        ends = np.asarray(ends, np.int64)
+        times = np.asarray(times, np.float64)
+        nonempty = np.diff(np.r_[0, ends]) > 0  # an empty chunk completes no packet
+        self._chunk_end = np.concatenate([self._chunk_end, ends[nonempty] + self._total])
+        self._chunk_t = np.concatenate([self._chunk_t, times[nonempty]])
+        self._total += int(buf.size)
+        for a in range(0, buf.size, self.block_bytes):
+            piece = buf[a:a + self.block_bytes]
+            self._pend = np.concatenate([self._pend, piece]) if self._pend.size else np.array(piece, np.uint8)
+            self._decode_block(final=False)
+
+    def finish(self) -> NcomResult:
+        """Decode what is left (a packet cut by the end of the data is truncation) -> result."""
+        if not self._finished:
+            self._decode_block(final=True)
+            self._finished = True
+            p = self._problems
+            if 0 < self._gap_len < PACKET_LENGTH and self._gap_sync:
+                p["truncated_bytes"] += self._gap_len  # an incomplete packet at the very end
+            elif self._gap_len:
+                p["garbage_bytes"] += self._gap_len
+                p["resyncs"] += 1
+                p["bad_checksum"] += int(self._gap_sync)
+            self._gap_len = 0
+        cols: dict[str, np.ndarray] = {}
+        for c in REFERENCE_COLUMNS:  # one column at a time: the blocks go as the column is built
+            parts = self._columns[c]
+            cols[c] = parts[0] if len(parts) == 1 else np.concatenate(parts)
+            self._columns[c] = [cols[c]]
+        table = pd.DataFrame(cols, columns=REFERENCE_COLUMNS, copy=False)
+        status = {ch: (parts[0] if len(parts) == 1 else pd.concat(parts, ignore_index=True))
+                  for ch, parts in sorted(self._status.items())}
+        counts: dict[str, int] = {"packets": int(self._n_packets), "rows": int(len(table))}
+        for name, hist in (("nav_status", self._nav_hist), ("status_channel", self._chan_hist)):
+            for v in np.flatnonzero(hist):
+                counts[f"{name}_{int(v)}"] = int(hist[v])
+        counts["trigger_packets"] = int(self._triggers)
+        return NcomResult(table=table, counts=counts, problems=dict(self._problems), status=status)
+
+    def _decode_block(self, final: bool) -> None:
+        buf = self._pend
+        n = buf.size
+        starts, full, stop = self._frame_block(buf, final)
+        self._account_gaps(buf, starts, stop)
+        # a packet is available at the logger when its last byte has arrived
+        ci = np.searchsorted(self._chunk_end, self._base + starts + PACKET_LENGTH - 1, side="right")
+        t_log = self._chunk_t[np.minimum(ci, max(self._chunk_t.size - 1, 0))] if starts.size else np.empty(0)
+        self._decode_packets(_gather_packets(buf, starts), full, t_log)
+        # keep the bytes not framed yet
+        self._pend = buf[stop:].copy() if stop < n else np.empty(0, np.uint8)
+        self._base += stop
+        keep = self._chunk_end > self._base
+        self._chunk_end, self._chunk_t = self._chunk_end[keep], self._chunk_t[keep]
+
+    def _frame_block(self, buf: np.ndarray, final: bool) -> tuple[np.ndarray, np.ndarray, int]:
+        """Packet starts and checksum-3 flags in ``buf`` (see :func:`_frame`), and where the
+        next block has to start. Only candidates whose following byte is present are judged
+        (``final``: also those ending at the end of the data, which counts as a sync)."""
+        n = buf.size
+        last = n - PACKET_LENGTH if final else n - PACKET_LENGTH - 1  # last judged start
+        if last < 0:
+            return np.empty(0, np.int64), np.empty(0, bool), (n if final else 0)
+        p = np.flatnonzero(buf[: last + 1] == SYNC)
+        flags = _checksums_ok(buf, p)
+        c3 = (flags & 4) != 0
+        # Batch A alone is trusted only when checksums 1 and 2 hold and the next packet (or the
+        # end of the data) follows exactly 72 bytes later, so a corrupted status channel does not
+        # cost the navigation data of the packet.
+        nxt = p + PACKET_LENGTH
+        nxt_sync = np.zeros(p.size, bool)
+        inside = nxt < n
+        nxt_sync[inside] = buf[nxt[inside]] == SYNC
+        nxt_sync[nxt == n] = True
+        partial = ((flags & 3) == 3) & ~c3 & nxt_sync
+        ok = c3 | partial
+        cand = p[ok]
+        sel = _select_packets(cand, n)
+        starts = cand[sel]
+        full = c3[ok][sel]
+        self._problems["batch_b_discarded"] += int((~full).sum())
+        if final:
+            stop = n
+        else:  # the first position not judged yet, or the end of the last packet
+            stop = max(int(starts[-1]) + PACKET_LENGTH if starts.size else 0, last + 1)
+        return starts, full, stop
+
+    def _account_gaps(self, buf: np.ndarray, starts: np.ndarray, stop: int) -> None:
+        """Runs of bytes in [0, stop) not covered by a packet: resyncs; a run that starts with a
+        sync byte is a packet that failed its checksums. The run reaching ``stop`` stays open."""
+        p = self._problems
+        if starts.size == 0:
+            if stop:
+                if self._gap_len == 0:
+                    self._gap_sync = bool(buf[0] == SYNC)
+                self._gap_len += int(stop)
+            return
+        gap_start = np.concatenate([[0], starts + PACKET_LENGTH])
+        gap_end = np.concatenate([starts, [stop]])
+        gap_len = gap_end - gap_start
+        first = int(gap_len[0]) + self._gap_len  # the open run closes at the first packet
+        if first:
+            p["garbage_bytes"] += first
+            p["resyncs"] += 1
+            p["bad_checksum"] += int(self._gap_sync if self._gap_len else buf[0] == SYNC)
+        mid_len = gap_len[1:-1]
+        has = mid_len > 0
+        p["garbage_bytes"] += int(mid_len.sum())
+        p["resyncs"] += int(has.sum())
+        p["bad_checksum"] += int((buf[gap_start[1:-1][has]] == SYNC).sum())
+        self._gap_len = int(gap_len[-1])
+        self._gap_sync = bool(self._gap_len and buf[gap_start[-1]] == SYNC)
+
+    def _decode_packets(self, pk: np.ndarray, full: np.ndarray, t_log: np.ndarray) -> None:
+        n = pk.shape[0]
+        nav = pk[:, PI_INS_NAV_MODE].astype(np.int64)
+        ms = _u16(pk, PI_TIME)
+        chan = pk[:, PI_CHANNEL_INDEX].astype(np.int64)
+        status_ok = full & _member(nav, STATUS_DECODED_NAV)
+        regular = _member(nav, REGULAR_NAV)
+        timed = regular & (nav > NAV_RAWIMU)
+        is_ch0 = status_ok & (chan == 0) & (nav >= NAV_INIT)
+        anchor = np.full(n, np.nan)
+        anchor[is_ch0] = _i32(pk[is_ch0], PI_CHANNEL_STATUS)
+        minute, jumps, self._carry = _minute_chain(ms, timed, anchor, t_log, self._carry)
+        gps_time = np.where(timed, minute * 60.0 + ms * TIME2SEC, np.nan)
+
+        for ch, df in _decode_status(pk, status_ok, chan, t_log, gps_time).items():
+            self._status.setdefault(ch, []).append(df)
+        self._nav_hist += np.bincount(nav, minlength=256)
+        self._chan_hist += np.bincount(chan[status_ok], minlength=256)
+        self._n_packets += n
+        self._triggers += int(_member(nav, NAV_TRIGGERS).sum())
+        p = self._problems
+        p["no_gps_minute"] += int(np.sum(timed & ~np.isfinite(minute)))
+        p["minute_jumps"] += jumps
+        p["no_data_packets"] += int(np.sum(~_member(nav, STATUS_DECODED_NAV)))
+
+        r = pk[regular]
+        del pk
+        navd = nav[regular] >= NAV_INIT  # position, velocity, orientation decoded from status 2 on
+        cols = self._columns
+        cols["t"].append(t_log[regular])
+        nan = np.full(r.shape[0], np.nan)
+        cols["lat"].append(np.where(navd, _f64(r, PI_POS_LAT), nan))
+        cols["lon"].append(np.where(navd, _f64(r, PI_POS_LON), nan))
+        cols["height"].append(np.where(navd, _f32(r, PI_POS_ALT), nan))
+        cols["vel_n"].append(np.where(navd, _scaled_i24(r, PI_VEL_N, VEL2MPS), nan))
+        cols["vel_e"].append(np.where(navd, _scaled_i24(r, PI_VEL_E, VEL2MPS), nan))
+        cols["vel_d"].append(np.where(navd, _scaled_i24(r, PI_VEL_D, VEL2MPS), nan))
+        cols["roll"].append(np.where(navd, _scaled_i24(r, PI_ORIEN_R, ANG2RAD), nan))
+        cols["pitch"].append(np.where(navd, _scaled_i24(r, PI_ORIEN_P, ANG2RAD), nan))
+        cols["heading"].append(np.where(navd, _scaled_i24(r, PI_ORIEN_H, ANG2RAD), nan))
+        cols["f_x"].append(_scaled_i24(r, PI_ACCEL_X, ACC2MPS2))
+        cols["f_y"].append(_scaled_i24(r, PI_ACCEL_Y, ACC2MPS2))
+        cols["f_z"].append(_scaled_i24(r, PI_ACCEL_Z, ACC2MPS2))
+        cols["w_x"].append(_scaled_i24(r, PI_ANG_RATE_X, RATE2RPS))
+        cols["w_y"].append(_scaled_i24(r, PI_ANG_RATE_Y, RATE2RPS))
+        cols["w_z"].append(_scaled_i24(r, PI_ANG_RATE_Z, RATE2RPS))
+        cols["nav_status"].append(nav[regular].astype(np.int16))
+        cols["gps_time_s"].append(gps_time[regular])
 
 
 def _decode_status(pk: np.ndarray, ok: np.ndarray, chan: np.ndarray, t_log: np.ndarray,

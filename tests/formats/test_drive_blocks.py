@@ -1,0 +1,121 @@
+"""open_drive decodes CAN in blocks of frames and NCOM in blocks of bytes, in file order: the
+tables must not depend on the block size, and a channel written out of log-time order must come
+out as a log-time-ordered reading would give it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from evade.formats import can as can_fmt
+from evade.formats import drive as drive_fmt
+from evade.formats import mcap as mcap_fmt
+from evade.formats import ncom as ncom_fmt
+from evade.formats import ubx as ubx_fmt
+from evade.formats.simdrive import dbc_text
+
+
+def _write_drive(path, seconds: float = 6.0, shuffle_chunks: bool = False):
+    """A drive written one channel after the other (every chunk of one channel overlaps all
+    chunks of the others in time), 100 Hz CAN and NCOM, 5 Hz NAV-PVT, small chunks."""
+    rng = np.random.default_rng(4)
+    t = np.arange(0.0, seconds, 0.01) + 100.0
+    n = len(t)
+    w = mcap_fmt.DriveWriter(path, chunk_size=4096)
+    for bus, msgs in {
+        "imu": {"IMU_Accel": {"AccelX": rng.normal(0, 1, n), "AccelY": rng.normal(0, 1, n), "AccelZ": rng.normal(-9.81, 0.1, n)},
+                "IMU_Rate": {"RateX": rng.normal(0, 1, n), "RateY": rng.normal(0, 1, n), "RateZ": rng.normal(0, 5, n)}},
+        "vehicle": {"Bremse_3": {s: 55.0 + rng.normal(0, 0.1, n) for s in
+                                 ("Radgeschw__VL_4_1", "Radgeschw__VR_4_1", "Radgeschw__HL_4_1", "Radgeschw__HR_4_1")},
+                    "Lenkhilfe_3": {"LH3_BLW": np.abs(rng.normal(0, 30, n)), "LH3_BLWSign": (rng.random(n) > 0.5) * 1.0},
+                    "Bremse_5": {"BR5_Bremsdruck": np.abs(rng.normal(0, 5, n))}},
+    }.items():
+        db = can_fmt.load_dbc(dbc_text(bus), name=bus)
+        # the second message 0.3 ms after the first, as on a real bus
+        frames = can_fmt.Frames.concat([can_fmt.encode(db, m, t + 3e-4 * k, sig) for k, (m, sig) in enumerate(msgs.items())])
+        ch = w.add_channel(f"/can/{bus}", "socketcan")
+        payloads = can_fmt.to_socketcan(frames)
+        if shuffle_chunks:  # the logger's writer threads got ahead of each other: blocks of 50 swapped
+            blocks = [payloads[i:i + 50] for i in range(0, len(payloads), 50)]
+            for i in range(0, len(blocks) - 1, 2):
+                blocks[i], blocks[i + 1] = blocks[i + 1], blocks[i]
+            payloads = [p for b in blocks for p in b]
+        for ti, data in payloads:
+            w.write(ch, int(round(ti * 1e9)), data)
+        w.attach(f"{bus}.dbc", dbc_text(bus).encode())
+    t5 = t[::20]
+    pvt = pd.DataFrame({"iTOW": 300000.0 + t5 - 100.0, "lat": np.full(len(t5), 0.88), "lon": np.full(len(t5), 0.106),
+                        "height": np.full(len(t5), 200.0), "velN": np.full(len(t5), 15.0), "velE": np.zeros(len(t5)),
+                        "velD": np.zeros(len(t5)), "fixType": np.full(len(t5), 3), "numSV": np.full(len(t5), 9),
+                        "gnssFixOK": np.ones(len(t5), bool)})
+    ch = w.add_channel("/gnss/ubx", "ubx")
+    for ti, frame in zip(t5 + 0.18, ubx_fmt.encode_nav_pvt(pvt)):
+        w.write(ch, int(round(ti * 1e9)), frame)
+    ref = pd.DataFrame({"gps_time_s": 1.4e9 + t, "lat": 0.88 + 1e-7 * np.arange(n), "lon": np.full(n, 0.106),
+                        "height": np.full(n, 200.0), "vel_n": np.full(n, 15.0), "vel_e": np.zeros(n),
+                        "vel_d": np.zeros(n), "roll": np.zeros(n), "pitch": np.zeros(n),
+                        "heading": np.zeros(n), "f_x": rng.normal(0, 1, n), "f_y": np.zeros(n),
+                        "f_z": np.full(n, -9.81), "w_x": np.zeros(n), "w_y": np.zeros(n), "w_z": np.zeros(n),
+                        "nav_status": np.full(n, 4)})
+    ch = w.add_channel("/oxts/ncom", "ncom")
+    order = np.arange(n)
+    if shuffle_chunks:
+        assert n % 100 == 0
+        order = order.reshape(-1, 50)[np.arange(n // 50) ^ 1].reshape(-1)  # blocks of 50 swapped
+    pk = ncom_fmt.encode_ncom(ref)
+    for k in order:
+        w.write(ch, int(round(t[k] * 1e9)), pk[k])
+    w.close()
+    return path
+
+
+def _assert_tables_equal(a, b):
+    assert sorted(a.tables) == sorted(b.tables)
+    for name in a.tables:
+        pd.testing.assert_frame_equal(a.tables[name], b.tables[name], check_like=False)
+
+
+def test_can_and_ncom_blocks_equal_one_block(tmp_path, monkeypatch):
+    path = _write_drive(tmp_path / "d.mcap")
+    assert len(mcap_fmt.DriveReader(path)._summary.chunk_indexes) > 10
+    whole = drive_fmt.open_drive(path)
+    assert {"imu", "vehicle", "reference", "gnss"} <= set(whole.tables)
+    assert len(whole.tables["imu"]) == 600 and len(whole.tables["reference"]) == 600
+    assert whole.tables["imu"]["f_x"].notna().all() and whole.tables["vehicle"]["steer_angle"].notna().all()
+    monkeypatch.setattr(drive_fmt, "CAN_BLOCK_FRAMES", 37)
+    block_bytes = []
+    real = ncom_fmt.NcomDecoder
+
+    def small_blocks():
+        dec = real(block_bytes=1000)
+        block_bytes.append(dec.block_bytes)
+        return dec
+
+    monkeypatch.setattr(ncom_fmt, "NcomDecoder", small_blocks)
+    blocks = drive_fmt.open_drive(path)
+    assert block_bytes == [1000]
+    _assert_tables_equal(blocks, whole)
+    assert blocks.info["can"] == whole.info["can"] and blocks.info["ncom"] == whole.info["ncom"]
+
+
+def test_channels_out_of_log_time_order_in_the_file(tmp_path):
+    ordered = drive_fmt.open_drive(_write_drive(tmp_path / "a.mcap"))
+    shuffled_path = _write_drive(tmp_path / "b.mcap", shuffle_chunks=True)
+    # the file really holds them out of order
+    for topic in ("/can/imu", "/oxts/ncom"):
+        times = [t for c, t, _ in mcap_fmt.DriveReader(shuffled_path).iter_messages(log_time_order=False)
+                 if c.topic == topic]
+        assert (np.diff(times) < 0).any()
+    shuffled = drive_fmt.open_drive(shuffled_path)
+    _assert_tables_equal(shuffled, ordered)
+    assert np.all(np.diff(shuffled.tables["reference"]["t"].to_numpy()) > 0)
+
+
+def test_payloads_sort_stably_by_log_time():
+    p = drive_fmt._Payloads()
+    for t, d in [(1.0, b"a"), (3.0, b"bb"), (2.0, b"c"), (3.0, b"d"), (0.5, b"")]:
+        p.append(t, d)
+    assert not p.ordered
+    buf, ends, times = p.arrays()
+    assert bytes(buf) == b"acbbd" and list(ends) == [0, 1, 2, 4, 5] and list(times) == [0.5, 1.0, 2.0, 3.0, 3.0]
