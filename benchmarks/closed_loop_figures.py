@@ -37,7 +37,7 @@ def main() -> None:
     ap.add_argument("--names", nargs="+", default=None, help="run only these controller names")
     args = ap.parse_args()
     print(f"{'scenario':<28} {'controller':<34} seed  dy_max  dy_rmse  est_max  v_rmse  a_y_pk  a_h_pk "
-          f"af_max  ar_max  fail  step_med  wall")
+          f"af_max  ar_max  fail  step_med  a_y_imu  wall")
     for scen_name, ctl, overlay in CASES:
         if args.names and ctl not in args.names:
             continue
@@ -51,7 +51,8 @@ def main() -> None:
             print(f"{scen_name:<28} {ctl:<34} {seed:>4}  {m['dy_max_m']:6.3f}  {m['dy_rmse_m']:7.3f}  "
                   f"{m['dy_est_max_m']:7.3f}  {v}  {m['a_y_peak_mps2']:6.2f}  {m['a_h_peak_mps2']:6.2f} "
                   f"{m['alpha_front_max_rad']:7.4f} {m['alpha_rear_max_rad']:7.4f}  {m['qp_failures']:>4}  "
-                  f"{m['step_ms_median']:8.3f}  {time.time() - t0:4.0f}s", flush=True)
+                  f"{m['step_ms_median']:8.3f}  {m.get('a_y_imu_peak_mps2', float('nan')):7.2f}  "
+                  f"{time.time() - t0:4.0f}s", flush=True)
 
 
 if __name__ == "__main__":

@@ -361,6 +361,11 @@ def closed_loop_metrics(out, control: pd.DataFrame, profile, speed_reference: bo
         "step_ms_median": float(control["step_ms"].median()), "step_ms_p99": float(control["step_ms"].quantile(0.99)),
         "dy_est_max_m": float(control["dy"].abs().max()),
     }
+    imu = out.streams.get("imu") if getattr(out, "streams", None) else None
+    if imu is not None and len(imu) and "f_y" in imu:
+        sel = (imu["t"] >= t0) & (imu["t"] <= t1)
+        # what an IMU shows (incl. g sin(roll) and lever arm), as the thesis' 8.3-8.4 m/s^2 were measured
+        res["a_y_imu_peak_mps2"] = float(imu.loc[sel, "f_y"].abs().max())
     if speed_reference:
         v0 = float(np.hypot(tw["v_x"].iloc[0], tw["v_y"].iloc[0]))
         sp = SpeedProfile.from_profile(profile, v0)

@@ -8,13 +8,17 @@ the longitudinal forces follow from a_x,br with the ideal brake force distributi
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from evade.control.lateral import (LateralModel, lateral_model_from_profile, relative_kinematics,
+from evade.control import mpc, slip_limits as slip
+from evade.control.lateral import (ControlStep, LateralModel, lateral_model_from_profile, relative_kinematics,
                                    slip_angles_with_gradients)
+from evade.control.qp import make_solver
 from evade.control.slip_limits import magic_formula_normalised, magic_formula_slope
 
 VX, VY, R, DELTA, AXBR, DPSI, DY, D = range(8)
@@ -172,8 +176,6 @@ class SteeringBrakingController:
     """Steering/braking LTV-MPC (ch. 5.3, Table 6.2); no adaptation (ch. 5.3.1)."""
 
     def __init__(self, profile, backend: str | None = None, model: CombinedModel | None = None) -> None:
-        from evade.control import mpc
-        from evade.control.qp import make_solver
         cfg = profile["mpc"]["combined"]
         solver_cfg = profile["mpc"]["solver"]
         self.model = model or combined_model_from_profile(profile)
@@ -193,7 +195,6 @@ class SteeringBrakingController:
 
     def linearise(self, x: np.ndarray, u_prev: np.ndarray, kappa0: float):
         """(5.44) linearisation at (x_k, u_k-1, kappa_k), outputs (5.43) and slip angle rows."""
-        from evade.control import mpc
         f0, a, b, e = combined_rhs(x, u_prev, kappa0, self.model)
         _, c_out, pi_out = combined_outputs(x)
         alpha, ga = combined_slip_angles(x, self.model)
@@ -203,7 +204,6 @@ class SteeringBrakingController:
 
     def limits(self, x: np.ndarray, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(5.52)-(5.56) with the ellipse-reduced peak force of each axle (5.35)."""
-        from evade.control import slip_limits as slip
         _, _, peak_f, peak_r = combined_axle_forces(x, self.model)
         lo_f, hi_f = slip.slip_angle_limits(float(alpha[0]), peak_f, self.model.base.tyre_front, self.xi_alpha)
         lo_r, hi_r = slip.slip_angle_limits(float(alpha[1]), peak_r, self.model.base.tyre_rear, self.xi_alpha)
@@ -212,8 +212,6 @@ class SteeringBrakingController:
     def step(self, x: np.ndarray, u_prev: np.ndarray, kappa: np.ndarray, v_ref: np.ndarray,
              hold_deceleration: bool = False):
         """One step; ``hold_deceleration`` (stop logic, ch. 6.3.1) freezes a_x,br,ref."""
-        import time
-        from evade.control.lateral import ControlStep
         t0 = time.perf_counter()
         x = np.asarray(x, float)
         u_prev = np.asarray(u_prev, float)
@@ -224,7 +222,6 @@ class SteeringBrakingController:
         y_ref = np.column_stack([np.zeros(hp), np.asarray(v_ref, float)])
         setup = self.mpc.setup
         if hold_deceleration:
-            import dataclasses
             self.mpc.setup = dataclasses.replace(setup, du_min=(setup.du_min[0], 0.0), du_max=(setup.du_max[0], 0.0))
         try:
             sol = self.mpc.step(lin, x, u_prev, np.asarray(kappa, float), y_ref, a_min, a_max)

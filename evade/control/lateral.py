@@ -8,10 +8,13 @@ input (5.13) ``u = [delta_ref]``, system disturbance (5.14) ``z = kappa``, adapt
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from evade.control import mpc, slip_limits as slip
+from evade.control.qp import make_solver
 from evade.control.slip_limits import AxleTyre, magic_formula_normalised, magic_formula_slope
 
 # indices into the state vector (5.12)
@@ -177,12 +180,6 @@ def lateral_axle_forces(x: np.ndarray, model: LateralModel, theta: float = 1.0) 
 
 # --- the steering-only controller (5.17)-(5.19) -------------------------------------------------
 
-def _mpc_and_limits():
-    # imported here: mpc.py imports nothing from the models, the models' controllers use it
-    from evade.control import mpc, slip_limits
-    return mpc, slip_limits
-
-
 @dataclass
 class ControlStep:
     """What one controller step produced (inputs, plan, limits), for the control table."""
@@ -201,8 +198,6 @@ class SteeringController:
 
     def __init__(self, profile, backend: str | None = None, adaptive: bool | None = None,
                  model: LateralModel | None = None) -> None:
-        mpc, slip = _mpc_and_limits()
-        from evade.control.qp import make_solver
         cfg = profile["mpc"]["lateral"]
         solver_cfg = profile["mpc"]["solver"]
         self.model = model or lateral_model_from_profile(profile)
@@ -224,7 +219,6 @@ class SteeringController:
 
     def linearise(self, x: np.ndarray, u_prev: np.ndarray, kappa0: float, theta: float):
         """(5.17) linearisation at (x_k, delta_ref,k-1, kappa_k) and the slip angle rows."""
-        mpc, _ = _mpc_and_limits()
         f0, a, b, e = lateral_rhs(x, u_prev, kappa0, self.model, theta)
         _, c_out, pi_out = lateral_outputs(x)
         alpha, ga = lateral_slip_angles(x, self.model)
@@ -234,7 +228,6 @@ class SteeringController:
 
     def limits(self, alpha: np.ndarray, theta: float) -> tuple[np.ndarray, np.ndarray]:
         """(5.52)-(5.56) for both axles at the current operating point (nominal formulation)."""
-        _, slip = _mpc_and_limits()
         lo_f, hi_f = slip.slip_angle_limits(float(alpha[0]), self.model.peak_force_front(1.0),
                                             self.model.tyre_front, self.xi_alpha)
         lo_r, hi_r = slip.slip_angle_limits(float(alpha[1]), self.model.peak_force_rear(1.0),
@@ -242,7 +235,6 @@ class SteeringController:
         return np.array([lo_f, lo_r]), np.array([hi_f, hi_r])
 
     def step(self, x: np.ndarray, u_prev: float, kappa: np.ndarray, theta_fy: float = 1.0) -> ControlStep:
-        import time
         t0 = time.perf_counter()
         theta = theta_fy if self.adaptive else 1.0
         u_prev_v = np.array([u_prev], dtype=float)

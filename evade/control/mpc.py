@@ -13,7 +13,6 @@ variables ``v = [du_0 .. du_{Hu-1}, eps_f, eps_r]`` (27 for the steering-only pr
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 

@@ -5,7 +5,6 @@ from scipy.integrate import solve_ivp
 from evade.control.lateral import SteeringController
 from evade.control.combined import SteeringBrakingController
 from evade.control.mpc import discretise_affine
-from evade.control.qp import QP, make_solver
 from evade.profile import defaults
 
 P = defaults()

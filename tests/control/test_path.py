@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from evade.control.path import (TablePath, TanhPath, curvature, lateral_displacement, path_from_profile,
+from evade.control.path import (TablePath, curvature, lateral_displacement, path_from_profile,
                                 plan, predicted_curvature, project_perpendicular, relative_yaw)
 from evade.errors import ProfileError
 from evade.profile import defaults
