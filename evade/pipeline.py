@@ -66,6 +66,27 @@ def wheel_speed_baseline(vehicle: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame({"t": vehicle["t"].to_numpy(), "v_x": vehicle[cols].mean(axis=1).to_numpy()})
 
 
+def gnss_baseline(gnss: pd.DataFrame, nav: pd.DataFrame, t0: float, profile: Profile) -> pd.DataFrame | None:
+    """The raw-sensor baseline for the navigation table: the receiver's own position moved from
+    the antenna to CG with the filter's attitude and put through the same m-frame transformation,
+    and its velocity, at the epochs' validity times."""
+    from evade.nav.maneuver import to_m_frame
+
+    g = gnss[np.isfinite(gnss["t_valid"]) & gnss["valid"].astype(bool)].sort_values("t_valid")
+    t = g["t_valid"].to_numpy(float)
+    ok = np.isfinite(nav["yaw"].to_numpy(float))  # the filter's attitude once initialised
+    tn = nav["t"].to_numpy(float)[ok]
+    if len(t) < 2 or len(tn) < 2 or not (t[0] <= t0 <= t[-1]):
+        return None
+    att = {c: np.interp(t, tn, np.unwrap(nav[c].to_numpy(float)[ok]), left=np.nan, right=np.nan)
+           for c in ("roll", "pitch", "yaw")}
+    r_antenna_cg_b = np.subtract(profile["mounting"]["r_imu_cg_b_m"], profile["mounting"]["r_imu_antenna_b_m"])
+    x_m, y_m, _ = to_m_frame(t, g["lat"].to_numpy(float), g["lon"].to_numpy(float), g["height"].to_numpy(float),
+                             att["roll"], att["pitch"], att["yaw"], t0, r_antenna_cg_b, keep_before=1)
+    return pd.DataFrame({"t": t, "x_m": x_m, "y_m": y_m, "vel_n": g["vel_n"].to_numpy(float),
+                         "vel_e": g["vel_e"].to_numpy(float)})
+
+
 def _timed(result: ReplayResult, stage: str, fn: Callable[[], Any]) -> Any:
     t0 = time.perf_counter()
     out = fn()
@@ -114,6 +135,10 @@ def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profi
             result.references["ref_m"] = nav_stage.reference_m_frame(tables["reference"], t0, profile)
         if truth is not None and np.isfinite(t0):
             result.references["truth_m"] = nav_stage.truth_m_frame(truth, t0, profile)
+        if "gnss" in tables and np.isfinite(t0):
+            gnss_m = gnss_baseline(tables["gnss"], result.nav, t0, profile)
+            if gnss_m is not None:
+                result.references["gnss_m"] = gnss_m
     if truth is not None:
         result.references["truth"] = truth
 

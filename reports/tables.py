@@ -110,7 +110,7 @@ def nav_table(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> Table:
         n_cols = 2 + 2 * sum(1 for sub in ("vs_truth", "baseline_gnss") if _get(m, "nav", sub) is not None)
         step += [_get(m, "nav", "pos_step_max")] + [None] * (n_cols - 1)
     t.rows.append(step)
-    t.notes.append("m-frame position at CG (origin at CG at manoeuvre start), n-frame velocity at CG, yaw wrapped to ±180°.")
+    t.notes.append("m-frame position at CG (origin at CG at manoeuvre start), n-frame velocity at the IMU, yaw wrapped to ±180°; GNSS only: the receiver's position moved to CG with the filter's attitude, at 5 Hz.")
     return t
 
 
