@@ -164,8 +164,9 @@ def vse_states(runs: Sequence[RunData]) -> Figure | None:
 
 
 def vse_adaptation(runs: Sequence[RunData]) -> Figure | None:
-    """Fig. 4.7, 4.9, 4.11: adaptation states with observability flags."""
-    fig, axes = _new(2, "Adaptation states and observability")
+    """Fig. 4.7, 4.9, 4.11: adaptation states with observability flags, and the accelerations
+    that excite them."""
+    fig, axes = _new(3, "Adaptation states, observability and accelerations")
     drawn = False
     for run in runs:
         vse = run["tables"].get("vse")
@@ -179,10 +180,17 @@ def vse_adaptation(runs: Sequence[RunData]) -> Figure | None:
             if ob in vse:
                 ax.fill_between(tr, 0, vse[ob].to_numpy(float)[m], step="post", alpha=0.15, label=f"{run['label']} {ob} observable")
             ax.set_ylabel(f"{th} [-]")
+        nav = run["tables"].get("nav")
+        if nav is not None and {"a_x_cg", "a_y_cg"} <= set(nav):
+            tn = nav["t"].to_numpy(float)
+            mn = window_mask(tn, _window(run))
+            axes[2].plot(_rel_t(tn[mn], run), nav["a_x_cg"].to_numpy(float)[mn], label=f"{run['label']} a_x")
+            axes[2].plot(_rel_t(tn[mn], run), nav["a_y_cg"].to_numpy(float)[mn], label=f"{run['label']} a_y")
         drawn = True
     if not drawn:
         plt.close(fig)
         return None
+    axes[2].set_ylabel("acceleration at CG [m/s^2]")
     axes[-1].set_xlabel("time in window [s]")
     for ax in axes:
         _legend(ax)
