@@ -3,9 +3,9 @@
 Everything here works on whole columns. Frames are kept in a :class:`Frames` container of numpy
 columns; :func:`decode` groups them by arbitration id and extracts every DBC signal of one message
 from all of its frames at once: each frame's payload is read as 64-bit words, and each signal is
-one shift, mask, sign extension and scaling over all frames (a small numba kernel per signal; a
-numpy path for IEEE floats, unsigned 64-bit fields and fields spanning more than 8 bytes). No
-per-frame Python, which is what makes a drive with millions of CAN frames decodable in seconds.
+one shift, mask, sign extension and scaling over all frames (numpy, in place; a separate path
+for IEEE floats, unsigned 64-bit fields and fields spanning more than 8 bytes). No per-frame
+Python, which is what makes a drive with millions of CAN frames decodable in seconds.
 cantools is used to *read* DBC files (its ``Message``/``Signal`` objects describe the layout);
 it is not used to decode frames (the tests use it as the oracle).
 
@@ -66,13 +66,8 @@ import pandas as pd
 from evade.errors import DataError, FormatError
 from evade.runlog import RunLog
 
-try:  # the record walk over concatenated payloads is sequential; numba makes it fast
-    from numba import njit
-except ImportError:  # pragma: no cover - numba is a declared dependency
-    def njit(*args, **kwargs):
-        if args and callable(args[0]):
-            return args[0]
-        return lambda f: f
+# the record walk over payloads that mix record sizes is sequential: numba, loaded only then
+from evade.formats._jit import lazy_njit
 
 STAGE = "formats.can"
 
@@ -254,7 +249,7 @@ class Frames:
 # socketcan records
 
 
-@njit(cache=True)
+@lazy_njit
 def _walk_records(buf, starts, ends):  # pragma: no cover - compiled
     """Split concatenated payloads into records by the record length rule of the module
     docstring. Returns record offsets, is-FD flags and problem counters."""
@@ -289,6 +284,20 @@ def _walk_records(buf, starts, ends):  # pragma: no cover - compiled
             n += 1
             o += mtu
     return rec_off[:n], rec_fd[:n], rec_payload[:n], truncated_bytes
+
+
+def _classic_records(buf: np.ndarray, ends: np.ndarray):
+    """The record walk of :func:`_walk_records` where every payload is a whole number of 16-byte
+    can_frame records (no FD flag, length <= 8): records at every 16th byte, vectorised. None when
+    any payload or record is otherwise (then the walk decides record by record)."""
+    total = int(ends[-1])
+    if (np.diff(np.r_[0, ends]) % CAN_MTU).any():
+        return None
+    rec_off = np.arange(0, total, CAN_MTU, dtype=np.int64)
+    if (buf[rec_off + 4] > CAN_MAX_DLEN).any() or (buf[rec_off + 5] & CANFD_FDF).any():
+        return None
+    rec_payload = np.searchsorted(ends, rec_off, side="right")
+    return rec_off, np.zeros(rec_off.size, bool), rec_payload, 0
 
 
 _FIRST_BYTES_U64 = np.frombuffer(b"".join(b"\xff" * k + b"\x00" * (8 - k) for k in range(9)),
@@ -352,7 +361,10 @@ def parse_socketcan_buffer(buf: bytes | bytearray, ends: np.ndarray, times: np.n
     padded = np.zeros(total + pad, dtype=np.uint8)
     padded[:total] = np.frombuffer(buf, dtype=np.uint8, count=total)
     buf = padded
-    rec_off, rec_fd, rec_payload, truncated = _walk_records(buf, starts, ends)
+    rec = _classic_records(buf, ends)
+    if rec is None:
+        rec = _walk_records(buf, starts, ends)
+    rec_off, rec_fd, rec_payload, truncated = rec
     problems["truncated_bytes"] = int(truncated)
 
     # header fields of all records at once
@@ -650,15 +662,18 @@ def message_width(message) -> int:
     return min(CANFD_MAX_DLEN, max(8, int(message.length), last + 1))
 
 
-@njit(cache=True)
-def _scaled_field(words, shift, mask, sign, scale, offset, out):  # pragma: no cover - compiled
-    """One integer field of every frame in one pass: raw = (word >> shift) & mask, two's
-    complement (raw ^ sign) - sign (sign = 2**(length-1), or 0 for unsigned and 64-bit fields),
-    then raw * scale + offset (the order of rounding of cantools). ``out`` int64 or float64;
-    the numpy equivalent is _extract_raw + _physical."""
-    s = np.int64(sign)
-    for r in range(words.shape[0]):
-        out[r] = (np.int64(((words[r] >> shift) & mask) ^ sign) - s) * scale + offset
+def _scaled_field(words, shift, mask, sign, scale, offset, out) -> None:
+    """One integer field of every frame: raw = (word >> shift) & mask, two's complement
+    (raw ^ sign) - sign (sign = 2**(length-1), or 0 for unsigned and 64-bit fields), then
+    raw * scale + offset (the order of rounding of cantools). ``out`` int64 or float64 (scale and
+    offset of its type); one temporary word column, the rest in place."""
+    raw = np.right_shift(words, shift)
+    raw &= mask
+    raw ^= sign
+    v = raw.view(np.int64)
+    v -= np.int64(sign)
+    np.multiply(v, scale, out=out)
+    out += offset
 
 
 def _fused(signal, width: int) -> bool:

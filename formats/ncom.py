@@ -43,7 +43,6 @@ from typing import Iterable
 
 import numpy as np
 import pandas as pd
-from numba import njit
 
 from evade.schema import TABLES
 
@@ -155,44 +154,35 @@ def packet_checksum(packet: np.ndarray | bytes, stop: int) -> int:
 # framing
 
 
-@njit(cache=True)
 def _checksums_ok(buf: np.ndarray, pos: np.ndarray) -> np.ndarray:
     """For packet starts `pos`: bit 0/1/2 set when checksum 1/2/3 holds (PktStatus: 8-bit sum of
-    the bytes after the sync up to the byte before the checksum)."""
+    the bytes after the sync up to the byte before the checksum). The sums are differences of one
+    running 8-bit sum over the buffer (uint8 arithmetic wraps modulo 256)."""
     out = np.zeros(pos.size, dtype=np.uint8)
-    for k in range(pos.size):
-        p = pos[k]
-        s = 0
-        for i in range(1, PI_CHECKSUM_1):
-            s += buf[p + i]
-        flags = 1 if (s & 0xFF) == buf[p + PI_CHECKSUM_1] else 0
-        for i in range(PI_CHECKSUM_1, PI_CHECKSUM_2):
-            s += buf[p + i]
-        if (s & 0xFF) == buf[p + PI_CHECKSUM_2]:
-            flags |= 2
-        for i in range(PI_CHECKSUM_2, PI_CHECKSUM_3):
-            s += buf[p + i]
-        if (s & 0xFF) == buf[p + PI_CHECKSUM_3]:
-            flags |= 4
-        out[k] = flags
+    if pos.size == 0:
+        return out
+    run = np.cumsum(buf[: int(pos[-1]) + PACKET_LENGTH], dtype=np.uint8)  # run[i] = sum(buf[:i+1])
+    base = run[pos]  # the sum up to and including the sync byte
+    for bit, stop in ((1, PI_CHECKSUM_1), (2, PI_CHECKSUM_2), (4, PI_CHECKSUM_3)):
+        ok = (run[pos + stop - 1] - base) == buf[pos + stop]
+        out |= np.where(ok, np.uint8(bit), np.uint8(0))
     return out
 
 
-@njit(cache=True)
 def _select_packets(cand: np.ndarray, n_bytes: int) -> np.ndarray:
     """Greedy in-order choice of non-overlapping packet starts among candidate positions
     (the PktStatus/RemoveFromBuffer loop of NComRxC.c: a packet consumes 72 bytes, anything else
     is skipped one byte at a time). Returns indexes into `cand`."""
-    out = np.empty(cand.size, dtype=np.int64)
-    k = 0
+    fits = cand + PACKET_LENGTH <= n_bytes
+    if fits.all() and (np.diff(cand) >= PACKET_LENGTH).all():
+        return np.arange(cand.size, dtype=np.int64)  # no two candidates overlap: all of them
+    out = []
     next_free = 0
-    for j in range(cand.size):
-        p = cand[j]
+    for j, p in enumerate(cand.tolist()):  # overlaps only around damaged bytes
         if p >= next_free and p + PACKET_LENGTH <= n_bytes:
-            out[k] = j
-            k += 1
+            out.append(j)
             next_free = p + PACKET_LENGTH
-    return out[:k]
+    return np.asarray(out, dtype=np.int64)
 
 
 def _concat_chunks(chunks: Iterable[tuple[float, bytes]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

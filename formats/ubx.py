@@ -8,7 +8,8 @@ merge frames arbitrarily and NMEA, RTCM and line noise may be mixed in. A UBX fr
 with the 8-bit Fletcher checksum over class..payload (u-blox 8 / M8 Receiver Description,
 "UBX Checksum"). Decoding is done in three vectorised steps, never one Python object per frame:
 
-1. :func:`_scan_frames` (numba) walks the bytes once: at every ``B5 62`` it checks the length
+1. :func:`_scan_frames` (numba, in :mod:`evade.formats._ubx_scan`; a clean run of frames takes
+   :func:`_scan_clean` instead) walks the bytes once: at every ``B5 62`` it checks the length
    bound and the checksum; a good frame is recorded and skipped over, a bad one is counted and
    the scan resumes at the byte after its sync (so a valid frame hidden behind a damaged header or
    a spurious ``B5 62`` is still found); interleaved NMEA sentences and RTCM 3 frames with valid
@@ -32,7 +33,6 @@ import dataclasses
 import math
 from typing import Iterable, Iterator
 
-import numba
 import numpy as np
 import pandas as pd
 
@@ -246,7 +246,7 @@ def _empty_table(name: str) -> pd.DataFrame:
 
 
 # --------------------------------------------------------------------------------------------
-# the scan (numba): sync, length bound, Fletcher checksum, resync after the bad sync byte
+# the scan: sync, length bound, Fletcher checksum, resync after the bad sync byte
 # --------------------------------------------------------------------------------------------
 # Interleaved foreign protocols are recognised only to account for their bytes (they are not
 # decoded): NMEA 0183 sentences "$...*hh\r\n" (or "\n") of printable ASCII with a valid XOR
@@ -259,154 +259,62 @@ _CRC24Q_POLY = 0x1864CFB
 _S_RESUME, _S_BAD_CK, _S_BAD_LEN, _S_TAIL, _S_NMEA_N, _S_NMEA_B, _S_RTCM_N, _S_RTCM_B = range(8)
 
 
-@numba.njit(cache=True)
-def _hex_value(c):  # pragma: no cover - compiled
-    if 48 <= c <= 57:
-        return c - 48
-    if 65 <= c <= 70:
-        return c - 55
-    if 97 <= c <= 102:
-        return c - 87
-    return -1
-
-
-@numba.njit(cache=True)
-def _nmea_end(buf, i, n):  # pragma: no cover - compiled
-    """End (exclusive) of a valid NMEA sentence starting at buf[i] == '$'; 0 if none, -1 if the
-    buffer ends before it could be decided."""
-    limit = min(n, i + NMEA_MAX_BYTES)
-    x = 0
-    j = i + 1
-    while j < limit:
-        c = buf[j]
-        if c == 0x2A:           # '*'
-            break
-        if c < 0x20 or c > 0x7E:
-            return 0
-        x ^= c
-        j += 1
-    if j >= limit:
-        return -1 if limit == n and n - i < NMEA_MAX_BYTES else 0
-    if j + 4 > n:
-        return -1
-    hi, lo = _hex_value(buf[j + 1]), _hex_value(buf[j + 2])
-    if hi < 0 or lo < 0 or hi * 16 + lo != x:
-        return 0
-    if buf[j + 3] == 0x0A:
-        return j + 4
-    if buf[j + 3] != 0x0D:
-        return 0
-    if j + 5 > n:
-        return -1
-    return j + 5 if buf[j + 4] == 0x0A else 0
-
-
-@numba.njit(cache=True)
-def _rtcm3_end(buf, i, n):  # pragma: no cover - compiled
-    """End (exclusive) of a valid RTCM 3 frame at buf[i] == 0xD3; 0 if none, -1 if undecided."""
-    if i + 3 > n:
-        return -1
-    if buf[i + 1] & 0xFC:
-        return 0
-    length = ((np.int64(buf[i + 1]) & 0x03) << 8) | np.int64(buf[i + 2])
-    end = i + 3 + length + 3
-    if end > n:
-        return -1
-    crc = 0
-    for k in range(i, end - 3):
-        crc ^= np.int64(buf[k]) << 16
-        for _ in range(8):
-            crc <<= 1
-            if crc & 0x1000000:
-                crc ^= _CRC24Q_POLY
-    crc &= 0xFFFFFF
-    got = (np.int64(buf[end - 3]) << 16) | (np.int64(buf[end - 2]) << 8) | np.int64(buf[end - 1])
-    return end if crc == got else 0
-
-
-@numba.njit(cache=True)
-def _scan_frames(buf, final, max_payload, starts, lengths, stats):  # pragma: no cover - compiled
-    """Walk ``buf`` once; returns the number of good UBX frames written to starts/lengths
-    (payload length) and fills ``stats`` (see the _S_* indices).
-
-    In non-final mode the scan stops at the first frame (UBX, NMEA or RTCM) that is not complete
-    yet and reports its position as resume (the caller carries ``buf[resume:]`` into the next
-    block). In final mode such a UBX frame is skipped like a bad one; the tail is the first of
-    them after the last good frame (the truncated tail), and the ones before a later good frame
-    count as bad_length.
-    """
+def _scan_clean(buf: np.ndarray, final: bool, max_payload: int, starts: np.ndarray, lengths: np.ndarray,
+                stats: np.ndarray) -> int | None:
+    """:func:`_scan_frames` of a block that is nothing but good UBX frames back to back (in
+    non-final mode followed by the start of one more): one Python step per frame, the checksums
+    vectorised. None as soon as anything else shows (the kernel then scans the block)."""
     n = buf.shape[0]
+    mv = buf.data
     i = 0
     nf = 0
-    tail = -1
-    n_incomplete = 0
-    while i < n:
-        b0 = buf[i]
-        if b0 == 0x24 or b0 == 0xD3:
-            end = _nmea_end(buf, i, n) if b0 == 0x24 else _rtcm3_end(buf, i, n)
-            if end > 0:
-                if b0 == 0x24:
-                    stats[_S_NMEA_N] += 1
-                    stats[_S_NMEA_B] += end - i
-                else:
-                    stats[_S_RTCM_N] += 1
-                    stats[_S_RTCM_B] += end - i
-                i = end
-                continue
-            if end < 0 and not final:
-                stats[_S_RESUME] = i
-                return nf
-            i += 1
-            continue
-        if b0 != SYNC1:
-            i += 1
-            continue
-        incomplete = False
-        if i + 1 >= n:
-            incomplete = True
-        elif buf[i + 1] != SYNC2:
-            i += 1
-            continue
-        elif i + _HEADER > n:
-            incomplete = True
-        else:
-            length = np.int64(buf[i + 4]) | (np.int64(buf[i + 5]) << 8)
-            if length > max_payload:
-                stats[_S_BAD_LEN] += 1
-                i += 1
-                continue
-            end = i + _OVERHEAD + length
-            if end > n:
-                incomplete = True
-            else:
-                ck_a = 0
-                ck_b = 0
-                for k in range(i + 2, i + _HEADER + length):
-                    ck_a = (ck_a + buf[k]) & 0xFF
-                    ck_b = (ck_b + ck_a) & 0xFF
-                if ck_a == buf[end - 2] and ck_b == buf[end - 1]:
-                    starts[nf] = i
-                    lengths[nf] = length
-                    nf += 1
-                    stats[_S_BAD_LEN] += n_incomplete
-                    n_incomplete = 0
-                    tail = -1
-                    i = end
-                    continue
-                stats[_S_BAD_CK] += 1
-                i += 1
-                continue
-        if incomplete:
-            if not final:
-                stats[_S_RESUME] = i
-                return nf
-            if tail < 0:
-                tail = i
-            n_incomplete += 1
-            i += 1
-    stats[_S_RESUME] = n
-    stats[_S_TAIL] = tail
+    while i + _HEADER <= n:
+        if mv[i] != SYNC1 or mv[i + 1] != SYNC2:
+            return None
+        length = mv[i + 4] | (mv[i + 5] << 8)
+        if length > max_payload:
+            return None
+        end = i + _OVERHEAD + length
+        if end > n:
+            break
+        starts[nf] = i
+        lengths[nf] = length
+        nf += 1
+        i = end
+    if i < n:  # an incomplete frame: only the start of a next one is clean, and only mid-stream
+        if final or mv[i] != SYNC1 or (i + 1 < n and mv[i + 1] != SYNC2):
+            return None
+    if nf:
+        # Fletcher over class..payload [s+2, e), e = s+6+length: CK_A = sum b_j,
+        # CK_B = sum (e - j) b_j = e CK_A - sum j b_j, all modulo 256 (uint8 arithmetic wraps)
+        st, ln = starts[:nf], lengths[:nf]
+        stop = int(st[-1] + _OVERHEAD + ln[-1])
+        b = buf[:stop]
+        run1 = np.concatenate([[0], np.cumsum(b, dtype=np.uint8)]).astype(np.uint8)
+        ramp = np.tile(np.arange(256, dtype=np.uint8), stop // 256 + 1)[:stop]   # j mod 256
+        jb = ramp * b   # j b_j mod 256
+        run2 = np.concatenate([[0], np.cumsum(jb, dtype=np.uint8)]).astype(np.uint8)
+        lo, e = st + 2, st + _HEADER + ln
+        ck_a = run1[e] - run1[lo]
+        ck_b = (e.astype(np.uint8) * ck_a - (run2[e] - run2[lo])).astype(np.uint8)
+        if (ck_a != buf[e]).any() or (ck_b != buf[e + 1]).any():
+            return None
+    stats[_S_RESUME] = i if i < n else n
+    stats[_S_TAIL] = -1
     return nf
+
+
+def _scan(buf: np.ndarray, final: bool, max_payload: int, starts: np.ndarray, lengths: np.ndarray,
+          stats: np.ndarray) -> int:
+    """Good frames of a block into starts/lengths, statistics into ``stats`` (:func:`_scan_frames`)."""
+    nf = _scan_clean(buf, final, max_payload, starts, lengths, stats)
+    if nf is not None:
+        return nf
+    from evade.formats._ubx_scan import _scan_frames
+
+    stats[:] = 0
+    stats[_S_TAIL] = -1
+    return _scan_frames(buf, final, max_payload, starts, lengths, stats)
 
 
 def fletcher_checksum(body: np.ndarray) -> np.ndarray:
@@ -525,7 +433,7 @@ def decode_ubx(chunks: Iterable[tuple[float, bytes]] | bytes, *, max_payload: in
             lengths = np.empty(cap, np.int64)
         stats = np.zeros(8, np.int64)
         stats[_S_TAIL] = -1
-        nf = _scan_frames(buf, final, max_payload, starts, lengths, stats)
+        nf = _scan(buf, final, max_payload, starts, lengths, stats)
         resume, tail = int(stats[_S_RESUME]), int(stats[_S_TAIL])
         col.bad_checksum += int(stats[_S_BAD_CK])
         col.bad_length += int(stats[_S_BAD_LEN])

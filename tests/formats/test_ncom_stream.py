@@ -101,6 +101,7 @@ def test_logger_gap_and_minute_jump_across_blocks():
 
 def _damaged_blob(rng: np.random.Generator, n: int = 300) -> bytes:
     pk, _ = _stream(n, ch0_every=40, first_ch0=5)
+    tail = pk[0][:40]  # a packet cut by the end of the data
     pk = [bytearray(p) for p in pk]
     for k in rng.choice(n - 1, 12, replace=False):  # the last packet stays whole
         kind = rng.integers(4)
@@ -112,7 +113,7 @@ def _damaged_blob(rng: np.random.Generator, n: int = 300) -> bytes:
             pk[k] = pk[k][: rng.integers(1, 72)]  # a packet cut short
         else:
             pk[k] = bytearray(rng.integers(0, 256, rng.integers(1, 200), dtype=np.uint8).tobytes()) + pk[k]
-    return b"".join(bytes(p) for p in pk) + bytes(pk[0][:40])  # truncated at the end
+    return b"".join(bytes(p) for p in pk) + tail
 
 
 @settings(max_examples=25, deadline=None)
