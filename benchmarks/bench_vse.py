@@ -139,7 +139,7 @@ def main() -> None:
     u[:, 5], u[:, 6] = nav["a_x_cg"], nav["a_y_cg"]
     y = nav[["a_x_cg", "a_y_cg", "yaw_rate_cg", "v_cg"]].to_numpy(float)
     valid = vse.input_reasons(t, u, y, nav, prof) == 0
-    par, tp = vse.pack_parameters(prof)
+    par, tp = vse.pack_parameters(prof, angular_term=True)
     q, r, s = vse.noise_matrices(prof)
     c = prof["vse"]
     p0 = np.array([c["sigma_p0_v_x_mps"], c["sigma_p0_v_y_mps"], c["sigma_p0_yaw_rate_radps"],
@@ -149,7 +149,8 @@ def main() -> None:
     loop = cpu_loop = np.inf
     for _ in range(args.repeat):
         t0, c0 = time.perf_counter(), time.process_time()
-        vse._run_loop(t, u, y, valid, par, tp, q, r, vse.cross_covariance(s, 0.01), p0, cfg, np.ones(2))
+        vse._run_loop(t, u, y, valid, par, tp, q, r, vse.cross_covariance(s, 0.01), p0, cfg, np.ones(2),
+                      vse.angular_term_rows(nav, prof))
         loop = min(loop, time.perf_counter() - t0)
         cpu_loop = min(cpu_loop, time.process_time() - c0)
     active = int(out["active"].sum())

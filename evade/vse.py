@@ -462,9 +462,14 @@ def kalman_update_cross(x, p, innov, h, r, g, s):
 
 
 @njit(cache=True)
-def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, theta0):
-    """The estimator over all steps. Returns the per-step outputs (see run_vse)."""
+def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, theta0, tan_on):
+    """The estimator over all steps. Returns the per-step outputs (see run_vse).
+
+    ``tan_on[k]`` (0/1) scales the psi'' x r term of h_1, h_2 (par[P_TAN_AX], par[P_TAN_AY]) at
+    step k: 1 where the navigation outputs lack the angular-acceleration term."""
     n = t.shape[0]
+    par = par.copy()
+    tan_ax0, tan_ay0 = par[P_TAN_AX], par[P_TAN_AY]
     adaptive = cfg[0] > 0.5
     c_fxfy, c_fx, c_fy = cfg[1], cfg[2], cfg[3]
     th_min, th_max, v_off = cfg[4], cfg[5], cfg[6]
@@ -502,6 +507,8 @@ def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, t
             continue
         u = u_all[k]
         y = y_all[k]
+        par[P_TAN_AX] = tan_ax0 * tan_on[k]
+        par[P_TAN_AY] = tan_ay0 * tan_on[k]
         if not running:
             # (re-)initialisation: v_x from v_CG, v_y = 0, psi' measured, theta kept
             x[0] = y[3]
@@ -607,11 +614,28 @@ def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, t
 # Parameters from the profile
 # --------------------------------------------------------------------------------------------
 
-def pack_parameters(profile) -> tuple[np.ndarray, np.ndarray]:
-    """(par, tp): vehicle/tyre parameters for the compiled model (Table B.1, [tyre], [vse])."""
+def angular_term_rows(nav: pd.DataFrame, profile) -> np.ndarray:
+    """1.0 for the rows whose a_x_cg, a_y_cg lack the angular-acceleration term of the CG transfer
+    (the measurement model then adds psi'' x r with psi'' = f_3), else 0.0: from the nav column
+    a_cg_angular_acceleration (evade.nav writes it), else vse.accel_without_angular_acceleration."""
+    n = len(nav)
+    if "a_cg_angular_acceleration" in nav.columns:
+        have = nav["a_cg_angular_acceleration"].to_numpy()
+        have = np.asarray(np.nan_to_num(have.astype(np.float64), nan=1.0) > 0.5)
+        return np.where(have, 0.0, 1.0)
+    return np.full(n, 1.0 if profile["vse"]["accel_without_angular_acceleration"] else 0.0)
+
+
+def pack_parameters(profile, angular_term: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(par, tp): vehicle/tyre parameters for the compiled model (Table B.1, [tyre], [vse]).
+
+    ``angular_term`` (default: vse.accel_without_angular_acceleration) puts the psi'' x r_IMU,CG
+    coefficients into h_1, h_2."""
     v, t = profile["vehicle"], profile["tyre"]
     tan_ax = tan_ay = 0.0
-    if profile["vse"]["accel_without_angular_acceleration"]:
+    if angular_term is None:
+        angular_term = bool(profile["vse"]["accel_without_angular_acceleration"])
+    if angular_term:
         # lever arm IMU -> CG in the vehicle frame (FLU); the acceleration at the IMU differs from
         # CG by -(psi'' e_z x r) = psi'' (r_y, -r_x) beyond the centripetal part (4.1) moves
         r_b = np.asarray(profile["mounting"]["r_imu_cg_b_m"], float)
@@ -826,7 +850,8 @@ def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: Ru
     reason = input_reasons(t, u, y, nav, profile, tv)
     valid = reason == R_OK
 
-    par, tp = pack_parameters(profile)
+    par, tp = pack_parameters(profile, angular_term=True)
+    tan_on = angular_term_rows(nav, profile)
     q_c, r_diag, s_unit = noise_matrices(profile)
     dt_nom = float(np.median(np.diff(t))) if t.size > 1 else 0.01
     s_c = cross_covariance(s_unit, dt_nom)
@@ -839,7 +864,7 @@ def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: Ru
     if progress is not None:
         progress(0, t.size, STAGE)
     xs, sig, conds, obs, alph, lams, innov, active, diverged = _run_loop(
-        t, u, y, valid, par, tp, q_c, r_diag, s_c, p0, cfg, theta0)
+        t, u, y, valid, par, tp, q_c, r_diag, s_c, p0, cfg, theta0, tan_on)
     reason[diverged] = R_DIVERGED
     _log_pauses(t, reason, log)
     if diverged.any():

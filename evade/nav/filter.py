@@ -21,7 +21,7 @@ from evade.geo import (dcm_from_euler, earth_rate_n, geodetic_add_ned, normal_gr
                        quat_from_dcm)
 from evade.nav.delay import StateBuffer, buffer_capacity
 from evade.nav.eskf import correct_state, gnss_update, propagate_block
-from evade.nav.maneuver import cg_outputs, dcm_b_n_rows, to_m_frame
+from evade.nav.maneuver import cg_outputs_offline, dcm_b_n_rows, to_m_frame
 from evade.runlog import RunLog
 
 STAGE = "nav"
@@ -516,8 +516,8 @@ def nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profil
     df["nis"] = nis
     df["gated"] = gated
     r_bn = dcm_b_n_rows(np.nan_to_num(roll), np.nan_to_num(pitch), np.nan_to_num(yaw))
-    cg = cg_outputs(u[:, 0:3], u[:, 3:6], np.nan_to_num(out_x[:, 10:13]), np.nan_to_num(out_x[:, 13:16]),
-                    out_x[:, 3:6], r_bn, profile["mounting"]["r_imu_cg_b_m"])
+    cg = cg_outputs_offline(t, u[:, 0:3], u[:, 3:6], np.nan_to_num(out_x[:, 10:13]),
+                            np.nan_to_num(out_x[:, 13:16]), out_x[:, 3:6], r_bn, profile)
     for c, v in cg.items():
         v = v.copy()
         v[~init] = np.nan

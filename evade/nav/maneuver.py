@@ -119,26 +119,124 @@ def move_velocity(vel_n: np.ndarray, r_bn: np.ndarray, w_b: np.ndarray, r_b: np.
     return vel_n + np.einsum("nij,nj->ni", r_bn, np.cross(w_b, r_b))
 
 
+def angular_acceleration_zero_phase(t: np.ndarray, w_b: np.ndarray, cutoff_hz: float) -> np.ndarray:
+    """omega_dot_ib^b [rad/s^2], (n, 3), for an offline replay: the bias-compensated rates low-pass
+    filtered forwards and backwards (second-order Butterworth at ``cutoff_hz``, zero phase), then
+    differentiated by central differences. No delay, so the term w_dot x r of the CG transfer is in
+    phase with the specific force it corrects; not realisable in real time (see
+    :class:`CausalAngularAcceleration`)."""
+    from scipy.signal import butter, filtfilt
+    t = np.asarray(t, float)
+    w = np.asarray(w_b, float)
+    n = len(t)
+    if n < 3:
+        return np.zeros((n, 3))
+    dt = float(np.median(np.diff(t)))
+    wn = 2.0 * cutoff_hz * dt                                   # cutoff / Nyquist
+    if 0.0 < wn < 1.0 and n > 12:
+        b, a = butter(2, wn)
+        w = filtfilt(b, a, w, axis=0, padlen=min(3 * max(len(a), len(b)), n - 1))
+    return np.gradient(w, t, axis=0)
+
+
+class CausalAngularAcceleration:
+    """omega_dot_ib^b for a streaming filter: backward difference of the bias-compensated rates,
+    smoothed by a first-order low-pass at ``cutoff_hz`` (delay about 1/(2 pi f_c) + T_s/2).
+
+    ``step(t, w_b) -> w_dot (n, 3)`` takes any number of new rows (also one) and keeps its state
+    between calls, so batched and sample-by-sample feeding give the same result. The first row
+    after construction (or after a gap > ``max_gap_s``) yields zeros.
+    """
+
+    def __init__(self, cutoff_hz: float, max_gap_s: float = 0.1):
+        self.cutoff_hz = float(cutoff_hz)
+        self.max_gap_s = float(max_gap_s)
+        self._t: float | None = None
+        self._w = np.zeros(3)
+        self._y = np.zeros(3)
+
+    def step(self, t: np.ndarray, w_b: np.ndarray) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t, float))
+        w = np.atleast_2d(np.asarray(w_b, float))
+        out = np.zeros((len(t), 3))
+        for k in range(len(t)):
+            if self._t is not None and 0.0 < t[k] - self._t <= self.max_gap_s and np.all(np.isfinite(w[k])):
+                dt = t[k] - self._t
+                d = (w[k] - self._w) / dt
+                a = 1.0 - np.exp(-2.0 * np.pi * self.cutoff_hz * dt)
+                self._y = self._y + a * (d - self._y)
+            else:
+                self._y = np.zeros(3)
+            if np.all(np.isfinite(w[k])):
+                self._t, self._w = float(t[k]), w[k].copy()
+            out[k] = self._y
+        return out
+
+
+def level_rotation_rows(r_bn: np.ndarray) -> np.ndarray:
+    """R_y(theta) R_x(phi) = R_z(psi)^T R_b^n per row, (n, 3, 3): b-frame vectors into the level
+    frame that turns with the heading (x forward and horizontal, z down)."""
+    yaw = np.arctan2(r_bn[:, 1, 0], r_bn[:, 0, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    rz_t = np.zeros_like(r_bn)
+    rz_t[:, 0, 0], rz_t[:, 0, 1] = c, s
+    rz_t[:, 1, 0], rz_t[:, 1, 1] = -s, c
+    rz_t[:, 2, 2] = 1.0
+    return rz_t @ r_bn
+
+
 def cg_outputs(f_b: np.ndarray, w_b: np.ndarray, bias_f: np.ndarray, bias_w: np.ndarray,
-               vel_n: np.ndarray, r_bn: np.ndarray, r_imu_cg_b) -> dict[str, np.ndarray]:
+               vel_n: np.ndarray, r_bn: np.ndarray, r_imu_cg_b,
+               w_dot_b: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Navigation outputs at CG in the vehicle frame (4.1)-(4.5) for every row.
 
-    f* and w* are the bias-compensated IMU samples (3.61), (3.62); (4.1) neglects the angular
-    acceleration term as the thesis does.
+    f* and w* are the bias-compensated IMU samples (3.61), (3.62). Two corrections to the printed
+    (4.1)-(4.3), which the estimator model needs (ch. 4.3: its a_x, a_y are the tyre forces over
+    m on a level road, (4.23)-(4.24), and psi' is the rate about the road normal):
+
+    * the rigid-body transfer is complete, f_CG = f* + w* x (w* x r) + w_dot x r, when the angular
+      acceleration ``w_dot_b`` is given ((4.1) neglects it; with the IMU 1.44 m behind CG it is the
+      larger term in a sine manoeuvre, ~0.8 m/s^2 RMS at +-1 g). ``a_cg_angular_acceleration``
+      says per row whether it is included (the estimator adds its model's psi'' where not);
+    * a_x, a_y and psi' are the horizontal components in the heading-level frame, R_y(theta)
+      R_x(phi) f_CG with the filter's own roll and pitch (``r_bn``): body roll tilts the
+      accelerometer, so that f_y^b carries g sin(phi) (~0.2 m/s^2 RMS on the sine), which no
+      tyre force produces. On a level road this is a_x = f_x cos(theta) + (f_y sin(phi) +
+      f_z cos(phi)) sin(theta), a_y = -(f_y cos(phi) - f_z sin(phi)).
     """
     r = np.asarray(r_imu_cg_b, float)
     f_s = f_b - bias_f
     w_s = w_b - bias_w
     f_cg = f_s + np.cross(w_s, np.cross(w_s, r))                     # (4.1)
+    if w_dot_b is not None:
+        f_cg = f_cg + np.cross(w_dot_b, r)                            # angular-acceleration term
+    lev = level_rotation_rows(r_bn)
+    f_lev = np.einsum("nij,nj->ni", lev, f_cg)                        # gravity has no horizontal part
+    w_lev = np.einsum("nij,nj->ni", lev, w_s)
     v_cg_n = move_velocity(vel_n, r_bn, w_s, r)                       # (4.4)
     return {
-        "a_x_cg": f_cg[:, 0],                                         # (4.2)
-        "a_y_cg": -f_cg[:, 1],                                        # (4.2)
-        "yaw_rate_cg": -w_s[:, 2],                                    # (4.3)
+        "a_x_cg": f_lev[:, 0],                                        # (4.2), level frame
+        "a_y_cg": -f_lev[:, 1],                                       # (4.2), level frame
+        "yaw_rate_cg": -w_lev[:, 2],                                  # (4.3), about the vertical
         "vel_n_cg": v_cg_n[:, 0],
         "vel_e_cg": v_cg_n[:, 1],
         "v_cg": np.hypot(v_cg_n[:, 0], v_cg_n[:, 1]),                 # (4.5)
+        "a_cg_angular_acceleration": np.full(len(f_cg), w_dot_b is not None),
     }
+
+
+def cg_outputs_offline(t: np.ndarray, f_b: np.ndarray, w_b: np.ndarray, bias_f: np.ndarray,
+                       bias_w: np.ndarray, vel_n: np.ndarray, r_bn: np.ndarray,
+                       profile: Any) -> dict[str, np.ndarray]:
+    """:func:`cg_outputs` of a whole replayed drive (evade.nav.run_nav) with the angular
+    acceleration from :func:`angular_acceleration_zero_phase` of the bias-compensated rates
+    (vse.cg_angular_acceleration = "zero_phase", cutoff vse.cg_angular_acceleration_cutoff_hz),
+    or without it ("none", the thesis' (4.1))."""
+    c = profile["vse"]
+    w_dot = None
+    if c["cg_angular_acceleration"] == "zero_phase":
+        w_dot = angular_acceleration_zero_phase(t, w_b - bias_w, c["cg_angular_acceleration_cutoff_hz"])
+    return cg_outputs(f_b, w_b, bias_f, bias_w, vel_n, r_bn, profile["mounting"]["r_imu_cg_b_m"], w_dot)
 
 
 def _frame_table(t, lat, lon, height, roll, pitch, yaw, vel_n, w_b, t0, r_point_cg_b,

@@ -9,8 +9,9 @@ import pytest
 from evade import vse
 from evade.profile import defaults
 
-PROF = defaults()       # accel_without_angular_acceleration = true: h_1, h_2 include -psi'' x r
-PROF_CG = PROF.overlay({"vse": {"accel_without_angular_acceleration": False}}, "test")   # (4.23)-(4.24)
+# accel_without_angular_acceleration = true: h_1, h_2 include -psi'' x r
+PROF = defaults().overlay({"vse": {"accel_without_angular_acceleration": True}}, "test")
+PROF_CG = defaults()    # the default: (4.23)-(4.24) as printed
 
 # (x, u) operating points: x = [v_x, v_y, psi', theta_Fx, theta_Fy], u = [delta, v^w x4, a_x, a_y]
 LINEAR = [

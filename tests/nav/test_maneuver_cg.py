@@ -1,0 +1,123 @@
+"""CG outputs (4.1)-(4.5) against a rigid-body oracle: a body whose CG path and attitude are
+analytic functions of time; the IMU's specific force and rates are generated from them, and the
+CG transfer must give back the CG's horizontal acceleration and yaw rate."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evade.nav.maneuver import (CausalAngularAcceleration, angular_acceleration_zero_phase,
+                                body_rate_from_euler, cg_outputs, dcm_b_n_rows, level_rotation_rows)
+
+G = 9.81
+R_IMU_CG = np.array([1.44, 0.05, 0.10])      # b-frame (FRD), IMU -> CG, as the sample vehicle
+
+
+def rigid_body(dt=1e-3, duration=4.0):
+    """CG weaving at 20 m/s with yaw, roll and pitch oscillating; returns t, euler, a_cg^n, and the
+    IMU's f^b, w^b (gravity g^n = [0, 0, G], NED)."""
+    t = np.arange(0.0, duration, dt)
+    w = 2 * np.pi * 0.5
+    yaw = 0.3 + 0.25 * np.sin(w * t)
+    roll = 0.06 * np.sin(w * t + 0.4)                    # body roll up to 3.4 deg
+    pitch = 0.01 * np.cos(2 * w * t)
+    p_cg = np.column_stack([20.0 * t, 3.0 * np.sin(w * t), np.zeros_like(t)])
+    r_bn = dcm_b_n_rows(roll, pitch, yaw)
+    p_imu = p_cg - np.einsum("nij,j->ni", r_bn, R_IMU_CG)
+    acc = lambda p: np.gradient(np.gradient(p, t, axis=0), t, axis=0)   # noqa: E731
+    a_cg_n = acc(p_cg)
+    a_imu_n = acc(p_imu)
+    f_b = np.einsum("nji,nj->ni", r_bn, a_imu_n - np.array([0.0, 0.0, G]))   # R_n^b (a - g)
+    w_b = body_rate_from_euler(t, roll, pitch, yaw)
+    return t, roll, pitch, yaw, r_bn, a_cg_n, f_b, w_b
+
+
+def _inner(x, k=50):
+    return x[k:-k]
+
+
+def test_cg_transfer_gives_the_horizontal_cg_acceleration():
+    t, roll, pitch, yaw, r_bn, a_cg_n, f_b, w_b = rigid_body()
+    w_dot = angular_acceleration_zero_phase(t, w_b, cutoff_hz=100.0)
+    z = np.zeros_like(f_b)
+    out = cg_outputs(f_b, w_b, z, z, np.zeros_like(f_b), r_bn, R_IMU_CG, w_dot)
+    c, s = np.cos(yaw), np.sin(yaw)
+    a_fwd = c * a_cg_n[:, 0] + s * a_cg_n[:, 1]            # R_z(psi)^T a^n, then FLU
+    a_left = -(-s * a_cg_n[:, 0] + c * a_cg_n[:, 1])
+    assert np.abs(a_left).max() > 5.0                      # a real manoeuvre
+    np.testing.assert_allclose(_inner(out["a_x_cg"]), _inner(a_fwd), atol=2e-3)
+    np.testing.assert_allclose(_inner(out["a_y_cg"]), _inner(a_left), atol=2e-3)
+    # psi' about the vertical, FLU: the yaw-angle rate less the pitch-weighted roll rate
+    yaw_rate = -(np.gradient(yaw, t) - np.sin(pitch) * np.gradient(roll, t))
+    np.testing.assert_allclose(_inner(out["yaw_rate_cg"]), _inner(yaw_rate), atol=1e-6)
+    assert out["a_cg_angular_acceleration"].all()
+
+
+def test_thesis_form_misses_exactly_the_angular_acceleration_term():
+    t, roll, pitch, yaw, r_bn, a_cg_n, f_b, w_b = rigid_body()
+    w_dot = angular_acceleration_zero_phase(t, w_b, cutoff_hz=100.0)
+    z = np.zeros_like(f_b)
+    full = cg_outputs(f_b, w_b, z, z, z, r_bn, R_IMU_CG, w_dot)
+    thesis = cg_outputs(f_b, w_b, z, z, z, r_bn, R_IMU_CG)
+    missing = np.einsum("nij,nj->ni", level_rotation_rows(r_bn), np.cross(w_dot, R_IMU_CG))
+    np.testing.assert_allclose(full["a_x_cg"] - thesis["a_x_cg"], missing[:, 0], atol=1e-12)
+    np.testing.assert_allclose(full["a_y_cg"] - thesis["a_y_cg"], -missing[:, 1], atol=1e-12)
+    assert np.sqrt(np.mean(missing[:, 1] ** 2)) > 0.5     # 1.44 m lever: the larger correction
+    assert not thesis["a_cg_angular_acceleration"].any()
+
+
+def test_standing_on_a_tilted_body_gives_no_acceleration():
+    """Roll 5 deg, pitch -3 deg, at rest: the accelerometer sees g sin(phi) sideways, the tyres no force."""
+    n = 5
+    roll, pitch, yaw = np.full(n, np.radians(5.0)), np.full(n, np.radians(-3.0)), np.linspace(-3, 3, n)
+    r_bn = dcm_b_n_rows(roll, pitch, yaw)
+    f_b = np.einsum("nji,j->ni", r_bn, np.array([0.0, 0.0, -G]))
+    assert np.abs(f_b[:, 1]).min() > 0.8
+    z = np.zeros((n, 3))
+    out = cg_outputs(f_b, z, z, z, z, r_bn, R_IMU_CG, z)
+    np.testing.assert_allclose(out["a_x_cg"], 0.0, atol=1e-12)
+    np.testing.assert_allclose(out["a_y_cg"], 0.0, atol=1e-12)
+
+
+def test_causal_derivative_batches_and_delay():
+    dt, f_sig, fc = 0.01, 1.0, 5.0
+    t = np.arange(0.0, 6.0, dt)
+    w = np.column_stack([np.zeros_like(t), np.zeros_like(t), np.sin(2 * np.pi * f_sig * t)])
+    one = CausalAngularAcceleration(fc)
+    by_sample = np.vstack([one.step(t[k:k + 1], w[k:k + 1]) for k in range(len(t))])
+    d = CausalAngularAcceleration(fc)
+    batched = np.vstack([d.step(t[a:a + 37], w[a:a + 37]) for a in range(0, len(t), 37)])
+    np.testing.assert_allclose(batched, by_sample, atol=1e-12)
+    assert np.all(by_sample[0] == 0.0)
+    # steady state: the derivative's amplitude and a lag of about 1/(2 pi f_c) + T_s/2
+    late = t > 2.0
+    true = 2 * np.pi * f_sig * np.cos(2 * np.pi * f_sig * t)
+    lag = np.arctan(f_sig / fc) / (2 * np.pi * f_sig) + dt / 2
+    expected = 2 * np.pi * f_sig * np.cos(2 * np.pi * f_sig * (t - lag)) / np.hypot(1, f_sig / fc)
+    assert np.abs(by_sample[late, 2] - expected[late]).max() < 0.05 * 2 * np.pi * f_sig
+    assert np.abs(by_sample[late, 2] - true[late]).max() > 0.5        # causal: it does lag
+    # a gap restarts it
+    d = CausalAngularAcceleration(fc, max_gap_s=0.1)
+    d.step(t[:10], w[:10])
+    assert np.all(d.step(t[10:11] + 1.0, w[10:11]) == 0.0)
+
+
+def test_zero_phase_derivative_has_no_lag():
+    dt = 0.01
+    t = np.arange(0.0, 10.0, dt)
+    rng = np.random.default_rng(0)
+    w = np.column_stack([np.zeros_like(t), np.zeros_like(t), 0.5 * np.sin(2 * np.pi * 0.5 * t)])
+    noisy = w + rng.normal(0, 3.5e-3, w.shape)              # 0.2 deg/s per sample, as simulated
+    d = angular_acceleration_zero_phase(t, noisy, cutoff_hz=5.0)
+    true = 0.5 * np.pi * np.cos(2 * np.pi * 0.5 * t)
+    inner = slice(100, -100)
+    assert np.sqrt(np.mean((d[inner, 2] - true[inner]) ** 2)) < 0.06
+    raw = np.gradient(noisy[:, 2], t)
+    assert np.sqrt(np.mean((raw[inner] - true[inner]) ** 2)) > 0.2   # why it is smoothed
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_zero_phase_short_inputs(n):
+    t = np.arange(n) * 0.01
+    assert angular_acceleration_zero_phase(t, np.ones((n, 3)), 5.0).shape == (n, 3)
