@@ -4,6 +4,9 @@ out as a log-time-ordered reading would give it."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -119,3 +122,13 @@ def test_payloads_sort_stably_by_log_time():
     assert not p.ordered
     buf, ends, times = p.arrays()
     assert bytes(buf) == b"acbbd" and list(ends) == [0, 1, 2, 4, 5] and list(times) == [0.5, 1.0, 2.0, 3.0, 3.0]
+
+
+def test_import_of_a_clean_drive_does_not_load_numba(tmp_path):
+    """numba costs about 100 MB of resident memory (import + LLVM for the first kernel); the
+    vectorised paths decode a clean drive without it."""
+    path = _write_drive(tmp_path / "d.mcap")
+    code = ("import sys; from evade.formats.drive import open_drive; d = open_drive(sys.argv[1]); "
+            "print(sorted(d.tables), 'numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "['gnss', 'imu', 'reference', 'vehicle'] False"
