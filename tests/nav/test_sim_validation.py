@@ -7,13 +7,16 @@ flag window, in the m-frame (position), n-frame (velocity at the IMU, yaw):
     max / RMSE of the x_m, y_m and horizontal position error, largest step of the horizontal error
     between consecutive samples, horizontal velocity error, yaw error.
 
-Two parameter sets: the thesis' defaults (Tables C.1, C.2) and SIM_MATCHED, the process noise of
-the simulated IMU's data sheet (evade/sim/sensors.py [imu], with a margin of 2-3), the receiver's
-accuracies for R_nom and a low-weight velocity of 0.1 m/s (the simulated velocity noise is white
-and unbiased, so LWM only needs to take the weight off the position). The simulated u-blox position error is
-a first-order Gauss-Markov process (sigma 2 m, tau 120 s: 0.12 m increments per 5 Hz epoch) plus
-jumps; with the thesis' R_nom (0.5 m white) the filter takes much of that for motion, and the
-velocity it starts the manoeuvre with is off by up to 0.2 m/s, which then dominates LWM and DR.
+Two parameter sets: the thesis' defaults (Tables C.1, C.2) and SIM_MATCHED, the simulated sample
+vehicle's tuning that the scenario files carry in [profile.nav] (and hence every sample drive's
+profile.toml; a test below keeps the two equal): the process noise of the simulated IMU's data sheet
+(evade/sim/sensors.py [imu], with a margin of 2-6), the initial gyro-bias sigma from its turn-on bias
+(2 x 0.01 deg/s), the receiver's accuracies for R_nom and a low-weight velocity of 0.1 m/s (the
+simulated velocity noise is white and unbiased, so LWM only needs to take the weight off the
+position). The simulated u-blox position error is a first-order Gauss-Markov process (sigma 2 m,
+tau 120 s: 0.12 m increments per 5 Hz epoch) plus jumps; with the thesis' R_nom (0.5 m white) the
+filter takes much of that for motion, and the velocity it starts the manoeuvre with is off by up
+to 0.2 m/s, which then dominates LWM and DR.
 """
 
 from __future__ import annotations
@@ -33,7 +36,8 @@ sim = pytest.importorskip("evade.sim")
 
 SCENARIO = Path(__file__).resolve().parents[2] / "sample_logs" / "scenarios" / "dlc_manual_1g.toml"
 SIM_MATCHED = ["nav.sigma_acc_noise=0.005", "nav.sigma_gyro_noise=0.0007", "nav.sigma_acc_bias_noise=0.0005",
-               "nav.sigma_gyro_bias_noise=1e-5", "nav.gnss_noise=receiver", "nav.sigma_vel_lw_mps=0.1"]
+               "nav.sigma_gyro_bias_noise=1e-5", "nav.gnss_noise=receiver", "nav.sigma_vel_lw_mps=0.1",
+               "nav.init_sigma_gyro_bias=0.00035"]
 CONFIGS = {"LWM reprocess": [], "LWM approx": ["nav.delay_mode=approx"], "LWM ignore": ["nav.delay_mode=ignore"],
            "conventional": ["nav.maneuver_mode=nominal"], "DR": ["nav.maneuver_mode=dr"]}
 TABLE_3_1 = {"hor_max": 0.24, "hor_rms": 0.15, "step": 0.07, "v_rms": 0.06, "yaw_rms": 0.29}
@@ -106,24 +110,46 @@ def row(df, tuning, config, vs):
     return df[(df.tuning == tuning) & (df.config == config) & (df.vs == vs)].iloc[0]
 
 
+def test_scenarios_carry_the_sim_matched_tuning():
+    """Every scenario's [profile] (hence every simulated drive's profile.toml) is SIM_MATCHED on top
+    of the defaults, and the defaults keep the thesis' tables."""
+    base = defaults()
+    want = base.with_set(SIM_MATCHED)["nav"]
+    assert want != base["nav"]
+    assert base["nav"]["gnss_noise"] == "fixed" and base["nav"]["sigma_acc_noise"] == 0.05   # Table C.1/C.2
+    for path in sorted(SCENARIO.parent.glob("*.toml")):
+        scen = sim.load_scenario(path.read_text(), source=str(path))
+        assert scen.profile["nav"] == want, path.name
+
+
 def test_sim_matched_lwm_reprocess_meets_table_3_1_against_truth(results):
     df, _ = results
     r = row(df, "sim-matched", "LWM reprocess", "truth")
+    for k, limit in TABLE_3_1.items():
+        assert r[k] <= limit, (k, r[k])
+
+
+def test_sim_matched_against_oxts_reference(results, dlc_drive):
+    df, navs = results
+    r = row(df, "sim-matched", "LWM reprocess", "oxts")
     for k in ("hor_max", "hor_rms", "step", "yaw_rms"):
         assert r[k] <= TABLE_3_1[k], (k, r[k])
-    # velocity: 0.063 m/s measured on this seed against the 0.06 of Table 3.1 (0.048 on average
-    # over seeds 1-4)
-    assert r["v_rms"] <= 0.07
-
-
-def test_sim_matched_against_oxts_reference(results):
-    df, _ = results
-    r = row(df, "sim-matched", "LWM reprocess", "oxts")
-    for k in ("hor_rms", "step", "yaw_rms"):
-        assert r[k] <= TABLE_3_1[k], (k, r[k])
-    # 0.251 m measured against Table 3.1's 0.24 m (0.119 m against the truth): the OxTS heading
-    # noise at t0 (0.1 deg) rotates its m-frame by up to 0.17 m at 100 m, so a margin on this one
-    assert r["hor_max"] <= 0.26
+    # Velocity: the simulated OxTS carries 0.05 m/s white velocity noise per axis (Table 2.3 read as
+    # white noise at 100 Hz), so its own horizontal velocity error over the window is ~0.057 m/s and
+    # Table 3.1's 0.06 m/s cannot be met against it by any filter. What can be asserted: the error
+    # against the OxTS is no more than the root sum square of Table 3.1's bound and the reference's
+    # own error (measured here against the truth).
+    tables, truth = dlc_drive
+    nav = navs[("sim-matched", "LWM reprocess")]
+    m = (nav["maneuver_active"] & (nav["mode"] != "init")).to_numpy()
+    t0 = float(nav["t"].to_numpy()[m][0])
+    prof = defaults().with_set(SIM_MATCHED)
+    ref, tru = reference_m_frame(tables["reference"], t0, prof), truth_m_frame(truth, t0, prof)
+    t = nav["t"].to_numpy()[m]
+    dv = [np.interp(t, ref["t"], ref[c]) - np.interp(t, tru["t"], tru[c]) for c in ("vel_n", "vel_e")]
+    ref_floor = float(np.sqrt(np.mean(dv[0] ** 2 + dv[1] ** 2)))
+    assert 0.03 < ref_floor < 0.09, ref_floor
+    assert r["v_rms"] <= float(np.hypot(TABLE_3_1["v_rms"], ref_floor)), (r["v_rms"], ref_floor)
 
 
 def test_delay_compensation_matters(results):
