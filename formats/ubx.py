@@ -259,31 +259,77 @@ _CRC24Q_POLY = 0x1864CFB
 _S_RESUME, _S_BAD_CK, _S_BAD_LEN, _S_TAIL, _S_NMEA_N, _S_NMEA_B, _S_RTCM_N, _S_RTCM_B = range(8)
 
 
+_PRINTABLE = bytes(range(0x20, 0x7F))
+_HEX = {c: int(chr(c), 16) for c in b"0123456789ABCDEFabcdef"}
+
+
+def _nmea_end_py(data: bytes, i: int, n: int) -> int:
+    """:func:`evade.formats._ubx_scan._nmea_end` on bytes: end (exclusive) of a valid NMEA
+    sentence at data[i] == '$', 0 if there is none, -1 if the data end before it is decided."""
+    limit = min(n, i + NMEA_MAX_BYTES)
+    star = data.find(b"*", i + 1, limit)
+    body = data[i + 1:star if star >= 0 else limit]
+    if body.translate(None, _PRINTABLE):  # a byte outside printable ASCII before the '*'
+        return 0
+    if star < 0:
+        return -1 if limit == n and n - i < NMEA_MAX_BYTES else 0
+    if star + 4 > n:
+        return -1
+    hi, lo = _HEX.get(data[star + 1], -1), _HEX.get(data[star + 2], -1)
+    if hi < 0 or lo < 0 or hi * 16 + lo != int(np.bitwise_xor.reduce(np.frombuffer(body, np.uint8), initial=0)):
+        return 0
+    if data[star + 3] == 0x0A:
+        return star + 4
+    if data[star + 3] != 0x0D:
+        return 0
+    if star + 5 > n:
+        return -1
+    return star + 5 if data[star + 4] == 0x0A else 0
+
+
 def _scan_clean(buf: np.ndarray, final: bool, max_payload: int, starts: np.ndarray, lengths: np.ndarray,
                 stats: np.ndarray) -> int | None:
-    """:func:`_scan_frames` of a block that is nothing but good UBX frames back to back (in
-    non-final mode followed by the start of one more): one Python step per frame, the checksums
-    vectorised. None as soon as anything else shows (the kernel then scans the block)."""
+    """:func:`_scan_frames` of a block that is nothing but good UBX frames and NMEA sentences
+    back to back (in non-final mode followed by the start of one more): one Python step per frame
+    or sentence, the UBX checksums vectorised. None as soon as anything else shows (garbage, a
+    bad checksum or length, RTCM): the kernel then scans the block."""
     n = buf.shape[0]
-    mv = buf.data
+    data = buf.tobytes()
     i = 0
     nf = 0
-    while i + _HEADER <= n:
-        if mv[i] != SYNC1 or mv[i + 1] != SYNC2:
+    nmea_n = nmea_b = 0
+    while i < n:
+        b0 = data[i]
+        if b0 == 0x24:  # '$'
+            end = _nmea_end_py(data, i, n)
+            if end > 0:
+                nmea_n += 1
+                nmea_b += end - i
+                i = end
+                continue
+            if end < 0 and not final:
+                break  # resume here with the next block
             return None
-        length = mv[i + 4] | (mv[i + 5] << 8)
+        if b0 != SYNC1:
+            return None
+        if i + 1 < n and data[i + 1] != SYNC2:
+            return None
+        if i + _HEADER > n:
+            if final:
+                return None
+            break
+        length = data[i + 4] | (data[i + 5] << 8)
         if length > max_payload:
             return None
         end = i + _OVERHEAD + length
         if end > n:
+            if final:
+                return None
             break
         starts[nf] = i
         lengths[nf] = length
         nf += 1
         i = end
-    if i < n:  # an incomplete frame: only the start of a next one is clean, and only mid-stream
-        if final or mv[i] != SYNC1 or (i + 1 < n and mv[i + 1] != SYNC2):
-            return None
     if nf:
         # Fletcher over class..payload [s+2, e), e = s+6+length: CK_A = sum b_j,
         # CK_B = sum (e - j) b_j = e CK_A - sum j b_j, all modulo 256 (uint8 arithmetic wraps)
@@ -299,8 +345,10 @@ def _scan_clean(buf: np.ndarray, final: bool, max_payload: int, starts: np.ndarr
         ck_b = (e.astype(np.uint8) * ck_a - (run2[e] - run2[lo])).astype(np.uint8)
         if (ck_a != buf[e]).any() or (ck_b != buf[e + 1]).any():
             return None
-    stats[_S_RESUME] = i if i < n else n
+    stats[_S_RESUME] = i
     stats[_S_TAIL] = -1
+    stats[_S_NMEA_N] += nmea_n
+    stats[_S_NMEA_B] += nmea_b
     return nf
 
 

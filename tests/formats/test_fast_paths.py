@@ -14,8 +14,16 @@ from evade.formats import can, ncom, ubx
 from evade.formats import _ubx_scan
 
 
-def _ubx_stream(rng: np.random.Generator, n: int = 60) -> bytes:
-    """NAV-PVT and TIM-TP frames back to back, plus frames of other lengths (a 0-byte poll)."""
+def _nmea(text: bytes, crlf: bool = True) -> bytes:
+    x = 0
+    for c in text:
+        x ^= c
+    return b"$" + text + b"*%02X" % x + (b"\r\n" if crlf else b"\n")
+
+
+def _ubx_stream(rng: np.random.Generator, n: int = 60, nmea: bool = False) -> bytes:
+    """NAV-PVT and TIM-TP frames back to back, plus frames of other lengths (a 0-byte poll) and,
+    with ``nmea``, NMEA sentences between some of them (as a receiver with NMEA output sends)."""
     pvt = pd.DataFrame({"iTOW": 1000.0 + np.arange(n) * 0.2, "lat": rng.uniform(-1, 1, n),
                         "lon": rng.uniform(-3, 3, n), "height": rng.uniform(0, 500, n),
                         "velN": rng.normal(0, 10, n), "velE": rng.normal(0, 10, n), "velD": rng.normal(0, 1, n)})
@@ -25,6 +33,10 @@ def _ubx_stream(rng: np.random.Generator, n: int = 60) -> bytes:
         frames += [a, b]
     body = np.array([0x06, 0x01, 0x00, 0x00], np.uint8)  # CFG-MSG poll, empty payload
     frames.insert(7, b"\xb5\x62" + body.tobytes() + ubx.fletcher_checksum(body).tobytes())
+    if nmea:
+        for k in range(0, len(frames), 5):
+            text = b"GPGGA,%d,%.4f,N" % (k, rng.uniform(0, 90)) + b",x" * int(rng.integers(0, 30))
+            frames.insert(k, _nmea(text, crlf=bool(rng.integers(2))))
     return b"".join(frames)
 
 
@@ -41,15 +53,25 @@ def _both_scans(buf: np.ndarray, final: bool):
 
 
 @settings(max_examples=60, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), cut=st.floats(0.0, 1.0), final=st.booleans())
-def test_ubx_clean_scan_equals_the_kernel(seed, cut, final):
-    blob = _ubx_stream(np.random.default_rng(seed))
+@given(seed=st.integers(0, 2**32 - 1), cut=st.floats(0.0, 1.0), final=st.booleans(), nmea=st.booleans())
+def test_ubx_clean_scan_equals_the_kernel(seed, cut, final, nmea):
+    blob = _ubx_stream(np.random.default_rng(seed), nmea=nmea)
     buf = np.frombuffer(blob[: int(cut * len(blob))], np.uint8)   # cut anywhere (inside frames too)
     clean, kernel = _both_scans(buf, final)
     if clean is not None:
         assert clean == kernel
-    else:  # only a cut frame in final mode is not clean
-        assert final and kernel[3][ubx._S_TAIL] >= 0
+        assert (clean[3][ubx._S_NMEA_N] > 0) == (nmea and kernel[3][ubx._S_NMEA_N] > 0)
+    else:  # only a frame or sentence cut by the end of the data is not clean
+        assert final
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=40), st.sampled_from([b"", b"*", b"*4", b"*41", b"*41\r", b"*41\r\n", b"*41\n"]),
+       st.booleans())
+def test_nmea_end_equals_the_kernel(text, tail, valid):
+    data = _nmea(text.replace(b"*", b"")) if valid else b"$" + text + tail
+    buf = np.frombuffer(data, np.uint8)
+    assert ubx._nmea_end_py(data, 0, len(data)) == _ubx_scan._nmea_end(buf, 0, len(data))
 
 
 def test_ubx_clean_scan_refuses_anything_else():
@@ -57,17 +79,16 @@ def test_ubx_clean_scan_refuses_anything_else():
     buf = np.frombuffer(bytes(blob), np.uint8)
     clean, kernel = _both_scans(buf, True)
     assert clean == kernel and clean[0] == 121
-    x = 0
-    for c in b"GPTXT,1":
-        x ^= c
-    nmea = b"$GPTXT,1*%02X\r\n" % x
     flipped = bytearray(blob)
-    flipped[200] ^= 1                                  # a payload byte: bad checksum
-    for d in (flipped, blob[:124] + nmea + blob[124:],  # an NMEA sentence between two frames
-              b"\x00" + blob):                          # one garbage byte first
+    flipped[200] ^= 1                                       # a payload byte: bad checksum
+    bad_nmea = _nmea(b"GPTXT,1")[:-4] + b"00\r\n"           # an NMEA sentence with a wrong checksum
+    rtcm = bytes([0xD3, 0, 0, 0x47, 0xEA, 0x4B])            # an (empty) RTCM 3 frame, valid CRC
+    for d in (flipped, blob[:124] + bad_nmea + blob[124:], blob[:124] + rtcm + blob[124:],
+              b"\x00" + blob):                               # one garbage byte first
         buf = np.frombuffer(bytes(d), np.uint8)
         assert _both_scans(buf, True)[0] is None
-    assert ubx.decode_ubx(bytes(blob[:124] + nmea + blob[124:])).other["nmea_sentences"] == 1
+    res = ubx.decode_ubx(bytes(blob[:124] + rtcm + blob[124:]))
+    assert res.other["rtcm3_frames"] == 1 and res.problems["garbage_bytes"] == 0
     # and decode_ubx falls back to the kernel with the right counts
     d = bytearray(blob)
     d[200] ^= 1
