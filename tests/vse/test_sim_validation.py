@@ -1,9 +1,10 @@
 """Validation on the simulator's sinusoidal manoeuvre at about +-1 g (ch. 4.7.2.2, 4.7.3).
 
 The simulator (evade.sim) has its own plant and tyre model; the estimator never imports it. The
-estimator's navigation inputs here are the truth at CG with sensor-like noise (what a perfect
-navigation filter would deliver, (4.1)-(4.5)); wheel speeds and the steering angle come from the
-simulated CAN sensors. References: the simulated Correvit, moved to CG by correvit_at_cg.
+estimator's navigation inputs are either the truth at CG with sensor-like noise (what a perfect
+navigation filter would deliver, (4.1)-(4.5)) or evade.nav.run_nav on the simulated IMU/GNSS;
+wheel speeds and the steering angle come from the simulated CAN sensors. References: the
+simulated Correvit, moved to CG by correvit_at_cg.
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ def drive(repo_root):
 
 
 def _prof(**vse_keys):
-    """Defaults for navigation inputs that are the truth at CG (angular-acceleration term included)."""
+    """Defaults (accel_without_angular_acceleration = false: the truth at CG includes the angular-
+    acceleration term, so h_1, h_2 are (4.23)-(4.24) as printed)."""
     return defaults().overlay({"vse": {"accel_without_angular_acceleration": False, **vse_keys}}, "test")
 
 
@@ -83,11 +85,13 @@ def test_adaptation_compensates_distorted_tyres(drive):
     halved against the non-adaptive one and theta_Fy settles near 1/1.5 .. 1/2."""
     tables, nav, corr, _, window = drive
     dist = _distorted(_prof())
-    # condition-number threshold for theta_Fy tuned for this implementation's O_LTI (Table D.2: 150)
-    tuned = {"cond_threshold_fy": 300.0}
-    fixed = vse.run_vse(tables, nav, dist.overlay({"vse": {**tuned, "adaptive": False}}, "t"), RunLog())
-    adapt = vse.run_vse(tables, nav, dist.overlay({"vse": tuned}, "t"), RunLog())
-    sel = window & adapt["active"] & fixed["active"]
+    fixed = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptive": False}}, "t"), RunLog())
+    adapt = vse.run_vse(tables, nav, dist, RunLog())
+    _assert_adaptation(adapt, fixed, corr, window)
+
+
+def _assert_adaptation(adapt, fixed, corr, window):
+    sel = window & adapt["active"].to_numpy() & fixed["active"].to_numpy()
     e_fixed = _rmse(fixed["v_y"], corr["v_y"], sel)
     e_adapt = _rmse(adapt["v_y"], corr["v_y"], sel)
     assert e_fixed > 0.2                       # the distortion matters
@@ -98,9 +102,10 @@ def test_adaptation_compensates_distorted_tyres(drive):
     assert adapt.loc[sel, "theta_fx"].between(0.95, 1.05).all()   # longitudinal tyre data undistorted
 
 
-def test_nominal_with_the_navigation_filter(drive, repo_root):
-    """The full chain: evade.nav.run_nav on the simulated IMU/GNSS, its CG outputs (4.1)-(4.5)
-    (without the angular-acceleration term, which the estimator's default measurement model adds)."""
+@pytest.fixture(scope="module")
+def nav_drive(repo_root):
+    """evade.nav.run_nav on the simulated IMU/GNSS with the default profile: CG outputs (4.1)-(4.5)
+    with the angular-acceleration term (zero-phase gyro derivative) and without gravity."""
     nav_mod = pytest.importorskip("evade.nav")
     from evade.sim.sensors import SensorSuite
     path = repo_root / "sample_logs" / "scenarios" / f"{SCENARIO}.toml"
@@ -113,6 +118,31 @@ def test_nominal_with_the_navigation_filter(drive, repo_root):
     window = ((nav["t"] >= tr["t"][tr["maneuver_active"]].min())
               & (nav["t"] <= tr["t"][tr["maneuver_active"]].max())).to_numpy()
     corr = vse.correvit_at_cg(can["correvit"], nav, prof)
+    return can, nav, corr, tr, window
+
+
+def test_navigation_cg_outputs_match_the_truth(nav_drive):
+    """With w_dot x r and the roll/pitch projection, nav's a_y_cg is within a few cm/s^2 of the
+    truth at CG; the thesis' (4.1) alone is ~1 m/s^2 RMS off on this drive (1.44 m lever arm)."""
+    _, nav, _, tr, window = nav_drive
+    assert nav.loc[window, "a_cg_angular_acceleration"].all()
+    for col, ref, tol in (("a_x_cg", "a_x", 0.05), ("a_y_cg", "a_y", 0.08), ("yaw_rate_cg", "yaw_rate", 0.005)):
+        assert _rmse(nav[col], np.interp(nav["t"], tr["t"], tr[ref]), window) < tol, col
+
+
+def test_adaptation_with_the_navigation_filter(nav_drive):
+    """ch. 4.7.3 through the full chain with the default profile (c_Fy,thld = 300)."""
+    can, nav, corr, _, window = nav_drive
+    dist = _distorted(defaults())
+    fixed = vse.run_vse({"vehicle": can["vehicle"]}, nav, dist.overlay({"vse": {"adaptive": False}}, "t"), RunLog())
+    adapt = vse.run_vse({"vehicle": can["vehicle"]}, nav, dist, RunLog())
+    _assert_adaptation(adapt, fixed, corr, window)
+
+
+def test_nominal_with_the_navigation_filter(nav_drive):
+    """The full chain: evade.nav.run_nav's CG outputs into the estimator, nominal tyres."""
+    can, nav, corr, _, window = nav_drive
+    prof = defaults()
     log = RunLog()
     est = vse.run_vse({"vehicle": can["vehicle"]}, nav, prof, log)
     sel = window & est["active"].to_numpy()
