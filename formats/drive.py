@@ -307,7 +307,10 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
                         key="bus_without_dbc")
 
     needed_ids: dict[str, np.ndarray] = {}
+    # signals each mapped message must keep (without --raw the others are dropped per block)
+    needed_signals: dict[tuple[str, str], set[str]] = defaultdict(lambda: {"t"})
     for name, spec in profile["signals"].items():
+        needed_signals[spec["bus"], spec["message"]].update(s for s in (spec["signal"], spec["sign_signal"]) if s)
         db = dbcs.get(spec["bus"])
         if db is None:
             continue
@@ -349,6 +352,11 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
                 unknown_ids[bus].update(np.unique(key[unk]).tolist())
             frames = frames.take(np.isin(frames.can_id, needed_ids.get(bus, np.empty(0, np.uint32))))
         for msg, df in can_fmt.decode(dbcs[bus], frames, log, source=f"/can/{bus}").items():
+            if not raw:
+                keep = needed_signals[bus, msg]
+                attrs = dict(df.attrs)
+                df = pd.DataFrame({c: df[c].to_numpy() for c in df.columns if c in keep}, copy=False)
+                df.attrs.update(attrs)
             decoded_parts[bus][msg].append(df)
 
     total = reader.message_count_estimate() if hasattr(reader, "message_count_estimate") else None
