@@ -84,9 +84,7 @@ def validate(threshold_fy: float | None = None) -> None:
     print(f"validation on sine_manual_1g (max |a_y| {tr['a_y'].abs().max():.2f} m/s^2), window "
           f"{t_on - tr['t'].iloc[0]:.1f}-{t_off - tr['t'].iloc[0]:.1f} s, c_Fy,thld = {thr:g}")
     for label, nav in navs.items():
-        ideal_inputs = label.startswith("ideal")
-        over = {"vse": {"accel_without_angular_acceleration": not ideal_inputs}}
-        prof, dist = prof.overlay(over, "inputs"), dist.overlay(over, "inputs")
+        # both carry the angular-acceleration term (run_nav's zero-phase w_dot x r; the truth)
         corr = vse.correvit_at_cg(can["correvit"], nav, prof)
         win = ((nav["t"] >= t_on) & (nav["t"] <= t_off)).to_numpy()
         res = {}
@@ -114,7 +112,7 @@ def main() -> None:
     ap.add_argument("--tile", type=int, default=10, help="copies of the 32 s manoeuvre")
     ap.add_argument("--validate", action="store_true", help="also print the accuracy figures")
     ap.add_argument("--threshold-fy", type=float, default=None,
-                    help="override vse.cond_threshold_fy for --validate (Table D.2: 150)")
+                    help="override vse.cond_threshold_fy for --validate (default 300; Table D.2: 150)")
     args = ap.parse_args()
     tables, nav = _drive(args.tile)
     prof = defaults()
