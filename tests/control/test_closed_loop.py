@@ -60,3 +60,14 @@ def test_steering_braking_evasion_to_standstill():
     assert ctl["accel_ref"].max() <= 0.5           # only decelerations are demanded (+ 5.51 term)
     assert ctl["v_cg"].iloc[-1] < 2.5              # ends by the stop logic (v < 2 m/s)
     assert ctl["stop_logic"].any()
+
+
+def test_full_chain_on_simulated_sensors_steering_braking():
+    """Navigation filter + VSE + planner + disturbance EKF + MPC on the simulated IMU, u-blox and CAN."""
+    scen = scenario("evasion_20_braking_mpc.toml")
+    prof = defaults()
+    out, ctl = run(scen, "combined", seed=0, profile=prof)
+    m = closed_loop_metrics(out, ctl, prof, speed_reference=True)
+    assert ctl["vse_used"].mean() > 0.9 and (ctl["nav_mode"] == "lwm").all()
+    assert m["qp_failures"] == 0
+    assert m["dy_max_m"] <= 0.41 and m["dy_rmse_m"] <= 0.20 and m["v_rmse_mps"] <= 1.0
