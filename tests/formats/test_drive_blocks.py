@@ -132,3 +132,19 @@ def test_import_of_a_clean_drive_does_not_load_numba(tmp_path):
             "print(sorted(d.tables), 'numba' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "['gnss', 'imu', 'reference', 'vehicle'] False"
+
+
+def test_file_order_reading_yields_every_message_once(tmp_path):
+    path = _write_drive(tmp_path / "d.mcap", seconds=2.0, shuffle_chunks=True)
+    r = mcap_fmt.DriveReader(path)
+    merged = [(c.topic, t, bytes(d)) for c, t, d in r.iter_messages()]
+    filed = [(c.topic, t, bytes(d)) for c, t, d in r.iter_messages(log_time_order=False)]
+    assert sorted(filed) == sorted(merged) and filed != merged
+    assert [m[1] for m in merged] == sorted(m[1] for m in merged)
+    # file order: the channels essentially one after the other, as they were written
+    first = {}
+    for k, m in enumerate(filed):
+        first.setdefault(m[0], k)
+    assert sorted(first, key=first.get) == ["/can/imu", "/can/vehicle", "/gnss/ubx", "/oxts/ncom"]
+    only = [(c.topic, t) for c, t, _ in r.iter_messages(topics=["/oxts/ncom"], log_time_order=False)]
+    assert only == [(m[0], m[1]) for m in filed if m[0] == "/oxts/ncom"]
