@@ -15,9 +15,12 @@ with the cross-covariance S_k of input and measurement noise on a_x and a_y (4.3
 D.3-D.4). The Jacobians are analytic (forward-mode chain rule through the tyre model).
 
 (4.1) moves the IMU's specific force to CG with the centripetal term only; with the IMU 1.44 m
-behind CG the neglected angular-acceleration term reaches several m/s^2 in a sine manoeuvre. With
-vse.accel_without_angular_acceleration (default, matching evade.nav) the measurement model
-h_1, h_2 carries that term, psi'' e_z x r_IMU,CG with psi'' = f_3, instead of the printed (4.23)-(4.24).
+behind CG the neglected angular-acceleration term reaches several m/s^2 in a sine manoeuvre.
+evade.nav.run_nav adds it (zero-phase gyro derivative) and says so per row in the nav column
+a_cg_angular_acceleration; where that column is false (e.g. a streaming caller of cg_outputs
+without w_dot), or without the column when vse.accel_without_angular_acceleration is true, the
+measurement model h_1, h_2 carries the term instead, -(psi'' e_z x r_IMU,CG) with psi'' = f_3,
+beyond the printed (4.23)-(4.24) (see docs/vse.md).
 
 Bad input pauses the estimator and it re-initialises when the input is good again (ch. 4.6.1:
 off below a speed threshold): low speed, wheel-speed dropouts or implausible wheel speeds,

@@ -138,3 +138,25 @@ def test_correvit_at_cg_inverts_the_rigid_body_transfer():
     np.testing.assert_allclose(out["v_y"][:-1], v_y[:-1], atol=2e-3)
     # a rear-mounted sensor sees less lateral velocity than CG when turning left
     assert rx < 0
+
+
+def test_angular_term_follows_the_nav_column(sine_truth):
+    """Accelerations moved to CG by the thesis' (4.1) alone (missing -(psi'' e_z x r)) and flagged
+    so in nav's a_cg_angular_acceleration: the model adds the term and tracks as with the truth;
+    flagged as complete, the same inputs leave a_y innovations of the size of the missing term."""
+    tables, nav = _inputs(sine_truth)
+    prof = _prof()
+    r_b = np.asarray(prof["mounting"]["r_imu_cg_b_m"], float)
+    r_x, r_y = r_b[0], -r_b[1]                                   # FLU lever arm IMU -> CG
+    psi_dd = np.gradient(sine_truth["yaw_rate"].to_numpy(), sine_truth["t"].to_numpy())
+    # (4.1) alone gives a_CG - w_dot x r, w_dot x r = psi'' (-r_y, r_x) in FLU
+    thesis = nav.assign(a_x_cg=nav["a_x_cg"] + psi_dd * r_y, a_y_cg=nav["a_y_cg"] - psi_dd * r_x)
+    assert np.abs(thesis["a_y_cg"] - nav["a_y_cg"]).max() > 1.0  # the term matters here
+    assert (vse.angular_term_rows(thesis, prof) == 0.0).all()     # no column: the profile key
+    good = vse.run_vse(tables, thesis.assign(a_cg_angular_acceleration=False), prof, RunLog())
+    wrong = vse.run_vse(tables, thesis.assign(a_cg_angular_acceleration=True), prof, RunLog())
+    assert _rmse(good["v_y"], sine_truth["v_y"]) < 0.03
+    assert good["innov_a_y"].abs().max() < 0.4
+    assert wrong["innov_a_y"].abs().max() > 1.0
+    keyed = vse.run_vse(tables, thesis, _prof(accel_without_angular_acceleration=True), RunLog())
+    np.testing.assert_allclose(keyed["v_y"], good["v_y"], atol=1e-12)
