@@ -215,11 +215,13 @@ def test_consistency_keys_on_a_simulated_drive_replay():
     from evade.tuning import CONSISTENCY_KEYS, consistency_metrics
 
     d = open_drive(Path(__file__).resolve().parents[2] / "sample_logs" / "sine_manual_1g.mcap")
-    res = pipeline.replay(d.tables, d.truth, d.profile, RunLog(), stages=("nav", "vse"))
-    c = consistency_metrics(res, d.profile)
+    # the sample vehicle takes its GNSS noise from the receiver; inflating R_nom needs the fixed mode
+    base = d.profile.with_set(["nav.gnss_noise=fixed"])
+    res = pipeline.replay(d.tables, d.truth, base, RunLog(), stages=("nav", "vse"))
+    c = consistency_metrics(res, base)
     assert set(c) == set(CONSISTENCY_KEYS)
     assert all(v is not None and 0 < v < 1e9 for v in c.values()), c
-    inflated = d.profile.with_set(["nav.sigma_pos_nom_m=[5.0, 5.0, 10.0]"])
+    inflated = base.with_set(["nav.sigma_pos_nom_m=[5.0, 5.0, 10.0]"])
     res2 = pipeline.replay(d.tables, d.truth, inflated, RunLog(), stages=("nav",))
     c2 = consistency_metrics(res2, inflated)
     assert c2["consistency.nav.nis_nominal"] < c["consistency.nav.nis_nominal"]
