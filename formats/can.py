@@ -286,18 +286,26 @@ def _walk_records(buf, starts, ends):  # pragma: no cover - compiled
     return rec_off[:n], rec_fd[:n], rec_payload[:n], truncated_bytes
 
 
-def _classic_records(buf: np.ndarray, ends: np.ndarray):
-    """The record walk of :func:`_walk_records` where every payload is a whole number of 16-byte
-    can_frame records (no FD flag, length <= 8): records at every 16th byte, vectorised. None when
-    any payload or record is otherwise (then the walk decides record by record)."""
-    total = int(ends[-1])
-    if (np.diff(np.r_[0, ends]) % CAN_MTU).any():
+def _uniform_records(buf: np.ndarray, ends: np.ndarray):
+    """The record walk of :func:`_walk_records`, vectorised, where every payload is whole records
+    of one size: canfd_frame records when its length is a multiple of 72 and not of 16, else
+    can_frame records without the FD flag and with length <= 8. None when any payload or record
+    is otherwise (FD records in a payload of 16-byte multiples, a cut record: the walk decides
+    record by record)."""
+    sizes = np.diff(np.r_[0, ends])
+    all_fd = (sizes % CANFD_MTU == 0) & (sizes % CAN_MTU != 0)
+    mtu = np.where(all_fd, CANFD_MTU, CAN_MTU)
+    if (sizes % mtu).any():
         return None
-    rec_off = np.arange(0, total, CAN_MTU, dtype=np.int64)
-    if (buf[rec_off + 4] > CAN_MAX_DLEN).any() or (buf[rec_off + 5] & CANFD_FDF).any():
+    counts = sizes // mtu
+    rec_payload = np.repeat(np.arange(sizes.size), counts)
+    first = np.cumsum(counts) - counts  # index of each payload's first record
+    rec_off = (ends - sizes)[rec_payload] + (np.arange(rec_payload.size) - first[rec_payload]) * mtu[rec_payload]
+    rec_fd = all_fd[rec_payload]
+    classic = rec_off[~rec_fd]
+    if (buf[classic + 4] > CAN_MAX_DLEN).any() or (buf[classic + 5] & CANFD_FDF).any():
         return None
-    rec_payload = np.searchsorted(ends, rec_off, side="right")
-    return rec_off, np.zeros(rec_off.size, bool), rec_payload, 0
+    return rec_off.astype(np.int64), rec_fd, rec_payload.astype(np.int64), 0
 
 
 _FIRST_BYTES_U64 = np.frombuffer(b"".join(b"\xff" * k + b"\x00" * (8 - k) for k in range(9)),
@@ -361,7 +369,7 @@ def parse_socketcan_buffer(buf: bytes | bytearray, ends: np.ndarray, times: np.n
     padded = np.zeros(total + pad, dtype=np.uint8)
     padded[:total] = np.frombuffer(buf, dtype=np.uint8, count=total)
     buf = padded
-    rec = _classic_records(buf, ends)
+    rec = _uniform_records(buf, ends)
     if rec is None:
         rec = _walk_records(buf, starts, ends)
     rec_off, rec_fd, rec_payload, truncated = rec

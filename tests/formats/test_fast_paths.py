@@ -114,7 +114,7 @@ def test_classic_socketcan_records_equal_the_walk(seed):
     payloads = _classic_payloads(rng, 300)
     ends = np.cumsum([len(p) for p in payloads])
     buf = np.frombuffer(b"".join(payloads) + bytes(80), np.uint8)
-    fast = can._classic_records(buf, ends)
+    fast = can._uniform_records(buf, ends)
     walk = can._walk_records(buf, np.r_[0, ends[:-1]], ends)
     assert fast is not None
     for a, b in zip(fast, walk):
@@ -123,10 +123,43 @@ def test_classic_socketcan_records_equal_the_walk(seed):
     for k, v in ((4, 12), (5, can.CANFD_FDF)):
         bad = bytearray(b"".join(payloads))
         bad[16 * 7 + k] = v
-        assert can._classic_records(np.frombuffer(bytes(bad) + bytes(80), np.uint8), ends) is None
+        assert can._uniform_records(np.frombuffer(bytes(bad) + bytes(80), np.uint8), ends) is None
     odd = ends.copy()
     odd[3] += 8
-    assert can._classic_records(buf, odd) is None
+    assert can._uniform_records(buf, odd) is None
+
+
+def _fd_payload(rng, k):
+    recs = np.zeros((k, 72), np.uint8)
+    recs[:, 0:4] = rng.integers(0, 0x800, k).astype("<u4").view(np.uint8).reshape(k, 4)
+    recs[:, 4] = rng.choice([8, 12, 16, 24, 32, 48, 64], k)
+    recs[:, 5] = can.CANFD_FDF
+    recs[:, 8:] = rng.integers(0, 256, (k, 64))
+    return recs.tobytes()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_fd_and_classic_payloads_equal_the_walk(seed):
+    rng = np.random.default_rng(seed)
+    payloads = _classic_payloads(rng, 100)
+    for k in rng.choice(len(payloads), 20, replace=False):
+        payloads[k] = _fd_payload(rng, int(rng.choice([1, 3, 5])))   # 72, 216, 360 bytes: all FD
+    ends = np.cumsum([len(p) for p in payloads])
+    buf = np.frombuffer(b"".join(payloads) + bytes(80), np.uint8)
+    fast = can._uniform_records(buf, ends)
+    walk = can._walk_records(buf, np.r_[0, ends[:-1]], ends)
+    assert fast is not None and fast[1].sum() > 20
+    for a, b in zip(fast, walk):
+        np.testing.assert_array_equal(a, b)
+    # two FD records (144 bytes, also nine can_frame sizes): the flags decide, record by record
+    payloads[0] = _fd_payload(rng, 2)
+    ends = np.cumsum([len(p) for p in payloads])
+    buf = np.frombuffer(b"".join(payloads) + bytes(80), np.uint8)
+    assert can._uniform_records(buf, ends) is None
+    walk = can._walk_records(buf, np.r_[0, ends[:-1]], ends)
+    np.testing.assert_array_equal(walk[0][:3], [0, 72, 144])
+    frames = can.parse_socketcan_buffer(b"".join(payloads), ends, np.arange(len(payloads)) * 1.0)
+    assert frames.is_fd[:2].all() and len(frames) == len(walk[0])
 
 
 def test_ncom_checksums_equal_the_byte_sums():
