@@ -26,6 +26,31 @@ def _labels(runs: Sequence[Run]) -> list[str]:
     return [f"{i + 1}:{n}" for i, n in enumerate(names)]
 
 
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _profile_differences(runs: Sequence[Run]) -> dict[str, list[str]]:
+    """Per run label, the effective-profile keys that differ from the first run (e.g. the --set
+    that made a comparison run)."""
+    labels = _labels(runs)
+    if len(runs) < 2 or not runs[0].profile:
+        return {}
+    first = _flat(runs[0].profile)
+    out = {}
+    for lab, r in zip(labels[1:], runs[1:]):
+        other = _flat(r.profile)
+        keys = sorted(k for k in set(first) | set(other) if first.get(k) != other.get(k))
+        out[lab] = [f"{k} = {other.get(k)!r}" for k in keys][:12]
+    return out
+
+
 def write_report(run_dirs: Sequence[Path], out_dir: Path, formats: Sequence[str] = ("md", "html", "csv", "json"),
                  plots_enabled: bool = True) -> dict:
     """Write the report of ``run_dirs`` into ``out_dir``; returns what was written and what is missing."""
@@ -55,11 +80,15 @@ def write_report(run_dirs: Sequence[Path], out_dir: Path, formats: Sequence[str]
             written.append(f"{key}.png")
     title = "evade report: " + ", ".join(labels)
     intro = []
+    diffs = _profile_differences(runs)
     for lab, r in zip(labels, runs):
         w = r.metrics.get("window", {})
         drive = r.meta.get("drive", "?")
         win = f"{w['t0']:.2f}..{w['t1']:.2f} s ({w.get('source')})" if w.get("t0") is not None else "none"
-        intro.append(f"{lab}: drive {drive}, evade {r.meta.get('version', '?')}, profile {r.meta.get('profile_hash', '?')}, window {win}")
+        line = f"{lab}: drive {drive}, evade {r.meta.get('version', '?')}, profile {r.meta.get('profile_hash', '?')}, window {win}"
+        if diffs.get(lab):
+            line += "; differs from " + labels[0] + ": " + ", ".join(diffs[lab])
+        intro.append(line)
     if "md" in formats:
         md = [f"# {title}", ""] + [f"- {line}" for line in intro] + [""]
         if missing:

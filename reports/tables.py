@@ -155,12 +155,65 @@ def control_table(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> Table:
     return t
 
 
+def _stat(m: Mapping[str, Any], section: str, sub: str | None, key: str, stat: str, scale: float = 1.0) -> Any:
+    node = _get(m, section, *((sub,) if sub else ()), key)
+    return _scaled(node.get(stat), scale) if isinstance(node, Mapping) else None
+
+
+NAV_COMPARE = [("hor. max [m]", "pos_hor", "max", 1.0), ("hor. RMSE [m]", "pos_hor", "rmse", 1.0),
+               ("x^m max [m]", "pos_x", "max", 1.0), ("y^m max [m]", "pos_y", "max", 1.0),
+               ("vel. RMSE [m/s]", "vel_hor", "rmse", 1.0), ("yaw RMSE [deg]", "yaw", "rmse", DEG)]
+
+
+def nav_compare_table(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> Table:
+    """Several runs of navigation: one row per run and comparison (compact, cf. Table 3.1)."""
+    t = Table("nav", "Navigation performance over the evaluation window (cf. Table 3.1), runs side by side",
+              ["run", "against"] + [c[0] for c in NAV_COMPARE[:2]] + ["largest step [m]"] + [c[0] for c in NAV_COMPARE[2:]])
+
+    def row(label: str, m: Mapping[str, Any], sub: str | None, against: str) -> list[Any]:
+        vals = [_stat(m, "nav", sub, k, st, sc) for _, k, st, sc in NAV_COMPARE]
+        step = _get(m, "nav", *((sub,) if sub else ()), "pos_step_max")
+        return [label, against] + vals[:2] + [step] + vals[2:]
+
+    for label, m in runs:
+        if "nav" in m:
+            t.rows.append(row(label, m, None, _get(m, "nav", "reference") or "no reference"))
+    for label, m in runs:
+        if _get(m, "nav", "vs_truth") is not None:
+            t.rows.append(row(label, m, "vs_truth", "truth"))
+    base = next(((label, m) for label, m in runs if _get(m, "nav", "baseline_gnss") is not None), None)
+    if base is not None:
+        t.rows.append(row(f"GNSS only ({base[0]})", base[1], "baseline_gnss", _get(base[1], "nav", "reference")))
+    t.notes.append("m-frame position at CG (origin at CG at manoeuvre start), n-frame velocity at the IMU; "
+                   "GNSS only: the receiver's position moved to CG, at 5 Hz.")
+    return t
+
+
+VSE_COMPARE = [("v_x RMSE [m/s]", "vx", "rmse", 1.0), ("v_x max [m/s]", "vx", "max", 1.0),
+               ("v_y RMSE [m/s]", "vy", "rmse", 1.0), ("v_y max [m/s]", "vy", "max", 1.0),
+               ("yaw rate RMSE [deg/s]", "yaw_rate", "rmse", DEG)]
+
+
+def vse_compare_table(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> Table:
+    t = Table("vse", "Vehicle state estimation over the evaluation window (cf. ch. 4.7), runs side by side",
+              ["run", "against"] + [c[0] for c in VSE_COMPARE] + ["theta_Fx end", "theta_Fy end"])
+    for sub in (None, "vs_truth"):
+        for label, m in runs:
+            if "vse" not in m or (sub and _get(m, "vse", sub) is None):
+                continue
+            against = "truth" if sub else (_get(m, "vse", "reference") or "no reference")
+            t.rows.append([label, against] + [_stat(m, "vse", sub, k, st, sc) for _, k, st, sc in VSE_COMPARE]
+                          + [_get(m, "vse", "theta_fx"), _get(m, "vse", "theta_fy")])
+    return t
+
+
 def all_tables(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> list[Table]:
     out = []
+    several = len(runs) > 1
     if any("nav" in m for _, m in runs):
-        out.append(nav_table(runs))
+        out.append(nav_compare_table(runs) if several else nav_table(runs))
     if any("vse" in m for _, m in runs):
-        out.append(vse_table(runs))
+        out.append(vse_compare_table(runs) if several else vse_table(runs))
     if any("control" in m for _, m in runs):
         out.append(control_table(runs))
     return out

@@ -64,7 +64,7 @@ def test_several_runs_side_by_side_and_missing_stage(tmp_path):
     b, _ = _run(tmp_path, "dr", 0.3, stages=("nav",))
     res = write_report([a, b], tmp_path / "cmp")
     md = (tmp_path / "cmp" / "report.md").read_text()
-    assert "lwm max" in md and "dr max" in md
+    assert "| lwm | oxts | 0.100 | 0.100 |" in md and "| dr | oxts | 0.300 | 0.300 |" in md
     assert any("dr: vse.parquet" in m for m in res["missing"])
 
 
