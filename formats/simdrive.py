@@ -14,7 +14,7 @@
 ============== ============================================================================
 
 plus the attachments ``vehicle.dbc``, ``imu.dbc``, ``testrig.dbc`` (this package's
-``dbc/evade_*.dbc``), ``profile.toml`` (the effective profile: defaults plus the scenario's
+``dbc/evade_*.dbc``), ``profile.toml`` (the vehicle's own keys: the scenario's
 overrides) and ``truth.parquet`` (the plant's true states), and the metadata ``evade.drive``.
 The same streams and seed give the same bytes.
 """
@@ -59,11 +59,17 @@ def _scenario_profile(scenario: Any) -> Profile:
 
 
 def profile_toml(scenario: Any) -> str:
-    """The effective profile of the simulated vehicle (defaults + scenario overrides) as TOML."""
+    """The vehicle profile the simulated drive carries: only what the scenario's ``[profile]``
+    section sets for this vehicle, as a test vehicle's logger would carry its own profile. The
+    rest comes from the evade that reads the drive, so an improved default (e.g. a retuned
+    threshold) reaches old drives instead of being frozen into every file."""
+    import tomli_w
+
     name = getattr(scenario, "name", "") or "scenario"
-    header = (f"# evade vehicle profile of the simulated drive '{name}': the built-in defaults with the\n"
-              f"# scenario's overrides applied (every key present). Units are SI unless the key says otherwise.\n")
-    return header + _scenario_profile(scenario).to_toml()
+    overlay = (getattr(scenario, "data", None) or {}).get("profile") or {}
+    header = (f"# evade vehicle profile of the simulated drive '{name}': the keys this vehicle sets;\n"
+              f"# every other key takes evade's built-in default (`evade profile show DRIVE` prints all).\n")
+    return header + tomli_w.dumps(overlay)
 
 
 def si_to_signal(values: np.ndarray, spec: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray | None]:
