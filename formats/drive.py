@@ -224,6 +224,27 @@ _DBC_UNITS = {"m/s": "m/s", "km/h": "km/h", "kph": "km/h", "kmh": "km/h", "rad":
               "g": "g", "pa": "Pa", "bar": "bar"}
 
 
+def _return_free_memory() -> None:
+    """Give the C heap's free pages back to the OS (glibc ``malloc_trim``; nothing elsewhere).
+
+    Reading a drive allocates and frees millions of small objects and one decompressed chunk
+    after the other; glibc keeps the freed heap (its mmap threshold grows with the chunk size),
+    about 50 MB of resident memory for a one-hour drive that the next phase would not reuse."""
+    global _MALLOC_TRIM
+    if _MALLOC_TRIM is None:
+        try:
+            import ctypes
+
+            _MALLOC_TRIM = ctypes.CDLL("libc.so.6").malloc_trim
+        except (OSError, AttributeError):  # not glibc
+            _MALLOC_TRIM = False
+    if _MALLOC_TRIM:
+        _MALLOC_TRIM(0)
+
+
+_MALLOC_TRIM: Any = None
+
+
 def _concat_parts(parts: list[pd.DataFrame]) -> pd.DataFrame:
     """The decoded blocks of one CAN message as one table, in log-time order, built column by
     column so that the blocks are freed as their columns are joined (pd.concat would hold all
@@ -388,6 +409,7 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
             skipped[ch.topic] += 1
     for bus in list(can_blocks):
         flush_can(bus)
+    _return_free_memory()
     cut = reader.problems
     if n == 0 and cut.get("truncated_bytes"):
         size = path.stat().st_size
@@ -445,6 +467,7 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
                          "unknown_id_frames": unknown_frames.get(bus, 0)}
                    for bus in sorted(buses)}
     del decoded  # the canonical tables hold what is needed (raw_tables the rest with --raw)
+    _return_free_memory()
 
     # OxTS reference
     if len(ncom_payloads):
@@ -453,6 +476,7 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
         del ncom_payloads
         nres = dec.finish()
         del dec
+        _return_free_memory()
         if len(nres.table):
             out_tables["reference"] = nres.table
         info["ncom"] = {"counts": dict(nres.counts), "problems": dict(nres.problems)}
