@@ -1,8 +1,8 @@
 """Benchmark: `evade import` of a one-hour drive (~2.5 M CAN frames, 18 k NAV-PVT, 360 k NCOM).
 
-Writes a synthetic one-hour drive in the DRIVE-FORMAT layout with evade's own encoders (sample
+Writes a synthetic one-hour drive (with 1 Hz time pulses and TIM-TP) in the DRIVE-FORMAT layout with evade's own encoders (sample
 vehicle DBCs), then runs `evade import` on it in a fresh process and prints wall time and peak
-memory (max RSS of that process). Targets (issue 2): <= 60 s and <= 500 MB on the 2-core machine.
+memory (VmHWM of that process). Targets (issue 2): <= 60 s and <= 500 MB on the 2-core machine.
 
     python benchmarks/bench_import.py [--minutes 60] [--keep DIR]
 """
@@ -66,6 +66,16 @@ def make_drive(path: Path, minutes: float) -> dict:
     for t, frame in zip(t5 + 0.18, ubx_fmt.encode_nav_pvt(pvt)):
         w.write(ch, int(round(t * 1e9)), frame)
     counts["nav_pvt"] = len(t5)
+    # 1 Hz time pulses and their TIM-TP announcements, so that the time sync runs as on a real drive
+    t1 = np.arange(1.0, dur, 1.0) + 100.0
+    tp = pd.DataFrame({"towMS": 300000.0 + t1 - 100.0, "towSubMS": np.zeros(len(t1)), "qErr": np.zeros(len(t1)),
+                       "week": np.full(len(t1), 2290), "flags": np.full(len(t1), 1), "refInfo": np.zeros(len(t1), int)})
+    for t, frame in zip(t1 - 0.8, ubx_fmt.encode_tim_tp(tp)):
+        w.write(ch, int(round(t * 1e9)), frame)
+    pps = w.add_channel("/gnss/pps", "json", schema_name="evade.Pps")
+    for t in t1:
+        w.write(pps, int(round(t * 1e9)), b"{}")
+    counts["pps"] = len(t1)
     ref = pd.DataFrame({"t": t100, "gps_time_s": 300000.0 + t100 - 100.0, "lat": np.full(n, 0.88), "lon": np.full(n, 0.106),
                         "height": np.full(n, 200.0), "vel_n": np.full(n, 15.0), "vel_e": np.zeros(n), "vel_d": np.zeros(n),
                         "roll": np.zeros(n), "pitch": np.zeros(n), "heading": np.zeros(n), "f_x": np.zeros(n),
@@ -91,9 +101,11 @@ def main() -> None:
         t0 = time.perf_counter()
         counts = make_drive(drive, args.minutes)
         print(f"wrote {drive} ({drive.stat().st_size / 1e6:.0f} MB) in {time.perf_counter() - t0:.1f} s: {counts}")
-    code = ("import resource,sys,time;from evade.cli.main import main;t=time.perf_counter();"
+    # VmHWM of the child itself: ru_maxrss would include what the parent held when it forked
+    code = ("import sys,time;from evade.cli.main import main;t=time.perf_counter();"
             "rc=main(['-q','import',sys.argv[1],'-o',sys.argv[2]]);"
-            "print('RESULT',rc,time.perf_counter()-t,resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024)")
+            "hwm=[l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1];"
+            "print('RESULT',rc,time.perf_counter()-t,int(hwm)/1024)")
     out = subprocess.run([sys.executable, "-c", code, str(drive), str(work / "tables")], capture_output=True, text=True)
     line = [l for l in out.stdout.splitlines() if l.startswith("RESULT")]
     if not line:
