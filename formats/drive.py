@@ -276,6 +276,23 @@ def _close(name: str, options: list[str]) -> str:
     return f"did you mean '{m[0]}'?" if m else f"{len(options)} candidates"
 
 
+def _merge_block_log(log: RunLog, block_log: RunLog) -> None:
+    """The events of a bus decoded in several blocks, once per kind: the first block's message,
+    saying how many blocks had it (the counters hold the totals)."""
+    from evade.runlog import Event
+
+    log.counters.update(block_log.counters)
+    groups: dict[tuple, list[Event]] = {}
+    for ev in block_log.events:
+        groups.setdefault((ev.stage, ev.level, ev.key or ev.message), []).append(ev)
+    for evs in groups.values():
+        ev = evs[0]
+        if len(evs) > 1:
+            ev = Event(ev.stage, ev.level, f"{ev.message} (in the first of {len(evs)} decode blocks; "
+                                           f"totals: counter {ev.key})", ev.t, ev.key)
+        log.events.append(ev)
+
+
 def _rate_hz(t: np.ndarray) -> float:
     if len(t) < 2:
         return 0.0
@@ -356,6 +373,8 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
     unknown_ids: dict[str, set[int]] = defaultdict(set)
     skipped: dict[str, int] = defaultdict(int)
 
+    can_logs: dict[str, RunLog] = defaultdict(RunLog)  # per bus, merged once all blocks are decoded
+
     def flush_can(bus: str) -> None:
         chunk = can_blocks.pop(bus, None)
         can_frames_in_block[bus] = 0
@@ -372,7 +391,7 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
                 unknown_frames[bus] += int(unk.sum())
                 unknown_ids[bus].update(np.unique(key[unk]).tolist())
             frames = frames.take(np.isin(frames.can_id, needed_ids.get(bus, np.empty(0, np.uint32))))
-        for msg, df in can_fmt.decode(dbcs[bus], frames, log, source=f"/can/{bus}").items():
+        for msg, df in can_fmt.decode(dbcs[bus], frames, can_logs[bus], source=f"/can/{bus}").items():
             if not raw:
                 keep = needed_signals[bus, msg]
                 attrs = dict(df.attrs)
@@ -409,6 +428,8 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
             skipped[ch.topic] += 1
     for bus in list(can_blocks):
         flush_can(bus)
+    for bus_log in can_logs.values():
+        _merge_block_log(log, bus_log)
     _return_free_memory()
     cut = reader.problems
     if n == 0 and cut.get("truncated_bytes"):
