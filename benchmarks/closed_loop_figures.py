@@ -26,6 +26,8 @@ CASES = [
     ("dlc_15p5_mpc.toml", "lateral", {}),
     ("dlc_15p9_mpc.toml", "lateral-distorted-truth", {}),
     ("dlc_15p9_mpc.toml", "lateral-distorted-adaptive-truth", {}),
+    ("dlc_15p9_mpc.toml", "lateral-distorted", {}),
+    ("dlc_15p9_mpc.toml", "lateral-distorted-adaptive", {}),
     ("evasion_20_braking_mpc.toml", "combined-truth", {"path": {"end_x_m": 150.0}}),
     ("evasion_20_braking_mpc.toml", "combined", {"path": {"end_x_m": 150.0}}),
 ]

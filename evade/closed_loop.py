@@ -171,6 +171,16 @@ class NavChainController(TruthChainController):
         self._hist_nav: list[pd.DataFrame] = []
         self._hist_veh: list[pd.DataFrame] = []
         self.vse_ms: list[float] = []
+        # ch. 6.2.2: the distorted tyre parameter set is the one of the estimator too (its theta_Fy
+        # converged to 0.83 / 0.44), so the VSE runs with the same mu and c_alpha factors
+        self.vse_profile = self.profile
+        if self.spec.mu_factor != 1.0 or self.spec.stiffness_factor != 1.0:
+            t = self.profile["tyre"]
+            self.vse_profile = self.profile.overlay({"tyre": {
+                "mu": t["mu"] * self.spec.mu_factor,
+                "cornering_stiffness_front_npr": t["cornering_stiffness_front_npr"] * self.spec.stiffness_factor,
+                "cornering_stiffness_rear_npr": t["cornering_stiffness_rear_npr"] * self.spec.stiffness_factor}},
+                f"distorted tyre model (mu x{self.spec.mu_factor}, c_alpha x{self.spec.stiffness_factor})")
 
     def _nav_rows(self, arr: np.ndarray, out_x: np.ndarray) -> pd.DataFrame:
         """The nav.parquet CG columns the VSE reads (4.1)-(4.5), for the IMU rows just propagated."""
@@ -197,7 +207,7 @@ class NavChainController(TruthChainController):
         nav = pd.concat(self._hist_nav, ignore_index=True)
         veh = pd.concat(self._hist_veh, ignore_index=True)
         self._hist_nav, self._hist_veh = [nav], [veh]
-        out = run_vse({"vehicle": veh}, nav, self.profile, RunLog())
+        out = run_vse({"vehicle": veh}, nav, self.vse_profile, RunLog())
         self.vse_ms.append((time.perf_counter() - t0) * 1e3)
         # the newest IMU rows may lie past the newest CAN row (the VSE pauses there): the newest
         # active estimate not older than two vehicle samples
