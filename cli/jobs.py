@@ -59,7 +59,7 @@ _METRIC_PATTERNS = [
     rf"vse(\.vs_truth)?\.(vx|vy|yaw_rate)\.{_STAT}", rf"vse\.baseline_wheel_speed\.vx\.{_STAT}",
     r"vse\.(theta_fx|theta_fy)",
     rf"control\.(dy|dy_true|dy_ref|v_cg)\.{_STAT}", r"control\.(a_y_peak|a_hor_peak|slip_violation_max|qp_failures|steps)",
-    r"control\.solve_ms\.(median|p99|max)", r"stages\.(nav|vse|control)\.(seconds|real_time_factor)",
+    r"control\.(solve_ms|step_ms)\.(median|p99|max)", r"stages\.(nav|vse|control)\.(seconds|real_time_factor)",
 ]
 METRIC_KEY = re.compile("^(" + "|".join(_METRIC_PATTERNS) + ")$")
 

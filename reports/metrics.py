@@ -218,11 +218,12 @@ def control_metrics(ctl: pd.DataFrame, refs: Mapping[str, pd.DataFrame], win: tu
             sec["a_hor_peak"] = float(np.nanmax(np.hypot(n["a_x_cg"].to_numpy(float), n["a_y_cg"].to_numpy(float))))
     if len(c) and any(f"alpha_max_{a}" in c for a in ("front", "rear")):
         sec["slip_violation_max"] = float(np.nanmax(slip_violation(c)))
-    if "solve_ms" in c and len(c):
-        s = c["solve_ms"].to_numpy(float)
-        s = s[np.isfinite(s)]
-        if len(s):
-            sec["solve_ms"] = {"median": float(np.median(s)), "p99": float(np.percentile(s, 99)), "max": float(s.max())}
+    for col in ("solve_ms", "step_ms"):  # the QP solve alone / the whole MPC step
+        if col in c and len(c):
+            s = c[col].to_numpy(float)
+            s = s[np.isfinite(s)]
+            if len(s):
+                sec[col] = {"median": float(np.median(s)), "p99": float(np.percentile(s, 99)), "max": float(s.max())}
     if "failed" in c:
         sec["qp_failures"] = int(c["failed"].astype(bool).sum())
     elif "status" in c:

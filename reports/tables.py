@@ -141,8 +141,9 @@ def control_table(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> Table:
         ("peak lateral acceleration", ("a_y_peak",), "m/s^2"),
         ("peak horizontal acceleration", ("a_hor_peak",), "m/s^2"),
         ("slip-constraint violation max", ("slip_violation_max",), "deg"),
-        ("solve time median", ("solve_ms", "median"), "ms"),
-        ("solve time p99", ("solve_ms", "p99"), "ms"),
+        ("MPC step time median", ("step_ms", "median"), "ms"),
+        ("MPC step time p99", ("step_ms", "p99"), "ms"),
+        ("QP solve time median", ("solve_ms", "median"), "ms"),
         ("QP failures", ("qp_failures",), "-"),
     ]
     for label, path, unit in spec:
@@ -238,7 +239,7 @@ def summary_lines(metrics: Mapping[str, Any]) -> list[str]:
     ctl = metrics.get("control")
     if ctl and ctl.get("dy"):
         lines.append(f"control: |dy| max {ctl['dy']['max']:.3f} m, RMSE {ctl['dy']['rmse']:.3f} m, "
-                     f"solve median {(ctl.get('solve_ms') or {}).get('median', float('nan')):.3f} ms")
+                     f"MPC step median {(ctl.get('step_ms') or ctl.get('solve_ms') or {}).get('median', float('nan')):.3f} ms")
     for stage, why in (metrics.get("missing") or {}).items():
         lines.append(f"{stage}: not run ({why})")
     return lines
