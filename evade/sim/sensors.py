@@ -18,7 +18,8 @@ gnss_pvt    5 Hz    u-blox NAV-PVT raw rows (formats.ubx column names, SI) of th
 tim_tp      1 Hz    TIM-TP raw rows announcing the next pulse, with ``t_avail``         /gnss/ubx
 pps         1 Hz    time-pulse edges: ``t_log`` (logger), ``tow_pulse``, ``week``       /gnss/pps
 reference   100 Hz  OxTS RT3003 at its measurement point (canonical ``reference`` +     /oxts/ncom
-                    ``gps_time_s``)
+                    ``gps_time_s``): Gauss-Markov position/velocity (one consistent
+                    trajectory) and attitude errors, white raw IMU noise
 correvit    100 Hz  velocity over ground at the Correvit (rear bumper), sensor frame    /can/testrig
 commands    100 Hz  test-rig commands and the manoeuvre flag                            /can/testrig
 =========== ======= ================================================================== ==========
@@ -129,18 +130,18 @@ latency_s = 0.0
 [oxts]
 # Output rate of the OxTS RT3003 (Table 2.3) [Hz]
 rate_hz = 100.0
-# Horizontal position error, Gauss-Markov, 1 sigma per axis (Table 2.3: 0.04 m 2 sigma) [m]
+# Horizontal position error, 1 sigma per axis (Table 2.3: 0.04 m 2 sigma); second-order Gauss-Markov, its rate is the velocity error [m]
 pos_sigma_h_m = 0.02
-# Vertical position error, Gauss-Markov, 1 sigma (assumption: 1.5 x horizontal) [m]
+# Vertical position error, 1 sigma (assumption: 1.5 x horizontal); second-order Gauss-Markov like the horizontal [m]
 pos_sigma_v_m = 0.03
-# Correlation time of the position error (assumption) [s]
-pos_tau_s = 10.0
-# Velocity white noise, 1 sigma, each axis (Table 2.3) [m/s]
+# Velocity error, 1 sigma, each axis (Table 2.3): the time derivative of the position error (one consistent trajectory), time scale pos_sigma / vel_noise (0.4 s horizontal) [m/s]
 vel_noise_mps = 0.05
-# Heading white noise, 1 sigma (Table 2.3) [deg]
+# Heading error, 1 sigma (Table 2.3); second-order Gauss-Markov, its rate is att_rate_sigma_dps [deg]
 heading_noise_deg = 0.1
-# Roll and pitch white noise, 1 sigma (assumption: RT3003 data sheet 0.03 deg) [deg]
+# Roll and pitch error, 1 sigma (assumption: RT3003 data sheet 0.03 deg); second-order Gauss-Markov like the heading [deg]
 roll_pitch_noise_deg = 0.03
+# Rate of the attitude errors, 1 sigma: the residual gyro bias of the RT3003's own filter (assumption: Table 2.3's rate bias); time scale heading 10 s, roll/pitch 3 s [deg/s]
+att_rate_sigma_dps = 0.01
 # Acceleration white noise, 1 sigma, each axis (Table 2.3) [m/s^2]
 accel_noise_mps2 = 0.02
 # Angular rate white noise, 1 sigma, each axis (Table 2.3) [deg/s]
@@ -219,8 +220,14 @@ def sensor_config(section: Mapping[str, Any] | None = None, source: str = "scena
         raise ConfigError(f"{source}: sensors.gnss.delay_min_s ({g['delay_min_s']}) exceeds delay_max_s ({g['delay_max_s']})")
     if g["jump_min_m"] > g["jump_max_m"]:
         raise ConfigError(f"{source}: sensors.gnss.jump_min_m ({g['jump_min_m']}) exceeds jump_max_m ({g['jump_max_m']})")
-    if g["pos_tau_s"] <= 0 or cfg["oxts"]["pos_tau_s"] <= 0:
-        raise ConfigError(f"{source}: sensors.gnss.pos_tau_s and sensors.oxts.pos_tau_s must be positive")
+    if g["pos_tau_s"] <= 0:
+        raise ConfigError(f"{source}: sensors.gnss.pos_tau_s must be positive")
+    o = cfg["oxts"]
+    for key, rate in (("pos_sigma_h_m", "vel_noise_mps"), ("pos_sigma_v_m", "vel_noise_mps"),
+                      ("heading_noise_deg", "att_rate_sigma_dps"), ("roll_pitch_noise_deg", "att_rate_sigma_dps")):
+        if (o[key] == 0.0) != (o[rate] == 0.0):
+            raise ConfigError(f"{source}: sensors.oxts.{key} = {o[key]} and sensors.oxts.{rate} = {o[rate]}:"
+                              f" both zero or both positive (the second is the rate of the first's error)")
     if g["baud"] <= 0:
         raise ConfigError(f"{source}: sensors.gnss.baud must be positive")
     return cfg
@@ -334,6 +341,52 @@ def gauss_markov(white: np.ndarray, x0: np.ndarray, dt: float, tau: float, sigma
     return y
 
 
+def second_order_gauss_markov_transition(dt: float, omega: np.ndarray) -> np.ndarray:
+    """Transition (m, 2, 2) over ``dt`` of the critically damped second-order Gauss-Markov process
+    p'' = -omega^2 p - 2 omega p' + w, state (p, p'): expm(A dt) = e^(-omega dt) [[1 + omega dt, dt],
+    [-omega^2 dt, 1 - omega dt]] (A = [[0, 1], [-omega^2, -2 omega]], double eigenvalue -omega)."""
+    om = np.asarray(omega, dtype=np.float64)
+    e = np.exp(-om * dt)
+    return np.stack([np.stack([e * (1.0 + om * dt), e * dt], -1),
+                     np.stack([-e * om * om * dt, e * (1.0 - om * dt)], -1)], -2)
+
+
+def second_order_gauss_markov(white: np.ndarray, x0: np.ndarray, dt: float, sigma_p, sigma_v) -> np.ndarray:
+    """Position error and its rate as one critically damped second-order Gauss-Markov process per
+    column, sampled exactly at ``dt``: x_k = Phi x_(k-1) + L w_k, x = (p, v), v = dp/dt.
+
+    Its stationary covariance is diag(sigma_p^2, sigma_v^2) with sigma_v = omega sigma_p, so the two
+    1-sigma values fix omega = sigma_v / sigma_p; Q_d = P_inf - Phi P_inf Phi^T (exact), L its
+    Cholesky factor. ``white`` (N, m, 2) are N(0,1) draws, ``x0`` (m, 2) the state before the
+    first sample. Returns (N, m, 2). Columns with sigma_p = sigma_v = 0 stay zero."""
+    sp = np.broadcast_to(np.asarray(sigma_p, dtype=np.float64), white.shape[1:2])
+    sv = np.broadcast_to(np.asarray(sigma_v, dtype=np.float64), white.shape[1:2])
+    n, m = white.shape[0], white.shape[1]
+    out = np.zeros((n, m, 2))
+    if n == 0:
+        return out
+    live = (sp > 0.0) & (sv > 0.0)
+    for j in np.flatnonzero(live):
+        om = sv[j] / sp[j]
+        phi = second_order_gauss_markov_transition(dt, om)
+        p_inf = np.diag([sp[j] ** 2, sv[j] ** 2])
+        q_d = p_inf - phi @ p_inf @ phi.T
+        u = white[:, j, :] @ np.linalg.cholesky(0.5 * (q_d + q_d.T)).T
+        # zero-state response: (I - Phi z^-1)^-1 u, denominator det = (1 - e z^-1)^2
+        e = math.exp(-om * dt)
+        den = [1.0, -2.0 * e, e * e]
+        p = lfilter([1.0, -phi[1, 1]], den, u[:, 0]) + lfilter([0.0, phi[0, 1]], den, u[:, 1])
+        v = lfilter([0.0, phi[1, 0]], den, u[:, 0]) + lfilter([1.0, -phi[0, 0]], den, u[:, 1])
+        # free response Phi^(k+1) x0 = expm(A (k+1) dt) x0
+        k = np.arange(1, n + 1)
+        ek = np.exp(-om * k * dt)
+        tk = k * dt
+        x0j = np.asarray(x0, dtype=np.float64)[j]
+        out[:, j, 0] = p + ek * ((1.0 + om * tk) * x0j[0] + tk * x0j[1])
+        out[:, j, 1] = v + ek * (-om * om * tk * x0j[0] + (1.0 - om * tk) * x0j[1])
+    return out
+
+
 def course_noise_sigma_rad(speed: np.ndarray, sigma_rad: float, speed_ref: float) -> np.ndarray:
     """Course angle noise, growing as 1/speed below ``speed_ref`` (the course of a slow vehicle is
     ill-defined), capped at pi."""
@@ -390,7 +443,8 @@ _NEEDED = ("t_sim", "t_gps", "t_log", "lat", "lon", "height", "vel_n", "vel_e", 
            "wheel_speed_fl", "wheel_speed_fr", "wheel_speed_rl", "wheel_speed_rr")
 
 _CHANNELS = ("imu_white", "imu_bias", "imu_walk", "gnss_pos", "gnss_vel", "gnss_course", "gnss_delay",
-             "gnss_jump", "gnss_misc", "pps", "vehicle", "oxts_pos", "oxts_white", "correvit", "phase", "pps_qerr")
+             "gnss_jump", "gnss_misc", "pps", "vehicle", "oxts_pos", "oxts_white", "correvit", "phase", "pps_qerr",
+             "oxts_att")
 
 
 def _mounting(scenario: Any) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -460,8 +514,14 @@ class SensorSuite:
         self.gnss_err = self.rng["gnss_pos"].normal(0.0, 1.0, 3) * np.array(
             [g["pos_sigma_h_m"], g["pos_sigma_h_m"], g["pos_sigma_v_m"]])
         o = c["oxts"]
-        self.oxts_err = self.rng["oxts_pos"].normal(0.0, 1.0, 3) * np.array(
-            [o["pos_sigma_h_m"], o["pos_sigma_h_m"], o["pos_sigma_v_m"]])
+        # position and velocity errors (n, e, d) x (p, v) and attitude errors (roll, pitch,
+        # heading), drawn from their stationary distributions at the start
+        self.oxts_pos_sigma = np.array([o["pos_sigma_h_m"], o["pos_sigma_h_m"], o["pos_sigma_v_m"]])
+        self.oxts_err = self.rng["oxts_pos"].normal(0.0, 1.0, (3, 2)) * np.column_stack(
+            [self.oxts_pos_sigma, np.full(3, o["vel_noise_mps"])])
+        self.oxts_att_sigma = np.array([o["roll_pitch_noise_deg"], o["roll_pitch_noise_deg"], o["heading_noise_deg"]]) * DEG
+        self.oxts_att_err = self.rng["oxts_att"].normal(0.0, 1.0, (3, 2)) * np.column_stack(
+            [self.oxts_att_sigma, np.full(3, o["att_rate_sigma_dps"] * DEG)])
         self.num_sv = int(g["num_sv"])
         self._prev: tuple[np.ndarray, int] | None = None
         self._gps0: tuple[int, float] | None = None   # (week0, 0) reference of the GPS axis
@@ -611,25 +671,36 @@ class SensorSuite:
         c = self.cfg["oxts"]
         n = len(s["t_sim"])
         dt = 1.0 / c["rate_hz"]
-        sig = np.array([c["pos_sigma_h_m"], c["pos_sigma_h_m"], c["pos_sigma_v_m"]])
-        err = gauss_markov(self.rng["oxts_pos"].normal(0.0, 1.0, (n, 3)), self.oxts_err, dt, c["pos_tau_s"], sig)
+        # The RT3003's outputs come from its own GNSS/INS Kalman filter, so their errors are
+        # low-frequency, not white at 100 Hz, and consistent with each other: the velocity error
+        # is the rate of the position error (otherwise the reference's velocity would not
+        # integrate to its own position change) and the attitude errors drift at the rate of the
+        # filter's residual gyro bias (otherwise the heading would not follow the integrated
+        # rates). Each pair is a second-order Gauss-Markov process per axis with the 1 sigma of
+        # Table 2.3 for both, which fixes its time scale (sigma / rate sigma). No white part is
+        # added: the integrated IMU noise between two 100 Hz outputs (0.02 m/s^2 x 0.01 s =
+        # 2e-4 m/s, 0.2 deg/s x 0.01 s = 2e-3 deg) is negligible against the 1 sigma values.
+        pv = second_order_gauss_markov(self.rng["oxts_pos"].normal(0.0, 1.0, (n, 3, 2)), self.oxts_err, dt,
+                                       self.oxts_pos_sigma, c["vel_noise_mps"])
+        att_rate = second_order_gauss_markov(self.rng["oxts_att"].normal(0.0, 1.0, (n, 3, 2)), self.oxts_att_err,
+                                             dt, self.oxts_att_sigma, c["att_rate_sigma_dps"] * DEG)
+        att = att_rate[:, :, 0]
         if n:
-            self.oxts_err = err[-1].copy()
+            self.oxts_err, self.oxts_att_err = pv[-1].copy(), att_rate[-1].copy()
         d_n = np.einsum("nij,j->ni", s["R"], self.d_oxts)
-        lat, lon, h = offset_llh(s["lat"], s["lon"], s["height"], d_n + err)
-        v = velocity_at_point_n(s["v_n"], s["R"], s["w"], self.d_oxts)
+        lat, lon, h = offset_llh(s["lat"], s["lon"], s["height"], d_n + pv[:, :, 0])
+        v = velocity_at_point_n(s["v_n"], s["R"], s["w"], self.d_oxts) + pv[:, :, 1]
+        # specific force and angular rate are the RT3003's raw IMU outputs: white noise (Table 2.3)
         f = specific_force_at_point_b(s["f"], s["w"], s["wdot"], self.d_oxts)
-        wn = self.rng["oxts_white"].normal(0.0, 1.0, (n, 12))
-        v = v + wn[:, 0:3] * c["vel_noise_mps"]
-        f = f + wn[:, 3:6] * c["accel_noise_mps2"]
-        w = s["w"] + wn[:, 6:9] * c["gyro_noise_dps"] * DEG
+        wn = self.rng["oxts_white"].normal(0.0, 1.0, (n, 6))
+        f = f + wn[:, 0:3] * c["accel_noise_mps2"]
+        w = s["w"] + wn[:, 3:6] * c["gyro_noise_dps"] * DEG
         gps0 = self._gps0[0] * WEEK_S if self._gps0 else 0.0
         return pd.DataFrame({
             "t": s["t_log"] + c["latency_s"], "lat": lat, "lon": lon, "height": h,
             "vel_n": v[:, 0], "vel_e": v[:, 1], "vel_d": v[:, 2],
-            "roll": s["roll"] + wn[:, 9] * c["roll_pitch_noise_deg"] * DEG,
-            "pitch": s["pitch"] + wn[:, 10] * c["roll_pitch_noise_deg"] * DEG,
-            "heading": wrap_pi(s["yaw"] + wn[:, 11] * c["heading_noise_deg"] * DEG),
+            "roll": s["roll"] + att[:, 0], "pitch": s["pitch"] + att[:, 1],
+            "heading": wrap_pi(s["yaw"] + att[:, 2]),
             "f_x": f[:, 0], "f_y": f[:, 1], "f_z": f[:, 2], "w_x": w[:, 0], "w_y": w[:, 1], "w_z": w[:, 2],
             "nav_status": np.full(n, int(c["nav_status"]), dtype=np.int64),
             "gps_time_s": gps0 + s["gps"],

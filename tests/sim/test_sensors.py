@@ -13,6 +13,7 @@ import cantools
 import numpy as np
 import pandas as pd
 import pytest
+import scipy.linalg
 from importlib import resources
 
 from evade.errors import ConfigError
@@ -40,7 +41,7 @@ def long_drive():
     shortened so that 40 min hold hundreds of independent samples."""
     blk = kinematic_circle_block(2400.0, rate_hz=200.0, speed_mps=V, radius_m=RADIUS)
     cfg = {"gnss": {"pos_tau_s": 2.0, "jump_rate_per_s": 0.0},
-           "oxts": {"pos_tau_s": 1.0},
+           "oxts": {"att_rate_sigma_dps": 0.1},
            "imu": {"accel_bias_walk_mps2_rts": 0.0, "gyro_bias_walk_dps_rts": 0.0}}
     return blk, run(blk, cfg)
 
@@ -325,8 +326,101 @@ def test_oxts_at_its_mounting_point_with_table_2_3_noise(long_drive):
     within(ev.std(axis=0).mean(), 0.05)
     within(S.wrap_pi(ref["heading"].to_numpy() - yaw).std() / DEG, 0.1)
     assert (ref["nav_status"] == 4).all()
+    assert (ref[["acc_vel_n", "acc_vel_e", "acc_vel_d"]].to_numpy() == 0.05).all()
+    assert np.allclose(ref["acc_heading"], 0.1 * DEG)
     hundredths = ref["gps_time_s"].to_numpy() * 100.0
     np.testing.assert_allclose(hundredths, np.round(hundredths), atol=1e-3)   # on the 100 Hz GPS grid
+
+
+def _autocorrelation(x: np.ndarray, lag: int) -> np.ndarray:
+    x = x - x.mean(axis=0)
+    return np.sum(x[lag:] * x[:-lag], axis=0) / np.sum(x * x, axis=0)
+
+
+def test_oxts_errors_are_low_frequency_and_one_trajectory(long_drive):
+    """The RT3003's errors are the output of its own filter, not white at 100 Hz: its velocity
+    error is the rate of its position error (the velocity integrates to the position change), a
+    second-order Gauss-Markov process with omega = 0.05 / 0.02 = 2.5 rad/s; roll, pitch and heading
+    errors are second-order Gauss-Markov with their rate sigma (0.1 deg/s in the fixture, omega =
+    3.3 and 1 rad/s). A white error would give autocorrelation 0 at every lag checked."""
+    blk, out = long_drive
+    ref = out["reference"]
+    t = ref["t"].to_numpy()
+    lat, lon, h, v, yaw = _antenna_truth(blk, t, key="oxts")
+    e_p = _ned_error(ref["lat"].to_numpy(), ref["lon"].to_numpy(), ref["height"].to_numpy(), lat, lon, h)
+    e_v = ref[["vel_n", "vel_e", "vel_d"]].to_numpy() - v
+    # velocity error = d/dt position error: the trapezoid integral over 1 s windows matches
+    tg = ref["gps_time_s"].to_numpy()
+    integ = np.vstack([np.zeros(3), np.cumsum(0.5 * (e_v[1:] + e_v[:-1]) * np.diff(tg)[:, None], axis=0)])
+    lag = 100
+    mismatch = (integ[lag:] - integ[:-lag]) - (e_p[lag:] - e_p[:-lag])
+    assert np.sqrt(np.mean(mismatch[:, :2] ** 2)) < 2e-3, np.sqrt(np.mean(mismatch ** 2, axis=0))
+    assert np.sqrt(np.mean((e_p[lag:, :2] - e_p[:-lag, :2]) ** 2)) > 0.01   # the position does move
+    # velocity autocorrelation of the critically damped process: (1 - omega tau) e^(-omega tau)
+    omega = 0.05 / 0.02
+    for lag_s in (0.2, 0.4, 0.8):
+        want = (1.0 - omega * lag_s) * math.exp(-omega * lag_s)
+        got = _autocorrelation(e_v[:, :2], int(round(lag_s * 100)))
+        assert np.all(np.abs(got - want) < 0.03), (lag_s, got, want)
+    att = np.column_stack([ref["roll"].to_numpy(), ref["pitch"].to_numpy(),   # the circle is level
+                           S.wrap_pi(ref["heading"].to_numpy() - yaw)])
+    for k, sig in enumerate((0.03, 0.03, 0.1)):
+        within(att[:, k].std() / DEG, sig)
+        # second order with omega = 0.1 deg/s / sigma: (1 + omega tau) e^(-omega tau) at tau = 1/omega
+        lag = int(round(sig / 0.1 * 100))
+        assert abs(_autocorrelation(att[:, k:k + 1], lag)[0] - 2.0 * math.exp(-1.0)) < 0.05
+    # the heading error drifts smoothly: over 10 ms it changes by far less than its 1 sigma
+    assert np.std(np.diff(att[:, 2])) < 0.02 * 0.1 * DEG
+    # the raw IMU outputs of the RT3003 stay white
+    assert abs(_autocorrelation(ref[["f_x"]].to_numpy(), 1)[0]) < 0.02
+
+
+def test_second_order_gauss_markov_exact_and_stationary():
+    dt, omega = 0.01, 2.5
+    phi = S.second_order_gauss_markov_transition(dt, omega)
+    A = np.array([[0.0, 1.0], [-omega**2, -2.0 * omega]])
+    np.testing.assert_allclose(phi, scipy.linalg.expm(A * dt), rtol=1e-12, atol=1e-14)
+    n = 400_000
+    w = np.random.default_rng(5).normal(size=(n, 2, 2))
+    x0 = np.array([[0.02, -0.03], [0.0, 0.0]])
+    x = S.second_order_gauss_markov(w, x0, dt, [0.02, 0.0], [0.05, 0.0])
+    assert not x[:, 1].any()                                     # sigma 0: no error
+    within(x[:, 0, 0].std(), 0.02)
+    within(x[:, 0, 1].std(), 0.05)
+    # v is the rate of p: its trapezoid integral over 1 s matches the change of p (v independent
+    # of p would leave ~0.05 m)
+    integ = np.r_[0.0, np.cumsum(0.5 * (x[1:, 0, 1] + x[:-1, 0, 1]) * dt)]
+    mismatch = (integ[100:] - integ[:-100]) - (x[100:, 0, 0] - x[:-100, 0, 0])
+    assert np.sqrt(np.mean(mismatch**2)) < 0.05 * 0.02, np.sqrt(np.mean(mismatch**2))
+    # position autocorrelation (1 + omega tau) e^(-omega tau) at tau = 1/omega
+    within(_autocorrelation(x[:, 0, :1], int(round(1 / omega / dt)))[0], 2.0 * math.exp(-1.0), rel=0.05)
+    # against the plain recursion x_k = Phi x_(k-1) + L w_k (Q_d from Van Loan's matrix exponential)
+    m = 2000
+    G = np.zeros((4, 4))
+    G[:2, :2], G[:2, 2:], G[2:, 2:] = -A, np.diag([0.0, 4 * omega**3 * 0.02**2]), A.T
+    E = scipy.linalg.expm(G * dt)
+    Qd = E[2:, 2:].T @ E[:2, 2:]
+    L = np.linalg.cholesky(0.5 * (Qd + Qd.T))
+    y, ref = x0[0].copy(), np.empty((m, 2))
+    for k in range(m):
+        y = phi @ y + L @ w[k, 0]
+        ref[k] = y
+    np.testing.assert_allclose(x[:m, 0], ref, rtol=1e-8, atol=1e-10)
+    # state carried across calls: two halves equal one call
+    a = S.second_order_gauss_markov(w[:700], x0, dt, [0.02, 0.0], [0.05, 0.0])
+    b = S.second_order_gauss_markov(w[700:m], a[-1], dt, [0.02, 0.0], [0.05, 0.0])
+    np.testing.assert_allclose(np.vstack([a, b]), x[:m], rtol=1e-9, atol=1e-12)
+
+
+def test_oxts_error_rates_are_documented_and_consistent():
+    c = sensor_config({})
+    assert c["oxts"]["att_rate_sigma_dps"] == 0.01 == c["imu"]["gyro_bias_dps"]
+    assert "assumption" in S.sensor_key_docs()["oxts.att_rate_sigma_dps"]
+    with pytest.raises(ConfigError, match="att_rate_sigma_dps"):
+        sensor_config({"oxts": {"att_rate_sigma_dps": 0.0}})
+    with pytest.raises(ConfigError, match="vel_noise_mps"):
+        sensor_config({"oxts": {"pos_sigma_h_m": 0.0}})
+    sensor_config({"oxts": {"pos_sigma_h_m": 0.0, "pos_sigma_v_m": 0.0, "vel_noise_mps": 0.0}})
 
 
 def test_correvit_velocity_at_rear_bumper(long_drive):
