@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 from scipy.stats import chi2
 
-from evade.errors import DataError
+from evade.errors import ConfigError, DataError
 from evade.geo import (dcm_from_euler, earth_rate_n, geodetic_add_ned, normal_gravity,
                        quat_from_dcm)
 from evade.nav.delay import StateBuffer, buffer_capacity
@@ -61,7 +61,7 @@ class NavigationFilter:
     t_avail have been passed.
     """
 
-    def __init__(self, profile: Any, log: RunLog | None = None) -> None:
+    def __init__(self, profile: Any, log: RunLog | None = None, record_history: bool = False) -> None:
         nav = profile["nav"]
         self.cfg = nav
         self.log = log if log is not None else RunLog()
@@ -87,6 +87,35 @@ class NavigationFilter:
         self._last_gnss_t: float | None = None
         self._consecutive_rejects = 0
         self._last_applied_t_valid = -math.inf
+        # final (after all reprocessing) a-posteriori t, x, P, u per propagated sample, collected as
+        # samples leave the ring buffer, with a segment number per initialisation (smoother input)
+        self.history: dict[str, list[np.ndarray]] | None = (
+            {"t": [], "x": [], "P": [], "u": [], "seg": []} if record_history else None)
+        self._segment = -1
+
+    # ------------------------------------------------------------------ history (offline smoother)
+    def _history_take(self, k_lo: int, k_hi: int) -> None:
+        if self.history is None or k_hi < k_lo:
+            return
+        s = np.arange(k_lo, k_hi + 1) % self.buf.capacity
+        h = self.history
+        h["t"].append(self.buf.t[s].copy())
+        h["x"].append(self.buf.x[s].copy())
+        h["P"].append(self.buf.P[s].copy())
+        h["u"].append(self.buf.u[s].copy())
+        h["seg"].append(np.full(len(s), self._segment))
+
+    def flush_history(self) -> None:
+        """Move the samples still in the ring buffer into the history (at the end of a drive and
+        before a re-initialisation: nothing can change them any more)."""
+        if self.history is not None and self.initialised:
+            self._history_take(self.buf.oldest(), self.buf.k)
+
+    def history_arrays(self) -> dict[str, np.ndarray]:
+        """The history as arrays: t (N,), x (N, 16), P (N, 15, 15), u (N, 6), seg (N,)."""
+        h = self.history or {"t": [], "x": [], "P": [], "u": [], "seg": []}
+        shapes = {"t": (0,), "x": (0, 16), "P": (0, 15, 15), "u": (0, 6), "seg": (0,)}
+        return {k: np.concatenate(v) if v else np.zeros(shapes[k]) for k, v in h.items()}
 
     # ------------------------------------------------------------------ state
     @property
@@ -110,9 +139,11 @@ class NavigationFilter:
         of the newest IMU sample (instead of the automatic GNSS/levelling initialisation)."""
         if self.u is None:
             raise ValueError("NavigationFilter.initialise: pass at least one IMU sample first")
+        self.flush_history()
         self.x = np.asarray(x, float).copy()
         self.P = np.asarray(P, float).copy()
         self.k += 1
+        self._segment += 1
         self.buf.reset(self.k, self.t, self.x, self.P, self.u)
         self.initialised = True
         self._last_applied_t_valid = -math.inf
@@ -143,12 +174,25 @@ class NavigationFilter:
                 self.t, self.u = float(t[-1]), u[-1].copy()
                 self.n_fed += n - i
                 return
+            # slots this block overwrites hold samples that have left the buffer window: final
+            k_old = self.k
+            lo = max(self.buf.k_first, k_old + 1 - self.buf.capacity)
+            hi = k_old + (n - i) - self.buf.capacity
+            if self.history is not None and hi >= lo:
+                sl = np.arange(lo, hi + 1) % self.buf.capacity
+                snap = (self.buf.t[sl].copy(), self.buf.x[sl].copy(), self.buf.P[sl].copy(), self.buf.u[sl].copy())
             n_done, gaps = propagate_block(self.x, self.P, self.u, self.t, t[i:], u[i:], self.q_psd,
                                            self.dt_nominal, self.cfg["imu_gap_max_s"], self.k + 1,
                                            self.buf.t, self.buf.x, self.buf.P, self.buf.u,
                                            out_x[i:], out_sig[i:])
             if gaps:
                 self.log.count("nav.imu_gaps_bridged", gaps)
+            if self.history is not None and hi >= lo:
+                m = min(hi, k_old + n_done - self.buf.capacity) - lo + 1
+                if m > 0:
+                    for key, a in zip(("t", "x", "P", "u"), snap):
+                        self.history[key].append(a[:m])
+                    self.history["seg"].append(np.full(m, self._segment))
             if n_done:
                 self.k += n_done
                 self.buf.k = self.k
@@ -169,6 +213,7 @@ class NavigationFilter:
                                  f"{self.cfg['imu_gap_max_s']} s): re-initialising", t=float(t[i]),
                                  key="imu_gap_reinit")
                 self.log.count("nav.reinit")
+                self.flush_history()
                 self.initialised = False
                 self._win_t, self._win_u = np.zeros(0), np.zeros((0, 6))
                 self._static_since = None
@@ -438,14 +483,19 @@ def _gnss_rows(gnss: pd.DataFrame | None, profile: Any, log: RunLog) -> list[dic
 
 
 def run_nav(tables: Mapping[str, pd.DataFrame], profile: Any, log: RunLog,
-            progress: Callable[[int, int, str], None] | None = None) -> pd.DataFrame:
+            progress: Callable[[int, int, str], None] | None = None,
+            smoother: str | None = None) -> pd.DataFrame:
     """Replay the navigation filter over a drive's canonical tables -> the nav.parquet table
-    (columns in docs/dev/interfaces.md, one row per IMU sample)."""
+    (columns in docs/dev/interfaces.md, one row per IMU sample). ``smoother`` overrides
+    ``nav.smoother`` ("none": the causal solution, e.g. for the open-loop MPC replay; "rts")."""
     t, u = _imu_arrays(tables.get("imu"), log)
     rows = _gnss_rows(tables.get("gnss"), profile, log)
     flag = _maneuver_flag(tables.get("commands"), t, log)
     n = len(t)
-    nf = NavigationFilter(profile, log)
+    smoother = profile["nav"]["smoother"] if smoother is None else smoother
+    if smoother not in ("none", "rts"):
+        raise ConfigError(f"nav.smoother = {smoother!r}: expected one of none | rts")
+    nf = NavigationFilter(profile, log, record_history=smoother == "rts")
     dt_med = float(np.median(np.diff(t)))
     if abs(dt_med / nf.dt_nominal - 1.0) > 0.2:
         log.info(STAGE, f"IMU sample interval {dt_med * 1e3:.2f} ms differs from nav.sample_time_s = "
@@ -488,7 +538,37 @@ def run_nav(tables: Mapping[str, pd.DataFrame], profile: Any, log: RunLog,
     if not nf.initialised and np.isnan(out_x[:, 0]).all():
         log.warning(STAGE, "the navigation filter never initialised (GNSS never showed a valid fix at "
                     f"speed >= nav.init_speed_mps = {profile['nav']['init_speed_mps']} m/s)", key="never_initialised")
+    if smoother == "rts":
+        out_x, out_sig = _rts_outputs(nf, t, out_x, out_sig, log)
     return nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profile, log)
+
+
+def _rts_outputs(nf: NavigationFilter, t: np.ndarray, out_x: np.ndarray, out_sig: np.ndarray,
+                 log: RunLog) -> tuple[np.ndarray, np.ndarray]:
+    """nav.smoother = "rts": the rows' states and sigmas replaced by the RTS-smoothed ones
+    (evade.nav.smoother) of the filter's final history; rows without a propagated sample of their
+    own (skipped IMU samples) take the previous sample's, as the causal output does."""
+    from evade.nav.smoother import smooth_history
+
+    nf.flush_history()
+    hist = nf.history_arrays()
+    if len(hist["t"]) == 0:
+        log.warning(STAGE, "nav.smoother = rts: the filter never ran, nothing to smooth", key="smoother")
+        return out_x, out_sig
+    xs, sig, worst = smooth_history(hist, nf.q_psd, nf.dt_nominal)
+    rows = np.isfinite(out_x[:, 0])
+    idx = np.searchsorted(hist["t"], t[rows], side="right") - 1
+    ok = idx >= 0
+    sel = np.flatnonzero(rows)[ok]
+    out_x, out_sig = out_x.copy(), out_sig.copy()
+    out_x[sel] = xs[idx[ok]]
+    out_sig[sel] = sig[idx[ok]]
+    n_seg = int(len(np.unique(hist["seg"])))
+    log.info(STAGE, f"nav.smoother = rts: navigation columns are the Rauch-Tung-Striebel smoothed solution "
+             f"({len(hist['t'])} samples, {n_seg} segment(s); history replay mismatch {worst:.1e}), not the "
+             "causal one a real-time filter publishes", key="smoother")
+    log.count("nav.smoothed_samples", int(len(hist["t"])))
+    return out_x, out_sig
 
 
 def nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profile, log) -> pd.DataFrame:

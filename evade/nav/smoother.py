@@ -1,0 +1,154 @@
+"""Offline Rauch-Tung-Striebel smoother over the error-state navigation filter.
+
+The filter of ch. 3 is causal: at each IMU sample it publishes what a real-time system could have
+known then. evade replays recorded drives, so each sample can also use the measurements after it.
+For the closed-loop error-state filter (the estimated error is fed back into the nominal state
+after every update, (3.52)-(3.60), so the filtered error estimate relative to the a-posteriori
+nominal state is zero) the RTS backward recursion runs on the error state relative to the causal
+nominal trajectory:
+
+    C_k     = P_k^+ Phi_(k+1)^T (P_(k+1)^-)^-1
+    e_k^s   = C_k (dx_(k+1) + e_(k+1)^s)          (error relative to x_k^+; e_N^s = 0)
+    P_k^s   = P_k^+ + C_k (P_(k+1)^s - P_(k+1)^-) C_k^T
+
+where Phi_(k+1) = F_k of (3.38) (F_k = I + F T_s, linearised at x_k^+, as the filter used it),
+P_(k+1)^- the predicted covariance, and dx_(k+1) the correction the filter applied at k+1
+(x_(k+1)^+ = x_(k+1)^- corrected by dx_(k+1); zero without an update): relative to the predicted
+nominal x_(k+1)^- the filtered error estimate is dx_(k+1), the predicted one zero, the smoothed one
+dx_(k+1) + e_(k+1)^s. The smoothed state is x_k^+ corrected by e_k^s (:func:`correct_state`).
+Error convention as in the filter: estimate = truth + error.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from evade.geo import dcm_from_quat, quat_mul, radii_of_curvature
+from evade.nav.eskf import correct_state, error_state_matrix, propagate_covariance_rot
+from evade.nav.ins import compensate_imu, mechanise
+
+N_ERR = 15
+
+
+def rts_step(P_plus_k: np.ndarray, P_minus_k1: np.ndarray, Phi_k1: np.ndarray, dx_k1: np.ndarray,
+             e_k1: np.ndarray, P_s_k1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One RTS backward step k+1 -> k (module docstring): C_k = P_k^+ Phi^T (P_(k+1)^-)^-1,
+    e_k = C_k (dx_(k+1) + e_(k+1)), P_k^s = P_k^+ + C_k (P_(k+1)^s - P_(k+1)^-) C_k^T."""
+    C = np.linalg.solve(P_minus_k1, Phi_k1 @ P_plus_k).T       # P^- symmetric: (P^-)^-1 Phi P^+, transposed
+    e_k = C @ (dx_k1 + e_k1)
+    P_s = P_plus_k + C @ (P_s_k1 - P_minus_k1) @ C.T
+    return e_k, 0.5 * (P_s + P_s.T)
+
+
+def rts_backward(P_plus: np.ndarray, P_minus: np.ndarray, Phi: np.ndarray,
+                 dx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """RTS backward pass over one filter segment of N steps with all inputs stored.
+
+    P_plus (N, n, n) a-posteriori covariances, P_minus (N, n, n) predicted covariances
+    (P_minus[k] predicted from k-1, P_minus[0] unused), Phi (N, n, n) transitions k-1 -> k
+    (Phi[0] unused), dx (N, n) filtered error estimate relative to the predicted nominal (the
+    correction applied at k, zero without an update). Returns the smoothed error e (N, n)
+    relative to the a-posteriori nominal states and the smoothed covariances (N, n, n)."""
+    N, n = dx.shape
+    e = np.zeros((N, n))
+    Ps = np.empty_like(P_plus)
+    Ps[N - 1] = P_plus[N - 1]
+    for k in range(N - 2, -1, -1):
+        e[k], Ps[k] = rts_step(P_plus[k], P_minus[k + 1], Phi[k + 1], dx[k + 1], e[k + 1], Ps[k + 1])
+    return e, Ps
+
+
+@njit(cache=True)
+def transition_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
+                        q_psd: np.ndarray, dt_nominal: float):
+    """What the filter's propagation (eskf.nav_interval) does over one IMU interval, with the
+    transition it used: (x^-, P^-, Phi), Phi = prod of F_k = I + F h over the sub-steps (3.38)."""
+    n_sub = 1
+    if dt > 1.5 * dt_nominal:
+        n_sub = int(math.ceil(dt / dt_nominal - 1e-9))
+    h = dt / n_sub
+    ua = u0.copy()
+    Phi = np.eye(N_ERR)
+    for s in range(n_sub):
+        ub = u0 + (u1 - u0) * ((s + 1.0) / n_sub)
+        f_s, w_s = compensate_imu(ua[0:3].copy(), ua[3:6].copy(), x)
+        F = error_state_matrix(x, f_s, w_s)
+        r = dcm_from_quat(x[6:10].copy())
+        P = propagate_covariance_rot(P, F, r, r, q_psd, h)
+        x = mechanise(x, ua[0:3].copy(), ua[3:6].copy(), ub[0:3].copy(), ub[3:6].copy(), h)
+        Phi = (np.eye(N_ERR) + F * h) @ Phi
+        ua = ub
+    return x, P, Phi
+
+
+def error_between(x_minus: np.ndarray, x_plus: np.ndarray) -> np.ndarray:
+    """The error-state correction dx with x_plus = correct_state(x_minus, dx): the inverse of
+    (3.52)-(3.60) (height up; attitude q+ = q(-dx_att) o q-)."""
+    dx = np.zeros(N_ERR)
+    r_n, r_e = radii_of_curvature(x_minus[0])
+    dx[0] = (x_minus[0] - x_plus[0]) * (r_n + x_minus[2])                            # (3.52)
+    dx[1] = (x_minus[1] - x_plus[1]) * (r_e + x_minus[2]) * math.cos(x_minus[0])     # (3.53)
+    dx[2] = x_plus[2] - x_minus[2]                                                   # (3.54)
+    dx[3:6] = x_minus[3:6] - x_plus[3:6]                                             # (3.55)
+    qm_conj = x_minus[6:10] * np.array([1.0, -1.0, -1.0, -1.0])
+    qc = quat_mul(x_plus[6:10].copy(), qm_conj)                                      # (3.58)
+    if qc[0] < 0.0:
+        qc = -qc
+    v = qc[1:4]
+    s = float(np.linalg.norm(v))
+    rot = v * (2.0 * math.atan2(s, qc[0]) / s) if s > 1e-15 else 2.0 * v
+    dx[6:9] = -rot                                                                   # (3.56), (3.57)
+    dx[9:12] = x_minus[10:13] - x_plus[10:13]                                        # (3.59)
+    dx[12:15] = x_minus[13:16] - x_plus[13:16]                                       # (3.60)
+    return dx
+
+
+def smooth_segment(t: np.ndarray, x_plus: np.ndarray, P_plus: np.ndarray, u: np.ndarray,
+                   q_psd: np.ndarray, dt_nominal: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """RTS over one initialisation segment of the final (reprocessed) filter history: samples
+    t (N,), a-posteriori states x_plus (N, 16), covariances P_plus (N, 15, 15) and IMU inputs
+    u (N, 6). Each step's transition, predicted covariance and correction are recomputed in the
+    backward pass from the stored states with the filter's own propagation, so nothing but the
+    history is held in memory. Returns the smoothed states (N, 16), sigmas (N, 15) and the
+    largest relative mismatch between the recomputed P^- and the stored P^+ at samples without
+    an update (0 for an exact replay of the filter: a check of the history)."""
+    N = len(t)
+    xs = np.empty_like(x_plus)
+    sig = np.empty((N, N_ERR))
+    e = np.zeros(N_ERR)
+    P_s = P_plus[N - 1].copy()
+    xs[N - 1] = x_plus[N - 1]
+    sig[N - 1] = np.sqrt(np.maximum(np.diag(P_s), 0.0))
+    worst = 0.0
+    for k in range(N - 2, -1, -1):
+        xm, Pm, Phi = transition_interval(x_plus[k], P_plus[k], u[k], u[k + 1], t[k + 1] - t[k],
+                                          q_psd, dt_nominal)
+        dx = error_between(xm, x_plus[k + 1])
+        if not np.any(dx != 0.0):        # no update at k+1: the history must be the replay
+            worst = max(worst, float(np.abs(Pm - P_plus[k + 1]).max() / max(np.abs(P_plus[k + 1]).max(), 1e-300)))
+        e, P_s = rts_step(P_plus[k], Pm, Phi, dx, e, P_s)
+        xs[k] = correct_state(x_plus[k], e)
+        sig[k] = np.sqrt(np.maximum(np.diag(P_s), 0.0))
+    return xs, sig, worst
+
+
+def smooth_history(hist: dict[str, np.ndarray], q_psd: np.ndarray,
+                   dt_nominal: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """:func:`smooth_segment` over each initialisation segment of a
+    :meth:`NavigationFilter.history_arrays` history -> smoothed x (N, 16), sigmas (N, 15) and the
+    worst history mismatch."""
+    xs = np.empty_like(hist["x"])
+    sig = np.empty((len(hist["t"]), N_ERR))
+    worst = 0.0
+    seg = hist["seg"]
+    cuts = np.flatnonzero(np.diff(seg)) + 1
+    for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(seg)]):
+        if b <= a:
+            continue
+        xs[a:b], sig[a:b], w = smooth_segment(hist["t"][a:b], hist["x"][a:b], hist["P"][a:b], hist["u"][a:b],
+                                              q_psd, dt_nominal)
+        worst = max(worst, w)
+    return xs, sig, worst
