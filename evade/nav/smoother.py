@@ -33,11 +33,13 @@ from evade.nav.ins import compensate_imu, mechanise
 N_ERR = 15
 
 
+@njit(cache=True)
 def rts_step(P_plus_k: np.ndarray, P_minus_k1: np.ndarray, Phi_k1: np.ndarray, dx_k1: np.ndarray,
              e_k1: np.ndarray, P_s_k1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One RTS backward step k+1 -> k (module docstring): C_k = P_k^+ Phi^T (P_(k+1)^-)^-1,
     e_k = C_k (dx_(k+1) + e_(k+1)), P_k^s = P_k^+ + C_k (P_(k+1)^s - P_(k+1)^-) C_k^T."""
-    C = np.linalg.solve(P_minus_k1, Phi_k1 @ P_plus_k).T       # P^- symmetric: (P^-)^-1 Phi P^+, transposed
+    # P^- symmetric: C = ((P^-)^-1 Phi P^+)^T
+    C = np.ascontiguousarray(np.linalg.solve(P_minus_k1, Phi_k1 @ P_plus_k).T)
     e_k = C @ (dx_k1 + e_k1)
     P_s = P_plus_k + C @ (P_s_k1 - P_minus_k1) @ C.T
     return e_k, 0.5 * (P_s + P_s.T)
@@ -84,6 +86,7 @@ def transition_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.nda
     return x, P, Phi
 
 
+@njit(cache=True)
 def error_between(x_minus: np.ndarray, x_plus: np.ndarray) -> np.ndarray:
     """The error-state correction dx with x_plus = correct_state(x_minus, dx): the inverse of
     (3.52)-(3.60) (height up; attitude q+ = q(-dx_att) o q-)."""
@@ -97,8 +100,8 @@ def error_between(x_minus: np.ndarray, x_plus: np.ndarray) -> np.ndarray:
     qc = quat_mul(x_plus[6:10].copy(), qm_conj)                                      # (3.58)
     if qc[0] < 0.0:
         qc = -qc
-    v = qc[1:4]
-    s = float(np.linalg.norm(v))
+    v = qc[1:4].copy()
+    s = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
     rot = v * (2.0 * math.atan2(s, qc[0]) / s) if s > 1e-15 else 2.0 * v
     dx[6:9] = -rot                                                                   # (3.56), (3.57)
     dx[9:12] = x_minus[10:13] - x_plus[10:13]                                        # (3.59)
@@ -106,6 +109,7 @@ def error_between(x_minus: np.ndarray, x_plus: np.ndarray) -> np.ndarray:
     return dx
 
 
+@njit(cache=True)
 def smooth_segment(t: np.ndarray, x_plus: np.ndarray, P_plus: np.ndarray, u: np.ndarray,
                    q_psd: np.ndarray, dt_nominal: float) -> tuple[np.ndarray, np.ndarray, float]:
     """RTS over one initialisation segment of the final (reprocessed) filter history: samples
@@ -120,17 +124,20 @@ def smooth_segment(t: np.ndarray, x_plus: np.ndarray, P_plus: np.ndarray, u: np.
     sig = np.empty((N, N_ERR))
     e = np.zeros(N_ERR)
     P_s = P_plus[N - 1].copy()
+    P_plus = np.ascontiguousarray(P_plus)
     xs[N - 1] = x_plus[N - 1]
     sig[N - 1] = np.sqrt(np.maximum(np.diag(P_s), 0.0))
+    if N == 1:
+        return xs, sig, 0.0
     worst = 0.0
     for k in range(N - 2, -1, -1):
-        xm, Pm, Phi = transition_interval(x_plus[k], P_plus[k], u[k], u[k + 1], t[k + 1] - t[k],
-                                          q_psd, dt_nominal)
-        dx = error_between(xm, x_plus[k + 1])
+        xm, Pm, Phi = transition_interval(x_plus[k].copy(), P_plus[k].copy(), u[k].copy(), u[k + 1].copy(),
+                                          t[k + 1] - t[k], q_psd, dt_nominal)
+        dx = error_between(xm, x_plus[k + 1].copy())
         if not np.any(dx != 0.0):        # no update at k+1: the history must be the replay
-            worst = max(worst, float(np.abs(Pm - P_plus[k + 1]).max() / max(np.abs(P_plus[k + 1]).max(), 1e-300)))
-        e, P_s = rts_step(P_plus[k], Pm, Phi, dx, e, P_s)
-        xs[k] = correct_state(x_plus[k], e)
+            worst = max(worst, np.abs(Pm - P_plus[k + 1]).max() / max(np.abs(P_plus[k + 1]).max(), 1e-300))
+        e, P_s = rts_step(P_plus[k].copy(), Pm, Phi, dx, e, P_s)
+        xs[k] = correct_state(x_plus[k].copy(), e)
         sig[k] = np.sqrt(np.maximum(np.diag(P_s), 0.0))
     return xs, sig, worst
 
