@@ -192,3 +192,41 @@ def test_rts_on_a_simulated_drive_beats_the_causal_filter_and_stays_consistent(s
     from scipy.stats import chi2
     nees = float(((np.column_stack([es[1], es[2]]) / es[4]) ** 2).sum(axis=1)[man].mean())
     assert chi2.ppf(0.025, 6) < nees < chi2.ppf(0.975, 6), nees
+
+
+@pytest.mark.parametrize("delay_mode", ["approx", "ignore"])
+def test_rts_history_is_an_exact_replay_in_every_delay_mode(delay_mode):
+    from evade.sim.sensors import canonical_tables
+
+    scen = sim.load_scenario(SCENARIO.read_text(), source=str(SCENARIO), overrides={"sim.duration_s": 16.0})
+    tables = canonical_tables(sim.simulate(scen, seed=2).streams)
+    log = RunLog()
+    nav = run_nav(tables, scen.profile.with_set([f"nav.delay_mode={delay_mode}", "nav.smoother=rts"]), log)
+    msgs = [e.message for e in log.events if e.key == "smoother"]
+    assert len(msgs) == 1 and "mismatch 0.0e+00" in msgs[0], msgs
+    assert np.isfinite(nav.loc[nav["mode"] != "init", ["lat", "vel_n", "yaw", "sigma_yaw"]].to_numpy()).all()
+
+
+def test_rts_smooths_each_initialisation_segment_after_an_imu_gap():
+    """An IMU gap longer than nav.imu_gap_max_s re-initialises the filter: the smoother runs on the
+    two segments separately (no transition across the gap) and every initialised row is smoothed."""
+    from evade.sim.sensors import canonical_tables
+
+    scen = sim.load_scenario(SCENARIO.read_text(), source=str(SCENARIO), overrides={"sim.duration_s": 16.0})
+    tables = dict(canonical_tables(sim.simulate(scen, seed=2).streams))
+    imu = tables["imu"]
+    tables["imu"] = imu[(imu["t"] < imu["t"].iloc[0] + 8.0) | (imu["t"] > imu["t"].iloc[0] + 8.5)]
+    logs = {}
+    navs = {}
+    for name in ("none", "rts"):
+        logs[name] = RunLog()
+        navs[name] = run_nav(tables, scen.profile.with_set([f"nav.smoother={name}"]), logs[name])
+    assert logs["rts"].counters["nav.reinit"] == 1
+    msgs = [e.message for e in logs["rts"].events if e.key == "smoother"]
+    assert "2 segment(s)" in msgs[0] and "mismatch 0.0e+00" in msgs[0], msgs
+    init = (navs["none"]["mode"] != "init").to_numpy()
+    assert ((navs["rts"]["mode"] != "init").to_numpy() == init).all()
+    assert np.isfinite(navs["rts"].loc[init, ["lat", "vel_n", "yaw"]].to_numpy()).all()
+    # smoothed differs from causal before the gap (later measurements of segment 1 were used)
+    before = init & (navs["none"]["t"].to_numpy() < imu["t"].iloc[0] + 7.0)
+    assert np.abs(navs["rts"]["vel_n"].to_numpy()[before] - navs["none"]["vel_n"].to_numpy()[before]).max() > 1e-3
