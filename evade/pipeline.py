@@ -31,6 +31,12 @@ class ReplayResult:
     stage_seconds: dict[str, float] = field(default_factory=dict)
     drive_seconds: float = 0.0
     missing: dict[str, str] = field(default_factory=dict)  # stage -> why it did not run
+    nav_causal: pd.DataFrame | None = None  # the causal solution when nav.smoother smooths nav
+
+    @property
+    def nav_for_chain(self) -> pd.DataFrame | None:
+        """What the later stages read: always the causal navigation solution."""
+        return self.nav_causal if self.nav_causal is not None else self.nav
 
     def tables(self) -> dict[str, pd.DataFrame]:
         return {k: v for k, v in (("nav", self.nav), ("vse", self.vse), ("control", self.control)) if v is not None}
@@ -122,6 +128,11 @@ def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profi
             from evade import nav as nav_stage
 
             result.nav = _timed(result, "nav", lambda: nav_stage.run_nav(tables, profile, log, progress=progress))
+            if profile["nav"]["smoother"] != "none" and any(s in stages for s in ("vse", "control")):
+                # the estimator and the controller see what a real-time filter could have given
+                # them; the smoothed solution is the navigation result that is evaluated
+                result.nav_causal = _timed(result, "nav_causal", lambda: nav_stage.run_nav(
+                    tables, profile, RunLog(), smoother="none"))
 
     if result.nav is not None:
         from evade import nav as nav_stage
@@ -153,11 +164,12 @@ def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profi
         else:
             from evade import vse as vse_stage
 
-            result.vse = _timed(result, "vse", lambda: vse_stage.run_vse(tables, result.nav, profile, log, progress=progress))
+            result.vse = _timed(result, "vse", lambda: vse_stage.run_vse(tables, result.nav_for_chain, profile, log,
+                                                                         progress=progress))
     if result.nav is not None and "correvit" in tables:
         from evade import vse as vse_stage
 
-        ref = vse_stage.correvit_at_cg(tables["correvit"], result.nav, profile)
+        ref = vse_stage.correvit_at_cg(tables["correvit"], result.nav_for_chain, profile)
         if "yaw_rate" not in ref and "reference" in tables and "w_z" in tables["reference"]:
             oxts = tables["reference"]  # the Correvit has no yaw rate: the OxTS' (FRD -> FLU, (4.3))
             ref = ref.assign(yaw_rate=np.interp(ref["t"], oxts["t"], -oxts["w_z"], left=np.nan, right=np.nan))
@@ -172,7 +184,7 @@ def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profi
             from evade import control as control_stage
 
             result.control = _timed(result, "control", lambda: control_stage.run_open_loop(
-                tables, result.nav, result.vse, profile, log, progress=progress))
+                tables, result.nav_for_chain, result.vse, profile, log, progress=progress))
     for stage, why in result.missing.items():
         log.info("pipeline", f"stage {stage} not run: {why}")
     return result

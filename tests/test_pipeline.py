@@ -52,3 +52,14 @@ def test_unknown_stage_is_an_error(sample):
 
     with pytest.raises(DataError, match="unknown stage"):
         pipeline.replay(sample.tables, sample.truth, sample.profile, sample.log, stages=("navigation",))
+
+
+def test_smoothed_navigation_is_evaluated_but_the_chain_reads_the_causal_one(sample):
+    prof = sample.profile.with_set(["nav.smoother=rts"])
+    res = pipeline.replay(sample.tables, sample.truth, prof, sample.log, stages=("nav", "vse"))
+    causal = pipeline.replay(sample.tables, sample.truth, sample.profile, sample.log, stages=("nav", "vse"))
+    assert res.nav_causal is not None
+    np.testing.assert_array_equal(res.nav_causal["x_m"].to_numpy(), causal.nav["x_m"].to_numpy())
+    assert not np.allclose(res.nav["x_m"].dropna(), causal.nav["x_m"].dropna())
+    # the state estimator ran on the causal navigation solution: identical to the causal replay
+    np.testing.assert_array_equal(res.vse["v_y"].to_numpy(), causal.vse["v_y"].to_numpy())

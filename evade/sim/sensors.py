@@ -130,12 +130,16 @@ latency_s = 0.0
 [oxts]
 # Output rate of the OxTS RT3003 (Table 2.3) [Hz]
 rate_hz = 100.0
-# Horizontal position error, 1 sigma per axis (Table 2.3: 0.04 m 2 sigma); second-order Gauss-Markov, its rate is the velocity error [m]
-pos_sigma_h_m = 0.02
+# Horizontal position error, 1 sigma per axis: Table 2.3's 0.04 m 2-sigma horizontal accuracy is the
+# radius holding 95.4 % of the fixes (the thesis' definition, ch. 2.2.1.2), i.e. 2.48 sigma of each
+# axis; second-order Gauss-Markov, its rate is the velocity error [m]
+pos_sigma_h_m = 0.0161
 # Vertical position error, 1 sigma (assumption: 1.5 x horizontal); second-order Gauss-Markov like the horizontal [m]
 pos_sigma_v_m = 0.03
-# Velocity error, 1 sigma, each axis (Table 2.3): the time derivative of the position error (one consistent trajectory), time scale pos_sigma / vel_noise (0.4 s horizontal) [m/s]
-vel_noise_mps = 0.05
+# Velocity error, 1 sigma, each axis: Table 2.3's 0.05 m/s 1-sigma horizontal accuracy is the radius
+# holding 68.3 % (ch. 2.2.1.2), i.e. 1.515 sigma of each axis; the time derivative of the position
+# error (one consistent trajectory), time scale pos_sigma / vel_noise (0.5 s horizontal) [m/s]
+vel_noise_mps = 0.033
 # Heading error, 1 sigma (Table 2.3); second-order Gauss-Markov, its rate is att_rate_sigma_dps [deg]
 heading_noise_deg = 0.1
 # Roll and pitch error, 1 sigma (assumption: RT3003 data sheet 0.03 deg); second-order Gauss-Markov like the heading [deg]

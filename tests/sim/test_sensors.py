@@ -84,7 +84,12 @@ def test_every_key_documented_with_unit_and_data_sheet_defaults():
     assert (c["gnss"]["delay_min_s"] + c["gnss"]["delay_max_s"]) / 2 == pytest.approx(0.185, abs=0.006)
     assert c["imu"]["accel_noise_mps2"] == 0.02 and c["imu"]["gyro_noise_dps"] == 0.2   # Table 2.3
     assert c["imu"]["accel_bias_mps2"] == 0.01 and c["imu"]["gyro_bias_dps"] == 0.01
-    assert c["oxts"]["pos_sigma_h_m"] * 2 == pytest.approx(0.04) and c["oxts"]["heading_noise_deg"] == 0.1
+    # Table 2.3's horizontal accuracies are circle radii (ch. 2.2.1.2): 0.04 m holds 95.4 % of the
+    # 2-D errors, 0.05 m/s holds 68.3 %; per axis sigma = radius / sqrt(-2 ln(1 - p))
+    circle = lambda p: math.sqrt(-2.0 * math.log(1.0 - p))  # noqa: E731
+    assert c["oxts"]["pos_sigma_h_m"] * circle(0.954) == pytest.approx(0.04, rel=0.01)
+    assert c["oxts"]["vel_noise_mps"] * circle(0.683) == pytest.approx(0.05, rel=0.01)
+    assert c["oxts"]["heading_noise_deg"] == 0.1
 
 
 def test_resolutions_are_the_dbc_scales():
@@ -320,13 +325,14 @@ def test_oxts_at_its_mounting_point_with_table_2_3_noise(long_drive):
     ref = out["reference"]
     lat, lon, h, v, yaw = _antenna_truth(blk, ref["t"].to_numpy(), key="oxts")
     e = _ned_error(ref["lat"].to_numpy(), ref["lon"].to_numpy(), ref["height"].to_numpy(), lat, lon, h)
-    within(e[:, 0].std(), 0.02)
-    within(e[:, 1].std(), 0.02)
+    c = sensor_config()["oxts"]
+    within(e[:, 0].std(), c["pos_sigma_h_m"])
+    within(e[:, 1].std(), c["pos_sigma_h_m"])
     ev = ref[["vel_n", "vel_e", "vel_d"]].to_numpy() - v
-    within(ev.std(axis=0).mean(), 0.05)
+    within(ev.std(axis=0).mean(), c["vel_noise_mps"])
     within(S.wrap_pi(ref["heading"].to_numpy() - yaw).std() / DEG, 0.1)
     assert (ref["nav_status"] == 4).all()
-    assert (ref[["acc_vel_n", "acc_vel_e", "acc_vel_d"]].to_numpy() == 0.05).all()
+    assert (ref[["acc_vel_n", "acc_vel_e", "acc_vel_d"]].to_numpy() == c["vel_noise_mps"]).all()
     assert np.allclose(ref["acc_heading"], 0.1 * DEG)
     hundredths = ref["gps_time_s"].to_numpy() * 100.0
     np.testing.assert_allclose(hundredths, np.round(hundredths), atol=1e-3)   # on the 100 Hz GPS grid
@@ -340,7 +346,7 @@ def _autocorrelation(x: np.ndarray, lag: int) -> np.ndarray:
 def test_oxts_errors_are_low_frequency_and_one_trajectory(long_drive):
     """The RT3003's errors are the output of its own filter, not white at 100 Hz: its velocity
     error is the rate of its position error (the velocity integrates to the position change), a
-    second-order Gauss-Markov process with omega = 0.05 / 0.02 = 2.5 rad/s; roll, pitch and heading
+    second-order Gauss-Markov process with omega = vel_noise / pos_sigma (about 2 rad/s); roll, pitch and heading
     errors are second-order Gauss-Markov with their rate sigma (0.1 deg/s in the fixture, omega =
     3.3 and 1 rad/s). A white error would give autocorrelation 0 at every lag checked."""
     blk, out = long_drive
@@ -357,7 +363,8 @@ def test_oxts_errors_are_low_frequency_and_one_trajectory(long_drive):
     assert np.sqrt(np.mean(mismatch[:, :2] ** 2)) < 2e-3, np.sqrt(np.mean(mismatch ** 2, axis=0))
     assert np.sqrt(np.mean((e_p[lag:, :2] - e_p[:-lag, :2]) ** 2)) > 0.01   # the position does move
     # velocity autocorrelation of the critically damped process: (1 - omega tau) e^(-omega tau)
-    omega = 0.05 / 0.02
+    c = sensor_config()["oxts"]
+    omega = c["vel_noise_mps"] / c["pos_sigma_h_m"]
     for lag_s in (0.2, 0.4, 0.8):
         want = (1.0 - omega * lag_s) * math.exp(-omega * lag_s)
         got = _autocorrelation(e_v[:, :2], int(round(lag_s * 100)))
