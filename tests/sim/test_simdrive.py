@@ -166,7 +166,9 @@ def test_ncom_round_trip(drive):
         assert np.abs(d).max() <= tol, c
     # the RT3003's accuracy estimates in the status channels
     acc = res.status[3]
-    np.testing.assert_allclose(acc["acc_n"].dropna(), 0.02, atol=1e-3)
+    from evade.sim.sensors import sensor_config
+
+    np.testing.assert_allclose(acc["acc_n"].dropna(), sensor_config()["oxts"]["pos_sigma_h_m"], atol=1e-3)
     np.testing.assert_allclose(res.status[5]["acc_heading"].dropna(), 0.1 * DEG, atol=1e-5)
 
 
