@@ -250,6 +250,15 @@ def replay_task(drive: str, out_dir: str, profiles: Sequence[str], sets: Sequenc
     return row
 
 
+def _preload() -> None:
+    import evade.control  # noqa: F401
+    import evade.formats.drive  # noqa: F401
+    import evade.nav  # noqa: F401
+    import evade.pipeline  # noqa: F401
+    import evade.reports.metrics  # noqa: F401
+    import evade.vse  # noqa: F401
+
+
 class Executor:
     """One interface for a local process pool and a Dask cluster: submit() and as_completed()."""
 
@@ -274,6 +283,7 @@ class Executor:
                     raise ConfigError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({exc})") from None
             self.kind = "dask"
         elif jobs > 1:
+            _preload()  # forked workers inherit the imported stages instead of importing them each
             self._pool = cf.ProcessPoolExecutor(max_workers=jobs)
         else:
             self._pool = None  # in-process, sequential: simplest to debug
