@@ -37,6 +37,9 @@ DEMOS = {
         "factor": 0.1,   # GNSS trusted 10x too much (x10 costs little here: LWM already ignores most GNSS)
         "metric": "nav.pos_hor.rmse",
         "unit": "m",
+        # the thesis' way: fixed R from the profile (the sample vehicle itself takes the receiver's
+        # accuracies, which would make R_nom irrelevant)
+        "base": ["nav.gnss_noise=fixed"],
     },
     "vse": {
         "scenario": "sample_logs/scenarios/sine_manual_1g.toml",
@@ -46,6 +49,7 @@ DEMOS = {
         "factor": 10.0,  # adaptation 10x too nervous (/10 is no worse than the default on these drives)
         "metric": "vse.vy.rmse",
         "unit": "m/s",
+        "base": [],
     },
 }
 
@@ -72,10 +76,10 @@ def off_sets(keys: list[str], factor: float) -> list[str]:
     return sets
 
 
-def held_out_metric(drive: Path, stage: str, overlay: dict, metric: str) -> float:
+def held_out_metric(drive: Path, stage: str, overlay: dict, metric: str, base: list[str]) -> float:
     from evade.cli.tune import evaluate_drive
 
-    return float(evaluate_drive(str(drive), [], [], overlay, stage)[metric])
+    return float(evaluate_drive(str(drive), [], base, overlay, stage)[metric])
 
 
 def run_demo(stage: str, work: Path, args: argparse.Namespace) -> dict:
@@ -93,7 +97,7 @@ def run_demo(stage: str, work: Path, args: argparse.Namespace) -> dict:
            "-o", str(out)]
     for p in d["params"]:
         cmd += ["--param", p]
-    for s in sets:
+    for s in d["base"] + sets:
         cmd += ["--set", s]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -106,15 +110,16 @@ def run_demo(stage: str, work: Path, args: argparse.Namespace) -> dict:
     start_vals = {s.partition("=")[0]: json.loads(s.partition("=")[2]) for s in sets}
     m = d["metric"]
     fig = {
-        "default": held_out_metric(held, stage, default_vals, m),
-        "start": held_out_metric(held, stage, {**default_vals, **start_vals}, m),
-        "tuned": held_out_metric(held, stage, {**default_vals, **res["best"]}, m),
+        "default": held_out_metric(held, stage, default_vals, m, d["base"]),
+        "start": held_out_metric(held, stage, {**default_vals, **start_vals}, m, d["base"]),
+        "tuned": held_out_metric(held, stage, {**default_vals, **res["best"]}, m, d["base"]),
     }
     fig["tuned_vs_default"] = fig["tuned"] / fig["default"]
     from evade.cli.tune import DEFAULT_OBJECTIVE, Objective, evaluate_drive
 
     obj = Objective(DEFAULT_OBJECTIVE[stage])
-    fig["objective_default"] = sum(obj(evaluate_drive(str(x), [], [], default_vals, stage)) for x in tune) / len(tune)
+    fig["objective_default"] = sum(obj(evaluate_drive(str(x), [], d["base"], default_vals, stage))
+                                   for x in tune) / len(tune)
     return {"stage": stage, "metric": m, "unit": d["unit"], "fig": fig, "wall_s": wall, "res": res,
             "default_vals": default_vals, "start_vals": start_vals, "report": str(out) + ".report.md"}
 
