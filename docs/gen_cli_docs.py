@@ -15,12 +15,14 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "cli.md"
 def render() -> str:
     from evade.cli.main import COMMANDS, cli
 
-    ctx = click.Context(cli, info_name="evade", terminal_width=100, max_content_width=100)
+    ctx = click.Context(cli, info_name="evade", terminal_width=100, max_content_width=100,
+                        help_option_names=["-h", "--help"])
     parts = ["# evade command reference", "", "Generated from `--help` by `docs/gen_cli_docs.py`; do not edit by hand.", "",
              "```text", cli.get_help(ctx), "```", ""]
 
     def walk(cmd: click.Command, name: str, parent: click.Context) -> None:
-        sub = click.Context(cmd, info_name=name, parent=parent, terminal_width=100, max_content_width=100)
+        sub = click.Context(cmd, info_name=name, parent=parent, terminal_width=100, max_content_width=100,
+                            help_option_names=["-h", "--help"])
         parts.extend([f"## `{sub.command_path}`", "", "```text", cmd.get_help(sub), "```", ""])
         if isinstance(cmd, click.Group):
             for n in cmd.list_commands(sub):
