@@ -48,8 +48,10 @@ def controllers() -> dict[str, ControllerSpec]:
     }
     for name in list(specs):
         s = specs[name]
+        base = s.description.replace(" on the navigation filter and VSE (simulated sensors)", "")
         specs[name + "-truth"] = ControllerSpec(s.kind, s.adaptive, "truth", s.mu_factor, s.stiffness_factor,
-                                                s.description + "; fed by the simulator's truth + noise")
+                                                base + "; fed by the simulated OxTS RT3003 instead of the "
+                                                "navigation filter and VSE (the thesis' OxTS-based runs)")
     return specs
 
 
