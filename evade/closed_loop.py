@@ -98,6 +98,17 @@ class TruthChainController:
         on = trig["maneuver_trigger"].to_numpy(bool)
         return float(trig["t"].to_numpy(float)[on][0]) if on.any() else None
 
+    def _update_theta_surrogate(self, v_x: float, v_y: float, yaw_rate: float, a_y: float) -> None:
+        """Adaptive variants without the VSE: theta_Fy low-passed from the measured over the
+        modelled lateral force (theta_fy_surrogate)."""
+        if not self.spec.adaptive:
+            return
+        x = np.array([v_x, v_y, yaw_rate, self.steer_angle, 0.0, 0.0, 0.0])
+        th = theta_fy_surrogate(a_y, x, self.model, self.model.mass_kg)
+        if th is not None:
+            k = self.sample_time_s / (self.theta_time_constant_s + self.sample_time_s)
+            self.theta_fy += k * (th - self.theta_fy)
+
     def step(self, t_log: float, batch: dict[str, pd.DataFrame]) -> tuple[float, float, bool]:
         self._steer_angle(batch.get("vehicle"))
         ref = batch.get("reference")
@@ -128,12 +139,7 @@ class TruthChainController:
         yaw_rate = -float(raw["w_z"])                      # FRD -> FLU (4.3)
         a_x = float(raw["f_x"])
         a_y = -float(raw["f_y"])
-        x = np.array([v_x, v_y, yaw_rate, self.steer_angle, 0.0, 0.0, 0.0])
-        if self.spec.adaptive:
-            th = theta_fy_surrogate(a_y, x, self.model, self.model.mass_kg)
-            if th is not None:
-                k = self.sample_time_s / (self.theta_time_constant_s + self.sample_time_s)
-                self.theta_fy += k * (th - self.theta_fy)
+        self._update_theta_surrogate(v_x, v_y, yaw_rate, a_y)
         est = Estimates(float(last["t"]), float(last["x_m"]), float(last["y_m"]), float(last["yaw_m"]),
                         v_x, v_y, yaw_rate, self.steer_angle, self.theta_fy, a_x, a_y)
         if not self.chain.active and not self.chain.finished:
@@ -284,12 +290,7 @@ class NavChainController(TruthChainController):
             # the chain of Fig. 5.2: v_x, v_y, psi_dot and theta_Fy from the vehicle state estimator
             v_x, v_y, yaw_rate, self.theta_fy = vse["v_x"], vse["v_y"], vse["yaw_rate"], vse["theta_fy"]
         else:
-            x = np.array([v_x, v_y, yaw_rate, self.steer_angle, 0.0, 0.0, 0.0])
-            if self.spec.adaptive:
-                th = theta_fy_surrogate(a_y, x, self.model, self.model.mass_kg)
-                if th is not None:
-                    k = self.sample_time_s / (self.theta_time_constant_s + self.sample_time_s)
-                    self.theta_fy += k * (th - self.theta_fy)
+            self._update_theta_surrogate(v_x, v_y, yaw_rate, a_y)
         est = Estimates(pose[0], float(x_m[1]), float(y_m[1]), float(yaw_m[1]), v_x, v_y, yaw_rate,
                         self.steer_angle, self.theta_fy, a_x, a_y)
         if not self.chain.active and not self.chain.finished:
