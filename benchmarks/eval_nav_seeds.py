@@ -7,7 +7,10 @@ first .. first+seeds-1 (each drive carries the scenario's [profile], i.e. the sa
 nav tuning), replays them with ``evade batch --stages nav --gates`` (Table 3.1 of the thesis as
 gates against the OxTS reference: the real tool), and prints the per-seed table and how many
 seeds meet all bounds, against the OxTS reference (the batch gates) and against the simulator's
-truth (same bounds, from the same summary.json, ``nav.vs_truth.*``).
+truth (same bounds, from the same summary.json, ``nav.vs_truth.*``); with ``--set
+nav.smoother=rts`` also the causal solution of the same filter pass (``nav.causal.*``), and
+always the simulated OxTS itself against the truth (``nav.reference_vs_truth.*``: how much of
+the Table 3.1 budget the reference uses up on its own).
 
 Target (issue 4): at least 19 of 20 seeds within Table 3.1.
 """
@@ -105,7 +108,16 @@ def run() -> None:
     n_ref = table(drives, "nav.", "against the OxTS reference (metrics.json nav.*, the batch gates)")
     print(f"evade batch: {gated_ok} of {len(drives)} drives passed the gates (exit {rc})")
     n_truth = table(drives, "nav.vs_truth.", "against the simulator truth (nav.vs_truth.*)")
-    print(f"\nwithin Table 3.1: {n_ref}/{len(drives)} vs OxTS, {n_truth}/{len(drives)} vs truth (target >= 19 of 20)")
+    counts = [f"{n_ref}/{len(drives)} vs OxTS", f"{n_truth}/{len(drives)} vs truth"]
+    if any("nav.causal.pos_hor.max" in d["metrics"] for d in drives):
+        # nav.smoother on: the causal solution of the same filter pass, what the chain reads
+        n_c_ref = table(drives, "nav.causal.", "causal solution against the OxTS reference (nav.causal.*)")
+        n_c_truth = table(drives, "nav.causal.vs_truth.", "causal solution against the truth (nav.causal.vs_truth.*)")
+        counts += [f"causal {n_c_ref}/{len(drives)} vs OxTS", f"causal {n_c_truth}/{len(drives)} vs truth"]
+    n_rt = table(drives, "nav.reference_vs_truth.",
+                 "the simulated OxTS reference itself against the truth (nav.reference_vs_truth.*)")
+    counts.append(f"the reference itself {n_rt}/{len(drives)} vs truth")
+    print(f"\nwithin Table 3.1: {', '.join(counts)} (target >= 19 of 20)")
     print(f"simulate {t_sim - t0:.1f} s, batch -j {args.jobs} {t_batch - t_sim:.1f} s wall; work dir {work}")
 
 

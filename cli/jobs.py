@@ -54,8 +54,9 @@ def replay_drive(drive: str | Path, out_dir: str | Path, *, profiles: Sequence[s
 # ------------------------------------------------------------------------------------ metric keys
 _STAT = r"(max|rmse|mean|p95|n)"
 _METRIC_PATTERNS = [
-    rf"nav(\.(vs_truth|baseline_gnss))?\.(pos_x|pos_y|pos_hor|vel_n|vel_e|vel_hor|yaw)\.{_STAT}",
-    r"nav(\.(vs_truth|baseline_gnss))?\.pos_step_max", r"nav\.(gnss_updates|gnss_rejected)",
+    rf"nav(\.(vs_truth|baseline_gnss|causal|causal\.vs_truth|reference_vs_truth))?\.(pos_x|pos_y|pos_hor|vel_n|vel_e|vel_hor|yaw)\.{_STAT}",
+    r"nav(\.(vs_truth|baseline_gnss|causal|causal\.vs_truth|reference_vs_truth))?\.pos_step_max",
+    r"nav\.(gnss_updates|gnss_rejected)",
     rf"vse(\.vs_truth)?\.(vx|vy|yaw_rate)\.{_STAT}", rf"vse\.baseline_wheel_speed\.vx\.{_STAT}",
     r"vse\.(theta_fx|theta_fy)",
     rf"control\.(dy|dy_true|dy_ref|v_cg)\.{_STAT}", r"control\.(a_y_peak|a_hor_peak|slip_violation_max|qp_failures|steps)",

@@ -39,7 +39,8 @@ class ReplayResult:
         return self.nav_causal if self.nav_causal is not None else self.nav
 
     def tables(self) -> dict[str, pd.DataFrame]:
-        return {k: v for k, v in (("nav", self.nav), ("vse", self.vse), ("control", self.control)) if v is not None}
+        return {k: v for k, v in (("nav", self.nav), ("nav_causal", self.nav_causal), ("vse", self.vse),
+                                  ("control", self.control)) if v is not None}
 
 
 def maneuver_window(tables: Mapping[str, pd.DataFrame], profile: Profile, log: RunLog) -> tuple[float, float, str]:
@@ -127,12 +128,13 @@ def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profi
         else:
             from evade import nav as nav_stage
 
-            result.nav = _timed(result, "nav", lambda: nav_stage.run_nav(tables, profile, log, progress=progress))
-            if profile["nav"]["smoother"] != "none" and any(s in stages for s in ("vse", "control")):
-                # the estimator and the controller see what a real-time filter could have given
-                # them; the smoothed solution is the navigation result that is evaluated
-                result.nav_causal = _timed(result, "nav_causal", lambda: nav_stage.run_nav(
-                    tables, profile, RunLog(), smoother="none"))
+            causal, smoothed = _timed(result, "nav", lambda: nav_stage.run_nav_solutions(
+                tables, profile, log, progress=progress))
+            # with a smoother the smoothed solution is the navigation result that is evaluated;
+            # the estimator and the controller see the causal one of the same filter pass, what a
+            # real-time filter could have given them
+            result.nav = causal if smoothed is None else smoothed
+            result.nav_causal = None if smoothed is None else causal
 
     if result.nav is not None:
         from evade import nav as nav_stage

@@ -1,6 +1,7 @@
 """The run directory of DRIVE-FORMAT.md: what ``evade replay`` writes and ``evade report`` reads.
 
-``nav.parquet``, ``vse.parquet``, ``control.parquet`` (the stages that ran), ``references.parquet``
+``nav.parquet``, ``vse.parquet``, ``control.parquet`` (the stages that ran; with ``nav.smoother``
+also ``nav_causal.parquet``, the causal solution the later stages read), ``references.parquet``
 files for the frames the metrics compared in (``ref_m``, ``truth_m``, ``correvit_cg``),
 ``metrics.json``, ``run.toml`` (effective profile, evade version, input hash, command line) and
 ``run.log``. Every file is written atomically.
@@ -24,6 +25,8 @@ from evade.errors import EvadeError
 from evade.formats.parquet import read_table, write_table
 
 STAGE_FILES = ("nav", "vse", "control")
+# tables a run may hold besides the stages' -> the schema table their columns follow
+OPTIONAL_FILES = {"nav_causal": "nav"}
 REFERENCE_FILES = ("ref_m", "truth_m", "correvit_cg", "truth")
 
 
@@ -87,7 +90,7 @@ def write_run(out_dir: str | Path, *, tables: Mapping[str, pd.DataFrame], refere
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     for name, df in tables.items():
-        write_table(df, out / f"{name}.parquet", table=name)
+        write_table(df, out / f"{name}.parquet", table=OPTIONAL_FILES.get(name, name))
     for name, df in references.items():
         if name == "truth":
             continue  # already in the drive; the m-frame version is what the metrics used
@@ -126,6 +129,10 @@ def read_run(path: str | Path) -> Run:
             run.tables[name] = read_table(f)
         else:
             run.missing.append(f"{name}.parquet")
+    for name in OPTIONAL_FILES:
+        f = p / f"{name}.parquet"
+        if f.exists():
+            run.tables[name] = read_table(f)
     for name in REFERENCE_FILES:
         f = p / f"reference_{name}.parquet"
         if f.exists():

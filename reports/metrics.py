@@ -155,6 +155,17 @@ def compute(result: Any, log: Any = None, tables: Mapping[str, pd.DataFrame] | N
             sec["reference"] = None
         if "truth_m" in refs and primary != "truth_m":
             sec["vs_truth"] = nav_metrics(result.nav, refs["truth_m"], win)
+        causal = getattr(result, "nav_causal", None)
+        sec["solution"] = "causal" if causal is None else "smoothed"
+        if causal is not None and primary:
+            # the real-time filter's own figures beside the smoothed ones (the same filter pass)
+            sec["causal"] = nav_metrics(causal, refs[primary], win)
+            if "truth_m" in refs and primary != "truth_m":
+                sec["causal"]["vs_truth"] = nav_metrics(causal, refs["truth_m"], win)
+        if "ref_m" in refs and "truth_m" in refs:
+            # the reference's own error (simulated drives): the part of every nav.* figure that
+            # is the OxTS', not the filter's
+            sec["reference_vs_truth"] = nav_metrics(refs["ref_m"], refs["truth_m"], win)
         if "gnss_m" in refs and primary:
             sec["baseline_gnss"] = nav_metrics(refs["gnss_m"], refs[primary], win)
         if "gnss_update" in result.nav:

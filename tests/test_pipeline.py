@@ -63,3 +63,40 @@ def test_smoothed_navigation_is_evaluated_but_the_chain_reads_the_causal_one(sam
     assert not np.allclose(res.nav["x_m"].dropna(), causal.nav["x_m"].dropna())
     # the state estimator ran on the causal navigation solution: identical to the causal replay
     np.testing.assert_array_equal(res.vse["v_y"].to_numpy(), causal.vse["v_y"].to_numpy())
+    # metrics.json: the smoothed figures as nav.*, the causal ones of the same filter pass beside them
+    m, m_causal = compute(res)["nav"], compute(causal)["nav"]
+    assert m["solution"] == "smoothed" and m_causal["solution"] == "causal" and "causal" not in m_causal
+    for key in ("pos_hor", "vel_hor", "yaw"):
+        assert m["causal"][key] == m_causal[key]
+        assert m["causal"]["vs_truth"][key] == m_causal["vs_truth"][key]
+    assert m["causal"]["pos_step_max"] == m_causal["pos_step_max"]
+    # the smoother removes the GNSS update steps the causal filter has (Table 3.1: <= 0.07 m)
+    assert m["pos_step_max"] < 0.2 * m_causal["pos_step_max"]
+
+
+def test_the_reference_is_measured_against_the_truth(sample):
+    """Simulated drives: metrics.json says how far the OxTS reference itself is from the truth,
+    computed exactly as the filter's figures are (same m-frame transformation, same window)."""
+    from evade.reports.metrics import nav_metrics
+
+    res = pipeline.replay(sample.tables, sample.truth, sample.profile, sample.log, stages=("nav",))
+    ref_vs_truth = compute(res)["nav"]["reference_vs_truth"]
+    direct = nav_metrics(res.references["ref_m"], res.references["truth_m"], (res.window[0], res.window[1]))
+    assert ref_vs_truth["pos_hor"] == direct["pos_hor"]
+    # an RTK-grade reference: centimetres at the origin, its 0.1 deg heading error (Table 2.3)
+    # rotates the m-frame by at most decimetres over the ~100 m manoeuvre; velocity a few cm/s
+    assert 0.0 < ref_vs_truth["pos_hor"]["max"] < 0.4
+    assert 0.0 < ref_vs_truth["vel_hor"]["rmse"] < 0.1
+    assert ref_vs_truth["pos_step_max"] < 0.01
+
+
+def test_run_directory_holds_the_causal_table_when_smoothed(sample, tmp_path):
+    from evade.formats.rundir import read_run, write_run
+
+    res = pipeline.replay(sample.tables, sample.truth, sample.profile.with_set(["nav.smoother=rts"]), sample.log,
+                          stages=("nav",))
+    write_run(tmp_path / "run", tables=res.tables(), references=res.references, metrics=compute(res),
+              profile_toml="", run_meta={}, log_text="")
+    run = read_run(tmp_path / "run")
+    assert set(run.tables) == {"nav", "nav_causal"}
+    np.testing.assert_array_equal(run.tables["nav_causal"]["x_m"].to_numpy(), res.nav_causal["x_m"].to_numpy())

@@ -488,6 +488,16 @@ def run_nav(tables: Mapping[str, pd.DataFrame], profile: Any, log: RunLog,
     """Replay the navigation filter over a drive's canonical tables -> the nav.parquet table
     (columns in docs/dev/interfaces.md, one row per IMU sample). ``smoother`` overrides
     ``nav.smoother`` ("none": the causal solution, e.g. for the open-loop MPC replay; "rts")."""
+    causal, smoothed = run_nav_solutions(tables, profile, log, progress, smoother)
+    return causal if smoothed is None else smoothed
+
+
+def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: RunLog,
+                      progress: Callable[[int, int, str], None] | None = None,
+                      smoother: str | None = None) -> tuple[pd.DataFrame, pd.DataFrame | None]:
+    """(causal, smoothed) nav.parquet tables of one filter pass: the causal solution a real-time
+    filter publishes, and with ``nav.smoother = "rts"`` (or ``smoother``) the RTS-smoothed one of
+    the same pass (None otherwise)."""
     t, u = _imu_arrays(tables.get("imu"), log)
     rows = _gnss_rows(tables.get("gnss"), profile, log)
     flag = _maneuver_flag(tables.get("commands"), t, log)
@@ -538,9 +548,13 @@ def run_nav(tables: Mapping[str, pd.DataFrame], profile: Any, log: RunLog,
     if not nf.initialised and np.isnan(out_x[:, 0]).all():
         log.warning(STAGE, "the navigation filter never initialised (GNSS never showed a valid fix at "
                     f"speed >= nav.init_speed_mps = {profile['nav']['init_speed_mps']} m/s)", key="never_initialised")
-    if smoother == "rts":
-        out_x, out_sig = _rts_outputs(nf, t, out_x, out_sig, log)
-    return nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profile, log)
+    # the run log describes the evaluated solution (the smoothed one when there is one)
+    causal = nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profile,
+                       log if smoother != "rts" else RunLog())
+    if smoother != "rts":
+        return causal, None
+    out_x, out_sig = _rts_outputs(nf, t, out_x, out_sig, log)
+    return causal, nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profile, log)
 
 
 def _rts_outputs(nf: NavigationFilter, t: np.ndarray, out_x: np.ndarray, out_sig: np.ndarray,
