@@ -16,6 +16,15 @@ Chains
   has no streaming API yet, so :meth:`NavChainController._vse_now` replays ``run_vse`` causally over
   everything received so far at each controller step and takes its last row (the same numbers a
   streaming VSE would give; O(N^2) in the drive length, fine for the ~20 s scenarios).
+
+Profile: the scenario's own (``scen.profile``: the defaults with its ``[profile]`` overlay, e.g. the
+sim-matched ``[profile.nav]`` tuning of the simulated sensors). A ``profile`` passed to :func:`run`
+replaces it as a whole; with the thesis' nav defaults (tuned on the real car's sensors) the
+filter's relative position error over a DLC is ~0.8 m instead of ~0.2 m, hence the warning of
+:func:`make_controller` when the nav sections differ.
+
+Steering weight (Table 6.1): R = 400 for the low-cost (navigation-filter-fed) chain and for the
+distorted tyre set, R = 100 (``mpc.lateral.r_steer_rtk``) for the nominal OxTS-fed (RTK-grade) one.
 """
 
 from __future__ import annotations
@@ -164,7 +173,13 @@ class NavChainController(TruthChainController):
     the m-frame (3.63)-(3.75) as in run_nav; v_x, v_y, psi_dot and theta_Fy from the VSE replayed
     causally (``use_vse``; while the VSE is inactive: the nav's CG velocity in the vehicle frame,
     the bias-compensated gyro (4.3) and the surrogate of :func:`theta_fy_surrogate`). GNSS rows
-    carry the simulator's true t_valid (a perfect time-pulse mapping)."""
+    carry the simulator's true t_valid (a perfect time-pulse mapping).
+
+    The CG specific force includes w_dot x r (docs/vse.md, "Inputs from the navigation filter") with
+    the angular acceleration of :class:`evade.nav.maneuver.CausalAngularAcceleration` at
+    ``vse.cg_angular_acceleration_cutoff_hz``: a closed loop cannot filter zero-phase, so the
+    offline setting ``vse.cg_angular_acceleration = "zero_phase"`` selects the causal estimate here
+    ("none": (4.1) as printed, the VSE then adds its model's psi'')."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -173,6 +188,11 @@ class NavChainController(TruthChainController):
         self._origin_state: tuple | None = None
         self.r_imu_cg = np.asarray(self.profile["mounting"]["r_imu_cg_b_m"], float)
         self._last_u: np.ndarray | None = None
+        from evade.nav.maneuver import CausalAngularAcceleration
+        vcfg = self.profile["vse"]
+        self._w_dot_filter = (None if vcfg["cg_angular_acceleration"] == "none"
+                              else CausalAngularAcceleration(vcfg["cg_angular_acceleration_cutoff_hz"]))
+        self._last_w_dot: np.ndarray | None = None
         self._pending: list[dict] = []
         self._hist_nav: list[pd.DataFrame] = []
         self._hist_veh: list[pd.DataFrame] = []
@@ -188,7 +208,17 @@ class NavChainController(TruthChainController):
                 "cornering_stiffness_rear_npr": t["cornering_stiffness_rear_npr"] * self.spec.stiffness_factor}},
                 f"distorted tyre model (mu x{self.spec.mu_factor}, c_alpha x{self.spec.stiffness_factor})")
 
-    def _nav_rows(self, arr: np.ndarray, out_x: np.ndarray) -> pd.DataFrame:
+    def _angular_acceleration(self, arr: np.ndarray, out_x: np.ndarray) -> np.ndarray | None:
+        """omega_dot_ib^b of the IMU rows just propagated, causal, from the bias-compensated rates
+        w* = w - b_w (3.62) (None with vse.cg_angular_acceleration = "none")."""
+        if self._w_dot_filter is None:
+            return None
+        w_s = arr[:, 4:7] - np.nan_to_num(out_x[:, 13:16])
+        w_dot = self._w_dot_filter.step(arr[:, 0], w_s)
+        self._last_w_dot = w_dot[-1].copy()
+        return w_dot
+
+    def _nav_rows(self, arr: np.ndarray, out_x: np.ndarray, w_dot: np.ndarray | None) -> pd.DataFrame:
         """The nav.parquet CG columns the VSE reads (4.1)-(4.5), for the IMU rows just propagated."""
         from evade.nav.filter import quat_to_euler_rows
         from evade.nav.maneuver import cg_outputs, dcm_b_n_rows
@@ -196,7 +226,7 @@ class NavChainController(TruthChainController):
         roll, pitch, yaw = quat_to_euler_rows(np.nan_to_num(out_x[:, 6:10], nan=0.0))
         r_bn = dcm_b_n_rows(roll, pitch, yaw)
         cg = cg_outputs(arr[:, 1:4], arr[:, 4:7], np.nan_to_num(out_x[:, 10:13]), np.nan_to_num(out_x[:, 13:16]),
-                        out_x[:, 3:6], r_bn, self.r_imu_cg)
+                        out_x[:, 3:6], r_bn, self.r_imu_cg, w_dot)
         df = pd.DataFrame({"t": arr[:, 0], **{k: np.where(init, v, np.nan) for k, v in cg.items()},
                            "yaw": np.where(init, yaw, np.nan)})
         df["mode"] = np.where(init, "nominal", "init")
@@ -238,8 +268,9 @@ class NavChainController(TruthChainController):
             out_sig = np.full((len(arr), 15), np.nan)
             self.nav.feed_imu(arr[:, 0], arr[:, 1:7], out_x, out_sig)
             self._last_u = arr[-1, 1:7]
+            w_dot = self._angular_acceleration(arr, out_x)
             if self.use_vse:
-                self._hist_nav.append(self._nav_rows(arr, out_x))
+                self._hist_nav.append(self._nav_rows(arr, out_x, w_dot))
         veh = tabs.get("vehicle")
         if self.use_vse and veh is not None and len(veh):
             self._hist_veh.append(veh)
@@ -259,8 +290,9 @@ class NavChainController(TruthChainController):
         roll, pitch, yaw = (float(a[0]) for a in quat_to_euler_rows(x[None, 6:10]))
         u = self._last_u
         r_bn = dcm_b_n_rows(np.array([roll]), np.array([pitch]), np.array([yaw]))
+        w_dot = None if self._last_w_dot is None else self._last_w_dot[None, :]
         cg = cg_outputs(u[None, 0:3], u[None, 3:6], x[None, 10:13], x[None, 13:16], x[None, 3:6], r_bn,
-                        self.r_imu_cg)
+                        self.r_imu_cg, w_dot)
         return (self.nav.t, x[0], x[1], x[2], roll, pitch, yaw, float(cg["vel_n_cg"][0]),
                 float(cg["vel_e_cg"][0]), float(cg["yaw_rate_cg"][0]), float(cg["a_x_cg"][0]),
                 float(cg["a_y_cg"][0]))
@@ -315,9 +347,30 @@ def make_controller(name: str, scen: Any = None, seed: int = 0, profile=None, ba
         raise ConfigError(f"--controller {name}: unknown; choose one of {', '.join(specs)}")
     spec = specs[name]
     prof = _profile_of(scen, profile)
+    log = RunLog()
+    own = getattr(scen, "profile", None)
+    if profile is not None and own is not None and hasattr(own, "data") and dict(own["nav"]) != dict(profile["nav"]):
+        diff = sorted(k for k in set(own["nav"]) | set(profile["nav"]) if own["nav"].get(k) != profile["nav"].get(k))
+        log.warning("closed_loop", f"the profile passed in replaces the scenario's {getattr(scen, 'source', '')} "
+                    f"profile and differs from its [profile.nav] in {', '.join(diff)}: the navigation filter "
+                    "does not run with the scenario's sensor tuning", key="profile_nav_differs")
+    prof = _steering_weight_table_6_1(prof, spec)
     if spec.chain == "truth":
-        return TruthChainController(prof, spec, backend=backend)
-    return NavChainController(prof, spec, backend=backend)
+        return TruthChainController(prof, spec, backend=backend, log=log)
+    return NavChainController(prof, spec, backend=backend, log=log)
+
+
+def _steering_weight_table_6_1(profile, spec: ControllerSpec):
+    """Table 6.1: R = 400 for the low-cost chain and the distorted tyre set (mpc.lateral.r_steer),
+    R = 100 for the nominal RTK-based steering-only controller (mpc.lateral.r_steer_rtk): the
+    OxTS-fed variants with nominal tyre parameters."""
+    rtk_nominal = (spec.kind == "lateral" and spec.chain == "truth" and spec.mu_factor == 1.0
+                   and spec.stiffness_factor == 1.0)
+    if not rtk_nominal:
+        return profile
+    r = float(profile["mpc"]["lateral"]["r_steer_rtk"])
+    return profile.overlay({"mpc": {"lateral": {"r_steer": r}}},
+                           f"Table 6.1: R = {r:g} for the nominal RTK-based (OxTS-fed) steering-only controller")
 
 
 def run(scenario: Any, controller: str | Any, seed: int = 0, profile=None, backend: str | None = None):
@@ -342,6 +395,18 @@ def true_displacement(truth: pd.DataFrame, t: np.ndarray, chain: ControlChain, p
     ps = np.interp(t, tt, np.unwrap(tm["yaw_m"].to_numpy(float)[ok]))
     return np.array([plan(chain.path, xs[i], ys[i], ps[i], 1.0, chain.ctrl.sample_time_s, 1, *chain.newton).dy
                      for i in range(t.size)])
+
+
+def m_frame_position_error(truth_m: pd.DataFrame, control: pd.DataFrame) -> np.ndarray:
+    """Horizontal error [m] of the CG position the chain was fed (control.x_m, y_m: navigation
+    filter or OxTS) against the truth in the same m-frame (truth_m_frame at the chain's t0), per
+    control row."""
+    ok = np.isfinite(truth_m["x_m"].to_numpy(float))
+    tt = truth_m["t"].to_numpy(float)[ok]
+    t = control["t"].to_numpy(float)
+    ex = control["x_m"].to_numpy(float) - np.interp(t, tt, truth_m["x_m"].to_numpy(float)[ok])
+    ey = control["y_m"].to_numpy(float) - np.interp(t, tt, truth_m["y_m"].to_numpy(float)[ok])
+    return np.hypot(ex, ey)
 
 
 def closed_loop_metrics(out, control: pd.DataFrame, profile, speed_reference: bool = False) -> dict[str, float]:
@@ -372,6 +437,9 @@ def closed_loop_metrics(out, control: pd.DataFrame, profile, speed_reference: bo
         "step_ms_median": float(control["step_ms"].median()), "step_ms_p99": float(control["step_ms"].quantile(0.99)),
         "dy_est_max_m": float(control["dy"].abs().max()),
     }
+    e_pos = m_frame_position_error(tm, control)
+    res["pose_err_max_m"] = float(e_pos.max())
+    res["pose_err_end_m"] = float(e_pos[-1])
     imu = out.streams.get("imu") if getattr(out, "streams", None) else None
     if imu is not None and len(imu) and "f_y" in imu:
         sel = (imu["t"] >= t0) & (imu["t"] <= t1)
