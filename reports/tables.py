@@ -102,15 +102,26 @@ def _error_table(key: str, title: str, section: str, rows_spec: Sequence[tuple[s
     return t
 
 
+# comparisons beside a run's own nav.* figures: metrics.json sub-key -> column label
+NAV_EXTRAS = (("vs_truth", "vs truth"), ("causal", "causal"), ("baseline_gnss", "GNSS only"),
+              ("reference_vs_truth", "OxTS vs truth"))
+
+
 def nav_table(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> Table:
     t = _error_table("nav", "Navigation performance over the evaluation window (cf. Table 3.1)", "nav", NAV_ROWS, runs,
-                     extra=(("vs_truth", "vs truth"), ("baseline_gnss", "GNSS only")))
+                     extra=NAV_EXTRAS)
     step = ["largest position step", "m"]
     for label, m in runs:
-        n_cols = 2 + 2 * sum(1 for sub in ("vs_truth", "baseline_gnss") if _get(m, "nav", sub) is not None)
-        step += [_get(m, "nav", "pos_step_max")] + [None] * (n_cols - 1)
+        step += [_get(m, "nav", "pos_step_max"), None]
+        for sub, _ in NAV_EXTRAS:
+            if _get(m, "nav", sub) is not None:
+                step += [_get(m, "nav", sub, "pos_step_max"), None]
     t.rows.append(step)
     t.notes.append("m-frame position at CG (origin at CG at manoeuvre start), n-frame velocity at the IMU, yaw wrapped to ±180°; GNSS only: the receiver's position moved to CG with the filter's attitude, at 5 Hz.")
+    if any(_get(m, "nav", "causal") is not None for _, m in runs):
+        t.notes.append("causal: with nav.smoother the run's own columns are the smoothed solution; causal is the real-time solution of the same filter pass, which the estimator and the controller read.")
+    if any(_get(m, "nav", "reference_vs_truth") is not None for _, m in runs):
+        t.notes.append("OxTS vs truth (simulated drives): the reference itself against the truth, the part of every figure against the OxTS that is the reference's own error.")
     return t
 
 
