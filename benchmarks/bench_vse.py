@@ -10,7 +10,8 @@ for the compiled loop alone. Target (issue): real-time factor >= 500 on one core
 ``--validate`` also prints the accuracy figures of ch. 4.7 on the same manoeuvre: RMSE of v_x,
 v_y against the Correvit at CG and the theta ranges, nominal and with the ch. 4.7.3 tyre
 distortion (mu x2, cornering stiffness x1.5), adaptive and not; once with ideal navigation
-inputs (truth at CG plus noise) and once with evade.nav.run_nav on the simulated sensors.
+inputs (truth at CG plus noise) and once with evade.nav.run_nav on the simulated sensors, both
+with the sample vehicle's profile (the scenario's [profile] over the defaults).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _drive(tile: int):
-    tr, can = _simulate()
+    tr, can, _ = _simulate()
     veh = can["vehicle"]
     rng = np.random.default_rng(1)
     n = len(tr)
@@ -53,13 +54,13 @@ def _simulate():
     path = ROOT / "sample_logs" / "scenarios" / "sine_manual_1g.toml"
     scen = load_scenario(path.read_text(), source=path.name)
     out = simulate(scen, seed=6)
-    return out.truth, SensorSuite(scen.sensors, scen, np.random.default_rng(0)).canonical(out.streams)
+    return out.truth, SensorSuite(scen.sensors, scen, np.random.default_rng(0)).canonical(out.streams), scen
 
 
 def validate(threshold_fy: float | None = None) -> None:
     """Accuracy on the +-1 g sine (ch. 4.7.2.2, 4.7.3)."""
-    tr, can = _simulate()
-    prof = defaults()
+    tr, can, scen = _simulate()
+    prof = scen.profile      # the sample vehicle's own profile (sim-matched nav tuning), as evade replay uses
     if threshold_fy is not None:
         prof = prof.overlay({"vse": {"cond_threshold_fy": threshold_fy}}, "--threshold-fy")
     t = prof["tyre"]
@@ -100,7 +101,8 @@ def validate(threshold_fy: float | None = None) -> None:
             print(f"  [{label}] {name:24s} v_x {ex:.3f} v_y {ey:.3f} m/s | theta_fx "
                   f"[{o['theta_fx'][w].min():.3f}, {o['theta_fx'][w].max():.3f}] theta_fy "
                   f"[{o['theta_fy'][w].min():.3f}, {o['theta_fy'][w].max():.3f}], 2nd half "
-                  f"[{o['theta_fy'][late].min():.3f}, {o['theta_fy'][late].max():.3f}] | obs_fy "
+                  f"[{o['theta_fy'][late].min():.3f}, {o['theta_fy'][late].max():.3f}], end "
+                  f"{o['theta_fy'].to_numpy()[w][-1]:.3f} | obs_fy "
                   f"{o['obs_fy'][w].mean():.0%} obs_fx {o['obs_fx'][w].mean():.0%}")
         print(f"  [{label}] adaptive v_y RMSE {1 - res['distorted, adaptive'] / res['distorted, non-adaptive']:.0%} "
               f"below non-adaptive")
