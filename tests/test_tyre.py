@@ -101,3 +101,24 @@ def test_axle_params_equal_wheel_params(params):
     ax = tyre.axle_tyre_params(defaults())
     assert ax["b_f"] == pytest.approx(params.b_y[0]) and ax["e_r"] == pytest.approx(params.e_y[2])
     assert ax["fz_f"] + ax["fz_r"] == pytest.approx(2098.0 * 9.81)
+
+
+def test_distortion_of_ch_4_7_3_scales_the_force_by_1_over_1_5_to_1_over_2():
+    """mu x2, cornering stiffness x1.5 (ch. 4.7.3): with the parameterisation (2.18)-(2.25) the
+    true/model force ratio that theta_Fy has to reach is 1/1.5 at zero slip (the slopes) and
+    exactly 1/2 at the peak slip (the peaks mu F_z), falling monotonically in between; this is why
+    the adaptation needs a drive near the handling limit to settle at 0.45-0.6."""
+    nominal = defaults()
+    t = nominal["tyre"]
+    distorted = nominal.overlay({"tyre": {"mu": 2 * t["mu"],
+                                          "cornering_stiffness_front_npr": 1.5 * t["cornering_stiffness_front_npr"],
+                                          "cornering_stiffness_rear_npr": 1.5 * t["cornering_stiffness_rear_npr"]}}, "t")
+    p, q = tyre.tyre_params(nominal), tyre.tyre_params(distorted)
+    alpha = np.linspace(1e-5, 1.0, 201) * t["alpha_max_rad"]
+    true = t["mu"] * tyre.pacejka_normalized(alpha, p.b_y[0], p.c_y, p.e_y[0])
+    model = 2 * t["mu"] * tyre.pacejka_normalized(alpha, q.b_y[0], q.c_y, q.e_y[0])
+    ratio = true / model
+    assert ratio[0] == pytest.approx(1 / 1.5, rel=1e-6)
+    assert ratio[-1] == pytest.approx(0.5, rel=1e-9)
+    assert np.all(np.diff(ratio) < 0)
+    assert 0.5 < ratio[100] < 0.56          # already 0.55 at half the peak slip
