@@ -5,7 +5,7 @@ Input: the simulated +-1 g sinusoidal manoeuvre (sample_logs/scenarios/sine_manu
 best of several rounds for run_vse (alignment, checks, the compiled loop, the output table) and
 for the compiled loop alone. Target (issue): real-time factor >= 500 on one core (~20 us/step).
 
-    python benchmarks/bench_vse.py [--repeat 5] [--tile 10] [--validate]
+    python benchmarks/bench_vse.py [--repeat 5] [--tile 10] [--validate] [--streaming ROWS]
 
 ``--validate`` also prints the accuracy figures of ch. 4.7 on the same manoeuvre: RMSE of v_x,
 v_y against the Correvit at CG and the theta ranges, nominal and with the ch. 4.7.3 tyre
@@ -108,11 +108,37 @@ def validate(threshold_fy: float | None = None) -> None:
               f"below non-adaptive")
 
 
+def streaming(tables, nav, prof, rows_per_feed: int) -> None:
+    """StreamingVSE fed like a closed loop: ``rows_per_feed`` nav rows and the CAN rows up to
+    them per call; time per call (median, p99) and a check that the rows equal run_vse's."""
+    veh = tables["vehicle"]
+    tv = veh["t"].to_numpy()
+    sv = vse.StreamingVSE(prof)
+    times, outs, j = [], [], 0
+    for i in range(0, len(nav), rows_per_feed):
+        chunk = nav.iloc[i:i + rows_per_feed]
+        k = int(np.searchsorted(tv, chunk["t"].iloc[-1], side="right"))
+        t0 = time.perf_counter()
+        outs.append(sv.feed(chunk, veh.iloc[j:k]))
+        times.append(time.perf_counter() - t0)
+        j = k
+    outs.append(sv.feed(None, veh.iloc[j:]))
+    outs.append(sv.finish())
+    same = pd.concat([o for o in outs if len(o)], ignore_index=True).equals(
+        vse.run_vse(tables, nav, prof, RunLog()))
+    ms = np.array(times) * 1e3
+    print(f"StreamingVSE, {rows_per_feed} nav row(s) per feed over {len(nav)} rows: median "
+          f"{np.median(ms):.3f} ms, p99 {np.percentile(ms, 99):.3f} ms, max {ms.max():.1f} ms per feed; "
+          f"rows equal run_vse's: {same}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--tile", type=int, default=10, help="copies of the 32 s manoeuvre")
     ap.add_argument("--validate", action="store_true", help="also print the accuracy figures")
+    ap.add_argument("--streaming", type=int, default=0, metavar="ROWS",
+                    help="also time StreamingVSE.feed with ROWS nav rows per call (closed loop: 1)")
     ap.add_argument("--threshold-fy", type=float, default=None,
                     help="override vse.cond_threshold_fy for --validate (default 300; Table D.2: 150)")
     args = ap.parse_args()
@@ -149,8 +175,8 @@ def main() -> None:
     loop = cpu_loop = np.inf
     for _ in range(args.repeat):
         t0, c0 = time.perf_counter(), time.process_time()
-        vse._run_loop(t, u, y, valid, par, tp, q, r, vse.cross_covariance(s, 0.01), p0, cfg, np.ones(2),
-                      vse.angular_term_rows(nav, prof))
+        vse._run_steps(t, u, y, valid, par, tp, q, r, s, p0, cfg, vse.angular_term_rows(nav, prof),
+                       *vse.FilterState(p0).arrays())
         loop = min(loop, time.perf_counter() - t0)
         cpu_loop = min(cpu_loop, time.process_time() - c0)
     active = int(out["active"].sum())
@@ -165,6 +191,9 @@ def main() -> None:
         print(f"  load average while measuring: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     except OSError:
         pass
+    if args.streaming:
+        one = _drive(1)
+        streaming(one[0], one[1], prof, args.streaming)
     if args.validate:
         validate(args.threshold_fy)
 

@@ -464,12 +464,42 @@ def kalman_update_cross(x, p, innov, h, r, g, s):
     return x_new, p_new
 
 
+# the filter's state between steps (FilterState.scalars): running, t of the previous row, has one
+S_RUNNING, S_T_PREV, S_HAS_PREV = range(3)
+
+
+class FilterState:
+    """Everything the estimator carries from one step to the next, as arrays the compiled loop
+    updates in place: the estimate x and P, the adaptation states with their variances (they
+    survive a pause), the held values of the virtual measurements (4.27)-(4.28), the linearisation
+    at the last posterior and the input of the last step (for the next prediction (4.36)-(4.37)),
+    and the scalars running / previous row time / whether there was a previous row."""
+
+    def __init__(self, p0_diag: np.ndarray) -> None:
+        self.x = np.zeros(NX)
+        self.p = np.zeros((NX, NX))
+        self.theta = np.ones(2)
+        self.theta_var = np.array([p0_diag[3], p0_diag[4]], dtype=np.float64)
+        self.hold = np.full(2, np.nan)
+        self.dfz_post = np.zeros((NX, NZ))
+        self.u_prev = np.zeros(NU)
+        self.scalars = np.zeros(3)
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        return self.x, self.p, self.theta, self.theta_var, self.hold, self.dfz_post, self.u_prev, self.scalars
+
+
 @njit(cache=True)
-def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, theta0, tan_on):
-    """The estimator over all steps. Returns the per-step outputs (see run_vse).
+def _run_steps(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_unit, p0_diag, cfg, tan_on,
+               st_x, st_p, st_theta, st_theta_var, st_hold, st_dfz_post, st_u_prev, st_scalars):
+    """The estimator over the steps t (see run_vse for the outputs), continuing from the state
+    ``st_*`` (FilterState.arrays(), updated in place): one call over a drive and successive calls
+    over its consecutive pieces give the same numbers.
 
     ``tan_on[k]`` (0/1) scales the psi'' x r term of h_1, h_2 (par[P_TAN_AX], par[P_TAN_AY]) at
-    step k: 1 where the navigation outputs lack the angular-acceleration term."""
+    step k: 1 where the navigation outputs lack the angular-acceleration term. ``s_unit``: the
+    cross-covariance per 1/sqrt(T_s) (noise_matrices), S_k = s_unit / sqrt(T_s) with the step's
+    own T_s like Q_k = Q/T_s (4.37)."""
     n = t.shape[0]
     par = par.copy()
     tan_ax0, tan_ay0 = par[P_TAN_AX], par[P_TAN_AY]
@@ -486,18 +516,22 @@ def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, t
     innov_out = np.full((n, 4), np.nan)
     active = np.zeros(n, dtype=np.bool_)
     diverged = np.zeros(n, dtype=np.bool_)
-    x = np.zeros(NX)
-    p = np.zeros((NX, NX))
+    x = st_x.copy()
+    p = st_p.copy()
     g = np.zeros((NX, NW))
-    theta = theta0.copy()
-    hold = np.full(2, np.nan)
-    theta_var = np.array([p0_diag[3], p0_diag[4]])
-    running = False
+    s_c = np.zeros((NW, NY))
+    theta = st_theta.copy()
+    hold = st_hold.copy()
+    theta_var = st_theta_var.copy()
+    running = st_scalars[S_RUNNING] > 0.5
+    t_prev = st_scalars[S_T_PREV]
+    has_prev = st_scalars[S_HAS_PREV] > 0.5
+    u_prev = st_u_prev.copy()
     fdot = np.empty(NX)
     hval = np.empty(NY)
     dfz = np.zeros((NX, NZ))
     dhz = np.zeros((NY, NZ))
-    dfz_post = np.zeros((NX, NZ))     # linearisation at the last posterior, for the next prediction
+    dfz_post = st_dfz_post.copy()     # linearisation at the last posterior, for the next prediction
     dhz_post = np.zeros((NY, NZ))
     fdot_post = np.empty(NX)
     hval_post = np.empty(NY)
@@ -505,6 +539,10 @@ def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, t
     la = np.empty(4)
     ws = new_workspace()
     for k in range(n):
+        t_last = t_prev
+        had_prev = has_prev
+        t_prev = t[k]
+        has_prev = True
         if not valid[k]:
             running = False
             continue
@@ -528,17 +566,18 @@ def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, t
             hold[:] = np.nan
             running = True
         else:
-            dt = t[k] - t[k - 1]
-            u_prev = u_all[k - 1]
+            dt = t[k] - t_last
             # prediction (4.36)-(4.37), linearised at the previous posterior (dfz_post)
             f_k = discrete_transition(dfz_post[:, 0:NX], dt)
             g = noise_input_matrix(dfz_post, dt, theta_per_step)
             q_k = q_c / dt
+            s_c = cross_covariance(s_unit, dt)                 # (D.3)-(D.4) with this step's T_s
             x = rk4_step(x, u_prev, par, tp, dt, ws)
             p = _mm(_mm(f_k, p), f_k.T.copy()) + _mm(_mm(g, q_k), g.T.copy())   # (4.37)
+        u_prev[:] = u
         # linearisation at the prior with the current input
         model_eval(x, u, par, tp, True, fdot, hval, dfz, dhz, al, la, ws)
-        dt_obs = t[k] - t[k - 1] if k > 0 else 0.01
+        dt_obs = t[k] - t_last if had_prev else 0.01
         f_obs = discrete_transition(dfz[:, 0:NX], dt_obs)
         h_full = dhz[:, 0:NX].copy()
         o_fx, o_fy, n_fxfy, n_fx, n_fy = assess_observability(h_full, f_obs, c_fxfy, c_fx, c_fy)
@@ -610,6 +649,16 @@ def _run_loop(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_c, p0_diag, cfg, t
         lams[k] = la
         innov_out[k] = innov[0:4]
         active[k] = True
+    st_x[:] = x
+    st_p[:, :] = p
+    st_theta[:] = theta
+    st_theta_var[:] = theta_var
+    st_hold[:] = hold
+    st_dfz_post[:, :] = dfz_post
+    st_u_prev[:] = u_prev
+    st_scalars[S_RUNNING] = 1.0 if running else 0.0
+    st_scalars[S_T_PREV] = t_prev
+    st_scalars[S_HAS_PREV] = 1.0 if has_prev else 0.0
     return xs, sig, conds, obs, alph, lams, innov_out, active, diverged
 
 
@@ -668,6 +717,7 @@ def noise_matrices(profile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.diag(sq**2), sr**2, s
 
 
+@njit(cache=True)
 def cross_covariance(s_unit: np.ndarray, dt: float) -> np.ndarray:
     """S_k = E[w_k v_k^T] with sigma_Qk = sigma_Q / sqrt(T_s), sigma_Rk = sigma_R (D.3)-(D.4)."""
     return s_unit / math.sqrt(dt)
@@ -724,9 +774,14 @@ def align_to(t_grid: np.ndarray, t_src: np.ndarray, values: np.ndarray, max_gap_
 @njit(cache=True)
 def speed_hysteresis(v_cg, v_off, v_on):
     """True where the speed gate is open: closes below v_off, opens again above v_on (ch. 4.6.1)."""
+    return speed_gate(v_cg, v_off, v_on, False)[0]
+
+
+@njit(cache=True)
+def speed_gate(v_cg, v_off, v_on, on):
+    """speed_hysteresis continuing from the gate state ``on``: (open per row, state after the last)."""
     n = v_cg.shape[0]
     out = np.zeros(n, dtype=np.bool_)
-    on = False
     for k in range(n):
         v = v_cg[k]
         if not np.isfinite(v):
@@ -736,12 +791,17 @@ def speed_hysteresis(v_cg, v_off, v_on):
         elif not on and v > v_on:
             on = True
         out[k] = on
-    return out
+    return out, on
 
 
 def input_reasons(t: np.ndarray, u: np.ndarray, y: np.ndarray, nav: pd.DataFrame, profile,
                   t_vehicle: np.ndarray | None = None) -> np.ndarray:
     """Per-step reason code (REASONS) why the estimator must not run; 0 where the input is good."""
+    return _input_reasons(t, u, y, nav, profile, t_vehicle, False)[0]
+
+
+def _input_reasons(t, u, y, nav, profile, t_vehicle, gate_on):
+    """input_reasons continuing the speed gate from ``gate_on``: (reasons, gate state after)."""
     c = profile["vse"]
     n = t.size
     reason = np.zeros(n, dtype=np.int64)
@@ -762,7 +822,8 @@ def input_reasons(t: np.ndarray, u: np.ndarray, y: np.ndarray, nav: pd.DataFrame
         nav_missing |= nav_init
     mark(nav_missing, R_NAV)
     v_cg = y[:, 3]
-    mark(~speed_hysteresis(np.where(nav_missing, np.nan, v_cg), c["v_off_mps"], c["v_on_mps"]), R_LOW_SPEED)
+    gate, gate_on = speed_gate(np.where(nav_missing, np.nan, v_cg), c["v_off_mps"], c["v_on_mps"], gate_on)
+    mark(~gate, R_LOW_SPEED)
     if {"vel_n_cg", "vel_e_cg", "yaw"}.issubset(nav.columns):
         yaw = nav["yaw"].to_numpy(float)
         v_long = nav["vel_n_cg"].to_numpy(float) * np.cos(yaw) + nav["vel_e_cg"].to_numpy(float) * np.sin(yaw)
@@ -776,37 +837,58 @@ def input_reasons(t: np.ndarray, u: np.ndarray, y: np.ndarray, nav: pd.DataFrame
     steer = u[:, 0]
     mark(~np.isfinite(steer), R_STEER)
     mark(np.abs(np.nan_to_num(steer)) > c["steer_max_rad"], R_STEER)
-    return reason
+    return reason, bool(gate_on)
 
 
-def _log_pauses(t: np.ndarray, reason: np.ndarray, log: RunLog) -> None:
-    """One run-log event per paused interval: when and why (low speed is info, the rest warnings)."""
-    if reason.size == 0:
-        return
-    change = np.flatnonzero(np.diff(reason) != 0) + 1
-    starts = np.concatenate([[0], change])
-    ends = np.concatenate([change, [reason.size]])
-    max_events = 50
-    shown: dict[int, int] = {}
-    for s, e in zip(starts, ends):
-        code = int(reason[s])
-        if code == R_OK:
-            continue
-        log.count(f"vse.paused.{REASONS[code].replace(' ', '_')}", int(e - s))
-        shown[code] = shown.get(code, 0) + 1
-        if shown[code] > max_events:
-            continue
-        t0, t1 = float(t[s]), float(t[e - 1])
-        resume = f", re-initialised at t={t[e]:.3f}s" if e < t.size else ", not resumed before the end"
-        msg = f"estimator paused {t0:.3f}-{t1:.3f}s ({e - s} steps): {REASONS[code]}{resume}"
+class PauseLog:
+    """One run-log event per paused interval, when and why (low speed is info, the rest
+    warnings), from the per-step reasons fed in consecutive pieces; ``close`` ends the last one."""
+
+    MAX_EVENTS = 50
+
+    def __init__(self, log: RunLog) -> None:
+        self.log = log
+        self.shown: dict[int, int] = {}
+        self.code = R_OK           # the open interval: reason, first and last time, steps
+        self.t0 = self.t1 = math.nan
+        self.steps = 0
+
+    def feed(self, t: np.ndarray, reason: np.ndarray) -> None:
+        if reason.size == 0:
+            return
+        change = np.flatnonzero(np.diff(reason) != 0) + 1
+        for s, e in zip(np.concatenate([[0], change]), np.concatenate([change, [reason.size]])):
+            code = int(reason[s])
+            if code != self.code:
+                self._end(float(t[s]))
+                self.code, self.t0, self.steps = code, float(t[s]), 0
+            self.t1 = float(t[e - 1])
+            self.steps += int(e - s)
+
+    def close(self) -> None:
+        self._end(None)
+        self.code = R_OK
+        for code, cnt in self.shown.items():
+            if cnt > self.MAX_EVENTS:
+                self.log.warning(STAGE, f"{cnt - self.MAX_EVENTS} further pauses for '{REASONS[code]}' not listed",
+                                 key=f"vse_{REASONS[code].replace(' ', '_')}")
+        self.shown.clear()
+
+    def _end(self, t_resume: float | None) -> None:
+        code = self.code
+        if code == R_OK or self.steps == 0:
+            return
+        name = REASONS[code].replace(' ', '_')
+        self.log.count(f"vse.paused.{name}", self.steps)
+        self.shown[code] = self.shown.get(code, 0) + 1
+        if self.shown[code] > self.MAX_EVENTS:
+            return
+        resume = f", re-initialised at t={t_resume:.3f}s" if t_resume is not None else ", not resumed before the end"
+        msg = f"estimator paused {self.t0:.3f}-{self.t1:.3f}s ({self.steps} steps): {REASONS[code]}{resume}"
         if code in INFO_REASONS:
-            log.info(STAGE, msg, t=t0, key=f"vse_{REASONS[code].replace(' ', '_')}")
+            self.log.info(STAGE, msg, t=self.t0, key=f"vse_{name}")
         else:
-            log.warning(STAGE, msg, t=t0, key=f"vse_{REASONS[code].replace(' ', '_')}")
-    for code, cnt in shown.items():
-        if cnt > max_events:
-            log.warning(STAGE, f"{cnt - max_events} further pauses for '{REASONS[code]}' not listed",
-                        key=f"vse_{REASONS[code].replace(' ', '_')}")
+            self.log.warning(STAGE, msg, t=self.t0, key=f"vse_{name}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -830,66 +912,209 @@ def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: Ru
         raise DataError("vse: no 'vehicle' table (wheel speeds, steer_angle) in the drive; "
                         "check the [signals] mapping of the profile")
     veh = tables["vehicle"]
-    missing = [c for c in ("t",) + VEHICLE_INPUTS if c not in veh.columns]
-    if missing:
-        raise DataError(f"vse: vehicle table lacks column(s) {', '.join(missing)}; "
-                        "expected t, steer_angle, wheel_speed_fl/fr/rl/rr")
-    missing = [c for c in ("t",) + NAV_INPUTS if c not in nav.columns]
-    if missing:
-        raise DataError(f"vse: nav table lacks CG output column(s) {', '.join(missing)} (4.1)-(4.5)")
-    c = profile["vse"]
+    _check_columns(veh, nav)
+    gap = profile["vse"]["input_max_gap_s"]
     t = nav["t"].to_numpy(np.float64)
     if t.size > 1 and not np.all(np.diff(t) > 0):
         raise DataError("vse: nav 't' is not strictly increasing")
     tv = veh["t"].to_numpy(np.float64)
     u = np.empty((t.size, NU))
-    u[:, 0] = align_to(t, tv, veh["steer_angle"].to_numpy(np.float64), c["input_max_gap_s"])
-    for i, w in enumerate(WHEELS):
-        u[:, 1 + i] = align_to(t, tv, veh[f"wheel_speed_{w}"].to_numpy(np.float64), c["input_max_gap_s"])
-    u[:, 5] = nav["a_x_cg"].to_numpy(np.float64)
-    u[:, 6] = nav["a_y_cg"].to_numpy(np.float64)
-    y = np.column_stack([nav["a_x_cg"], nav["a_y_cg"], nav["yaw_rate_cg"], nav["v_cg"]]).astype(np.float64)
+    for i, col in enumerate(VEHICLE_INPUTS):
+        u[:, i] = align_to(t, tv, veh[col].to_numpy(np.float64), gap)
+    y = _nav_measurements(nav, u)
 
     reason = input_reasons(t, u, y, nav, profile, tv)
-    valid = reason == R_OK
-
-    par, tp = pack_parameters(profile, angular_term=True)
-    tan_on = angular_term_rows(nav, profile)
-    q_c, r_diag, s_unit = noise_matrices(profile)
-    dt_nom = float(np.median(np.diff(t))) if t.size > 1 else 0.01
-    s_c = cross_covariance(s_unit, dt_nom)
-    p0 = np.array([c["sigma_p0_v_x_mps"], c["sigma_p0_v_y_mps"], c["sigma_p0_yaw_rate_radps"],
-                   c["sigma_p0_theta_fx"], c["sigma_p0_theta_fy"]]) ** 2
-    cfg = np.array([1.0 if c["adaptive"] else 0.0, c["cond_threshold_fxfy"], c["cond_threshold_fx"],
-                    c["cond_threshold_fy"], c["theta_min"], c["theta_max"], c["v_off_mps"],
-                    1.0 if c["theta_random_walk"] == "per_step" else 0.0])
-    theta0 = np.ones(2)
+    est = _Estimator(profile)
     if progress is not None:
         progress(0, t.size, STAGE)
-    xs, sig, conds, obs, alph, lams, innov, active, diverged = _run_loop(
-        t, u, y, valid, par, tp, q_c, r_diag, s_c, p0, cfg, theta0, tan_on)
-    reason[diverged] = R_DIVERGED
-    _log_pauses(t, reason, log)
-    if diverged.any():
-        log.count("vse.diverged_steps", int(diverged.sum()))
+    out = est.run(t, u, y, reason, angular_term_rows(nav, profile))
+    pauses = PauseLog(log)
+    pauses.feed(t, reason)
+    pauses.close()
+    if est.diverged_steps:
+        log.count("vse.diverged_steps", est.diverged_steps)
     if progress is not None:
         progress(t.size, t.size, STAGE)
+    return out
 
-    out = {"t": t, "v_x": xs[:, 0], "v_y": xs[:, 1], "yaw_rate": xs[:, 2],
-           "theta_fx": xs[:, 3], "theta_fy": xs[:, 4],
-           "cond_fx": conds[:, 0], "cond_fy": conds[:, 1], "cond_fxy": conds[:, 2],
-           "obs_fx": obs[:, 0], "obs_fy": obs[:, 1]}
-    for i, w in enumerate(WHEELS):
-        out[f"alpha_{w}"] = alph[:, i]
-    for i, w in enumerate(WHEELS):
-        out[f"lambda_{w}"] = lams[:, i]
-    for i, name in enumerate(("a_x", "a_y", "yaw_rate", "v_cg")):
-        out[f"innov_{name}"] = innov[:, i]
-    out["active"] = active
-    out["inactive_reason"] = np.array(REASONS, dtype=object)[reason]
-    for i, name in enumerate(("v_x", "v_y", "yaw_rate", "theta_fx", "theta_fy")):
-        out[f"sigma_{name}"] = sig[:, i]
-    return pd.DataFrame(out)
+
+def _check_columns(veh: pd.DataFrame | None, nav: pd.DataFrame | None) -> None:
+    if veh is not None:
+        missing = [c for c in ("t",) + VEHICLE_INPUTS if c not in veh.columns]
+        if missing:
+            raise DataError(f"vse: vehicle table lacks column(s) {', '.join(missing)}; "
+                            "expected t, steer_angle, wheel_speed_fl/fr/rl/rr")
+    if nav is not None:
+        missing = [c for c in ("t",) + NAV_INPUTS if c not in nav.columns]
+        if missing:
+            raise DataError(f"vse: nav table lacks CG output column(s) {', '.join(missing)} (4.1)-(4.5)")
+
+
+def _nav_measurements(nav: pd.DataFrame, u: np.ndarray) -> np.ndarray:
+    """u[:, 5:7] = a_x, a_y at CG (inputs (4.22)); returns y = [a_x, a_y, psi', v_CG] (4.23)-(4.26)."""
+    u[:, 5] = nav["a_x_cg"].to_numpy(np.float64)
+    u[:, 6] = nav["a_y_cg"].to_numpy(np.float64)
+    return np.column_stack([nav["a_x_cg"], nav["a_y_cg"], nav["yaw_rate_cg"], nav["v_cg"]]).astype(np.float64)
+
+
+class _Estimator:
+    """The profile's compiled parameters and the filter state: runs consecutive pieces of a drive."""
+
+    def __init__(self, profile) -> None:
+        c = profile["vse"]
+        self.par, self.tp = pack_parameters(profile, angular_term=True)
+        self.q_c, self.r_diag, self.s_unit = noise_matrices(profile)
+        self.p0 = np.array([c["sigma_p0_v_x_mps"], c["sigma_p0_v_y_mps"], c["sigma_p0_yaw_rate_radps"],
+                            c["sigma_p0_theta_fx"], c["sigma_p0_theta_fy"]]) ** 2
+        self.cfg = np.array([1.0 if c["adaptive"] else 0.0, c["cond_threshold_fxfy"], c["cond_threshold_fx"],
+                             c["cond_threshold_fy"], c["theta_min"], c["theta_max"], c["v_off_mps"],
+                             1.0 if c["theta_random_walk"] == "per_step" else 0.0])
+        self.state = FilterState(self.p0)
+        self.diverged_steps = 0
+
+    def run(self, t: np.ndarray, u: np.ndarray, y: np.ndarray, reason: np.ndarray,
+            tan_on: np.ndarray) -> pd.DataFrame:
+        """vse.parquet rows for the steps t; ``reason`` (input_reasons) gets R_DIVERGED where the
+        state diverged."""
+        xs, sig, conds, obs, alph, lams, innov, active, diverged = _run_steps(
+            t, u, y, reason == R_OK, self.par, self.tp, self.q_c, self.r_diag, self.s_unit, self.p0,
+            self.cfg, tan_on, *self.state.arrays())
+        reason[diverged] = R_DIVERGED
+        self.diverged_steps += int(diverged.sum())
+        out = {"t": t, "v_x": xs[:, 0], "v_y": xs[:, 1], "yaw_rate": xs[:, 2],
+               "theta_fx": xs[:, 3], "theta_fy": xs[:, 4],
+               "cond_fx": conds[:, 0], "cond_fy": conds[:, 1], "cond_fxy": conds[:, 2],
+               "obs_fx": obs[:, 0], "obs_fy": obs[:, 1]}
+        for i, w in enumerate(WHEELS):
+            out[f"alpha_{w}"] = alph[:, i]
+        for i, w in enumerate(WHEELS):
+            out[f"lambda_{w}"] = lams[:, i]
+        for i, name in enumerate(("a_x", "a_y", "yaw_rate", "v_cg")):
+            out[f"innov_{name}"] = innov[:, i]
+        out["active"] = active
+        out["inactive_reason"] = np.array(REASONS, dtype=object)[reason]
+        for i, name in enumerate(("v_x", "v_y", "yaw_rate", "theta_fx", "theta_fy")):
+            out[f"sigma_{name}"] = sig[:, i]
+        return pd.DataFrame(out)
+
+
+class StreamingVSE:
+    """The estimator fed piece by piece, e.g. by a closed loop at every controller step.
+
+    ``feed(nav_rows, vehicle_rows)`` takes the new rows of both inputs (the columns run_vse
+    reads; either may be None or empty) and returns the vse.parquet rows that became final, in
+    time order; concatenated over all calls and ``finish()`` they equal run_vse on all the data,
+    bit for bit. A nav row becomes final once the vehicle CAN data brackets its time (a sample
+    after it has arrived, or it lies beyond ``vse.input_max_gap_s`` of the last one), since the
+    inputs are interpolated onto nav's time (align_to): the estimate lags the newest CAN sample
+    by at most one CAN period. ``latest`` is the newest final row (a Series) or None.
+    Both inputs must arrive in time order (nav strictly increasing, CAN non-decreasing);
+    vehicle rows are kept only as far back as the interpolation of the pending rows needs.
+    """
+
+    def __init__(self, profile, log: RunLog | None = None) -> None:
+        self.profile = profile
+        self.log = log if log is not None else RunLog()
+        self._est = _Estimator(profile)
+        self._pauses = PauseLog(self.log)
+        self._gap = float(profile["vse"]["input_max_gap_s"])
+        self._nav = pd.DataFrame()
+        self._veh = pd.DataFrame()
+        self._veh_t_first = math.nan
+        self._nav_t_last = -math.inf
+        self._gate_on = False
+        self._finished = False
+        self.latest: pd.Series | None = None
+
+    def feed(self, nav_rows: pd.DataFrame | None, vehicle_rows: pd.DataFrame | None = None) -> pd.DataFrame:
+        if self._finished:
+            raise DataError("vse: StreamingVSE.feed after finish()")
+        _check_columns(vehicle_rows if vehicle_rows is not None and len(vehicle_rows) else None,
+                       nav_rows if nav_rows is not None and len(nav_rows) else None)
+        if vehicle_rows is not None and len(vehicle_rows):
+            tv = vehicle_rows["t"].to_numpy(np.float64)
+            t_before = float(self._veh["t"].iloc[-1]) if len(self._veh) else -math.inf
+            if np.any(np.diff(tv) < 0) or tv[0] < t_before:
+                raise DataError(f"vse: vehicle rows out of time order (t={tv.min():.3f}s after "
+                                f"t={t_before:.3f}s); StreamingVSE needs the CAN data in time order")
+            if math.isnan(self._veh_t_first):
+                self._veh_t_first = float(np.nanmin(tv)) if np.isfinite(tv).any() else math.nan
+            cols = ["t", *VEHICLE_INPUTS]
+            self._veh = pd.concat([self._veh, vehicle_rows[cols]], ignore_index=True) if len(self._veh) \
+                else vehicle_rows[cols].reset_index(drop=True)
+        if nav_rows is not None and len(nav_rows):
+            tn = nav_rows["t"].to_numpy(np.float64)
+            if not (np.all(np.diff(tn) > 0) and tn[0] > self._nav_t_last):
+                raise DataError("vse: nav 't' is not strictly increasing across the fed rows")
+            self._nav_t_last = float(tn[-1])
+            self._nav = pd.concat([self._nav, nav_rows], ignore_index=True) if len(self._nav) \
+                else nav_rows.reset_index(drop=True)
+        return self._process(self._n_final())
+
+    def finish(self) -> pd.DataFrame:
+        """The remaining rows as run_vse gives them at the end of the data (no more CAN data
+        comes: rows beyond it are paused 'outside the vehicle CAN data'); closes the pause log."""
+        out = self._process(len(self._nav))
+        self._pauses.close()
+        if self._est.diverged_steps:
+            self.log.count("vse.diverged_steps", self._est.diverged_steps)
+        self._finished = True
+        return out
+
+    def _n_final(self) -> int:
+        """How many of the pending nav rows the vehicle data received so far decides."""
+        if not len(self._nav) or not len(self._veh):
+            return 0
+        t = self._nav["t"].to_numpy(np.float64)
+        tv = self._veh["t"].to_numpy(np.float64)
+        n = int(np.searchsorted(t, np.nanmax(tv), side="left"))      # rows before the newest CAN sample
+        for col in VEHICLE_INPUTS:
+            v = self._veh[col].to_numpy(np.float64)
+            good = np.isfinite(tv) & np.isfinite(v)
+            if not good.any():
+                continue                     # all NaN so far: NaN for every row (dropout) unless more comes
+            t_good = tv[good]
+            t_last = t_good[-1]
+            # a row after the last finite sample is decided only if that sample lies beyond the gap
+            undecided = (t >= t_last) & ~(t - t_last > self._gap)
+            if undecided[:n].any():
+                n = int(np.argmax(undecided))
+        return n
+
+    def _process(self, n: int) -> pd.DataFrame:
+        if n == 0:
+            return pd.DataFrame()
+        nav = self._nav.iloc[:n].reset_index(drop=True)
+        self._nav = self._nav.iloc[n:].reset_index(drop=True)
+        t = nav["t"].to_numpy(np.float64)
+        tv = self._veh["t"].to_numpy(np.float64) if len(self._veh) else np.empty(0)
+        u = np.empty((n, NU))
+        for i, col in enumerate(VEHICLE_INPUTS):
+            src = self._veh[col].to_numpy(np.float64) if len(self._veh) else np.empty(0)
+            u[:, i] = align_to(t, tv, src, self._gap)
+        y = _nav_measurements(nav, u)
+        t_span = (np.array([self._veh_t_first, np.nanmax(tv)]) if tv.size and np.isfinite(tv).any()
+                  else None)
+        reason, self._gate_on = _input_reasons(t, u, y, nav, self.profile, t_span, self._gate_on)
+        out = self._est.run(t, u, y, reason, angular_term_rows(nav, self.profile))
+        self._pauses.feed(t, reason)
+        self.latest = out.iloc[-1]
+        self._trim_vehicle(float(t[-1]))
+        return out
+
+    def _trim_vehicle(self, t_done: float) -> None:
+        """Drop the CAN rows no pending nav row (t > t_done) interpolates from: keep, per signal,
+        from its last finite sample at or before t_done."""
+        if len(self._veh) < 2:
+            return
+        tv = self._veh["t"].to_numpy(np.float64)
+        keep = tv.size
+        for col in VEHICLE_INPUTS:
+            v = self._veh[col].to_numpy(np.float64)
+            idx = np.flatnonzero(np.isfinite(tv) & np.isfinite(v) & (tv <= t_done))
+            keep = min(keep, int(idx[-1]) if idx.size else 0)
+        if keep > 0:
+            self._veh = self._veh.iloc[keep:].reset_index(drop=True)
 
 
 # --------------------------------------------------------------------------------------------
