@@ -132,6 +132,10 @@ def test_evasion_brake_20_brakes_from_20_mps_at_the_handling_limit(evasion):
     _, ax, ay = oxts_at_cg_level(drive, t0, t1)
     assert np.hypot(ax, ay).max() >= 8.5    # thesis 8.8-8.9 m/s^2 (Table 6.3)
     assert ax.min() < -7.0                  # the final -8 m/s^2 phase of the velocity reference
+    # the window's peak is a lateral overshoot (docs/control.md, "Sample drives"); while braking and
+    # steering at once (the -5 m/s^2 phase of ch. 6.3.1) the car is at the limit too: measured 8.47
+    both = (ax < -3.0) & (np.abs(ay) > 3.0)
+    assert both.sum() >= 25 and np.hypot(ax, ay)[both].max() >= 8.0
     assert np.hypot(ax, ay).max() < 1.1 * 9.81   # inside mu = 1 with the load-transfer margin
     c = m["control"]
     assert c["qp_failures"] == 0 and c["steps"] >= 130 and c["slip_violation_max"] < 1e-9
