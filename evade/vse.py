@@ -1019,7 +1019,7 @@ class StreamingVSE:
         self._pauses = PauseLog(self.log)
         self._gap = float(profile["vse"]["input_max_gap_s"])
         self._nav = pd.DataFrame()
-        self._veh = pd.DataFrame()
+        self._veh = np.empty((0, 1 + len(VEHICLE_INPUTS)))     # t and VEHICLE_INPUTS per CAN row
         self._veh_t_first = math.nan
         self._nav_t_last = -math.inf
         self._gate_on = False
@@ -1032,16 +1032,15 @@ class StreamingVSE:
         _check_columns(vehicle_rows if vehicle_rows is not None and len(vehicle_rows) else None,
                        nav_rows if nav_rows is not None and len(nav_rows) else None)
         if vehicle_rows is not None and len(vehicle_rows):
-            tv = vehicle_rows["t"].to_numpy(np.float64)
-            t_before = float(self._veh["t"].iloc[-1]) if len(self._veh) else -math.inf
+            rows = vehicle_rows[["t", *VEHICLE_INPUTS]].to_numpy(np.float64)
+            tv = rows[:, 0]
+            t_before = float(self._veh[-1, 0]) if len(self._veh) else -math.inf
             if np.any(np.diff(tv) < 0) or tv[0] < t_before:
                 raise DataError(f"vse: vehicle rows out of time order (t={tv.min():.3f}s after "
                                 f"t={t_before:.3f}s); StreamingVSE needs the CAN data in time order")
             if math.isnan(self._veh_t_first):
                 self._veh_t_first = float(np.nanmin(tv)) if np.isfinite(tv).any() else math.nan
-            cols = ["t", *VEHICLE_INPUTS]
-            self._veh = pd.concat([self._veh, vehicle_rows[cols]], ignore_index=True) if len(self._veh) \
-                else vehicle_rows[cols].reset_index(drop=True)
+            self._veh = np.concatenate([self._veh, rows])
         if nav_rows is not None and len(nav_rows):
             tn = nav_rows["t"].to_numpy(np.float64)
             if not (np.all(np.diff(tn) > 0) and tn[0] > self._nav_t_last):
@@ -1066,10 +1065,10 @@ class StreamingVSE:
         if not len(self._nav) or not len(self._veh):
             return 0
         t = self._nav["t"].to_numpy(np.float64)
-        tv = self._veh["t"].to_numpy(np.float64)
+        tv = self._veh[:, 0]
         n = int(np.searchsorted(t, np.nanmax(tv), side="left"))      # rows before the newest CAN sample
-        for col in VEHICLE_INPUTS:
-            v = self._veh[col].to_numpy(np.float64)
+        for i in range(len(VEHICLE_INPUTS)):
+            v = self._veh[:, 1 + i]
             good = np.isfinite(tv) & np.isfinite(v)
             if not good.any():
                 continue                     # all NaN so far: NaN for every row (dropout) unless more comes
@@ -1087,11 +1086,10 @@ class StreamingVSE:
         nav = self._nav.iloc[:n].reset_index(drop=True)
         self._nav = self._nav.iloc[n:].reset_index(drop=True)
         t = nav["t"].to_numpy(np.float64)
-        tv = self._veh["t"].to_numpy(np.float64) if len(self._veh) else np.empty(0)
+        tv = self._veh[:, 0]
         u = np.empty((n, NU))
-        for i, col in enumerate(VEHICLE_INPUTS):
-            src = self._veh[col].to_numpy(np.float64) if len(self._veh) else np.empty(0)
-            u[:, i] = align_to(t, tv, src, self._gap)
+        for i in range(len(VEHICLE_INPUTS)):
+            u[:, i] = align_to(t, tv, self._veh[:, 1 + i], self._gap)
         y = _nav_measurements(nav, u)
         t_span = (np.array([self._veh_t_first, np.nanmax(tv)]) if tv.size and np.isfinite(tv).any()
                   else None)
@@ -1107,14 +1105,14 @@ class StreamingVSE:
         from its last finite sample at or before t_done."""
         if len(self._veh) < 2:
             return
-        tv = self._veh["t"].to_numpy(np.float64)
+        tv = self._veh[:, 0]
         keep = tv.size
-        for col in VEHICLE_INPUTS:
-            v = self._veh[col].to_numpy(np.float64)
+        for i in range(len(VEHICLE_INPUTS)):
+            v = self._veh[:, 1 + i]
             idx = np.flatnonzero(np.isfinite(tv) & np.isfinite(v) & (tv <= t_done))
             keep = min(keep, int(idx[-1]) if idx.size else 0)
         if keep > 0:
-            self._veh = self._veh.iloc[keep:].reset_index(drop=True)
+            self._veh = self._veh[keep:]
 
 
 # --------------------------------------------------------------------------------------------
