@@ -28,6 +28,9 @@ reverse driving, a steering angle out of range, missing navigation outputs, a di
 Rows where it is paused have ``active`` false, the reason in ``inactive_reason`` and NaN
 estimates; every pause is in the run log with its time span and reason. The adaptation states
 survive a pause (the road does not change because the car stopped); v_x, v_y, psi' and P restart.
+
+run_vse replays a whole drive; StreamingVSE feeds the same filter piece by piece (a closed loop)
+and gives the same rows bit for bit: the compiled loop carries its state in a FilterState.
 """
 
 from __future__ import annotations
