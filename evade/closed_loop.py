@@ -12,10 +12,9 @@ Chains
   yaw rate also come from the OxTS. theta_Fy for the adaptive variant is then the surrogate
   :func:`theta_fy_surrogate` (measured / predicted lateral force, low-passed), not the VSE's.
 - the plain names run the whole chain of Fig. 5.2 on the simulated sensors: the streaming
-  navigation filter (evade.nav.NavigationFilter) on the IMU and u-blox rows, and the VSE. evade.vse
-  has no streaming API yet, so :meth:`NavChainController._vse_now` replays ``run_vse`` causally over
-  everything received so far at each controller step and takes its last row (the same numbers a
-  streaming VSE would give; O(N^2) in the drive length, fine for the ~20 s scenarios).
+  navigation filter (evade.nav.NavigationFilter) on the IMU and u-blox rows, and the VSE
+  (evade.vse.StreamingVSE, fed the filter's CG rows and the CAN rows as they arrive; its rows are
+  run_vse's, final once the CAN data brackets them).
 
 Profile: the scenario's own (``scen.profile``: the defaults with its ``[profile]`` overlay, e.g. the
 sim-matched ``[profile.nav]`` tuning of the simulated sensors). A ``profile`` passed to :func:`run`
@@ -30,6 +29,7 @@ distorted tyre set, R = 100 (``mpc.lateral.r_steer_rtk``) for the nominal OxTS-f
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -194,8 +194,8 @@ class NavChainController(TruthChainController):
                               else CausalAngularAcceleration(vcfg["cg_angular_acceleration_cutoff_hz"]))
         self._last_w_dot: np.ndarray | None = None
         self._pending: list[dict] = []
-        self._hist_nav: list[pd.DataFrame] = []
-        self._hist_veh: list[pd.DataFrame] = []
+        self.nav_cg_rows: list[pd.DataFrame] = []    # the CG rows (nav.parquet columns) fed to the VSE
+        self._vse_active: pd.Series | None = None     # the VSE's newest final row that was active
         self.vse_ms: list[float] = []
         # ch. 6.2.2: the distorted tyre parameter set is the one of the estimator too (its theta_Fy
         # converged to 0.83 / 0.44), so the VSE runs with the same mu and c_alpha factors
@@ -207,6 +207,8 @@ class NavChainController(TruthChainController):
                 "cornering_stiffness_front_npr": t["cornering_stiffness_front_npr"] * self.spec.stiffness_factor,
                 "cornering_stiffness_rear_npr": t["cornering_stiffness_rear_npr"] * self.spec.stiffness_factor}},
                 f"distorted tyre model (mu x{self.spec.mu_factor}, c_alpha x{self.spec.stiffness_factor})")
+        from evade.vse import StreamingVSE
+        self.vse = StreamingVSE(self.vse_profile, self.log)
 
     def _angular_acceleration(self, arr: np.ndarray, out_x: np.ndarray) -> np.ndarray | None:
         """omega_dot_ib^b of the IMU rows just propagated, causal, from the bias-compensated rates
@@ -232,26 +234,22 @@ class NavChainController(TruthChainController):
         df["mode"] = np.where(init, "nominal", "init")
         return df
 
-    def _vse_now(self) -> dict[str, float] | None:
-        """The VSE (evade.vse.run_vse) replayed causally over everything received so far; its last
-        row is what a streaming VSE would output now (a deterministic filter on the same inputs)."""
-        import time
-        from evade.vse import run_vse
-        if not self._hist_nav or not self._hist_veh:
-            return None
+    def _vse_feed(self, nav_rows: pd.DataFrame | None, vehicle_rows: pd.DataFrame | None) -> None:
+        """Pass the new CG and CAN rows to the streaming VSE; keep its newest final active row."""
         t0 = time.perf_counter()
-        nav = pd.concat(self._hist_nav, ignore_index=True)
-        veh = pd.concat(self._hist_veh, ignore_index=True)
-        self._hist_nav, self._hist_veh = [nav], [veh]
-        out = run_vse({"vehicle": veh}, nav, self.vse_profile, RunLog())
+        out = self.vse.feed(nav_rows, vehicle_rows)
         self.vse_ms.append((time.perf_counter() - t0) * 1e3)
-        # the newest IMU rows may lie past the newest CAN row (the VSE pauses there): the newest
-        # active estimate not older than two vehicle samples
-        act = out["active"].to_numpy(bool) & np.isfinite(out["v_x"].to_numpy(float))
-        if not act.any():
-            return None
-        last = out[act].iloc[-1]
-        if float(out["t"].iloc[-1]) - float(last["t"]) > 0.025:
+        if len(out):
+            act = out["active"].to_numpy(bool) & np.isfinite(out["v_x"].to_numpy(float))
+            if act.any():
+                self._vse_active = out[act].iloc[-1]
+
+    def _vse_now(self) -> dict[str, float] | None:
+        """The VSE's estimate now: its newest active row, if not older than 25 ms (two vehicle
+        samples) behind the newest navigation row (final rows lag the newest CAN sample by up to
+        one CAN period; while the VSE pauses, the chain falls back to the navigation's outputs)."""
+        last = self._vse_active
+        if last is None or self.nav.t - float(last["t"]) > 0.025:
             return None
         return {c: float(last[c]) for c in ("v_x", "v_y", "yaw_rate", "theta_fy")}
 
@@ -262,6 +260,7 @@ class NavChainController(TruthChainController):
             from evade.sim.sensors import canonical_tables
             tabs = canonical_tables(batch, *self._lut)
         imu = tabs.get("imu")
+        cg_rows = None
         if imu is not None and len(imu):
             arr = imu[["t", "f_x", "f_y", "f_z", "w_x", "w_y", "w_z"]].to_numpy(float)
             out_x = np.full((len(arr), 16), np.nan)
@@ -270,10 +269,11 @@ class NavChainController(TruthChainController):
             self._last_u = arr[-1, 1:7]
             w_dot = self._angular_acceleration(arr, out_x)
             if self.use_vse:
-                self._hist_nav.append(self._nav_rows(arr, out_x, w_dot))
+                cg_rows = self._nav_rows(arr, out_x, w_dot)
+                self.nav_cg_rows.append(cg_rows)
         veh = tabs.get("vehicle")
-        if self.use_vse and veh is not None and len(veh):
-            self._hist_veh.append(veh)
+        if self.use_vse:
+            self._vse_feed(cg_rows, veh if veh is not None and len(veh) else None)
         gnss = tabs.get("gnss")
         if gnss is not None and len(gnss):
             self._pending.extend(gnss.sort_values("t_avail").to_dict("records"))

@@ -88,7 +88,7 @@ def test_closed_loop_navigation_filter_is_run_nav_on_its_own_streams(dlc, dlc_na
                  table["y_m"].iloc[i] - np.interp(t[i], tm["t"][okt], tm["y_m"][okt]))
     assert e < 0.3
     # the CG outputs carry the causal angular-acceleration term (docs/vse.md)
-    rows = pd.concat(ctl._hist_nav, ignore_index=True)
+    rows = pd.concat(ctl.nav_cg_rows, ignore_index=True)
     assert rows["a_cg_angular_acceleration"].all()
 
 
