@@ -90,6 +90,11 @@ class TruthChainController:
         self.theta_fy = 1.0
         self.rows: list[dict] = []
         self.out = (0.0, 0.0, False)
+        from evade.nav.maneuver import CausalAngularAcceleration
+        m = self.profile["mounting"]
+        self.r_oxts_cg = np.asarray(m["r_imu_cg_b_m"], float) - np.asarray(m["r_imu_oxts_b_m"], float)
+        self._oxts_w_dot = CausalAngularAcceleration(self.profile["vse"]["cg_angular_acceleration_cutoff_hz"])
+        self._oxts_cg: tuple[float, float, float] | None = None
 
     def _steer_angle(self, vehicle: pd.DataFrame | None) -> None:
         if vehicle is None or len(vehicle) == 0:
@@ -118,9 +123,28 @@ class TruthChainController:
             k = self.sample_time_s / (self.theta_time_constant_s + self.sample_time_s)
             self.theta_fy += k * (th - self.theta_fy)
 
+    def _oxts_at_cg(self, ref: pd.DataFrame) -> None:
+        """(psi', a_x, a_y) at CG in the heading-level frame from the RT3003's raw rates and
+        specific force at its mount (4.1)-(4.3) with the complete rigid-body transfer, as the
+        navigation chain's cg_outputs: f_CG = f + w x (w x r) + w_dot x r, r = r_OxTS,CG, w_dot causal
+        (CausalAngularAcceleration). The raw f_x at the mount reads ~0.7 m/s^2 off the CG's a_x in a
+        lane change at 0.6 rad/s (centripetal w^2 r_x, g sin(theta)), which (5.45) would take for
+        braking."""
+        from evade.nav.maneuver import cg_outputs, dcm_b_n_rows
+        f_b = ref[["f_x", "f_y", "f_z"]].to_numpy(float)
+        w_b = ref[["w_x", "w_y", "w_z"]].to_numpy(float)
+        w_dot = self._oxts_w_dot.step(ref["t"].to_numpy(float), w_b)
+        r_bn = dcm_b_n_rows(*(ref[c].to_numpy(float)[-1:] for c in ("roll", "pitch", "heading")))
+        zero = np.zeros((1, 3))
+        vel = ref[["vel_n", "vel_e", "vel_d"]].to_numpy(float)[-1:]
+        cg = cg_outputs(f_b[-1:], w_b[-1:], zero, zero, vel, r_bn, self.r_oxts_cg, w_dot[-1:])
+        self._oxts_cg = (float(cg["yaw_rate_cg"][0]), float(cg["a_x_cg"][0]), float(cg["a_y_cg"][0]))
+
     def step(self, t_log: float, batch: dict[str, pd.DataFrame]) -> tuple[float, float, bool]:
         self._steer_angle(batch.get("vehicle"))
         ref = batch.get("reference")
+        if ref is not None and len(ref):
+            self._oxts_at_cg(ref)
         if self.chain.finished:
             return 0.0, 0.0, False
         if self.t0 is None:
@@ -140,14 +164,11 @@ class TruthChainController:
             return self.out
         mf = reference_m_frame(pd.concat([self._origin, rows], ignore_index=True), self.t0, self.profile)
         last = mf.iloc[-1]
-        raw = rows.iloc[-1]
         psi = float(last["yaw"])
         vn, ve = float(last["vel_n_cg"]), float(last["vel_e_cg"])
         v_x = vn * math.cos(psi) + ve * math.sin(psi)
         v_y = vn * math.sin(psi) - ve * math.cos(psi)      # FLU: positive to the left
-        yaw_rate = -float(raw["w_z"])                      # FRD -> FLU (4.3)
-        a_x = float(raw["f_x"])
-        a_y = -float(raw["f_y"])
+        yaw_rate, a_x, a_y = self._oxts_cg                 # (4.1)-(4.3) at CG, level frame
         self._update_theta_surrogate(v_x, v_y, yaw_rate, a_y)
         est = Estimates(float(last["t"]), float(last["x_m"]), float(last["y_m"]), float(last["yaw_m"]),
                         v_x, v_y, yaw_rate, self.steer_angle, self.theta_fy, a_x, a_y)
