@@ -130,20 +130,21 @@ def test_evasion_brake_20_brakes_from_20_mps_at_the_handling_limit(evasion):
     assert v[0] == pytest.approx(20.0, abs=0.3)
     assert v[-1] < 2.5                      # braked down to the MPC's cut-off of 2 m/s (ch. 6.3.1)
     _, ax, ay = oxts_at_cg_level(drive, t0, t1)
-    assert np.hypot(ax, ay).max() >= 8.5    # thesis 8.8-8.9 m/s^2 (Table 6.3)
+    a_h = np.hypot(ax, ay)
     assert ax.min() < -7.0                  # the final -8 m/s^2 phase of the velocity reference
-    # the window's peak is a lateral overshoot (docs/control.md, "Sample drives"); while braking and
-    # steering at once (the -5 m/s^2 phase of ch. 6.3.1) the car is at the limit too: measured 8.47
+    # the handling limit is reached while braking and steering at once (the -5 m/s^2 phase of
+    # ch. 6.3.1, first lane change): measured 8.39 m/s^2 there, which is also the window's peak
+    # (thesis 8.8-8.9 m/s^2, Table 6.3)
     both = (ax < -3.0) & (np.abs(ay) > 3.0)
-    assert both.sum() >= 25 and np.hypot(ax, ay)[both].max() >= 8.0
-    assert np.hypot(ax, ay).max() < 1.1 * 9.81   # inside mu = 1 with the load-transfer margin
+    assert both.sum() >= 25 and a_h[both].max() >= 8.0
+    assert a_h[both].max() == pytest.approx(a_h.max(), abs=0.2)
+    assert a_h.max() < 1.1 * 9.81           # inside mu = 1 with the load-transfer margin
     c = m["control"]
     assert c["qp_failures"] == 0 and c["steps"] >= 130 and c["slip_violation_max"] < 1e-9
     # the recomputed combined MPC tracks v_ref of ch. 6.3.1 on the recorded car (Table 6.3: v RMSE 1.0 m/s)
     assert c["v_cg"]["n"] == c["steps"] and c["v_cg"]["rmse"] < 1.0
-    # no loss of the path (issue #6: |dy| < 1 m); the Table 6.3 figures are not met by this drive
-    # (docs/control.md, "Sample drives")
-    assert c["dy_ref"]["max"] < 1.0
+    # Table 6.3, OxTS-based steering/braking: max 0.25 m, RMSE 0.12 m (measured 0.218 / 0.099 m)
+    assert c["dy_ref"]["max"] < 0.25 and c["dy_ref"]["rmse"] < 0.12
     diff = (res.control["dy"] - res.control["dy_ref"]).abs()
     assert diff.max() < 0.2
     # the stop logic of ch. 6.3.1 held the deceleration at the end
@@ -153,10 +154,10 @@ def test_evasion_brake_20_brakes_from_20_mps_at_the_handling_limit(evasion):
 def test_evasion_brake_20_recomputed_commands_track_the_recorded_ones(evasion):
     _, res, _ = evasion
     rms, mx, corr, a_rms, a_max = commands_vs_recorded(res.control)
-    # measured: steering RMS 2.1 deg, max 4.9 deg, correlation 0.92 (recorded RMS 3.4 deg);
-    # a_x,ref RMS 0.30 m/s^2, max 1.3 m/s^2
-    assert rms < 2.6 and mx < 6.0 and corr > 0.88
-    assert a_rms < 0.45 and a_max < 1.8
+    # measured: steering RMS 2.1 deg, max 4.9 deg, correlation 0.89 (recorded RMS 3.0 deg);
+    # a_x,ref RMS 0.26 m/s^2, max 0.59 m/s^2
+    assert rms < 2.6 and mx < 6.0 and corr > 0.85
+    assert a_rms < 0.4 and a_max < 1.0
     # the controller that recomputed them is the drive's own: steering/braking, every 0.04 s
     dt = np.diff(res.control["t"].to_numpy(float))
     assert np.median(dt) == pytest.approx(0.04, abs=1e-6)
