@@ -136,6 +136,12 @@ def test_steering_braking_evasion_to_standstill(evasion):
     # ... and against truth, which adds the reference's own error: a 0.1 deg (1 sigma) correlated
     # heading error of the simulated RT3003 rotates the m-frame, ~0.2-0.4 m after 80 m
     assert m["dy_max_m"] <= 0.5 and m["dy_rmse_m"] <= 0.30
+    # (5.45) takes a_x at CG: the RT3003's specific force moved from its mount to CG, level frame
+    # (the raw f_x at the mount is 0.24 m/s^2 RMS off here, a_y 1.1 m/s^2)
+    t = ctl["t"].to_numpy(float)
+    for c, tol in (("a_x", 0.1), ("a_y", 0.4)):
+        err = ctl[c].to_numpy(float) - np.interp(t, out.truth["t"], out.truth[c])
+        assert np.sqrt(np.mean(err ** 2)) <= tol, c
     assert ctl["accel_ref"].max() <= 0.5           # only decelerations are demanded (+ 5.51 term)
     assert ctl["v_cg"].iloc[-1] < 2.5              # ends by the stop logic (v < 2 m/s)
     assert ctl["stop_logic"].any()
