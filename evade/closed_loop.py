@@ -73,7 +73,7 @@ class TruthChainController:
     backend: str | None = None
     theta_time_constant_s: float = 0.3
     log: RunLog = field(default_factory=RunLog)
-    use_vse: bool = True   # NavChainController: replay evade.vse causally (else nav velocities)
+    use_vse: bool = True   # NavChainController: v_x, v_y, psi', theta_Fy from the streaming VSE (else nav's)
 
     def __post_init__(self) -> None:
         model = lateral_model_from_profile(self.profile, self.spec.mu_factor, self.spec.stiffness_factor)
@@ -191,8 +191,8 @@ class TruthChainController:
 class NavChainController(TruthChainController):
     """The chain on simulated sensors: IMU and u-blox NAV-PVT through the streaming navigation
     filter (evade.nav.NavigationFilter, LWM mode during the manoeuvre), CG outputs (4.1)-(4.5) and
-    the m-frame (3.63)-(3.75) as in run_nav; v_x, v_y, psi_dot and theta_Fy from the VSE replayed
-    causally (``use_vse``; while the VSE is inactive: the nav's CG velocity in the vehicle frame,
+    the m-frame (3.63)-(3.75) as in run_nav; v_x, v_y, psi_dot and theta_Fy from the streaming
+    VSE (``use_vse``; while the VSE is inactive: the nav's CG velocity in the vehicle frame,
     the bias-compensated gyro (4.3) and the surrogate of :func:`theta_fy_surrogate`). GNSS rows
     carry the simulator's true t_valid (a perfect time-pulse mapping).
 
