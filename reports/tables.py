@@ -193,11 +193,20 @@ def nav_compare_table(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> Table:
     for label, m in runs:
         if _get(m, "nav", "vs_truth") is not None:
             t.rows.append(row(label, m, "vs_truth", "truth"))
+    for label, m in runs:
+        if _get(m, "nav", "causal") is not None:
+            t.rows.append(row(f"{label} causal", m, "causal", _get(m, "nav", "reference") or "no reference"))
     base = next(((label, m) for label, m in runs if _get(m, "nav", "baseline_gnss") is not None), None)
     if base is not None:
         t.rows.append(row(f"GNSS only ({base[0]})", base[1], "baseline_gnss", _get(base[1], "nav", "reference")))
+    ref = next(((label, m) for label, m in runs if _get(m, "nav", "reference_vs_truth") is not None), None)
+    if ref is not None:
+        t.rows.append(row(f"OxTS reference itself ({ref[0]})", ref[1], "reference_vs_truth", "truth"))
     t.notes.append("m-frame position at CG (origin at CG at manoeuvre start), n-frame velocity at the IMU; "
                    "GNSS only: the receiver's position moved to CG, at 5 Hz.")
+    if ref is not None:
+        t.notes.append("OxTS reference itself: the simulated RT3003 against the truth, the part of every "
+                       "figure against the OxTS that is the reference's own error.")
     return t
 
 
