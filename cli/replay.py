@@ -28,13 +28,15 @@ def replay(ctx: Ctx, drive: str, out_dir: str | None, stages: str, no_report: bo
     figure of the report, keys in docs/metrics.md), run.toml (effective profile, evade version,
     input hash, command line), run.log, and report.md / report.html with plots unless --no-report.
     The reference is the OxTS solution (and the simulator's truth on simulated drives) over the
-    manoeuvre window.
+    manoeuvre window. With --set nav.smoother=rts, nav.parquet is the offline RTS-smoothed
+    solution and nav_causal.parquet the causal one the estimator and the MPC read.
 
     \b
     Examples:
       evade replay sample_logs/dlc_manual_1g.mcap -o runs/dlc
       evade replay drive.mcap -o runs/dr --set nav.maneuver_mode=dr
       evade replay drive.mcap -o runs/na --set vse.adaptive=false --stages nav,vse
+      evade replay drive.mcap -o runs/rts --set nav.smoother=rts
     """
     stage_list = tuple(s.strip() for s in stages.split(",") if s.strip())
     out = Path(out_dir) if out_dir else Path("runs") / Path(drive).stem
