@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from evade import vse
+from evade.tyre import distorted_profile
 from evade.profile import defaults
 from evade.runlog import RunLog
 
@@ -33,13 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _drive(tile: int):
     tr, can, _ = _simulate()
     veh = can["vehicle"]
-    rng = np.random.default_rng(1)
-    n = len(tr)
-    nav = pd.DataFrame({
-        "t": tr["t"], "a_x_cg": tr["a_x"] + rng.normal(0, 0.05, n), "a_y_cg": tr["a_y"] + rng.normal(0, 0.05, n),
-        "yaw_rate_cg": tr["yaw_rate"] + rng.normal(0, 1e-3, n),
-        "v_cg": np.hypot(tr["v_x"], tr["v_y"]) + rng.normal(0, 0.01, n),
-        "vel_n_cg": tr["vel_n"], "vel_e_cg": tr["vel_e"], "yaw": tr["yaw"], "mode": "nominal"})
+    nav = vse.nav_inputs_from_truth(tr, np.random.default_rng(1))
     span = float(nav["t"].iloc[-1] - nav["t"].iloc[0]) + 0.01
     navs, vehs = [], []
     for k in range(tile):
@@ -63,17 +58,8 @@ def validate(threshold_fy: float | None = None) -> None:
     prof = scen.profile      # the sample vehicle's own profile (sim-matched nav tuning), as evade replay uses
     if threshold_fy is not None:
         prof = prof.overlay({"vse": {"cond_threshold_fy": threshold_fy}}, "--threshold-fy")
-    t = prof["tyre"]
-    dist = prof.overlay({"tyre": {"mu": 2 * t["mu"],
-                                  "cornering_stiffness_front_npr": 1.5 * t["cornering_stiffness_front_npr"],
-                                  "cornering_stiffness_rear_npr": 1.5 * t["cornering_stiffness_rear_npr"]}}, "ch. 4.7.3")
-    rng = np.random.default_rng(1)
-    n = len(tr)
-    ideal = pd.DataFrame({
-        "t": tr["t"], "a_x_cg": tr["a_x"] + rng.normal(0, 0.05, n), "a_y_cg": tr["a_y"] + rng.normal(0, 0.05, n),
-        "yaw_rate_cg": tr["yaw_rate"] + rng.normal(0, 1e-3, n),
-        "v_cg": np.hypot(tr["v_x"], tr["v_y"]) + rng.normal(0, 0.01, n),
-        "vel_n_cg": tr["vel_n"], "vel_e_cg": tr["vel_e"], "yaw": tr["yaw"], "mode": "nominal"})
+    dist = distorted_profile(prof, 2.0, 1.5, "ch. 4.7.3")
+    ideal = vse.nav_inputs_from_truth(tr, np.random.default_rng(1))
     navs = {"ideal CG inputs": ideal}      # truth at CG: includes the angular-acceleration term
     try:
         from evade.nav import run_nav

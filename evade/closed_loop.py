@@ -220,14 +220,8 @@ class NavChainController(TruthChainController):
         self.vse_ms: list[float] = []
         # ch. 6.2.2: the distorted tyre parameter set is the one of the estimator too (its theta_Fy
         # converged to 0.83 / 0.44), so the VSE runs with the same mu and c_alpha factors
-        self.vse_profile = self.profile
-        if self.spec.mu_factor != 1.0 or self.spec.stiffness_factor != 1.0:
-            t = self.profile["tyre"]
-            self.vse_profile = self.profile.overlay({"tyre": {
-                "mu": t["mu"] * self.spec.mu_factor,
-                "cornering_stiffness_front_npr": t["cornering_stiffness_front_npr"] * self.spec.stiffness_factor,
-                "cornering_stiffness_rear_npr": t["cornering_stiffness_rear_npr"] * self.spec.stiffness_factor}},
-                f"distorted tyre model (mu x{self.spec.mu_factor}, c_alpha x{self.spec.stiffness_factor})")
+        from evade.tyre import distorted_profile
+        self.vse_profile = distorted_profile(self.profile, self.spec.mu_factor, self.spec.stiffness_factor)
         from evade.vse import StreamingVSE
         self.vse = StreamingVSE(self.vse_profile, self.log)
 

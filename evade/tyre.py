@@ -239,6 +239,20 @@ def tyre_params(profile) -> TyreParams:
     return TyreParams(float(t["mu"]), c_x, c_y, b_x, e_x, b_y, e_y, float(t["ellipse_floor"]))
 
 
+def distorted_profile(profile, mu_factor: float, stiffness_factor: float, source: str | None = None):
+    """``profile`` with the friction coefficient and both cornering stiffnesses of [tyre] scaled:
+    the distorted tyre parameter sets of ch. 4.7.3 (mu x2, c_alpha x1.5) and ch. 6.2.2 (mu x2.5,
+    c_alpha x1.5). Unchanged (the same object) when both factors are 1."""
+    if mu_factor == 1.0 and stiffness_factor == 1.0:
+        return profile
+    t = profile["tyre"]
+    return profile.overlay({"tyre": {
+        "mu": t["mu"] * mu_factor,
+        "cornering_stiffness_front_npr": t["cornering_stiffness_front_npr"] * stiffness_factor,
+        "cornering_stiffness_rear_npr": t["cornering_stiffness_rear_npr"] * stiffness_factor}},
+        source or f"distorted tyre model (mu x{mu_factor:g}, c_alpha x{stiffness_factor:g})")
+
+
 def axle_tyre_params(profile) -> dict[str, float]:
     """Single-track (axle) lateral magic formula: B, C, E and nominal axle load per axle (2.28).
 

@@ -1119,6 +1119,26 @@ class StreamingVSE:
 
 
 # --------------------------------------------------------------------------------------------
+# Inputs from a simulated drive's truth (the estimator apart from the navigation filter)
+# --------------------------------------------------------------------------------------------
+
+def nav_inputs_from_truth(truth: pd.DataFrame, rng: np.random.Generator, sigma_accel_mps2: float = 0.05,
+                          sigma_yaw_rate_rad_s: float = 1e-3, sigma_speed_mps: float = 0.01) -> pd.DataFrame:
+    """The nav.parquet CG columns the estimator reads (4.1)-(4.5), made from the simulator's truth
+    at CG (columns t, a_x, a_y, yaw_rate, v_x, v_y, vel_n, vel_e, yaw) with white noise added to the
+    accelerations, the yaw rate and the speed: "ideal" navigation inputs, to validate the estimator
+    on its own. The truth's accelerations are those of the CG, so they include the w_dot x r term."""
+    n = len(truth)
+    return pd.DataFrame({
+        "t": truth["t"],
+        "a_x_cg": truth["a_x"] + rng.normal(0.0, sigma_accel_mps2, n),
+        "a_y_cg": truth["a_y"] + rng.normal(0.0, sigma_accel_mps2, n),
+        "yaw_rate_cg": truth["yaw_rate"] + rng.normal(0.0, sigma_yaw_rate_rad_s, n),
+        "v_cg": np.hypot(truth["v_x"], truth["v_y"]) + rng.normal(0.0, sigma_speed_mps, n),
+        "vel_n_cg": truth["vel_n"], "vel_e_cg": truth["vel_e"], "yaw": truth["yaw"], "mode": "nominal"})
+
+
+# --------------------------------------------------------------------------------------------
 # Correvit reference at CG
 # --------------------------------------------------------------------------------------------
 

@@ -110,13 +110,13 @@ def test_distortion_of_ch_4_7_3_scales_the_force_by_1_over_1_5_to_1_over_2():
     the adaptation needs a drive near the handling limit to settle at 0.45-0.6."""
     nominal = defaults()
     t = nominal["tyre"]
-    distorted = nominal.overlay({"tyre": {"mu": 2 * t["mu"],
-                                          "cornering_stiffness_front_npr": 1.5 * t["cornering_stiffness_front_npr"],
-                                          "cornering_stiffness_rear_npr": 1.5 * t["cornering_stiffness_rear_npr"]}}, "t")
+    distorted = tyre.distorted_profile(nominal, 2.0, 1.5)
+    assert tyre.distorted_profile(nominal, 1.0, 1.0) is nominal
+    assert distorted["tyre"]["cornering_stiffness_rear_npr"] == 1.5 * t["cornering_stiffness_rear_npr"]
     p, q = tyre.tyre_params(nominal), tyre.tyre_params(distorted)
     alpha = np.linspace(1e-5, 1.0, 201) * t["alpha_max_rad"]
     true = t["mu"] * tyre.pacejka_normalized(alpha, p.b_y[0], p.c_y, p.e_y[0])
-    model = 2 * t["mu"] * tyre.pacejka_normalized(alpha, q.b_y[0], q.c_y, q.e_y[0])
+    model = distorted["tyre"]["mu"] * tyre.pacejka_normalized(alpha, q.b_y[0], q.c_y, q.e_y[0])
     ratio = true / model
     assert ratio[0] == pytest.approx(1 / 1.5, rel=1e-6)
     assert ratio[-1] == pytest.approx(0.5, rel=1e-9)

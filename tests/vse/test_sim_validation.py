@@ -14,6 +14,7 @@ import pandas as pd
 import pytest
 
 from evade import vse
+from evade.tyre import distorted_profile
 from evade.profile import defaults
 from evade.runlog import RunLog
 
@@ -31,13 +32,7 @@ def drive(repo_root):
     out = sim.simulate(scen, seed=6)
     tr = out.truth
     can = SensorSuite(scen.sensors, scen, np.random.default_rng(0)).canonical(out.streams)
-    rng = np.random.default_rng(1)
-    n = len(tr)
-    nav = pd.DataFrame({
-        "t": tr["t"], "a_x_cg": tr["a_x"] + rng.normal(0, 0.05, n), "a_y_cg": tr["a_y"] + rng.normal(0, 0.05, n),
-        "yaw_rate_cg": tr["yaw_rate"] + rng.normal(0, 1e-3, n),
-        "v_cg": np.hypot(tr["v_x"], tr["v_y"]) + rng.normal(0, 0.01, n),
-        "vel_n_cg": tr["vel_n"], "vel_e_cg": tr["vel_e"], "yaw": tr["yaw"], "mode": "nominal"})
+    nav = vse.nav_inputs_from_truth(tr, np.random.default_rng(1))
     window = (nav["t"] >= tr["t"][tr["maneuver_active"]].min()) & (nav["t"] <= tr["t"][tr["maneuver_active"]].max())
     corr = vse.correvit_at_cg(can["correvit"], nav, defaults())
     return {"vehicle": can["vehicle"]}, nav, corr, tr, window
@@ -50,11 +45,7 @@ def _prof(**vse_keys):
 
 
 def _distorted(profile):
-    t = profile["tyre"]
-    return profile.overlay({"tyre": {"mu": 2 * t["mu"],
-                                     "cornering_stiffness_front_npr": 1.5 * t["cornering_stiffness_front_npr"],
-                                     "cornering_stiffness_rear_npr": 1.5 * t["cornering_stiffness_rear_npr"]}},
-                           "ch. 4.7.3 distortion")
+    return distorted_profile(profile, 2.0, 1.5, "ch. 4.7.3 distortion")
 
 
 def _rmse(a, b, sel):

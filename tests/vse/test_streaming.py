@@ -7,6 +7,7 @@ import pandas as pd
 import pytest
 
 from evade import vse
+from evade.tyre import distorted_profile
 from evade.errors import DataError
 from evade.profile import defaults
 from evade.runlog import RunLog
@@ -16,12 +17,8 @@ WHEELS = ("fl", "fr", "rl", "rr")
 
 def _profile():
     """Distorted tyres (ch. 4.7.3) with adaptation, so theta_Fy moves and its hold matters."""
-    t = defaults()["tyre"]
-    return defaults().overlay({"vse": {"accel_without_angular_acceleration": False},
-                               "tyre": {"mu": 2 * t["mu"],
-                                        "cornering_stiffness_front_npr": 1.5 * t["cornering_stiffness_front_npr"],
-                                        "cornering_stiffness_rear_npr": 1.5 * t["cornering_stiffness_rear_npr"]}},
-                              "test")
+    prof = defaults().overlay({"vse": {"accel_without_angular_acceleration": False}}, "test")
+    return distorted_profile(prof, 2.0, 1.5, "ch. 4.7.3")
 
 
 @pytest.fixture(scope="module")
