@@ -10,7 +10,6 @@ simulated Correvit, moved to CG by correvit_at_cg.
 from __future__ import annotations
 
 import numpy as np
-import pandas as pd
 import pytest
 
 from evade import vse
