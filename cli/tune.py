@@ -100,7 +100,8 @@ def evaluate_drive(drive: str, profiles: Sequence[str], sets: Sequence[str], ove
     stages = STAGE_OF[stage]
     if key not in _CACHED and stage != "nav":
         base = pipeline.replay(d.tables, d.truth, d.profile, RunLog(), stages=stages[:-1] if stage == "vse" else ("nav", "vse"))
-        _CACHED[key] = {k: v for k, v in (("nav", base.nav), ("vse", base.vse if stage == "disturbance" else None)) if v is not None}
+        _CACHED[key] = {k: v for k, v in (("nav", base.nav), ("nav_causal", base.nav_causal),
+                                          ("vse", base.vse if stage == "disturbance" else None)) if v is not None}
     doc: dict[str, dict[str, Any]] = {}
     for k, v in overlay.items():
         section, _, name = k.rpartition(".")

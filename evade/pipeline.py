@@ -105,7 +105,8 @@ def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profi
            stages: tuple[str, ...] = STAGES, progress: Callable[..., None] | None = None,
            cached: Mapping[str, pd.DataFrame] | None = None) -> ReplayResult:
     """Run the requested stages in order. ``cached`` may hold results of earlier stages (e.g. the
-    navigation table when only the estimator is being tuned) which are then used as they are."""
+    navigation table when only the estimator is being tuned, with ``nav_causal`` beside it when it
+    was smoothed) which are then used as they are."""
     unknown = [s for s in stages if s not in STAGES]
     if unknown:
         raise DataError(f"unknown stage(s) {', '.join(unknown)}; expected some of {', '.join(STAGES)}")
@@ -119,6 +120,7 @@ def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profi
     need_nav = any(s in stages for s in STAGES)
     if "nav" in cached:
         result.nav = cached["nav"]
+        result.nav_causal = cached.get("nav_causal")  # with a smoother: what the chain reads
     elif need_nav:
         if imu is None or "gnss" not in tables:
             why = "the drive has no " + " and no ".join(x for x, ok in (("imu", imu is not None), ("gnss", "gnss" in tables)) if not ok) + " table"

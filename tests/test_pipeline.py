@@ -100,3 +100,13 @@ def test_run_directory_holds_the_causal_table_when_smoothed(sample, tmp_path):
     run = read_run(tmp_path / "run")
     assert set(run.tables) == {"nav", "nav_causal"}
     np.testing.assert_array_equal(run.tables["nav_causal"]["x_m"].to_numpy(), res.nav_causal["x_m"].to_numpy())
+
+
+def test_a_cached_smoothed_navigation_keeps_the_chain_on_the_causal_one(sample):
+    """Stage tuning replays the estimator on a cached navigation table: with a smoother, the cached
+    causal table (not the smoothed one) is what the estimator reads, as in a full replay."""
+    prof = sample.profile.with_set(["nav.smoother=rts"])
+    full = pipeline.replay(sample.tables, sample.truth, prof, sample.log, stages=("nav", "vse"))
+    again = pipeline.replay(sample.tables, sample.truth, prof, sample.log, stages=("vse",),
+                            cached={"nav": full.nav, "nav_causal": full.nav_causal})
+    np.testing.assert_array_equal(again.vse["v_y"].to_numpy(), full.vse["v_y"].to_numpy())
