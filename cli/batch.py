@@ -2,17 +2,14 @@
 
 from __future__ import annotations
 
-import json
 import os
 import sys
-import time
-from pathlib import Path
 
 import click
 
-from evade import __version__
+from evade import stages as stage_table
 from evade.cli.common import Ctx, emit, pass_ctx
-from evade.errors import BatchPartialFailure, ConfigError, GateFailure
+from evade.errors import BatchPartialFailure, GateFailure
 
 
 @click.command("batch")
@@ -28,8 +25,8 @@ from evade.errors import BatchPartialFailure, ConfigError, GateFailure
 @click.option("--local-cluster", type=int, default=None, help="Start a Dask LocalCluster with N worker processes.")
 @click.option("--profile", "profiles", multiple=True, type=click.Path(dir_okay=False), help="Profile/overlay for every drive.")
 @click.option("--set", "sets", multiple=True, metavar="SECTION.KEY=VALUE", help="Override one profile key.")
-@click.option("--stages", default="nav,vse,control", show_default=True,
-              help="Stages to replay, some of nav, vse, control.")
+@click.option("--stages", default=",".join(stage_table.names()), show_default=True,
+              help=f"Stages to replay, some of {', '.join(stage_table.names())}.")
 @click.option("--force", is_flag=True, help="Ignore the cache and replay every drive.")
 @click.option("--report/--no-report", default=False, show_default=True, help="Write each run's report too.")
 @pass_ctx
@@ -60,88 +57,63 @@ def batch(ctx: Ctx, inputs: tuple[str, ...], out_dir: str, gates_file: str | Non
       evade batch archive/ -o out --gates gates.toml --junit junit.xml -j 2
       evade batch 'archive/**/*.mcap' -o out --scheduler tcp://dask:8786
     """
-    from evade.cli import jobs as J
-    from evade.profile import load_profile
+    from evade.cli.jobs import parse_stages
+    from evade.runner import batch as run_batch
 
-    started = time.time()
-    stage_list = J.parse_stages(stages)
-    drives = J.expand_inputs(inputs)
-    spec = J.load_gates(gates_file) if gates_file else None
-    load_profile(profiles, sets=sets)  # validate overlays before any work
-    base_values = None
-    if baseline and not update_baseline:
-        try:
-            base_doc = json.loads(Path(baseline).read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise ConfigError(f"--baseline {baseline}: cannot read ({exc.strerror})") from None
-        except json.JSONDecodeError as exc:
-            raise ConfigError(f"--baseline {baseline}: not a summary.json ({exc})") from None
-        base_values = {r["name"]: r.get("metrics", {}) for r in base_doc.get("drives", [])}
-    out = Path(out_dir)
-    (out / "runs").mkdir(parents=True, exist_ok=True)
-    names = J.run_names(drives)
-    argsets = [(str(d), str(out / "runs" / n), list(profiles), list(sets), list(stage_list), report, force)
-               for d, n in zip(drives, names)]
-    executor = J.Executor(jobs=jobs, scheduler=scheduler, local_cluster=local_cluster)
+    stage_list = parse_stages(stages)
     live = ctx.show_progress and not os.environ.get("CI")
-    rows: list[dict] = []
-    gate_results: dict[str, list] = {}
+    display = _Display(ctx, live)
     try:
-        display = _LiveTable(len(drives)) if live else None
-        for row in executor.map_unordered(J.replay_task, argsets):
-            row["name"] = Path(row["run"]).name
-            results = J.evaluate_gates(row.get("metrics") or {}, spec,
-                                       (base_values or {}).get(row["name"]) if base_values else None,
-                                       row.get("missing"), stage_list)
-            failures = [g.message for g in results if not g.passed]
-            if row["status"] == "ok":
-                gate_results[row["run"]] = results
-                if failures:
-                    row["status"] = "gate_failed"
-                    row["error"] = "; ".join(failures)
-                    row["gate_failures"] = failures
-            rows.append(row)
-            if display:
-                display.add(row)
-            elif ctx.verbosity >= 0:
-                head = (f"[{len(rows)}/{len(drives)}] {row['name']}: {row['status']}"
-                        f"{' (cached)' if row.get('cached') else ''} {row['seconds']:.1f} s")
-                if row.get("gate_failures"):
-                    n = len(row["gate_failures"])
-                    click.echo(f"{head} - {n} check{'s' if n != 1 else ''} failed:", err=True)
-                    for msg in row["gate_failures"]:
-                        click.echo(f"  {msg}", err=True)
-                else:
-                    click.echo(f"{head}{' - ' + row['error'] if row['error'] else ''}", err=True)
-        if display:
-            display.close()
-            for row in rows:   # the live table shows no messages: the failed checks once, one per line
+        res = run_batch(inputs, out_dir, profile=profiles, sets=sets, stages=stage_list, gates=gates_file,
+                        baseline=baseline, update_baseline=update_baseline, junit=junit, jobs=jobs,
+                        scheduler=scheduler, local_cluster=local_cluster, force=force, report=report,
+                        on_row=display.add, command_line=" ".join(["evade"] + sys.argv[1:]))
+    finally:
+        display.close()
+    _finish(ctx, res)
+
+
+class _Display:
+    """Each finished drive on stderr: a live table on an interactive terminal (outside CI), else
+    one line per drive with its failed checks."""
+
+    def __init__(self, ctx: Ctx, live: bool) -> None:
+        self.ctx, self.live = ctx, live
+        self.table: _LiveTable | None = None
+        self.rows: list[dict] = []
+
+    def add(self, row: dict, total: int) -> None:
+        self.rows.append(row)
+        if self.live:
+            if self.table is None:
+                self.table = _LiveTable(total)
+            self.table.add(row)
+        elif self.ctx.verbosity >= 0:
+            head = (f"[{len(self.rows)}/{total}] {row['name']}: {row['status']}"
+                    f"{' (cached)' if row.get('cached') else ''} {row['seconds']:.1f} s")
+            if row.get("gate_failures"):
+                n = len(row["gate_failures"])
+                click.echo(f"{head} - {n} check{'s' if n != 1 else ''} failed:", err=True)
+                for msg in row["gate_failures"]:
+                    click.echo(f"  {msg}", err=True)
+            else:
+                click.echo(f"{head}{' - ' + row['error'] if row['error'] else ''}", err=True)
+
+    def close(self) -> None:
+        if self.table is not None:
+            self.table.close()
+            for row in self.rows:   # the live table shows no messages: the failed checks once, one per line
                 for msg in row.get("gate_failures") or []:
                     click.echo(f"{row['name']}: {msg}", err=True)
-    finally:
-        executor.close()
-    rows.sort(key=lambda r: r["name"])
-    failed = [r for r in rows if r["status"] == "failed"]
-    gated = [r for r in rows if r["status"] == "gate_failed"]
-    exit_status = 4 if failed else (3 if gated else 0)
-    summary = {"evade_version": __version__, "drives": [
-        {k: r.get(k) for k in ("name", "drive", "run", "status", "error", "cached", "seconds", "drive_sha256", "profile_hash")}
-        | {"metrics": r.get("metrics") or {}} for r in rows]}
-    _write_summary(out, rows, summary)
-    from evade.formats.rundir import write_json
 
-    write_json(out / "run.json", {"evade_version": __version__, "inputs": {r["drive"]: r.get("drive_sha256") for r in rows},
-                                  "profile_hashes": sorted({r.get("profile_hash") for r in rows if r.get("profile_hash")}),
-                                  "executor": executor.kind, "started_unix": started, "finished_unix": time.time(),
-                                  "exit_status": exit_status, "command": " ".join(["evade"] + sys.argv[1:])})
-    if junit:
-        Path(junit).write_text(J.junit_xml(rows, gate_results), encoding="utf-8")
-    if update_baseline and baseline:
-        write_json(Path(baseline), summary)
+
+def _finish(ctx: Ctx, res) -> None:  # noqa: ANN001 - evade.runner.BatchResult
+    """The batch's line on stdout, and its exit status as the error the CLI maps to 3 or 4."""
+    rows, failed, gated, out = res.rows, res.failed, res.gate_failed, res.out_dir
     emit(ctx, {"output": str(out), "drives": len(rows), "failed": len(failed), "gate_failed": len(gated),
-               "cached": sum(bool(r.get("cached")) for r in rows), "exit_status": exit_status},
+               "cached": res.cached, "exit_status": res.exit_status},
          f"{len(rows)} drives: {len(rows) - len(failed) - len(gated)} passed, {len(gated)} failed gates, "
-         f"{len(failed)} could not be replayed ({sum(bool(r.get('cached')) for r in rows)} from cache); see {out / 'summary.md'}")
+         f"{len(failed)} could not be replayed ({res.cached} from cache); see {out / 'summary.md'}")
     if failed:
         raise BatchPartialFailure(f"{len(failed)} of {len(rows)} drives could not be replayed: "
                                   + ", ".join(r["name"] for r in failed))
@@ -150,32 +122,6 @@ def batch(ctx: Ctx, inputs: tuple[str, ...], out_dir: str, gates_file: str | Non
         names = ", ".join(r["name"] for r in gated[:5]) + (f" and {len(gated) - 5} more" if len(gated) > 5 else "")
         raise GateFailure(f"{n_checks} gate check(s) failed on {len(gated)} of {len(rows)} drive(s) ({names}); "
                           f"see {out / 'summary.md'}")
-
-
-def _write_summary(out: Path, rows: list[dict], summary: dict) -> None:
-    import pandas as pd
-
-    from evade.formats.rundir import write_json
-    from evade.formats.parquet import write_table
-
-    flat = [{"name": r["name"], "drive": r["drive"], "status": r["status"], "error": r["error"] or "",
-             "cached": bool(r.get("cached")), "seconds": r.get("seconds"), **(r.get("metrics") or {})} for r in rows]
-    df = pd.DataFrame(flat)
-    write_table(df, out / "summary.parquet", table="summary")
-    write_json(out / "summary.json", summary)
-    keys = ["nav.pos_hor.max", "nav.pos_hor.rmse", "nav.pos_step_max", "vse.vy.rmse", "control.dy.max", "control.dy.rmse"]
-    lines = ["| drive | status | " + " | ".join(keys) + " |", "|---|---|" + "---:|" * len(keys)]
-    for r in flat:
-        vals = [r.get(k) for k in keys]
-        lines.append(f"| {r['name']} | {r['status']} | " + " | ".join("–" if v is None else f"{v:.3f}" for v in vals) + " |")
-    errs = []
-    for r in rows:
-        if r.get("gate_failures"):
-            errs += [f"- {r['name']}: {len(r['gate_failures'])} check(s) failed:"] + [f"  - {m}" for m in r["gate_failures"]]
-        elif r.get("error"):
-            errs.append(f"- {r['name']}: {r['error']}")
-    (out / "summary.md").write_text("# evade batch summary\n\n" + "\n".join(lines) + "\n\n" + "\n".join(errs) + "\n",
-                                    encoding="utf-8")
 
 
 class _LiveTable:

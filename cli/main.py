@@ -92,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         click.echo("evade: interrupted", err=True)
         return 130
-    except Exception as exc:  # a bug: one line unless --debug
+    except Exception as exc:  # noqa: BLE001 - the one top-level handler: anything not an EvadeError is a bug
+        # in evade; the user gets one line and exit 1 (docs/cli.md) instead of a traceback, --debug shows it
         if debug:
             raise
         click.echo(f"evade: internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)", err=True)

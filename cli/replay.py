@@ -7,6 +7,7 @@ from pathlib import Path
 
 import click
 
+from evade import stages as stage_table
 from evade.cli.common import Ctx, drive_options, emit, parse_dbc_overrides, pass_ctx, progress, show_runlog
 
 
@@ -14,8 +15,9 @@ from evade.cli.common import Ctx, drive_options, emit, parse_dbc_overrides, pass
 @click.argument("drive", type=click.Path(exists=True, dir_okay=False))
 @click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False), default=None,
               help="Run directory to write (default: runs/<drive name>).")
-@click.option("--stages", default="nav,vse,control", show_default=True,
-              help="Comma-separated stages to run, some of nav, vse, control; later stages need the earlier ones.")
+@click.option("--stages", default=",".join(stage_table.names()), show_default=True,
+              help=f"Comma-separated stages to run, some of {', '.join(stage_table.names())}; later stages need the "
+                   "earlier ones.")
 @click.option("--no-report", is_flag=True, help="Do not write report.md/report.html and plots.")
 @drive_options
 @pass_ctx
@@ -45,15 +47,16 @@ def replay(ctx: Ctx, drive: str, out_dir: str | None, stages: str, no_report: bo
       evade replay drive.mcap -o runs/na --set vse.adaptive=false --stages nav,vse
       evade replay drive.mcap -o runs/rts --set nav.smoother=rts
     """
-    from evade.cli.jobs import parse_stages, replay_drive
+    from evade.cli.jobs import parse_stages
+    from evade.runner import replay as replay_run
 
     stage_list = parse_stages(stages)
     out = Path(out_dir) if out_dir else Path("runs") / Path(drive).stem
 
     with progress(ctx, "replaying") as bar:
-        metrics, log = replay_drive(drive, out, profiles=profiles, sets=sets, dbc_overrides=parse_dbc_overrides(dbcs),
-                               stages=stage_list, report=not no_report, command_line=" ".join(["evade"] + sys.argv[1:]),
-                               progress_cb=bar)
+        run = replay_run(drive, profiles, stage_list, out, sets=sets, dbc=parse_dbc_overrides(dbcs),
+                         report=not no_report, command_line=" ".join(["evade"] + sys.argv[1:]), progress=bar)
+    metrics, log = run.metrics, run.log
     from evade.reports.tables import summary_lines
 
     emit(ctx, {"run": str(out), "metrics": {k: metrics.get(k) for k in ("window", "nav", "vse", "control")}},

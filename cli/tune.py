@@ -3,30 +3,27 @@
 from __future__ import annotations
 
 import ast
-import concurrent.futures as cf
 import json
 import math
 import re
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import click
 
+from evade import stages as stage_table
 from evade.cli.common import Ctx, diag, emit, pass_ctx
 from evade.errors import ConfigError, EvadeError
 
-STAGE_OF = {"nav": ("nav",), "vse": ("nav", "vse"), "disturbance": ("nav", "vse", "control")}
-DEFAULT_OBJECTIVE = {
-    "nav": "nav.pos_hor.rmse + nav.pos_hor.max",  # Table 3.1 criteria
-    "vse": "vse.vy.rmse",                         # ch. 4.7: the quantity no series sensor measures
-    "disturbance": "control.dy.rmse",
-}
+# what --stage accepts, its objectives and the stages it replays: the tuning entries of
+# evade.stages.TABLE (as the table was when this module was imported; click needs the choices then)
+STAGE_OF = stage_table.tuning_stages()
+DEFAULT_OBJECTIVE = {t.name: t.objective for t in (s.tuning for s in stage_table.all_stages()) if t is not None}
 # --objective consistency: every normalised error squared per dimension pulled towards 1
-CONSISTENCY_OBJECTIVE = {
-    "nav": "abs(log(consistency.nav.nees_pos)) + abs(log(consistency.nav.nis))",
-    "vse": "abs(log(consistency.vse.nees_vy))",
-}
+CONSISTENCY_OBJECTIVE = {t.name: t.consistency for t in (s.tuning for s in stage_table.all_stages())
+                         if t is not None and t.consistency}
 _KEY_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)+")
 
 
@@ -37,13 +34,13 @@ class Objective:
     FUNCS = {"min": min, "max": max, "abs": abs, "sqrt": math.sqrt, "log": math.log}
 
     def __init__(self, expr: str) -> None:
-        from evade.cli.jobs import METRIC_KEY
         from evade.tuning import CONSISTENCY_KEYS
 
         self.expr = expr
         self.keys = sorted(set(_KEY_RE.findall(expr)))
+        metric_key = stage_table.metric_key_re()
         for k in self.keys:
-            if not METRIC_KEY.match(k) and k not in CONSISTENCY_KEYS:
+            if not metric_key.match(k) and k not in CONSISTENCY_KEYS:
                 raise ConfigError(f"--objective {expr!r}: unknown metric key '{k}' (metric keys: docs/metrics.md; "
                                   f"consistency keys: {', '.join(CONSISTENCY_KEYS)})")
         if not self.keys:
@@ -76,41 +73,8 @@ class Objective:
             return float("nan")
 
 
-# -------------------------------------------------------------- per-worker evaluation of one drive
-_DRIVES: dict[tuple, Any] = {}
-_CACHED: dict[tuple, dict] = {}
-
-
-def evaluate_drive(drive: str, profiles: Sequence[str], sets: Sequence[str], overlay: Mapping[str, Any],
-                   stage: str) -> dict[str, Any]:
-    """Metric values (and consistency keys) of one drive replayed with ``overlay`` ({dotted profile
-    key: value}); the stages before ``stage`` are computed once per worker with the base profile
-    and reused."""
-    from evade import pipeline
-    from evade.cli.jobs import metric_values
-    from evade.formats.drive import open_drive
-    from evade.reports import metrics as metrics_mod
-    from evade.runlog import RunLog
-    from evade.tuning import consistency_metrics
-
-    key = (drive, tuple(profiles), tuple(sets))
-    if key not in _DRIVES:
-        _DRIVES[key] = open_drive(drive, profiles=profiles, sets=sets)
-    d = _DRIVES[key]
-    stages = STAGE_OF[stage]
-    if key not in _CACHED and stage != "nav":
-        base = pipeline.replay(d.tables, d.truth, d.profile, RunLog(), stages=stages[:-1] if stage == "vse" else ("nav", "vse"))
-        _CACHED[key] = {k: v for k, v in (("nav", base.nav), ("nav_causal", base.nav_causal),
-                                          ("vse", base.vse if stage == "disturbance" else None)) if v is not None}
-    doc: dict[str, dict[str, Any]] = {}
-    for k, v in overlay.items():
-        section, _, name = k.rpartition(".")
-        doc.setdefault(section, {})[name] = v
-    prof = d.profile.overlay(doc, "tuning").check()   # ranges and cross-key constraints, as replay's
-    res = pipeline.replay(d.tables, d.truth, prof, RunLog(), stages=stages, cached=_CACHED.get(key))
-    values = metric_values(metrics_mod.compute(res))
-    values.update(consistency_metrics(res, prof))
-    return values
+# the per-drive evaluation lives in the library, beside the batch executor it runs on
+from evade.runner import evaluate_drive  # noqa: E402,F401 - its old import path
 
 
 @click.command("tune-covariances")
@@ -173,10 +137,48 @@ def tune_covariances(ctx: Ctx, drives: tuple[str, ...], stage: str, params: tupl
       evade tune-covariances d1.mcap d2.mcap d3.mcap --stage nav \\
           --param nav.sigma_pos_lw_m --param nav.sigma_pos_nom_m=0.1:10 --validate d4.mcap -o nav_tuned.toml
     """
+    setup = _setup(ctx, drives, stage, params, objective, validation, out_path, profiles, sets)
+    search = _search(ctx, setup, method, max_evals, jobs, seed)
+    _write_outputs(ctx, setup, search, seed)
+
+
+@dataclass(frozen=True)
+class _Setup:
+    """Everything checked before the first replay: the drives and each one's base profile, the
+    searched parameters, the objective and where the outputs go."""
+
+    stage: str
+    drives: tuple[str, ...]
+    validation: tuple[str, ...]
+    all_drives: tuple[str, ...]
+    profiles: tuple[str, ...]
+    sets: tuple[str, ...]
+    plist: tuple[Any, ...]
+    obj: Objective
+    out: Path
+    trace_path: Path
+    memo: Mapping[tuple, float]
+    base_errors: Mapping[str, str]
+    starts: Mapping[str, Any]
+    fingerprints: Mapping[str, str]
+
+
+@dataclass(frozen=True)
+class _Search:
+    result: Any
+    start_objective: float
+    good: tuple[str, ...]
+    bad: Mapping[str, str]
+    before: Mapping[str, dict]
+    after: Mapping[str, dict]
+
+
+def _setup(ctx: Ctx, drives: Sequence[str], stage: str, params: Sequence[str], objective: str | None,
+           validation: Sequence[str], out_path: str, profiles: Sequence[str], sets: Sequence[str]) -> _Setup:
+    """Usage errors first (--profile/--set, --param, --objective, -o), then each drive's base."""
     from evade.formats.drive import read_profile_attachment
     from evade.profile import load_profile
-    from evade.tuning import (BASE_TAG, base_differences, base_fingerprint, check_params, optimise, overlay_toml,
-                              parse_param, profile_values, start_values)
+    from evade.tuning import base_fingerprint, check_params, parse_param, start_values
 
     fallback = load_profile(profiles, sets=sets)   # --profile/--set are usage errors before anything else
     all_drives = list(drives) + list(validation)
@@ -210,48 +212,60 @@ def tune_covariances(ctx: Ctx, drives: tuple[str, ...], stage: str, params: tupl
     memo = _read_trace(trace_path, obj, plist, list(drives))
     if memo:
         diag(ctx, f"resuming: {len(memo)} evaluations read from {trace_path}")
-    start_vals = {p.key: p.start for p in plist}
     starts = {d: start_values(bases[d], tuned_keys) for d in all_drives if d in bases}
     fingerprints = {d: base_fingerprint(bases[d], tuned_keys) for d in all_drives if d in bases}
     if ref_drive is not None:
-        ref_start = starts[ref_drive]
-        differ = [d for d in drives if d in starts and starts[d] != ref_start]
-        if differ:
-            diag(ctx, "warning: the drives' own profiles give different start values for the tuned keys: "
-                      + "; ".join(f"{Path(d).name}: {_fmt_vals(starts[d])}" for d in [ref_drive] + differ)
-                      + f"; the search starts from {Path(ref_drive).name}'s and the overlay sets one value for all"
-                        " of them (each drive's 'before' is its own replay)")
-        other = [d for d in all_drives if d in fingerprints and fingerprints[d] != fingerprints[ref_drive]]
-        for d in other:
-            keys = base_differences(bases[ref_drive], bases[d], tuned_keys)
-            diag(ctx, f"warning: {Path(d).name} is replayed on a different base profile than {Path(ref_drive).name} "
-                      f"(its attached profile differs in {', '.join(keys[:6])}{' ...' if len(keys) > 6 else ''}); "
-                      "each drive keeps its own base, as evade replay does")
-    pool = cf.ProcessPoolExecutor(max_workers=jobs)
+        _warn_bases(ctx, drives, all_drives, ref_drive, bases, starts, fingerprints, tuned_keys)
+    return _Setup(stage, tuple(drives), tuple(validation), tuple(all_drives), tuple(profiles), tuple(sets),
+                  tuple(plist), obj, out, trace_path, memo, base_errors, starts, fingerprints)
+
+
+def _warn_bases(ctx: Ctx, drives: Sequence[str], all_drives: Sequence[str], ref_drive: str, bases: Mapping[str, Any],
+                starts: Mapping[str, Any], fingerprints: Mapping[str, str], tuned_keys: Sequence[str]) -> None:
+    """Warnings when the drives' own profiles give other start values or another base."""
+    from evade.tuning import base_differences
+
+    ref_start = starts[ref_drive]
+    differ = [d for d in drives if d in starts and starts[d] != ref_start]
+    if differ:
+        diag(ctx, "warning: the drives' own profiles give different start values for the tuned keys: "
+                  + "; ".join(f"{Path(d).name}: {_fmt_vals(starts[d])}" for d in [ref_drive] + differ)
+                  + f"; the search starts from {Path(ref_drive).name}'s and the overlay sets one value for all"
+                    " of them (each drive's 'before' is its own replay)")
+    other = [d for d in all_drives if d in fingerprints and fingerprints[d] != fingerprints[ref_drive]]
+    for d in other:
+        keys = base_differences(bases[ref_drive], bases[d], tuned_keys)
+        diag(ctx, f"warning: {Path(d).name} is replayed on a different base profile than {Path(ref_drive).name} "
+                  f"(its attached profile differs in {', '.join(keys[:6])}{' ...' if len(keys) > 6 else ''}); "
+                  "each drive keeps its own base, as evade replay does")
+
+
+def _search(ctx: Ctx, su: _Setup, method: str, max_evals: int, jobs: int, seed: int) -> _Search:
+    """Replay every drive on its own profile, then search; the replays run on evade.runner's
+    executor (a process pool with --jobs > 1), as evade batch's do."""
+    from evade import runner
+    from evade.tuning import optimise, profile_values
+
+    executor = runner.Executor(jobs=jobs)
+    obj = su.obj
     try:
         def per_drive(values: Mapping[str, float] | None, which: Sequence[str]) -> dict[str, dict]:
-            """Replay ``which`` with the searched ``values`` (None: each drive's own profile unchanged)."""
-            prof_vals = profile_values(plist, values) if values is not None else {}
-            futs = {d: pool.submit(evaluate_drive, d, list(profiles), list(sets), prof_vals, stage) for d in which}
-            res = {}
-            for d, fut in futs.items():
-                try:
-                    res[d] = fut.result()
-                except EvadeError as exc:  # reported, drive excluded
-                    res[d] = {"error": str(exc).splitlines()[0]}
-                except Exception as exc:  # noqa: BLE001 - a bug in a stage: reported, drive excluded
-                    res[d] = {"error": f"{type(exc).__name__}: {exc}".splitlines()[0]}
-            return res
+            """Replay ``which`` with the searched ``values`` (None: each drive's own profile unchanged);
+            a drive that fails gives {"error": why} (runner.evaluate_drive_task)."""
+            prof_vals = profile_values(su.plist, values) if values is not None else {}
+            futs = {d: executor.submit(runner.evaluate_drive_task, d, list(su.profiles), list(su.sets), prof_vals,
+                                       su.stage) for d in which}
+            return {d: fut.result() for d, fut in futs.items()}
 
-        diag(ctx, f"replaying {len(all_drives)} drive(s) with their own profiles ...")
-        before = per_drive(None, [d for d in all_drives if d not in base_errors])
-        before.update({d: {"error": why} for d, why in base_errors.items()})
+        diag(ctx, f"replaying {len(su.all_drives)} drive(s) with their own profiles ...")
+        before = per_drive(None, [d for d in su.all_drives if d not in su.base_errors])
+        before.update({d: {"error": why} for d, why in su.base_errors.items()})
         bad = {d: r["error"] for d, r in before.items() if "error" in r}
         for d, r in before.items():
             if d not in bad and not math.isfinite(obj(r)):
                 missing = [k for k in obj.keys if r.get(k) is None]
                 bad[d] = f"objective undefined (no value for {', '.join(missing) or 'the expression'})"
-        good = [d for d in drives if d not in bad]
+        good = [d for d in su.drives if d not in bad]
         for d, why in bad.items():
             diag(ctx, f"excluded {d}: {why}")
         if not good:
@@ -262,58 +276,69 @@ def tune_covariances(ctx: Ctx, drives: tuple[str, ...], stage: str, params: tupl
             res = per_drive(values, good)
             scores = [obj(r) if "error" not in r else float("nan") for r in res.values()]
             val = _mean(scores) if all(math.isfinite(x) for x in scores) else float("inf")
-            with trace_path.open("a", encoding="utf-8") as fh:
-                fh.write(json.dumps({"values": dict(values), "profile_values": profile_values(plist, values),
-                                     "objective": val, "objective_expr": obj.expr, "drives": list(drives), "used": good,
-                                     "per_drive": {d: obj(r) if "error" not in r else None for d, r in res.items()},
+            with su.trace_path.open("a", encoding="utf-8") as fh:
+                fh.write(json.dumps({"values": dict(values), "profile_values": profile_values(su.plist, values),
+                                     "objective": val, "objective_expr": obj.expr, "drives": list(su.drives),
+                                     "used": good, "per_drive": {d: obj(r) if "error" not in r else None
+                                                                 for d, r in res.items()},
                                      "time": time.time()}) + "\n")
             return val
 
-        with _TuneProgress(ctx, max_evals, start_objective, plist) as show:
-            result = optimise(f, plist, method=method, max_evals=max_evals, seed=seed, callback=show, memo=memo)
-        after = per_drive(result.best.values, [d for d in all_drives if d not in bad])
+        with _TuneProgress(ctx, max_evals, start_objective, su.plist) as show:
+            result = optimise(f, su.plist, method=method, max_evals=max_evals, seed=seed, callback=show, memo=su.memo)
+        after = per_drive(result.best.values, [d for d in su.all_drives if d not in bad])
     finally:
-        pool.shutdown()
+        executor.close()
+        runner.forget_drives()
+    return _Search(result, start_objective, tuple(good), bad, before, after)
+
+
+def _write_outputs(ctx: Ctx, su: _Setup, se: _Search, seed: int) -> None:
+    """The overlay, its report and trace plot, and the command's result on stdout."""
+    from evade.tuning import BASE_TAG, overlay_toml, profile_values
+
+    result, plist, obj, out = se.result, su.plist, su.obj, su.out
     best_profile = profile_values(plist, result.best.values)
-    start_profile = profile_values(plist, start_vals)
+    start_profile = profile_values(plist, {p.key: p.start for p in plist})
     comments = {}
     for k, v in best_profile.items():
         scale = next((f"; scale factor {result.best.values[p.key]:.4g} on the start vector" for p in plist
                       if p.is_scale and p.profile_key == k), "")
         comments[k] = (f"tuned by evade tune-covariances ({result.method}, {result.evaluations} evaluations, "
-                       f"seed {seed}, objective '{obj.expr}' {start_objective:.5g} -> {result.best.objective:.5g} "
-                       f"over {', '.join(Path(d).name for d in good)}); start {_fmt(start_profile[k])}{scale}")
-    options = " ".join([f"--profile {p}" for p in profiles] + [f"--set {a}" for a in sets])
-    used_fps = sorted({fingerprints[d] for d in good if d in fingerprints})
+                       f"seed {seed}, objective '{obj.expr}' {se.start_objective:.5g} -> {result.best.objective:.5g} "
+                       f"over {', '.join(Path(d).name for d in se.good)}); start {_fmt(start_profile[k])}{scale}")
+    options = " ".join([f"--profile {p}" for p in su.profiles] + [f"--set {a}" for a in su.sets])
+    used_fps = sorted({su.fingerprints[d] for d in se.good if d in su.fingerprints})
     header = [f"{BASE_TAG} {' '.join(used_fps)} (fingerprints of the tuning drives' profiles without the tuned keys:"
               " defaults + attached profile.toml + the options below; evade replay warns on another base)",
               "# tuned with: " + (options + " (give these to evade replay too)" if options else "no --profile/--set")]
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(overlay_toml(best_profile, comments, header), encoding="utf-8")
     tmp.replace(out)
-    report = _report(stage, obj, plist, start_profile, best_profile, result, all_drives, validation, bad, before, after,
-                     {d: (fingerprints[d], starts[d]) for d in all_drives if d in fingerprints})
+    bases = {d: (su.fingerprints[d], su.starts[d]) for d in su.all_drives if d in su.fingerprints}
+    report = _report(su.stage, obj, plist, start_profile, best_profile, result, su.all_drives, su.validation, se.bad,
+                     se.before, se.after, bases)
     out.with_name(out.name + ".report.md").write_text(report, encoding="utf-8")
     _trace_plot(result, out.with_name(out.name + ".trace.png"), obj.expr)
-    emit(ctx, {"overlay": str(out), "best": best_profile, "objective_start": start_objective,
+    emit(ctx, {"overlay": str(out), "best": best_profile, "objective_start": se.start_objective,
                "objective": result.best.objective, "evaluations": result.evaluations, "method": result.method,
-               "excluded": bad,
-               "base": {d: {"fingerprint": fingerprints[d], "start": starts[d]} for d in all_drives if d in fingerprints},
-               "before": {d: obj(r) for d, r in before.items() if "error" not in r},
-               "after": {d: obj(r) for d, r in after.items() if "error" not in r}},
-         f"wrote {out}: objective {start_objective:.5g} -> {result.best.objective:.5g} after "
-         f"{result.evaluations} evaluations" + (f"; excluded {', '.join(bad)}" if bad else ""))
-
-
-# sections read only by one stage: a key of a stage that is cached (before the tuned one) or not run
-_STAGE_SECTIONS = {"nav": "nav", "vse": "vse", "disturbance": "disturbance", "mpc": "disturbance"}
+               "excluded": se.bad,
+               "base": {d: {"fingerprint": fp, "start": sv} for d, (fp, sv) in bases.items()},
+               "before": {d: obj(r) for d, r in se.before.items() if "error" not in r},
+               "after": {d: obj(r) for d, r in se.after.items() if "error" not in r}},
+         f"wrote {out}: objective {se.start_objective:.5g} -> {result.best.objective:.5g} after "
+         f"{result.evaluations} evaluations" + (f"; excluded {', '.join(se.bad)}" if se.bad else ""))
 
 
 def _check_stage(plist: Sequence[Any], stage: str) -> None:
-    """A key read only by another stage would be tuned for nothing: ConfigError naming it."""
-    order = ["nav", "vse", "disturbance"]
+    """A key read only by another stage would be tuned for nothing: ConfigError naming it. The
+    sections each stage may tune are its Tuning.sections in evade.stages.TABLE; a key of a stage
+    before the tuned one is cached, of a stage after it not run."""
+    tunings = [s.tuning for s in stage_table.all_stages() if s.tuning is not None]
+    order = [t.name for t in tunings]
+    owners = {section: t.name for t in tunings for section in t.sections}
     for p in plist:
-        owner = _STAGE_SECTIONS.get(p.profile_key.partition(".")[0])
+        owner = owners.get(p.profile_key.partition(".")[0])
         if owner is None or owner == stage:
             continue
         why = ("is replayed once with the base profile and cached" if order.index(owner) < order.index(stage)

@@ -1,7 +1,8 @@
-"""The replay: canonical tables of one drive -> navigation -> state estimation -> control.
+"""The replay: canonical tables of one drive -> the stages of evade.stages.TABLE (navigation ->
+state estimation -> control).
 
-Each stage is a function of tables that returns a table (see docs/dev/interfaces.md); this module
-only orders them, decides the evaluation window, and puts the references (OxTS, Correvit, the
+Each stage is a function of tables that returns a table (see docs/dev/interfaces.md and
+evade/stages.py); this module only runs them in the table's order, decides the evaluation window, and puts the references (OxTS, Correvit, the
 simulator's truth) into the frames the metrics compare in. It never opens a file.
 """
 
@@ -14,11 +15,13 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import pandas as pd
 
+from evade import stages as stage_table
 from evade.errors import DataError
 from evade.profile import Profile
 from evade.runlog import RunLog
+from evade.stages import Stage, StageInput, StageSkipped, gnss_baseline  # noqa: F401 - gnss_baseline: old home
 
-STAGES = ("nav", "vse", "control")
+STAGES = stage_table.names()  # the stages of evade.stages.TABLE when this module was imported
 
 
 @dataclass
@@ -32,15 +35,29 @@ class ReplayResult:
     drive_seconds: float = 0.0
     missing: dict[str, str] = field(default_factory=dict)  # stage -> why it did not run
     nav_causal: pd.DataFrame | None = None  # the causal solution when nav.smoother smooths nav
+    extra: dict[str, pd.DataFrame] = field(default_factory=dict)  # tables of stages without a field here
 
     @property
     def nav_for_chain(self) -> pd.DataFrame | None:
         """What the later stages read: always the causal navigation solution."""
         return self.nav_causal if self.nav_causal is not None else self.nav
 
+    def get(self, table: str) -> pd.DataFrame | None:
+        """A result table by its run-directory name (see evade.stages)."""
+        return getattr(self, table) if table in _FIELDS else self.extra.get(table)
+
+    def put(self, table: str, df: pd.DataFrame | None) -> None:
+        if table in _FIELDS:
+            setattr(self, table, df)
+        elif df is not None:
+            self.extra[table] = df
+
     def tables(self) -> dict[str, pd.DataFrame]:
         return {k: v for k, v in (("nav", self.nav), ("nav_causal", self.nav_causal), ("vse", self.vse),
-                                  ("control", self.control)) if v is not None}
+                                  ("control", self.control), *self.extra.items()) if v is not None}
+
+
+_FIELDS = ("nav", "nav_causal", "vse", "control")
 
 
 def maneuver_window(tables: Mapping[str, pd.DataFrame], profile: Profile, log: RunLog) -> tuple[float, float, str]:
@@ -68,21 +85,6 @@ def maneuver_window(tables: Mapping[str, pd.DataFrame], profile: Profile, log: R
     return float(base[tcol].iloc[0]), float(base[tcol].iloc[-1]), "whole drive"
 
 
-def _covers(table: pd.DataFrame, tcol: str, t0: float, what: str, log: RunLog) -> bool:
-    """Whether ``table`` has samples on both sides of the manoeuvre start ``t0`` (its m-frame
-    origin is interpolated there); says so in the run log when not."""
-    from evade.nav import reaches_origin
-
-    t = table[tcol].to_numpy(float) if tcol in table and len(table) else np.zeros(0)
-    if reaches_origin(t, t0):
-        return True
-    t = t[np.isfinite(t)]
-    span = f"{t[0]:.3f}..{t[-1]:.3f} s" if len(t) else "no samples"
-    log.warning("pipeline", f"{what} does not cover the manoeuvre start t0 = {t0:.3f} s ({span}): "
-                "no metrics against it", key="reference_short")
-    return False
-
-
 def _flag_cut_by_data_end(cmd: pd.DataFrame, i1: int, tables: Mapping[str, pd.DataFrame], log: RunLog) -> bool:
     """The manoeuvre flag is still set at the last row of the commands table while other data go
     on: the recording of the commands is cut (damaged chunk, truncated file), and so is the window."""
@@ -104,27 +106,6 @@ def wheel_speed_baseline(vehicle: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame({"t": vehicle["t"].to_numpy(), "v_x": vehicle[cols].mean(axis=1).to_numpy()})
 
 
-def gnss_baseline(gnss: pd.DataFrame, nav: pd.DataFrame, t0: float, profile: Profile) -> pd.DataFrame | None:
-    """The raw-sensor baseline for the navigation table: the receiver's own position moved from
-    the antenna to CG with the filter's attitude and put through the same m-frame transformation,
-    and its velocity, at the epochs' validity times."""
-    from evade.nav.maneuver import reaches_origin, to_m_frame
-
-    g = gnss[np.isfinite(gnss["t_valid"]) & gnss["valid"].astype(bool)].sort_values("t_valid")
-    t = g["t_valid"].to_numpy(float)
-    ok = np.isfinite(nav["yaw"].to_numpy(float))  # the filter's attitude once initialised
-    tn = nav["t"].to_numpy(float)[ok]
-    if len(t) < 2 or len(tn) < 2 or not reaches_origin(t, t0):
-        return None
-    att = {c: np.interp(t, tn, np.unwrap(nav[c].to_numpy(float)[ok]), left=np.nan, right=np.nan)
-           for c in ("roll", "pitch", "yaw")}
-    r_antenna_cg_b = np.subtract(profile["mounting"]["r_imu_cg_b_m"], profile["mounting"]["r_imu_antenna_b_m"])
-    x_m, y_m, _ = to_m_frame(t, g["lat"].to_numpy(float), g["lon"].to_numpy(float), g["height"].to_numpy(float),
-                             att["roll"], att["pitch"], att["yaw"], t0, r_antenna_cg_b, keep_before=1)
-    return pd.DataFrame({"t": t, "x_m": x_m, "y_m": y_m, "vel_n": g["vel_n"].to_numpy(float),
-                         "vel_e": g["vel_e"].to_numpy(float)})
-
-
 def _timed(result: ReplayResult, stage: str, fn: Callable[[], Any]) -> Any:
     t0 = time.perf_counter()
     out = fn()
@@ -133,93 +114,62 @@ def _timed(result: ReplayResult, stage: str, fn: Callable[[], Any]) -> Any:
 
 
 def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profile: Profile, log: RunLog,
-           stages: tuple[str, ...] = STAGES, progress: Callable[..., None] | None = None,
+           stages: tuple[str, ...] | None = None, progress: Callable[..., None] | None = None,
            cached: Mapping[str, pd.DataFrame] | None = None) -> ReplayResult:
-    """Run the requested stages in order. ``cached`` may hold results of earlier stages (e.g. the
-    navigation table when only the estimator is being tuned, with ``nav_causal`` beside it when it
-    was smoothed) which are then used as they are."""
-    unknown = [s for s in stages if s not in STAGES]
+    """Run the requested stages (default: all of evade.stages.TABLE) and the stages they need, in
+    the table's order. ``cached`` may hold results of earlier stages (e.g. the navigation table
+    when only the estimator is being tuned, with ``nav_causal`` beside it when it was smoothed)
+    which are then used as they are."""
+    known = stage_table.names()
+    stages = known if stages is None else tuple(stages)
+    unknown = [s for s in stages if s not in known]
     if unknown:
-        raise DataError(f"unknown stage(s) {', '.join(unknown)}; expected some of {', '.join(STAGES)}")
+        raise DataError(f"unknown stage(s) {', '.join(unknown)}; expected some of {', '.join(known)}")
     cached = dict(cached or {})
     result = ReplayResult()
     result.window = maneuver_window(tables, profile, log)
     imu = tables.get("imu")
     if imu is not None and len(imu) > 1:
         result.drive_seconds = float(imu["t"].iloc[-1] - imu["t"].iloc[0])
-
-    need_nav = any(s in stages for s in STAGES)
-    if "nav" in cached:
-        result.nav = cached["nav"]
-        result.nav_causal = cached.get("nav_causal")  # with a smoother: what the chain reads
-    elif need_nav:
-        if imu is None or "gnss" not in tables:
-            why = "the drive has no " + " and no ".join(x for x, ok in (("imu", imu is not None), ("gnss", "gnss" in tables)) if not ok) + " table"
-            if "nav" in stages:
-                raise DataError(f"navigation needs IMU and GNSS data: {why} (check the profile's [signals.imu_*] mapping and `evade info`)")
-            result.missing["nav"] = why
-        else:
-            from evade import nav as nav_stage
-
-            causal, smoothed = _timed(result, "nav", lambda: nav_stage.run_nav_solutions(
-                tables, profile, log, progress=progress))
-            # with a smoother the smoothed solution is the navigation result that is evaluated;
-            # the estimator and the controller see the causal one of the same filter pass, what a
-            # real-time filter could have given them
-            result.nav = causal if smoothed is None else smoothed
-            result.nav_causal = None if smoothed is None else causal
-
-    if result.nav is not None:
-        from evade import nav as nav_stage
-
-        # the origin time of the navigation solution's own m-frame, so that every m-frame shares it
-        # exactly (10 ms are 0.17 m at 17 m/s); the window start when the drive has no manoeuvre
-        t0 = nav_stage.maneuver_origin_time(result.nav)
-        if not np.isfinite(t0):
-            t0 = result.window[0]
-        if "reference" in tables and np.isfinite(t0) and _covers(tables["reference"], "t", t0, "the OxTS reference", log):
-            result.references["ref_m"] = nav_stage.reference_m_frame(tables["reference"], t0, profile)
-        if truth is not None and np.isfinite(t0) and _covers(truth, "t", t0, "the truth", log):
-            result.references["truth_m"] = nav_stage.truth_m_frame(truth, t0, profile)
-        if "gnss" in tables and np.isfinite(t0):
-            gnss_m = gnss_baseline(tables["gnss"], result.nav, t0, profile)
-            if gnss_m is not None:
-                result.references["gnss_m"] = gnss_m
     if truth is not None:
         result.references["truth"] = truth
-
-    if "vse" in cached:
-        result.vse = cached["vse"]
-    elif "vse" in stages or "control" in stages:
-        if result.nav is None:
-            result.missing["vse"] = "no navigation solution"
-        elif "vehicle" not in tables:
-            result.missing["vse"] = "the drive has no vehicle table (wheel speeds, steering angle)"
-            log.warning("pipeline", "state estimation skipped: " + result.missing["vse"], key="vse_skipped")
-        else:
-            from evade import vse as vse_stage
-
-            result.vse = _timed(result, "vse", lambda: vse_stage.run_vse(tables, result.nav_for_chain, profile, log,
-                                                                         progress=progress))
-    if result.nav is not None and "correvit" in tables:
-        from evade import vse as vse_stage
-
-        ref = vse_stage.correvit_at_cg(tables["correvit"], result.nav_for_chain, profile)
-        if "yaw_rate" not in ref and "reference" in tables and "w_z" in tables["reference"]:
-            oxts = tables["reference"]  # the Correvit has no yaw rate: the OxTS' (FRD -> FLU, (4.3))
-            ref = ref.assign(yaw_rate=np.interp(ref["t"], oxts["t"], -oxts["w_z"], left=np.nan, right=np.nan))
-        result.references["correvit_cg"] = ref
+    to_run = stage_table.with_needs(stages)
+    for stage in stage_table.all_stages():
+        x = StageInput(tables, truth, profile, log, progress, _inputs(result, stage), stage.name in stages)
+        if stage.table in cached:
+            for name in stage.tables:
+                result.put(name, cached.get(name))
+        elif stage.name in to_run:
+            _run_stage(result, stage, x)
+        if stage.references is not None and result.get(stage.table) is not None:
+            result.references.update(stage.references(x, result))
     if "vehicle" in tables:
         result.references["wheel_speed_vx"] = wheel_speed_baseline(tables["vehicle"])
-
-    if "control" in stages:
-        if result.nav is None or result.vse is None:
-            result.missing["control"] = "needs the navigation and state-estimation results"
-        else:
-            from evade import control as control_stage
-
-            result.control = _timed(result, "control", lambda: control_stage.run_open_loop(
-                tables, result.nav_for_chain, result.vse, profile, log, progress=progress))
     for stage, why in result.missing.items():
         log.info("pipeline", f"stage {stage} not run: {why}")
     return result
+
+
+def _inputs(result: ReplayResult, stage: Stage) -> dict[str, pd.DataFrame]:
+    """The result tables of the stages ``stage`` needs; for nav the causal solution (with a
+    smoother the estimator and the controller read what a real-time filter could have given)."""
+    out = {}
+    for need in stage.needs:
+        table = stage_table.get(need).table
+        df = result.nav_for_chain if table == "nav" else result.get(table)
+        if df is not None:
+            out[table] = df
+    return out
+
+
+def _run_stage(result: ReplayResult, stage: Stage, x: StageInput) -> None:
+    if any(stage_table.get(n).table not in x.inputs for n in stage.needs):
+        result.missing[stage.name] = stage.without_needs or f"needs {', '.join(stage.needs)}"
+        return
+    try:
+        out = _timed(result, stage.name, lambda: stage.run(x))
+    except StageSkipped as skip:
+        result.missing[stage.name] = skip.why
+        return
+    for name, df in out.items():
+        result.put(name, df)

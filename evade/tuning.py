@@ -124,7 +124,7 @@ def parse_param(text: str, profile: Any) -> Param:
             names = [f"{section}.{k}" for k in profile[section]]
             close = difflib.get_close_matches(key, names, n=1, cutoff=0.6)
             hint = f" (did you mean '{close[0]}'?)" if close else ""
-        except Exception:  # noqa: BLE001 - no such section: no hint
+        except (KeyError, TypeError):  # no such section, or not a table: no hint
             pass
         raise ConfigError(f"--param {text!r}: unknown profile key '{key}'{hint} "
                           f"(see `evade profile show --doc`)") from None

@@ -23,13 +23,16 @@ import pandas as pd
 import tomli_w
 
 from evade import __version__
+from evade import stages as stage_table
 from evade.errors import EvadeError
 from evade.formats.parquet import read_table, write_table
 from evade.schema import Col
 
-STAGE_FILES = ("nav", "vse", "control")
-# tables a run may hold besides the stages' -> the schema table their columns follow
-OPTIONAL_FILES = {"nav_causal": "nav"}
+# the stages' tables (<name>.parquet) and the tables a run may hold besides them -> the schema table
+# their columns follow, as evade.stages.TABLE had them when this module was imported; the functions
+# below read the table when they are called
+STAGE_FILES = stage_table.table_files()
+OPTIONAL_FILES = stage_table.optional_files()
 REFERENCE_FILES = ("ref_m", "truth_m", "gnss_m", "correvit_cg", "wheel_speed_vx", "truth")
 
 
@@ -228,7 +231,10 @@ def columns_meta(name: str) -> dict[str, Col]:
     "control", "nav_causal", or "reference_<name>")."""
     if name.startswith("reference_"):
         return REFERENCE_COLUMNS.get(name[len("reference_"):], {})
-    return TABLE_COLUMNS.get(name, {})
+    if name in TABLE_COLUMNS:
+        return TABLE_COLUMNS[name]
+    stage = stage_table.stage_of_table(name)   # a stage that brings its columns' description
+    return dict(stage.columns) if stage is not None else {}
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
@@ -290,8 +296,9 @@ def write_run(out_dir: str | Path, *, tables: Mapping[str, pd.DataFrame], refere
               metrics: Mapping[str, Any], profile_toml: str, run_meta: Mapping[str, Any], log_text: str) -> Path:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    optional = stage_table.optional_files()
     for name, df in tables.items():
-        write_table(df, out / f"{name}.parquet", table=OPTIONAL_FILES.get(name, name), columns_meta=columns_meta(name))
+        write_table(df, out / f"{name}.parquet", table=optional.get(name, name), columns_meta=columns_meta(name))
     for name, df in references.items():
         if name == "truth":
             continue  # already in the drive; the m-frame version is what the metrics used
@@ -305,17 +312,25 @@ def write_run(out_dir: str | Path, *, tables: Mapping[str, pd.DataFrame], refere
 
 @dataclass
 class Run:
-    path: Path
+    """One replayed drive: its result tables (by run-directory name), the reference frames its
+    metrics compared in, metrics.json, the run meta (evade version, drive, hashes, times), the
+    effective profile, what it lacks, and where it was written (``path``; None for a replay that
+    was not written). A run just replayed (evade.runner.replay) also carries its run log."""
+
+    path: Path | None
     tables: dict[str, pd.DataFrame] = field(default_factory=dict)
     references: dict[str, pd.DataFrame] = field(default_factory=dict)
     metrics: dict[str, Any] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
     profile: dict[str, Any] = field(default_factory=dict)
     missing: list[str] = field(default_factory=list)
+    log: Any = None   # evade.runlog.RunLog of the replay; None when read from a directory
 
     @property
     def name(self) -> str:
-        return self.path.name
+        if self.path is not None:
+            return self.path.name
+        return Path(str(self.meta.get("drive", "run"))).stem
 
 
 def read_run(path: str | Path) -> Run:
@@ -324,13 +339,13 @@ def read_run(path: str | Path) -> Run:
     if not p.is_dir():
         raise EvadeError(f"{p}: not a run directory (expected a folder written by `evade replay`)")
     run = Run(p)
-    for name in STAGE_FILES:
+    for name in stage_table.table_files():
         f = p / f"{name}.parquet"
         if f.exists():
             run.tables[name] = read_table(f)
         else:
             run.missing.append(f"{name}.parquet")
-    for name in OPTIONAL_FILES:
+    for name in stage_table.optional_files():
         f = p / f"{name}.parquet"
         if f.exists():
             run.tables[name] = read_table(f)

@@ -197,6 +197,12 @@ def compute(result: Any, log: Any = None, tables: Mapping[str, pd.DataFrame] | N
     if result.control is not None:
         out["control"] = control_metrics(result.control, refs, win, nav=result.nav,
                                          commands=(tables or {}).get("commands"))
+    from evade import stages as stage_table
+
+    for stage in stage_table.all_stages():  # stages that bring their own metrics section
+        table = result.get(stage.table) if stage.metrics is not None and hasattr(result, "get") else None
+        if table is not None:
+            out[stage.section] = stage.metrics(table, result)
     return out
 
 

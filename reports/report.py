@@ -43,9 +43,11 @@ def _profile_differences(runs: Sequence[Run]) -> dict[str, list[str]]:
 
 
 def write_report(run_dirs: Sequence[Path], out_dir: Path, formats: Sequence[str] = ("md", "html", "csv", "json"),
-                 plots_enabled: bool = True) -> dict:
-    """Write the report of ``run_dirs`` into ``out_dir``; returns what was written and what is missing."""
-    runs = [read_run(p) for p in run_dirs]
+                 plots_enabled: bool = True, runs: Sequence[Run] | None = None) -> dict:
+    """Write the report of ``run_dirs`` into ``out_dir``; returns what was written and what is
+    missing. ``runs``: the runs themselves (e.g. the one evade replay has just written, with its
+    tables in memory), used as they are instead of reading ``run_dirs`` back."""
+    runs = list(runs) if runs is not None else [read_run(p) for p in run_dirs]
     labels = _labels(runs)
     metric_runs = [(lab, r.metrics) for lab, r in zip(labels, runs)]
     tbls = tables.all_tables(metric_runs)

@@ -1,0 +1,559 @@
+"""The library API of what the commands do: replay one drive (:func:`replay` -> :class:`Run`),
+and run a batch of drives (:func:`batch`) through one executor interface (inline, a process pool
+or Dask distributed), with cache, gates, baselines and JUnit output; also the per-drive evaluation
+of tune-covariances on the same executor. docs/dev/api.md shows how to call it.
+
+This is the top floor of evade/: the one module of the core that uses evade.formats (reading the
+drive, writing the run directory) and evade.reports (metrics, the report). The CLI parses options,
+calls these functions and prints.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import fnmatch
+import glob
+import json
+import os
+import sys
+import time
+import tomllib
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping, Sequence
+
+from evade import __version__
+from evade import stages as stage_table
+from evade.errors import ConfigError, EvadeError
+from evade.formats.rundir import Run
+from evade.gates import (Gate, GateResult, GateSpec, evaluate_gates, flatten, fmt_value,  # noqa: F401 - API
+                         load_gates, metric_values, not_available)
+
+PathLike = str | os.PathLike
+
+
+def _as_list(profile: PathLike | Sequence[PathLike] | None) -> list[str]:
+    """``profile=`` of the API: one overlay file, several, or none."""
+    if profile is None:
+        return []
+    if isinstance(profile, (str, os.PathLike)):
+        return [str(profile)]
+    return [str(p) for p in profile]
+
+
+# ----------------------------------------------------------------------------------------- replay
+# Files `evade replay` (and `evade batch`) write into a run directory (formats/rundir.py, the
+# report of reports/report.py, batch's cache stamp); a leftover .<name>.tmp<pid> of an interrupted
+# atomic write counts too. Only these are ever removed from a run directory.
+_RUN_FILES = {"metrics.json", "run.toml", "run.log", "cache.json", "report.md", "report.html", "tables.json"}
+_RUN_PATTERNS = ("reference_*.parquet", "table_*.csv", ".*.tmp*")
+
+
+def _is_run_file(name: str) -> bool:
+    if name in _RUN_FILES or name in {f"{n}.parquet" for n in (*stage_table.table_files(), *stage_table.optional_files())}:
+        return True
+    if any(fnmatch.fnmatchcase(name, pat) for pat in _RUN_PATTERNS):
+        return True
+    if name.endswith(".png"):
+        try:
+            from evade.reports.plots import FIGURES
+        except ImportError:  # pragma: no cover - reports are part of evade
+            return False
+        return name[:-4] in FIGURES
+    return False
+
+
+def clear_run_dir(out: Path, log: Any) -> None:
+    """Prepare ``out`` for a new run. In a run directory of an earlier run (it holds run.toml) the
+    files evade writes are removed, so that nothing of the earlier run (a report after
+    --no-report, a control.parquet after --stages nav, reference tables) survives beside the new
+    one; any other file or folder is kept and named in a warning."""
+    if not out.is_dir():
+        return
+    entries = sorted(out.iterdir())
+    ours = [e for e in entries if e.is_file() and _is_run_file(e.name)]
+    other = [e for e in entries if e not in ours]
+    if other:
+        names = ", ".join(e.name + ("/" if e.is_dir() else "") for e in other[:8]) + (" ..." if len(other) > 8 else "")
+        log.warning("replay", f"{out}: keeps {len(other)} file(s) evade did not write: {names}",
+                    key="run_dir_foreign_files")
+    if not (out / "run.toml").exists():
+        return   # not an earlier run: nothing is removed (files of the same name are overwritten)
+    for e in ours:
+        try:
+            e.unlink()
+        except FileNotFoundError:
+            pass
+    if ours:
+        log.info("replay", f"{out}: replaced the earlier run ({len(ours)} file(s) removed)")
+
+
+def warn_tuned_base(profiles: Sequence[str], profile: Any, log: Any) -> None:
+    """A --profile overlay written by tune-covariances applied on top of another base profile
+    than it was tuned on (its fingerprints, evade.tuning.BASE_TAG): a warning in the run log."""
+    from evade.tuning import base_fingerprint, read_base_tag
+
+    for p in profiles:
+        try:
+            tag = read_base_tag(Path(p).read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError):
+            continue
+        if not tag or not tag[0]:
+            continue
+        fps, keys = tag
+        fp = base_fingerprint(profile, keys)
+        if fp not in fps:
+            log.warning("replay", f"{p}: tuned by tune-covariances on base profile {', '.join(fps)}, but this drive's "
+                                  f"profile apart from the tuned keys is {fp} (defaults + attached profile.toml + "
+                                  "--profile + --set): the tuned values may not carry over; replay with the options "
+                                  "the tuning used (see the overlay's header) or tune on this drive",
+                        key="tuned_overlay_other_base")
+
+
+
+
+def replay(drive: PathLike, profile: PathLike | Sequence[PathLike] | None = (), stages: Sequence[str] | None = None,
+           out_dir: PathLike | None = None, *, sets: Sequence[str] = (), dbc: Mapping[str, str] | None = None,
+           report: bool = True, command_line: str | None = None, progress: Callable[..., None] | None = None,
+           cached: Mapping[str, Any] | None = None, extra_meta: Mapping[str, Any] | None = None) -> Run:
+    """Decode ``drive``, replay ``stages`` (default: every stage of evade.stages.TABLE) and compute
+    its metrics, on the profile `evade replay` uses: the defaults, the drive's attached profile,
+    the overlay file(s) ``profile``, then ``sets`` ("section.key=value"). ``dbc``: {bus: DBC file}
+    instead of the drive's attachments. With ``out_dir`` the run directory is written there (the
+    files of an earlier run replaced) and, with ``report``, its report; the Run's ``path`` says
+    where (None without ``out_dir``). Raises evade.errors.EvadeError for a bad drive or profile."""
+    from evade import pipeline
+    from evade.formats.drive import open_drive
+    from evade.formats.rundir import file_sha256, json_safe, write_run
+    from evade.reports import metrics as metrics_mod
+
+    profiles = _as_list(profile)
+    stages = stage_table.names() if stages is None else tuple(stages)
+    started = time.time()
+    d = open_drive(drive, profiles=profiles, sets=sets, dbc_overrides=dbc, progress=progress)
+    result = pipeline.replay(d.tables, d.truth, d.profile, d.log, stages=stages, progress=progress, cached=cached)
+    metrics = metrics_mod.compute(result, d.log, tables=d.tables)
+    metrics["drive"] = {"file": str(drive), "duration_s": d.info.get("duration_s"), "time_sync": d.info.get("time_sync")}
+    warn_tuned_base(profiles, d.profile, d.log)
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        clear_run_dir(out, d.log)
+    metrics["run_log"] = d.log.to_dict()
+    meta = {"drive": str(drive), "drive_sha256": file_sha256(drive), "profile_hash": d.profile.hash(),
+            "profile_sources": list(d.profile.sources), "command": command_line, "stages": list(stages),
+            "started_unix": started, "finished_unix": time.time(), **dict(extra_meta or {})}
+    profile_toml = d.profile.to_toml()
+    refs = {k: v for k, v in result.references.items() if k != "truth"}   # the truth is in the drive
+    run = Run(out, tables=result.tables(), references=refs, metrics=metrics,
+              meta={"version": __version__, **{k: v for k, v in meta.items() if v is not None}},
+              profile=tomllib.loads(profile_toml), log=d.log,
+              missing=[f"{t}.parquet" for t in stage_table.table_files() if t not in result.tables()])
+    if out is not None:
+        write_run(out, tables=run.tables, references=result.references, metrics=metrics, profile_toml=profile_toml,
+                  run_meta=meta, log_text=d.log.format())
+        if report:
+            from evade.reports.report import write_report
+
+            # the report of the tables just written, handed over instead of read back from the Parquet;
+            # its metrics as metrics.json holds them (NaN as null)
+            write_report([out], out, runs=[replace(run, metrics=json_safe(metrics))])
+    return run
+
+
+def replay_drive(drive: PathLike, out_dir: PathLike, *, profiles: Sequence[str] = (), sets: Sequence[str] = (),
+                 dbc_overrides: Mapping[str, str] | None = None, stages: Sequence[str] = ("nav", "vse", "control"),
+                 report: bool = True, command_line: str | None = None, progress_cb: Callable | None = None,
+                 cached: Mapping[str, Any] | None = None, extra_meta: Mapping[str, Any] | None = None):
+    """The form the CLI used before :func:`replay`: returns (metrics, run log)."""
+    run = replay(drive, profiles, stages, out_dir, sets=sets, dbc=dbc_overrides, report=report,
+                 command_line=command_line, progress=progress_cb, cached=cached, extra_meta=extra_meta)
+    return run.metrics, run.log
+
+
+# ------------------------------------------------------------------------------------------ batch
+def expand_inputs(items: Sequence[str]) -> list[Path]:
+    """Drives, directories (searched for *.mcap recursively) and globs -> sorted unique drive paths."""
+    found: list[Path] = []
+    for item in items:
+        p = Path(item)
+        if p.is_dir():
+            hits = sorted(p.rglob("*.mcap"))
+        elif any(ch in item for ch in "*?["):
+            hits = sorted(Path(h) for h in glob.glob(item, recursive=True))
+        elif p.is_file():
+            hits = [p]
+        else:
+            raise ConfigError(f"{item}: no such file or directory")
+        if not hits:
+            raise ConfigError(f"{item}: matches no drive (*.mcap)")
+        found += hits
+    unique: dict[str, Path] = {}
+    for h in found:
+        unique.setdefault(str(h.resolve()), h)
+    return list(unique.values())
+
+
+def run_names(drives: Sequence[Path]) -> list[str]:
+    """Run directory names from the drive names; parent folders are added where stems collide."""
+    stems = [d.stem for d in drives]
+    names = []
+    for d, s in zip(drives, stems):
+        names.append(s if stems.count(s) == 1 else f"{d.parent.name}__{s}")
+    return names
+
+
+def cache_key(drive: Path, profiles: Sequence[str], sets: Sequence[str], stages: Sequence[str]) -> dict[str, str]:
+    from evade.formats.drive import read_profile_attachment
+    from evade.formats.rundir import file_sha256
+    from evade.profile import load_profile
+
+    prof = load_profile(profiles, attachment=read_profile_attachment(drive), sets=sets)
+    return {"drive_sha256": file_sha256(drive), "profile_hash": prof.hash(), "version": __version__,
+            "stages": ",".join(stages)}
+
+
+def replay_task(drive: str, out_dir: str, profiles: Sequence[str], sets: Sequence[str], stages: Sequence[str],
+                report: bool, force: bool) -> dict[str, Any]:
+    """One drive of a batch (runs in a worker process or on a Dask worker). Never raises for a bad
+    drive: the row says why."""
+    t0 = time.time()
+    row: dict[str, Any] = {"drive": drive, "run": out_dir, "status": "ok", "error": None, "cached": False}
+    try:
+        key = cache_key(Path(drive), profiles, sets, stages)
+        row.update(key)
+        stamp = Path(out_dir) / "cache.json"
+        if not force and stamp.exists() and json.loads(stamp.read_text()) == key and (Path(out_dir) / "metrics.json").exists():
+            metrics = json.loads((Path(out_dir) / "metrics.json").read_text())
+            row["cached"] = True
+        else:
+            if stamp.exists():
+                stamp.unlink()
+            metrics = replay(drive, profiles, stages, out_dir, sets=sets, report=report,
+                             extra_meta={"batch": True}).metrics
+            stamp.write_text(json.dumps(key))
+        row["metrics"] = metric_values(metrics)
+        row["missing"] = dict(metrics.get("missing") or {})
+    except EvadeError as exc:
+        row.update(status="failed", error=str(exc), metrics={})
+    except Exception as exc:  # noqa: BLE001 - the one per-drive handler: a bug in a stage must not take
+        # the other drives down; the row says what happened and the batch exits 4 (docs/cli.md)
+        row.update(status="failed", error=f"internal error: {type(exc).__name__}: {exc}", metrics={})
+    row["seconds"] = time.time() - t0
+    return row
+
+
+def _preload() -> None:
+    import evade.control  # noqa: F401
+    import evade.formats.drive  # noqa: F401
+    import evade.nav  # noqa: F401
+    import evade.pipeline  # noqa: F401
+    import evade.reports.metrics  # noqa: F401
+    import evade.vse  # noqa: F401
+
+
+class Executor:
+    """One interface for a local process pool and a Dask cluster: submit() and as_completed()."""
+
+    def __init__(self, jobs: int = 1, scheduler: str | None = None, local_cluster: int | None = None) -> None:
+        self.kind = "process"
+        self._client = None
+        self._cluster = None
+        self._pool: cf.Executor | None = None
+        if scheduler or local_cluster:
+            try:
+                from distributed import Client, LocalCluster
+            except ImportError as exc:  # pragma: no cover - dependency is declared
+                raise ConfigError(f"dask.distributed is not installed: {exc}") from None
+            if local_cluster:
+                self._cluster = LocalCluster(n_workers=local_cluster, threads_per_worker=1, processes=True,
+                                             dashboard_address=None)
+                self._client = Client(self._cluster)
+            else:
+                try:
+                    self._client = Client(scheduler, timeout="5s")
+                except (OSError, TimeoutError) as exc:
+                    raise ConfigError(f"--scheduler {scheduler}: cannot reach the Dask scheduler ({exc})") from None
+            self.kind = "dask"
+        elif jobs > 1:
+            _preload()  # forked workers inherit the imported stages instead of importing them each
+            self._pool = cf.ProcessPoolExecutor(max_workers=jobs)
+        else:
+            self._pool = None  # in-process, sequential: simplest to debug
+            self.kind = "inline"
+
+    def submit(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """One call; returns an object whose result() gives its value or raises its error."""
+        if self._client is not None:
+            return self._client.submit(fn, *args, pure=False)
+        if self._pool is not None:
+            return self._pool.submit(fn, *args)
+        fut: cf.Future = cf.Future()
+        try:
+            fut.set_result(fn(*args))
+        except EvadeError as exc:   # inline: the caller sees the error from result(), as with a pool
+            fut.set_exception(exc)
+        return fut
+
+    def map_unordered(self, fn: Callable[..., Any], argsets: Sequence[tuple]) -> Iterator[Any]:
+        if self._client is not None:
+            from distributed import as_completed
+
+            futures = [self._client.submit(fn, *a, pure=False) for a in argsets]
+            for fut in as_completed(futures):
+                yield fut.result()
+        elif self._pool is not None:
+            futures = [self._pool.submit(fn, *a) for a in argsets]
+            for fut in cf.as_completed(futures):
+                yield fut.result()
+        else:
+            for a in argsets:
+                yield fn(*a)
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+        if self._pool is not None:
+            self._pool.shutdown()
+
+
+
+def junit_xml(rows: Sequence[Mapping[str, Any]], gate_results: Mapping[str, list[GateResult]]) -> str:
+    """JUnit XML of a batch: one testsuite per drive, a "replay" testcase (an error when the drive
+    could not be replayed) and one testcase per gate or baseline check (a failure with the value)."""
+    root = ET.Element("testsuites", name="evade batch")
+    for row in rows:
+        name = Path(row["run"]).name
+        results = gate_results.get(row["run"], [])
+        errors = 1 if row["status"] != "ok" else 0
+        suite = ET.SubElement(root, "testsuite", name=name, tests=str(len(results) + 1),
+                              failures=str(sum(1 for g in results if not g.passed)), errors=str(errors),
+                              time=f"{row.get('seconds', 0):.3f}")
+        props = ET.SubElement(suite, "properties")
+        for k, v in sorted((row.get("metrics") or {}).items()):
+            ET.SubElement(props, "property", name=k, value=str(v))
+        ET.SubElement(props, "property", name="drive", value=str(row["drive"]))
+        case = ET.SubElement(suite, "testcase", classname=name, name="replay")
+        if errors:
+            ET.SubElement(case, "error", message=row["error"] or "")
+        for g in results:
+            case = ET.SubElement(suite, "testcase", classname=name, name=g.name)
+            ET.SubElement(ET.SubElement(case, "properties"), "property", name="value", value=str(g.value))
+            if not g.passed:
+                ET.SubElement(case, "failure", message=g.message).text = str(g.value)
+    ET.indent(root, space="")
+    return ET.tostring(root, encoding="unicode", xml_declaration=False).join(
+        ['<?xml version="1.0" encoding="UTF-8"?>\n', "\n"])
+
+
+@dataclass
+class BatchResult:
+    """What :func:`batch` did: one row per drive (name, drive, run, status ok / gate_failed /
+    failed, error, cached, seconds, metrics, gate_failures), the summary.json document, and the
+    exit status the CLI returns (0 all pass, 3 a gate failed, 4 a drive could not be replayed)."""
+
+    out_dir: Path
+    rows: list[dict[str, Any]]
+    summary: dict[str, Any]
+    exit_status: int
+    executor: str
+    gate_results: dict[str, list[GateResult]] = field(default_factory=dict)
+
+    @property
+    def failed(self) -> list[dict[str, Any]]:
+        return [r for r in self.rows if r["status"] == "failed"]
+
+    @property
+    def gate_failed(self) -> list[dict[str, Any]]:
+        return [r for r in self.rows if r["status"] == "gate_failed"]
+
+    @property
+    def cached(self) -> int:
+        return sum(bool(r.get("cached")) for r in self.rows)
+
+
+@dataclass(frozen=True)
+class BatchOptions:
+    """How a batch replays each drive (profile overlays, --set, stages, report, cache) and where
+    its work runs (``jobs`` local processes, a Dask ``scheduler`` address or a ``local_cluster``)."""
+
+    profiles: tuple[str, ...] = ()
+    sets: tuple[str, ...] = ()
+    stages: tuple[str, ...] | None = None
+    report: bool = False
+    force: bool = False
+    jobs: int = 1
+    scheduler: str | None = None
+    local_cluster: int | None = None
+
+
+def read_baseline(path: PathLike) -> dict[str, dict[str, Any]]:
+    """{run name: metric values} of an earlier batch's summary.json."""
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"--baseline {path}: cannot read ({exc.strerror})") from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"--baseline {path}: not a summary.json ({exc})") from None
+    return {r["name"]: r.get("metrics", {}) for r in doc.get("drives", [])}
+
+
+def batch(drives: Sequence[PathLike], out_dir: PathLike, *, profile: PathLike | Sequence[PathLike] | None = (),
+          sets: Sequence[str] = (), stages: Sequence[str] | None = None, gates: PathLike | GateSpec | None = None,
+          baseline: PathLike | None = None, update_baseline: bool = False, junit: PathLike | None = None,
+          jobs: int = 1, scheduler: str | None = None, local_cluster: int | None = None, force: bool = False,
+          report: bool = False, on_row: Callable[[dict[str, Any], int], None] | None = None,
+          command_line: str | None = None) -> BatchResult:
+    """Replay every drive of ``drives`` (files, directories searched for *.mcap, globs) into
+    OUT_DIR/runs/<drive>/, check ``gates`` (a gates.toml or a GateSpec) and the ``baseline``
+    summary.json, and write summary.parquet/.md/.json, run.json and, with ``junit``, JUnit XML.
+    Unchanged drives are served from their run directory unless ``force``. ``on_row(row, total)``
+    is called as each drive finishes. ConfigError for bad arguments, before any work."""
+    started = time.time()
+    opts = BatchOptions(tuple(_as_list(profile)), tuple(sets), None if stages is None else tuple(stages), report,
+                        force, jobs, scheduler, local_cluster)
+    paths = expand_inputs([str(d) for d in drives])
+    spec = load_gates(gates) if gates is not None and not isinstance(gates, GateSpec) else gates
+    from evade.profile import load_profile
+
+    load_profile(opts.profiles, sets=opts.sets)  # validate overlays before any work
+    base_values = read_baseline(baseline) if baseline and not update_baseline else None
+    out = Path(out_dir)
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    executor = Executor(jobs=jobs, scheduler=scheduler, local_cluster=local_cluster)
+    try:
+        rows, gate_results = _run_batch(executor, paths, out, opts, spec, base_values, on_row)
+    finally:
+        executor.close()
+    rows.sort(key=lambda r: r["name"])
+    failed = any(r["status"] == "failed" for r in rows)
+    exit_status = 4 if failed else (3 if any(r["status"] == "gate_failed" for r in rows) else 0)
+    summary = {"evade_version": __version__, "drives": [
+        {k: r.get(k) for k in ("name", "drive", "run", "status", "error", "cached", "seconds", "drive_sha256", "profile_hash")}
+        | {"metrics": r.get("metrics") or {}} for r in rows]}
+    write_summary(out, rows, summary)
+    from evade.formats.rundir import write_json
+
+    write_json(out / "run.json", {"evade_version": __version__, "inputs": {r["drive"]: r.get("drive_sha256") for r in rows},
+                                  "profile_hashes": sorted({r.get("profile_hash") for r in rows if r.get("profile_hash")}),
+                                  "executor": executor.kind, "started_unix": started, "finished_unix": time.time(),
+                                  "exit_status": exit_status,
+                                  "command": command_line or " ".join(["evade"] + sys.argv[1:])})
+    if junit:
+        Path(junit).write_text(junit_xml(rows, gate_results), encoding="utf-8")
+    if update_baseline and baseline:
+        write_json(Path(baseline), summary)
+    return BatchResult(out, rows, summary, exit_status, executor.kind, gate_results)
+
+
+def _run_batch(executor: Executor, paths: Sequence[Path], out: Path, opts: BatchOptions, spec: GateSpec | None,
+               base_values: Mapping[str, Any] | None, on_row: Callable[[dict[str, Any], int], None] | None,
+               ) -> tuple[list[dict[str, Any]], dict[str, list[GateResult]]]:
+    """Replay the drives on the executor and check each row as it comes in."""
+    stage_list = list(opts.stages if opts.stages is not None else stage_table.names())
+    argsets = [(str(d), str(out / "runs" / n), list(opts.profiles), list(opts.sets), stage_list, opts.report,
+                opts.force) for d, n in zip(paths, run_names(paths))]
+    rows: list[dict[str, Any]] = []
+    gate_results: dict[str, list[GateResult]] = {}
+    for row in executor.map_unordered(replay_task, argsets):
+        row["name"] = Path(row["run"]).name
+        results = evaluate_gates(row.get("metrics") or {}, spec,
+                                 (base_values or {}).get(row["name"]) if base_values else None,
+                                 row.get("missing"), stage_list)
+        failures = [g.message for g in results if not g.passed]
+        if row["status"] == "ok":
+            gate_results[row["run"]] = results
+            if failures:
+                row["status"] = "gate_failed"
+                row["error"] = "; ".join(failures)
+                row["gate_failures"] = failures
+        rows.append(row)
+        if on_row is not None:
+            on_row(row, len(paths))
+    return rows, gate_results
+
+
+SUMMARY_KEYS = ("nav.pos_hor.max", "nav.pos_hor.rmse", "nav.pos_step_max", "vse.vy.rmse", "control.dy.max",
+                "control.dy.rmse")   # the columns of summary.md (summary.parquet/.json hold every metric)
+
+
+def write_summary(out: Path, rows: list[dict], summary: dict) -> None:
+    """summary.parquet (one row per drive, a column per metric key), summary.json and summary.md."""
+    import pandas as pd
+
+    from evade.formats.parquet import write_table
+    from evade.formats.rundir import write_json
+
+    flat = [{"name": r["name"], "drive": r["drive"], "status": r["status"], "error": r["error"] or "",
+             "cached": bool(r.get("cached")), "seconds": r.get("seconds"), **(r.get("metrics") or {})} for r in rows]
+    write_table(pd.DataFrame(flat), out / "summary.parquet", table="summary")
+    write_json(out / "summary.json", summary)
+    keys = SUMMARY_KEYS
+    lines = ["| drive | status | " + " | ".join(keys) + " |", "|---|---|" + "---:|" * len(keys)]
+    for r in flat:
+        vals = [r.get(k) for k in keys]
+        lines.append(f"| {r['name']} | {r['status']} | " + " | ".join("–" if v is None else f"{v:.3f}" for v in vals) + " |")
+    errs = []
+    for r in rows:
+        if r.get("gate_failures"):
+            errs += [f"- {r['name']}: {len(r['gate_failures'])} check(s) failed:"] + [f"  - {m}" for m in r["gate_failures"]]
+        elif r.get("error"):
+            errs.append(f"- {r['name']}: {r['error']}")
+    (out / "summary.md").write_text("# evade batch summary\n\n" + "\n".join(lines) + "\n\n" + "\n".join(errs) + "\n",
+                                    encoding="utf-8")
+
+
+# ----------------------------------------------------------------------- tune-covariances' replays
+_DRIVES: dict[tuple, Any] = {}
+_CACHED: dict[tuple, dict] = {}
+
+
+def evaluate_drive(drive: str, profiles: Sequence[str], sets: Sequence[str], overlay: Mapping[str, Any],
+                   stage: str) -> dict[str, Any]:
+    """Metric values (and consistency keys) of one drive replayed with ``overlay`` ({dotted profile
+    key: value}) for ``tune-covariances --stage STAGE``; the stages the tuned one needs are computed
+    once per worker with the base profile and reused."""
+    from evade import pipeline
+    from evade.formats.drive import open_drive
+    from evade.reports import metrics as metrics_mod
+    from evade.runlog import RunLog
+    from evade.tuning import consistency_metrics
+
+    key = (drive, tuple(profiles), tuple(sets))
+    if key not in _DRIVES:
+        _DRIVES[key] = open_drive(drive, profiles=profiles, sets=sets)
+    d = _DRIVES[key]
+    stages = stage_table.tuning_stages()[stage]
+    if key not in _CACHED and len(stages) > 1:
+        base = pipeline.replay(d.tables, d.truth, d.profile, RunLog(), stages=stages[:-1])
+        _CACHED[key] = base.tables()
+    doc: dict[str, dict[str, Any]] = {}
+    for k, v in overlay.items():
+        section, _, name = k.rpartition(".")
+        doc.setdefault(section, {})[name] = v
+    prof = d.profile.overlay(doc, "tuning").check()   # ranges and cross-key constraints, as replay's
+    res = pipeline.replay(d.tables, d.truth, prof, RunLog(), stages=stages, cached=_CACHED.get(key))
+    values = metric_values(metrics_mod.compute(res))
+    values.update(consistency_metrics(res, prof))
+    return values
+
+
+def forget_drives() -> None:
+    """Drop the drives and results :func:`evaluate_drive` keeps (in this process) for the next call."""
+    _DRIVES.clear()
+    _CACHED.clear()
+
+
+def evaluate_drive_task(drive: str, profiles: Sequence[str], sets: Sequence[str], overlay: Mapping[str, Any],
+                        stage: str) -> dict[str, Any]:
+    """:func:`evaluate_drive` on an executor: a drive that fails gives {"error": reason} (the
+    tuning excludes and names it) instead of taking the search down."""
+    try:
+        return evaluate_drive(drive, profiles, sets, overlay, stage)
+    except EvadeError as exc:
+        return {"error": str(exc).splitlines()[0]}
+    except Exception as exc:  # noqa: BLE001 - the one per-drive handler: a bug in a stage excludes the
+        # drive, named in the report, as a batch row says why (docs/cli.md)
+        return {"error": f"{type(exc).__name__}: {exc}".splitlines()[0]}
