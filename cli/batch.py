@@ -67,7 +67,7 @@ def batch(ctx: Ctx, inputs: tuple[str, ...], out_dir: str, gates_file: str | Non
         res = run_batch(inputs, out_dir, profile=profiles, sets=sets, stages=stage_list, gates=gates_file,
                         baseline=baseline, update_baseline=update_baseline, junit=junit, jobs=jobs,
                         scheduler=scheduler, local_cluster=local_cluster, force=force, report=report,
-                        on_row=display.add, command_line=" ".join(["evade"] + sys.argv[1:]))
+                        on_start=display.start, on_row=display.add, command_line=" ".join(["evade"] + sys.argv[1:]))
     finally:
         display.close()
     _finish(ctx, res)
@@ -82,11 +82,13 @@ class _Display:
         self.table: _LiveTable | None = None
         self.rows: list[dict] = []
 
+    def start(self, total: int) -> None:
+        if self.live:
+            self.table = _LiveTable(total)
+
     def add(self, row: dict, total: int) -> None:
         self.rows.append(row)
-        if self.live:
-            if self.table is None:
-                self.table = _LiveTable(total)
+        if self.table is not None:
             self.table.add(row)
         elif self.ctx.verbosity >= 0:
             head = (f"[{len(self.rows)}/{total}] {row['name']}: {row['status']}"

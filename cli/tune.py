@@ -2,11 +2,6 @@
 
 from __future__ import annotations
 
-import ast
-import json
-import math
-import re
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -24,57 +19,10 @@ DEFAULT_OBJECTIVE = {t.name: t.objective for t in (s.tuning for s in stage_table
 # --objective consistency: every normalised error squared per dimension pulled towards 1
 CONSISTENCY_OBJECTIVE = {t.name: t.consistency for t in (s.tuning for s in stage_table.all_stages())
                          if t is not None and t.consistency}
-_KEY_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)+")
-
-
-class Objective:
-    """A safe arithmetic expression over metric keys (+ - * / **, numbers, min/max/abs/sqrt/log).
-    A key whose value is missing (None) or a math error (log of 0) makes the value NaN."""
-
-    FUNCS = {"min": min, "max": max, "abs": abs, "sqrt": math.sqrt, "log": math.log}
-
-    def __init__(self, expr: str) -> None:
-        from evade.tuning import CONSISTENCY_KEYS
-
-        self.expr = expr
-        self.keys = sorted(set(_KEY_RE.findall(expr)))
-        metric_key = stage_table.metric_key_re()
-        for k in self.keys:
-            if not metric_key.match(k) and k not in CONSISTENCY_KEYS:
-                raise ConfigError(f"--objective {expr!r}: unknown metric key '{k}' (metric keys: docs/metrics.md; "
-                                  f"consistency keys: {', '.join(CONSISTENCY_KEYS)})")
-        if not self.keys:
-            raise ConfigError(f"--objective {expr!r}: names no metric key, e.g. nav.pos_hor.rmse")
-        code = expr
-        self.names = {k: f"m{i}" for i, k in enumerate(self.keys)}
-        for k in sorted(self.keys, key=len, reverse=True):
-            code = code.replace(k, self.names[k])
-        try:
-            tree = ast.parse(code, mode="eval")
-        except SyntaxError as exc:
-            raise ConfigError(f"--objective {expr!r}: not an arithmetic expression ({exc.msg})") from None
-        allowed = (ast.Expression, ast.BinOp, ast.UnaryOp, ast.Constant, ast.Name, ast.Load, ast.Call,
-                   ast.Add, ast.Sub, ast.Mult, ast.Div, ast.Pow, ast.USub, ast.UAdd)
-        for node in ast.walk(tree):
-            if not isinstance(node, allowed) or (isinstance(node, ast.Name) and node.id not in self.FUNCS
-                                                 and node.id not in self.names.values()):
-                raise ConfigError(f"--objective {expr!r}: only metric keys, numbers, + - * / ** and "
-                                  f"min/max/abs/sqrt/log are allowed")
-        self.code = compile(tree, "<objective>", "eval")
-
-    def __call__(self, values: Mapping[str, Any]) -> float:
-        env = dict(self.FUNCS)
-        for k, n in self.names.items():
-            v = values.get(k)
-            env[n] = float("nan") if v is None else float(v)
-        try:
-            return float(eval(self.code, {"__builtins__": {}}, env))  # noqa: S307 - validated AST
-        except (ValueError, ZeroDivisionError, OverflowError):
-            return float("nan")
-
-
-# the per-drive evaluation lives in the library, beside the batch executor it runs on
-from evade.runner import evaluate_drive  # noqa: E402,F401 - its old import path
+# the objective, the per-drive evaluation and the search live in the library (evade.tuning,
+# evade.runner, beside the batch executor the replays run on); their old import paths
+from evade.runner import evaluate_drive  # noqa: E402,F401
+from evade.tuning import Objective  # noqa: E402,F401
 
 
 @click.command("tune-covariances")
@@ -163,21 +111,12 @@ class _Setup:
     fingerprints: Mapping[str, str]
 
 
-@dataclass(frozen=True)
-class _Search:
-    result: Any
-    start_objective: float
-    good: tuple[str, ...]
-    bad: Mapping[str, str]
-    before: Mapping[str, dict]
-    after: Mapping[str, dict]
-
-
 def _setup(ctx: Ctx, drives: Sequence[str], stage: str, params: Sequence[str], objective: str | None,
            validation: Sequence[str], out_path: str, profiles: Sequence[str], sets: Sequence[str]) -> _Setup:
     """Usage errors first (--profile/--set, --param, --objective, -o), then each drive's base."""
     from evade.formats.drive import read_profile_attachment
     from evade.profile import load_profile
+    from evade.runner import read_trace
     from evade.tuning import base_fingerprint, check_params, parse_param, start_values
 
     fallback = load_profile(profiles, sets=sets)   # --profile/--set are usage errors before anything else
@@ -209,7 +148,7 @@ def _setup(ctx: Ctx, drives: Sequence[str], stage: str, params: Sequence[str], o
     if not out.parent.is_dir():
         raise ConfigError(f"-o {out}: directory {out.parent} does not exist")
     trace_path = out.with_name(out.name + ".trace.jsonl")
-    memo = _read_trace(trace_path, obj, plist, list(drives))
+    memo = read_trace(trace_path, obj, plist, list(drives))
     if memo:
         diag(ctx, f"resuming: {len(memo)} evaluations read from {trace_path}")
     starts = {d: start_values(bases[d], tuned_keys) for d in all_drives if d in bases}
@@ -240,60 +179,18 @@ def _warn_bases(ctx: Ctx, drives: Sequence[str], all_drives: Sequence[str], ref_
                   "each drive keeps its own base, as evade replay does")
 
 
-def _search(ctx: Ctx, su: _Setup, method: str, max_evals: int, jobs: int, seed: int) -> _Search:
-    """Replay every drive on its own profile, then search; the replays run on evade.runner's
-    executor (a process pool with --jobs > 1), as evade batch's do."""
+def _search(ctx: Ctx, su: _Setup, method: str, max_evals: int, jobs: int, seed: int) -> Any:
+    """Replay every drive on its own profile, then search (evade.runner.tune_search, on the
+    executor evade batch uses: a process pool with --jobs > 1)."""
     from evade import runner
-    from evade.tuning import optimise, profile_values
 
-    executor = runner.Executor(jobs=jobs)
-    obj = su.obj
-    try:
-        def per_drive(values: Mapping[str, float] | None, which: Sequence[str]) -> dict[str, dict]:
-            """Replay ``which`` with the searched ``values`` (None: each drive's own profile unchanged);
-            a drive that fails gives {"error": why} (runner.evaluate_drive_task)."""
-            prof_vals = profile_values(su.plist, values) if values is not None else {}
-            futs = {d: executor.submit(runner.evaluate_drive_task, d, list(su.profiles), list(su.sets), prof_vals,
-                                       su.stage) for d in which}
-            return {d: fut.result() for d, fut in futs.items()}
-
-        diag(ctx, f"replaying {len(su.all_drives)} drive(s) with their own profiles ...")
-        before = per_drive(None, [d for d in su.all_drives if d not in su.base_errors])
-        before.update({d: {"error": why} for d, why in su.base_errors.items()})
-        bad = {d: r["error"] for d, r in before.items() if "error" in r}
-        for d, r in before.items():
-            if d not in bad and not math.isfinite(obj(r)):
-                missing = [k for k in obj.keys if r.get(k) is None]
-                bad[d] = f"objective undefined (no value for {', '.join(missing) or 'the expression'})"
-        good = [d for d in su.drives if d not in bad]
-        for d, why in bad.items():
-            diag(ctx, f"excluded {d}: {why}")
-        if not good:
-            raise EvadeError("no tuning drive could be replayed: " + "; ".join(f"{d}: {w}" for d, w in bad.items()))
-        start_objective = _mean(obj(before[d]) for d in good)
-
-        def f(values: Mapping[str, float]) -> float:
-            res = per_drive(values, good)
-            scores = [obj(r) if "error" not in r else float("nan") for r in res.values()]
-            val = _mean(scores) if all(math.isfinite(x) for x in scores) else float("inf")
-            with su.trace_path.open("a", encoding="utf-8") as fh:
-                fh.write(json.dumps({"values": dict(values), "profile_values": profile_values(su.plist, values),
-                                     "objective": val, "objective_expr": obj.expr, "drives": list(su.drives),
-                                     "used": good, "per_drive": {d: obj(r) if "error" not in r else None
-                                                                 for d, r in res.items()},
-                                     "time": time.time()}) + "\n")
-            return val
-
-        with _TuneProgress(ctx, max_evals, start_objective, su.plist) as show:
-            result = optimise(f, su.plist, method=method, max_evals=max_evals, seed=seed, callback=show, memo=su.memo)
-        after = per_drive(result.best.values, [d for d in su.all_drives if d not in bad])
-    finally:
-        executor.close()
-        runner.forget_drives()
-    return _Search(result, start_objective, tuple(good), bad, before, after)
+    drives = runner.TuneDrives(su.drives, su.validation, su.all_drives, su.profiles, su.sets, su.base_errors)
+    return runner.tune_search(drives, su.stage, su.plist, su.obj, su.trace_path, method=method, max_evals=max_evals,
+                              jobs=jobs, seed=seed, memo=su.memo, say=lambda msg: diag(ctx, msg),
+                              progress=lambda start: _TuneProgress(ctx, max_evals, start, su.plist))
 
 
-def _write_outputs(ctx: Ctx, su: _Setup, se: _Search, seed: int) -> None:
+def _write_outputs(ctx: Ctx, su: _Setup, se: Any, seed: int) -> None:
     """The overlay, its report and trace plot, and the command's result on stdout."""
     from evade.tuning import BASE_TAG, overlay_toml, profile_values
 
@@ -347,11 +244,6 @@ def _check_stage(plist: Sequence[Any], stage: str) -> None:
                           f"use --stage {owner}")
 
 
-def _mean(xs: Any) -> float:
-    xs = list(xs)
-    return float(sum(xs) / len(xs)) if xs else float("nan")
-
-
 def _fmt_vals(values: Mapping[str, Any]) -> str:
     return ", ".join(f"{k} = {_fmt(v)}" for k, v in values.items())
 
@@ -362,23 +254,6 @@ def _fmt(v: Any) -> str:
 
 def _cell(text: str) -> str:
     return text.replace("|", "\\|")
-
-
-def _read_trace(path: Path, obj: Objective, plist: Sequence[Any], drives: Sequence[str]) -> dict[tuple, float]:
-    """Earlier evaluations of the same objective, parameters and drives (resume)."""
-    memo: dict[tuple, float] = {}
-    if not path.exists():
-        return memo
-    keys = sorted(p.key for p in plist)
-    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            continue  # a line cut by an interrupted run
-        if (rec.get("objective_expr") == obj.expr and sorted(rec.get("values", {})) == keys
-                and sorted(rec.get("drives", drives)) == sorted(drives)):
-            memo[tuple(round(rec["values"][p.key], 12) for p in plist)] = rec["objective"]
-    return memo
 
 
 class _TuneProgress:

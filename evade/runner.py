@@ -14,6 +14,7 @@ import concurrent.futures as cf
 import fnmatch
 import glob
 import json
+import math
 import os
 import sys
 import time
@@ -405,12 +406,13 @@ def batch(drives: Sequence[PathLike], out_dir: PathLike, *, profile: PathLike | 
           baseline: PathLike | None = None, update_baseline: bool = False, junit: PathLike | None = None,
           jobs: int = 1, scheduler: str | None = None, local_cluster: int | None = None, force: bool = False,
           report: bool = False, on_row: Callable[[dict[str, Any], int], None] | None = None,
-          command_line: str | None = None) -> BatchResult:
+          on_start: Callable[[int], None] | None = None, command_line: str | None = None) -> BatchResult:
     """Replay every drive of ``drives`` (files, directories searched for *.mcap, globs) into
     OUT_DIR/runs/<drive>/, check ``gates`` (a gates.toml or a GateSpec) and the ``baseline``
     summary.json, and write summary.parquet/.md/.json, run.json and, with ``junit``, JUnit XML.
-    Unchanged drives are served from their run directory unless ``force``. ``on_row(row, total)``
-    is called as each drive finishes. ConfigError for bad arguments, before any work."""
+    Unchanged drives are served from their run directory unless ``force``. ``on_start(total)`` is
+    called once the arguments are checked, ``on_row(row, total)`` as each drive finishes.
+    ConfigError for bad arguments, before any work."""
     started = time.time()
     opts = BatchOptions(tuple(_as_list(profile)), tuple(sets), None if stages is None else tuple(stages), report,
                         force, jobs, scheduler, local_cluster)
@@ -424,6 +426,8 @@ def batch(drives: Sequence[PathLike], out_dir: PathLike, *, profile: PathLike | 
     (out / "runs").mkdir(parents=True, exist_ok=True)
     executor = Executor(jobs=jobs, scheduler=scheduler, local_cluster=local_cluster)
     try:
+        if on_start is not None:
+            on_start(len(paths))
         rows, gate_results = _run_batch(executor, paths, out, opts, spec, base_values, on_row)
     finally:
         executor.close()
@@ -557,3 +561,109 @@ def evaluate_drive_task(drive: str, profiles: Sequence[str], sets: Sequence[str]
     except Exception as exc:  # noqa: BLE001 - the one per-drive handler: a bug in a stage excludes the
         # drive, named in the report, as a batch row says why (docs/cli.md)
         return {"error": f"{type(exc).__name__}: {exc}".splitlines()[0]}
+
+
+@dataclass(frozen=True)
+class TuneDrives:
+    """The drives of a tuning: tuned on, held out (``validation``), all of them in order, the
+    base --profile/--set, and the drives whose own profile could not be loaded (-> why)."""
+
+    drives: tuple[str, ...]
+    validation: tuple[str, ...]
+    all_drives: tuple[str, ...]
+    profiles: tuple[str, ...]
+    sets: tuple[str, ...]
+    base_errors: Mapping[str, str]
+
+
+@dataclass(frozen=True)
+class TuneSearch:
+    """What :func:`tune_search` found: the optimiser's result (evade.tuning.TuneResult), the
+    objective before tuning, the drives used and excluded (-> why), and each drive's metric
+    values before and after."""
+
+    result: Any
+    start_objective: float
+    good: tuple[str, ...]
+    bad: Mapping[str, str]
+    before: Mapping[str, dict]
+    after: Mapping[str, dict]
+
+
+def read_trace(path: Path, obj: Any, plist: Sequence[Any], drives: Sequence[str]) -> dict[tuple, float]:
+    """Earlier evaluations of the same objective, parameters and drives (resume)."""
+    memo: dict[tuple, float] = {}
+    if not path.exists():
+        return memo
+    keys = sorted(p.key for p in plist)
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line cut by an interrupted run
+        if (rec.get("objective_expr") == obj.expr and sorted(rec.get("values", {})) == keys
+                and sorted(rec.get("drives", drives)) == sorted(drives)):
+            memo[tuple(round(rec["values"][p.key], 12) for p in plist)] = rec["objective"]
+    return memo
+
+
+def tune_search(td: TuneDrives, stage: str, plist: Sequence[Any], obj: Any, trace_path: Path, *, method: str,
+                max_evals: int, jobs: int, seed: int, memo: Mapping[tuple, float] | None = None,
+                say: Callable[[str], None] = lambda msg: None,
+                progress: Callable[[float], Any] | None = None) -> TuneSearch:
+    """tune-covariances' search: every drive replayed on its own profile, the ones that fail or
+    leave ``obj`` undefined excluded, then evade.tuning.optimise over the mean objective of the
+    others, each evaluation appended to ``trace_path``; then the best values replayed on every
+    drive. ``progress(start_objective)`` gives a context manager yielding optimise()'s callback."""
+    import contextlib
+
+    from evade.tuning import optimise, profile_values
+
+    executor = Executor(jobs=jobs)
+    try:
+        def per_drive(values: Mapping[str, float] | None, which: Sequence[str]) -> dict[str, dict]:
+            """Replay ``which`` with the searched ``values`` (None: each drive's own profile unchanged)."""
+            prof_vals = profile_values(plist, values) if values is not None else {}
+            futs = {d: executor.submit(evaluate_drive_task, d, list(td.profiles), list(td.sets), prof_vals, stage)
+                    for d in which}
+            return {d: fut.result() for d, fut in futs.items()}
+
+        say(f"replaying {len(td.all_drives)} drive(s) with their own profiles ...")
+        before = per_drive(None, [d for d in td.all_drives if d not in td.base_errors])
+        before.update({d: {"error": why} for d, why in td.base_errors.items()})
+        bad = {d: r["error"] for d, r in before.items() if "error" in r}
+        for d, r in before.items():
+            if d not in bad and not math.isfinite(obj(r)):
+                missing = [k for k in obj.keys if r.get(k) is None]
+                bad[d] = f"objective undefined (no value for {', '.join(missing) or 'the expression'})"
+        good = [d for d in td.drives if d not in bad]
+        for d, why in bad.items():
+            say(f"excluded {d}: {why}")
+        if not good:
+            raise EvadeError("no tuning drive could be replayed: " + "; ".join(f"{d}: {w}" for d, w in bad.items()))
+        start_objective = _mean(obj(before[d]) for d in good)
+
+        def f(values: Mapping[str, float]) -> float:
+            res = per_drive(values, good)
+            scores = [obj(r) if "error" not in r else float("nan") for r in res.values()]
+            val = _mean(scores) if all(math.isfinite(x) for x in scores) else float("inf")
+            with trace_path.open("a", encoding="utf-8") as fh:
+                fh.write(json.dumps({"values": dict(values), "profile_values": profile_values(plist, values),
+                                     "objective": val, "objective_expr": obj.expr, "drives": list(td.drives),
+                                     "used": good, "per_drive": {d: obj(r) if "error" not in r else None
+                                                                 for d, r in res.items()},
+                                     "time": time.time()}) + "\n")
+            return val
+
+        with (progress(start_objective) if progress else contextlib.nullcontext(None)) as show:
+            result = optimise(f, plist, method=method, max_evals=max_evals, seed=seed, callback=show, memo=memo)
+        after = per_drive(result.best.values, [d for d in td.all_drives if d not in bad])
+    finally:
+        executor.close()
+        forget_drives()
+    return TuneSearch(result, start_objective, tuple(good), bad, before, after)
+
+
+def _mean(xs: Any) -> float:
+    xs = list(xs)
+    return float(sum(xs) / len(xs)) if xs else float("nan")

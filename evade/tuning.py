@@ -15,6 +15,7 @@ truth, per dimension) give an objective that needs no judgement of which error m
 
 from __future__ import annotations
 
+import ast
 import math
 import re
 from dataclasses import dataclass, field
@@ -24,6 +25,7 @@ import numpy as np
 import pandas as pd
 from scipy import optimize
 
+from evade import stages as stage_table
 from evade.errors import ConfigError, EvadeError
 from evade.profile import flat_keys
 
@@ -428,3 +430,51 @@ def consistency_metrics(result: Any, profile: Any) -> dict[str, float | None]:
         out["consistency.vse.nees_vy"] = nees_per_dof((vse["v_y"].to_numpy(float) - ref,),
                                                       (vse["sigma_v_y"].to_numpy(float),), sel)
     return out
+
+
+# ------------------------------------------------------------------------------- the objective
+_KEY_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)+")
+
+
+class Objective:
+    """A safe arithmetic expression over metric keys (+ - * / **, numbers, min/max/abs/sqrt/log).
+    A key whose value is missing (None) or a math error (log of 0) makes the value NaN."""
+
+    FUNCS = {"min": min, "max": max, "abs": abs, "sqrt": math.sqrt, "log": math.log}
+
+    def __init__(self, expr: str) -> None:
+        self.expr = expr
+        self.keys = sorted(set(_KEY_RE.findall(expr)))
+        metric_key = stage_table.metric_key_re()
+        for k in self.keys:
+            if not metric_key.match(k) and k not in CONSISTENCY_KEYS:
+                raise ConfigError(f"--objective {expr!r}: unknown metric key '{k}' (metric keys: docs/metrics.md; "
+                                  f"consistency keys: {', '.join(CONSISTENCY_KEYS)})")
+        if not self.keys:
+            raise ConfigError(f"--objective {expr!r}: names no metric key, e.g. nav.pos_hor.rmse")
+        code = expr
+        self.names = {k: f"m{i}" for i, k in enumerate(self.keys)}
+        for k in sorted(self.keys, key=len, reverse=True):
+            code = code.replace(k, self.names[k])
+        try:
+            tree = ast.parse(code, mode="eval")
+        except SyntaxError as exc:
+            raise ConfigError(f"--objective {expr!r}: not an arithmetic expression ({exc.msg})") from None
+        allowed = (ast.Expression, ast.BinOp, ast.UnaryOp, ast.Constant, ast.Name, ast.Load, ast.Call,
+                   ast.Add, ast.Sub, ast.Mult, ast.Div, ast.Pow, ast.USub, ast.UAdd)
+        for node in ast.walk(tree):
+            if not isinstance(node, allowed) or (isinstance(node, ast.Name) and node.id not in self.FUNCS
+                                                 and node.id not in self.names.values()):
+                raise ConfigError(f"--objective {expr!r}: only metric keys, numbers, + - * / ** and "
+                                  f"min/max/abs/sqrt/log are allowed")
+        self.code = compile(tree, "<objective>", "eval")
+
+    def __call__(self, values: Mapping[str, Any]) -> float:
+        env = dict(self.FUNCS)
+        for k, n in self.names.items():
+            v = values.get(k)
+            env[n] = float("nan") if v is None else float(v)
+        try:
+            return float(eval(self.code, {"__builtins__": {}}, env))  # noqa: S307 - validated AST
+        except (ValueError, ZeroDivisionError, OverflowError):
+            return float("nan")
