@@ -71,6 +71,16 @@ def test_stages_option_accepts_the_new_stage_and_suggests_it(toy_table):
         parse_stages("toi")
 
 
+def test_the_commands_name_the_new_stage_in_their_usage_error(toy_table, drive, tmp_path, capsys):
+    from evade.cli.main import main
+
+    for cmd in (["replay", str(drive), "-o", str(tmp_path / "r")], ["batch", str(drive), "-o", str(tmp_path / "b")]):
+        assert main([*cmd, "--stages", "nav,toi"]) == 2
+        err = capsys.readouterr().err
+        assert "unknown stage 'toi' (did you mean 'toy'?); expected some of nav, vse, control, toy" in err
+    assert not (tmp_path / "r").exists() and not (tmp_path / "b").exists()
+
+
 def test_new_stage_runs_after_its_need_is_written_and_is_a_gated_batch_column(toy_table, drive, tmp_path):
     from evade import runner
     from evade.formats.parquet import read_column_meta, read_table
