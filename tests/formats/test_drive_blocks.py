@@ -16,6 +16,8 @@ from evade.formats import drive as drive_fmt
 from evade.formats import mcap as mcap_fmt
 from evade.formats import ncom as ncom_fmt
 from evade.formats import ubx as ubx_fmt
+from evade.formats.decoders import payloads as payloads_mod
+from evade.formats.decoders import socketcan as socketcan_dec
 from evade.formats.simdrive import dbc_text
 
 
@@ -86,7 +88,7 @@ def test_can_and_ncom_blocks_equal_one_block(tmp_path, monkeypatch):
     assert {"imu", "vehicle", "reference", "gnss"} <= set(whole.tables)
     assert len(whole.tables["imu"]) == 600 and len(whole.tables["reference"]) == 600
     assert whole.tables["imu"]["f_x"].notna().all() and whole.tables["vehicle"]["steer_angle"].notna().all()
-    monkeypatch.setattr(drive_fmt, "CAN_BLOCK_FRAMES", 37)
+    monkeypatch.setattr(socketcan_dec, "CAN_BLOCK_FRAMES", 37)
     block_bytes = []
     real = ncom_fmt.NcomDecoder
 
@@ -116,7 +118,7 @@ def test_channels_out_of_log_time_order_in_the_file(tmp_path):
 
 
 def test_payloads_sort_stably_by_log_time():
-    p = drive_fmt._Payloads()
+    p = payloads_mod.Payloads()
     for t, d in [(1.0, b"a"), (3.0, b"bb"), (2.0, b"c"), (3.0, b"d"), (0.5, b"")]:
         p.append(t, d)
     assert not p.ordered

@@ -1,0 +1,96 @@
+"""ROS 2 (cdr) messages of the drive's devices, converted to the drive's own encodings:
+``can_msgs/msg/Frame`` -> a Linux ``struct can_frame`` (socketcan), ``oxts_msgs/msg/Ncom`` -> the
+raw 72-byte NCOM packet. Decoded with mcap-ros2-support."""
+
+from __future__ import annotations
+
+import struct
+from typing import Any, Callable
+
+from mcap.exceptions import McapError
+from mcap.records import Schema
+
+from evade.formats.can import CAN_EFF_FLAG, CAN_EFF_MASK, CAN_ERR_FLAG, CAN_RTR_FLAG, CAN_SFF_MASK
+from evade.formats.mcap.layout import ROS2_CAN_FRAME, ROS2_NCOM
+
+# Linux <linux/can.h>: struct can_frame {u32 can_id; u8 len; u8 pad; u8 res0; u8 len8_dlc; u8 data[8]}
+_CAN_FRAME = struct.Struct("<IBBBB8s")
+
+# What mcap-ros2-support raises on a message that does not match its schema: struct.error (short
+# buffer), ValueError/UnicodeDecodeError (bad string, bad value), RuntimeError (its seek),
+# IndexError, McapError (McapROS2DecodeError); AttributeError/TypeError when a field the
+# conversion needs is missing or of another type.
+CDR_ERRORS: tuple[type[BaseException], ...] = (McapError, struct.error, ValueError, RuntimeError, IndexError,
+                                               AttributeError, TypeError, OverflowError)
+# What parsing a schema may raise besides (a ros2msg text it cannot read).
+SCHEMA_ERRORS: tuple[type[BaseException], ...] = CDR_ERRORS + (NotImplementedError, KeyError)
+
+
+def _schema_errors() -> tuple[type[BaseException], ...]:
+    """SCHEMA_ERRORS and the ros2msg parser's own (InvalidSpecification, InvalidValue), which
+    mcap-ros2-support vendors from rosidl_adapter."""
+    try:
+        from mcap_ros2._vendor.rosidl_adapter.parser import InvalidSpecification, InvalidValue
+    except ImportError:  # another layout of mcap-ros2-support: its ValueErrors are still caught
+        return SCHEMA_ERRORS
+    return SCHEMA_ERRORS + (InvalidSpecification, InvalidValue)
+
+
+def ros2_can_to_socketcan(msg: Any) -> bytes:
+    """A decoded can_msgs/msg/Frame (id, is_rtr, is_extended, is_error, dlc, data[8]) as a Linux
+    struct can_frame; the header stamp is ignored (the MCAP log_time is the time base)."""
+    ext = bool(msg.is_extended)
+    can_id = int(msg.id) & (CAN_EFF_MASK if ext else CAN_SFF_MASK)
+    if ext:
+        can_id |= CAN_EFF_FLAG
+    if msg.is_rtr:
+        can_id |= CAN_RTR_FLAG
+    if msg.is_error:
+        can_id |= CAN_ERR_FLAG
+    data = bytes(bytearray(msg.data))[:8].ljust(8, b"\0")
+    return _CAN_FRAME.pack(can_id, min(int(msg.dlc), 8), 0, 0, 0, data)
+
+
+def ros2_ncom_to_packet(msg: Any) -> bytes:
+    """A decoded oxts_msgs/msg/Ncom as its raw 72-byte NCOM packet."""
+    return bytes(bytearray(msg.raw_packet))
+
+
+_CONVERSIONS: dict[str, Callable[[Any], bytes]] = {ROS2_CAN_FRAME: ros2_can_to_socketcan, ROS2_NCOM: ros2_ncom_to_packet}
+
+
+def cdr_converter(schema: Schema | None) -> Callable[[bytes], bytes] | None:
+    """cdr bytes -> the drive encoding's bytes for a channel of ``schema`` (None when the schema
+    is absent, not ros2msg, not one of the converted messages, or does not parse)."""
+    if schema is None or schema.name not in _CONVERSIONS:
+        return None
+    from mcap_ros2.decoder import DecoderFactory
+
+    try:
+        decode = DecoderFactory().decoder_for("cdr", schema)
+    except _schema_errors():  # the schema text does not parse: every message counted as bad
+        return None
+    if decode is None:
+        return None
+    convert = _CONVERSIONS[schema.name]
+    return lambda data: convert(decode(data))
+
+
+class CdrChannels:
+    """The converters of one file's cdr channels, made on first use."""
+
+    def __init__(self) -> None:
+        self._conv: dict[int, Callable[[bytes], bytes] | None] = {}
+
+    def convert(self, channel_id: int, schema: Schema | None, data: bytes) -> bytes | None:
+        """The message in the drive's encoding, or None when it does not decode (or its schema
+        does not parse)."""
+        if channel_id not in self._conv:
+            self._conv[channel_id] = cdr_converter(schema)
+        conv = self._conv[channel_id]
+        if conv is None:
+            return None
+        try:
+            return conv(data)
+        except CDR_ERRORS:
+            return None
