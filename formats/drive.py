@@ -113,12 +113,12 @@ def _read_messages(ctx: DecodeContext, registry: Registry, progress: Callable[..
     """The one pass over the file: each message to the decoder of its channel (chosen once per
     channel), the others counted as skipped. Returns the number of messages read."""
     reader = ctx.reader
-    route: dict[int, ChannelDecoder | None] = {}
+    route: dict[int, Callable[[mcap_fmt.ChannelInfo, float, bytes], None] | None] = {}  # channel id -> add
 
-    def decoder_of(ch: mcap_fmt.ChannelInfo) -> ChannelDecoder | None:
+    def decoder_of(ch: mcap_fmt.ChannelInfo) -> Callable[[mcap_fmt.ChannelInfo, float, bytes], None] | None:
         name = registry.lookup(ch)
-        dec = ctx.decoders.get(name) if name is not None else None
-        route[ch.id] = dec if dec is not None and dec.accepts(ch) else None
+        dec: ChannelDecoder | None = ctx.decoders.get(name) if name is not None else None
+        route[ch.id] = dec.add if dec is not None and dec.accepts(ch) else None
         return route[ch.id]
 
     total = reader.message_count_estimate()
@@ -130,11 +130,11 @@ def _read_messages(ctx: DecodeContext, registry: Registry, progress: Callable[..
         n += 1
         if progress is not None and n % 20000 == 0:
             progress(n, total, "reading")
-        dec = route[ch.id] if ch.id in route else decoder_of(ch)
-        if dec is None:
+        add = route[ch.id] if ch.id in route else decoder_of(ch)
+        if add is None:
             ctx.skip(ch.topic)
         else:
-            dec.add(ch, log_time_ns * 1e-9, data)
+            add(ch, log_time_ns * 1e-9, data)
     return n
 
 
