@@ -3,6 +3,7 @@ chunk, and the errors a damaged record raises while it is parsed."""
 
 from __future__ import annotations
 
+import functools
 import io
 import struct
 import zlib
@@ -44,6 +45,7 @@ def _codec_errors() -> tuple[type[BaseException], ...]:
 
 # What reading one damaged chunk may raise: its records, its decompression, its CRC.
 # MemoryError: a damaged header that claims a size the machine cannot allocate.
+@functools.lru_cache(maxsize=1)
 def chunk_errors() -> tuple[type[BaseException], ...]:
     return (FormatError, OSError, MemoryError, *RECORD_ERRORS, *_codec_errors())
 
