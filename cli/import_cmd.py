@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from evade.cli.common import Ctx, drive_options, emit, parse_dbc_overrides, pass_ctx, progress, show_runlog
 from evade.errors import ConfigError, DataError, FormatError
+
+if TYPE_CHECKING:
+    from evade.runlog import RunLog
 
 _CAN_SUFFIXES = (".log", ".asc", ".blf", ".trc")
 _NMEA_RE = re.compile(rb"^\$[A-Z]{2}[A-Z0-9]{2,5},")
@@ -126,6 +131,189 @@ def _can_meta(df, t_desc: str, units: dict[str, str] | None = None) -> dict:
         meta[col] = {"unit": unit or "", "frame": "", "description": f"DBC signal {sig}"
                      + ("" if unit else " (the DBC gives no unit)")}
     return meta
+@dataclasses.dataclass
+class _Imported:
+    """What one input gave: the tables to write, their field metadata, extra keys of the --json
+    document, and the run log of the decoding."""
+
+    tables: dict
+    meta: dict
+    summary: dict
+    log: RunLog
+
+
+def _import_mcap(ctx: Ctx, src: Path, raw: bool, dbcs: tuple[str, ...], profiles: tuple[str, ...],
+                 sets: tuple[str, ...]) -> _Imported:
+    """An MCAP drive: its canonical tables (and truth), with --raw its raw message tables."""
+    from evade.formats.drive import open_drive
+
+    with progress(ctx, "decoding") as bar:
+        d = open_drive(src, profiles=profiles, sets=sets, dbc_overrides=parse_dbc_overrides(dbcs), raw=raw, progress=bar)
+    tables = dict(d.tables)
+    if d.truth is not None:
+        tables["truth"] = d.truth
+    raw_tables = {k: v for k, v in d.raw.items() if len(v)}   # raw: the message types the drive has
+    tables.update(raw_tables)
+    meta: dict[str, dict] = {}
+    for name, df in raw_tables.items():
+        if name.startswith("ubx_"):
+            msg = name[4:].replace("_", "-", 1)
+            try:
+                meta[name] = _ubx_meta(msg)
+            except KeyError:
+                pass
+        elif name.startswith("can_"):
+            meta[name] = _can_meta(df, "logger time (MCAP log_time) of the frame")
+    return _Imported(tables, meta, {}, d.log)
+
+
+def _import_ubx(src: Path, dbcs: tuple[str, ...]) -> _Imported:
+    """A bare UBX capture: gnss and one table per decoded message type (no logger clock)."""
+    from evade.formats import ubx
+    from evade.runlog import RunLog
+
+    if dbcs:
+        raise ConfigError(f"{src}: --dbc applies to CAN logs and MCAP drives; this is UBX input")
+    log = RunLog()
+    data = src.read_bytes()
+    res = ubx.decode_ubx(data)        # one bytes object: no logger clock, t_avail NaN
+    if res.n_frames == 0:
+        nmea = res.other.get("nmea_sentences", 0)
+        raise FormatError(f"{src}: no UBX frame in {res.n_bytes} bytes " + ("(empty file)" if not res.n_bytes else
+                          f"({nmea} NMEA sentences, {res.problems.get('garbage_bytes', 0)} unrecognised bytes)")
+                          + ("; NMEA only: evade decodes UBX (enable UBX output on the receiver)" if nmea else ""))
+    tables: dict = {}
+    meta: dict[str, dict] = {}
+    gnss = ubx.gnss_table(res)
+    if len(gnss):
+        tables["gnss"] = gnss
+        log.info("import", "bare UBX file: no logger clock; t_avail and t_valid are NaN, use itow")
+    for msg, df in res.messages.items():
+        if len(df):
+            name = f"ubx_{msg.replace('-', '_')}"
+            tables[name] = df
+            meta[name] = _ubx_meta(msg)
+    if not tables:
+        seen = ", ".join(f"{k} x{v}" for k, v in sorted(res.counts.items(), key=lambda kv: -kv[1])[:5])
+        raise DataError(f"{src}: {res.n_frames} UBX frames ({seen}) but none of the types evade decodes "
+                        f"({', '.join(res.messages)})")
+    _log_ubx_problems(src, data, res, log)
+    skipped = ubx.not_decoded(res)
+    if skipped:
+        shown = ", ".join(f"{k} x{v}" for k, v in list(skipped.items())[:12])
+        more = f" (+{len(skipped) - 12} more types)" if len(skipped) > 12 else ""
+        log.info("import", f"{src}: {sum(skipped.values())} UBX frames of {len(skipped)} types present but not "
+                 f"decoded into tables: {shown}{more}", key="ubx.not_decoded")
+    return _Imported(tables, meta, {"ubx_not_decoded": skipped}, log)
+
+
+def _log_ubx_problems(src: Path, data: bytes, res, log) -> None:
+    """One counter and one warning per kind of damage in a UBX capture, with its byte offsets."""
+    from evade.formats import ubx
+
+    offsets = ubx.problem_offsets(data, res)
+    for k, v in res.problems.items():
+        if v:
+            log.count(f"ubx.{k}", int(v))
+            at = offsets.get(k)
+            where = ""
+            if at and k == "truncated_bytes":
+                where = f" (from byte offset {at[0]} to the end, {res.n_bytes} bytes)"
+            elif at:
+                where = (f" at byte offset{'s' if len(at) > 1 else ''} {', '.join(map(str, at))}"
+                         + (f", ... (first {len(at)})" if v > len(at) else ""))
+            log.warning("formats.ubx", f"{src}: {v} {_UBX_PROBLEMS.get(k, k.replace('_', ' '))}{where}",
+                        key=f"ubx.{k}")
+
+
+def _can_log_dbc(src: Path, dbcs: tuple[str, ...]) -> tuple[str, str]:
+    """(bus, DBC file) of the one --dbc BUS=FILE a bare CAN log needs."""
+    over = parse_dbc_overrides(dbcs, file_names=True)
+    if len(over) != 1:
+        raise ConfigError(f"{src}: a CAN log needs exactly one --dbc BUS=FILE (got {len(over)})")
+    (bus, dbc_path), = over.items()
+    if not Path(dbc_path).is_file():
+        raise ConfigError(f"--dbc {bus}={dbc_path}: " + ("not a file (expected a DBC file)"
+                                                         if Path(dbc_path).exists() else "no such file"))
+    return bus, dbc_path
+
+
+def _select_channels(src: Path, frames, channels: tuple[str, ...], dbc_path: str, log):
+    """The frames of the --channel channels (all without), and a note of the channels the log has."""
+    import numpy as np
+
+    seen = frames.channels()
+    if channels:
+        missing = [c for c in channels if c not in seen]
+        if missing:
+            raise ConfigError(f"{src}: --channel {missing[0]}: the log has no such channel (it has "
+                              f"{', '.join(seen) or 'no channel names'})")
+        frames = frames.take(np.isin(frames.channel.astype(str), list(channels)))
+    shown = ", ".join(f"{c or '(none)'} {n} frame{'' if n == 1 else 's'}" for c, n in seen.items())
+    if len(seen) > 1 and len(channels) != 1:
+        log.warning("import", f"{src}: {len(seen)} CAN channels ({shown}), all decoded with {dbc_path}: the "
+                    "tables have a 'channel' column; --channel NAME imports one", key="can.channels")
+    elif seen:
+        log.info("import", f"{src}: CAN channels: {shown}", key="can.channels")
+    return frames, seen
+
+
+def _import_can_log(src: Path, dbcs: tuple[str, ...], channels: tuple[str, ...]) -> _Imported:
+    """A bare CAN log with one --dbc: one table per DBC message the log has."""
+    import numpy as np
+
+    from evade.formats import can
+    from evade.runlog import RunLog
+
+    bus, dbc_path = _can_log_dbc(src, dbcs)
+    log = RunLog()
+    db = can.load_dbc(Path(dbc_path).read_bytes(), name=dbc_path)   # bytes: load_dbc falls back to cp1252
+    frames = can.read_can_log(src, kind=_can_kind(src))
+    frames, seen = _select_channels(src, frames, channels, dbc_path, log)
+    if len(frames) == 0:
+        damage = "; ".join(f"{v} {k.replace('_', ' ')}" + (f" ({frames.details[k]})" if k in frames.details else "")
+                           for k, v in frames.problems.items() if v)
+        raise FormatError(f"{src}: no CAN frame in the file" + (f" ({damage})" if damage else
+                          " (expected candump -L .log, Vector .asc/.blf or PCAN .trc lines)"))
+    units = can.dbc_signal_units(db)
+    decoded = can.decode(db, frames, log, source=str(src))
+    tables: dict = {}
+    meta: dict[str, dict] = {}
+    for m, df in decoded.items():
+        tables[f"can_{bus}_{m}"] = df
+        meta[f"can_{bus}_{m}"] = _can_meta(df, "timestamp of the log file [s]", units.get(m, {}))
+    if not tables:
+        ids = ", ".join(f"0x{i:X}" for i in np.unique(frames.can_id)[:8])
+        damage = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in frames.problems.items() if v)
+        raise DataError(f"{src}: none of the {len(frames)} frames (ids {ids}"
+                        f"{', ...' if len(np.unique(frames.can_id)) > 8 else ''}) is a message of {dbc_path}"
+                        + (f" (the log is also damaged: {damage})" if damage else ""))
+    return _Imported(tables, meta, {"channels": seen}, log)
+
+
+def _write_tables(out: Path, got: _Imported, row_group: int) -> dict[str, int]:
+    """One Parquet file per table (row groups of ``row_group`` rows); rows written by table."""
+    from evade.formats import parquet as pq_fmt
+
+    out.mkdir(parents=True, exist_ok=True)
+    written: dict[str, int] = {}
+    for name, df in got.tables.items():
+        schema_name = name.split("_")[0] if name.startswith(("ubx_", "can_")) else name
+        if schema_name in ("ubx", "can"):
+            df = _raw_utc_column(name, df, got.log)
+        cm = got.meta.get(name)
+        if cm and "utc_flag" in df.columns and "utc" in cm and "utc_flag" not in cm:
+            cm = {**cm, "utc_flag": cm["utc"]}
+        if len(df) == 0:
+            pq_fmt.write_table(df, out / f"{name}.parquet", table=schema_name, columns_meta=cm)
+        else:
+            with pq_fmt.TableWriter(out / f"{name}.parquet", table=schema_name, columns_meta=cm) as w:
+                for i in range(0, len(df), row_group):
+                    w.write(df.iloc[i:i + row_group])
+        written[name] = len(df)
+    return written
+
+
 
 
 @click.command("import")
@@ -167,8 +355,6 @@ def import_cmd(ctx: Ctx, source: str, out_dir: str, raw: bool, fmt: str, row_gro
       evade import trace.asc --dbc vehicle=vw_pq.dbc -o tables/
       evade import two_buses.log --dbc vehicle=vw_pq.dbc --channel can0 -o tables/
     """
-    from evade.formats import parquet as pq_fmt
-
     src = Path(source)
     out = Path(out_dir)
     kind = _sniff(src) if fmt == "auto" else fmt
@@ -178,142 +364,17 @@ def import_cmd(ctx: Ctx, source: str, out_dir: str, raw: bool, fmt: str, row_gro
                           f"tables); a bare {kind.upper()} log is decoded without a profile; drop {given}")
     if kind != "can" and channels:
         raise ConfigError(f"{src}: --channel selects the channels of a bare CAN log; this is {kind.upper()} input")
-    written: dict[str, int] = {}
-    meta: dict[str, dict] = {}
-    summary: dict = {}
     if kind == "mcap":
-        from evade.formats.drive import open_drive
-
-        with progress(ctx, "decoding") as bar:
-            d = open_drive(src, profiles=profiles, sets=sets, dbc_overrides=parse_dbc_overrides(dbcs), raw=raw, progress=bar)
-        tables = dict(d.tables)
-        if d.truth is not None:
-            tables["truth"] = d.truth
-        raw_tables = {k: v for k, v in d.raw.items() if len(v)}   # raw: the message types the drive has
-        tables.update(raw_tables)
-        for name, df in raw_tables.items():
-            if name.startswith("ubx_"):
-                msg = name[4:].replace("_", "-", 1)
-                try:
-                    meta[name] = _ubx_meta(msg)
-                except KeyError:
-                    pass
-            elif name.startswith("can_"):
-                meta[name] = _can_meta(df, "logger time (MCAP log_time) of the frame")
-        log = d.log
+        got = _import_mcap(ctx, src, raw, dbcs, profiles, sets)
     elif kind == "ubx":
-        from evade.formats import ubx
-        from evade.runlog import RunLog
-
-        if dbcs:
-            raise ConfigError(f"{src}: --dbc applies to CAN logs and MCAP drives; this is UBX input")
-        log = RunLog()
-        data = src.read_bytes()
-        res = ubx.decode_ubx(data)        # one bytes object: no logger clock, t_avail NaN
-        if res.n_frames == 0:
-            nmea = res.other.get("nmea_sentences", 0)
-            raise FormatError(f"{src}: no UBX frame in {res.n_bytes} bytes " + ("(empty file)" if not res.n_bytes else
-                              f"({nmea} NMEA sentences, {res.problems.get('garbage_bytes', 0)} unrecognised bytes)")
-                              + ("; NMEA only: evade decodes UBX (enable UBX output on the receiver)" if nmea else ""))
-        tables = {}
-        gnss = ubx.gnss_table(res)
-        if len(gnss):
-            tables["gnss"] = gnss
-            log.info("import", "bare UBX file: no logger clock; t_avail and t_valid are NaN, use itow")
-        for msg, df in res.messages.items():
-            if len(df):
-                name = f"ubx_{msg.replace('-', '_')}"
-                tables[name] = df
-                meta[name] = _ubx_meta(msg)
-        if not tables:
-            seen = ", ".join(f"{k} x{v}" for k, v in sorted(res.counts.items(), key=lambda kv: -kv[1])[:5])
-            raise DataError(f"{src}: {res.n_frames} UBX frames ({seen}) but none of the types evade decodes "
-                            f"({', '.join(res.messages)})")
-        offsets = ubx.problem_offsets(data, res)
-        for k, v in res.problems.items():
-            if v:
-                log.count(f"ubx.{k}", int(v))
-                at = offsets.get(k)
-                where = ""
-                if at and k == "truncated_bytes":
-                    where = f" (from byte offset {at[0]} to the end, {res.n_bytes} bytes)"
-                elif at:
-                    where = (f" at byte offset{'s' if len(at) > 1 else ''} {', '.join(map(str, at))}"
-                             + (f", ... (first {len(at)})" if v > len(at) else ""))
-                log.warning("formats.ubx", f"{src}: {v} {_UBX_PROBLEMS.get(k, k.replace('_', ' '))}{where}",
-                            key=f"ubx.{k}")
-        skipped = ubx.not_decoded(res)
-        summary["ubx_not_decoded"] = skipped
-        if skipped:
-            shown = ", ".join(f"{k} x{v}" for k, v in list(skipped.items())[:12])
-            more = f" (+{len(skipped) - 12} more types)" if len(skipped) > 12 else ""
-            log.info("import", f"{src}: {sum(skipped.values())} UBX frames of {len(skipped)} types present but not "
-                     f"decoded into tables: {shown}{more}", key="ubx.not_decoded")
+        got = _import_ubx(src, dbcs)
     else:
-        import numpy as np
-
-        from evade.formats import can
-        from evade.runlog import RunLog
-
-        over = parse_dbc_overrides(dbcs, file_names=True)
-        if len(over) != 1:
-            raise ConfigError(f"{src}: a CAN log needs exactly one --dbc BUS=FILE (got {len(over)})")
-        (bus, dbc_path), = over.items()
-        if not Path(dbc_path).is_file():
-            raise ConfigError(f"--dbc {bus}={dbc_path}: " + ("not a file (expected a DBC file)"
-                                                             if Path(dbc_path).exists() else "no such file"))
-        log = RunLog()
-        db = can.load_dbc(Path(dbc_path).read_bytes(), name=dbc_path)   # bytes: load_dbc falls back to cp1252
-        frames = can.read_can_log(src, kind=_can_kind(src))
-        seen = frames.channels()
-        summary["channels"] = seen
-        if channels:
-            missing = [c for c in channels if c not in seen]
-            if missing:
-                raise ConfigError(f"{src}: --channel {missing[0]}: the log has no such channel (it has "
-                                  f"{', '.join(seen) or 'no channel names'})")
-            frames = frames.take(np.isin(frames.channel.astype(str), list(channels)))
-        shown = ", ".join(f"{c or '(none)'} {n} frame{'' if n == 1 else 's'}" for c, n in seen.items())
-        if len(seen) > 1 and len(channels) != 1:
-            log.warning("import", f"{src}: {len(seen)} CAN channels ({shown}), all decoded with {dbc_path}: the "
-                        "tables have a 'channel' column; --channel NAME imports one", key="can.channels")
-        elif seen:
-            log.info("import", f"{src}: CAN channels: {shown}", key="can.channels")
-        if len(frames) == 0:
-            damage = "; ".join(f"{v} {k.replace('_', ' ')}" + (f" ({frames.details[k]})" if k in frames.details else "")
-                               for k, v in frames.problems.items() if v)
-            raise FormatError(f"{src}: no CAN frame in the file" + (f" ({damage})" if damage else
-                              " (expected candump -L .log, Vector .asc/.blf or PCAN .trc lines)"))
-        units = can.dbc_signal_units(db)
-        decoded = can.decode(db, frames, log, source=str(src))
-        tables = {}
-        for m, df in decoded.items():
-            tables[f"can_{bus}_{m}"] = df
-            meta[f"can_{bus}_{m}"] = _can_meta(df, "timestamp of the log file [s]", units.get(m, {}))
-        if not tables:
-            ids = ", ".join(f"0x{i:X}" for i in np.unique(frames.can_id)[:8])
-            damage = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in frames.problems.items() if v)
-            raise DataError(f"{src}: none of the {len(frames)} frames (ids {ids}"
-                            f"{', ...' if len(np.unique(frames.can_id)) > 8 else ''}) is a message of {dbc_path}"
-                            + (f" (the log is also damaged: {damage})" if damage else ""))
-    if not tables:
+        got = _import_can_log(src, dbcs, channels)
+    if not got.tables:
         raise ConfigError(f"{src}: nothing decodable (no known channel, message or mapped signal); run `evade info`")
-    out.mkdir(parents=True, exist_ok=True)
-    for name, df in tables.items():
-        schema_name = name.split("_")[0] if name.startswith(("ubx_", "can_")) else name
-        if schema_name in ("ubx", "can"):
-            df = _raw_utc_column(name, df, log)
-        cm = meta.get(name)
-        if cm and "utc_flag" in df.columns and "utc" in cm and "utc_flag" not in cm:
-            cm = {**cm, "utc_flag": cm["utc"]}
-        if len(df) == 0:
-            pq_fmt.write_table(df, out / f"{name}.parquet", table=schema_name, columns_meta=cm)
-        else:
-            with pq_fmt.TableWriter(out / f"{name}.parquet", table=schema_name, columns_meta=cm) as w:
-                for i in range(0, len(df), row_group):
-                    w.write(df.iloc[i:i + row_group])
-        written[name] = len(df)
-    doc = {"output": str(out), "tables": written, **summary,
+    written = _write_tables(out, got, row_group)
+    log = got.log
+    doc = {"output": str(out), "tables": written, **got.summary,
            "warnings": [e.format() for e in log.warnings()], "counters": dict(sorted(log.counters.items()))}
     emit(ctx, doc, "\n".join(f"{out / (n + '.parquet')}  {r} rows" for n, r in written.items()))
     show_runlog(ctx, log)

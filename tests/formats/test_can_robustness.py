@@ -13,6 +13,7 @@ import pytest
 
 from evade.errors import FormatError
 from evade.formats import can
+from evade.formats.can import candump
 from evade.runlog import RunLog
 
 
@@ -232,7 +233,7 @@ def test_candump_bulk_path_reads_as_python_can(tmp_path_factory, frames_equal, l
 def test_candump_bulk_and_line_paths_across_blocks(shared_data, tmp_path, monkeypatch, frames_equal):
     """Blocks of a few lines: clean blocks take the bulk path, the block with a bad line python-can;
     the frames, their order and the line numbers are those of the whole file."""
-    monkeypatch.setattr(can, "_CANDUMP_BLOCK", 700)
+    monkeypatch.setattr(candump, "_CANDUMP_BLOCK", 700)
     src = shared_data / "can/savvycan/candump.log"
     bad = _insert(src, tmp_path / "x.log", {500: b"garbage line here\n", 1200: b"(1.0) can0 12#R\n"})
     frames = can.read_can_log(bad)
