@@ -1,4 +1,5 @@
-"""The UBX stream scan as a numba kernel (see :mod:`evade.formats.ubx`, step 1 of its docstring).
+"""The UBX stream scan as a numba kernel (see :mod:`evade.formats.ubx.scan`, step 1 of the
+:mod:`evade.formats.ubx` docstring).
 
 Imported only when a block of the stream is not a clean run of UBX frames (NMEA or RTCM mixed
 in, garbage, a bad checksum or length): importing numba and loading the compiled kernel cost
@@ -10,20 +11,12 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from evade.formats.ubx import (_CRC24Q_POLY, _HEADER, _OVERHEAD, _S_BAD_CK, _S_BAD_LEN, _S_NMEA_B,
-                               _S_NMEA_N, _S_RESUME, _S_RTCM_B, _S_RTCM_N, _S_TAIL, NMEA_MAX_BYTES,
-                               SYNC1, SYNC2)
+from evade.formats.ubx.messages import _HEADER, _OVERHEAD, SYNC1, SYNC2
+from evade.formats.ubx.scan import (_CRC24Q_POLY, _S_BAD_CK, _S_BAD_LEN, _S_NMEA_B, _S_NMEA_N, _S_RESUME,
+                                    _S_RTCM_B, _S_RTCM_N, _S_TAIL, NMEA_MAX_BYTES, nmea_trailer_end)
 
-
-@numba.njit(cache=True)
-def _hex_value(c):  # pragma: no cover - compiled
-    if 48 <= c <= 57:
-        return c - 48
-    if 65 <= c <= 70:
-        return c - 55
-    if 97 <= c <= 102:
-        return c - 87
-    return -1
+# the end of a sentence after its '*': one definition, shared with the Python scan
+_nmea_trailer_end = numba.njit(cache=True)(nmea_trailer_end)
 
 
 @numba.njit(cache=True)
@@ -43,18 +36,7 @@ def _nmea_end(buf, i, n):  # pragma: no cover - compiled
         j += 1
     if j >= limit:
         return -1 if limit == n and n - i < NMEA_MAX_BYTES else 0
-    if j + 4 > n:
-        return -1
-    hi, lo = _hex_value(buf[j + 1]), _hex_value(buf[j + 2])
-    if hi < 0 or lo < 0 or hi * 16 + lo != x:
-        return 0
-    if buf[j + 3] == 0x0A:
-        return j + 4
-    if buf[j + 3] != 0x0D:
-        return 0
-    if j + 5 > n:
-        return -1
-    return j + 5 if buf[j + 4] == 0x0A else 0
+    return _nmea_trailer_end(buf, j, n, x)
 
 
 @numba.njit(cache=True)

@@ -16,7 +16,9 @@ from pyubx2 import UBX_PROTOCOL, UBXReader
 from pyubx2.ubxhelpers import calc_checksum
 from pyubx2.ubxtypes_core import PARSE_NONE
 
+from evade.errors import DataError
 from evade.formats import ubx
+from evade.schema import TABLES
 
 DEG = math.pi / 180.0
 
@@ -219,9 +221,9 @@ def test_encoder_builds_flag_words_from_bits_and_rejects_bad_input():
                        "fixType": [3]})
     out = ubx.decode_ubx(b"".join(ubx.encode_nav_pvt(df))).messages["NAV-PVT"]
     assert out["flags"][0] == 0b10000001 and bool(out["gnssFixOK"][0]) and out["carrSoln"][0] == 2
-    with pytest.raises(ubx.DataError, match="missing column"):
+    with pytest.raises(DataError, match="missing column"):
         ubx.encode_nav_pvt(df.drop(columns="lat"))
-    with pytest.raises(ubx.DataError, match="row 0"):
+    with pytest.raises(DataError, match="row 0"):
         ubx.encode_nav_pvt(df.assign(hAcc=-1.0))
 
 
@@ -289,7 +291,7 @@ def test_gnss_table_from_nav_pvt(shared_data):
     res = ubx.decode_ubx(data)
     g = ubx.gnss_table(res)
     pvt = res.messages["NAV-PVT"]
-    assert list(g.columns) == list(ubx.TABLES["gnss"])
+    assert list(g.columns) == list(TABLES["gnss"])
     assert len(g) == len(pvt) > 0 and g["t_valid"].isna().all()
     np.testing.assert_array_equal(g["course"], pvt["headMot"])
     np.testing.assert_array_equal(g["course_acc"], pvt["headAcc"])
