@@ -36,20 +36,9 @@ def nmea_trailer_end(buf, star: int, n: int, xor: int) -> int:
     here and a uint8 array in :mod:`evade.formats._ubx_scan`, which compiles this function."""
     if star + 4 > n:
         return -1
-    value = 0
-    for k in range(star + 1, star + 3):
-        c = buf[k]
-        if 48 <= c <= 57:        # 0-9
-            d = c - 48
-        elif 65 <= c <= 70:      # A-F
-            d = c - 55
-        elif 97 <= c <= 102:     # a-f
-            d = c - 87
-        else:
+    for c, v in ((buf[star + 1], xor >> 4), (buf[star + 2], xor & 0xF)):   # upper or lower case
+        if c != (v + 48 if v < 10 else v + 55) and (v < 10 or c != v + 87):
             return 0
-        value = value * 16 + d
-    if value != xor:
-        return 0
     if buf[star + 3] == 0x0A:
         return star + 4
     if buf[star + 3] != 0x0D:
@@ -69,7 +58,19 @@ def _nmea_end_py(data: bytes, i: int, n: int) -> int:
         return 0
     if star < 0:
         return -1 if limit == n and n - i < NMEA_MAX_BYTES else 0
-    return nmea_trailer_end(data, star, n, int(np.bitwise_xor.reduce(np.frombuffer(body, np.uint8), initial=0)))
+    return nmea_trailer_end(data, star, n, _xor_bytes(body))
+
+
+def _xor_bytes(body: bytes) -> int:
+    """The XOR of all bytes of ``body`` (the NMEA checksum), by folding the bytes as one integer
+    onto their lower half until one byte is left."""
+    x = int.from_bytes(body, "little")
+    width = len(body)
+    while width > 1:
+        half = (width + 1) // 2
+        x = (x & ((1 << (8 * half)) - 1)) ^ (x >> (8 * half))
+        width = half
+    return x
 
 
 def _scan_clean(buf: np.ndarray, final: bool, max_payload: int, starts: np.ndarray, lengths: np.ndarray,
