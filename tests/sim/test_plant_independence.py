@@ -27,9 +27,9 @@ def _hits(names: set[str], prefixes: tuple[str, ...]) -> set[str]:
 
 
 def test_sim_imports_no_estimator_or_controller_code() -> None:
-    files = sorted((ROOT / "sim").glob("*.py"))
-    assert len(files) >= 8
-    bad = {str(f.name): _hits(_imports(f), FORBIDDEN) for f in files}
+    files = sorted((ROOT / "sim").rglob("*.py"))     # with the sensors package
+    assert len(files) >= 20
+    bad = {str(f.relative_to(ROOT)): _hits(_imports(f), FORBIDDEN) for f in files}
     assert not any(bad.values()), bad
 
 
