@@ -326,83 +326,74 @@ def vertical_loads(p: PlantParams, g: float, grade: float, roll: float, roll_rat
 
 
 @njit(cache=True)
-def plant_derivative(x: np.ndarray, p: PlantParams, u: np.ndarray, mu4: np.ndarray, grade: float,
-                     grade_slope: float, a_prev: np.ndarray, dx: np.ndarray, aux: np.ndarray) -> None:
-    """dx/dt of the plant state for held inputs ``u``; fills ``aux`` (forces, loads, accelerations).
-
-    ``grade_slope`` is d(grade)/d(distance) [rad/m]; ``a_prev`` the vehicle-frame accelerations of
-    the previous step, used only for the geometric (roll/pitch-centre) part of the load transfer
-    to avoid an algebraic loop (one step, 2 ms, of lag)."""
-    m = p.mass_kg
-    lat, h, yaw = x[X_LAT], x[X_H], x[X_YAW]
+def wheel_force_and_slip_rates(i: int, x: np.ndarray, p: PlantParams, mu4: np.ndarray, fz: np.ndarray,
+                               d_fl: float, d_fr: float, dx: np.ndarray,
+                               aux: np.ndarray) -> tuple[float, float, float, float]:
+    """Tyre forces of wheel ``i`` (fl, fr, rl, rr) in the vehicle frame and the wheel's position
+    from CG, (fx, fy, px, py); fills its transient slip rates in ``dx`` and its wheel-frame
+    velocities and forces in ``aux``."""
     vx, vy, r = x[X_VX], x[X_VY], x[X_R]
-    g = normal_gravity(lat, h)
     rw = p.wheel_radius_m
-    l = p.l_f_m + p.l_r_m
+    front = i < 2
+    left = i % 2 == 0
+    px = p.l_f_m if front else -p.l_r_m
+    half = 0.5 * (p.track_front_m if front else p.track_rear_m)
+    py = half if left else -half
+    di = (d_fl if left else d_fr) if front else 0.0
+    cd, sd = math.cos(di), math.sin(di)
+    # velocity of the wheel centre (vehicle frame), then in the wheel frame
+    vwx = vx - r * py
+    vwy = vy + r * px
+    vxw = vwx * cd + vwy * sd
+    vyw = -vwx * sd + vwy * cd
+    aux[A_VXW + i] = vxw
+    aux[A_VYW + i] = vyw
+    omega = x[X_OMEGA + i]
+    kap = x[X_KAPPA + i]
+    tal = x[X_ALPHA + i]
+    # transient slips (relaxation lengths)
+    dx[X_KAPPA + i] = slip_relaxation_rate(kap, vxw - omega * rw, vxw, p.relax_long_m, p.relax_v_min_mps,
+                                           p.relax_v_low_mps)
+    dx[X_ALPHA + i] = slip_relaxation_rate(tal, vyw, vxw, p.relax_lat_m, p.relax_v_min_mps,
+                                           p.relax_v_low_mps)
+    # tyre forces in the wheel frame: pure slip weighted for combined slip
+    fz0 = p.fz_nominal_front_n if front else p.fz_nominal_rear_n
+    fx0 = longitudinal_force_pure(kap, fz[i], fz0, mu4[i], p.c_lambda_front_n if front else p.c_lambda_rear_n,
+                                  p.shape_cx, p.curv_ex_front if front else p.curv_ex_rear,
+                                  p.mu_load_sensitivity, p.kx_load_exponent)
+    fy0 = lateral_force_pure(tal, fz[i], fz0, mu4[i], p.c_alpha_front_npr if front else p.c_alpha_rear_npr,
+                             p.shape_cy, p.curv_ey_front if front else p.curv_ey_rear,
+                             p.mu_load_sensitivity, p.ky_load_peak)
+    fxw = weight_g_xa(tal, kap, p.rbx1, p.rbx2, p.rcx1, p.rex1) * fx0
+    fyw = weight_g_yk(kap, tal, p.rby1, p.rby2, p.rby3, p.rcy1, p.rey1) * fy0
+    aux[A_FXW + i] = fxw
+    aux[A_FYW + i] = fyw
+    return fxw * cd - fyw * sd, fxw * sd + fyw * cd, px, py
 
-    fz = aux[A_FZ:A_FZ + 4]
-    vertical_loads(p, g, grade, x[X_ROLL], x[X_ROLL_RATE], x[X_PITCH], x[X_PITCH_RATE],
-                   a_prev[0], a_prev[1], fz)
 
-    delta = x[X_DELTA]
-    d_fl, d_fr = ackermann_angles(delta, p.ackermann, l, p.track_front_m)
-    aux[A_DELTA_FL] = d_fl
-    aux[A_DELTA_FR] = d_fr
+@njit(cache=True)
+def wheel_spin_rate(i: int, x: np.ndarray, p: PlantParams, u: np.ndarray, fz_i: float, fxw: float) -> float:
+    """omega' of wheel ``i``: I_w omega' = T_drive - T_brake - T_roll - r F_x, with the drive
+    torque split by open differentials, the ABS-modulated brake and rolling resistance."""
+    front = i < 2
+    omega = x[X_OMEGA + i]
+    rw = p.wheel_radius_m
+    split = p.drive_split_front if front else 1.0 - p.drive_split_front
+    t_dr = 0.5 * split * x[X_TDRIVE]
+    k_b = p.brake_gain_front_nmppa if front else p.brake_gain_rear_nmppa
+    t_br = k_b * x[X_PB] * u[U_ABS + i] * smooth_sign(omega, p.omega_eps_radps)
+    t_rr = p.rolling_resistance * fz_i * rw * smooth_sign(omega, p.omega_eps_radps)
+    return (t_dr - t_br - t_rr - rw * fxw) / p.wheel_inertia_kgm2
 
-    fx_sum = 0.0
-    fy_sum = 0.0
-    mz_sum = 0.0
-    t_drive = x[X_TDRIVE]
-    for i in range(4):
-        front = i < 2
-        left = i % 2 == 0
-        px = p.l_f_m if front else -p.l_r_m
-        half = 0.5 * (p.track_front_m if front else p.track_rear_m)
-        py = half if left else -half
-        di = (d_fl if left else d_fr) if front else 0.0
-        cd, sd = math.cos(di), math.sin(di)
-        # velocity of the wheel centre (vehicle frame), then in the wheel frame
-        vwx = vx - r * py
-        vwy = vy + r * px
-        vxw = vwx * cd + vwy * sd
-        vyw = -vwx * sd + vwy * cd
-        aux[A_VXW + i] = vxw
-        aux[A_VYW + i] = vyw
-        omega = x[X_OMEGA + i]
-        kap = x[X_KAPPA + i]
-        tal = x[X_ALPHA + i]
-        # transient slips (relaxation lengths)
-        dx[X_KAPPA + i] = slip_relaxation_rate(kap, vxw - omega * rw, vxw, p.relax_long_m, p.relax_v_min_mps,
-                                               p.relax_v_low_mps)
-        dx[X_ALPHA + i] = slip_relaxation_rate(tal, vyw, vxw, p.relax_lat_m, p.relax_v_min_mps,
-                                               p.relax_v_low_mps)
-        # tyre forces in the wheel frame: pure slip weighted for combined slip
-        fz0 = p.fz_nominal_front_n if front else p.fz_nominal_rear_n
-        fx0 = longitudinal_force_pure(kap, fz[i], fz0, mu4[i], p.c_lambda_front_n if front else p.c_lambda_rear_n,
-                                      p.shape_cx, p.curv_ex_front if front else p.curv_ex_rear,
-                                      p.mu_load_sensitivity, p.kx_load_exponent)
-        fy0 = lateral_force_pure(tal, fz[i], fz0, mu4[i], p.c_alpha_front_npr if front else p.c_alpha_rear_npr,
-                                 p.shape_cy, p.curv_ey_front if front else p.curv_ey_rear,
-                                 p.mu_load_sensitivity, p.ky_load_peak)
-        fxw = weight_g_xa(tal, kap, p.rbx1, p.rbx2, p.rcx1, p.rex1) * fx0
-        fyw = weight_g_yk(kap, tal, p.rby1, p.rby2, p.rby3, p.rcy1, p.rey1) * fy0
-        aux[A_FXW + i] = fxw
-        aux[A_FYW + i] = fyw
-        fxi = fxw * cd - fyw * sd
-        fyi = fxw * sd + fyw * cd
-        fx_sum += fxi
-        fy_sum += fyi
-        mz_sum += px * fyi - py * fxi
-        # wheel spin: drive (open differentials), brake (ABS-modulated), rolling resistance
-        split = p.drive_split_front if front else 1.0 - p.drive_split_front
-        t_dr = 0.5 * split * t_drive
-        k_b = p.brake_gain_front_nmppa if front else p.brake_gain_rear_nmppa
-        t_br = k_b * x[X_PB] * u[U_ABS + i] * smooth_sign(omega, p.omega_eps_radps)
-        t_rr = p.rolling_resistance * fz[i] * rw * smooth_sign(omega, p.omega_eps_radps)
-        dx[X_OMEGA + i] = (t_dr - t_br - t_rr - rw * fxw) / p.wheel_inertia_kgm2
 
+@njit(cache=True)
+def body_rates(x: np.ndarray, p: PlantParams, fx_sum: float, fy_sum: float, mz_sum: float, g: float,
+               grade: float, dx: np.ndarray, aux: np.ndarray) -> tuple[float, float, float, float]:
+    """Newton-Euler in the road plane (vehicle frame FLU) with aerodynamic drag and the grade:
+    fills vx', vy', r' and the accelerations a_x, a_y; returns (vx', vy', a_x, a_y)."""
+    m = p.mass_kg
+    vx, vy, r = x[X_VX], x[X_VY], x[X_R]
     f_aero = 0.5 * p.air_density_kgpm3 * p.cd_area_m2 * vx * abs(vx)
-    # Newton-Euler in the road plane (vehicle frame FLU)
     dvx = r * vy + (fx_sum - f_aero) / m - g * math.sin(grade)
     dvy = -r * vx + fy_sum / m
     dr = mz_sum / p.yaw_inertia_kgm2
@@ -413,7 +404,15 @@ def plant_derivative(x: np.ndarray, p: PlantParams, u: np.ndarray, mu4: np.ndarr
     dx[X_R] = dr
     aux[A_AX] = a_x
     aux[A_AY] = a_y
-    # sprung-mass roll and pitch (FRD sense: roll right side down, pitch nose up)
+    return dvx, dvy, a_x, a_y
+
+
+@njit(cache=True)
+def suspension_rates(x: np.ndarray, p: PlantParams, a_x: float, a_y: float, g: float, grade: float,
+                     dx: np.ndarray) -> None:
+    """Sprung-mass roll and pitch as spring/damper degrees of freedom about the roll and pitch
+    centres (FRD sense: roll right side down, pitch nose up)."""
+    m = p.mass_kg
     ms = p.sprung_mass_fraction * m
     h_roll = p.h_cg_m - 0.5 * (p.roll_centre_front_m + p.roll_centre_rear_m)
     h_pitch = p.h_cg_m - p.pitch_centre_m
@@ -425,7 +424,15 @@ def plant_derivative(x: np.ndarray, p: PlantParams, u: np.ndarray, mu4: np.ndarr
     dx[X_PITCH] = x[X_PITCH_RATE]
     dx[X_PITCH_RATE] = (ms * h_pitch * (f_spec_x * math.cos(pitch) + g * math.sin(pitch))
                         - p.pitch_stiffness_nmprad * pitch - p.pitch_damping_nmsprad * x[X_PITCH_RATE]) / p.pitch_inertia_kgm2
-    # kinematics: heading rate from the yaw rate about the road normal; ground velocity in NED
+
+
+@njit(cache=True)
+def navigation_rates(x: np.ndarray, g: float, grade: float, grade_slope: float, dvx: float, dvy: float,
+                     dx: np.ndarray, aux: np.ndarray) -> None:
+    """Kinematics: heading rate from the yaw rate about the road normal, ground velocity and its
+    rate in NED, latitude/longitude/height rates on the WGS84 ellipsoid, distance driven."""
+    lat, h, yaw = x[X_LAT], x[X_H], x[X_YAW]
+    vx, vy, r = x[X_VX], x[X_VY], x[X_R]
     cg, sg = math.cos(grade), math.sin(grade)
     cy, sy = math.cos(yaw), math.sin(yaw)
     speed = math.sqrt(vx * vx + vy * vy)
@@ -449,11 +456,46 @@ def plant_derivative(x: np.ndarray, p: PlantParams, u: np.ndarray, mu4: np.ndarr
     dx[X_DIST] = speed
     dx[X_PN] = vn
     dx[X_PE] = ve
-    # actuators
-    dx[X_DELTA], dx[X_DELTA_RATE] = steering_second_order(delta, x[X_DELTA_RATE], u[U_DELTA_IN], p.steer_omega_radps,
-                                                          p.steer_zeta, p.steer_rate_max_radps)
+
+
+@njit(cache=True)
+def actuator_rates(x: np.ndarray, p: PlantParams, u: np.ndarray, dx: np.ndarray) -> None:
+    """EPS second-order element with rate limit (2.34), booster and engine first-order lags (2.35)."""
+    dx[X_DELTA], dx[X_DELTA_RATE] = steering_second_order(x[X_DELTA], x[X_DELTA_RATE], u[U_DELTA_IN],
+                                                          p.steer_omega_radps, p.steer_zeta, p.steer_rate_max_radps)
     dx[X_PB] = first_order_lag_rate(x[X_PB], u[U_P_IN], p.booster_time_constant_s)
-    dx[X_TDRIVE] = first_order_lag_rate(t_drive, u[U_T_DEM], p.engine_time_constant_s)
+    dx[X_TDRIVE] = first_order_lag_rate(x[X_TDRIVE], u[U_T_DEM], p.engine_time_constant_s)
+
+
+@njit(cache=True)
+def plant_derivative(x: np.ndarray, p: PlantParams, u: np.ndarray, mu4: np.ndarray, grade: float,
+                     grade_slope: float, a_prev: np.ndarray, dx: np.ndarray, aux: np.ndarray) -> None:
+    """dx/dt of the plant state for held inputs ``u``; fills ``aux`` (forces, loads, accelerations).
+
+    ``grade_slope`` is d(grade)/d(distance) [rad/m]; ``a_prev`` the vehicle-frame accelerations of
+    the previous step, used only for the geometric (roll/pitch-centre) part of the load transfer
+    to avoid an algebraic loop (one step, 2 ms, of lag)."""
+    g = normal_gravity(x[X_LAT], x[X_H])
+    fz = aux[A_FZ:A_FZ + 4]
+    vertical_loads(p, g, grade, x[X_ROLL], x[X_ROLL_RATE], x[X_PITCH], x[X_PITCH_RATE],
+                   a_prev[0], a_prev[1], fz)
+    d_fl, d_fr = ackermann_angles(x[X_DELTA], p.ackermann, p.l_f_m + p.l_r_m, p.track_front_m)
+    aux[A_DELTA_FL] = d_fl
+    aux[A_DELTA_FR] = d_fr
+    fx_sum = 0.0
+    fy_sum = 0.0
+    mz_sum = 0.0
+    for i in range(4):
+        fxi, fyi, px, py = wheel_force_and_slip_rates(i, x, p, mu4, fz, d_fl, d_fr, dx, aux)
+        fx_sum += fxi
+        fy_sum += fyi
+        mz_sum += px * fyi - py * fxi
+        dx[X_OMEGA + i] = wheel_spin_rate(i, x, p, u, fz[i], aux[A_FXW + i])
+    dvx, dvy, a_x, a_y = body_rates(x, p, fx_sum, fy_sum, mz_sum, g, grade, dx, aux)
+    suspension_rates(x, p, a_x, a_y, g, grade, dx)
+    navigation_rates(x, g, grade, grade_slope, dvx, dvy, dx, aux)
+    actuator_rates(x, p, u, dx)
+
 
 
 # ---------------------------------------------------------------------------------------------
@@ -482,7 +524,11 @@ def slip_angle_2_11(vxw: float, vyw: float) -> float:
 
 @njit(cache=True)
 def dcm_b_to_n(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """R_b^n = R_z(yaw) R_y(pitch) R_x(roll) (app. C, C.1 transposed)."""
+    """R_b^n = R_z(yaw) R_y(pitch) R_x(roll) (app. C, C.1 transposed).
+
+    The same formula as evade.geo.dcm_from_euler, written again on purpose: the simulator keeps its own
+    math (geodesy, rotations) so that a wrong formula in evade.geo cannot hide itself in a
+    simulated drive that the estimators, which use evade.geo, are then tested against."""
     cr, sr = math.cos(roll), math.sin(roll)
     cp, sp = math.cos(pitch), math.sin(pitch)
     cy, sy = math.cos(yaw), math.sin(yaw)
