@@ -119,6 +119,161 @@ def _grade_at(dist: float, gs: np.ndarray, gr: np.ndarray) -> tuple[float, float
 
 
 @njit(cache=True)
+def _driver_commands(t: float, gx: float, gy: float, gh: float, vx: float, ds: np.ndarray, p: PlantParams,
+                     lp: LoopParams, path_s: np.ndarray, path_x: np.ndarray, path_y: np.ndarray,
+                     speed_t: np.ndarray, speed_v: np.ndarray, ext_steer: float, ext_accel: float,
+                     ext_active: bool, closed_loop: bool) -> bool:
+    """The 100 Hz driver task: path tracking, the manoeuvre trigger, the preview driver and the
+    speed controller, or the controller's commands while it is active. Sets the references and
+    the flag in ``ds``; returns whether the car drives autonomously (no engine torque)."""
+    dt = lp.dt
+    idx = path_nearest_index(gx, gy, int(ds[D_IDX]), path_x, path_y, lp.path_closed, lp.path_window)
+    ds[D_IDX] = idx
+    if ds[D_TRIG_T] < 0.0 and path_s[idx] >= lp.trigger_station_m and t > 0.0:
+        ds[D_TRIG_T] = t
+    trig_t = ds[D_TRIG_T]
+    trigger = trig_t >= 0.0 and t - trig_t < lp.maneuver_duration_s
+    ds[D_TRIGGER] = 1.0 if trigger else 0.0
+    look = max(lp.preview_min_m, lp.preview_time_s * abs(vx))
+    tx, ty = path_point_ahead(idx, look, path_s, path_x, path_y, lp.path_closed)
+    steer_drv = preview_steering(gx, gy, gh, vx, tx, ty, p.l_f_m + p.l_r_m, lp.understeer_gain)
+    if lp.speed_relative_to_maneuver:
+        t_rel = t - trig_t if trig_t >= 0.0 else -1e9
+    else:
+        t_rel = t
+    v_ref, a_ff = speed_reference(t_rel, speed_t, speed_v)
+    stop = v_ref <= 0.0 and abs(vx) < lp.stop_speed
+    coast = lp.coast_in_maneuver and trigger
+    autonomous = ext_active or coast
+    if autonomous:
+        ds[D_SPD_INT] = 0.0
+    a_drv, ds[D_SPD_INT] = speed_controller(vx, v_ref, a_ff, ds[D_SPD_INT], lp.n_ecu * dt, lp.speed_kp,
+                                            lp.speed_ki, lp.accel_min, lp.accel_max)
+    if stop:                      # standstill requested: hold the car on the brake
+        a_drv = min(a_drv, lp.hold_accel)
+        ds[D_SPD_INT] = 0.0
+    if ext_active:
+        steer_ref, accel_ref, active = ext_steer, ext_accel, 1.0
+    else:
+        steer_ref = steer_drv
+        accel_ref = min(a_drv, 0.0) if coast else a_drv
+        active = 1.0 if (trigger and not closed_loop) else 0.0
+    steer_ref = min(max(steer_ref, -lp.steer_limit_rad), lp.steer_limit_rad)
+    ds[D_STEER_REF], ds[D_ACCEL_REF], ds[D_ACTIVE] = steer_ref, accel_ref, active
+    return autonomous
+
+
+@njit(cache=True)
+def _longitudinal_ecu(first_step: bool, vx: float, autonomous: bool, x: np.ndarray, ds: np.ndarray,
+                      aux: np.ndarray, p: PlantParams, lp: LoopParams) -> None:
+    """The 100 Hz longitudinal ECU tasks: engine torque for positive demands (drivers only), the PI
+    deceleration controller of the brake booster, ABS and traction control from the wheel slips
+    (``aux`` of the previous step; on the very first step the wheels roll freely at ``vx``)."""
+    dt = lp.dt
+    rw = p.wheel_radius_m
+    accel_ref = ds[D_ACCEL_REF]
+    if autonomous:
+        ds[D_T_DEM] = 0.0
+        a_brake = accel_ref if accel_ref < 0.0 else 0.0
+    else:
+        f_res = lp.resist_ff_n + lp.resist_ff_quad * vx * vx
+        t_lim = drive_torque_limit(vx, lp.torque_max_nm, lp.power_max_w, rw)
+        ds[D_T_DEM] = min(max((p.mass_kg * accel_ref + f_res) * rw, 0.0), t_lim)
+        a_brake = accel_ref if accel_ref < lp.brake_threshold else 0.0
+    ds[D_P_REF], ds[D_PI_INT] = pi_deceleration_controller(
+        a_brake, ds[D_AX], ds[D_PI_INT], lp.n_ecu * dt, lp.pi_gain_ff, lp.pi_kp, lp.pi_ki, lp.p_max_pa,
+        x[X_PB] >= lp.booster_built_pa)
+    slip_max = 0.0
+    for i in range(4):
+        v_free = vx if first_step else aux[pl.A_VXW + i]
+        slip = slip_ratio_2_8(x[X_OMEGA + i] * rw, v_free)
+        slip_max = max(slip_max, slip)
+        if lp.abs_enabled:
+            ds[D_ABS + i] = abs_factor_update(ds[D_ABS + i], slip, lp.abs_slip, lp.abs_dump, lp.abs_rise,
+                                              vx, lp.abs_v_min)
+    if lp.tcs_enabled:
+        ds[D_TCS] = traction_factor_update(ds[D_TCS], slip_max, lp.tcs_slip, lp.tcs_cut, lp.tcs_rise)
+    ds[D_T_DEM] *= ds[D_TCS]
+
+
+@njit(cache=True)
+def _eps_input(t: float, step: int, ext_active: bool, x: np.ndarray, ds: np.ndarray, steer_buf: np.ndarray,
+               lp: LoopParams) -> float:
+    """The steering angle handed to the EPS: the driver's reference directly, or the controller's
+    through the EPS interface (50 Hz sample-and-hold, activation hold, transport delay)."""
+    if ext_active and ds[D_PREV_EXT] < 0.5:
+        ds[D_EXT_SINCE] = t
+        ds[D_DELTA_HOLD] = x[X_DELTA]
+    ds[D_PREV_EXT] = 1.0 if ext_active else 0.0
+    if ext_active:
+        if step % lp.n_eps == 0:
+            ds[D_EPS_CMD] = ds[D_STEER_REF]
+        steer_in = ds[D_EPS_CMD] if t - ds[D_EXT_SINCE] >= lp.eps_activation_delay_s else ds[D_DELTA_HOLD]
+        head = delay_push(steer_buf, int(ds[D_STEER_HEAD]), steer_in)
+        delta_in = delay_read(steer_buf, head, lp.eps_delay_steps)
+    else:
+        head = delay_push(steer_buf, int(ds[D_STEER_HEAD]), ds[D_STEER_REF])
+        delta_in = ds[D_STEER_REF]
+    ds[D_STEER_HEAD] = head
+    return delta_in
+
+
+@njit(cache=True)
+def _booster_input(x: np.ndarray, ds: np.ndarray, brake_buf: np.ndarray, lp: LoopParams) -> float:
+    """The pressure demand reaching the booster after its dead time (long until pressure is built)."""
+    head = delay_push(brake_buf, int(ds[D_BRAKE_HEAD]), ds[D_P_REF])
+    ds[D_BRAKE_HEAD] = head
+    tau = booster_dead_time_s(x[X_PB], lp.booster_built_pa, lp.booster_dead_init_s, lp.booster_dead_built_s)
+    return delay_read(brake_buf, head, int(round(tau / lp.dt)))
+
+
+@njit(cache=True)
+def _friction_under_wheels(gx: float, gy: float, gh: float, p: PlantParams, mu0: float, mu_x: np.ndarray,
+                           mu_v: np.ndarray, patches: np.ndarray, mu4: np.ndarray) -> float:
+    """Road friction at the four contact points (into ``mu4``); returns the friction under CG."""
+    ch, sh = math.cos(gh), math.sin(gh)
+    for i in range(4):
+        wx = p.l_f_m if i < 2 else -p.l_r_m
+        wy = 0.5 * (p.track_front_m if i < 2 else p.track_rear_m) * (1.0 if i % 2 == 0 else -1.0)
+        mu4[i] = _mu_at(gx + ch * wx - sh * wy, gy + sh * wx + ch * wy, mu0, mu_x, mu_v, patches)
+    return _mu_at(gx, gy, mu0, mu_x, mu_v, patches)
+
+
+@njit(cache=True)
+def _rk4_update(x: np.ndarray, k1: np.ndarray, p: PlantParams, u: np.ndarray, mu4: np.ndarray, grade: float,
+                slope: float, a_prev: np.ndarray, k2: np.ndarray, k3: np.ndarray, k4: np.ndarray,
+                xs: np.ndarray, aux_s: np.ndarray, dt: float) -> None:
+    """Classic RK4 from the first stage ``k1``: the other three stages, then x in place."""
+    for j in range(NX):
+        xs[j] = x[j] + 0.5 * dt * k1[j]
+    plant_derivative(xs, p, u, mu4, grade, slope, a_prev, k2, aux_s)
+    for j in range(NX):
+        xs[j] = x[j] + 0.5 * dt * k2[j]
+    plant_derivative(xs, p, u, mu4, grade, slope, a_prev, k3, aux_s)
+    for j in range(NX):
+        xs[j] = x[j] + dt * k3[j]
+    plant_derivative(xs, p, u, mu4, grade, slope, a_prev, k4, aux_s)
+    for j in range(NX):
+        x[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+
+
+@njit(cache=True)
+def _brake_stiction(x: np.ndarray, u: np.ndarray, aux: np.ndarray, omega_old: np.ndarray, p: PlantParams) -> None:
+    """A wheel whose brake can hold it against the other torques sticks at 0 (locked wheel while
+    braking, held wheel at standstill) instead of creeping."""
+    rw = p.wheel_radius_m
+    for i in range(4):
+        front = i < 2
+        k_b = p.brake_gain_front_nmppa if front else p.brake_gain_rear_nmppa
+        capacity = k_b * x[X_PB] * u[pl.U_ABS + i]
+        split = p.drive_split_front if front else 1.0 - p.drive_split_front
+        other = 0.5 * split * x[pl.X_TDRIVE] - rw * aux[pl.A_FXW + i]
+        om = x[X_OMEGA + i]
+        if capacity > abs(other) and (abs(om) < p.omega_eps_radps or om * omega_old[i] < 0.0):
+            x[X_OMEGA + i] = 0.0
+
+
+@njit(cache=True)
 def run_steps(x: np.ndarray, ds: np.ndarray, steer_buf: np.ndarray, brake_buf: np.ndarray,
               p: PlantParams, lp: LoopParams, path_s: np.ndarray, path_x: np.ndarray, path_y: np.ndarray,
               speed_t: np.ndarray, speed_v: np.ndarray, mu0: float, mu_x: np.ndarray, mu_v: np.ndarray,
@@ -141,8 +296,6 @@ def run_steps(x: np.ndarray, ds: np.ndarray, steer_buf: np.ndarray, brake_buf: n
     xs = np.zeros(NX)
     omega_old = np.zeros(4)
     c0, s0 = math.cos(lp.yaw0), math.sin(lp.yaw0)
-    wheelbase = p.l_f_m + p.l_r_m
-    rw = p.wheel_radius_m
     for k in range(n_steps):
         t = ds[D_T]
         step = int(ds[D_STEP])
@@ -153,122 +306,27 @@ def run_steps(x: np.ndarray, ds: np.ndarray, steer_buf: np.ndarray, brake_buf: n
         vx = x[X_VX]
         if step % lp.n_ecu == 0:
             # ---- driver, manoeuvre trigger and ECU tasks (100 Hz) ----
-            idx = path_nearest_index(gx, gy, int(ds[D_IDX]), path_x, path_y, lp.path_closed, lp.path_window)
-            ds[D_IDX] = idx
-            if ds[D_TRIG_T] < 0.0 and path_s[idx] >= lp.trigger_station_m and t > 0.0:
-                ds[D_TRIG_T] = t
-            trig_t = ds[D_TRIG_T]
-            trigger = trig_t >= 0.0 and t - trig_t < lp.maneuver_duration_s
-            ds[D_TRIGGER] = 1.0 if trigger else 0.0
-            look = max(lp.preview_min_m, lp.preview_time_s * abs(vx))
-            tx, ty = path_point_ahead(idx, look, path_s, path_x, path_y, lp.path_closed)
-            steer_drv = preview_steering(gx, gy, gh, vx, tx, ty, wheelbase, lp.understeer_gain)
-            if lp.speed_relative_to_maneuver:
-                t_rel = t - trig_t if trig_t >= 0.0 else -1e9
-            else:
-                t_rel = t
-            v_ref, a_ff = speed_reference(t_rel, speed_t, speed_v)
-            stop = v_ref <= 0.0 and abs(vx) < lp.stop_speed
-            coast = lp.coast_in_maneuver and trigger
-            autonomous = ext_active or coast
-            if autonomous:
-                ds[D_SPD_INT] = 0.0
-            a_drv, ds[D_SPD_INT] = speed_controller(vx, v_ref, a_ff, ds[D_SPD_INT], lp.n_ecu * dt, lp.speed_kp,
-                                                    lp.speed_ki, lp.accel_min, lp.accel_max)
-            if stop:                      # standstill requested: hold the car on the brake
-                a_drv = min(a_drv, lp.hold_accel)
-                ds[D_SPD_INT] = 0.0
-            if ext_active:
-                steer_ref, accel_ref, active = ext_steer, ext_accel, 1.0
-            else:
-                steer_ref = steer_drv
-                accel_ref = min(a_drv, 0.0) if coast else a_drv
-                active = 1.0 if (trigger and not closed_loop) else 0.0
-            steer_ref = min(max(steer_ref, -lp.steer_limit_rad), lp.steer_limit_rad)
-            ds[D_STEER_REF], ds[D_ACCEL_REF], ds[D_ACTIVE] = steer_ref, accel_ref, active
-            # longitudinal: engine for positive demands (drivers only), brake booster for decelerations
-            if autonomous:
-                ds[D_T_DEM] = 0.0
-                a_brake = accel_ref if accel_ref < 0.0 else 0.0
-            else:
-                f_res = lp.resist_ff_n + lp.resist_ff_quad * vx * vx
-                t_lim = drive_torque_limit(vx, lp.torque_max_nm, lp.power_max_w, rw)
-                ds[D_T_DEM] = min(max((p.mass_kg * accel_ref + f_res) * rw, 0.0), t_lim)
-                a_brake = accel_ref if accel_ref < lp.brake_threshold else 0.0
-            ds[D_P_REF], ds[D_PI_INT] = pi_deceleration_controller(
-                a_brake, ds[D_AX], ds[D_PI_INT], lp.n_ecu * dt, lp.pi_gain_ff, lp.pi_kp, lp.pi_ki, lp.p_max_pa,
-                x[X_PB] >= lp.booster_built_pa)
-            slip_max = 0.0
-            for i in range(4):
-                v_free = aux[pl.A_VXW + i] if k > 0 else vx
-                slip = slip_ratio_2_8(x[X_OMEGA + i] * rw, v_free)
-                slip_max = max(slip_max, slip)
-                if lp.abs_enabled:
-                    ds[D_ABS + i] = abs_factor_update(ds[D_ABS + i], slip, lp.abs_slip, lp.abs_dump, lp.abs_rise,
-                                                      vx, lp.abs_v_min)
-            if lp.tcs_enabled:
-                ds[D_TCS] = traction_factor_update(ds[D_TCS], slip_max, lp.tcs_slip, lp.tcs_cut, lp.tcs_rise)
-            ds[D_T_DEM] *= ds[D_TCS]
-        # ---- EPS interface (50 Hz sample-and-hold, activation delay, transport delay) ----
-        if ext_active and ds[D_PREV_EXT] < 0.5:
-            ds[D_EXT_SINCE] = t
-            ds[D_DELTA_HOLD] = x[X_DELTA]
-        ds[D_PREV_EXT] = 1.0 if ext_active else 0.0
-        if ext_active:
-            if step % lp.n_eps == 0:
-                ds[D_EPS_CMD] = ds[D_STEER_REF]
-            steer_in = ds[D_EPS_CMD] if t - ds[D_EXT_SINCE] >= lp.eps_activation_delay_s else ds[D_DELTA_HOLD]
-            head = delay_push(steer_buf, int(ds[D_STEER_HEAD]), steer_in)
-            u[pl.U_DELTA_IN] = delay_read(steer_buf, head, lp.eps_delay_steps)
-        else:
-            head = delay_push(steer_buf, int(ds[D_STEER_HEAD]), ds[D_STEER_REF])
-            u[pl.U_DELTA_IN] = ds[D_STEER_REF]
-        ds[D_STEER_HEAD] = head
-        # ---- brake booster dead time (long until pressure is built) ----
-        head = delay_push(brake_buf, int(ds[D_BRAKE_HEAD]), ds[D_P_REF])
-        ds[D_BRAKE_HEAD] = head
-        tau = booster_dead_time_s(x[X_PB], lp.booster_built_pa, lp.booster_dead_init_s, lp.booster_dead_built_s)
-        u[pl.U_P_IN] = delay_read(brake_buf, head, int(round(tau / dt)))
+            autonomous = _driver_commands(t, gx, gy, gh, vx, ds, p, lp, path_s, path_x, path_y, speed_t, speed_v,
+                                          ext_steer, ext_accel, ext_active, closed_loop)
+            _longitudinal_ecu(k == 0, vx, autonomous, x, ds, aux, p, lp)
+        # ---- actuator inputs: EPS interface, brake booster dead time, engine, ABS ----
+        u[pl.U_DELTA_IN] = _eps_input(t, step, ext_active, x, ds, steer_buf, lp)
+        u[pl.U_P_IN] = _booster_input(x, ds, brake_buf, lp)
         u[pl.U_T_DEM] = ds[D_T_DEM]
         for i in range(4):
             u[pl.U_ABS + i] = ds[D_ABS + i]
         # ---- road under the wheels ----
-        ch, sh = math.cos(gh), math.sin(gh)
-        for i in range(4):
-            wx = p.l_f_m if i < 2 else -p.l_r_m
-            wy = 0.5 * (p.track_front_m if i < 2 else p.track_rear_m) * (1.0 if i % 2 == 0 else -1.0)
-            mu4[i] = _mu_at(gx + ch * wx - sh * wy, gy + sh * wx + ch * wy, mu0, mu_x, mu_v, patches)
-        mu_cg = _mu_at(gx, gy, mu0, mu_x, mu_v, patches)
+        mu_cg = _friction_under_wheels(gx, gy, gh, p, mu0, mu_x, mu_v, patches, mu4)
         grade, slope = _grade_at(x[X_DIST], grade_s, grade_r)
         a_prev[0], a_prev[1] = ds[D_AX], ds[D_AY]
-        # ---- RK4 ----
+        # ---- RK4 (the output row is the state at the start of the step) ----
         plant_derivative(x, p, u, mu4, grade, slope, a_prev, k1, aux)
         plant_output_row(x, k1, aux, p, mu_cg, t, ds[D_STEER_REF], ds[D_ACCEL_REF], ds[D_ACTIVE], ds[D_TRIGGER],
                          out[k])
-        for j in range(NX):
-            xs[j] = x[j] + 0.5 * dt * k1[j]
-        plant_derivative(xs, p, u, mu4, grade, slope, a_prev, k2, aux_s)
-        for j in range(NX):
-            xs[j] = x[j] + 0.5 * dt * k2[j]
-        plant_derivative(xs, p, u, mu4, grade, slope, a_prev, k3, aux_s)
-        for j in range(NX):
-            xs[j] = x[j] + dt * k3[j]
-        plant_derivative(xs, p, u, mu4, grade, slope, a_prev, k4, aux_s)
         for j in range(4):
             omega_old[j] = x[X_OMEGA + j]
-        for j in range(NX):
-            x[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
-        # brake stiction: a wheel whose brake can hold it against the other torques sticks at 0
-        # (locked wheel while braking, held wheel at standstill) instead of creeping
-        for i in range(4):
-            front = i < 2
-            k_b = p.brake_gain_front_nmppa if front else p.brake_gain_rear_nmppa
-            capacity = k_b * x[X_PB] * u[pl.U_ABS + i]
-            split = p.drive_split_front if front else 1.0 - p.drive_split_front
-            other = 0.5 * split * x[pl.X_TDRIVE] - rw * aux[pl.A_FXW + i]
-            om = x[X_OMEGA + i]
-            if capacity > abs(other) and (abs(om) < p.omega_eps_radps or om * omega_old[i] < 0.0):
-                x[X_OMEGA + i] = 0.0
+        _rk4_update(x, k1, p, u, mu4, grade, slope, a_prev, k2, k3, k4, xs, aux_s, dt)
+        _brake_stiction(x, u, aux, omega_old, p)
         ds[D_AX], ds[D_AY] = aux[pl.A_AX], aux[pl.A_AY]
         ds[D_T] = t + dt
         ds[D_STEP] = step + 1
