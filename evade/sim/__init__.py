@@ -1,5 +1,6 @@
-"""The simulator: vehicle plant, actuators, drivers, road and scenarios (independent of the
-estimators and the MPC in both directions; see docs/dev/interfaces.md, section evade.sim).
+"""The simulator: vehicle plant, actuators, drivers, road, scenarios and the sensor models (the
+package evade.sim.sensors); independent of the estimators and the MPC in both directions (see
+docs/dev/interfaces.md, section evade.sim).
 
     scen = load_scenario(text, source="dlc_manual_1g.toml")
     out = simulate(scen, seed=0, controller=None)   # -> SimOutput(truth, streams, plant, info)

@@ -20,197 +20,203 @@ The g-frame of the scenario: origin at CG at the start, x along the initial head
 from __future__ import annotations
 
 import copy
-import difflib
 import math
 import tomllib
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
 from evade.errors import ConfigError
+from evade.profile import deep_merge, defaults
 from evade.sim.clock import SimClock
-from evade.sim.plant import PlantParams, peak_curvature
+from evade.sim.plant import PlantParams, normal_gravity, peak_curvature
 from evade.sim.road import Road, dlc_path, polyline_path, table_path
 from evade.sim.simulate import LoopParams
+from evade.sim.validation import did_you_mean, unknown_key
 
 DEG = math.pi / 180.0
 BAR = 1.0e5
 
 
-def _profile_defaults() -> tuple[dict[str, Any], dict[str, Any]]:
-    from evade.profile import defaults
-    prof = defaults()
-    return prof["vehicle"], prof["tyre"]
+class FromProfile(NamedTuple):
+    """A default taken from the profile's defaults (:func:`evade.profile.defaults`): ``[section] key``."""
+
+    section: str
+    key: str
+
+
+# Section -> key -> (default, doc): every key of a scenario. The doc's unit in brackets; a doc with
+# "one of: a | b" lists the allowed strings. Plant defaults from the profile's [vehicle]/[tyre].
+SCHEMA: dict[str, dict[str, tuple[Any, str]]] = {
+    "meta": {
+        "name": ("", "scenario name (defaults to the file name)"),
+        "description": ("", "free text"),
+        "thesis": ("", "the thesis drive it reproduces, e.g. 'ch. 6.2'"),
+        "needs_controller": (False, "autonomous scenario: meant to be closed by a controller (MPC)"),
+    },
+    "sim": {
+        "duration_s": (30.0, "simulated time [s]"),
+        "dt_s": (0.002, "plant integration step, RK4 [s]"),
+        "truth_rate_hz": (100.0, "rate of the truth table [Hz]"),
+        "seed": (0, "random seed of the sensor models [-]"),
+        "block_s": (10.0, "open-loop block length handed to the sensor models [s]"),
+    },
+    "origin": {
+        "lat_deg": (50.8888, "latitude of CG at the start (Aldenhoven Testing Center) [deg]"),
+        "lon_deg": (6.2208, "longitude of CG at the start [deg]"),
+        "height_m": (150.0, "ellipsoidal height of CG at the start [m]"),
+        "heading_deg": (90.0, "initial heading, clockwise from north [deg]"),
+        "speed_mps": (-1.0, "initial speed; < 0: the first value of the speed profile [m/s]"),
+    },
+    "clock": {
+        "gps_week": (1760, "GPS week at the start [-]"),
+        "gps_tow_start_s": (302400.0, "GPS time of week at the start [s]"),
+        "log_offset_s": (1000.0, "logger clock at the start [s]"),
+        "drift_ppm": (20.0, "logger clock frequency error [ppm]"),
+    },
+    "path": {
+        "kind": ("dlc", "one of: dlc | table | straight"),
+        "lead_in_m": (250.0, "straight before the manoeuvre path, x^m = x - lead_in (dlc, straight) [m]"),
+        "length_after_m": (300.0, "path length after the lead-in (dlc, straight) [m]"),
+        "dy1_m": (3.5, "first lateral offset Delta y_1 (6.1) [m]"),
+        "dy2_m": (3.5, "second lateral offset Delta y_2 (6.1) [m]"),
+        "z11": (1.7, "(6.2) [-]"), "z12": (11.4, "(6.2) [m]"), "z13": (6.5, "(6.2) [m]"),
+        "z14": (2.0, "(6.2), not legible in the text (ERRATA) [-]"),
+        "z21": (1.7, "(6.2) [-]"), "z22": (11.4, "(6.2) [m]"), "z23": (29.3, "(6.2) [m]"),
+        "z24": (2.0, "(6.2) [-]"),
+        "x_m": ([], "table path: g-frame x of the points (smooth cubic spline) [m]"),
+        "y_m": ([], "table path: g-frame y of the points [m]"),
+        "closed": (False, "table path: closed circuit (periodic spline)"),
+    },
+    "maneuver": {
+        "start_station_m": (-1.0, "path station where the trigger is pulled; < 0: end of the lead-in [m]"),
+        "duration_s": (6.0, "time the manoeuvre flag stays on after the trigger [s]"),
+    },
+    "speed": {
+        "t_s": ([0.0], "times of the piecewise-linear speed profile [s]"),
+        "v_mps": ([15.5], "speeds of the profile [m/s]"),
+        "relative_to": ("start", "one of: start | maneuver (t_s counts from the trigger)"),
+    },
+    "friction": {
+        "mu": (FromProfile("tyre", "mu"), "road friction coefficient (Table B.1) [-]"),
+        "x_m": ([], "friction profile over g-frame x [m]"),
+        "mu_x": ([], "friction at x_m (piecewise linear) [-]"),
+        "patches": ([], "list of {x_min_m, x_max_m, y_min_m, y_max_m, mu} rectangles (later wins)"),
+    },
+    "road": {
+        "grade_s_m": ([], "distance driven at which the grade is given [m]"),
+        "grade_percent": ([], "road grade, positive uphill, piecewise linear in distance [%]"),
+    },
+    "plant": {
+        "mass_kg": (FromProfile("vehicle", "mass_kg"), "vehicle mass (Table B.1) [kg]"),
+        "yaw_inertia_kgm2": (FromProfile("vehicle", "yaw_inertia_kgm2"), "yaw inertia (Table B.1) [kg m^2]"),
+        "roll_inertia_kgm2": (650.0, "sprung-mass roll inertia (typical mid-size sedan) [kg m^2]"),
+        "pitch_inertia_kgm2": (3300.0, "sprung-mass pitch inertia (typical) [kg m^2]"),
+        "sprung_mass_fraction": (0.88, "sprung share of the mass (typical) [-]"),
+        "l_f_m": (FromProfile("vehicle", "l_f_m"), "CG to front axle (Table B.1) [m]"),
+        "l_r_m": (FromProfile("vehicle", "l_r_m"), "CG to rear axle (Table B.1) [m]"),
+        "track_front_m": (FromProfile("vehicle", "track_front_m"), "front track (Table B.1) [m]"),
+        "track_rear_m": (FromProfile("vehicle", "track_rear_m"), "rear track (Table B.1) [m]"),
+        "h_cg_m": (FromProfile("vehicle", "h_cg_m"), "CG height (Table B.1) [m]"),
+        "roll_centre_front_m": (0.05, "front roll-centre height (typical McPherson) [m]"),
+        "roll_centre_rear_m": (0.11, "rear roll-centre height (typical multi-link) [m]"),
+        "pitch_centre_m": (0.12, "equivalent pitch-centre height (anti-dive/squat) [m]"),
+        "roll_stiffness_nmprad": (145000.0, "total roll stiffness, ~4 deg/g roll gradient [Nm/rad]"),
+        "roll_stiffness_front_share": (0.58, "front share of the roll stiffness [-]"),
+        "roll_damping_nmsprad": (9000.0, "roll damping [Nm s/rad]"),
+        "pitch_stiffness_nmprad": (330000.0, "pitch stiffness, ~1.5 deg/g pitch gradient [Nm/rad]"),
+        "pitch_damping_nmsprad": (30000.0, "pitch damping [Nm s/rad]"),
+        "wheel_radius_m": (FromProfile("vehicle", "wheel_radius_m"), "dynamic rolling radius (profile [vehicle]) [m]"),
+        "wheel_inertia_kgm2": (1.2, "wheel + brake disc + half shaft spin inertia [kg m^2]"),
+        "ackermann": (0.0, "Ackermann share of the steering geometry, 0 parallel .. 1 full [-]"),
+        "c_alpha_front_npr": (FromProfile("tyre", "cornering_stiffness_front_npr"), "cornering stiffness per front tyre at nominal load (Table B.1) [N/rad]"),
+        "c_alpha_rear_npr": (FromProfile("tyre", "cornering_stiffness_rear_npr"), "cornering stiffness per rear tyre (Table B.1) [N/rad]"),
+        "alpha_peak_rad": (FromProfile("tyre", "alpha_max_rad"), "slip angle of the lateral force peak at nominal load (Table B.1) [rad]"),
+        "c_lambda_front_n": (FromProfile("tyre", "long_stiffness_front_n"), "longitudinal slip stiffness per front tyre (Table B.1) [N]"),
+        "c_lambda_rear_n": (FromProfile("tyre", "long_stiffness_rear_n"), "longitudinal slip stiffness per rear tyre (Table B.1) [N]"),
+        "lambda_peak": (FromProfile("tyre", "lambda_max"), "slip of the longitudinal force peak at nominal load (Table B.1) [-]"),
+        "shape_cx": (1.65, "Magic Formula shape factor C_x (ch. 2.1.2.3) [-]"),
+        "shape_cy": (1.3, "Magic Formula shape factor C_y (ch. 2.1.2.4) [-]"),
+        "mu_load_sensitivity": (-0.08, "friction fall-off with load p_Dx2 = p_Dy2 (MF 2002) [-]"),
+        "kx_load_exponent": (-0.25, "slip stiffness load exponent p_Kx3 (MF 2002) [-]"),
+        "ky_load_peak": (2.0, "load of maximum cornering stiffness / nominal load, p_Ky2 (MF 2002) [-]"),
+        "rbx1": (13.0, "G_xa slope r_Bx1 (MF 2002, typical passenger-car tyre) [-]"),
+        "rbx2": (9.7, "G_xa r_Bx2 [-]"),
+        "rcx1": (1.0, "G_xa shape r_Cx1 [-]"),
+        "rex1": (-0.4, "G_xa curvature r_Ex1 [-]"),
+        "rby1": (10.6, "G_yk slope r_By1 [-]"),
+        "rby2": (7.8, "G_yk r_By2 [-]"),
+        "rby3": (0.002, "G_yk r_By3 [-]"),
+        "rcy1": (1.0, "G_yk shape r_Cy1 [-]"),
+        "rey1": (0.3, "G_yk curvature r_Ey1 [-]"),
+        "relax_long_m": (0.15, "longitudinal relaxation length [m]"),
+        "relax_lat_m": (0.45, "lateral relaxation length [m]"),
+        "relax_v_min_mps": (1.0, "rolling-speed floor of the relaxation (low-speed damping) [m/s]"),
+        "relax_v_low_mps": (3.0, "speed below which the relaxation lengths shrink (low-speed model) [m/s]"),
+        "rolling_resistance": (0.012, "rolling resistance coefficient f_r [-]"),
+        "cd_area_m2": (0.68, "drag coefficient times frontal area (Passat CC: 0.30 x 2.27 m^2) [m^2]"),
+        "air_density_kgpm3": (1.2, "air density [kg/m^3]"),
+        "omega_eps_radps": (2.0, "wheel speed below which brake/rolling friction is smoothed [rad/s]"),
+        "drive_split_front": (0.6, "front share of the drive torque (4MOTION) [-]"),
+    },
+    "actuators": {
+        "steer_time_constant_s": (FromProfile("vehicle", "steer_time_constant_s"), "63 % rise time of the EPS step response incl. delay (2.34, Table B.1) [s]"),
+        "steer_damping": (0.55, "damping ratio of the EPS second-order element (overshoot, Fig. 2.10) [-]"),
+        "steer_delay_s": (0.02, "transport delay of the EPS interface [s]"),
+        "steer_activation_delay_s": (0.1, "hold when the autonomous steering is engaged (ch. 4.7, 6.2) [s]"),
+        "steer_rate_max_dps": (40.0, "maximum wheel steering rate [deg/s]"),
+        "steer_limit_deg": (35.0, "maximum wheel steering angle [deg]"),
+        "booster_dead_time_init_s": (0.2, "brake dead time while the pressure is built (ch. 2.2.2.2) [s]"),
+        "booster_dead_time_built_s": (0.1, "brake dead time once the pressure is built (ch. 2.2.2.2) [s]"),
+        "booster_built_bar": (2.0, "pressure above which the pressure counts as built [bar]"),
+        "booster_time_constant_s": (FromProfile("vehicle", "brake_time_constant_s"), "first-order lag of the booster pressure (T_ax of 2.35, Table B.1) [s]"),
+        "brake_gain_front_nmpbar": (26.0, "brake torque per master pressure, each front wheel [Nm/bar]"),
+        "brake_gain_rear_nmpbar": (12.0, "brake torque per master pressure, each rear wheel [Nm/bar]"),
+        "pressure_max_bar": (160.0, "maximum master cylinder pressure [bar]"),
+        "pi_kp": (0.3, "PI deceleration controller proportional gain, per unit of the static gain [-]"),
+        "pi_ki": (1.5, "PI deceleration controller integral gain, per unit of the static gain [1/s]"),
+        "abs_enabled": (True, "ABS active (the thesis' tests ran with ABS/ESC on)"),
+        "abs_slip": (0.18, "ABS braking slip threshold [-]"),
+        "abs_dump": (0.25, "ABS pressure share dumped per 10 ms while over the threshold [-]"),
+        "abs_rise": (0.06, "ABS pressure share re-applied per 10 ms [-]"),
+        "abs_v_min_mps": (2.0, "ABS inactive below this speed [m/s]"),
+        "tcs_enabled": (True, "traction control active (ESC cannot be switched off on the test car)"),
+        "tcs_slip": (0.14, "traction control drive slip threshold (below the tyre peak of Table B.1) [-]"),
+        "tcs_cut": (0.05, "drive torque share cut per 10 ms while over the threshold [-]"),
+        "tcs_rise": (0.02, "drive torque share restored per 10 ms [-]"),
+        "engine_time_constant_s": (0.25, "drive torque lag [s]"),
+        "drive_torque_max_nm": (5200.0, "maximum total wheel torque (1st gear) [Nm]"),
+        "drive_power_max_kw": (220.0, "maximum power at the wheels (3.6 V6) [kW]"),
+    },
+    "driver": {
+        "preview_time_s": (0.6, "look-ahead time of the preview driver [s]"),
+        "preview_min_m": (4.0, "minimum look-ahead distance [m]"),
+        "understeer_gain_radps2pm": (0.0015, "driver's understeer compensation K_us [rad s^2/m^2]"),
+        "speed_kp": (1.0, "speed controller gain [1/s]"),
+        "speed_ki": (0.05, "speed controller integral gain [1/s^2]"),
+        "accel_min_mps2": (-10.0, "most negative pedal demand [m/s^2]"),
+        "accel_max_mps2": (7.5, "most positive pedal demand [m/s^2]"),
+        "brake_threshold_mps2": (-0.4, "demands below this use the brake [m/s^2]"),
+        "stop_speed_mps": (1.0, "with v_ref = 0 below this speed the driver holds the brake [m/s]"),
+        "hold_accel_mps2": (-3.0, "deceleration demand that holds the car at standstill [m/s^2]"),
+        "coast_in_maneuver": (False, "no pedal during the manoeuvre (autonomous fallback): brake only"),
+    },
+}
 
 
 def _schema() -> dict[str, dict[str, tuple[Any, str]]]:
-    """Section -> key -> (default, doc). Plant defaults from the profile's [vehicle]/[tyre]."""
-    veh, tyre = _profile_defaults()
-    return {
-        "meta": {
-            "name": ("", "scenario name (defaults to the file name)"),
-            "description": ("", "free text"),
-            "thesis": ("", "the thesis drive it reproduces, e.g. 'ch. 6.2'"),
-            "needs_controller": (False, "autonomous scenario: meant to be closed by a controller (MPC)"),
-        },
-        "sim": {
-            "duration_s": (30.0, "simulated time [s]"),
-            "dt_s": (0.002, "plant integration step, RK4 [s]"),
-            "truth_rate_hz": (100.0, "rate of the truth table [Hz]"),
-            "seed": (0, "random seed of the sensor models [-]"),
-            "block_s": (10.0, "open-loop block length handed to the sensor models [s]"),
-        },
-        "origin": {
-            "lat_deg": (50.8888, "latitude of CG at the start (Aldenhoven Testing Center) [deg]"),
-            "lon_deg": (6.2208, "longitude of CG at the start [deg]"),
-            "height_m": (150.0, "ellipsoidal height of CG at the start [m]"),
-            "heading_deg": (90.0, "initial heading, clockwise from north [deg]"),
-            "speed_mps": (-1.0, "initial speed; < 0: the first value of the speed profile [m/s]"),
-        },
-        "clock": {
-            "gps_week": (1760, "GPS week at the start [-]"),
-            "gps_tow_start_s": (302400.0, "GPS time of week at the start [s]"),
-            "log_offset_s": (1000.0, "logger clock at the start [s]"),
-            "drift_ppm": (20.0, "logger clock frequency error [ppm]"),
-        },
-        "path": {
-            "kind": ("dlc", "one of: dlc | table | straight"),
-            "lead_in_m": (250.0, "straight before the manoeuvre path, x^m = x - lead_in (dlc, straight) [m]"),
-            "length_after_m": (300.0, "path length after the lead-in (dlc, straight) [m]"),
-            "dy1_m": (3.5, "first lateral offset Delta y_1 (6.1) [m]"),
-            "dy2_m": (3.5, "second lateral offset Delta y_2 (6.1) [m]"),
-            "z11": (1.7, "(6.2) [-]"), "z12": (11.4, "(6.2) [m]"), "z13": (6.5, "(6.2) [m]"),
-            "z14": (2.0, "(6.2), not legible in the text (ERRATA) [-]"),
-            "z21": (1.7, "(6.2) [-]"), "z22": (11.4, "(6.2) [m]"), "z23": (29.3, "(6.2) [m]"),
-            "z24": (2.0, "(6.2) [-]"),
-            "x_m": ([], "table path: g-frame x of the points (smooth cubic spline) [m]"),
-            "y_m": ([], "table path: g-frame y of the points [m]"),
-            "closed": (False, "table path: closed circuit (periodic spline)"),
-        },
-        "maneuver": {
-            "start_station_m": (-1.0, "path station where the trigger is pulled; < 0: end of the lead-in [m]"),
-            "duration_s": (6.0, "time the manoeuvre flag stays on after the trigger [s]"),
-        },
-        "speed": {
-            "t_s": ([0.0], "times of the piecewise-linear speed profile [s]"),
-            "v_mps": ([15.5], "speeds of the profile [m/s]"),
-            "relative_to": ("start", "one of: start | maneuver (t_s counts from the trigger)"),
-        },
-        "friction": {
-            "mu": (float(tyre["mu"]), "road friction coefficient (Table B.1) [-]"),
-            "x_m": ([], "friction profile over g-frame x [m]"),
-            "mu_x": ([], "friction at x_m (piecewise linear) [-]"),
-            "patches": ([], "list of {x_min_m, x_max_m, y_min_m, y_max_m, mu} rectangles (later wins)"),
-        },
-        "road": {
-            "grade_s_m": ([], "distance driven at which the grade is given [m]"),
-            "grade_percent": ([], "road grade, positive uphill, piecewise linear in distance [%]"),
-        },
-        "plant": {
-            "mass_kg": (float(veh["mass_kg"]), "vehicle mass (Table B.1) [kg]"),
-            "yaw_inertia_kgm2": (float(veh["yaw_inertia_kgm2"]), "yaw inertia (Table B.1) [kg m^2]"),
-            "roll_inertia_kgm2": (650.0, "sprung-mass roll inertia (typical mid-size sedan) [kg m^2]"),
-            "pitch_inertia_kgm2": (3300.0, "sprung-mass pitch inertia (typical) [kg m^2]"),
-            "sprung_mass_fraction": (0.88, "sprung share of the mass (typical) [-]"),
-            "l_f_m": (float(veh["l_f_m"]), "CG to front axle (Table B.1) [m]"),
-            "l_r_m": (float(veh["l_r_m"]), "CG to rear axle (Table B.1) [m]"),
-            "track_front_m": (float(veh["track_front_m"]), "front track (Table B.1) [m]"),
-            "track_rear_m": (float(veh["track_rear_m"]), "rear track (Table B.1) [m]"),
-            "h_cg_m": (float(veh["h_cg_m"]), "CG height (Table B.1) [m]"),
-            "roll_centre_front_m": (0.05, "front roll-centre height (typical McPherson) [m]"),
-            "roll_centre_rear_m": (0.11, "rear roll-centre height (typical multi-link) [m]"),
-            "pitch_centre_m": (0.12, "equivalent pitch-centre height (anti-dive/squat) [m]"),
-            "roll_stiffness_nmprad": (145000.0, "total roll stiffness, ~4 deg/g roll gradient [Nm/rad]"),
-            "roll_stiffness_front_share": (0.58, "front share of the roll stiffness [-]"),
-            "roll_damping_nmsprad": (9000.0, "roll damping [Nm s/rad]"),
-            "pitch_stiffness_nmprad": (330000.0, "pitch stiffness, ~1.5 deg/g pitch gradient [Nm/rad]"),
-            "pitch_damping_nmsprad": (30000.0, "pitch damping [Nm s/rad]"),
-            "wheel_radius_m": (float(veh["wheel_radius_m"]), "dynamic rolling radius (profile [vehicle]) [m]"),
-            "wheel_inertia_kgm2": (1.2, "wheel + brake disc + half shaft spin inertia [kg m^2]"),
-            "ackermann": (0.0, "Ackermann share of the steering geometry, 0 parallel .. 1 full [-]"),
-            "c_alpha_front_npr": (float(tyre["cornering_stiffness_front_npr"]), "cornering stiffness per front tyre at nominal load (Table B.1) [N/rad]"),
-            "c_alpha_rear_npr": (float(tyre["cornering_stiffness_rear_npr"]), "cornering stiffness per rear tyre (Table B.1) [N/rad]"),
-            "alpha_peak_rad": (float(tyre["alpha_max_rad"]), "slip angle of the lateral force peak at nominal load (Table B.1) [rad]"),
-            "c_lambda_front_n": (float(tyre["long_stiffness_front_n"]), "longitudinal slip stiffness per front tyre (Table B.1) [N]"),
-            "c_lambda_rear_n": (float(tyre["long_stiffness_rear_n"]), "longitudinal slip stiffness per rear tyre (Table B.1) [N]"),
-            "lambda_peak": (float(tyre["lambda_max"]), "slip of the longitudinal force peak at nominal load (Table B.1) [-]"),
-            "shape_cx": (1.65, "Magic Formula shape factor C_x (ch. 2.1.2.3) [-]"),
-            "shape_cy": (1.3, "Magic Formula shape factor C_y (ch. 2.1.2.4) [-]"),
-            "mu_load_sensitivity": (-0.08, "friction fall-off with load p_Dx2 = p_Dy2 (MF 2002) [-]"),
-            "kx_load_exponent": (-0.25, "slip stiffness load exponent p_Kx3 (MF 2002) [-]"),
-            "ky_load_peak": (2.0, "load of maximum cornering stiffness / nominal load, p_Ky2 (MF 2002) [-]"),
-            "rbx1": (13.0, "G_xa slope r_Bx1 (MF 2002, typical passenger-car tyre) [-]"),
-            "rbx2": (9.7, "G_xa r_Bx2 [-]"),
-            "rcx1": (1.0, "G_xa shape r_Cx1 [-]"),
-            "rex1": (-0.4, "G_xa curvature r_Ex1 [-]"),
-            "rby1": (10.6, "G_yk slope r_By1 [-]"),
-            "rby2": (7.8, "G_yk r_By2 [-]"),
-            "rby3": (0.002, "G_yk r_By3 [-]"),
-            "rcy1": (1.0, "G_yk shape r_Cy1 [-]"),
-            "rey1": (0.3, "G_yk curvature r_Ey1 [-]"),
-            "relax_long_m": (0.15, "longitudinal relaxation length [m]"),
-            "relax_lat_m": (0.45, "lateral relaxation length [m]"),
-            "relax_v_min_mps": (1.0, "rolling-speed floor of the relaxation (low-speed damping) [m/s]"),
-            "relax_v_low_mps": (3.0, "speed below which the relaxation lengths shrink (low-speed model) [m/s]"),
-            "rolling_resistance": (0.012, "rolling resistance coefficient f_r [-]"),
-            "cd_area_m2": (0.68, "drag coefficient times frontal area (Passat CC: 0.30 x 2.27 m^2) [m^2]"),
-            "air_density_kgpm3": (1.2, "air density [kg/m^3]"),
-            "omega_eps_radps": (2.0, "wheel speed below which brake/rolling friction is smoothed [rad/s]"),
-            "drive_split_front": (0.6, "front share of the drive torque (4MOTION) [-]"),
-        },
-        "actuators": {
-            "steer_time_constant_s": (float(veh["steer_time_constant_s"]), "63 % rise time of the EPS step response incl. delay (2.34, Table B.1) [s]"),
-            "steer_damping": (0.55, "damping ratio of the EPS second-order element (overshoot, Fig. 2.10) [-]"),
-            "steer_delay_s": (0.02, "transport delay of the EPS interface [s]"),
-            "steer_activation_delay_s": (0.1, "hold when the autonomous steering is engaged (ch. 4.7, 6.2) [s]"),
-            "steer_rate_max_dps": (40.0, "maximum wheel steering rate [deg/s]"),
-            "steer_limit_deg": (35.0, "maximum wheel steering angle [deg]"),
-            "booster_dead_time_init_s": (0.2, "brake dead time while the pressure is built (ch. 2.2.2.2) [s]"),
-            "booster_dead_time_built_s": (0.1, "brake dead time once the pressure is built (ch. 2.2.2.2) [s]"),
-            "booster_built_bar": (2.0, "pressure above which the pressure counts as built [bar]"),
-            "booster_time_constant_s": (float(veh["brake_time_constant_s"]), "first-order lag of the booster pressure (T_ax of 2.35, Table B.1) [s]"),
-            "brake_gain_front_nmpbar": (26.0, "brake torque per master pressure, each front wheel [Nm/bar]"),
-            "brake_gain_rear_nmpbar": (12.0, "brake torque per master pressure, each rear wheel [Nm/bar]"),
-            "pressure_max_bar": (160.0, "maximum master cylinder pressure [bar]"),
-            "pi_kp": (0.3, "PI deceleration controller proportional gain, per unit of the static gain [-]"),
-            "pi_ki": (1.5, "PI deceleration controller integral gain, per unit of the static gain [1/s]"),
-            "abs_enabled": (True, "ABS active (the thesis' tests ran with ABS/ESC on)"),
-            "abs_slip": (0.18, "ABS braking slip threshold [-]"),
-            "abs_dump": (0.25, "ABS pressure share dumped per 10 ms while over the threshold [-]"),
-            "abs_rise": (0.06, "ABS pressure share re-applied per 10 ms [-]"),
-            "abs_v_min_mps": (2.0, "ABS inactive below this speed [m/s]"),
-            "tcs_enabled": (True, "traction control active (ESC cannot be switched off on the test car)"),
-            "tcs_slip": (0.14, "traction control drive slip threshold (below the tyre peak of Table B.1) [-]"),
-            "tcs_cut": (0.05, "drive torque share cut per 10 ms while over the threshold [-]"),
-            "tcs_rise": (0.02, "drive torque share restored per 10 ms [-]"),
-            "engine_time_constant_s": (0.25, "drive torque lag [s]"),
-            "drive_torque_max_nm": (5200.0, "maximum total wheel torque (1st gear) [Nm]"),
-            "drive_power_max_kw": (220.0, "maximum power at the wheels (3.6 V6) [kW]"),
-        },
-        "driver": {
-            "preview_time_s": (0.6, "look-ahead time of the preview driver [s]"),
-            "preview_min_m": (4.0, "minimum look-ahead distance [m]"),
-            "understeer_gain_radps2pm": (0.0015, "driver's understeer compensation K_us [rad s^2/m^2]"),
-            "speed_kp": (1.0, "speed controller gain [1/s]"),
-            "speed_ki": (0.05, "speed controller integral gain [1/s^2]"),
-            "accel_min_mps2": (-10.0, "most negative pedal demand [m/s^2]"),
-            "accel_max_mps2": (7.5, "most positive pedal demand [m/s^2]"),
-            "brake_threshold_mps2": (-0.4, "demands below this use the brake [m/s^2]"),
-            "stop_speed_mps": (1.0, "with v_ref = 0 below this speed the driver holds the brake [m/s]"),
-            "hold_accel_mps2": (-3.0, "deceleration demand that holds the car at standstill [m/s^2]"),
-            "coast_in_maneuver": (False, "no pedal during the manoeuvre (autonomous fallback): brake only"),
-        },
-    }
+    """:data:`SCHEMA` with the profile's defaults filled in (floats)."""
+    prof = defaults()
+
+    def resolve(default: Any) -> Any:
+        return float(prof[default.section][default.key]) if isinstance(default, FromProfile) else default
+    return {section: {key: (resolve(default), doc) for key, (default, doc) in keys.items()}
+            for section, keys in SCHEMA.items()}
 
 
 _VERBATIM = ("sensors", "profile")
 _PATCH_KEYS = ("x_min_m", "x_max_m", "y_min_m", "y_max_m", "mu")
-
-
-def _suggest(key: str, candidates) -> str:
-    close = difflib.get_close_matches(key, list(candidates), n=1, cutoff=0.6)
-    return f" (did you mean '{close[0]}'?)" if close else ""
 
 
 def _check_type(value: Any, default: Any, where: str, dotted: str) -> Any:
@@ -253,16 +259,6 @@ def _expand_dotted(overrides: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
-    out = copy.deepcopy(base)
-    for k, v in over.items():
-        if isinstance(v, Mapping) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
-
-
 def validate(doc: Mapping[str, Any], where: str) -> dict[str, dict[str, Any]]:
     """Validate a scenario document against :func:`_schema`; returns the full parameter set."""
     schema = _schema()
@@ -276,22 +272,21 @@ def validate(doc: Mapping[str, Any], where: str) -> dict[str, dict[str, Any]]:
             out[section] = dict(body)
             continue
         if section not in schema:
-            raise ConfigError(f"{where}: unknown section [{section}]{_suggest(section, list(schema) + list(_VERBATIM))};"
+            raise ConfigError(f"{where}: unknown section [{section}]{did_you_mean(section, list(schema) + list(_VERBATIM))};"
                               f" expected one of {', '.join(list(schema) + list(_VERBATIM))}")
         if not isinstance(body, Mapping):
             raise ConfigError(f"{where}: [{section}] must be a table")
         for key, value in body.items():
             dotted = f"{section}.{key}"
             if key not in schema[section]:
-                raise ConfigError(f"{where}: unknown key '{dotted}'{_suggest(key, schema[section])};"
-                                  f" known keys in [{section}]: {', '.join(schema[section])}")
+                raise unknown_key(where, section, key, schema[section])
             default, doc_text = schema[section][key]
             value = _check_type(value, default, where, dotted)
             if "one of:" in doc_text:
                 choices = [c.strip() for c in doc_text.split("one of:")[1].split("(")[0].split("|")]
                 if value not in choices:
                     raise ConfigError(f"{where}: '{dotted}' = '{value}' must be one of {', '.join(choices)}"
-                                      f"{_suggest(value, choices)}")
+                                      f"{did_you_mean(value, choices)}")
             out[section][key] = value
     _check_consistency(out, where)
     return out
@@ -340,7 +335,7 @@ def _check_consistency(d: dict[str, dict[str, Any]], where: str) -> None:
             fail(f"'friction.patches[{i}]' must be a table with {', '.join(_PATCH_KEYS)}")
         for k in patch:
             if k not in _PATCH_KEYS:
-                fail(f"unknown key 'friction.patches[{i}].{k}'{_suggest(k, _PATCH_KEYS)}")
+                fail(f"unknown key 'friction.patches[{i}].{k}'{did_you_mean(k, _PATCH_KEYS)}")
         for k in _PATCH_KEYS:
             if k not in patch or isinstance(patch[k], bool) or not isinstance(patch[k], (int, float)):
                 fail(f"'friction.patches[{i}].{k}' missing or not a number")
@@ -514,16 +509,14 @@ def _road(d: dict[str, dict[str, Any]]) -> tuple[Road, float]:
 
 def build_scenario(doc: Mapping[str, Any], source: str, overrides: Mapping[str, Any] | None = None) -> Scenario:
     """A Scenario from a parsed TOML document (plus overrides: nested or dotted keys)."""
-    merged = _merge(dict(doc), _expand_dotted(overrides or {}))
+    merged = deep_merge(dict(doc), _expand_dotted(overrides or {}))
     d = validate(merged, source)
-    from evade.profile import defaults
     try:
         profile = defaults().overlay(d["profile"], f"{source} [profile]") if d["profile"] else defaults()
     except ConfigError as exc:
         raise ConfigError(str(exc)) from None
     o = d["origin"]
     lat, lon, yaw = o["lat_deg"] * DEG, o["lon_deg"] * DEG, o["heading_deg"] * DEG
-    from evade.sim.plant import normal_gravity
     g = normal_gravity(lat, o["height_m"])
     p = _plant_params(d["plant"], d["actuators"], g)
     road, station = _road(d)

@@ -66,26 +66,29 @@ def test_block_length_does_not_change_the_drive() -> None:
     pd.testing.assert_frame_equal(a.truth, b.truth)
 
 
-def test_unknown_keys_and_bad_values_name_the_file_and_key() -> None:
-    with pytest.raises(ConfigError, match=r"my\.toml: unknown key 'plant\.mas_kg' \(did you mean 'mass_kg'\?\)"):
-        load_scenario("[plant]\nmas_kg = 1500.0\n", "my.toml")
-    with pytest.raises(ConfigError, match=r"my\.toml: unknown section \[frictoin\] \(did you mean 'friction'\?\)"):
-        load_scenario("[frictoin]\nmu = 0.3\n", "my.toml")
-    with pytest.raises(ConfigError, match=r"my\.toml: 'sim\.duration_s' = 'long' must be a number"):
-        load_scenario("[sim]\nduration_s = 'long'\n", "my.toml")
-    with pytest.raises(ConfigError, match=r"'path\.kind' = 'dcl' must be one of dlc, table, straight \(did you mean 'dlc'\?\)"):
-        load_scenario("[path]\nkind = 'dcl'\n", "my.toml")
-    with pytest.raises(ConfigError, match=r"sim\.dt_s"):
-        load_scenario("[sim]\ndt_s = 0.01\n", "my.toml")
-    with pytest.raises(ConfigError, match=r"friction\.patches\[0\]\.mux"):
-        load_scenario("[friction]\npatches = [{x_min_m = 0.0, x_max_m = 1.0, y_min_m = 0.0, y_max_m = 1.0, mux = 0.2}]\n", "my.toml")
-    with pytest.raises(ConfigError, match=r"my\.toml: not valid TOML"):
-        load_scenario("[sim\n", "my.toml")
-    # the [sensors] section is passed verbatim (validated by the sensor models), [profile] by evade.profile
+BAD_SCENARIOS = [
+    ("[plant]\nmas_kg = 1500.0\n", r"my\.toml: unknown key 'plant\.mas_kg' \(did you mean 'mass_kg'\?\)"),
+    ("[frictoin]\nmu = 0.3\n", r"my\.toml: unknown section \[frictoin\] \(did you mean 'friction'\?\)"),
+    ("[sim]\nduration_s = 'long'\n", r"my\.toml: 'sim\.duration_s' = 'long' must be a number"),
+    ("[path]\nkind = 'dcl'\n", r"'path\.kind' = 'dcl' must be one of dlc, table, straight \(did you mean 'dlc'\?\)"),
+    ("[sim]\ndt_s = 0.01\n", r"sim\.dt_s"),
+    ("[friction]\npatches = [{x_min_m = 0.0, x_max_m = 1.0, y_min_m = 0.0, y_max_m = 1.0, mux = 0.2}]\n",
+     r"friction\.patches\[0\]\.mux"),
+    ("[sim\n", r"my\.toml: not valid TOML"),
+    ("[profile.vehicle]\nmass_kgg = 1.0\n", "mass_kgg"),    # [profile] is validated by evade.profile
+]
+
+
+@pytest.mark.parametrize("text, message", BAD_SCENARIOS)
+def test_unknown_keys_and_bad_values_name_the_file_and_key(text: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        load_scenario(text, "my.toml")
+
+
+def test_sensors_section_is_passed_verbatim() -> None:
+    # validated by the sensor models, not by the scenario
     scen = load_scenario("[sensors.imu]\nrate_hz = 200.0\n", "my.toml")
     assert scen.sensors == {"imu": {"rate_hz": 200.0}}
-    with pytest.raises(ConfigError, match="mass_kgg"):
-        load_scenario("[profile.vehicle]\nmass_kgg = 1.0\n", "my.toml")
 
 
 def test_plant_defaults_come_from_the_profile() -> None:
@@ -168,3 +171,17 @@ def test_closed_loop_controller_is_called_at_its_sample_time_and_drives() -> Non
 
 def test_plant_columns_cover_the_truth_table() -> None:
     assert set(TRUTH) - {"t"} - {c for c in TRUTH if c.startswith("bias_")} <= set(PLANT_COLUMNS)
+
+
+def test_scenario_template_reads_back_as_the_defaults() -> None:
+    from evade.sim.scenario import SCHEMA, scenario_template
+    text = scenario_template()
+    assert load_scenario(text, "template.toml").data == load_scenario("", "template.toml").data
+    # every key of SCHEMA once, each below its documentation line
+    section, docs = "", {}
+    for prev, line in zip(text.splitlines(), text.splitlines()[1:]):
+        if line.startswith("["):
+            section = line.strip("[]")
+        elif " = " in line and not line.startswith("#"):
+            docs[(section, line.split(" = ")[0])] = prev
+    assert docs == {(s, k): f"# {doc}" for s, keys in SCHEMA.items() for k, (_, doc) in keys.items()}
