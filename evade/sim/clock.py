@@ -32,10 +32,6 @@ class SimClock:
         """Logger clock: offset + (1 + drift) t_sim."""
         return self.log_offset_s + (1.0 + self.drift_ppm * 1e-6) * np.asarray(t_sim, dtype=np.float64)
 
-    def t_sim_from_log(self, t_log: np.ndarray | float) -> np.ndarray | float:
-        """Inverse of :meth:`t_log`."""
-        return (np.asarray(t_log, dtype=np.float64) - self.log_offset_s) / (1.0 + self.drift_ppm * 1e-6)
-
     def gps(self, t_sim: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """(t_gps time of week [s], week) at ``t_sim``, rolling over at the end of the week."""
         total = self.gps_tow_start_s + np.asarray(t_sim, dtype=np.float64)

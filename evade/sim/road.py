@@ -100,7 +100,8 @@ def table_path(x_pts: list[float], y_pts: list[float], closed: bool) -> Path:
 
 @dataclass(frozen=True)
 class Road:
-    """Path, friction map and grade, as flat arrays the compiled simulation loop reads."""
+    """Path, friction map and grade, as flat arrays the compiled simulation loop reads
+    (the friction lookup: evade.sim.simulate._mu_at)."""
 
     path: Path
     maneuver_station_m: float        # station at which the manoeuvre trigger is pulled
@@ -110,13 +111,3 @@ class Road:
     mu_patches: np.ndarray           # (K, 5): x_min, x_max, y_min, y_max, mu (later rows win)
     grade_s: np.ndarray              # distance driven [m] (may be empty: level road)
     grade_rad: np.ndarray            # road pitch, positive uphill [rad]
-
-    def mu_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Friction coefficient at g-frame points (vectorised form of the compiled lookup)."""
-        x = np.asarray(x, dtype=np.float64)
-        y = np.asarray(y, dtype=np.float64)
-        mu = (np.interp(x, self.mu_x, self.mu_x_value) if len(self.mu_x)
-              else np.full(np.shape(x), self.mu_default))
-        for x0, x1, y0, y1, m in self.mu_patches:
-            mu = np.where((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1), m, mu)
-        return mu
