@@ -275,15 +275,28 @@ def geodetic_add_ned(lat: float, lon: float, height: float, d_ned: np.ndarray) -
             height - d_ned[2])
 
 
-def wrap_angle(a):
-    """Wrap to (-pi, pi] (numpy, vectorised)."""
-    return np.mod(np.asarray(a) + np.pi, 2.0 * np.pi) - np.pi
+@njit(cache=True)
+def wrap_pi(a: float) -> float:
+    """The one definition of angle wrapping: a [rad] wrapped to the half-open interval (-pi, pi]
+    (+pi stays +pi, -pi maps to +pi; NaN stays NaN). For floats, in numba kernels and in Python."""
+    r = (a + math.pi) % (2.0 * math.pi) - math.pi
+    return math.pi if r <= -math.pi else r
 
 
 @njit(cache=True)
-def wrap_pi(a: float) -> float:
-    """Wrap a scalar to [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+def _wrap_flat(a: np.ndarray) -> np.ndarray:
+    out = np.empty_like(a)
+    for i in range(a.shape[0]):
+        out[i] = wrap_pi(a[i])
+    return out
+
+
+def wrap_angle(a):
+    """:func:`wrap_pi` for scalars, lists and arrays of any shape (numpy; an ndarray of the input's
+    shape, a numpy float for a scalar)."""
+    arr = np.asarray(a, dtype=float)
+    out = _wrap_flat(np.ascontiguousarray(arr).ravel()).reshape(arr.shape)
+    return out[()] if out.ndim == 0 else out
 
 
 # Small fixed-size products written out: inside numba kernels ``@`` on 3x3 arrays goes through BLAS

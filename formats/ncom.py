@@ -52,6 +52,7 @@ from typing import Iterable
 import numpy as np
 import pandas as pd
 
+from evade.geo import wrap_angle
 from evade.schema import TABLES
 
 PACKET_LENGTH = 72  # NOUTPUT_PACKET_LENGTH
@@ -572,11 +573,6 @@ def _col(df: pd.DataFrame, name: str, default: float = np.nan) -> np.ndarray:
     return df[name].to_numpy(np.float64) if name in df else np.full(len(df), default)
 
 
-def wrap_pi(angle: np.ndarray) -> np.ndarray:
-    """Angle in [-pi, pi)."""
-    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
-
-
 def encode_ncom(df: pd.DataFrame, status_cycle: tuple[int, ...] = (0, 3, 4, 5)) -> list[bytes]:
     """One valid NCOM packet per row of a reference-like table.
 
@@ -606,9 +602,9 @@ def encode_ncom(df: pd.DataFrame, status_cycle: tuple[int, ...] = (0, 3, 4, 5)) 
     _put_bytes(pk, PI_POS_ALT, _col(df, "height").astype("<f4")[:, None])
     for col, i in (("vel_n", PI_VEL_N), ("vel_e", PI_VEL_E), ("vel_d", PI_VEL_D)):
         _put_i24(pk, i, _col(df, col), VEL2MPS)
-    _put_i24(pk, PI_ORIEN_H, wrap_pi(_col(df, "heading")), ANG2RAD)
+    _put_i24(pk, PI_ORIEN_H, wrap_angle(_col(df, "heading")), ANG2RAD)
     _put_i24(pk, PI_ORIEN_P, _col(df, "pitch"), ANG2RAD)
-    _put_i24(pk, PI_ORIEN_R, wrap_pi(_col(df, "roll")), ANG2RAD)
+    _put_i24(pk, PI_ORIEN_R, wrap_angle(_col(df, "roll")), ANG2RAD)
 
     chan = np.asarray(status_cycle, dtype=np.uint8)[np.arange(n) % len(status_cycle)]
     pk[:, PI_CHANNEL_INDEX] = chan

@@ -15,11 +15,7 @@ import numpy as np
 import pandas as pd
 
 from evade import __version__
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angle difference folded into [-pi, pi)."""
-    return (np.asarray(a, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
+from evade.geo import wrap_angle  # (-pi, pi]; evade.reports.plots imports it from here
 
 
 def interp_onto(t_est: np.ndarray, t_ref: np.ndarray, ref: np.ndarray, angle: bool = False) -> np.ndarray:

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from numba import njit
 from scipy.spatial.transform import Rotation
 
 from evade import geo
@@ -86,6 +87,36 @@ def test_ned_offset_and_geodetic_add_are_inverse():
     np.testing.assert_allclose(geo.ned_offset(lat, lon, h, lat0, lon0, h0), d, atol=1e-9)
 
 
-def test_wrap():
-    assert geo.wrap_pi(3 * math.pi) == pytest.approx(-math.pi)
+WRAP_CASES = [(math.pi, math.pi), (-math.pi, math.pi), (3 * math.pi, math.pi), (-3 * math.pi, math.pi),
+              (5 * math.pi, math.pi), (0.0, 0.0), (2 * math.pi, 0.0), (-2 * math.pi, 0.0),
+              (np.nextafter(-math.pi, 0.0), np.nextafter(-math.pi, 0.0)), (0.1, 0.1), (-0.1, -0.1),
+              (2 * math.pi + 0.1, 0.1), (-2 * math.pi - 0.1, -0.1), (3.0 * math.pi / 2.0, -math.pi / 2.0)]
+
+
+@njit
+def _wrap_in_kernel(a):
+    return geo.wrap_pi(a)
+
+
+@pytest.mark.parametrize("a, expected", WRAP_CASES)
+def test_wrap_interval_is_minus_pi_exclusive_pi_inclusive(a, expected):
+    """(-pi, pi] as the docs say: +-pi and every odd multiple of pi give +pi, never -pi; the same
+    in a numba kernel, for a Python float and elementwise for arrays."""
+    for got in (geo.wrap_pi(a), _wrap_in_kernel(a), geo.wrap_angle(a), geo.wrap_angle(np.array([a]))[0]):
+        assert -math.pi < got <= math.pi
+        assert got == pytest.approx(expected, abs=1e-12)
+
+
+def test_wrap_angle_keeps_shape_and_nan():
+    a = np.array([[math.pi, -math.pi, np.nan], [7.0, -7.0, 0.5]])
+    w = geo.wrap_angle(a)
+    assert w.shape == a.shape and np.isnan(w[0, 2])
+    np.testing.assert_allclose(w[[0, 0, 1, 1, 1], [0, 1, 0, 1, 2]], [math.pi, math.pi, 7.0 - 2 * math.pi,
+                                                                     2 * math.pi - 7.0, 0.5], atol=1e-15)
     np.testing.assert_allclose(geo.wrap_angle([0.1, 2 * math.pi + 0.1, -0.1]), [0.1, 0.1, -0.1])
+    assert isinstance(geo.wrap_angle(4.0), float) and geo.wrap_angle(np.zeros(0)).shape == (0,)
+    s = np.random.default_rng(1).normal(0.0, 20.0, 1000)[::3]        # non-contiguous input
+    w = geo.wrap_angle(s)
+    assert ((w > -math.pi) & (w <= math.pi)).all()
+    np.testing.assert_allclose(np.cos(w), np.cos(s), atol=1e-12)
+    np.testing.assert_allclose(np.sin(w), np.sin(s), atol=1e-12)

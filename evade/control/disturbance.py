@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from evade.geo import wrap_pi
+
 
 def relative_kinematics_rhs(x: np.ndarray, u: np.ndarray) -> np.ndarray:
     """(5.73)-(5.75) f = [psi_dot - kappa v_CG, v_CG sin(dpsi) + v_y + d_dy, 0]."""
@@ -76,7 +78,7 @@ class DisturbanceEstimator:
         s = h @ self.p @ h.T + self.r
         k = np.linalg.solve(s, h @ self.p).T          # (5.88)
         innov = np.asarray(y, float) - h @ self.x
-        innov[0] = (innov[0] + math.pi) % (2.0 * math.pi) - math.pi
+        innov[0] = wrap_pi(innov[0])
         self.x = self.x + k @ innov                    # (5.89)
         ikh = np.eye(3) - k @ h                        # (5.90)
         self.p = ikh @ self.p @ ikh.T + k @ self.r @ k.T

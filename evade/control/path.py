@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from evade.errors import ProfileError
+from evade.geo import wrap_angle
 
 
 class Path:
@@ -110,12 +111,8 @@ def path_from_profile(profile) -> Path:
                     cfg["z21"], cfg["z22_m"], cfg["z23_m"], cfg["z24"], cfg["end_x_m"])
 
 
-def wrap_angle(a):
-    return (np.asarray(a) + math.pi) % (2.0 * math.pi) - math.pi
-
-
 def relative_yaw(path: Path, x_m: float, yaw_m: float) -> float:
-    """(5.59, ERRATA) dpsi = psi^m - arctan(f'_path(x^m_k)), wrapped to [-pi, pi)."""
+    """(5.59, ERRATA) dpsi = psi^m - arctan(f'_path(x^m_k)), wrapped to (-pi, pi]."""
     return float(wrap_angle(yaw_m - math.atan(float(path.dy(x_m)))))
 
 
