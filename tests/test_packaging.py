@@ -33,3 +33,25 @@ def test_wheel_ships_defaults_and_dbcs(wheel):
     names = zipfile.ZipFile(wheel).namelist()
     for section in ("vehicle", "tyre", "mounting", "signals", "nav", "vse", "mpc"):
         assert f"evade/defaults/{section}.toml" in names
+
+
+def test_evade_package_path_is_its_own_folder(repo_root):
+    """No import-time extension of evade.__path__: the subpackages resolve through the install
+    (the build backend's source mapping), not through the checkout root."""
+    import evade
+
+    assert [Path(p).resolve() for p in evade.__path__] == [repo_root.resolve() / "evade"]
+
+
+@pytest.mark.parametrize("where", ["checkout", "elsewhere"])
+def test_cli_help_runs_from_the_installed_package(repo_root, tmp_path, where):
+    """`python -m evade.cli --help` works from the repository root (evade itself then imports from
+    the checkout) and from any other folder."""
+    cwd = repo_root if where == "checkout" else tmp_path
+    proc = subprocess.run([sys.executable, "-m", "evade.cli", "--help"], cwd=cwd, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "replay" in proc.stdout
+    proc = subprocess.run([sys.executable, "-c", "import evade.formats, evade.reports, evade.cli, sys;"
+                           "print(evade.formats.__file__)"], cwd=cwd, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert Path(proc.stdout.strip()).resolve().parent == repo_root.resolve() / "formats"
