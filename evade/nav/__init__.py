@@ -8,9 +8,10 @@ Public API (docs/dev/interfaces.md, section evade.nav)::
     t0 = evade.nav.maneuver_origin_time(nav_df)
     evade.nav.reference_m_frame(reference_df, t0, profile); evade.nav.truth_m_frame(truth_df, t0, profile)
 
-Modules: ins (mechanisation, RK4), eskf (error model, measurements, update, numba kernels),
-delay (ring buffer for delayed GNSS), maneuver (m-frame, CG outputs), filter (the filter object
-and the replay).
+Modules: ins (state layout, mechanisation, RK4), eskf (error-state layout, error model,
+measurements, update, numba kernels), delay (ring buffer for delayed GNSS), maneuver (m-frame, CG
+outputs), filter (the filter object and the replay), smoother (offline RTS), kernel_cache (numba's
+cache for kernels that inline other modules' functions).
 
 Conventions and readings of the text (beyond ERRATA.md)
 - Height is the ellipsoidal height positive *up* (the thesis' altitude points down, ch. 3.3.1);
@@ -39,34 +40,8 @@ the simulated double lane changes (tests/nav/test_sim_validation.py prints the c
 docs/nav.md lists the figures).
 """
 
-import hashlib
-from pathlib import Path
-
-
-def _drop_stale_numba_cache() -> None:
-    """numba's cache=True only checks the source file of each cached function, but the kernels of
-    eskf.py inline functions of evade/geo.py and ins.py: when any of the three changes, drop the
-    cached kernels of this package (best effort; read-only installs keep theirs)."""
-    here = Path(__file__).resolve().parent
-    try:
-        stamp = hashlib.sha256(b"".join(p.read_bytes() for p in (here.parent / "geo.py", here / "ins.py",
-                                                                 here / "eskf.py"))).hexdigest()[:16]
-        cache = here / "__pycache__"
-        mark = cache / "numba_sources.stamp"
-        if mark.is_file() and mark.read_text() == stamp:
-            return
-        for f in [*cache.glob("*.nbi"), *cache.glob("*.nbc")]:
-            f.unlink(missing_ok=True)
-        cache.mkdir(exist_ok=True)
-        mark.write_text(stamp)
-    except OSError:
-        pass
-
-
-_drop_stale_numba_cache()
-
-from evade.nav.filter import NavigationFilter, run_nav, run_nav_solutions  # noqa: E402
-from evade.nav.maneuver import (maneuver_origin_time, reaches_origin, reference_m_frame, to_m_frame,  # noqa: E402
+from evade.nav.filter import NavigationFilter, run_nav, run_nav_solutions
+from evade.nav.maneuver import (maneuver_origin_time, reaches_origin, reference_m_frame, to_m_frame,
                                 truth_at_imu, truth_m_frame)
 
 __all__ = ["NavigationFilter", "run_nav", "run_nav_solutions", "maneuver_origin_time", "reference_m_frame", "truth_m_frame",

@@ -21,7 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from evade.nav.eskf import repropagate
+from evade.nav.eskf import N_ERR, repropagate
+from evade.nav.ins import N_STATE, N_U
 
 
 @dataclass
@@ -38,9 +39,9 @@ class StateBuffer:
 
     def __post_init__(self) -> None:
         self.t = np.full(self.capacity, np.nan)
-        self.x = np.zeros((self.capacity, 16))
-        self.P = np.zeros((self.capacity, 15, 15))
-        self.u = np.zeros((self.capacity, 6))
+        self.x = np.zeros((self.capacity, N_STATE))
+        self.P = np.zeros((self.capacity, N_ERR, N_ERR))
+        self.u = np.zeros((self.capacity, N_U))
 
     def reset(self, k: int, t: float, x: np.ndarray, P: np.ndarray, u: np.ndarray) -> None:
         """Start a new initialisation at global sample k."""

@@ -2,11 +2,14 @@
 
 Error state (3.27), 15 entries::
 
-    dx[0:3]   delta p^n   position error in the local n-frame, NED [m]           (3.24)
-    dx[3:6]   delta v^n   velocity error, NED [m/s]
-    dx[6:9]   delta eps   attitude error [rad]                                  (3.25)
-    dx[9:12]  delta b_a   accelerometer bias error [m/s^2]
-    dx[12:15] delta b_w   gyro bias error [rad/s]
+    E_POS  dx[0:3]   delta p^n   position error in the local n-frame, NED [m]    (3.24)
+    E_VEL  dx[3:6]   delta v^n   velocity error, NED [m/s]
+    E_ATT  dx[6:9]   delta eps   attitude error [rad]                           (3.25)
+    E_BA   dx[9:12]  delta b_a   accelerometer bias error [m/s^2]
+    E_BW   dx[12:15] delta b_w   gyro bias error [rad/s]
+
+The covariance P and the Jacobians use the same offsets (``P[E_VEL:E_VEL + 3, E_ATT:E_ATT + 3]``);
+the full state x uses those of evade.nav.ins (``I_*``).
 
 Error definition (fixed by the correction of ch. 3.6.1, which *subtracts* the estimate):
 estimate = truth + error, i.e. ``lat^ = lat + dp_n/(R_n+h)``, ``lon^ = lon + dp_e/((R_e+h)cos lat)``,
@@ -18,25 +21,33 @@ differences of the mechanisation (evade.nav.ins.state_derivative).
 Process noise w = [n_a, n_w, n_ba, n_bw] (3.28) with the continuous covariance Q of Table C.1.
 Discretisation as in the thesis: F_k = I + F T_s, G_k = G T_s and Q_k = Q / T_s (3.38, C.5), so
 that G_k Q_k G_k^T = G Q G^T T_s, i.e. the table's standard deviations are noise densities
-(per sqrt(Hz)).
+(per sqrt(Hz)). The noise vector's offsets are W_ACC, W_GYRO, W_BA, W_BW.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 
-from evade.geo import (dcm_from_quat, earth_rate_n, mat_mul3, mat_vec3, normal_gravity_dh, quat_from_rotvec,
-                       quat_mul, quat_normalise, radii_of_curvature, skew, transport_rate_n, wrap_pi)
-from evade.nav.ins import compensate_imu, mechanise
+from evade.geo import (OMEGA_IE_RAD_S, dcm_from_quat, earth_rate_n, mat_mul3, mat_vec3, normal_gravity_dh,
+                       quat_from_rotvec, quat_mul, quat_normalise, radii_of_curvature, skew, transport_rate_n,
+                       wrap_pi)
+from evade.nav.ins import (I_BA, I_BW, I_HEIGHT, I_LAT, I_LON, I_Q, I_VEL, U_F, U_W, compensate_imu,
+                           mechanise)
+from evade.nav.kernel_cache import nav_kernel
 
+# offsets into the error state dx, the rows/columns of P and the columns of H (module docstring)
 N_ERR = 15
 E_POS, E_VEL, E_ATT, E_BA, E_BW = 0, 3, 6, 9, 12
+N_NAV_ERR = E_BA          # position, velocity and attitude: the error blocks with non-zero rows of F
+# offsets into the process noise w = [n_a, n_w, n_ba, n_bw] (3.28) and the diagonal of Q
+N_NOISE = 12
+W_ACC, W_GYRO, W_BA, W_BW = 0, 3, 6, 9
 
 
-@njit(cache=True)
+@nav_kernel
 def position_error_matrix(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
     """F_p,p (C.13), completed with the v_d and meridian-convergence terms of the same order.
 
@@ -56,16 +67,16 @@ def position_error_matrix(lat: float, height: float, vel_n: np.ndarray) -> np.nd
     return f
 
 
-@njit(cache=True)
+@nav_kernel
 def earth_rate_lat_matrix(lat: float) -> np.ndarray:
     """F_1 = d omega_ie^n / d(lat, lon, h) (C.22)."""
     f = np.zeros((3, 3))
-    f[0, 0] = -7.292115e-5 * math.sin(lat)
-    f[2, 0] = -7.292115e-5 * math.cos(lat)
+    f[0, 0] = -OMEGA_IE_RAD_S * math.sin(lat)
+    f[2, 0] = -OMEGA_IE_RAD_S * math.cos(lat)
     return f
 
 
-@njit(cache=True)
+@nav_kernel
 def transport_rate_pos_matrix(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
     """F_2 = d omega_en^n / d(lat, lon, h) (C.23, garbled in the text; height up).
 
@@ -82,36 +93,30 @@ def transport_rate_pos_matrix(lat: float, height: float, vel_n: np.ndarray) -> n
     return f
 
 
-@njit(cache=True)
-def ned_to_geodetic_error_matrix(lat: float, height: float) -> np.ndarray:
-    """F_3: d(lat, lon, h) / d(dp^n) (C.24); third entry -1 because evade's height points up."""
+@nav_kernel
+def geodetic_rate_matrices(lat: float, height: float) -> tuple[np.ndarray, np.ndarray]:
+    """(F_3, F_4): F_3 = d(lat, lon, h) / d(dp^n) (C.24), third entry -1 because evade's height
+    points up, and F_4 = d omega_en^n / d v^n (C.25); both scale with the same radii at height."""
     r_n, r_e = radii_of_curvature(lat)
-    f = np.zeros((3, 3))
-    f[0, 0] = 1.0 / (r_n + height)
-    f[1, 1] = 1.0 / ((r_e + height) * math.cos(lat))
-    f[2, 2] = -1.0
-    return f
+    f3 = np.zeros((3, 3))
+    f3[0, 0] = 1.0 / (r_n + height)
+    f3[1, 1] = 1.0 / ((r_e + height) * math.cos(lat))
+    f3[2, 2] = -1.0
+    f4 = np.zeros((3, 3))
+    f4[0, 1] = 1.0 / (r_e + height)
+    f4[1, 0] = -1.0 / (r_n + height)
+    f4[2, 1] = -math.tan(lat) / (r_e + height)
+    return f3, f4
 
 
-@njit(cache=True)
-def transport_rate_vel_matrix(lat: float, height: float) -> np.ndarray:
-    """F_4 = d omega_en^n / d v^n (C.25)."""
-    r_n, r_e = radii_of_curvature(lat)
-    f = np.zeros((3, 3))
-    f[0, 1] = 1.0 / (r_e + height)
-    f[1, 0] = -1.0 / (r_n + height)
-    f[2, 1] = -math.tan(lat) / (r_e + height)
-    return f
-
-
-@njit(cache=True)
+@nav_kernel
 def _put3(F: np.ndarray, i0: int, j0: int, m: np.ndarray, scale: float) -> None:
     for i in range(3):
         for j in range(3):
             F[i0 + i, j0 + j] = scale * m[i, j]
 
 
-@njit(cache=True)
+@nav_kernel
 def error_state_matrix(x: np.ndarray, f_star_b: np.ndarray, w_star_b: np.ndarray) -> np.ndarray:
     """System matrix F of the continuous error model (3.26), (C.11)-(C.25).
 
@@ -122,46 +127,44 @@ def error_state_matrix(x: np.ndarray, f_star_b: np.ndarray, w_star_b: np.ndarray
     with F_vv = -(2[w_ie x] + [w_en x]) + [v x] F_4 (ERRATA for C.15), F_vp = [v x](2F_1+F_2)F_3
     plus the vertical gravity gradient (not in C.14; -2g/R for the height channel).
     """
-    lat, height = x[0], x[2]
-    v = x[3:6].copy()
-    r = dcm_from_quat(x[6:10].copy())
+    lat, height = x[I_LAT], x[I_HEIGHT]
+    v = x[I_VEL:I_VEL + 3].copy()
+    r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
     w_ie = earth_rate_n(lat)
     w_en = transport_rate_n(lat, height, v)
     f1 = earth_rate_lat_matrix(lat)
     f2 = transport_rate_pos_matrix(lat, height, v)
-    f3 = ned_to_geodetic_error_matrix(lat, height)
-    f4 = transport_rate_vel_matrix(lat, height)
+    f3, f4 = geodetic_rate_matrices(lat, height)
     sv = skew(v)
-    F = np.zeros((15, 15))
-    _put3(F, 0, 0, position_error_matrix(lat, height, v), 1.0)                 # (C.13)
-    F[0, 3] = 1.0
-    F[1, 4] = 1.0
-    F[2, 5] = 1.0
-    _put3(F, 3, 0, mat_mul3(sv, mat_mul3(2.0 * f1 + f2, f3)), 1.0)            # (C.14)
-    F[5, 2] += -normal_gravity_dh(lat, height)      # dg_d = dg/dh * dh, dh = -dp_d
-    _put3(F, 3, 3, -(2.0 * skew(w_ie) + skew(w_en)) + mat_mul3(sv, f4), 1.0)  # (C.15), ERRATA
-    _put3(F, 3, 6, skew(mat_vec3(r, f_star_b)), -1.0)                          # (C.16)
-    _put3(F, 3, 9, r, -1.0)
-    _put3(F, 6, 0, mat_mul3(f1 + f2, f3), -1.0)                                # (C.17)
-    _put3(F, 6, 3, f4, -1.0)                                                   # (C.18)
-    _put3(F, 6, 6, skew(w_ie + w_en), -1.0)                                    # (C.19)
-    _put3(F, 6, 12, r, -1.0)
+    F = np.zeros((N_ERR, N_ERR))
+    _put3(F, E_POS, E_POS, position_error_matrix(lat, height, v), 1.0)                  # (C.13)
+    for i in range(3):
+        F[E_POS + i, E_VEL + i] = 1.0
+    _put3(F, E_VEL, E_POS, mat_mul3(sv, mat_mul3(2.0 * f1 + f2, f3)), 1.0)             # (C.14)
+    F[E_VEL + 2, E_POS + 2] += -normal_gravity_dh(lat, height)   # dg_d = dg/dh * dh, dh = -dp_d
+    _put3(F, E_VEL, E_VEL, -(2.0 * skew(w_ie) + skew(w_en)) + mat_mul3(sv, f4), 1.0)   # (C.15), ERRATA
+    _put3(F, E_VEL, E_ATT, skew(mat_vec3(r, f_star_b)), -1.0)                           # (C.16)
+    _put3(F, E_VEL, E_BA, r, -1.0)
+    _put3(F, E_ATT, E_POS, mat_mul3(f1 + f2, f3), -1.0)                                 # (C.17)
+    _put3(F, E_ATT, E_VEL, f4, -1.0)                                                    # (C.18)
+    _put3(F, E_ATT, E_ATT, skew(w_ie + w_en), -1.0)                                     # (C.19)
+    _put3(F, E_ATT, E_BW, r, -1.0)
     return F
 
 
-@njit(cache=True)
+@nav_kernel
 def noise_input_matrix(x: np.ndarray) -> np.ndarray:
     """G of (3.26)/(3.36): maps w = [n_a, n_w, n_ba, n_bw] (3.28) into the error rates."""
-    r = dcm_from_quat(x[6:10].copy())
-    G = np.zeros((15, 12))
-    G[3:6, 0:3] = r
-    G[6:9, 3:6] = r
-    G[9:12, 6:9] = np.eye(3)
-    G[12:15, 9:12] = np.eye(3)
+    r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
+    G = np.zeros((N_ERR, N_NOISE))
+    G[E_VEL:E_VEL + 3, W_ACC:W_ACC + 3] = r
+    G[E_ATT:E_ATT + 3, W_GYRO:W_GYRO + 3] = r
+    G[E_BA:E_BA + 3, W_BA:W_BA + 3] = np.eye(3)
+    G[E_BW:E_BW + 3, W_BW:W_BW + 3] = np.eye(3)
     return G
 
 
-@njit(cache=True)
+@nav_kernel
 def propagate_covariance(P: np.ndarray, F: np.ndarray, G: np.ndarray, q_psd: np.ndarray,
                          dt: float) -> np.ndarray:
     """P_k^- = F_k P F_k^T + G_k Q_k G_k^T (3.38) with F_k = I + F dt, G_k = G dt, Q_k = Q/dt.
@@ -169,50 +172,52 @@ def propagate_covariance(P: np.ndarray, F: np.ndarray, G: np.ndarray, q_psd: np.
     G is that of :func:`noise_input_matrix` (rotations for the IMU noise, identities for the bias
     noise), whose rotation blocks are passed on to :func:`propagate_covariance_rot`.
     """
-    return propagate_covariance_rot(P, F, G[3:6, 0:3].copy(), G[6:9, 3:6].copy(), q_psd, dt)
+    return propagate_covariance_rot(P, F, G[E_VEL:E_VEL + 3, W_ACC:W_ACC + 3].copy(),
+                                    G[E_ATT:E_ATT + 3, W_GYRO:W_GYRO + 3].copy(), q_psd, dt)
 
 
-@njit(cache=True)
+@nav_kernel
 def propagate_covariance_rot(P: np.ndarray, F: np.ndarray, r_acc: np.ndarray, r_gyro: np.ndarray,
                              q_psd: np.ndarray, dt: float) -> np.ndarray:
     """(3.38) written out as P + dt (F P + P F^T) + dt^2 F P F^T + dt G Q G^T, using that only the
-    first 9 rows of F (position, velocity, attitude) are non-zero (the biases are random walks),
-    skipping its zero entries, and G = blockdiag(0, r_acc, r_gyro, I, I); symmetrised.
+    first N_NAV_ERR rows of F (position, velocity, attitude) are non-zero (the biases are random
+    walks), skipping its zero entries, and G = blockdiag(0, r_acc, r_gyro, I, I); symmetrised.
     """
-    n = 15
-    fp = np.zeros((9, n))                      # F P, rows 0..8
-    for i in range(9):
+    n = N_ERR
+    m = N_NAV_ERR
+    fp = np.zeros((m, n))                      # F P, rows of the position, velocity, attitude errors
+    for i in range(m):
         for k in range(n):
             a = F[i, k]
             if a != 0.0:
                 for j in range(n):
                     fp[i, j] += a * P[k, j]
-    fpf = np.zeros((9, 9))                     # F P F^T
-    for j in range(9):
+    fpf = np.zeros((m, m))                     # F P F^T
+    for j in range(m):
         for k in range(n):
             a = F[j, k]
             if a != 0.0:
-                for i in range(9):
+                for i in range(m):
                     fpf[i, j] += fp[i, k] * a
     out = P.copy()
-    for i in range(9):
+    for i in range(m):
         for j in range(n):
             out[i, j] += dt * fp[i, j]
             out[j, i] += dt * fp[i, j]
-        for j in range(9):
+        for j in range(m):
             out[i, j] += dt * dt * fpf[i, j]
-    for blk in range(2):
+    for blk in range(2):                       # G Q G^T of the IMU noise: velocity, then attitude
         r = r_acc if blk == 0 else r_gyro
-        r0 = 3 + 3 * blk
-        c0 = 3 * blk
+        r0 = E_VEL if blk == 0 else E_ATT
+        c0 = W_ACC if blk == 0 else W_GYRO
         for i in range(3):
             for j in range(3):
                 s = 0.0
                 for k in range(3):
                     s += r[i, k] * q_psd[c0 + k] * r[j, k]
                 out[r0 + i, r0 + j] += s * dt
-    for i in range(6):
-        out[9 + i, 9 + i] += q_psd[6 + i] * dt
+    for i in range(6):                         # bias random walks: E_BA, E_BW <- W_BA, W_BW
+        out[E_BA + i, E_BA + i] += q_psd[W_BA + i] * dt
     for i in range(n):
         for j in range(i + 1, n):
             m = 0.5 * (out[i, j] + out[j, i])
@@ -223,7 +228,7 @@ def propagate_covariance_rot(P: np.ndarray, F: np.ndarray, r_acc: np.ndarray, r_
 
 # ---------------------------------------------------------------- measurements (3.29)-(3.35), (3.47)-(3.51)
 
-@njit(cache=True)
+@nav_kernel
 def antenna_position_residual(x: np.ndarray, r_imu_ant_b: np.ndarray, lat_a: float, lon_a: float,
                               height_a: float, vel_ant_n: np.ndarray, tau_s: float) -> np.ndarray:
     """Position residual dp_A^n = (IMU position - measured antenna position) in NED + R_b^n r_A (3.34).
@@ -232,63 +237,64 @@ def antenna_position_residual(x: np.ndarray, r_imu_ant_b: np.ndarray, lat_a: flo
     measurement's validity time with the antenna velocity (refinement of the thesis: without it
     the mean half-step mismatch is 0.07 m at 14 m/s).
     """
-    r_n, r_e = radii_of_curvature(x[0])
-    r = dcm_from_quat(x[6:10].copy())
+    lat, lon, height = x[I_LAT], x[I_LON], x[I_HEIGHT]
+    r_n, r_e = radii_of_curvature(lat)
+    r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
     d = np.empty(3)
-    d[0] = (x[0] - lat_a) * (r_n + x[2])
-    d[1] = (x[1] - lon_a) * (r_e + x[2]) * math.cos(x[0])
-    d[2] = -(x[2] - height_a)
+    d[0] = (lat - lat_a) * (r_n + height)
+    d[1] = (lon - lon_a) * (r_e + height) * math.cos(lat)
+    d[2] = -(height - height_a)
     return d + r @ r_imu_ant_b + vel_ant_n * tau_s
 
 
-@njit(cache=True)
+@nav_kernel
 def antenna_velocity(x: np.ndarray, w_star_b: np.ndarray, r_imu_ant_b: np.ndarray) -> np.ndarray:
     """Antenna velocity v^n + R_b^n (w* x r_A) (3.35)."""
-    r = dcm_from_quat(x[6:10].copy())
-    return x[3:6] + r @ np.cross(w_star_b, r_imu_ant_b)
+    r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
+    return x[I_VEL:I_VEL + 3] + r @ np.cross(w_star_b, r_imu_ant_b)
 
 
-@njit(cache=True)
+@nav_kernel
 def antenna_velocity_residual(x: np.ndarray, w_star_b: np.ndarray, r_imu_ant_b: np.ndarray,
                               vel_meas_n: np.ndarray, acc_n: np.ndarray, tau_s: float) -> np.ndarray:
     """Velocity residual dv_A^n = v^n + R_b^n (w* x r_A) - v~_A^n (3.35), extrapolated by acc*tau."""
     return antenna_velocity(x, w_star_b, r_imu_ant_b) + acc_n * tau_s - vel_meas_n
 
 
-@njit(cache=True)
+@nav_kernel
 def yaw_of(x: np.ndarray) -> float:
-    r = dcm_from_quat(x[6:10].copy())
+    r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
     return math.atan2(r[1, 0], r[0, 0])
 
 
-@njit(cache=True)
+@nav_kernel
 def course_residual(x: np.ndarray, course: float) -> float:
     """Yaw residual d psi = psi^ - psi~_course (3.51), wrapped to [-pi, pi)."""
     return wrap_pi(yaw_of(x) - course)
 
 
-@njit(cache=True)
+@nav_kernel
 def position_jacobian(x: np.ndarray, r_imu_ant_b: np.ndarray) -> np.ndarray:
     """Rows of H for the antenna position: [I 0 H_p,eps 0 0], H_p,eps = -[R r_A x] (3.31), (C.26)."""
-    r = dcm_from_quat(x[6:10].copy())
-    H = np.zeros((3, 15))
-    H[0:3, 0:3] = np.eye(3)
-    H[0:3, 6:9] = -skew(r @ r_imu_ant_b)
+    r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
+    H = np.zeros((3, N_ERR))
+    H[:, E_POS:E_POS + 3] = np.eye(3)
+    H[:, E_ATT:E_ATT + 3] = -skew(r @ r_imu_ant_b)
     return H
 
 
-@njit(cache=True)
+@nav_kernel
 def velocity_jacobian(x: np.ndarray, w_star_b: np.ndarray, r_imu_ant_b: np.ndarray) -> np.ndarray:
     """Rows of H for the antenna velocity: [0 I H_v,eps 0 H_v,bw] (3.31), (C.27)-(C.29)."""
-    r = dcm_from_quat(x[6:10].copy())
-    H = np.zeros((3, 15))
-    H[0:3, 3:6] = np.eye(3)
-    H[0:3, 6:9] = -skew(r @ np.cross(w_star_b, r_imu_ant_b))
-    H[0:3, 12:15] = r @ skew(r_imu_ant_b)
+    r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
+    H = np.zeros((3, N_ERR))
+    H[:, E_VEL:E_VEL + 3] = np.eye(3)
+    H[:, E_ATT:E_ATT + 3] = -skew(r @ np.cross(w_star_b, r_imu_ant_b))
+    H[:, E_BW:E_BW + 3] = r @ skew(r_imu_ant_b)
     return H
 
 
-@njit(cache=True)
+@nav_kernel
 def course_jacobian(x: np.ndarray) -> np.ndarray:
     """Row of H for the course-aided yaw (3.49), (3.50).
 
@@ -296,23 +302,23 @@ def course_jacobian(x: np.ndarray) -> np.ndarray:
     derivative of the yaw is [tan(theta)cos(psi), tan(theta)sin(psi), 1], which reduces to it for
     a level car and is used here.
     """
-    r = dcm_from_quat(x[6:10].copy())
+    r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
     c2 = r[0, 0] ** 2 + r[1, 0] ** 2
-    H = np.zeros((1, 15))
-    H[0, 6] = -r[2, 0] * r[0, 0] / c2
-    H[0, 7] = -r[2, 0] * r[1, 0] / c2
-    H[0, 8] = 1.0
+    H = np.zeros((1, N_ERR))
+    H[0, E_ATT] = -r[2, 0] * r[0, 0] / c2
+    H[0, E_ATT + 1] = -r[2, 0] * r[1, 0] / c2
+    H[0, E_ATT + 2] = 1.0
     return H
 
 
-@njit(cache=True)
+@nav_kernel
 def innovation_nis(P: np.ndarray, H: np.ndarray, R: np.ndarray, dy: np.ndarray) -> float:
     """Normalised innovation squared dy^T (H P H^T + R)^-1 dy, the chi-square gate statistic."""
     S = H @ P @ H.T + R
     return float(dy @ np.linalg.solve(S, dy))
 
 
-@njit(cache=True)
+@nav_kernel
 def kalman_update(P: np.ndarray, H: np.ndarray, R: np.ndarray, dy: np.ndarray,
                   C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Measurement update (3.39)-(3.41) in Joseph form; with C != P the delayed form (3.43)-(3.45).
@@ -330,37 +336,39 @@ def kalman_update(P: np.ndarray, H: np.ndarray, R: np.ndarray, dy: np.ndarray,
     return dx, Pn
 
 
-@njit(cache=True)
+@nav_kernel
 def correct_state(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
     """A posteriori state from the estimated error (3.52)-(3.60) (height up: h+ = h- + dp_d)."""
     out = x.copy()
-    r_n, r_e = radii_of_curvature(x[0])
-    out[0] = x[0] - dx[0] / (r_n + x[2])                         # (3.52)
-    out[1] = x[1] - dx[1] / ((r_e + x[2]) * math.cos(x[0]))      # (3.53)
-    out[2] = x[2] + dx[2]                                        # (3.54), height up
-    out[3:6] = x[3:6] - dx[3:6]                                  # (3.55)
-    qc = quat_from_rotvec(-dx[6:9])                              # (3.56), (3.57)
-    out[6:10] = quat_normalise(quat_mul(qc, x[6:10].copy()))     # (3.58)
-    out[10:13] = x[10:13] - dx[9:12]                             # (3.59)
-    out[13:16] = x[13:16] - dx[12:15]                            # (3.60)
+    lat, height = x[I_LAT], x[I_HEIGHT]
+    r_n, r_e = radii_of_curvature(lat)
+    out[I_LAT] = lat - dx[E_POS] / (r_n + height)                                  # (3.52)
+    out[I_LON] = x[I_LON] - dx[E_POS + 1] / ((r_e + height) * math.cos(lat))      # (3.53)
+    out[I_HEIGHT] = height + dx[E_POS + 2]                                         # (3.54), height up
+    out[I_VEL:I_VEL + 3] = x[I_VEL:I_VEL + 3] - dx[E_VEL:E_VEL + 3]               # (3.55)
+    qc = quat_from_rotvec(-dx[E_ATT:E_ATT + 3])                                    # (3.56), (3.57)
+    out[I_Q:I_Q + 4] = quat_normalise(quat_mul(qc, x[I_Q:I_Q + 4].copy()))       # (3.58)
+    out[I_BA:I_BA + 3] = x[I_BA:I_BA + 3] - dx[E_BA:E_BA + 3]                    # (3.59)
+    out[I_BW:I_BW + 3] = x[I_BW:I_BW + 3] - dx[E_BW:E_BW + 3]                    # (3.60)
     return out
 
 
 # ---------------------------------------------------------------- the propagation loop
 
-@njit(cache=True)
+@nav_kernel
 def nav_step(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
              q_psd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """INS step (ch. 3.4) and covariance prediction (3.38) from sample u0 to u1 (u = [f_b, w_b])."""
-    f_s, w_s = compensate_imu(u0[0:3].copy(), u0[3:6].copy(), x)
+    f0, w0 = u0[U_F:U_F + 3].copy(), u0[U_W:U_W + 3].copy()
+    f_s, w_s = compensate_imu(f0, w0, x)
     F = error_state_matrix(x, f_s, w_s)
-    r = dcm_from_quat(x[6:10].copy())          # G of noise_input_matrix: blockdiag(0, R, R, I, I)
+    r = dcm_from_quat(x[I_Q:I_Q + 4].copy())   # G of noise_input_matrix: blockdiag(0, R, R, I, I)
     Pn = propagate_covariance_rot(P, F, r, r, q_psd, dt)
-    xn = mechanise(x, u0[0:3].copy(), u0[3:6].copy(), u1[0:3].copy(), u1[3:6].copy(), dt)
+    xn = mechanise(x, f0, w0, u1[U_F:U_F + 3].copy(), u1[U_W:U_W + 3].copy(), dt)
     return xn, Pn
 
 
-@njit(cache=True)
+@nav_kernel
 def nav_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
                  q_psd: np.ndarray, dt_nominal: float) -> tuple[np.ndarray, np.ndarray]:
     """Propagate over one IMU interval; an interval longer than 1.5 nominal periods (a small IMU
@@ -377,7 +385,7 @@ def nav_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, d
     return x, P
 
 
-@njit(cache=True)
+@nav_kernel
 def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: float,
                     t: np.ndarray, u: np.ndarray, q_psd: np.ndarray, dt_nominal: float,
                     gap_max_s: float, k0: int, buf_t: np.ndarray, buf_x: np.ndarray,
@@ -413,7 +421,7 @@ def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: fl
         buf_P[slot] = Pc
         buf_u[slot] = ui
         out_x[i] = xc
-        for j in range(15):
+        for j in range(N_ERR):
             out_sig[i, j] = math.sqrt(max(Pc[j, j], 0.0))
         up = ui
         tp = t[i]
@@ -423,7 +431,7 @@ def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: fl
     return i, gaps
 
 
-@njit(cache=True)
+@nav_kernel
 def repropagate(k_from: int, k_to: int, q_psd: np.ndarray, dt_nominal: float,
                 buf_t: np.ndarray, buf_x: np.ndarray, buf_P: np.ndarray, buf_u: np.ndarray) -> None:
     """Full reprocessing (ch. 3.5.2.1): re-run mechanisation and covariance prediction from the
@@ -443,81 +451,127 @@ def repropagate(k_from: int, k_to: int, q_psd: np.ndarray, dt_nominal: float,
 
 # ---------------------------------------------------------------- one GNSS epoch
 
-@njit(cache=True)
-def gnss_update(x_v: np.ndarray, C: np.ndarray, u_v: np.ndarray, r_ant_b: np.ndarray,
-                meas: np.ndarray, tau_s: float, sig_pos: np.ndarray, sig_vel: np.ndarray,
-                sig_course: float, course_on: bool, course_yaw_rate_max: float,
-                course_speed_min: float, gravity_acc: float, gate1: float, gate3: float,
-                force_pos: bool):
+# offsets into a GNSS measurement (GnssEpoch.meas) and the innovations of an epoch (GnssUpdate.innov)
+N_MEAS = 7
+M_LAT, M_LON, M_HEIGHT, M_VEL, M_COURSE = 0, 1, 2, 3, 6
+# the measurement blocks, in the order of GnssUpdate.nis_blocks and GnssUpdate.accepted
+B_POS, B_VEL, B_COURSE = 0, 1, 2
+
+
+class GnssEpoch(NamedTuple):
+    """One GNSS epoch as :func:`gnss_update` uses it (numba passes it as a typed tuple)."""
+
+    meas: np.ndarray           # [lat, lon, height, v_n, v_e, v_d, course] (offsets M_*) [rad, m, m/s, rad]
+    sig_pos_m: np.ndarray      # position noise sigma, NED (R_nom or R_lw, Table C.2)
+    sig_vel_mps: np.ndarray    # velocity noise sigma, NED
+    sig_course_rad: float      # course noise sigma
+    tau_s: float               # t_valid - t_k >= 0: extrapolation of the prediction to the validity time
+    gravity_mps2: float        # normal gravity at the state, for the extrapolation of the velocity
+    course_on: bool            # course aiding allowed for this epoch (profile, straight driving)
+    force_pos: bool            # accept the position block whatever its NIS (nav.gate_max_consecutive)
+
+
+class AidingSetup(NamedTuple):
+    """What :func:`gnss_update` needs of the profile and the mounting; fixed for a filter."""
+
+    r_ant_b_m: np.ndarray             # lever arm IMU -> GNSS antenna, b-frame
+    gate_1dof: float                  # chi-square gate of the 1-dof course block
+    gate_3dof: float                  # chi-square gate of the 3-dof position and velocity blocks
+    course_yaw_rate_max_rad_s: float  # straight driving (3.47)
+    course_speed_min_mps: float       # fast enough for the course (3.48)
+
+
+class GnssUpdate(NamedTuple):
+    """Result of :func:`gnss_update`."""
+
+    dx: np.ndarray             # error-state estimate (N_ERR,), zero when no block is used
+    P: np.ndarray              # a-posteriori covariance (the given C when no block is used)
+    innov: np.ndarray          # (N_MEAS,) innovations, offsets M_*; NaN for blocks not formed
+    nis_blocks: np.ndarray     # (3,) NIS per block, offsets B_*; NaN for blocks not formed
+    accepted: np.ndarray       # (3,) 1 where the block passed the gate (int)
+    nis: float                 # NIS of the update over all rows used (NaN when none)
+    n_used: int                # number of measurement rows used
+
+
+@nav_kernel
+def _course_usable(x_v: np.ndarray, r_bn: np.ndarray, w_s: np.ndarray, setup: AidingSetup) -> bool:
+    """Course aiding condition (3.47)-(3.48): straight driving, fast enough, forward."""
+    yaw_rate_n = r_bn[2, 0] * w_s[0] + r_bn[2, 1] * w_s[1] + r_bn[2, 2] * w_s[2]
+    v_n, v_e, v_d = x_v[I_VEL], x_v[I_VEL + 1], x_v[I_VEL + 2]
+    v_hor = math.sqrt(v_n ** 2 + v_e ** 2)                                           # (3.48)
+    v_fwd = r_bn[0, 0] * v_n + r_bn[1, 0] * v_e + r_bn[2, 0] * v_d
+    return (abs(yaw_rate_n) <= setup.course_yaw_rate_max_rad_s and v_hor >= setup.course_speed_min_mps
+            and v_fwd > 0.0)
+
+
+@nav_kernel
+def _stack_rows(H_all: np.ndarray, R_all: np.ndarray, dy_all: np.ndarray, m: int, H: np.ndarray,
+                var: np.ndarray, dy: np.ndarray) -> int:
+    """Append an accepted block's rows of H, diag(R) and dy at row m; returns the new row count."""
+    k = dy.shape[0]
+    H_all[m:m + k] = H
+    R_all[m:m + k] = var
+    dy_all[m:m + k] = dy
+    return m + k
+
+
+@nav_kernel
+def gnss_update(x_v: np.ndarray, C: np.ndarray, u_v: np.ndarray, epoch: GnssEpoch,
+                setup: AidingSetup) -> GnssUpdate:
     """Residuals, Jacobians, chi-square gate and the Joseph update of one GNSS epoch.
 
     ``x_v``, ``u_v``: state and raw IMU sample at the filter step the measurement refers to;
     ``C``: the covariance used for gain and update (P_k-n for reprocess/ignore, P_k for the
-    sub-optimal update (3.46)); ``meas`` = [lat, lon, height, v_n, v_e, v_d, course].
-    Blocks: antenna position (3.34), antenna velocity (3.35), course (3.47)-(3.51) when driving
-    straight. Each block whose NIS exceeds its gate is rejected (the position block is accepted
-    anyway when ``force_pos``). Returns (dx, P+, innov[7], nis_blocks[3], accepted[3], nis, n_used)
-    with NaN innovations/NIS for blocks not formed.
+    sub-optimal update (3.46)). Blocks: antenna position (3.34), antenna velocity (3.35), course
+    (3.47)-(3.51) when driving straight. Each block whose NIS exceeds its gate is rejected (the
+    position block is accepted anyway when ``epoch.force_pos``).
     """
-    w_s = u_v[3:6] - x_v[13:16]
-    f_s = u_v[0:3] - x_v[10:13]
-    r_bn = dcm_from_quat(x_v[6:10].copy())
+    meas, r_ant_b, tau_s = epoch.meas, setup.r_ant_b_m, epoch.tau_s
+    f_s, w_s = compensate_imu(u_v[U_F:U_F + 3].copy(), u_v[U_W:U_W + 3].copy(), x_v)
+    r_bn = dcm_from_quat(x_v[I_Q:I_Q + 4].copy())
     v_ant = antenna_velocity(x_v, w_s, r_ant_b)
     acc_n = mat_vec3(r_bn, f_s)
-    acc_n[2] += gravity_acc
-    innov = np.full(7, np.nan)
+    acc_n[2] += epoch.gravity_mps2
+    innov = np.full(N_MEAS, np.nan)
     nis_b = np.full(3, np.nan)
     acc = np.zeros(3, np.int64)
-    H_all = np.zeros((7, 15))
-    R_all = np.zeros(7)
-    dy_all = np.zeros(7)
-    # position (3.34), (C.26)
-    dy = antenna_position_residual(x_v, r_ant_b, meas[0], meas[1], meas[2], v_ant, tau_s)
-    H = position_jacobian(x_v, r_ant_b)
-    R = np.diag(sig_pos * sig_pos)
-    innov[0:3] = dy
-    nis_b[0] = innovation_nis(C, H, R, dy)
+    H_all = np.zeros((N_MEAS, N_ERR))
+    R_all = np.zeros(N_MEAS)
+    dy_all = np.zeros(N_MEAS)
     m = 0
-    if nis_b[0] <= gate3 or force_pos:
-        acc[0] = 1
-        H_all[0:3] = H
-        R_all[0:3] = sig_pos * sig_pos
-        dy_all[0:3] = dy
-        m = 3
+    # position (3.34), (C.26)
+    dy = antenna_position_residual(x_v, r_ant_b, meas[M_LAT], meas[M_LON], meas[M_HEIGHT], v_ant, tau_s)
+    H = position_jacobian(x_v, r_ant_b)
+    var = epoch.sig_pos_m * epoch.sig_pos_m
+    innov[M_LAT:M_LAT + 3] = dy
+    nis_b[B_POS] = innovation_nis(C, H, np.diag(var), dy)
+    if nis_b[B_POS] <= setup.gate_3dof or epoch.force_pos:
+        acc[B_POS] = 1
+        m = _stack_rows(H_all, R_all, dy_all, m, H, var, dy)
     # velocity (3.35), (C.27)-(C.29)
-    dy = antenna_velocity_residual(x_v, w_s, r_ant_b, meas[3:6].copy(), acc_n, tau_s)
+    dy = antenna_velocity_residual(x_v, w_s, r_ant_b, meas[M_VEL:M_VEL + 3].copy(), acc_n, tau_s)
     H = velocity_jacobian(x_v, w_s, r_ant_b)
-    R = np.diag(sig_vel * sig_vel)
-    innov[3:6] = dy
-    nis_b[1] = innovation_nis(C, H, R, dy)
-    if nis_b[1] <= gate3:
-        acc[1] = 1
-        H_all[m:m + 3] = H
-        R_all[m:m + 3] = sig_vel * sig_vel
-        dy_all[m:m + 3] = dy
-        m += 3
+    var = epoch.sig_vel_mps * epoch.sig_vel_mps
+    innov[M_VEL:M_VEL + 3] = dy
+    nis_b[B_VEL] = innovation_nis(C, H, np.diag(var), dy)
+    if nis_b[B_VEL] <= setup.gate_3dof:
+        acc[B_VEL] = 1
+        m = _stack_rows(H_all, R_all, dy_all, m, H, var, dy)
     # course (3.47)-(3.51): straight driving, fast enough, forward
-    if course_on and np.isfinite(meas[6]):
-        yaw_rate_n = r_bn[2, 0] * w_s[0] + r_bn[2, 1] * w_s[1] + r_bn[2, 2] * w_s[2]
-        v_hor = math.sqrt(x_v[3] ** 2 + x_v[4] ** 2)                                # (3.48)
-        v_fwd = r_bn[0, 0] * x_v[3] + r_bn[1, 0] * x_v[4] + r_bn[2, 0] * x_v[5]
-        if abs(yaw_rate_n) <= course_yaw_rate_max and v_hor >= course_speed_min and v_fwd > 0.0:
-            dyc = np.array([course_residual(x_v, meas[6])])
-            Hc = course_jacobian(x_v)
-            Rc = np.array([[sig_course * sig_course]])
-            innov[6] = dyc[0]
-            nis_b[2] = innovation_nis(C, Hc, Rc, dyc)
-            if nis_b[2] <= gate1:
-                acc[2] = 1
-                H_all[m] = Hc[0]
-                R_all[m] = sig_course * sig_course
-                dy_all[m] = dyc[0]
-                m += 1
+    if epoch.course_on and np.isfinite(meas[M_COURSE]) and _course_usable(x_v, r_bn, w_s, setup):
+        dy = np.array([course_residual(x_v, meas[M_COURSE])])
+        H = course_jacobian(x_v)
+        var = np.array([epoch.sig_course_rad * epoch.sig_course_rad])
+        innov[M_COURSE] = dy[0]
+        nis_b[B_COURSE] = innovation_nis(C, H, np.diag(var), dy)
+        if nis_b[B_COURSE] <= setup.gate_1dof:
+            acc[B_COURSE] = 1
+            m = _stack_rows(H_all, R_all, dy_all, m, H, var, dy)
     if m == 0:
-        return np.zeros(15), C.copy(), innov, nis_b, acc, np.nan, 0
+        return GnssUpdate(np.zeros(N_ERR), C.copy(), innov, nis_b, acc, np.nan, 0)
     Hm = H_all[0:m].copy()
     Rm = np.diag(R_all[0:m].copy())
     dym = dy_all[0:m].copy()
     nis = innovation_nis(C, Hm, Rm, dym)
     dx, Pn = kalman_update(C, Hm, Rm, dym, C)
-    return dx, Pn, innov, nis_b, acc, nis, m
+    return GnssUpdate(dx, Pn, innov, nis_b, acc, nis, m)

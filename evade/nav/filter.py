@@ -10,6 +10,7 @@ manoeuvre flag. :func:`run_nav` replays a drive and returns the ``nav.parquet`` 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -20,7 +21,9 @@ from evade.errors import ConfigError, DataError
 from evade.geo import (dcm_from_euler, earth_rate_n, geodetic_add_ned, normal_gravity,
                        quat_from_dcm)
 from evade.nav.delay import StateBuffer, buffer_capacity
-from evade.nav.eskf import correct_state, gnss_update, propagate_block
+from evade.nav.eskf import (B_COURSE, B_POS, B_VEL, E_ATT, N_ERR, N_MEAS, AidingSetup, GnssEpoch, correct_state,
+                            gnss_update, propagate_block)
+from evade.nav.ins import I_BA, I_BW, I_HEIGHT, I_LAT, I_LON, I_POS, I_Q, I_VEL, N_STATE, N_U, U_F, U_W
 from evade.nav.maneuver import cg_outputs_offline, dcm_b_n_rows, to_m_frame
 from evade.runlog import RunLog
 
@@ -62,6 +65,65 @@ def level_attitude(f_mean_b: np.ndarray, a_kin_b: np.ndarray) -> tuple[float, fl
     return roll, pitch
 
 
+@dataclass(frozen=True)
+class FilterSetup:
+    """The filter's fixed configuration, derived from the profile once."""
+
+    nav: Mapping[str, Any]        # the profile's nav section
+    r_ant_b: np.ndarray           # lever arm IMU -> GNSS antenna, b-frame [m] (mounting.r_imu_antenna_b_m)
+    dt_nominal: float             # IMU sample interval [s] (nav.sample_time_s, or the drive's)
+    q_psd: np.ndarray             # diagonal of Q (C.30)
+    gate: dict[int, float]        # chi-square gate per degrees of freedom (nav.gate_probability)
+    delay_mode: str               # ignore | approx | reprocess (ch. 3.5.2)
+    aiding: AidingSetup           # the part evade.nav.eskf.gnss_update reads
+
+    @classmethod
+    def from_profile(cls, profile: Any, sample_time_s: float | None = None) -> FilterSetup:
+        nav = profile["nav"]
+        r_ant_b = np.asarray(profile["mounting"]["r_imu_antenna_b_m"], float)
+        gate = {m: float(chi2.ppf(nav["gate_probability"], m)) for m in (1, 2, 3)}
+        aiding = AidingSetup(r_ant_b, gate[1], gate[3], float(nav["course_yaw_rate_max_rad_s"]),
+                             float(nav["course_speed_min_mps"]))
+        dt = float(nav["sample_time_s"] if sample_time_s is None else sample_time_s)
+        return cls(nav, r_ant_b, dt, process_noise_psd(nav), gate, nav["delay_mode"], aiding)
+
+
+@dataclass
+class Solution:
+    """The propagated solution: state and covariance after the newest IMU sample."""
+
+    x: np.ndarray = field(default_factory=lambda: np.zeros(N_STATE))
+    P: np.ndarray = field(default_factory=lambda: np.zeros((N_ERR, N_ERR)))
+    t: float = -math.inf              # time of the newest IMU sample passed in
+    u: np.ndarray | None = None       # that sample [f_b, w_b]
+    k: int = -1                       # global index of the newest propagated sample
+    initialised: bool = False
+    maneuver: bool = False            # the operating mode's manoeuvre flag (ch. 3.7.2)
+    n_fed: int = 0                    # IMU rows passed in (incl. skipped), for run_nav's row index
+    segment: int = -1                 # initialisation counter (history segments)
+
+
+@dataclass
+class InitWindow:
+    """What the initialisation collects: the IMU window, GNSS speeds, static alignment."""
+
+    t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    u: np.ndarray = field(default_factory=lambda: np.zeros((0, N_U)))
+    static_since: float | None = None           # validity time since which the car stands
+    static_bias_w: np.ndarray | None = None     # gyro bias from the static alignment
+    speed_hist: list[tuple[float, float]] = field(default_factory=list)   # (t_valid, horizontal speed)
+
+
+@dataclass
+class GnssBookkeeping:
+    """Per-drive bookkeeping of the GNSS epochs: outages, the gate's reject streak, course aiding."""
+
+    last_t: float | None = None             # validity time of the newest usable epoch
+    consecutive_rejects: int = 0            # position blocks rejected in a row
+    last_applied_t_valid: float = -math.inf
+    t_turning: float = -math.inf            # newest IMU time with |yaw rate| above course_yaw_rate_max
+
+
 class NavigationFilter:
     """Streaming navigation filter: ``on_imu(t, f_b, w_b)``, ``on_gnss(row)``, ``state``.
 
@@ -71,38 +133,25 @@ class NavigationFilter:
     t_avail have been passed.
     """
 
-    def __init__(self, profile: Any, log: RunLog | None = None, record_history: bool = False) -> None:
-        nav = profile["nav"]
-        self.cfg = nav
+    def __init__(self, profile: Any, log: RunLog | None = None, record_history: bool = False,
+                 sample_time_s: float | None = None) -> None:
+        self.setup = FilterSetup.from_profile(profile, sample_time_s)
         self.log = log if log is not None else RunLog()
-        self.r_ant_b = np.asarray(profile["mounting"]["r_imu_antenna_b_m"], float)
-        self.dt_nominal = float(nav["sample_time_s"])
-        self.q_psd = process_noise_psd(nav)
-        self.buf = StateBuffer(buffer_capacity(nav["delay_buffer_s"], self.dt_nominal))
-        self.gate = {m: float(chi2.ppf(nav["gate_probability"], m)) for m in (1, 2, 3)}
-        self.delay_mode = nav["delay_mode"]
-        self.initialised = False
-        self.x = np.zeros(16)
-        self.P = np.zeros((15, 15))
-        self.t = -math.inf
-        self.u: np.ndarray | None = None
-        self.k = -1                    # global index of the newest propagated sample
-        self.maneuver = False
-        self.n_fed = 0                 # IMU rows passed in (incl. skipped), for run_nav's row index
-        self._win_t = np.zeros(0)
-        self._win_u = np.zeros((0, 6))
-        self._static_since: float | None = None
-        self._static_bias_w: np.ndarray | None = None
-        self._speed_hist: list[tuple[float, float]] = []      # (t_valid, horizontal speed), init window
-        self._last_gnss_t: float | None = None
-        self._consecutive_rejects = 0
-        self._last_applied_t_valid = -math.inf
-        self._t_turning = -math.inf    # newest IMU time with |yaw rate| above course_yaw_rate_max
+        self.buf = StateBuffer(buffer_capacity(self.setup.nav["delay_buffer_s"], self.setup.dt_nominal))
+        self.sol = Solution()
+        self.init = InitWindow()
+        self.gnss = GnssBookkeeping()
         # final (after all reprocessing) a-posteriori t, x, P, u per propagated sample, collected as
         # samples leave the ring buffer, with a segment number per initialisation (smoother input)
         self.history: dict[str, list[np.ndarray]] | None = (
             {"t": [], "x": [], "P": [], "u": [], "seg": []} if record_history else None)
-        self._segment = -1
+
+    # the solution's public parts (read-only views of self.sol and self.setup)
+    cfg = property(lambda self: self.setup.nav, doc="the profile's nav section")
+    x = property(lambda self: self.sol.x, doc="state (layout of evade.nav.ins) after the newest sample")
+    P = property(lambda self: self.sol.P, doc="error-state covariance (layout of evade.nav.eskf)")
+    t = property(lambda self: self.sol.t, doc="time of the newest IMU sample passed in")
+    initialised = property(lambda self: self.sol.initialised)
 
     # ------------------------------------------------------------------ history (offline smoother)
     def _history_take(self, k_lo: int, k_hi: int) -> None:
@@ -114,51 +163,51 @@ class NavigationFilter:
         h["x"].append(self.buf.x[s].copy())
         h["P"].append(self.buf.P[s].copy())
         h["u"].append(self.buf.u[s].copy())
-        h["seg"].append(np.full(len(s), self._segment))
+        h["seg"].append(np.full(len(s), self.sol.segment))
 
     def flush_history(self) -> None:
         """Move the samples still in the ring buffer into the history (at the end of a drive and
         before a re-initialisation: nothing can change them any more)."""
-        if self.history is not None and self.initialised:
+        if self.history is not None and self.sol.initialised:
             self._history_take(self.buf.oldest(), self.buf.k)
 
     def history_arrays(self) -> dict[str, np.ndarray]:
-        """The history as arrays: t (N,), x (N, 16), P (N, 15, 15), u (N, 6), seg (N,)."""
+        """The history as arrays: t (N,), x (N, N_STATE), P (N, N_ERR, N_ERR), u (N, N_U), seg (N,)."""
         h = self.history or {"t": [], "x": [], "P": [], "u": [], "seg": []}
-        shapes = {"t": (0,), "x": (0, 16), "P": (0, 15, 15), "u": (0, 6), "seg": (0,)}
+        shapes = {"t": (0,), "x": (0, N_STATE), "P": (0, N_ERR, N_ERR), "u": (0, N_U), "seg": (0,)}
         return {k: np.concatenate(v) if v else np.zeros(shapes[k]) for k, v in h.items()}
 
     # ------------------------------------------------------------------ state
     @property
     def mode(self) -> str:
-        if not self.initialised:
+        if not self.sol.initialised:
             return "init"
-        if self.maneuver and self.cfg["maneuver_mode"] in ("lwm", "dr"):
-            return self.cfg["maneuver_mode"]
+        if self.sol.maneuver and self.setup.nav["maneuver_mode"] in ("lwm", "dr"):
+            return self.setup.nav["maneuver_mode"]
         return "nominal"
 
     @property
     def state(self) -> dict[str, Any]:
-        return {"t": self.t, "x": self.x.copy(), "P": self.P.copy(), "mode": self.mode,
-                "initialised": self.initialised}
+        return {"t": self.sol.t, "x": self.sol.x.copy(), "P": self.sol.P.copy(), "mode": self.mode,
+                "initialised": self.sol.initialised}
 
     def set_maneuver(self, active: bool) -> None:
-        self.maneuver = bool(active)
+        self.sol.maneuver = bool(active)
 
     def initialise(self, x: np.ndarray, P: np.ndarray) -> None:
         """Start filtering from a given state (layout of evade.nav.ins) and covariance at the time
         of the newest IMU sample (instead of the automatic GNSS/levelling initialisation)."""
-        if self.u is None:
+        if self.sol.u is None:
             raise ValueError("NavigationFilter.initialise: pass at least one IMU sample first")
         self.flush_history()
-        self.x = np.asarray(x, float).copy()
-        self.P = np.asarray(P, float).copy()
-        self.k += 1
-        self._segment += 1
-        self.buf.reset(self.k, self.t, self.x, self.P, self.u)
-        self.initialised = True
-        self._last_applied_t_valid = -math.inf
-        self._consecutive_rejects = 0
+        self.sol.x = np.asarray(x, float).copy()
+        self.sol.P = np.asarray(P, float).copy()
+        self.sol.k += 1
+        self.sol.segment += 1
+        self.buf.reset(self.sol.k, self.sol.t, self.sol.x, self.sol.P, self.sol.u)
+        self.sol.initialised = True
+        self.gnss.last_applied_t_valid = -math.inf
+        self.gnss.consecutive_rejects = 0
 
     # ------------------------------------------------------------------ IMU
     def on_imu(self, t: float, f_b, w_b) -> None:
@@ -176,24 +225,24 @@ class NavigationFilter:
         t = np.ascontiguousarray(t, float)
         u = np.ascontiguousarray(u, float)
         if out_x is None:
-            out_x = np.full((n, 16), np.nan)
-            out_sig = np.full((n, 15), np.nan)
+            out_x = np.full((n, N_STATE), np.nan)
+            out_sig = np.full((n, N_ERR), np.nan)
         i = 0
         while i < n:
-            if not self.initialised:
+            if not self.sol.initialised:
                 self._window_add(t[i:], u[i:])
-                self.t, self.u = float(t[-1]), u[-1].copy()
-                self.n_fed += n - i
+                self.sol.t, self.sol.u = float(t[-1]), u[-1].copy()
+                self.sol.n_fed += n - i
                 return
             # slots this block overwrites hold samples that have left the buffer window: final
-            k_old = self.k
+            k_old = self.sol.k
             lo = max(self.buf.k_first, k_old + 1 - self.buf.capacity)
             hi = k_old + (n - i) - self.buf.capacity
             if self.history is not None and hi >= lo:
                 sl = np.arange(lo, hi + 1) % self.buf.capacity
                 snap = (self.buf.t[sl].copy(), self.buf.x[sl].copy(), self.buf.P[sl].copy(), self.buf.u[sl].copy())
-            n_done, gaps = propagate_block(self.x, self.P, self.u, self.t, t[i:], u[i:], self.q_psd,
-                                           self.dt_nominal, self.cfg["imu_gap_max_s"], self.k + 1,
+            n_done, gaps = propagate_block(self.sol.x, self.sol.P, self.sol.u, self.sol.t, t[i:], u[i:], self.setup.q_psd,
+                                           self.setup.dt_nominal, self.setup.nav["imu_gap_max_s"], self.sol.k + 1,
                                            self.buf.t, self.buf.x, self.buf.P, self.buf.u,
                                            out_x[i:], out_sig[i:])
             if gaps:
@@ -203,41 +252,39 @@ class NavigationFilter:
                 if m > 0:
                     for key, a in zip(("t", "x", "P", "u"), snap):
                         self.history[key].append(a[:m])
-                    self.history["seg"].append(np.full(m, self._segment))
-            if n_done and self.cfg["course_straight_s"] > 0.0:   # only the windowed course check needs it
+                    self.history["seg"].append(np.full(m, self.sol.segment))
+            if n_done and self.setup.nav["course_straight_s"] > 0.0:   # only the windowed course check needs it
                 self._note_turning(t[i:i + n_done], u[i:i + n_done], out_x[i:i + n_done])
             if n_done:
-                self.k += n_done
-                self.buf.k = self.k
-                self.t, self.u = float(t[i + n_done - 1]), u[i + n_done - 1].copy()
-                self.n_fed += n_done
+                self.sol.k += n_done
+                self.buf.k = self.sol.k
+                self.sol.t, self.sol.u = float(t[i + n_done - 1]), u[i + n_done - 1].copy()
+                self.sol.n_fed += n_done
                 i += n_done
             if i >= n:
                 break
-            dt = t[i] - self.t
+            dt = t[i] - self.sol.t
             if dt <= 0.0:
                 self.log.count("nav.imu_non_monotonic")
-                out_x[i] = self.x
-                out_sig[i] = np.sqrt(np.maximum(np.diag(self.P), 0.0))
-                self.n_fed += 1
+                out_x[i] = self.sol.x
+                out_sig[i] = np.sqrt(np.maximum(np.diag(self.sol.P), 0.0))
+                self.sol.n_fed += 1
                 i += 1
             else:
                 self.log.warning(STAGE, f"IMU gap of {dt:.3f} s (> nav.imu_gap_max_s = "
-                                 f"{self.cfg['imu_gap_max_s']} s): re-initialising", t=float(t[i]),
+                                 f"{self.setup.nav['imu_gap_max_s']} s): re-initialising", t=float(t[i]),
                                  key="imu_gap_reinit")
                 self.log.count("nav.reinit")
                 self.flush_history()
-                self.initialised = False
-                self._win_t, self._win_u = np.zeros(0), np.zeros((0, 6))
-                self._static_since = None
-                self._speed_hist = []
+                self.sol.initialised = False
+                self.init = InitWindow(static_bias_w=self.init.static_bias_w)   # the static bias is kept
 
     def _note_turning(self, t: np.ndarray, u: np.ndarray, x: np.ndarray) -> None:
         """Remember the newest sample whose yaw rate exceeds the course-aiding threshold (3.47)."""
         rate = np.abs(yaw_rate_n_rows(x, u))
-        over = np.flatnonzero(rate > self.cfg["course_yaw_rate_max_rad_s"])
+        over = np.flatnonzero(rate > self.setup.nav["course_yaw_rate_max_rad_s"])
         if len(over):
-            self._t_turning = float(t[over[-1]])
+            self.gnss.t_turning = float(t[over[-1]])
 
     def _driving_straight(self, t_valid: float) -> bool:
         """Course aiding allowed for an epoch valid at ``t_valid``: no yaw rate above the threshold
@@ -245,18 +292,18 @@ class NavigationFilter:
         instantaneous check of (3.47), which the thesis applies at the one sample t_valid: the
         course lags the heading by the sideslip angle, which decays only after the car has stopped
         turning)."""
-        return self._t_turning < t_valid - self.cfg["course_straight_s"]
+        return self.gnss.t_turning < t_valid - self.setup.nav["course_straight_s"]
 
     def _window_add(self, t: np.ndarray, u: np.ndarray) -> None:
-        keep_from = t[-1] - self.cfg["init_window_s"]
-        wt = np.concatenate([self._win_t, t])
-        wu = np.concatenate([self._win_u, u])
+        keep_from = t[-1] - self.setup.nav["init_window_s"]
+        wt = np.concatenate([self.init.t, t])
+        wu = np.concatenate([self.init.u, u])
         sel = wt >= keep_from
-        self._win_t, self._win_u = wt[sel], wu[sel]
+        self.init.t, self.init.u = wt[sel], wu[sel]
 
     # ------------------------------------------------------------------ GNSS
     def _gnss_usable(self, row: Mapping[str, Any]) -> bool:
-        cfg = self.cfg
+        cfg = self.setup.nav
         for c in ("t_avail", "lat", "lon", "height", "vel_n", "vel_e", "vel_d"):
             v = row.get(c)
             if v is None or not math.isfinite(v):
@@ -281,14 +328,14 @@ class NavigationFilter:
         if not self._gnss_usable(row):
             self.log.count("nav.gnss_unusable")
             return None
-        if self._last_gnss_t is not None and t_valid - self._last_gnss_t > self.cfg["gnss_outage_s"]:
-            self.log.warning(STAGE, f"GNSS outage of {t_valid - self._last_gnss_t:.2f} s (no usable epoch): "
-                             "inertial navigation only", t=self._last_gnss_t, key="gnss_outage")
-        self._last_gnss_t = t_valid
+        if self.gnss.last_t is not None and t_valid - self.gnss.last_t > self.setup.nav["gnss_outage_s"]:
+            self.log.warning(STAGE, f"GNSS outage of {t_valid - self.gnss.last_t:.2f} s (no usable epoch): "
+                             "inertial navigation only", t=self.gnss.last_t, key="gnss_outage")
+        self.gnss.last_t = t_valid
         speed = math.hypot(row["vel_n"], row["vel_e"])
-        if not self.initialised:
-            self._speed_hist = [h for h in self._speed_hist if h[0] >= t_valid - self.cfg["init_window_s"]]
-            self._speed_hist.append((t_valid, speed))
+        if not self.sol.initialised:
+            self.init.speed_hist = [h for h in self.init.speed_hist if h[0] >= t_valid - self.setup.nav["init_window_s"]]
+            self.init.speed_hist.append((t_valid, speed))
             self._try_initialise(row, t_valid, speed)
             return None
         mode = self.mode
@@ -296,14 +343,14 @@ class NavigationFilter:
             self.log.count("nav.gnss_discarded_dr")
             return None
         # the state the measurement refers to
-        if self.delay_mode == "ignore":
-            k_v, t_kv, x_v, P_v, u_v, tau = self.k, self.t, self.x.copy(), self.P.copy(), self.u.copy(), 0.0
+        if self.setup.delay_mode == "ignore":
+            k_v, t_kv, x_v, P_v, u_v, tau = self.sol.k, self.sol.t, self.sol.x.copy(), self.sol.P.copy(), self.sol.u.copy(), 0.0
         else:
             k_v = self.buf.find(t_valid)
             if k_v is None:
                 self.log.count("nav.gnss_too_old")
                 return None
-            if self.delay_mode == "reprocess" and t_valid < self._last_applied_t_valid:
+            if self.setup.delay_mode == "reprocess" and t_valid < self.gnss.last_applied_t_valid:
                 # re-propagation would drop the later update already in the buffer
                 self.log.count("nav.gnss_out_of_order")
                 return None
@@ -315,54 +362,54 @@ class NavigationFilter:
 
     def _update(self, row, mode, k_v, x_v, P_v, u_v, tau, t_valid) -> dict[str, Any]:
         """Gate and update (evade.nav.eskf.gnss_update), then apply per delay mode."""
-        cfg = self.cfg
+        cfg = self.setup.nav
         sp, sv, sc = self._noise(row, mode)
         meas = np.array([row["lat"], row["lon"], row["height"], row["vel_n"], row["vel_e"], row["vel_d"],
                          row.get("course", np.nan)], float)
-        C = self.P if self.delay_mode == "approx" else P_v          # (3.46): C_k,k-n = P_k^-
-        force = self._consecutive_rejects >= cfg["gate_max_consecutive"]
-        dx, Pn, innov, nis_b, acc, nis, m = gnss_update(
-            x_v, C, u_v, self.r_ant_b, meas, tau, sp, sv, sc,
-            cfg["course_aiding"] and (cfg["course_straight_s"] <= 0.0 or self._driving_straight(t_valid)),
-            cfg["course_yaw_rate_max_rad_s"], cfg["course_speed_min_mps"], normal_gravity(x_v[0], x_v[2]),
-            self.gate[1], self.gate[3], force)
-        report: dict[str, Any] = {"innov": innov, "nis": nis, "gated": False, "updated": m > 0,
-                                  "course_aided": bool(acc[2])}
-        if nis_b[0] > self.gate[3]:
+        C = self.sol.P if self.setup.delay_mode == "approx" else P_v          # (3.46): C_k,k-n = P_k^-
+        force = self.gnss.consecutive_rejects >= cfg["gate_max_consecutive"]
+        course_on = cfg["course_aiding"] and (cfg["course_straight_s"] <= 0.0 or self._driving_straight(t_valid))
+        epoch = GnssEpoch(meas, sp, sv, sc, tau, normal_gravity(x_v[I_LAT], x_v[I_HEIGHT]), bool(course_on),
+                          bool(force))
+        res = gnss_update(x_v, C, u_v, epoch, self.setup.aiding)
+        nis_b, acc, m = res.nis_blocks, res.accepted, res.n_used
+        report: dict[str, Any] = {"innov": res.innov, "nis": res.nis, "gated": False, "updated": m > 0,
+                                  "course_aided": bool(acc[B_COURSE])}
+        if nis_b[B_POS] > self.setup.gate[3]:
             if force:
-                self.log.warning(STAGE, f"{self._consecutive_rejects} consecutive GNSS positions rejected by the "
+                self.log.warning(STAGE, f"{self.gnss.consecutive_rejects} consecutive GNSS positions rejected by the "
                                  "gate: accepting this one (the filter, not the receiver, is assumed off)",
                                  t=t_valid, key="gate_forced")
-                self._consecutive_rejects = 0
+                self.gnss.consecutive_rejects = 0
             else:
-                self._consecutive_rejects += 1
+                self.gnss.consecutive_rejects += 1
         else:
-            self._consecutive_rejects = 0
-        for j, name in enumerate(("pos", "vel", "course")):
+            self.gnss.consecutive_rejects = 0
+        for j, name in ((B_POS, "pos"), (B_VEL, "vel"), (B_COURSE, "course")):
             if np.isfinite(nis_b[j]) and not acc[j]:
                 report["gated"] = True
                 self.log.count(f"nav.gnss_rejected_{name}")
-        if acc[2]:
+        if acc[B_COURSE]:
             self.log.count("nav.course_updates")
         if m == 0:
             return report
         self.log.count("nav.gnss_updates")
-        if self.delay_mode == "reprocess":
-            self.buf.put(k_v, correct_state(x_v, dx), Pn)
-            self.buf.reprocess_from(k_v, self.q_psd, self.dt_nominal)
-            s = self.buf.slot(self.k)
-            self.x[:] = self.buf.x[s]
-            self.P[:, :] = self.buf.P[s]
+        if self.setup.delay_mode == "reprocess":
+            self.buf.put(k_v, correct_state(x_v, res.dx), res.P)
+            self.buf.reprocess_from(k_v, self.setup.q_psd, self.setup.dt_nominal)
+            s = self.buf.slot(self.sol.k)
+            self.sol.x[:] = self.buf.x[s]
+            self.sol.P[:, :] = self.buf.P[s]
         else:   # ignore: H, dy from now; approx (3.43)-(3.45): H, dy from k-n, gain with C = P_k^-
-            self.x[:] = correct_state(self.x, dx)
-            self.P[:, :] = Pn
-            self.buf.put(self.k, self.x, self.P)
-        self._last_applied_t_valid = t_valid
+            self.sol.x[:] = correct_state(self.sol.x, res.dx)
+            self.sol.P[:, :] = res.P
+            self.buf.put(self.sol.k, self.sol.x, self.sol.P)
+        self.gnss.last_applied_t_valid = t_valid
         return report
 
     def _noise(self, row: Mapping[str, Any], mode: str) -> tuple[np.ndarray, np.ndarray, float]:
         """Standard deviations (position NED [3], velocity [3], course) of R_nom or R_lw (Table C.2)."""
-        c = self.cfg
+        c = self.setup.nav
         if mode == "lwm":
             return (np.asarray(c["sigma_pos_lw_m"], float), np.full(3, c["sigma_vel_lw_mps"]),
                     c["sigma_course_lw_rad"])
@@ -381,26 +428,26 @@ class NavigationFilter:
 
     # ------------------------------------------------------------------ initialisation
     def _try_initialise(self, row: Mapping[str, Any], t_valid: float, speed: float) -> None:
-        cfg = self.cfg
-        if len(self._win_t) < 2 or self.u is None or self.t < t_valid:
+        cfg = self.setup.nav
+        if len(self.init.t) < 2 or self.sol.u is None or self.sol.t < t_valid:
             return
-        covered = self._win_t[-1] - self._win_t[0]
+        covered = self.init.t[-1] - self.init.t[0]
         if speed < cfg["static_speed_mps"]:
-            if self._static_since is None:
-                self._static_since = t_valid
-            if t_valid - self._static_since >= cfg["init_window_s"] and covered >= 0.8 * cfg["init_window_s"]:
+            if self.init.static_since is None:
+                self.init.static_since = t_valid
+            if t_valid - self.init.static_since >= cfg["init_window_s"] and covered >= 0.8 * cfg["init_window_s"]:
                 self._static_alignment(float(row["lat"]), t_valid)
             return
-        self._static_since = None
+        self.init.static_since = None
         if speed < cfg["init_speed_mps"] or covered < 0.8 * cfg["init_window_s"]:
             return
-        if len(self._speed_hist) < 3 or self._speed_hist[-1][0] - self._speed_hist[0][0] < 0.6 * cfg["init_window_s"]:
+        if len(self.init.speed_hist) < 3 or self.init.speed_hist[-1][0] - self.init.speed_hist[0][0] < 0.6 * cfg["init_window_s"]:
             return                                            # the speed slope needs the whole window too
-        f_mean = self._win_u[:, 0:3].mean(axis=0)
-        w_mean = self._win_u[:, 3:6].mean(axis=0)
-        static = self._static_bias_w is not None
-        bias_w = self._static_bias_w if static else np.zeros(3)
-        ht, hv = np.array(self._speed_hist).T
+        f_mean = self.init.u[:, U_F:U_F + 3].mean(axis=0)
+        w_mean = self.init.u[:, U_W:U_W + 3].mean(axis=0)
+        static = self.init.static_bias_w is not None
+        bias_w = self.init.static_bias_w if static else np.zeros(3)
+        ht, hv = np.array(self.init.speed_hist).T
         sig_speed = float(row.get("s_acc", np.nan))
         if not np.isfinite(sig_speed) or cfg["gnss_noise"] != "receiver":
             sig_speed = cfg["sigma_vel_nom_mps"]
@@ -411,52 +458,52 @@ class NavigationFilter:
         g = normal_gravity(float(row["lat"]), float(row["height"]))
         P0 = initial_covariance(cfg, static)
         # the levelling error the kinematic acceleration's uncertainty leaves (roll from a_y, pitch from a_x)
-        P0[6, 6] += (sig_a_y / g) ** 2
-        P0[7, 7] += (sig_a_x / g) ** 2
+        P0[E_ATT, E_ATT] += (sig_a_y / g) ** 2                  # roll
+        P0[E_ATT + 1, E_ATT + 1] += (sig_a_x / g) ** 2          # pitch
         yaw = math.atan2(row["vel_e"], row["vel_n"])          # GNSS velocity heading
         r_bn = dcm_from_euler(roll, pitch, yaw)
         v_ant = np.array([row["vel_n"], row["vel_e"], row["vel_d"]], float)
-        v_imu = v_ant - r_bn @ np.cross(w_mean - bias_w, self.r_ant_b)
-        d_ned = -r_bn @ self.r_ant_b + v_imu * (self.t - t_valid)
+        v_imu = v_ant - r_bn @ np.cross(w_mean - bias_w, self.setup.r_ant_b)
+        d_ned = -r_bn @ self.setup.r_ant_b + v_imu * (self.sol.t - t_valid)
         lat, lon, h = geodetic_add_ned(float(row["lat"]), float(row["lon"]), float(row["height"]), d_ned)
-        x = np.zeros(16)
-        x[0:3] = lat, lon, h
-        x[3:6] = v_imu
-        x[6:10] = quat_from_dcm(r_bn)
-        x[13:16] = bias_w
+        x = np.zeros(N_STATE)
+        x[I_POS:I_POS + 3] = lat, lon, h
+        x[I_VEL:I_VEL + 3] = v_imu
+        x[I_Q:I_Q + 4] = quat_from_dcm(r_bn)
+        x[I_BW:I_BW + 3] = bias_w
         self.initialise(x, P0)
         self.log.info(STAGE, f"initialised from GNSS heading {math.degrees(yaw):.1f} deg at "
                       f"{speed:.1f} m/s, levelled roll {math.degrees(roll):.2f} deg, pitch "
-                      f"{math.degrees(pitch):.2f} deg (levelling sigma roll {math.degrees(math.sqrt(P0[6, 6])):.2f}, "
-                      f"pitch {math.degrees(math.sqrt(P0[7, 7])):.2f} deg)"
+                      f"{math.degrees(pitch):.2f} deg (levelling sigma roll {math.degrees(math.sqrt(P0[E_ATT, E_ATT])):.2f}, "
+                      f"pitch {math.degrees(math.sqrt(P0[E_ATT + 1, E_ATT + 1])):.2f} deg)"
                       + (", gyro bias from static alignment" if static else ""),
-                      t=self.t, key="init")
+                      t=self.sol.t, key="init")
 
     def _static_alignment(self, lat: float, t_valid: float) -> None:
         """Standing still: levelling and gyro bias = mean rate - earth rate's vertical component,
         over the window's samples up to the standing epoch's validity time."""
-        sel = self._win_t <= t_valid
+        sel = self.init.t <= t_valid
         if sel.sum() < 2:
             return
-        f_mean = self._win_u[sel, 0:3].mean(axis=0)
-        w_mean = self._win_u[sel, 3:6].mean(axis=0)
+        f_mean = self.init.u[sel, U_F:U_F + 3].mean(axis=0)
+        w_mean = self.init.u[sel, U_W:U_W + 3].mean(axis=0)
         roll, pitch = level_attitude(f_mean, np.zeros(3))
         r_bn = dcm_from_euler(roll, pitch, 0.0)
         w_ie_vertical = np.array([0.0, 0.0, earth_rate_n(lat)[2]])
-        first = self._static_bias_w is None
-        self._static_bias_w = w_mean - r_bn.T @ w_ie_vertical
+        first = self.init.static_bias_w is None
+        self.init.static_bias_w = w_mean - r_bn.T @ w_ie_vertical
         if first:
             self.log.info(STAGE, f"static alignment: roll {math.degrees(roll):.2f} deg, pitch "
-                          f"{math.degrees(pitch):.2f} deg, gyro bias {np.degrees(self._static_bias_w).round(4)} deg/s; "
-                          "waiting for motion to take the heading", t=self.t, key="static_alignment")
+                          f"{math.degrees(pitch):.2f} deg, gyro bias {np.degrees(self.init.static_bias_w).round(4)} deg/s; "
+                          "waiting for motion to take the heading", t=self.sol.t, key="static_alignment")
 
 
 def yaw_rate_n_rows(x: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Yaw rate about the n-frame down axis per row, psi_dot = (R_b^n)_3,: (w_ib^b - b_w) (3.47),
     from states x (n, 16) and raw IMU samples u (n, 6) (earth and transport rate neglected, as in
     the course-aiding check of evade.nav.eskf.gnss_update)."""
-    a, b, c, d = x[:, 6], x[:, 7], x[:, 8], x[:, 9]
-    w = u[:, 3:6] - x[:, 13:16]
+    a, b, c, d = (x[:, I_Q + i] for i in range(4))
+    w = u[:, U_W:U_W + 3] - x[:, I_BW:I_BW + 3]
     return (2.0 * (b * d - a * c) * w[:, 0] + 2.0 * (c * d + a * b) * w[:, 1]
             + (a * a - b * b - c * c + d * d) * w[:, 2])
 
@@ -555,16 +602,16 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
     smoother = profile["nav"]["smoother"] if smoother is None else smoother
     if smoother not in ("none", "rts"):
         raise ConfigError(f"nav.smoother = {smoother!r}: expected one of none | rts")
-    nf = NavigationFilter(profile, log, record_history=smoother == "rts")
+    dt_nominal = float(profile["nav"]["sample_time_s"])
     dt_med = float(np.median(np.diff(t)))
-    if abs(dt_med / nf.dt_nominal - 1.0) > 0.2:
+    if abs(dt_med / dt_nominal - 1.0) > 0.2:
         log.info(STAGE, f"IMU sample interval {dt_med * 1e3:.2f} ms differs from nav.sample_time_s = "
-                 f"{nf.dt_nominal * 1e3:.2f} ms: using the drive's for gap detection", key="imu_rate")
-        nf.dt_nominal = dt_med
-        nf.buf = StateBuffer(buffer_capacity(profile["nav"]["delay_buffer_s"], dt_med))
-    out_x = np.full((n, 16), np.nan)
-    out_sig = np.full((n, 15), np.nan)
-    innov = np.full((n, 7), np.nan)
+                 f"{dt_nominal * 1e3:.2f} ms: using the drive's for gap detection", key="imu_rate")
+        dt_nominal = dt_med
+    nf = NavigationFilter(profile, log, record_history=smoother == "rts", sample_time_s=dt_nominal)
+    out_x = np.full((n, N_STATE), np.nan)
+    out_sig = np.full((n, N_ERR), np.nan)
+    innov = np.full((n, N_MEAS), np.nan)
     nis = np.full(n, np.nan)
     gated = np.zeros(n, bool)
     upd = np.zeros(n, bool)
@@ -595,7 +642,7 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
         nf.feed_imu(t[i:], u[i:], out_x[i:], out_sig[i:])
     if progress is not None:
         progress(n, n, "nav")
-    if not nf.initialised and np.isnan(out_x[:, 0]).all():
+    if not nf.initialised and np.isnan(out_x[:, I_LAT]).all():
         log.warning(STAGE, "the navigation filter never initialised (GNSS never showed a valid fix at "
                     f"speed >= nav.init_speed_mps = {profile['nav']['init_speed_mps']} m/s)", key="never_initialised")
     # the run log describes the evaluated solution (the smoothed one when there is one)
@@ -619,8 +666,8 @@ def _rts_outputs(nf: NavigationFilter, t: np.ndarray, out_x: np.ndarray, out_sig
     if len(hist["t"]) == 0:
         log.warning(STAGE, "nav.smoother = rts: the filter never ran, nothing to smooth", key="smoother")
         return out_x, out_sig
-    xs, sig, worst = smooth_history(hist, nf.q_psd, nf.dt_nominal)
-    rows = np.isfinite(out_x[:, 0])
+    xs, sig, worst = smooth_history(hist, nf.setup.q_psd, nf.setup.dt_nominal)
+    rows = np.isfinite(out_x[:, I_LAT])
     idx = np.searchsorted(hist["t"], t[rows], side="right") - 1
     ok = idx >= 0
     sel = np.flatnonzero(rows)[ok]
@@ -637,17 +684,19 @@ def _rts_outputs(nf: NavigationFilter, t: np.ndarray, out_x: np.ndarray, out_sig
 
 def nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profile, log) -> pd.DataFrame:
     """Assemble nav.parquet: states, sigmas, modes, innovations, CG and m-frame outputs."""
-    init = np.isfinite(out_x[:, 0])
-    roll, pitch, yaw = quat_to_euler_rows(np.nan_to_num(out_x[:, 6:10], nan=0.0))
+    init = np.isfinite(out_x[:, I_LAT])
+    roll, pitch, yaw = quat_to_euler_rows(np.nan_to_num(out_x[:, I_Q:I_Q + 4], nan=0.0))
     for a in (roll, pitch, yaw):
         a[~init] = np.nan
     mm = profile["nav"]["maneuver_mode"]
     mode = np.where(~init, "init", np.where(flag & (mm in ("lwm", "dr")), mm, "nominal"))
-    df = pd.DataFrame({"t": t, "lat": out_x[:, 0], "lon": out_x[:, 1], "height": out_x[:, 2],
-                       "vel_n": out_x[:, 3], "vel_e": out_x[:, 4], "vel_d": out_x[:, 5],
+    df = pd.DataFrame({"t": t, "lat": out_x[:, I_LAT], "lon": out_x[:, I_LON], "height": out_x[:, I_HEIGHT],
+                       "vel_n": out_x[:, I_VEL], "vel_e": out_x[:, I_VEL + 1], "vel_d": out_x[:, I_VEL + 2],
                        "roll": roll, "pitch": pitch, "yaw": yaw})
-    for j, c in enumerate(("bias_f_x", "bias_f_y", "bias_f_z", "bias_w_x", "bias_w_y", "bias_w_z")):
-        df[c] = out_x[:, 10 + j]
+    for j, c in enumerate(("bias_f_x", "bias_f_y", "bias_f_z")):
+        df[c] = out_x[:, I_BA + j]
+    for j, c in enumerate(("bias_w_x", "bias_w_y", "bias_w_z")):
+        df[c] = out_x[:, I_BW + j]
     for j, c in enumerate(ERR_NAMES):
         df[f"sigma_{c}"] = out_sig[:, j]
     df["mode"] = pd.Categorical(mode, categories=["init", "nominal", "lwm", "dr"])
@@ -660,8 +709,8 @@ def nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profil
     df["nis"] = nis
     df["gated"] = gated
     r_bn = dcm_b_n_rows(np.nan_to_num(roll), np.nan_to_num(pitch), np.nan_to_num(yaw))
-    cg = cg_outputs_offline(t, u[:, 0:3], u[:, 3:6], np.nan_to_num(out_x[:, 10:13]),
-                            np.nan_to_num(out_x[:, 13:16]), out_x[:, 3:6], r_bn, profile)
+    cg = cg_outputs_offline(t, u[:, U_F:U_F + 3], u[:, U_W:U_W + 3], np.nan_to_num(out_x[:, I_BA:I_BA + 3]),
+                            np.nan_to_num(out_x[:, I_BW:I_BW + 3]), out_x[:, I_VEL:I_VEL + 3], r_bn, profile)
     for c, v in cg.items():
         v = v.copy()
         v[~init] = np.nan
@@ -672,7 +721,7 @@ def nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profil
     bounds = list(starts) + [len(t)]
     for s, e in zip(bounds[:-1], bounds[1:]):
         sl = slice(s, e)
-        xm, ym, ywm = to_m_frame(t[sl], out_x[sl, 0], out_x[sl, 1], out_x[sl, 2], roll[sl], pitch[sl],
+        xm, ym, ywm = to_m_frame(t[sl], out_x[sl, I_LAT], out_x[sl, I_LON], out_x[sl, I_HEIGHT], roll[sl], pitch[sl],
                                  yaw[sl], t[s], r_cg)
         x_m[sl], y_m[sl], yaw_m[sl] = xm, ym, ywm
         log.info(STAGE, f"manoeuvre start: m-frame origin at CG, heading {math.degrees(yaw[s]):.1f} deg",

@@ -3,8 +3,8 @@ on the WGS84 ellipsoid with earth rate, transport rate and normal gravity, integ
 
 State vector (3.20)-(3.22), packed into one float array ``x`` of length 16::
 
-    x[0:3]   lat, lon [rad], height [m, ellipsoid, up]   p^e (3.21; height up, see evade.geo)
-    x[3:6]   v_eb^n [m/s, NED]
+    x[I_POS:I_POS + 3]   lat, lon [rad], height [m, ellipsoid, up]   p^e (3.21; height up, see evade.geo)
+    x[I_VEL:I_VEL + 3]   v_eb^n [m/s, NED]
     x[6:10]  q_b^n [a, b, c, d]
     x[10:13] b_a [m/s^2, b-frame]
     x[13:16] b_omega [rad/s, b-frame]
@@ -18,23 +18,28 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from evade.geo import (dcm_from_quat, dcm_from_quat_into, earth_rate_n, mat_t_vec3, normal_gravity,
                        quat_from_rotvec_into, quat_mul, quat_mul_into, quat_normalise_inplace,
                        radii_of_curvature, transport_rate_n)
+from evade.nav.kernel_cache import nav_kernel
 
+# offsets into x (module docstring); a block is x[I_VEL:I_VEL + 3], the quaternion x[I_Q:I_Q + 4]
 N_STATE = 16
 I_POS, I_VEL, I_Q, I_BA, I_BW = 0, 3, 6, 10, 13
+I_LAT, I_LON, I_HEIGHT = I_POS, I_POS + 1, I_POS + 2
+# offsets into a raw IMU sample u = [f_b, w_b] (specific force, angular rate; b-frame)
+N_U = 6
+U_F, U_W = 0, 3
 
 
-@njit(cache=True)
+@nav_kernel
 def compensate_imu(f_b: np.ndarray, w_b: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Bias-compensated specific force and rate f* = f~ - b_a, w* = w~ - b_w ((3.10), (3.11), (3.61), (3.62))."""
-    return f_b - x[10:13], w_b - x[13:16]
+    return f_b - x[I_BA:I_BA + 3], w_b - x[I_BW:I_BW + 3]
 
 
-@njit(cache=True)
+@nav_kernel
 def position_velocity_rate(height: float, v: np.ndarray, r_b_n: np.ndarray, f_s: np.ndarray,
                            r_n: float, r_e: float, tan_lat: float, cos_lat: float, w_ie: np.ndarray,
                            g: float, kp: np.ndarray, kv: np.ndarray) -> None:
@@ -59,13 +64,13 @@ def position_velocity_rate(height: float, v: np.ndarray, r_b_n: np.ndarray, f_s:
     kv[2] += g
 
 
-@njit(cache=True)
+@nav_kernel
 def navigation_frame_rate_b(r_b_n: np.ndarray, lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
     """Rotation rate of the n-frame in body axes, R_b^n,T (omega_ie^n + omega_en^n) (3.12)."""
     return mat_t_vec3(r_b_n, earth_rate_n(lat) + transport_rate_n(lat, height, vel_n))
 
 
-@njit(cache=True)
+@nav_kernel
 def attitude_increment_into(w_in_b: np.ndarray, w0_star: np.ndarray, w1_star: np.ndarray, dt: float,
                             d: np.ndarray) -> None:
     """Orientation-vector increment over one step (3.13) for a rate linear in time, into d.
@@ -81,7 +86,7 @@ def attitude_increment_into(w_in_b: np.ndarray, w0_star: np.ndarray, w1_star: np
     d[2] += (w0_star[0] * w1_star[1] - w0_star[1] * w1_star[0]) * k
 
 
-@njit(cache=True)
+@nav_kernel
 def attitude_update_into(q0: np.ndarray, d: np.ndarray, r: np.ndarray, q: np.ndarray) -> None:
     """q = q0 o r(d), normalised ((3.14), (3.15)); r is scratch for the increment quaternion."""
     quat_from_rotvec_into(d, r)
@@ -89,7 +94,7 @@ def attitude_update_into(q0: np.ndarray, d: np.ndarray, r: np.ndarray, q: np.nda
     quat_normalise_inplace(q)
 
 
-@njit(cache=True)
+@nav_kernel
 def mechanise(x: np.ndarray, f0_b: np.ndarray, w0_b: np.ndarray, f1_b: np.ndarray,
               w1_b: np.ndarray, dt: float) -> np.ndarray:
     """One INS step from t to t+dt with raw IMU samples (f0, w0) at t and (f1, w1) at t+dt.
@@ -104,13 +109,13 @@ def mechanise(x: np.ndarray, f0_b: np.ndarray, w0_b: np.ndarray, f1_b: np.ndarra
     ws = np.empty((3, 3))     # w0*, w1*, w_mid* (3.11)
     fs = np.empty((3, 3))     # f0*, f_mid*, f1* (3.10)
     for i in range(3):
-        ws[0, i] = w0_b[i] - x[13 + i]
-        ws[1, i] = w1_b[i] - x[13 + i]
+        ws[0, i] = w0_b[i] - x[I_BW + i]
+        ws[1, i] = w1_b[i] - x[I_BW + i]
         ws[2, i] = 0.5 * (ws[0, i] + ws[1, i])
-        fs[0, i] = f0_b[i] - x[10 + i]
-        fs[2, i] = f1_b[i] - x[10 + i]
+        fs[0, i] = f0_b[i] - x[I_BA + i]
+        fs[2, i] = f1_b[i] - x[I_BA + i]
         fs[1, i] = 0.5 * (fs[0, i] + fs[2, i])
-    lat, height = x[0], x[2]
+    lat, height = x[I_LAT], x[I_HEIGHT]
     r_n, r_e = radii_of_curvature(lat)
     tan_lat, cos_lat = math.tan(lat), math.cos(lat)
     w_ie = earth_rate_n(lat)
@@ -119,9 +124,9 @@ def mechanise(x: np.ndarray, f0_b: np.ndarray, w0_b: np.ndarray, f1_b: np.ndarra
     q = np.empty((3, 4))
     R = np.empty((3, 3, 3))
     for i in range(4):
-        q[0, i] = x[6 + i]
+        q[0, i] = x[I_Q + i]
     dcm_from_quat_into(q[0], R[0])
-    w_in_b = navigation_frame_rate_b(R[0], lat, height, x[3:6])
+    w_in_b = navigation_frame_rate_b(R[0], lat, height, x[I_VEL:I_VEL + 3])
     d = np.empty(3)
     rq = np.empty(4)
     attitude_increment_into(w_in_b, ws[0], ws[2], 0.5 * dt, d)
@@ -133,26 +138,26 @@ def mechanise(x: np.ndarray, f0_b: np.ndarray, w0_b: np.ndarray, f1_b: np.ndarra
     # RK4 of position and velocity (3.16)-(3.19); stage inputs: start, mid, mid, end
     kp = np.empty((4, 3))
     kv = np.empty((4, 3))
-    p = x[0:3].copy()
-    v = x[3:6].copy()
+    p = x[I_POS:I_POS + 3].copy()
+    v = x[I_VEL:I_VEL + 3].copy()
     for st in range(4):
         k = 0 if st == 0 else (2 if st == 3 else 1)
         position_velocity_rate(p[2], v, R[k], fs[k], r_n, r_e, tan_lat, cos_lat, w_ie, g, kp[st], kv[st])
         if st < 3:
             h = dt if st == 2 else 0.5 * dt
             for i in range(3):
-                p[i] = x[i] + h * kp[st, i]
-                v[i] = x[3 + i] + h * kv[st, i]
+                p[i] = x[I_POS + i] + h * kp[st, i]
+                v[i] = x[I_VEL + i] + h * kv[st, i]
     out = x.copy()
     for i in range(3):
-        out[i] = x[i] + dt / 6.0 * (kp[0, i] + 2.0 * kp[1, i] + 2.0 * kp[2, i] + kp[3, i])
-        out[3 + i] = x[3 + i] + dt / 6.0 * (kv[0, i] + 2.0 * kv[1, i] + 2.0 * kv[2, i] + kv[3, i])
+        out[I_POS + i] = x[I_POS + i] + dt / 6.0 * (kp[0, i] + 2.0 * kp[1, i] + 2.0 * kp[2, i] + kp[3, i])
+        out[I_VEL + i] = x[I_VEL + i] + dt / 6.0 * (kv[0, i] + 2.0 * kv[1, i] + 2.0 * kv[2, i] + kv[3, i])
     for i in range(4):
-        out[6 + i] = q[2, i]
+        out[I_Q + i] = q[2, i]
     return out
 
 
-@njit(cache=True)
+@nav_kernel
 def state_derivative(x: np.ndarray, f_b: np.ndarray, w_b: np.ndarray) -> np.ndarray:
     """Continuous-time derivative of the full state for a constant raw input ((3.12), (3.16)-(3.19)).
 
@@ -160,22 +165,22 @@ def state_derivative(x: np.ndarray, f_b: np.ndarray, w_b: np.ndarray) -> np.ndar
     form of (3.12)-(3.15). Used by the tests (finite-difference Jacobians), not by the filter loop.
     """
     fs, ws = compensate_imu(f_b, w_b, x)
-    lat, height = x[0], x[2]
-    v = x[3:6].copy()
-    q = x[6:10].copy()
+    lat, height = x[I_LAT], x[I_HEIGHT]
+    v = x[I_VEL:I_VEL + 3].copy()
+    q = x[I_Q:I_Q + 4].copy()
     r = dcm_from_quat(q)
     r_n, r_e = radii_of_curvature(lat)
-    out = np.zeros(16)
+    out = np.zeros(N_STATE)
     kp = np.empty(3)
     kv = np.empty(3)
     position_velocity_rate(height, v, r, fs, r_n, r_e, math.tan(lat), math.cos(lat), earth_rate_n(lat),
                            normal_gravity(lat, height), kp, kv)
-    out[0:3] = kp
-    out[3:6] = kv
+    out[I_POS:I_POS + 3] = kp
+    out[I_VEL:I_VEL + 3] = kv
     w_in = earth_rate_n(lat) + transport_rate_n(lat, height, v)
     qw = np.zeros(4)
     qw[1:4] = ws
     qn = np.zeros(4)
     qn[1:4] = w_in
-    out[6:10] = 0.5 * quat_mul(q, qw) - 0.5 * quat_mul(qn, q)
+    out[I_Q:I_Q + 4] = 0.5 * quat_mul(q, qw) - 0.5 * quat_mul(qn, q)
     return out

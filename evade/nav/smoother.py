@@ -24,16 +24,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from evade.geo import dcm_from_quat, quat_mul, radii_of_curvature
-from evade.nav.eskf import correct_state, error_state_matrix, propagate_covariance_rot
-from evade.nav.ins import compensate_imu, mechanise
+from evade.nav.eskf import (E_ATT, E_BA, E_BW, E_POS, E_VEL, N_ERR, correct_state, error_state_matrix,
+                            propagate_covariance_rot)
+from evade.nav.ins import I_BA, I_BW, I_HEIGHT, I_LAT, I_LON, I_Q, I_VEL, U_F, U_W, compensate_imu, mechanise
+from evade.nav.kernel_cache import nav_kernel
 
-N_ERR = 15
 
-
-@njit(cache=True)
+@nav_kernel
 def rts_step(P_plus_k: np.ndarray, P_minus_k1: np.ndarray, Phi_k1: np.ndarray, dx_k1: np.ndarray,
              e_k1: np.ndarray, P_s_k1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One RTS backward step k+1 -> k (module docstring): C_k = P_k^+ Phi^T (P_(k+1)^-)^-1,
@@ -63,7 +62,7 @@ def rts_backward(P_plus: np.ndarray, P_minus: np.ndarray, Phi: np.ndarray,
     return e, Ps
 
 
-@njit(cache=True)
+@nav_kernel
 def transition_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
                         q_psd: np.ndarray, dt_nominal: float):
     """What the filter's propagation (eskf.nav_interval) does over one IMU interval, with the
@@ -76,40 +75,42 @@ def transition_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.nda
     Phi = np.eye(N_ERR)
     for s in range(n_sub):
         ub = u0 + (u1 - u0) * ((s + 1.0) / n_sub)
-        f_s, w_s = compensate_imu(ua[0:3].copy(), ua[3:6].copy(), x)
+        fa, wa = ua[U_F:U_F + 3].copy(), ua[U_W:U_W + 3].copy()
+        f_s, w_s = compensate_imu(fa, wa, x)
         F = error_state_matrix(x, f_s, w_s)
-        r = dcm_from_quat(x[6:10].copy())
+        r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
         P = propagate_covariance_rot(P, F, r, r, q_psd, h)
-        x = mechanise(x, ua[0:3].copy(), ua[3:6].copy(), ub[0:3].copy(), ub[3:6].copy(), h)
+        x = mechanise(x, fa, wa, ub[U_F:U_F + 3].copy(), ub[U_W:U_W + 3].copy(), h)
         Phi = (np.eye(N_ERR) + F * h) @ Phi
         ua = ub
     return x, P, Phi
 
 
-@njit(cache=True)
+@nav_kernel
 def error_between(x_minus: np.ndarray, x_plus: np.ndarray) -> np.ndarray:
     """The error-state correction dx with x_plus = correct_state(x_minus, dx): the inverse of
     (3.52)-(3.60) (height up; attitude q+ = q(-dx_att) o q-)."""
     dx = np.zeros(N_ERR)
-    r_n, r_e = radii_of_curvature(x_minus[0])
-    dx[0] = (x_minus[0] - x_plus[0]) * (r_n + x_minus[2])                            # (3.52)
-    dx[1] = (x_minus[1] - x_plus[1]) * (r_e + x_minus[2]) * math.cos(x_minus[0])     # (3.53)
-    dx[2] = x_plus[2] - x_minus[2]                                                   # (3.54)
-    dx[3:6] = x_minus[3:6] - x_plus[3:6]                                             # (3.55)
-    qm_conj = x_minus[6:10] * np.array([1.0, -1.0, -1.0, -1.0])
-    qc = quat_mul(x_plus[6:10].copy(), qm_conj)                                      # (3.58)
+    lat, height = x_minus[I_LAT], x_minus[I_HEIGHT]
+    r_n, r_e = radii_of_curvature(lat)
+    dx[E_POS] = (lat - x_plus[I_LAT]) * (r_n + height)                                      # (3.52)
+    dx[E_POS + 1] = (x_minus[I_LON] - x_plus[I_LON]) * (r_e + height) * math.cos(lat)       # (3.53)
+    dx[E_POS + 2] = x_plus[I_HEIGHT] - height                                               # (3.54)
+    dx[E_VEL:E_VEL + 3] = x_minus[I_VEL:I_VEL + 3] - x_plus[I_VEL:I_VEL + 3]               # (3.55)
+    qm_conj = x_minus[I_Q:I_Q + 4] * np.array([1.0, -1.0, -1.0, -1.0])
+    qc = quat_mul(x_plus[I_Q:I_Q + 4].copy(), qm_conj)                                     # (3.58)
     if qc[0] < 0.0:
         qc = -qc
     v = qc[1:4].copy()
     s = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
     rot = v * (2.0 * math.atan2(s, qc[0]) / s) if s > 1e-15 else 2.0 * v
-    dx[6:9] = -rot                                                                   # (3.56), (3.57)
-    dx[9:12] = x_minus[10:13] - x_plus[10:13]                                        # (3.59)
-    dx[12:15] = x_minus[13:16] - x_plus[13:16]                                       # (3.60)
+    dx[E_ATT:E_ATT + 3] = -rot                                                              # (3.56), (3.57)
+    dx[E_BA:E_BA + 3] = x_minus[I_BA:I_BA + 3] - x_plus[I_BA:I_BA + 3]                     # (3.59)
+    dx[E_BW:E_BW + 3] = x_minus[I_BW:I_BW + 3] - x_plus[I_BW:I_BW + 3]                     # (3.60)
     return dx
 
 
-@njit(cache=True)
+@nav_kernel
 def smooth_segment(t: np.ndarray, x_plus: np.ndarray, P_plus: np.ndarray, u: np.ndarray,
                    q_psd: np.ndarray, dt_nominal: float) -> tuple[np.ndarray, np.ndarray, float]:
     """RTS over one initialisation segment of the final (reprocessed) filter history: samples
