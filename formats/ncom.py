@@ -52,7 +52,6 @@ from typing import Iterable
 import numpy as np
 import pandas as pd
 
-from evade.geo import wrap_angle
 from evade.schema import TABLES
 
 PACKET_LENGTH = 72  # NOUTPUT_PACKET_LENGTH
@@ -582,6 +581,7 @@ def encode_ncom(df: pd.DataFrame, status_cycle: tuple[int, ...] = (0, 3, 4, 5)) 
     channels 0, 3, 4 and 5, which are sent in turn (``status_cycle``) so that channel 0 (the GPS
     minute) comes every ``len(status_cycle)`` packets; missing accuracies are sent as too old.
     """
+    from evade.geo import wrap_angle   # here, not at the top: decoding a drive does not load numba
     n = len(df)
     pk = np.zeros((n, PACKET_LENGTH), dtype=np.uint8)
     if n == 0:

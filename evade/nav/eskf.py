@@ -269,7 +269,7 @@ def yaw_of(x: np.ndarray) -> float:
 
 @nav_kernel
 def course_residual(x: np.ndarray, course: float) -> float:
-    """Yaw residual d psi = psi^ - psi~_course (3.51), wrapped to [-pi, pi)."""
+    """Yaw residual d psi = psi^ - psi~_course (3.51), wrapped to (-pi, pi]."""
     return wrap_pi(yaw_of(x) - course)
 
 
