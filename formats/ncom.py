@@ -572,11 +572,6 @@ def _col(df: pd.DataFrame, name: str, default: float = np.nan) -> np.ndarray:
     return df[name].to_numpy(np.float64) if name in df else np.full(len(df), default)
 
 
-def wrap_pi(angle: np.ndarray) -> np.ndarray:
-    """Angle in [-pi, pi)."""
-    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
-
-
 def encode_ncom(df: pd.DataFrame, status_cycle: tuple[int, ...] = (0, 3, 4, 5)) -> list[bytes]:
     """One valid NCOM packet per row of a reference-like table.
 
@@ -586,6 +581,7 @@ def encode_ncom(df: pd.DataFrame, status_cycle: tuple[int, ...] = (0, 3, 4, 5)) 
     channels 0, 3, 4 and 5, which are sent in turn (``status_cycle``) so that channel 0 (the GPS
     minute) comes every ``len(status_cycle)`` packets; missing accuracies are sent as too old.
     """
+    from evade.geo import wrap_angle   # here, not at the top: decoding a drive does not load numba
     n = len(df)
     pk = np.zeros((n, PACKET_LENGTH), dtype=np.uint8)
     if n == 0:
@@ -606,9 +602,9 @@ def encode_ncom(df: pd.DataFrame, status_cycle: tuple[int, ...] = (0, 3, 4, 5)) 
     _put_bytes(pk, PI_POS_ALT, _col(df, "height").astype("<f4")[:, None])
     for col, i in (("vel_n", PI_VEL_N), ("vel_e", PI_VEL_E), ("vel_d", PI_VEL_D)):
         _put_i24(pk, i, _col(df, col), VEL2MPS)
-    _put_i24(pk, PI_ORIEN_H, wrap_pi(_col(df, "heading")), ANG2RAD)
+    _put_i24(pk, PI_ORIEN_H, wrap_angle(_col(df, "heading")), ANG2RAD)
     _put_i24(pk, PI_ORIEN_P, _col(df, "pitch"), ANG2RAD)
-    _put_i24(pk, PI_ORIEN_R, wrap_pi(_col(df, "roll")), ANG2RAD)
+    _put_i24(pk, PI_ORIEN_R, wrap_angle(_col(df, "roll")), ANG2RAD)
 
     chan = np.asarray(status_cycle, dtype=np.uint8)[np.arange(n) % len(status_cycle)]
     pk[:, PI_CHANNEL_INDEX] = chan
