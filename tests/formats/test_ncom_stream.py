@@ -103,8 +103,10 @@ def _damaged_blob(rng: np.random.Generator, n: int = 300) -> bytes:
     pk, _ = _stream(n, ch0_every=40, first_ch0=5)
     tail = pk[0][:40]  # a packet cut by the end of the data
     pk = [bytearray(p) for p in pk]
-    for k in rng.choice(n - 1, 12, replace=False):  # the last packet stays whole
-        kind = rng.integers(4)
+    # the last packet stays whole; the first two damaged ones are a cut packet and inserted
+    # garbage, so that every stream has both (a draw of byte flips only has no garbage bytes)
+    for i, k in enumerate(rng.choice(n - 1, 12, replace=False)):
+        kind = (2, 3)[i] if i < 2 else rng.integers(4)
         if kind == 0:
             pk[k][30] ^= 0x10  # batch A corrupted: the packet is garbage
         elif kind == 1:
