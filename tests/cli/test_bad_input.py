@@ -397,7 +397,7 @@ def test_profile_unit_contradicting_the_dbc(builders, evade, tmp_path):
     np.testing.assert_allclose(w_z * math.pi / 180.0, d.tables["imu"]["w_z"], atol=0.005 * math.pi / 180 + 1e-9)
 
 
-@pytest.mark.parametrize("name", ["cdr_test_0.mcap", "talker.mcap", "wbag_0.mcap"])
+@pytest.mark.shared_files("name", ["cdr_test_0.mcap", "talker.mcap", "wbag_0.mcap"])
 def test_foreign_rosbag2_recordings(shared_data, evade, tmp_path, name):
     """Real ROS 2 recordings with only foreign channels: info lists each as skipped (exit 0), import
     says in one line that nothing decodes."""

@@ -301,7 +301,7 @@ def _dbc_for_ids(src) -> tuple[str, dict[str, tuple[int, bool]]]:
     return "\n".join(lines) + "\n", names
 
 
-@pytest.mark.parametrize("name", ["issue_1256.asc", "logfile.asc", "test_CanFdMessage.asc", "test_CanMessage.trc",
+@pytest.mark.shared_files("name", ["issue_1256.asc", "logfile.asc", "test_CanFdMessage.asc", "test_CanMessage.trc",
                                   "test_CanMessage_V2_1.trc", "issue_1905.blf",
                                   "test_CanMessage.asc.gz", "test_CanFdMessage64.asc"])
 def test_bare_can_logs_of_every_reader(shared_data, evade, tmp_path, name):

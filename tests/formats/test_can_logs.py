@@ -39,7 +39,7 @@ PYTHON_CAN_FILES = {
 }
 
 
-@pytest.mark.parametrize("name", sorted(PYTHON_CAN_FILES))
+@pytest.mark.shared_files("name", sorted(PYTHON_CAN_FILES))
 def test_python_can_test_files(shared_data, name, frames_equal):
     path = shared_data / "can/python-can" / name
     frames = can.read_can_log(path)

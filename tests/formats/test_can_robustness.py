@@ -125,7 +125,7 @@ def test_cut_blf_counts_the_missing_part(shared_data, tmp_path, frames_equal):
     assert can.read_can_log(src).problems == {}
 
 
-@pytest.mark.parametrize("name", ["logfile.asc", "test_CanMessage_V2_1.trc", "test_CanFdMessage.blf"])
+@pytest.mark.shared_files("name", ["logfile.asc", "test_CanMessage_V2_1.trc", "test_CanFdMessage.blf"])
 def test_channels_as_the_file_numbers_them(shared_data, name):
     src = shared_data / "can/python-can" / name
     frames = can.read_can_log(src)
@@ -174,7 +174,7 @@ def test_cut_gzip_log_keeps_what_was_read(shared_data, tmp_path, frames_equal):
     assert "ends early" in frames.details["truncated_gzip"]
 
 
-@pytest.mark.parametrize("name, kind", [("can/savvycan/candump.log", ".log"),
+@pytest.mark.shared_files("name, kind", [("can/savvycan/candump.log", ".log"),
                                         ("can/python-can/issue_1256.asc", ".asc"),
                                         ("can/python-can/logfile.asc", ".asc"),
                                         ("can/python-can/test_CanMessage_V2_1.trc", ".trc"),

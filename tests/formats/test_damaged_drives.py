@@ -169,7 +169,7 @@ def test_duration_is_the_span_of_the_messages(sample, full):
     assert full.info["duration_s"] == pytest.approx((st.message_end_time - st.message_start_time) * 1e-9, abs=1e-9)
 
 
-@pytest.mark.parametrize("name", ["talker.mcap", "cdr_test_0.mcap", "wbag_0.mcap"])
+@pytest.mark.shared_files("name", ["talker.mcap", "cdr_test_0.mcap", "wbag_0.mcap"])
 def test_duration_of_foreign_recordings(shared_data, name):
     path = shared_data / "mcap" / "rosbag2" / name
     with open(path, "rb") as f:

@@ -325,7 +325,7 @@ def test_ros2_can_frame_and_ncom_are_converted(tmp_path, ncom_msg):
     assert r.problems["foreign_messages_skipped"] == 1 and r.problems["bad_cdr"] == 0
 
 
-@pytest.mark.parametrize("name", ROSBAGS)
+@pytest.mark.shared_files("name", ROSBAGS)
 def test_real_rosbag2_files_foreign_channels_listed_and_skipped(shared_data, name):
     path = shared_data / "mcap" / "rosbag2" / name
     with open(path, "rb") as f:

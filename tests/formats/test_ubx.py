@@ -133,7 +133,7 @@ def test_counts_by_class_id_match_pyubx2(shared_data):
     assert {k: v for k, v in res.counts.items()} == {k: len(v) for k, v in msgs.items()}
 
 
-@pytest.mark.parametrize("name", ["pygpsdata-BADCK2.log", "pygpsdata-BADEOF1.log",
+@pytest.mark.shared_files("name", ["pygpsdata-BADCK2.log", "pygpsdata-BADEOF1.log",
                                   "pygpsdata-BADEOF2.log", "pygpsdata-BADEOF3.log",
                                   "pygpsdata-BADHDR.log", "pygpsdata-BADNMEAEOF.log",
                                   "pygpsdata-MIXED3BADCK.log",
