@@ -481,3 +481,90 @@ def test_vw_pq_like_dbc_decodes_the_vehicle_bus_alike(tiny_drive, builders, tmp_
     want = tiny_drive.tables["vehicle"]
     for c, q in tiny_drive.quant["vehicle"].items():
         np.testing.assert_allclose(d.tables["vehicle"][c], want[c], rtol=0, atol=q + 1e-9, err_msg=c)
+
+
+# ------------------------------------------------- metadata, damage reports, refused options
+def test_units_in_the_field_metadata_of_raw_tables(evade, tmp_path, dbc):
+    src = write_log(tmp_path / "t.log", bus_messages(50, fd=False, extra=False))
+    r = evade("import", src, "--dbc", f"v={dbc}", "-o", tmp_path / "c")
+    assert r.code == 0, r.err
+    schema = pq.read_schema(tmp_path / "c" / "can_v_M154.parquet")
+    assert schema.field("t").metadata[b"unit"] == b"s"
+    for s in cantools.database.load_string(DBC).get_message_by_name("M154").signals:
+        meta = schema.field(s.name).metadata
+        assert meta is not None and meta[b"unit"].decode() == (s.unit or ""), s.name
+    src = tmp_path / "m8t.ubx"
+    src.write_bytes(timing_capture(5))
+    r = evade("import", src, "-o", tmp_path / "u")
+    assert r.code == 0, r.err
+    tp = pq.read_schema(tmp_path / "u" / "ubx_TIM_TP.parquet")
+    assert tp.field("towMS").metadata[b"unit"] == b"s" and b"ms" in tp.field("towMS").metadata[b"description"]
+    assert tp.field("qErr").metadata[b"unit"] == b"s" and tp.field("utc_flag").metadata is not None
+    pos = pq.read_schema(tmp_path / "u" / "ubx_NAV_POSLLH.parquet")
+    assert pos.field("lat").metadata[b"unit"] == b"rad" and pos.field("hAcc").metadata[b"unit"] == b"m"
+    for f in tmp_path.glob("u/ubx_*.parquet"):
+        s = pq.read_schema(f)
+        assert all(s.field(n).metadata for n in s.names), f.name
+
+
+def test_ubx_damage_with_byte_offsets_and_types_not_decoded(evade, tmp_path):
+    from pyubx2.ubxhelpers import calc_checksum
+
+    frames = [UBXMessage("NAV", "NAV-PVT", GET, iTOW=TOW0_MS + 1000 * k, lat=50.0, lon=6.0).serialize()
+              for k in range(8)]
+    offsets = np.cumsum([0] + [len(f) for f in frames])[:-1]
+    data = bytearray(b"".join(frames))
+    for k in (2, 5):
+        data[offsets[k] + 10] ^= 0xFF
+    src = tmp_path / "badck.ubx"
+    src.write_bytes(bytes(data))
+    r = evade("--json", "import", src, "-o", tmp_path / "o")
+    assert r.code == 0, r.err
+    doc = json.loads(r.out)
+    w = [w for w in doc["warnings"] if "bad checksum skipped" in w]
+    assert w and "byte offset" in w[0]
+    named = [int(x) for x in w[0].split("byte offsets ")[1].split(",")[:2] if x.strip().isdigit()]
+    assert named == [offsets[2], offsets[5]]
+    for p in named:                     # pyubx2's checksum of the frame at that offset disagrees
+        n = data[p + 4] | data[p + 5] << 8
+        assert calc_checksum(bytes(data[p + 2:p + 6 + n])) != bytes(data[p + 6 + n:p + 8 + n])
+    assert doc["counters"]["ubx.bad_checksum"] == 2
+    cut = tmp_path / "cut.ubx"
+    cut.write_bytes(b"".join(frames) + frames[0][:5])
+    doc = json.loads(evade("--json", "import", cut, "-o", tmp_path / "c").out)
+    w = [w for w in doc["warnings"] if "truncated bytes" in w]
+    assert w and f"from byte offset {len(cut.read_bytes()) - 5}" in w[0]
+    hnr = tmp_path / "hnr.ubx"
+    hnr.write_bytes(b"".join(frames) + b"".join(UBXMessage("HNR", "HNR-PVT", GET).serialize() for _ in range(12))
+                    + UBXMessage("ESF", "ESF-INS", GET, payload=bytes(16)).serialize())
+    doc = json.loads(evade("--json", "import", hnr, "-o", tmp_path / "h").out)
+    assert doc["ubx_not_decoded"] == {"HNR-PVT": 12, "ESF-INS": 1}
+    r = evade("-v", "import", hnr, "-o", tmp_path / "h2")
+    assert [ln for ln in r.err_lines if "present but not decoded" in ln and "HNR-PVT x12" in ln]
+
+
+def test_options_that_do_not_apply_are_refused(evade, tmp_path, tiny_drive, dbc):
+    src = tmp_path / "m8n.ubx"
+    src.write_bytes(nav_pvt_capture(5))
+    r = evade("import", src, "--dbc", f"v={dbc}", "-o", tmp_path / "o")
+    assert r.code == 2 and "--dbc applies to CAN logs and MCAP drives" in r.err
+    r = evade("import", tiny_drive.path, "--channel", "can0", "-o", tmp_path / "o")
+    assert r.code == 2 and "--channel" in r.err and "MCAP" in r.err
+    assert not (tmp_path / "o").exists()
+
+
+def test_many_bad_lines_name_the_first_few(tmp_path):
+    from evade.formats.can import read_can_log
+
+    src = write_log(tmp_path / "src.log", bus_messages(1200, fd=False, extra=False))
+    lines = src.read_bytes().splitlines(keepends=True)
+    out = []
+    for i, ln in enumerate(lines):
+        if i and i % 100 == 0 and i <= 1000:
+            out.append(b"(12.0) can0 12G#zz\n")
+        out.append(ln)
+    bad = tmp_path / "m.log.gz"
+    bad.write_bytes(gzip.compress(b"".join(out)))
+    frames = read_can_log(bad)
+    assert len(frames) == 1200 and frames.problems == {"bad_lines": 10}
+    assert frames.details["bad_lines"].startswith("lines 101, 202, 303, 404, 505, ... (first 5 of 10)")

@@ -127,14 +127,19 @@ def _with_line(path, at: int, line: bytes, dst) -> int:
     return k + 1
 
 
+@pytest.mark.parametrize("gz", [False, True], ids=["plain", "gzip"])
 @pytest.mark.parametrize("where", [0, 17, 39])
 @pytest.mark.parametrize("ext", sorted(BAD_LINES))
-def test_a_bad_line_is_skipped_and_counted(tmp_path, frames_equal, ext, where):
+def test_a_bad_line_is_skipped_and_counted(tmp_path, frames_equal, ext, where, gz):
     content = "classic" if ext == ".trc" else "mixed"
     src = tmp_path / f"src{ext}"
     write_log(src, messages(content, np.random.default_rng(where)))
     bad = tmp_path / f"bad{ext}"
     line_no = _with_line(src, where, BAD_LINES[ext], bad)
+    if gz:
+        packed = bad.with_name(bad.name + ".gz")
+        packed.write_bytes(gzip.compress(bad.read_bytes()))
+        bad = packed
     frames = can.read_can_log(bad)
     frames_equal(frames, oracle(src))                 # every frame of the file, none invented
     assert frames.problems == {"bad_lines": 1}
@@ -204,3 +209,79 @@ def test_a_ubx_capture_is_no_can_log():
 
     data = b"".join(UBXMessage("NAV", "NAV-PVT", GET, iTOW=k).serialize() for k in range(30))
     assert can.sniff_log_kind(data[:4096]) is None
+
+
+@pytest.mark.parametrize("content", CONTENTS)
+@pytest.mark.parametrize("ext", sorted(WRITERS))
+def test_socketcan_round_trip_of_a_log_is_lossless(tmp_path, ext, content):
+    """What a logger converting the file to the drive's socketcan channel keeps: every frame,
+    its flags and payload (the sibling of the real candump capture's round trip)."""
+    path = tmp_path / f"trace{ext}"
+    write_log(path, messages(content, np.random.default_rng(7 + CONTENTS.index(content))))
+    frames = can.read_can_log(path)
+    back = can.parse_socketcan(can.to_socketcan(frames))
+    order = np.argsort(frames.t, kind="stable")
+    assert back.problems.get("bad_length", 0) == 0 and len(back) == len(frames)
+    for col in ("t", "can_id", "is_extended", "is_fd", "is_error", "is_remote", "dlc"):
+        np.testing.assert_array_equal(getattr(back, col), getattr(frames, col)[order], err_msg=col)
+    data = ~(frames.is_remote[order])                   # a remote frame carries no payload
+    np.testing.assert_array_equal(back.data[data], frames.data[order][data])
+
+
+DBC = """VERSION ""
+
+BS_:
+
+BU_: ECU
+
+BO_ 291 Std123: 8 ECU
+ SG_ A : 0|12@1+ (0.25,-100) [-100|923.75] "" ECU
+ SG_ B : 12|4@1+ (1,0) [0|15] "" ECU
+ SG_ C : 23|16@0- (0.01,0) [-327.68|327.67] "" ECU
+ SG_ D : 48|16@1- (1,0) [-32768|32767] "" ECU
+
+BO_ 2147484484 Ext344: 6 ECU
+ SG_ E : 0|32@1+ (1,0) [0|4294967295] "" ECU
+ SG_ F : 39|8@0+ (0.5,0) [0|127.5] "" ECU
+
+BO_ 1792 Fd700: 48 ECU
+ SG_ G : 0|8@1+ (1,0) [0|255] "" ECU
+ SG_ H : 300|20@1- (0.001,0) [-524.288|524.287] "" ECU
+ SG_ I : 376|8@1+ (1,0) [0|255] "" ECU
+"""
+
+
+def bus_for_dbc(db, rng, n=200) -> list[pycan.Message]:
+    out = []
+    for k in range(n):
+        t = 10.0 + 0.005 * k
+        m = db.messages[k % 3]
+        out.append(pycan.Message(timestamp=t, arbitration_id=m.frame_id, is_extended_id=m.is_extended_frame,
+                                 is_fd=m.length > 8, data=rng.bytes(m.length)))
+        if k % 10 == 0:                                # shorter than the DBC: counted, not decoded
+            out.append(pycan.Message(timestamp=t + 1e-4, arbitration_id=db.messages[0].frame_id,
+                                     is_extended_id=False, data=rng.bytes(5)))
+    return out
+
+
+@pytest.mark.parametrize("message", ["Std123", "Ext344", "Fd700"])
+@pytest.mark.parametrize("ext", [".blf", ".asc", ".log", ".asc.gz", ".log.gz"])
+def test_logs_decoded_through_a_dbc_equal_cantools(tmp_path, ext, message):
+    """Sibling of the SavvyCAN candump + ThinkCity DBC test: every frame of a message decoded
+    as cantools decodes python-can's frame."""
+    import cantools
+
+    oracle_db = cantools.database.load_string(DBC)
+    path = tmp_path / f"bus{ext}"
+    write_log(path, bus_for_dbc(oracle_db, np.random.default_rng(len(ext))))
+    log = RunLog()
+    tables = can.decode(can.load_dbc(DBC, name="bus.dbc"), can.read_can_log(path), log)
+    msg = oracle_db.get_message_by_name(message)
+    rows = [msg.decode(bytes(m.data), decode_choices=False) for m in oracle(path)
+            if m.arbitration_id == msg.frame_id and m.is_extended_id == msg.is_extended_frame
+            and len(m.data) >= msg.length]
+    table = tables[message]
+    assert len(table) == len(rows) > 0
+    for s in msg.signals:
+        np.testing.assert_array_equal(table[s.name].to_numpy(), [r[s.name] for r in rows], err_msg=s.name)
+    assert log.counters["can.short_frames"] == 20

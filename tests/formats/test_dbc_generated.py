@@ -393,3 +393,67 @@ def test_every_signal_from_cantools_encoder_is_the_value_encoded(db, name, signa
     want = np.array([v.get(signal, np.nan) for v in values], np.float64)
     np.testing.assert_allclose(got, want, rtol=0, atol=abs(sig.scale) * 1e-6)
     np.testing.assert_array_equal(got, np.array([r.get(signal, np.nan) for r in rows], np.float64))
+
+
+@pytest.mark.parametrize("name, signal", ENCODABLE)
+def test_every_signal_off_its_grid_encodes_as_cantools_encoder(db, name, signal):
+    """Physical values up to 0.49 LSB off the raw grid: evade's encoder rounds them to the same
+    raw value (and bytes) as cantools' encoder."""
+    message = _ORACLE.get_message_by_name(name)
+    sig = message.get_signal_by_name(signal)
+    rng = np.random.default_rng(sum(map(ord, signal)))
+    branch = 0 if sig.multiplexer_ids is None else sig.multiplexer_ids[0]
+    values = [v for v in _physical(message, rng, 120)
+              if not message.is_multiplexed() or v["Multiplex_Code_Bremse_2"] == branch]
+    if not sig.is_multiplexer:
+        for v in values:
+            off = v[signal] + rng.uniform(-0.49, 0.49) * abs(sig.scale)
+            if sig.minimum is not None and sig.maximum is not None:
+                off = min(max(off, sig.minimum), sig.maximum)
+            v[signal] = off
+    names = [s.name for s in message.signals if all(s.name in v for v in values)]
+    assert signal in names
+    frames = can.encode(db, name, 0.01 * np.arange(len(values)),
+                        {k: np.array([v[k] for v in values], float) for k in names})
+    for i, v in enumerate(values):
+        want = _ORACLE.encode_message(name, {k: v[k] for k in names}, strict=False, padding=False)
+        assert frames.payload(i) == want, (i, v[signal])
+
+
+def test_rounding_clipping_and_initial_value(db):
+    s = _ORACLE.get_message_by_name("Bremse_3").get_signal_by_name("Radgeschw__VL_4_1")   # 0.01 km/h steps
+    v = np.array([12.344, 12.346, -5.0, 1e9, np.nan])
+    frames = can.encode(db, "Bremse_3", np.arange(5.0), {s.name: v})
+    got = can.decode(db, frames, RunLog())["Bremse_3"][s.name].to_numpy()
+    ref = [_ORACLE.decode_message("Bremse_3", frames.payload(i), decode_choices=False)[s.name] for i in range(5)]
+    np.testing.assert_array_equal(got, ref)
+    assert got[0] == pytest.approx(12.34) and got[1] == pytest.approx(12.35)
+    assert got[2] == 0.0 and got[3] == pytest.approx(s.maximum)       # clipped to the DBC range
+    assert got[4] == (s.raw_initial or 0) * s.scale + s.offset        # NaN: the DBC initial value
+
+
+def test_multiplexed_bremse_2_encodes_each_branch(db):
+    mux = np.array([0, 1, 0, 1])
+    frames = can.encode(db, "Bremse_2", np.arange(4.0), {
+        "Multiplex_Code_Bremse_2": mux, "Querbeschleunigung": np.array([0.5, 0.5, -1.0, -1.0]),
+        "Timer": np.array([4.0, 4.0, 8.0, 8.0])})
+    table = can.decode(db, frames, RunLog())["Bremse_2"]
+    q, timer = table["Querbeschleunigung"].to_numpy(), table["Timer"].to_numpy()
+    np.testing.assert_allclose(q[mux == 0], [0.5, -1.0])
+    assert np.isnan(q[mux == 1]).all() and np.isnan(timer[mux == 0]).all()
+    np.testing.assert_allclose(timer[mux == 1], [4.0, 8.0])
+    msg = _ORACLE.get_message_by_name("Bremse_2")
+    for i in range(4):
+        ref = msg.decode(frames.payload(i), decode_choices=False)
+        assert ("Timer" in ref) == (mux[i] == 1) and ref["Multiplex_Code_Bremse_2"] == mux[i]
+
+
+def test_encode_errors(db):
+    from evade.errors import DataError
+
+    with pytest.raises(DataError, match="Bremse_3: signals not in the DBC message: nope"):
+        can.encode(db, "Bremse_3", np.zeros(2), {"nope": np.zeros(2)})
+    with pytest.raises(DataError, match="3 values for 2 frame times"):
+        can.encode(db, "Bremse_3", np.zeros(2), {"Radgeschw__VL_4_1": np.zeros(3)})
+    with pytest.raises(DataError, match="not in the DBC"):
+        can.encode(db, "NoSuchMessage", np.zeros(2), {})

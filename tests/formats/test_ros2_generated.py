@@ -157,17 +157,50 @@ def test_duration_of_foreign_recordings(bags, bag):
 
 
 @pytest.mark.parametrize("frac", [0.1, 0.4, 0.7, 0.95])
-def test_truncated_bag_never_raises(bags, tmp_path, frac):
-    data = bags["wbag"].read_bytes()
-    total = sum(n for _, _, n in BAGS["wbag"])
+@pytest.mark.parametrize("bag", sorted(BAGS))
+def test_truncated_bag_never_raises(bags, tmp_path, bag, frac):
+    data = bags[bag].read_bytes()
+    total = sum(n for _, _, n in BAGS[bag])
     p = tmp_path / "cut.mcap"
     p.write_bytes(data[: int(len(data) * frac)])
     try:
         r = fm.DriveReader(p)
     except FormatError as exc:                     # too little left to be an MCAP: one named error
-        assert str(p) in str(exc) and frac < 0.2
+        assert str(p) in str(exc) and len(data) * frac < 4096
         return
     n = sum(1 for _ in r.iter_messages(include_foreign=True))
     assert n <= total and r.problems["no_summary"]
     assert sum(max(c.count, 0) for c in r.channels) == n
 
+
+
+@pytest.mark.parametrize("schema", sorted(SCHEMAS))
+def test_each_foreign_schema_alone(tmp_path, schema):
+    """One channel of each ROS 2 message type: listed with its schema (ros2msg) and count,
+    skipped and counted, its raw cdr handed out unchanged with include_foreign."""
+    p = tmp_path / "one.mcap"
+    write_bag(p, [("/x", schema, 12)])
+    (c,) = fm.DriveReader(p).channels
+    assert (c.topic, c.schema_name, c.count, c.supported, c.source_encoding) == ("/x", schema, 12, False, "cdr")
+    r = fm.DriveReader(p)
+    assert list(r.iter_messages()) == [] and r.problems["foreign_messages_skipped"] == 12
+    with open(p, "rb") as f:
+        lib = [m.data for _, _, m in make_reader(f).iter_messages()]
+    assert [bytes(d) for _, _, d in fm.DriveReader(p).iter_messages(include_foreign=True)] == lib
+
+
+@pytest.mark.parametrize("schema", sorted(SCHEMAS))
+def test_each_foreign_schema_is_valid_ros2(tmp_path, schema):
+    """The oracle side: mcap-ros2-support decodes what was written (the bag is what ROS 2 records),
+    and open_drive reports the span of the recording without inventing a table."""
+    p = tmp_path / "one.mcap"
+    write_bag(p, [("/x", schema, 5)])
+    with open(p, "rb") as f:
+        decoded = [d for _, _, _, d in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages()]
+    assert len(decoded) == 5
+    first = sample(schema, 0)
+    key = next(iter(first))
+    got = getattr(decoded[0], key)
+    assert (got == first[key]) if not isinstance(first[key], dict) else got is not None
+    d = open_drive(p)
+    assert d.tables == {} and d.info["duration_s"] == pytest.approx(4 * 0.01, abs=1e-9)

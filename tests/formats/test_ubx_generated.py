@@ -161,7 +161,7 @@ def assert_fields_equal(res, msgs, name, where=""):
 
 
 # --------------------------------------------------------------------------- field by field
-CHUNKINGS = ("whole", "random-chunks", "small-blocks")
+CHUNKINGS = ("whole", "random-chunks", "small-blocks", "byte-by-byte")
 
 
 def _decode(data: bytes, chunking: str, rng):
@@ -169,6 +169,8 @@ def _decode(data: bytes, chunking: str, rng):
         return ubx.decode_ubx(data)
     if chunking == "random-chunks":
         return ubx.decode_ubx(random_chunks(data, rng))
+    if chunking == "byte-by-byte":                 # a serial port read one byte at a time
+        return ubx.decode_ubx([(1e-3 * i, data[i:i + 1]) for i in range(len(data))])
     return ubx.decode_ubx([(0.0, data)], block_bytes=61)
 
 
@@ -291,11 +293,12 @@ DAMAGE = ("bad-checksum", "bad-header", "eof-in-payload", "eof-in-header", "eof-
           "nmea-bad-checksum", "rtcm3-bad-crc", "garbage-between", "absurd-length")
 
 
+@pytest.mark.parametrize("chunking", CHUNKINGS)
 @pytest.mark.parametrize("kind", DAMAGE)
-def test_damaged_streams_lose_only_damaged_frames(kind):
+def test_damaged_streams_lose_only_damaged_frames(kind, chunking):
     rng = np.random.default_rng(sum(map(ord, kind)))
     data, want = _damaged(kind, rng)
-    res = ubx.decode_ubx(random_chunks(data, rng))
+    res = _decode(data, chunking, rng)
     # pyubx2 believes an absurd length and reads on to the end: its oracle is the stream behind
     # the spurious header, which evade must recover by resynchronising
     n_good, msgs = oracle(data[6:] if kind == "absurd-length" else data)
