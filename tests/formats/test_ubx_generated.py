@@ -405,7 +405,7 @@ def _utc(tow_ms: int):
     return t
 
 
-def pvt_drive(n: int = 25, *, with_pvt: bool = True) -> tuple[bytes, list[int]]:
+def pvt_drive(n: int = 25, *, with_pvt: bool = True, timegps: bool = True) -> tuple[bytes, list[int]]:
     """A 5 Hz receiver: NAV-PVT (or POSLLH + VELNED + SOL) with NAV-TIMEGPS, pyubx2-built from
     keyword values (scaled units as pyubx2 takes them: degrees, mm, mm/s)."""
     out, tows = [], []
@@ -430,8 +430,9 @@ def pvt_drive(n: int = 25, *, with_pvt: bool = True) -> tuple[bytes, list[int]]:
             if k % 2 == 0:
                 out.append(UBXMessage("NAV", "NAV-SOL", GET, iTOW=tow, week=GPS_WEEK, gpsFix=3, gpsfixOK=1,
                                       wknSet=1, towSet=1, numSV=7 + k % 5).serialize())
-        out.append(UBXMessage("NAV", "NAV-TIMEGPS", GET, iTOW=tow, week=GPS_WEEK, leapS=LEAP_S, towValid=1,
-                              weekValid=1, leapSValid=1, tAcc=20).serialize())
+        if timegps:
+            out.append(UBXMessage("NAV", "NAV-TIMEGPS", GET, iTOW=tow, week=GPS_WEEK, leapS=LEAP_S, towValid=1,
+                                  weekValid=1, leapSValid=1, tAcc=20).serialize())
         if k % 5 == 0:
             out.append(nmea(np.random.default_rng(k)))
     return b"".join(out), tows
@@ -454,9 +455,16 @@ def test_gnss_table_from_nav_pvt():
     np.testing.assert_allclose(g["course_acc"], [m.headAcc * DEG for m in pvt], rtol=1e-14)
     np.testing.assert_array_equal(g["num_sv"], [m.numSV for m in pvt])
     assert g["valid"].all() and (g["fix_type"] == 3).all()
-    # the week from NAV-TIMEGPS and from the UTC date of NAV-PVT agree
-    assert (g["week"] == GPS_WEEK).all()
-    assert (ubx._week_from_utc(res.messages["NAV-PVT"]) == GPS_WEEK).all()
+    assert (g["week"] == GPS_WEEK).all()                # NAV-TIMEGPS and the UTC date agree on it
+
+
+def test_gnss_week_from_the_utc_date_without_timegps():
+    """A receiver sending NAV-PVT only: the GPS week from its UTC date and the leap seconds."""
+    data, tows = pvt_drive(timegps=False)
+    res = ubx.decode_ubx(data)
+    assert len(res.messages["NAV-TIMEGPS"]) == 0
+    g = ubx.gnss_table(res)
+    assert len(g) == len(tows) and (g["week"] == GPS_WEEK).all()
 
 
 def test_gnss_table_from_posllh_velned_sol():
