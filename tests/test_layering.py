@@ -20,7 +20,7 @@ import ast
 import dataclasses
 import functools
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable
 
 import pytest
 

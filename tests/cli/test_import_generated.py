@@ -68,7 +68,8 @@ def bus_messages(n: int = 300, *, fd: bool = True, extra: bool = True, channels:
     for k in range(n):
         t = 50.0 + 0.01 * k
         ch = k % channels
-        out.append(pycan.Message(timestamp=t, arbitration_id=0x154, is_extended_id=False, data=rng.bytes(8), channel=ch))
+        out.append(pycan.Message(timestamp=t, arbitration_id=0x154, is_extended_id=False, data=rng.bytes(8),
+                                 channel=ch))
         if extra and k % 3 == 0:
             out.append(pycan.Message(timestamp=t + 0.001, arbitration_id=0x18FEF000, is_extended_id=True,
                                      data=rng.bytes(8), channel=ch))
@@ -472,7 +473,8 @@ def test_vw_pq_like_dbc_decodes_the_vehicle_bus_alike(tiny_drive, builders, tmp_
     extra = ("\nBO_ 1440 Bremse_2: 8 Bremse\n SG_ Multiplex_Code_Bremse_2 M : 0|1@1+ (1,0) [0|1] \"\" Logger\n"
              " SG_ Querbeschleunigung m0 : 8|8@1+ (0.01,-1.27) [-1.27|1.28] \"g\" Logger\n"
              " SG_ Timer m1 : 8|16@1+ (0.04,0) [0|2621.4] \"s\" Logger\n"
-             "\nBO_ 428 Bremse_8: 8 Bremse\n SG_ BR8_Laengsbeschl : 16|10@1+ (0.03125,-16) [-16|15.96875] \"m/s2\" Logger\n")
+             "\nBO_ 428 Bremse_8: 8 Bremse\n"
+             " SG_ BR8_Laengsbeschl : 16|10@1+ (0.03125,-16) [-16|15.96875] \"m/s2\" Logger\n")
     text = builders.dbc_text("vehicle")
     at = text.index("\nCM_ SG_")
     dbc = tmp_path / "vw_pq_like.dbc"
