@@ -38,6 +38,7 @@ CLI_LIBRARY_API = (
     "evade",                          # __version__
     "evade.runner",                   # replay(drive, ...) -> Run, batch(drives, ...)
     "evade.stages",                   # the stage table (--stages, tune-covariances)
+    "evade.gates",                    # batch gates and baselines (docs/dev/api.md)
     "evade.profile",
     "evade.errors",
     "evade.runlog",                   # the log a Run and a drive carry (interfaces.md, general rules)
@@ -289,19 +290,7 @@ def test_the_tree_is_read():
     assert len(known) > 50
 
 
-# work in flight on issue #14 (helper `stages`): replay/batch/gates move from cli/jobs.py into
-# evade/runner.py and the stage table into evade/stages.py; the lead turns this on after the merge
-IN_FLIGHT = {
-    "cli-public-modules-only": "cli/jobs.py and cli/tune.py (evade.pipeline, evade.reports.metrics)",
-}
-
-
-@pytest.mark.parametrize("name", [
-    pytest.param(r.name, marks=pytest.mark.xfail(strict=True, reason=(
-        f"work in flight (#14 items 1-2, helper `stages`): {IN_FLIGHT[r.name]} still do what "
-        "evade/runner.py will do")))
-    if r.name in IN_FLIGHT else r.name
-    for r in RULES])
+@pytest.mark.parametrize("name", [r.name for r in RULES])
 def test_layering_rule(found, name):
     assert not found[name], _report(RULE[name], found[name])
 
