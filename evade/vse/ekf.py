@@ -1,0 +1,120 @@
+"""The EKF steps of ch. 4.5: discretisation (4.34)-(4.37), noise matrices (D.1)-(D.4) and the
+update with the cross-covariance of input and measurement noise (4.38)-(4.40)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from evade.vse.model import NU, NW, NX, NY
+
+@njit(cache=True)
+def _mm(a, b):
+    """a @ b for small matrices (explicit loops: no BLAS call overhead at 5x5)."""
+    n, k = a.shape
+    m = b.shape[1]
+    out = np.zeros((n, m))
+    for i in range(n):
+        for l in range(k):
+            ail = a[i, l]
+            if ail != 0.0:
+                for j in range(m):
+                    out[i, j] += ail * b[l, j]
+    return out
+
+
+@njit(cache=True)
+def _solve_spd_right(b, s):
+    """b s^-1 for a symmetric positive definite s (Cholesky), i.e. the gain of (4.38)."""
+    m = s.shape[0]
+    low = np.zeros((m, m))
+    for i in range(m):
+        for j in range(i + 1):
+            acc = s[i, j]
+            for k in range(j):
+                acc -= low[i, k] * low[j, k]
+            if i == j:
+                if acc <= 0.0:
+                    return np.full(b.shape, np.nan)
+                low[i, i] = math.sqrt(acc)
+            else:
+                low[i, j] = acc / low[j, j]
+    n = b.shape[0]
+    out = np.empty((n, m))
+    z = np.empty(m)
+    for r in range(n):
+        # solve s x = b[r] (s symmetric): L z = b[r], L^T x = z
+        for i in range(m):
+            acc = b[r, i]
+            for k in range(i):
+                acc -= low[i, k] * z[k]
+            z[i] = acc / low[i, i]
+        for i in range(m - 1, -1, -1):
+            acc = z[i]
+            for k in range(i + 1, m):
+                acc -= low[k, i] * out[r, k]
+            out[r, i] = acc / low[i, i]
+    return out
+
+
+@njit(cache=True)
+def discrete_transition(a_c, dt):
+    """F_k = I + A T_s + (A T_s)^2 / 2 of the linearised model (4.34)."""
+    ad = a_c * dt
+    return np.eye(NX) + ad + 0.5 * _mm(ad, ad)
+
+
+@njit(cache=True)
+def noise_input_matrix(dfz, dt, theta_per_step):
+    """G_k of (4.34): T_s df/du for the input noise (4.31), and for the random walks (4.16)-(4.17)
+    either T_s (continuous white noise: theta variance T_s sigma^2 per step with Q_k = Q/T_s) or
+    sqrt(T_s) (``theta_per_step``: sigma_Q,theta is the std of the random walk per step)."""
+    g = np.zeros((NX, NW))
+    for a in range(NX):
+        for j in range(NU):
+            g[a, j] = dfz[a, NX + j] * dt
+    g_theta = math.sqrt(dt) if theta_per_step else dt
+    g[3, 7] = g_theta
+    g[4, 8] = g_theta
+    return g
+
+
+@njit(cache=True)
+def kalman_update_cross(x, p, innov, h, r, g, s):
+    """EKF update with cross-covariance S_k = E[w v^T] of input and measurement noise (4.38)-(4.40)."""
+    gs = _mm(g, s)
+    ht = h.T.copy()
+    k_num = _mm(p, ht) + gs
+    hgs = _mm(h, gs)
+    s_innov = _mm(_mm(h, p), ht) + r + hgs + hgs.T
+    s_innov = 0.5 * (s_innov + s_innov.T)
+    k = _solve_spd_right(k_num, s_innov)                      # (4.38)
+    x_new = x + _mm(k, innov.reshape(-1, 1))[:, 0]            # (4.39)
+    p_new = _mm(np.eye(x.shape[0]) - _mm(k, h), p) - _mm(k, gs.T.copy())   # (4.40)
+    p_new = 0.5 * (p_new + p_new.T)
+    return x_new, p_new
+
+
+def noise_matrices(profile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous Q (D.1), R (D.2) diagonal and the cross-covariance S (D.3)-(D.4) of Table D.1.
+
+    S is returned per unit 1/sqrt(T_s): with Q_k = Q/T_s, sigma_Qk = sigma_Q / sqrt(T_s), so
+    S_k = S / sqrt(T_s) (see :func:`cross_covariance`).
+    """
+    c = profile["vse"]
+    sq = np.array([c["sigma_q_steer_rad"]] + [c["sigma_q_wheel_speed_mps"]] * 4
+                  + [c["sigma_q_a_x_mps2"], c["sigma_q_a_y_mps2"], c["sigma_q_theta_fx"], c["sigma_q_theta_fy"]])
+    sr = np.array([c["sigma_r_a_x_mps2"], c["sigma_r_a_y_mps2"], c["sigma_r_yaw_rate_radps"],
+                   c["sigma_r_v_cg_mps"], c["sigma_r_theta_fx"], c["sigma_r_theta_fy"]])
+    s = np.zeros((NW, NY))
+    s[5, 0] = sq[5] * sr[0]          # (D.3) without the 1/sqrt(T_s) of sigma_Qk
+    s[6, 1] = sq[6] * sr[1]          # (D.4)
+    return np.diag(sq**2), sr**2, s
+
+
+@njit(cache=True)
+def cross_covariance(s_unit: np.ndarray, dt: float) -> np.ndarray:
+    """S_k = E[w_k v_k^T] with sigma_Qk = sigma_Q / sqrt(T_s), sigma_Rk = sigma_R (D.3)-(D.4)."""
+    return s_unit / math.sqrt(dt)

@@ -1,0 +1,121 @@
+"""Local observability of the adaptation states (4.42)-(4.47, Table D.2): condition numbers of the
+observability matrices of the linearised model, from small Gramians by Jacobi rotations."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+@njit(cache=True)
+def symmetric_eigenvalue_extremes(a):
+    """(smallest, largest) eigenvalue of a small symmetric matrix by cyclic Jacobi rotations.
+
+    For the 5x5 Gramians of the observability test this is several times faster than LAPACK.
+    """
+    n = a.shape[0]
+    m = a.copy()
+    for _sweep in range(50):
+        off = 0.0
+        diag = 0.0
+        for i in range(n):
+            diag += m[i, i] * m[i, i]
+            for j in range(i + 1, n):
+                off += m[i, j] * m[i, j]
+        if off <= 1e-16 * diag:            # off-diagonal below 1e-8 of the diagonal (cond to ~1e-6)
+            break
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq = m[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (m[q, q] - m[p, p]) / (2.0 * apq)
+                tt = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(tt * tt + 1.0)
+                s = tt * c
+                for k in range(n):
+                    mkp, mkq = m[k, p], m[k, q]
+                    m[k, p] = c * mkp - s * mkq
+                    m[k, q] = s * mkp + c * mkq
+                for k in range(n):
+                    mpk, mqk = m[p, k], m[q, k]
+                    m[p, k] = c * mpk - s * mqk
+                    m[q, k] = s * mpk + c * mqk
+    lo = m[0, 0]
+    hi = m[0, 0]
+    for i in range(1, n):
+        lo = min(lo, m[i, i])
+        hi = max(hi, m[i, i])
+    return lo, hi
+
+
+@njit(cache=True)
+def observability_row_gramians(h, f):
+    """Per measurement row r: sum_j (h_r F^j)^T (h_r F^j), j = 0..n-1, shape (rows, n, n).
+
+    The Gramian O^T O of O_LTI = [H; H F; ...; H F^(n-1)] (4.42) for any choice of rows of H is
+    the sum of these, so the three observability cases share one pass over the powers of F.
+    """
+    n = f.shape[0]
+    rows = h.shape[0]
+    gram = np.zeros((rows, n, n))
+    hf = h.copy()
+    tmp = np.empty((rows, n))
+    for power in range(n):
+        for r in range(rows):
+            for i in range(n):
+                hi = hf[r, i]
+                for j in range(i, n):
+                    gram[r, i, j] += hi * hf[r, j]
+        if power == n - 1:
+            break
+        for r in range(rows):
+            for j in range(n):
+                acc = 0.0
+                for k in range(n):
+                    acc += hf[r, k] * f[k, j]
+                tmp[r, j] = acc
+        hf[:, :] = tmp
+    for r in range(rows):
+        for i in range(n):
+            for j in range(i):
+                gram[r, i, j] = gram[r, j, i]
+    return gram
+
+
+@njit(cache=True)
+def condition_from_gramian(oto):
+    """cond(O) = sqrt(lambda_max / lambda_min) of O^T O (4.43); inf when O is rank deficient."""
+    lo, hi = symmetric_eigenvalue_extremes(oto)
+    if lo <= 0.0 or lo <= hi * 1e-30:
+        return np.inf
+    return math.sqrt(hi / lo)
+
+
+@njit(cache=True)
+def observability_condition(h, f):
+    """cond(O_LTI) (4.43) of O_LTI = [H; H F; ...; H F^(n-1)] (4.42)."""
+    gram = observability_row_gramians(h, f)
+    return condition_from_gramian(gram.sum(axis=0))
+
+
+@njit(cache=True)
+def assess_observability(h_full, f, c_fxfy, c_fx, c_fy):
+    """Local observability of theta_Fx, theta_Fy (4.44)-(4.47).
+
+    ``h_full``: the six rows of H (4.23)-(4.28). Returns (obs_fx, obs_fy, cond_fxfy/c_fxfy,
+    cond_fx/c_fx, cond_fy/c_fy): the condition numbers of case 1 (both observable: rows a_x,
+    a_y, psi', v_CG), case 2 (only theta_Fx: plus the virtual row holding theta_Fy) and case 3
+    (only theta_Fy: plus the row holding theta_Fx), normalised by their thresholds (4.45).
+    """
+    gram = observability_row_gramians(h_full, f)
+    g4 = gram[0] + gram[1] + gram[2] + gram[3]
+    n_fxfy = condition_from_gramian(g4) / c_fxfy
+    n_fx = condition_from_gramian(g4 + gram[5]) / c_fx
+    n_fy = condition_from_gramian(g4 + gram[4]) / c_fy
+    if n_fxfy <= 1.0:                                          # (4.44)
+        return True, True, n_fxfy, n_fx, n_fy
+    obs_fx = n_fx < n_fy and n_fx <= 1.0                       # (4.46)
+    obs_fy = n_fy <= n_fx and n_fy <= 1.0                      # (4.47), ties go to theta_Fy
+    return obs_fx, obs_fy, n_fxfy, n_fx, n_fy

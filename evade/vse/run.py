@@ -1,0 +1,237 @@
+"""run_vse (a whole drive) and StreamingVSE (the same filter fed piece by piece)."""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+import pandas as pd
+
+from evade.errors import DataError
+from evade.runlog import RunLog
+from evade.tyre import WHEELS
+from evade.vse.ekf import noise_matrices
+from evade.vse.inputs import (NAV_INPUTS, R_DIVERGED, R_OK, REASONS, STAGE, VEHICLE_INPUTS, PauseLog,
+                              _input_reasons, align_to, angular_term_rows, input_reasons)
+from evade.vse.kernel import FilterState, _run_steps
+from evade.vse.model import NU, pack_parameters
+
+def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: RunLog,
+            progress: Callable[[int, int, str], None] | None = None) -> pd.DataFrame:
+    """Replay the vehicle state estimator on a drive (vse.parquet rows, one per nav step).
+
+    ``tables["vehicle"]`` (wheel speeds [m/s], steer_angle [rad]) is interpolated onto nav's t;
+    nav supplies a_x_cg, a_y_cg, yaw_rate_cg, v_cg (4.1)-(4.5) and, for the reverse check,
+    vel_n_cg, vel_e_cg, yaw. Columns: t, v_x, v_y, yaw_rate, theta_fx, theta_fy, cond_fx, cond_fy,
+    cond_fxy (condition numbers normalised by their Table D.2 thresholds, (4.45)), obs_fx, obs_fy,
+    alpha_fl..rr, lambda_fl..rr, innov_a_x, innov_a_y, innov_yaw_rate, innov_v_cg, active,
+    inactive_reason, sigma_v_x, sigma_v_y, sigma_yaw_rate, sigma_theta_fx, sigma_theta_fy.
+    Estimates are NaN exactly where ``active`` is false. ``progress(done, total, "vse")`` is
+    called before and after the compiled loop (a 30 s drive takes well under a second).
+    """
+    if "vehicle" not in tables or tables["vehicle"] is None or len(tables["vehicle"]) == 0:
+        raise DataError("vse: no 'vehicle' table (wheel speeds, steer_angle) in the drive; "
+                        "check the [signals] mapping of the profile")
+    veh = tables["vehicle"]
+    _check_columns(veh, nav)
+    gap = profile["vse"]["input_max_gap_s"]
+    t = nav["t"].to_numpy(np.float64)
+    if t.size > 1 and not np.all(np.diff(t) > 0):
+        raise DataError("vse: nav 't' is not strictly increasing")
+    tv = veh["t"].to_numpy(np.float64)
+    u = np.empty((t.size, NU))
+    for i, col in enumerate(VEHICLE_INPUTS):
+        u[:, i] = align_to(t, tv, veh[col].to_numpy(np.float64), gap)
+    y = _nav_measurements(nav, u)
+
+    reason = input_reasons(t, u, y, nav, profile, tv)
+    est = _Estimator(profile)
+    if progress is not None:
+        progress(0, t.size, STAGE)
+    out = est.run(t, u, y, reason, angular_term_rows(nav, profile))
+    pauses = PauseLog(log)
+    pauses.feed(t, reason)
+    pauses.close()
+    if est.diverged_steps:
+        log.count("vse.diverged_steps", est.diverged_steps)
+    if progress is not None:
+        progress(t.size, t.size, STAGE)
+    return out
+
+
+def _check_columns(veh: pd.DataFrame | None, nav: pd.DataFrame | None) -> None:
+    if veh is not None:
+        missing = [c for c in ("t",) + VEHICLE_INPUTS if c not in veh.columns]
+        if missing:
+            raise DataError(f"vse: vehicle table lacks column(s) {', '.join(missing)}; "
+                            "expected t, steer_angle, wheel_speed_fl/fr/rl/rr")
+    if nav is not None:
+        missing = [c for c in ("t",) + NAV_INPUTS if c not in nav.columns]
+        if missing:
+            raise DataError(f"vse: nav table lacks CG output column(s) {', '.join(missing)} (4.1)-(4.5)")
+
+
+def _nav_measurements(nav: pd.DataFrame, u: np.ndarray) -> np.ndarray:
+    """u[:, 5:7] = a_x, a_y at CG (inputs (4.22)); returns y = [a_x, a_y, psi', v_CG] (4.23)-(4.26)."""
+    u[:, 5] = nav["a_x_cg"].to_numpy(np.float64)
+    u[:, 6] = nav["a_y_cg"].to_numpy(np.float64)
+    return np.column_stack([nav["a_x_cg"], nav["a_y_cg"], nav["yaw_rate_cg"], nav["v_cg"]]).astype(np.float64)
+
+
+class _Estimator:
+    """The profile's compiled parameters and the filter state: runs consecutive pieces of a drive."""
+
+    def __init__(self, profile) -> None:
+        c = profile["vse"]
+        self.par, self.tp = pack_parameters(profile, angular_term=True)
+        self.q_c, self.r_diag, self.s_unit = noise_matrices(profile)
+        self.p0 = np.array([c["sigma_p0_v_x_mps"], c["sigma_p0_v_y_mps"], c["sigma_p0_yaw_rate_radps"],
+                            c["sigma_p0_theta_fx"], c["sigma_p0_theta_fy"]]) ** 2
+        self.cfg = np.array([1.0 if c["adaptive"] else 0.0, c["cond_threshold_fxfy"], c["cond_threshold_fx"],
+                             c["cond_threshold_fy"], c["theta_min"], c["theta_max"], c["v_off_mps"],
+                             1.0 if c["theta_random_walk"] == "per_step" else 0.0])
+        self.state = FilterState(self.p0)
+        self.diverged_steps = 0
+
+    def run(self, t: np.ndarray, u: np.ndarray, y: np.ndarray, reason: np.ndarray,
+            tan_on: np.ndarray) -> pd.DataFrame:
+        """vse.parquet rows for the steps t; ``reason`` (input_reasons) gets R_DIVERGED where the
+        state diverged."""
+        xs, sig, conds, obs, alph, lams, innov, active, diverged = _run_steps(
+            t, u, y, reason == R_OK, self.par, self.tp, self.q_c, self.r_diag, self.s_unit, self.p0,
+            self.cfg, tan_on, *self.state.arrays())
+        reason[diverged] = R_DIVERGED
+        self.diverged_steps += int(diverged.sum())
+        out = {"t": t, "v_x": xs[:, 0], "v_y": xs[:, 1], "yaw_rate": xs[:, 2],
+               "theta_fx": xs[:, 3], "theta_fy": xs[:, 4],
+               "cond_fx": conds[:, 0], "cond_fy": conds[:, 1], "cond_fxy": conds[:, 2],
+               "obs_fx": obs[:, 0], "obs_fy": obs[:, 1]}
+        for i, w in enumerate(WHEELS):
+            out[f"alpha_{w}"] = alph[:, i]
+        for i, w in enumerate(WHEELS):
+            out[f"lambda_{w}"] = lams[:, i]
+        for i, name in enumerate(("a_x", "a_y", "yaw_rate", "v_cg")):
+            out[f"innov_{name}"] = innov[:, i]
+        out["active"] = active
+        out["inactive_reason"] = np.array(REASONS, dtype=object)[reason]
+        for i, name in enumerate(("v_x", "v_y", "yaw_rate", "theta_fx", "theta_fy")):
+            out[f"sigma_{name}"] = sig[:, i]
+        return pd.DataFrame(out)
+
+
+class StreamingVSE:
+    """The estimator fed piece by piece, e.g. by a closed loop at every controller step.
+
+    ``feed(nav_rows, vehicle_rows)`` takes the new rows of both inputs (the columns run_vse
+    reads; either may be None or empty) and returns the vse.parquet rows that became final, in
+    time order; concatenated over all calls and ``finish()`` they equal run_vse on all the data,
+    bit for bit. A nav row becomes final once the vehicle CAN data brackets its time (a sample
+    after it has arrived, or it lies beyond ``vse.input_max_gap_s`` of the last one), since the
+    inputs are interpolated onto nav's time (align_to): the estimate lags the newest CAN sample
+    by at most one CAN period. ``latest`` is the newest final row (a Series) or None.
+    Both inputs must arrive in time order (nav strictly increasing, CAN non-decreasing);
+    vehicle rows are kept only as far back as the interpolation of the pending rows needs.
+    """
+
+    def __init__(self, profile, log: RunLog | None = None) -> None:
+        self.profile = profile
+        self.log = log if log is not None else RunLog()
+        self._est = _Estimator(profile)
+        self._pauses = PauseLog(self.log)
+        self._gap = float(profile["vse"]["input_max_gap_s"])
+        self._nav = pd.DataFrame()
+        self._veh = np.empty((0, 1 + len(VEHICLE_INPUTS)))     # t and VEHICLE_INPUTS per CAN row
+        self._veh_t_first = math.nan
+        self._nav_t_last = -math.inf
+        self._gate_on = False
+        self._finished = False
+        self.latest: pd.Series | None = None
+
+    def feed(self, nav_rows: pd.DataFrame | None, vehicle_rows: pd.DataFrame | None = None) -> pd.DataFrame:
+        if self._finished:
+            raise DataError("vse: StreamingVSE.feed after finish()")
+        _check_columns(vehicle_rows if vehicle_rows is not None and len(vehicle_rows) else None,
+                       nav_rows if nav_rows is not None and len(nav_rows) else None)
+        if vehicle_rows is not None and len(vehicle_rows):
+            rows = vehicle_rows[["t", *VEHICLE_INPUTS]].to_numpy(np.float64)
+            tv = rows[:, 0]
+            t_before = float(self._veh[-1, 0]) if len(self._veh) else -math.inf
+            if np.any(np.diff(tv) < 0) or tv[0] < t_before:
+                raise DataError(f"vse: vehicle rows out of time order (t={tv.min():.3f}s after "
+                                f"t={t_before:.3f}s); StreamingVSE needs the CAN data in time order")
+            if math.isnan(self._veh_t_first):
+                self._veh_t_first = float(np.nanmin(tv)) if np.isfinite(tv).any() else math.nan
+            self._veh = np.concatenate([self._veh, rows])
+        if nav_rows is not None and len(nav_rows):
+            tn = nav_rows["t"].to_numpy(np.float64)
+            if not (np.all(np.diff(tn) > 0) and tn[0] > self._nav_t_last):
+                raise DataError("vse: nav 't' is not strictly increasing across the fed rows")
+            self._nav_t_last = float(tn[-1])
+            self._nav = pd.concat([self._nav, nav_rows], ignore_index=True) if len(self._nav) \
+                else nav_rows.reset_index(drop=True)
+        return self._process(self._n_final())
+
+    def finish(self) -> pd.DataFrame:
+        """The remaining rows as run_vse gives them at the end of the data (no more CAN data
+        comes: rows beyond it are paused 'outside the vehicle CAN data'); closes the pause log."""
+        out = self._process(len(self._nav))
+        self._pauses.close()
+        if self._est.diverged_steps:
+            self.log.count("vse.diverged_steps", self._est.diverged_steps)
+        self._finished = True
+        return out
+
+    def _n_final(self) -> int:
+        """How many of the pending nav rows the vehicle data received so far decides."""
+        if not len(self._nav) or not len(self._veh):
+            return 0
+        t = self._nav["t"].to_numpy(np.float64)
+        tv = self._veh[:, 0]
+        n = int(np.searchsorted(t, np.nanmax(tv), side="left"))      # rows before the newest CAN sample
+        for i in range(len(VEHICLE_INPUTS)):
+            v = self._veh[:, 1 + i]
+            good = np.isfinite(tv) & np.isfinite(v)
+            if not good.any():
+                continue                     # all NaN so far: NaN for every row (dropout) unless more comes
+            t_good = tv[good]
+            t_last = t_good[-1]
+            # a row after the last finite sample is decided only if that sample lies beyond the gap
+            undecided = (t >= t_last) & ~(t - t_last > self._gap)
+            if undecided[:n].any():
+                n = int(np.argmax(undecided))
+        return n
+
+    def _process(self, n: int) -> pd.DataFrame:
+        if n == 0:
+            return pd.DataFrame()
+        nav = self._nav.iloc[:n].reset_index(drop=True)
+        self._nav = self._nav.iloc[n:].reset_index(drop=True)
+        t = nav["t"].to_numpy(np.float64)
+        tv = self._veh[:, 0]
+        u = np.empty((n, NU))
+        for i in range(len(VEHICLE_INPUTS)):
+            u[:, i] = align_to(t, tv, self._veh[:, 1 + i], self._gap)
+        y = _nav_measurements(nav, u)
+        t_span = (np.array([self._veh_t_first, np.nanmax(tv)]) if tv.size and np.isfinite(tv).any()
+                  else None)
+        reason, self._gate_on = _input_reasons(t, u, y, nav, self.profile, t_span, self._gate_on)
+        out = self._est.run(t, u, y, reason, angular_term_rows(nav, self.profile))
+        self._pauses.feed(t, reason)
+        self.latest = out.iloc[-1]
+        self._trim_vehicle(float(t[-1]))
+        return out
+
+    def _trim_vehicle(self, t_done: float) -> None:
+        """Drop the CAN rows no pending nav row (t > t_done) interpolates from: keep, per signal,
+        from its last finite sample at or before t_done."""
+        if len(self._veh) < 2:
+            return
+        tv = self._veh[:, 0]
+        keep = tv.size
+        for i in range(len(VEHICLE_INPUTS)):
+            v = self._veh[:, 1 + i]
+            idx = np.flatnonzero(np.isfinite(tv) & np.isfinite(v) & (tv <= t_done))
+            keep = min(keep, int(idx[-1]) if idx.size else 0)
+        if keep > 0:
+            self._veh = self._veh[keep:]
