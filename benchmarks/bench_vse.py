@@ -152,17 +152,14 @@ def main() -> None:
     y = nav[["a_x_cg", "a_y_cg", "yaw_rate_cg", "v_cg"]].to_numpy(float)
     valid = vse.input_reasons(t, u, y, nav, prof) == 0
     par, tp = vse.pack_parameters(prof, angular_term=True)
-    q, r, s = vse.noise_matrices(prof)
-    c = prof["vse"]
-    p0 = np.array([c["sigma_p0_v_x_mps"], c["sigma_p0_v_y_mps"], c["sigma_p0_yaw_rate_radps"],
-                   c["sigma_p0_theta_fx"], c["sigma_p0_theta_fy"]]) ** 2
-    cfg = np.array([1.0, c["cond_threshold_fxfy"], c["cond_threshold_fx"], c["cond_threshold_fy"],
-                    c["theta_min"], c["theta_max"], c["v_off_mps"], 1.0])
+    noise = vse.noise_matrices(prof)
+    cfg = vse.estimator_config(prof)._replace(adaptive=True, theta_per_step=True)
+    inp = vse.StepInputs(t, u, y, valid, vse.angular_term_rows(nav, prof))
     loop = cpu_loop = np.inf
     for _ in range(args.repeat):
+        state = vse.FilterState(cfg.p0_diag)
         t0, c0 = time.perf_counter(), time.process_time()
-        vse._run_steps(t, u, y, valid, par, tp, q, r, s, p0, cfg, vse.angular_term_rows(nav, prof),
-                       *vse.FilterState(p0).arrays())
+        vse.run_steps(inp, par, tp, noise, cfg, state.arrays, state.clock)
         loop = min(loop, time.perf_counter() - t0)
         cpu_loop = min(cpu_loop, time.process_time() - c0)
     active = int(out["active"].sum())

@@ -39,20 +39,24 @@ Public API (docs/dev/interfaces.md, section evade.vse)::
     evade.vse.correvit_at_cg(correvit_df, nav, profile); evade.vse.nav_inputs_from_truth(truth, rng)
     evade.vse.estimator_model(x, u, profile)
 
-Modules: model (f, h and their partials, RK4), ekf (discretisation, noise, update), observability
-(condition numbers, (4.42)-(4.47)), kernel (the compiled loop and its FilterState), inputs
+Modules: layout (the named indices of x, u, y, w and z = [x, u]), model (f, h and their partials,
+RK4; ModelParams), ekf (discretisation, noise, update), observability (condition numbers,
+(4.42)-(4.47)), adaptation (the gate, virtual measurements, rows of the update), kernel (the
+compiled loop, EstimatorConfig, FilterState), inputs
 (alignment, plausibility, pauses), run (run_vse, StreamingVSE), reference (Correvit at CG, ideal
 navigation inputs).
 """
 
-from evade.vse.ekf import (cross_covariance, discrete_transition, kalman_update_cross, noise_input_matrix,
-                           noise_matrices)
+from evade.vse.ekf import (NoiseMatrices, cross_covariance, discrete_transition, kalman_update_cross,
+                           noise_input_matrix, noise_matrices)
 from evade.vse.inputs import (INFO_REASONS, NAV_INPUTS, R_DIVERGED, R_LOW_SPEED, R_NAV, R_NAV_INIT,
                               R_NO_VEHICLE, R_OK, R_REVERSE, R_STEER, R_WHEEL_DROPOUT, R_WHEEL_IMPLAUSIBLE,
                               REASONS, STAGE, VEHICLE_INPUTS, PauseLog, align_to, angular_term_rows,
                               input_reasons, speed_gate, speed_hysteresis)
-from evade.vse.kernel import FilterState, _run_steps
-from evade.vse.model import NU, NW, NX, NY, NZ, estimator_model, model_eval, new_workspace, pack_parameters, rk4_step, tyre_states
+from evade.vse.kernel import EstimatorConfig, FilterState, StepInputs, estimator_config, run_steps
+from evade.vse.layout import AX, AY, DEL, NU, NW, NX, NY, NZ, THX, THY, VW0, VX, VY, YR
+from evade.vse.model import (ModelParams, estimator_model, model_eval, new_workspace, pack_parameters, rk4_step,
+                             tyre_states)
 from evade.vse.observability import (assess_observability, condition_from_gramian, observability_condition,
                                      observability_row_gramians, symmetric_eigenvalue_extremes)
 from evade.vse.reference import correvit_at_cg, nav_inputs_from_truth
@@ -60,4 +64,4 @@ from evade.vse.run import StreamingVSE, run_vse
 
 __all__ = ["run_vse", "StreamingVSE", "correvit_at_cg", "nav_inputs_from_truth", "estimator_model",
            "pack_parameters", "noise_matrices", "align_to", "input_reasons", "angular_term_rows", "PauseLog",
-           "FilterState", "REASONS", "STAGE"]
+           "FilterState", "EstimatorConfig", "ModelParams", "NoiseMatrices", "REASONS", "STAGE"]

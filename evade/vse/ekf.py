@@ -4,11 +4,21 @@ update with the cross-covariance of input and measurement noise (4.38)-(4.40).""
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
-from evade.vse.model import NU, NW, NX, NY
+from evade.vse.layout import (NU, NW, NX, NY, W_AX, W_AY, W_STEER, W_THETA_FX, W_THETA_FY, X_THETA_FX,
+                              X_THETA_FY, Y_AX, Y_AY, Z_U)
+
+
+class NoiseMatrices(NamedTuple):
+    """Continuous Q (D.1), R (D.2) diagonal and the cross-covariance S per unit 1/sqrt(T_s) (D.3)-(D.4)."""
+
+    q_c: np.ndarray        # (NW, NW), rows/columns in the W_* layout
+    r_diag: np.ndarray     # (NY,), Y_* layout
+    s_unit: np.ndarray     # (NW, NY)
 
 @njit(cache=True)
 def _mm(a, b):
@@ -74,10 +84,10 @@ def noise_input_matrix(dfz, dt, theta_per_step):
     g = np.zeros((NX, NW))
     for a in range(NX):
         for j in range(NU):
-            g[a, j] = dfz[a, NX + j] * dt
+            g[a, W_STEER + j] = dfz[a, Z_U + j] * dt
     g_theta = math.sqrt(dt) if theta_per_step else dt
-    g[3, 7] = g_theta
-    g[4, 8] = g_theta
+    g[X_THETA_FX, W_THETA_FX] = g_theta
+    g[X_THETA_FY, W_THETA_FY] = g_theta
     return g
 
 
@@ -97,7 +107,7 @@ def kalman_update_cross(x, p, innov, h, r, g, s):
     return x_new, p_new
 
 
-def noise_matrices(profile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def noise_matrices(profile) -> NoiseMatrices:
     """Continuous Q (D.1), R (D.2) diagonal and the cross-covariance S (D.3)-(D.4) of Table D.1.
 
     S is returned per unit 1/sqrt(T_s): with Q_k = Q/T_s, sigma_Qk = sigma_Q / sqrt(T_s), so
@@ -109,9 +119,9 @@ def noise_matrices(profile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     sr = np.array([c["sigma_r_a_x_mps2"], c["sigma_r_a_y_mps2"], c["sigma_r_yaw_rate_radps"],
                    c["sigma_r_v_cg_mps"], c["sigma_r_theta_fx"], c["sigma_r_theta_fy"]])
     s = np.zeros((NW, NY))
-    s[5, 0] = sq[5] * sr[0]          # (D.3) without the 1/sqrt(T_s) of sigma_Qk
-    s[6, 1] = sq[6] * sr[1]          # (D.4)
-    return np.diag(sq**2), sr**2, s
+    s[W_AX, Y_AX] = sq[W_AX] * sr[Y_AX]      # (D.3) without the 1/sqrt(T_s) of sigma_Qk
+    s[W_AY, Y_AY] = sq[W_AY] * sr[Y_AY]      # (D.4)
+    return NoiseMatrices(np.diag(sq**2), sr**2, s)
 
 
 @njit(cache=True)

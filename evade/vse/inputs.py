@@ -10,6 +10,7 @@ import pandas as pd
 from numba import njit
 
 from evade.runlog import RunLog
+from evade.vse.layout import U_STEER, U_WHEELS, Y_V_CG
 
 STAGE = "vse"
 
@@ -22,6 +23,7 @@ INFO_REASONS = (R_LOW_SPEED, R_NO_VEHICLE, R_NAV_INIT)   # normal operation: inf
 
 
 NAV_INPUTS = ("a_x_cg", "a_y_cg", "yaw_rate_cg", "v_cg")
+# the columns of the vehicle table giving u[U_STEER], u[U_WHEEL_FL .. U_WHEEL_RR], in that order
 VEHICLE_INPUTS = ("steer_angle", "wheel_speed_fl", "wheel_speed_fr", "wheel_speed_rl", "wheel_speed_rr")
 
 
@@ -98,20 +100,20 @@ def _input_reasons(t, u, y, nav, profile, t_vehicle, gate_on):
         mark(nav_init, R_NAV_INIT)
         nav_missing |= nav_init
     mark(nav_missing, R_NAV)
-    v_cg = y[:, 3]
+    v_cg = y[:, Y_V_CG]
     gate, gate_on = speed_gate(np.where(nav_missing, np.nan, v_cg), c["v_off_mps"], c["v_on_mps"], gate_on)
     mark(~gate, R_LOW_SPEED)
     if {"vel_n_cg", "vel_e_cg", "yaw"}.issubset(nav.columns):
         yaw = nav["yaw"].to_numpy(float)
         v_long = nav["vel_n_cg"].to_numpy(float) * np.cos(yaw) + nav["vel_e_cg"].to_numpy(float) * np.sin(yaw)
         mark(v_long < 0.0, R_REVERSE)
-    wheels = u[:, 1:5]
+    wheels = u[:, U_WHEELS]
     mark(~np.all(np.isfinite(wheels), axis=1), R_WHEEL_DROPOUT)
     mark(np.any(wheels < 0.0, axis=1), R_REVERSE)
     with np.errstate(invalid="ignore", divide="ignore"):
         rel = np.abs(wheels - v_cg[:, None]) / v_cg[:, None]
     mark(np.any(rel > c["wheel_speed_max_rel_dev"], axis=1), R_WHEEL_IMPLAUSIBLE)
-    steer = u[:, 0]
+    steer = u[:, U_STEER]
     mark(~np.isfinite(steer), R_STEER)
     mark(np.abs(np.nan_to_num(steer)) > c["steer_max_rad"], R_STEER)
     return reason, bool(gate_on)

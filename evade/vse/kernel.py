@@ -1,85 +1,200 @@
-"""The compiled loop of the estimator over consecutive steps, and the filter state it carries."""
+"""The compiled loop of the estimator over consecutive steps, its configuration and the filter
+state it carries from one call to the next.
+
+Per step: (re-)initialisation or the prediction (4.36)-(4.37), the linearisation at the prior,
+the observability gate of the adaptation states (4.42)-(4.47), the update with the cross-
+covariance (4.38)-(4.40) on the rows the gate leaves, the divergence check, and the outputs at
+the posterior. Every vector is indexed through evade.vse.layout.
+"""
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
-from evade.vse.ekf import (_mm, cross_covariance, discrete_transition, kalman_update_cross,
-                           noise_input_matrix)
-from evade.vse.model import NU, NW, NX, NY, NZ, P_TAN_AX, P_TAN_AY, model_eval, new_workspace, rk4_step
-from evade.vse.observability import assess_observability
+from evade.vse.adaptation import (adaptation_gate, clamp_adaptation_states, hold_virtual_measurements,
+                                  measurement_rows, stack_measurements)
+from evade.vse.ekf import _mm, cross_covariance, discrete_transition, kalman_update_cross, noise_input_matrix
+from evade.vse.layout import (NU, NW, NX, NY, NY_NAV, NZ, X_THETA_FX, X_THETA_FY, X_VX, X_VY, X_YAW_RATE,
+                              Y_V_CG, Y_YAW_RATE)
+from evade.vse.model import model_eval, new_workspace, rk4_step, with_angular_term
 
-# the filter's state between steps (FilterState.scalars): running, t of the previous row, has one
-S_RUNNING, S_T_PREV, S_HAS_PREV = range(3)
+# the first step after a start or a pause has no previous row: T_s of its observability test
+DT_OBS_FIRST_S = 0.01
+
+
+class EstimatorConfig(NamedTuple):
+    """The [vse] settings the compiled loop reads (a namedtuple: numba passes it as a struct)."""
+
+    adaptive: bool                 # adapt theta_Fx, theta_Fy at all (ch. 4.4.3)
+    cond_threshold_fxfy: float     # Table D.2, case 1 (4.44)
+    cond_threshold_fx: float       # case 2 (4.46)
+    cond_threshold_fy: float       # case 3 (4.47)
+    theta_min: float               # bounds of the adaptation states
+    theta_max: float
+    v_off_mps: float               # speed gate (ch. 4.6.1): below half of it the state diverged
+    theta_per_step: bool           # vse.theta_random_walk = "per_step" (see noise_input_matrix)
+    p0_diag: np.ndarray            # (NX,) initial variances, X_* layout
+
+
+def estimator_config(profile) -> EstimatorConfig:
+    c = profile["vse"]
+    p0 = np.array([c["sigma_p0_v_x_mps"], c["sigma_p0_v_y_mps"], c["sigma_p0_yaw_rate_radps"],
+                   c["sigma_p0_theta_fx"], c["sigma_p0_theta_fy"]]) ** 2
+    return EstimatorConfig(bool(c["adaptive"]), float(c["cond_threshold_fxfy"]), float(c["cond_threshold_fx"]),
+                           float(c["cond_threshold_fy"]), float(c["theta_min"]), float(c["theta_max"]),
+                           float(c["v_off_mps"]), c["theta_random_walk"] == "per_step", p0)
+
+
+class StepInputs(NamedTuple):
+    """The steps to run: time [s], inputs u (U_* layout), nav measurements y (Y_* layout, the
+    NY_NAV nav rows), whether the input is good, and the 0/1 scale of the psi'' x r term of
+    h_1, h_2 per step (1 where the nav outputs lack the angular-acceleration term)."""
+
+    t: np.ndarray          # (n,)
+    u: np.ndarray          # (n, NU)
+    y: np.ndarray          # (n, NY_NAV)
+    valid: np.ndarray      # (n,) bool
+    tan_on: np.ndarray     # (n,) 0.0 / 1.0
+
+
+class FilterArrays(NamedTuple):
+    """The arrays of the filter state the compiled loop updates in place (see FilterState)."""
+
+    x: np.ndarray          # (NX,)
+    p: np.ndarray          # (NX, NX)
+    theta: np.ndarray      # (2,) theta_Fx, theta_Fy: survive a pause
+    theta_var: np.ndarray  # (2,)
+    hold: np.ndarray       # (2,) held values of the virtual measurements (4.27)-(4.28)
+    dfz_post: np.ndarray   # (NX, NZ) linearisation at the last posterior, for the next prediction
+    u_prev: np.ndarray     # (NU,) input of the last step (held over the prediction)
+
+
+class LoopClock(NamedTuple):
+    """The scalars of the filter state: running, time of the previous row, whether there was one."""
+
+    running: bool
+    t_prev: float
+    has_prev: bool
+
+
+class StepRows(NamedTuple):
+    """Per step outputs (NaN / false where the estimator did not run)."""
+
+    x: np.ndarray          # (n, NX)
+    sigma: np.ndarray      # (n, NX)
+    cond: np.ndarray       # (n, 3) cond_fx, cond_fy, cond_fxy, normalised (4.45)
+    obs: np.ndarray        # (n, 2) bool obs_fx, obs_fy
+    alpha: np.ndarray      # (n, 4) per wheel
+    lam: np.ndarray        # (n, 4)
+    innov: np.ndarray      # (n, NY_NAV)
+    active: np.ndarray     # (n,) bool
+    diverged: np.ndarray   # (n,) bool
 
 
 class FilterState:
-    """Everything the estimator carries from one step to the next, as arrays the compiled loop
-    updates in place: the estimate x and P, the adaptation states with their variances (they
-    survive a pause), the held values of the virtual measurements (4.27)-(4.28), the linearisation
-    at the last posterior and the input of the last step (for the next prediction (4.36)-(4.37)),
-    and the scalars running / previous row time / whether there was a previous row."""
+    """Everything the estimator carries from one step to the next: the arrays the compiled loop
+    updates in place (FilterArrays: x and P, the adaptation states with their variances, which
+    survive a pause, the held values of the virtual measurements (4.27)-(4.28), the linearisation
+    at the last posterior and the input of the last step, for the next prediction (4.36)-(4.37)),
+    and the clock (running, previous row time, whether there was a previous row)."""
 
     def __init__(self, p0_diag: np.ndarray) -> None:
-        self.x = np.zeros(NX)
-        self.p = np.zeros((NX, NX))
-        self.theta = np.ones(2)
-        self.theta_var = np.array([p0_diag[3], p0_diag[4]], dtype=np.float64)
-        self.hold = np.full(2, np.nan)
-        self.dfz_post = np.zeros((NX, NZ))
-        self.u_prev = np.zeros(NU)
-        self.scalars = np.zeros(3)
-
-    def arrays(self) -> tuple[np.ndarray, ...]:
-        return self.x, self.p, self.theta, self.theta_var, self.hold, self.dfz_post, self.u_prev, self.scalars
+        self.arrays = FilterArrays(np.zeros(NX), np.zeros((NX, NX)), np.ones(2),
+                                   np.array([p0_diag[X_THETA_FX], p0_diag[X_THETA_FY]], dtype=np.float64),
+                                   np.full(2, np.nan), np.zeros((NX, NZ)), np.zeros(NU))
+        self.clock = LoopClock(False, 0.0, False)
 
 
 @njit(cache=True)
-def _run_steps(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_unit, p0_diag, cfg, tan_on,
-               st_x, st_p, st_theta, st_theta_var, st_hold, st_dfz_post, st_u_prev, st_scalars):
-    """The estimator over the steps t (see run_vse for the outputs), continuing from the state
-    ``st_*`` (FilterState.arrays(), updated in place): one call over a drive and successive calls
-    over its consecutive pieces give the same numbers.
+def _new_rows(n):
+    return StepRows(np.full((n, NX), np.nan), np.full((n, NX), np.nan), np.full((n, 3), np.nan),
+                    np.zeros((n, 2), dtype=np.bool_), np.full((n, 4), np.nan), np.full((n, 4), np.nan),
+                    np.full((n, NY_NAV), np.nan), np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_))
 
-    ``tan_on[k]`` (0/1) scales the psi'' x r term of h_1, h_2 (par[P_TAN_AX], par[P_TAN_AY]) at
-    step k: 1 where the navigation outputs lack the angular-acceleration term. ``s_unit``: the
-    cross-covariance per 1/sqrt(T_s) (noise_matrices), S_k = s_unit / sqrt(T_s) with the step's
-    own T_s like Q_k = Q/T_s (4.37)."""
+
+@njit(cache=True)
+def _reinitialise(x, p, y, theta, theta_var, p0_diag, hold):
+    """(Re-)initialisation: v_x from v_CG, v_y = 0, psi' measured, theta and its variance kept."""
+    x[X_VX] = y[Y_V_CG]
+    x[X_VY] = 0.0
+    x[X_YAW_RATE] = y[Y_YAW_RATE]
+    x[X_THETA_FX] = theta[0]
+    x[X_THETA_FY] = theta[1]
+    p[:, :] = 0.0
+    for a in range(X_THETA_FX):
+        p[a, a] = p0_diag[a]
+    p[X_THETA_FX, X_THETA_FX] = theta_var[0]
+    p[X_THETA_FY, X_THETA_FY] = theta_var[1]
+    hold[:] = np.nan
+
+
+@njit(cache=True)
+def _predict(x, p, u_prev, dfz_post, dt, par, tp, noise, theta_per_step, ws):
+    """Prediction (4.36)-(4.37), linearised at the previous posterior (dfz_post): x, P, G_k and
+    S_k (D.3)-(D.4) with this step's T_s."""
+    f_k = discrete_transition(dfz_post[:, 0:NX], dt)
+    g = noise_input_matrix(dfz_post, dt, theta_per_step)
+    q_k = noise.q_c / dt
+    s_c = cross_covariance(noise.s_unit, dt)
+    x = rk4_step(x, u_prev, par, tp, dt, ws)
+    p = _mm(_mm(f_k, p), f_k.T.copy()) + _mm(_mm(g, q_k), g.T.copy())   # (4.37)
+    return x, p, g, s_c
+
+
+@njit(cache=True)
+def _diverged(x, p, v_off):
+    """A state or variance not finite, a negative variance, or v_x below half the off speed."""
+    for a in range(NX):
+        if not np.isfinite(x[a]) or not np.isfinite(p[a, a]) or p[a, a] < 0.0:
+            return True
+    return x[X_VX] < 0.5 * v_off
+
+
+@njit(cache=True)
+def _store_row(rows, k, x, p, gate, al, la, innov):
+    rows.x[k] = x
+    for a in range(NX):
+        rows.sigma[k, a] = math.sqrt(p[a, a])
+    rows.cond[k, 0] = gate.cond_fx
+    rows.cond[k, 1] = gate.cond_fy
+    rows.cond[k, 2] = gate.cond_fxfy
+    rows.obs[k, 0] = gate.obs_fx
+    rows.obs[k, 1] = gate.obs_fy
+    rows.alpha[k] = al
+    rows.lam[k] = la
+    rows.innov[k] = innov[0:NY_NAV]
+    rows.active[k] = True
+
+
+@njit(cache=True)
+def run_steps(inp, par0, tp, noise, cfg, state, clock):
+    """The estimator over the steps ``inp`` (StepInputs), continuing from ``state`` (FilterArrays,
+    updated in place) and ``clock``: returns (StepRows, the LoopClock after the last step). One
+    call over a drive and successive calls over its consecutive pieces give the same numbers.
+
+    ``par0``: ModelParams with the psi'' x r coefficients, scaled per step by inp.tan_on;
+    ``noise``: NoiseMatrices, S_k = s_unit / sqrt(T_s) with the step's own T_s like Q_k = Q/T_s."""
+    t = inp.t
     n = t.shape[0]
-    par = par.copy()
-    tan_ax0, tan_ay0 = par[P_TAN_AX], par[P_TAN_AY]
-    adaptive = cfg[0] > 0.5
-    c_fxfy, c_fx, c_fy = cfg[1], cfg[2], cfg[3]
-    th_min, th_max, v_off = cfg[4], cfg[5], cfg[6]
-    theta_per_step = cfg[7] > 0.5
-    xs = np.full((n, NX), np.nan)
-    sig = np.full((n, NX), np.nan)
-    conds = np.full((n, 3), np.nan)
-    obs = np.zeros((n, 2), dtype=np.bool_)
-    alph = np.full((n, 4), np.nan)
-    lams = np.full((n, 4), np.nan)
-    innov_out = np.full((n, 4), np.nan)
-    active = np.zeros(n, dtype=np.bool_)
-    diverged = np.zeros(n, dtype=np.bool_)
-    x = st_x.copy()
-    p = st_p.copy()
+    rows = _new_rows(n)
+    x = state.x.copy()
+    p = state.p.copy()
     g = np.zeros((NX, NW))
     s_c = np.zeros((NW, NY))
-    theta = st_theta.copy()
-    hold = st_hold.copy()
-    theta_var = st_theta_var.copy()
-    running = st_scalars[S_RUNNING] > 0.5
-    t_prev = st_scalars[S_T_PREV]
-    has_prev = st_scalars[S_HAS_PREV] > 0.5
-    u_prev = st_u_prev.copy()
+    theta = state.theta.copy()
+    hold = state.hold.copy()
+    theta_var = state.theta_var.copy()
+    running, t_prev, has_prev = clock.running, clock.t_prev, clock.has_prev
+    u_prev = state.u_prev.copy()
     fdot = np.empty(NX)
     hval = np.empty(NY)
     dfz = np.zeros((NX, NZ))
     dhz = np.zeros((NY, NZ))
-    dfz_post = st_dfz_post.copy()     # linearisation at the last posterior, for the next prediction
+    dfz_post = state.dfz_post.copy()
     dhz_post = np.zeros((NY, NZ))
     fdot_post = np.empty(NX)
     hval_post = np.empty(NY)
@@ -91,120 +206,44 @@ def _run_steps(t, u_all, y_all, valid, par, tp, q_c, r_diag, s_unit, p0_diag, cf
         had_prev = has_prev
         t_prev = t[k]
         has_prev = True
-        if not valid[k]:
+        if not inp.valid[k]:
             running = False
             continue
-        u = u_all[k]
-        y = y_all[k]
-        par[P_TAN_AX] = tan_ax0 * tan_on[k]
-        par[P_TAN_AY] = tan_ay0 * tan_on[k]
+        u = inp.u[k]
+        y = inp.y[k]
+        par = with_angular_term(par0, inp.tan_on[k])
         if not running:
-            # (re-)initialisation: v_x from v_CG, v_y = 0, psi' measured, theta kept
-            x[0] = y[3]
-            x[1] = 0.0
-            x[2] = y[2]
-            x[3] = theta[0]
-            x[4] = theta[1]
-            p[:, :] = 0.0
-            for a in range(3):
-                p[a, a] = p0_diag[a]
-            p[3, 3] = theta_var[0]
-            p[4, 4] = theta_var[1]
-            g[:, :] = 0.0
-            hold[:] = np.nan
+            _reinitialise(x, p, y, theta, theta_var, cfg.p0_diag, hold)
+            g = np.zeros((NX, NW))
             running = True
         else:
-            dt = t[k] - t_last
-            # prediction (4.36)-(4.37), linearised at the previous posterior (dfz_post)
-            f_k = discrete_transition(dfz_post[:, 0:NX], dt)
-            g = noise_input_matrix(dfz_post, dt, theta_per_step)
-            q_k = q_c / dt
-            s_c = cross_covariance(s_unit, dt)                 # (D.3)-(D.4) with this step's T_s
-            x = rk4_step(x, u_prev, par, tp, dt, ws)
-            p = _mm(_mm(f_k, p), f_k.T.copy()) + _mm(_mm(g, q_k), g.T.copy())   # (4.37)
+            x, p, g, s_c = _predict(x, p, u_prev, dfz_post, t[k] - t_last, par, tp, noise,
+                                    cfg.theta_per_step, ws)
         u_prev[:] = u
-        # linearisation at the prior with the current input
+        # linearisation at the prior with the current input, the gate of the adaptation states
         model_eval(x, u, par, tp, True, fdot, hval, dfz, dhz, al, la, ws)
-        dt_obs = t[k] - t_last if had_prev else 0.01
-        f_obs = discrete_transition(dfz[:, 0:NX], dt_obs)
-        h_full = dhz[:, 0:NX].copy()
-        o_fx, o_fy, n_fxfy, n_fx, n_fy = assess_observability(h_full, f_obs, c_fxfy, c_fx, c_fy)
-        if not adaptive:
-            o_fx = False
-            o_fy = False
-        # virtual measurements (4.27)-(4.28): hold the value a state had when it became unobservable
-        if o_fx:
-            hold[0] = np.nan
-        elif np.isnan(hold[0]):
-            hold[0] = x[3]
-        if o_fy:
-            hold[1] = np.nan
-        elif np.isnan(hold[1]):
-            hold[1] = x[4]
-        rows = np.empty(NY, dtype=np.int64)
-        m = 4
-        for a in range(4):
-            rows[a] = a
-        if not o_fx:
-            rows[m] = 4
-            m += 1
-        if not o_fy:
-            rows[m] = 5
-            m += 1
-        idx = rows[:m]
-        y_meas = np.empty(m)
-        h_pred = np.empty(m)
-        hm = np.empty((m, NX))
-        rm = np.zeros((m, m))
-        sm = np.empty((NW, m))
-        for a in range(m):
-            row = idx[a]
-            if row < 4:
-                y_meas[a] = y[row]
-            else:
-                y_meas[a] = hold[row - 4]
-            h_pred[a] = hval[row]
-            hm[a, :] = h_full[row, :]
-            rm[a, a] = r_diag[row]
-            sm[:, a] = s_c[:, row]
-        innov = y_meas - h_pred
-        x, p = kalman_update_cross(x, p, innov, hm, rm, g, sm)
-        x[3] = min(max(x[3], th_min), th_max)
-        x[4] = min(max(x[4], th_min), th_max)
-        ok = True
-        for a in range(NX):
-            if not np.isfinite(x[a]) or not np.isfinite(p[a, a]) or p[a, a] < 0.0:
-                ok = False
-        if not ok or x[0] < 0.5 * v_off:
-            diverged[k] = True
+        gate = adaptation_gate(dfz, dhz, t[k] - t_last if had_prev else DT_OBS_FIRST_S, cfg)
+        hold_virtual_measurements(hold, x, gate)
+        meas = stack_measurements(measurement_rows(gate), y, hold, hval, dhz, noise.r_diag, s_c)
+        innov = meas.y - meas.h
+        x, p = kalman_update_cross(x, p, innov, meas.h_x, meas.r, g, meas.s)
+        clamp_adaptation_states(x, cfg.theta_min, cfg.theta_max)
+        if _diverged(x, p, cfg.v_off_mps):
+            rows.diverged[k] = True
             running = False
             continue
-        theta[0] = x[3]
-        theta[1] = x[4]
-        theta_var[0] = p[3, 3]
-        theta_var[1] = p[4, 4]
+        theta[0] = x[X_THETA_FX]
+        theta[1] = x[X_THETA_FY]
+        theta_var[0] = p[X_THETA_FX, X_THETA_FX]
+        theta_var[1] = p[X_THETA_FY, X_THETA_FY]
         # slips for the output and the linearisation for the next prediction, at the posterior
         model_eval(x, u, par, tp, True, fdot_post, hval_post, dfz_post, dhz_post, al, la, ws)
-        xs[k] = x
-        for a in range(NX):
-            sig[k, a] = math.sqrt(p[a, a])
-        conds[k, 0] = n_fx
-        conds[k, 1] = n_fy
-        conds[k, 2] = n_fxfy
-        obs[k, 0] = o_fx
-        obs[k, 1] = o_fy
-        alph[k] = al
-        lams[k] = la
-        innov_out[k] = innov[0:4]
-        active[k] = True
-    st_x[:] = x
-    st_p[:, :] = p
-    st_theta[:] = theta
-    st_theta_var[:] = theta_var
-    st_hold[:] = hold
-    st_dfz_post[:, :] = dfz_post
-    st_u_prev[:] = u_prev
-    st_scalars[S_RUNNING] = 1.0 if running else 0.0
-    st_scalars[S_T_PREV] = t_prev
-    st_scalars[S_HAS_PREV] = 1.0 if has_prev else 0.0
-    return xs, sig, conds, obs, alph, lams, innov_out, active, diverged
+        _store_row(rows, k, x, p, gate, al, la, innov)
+    state.x[:] = x
+    state.p[:, :] = p
+    state.theta[:] = theta
+    state.theta_var[:] = theta_var
+    state.hold[:] = hold
+    state.dfz_post[:, :] = dfz_post
+    state.u_prev[:] = u_prev
+    return rows, LoopClock(running, t_prev, has_prev)

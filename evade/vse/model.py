@@ -8,6 +8,7 @@ inputs u = [delta, v^w_fl, v^w_fr, v^w_rl, v^w_rr, a_x, a_y] (4.22). The Jacobia
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -17,27 +18,51 @@ from evade.tyre import (free_rolling_speed, friction_ellipse_factor, friction_el
                         slip_ratio, slip_ratio_partials, tyre_params, wheel_hub_velocity,
                         wheel_loads, wheel_loads_partials, wheel_longitudinal_speed)
 from evade.vehicle import two_track_body_forces, two_track_derivatives
+from evade.vse.layout import (AX, AY, DEL, NX, NY, NZ, THX, THY, TP_B_X, TP_B_Y, TP_C_X, TP_C_Y, TP_E_X,
+                              TP_E_Y, U_AX, U_AY, U_STEER, U_WHEEL_FL, VW0, VX, VY, X_THETA_FX,
+                              X_THETA_FY, X_VX, X_VY, X_YAW_RATE, Y_AX, Y_AY, Y_THETA_FX, Y_THETA_FY,
+                              Y_V_CG, Y_YAW_RATE, YR, Z_INPUTS, Z_X)
 
-NX, NU, NW, NY = 5, 7, 9, 6
-# indices into z = [x (5), u (7)] for the Jacobians
-VX, VY, YR, THX, THY, DEL, VW0, AX, AY = 0, 1, 2, 3, 4, 5, 6, 10, 11
-NZ = 12
 
-# indices into the packed parameter vector (see pack_parameters)
-(P_M, P_JZ, P_LF, P_LR, P_TWF, P_TWR, P_HCG, P_G, P_MU, P_FLOOR, P_TRAVEL,
- P_TAN_AX, P_TAN_AY) = range(13)
+
+class ModelParams(NamedTuple):
+    """Vehicle and tyre parameters of the compiled model (Table B.1, [tyre], [vse]); a namedtuple
+    so that numba passes it as a struct of named fields."""
+
+    mass_kg: float
+    yaw_inertia_kgm2: float
+    l_f_m: float
+    l_r_m: float
+    track_front_m: float
+    track_rear_m: float
+    h_cg_m: float
+    gravity_mps2: float
+    mu: float
+    ellipse_floor: float
+    wheel_speed_along_travel: bool      # (4.11): the wheel speed is taken along the wheel's travel
+    # psi'' coefficients of h_1, h_2: the missing -(psi'' e_z x r_IMU,CG) of (4.1), 0 when absent
+    tan_ax_m: float
+    tan_ay_m: float
+
+
+@njit(cache=True)
+def with_angular_term(par, scale):
+    """``par`` with the psi'' x r coefficients of h_1, h_2 scaled by ``scale`` (0 or 1 per step)."""
+    return ModelParams(par.mass_kg, par.yaw_inertia_kgm2, par.l_f_m, par.l_r_m, par.track_front_m,
+                       par.track_rear_m, par.h_cg_m, par.gravity_mps2, par.mu, par.ellipse_floor,
+                       par.wheel_speed_along_travel, par.tan_ax_m * scale, par.tan_ay_m * scale)
 
 
 @njit(cache=True)
 def _lever(par, i):
     """(forward, left) position of wheel i relative to CG and whether it is steered."""
     if i == 0:
-        return par[P_LF], par[P_TWF] / 2.0, 1.0
+        return par.l_f_m, par.track_front_m / 2.0, 1.0
     if i == 1:
-        return par[P_LF], -par[P_TWF] / 2.0, 1.0
+        return par.l_f_m, -par.track_front_m / 2.0, 1.0
     if i == 2:
-        return -par[P_LR], par[P_TWR] / 2.0, 0.0
-    return -par[P_LR], -par[P_TWR] / 2.0, 0.0
+        return -par.l_r_m, par.track_rear_m / 2.0, 0.0
+    return -par.l_r_m, -par.track_rear_m / 2.0, 0.0
 
 
 @njit(cache=True)
@@ -47,27 +72,30 @@ def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy, work):
     fx, fy, alpha, lam: (4,) outputs; dfx, dfy: (4, 12) gradients over z = [x, u];
     work: (4, 12) scratch (no allocation in the per-step path).
     """
-    v_x, v_y, r, th_x, th_y = x[0], x[1], x[2], x[3], x[4]
-    delta, a_x, a_y = u[0], u[5], u[6]
-    mu, floor = par[P_MU], par[P_FLOOR]
-    fz = wheel_loads(par[P_M], par[P_G], par[P_LF], par[P_LR], par[P_TWF], par[P_TWR], par[P_HCG], a_x, a_y)
+    v_x, v_y, r = x[X_VX], x[X_VY], x[X_YAW_RATE]
+    th_x, th_y = x[X_THETA_FX], x[X_THETA_FY]
+    delta, a_x, a_y = u[U_STEER], u[U_AX], u[U_AY]
+    mu, floor = par.mu, par.ellipse_floor
+    fz = wheel_loads(par.mass_kg, par.gravity_mps2, par.l_f_m, par.l_r_m, par.track_front_m, par.track_rear_m,
+                     par.h_cg_m, a_x, a_y)
     ga, gvf, gvw, gfz = work[0], work[1], work[2], work[3]
     if jac:
-        dfz_ax, dfz_ay = wheel_loads_partials(par[P_M], par[P_G], par[P_LF], par[P_LR], par[P_TWF],
-                                              par[P_TWR], par[P_HCG], a_x, a_y)
+        dfz_ax, dfz_ay = wheel_loads_partials(par.mass_kg, par.gravity_mps2, par.l_f_m, par.l_r_m, par.track_front_m,
+                                              par.track_rear_m, par.h_cg_m, a_x, a_y)
     for i in range(4):
         lx, ly, steered = _lever(par, i)
         steer = steered * delta
         hx, hy = wheel_hub_velocity(v_x, v_y, r, lx, ly)
         a = slip_angle(hx, hy, steer)                                       # (2.14)-(2.15)
         v_free = free_rolling_speed(hx, hy, steer)                          # (2.9)-(2.10)
-        vw = u[1 + i]
-        if par[P_TRAVEL] > 0.5:
+        vw = u[U_WHEEL_FL + i]
+        if par.wheel_speed_along_travel:
             vwx = wheel_longitudinal_speed(vw, a)                           # (4.11)
         else:
             vwx = vw
         lm = slip_ratio(vwx, v_free)                                        # (4.10)
-        b_x, c_x, e_x, b_y, c_y, e_y = tp[0, i], tp[1, i], tp[2, i], tp[3, i], tp[4, i], tp[5, i]
+        b_x, c_x, e_x, b_y, c_y, e_y = (tp[TP_B_X, i], tp[TP_C_X, i], tp[TP_E_X, i],
+                                        tp[TP_B_Y, i], tp[TP_C_Y, i], tp[TP_E_Y, i])
         f_x = pacejka_normalized(lm, b_x, c_x, e_x)
         f_y = pacejka_normalized(a, b_y, c_y, e_y)
         g = friction_ellipse_factor(f_x, floor)
@@ -93,7 +121,7 @@ def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy, work):
             gvf[DEL] = steered * (-hx * sn + hy * cs)
             # wheel speed along the wheel axis (4.11)
             gvw[:] = 0.0
-            if par[P_TRAVEL] > 0.5:
+            if par.wheel_speed_along_travel:
                 gvw[VW0 + i] = math.cos(a)
                 gvw += -vw * math.sin(a) * ga
             else:
@@ -133,23 +161,23 @@ def model_eval(x, u, par, tp, jac, fdot, hval, dfz, dhz, alpha, lam, ws):
     fx = ws[12, 0:4]
     fy = ws[13, 0:4]
     tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy, ws[8:12])
-    v_x, v_y, r = x[0], x[1], x[2]
-    delta = u[0]
-    m, jz = par[P_M], par[P_JZ]
+    v_x, v_y, r = x[X_VX], x[X_VY], x[X_YAW_RATE]
+    delta = u[U_STEER]
+    m, jz = par.mass_kg, par.yaw_inertia_kgm2
     d = two_track_derivatives(v_x, v_y, r, delta, fx[0], fx[1], fx[2], fx[3], fy[0], fy[1], fy[2], fy[3],
-                              m, jz, par[P_LF], par[P_LR], par[P_TWF], par[P_TWR])   # (4.6)-(4.8)
+                              m, jz, par.l_f_m, par.l_r_m, par.track_front_m, par.track_rear_m)   # (4.6)-(4.8)
     f_xb, f_yb = two_track_body_forces(delta, fx[0], fx[1], fx[2], fx[3], fy[0], fy[1], fy[2], fy[3])
-    fdot[0], fdot[1], fdot[2] = d[0], d[1], d[2]
-    fdot[3] = 0.0                                                            # (4.16)
-    fdot[4] = 0.0                                                            # (4.17)
+    fdot[X_VX], fdot[X_VY], fdot[X_YAW_RATE] = d[0], d[1], d[2]
+    fdot[X_THETA_FX] = 0.0                                                            # (4.16)
+    fdot[X_THETA_FY] = 0.0                                                            # (4.17)
     # (4.23)-(4.24); plus, when the CG accelerations were transferred by (4.1) without the
     # angular-acceleration term, the missing -(psi'' e_z x r_IMU,CG) with psi'' = f_3
-    hval[0] = f_xb / m + par[P_TAN_AX] * d[2]                                # (4.23)
-    hval[1] = f_yb / m + par[P_TAN_AY] * d[2]                                # (4.24)
-    hval[2] = r                                                              # (4.25)
-    hval[3] = math.sqrt(v_x * v_x + v_y * v_y)                               # (4.26)
-    hval[4] = x[3]                                                           # (4.27)
-    hval[5] = x[4]                                                           # (4.28)
+    hval[Y_AX] = f_xb / m + par.tan_ax_m * d[2]                               # (4.23)
+    hval[Y_AY] = f_yb / m + par.tan_ay_m * d[2]                               # (4.24)
+    hval[Y_YAW_RATE] = r                                                              # (4.25)
+    hval[Y_V_CG] = math.sqrt(v_x * v_x + v_y * v_y)                               # (4.26)
+    hval[Y_THETA_FX] = x[X_THETA_FX]                                               # (4.27)
+    hval[Y_THETA_FY] = x[X_THETA_FY]                                               # (4.28)
     if not jac:
         return
     for a in range(NX):
@@ -167,29 +195,29 @@ def model_eval(x, u, par, tp, jac, fdot, hval, dfz, dhz, alpha, lam, ws):
         for j in range(NZ):
             gbx = c_i * dfx[i, j] - s_i * dfy[i, j]
             gby = s_i * dfx[i, j] + c_i * dfy[i, j]
-            dfz[0, j] += gbx / m
-            dfz[1, j] += gby / m
-            dfz[2, j] += (lx * gby - ly * gbx) / jz
+            dfz[X_VX, j] += gbx / m
+            dfz[X_VY, j] += gby / m
+            dfz[X_YAW_RATE, j] += (lx * gby - ly * gbx) / jz
         if steered > 0.5:
             gbx_d = -fx[i] * sn - fy[i] * cs
             gby_d = fx[i] * cs - fy[i] * sn
-            dfz[0, DEL] += gbx_d / m
-            dfz[1, DEL] += gby_d / m
-            dfz[2, DEL] += (lx * gby_d - ly * gbx_d) / jz
+            dfz[X_VX, DEL] += gbx_d / m
+            dfz[X_VY, DEL] += gby_d / m
+            dfz[X_YAW_RATE, DEL] += (lx * gby_d - ly * gbx_d) / jz
     for j in range(NZ):
-        dhz[0, j] = dfz[0, j] + par[P_TAN_AX] * dfz[2, j]
-        dhz[1, j] = dfz[1, j] + par[P_TAN_AY] * dfz[2, j]
+        dhz[Y_AX, j] = dfz[X_VX, j] + par.tan_ax_m * dfz[X_YAW_RATE, j]
+        dhz[Y_AY, j] = dfz[X_VY, j] + par.tan_ay_m * dfz[X_YAW_RATE, j]
     # kinematic terms of (4.6)-(4.7)
-    dfz[0, VY] += r
-    dfz[0, YR] += v_y
-    dfz[1, VX] += -r
-    dfz[1, YR] += -v_x
-    dhz[2, YR] = 1.0
+    dfz[X_VX, VY] += r
+    dfz[X_VX, YR] += v_y
+    dfz[X_VY, VX] += -r
+    dfz[X_VY, YR] += -v_x
+    dhz[Y_YAW_RATE, YR] = 1.0
     v = math.sqrt(v_x * v_x + v_y * v_y)
-    dhz[3, VX] = v_x / v
-    dhz[3, VY] = v_y / v
-    dhz[4, THX] = 1.0
-    dhz[5, THY] = 1.0
+    dhz[Y_V_CG, VX] = v_x / v
+    dhz[Y_V_CG, VY] = v_y / v
+    dhz[Y_THETA_FX, THX] = 1.0
+    dhz[Y_THETA_FY, THY] = 1.0
 
 
 @njit(cache=True)
@@ -219,8 +247,9 @@ def rk4_step(x, u, par, tp, dt, ws=None):
     return out
 
 
-def pack_parameters(profile, angular_term: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(par, tp): vehicle/tyre parameters for the compiled model (Table B.1, [tyre], [vse]).
+def pack_parameters(profile, angular_term: bool | None = None) -> tuple[ModelParams, np.ndarray]:
+    """(par, tp): vehicle/tyre parameters for the compiled model (Table B.1, [tyre], [vse]) and the
+    (6, 4) tyre coefficients (rows TP_*, columns the wheels).
 
     ``angular_term`` (default: vse.accel_without_angular_acceleration) puts the psi'' x r_IMU,CG
     coefficients into h_1, h_2."""
@@ -234,10 +263,10 @@ def pack_parameters(profile, angular_term: bool | None = None) -> tuple[np.ndarr
         r_b = np.asarray(profile["mounting"]["r_imu_cg_b_m"], float)
         r_x, r_y = r_b[0], -r_b[1]
         tan_ax, tan_ay = r_y, -r_x
-    par = np.array([v["mass_kg"], v["yaw_inertia_kgm2"], v["l_f_m"], v["l_r_m"], v["track_front_m"],
-                    v["track_rear_m"], v["h_cg_m"], v["gravity_mps2"], t["mu"], t["ellipse_floor"],
-                    1.0 if profile["vse"]["wheel_speed_along_travel"] else 0.0, tan_ax, tan_ay],
-                   dtype=np.float64)
+    par = ModelParams(float(v["mass_kg"]), float(v["yaw_inertia_kgm2"]), float(v["l_f_m"]), float(v["l_r_m"]),
+                      float(v["track_front_m"]), float(v["track_rear_m"]), float(v["h_cg_m"]),
+                      float(v["gravity_mps2"]), float(t["mu"]), float(t["ellipse_floor"]),
+                      bool(profile["vse"]["wheel_speed_along_travel"]), float(tan_ax), float(tan_ay))
     return par, tyre_params(profile).as_array()
 
 
@@ -254,5 +283,5 @@ def estimator_model(x, u, profile) -> dict[str, np.ndarray]:
     al = np.empty(4)
     la = np.empty(4)
     model_eval(np.asarray(x, float), np.asarray(u, float), par, tp, True, f, h, dfz, dhz, al, la, new_workspace())
-    return {"f": f, "h": h, "A": dfz[:, :NX], "B": dfz[:, NX:], "H": dhz[:, :NX], "D": dhz[:, NX:],
+    return {"f": f, "h": h, "A": dfz[:, Z_X], "B": dfz[:, Z_INPUTS], "H": dhz[:, Z_X], "D": dhz[:, Z_INPUTS],
             "alpha": al, "lambda": la}

@@ -14,8 +14,10 @@ from evade.tyre import WHEELS
 from evade.vse.ekf import noise_matrices
 from evade.vse.inputs import (NAV_INPUTS, R_DIVERGED, R_OK, REASONS, STAGE, VEHICLE_INPUTS, PauseLog,
                               _input_reasons, align_to, angular_term_rows, input_reasons)
-from evade.vse.kernel import FilterState, _run_steps
-from evade.vse.model import NU, pack_parameters
+from evade.vse.kernel import FilterState, StepInputs, estimator_config, run_steps
+from evade.vse.layout import (NU, U_AX, U_AY, U_STEER, X_THETA_FX, X_THETA_FY, X_VX, X_VY, X_YAW_RATE, Y_AX,
+                              Y_AY, Y_V_CG, Y_YAW_RATE)
+from evade.vse.model import pack_parameters
 
 def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: RunLog,
             progress: Callable[[int, int, str], None] | None = None) -> pd.DataFrame:
@@ -42,7 +44,7 @@ def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: Ru
     tv = veh["t"].to_numpy(np.float64)
     u = np.empty((t.size, NU))
     for i, col in enumerate(VEHICLE_INPUTS):
-        u[:, i] = align_to(t, tv, veh[col].to_numpy(np.float64), gap)
+        u[:, U_STEER + i] = align_to(t, tv, veh[col].to_numpy(np.float64), gap)
     y = _nav_measurements(nav, u)
 
     reason = input_reasons(t, u, y, nav, profile, tv)
@@ -73,9 +75,9 @@ def _check_columns(veh: pd.DataFrame | None, nav: pd.DataFrame | None) -> None:
 
 
 def _nav_measurements(nav: pd.DataFrame, u: np.ndarray) -> np.ndarray:
-    """u[:, 5:7] = a_x, a_y at CG (inputs (4.22)); returns y = [a_x, a_y, psi', v_CG] (4.23)-(4.26)."""
-    u[:, 5] = nav["a_x_cg"].to_numpy(np.float64)
-    u[:, 6] = nav["a_y_cg"].to_numpy(np.float64)
+    """u[:, U_ACCEL] = a_x, a_y at CG (inputs (4.22)); returns y = [a_x, a_y, psi', v_CG] (4.23)-(4.26)."""
+    u[:, U_AX] = nav["a_x_cg"].to_numpy(np.float64)
+    u[:, U_AY] = nav["a_y_cg"].to_numpy(np.float64)
     return np.column_stack([nav["a_x_cg"], nav["a_y_cg"], nav["yaw_rate_cg"], nav["v_cg"]]).astype(np.float64)
 
 
@@ -83,39 +85,37 @@ class _Estimator:
     """The profile's compiled parameters and the filter state: runs consecutive pieces of a drive."""
 
     def __init__(self, profile) -> None:
-        c = profile["vse"]
         self.par, self.tp = pack_parameters(profile, angular_term=True)
-        self.q_c, self.r_diag, self.s_unit = noise_matrices(profile)
-        self.p0 = np.array([c["sigma_p0_v_x_mps"], c["sigma_p0_v_y_mps"], c["sigma_p0_yaw_rate_radps"],
-                            c["sigma_p0_theta_fx"], c["sigma_p0_theta_fy"]]) ** 2
-        self.cfg = np.array([1.0 if c["adaptive"] else 0.0, c["cond_threshold_fxfy"], c["cond_threshold_fx"],
-                             c["cond_threshold_fy"], c["theta_min"], c["theta_max"], c["v_off_mps"],
-                             1.0 if c["theta_random_walk"] == "per_step" else 0.0])
-        self.state = FilterState(self.p0)
+        self.noise = noise_matrices(profile)
+        self.cfg = estimator_config(profile)
+        self.state = FilterState(self.cfg.p0_diag)
         self.diverged_steps = 0
 
     def run(self, t: np.ndarray, u: np.ndarray, y: np.ndarray, reason: np.ndarray,
             tan_on: np.ndarray) -> pd.DataFrame:
         """vse.parquet rows for the steps t; ``reason`` (input_reasons) gets R_DIVERGED where the
         state diverged."""
-        xs, sig, conds, obs, alph, lams, innov, active, diverged = _run_steps(
-            t, u, y, reason == R_OK, self.par, self.tp, self.q_c, self.r_diag, self.s_unit, self.p0,
-            self.cfg, tan_on, *self.state.arrays())
+        rows, self.state.clock = run_steps(StepInputs(t, u, y, reason == R_OK, tan_on), self.par, self.tp,
+                                           self.noise, self.cfg, self.state.arrays, self.state.clock)
+        xs, sig, conds, obs, alph, lams, innov = (rows.x, rows.sigma, rows.cond, rows.obs, rows.alpha,
+                                                  rows.lam, rows.innov)
+        active, diverged = rows.active, rows.diverged
         reason[diverged] = R_DIVERGED
         self.diverged_steps += int(diverged.sum())
-        out = {"t": t, "v_x": xs[:, 0], "v_y": xs[:, 1], "yaw_rate": xs[:, 2],
-               "theta_fx": xs[:, 3], "theta_fy": xs[:, 4],
+        out = {"t": t, "v_x": xs[:, X_VX], "v_y": xs[:, X_VY], "yaw_rate": xs[:, X_YAW_RATE],
+               "theta_fx": xs[:, X_THETA_FX], "theta_fy": xs[:, X_THETA_FY],
                "cond_fx": conds[:, 0], "cond_fy": conds[:, 1], "cond_fxy": conds[:, 2],
                "obs_fx": obs[:, 0], "obs_fy": obs[:, 1]}
         for i, w in enumerate(WHEELS):
             out[f"alpha_{w}"] = alph[:, i]
         for i, w in enumerate(WHEELS):
             out[f"lambda_{w}"] = lams[:, i]
-        for i, name in enumerate(("a_x", "a_y", "yaw_rate", "v_cg")):
+        for i, name in zip((Y_AX, Y_AY, Y_YAW_RATE, Y_V_CG), ("a_x", "a_y", "yaw_rate", "v_cg")):
             out[f"innov_{name}"] = innov[:, i]
         out["active"] = active
         out["inactive_reason"] = np.array(REASONS, dtype=object)[reason]
-        for i, name in enumerate(("v_x", "v_y", "yaw_rate", "theta_fx", "theta_fy")):
+        for i, name in zip((X_VX, X_VY, X_YAW_RATE, X_THETA_FX, X_THETA_FY),
+                           ("v_x", "v_y", "yaw_rate", "theta_fx", "theta_fy")):
             out[f"sigma_{name}"] = sig[:, i]
         return pd.DataFrame(out)
 
@@ -211,7 +211,7 @@ class StreamingVSE:
         tv = self._veh[:, 0]
         u = np.empty((n, NU))
         for i in range(len(VEHICLE_INPUTS)):
-            u[:, i] = align_to(t, tv, self._veh[:, 1 + i], self._gap)
+            u[:, U_STEER + i] = align_to(t, tv, self._veh[:, 1 + i], self._gap)
         y = _nav_measurements(nav, u)
         t_span = (np.array([self._veh_t_first, np.nanmax(tv)]) if tv.size and np.isfinite(tv).any()
                   else None)
