@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from evade.control import mpc, slip_limits as slip
-from evade.control.lateral import (ControlStep, LateralModel, lateral_model_from_profile, relative_kinematics,
-                                   slip_angles_with_gradients)
+from evade.control.lateral import (ControlStep, LateralModel, first_order_lag_rows, lateral_model_from_profile,
+                                   relative_kinematics, slip_angles_with_gradients)
 from evade.control.qp import make_solver
 from evade.control.slip_limits import magic_formula_normalised, magic_formula_slope
 
@@ -120,12 +120,8 @@ def combined_rhs(x: np.ndarray, u: np.ndarray, kappa: float, model: CombinedMode
     a[R] = (gfyf * cd * lf + gfxf * sd * lf - gfyr * lr) / jz
     a[R, DELTA] += (-fyf * sd * lf + fxf * cd * lf) / jz
     # (5.23) steering lag, (5.24) braking lag
-    f[DELTA] = (u[0] - delta) / p.steer_time_constant_s
-    a[DELTA, DELTA] = -1.0 / p.steer_time_constant_s
-    b[DELTA, 0] = 1.0 / p.steer_time_constant_s
-    f[AXBR] = (u[1] - axbr) / model.brake_time_constant_s
-    a[AXBR, AXBR] = -1.0 / model.brake_time_constant_s
-    b[AXBR, 1] = 1.0 / model.brake_time_constant_s
+    first_order_lag_rows(x, u, DELTA, 0, p.steer_time_constant_s, f, a, b)
+    first_order_lag_rows(x, u, AXBR, 1, model.brake_time_constant_s, f, a, b)
     # (5.25)-(5.27)
     relative_kinematics(x, kappa, DPSI, D, f, a, e)
     return f, a, b, e

@@ -116,6 +116,15 @@ def relative_kinematics(x: np.ndarray, kappa: float, i_dpsi: int, i_d: int,
     # (5.7) d_dy_dot = 0: row stays zero
 
 
+def first_order_lag_rows(x: np.ndarray, u: np.ndarray, i_state: int, i_input: int, time_constant_s: float,
+                         f: np.ndarray, a: np.ndarray, b: np.ndarray) -> None:
+    """Row i_state of f, A, B for an actuator lag x_dot = (u - x) / T (in place): the steering
+    (5.4), (5.23) and the braking (5.24) lags, (2.34)-(2.35)."""
+    f[i_state] = (u[i_input] - x[i_state]) / time_constant_s
+    a[i_state, i_state] = -1.0 / time_constant_s
+    b[i_state, i_input] = 1.0 / time_constant_s
+
+
 def lateral_rhs(x: np.ndarray, u: np.ndarray, kappa: float, model: LateralModel, theta: float = 1.0
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(5.10) f(x, u, z, theta) and the Jacobians A = df/dx, B = df/du, E = df/dz."""
@@ -151,9 +160,7 @@ def lateral_rhs(x: np.ndarray, u: np.ndarray, kappa: float, model: LateralModel,
     a[R] = (gfyf * cd * lf - gfyr * lr) / jz
     a[R, DELTA] += -fyf * sd * lf / jz
     # (5.4) delta_dot = (delta_ref - delta) / T_delta
-    f[DELTA] = (u[0] - delta) / model.steer_time_constant_s
-    a[DELTA, DELTA] = -1.0 / model.steer_time_constant_s
-    b[DELTA, 0] = 1.0 / model.steer_time_constant_s
+    first_order_lag_rows(x, u, DELTA, 0, model.steer_time_constant_s, f, a, b)
     relative_kinematics(x, kappa, DPSI, D, f, a, e)
     return f, a, b, e
 

@@ -8,7 +8,8 @@ matrix (zero-order hold on u and z), giving (5.15)/(5.42) ``x+ = Ad x + Bd u + E
 The QP is condensed over the input moves: with ``u_{k+j} = u_{k-1} + sum_{i<=min(j,Hu-1)} du_i``
 every output is ``y_j = y_free_j + sum_q S_{j-q} du_q`` where ``S_i = sum_{p<i} C Ad^p Bd`` is the
 step response; the free response and S are one recursion over the horizon (numba). Decision
-variables ``v = [du_0 .. du_{Hu-1}, eps_f, eps_r]`` (27 for the steering-only problem).
+variables ``v = [du_0 .. du_{Hu-1}, eps_f, eps_r]`` (27 for the steering-only problem), named by
+DecisionLayout, as are the constraint rows.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import numpy as np
 from numba import njit
 
 from evade.control.qp import QP, QPResult
+from evade.linalg import matmul_small, matvec_small
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,51 @@ class MpcSetup:
     # dead time of each input in controller steps (not in the thesis, whose actuator models are
     # first-order lags only, (2.34)-(2.35)); () or 0 = none. See delay_augmented.
     input_delay_steps: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class DecisionLayout:
+    """Where each part of the condensed QP lives: the decision vector
+    ``v = [du_0 .. du_{Hu-1} (m each), eps_f, eps_r]`` and the constraint rows
+    ``[u limits (Hu m) (5.19f)-(5.19g); alpha <= alpha_max + eps (2 Hp) (5.19i), (5.19k);
+    alpha >= alpha_min - eps (2 Hp) (5.19h), (5.19j)]``, per step j the rows (front, rear)."""
+
+    n_input: int                  # m
+    control_horizon: int          # H_u
+    prediction_horizon: int       # H_p
+    n_slack: int = 2              # (5.18d) eps_f, eps_r
+
+    @property
+    def n_du(self) -> int:
+        return self.control_horizon * self.n_input
+
+    @property
+    def n_var(self) -> int:
+        return self.n_du + self.n_slack
+
+    @property
+    def du(self) -> slice:
+        return slice(0, self.n_du)
+
+    @property
+    def slack(self) -> slice:
+        return slice(self.n_du, self.n_var)
+
+    @property
+    def rows_input(self) -> slice:
+        return slice(0, self.n_du)
+
+    @property
+    def rows_alpha_max(self) -> slice:
+        return slice(self.n_du, self.n_du + 2 * self.prediction_horizon)
+
+    @property
+    def rows_alpha_min(self) -> slice:
+        return slice(self.n_du + 2 * self.prediction_horizon, self.n_rows)
+
+    @property
+    def n_rows(self) -> int:
+        return self.n_du + 4 * self.prediction_horizon
 
 
 @dataclass
@@ -80,21 +127,6 @@ def affine_term(f0: np.ndarray, a: np.ndarray, b: np.ndarray, e: np.ndarray,
 
 
 @njit(cache=True)
-def _matmul(a, b):
-    """Small dense product with explicit loops (no BLAS threads for 10x10 matrices)."""
-    n, k = a.shape
-    m = b.shape[1]
-    out = np.zeros((n, m))
-    for i in range(n):
-        for p in range(k):
-            aip = a[i, p]
-            if aip != 0.0:
-                for j in range(m):
-                    out[i, j] += aip * b[p, j]
-    return out
-
-
-@njit(cache=True)
 def expm_small(a):
     """Matrix exponential by scaling and squaring with a degree-16 Taylor polynomial.
 
@@ -117,9 +149,9 @@ def expm_small(a):
     # Horner: I + X (I + X/2 (I + X/3 (...)))
     res = np.eye(n)
     for k in range(16, 0, -1):
-        res = np.eye(n) + _matmul(x, res) / k
+        res = np.eye(n) + matmul_small(x, res) / k
     for _ in range(s):
-        res = _matmul(res, res)
+        res = matmul_small(res, res)
     return res
 
 
@@ -178,18 +210,6 @@ def delayed_inputs_state(u_prev: np.ndarray, past: list[np.ndarray], delays: tup
 
 
 @njit(cache=True)
-def _matvec(a, x):
-    n, k = a.shape
-    out = np.zeros(n)
-    for i in range(n):
-        acc = 0.0
-        for p in range(k):
-            acc += a[i, p] * x[p]
-        out[i] = acc
-    return out
-
-
-@njit(cache=True)
 def _free_and_step_response(ad, bd, ed, gd, x0, u_prev, z, cz, piz):
     """Free response y_free_j (j=1..Hp) and step responses S_i = sum_{p<i} Cz Ad^p Bd (i=0..Hp)."""
     hp = z.shape[0]
@@ -198,13 +218,13 @@ def _free_and_step_response(ad, bd, ed, gd, x0, u_prev, z, cz, piz):
     yf = np.empty((hp, p))
     s = np.zeros((hp + 1, p, m))
     x = x0.copy()
-    const = _matvec(bd, u_prev) + gd
+    const = matvec_small(bd, u_prev) + gd
     ab = bd.copy()
     for j in range(hp):
-        x = _matvec(ad, x) + const + ed * z[j]
-        yf[j] = _matvec(cz, x) + piz
-        s[j + 1] = s[j] + _matmul(cz, ab)
-        ab = _matmul(ad, ab)
+        x = matvec_small(ad, x) + const + ed * z[j]
+        yf[j] = matvec_small(cz, x) + piz
+        s[j + 1] = s[j] + matmul_small(cz, ab)
+        ab = matmul_small(ad, ab)
     return yf, s
 
 
@@ -239,8 +259,9 @@ class LtvMpc:
         self.setup = setup
         self.solver = solver
         hp, hu, m, ny = setup.prediction_horizon, setup.control_horizon, setup.n_input, setup.n_output
-        self.n_du = hu * m
-        self.n_var = self.n_du + 2
+        lay = self.layout = DecisionLayout(m, hu, hp)
+        self.n_du = lay.n_du
+        self.n_var = lay.n_var
         # weights stacked over the horizon: Q for j=1..Hp-1, Q_Hp at j=Hp
         qbar = np.tile(np.asarray(setup.q, float), hp)
         qbar[-ny:] = setup.q_terminal
@@ -251,16 +272,15 @@ class LtvMpc:
         # constraint matrix: [L 0; Theta_a -S; Theta_a +S] with S selecting the axle's slack
         sel = np.tile(np.eye(2), (hp, 1))
         self.sel = sel
-        n_rows = self.n_du + 4 * hp
-        pattern = np.zeros((n_rows, self.n_var), dtype=bool)
-        pattern[:self.n_du, :self.n_du] = self.l_sum != 0
-        tri = np.zeros((hp * 2, self.n_du), dtype=bool)
+        pattern = np.zeros((lay.n_rows, lay.n_var), dtype=bool)
+        pattern[lay.rows_input, lay.du] = self.l_sum != 0
+        tri = np.zeros((hp * 2, lay.n_du), dtype=bool)
         for j in range(hp):
             tri[2 * j:2 * j + 2, :min(j + 1, hu) * m] = True
-        pattern[self.n_du:self.n_du + 2 * hp, :self.n_du] = tri
-        pattern[self.n_du + 2 * hp:, :self.n_du] = tri
-        pattern[self.n_du:self.n_du + 2 * hp, self.n_du:] = sel != 0
-        pattern[self.n_du + 2 * hp:, self.n_du:] = sel != 0
+        pattern[lay.rows_alpha_max, lay.du] = tri
+        pattern[lay.rows_alpha_min, lay.du] = tri
+        pattern[lay.rows_alpha_max, lay.slack] = sel != 0
+        pattern[lay.rows_alpha_min, lay.slack] = sel != 0
         self.a_pattern = pattern
         self.du_plan = np.zeros((hu, m))
         self.n_failures = 0
@@ -270,13 +290,14 @@ class LtvMpc:
     def linear_cost(self, theta_y, y_free, y_ref):
         """H and f of (5.18)/(5.46) in 1/2 v'Hv + f'v form."""
         s = self.setup
-        h = np.zeros((self.n_var, self.n_var))
+        lay = self.layout
+        h = np.zeros((lay.n_var, lay.n_var))
         wt = theta_y.T * self.qbar
-        h[:self.n_du, :self.n_du] = 2.0 * (wt @ theta_y + np.diag(self.rbar))
-        h[self.n_du:, self.n_du:] = 2.0 * s.slack_quadratic * np.eye(2)
-        f = np.zeros(self.n_var)
-        f[:self.n_du] = 2.0 * wt @ (y_free.ravel() - y_ref.ravel())
-        f[self.n_du:] = s.rho
+        h[lay.du, lay.du] = 2.0 * (wt @ theta_y + np.diag(self.rbar))
+        h[lay.slack, lay.slack] = 2.0 * s.slack_quadratic * np.eye(lay.n_slack)
+        f = np.zeros(lay.n_var)
+        f[lay.du] = 2.0 * wt @ (y_free.ravel() - y_ref.ravel())
+        f[lay.slack] = s.rho
         return h, f
 
     def build_qp(self, lin: Linearisation, x0, u_prev, kappa, y_ref, alpha_min, alpha_max):
@@ -300,13 +321,13 @@ class LtvMpc:
         y_free = yf[:, :ny]
         a_free = yf[:, ny:].ravel()
         h, f = self.linear_cost(th_y, y_free, y_ref)
-        n_du = self.n_du
-        a = np.zeros((n_du + 4 * hp, self.n_var))
-        a[:n_du, :n_du] = self.l_sum
-        a[n_du:n_du + 2 * hp, :n_du] = th_a
-        a[n_du:n_du + 2 * hp, n_du:] = -self.sel
-        a[n_du + 2 * hp:, :n_du] = th_a
-        a[n_du + 2 * hp:, n_du:] = self.sel
+        lay = self.layout
+        a = np.zeros((lay.n_rows, lay.n_var))
+        a[lay.rows_input, lay.du] = self.l_sum
+        a[lay.rows_alpha_max, lay.du] = th_a
+        a[lay.rows_alpha_max, lay.slack] = -self.sel
+        a[lay.rows_alpha_min, lay.du] = th_a
+        a[lay.rows_alpha_min, lay.slack] = self.sel
         amax = np.tile(alpha_max, hp)
         amin = np.tile(alpha_min, hp)
         u_prev = np.asarray(u_prev, float)
@@ -316,8 +337,8 @@ class LtvMpc:
         upper = np.concatenate([np.tile(np.asarray(s.u_max) - u_prev, hu),   # (5.19g)
                                 amax - a_free,                                   # (5.19i), (5.19k)
                                 np.full(2 * hp, np.inf)])
-        lb = np.concatenate([np.tile(s.du_min, hu), [0.0, 0.0]])   # (5.19d), (5.19l)
-        ub = np.concatenate([np.tile(s.du_max, hu), [np.inf, np.inf]])  # (5.19e)
+        lb = np.concatenate([np.tile(s.du_min, hu), np.zeros(lay.n_slack)])   # (5.19d), (5.19l)
+        ub = np.concatenate([np.tile(s.du_max, hu), np.full(lay.n_slack, np.inf)])  # (5.19e)
         qp = QP(h, f, a, lower, upper, lb, ub, self.a_pattern)
         t2 = time.perf_counter()
         timing = {"discretise_ms": (t1 - t0) * 1e3, "condense_ms": (t2 - t1) * 1e3}
@@ -326,7 +347,7 @@ class LtvMpc:
     def warm_guess(self) -> np.ndarray:
         """The previous plan shifted by one step (last move repeated as zero), slacks zero."""
         shifted = np.vstack([self.du_plan[1:], np.zeros((1, self.setup.n_input))])
-        return np.concatenate([shifted.ravel(), [0.0, 0.0]])
+        return np.concatenate([shifted.ravel(), np.zeros(self.layout.n_slack)])
 
     def step(self, lin: Linearisation, x0, u_prev, kappa, y_ref, alpha_min, alpha_max) -> MpcSolution:
         s = self.setup
@@ -344,11 +365,11 @@ class LtvMpc:
             v = guess
             failed = True
             self.n_failures += 1
-        du = v[:self.n_du]
+        du = v[self.layout.du]
         # box the moves exactly (active-set solvers satisfy them to round-off, OSQP to eps)
         du = np.clip(du, np.tile(s.du_min, hu), np.tile(s.du_max, hu))
         self.du_plan = du.reshape(hu, m)
-        slack = np.maximum(v[self.n_du:], 0.0)
+        slack = np.maximum(v[self.layout.slack], 0.0)
         u = np.asarray(u_prev, float) + self.du_plan[0]
         u = np.clip(u, s.u_min, s.u_max)
         if any(self.delays):
@@ -362,9 +383,11 @@ class LtvMpc:
         s = self.setup
         hu, m = s.control_horizon, s.n_input
         tol_u = 1e-7
-        du = v[:self.n_du].reshape(hu, m)
-        rows = qp.a[:self.n_du] @ v
-        u_act = (np.abs(rows - qp.lower[:self.n_du]) < tol_u) | (np.abs(rows - qp.upper[:self.n_du]) < tol_u)
+        lay = self.layout
+        du = v[lay.du].reshape(hu, m)
+        rows = qp.a[lay.rows_input] @ v
+        u_act = ((np.abs(rows - qp.lower[lay.rows_input]) < tol_u)
+                 | (np.abs(rows - qp.upper[lay.rows_input]) < tol_u))
         tol_a = 1e-6
         out = {}
         for c in range(m):

@@ -9,6 +9,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from evade.linalg import matmul_small, solve_spd_right
 from evade.vse.layout import (NU, NW, NX, NY, W_AX, W_AY, W_STEER, W_THETA_FX, W_THETA_FY, X_THETA_FX,
                               X_THETA_FY, Y_AX, Y_AY, Z_U)
 
@@ -21,59 +22,10 @@ class NoiseMatrices(NamedTuple):
     s_unit: np.ndarray     # (NW, NY)
 
 @njit(cache=True)
-def _mm(a, b):
-    """a @ b for small matrices (explicit loops: no BLAS call overhead at 5x5)."""
-    n, k = a.shape
-    m = b.shape[1]
-    out = np.zeros((n, m))
-    for i in range(n):
-        for l in range(k):
-            ail = a[i, l]
-            if ail != 0.0:
-                for j in range(m):
-                    out[i, j] += ail * b[l, j]
-    return out
-
-
-@njit(cache=True)
-def _solve_spd_right(b, s):
-    """b s^-1 for a symmetric positive definite s (Cholesky), i.e. the gain of (4.38)."""
-    m = s.shape[0]
-    low = np.zeros((m, m))
-    for i in range(m):
-        for j in range(i + 1):
-            acc = s[i, j]
-            for k in range(j):
-                acc -= low[i, k] * low[j, k]
-            if i == j:
-                if acc <= 0.0:
-                    return np.full(b.shape, np.nan)
-                low[i, i] = math.sqrt(acc)
-            else:
-                low[i, j] = acc / low[j, j]
-    n = b.shape[0]
-    out = np.empty((n, m))
-    z = np.empty(m)
-    for r in range(n):
-        # solve s x = b[r] (s symmetric): L z = b[r], L^T x = z
-        for i in range(m):
-            acc = b[r, i]
-            for k in range(i):
-                acc -= low[i, k] * z[k]
-            z[i] = acc / low[i, i]
-        for i in range(m - 1, -1, -1):
-            acc = z[i]
-            for k in range(i + 1, m):
-                acc -= low[k, i] * out[r, k]
-            out[r, i] = acc / low[i, i]
-    return out
-
-
-@njit(cache=True)
 def discrete_transition(a_c, dt):
     """F_k = I + A T_s + (A T_s)^2 / 2 of the linearised model (4.34)."""
     ad = a_c * dt
-    return np.eye(NX) + ad + 0.5 * _mm(ad, ad)
+    return np.eye(NX) + ad + 0.5 * matmul_small(ad, ad)
 
 
 @njit(cache=True)
@@ -94,15 +46,15 @@ def noise_input_matrix(dfz, dt, theta_per_step):
 @njit(cache=True)
 def kalman_update_cross(x, p, innov, h, r, g, s):
     """EKF update with cross-covariance S_k = E[w v^T] of input and measurement noise (4.38)-(4.40)."""
-    gs = _mm(g, s)
+    gs = matmul_small(g, s)
     ht = h.T.copy()
-    k_num = _mm(p, ht) + gs
-    hgs = _mm(h, gs)
-    s_innov = _mm(_mm(h, p), ht) + r + hgs + hgs.T
+    k_num = matmul_small(p, ht) + gs
+    hgs = matmul_small(h, gs)
+    s_innov = matmul_small(matmul_small(h, p), ht) + r + hgs + hgs.T
     s_innov = 0.5 * (s_innov + s_innov.T)
-    k = _solve_spd_right(k_num, s_innov)                      # (4.38)
-    x_new = x + _mm(k, innov.reshape(-1, 1))[:, 0]            # (4.39)
-    p_new = _mm(np.eye(x.shape[0]) - _mm(k, h), p) - _mm(k, gs.T.copy())   # (4.40)
+    k = solve_spd_right(k_num, s_innov)                      # (4.38)
+    x_new = x + matmul_small(k, innov.reshape(-1, 1))[:, 0]            # (4.39)
+    p_new = matmul_small(np.eye(x.shape[0]) - matmul_small(k, h), p) - matmul_small(k, gs.T.copy())   # (4.40)
     p_new = 0.5 * (p_new + p_new.T)
     return x_new, p_new
 

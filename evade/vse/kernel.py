@@ -15,9 +15,10 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from evade.linalg import matmul_small
 from evade.vse.adaptation import (adaptation_gate, clamp_adaptation_states, hold_virtual_measurements,
                                   measurement_rows, stack_measurements)
-from evade.vse.ekf import _mm, cross_covariance, discrete_transition, kalman_update_cross, noise_input_matrix
+from evade.vse.ekf import cross_covariance, discrete_transition, kalman_update_cross, noise_input_matrix
 from evade.vse.layout import (NU, NW, NX, NY, NY_NAV, NZ, X_THETA_FX, X_THETA_FY, X_VX, X_VY, X_YAW_RATE,
                               Y_V_CG, Y_YAW_RATE)
 from evade.vse.model import model_eval, new_workspace, rk4_step, with_angular_term
@@ -141,7 +142,9 @@ def _predict(x, p, u_prev, dfz_post, dt, par, tp, noise, theta_per_step, ws):
     q_k = noise.q_c / dt
     s_c = cross_covariance(noise.s_unit, dt)
     x = rk4_step(x, u_prev, par, tp, dt, ws)
-    p = _mm(_mm(f_k, p), f_k.T.copy()) + _mm(_mm(g, q_k), g.T.copy())   # (4.37)
+    fpf = matmul_small(matmul_small(f_k, p), f_k.T.copy())
+    gqg = matmul_small(matmul_small(g, q_k), g.T.copy())
+    p = fpf + gqg                                                       # (4.37)
     return x, p, g, s_c
 
 

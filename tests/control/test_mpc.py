@@ -108,6 +108,22 @@ def test_steering_rate_limit_binds_for_a_large_offset():
     assert ctl.mpc.n_var == 27
 
 
+def test_decision_layout_partitions_the_qp():
+    """DecisionLayout's slices cover v = [du (Hu m), eps_f, eps_r] and the constraint rows exactly
+    once, and the rows of the slip constraints are the ones that carry the slacks (-S, +S)."""
+    ctl = lateral_problem()[0]
+    lay = ctl.mpc.layout
+    assert (lay.n_du, lay.n_var, lay.n_rows) == (25, 27, 25 + 4 * 50)
+    assert lay.du.stop == lay.slack.start and lay.slack.stop == lay.n_var
+    assert lay.rows_input.stop == lay.rows_alpha_max.start and lay.rows_alpha_max.stop == lay.rows_alpha_min.start
+    assert lay.rows_alpha_min.stop == lay.n_rows
+    pattern = ctl.mpc.a_pattern
+    assert pattern.shape == (lay.n_rows, lay.n_var)
+    assert not pattern[lay.rows_input, lay.slack].any()
+    assert pattern[lay.rows_alpha_max, lay.slack].sum() == 2 * 50
+    assert pattern[lay.rows_alpha_min, lay.slack].sum() == 2 * 50
+
+
 def test_slip_constraint_binds_or_is_softened():
     prof = defaults().overlay({"mpc": {"lateral": {"xi_alpha": 0.2, "steer_step_max_rad": 0.05}}}, "test")
     ctl, x, kap = lateral_problem(dy=3.0, kappa=0.0, profile=prof)

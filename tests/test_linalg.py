@@ -1,0 +1,39 @@
+"""evade.linalg: the small dense kernels of the estimators and the controller against numpy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evade.linalg import matmul_small, matvec_small, solve_spd_right
+
+
+def test_matmul_and_matvec_equal_numpy_on_sparse_and_dense_inputs():
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(5, 7))
+    a[a < 0.3] = 0.0                       # the skipped zero entries must not change the product
+    b = rng.normal(size=(7, 4))
+    np.testing.assert_allclose(matmul_small(a, b), a @ b, rtol=1e-14, atol=1e-14)
+    x = rng.normal(size=7)
+    np.testing.assert_allclose(matvec_small(a, x), a @ x, rtol=1e-14, atol=1e-14)
+
+
+def test_solve_spd_right_is_b_times_the_inverse():
+    rng = np.random.default_rng(4)
+    m = rng.normal(size=(6, 6))
+    s = m @ m.T + 6.0 * np.eye(6)
+    b = rng.normal(size=(5, 6))
+    k = solve_spd_right(b, s)
+    np.testing.assert_allclose(k @ s, b, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(k, b @ np.linalg.inv(s), rtol=1e-10)
+
+
+def test_solve_spd_right_gives_nan_for_an_indefinite_matrix():
+    s = np.diag([1.0, -1.0, 2.0])
+    assert np.all(np.isnan(solve_spd_right(np.ones((2, 3)), s)))
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_identity_is_neutral(n):
+    a = np.arange(float(n * n)).reshape(n, n)
+    np.testing.assert_array_equal(matmul_small(a, np.eye(n)), a)
