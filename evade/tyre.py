@@ -57,12 +57,6 @@ def pacejka_normalized_slope(slip, b, c, e):
     return np.cos(c * np.arctan(phi)) * c / (1.0 + phi * phi) * dphi_ds
 
 
-@njit(cache=True)
-def tyre_force(scale_theta, mu, fz, f_normalized):
-    """F = theta mu Fz f(s) (4.9), (4.14); theta = 1 gives the nominal model (2.16)-(2.17), (2.21)-(2.22)."""
-    return scale_theta * mu * fz * f_normalized
-
-
 # --------------------------------------------------------------------------------------------
 # Friction ellipse (2.26)-(2.27), (4.15)
 # --------------------------------------------------------------------------------------------

@@ -15,9 +15,6 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from evade.tyre import (pacejka_normalized, slip_angle_front_single_track,
-                        slip_angle_rear_single_track)
-
 
 # --------------------------------------------------------------------------------------------
 # Single-track model (2.1)-(2.3)
@@ -49,20 +46,6 @@ def single_track_derivatives(v_x, v_y, yaw_rate, delta, f_x_f, f_y_f, f_x_r, f_y
     dv_y = -yaw_rate * v_x + f_y / mass                   # (2.2), corrected
     dyaw_rate = (f_y_front * l_f - f_y_r * l_r) / yaw_inertia   # (2.3)
     return dv_x, dv_y, dyaw_rate
-
-
-@njit(cache=True)
-def single_track_lateral_forces(v_x, v_y, yaw_rate, delta, theta_fy, mu, fz_f, fz_r,
-                                b_f, c_f, e_f, b_r, c_r, e_r, l_f, l_r):
-    """Axle lateral forces (F_y,f, F_y,r) at pure cornering: theta mu F_z f_y(alpha) (5.8), (2.12)-(2.13).
-
-    Coefficients per axle as returned by :func:`evade.tyre.axle_tyre_params`.
-    """
-    alpha_f = slip_angle_front_single_track(v_x, v_y, yaw_rate, delta, l_f)
-    alpha_r = slip_angle_rear_single_track(v_x, v_y, yaw_rate, l_r)
-    f_y_f = theta_fy * mu * fz_f * pacejka_normalized(alpha_f, b_f, c_f, e_f)
-    f_y_r = theta_fy * mu * fz_r * pacejka_normalized(alpha_r, b_r, c_r, e_r)
-    return f_y_f, f_y_r
 
 
 # --------------------------------------------------------------------------------------------
@@ -135,18 +118,6 @@ def first_order_lag_step(y, y_ref, time_constant, dt):
 # --------------------------------------------------------------------------------------------
 # Kinematic helpers
 # --------------------------------------------------------------------------------------------
-
-@njit(cache=True)
-def sideslip_angle(v_x, v_y):
-    """Vehicle sideslip angle beta = atan(v_y / v_x) (2.4)."""
-    return np.arctan2(v_y, v_x)
-
-
-@njit(cache=True)
-def speed_at_cg(v_x, v_y):
-    """Horizontal speed at CG, sqrt(v_x^2 + v_y^2) (4.26)."""
-    return np.sqrt(v_x * v_x + v_y * v_y)
-
 
 def wheel_positions(l_f: float, l_r: float, tw_f: float, tw_r: float) -> np.ndarray:
     """(4, 2) positions (forward, left) of the wheel centres fl, fr, rl, rr relative to CG."""

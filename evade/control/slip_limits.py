@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
 from scipy.optimize import brentq
 
 from evade import tyre
@@ -51,16 +50,6 @@ def magic_formula_normalised(alpha_rad, axle: AxleTyre):
 def magic_formula_slope(alpha_rad, axle: AxleTyre):
     """d f_y / d alpha of (2.21) [1/rad] (analytic, evade.tyre)."""
     return tyre.pacejka_normalized_slope(alpha_rad, axle.b, axle.c, axle.e)
-
-
-def slip_angle_front(v_x, v_y, yaw_rate, delta, l_f):
-    # (2.12) alpha_f = delta - atan((v_y + l_f psi_dot) / v_x)
-    return delta - np.arctan((v_y + l_f * yaw_rate) / v_x)
-
-
-def slip_angle_rear(v_x, v_y, yaw_rate, l_r):
-    # (2.13) alpha_r = -atan((v_y - l_r psi_dot) / v_x)
-    return -np.arctan((v_y - l_r * yaw_rate) / v_x)
 
 
 def linear_limit_alpha(alpha0: float, force0: float, slope0: float, force_limit: float) -> float:
