@@ -27,6 +27,7 @@ from evade import vse
 from evade.tyre import distorted_profile
 from evade.profile import defaults
 from evade.runlog import RunLog
+from evade.vse.layout import U_AX, U_AY, U_STEER
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -145,10 +146,9 @@ def main() -> None:
     t = nav["t"].to_numpy(float)
     u = np.empty((n, vse.NU))
     veh = tables["vehicle"]
-    u[:, 0] = vse.align_to(t, veh["t"].to_numpy(float), veh["steer_angle"].to_numpy(float), 0.05)
-    for i, w in enumerate(("fl", "fr", "rl", "rr")):
-        u[:, 1 + i] = vse.align_to(t, veh["t"].to_numpy(float), veh[f"wheel_speed_{w}"].to_numpy(float), 0.05)
-    u[:, 5], u[:, 6] = nav["a_x_cg"], nav["a_y_cg"]
+    for i, col in enumerate(vse.VEHICLE_INPUTS):        # u[U_STEER], u[U_WHEEL_FL .. U_WHEEL_RR]
+        u[:, U_STEER + i] = vse.align_to(t, veh["t"].to_numpy(float), veh[col].to_numpy(float), 0.05)
+    u[:, U_AX], u[:, U_AY] = nav["a_x_cg"], nav["a_y_cg"]
     y = nav[["a_x_cg", "a_y_cg", "yaw_rate_cg", "v_cg"]].to_numpy(float)
     valid = vse.input_reasons(t, u, y, nav, prof) == 0
     par, tp = vse.pack_parameters(prof, angular_term=True)

@@ -161,3 +161,26 @@ def test_theta_fx_unobservable_without_longitudinal_force(slip_wheel_speeds):
         assert obs_fx is expect_fx
         if not expect_fx:
             assert n_fx > 1e3 and n_fxfy > 1e3
+
+
+@pytest.mark.parametrize("x, u", LINEAR + SATURATED)
+def test_angular_term_adds_yaw_acceleration_times_the_lever_arm(x, u):
+    """h_1, h_2 with the psi'' x r coefficients (ModelParams.tan_ax_m, tan_ay_m, switched per step
+    by with_angular_term) differ from (4.23)-(4.24) by exactly -(psi'' e_z x r_IMU,CG) with
+    psi'' = f_3, and the named rows of the layout are the ones that change."""
+    from evade.vse.layout import X_YAW_RATE, Y_AX, Y_AY, Y_V_CG, Y_YAW_RATE
+    from evade.vse.model import new_workspace, model_eval, with_angular_term
+    par, tp = vse.pack_parameters(PROF, angular_term=True)
+    r_b = np.asarray(PROF["mounting"]["r_imu_cg_b_m"], float)
+    assert (par.tan_ax_m, par.tan_ay_m) == (-r_b[1], -r_b[0])       # psi'' (r_y, -r_x), r in FLU
+    outs = []
+    for scale in (0.0, 1.0):
+        f, h = np.empty(vse.NX), np.empty(vse.NY)
+        model_eval(np.asarray(x, float), np.asarray(u, float), with_angular_term(par, scale), tp, False, f, h,
+                   np.empty((1, 1)), np.empty((1, 1)), np.empty(4), np.empty(4), new_workspace())
+        outs.append((f, h))
+    (f0, h0), (f1, h1) = outs
+    np.testing.assert_array_equal(f0, f1)
+    assert h1[Y_AX] - h0[Y_AX] == pytest.approx(par.tan_ax_m * f0[X_YAW_RATE], rel=1e-12, abs=1e-12)
+    assert h1[Y_AY] - h0[Y_AY] == pytest.approx(par.tan_ay_m * f0[X_YAW_RATE], rel=1e-12, abs=1e-12)
+    np.testing.assert_array_equal(h1[[Y_YAW_RATE, Y_V_CG]], h0[[Y_YAW_RATE, Y_V_CG]])
