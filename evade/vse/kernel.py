@@ -117,7 +117,7 @@ def _new_rows(n):
                     np.full((n, NY_NAV), np.nan), np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _reinitialise(x, p, y, theta, theta_var, p0_diag, hold):
     """(Re-)initialisation: v_x from v_CG, v_y = 0, psi' measured, theta and its variance kept."""
     x[X_VX] = y[Y_V_CG]
@@ -133,7 +133,7 @@ def _reinitialise(x, p, y, theta, theta_var, p0_diag, hold):
     hold[:] = np.nan
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _predict(x, p, u_prev, dfz_post, dt, par, tp, noise, theta_per_step, ws):
     """Prediction (4.36)-(4.37), linearised at the previous posterior (dfz_post): x, P, G_k and
     S_k (D.3)-(D.4) with this step's T_s."""
@@ -148,7 +148,7 @@ def _predict(x, p, u_prev, dfz_post, dt, par, tp, noise, theta_per_step, ws):
     return x, p, g, s_c
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _diverged(x, p, v_off):
     """A state or variance not finite, a negative variance, or v_x below half the off speed."""
     for a in range(NX):
@@ -157,7 +157,7 @@ def _diverged(x, p, v_off):
     return x[X_VX] < 0.5 * v_off
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _store_row(rows, k, x, p, gate, al, la, innov):
     rows.x[k] = x
     for a in range(NX):

@@ -45,7 +45,7 @@ class ModelParams(NamedTuple):
     tan_ay_m: float
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def with_angular_term(par, scale):
     """``par`` with the psi'' x r coefficients of h_1, h_2 scaled by ``scale`` (0 or 1 per step)."""
     return ModelParams(par.mass_kg, par.yaw_inertia_kgm2, par.l_f_m, par.l_r_m, par.track_front_m,
