@@ -1,0 +1,287 @@
+"""The estimator's model (4.6)-(4.18) and measurement model (4.23)-(4.28) with analytic partials.
+
+State x = [v_x, v_y, psi', theta_Fx, theta_Fy] (4.19)-(4.21) at CG, vehicle frame forward-left-up;
+inputs u = [delta, v^w_fl, v^w_fr, v^w_rl, v^w_rr, a_x, a_y] (4.22). The Jacobians are analytic
+(forward-mode chain rule through the tyre model) over z = [x, u].
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from evade.tyre import (free_rolling_speed, friction_ellipse_factor, friction_ellipse_factor_slope,
+                        pacejka_normalized, pacejka_normalized_slope, slip_angle, slip_angle_partials,
+                        slip_ratio, slip_ratio_partials, tyre_params, wheel_hub_velocity,
+                        wheel_loads, wheel_loads_partials, wheel_longitudinal_speed)
+from evade.vehicle import two_track_body_forces, two_track_derivatives
+from evade.vse.layout import (AX, AY, DEL, NX, NY, NZ, THX, THY, TP_B_X, TP_B_Y, TP_C_X, TP_C_Y, TP_E_X,
+                              TP_E_Y, U_AX, U_AY, U_STEER, U_WHEEL_FL, VW0, VX, VY, X_THETA_FX,
+                              X_THETA_FY, X_VX, X_VY, X_YAW_RATE, Y_AX, Y_AY, Y_THETA_FX, Y_THETA_FY,
+                              Y_V_CG, Y_YAW_RATE, YR, Z_INPUTS, Z_X)
+
+
+
+class ModelParams(NamedTuple):
+    """Vehicle and tyre parameters of the compiled model (Table B.1, [tyre], [vse]); a namedtuple
+    so that numba passes it as a struct of named fields."""
+
+    mass_kg: float
+    yaw_inertia_kgm2: float
+    l_f_m: float
+    l_r_m: float
+    track_front_m: float
+    track_rear_m: float
+    h_cg_m: float
+    gravity_mps2: float
+    mu: float
+    ellipse_floor: float
+    wheel_speed_along_travel: bool      # (4.11): the wheel speed is taken along the wheel's travel
+    # psi'' coefficients of h_1, h_2: the missing -(psi'' e_z x r_IMU,CG) of (4.1), 0 when absent
+    tan_ax_m: float
+    tan_ay_m: float
+
+
+@njit(cache=True, inline="always")
+def with_angular_term(par, scale):
+    """``par`` with the psi'' x r coefficients of h_1, h_2 scaled by ``scale`` (0 or 1 per step)."""
+    return ModelParams(par.mass_kg, par.yaw_inertia_kgm2, par.l_f_m, par.l_r_m, par.track_front_m,
+                       par.track_rear_m, par.h_cg_m, par.gravity_mps2, par.mu, par.ellipse_floor,
+                       par.wheel_speed_along_travel, par.tan_ax_m * scale, par.tan_ay_m * scale)
+
+
+@njit(cache=True)
+def _lever(par, i):
+    """(forward, left) position of wheel i relative to CG and whether it is steered."""
+    if i == 0:
+        return par.l_f_m, par.track_front_m / 2.0, 1.0
+    if i == 1:
+        return par.l_f_m, -par.track_front_m / 2.0, 1.0
+    if i == 2:
+        return -par.l_r_m, par.track_rear_m / 2.0, 0.0
+    return -par.l_r_m, -par.track_rear_m / 2.0, 0.0
+
+
+@njit(cache=True)
+def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy, work):
+    """Tyre slips and forces of the four wheels (4.9)-(4.15); with ``jac`` their gradients over z.
+
+    fx, fy, alpha, lam: (4,) outputs; dfx, dfy: (4, 12) gradients over z = [x, u];
+    work: (4, 12) scratch (no allocation in the per-step path).
+    """
+    v_x, v_y, r = x[X_VX], x[X_VY], x[X_YAW_RATE]
+    th_x, th_y = x[X_THETA_FX], x[X_THETA_FY]
+    delta, a_x, a_y = u[U_STEER], u[U_AX], u[U_AY]
+    mu, floor = par.mu, par.ellipse_floor
+    fz = wheel_loads(par.mass_kg, par.gravity_mps2, par.l_f_m, par.l_r_m, par.track_front_m, par.track_rear_m,
+                     par.h_cg_m, a_x, a_y)
+    ga, gvf, gvw, gfz = work[0], work[1], work[2], work[3]
+    if jac:
+        dfz_ax, dfz_ay = wheel_loads_partials(par.mass_kg, par.gravity_mps2, par.l_f_m, par.l_r_m, par.track_front_m,
+                                              par.track_rear_m, par.h_cg_m, a_x, a_y)
+    for i in range(4):
+        lx, ly, steered = _lever(par, i)
+        steer = steered * delta
+        hx, hy = wheel_hub_velocity(v_x, v_y, r, lx, ly)
+        a = slip_angle(hx, hy, steer)                                       # (2.14)-(2.15)
+        v_free = free_rolling_speed(hx, hy, steer)                          # (2.9)-(2.10)
+        vw = u[U_WHEEL_FL + i]
+        if par.wheel_speed_along_travel:
+            vwx = wheel_longitudinal_speed(vw, a)                           # (4.11)
+        else:
+            vwx = vw
+        lm = slip_ratio(vwx, v_free)                                        # (4.10)
+        b_x, c_x, e_x, b_y, c_y, e_y = (tp[TP_B_X, i], tp[TP_C_X, i], tp[TP_E_X, i],
+                                        tp[TP_B_Y, i], tp[TP_C_Y, i], tp[TP_E_Y, i])
+        f_x = pacejka_normalized(lm, b_x, c_x, e_x)
+        f_y = pacejka_normalized(a, b_y, c_y, e_y)
+        g = friction_ellipse_factor(f_x, floor)
+        fz_i = fz[i]
+        alpha[i] = a
+        lam[i] = lm
+        fx[i] = th_x * mu * fz_i * f_x                                      # (4.9)
+        fy[i] = th_y * mu * fz_i * f_y * g                                  # (4.14), (4.15)
+        if jac:
+            # slip angle gradient (2.11) through the hub velocity
+            da_hx, da_hy = slip_angle_partials(hx, hy)
+            ga[:] = 0.0
+            ga[VX] = da_hx
+            ga[VY] = da_hy
+            ga[YR] = -ly * da_hx + lx * da_hy
+            ga[DEL] = steered
+            # free rolling speed gradient (2.9)-(2.10)
+            cs, sn = math.cos(steer), math.sin(steer)
+            gvf[:] = 0.0
+            gvf[VX] = cs
+            gvf[VY] = sn
+            gvf[YR] = -ly * cs + lx * sn
+            gvf[DEL] = steered * (-hx * sn + hy * cs)
+            # wheel speed along the wheel axis (4.11)
+            gvw[:] = 0.0
+            if par.wheel_speed_along_travel:
+                gvw[VW0 + i] = math.cos(a)
+                gvw += -vw * math.sin(a) * ga
+            else:
+                gvw[VW0 + i] = 1.0
+            dl_vw, dl_vf = slip_ratio_partials(vwx, v_free)
+            gl = dl_vw * gvw + dl_vf * gvf
+            # forces (4.9), (4.14), (4.15)
+            gfz[:] = 0.0
+            gfz[AX] = dfz_ax[i]
+            gfz[AY] = dfz_ay[i]
+            dfx_dl = pacejka_normalized_slope(lm, b_x, c_x, e_x)
+            dfy_da = pacejka_normalized_slope(a, b_y, c_y, e_y)
+            dg = friction_ellipse_factor_slope(f_x, floor)
+            for j in range(NZ):
+                dfx[i, j] = th_x * mu * (fz_i * dfx_dl * gl[j] + f_x * gfz[j])
+                dfy[i, j] = th_y * mu * (gfz[j] * f_y * g + fz_i * dfy_da * ga[j] * g
+                                         + fz_i * f_y * dg * dfx_dl * gl[j])
+            dfx[i, THX] += mu * fz_i * f_x
+            dfy[i, THY] += mu * fz_i * f_y * g
+
+
+@njit(cache=True)
+def new_workspace():
+    """Scratch array for model_eval: rows 0-3 dF_x/dz, 4-7 dF_y/dz, 8-11 work, 12 F_x, 13 F_y."""
+    return np.zeros((14, NZ))
+
+
+@njit(cache=True)
+def model_eval(x, u, par, tp, jac, fdot, hval, dfz, dhz, alpha, lam, ws):
+    """State derivative f (4.18) and measurement model h (4.23)-(4.28) at (x, u).
+
+    fdot (5,), hval (6,); with ``jac`` also df/dz (5, 12) and dh/dz (6, 12) over z = [x, u].
+    alpha, lam (4,) receive the tyre slip angles and slip ratios; ws from new_workspace().
+    """
+    dfx = ws[0:4]
+    dfy = ws[4:8]
+    fx = ws[12, 0:4]
+    fy = ws[13, 0:4]
+    tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy, ws[8:12])
+    v_x, v_y, r = x[X_VX], x[X_VY], x[X_YAW_RATE]
+    delta = u[U_STEER]
+    m, jz = par.mass_kg, par.yaw_inertia_kgm2
+    d = two_track_derivatives(v_x, v_y, r, delta, fx[0], fx[1], fx[2], fx[3], fy[0], fy[1], fy[2], fy[3],
+                              m, jz, par.l_f_m, par.l_r_m, par.track_front_m, par.track_rear_m)   # (4.6)-(4.8)
+    f_xb, f_yb = two_track_body_forces(delta, fx[0], fx[1], fx[2], fx[3], fy[0], fy[1], fy[2], fy[3])
+    fdot[X_VX], fdot[X_VY], fdot[X_YAW_RATE] = d[0], d[1], d[2]
+    fdot[X_THETA_FX] = 0.0                                                            # (4.16)
+    fdot[X_THETA_FY] = 0.0                                                            # (4.17)
+    # (4.23)-(4.24); plus, when the CG accelerations were transferred by (4.1) without the
+    # angular-acceleration term, the missing -(psi'' e_z x r_IMU,CG) with psi'' = f_3
+    hval[Y_AX] = f_xb / m + par.tan_ax_m * d[2]                               # (4.23)
+    hval[Y_AY] = f_yb / m + par.tan_ay_m * d[2]                               # (4.24)
+    hval[Y_YAW_RATE] = r                                                              # (4.25)
+    hval[Y_V_CG] = math.sqrt(v_x * v_x + v_y * v_y)                               # (4.26)
+    hval[Y_THETA_FX] = x[X_THETA_FX]                                               # (4.27)
+    hval[Y_THETA_FY] = x[X_THETA_FY]                                               # (4.28)
+    if not jac:
+        return
+    for a in range(NX):
+        for j in range(NZ):
+            dfz[a, j] = 0.0
+    for a in range(NY):
+        for j in range(NZ):
+            dhz[a, j] = 0.0
+    cs, sn = math.cos(delta), math.sin(delta)
+    for i in range(4):
+        lx, ly, steered = _lever(par, i)
+        c_i = cs if steered > 0.5 else 1.0
+        s_i = sn if steered > 0.5 else 0.0
+        # gradient of the wheel force in the body frame; yaw moment = lx F_y,b - ly F_x,b ((4.8) corrected)
+        for j in range(NZ):
+            gbx = c_i * dfx[i, j] - s_i * dfy[i, j]
+            gby = s_i * dfx[i, j] + c_i * dfy[i, j]
+            dfz[X_VX, j] += gbx / m
+            dfz[X_VY, j] += gby / m
+            dfz[X_YAW_RATE, j] += (lx * gby - ly * gbx) / jz
+        if steered > 0.5:
+            gbx_d = -fx[i] * sn - fy[i] * cs
+            gby_d = fx[i] * cs - fy[i] * sn
+            dfz[X_VX, DEL] += gbx_d / m
+            dfz[X_VY, DEL] += gby_d / m
+            dfz[X_YAW_RATE, DEL] += (lx * gby_d - ly * gbx_d) / jz
+    for j in range(NZ):
+        dhz[Y_AX, j] = dfz[X_VX, j] + par.tan_ax_m * dfz[X_YAW_RATE, j]
+        dhz[Y_AY, j] = dfz[X_VY, j] + par.tan_ay_m * dfz[X_YAW_RATE, j]
+    # kinematic terms of (4.6)-(4.7)
+    dfz[X_VX, VY] += r
+    dfz[X_VX, YR] += v_y
+    dfz[X_VY, VX] += -r
+    dfz[X_VY, YR] += -v_x
+    dhz[Y_YAW_RATE, YR] = 1.0
+    v = math.sqrt(v_x * v_x + v_y * v_y)
+    dhz[Y_V_CG, VX] = v_x / v
+    dhz[Y_V_CG, VY] = v_y / v
+    dhz[Y_THETA_FX, THX] = 1.0
+    dhz[Y_THETA_FY, THY] = 1.0
+
+
+@njit(cache=True)
+def rk4_step(x, u, par, tp, dt, ws=None):
+    """Explicit fourth-order Runge-Kutta integration of f over dt with u held (4.36)."""
+    if ws is None:
+        ws = new_workspace()
+    k = np.empty((5, NX))            # k1..k4 and the stage state
+    h = np.empty(NY)
+    al = np.empty(4)
+    la = np.empty(4)
+    dummy = np.empty((1, 1))
+    xs = k[4]
+    model_eval(x, u, par, tp, False, k[0], h, dummy, dummy, al, la, ws)
+    for a in range(NX):
+        xs[a] = x[a] + 0.5 * dt * k[0, a]
+    model_eval(xs, u, par, tp, False, k[1], h, dummy, dummy, al, la, ws)
+    for a in range(NX):
+        xs[a] = x[a] + 0.5 * dt * k[1, a]
+    model_eval(xs, u, par, tp, False, k[2], h, dummy, dummy, al, la, ws)
+    for a in range(NX):
+        xs[a] = x[a] + dt * k[2, a]
+    model_eval(xs, u, par, tp, False, k[3], h, dummy, dummy, al, la, ws)
+    out = np.empty(NX)
+    for a in range(NX):
+        out[a] = x[a] + dt / 6.0 * (k[0, a] + 2.0 * k[1, a] + 2.0 * k[2, a] + k[3, a])
+    return out
+
+
+def pack_parameters(profile, angular_term: bool | None = None) -> tuple[ModelParams, np.ndarray]:
+    """(par, tp): vehicle/tyre parameters for the compiled model (Table B.1, [tyre], [vse]) and the
+    (6, 4) tyre coefficients (rows TP_*, columns the wheels).
+
+    ``angular_term`` (default: vse.accel_without_angular_acceleration) puts the psi'' x r_IMU,CG
+    coefficients into h_1, h_2."""
+    v, t = profile["vehicle"], profile["tyre"]
+    tan_ax = tan_ay = 0.0
+    if angular_term is None:
+        angular_term = bool(profile["vse"]["accel_without_angular_acceleration"])
+    if angular_term:
+        # lever arm IMU -> CG in the vehicle frame (FLU); the acceleration at the IMU differs from
+        # CG by -(psi'' e_z x r) = psi'' (r_y, -r_x) beyond the centripetal part (4.1) moves
+        r_b = np.asarray(profile["mounting"]["r_imu_cg_b_m"], float)
+        r_x, r_y = r_b[0], -r_b[1]
+        tan_ax, tan_ay = r_y, -r_x
+    par = ModelParams(float(v["mass_kg"]), float(v["yaw_inertia_kgm2"]), float(v["l_f_m"]), float(v["l_r_m"]),
+                      float(v["track_front_m"]), float(v["track_rear_m"]), float(v["h_cg_m"]),
+                      float(v["gravity_mps2"]), float(t["mu"]), float(t["ellipse_floor"]),
+                      bool(profile["vse"]["wheel_speed_along_travel"]), float(tan_ax), float(tan_ay))
+    return par, tyre_params(profile).as_array()
+
+
+def estimator_model(x, u, profile) -> dict[str, np.ndarray]:
+    """f (4.18), h (4.23)-(4.28), A = df/dx, B = df/du, H = dh/dx, D = dh/du, slips at (x, u).
+
+    x = [v_x, v_y, psi', theta_Fx, theta_Fy], u = [delta, v^w_fl..rr, a_x, a_y] (4.22).
+    """
+    par, tp = pack_parameters(profile)
+    f = np.empty(NX)
+    h = np.empty(NY)
+    dfz = np.zeros((NX, NZ))
+    dhz = np.zeros((NY, NZ))
+    al = np.empty(4)
+    la = np.empty(4)
+    model_eval(np.asarray(x, float), np.asarray(u, float), par, tp, True, f, h, dfz, dhz, al, la, new_workspace())
+    return {"f": f, "h": h, "A": dfz[:, Z_X], "B": dfz[:, Z_INPUTS], "H": dhz[:, Z_X], "D": dhz[:, Z_INPUTS],
+            "alpha": al, "lambda": la}
