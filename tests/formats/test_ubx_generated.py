@@ -26,6 +26,7 @@ from evade import timesync
 from evade.formats import ubx
 from evade.profile import defaults
 from evade.runlog import RunLog
+from evade.schema import TABLES
 
 DEG = math.pi / 180.0
 
@@ -444,7 +445,7 @@ def test_gnss_table_from_nav_pvt():
     g = ubx.gnss_table(res)
     _, msgs = oracle(data)
     pvt = msgs["NAV-PVT"]
-    assert list(g.columns) == list(ubx.TABLES["gnss"]) and len(g) == len(pvt) == len(tows)
+    assert list(g.columns) == list(TABLES["gnss"]) and len(g) == len(pvt) == len(tows)
     assert g["t_valid"].isna().all()
     np.testing.assert_allclose(g["itow"], [m.iTOW * 1e-3 for m in pvt], rtol=1e-15)
     np.testing.assert_allclose(g["lat"], [m.lat * DEG for m in pvt], rtol=1e-14)
