@@ -10,7 +10,7 @@ above the reference ellipsoid", ch. 3.3.1), which is why (3.17)-(3.19) read ``R 
 report it; every formula below is the thesis' one with ``h -> -height``, i.e. ``R + height`` and
 ``height_dot = -v_d``.
 
-All functions are numba-compiled (``@njit(cache=True)``) so the filter kernels can call them; they
+All functions are numba-compiled (``@evade.jit.kernel``, numba's njit with an on-disk cache) so the filter kernels can call them; they
 are plain functions of floats and small arrays and can be used from Python as well.
 """
 
@@ -19,7 +19,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from evade.jit import kernel
 
 # WGS84 defining constants (NIMA TR8350.2)
 WGS84_A_M = 6378137.0                    # semi-major axis [m]
@@ -33,7 +34,7 @@ GAMMA_E = 9.7803253359                   # normal gravity at the equator [m/s^2]
 SOMIGLIANA_K = 0.00193185265241          # [-]
 
 
-@njit(cache=True)
+@kernel
 def radii_of_curvature(lat):
     """(R_n, R_e): north-south (meridian) and east-west (prime vertical) radius [m] ((3.17), (3.18)).
 
@@ -45,7 +46,7 @@ def radii_of_curvature(lat):
     return r_n, r_e
 
 
-@njit(cache=True)
+@kernel
 def normal_gravity(lat: float, height: float) -> float:
     """Magnitude of WGS84 normal gravity (gravitation + centrifugal) at ``lat``, ``height`` [m/s^2].
 
@@ -60,7 +61,7 @@ def normal_gravity(lat: float, height: float) -> float:
                  + 3.0 / (a * a) * height * height)
 
 
-@njit(cache=True)
+@kernel
 def normal_gravity_dh(lat: float, height: float) -> float:
     """d normal_gravity / d height [1/s^2] (vertical gravity gradient, about -3.1e-6)."""
     s2 = math.sin(lat) ** 2
@@ -70,7 +71,7 @@ def normal_gravity_dh(lat: float, height: float) -> float:
     return g0 * (-2.0 / a * (1.0 + WGS84_F + m - 2.0 * WGS84_F * s2) + 6.0 / (a * a) * height)
 
 
-@njit(cache=True)
+@kernel
 def earth_rate_n(lat: float) -> np.ndarray:
     """omega_ie^n = [Omega cos(lat), 0, -Omega sin(lat)] (C.20) [rad/s]."""
     out = np.empty(3)
@@ -80,7 +81,7 @@ def earth_rate_n(lat: float) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@kernel
 def transport_rate_n(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
     """omega_en^n = [v_e/(R_e+h), -v_n/(R_n+h), -v_e tan(lat)/(R_e+h)] (C.21, height up) [rad/s]."""
     r_n, r_e = radii_of_curvature(lat)
@@ -91,7 +92,7 @@ def transport_rate_n(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray
     return out
 
 
-@njit(cache=True)
+@kernel
 def skew(a: np.ndarray) -> np.ndarray:
     """[a x], so that a x b = [a x] b (C.9), (C.10)."""
     out = np.zeros((3, 3))
@@ -104,7 +105,7 @@ def skew(a: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@kernel
 def quat_mul_into(q1: np.ndarray, q2: np.ndarray, out: np.ndarray) -> None:
     """out = q1 o q2 (C.6), (C.7); ``out`` must not alias the inputs."""
     a1, b1, c1, d1 = q1[0], q1[1], q1[2], q1[3]
@@ -115,7 +116,7 @@ def quat_mul_into(q1: np.ndarray, q2: np.ndarray, out: np.ndarray) -> None:
     out[3] = d1 * a2 - c1 * b2 + b1 * c2 + a1 * d2
 
 
-@njit(cache=True)
+@kernel
 def quat_mul(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     """Quaternion product q1 o q2 (C.6), (C.7)."""
     out = np.empty(4)
@@ -123,7 +124,7 @@ def quat_mul(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@kernel
 def quat_from_rotvec_into(sigma: np.ndarray, out: np.ndarray) -> None:
     """out = unit quaternion of the orientation vector sigma ((3.4), (3.14), (C.5)); series near 0."""
     angle = math.sqrt(sigma[0] ** 2 + sigma[1] ** 2 + sigma[2] ** 2)
@@ -137,7 +138,7 @@ def quat_from_rotvec_into(sigma: np.ndarray, out: np.ndarray) -> None:
     out[3] = k * sigma[2]
 
 
-@njit(cache=True)
+@kernel
 def quat_from_rotvec(sigma: np.ndarray) -> np.ndarray:
     """Unit quaternion of the orientation vector sigma ((3.4), (3.14), (C.5))."""
     out = np.empty(4)
@@ -145,20 +146,20 @@ def quat_from_rotvec(sigma: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@kernel
 def quat_normalise(q: np.ndarray) -> np.ndarray:
     n = math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
     return q / n
 
 
-@njit(cache=True)
+@kernel
 def quat_normalise_inplace(q: np.ndarray) -> None:
     n = math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
     for i in range(4):
         q[i] /= n
 
 
-@njit(cache=True)
+@kernel
 def dcm_from_quat_into(q: np.ndarray, r: np.ndarray) -> None:
     """r = R_i^j(q_i^j) (C.8)."""
     a, b, c, d = q[0], q[1], q[2], q[3]
@@ -173,7 +174,7 @@ def dcm_from_quat_into(q: np.ndarray, r: np.ndarray) -> None:
     r[2, 2] = a * a - b * b - c * c + d * d
 
 
-@njit(cache=True)
+@kernel
 def dcm_from_quat(q: np.ndarray) -> np.ndarray:
     """R_i^j(q_i^j) (C.8)."""
     r = np.empty((3, 3))
@@ -181,7 +182,7 @@ def dcm_from_quat(q: np.ndarray) -> np.ndarray:
     return r
 
 
-@njit(cache=True)
+@kernel
 def dcm_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """R_b^n from roll, pitch, yaw (z-y'-x'' sequence of (3.1), (C.1)-(C.4)).
 
@@ -205,7 +206,7 @@ def dcm_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
     return r
 
 
-@njit(cache=True)
+@kernel
 def euler_from_dcm(r: np.ndarray) -> tuple[float, float, float]:
     """(roll, pitch, yaw) of R_b^n, yaw in (-pi, pi] clockwise from north."""
     roll = math.atan2(r[2, 1], r[2, 2])
@@ -214,7 +215,7 @@ def euler_from_dcm(r: np.ndarray) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
-@njit(cache=True)
+@kernel
 def quat_from_dcm(r: np.ndarray) -> np.ndarray:
     """Unit quaternion (a >= 0) of a DCM (inverse of (C.8); Shepperd's method)."""
     tr = r[0, 0] + r[1, 1] + r[2, 2]
@@ -248,12 +249,12 @@ def quat_from_dcm(r: np.ndarray) -> np.ndarray:
     return quat_normalise(q)
 
 
-@njit(cache=True)
+@kernel
 def quat_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
     return quat_from_dcm(dcm_from_euler(roll, pitch, yaw))
 
 
-@njit(cache=True)
+@kernel
 def ned_offset(lat: float, lon: float, height: float, lat0: float, lon0: float,
                height0: float) -> np.ndarray:
     """NED vector from (lat0, lon0, height0) to (lat, lon, height) in the local n-frame at the
@@ -266,7 +267,7 @@ def ned_offset(lat: float, lon: float, height: float, lat0: float, lon0: float,
     return out
 
 
-@njit(cache=True)
+@kernel
 def geodetic_add_ned(lat: float, lon: float, height: float, d_ned: np.ndarray) -> tuple[float, float, float]:
     """Position moved by a small NED vector d_ned ((3.52)-(3.54) with the opposite sign, height up)."""
     r_n, r_e = radii_of_curvature(lat)
@@ -275,7 +276,7 @@ def geodetic_add_ned(lat: float, lon: float, height: float, d_ned: np.ndarray) -
             height - d_ned[2])
 
 
-@njit(cache=True)
+@kernel
 def wrap_pi(a: float) -> float:
     """The one definition of angle wrapping: a [rad] wrapped to the half-open interval (-pi, pi]
     (+pi stays +pi, -pi maps to +pi; NaN stays NaN). For floats, in numba kernels and in Python."""
@@ -283,7 +284,7 @@ def wrap_pi(a: float) -> float:
     return math.pi if r <= -math.pi else r
 
 
-@njit(cache=True)
+@kernel
 def _wrap_flat(a: np.ndarray) -> np.ndarray:
     out = np.empty_like(a)
     for i in range(a.shape[0]):
@@ -302,7 +303,7 @@ def wrap_angle(a):
 # Small fixed-size products written out: inside numba kernels ``@`` on 3x3 arrays goes through BLAS
 # with a call overhead that dominates a 3x3 product.
 
-@njit(cache=True)
+@kernel
 def mat_vec3(r: np.ndarray, v: np.ndarray) -> np.ndarray:
     """r @ v for a 3x3 matrix."""
     out = np.empty(3)
@@ -311,7 +312,7 @@ def mat_vec3(r: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@kernel
 def mat_t_vec3(r: np.ndarray, v: np.ndarray) -> np.ndarray:
     """r.T @ v for a 3x3 matrix."""
     out = np.empty(3)
@@ -320,7 +321,7 @@ def mat_t_vec3(r: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True)
+@kernel
 def mat_mul3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a @ b for 3x3 matrices."""
     out = np.empty((3, 3))

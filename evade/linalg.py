@@ -10,10 +10,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from evade.jit import kernel
 
 
-@njit(cache=True)
+@kernel
 def matmul_small(a, b):
     """a @ b for small matrices; zero entries of a are skipped (the Jacobians are sparse)."""
     n, k = a.shape
@@ -28,7 +29,7 @@ def matmul_small(a, b):
     return out
 
 
-@njit(cache=True)
+@kernel
 def matvec_small(a, x):
     """a @ x for a small matrix and vector."""
     n, k = a.shape
@@ -41,7 +42,7 @@ def matvec_small(a, x):
     return out
 
 
-@njit(cache=True)
+@kernel
 def solve_spd_right(b, s):
     """b s^-1 for a symmetric positive definite s (Cholesky); all NaN when s is not positive definite."""
     m = s.shape[0]

@@ -19,7 +19,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+
+from evade.jit import kernel
 
 WHEELS = ("fl", "fr", "rl", "rr")
 
@@ -28,27 +29,27 @@ WHEELS = ("fl", "fr", "rl", "rr")
 # Magic formula (2.16)-(2.25)
 # --------------------------------------------------------------------------------------------
 
-@njit(cache=True)
+@kernel
 def pacejka_stiffness_factor(stiffness, shape_c, peak_d_nom):
     """B = c / (C D_nom) (2.18), (2.23): the slope of D_nom f(s) at s = 0 equals the stiffness."""
     return stiffness / (shape_c * peak_d_nom)
 
 
-@njit(cache=True)
+@kernel
 def pacejka_curvature_factor(stiffness_b, shape_c, slip_peak):
     """E such that the curve peaks at ``slip_peak`` (2.20), (2.25)."""
     u = stiffness_b * slip_peak
     return (u - np.tan(np.pi / (2.0 * shape_c))) / (u - np.arctan(u))
 
 
-@njit(cache=True)
+@kernel
 def pacejka_normalized(slip, b, c, e):
     """Normalised magic formula f(s) = sin(C atan(B s - E (B s - atan(B s)))) (2.16), (2.21)."""
     u = b * slip
     return np.sin(c * np.arctan(u - e * (u - np.arctan(u))))
 
 
-@njit(cache=True)
+@kernel
 def pacejka_normalized_slope(slip, b, c, e):
     """df/ds of the normalised magic formula (2.16), (2.21), analytic."""
     u = b * slip
@@ -61,7 +62,7 @@ def pacejka_normalized_slope(slip, b, c, e):
 # Friction ellipse (2.26)-(2.27), (4.15)
 # --------------------------------------------------------------------------------------------
 
-@njit(cache=True)
+@kernel
 def friction_ellipse_factor(f_x, floor):
     """sqrt(1 - f_x^2) (2.27), (4.15), bounded below by sqrt(floor).
 
@@ -71,7 +72,7 @@ def friction_ellipse_factor(f_x, floor):
     return np.sqrt(np.maximum(1.0 - f_x * f_x, floor))
 
 
-@njit(cache=True)
+@kernel
 def friction_ellipse_factor_slope(f_x, floor):
     """d sqrt(1 - f_x^2) / d f_x of (4.15), zero where the floor is active."""
     g2 = 1.0 - f_x * f_x
@@ -83,14 +84,14 @@ def friction_ellipse_factor_slope(f_x, floor):
 # Vertical loads (2.28)-(2.31), (4.12)-(4.13)
 # --------------------------------------------------------------------------------------------
 
-@njit(cache=True)
+@kernel
 def axle_loads_static(mass, g, l_f, l_r):
     """(F_z,f, F_z,r) of the single-track model (2.28)."""
     l = l_f + l_r
     return mass * g * l_r / l, mass * g * l_f / l
 
 
-@njit(cache=True)
+@kernel
 def wheel_loads_static(mass, g, l_f, l_r):
     """Nominal wheel loads (fl, fr, rl, rr) without load transfer (2.31)."""
     l = l_f + l_r
@@ -99,7 +100,7 @@ def wheel_loads_static(mass, g, l_f, l_r):
     return fz_f, fz_f, fz_r, fz_r
 
 
-@njit(cache=True)
+@kernel
 def wheel_loads(mass, g, l_f, l_r, tw_f, tw_r, h_cg, a_x, a_y):
     """Steady-state wheel loads (fl, fr, rl, rr) from a_x, a_y at CG (2.29)-(2.30), (4.12)-(4.13).
 
@@ -113,7 +114,7 @@ def wheel_loads(mass, g, l_f, l_r, tw_f, tw_r, h_cg, a_x, a_y):
     return front * (0.5 - qf), front * (0.5 + qf), rear * (0.5 - qr), rear * (0.5 + qr)
 
 
-@njit(cache=True)
+@kernel
 def wheel_loads_partials(mass, g, l_f, l_r, tw_f, tw_r, h_cg, a_x, a_y):
     """d F_z,i / d a_x and d F_z,i / d a_y of (4.12)-(4.13): two 4-tuples (fl, fr, rl, rr)."""
     l = l_f + l_r
@@ -134,50 +135,50 @@ def wheel_loads_partials(mass, g, l_f, l_r, tw_f, tw_r, h_cg, a_x, a_y):
 # Slip angles (2.11)-(2.15) and slip ratios (2.8)-(2.10), (4.10)-(4.11)
 # --------------------------------------------------------------------------------------------
 
-@njit(cache=True)
+@kernel
 def slip_angle_front_single_track(v_x, v_y, yaw_rate, delta, l_f):
     """alpha_f = delta - atan((v_y + l_f psi') / v_x) (2.12)."""
     return delta - np.arctan((v_y + l_f * yaw_rate) / v_x)
 
 
-@njit(cache=True)
+@kernel
 def slip_angle_rear_single_track(v_x, v_y, yaw_rate, l_r):
     """alpha_r = -atan((v_y - l_r psi') / v_x) (2.13)."""
     return -np.arctan((v_y - l_r * yaw_rate) / v_x)
 
 
-@njit(cache=True)
+@kernel
 def wheel_hub_velocity(v_x, v_y, yaw_rate, lever_x, lever_y):
     """Velocity (v_x, v_y) of the wheel centre at (lever_x forward, lever_y left) of CG (rigid body)."""
     return v_x - lever_y * yaw_rate, v_y + lever_x * yaw_rate
 
 
-@njit(cache=True)
+@kernel
 def slip_angle(v_hub_x, v_hub_y, steer):
     """alpha = steer - atan(v_hub_y / v_hub_x) (2.11) in the wheel frame; (2.14)-(2.15) per wheel."""
     return steer - np.arctan(v_hub_y / v_hub_x)
 
 
-@njit(cache=True)
+@kernel
 def slip_angle_partials(v_hub_x, v_hub_y):
     """(d alpha / d v_hub_x, d alpha / d v_hub_y) of (2.11); d alpha / d steer = 1."""
     n2 = v_hub_x * v_hub_x + v_hub_y * v_hub_y
     return v_hub_y / n2, -v_hub_x / n2
 
 
-@njit(cache=True)
+@kernel
 def free_rolling_speed(v_hub_x, v_hub_y, steer):
     """Hub velocity along the wheel axis v^w_x,free (2.9)-(2.10): rotate the hub velocity by steer."""
     return v_hub_x * np.cos(steer) + v_hub_y * np.sin(steer)
 
 
-@njit(cache=True)
+@kernel
 def wheel_longitudinal_speed(v_wheel, alpha):
     """v^w_x = v^w cos(alpha) (4.11): CAN wheel speeds refer to the direction of travel."""
     return v_wheel * np.cos(alpha)
 
 
-@njit(cache=True)
+@kernel
 def slip_ratio(v_wheel_x, v_free):
     """lambda (2.8), (4.10): 1 - v_free/v_w (acceleration), v_w/v_free - 1 (braking).
 
@@ -186,7 +187,7 @@ def slip_ratio(v_wheel_x, v_free):
     return (v_wheel_x - v_free) / np.maximum(v_wheel_x, v_free)
 
 
-@njit(cache=True)
+@kernel
 def slip_ratio_partials(v_wheel_x, v_free):
     """(d lambda / d v_w, d lambda / d v_free) of (2.8), (4.10)."""
     accel = (v_wheel_x >= v_free) * 1.0          # 1 for acceleration slip, 0 for braking slip

@@ -13,14 +13,15 @@ Pure functions over floats or numpy arrays, compiled with numba. Signatures are 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from evade.jit import kernel
 
 
 # --------------------------------------------------------------------------------------------
 # Single-track model (2.1)-(2.3)
 # --------------------------------------------------------------------------------------------
 
-@njit(cache=True)
+@kernel
 def single_track_forces_body(delta, f_x_f, f_y_f, f_x_r, f_y_r):
     """Resultant force (F_x, F_y) on the body and the front lateral force in the body frame.
 
@@ -33,7 +34,7 @@ def single_track_forces_body(delta, f_x_f, f_y_f, f_x_r, f_y_r):
     return f_x, f_y, f_y_front
 
 
-@njit(cache=True)
+@kernel
 def single_track_derivatives(v_x, v_y, yaw_rate, delta, f_x_f, f_y_f, f_x_r, f_y_r,
                              mass, yaw_inertia, l_f, l_r):
     """(v_x', v_y', psi'') of the single-track model (2.1)-(2.3).
@@ -52,7 +53,7 @@ def single_track_derivatives(v_x, v_y, yaw_rate, delta, f_x_f, f_y_f, f_x_r, f_y
 # Two-track model (2.5)-(2.7) = (4.6)-(4.8)
 # --------------------------------------------------------------------------------------------
 
-@njit(cache=True)
+@kernel
 def two_track_body_forces(delta, f_x_fl, f_x_fr, f_x_rl, f_x_rr, f_y_fl, f_y_fr, f_y_rl, f_y_rr):
     """Resultant body forces (sum F_x, sum F_y) of (2.5)-(2.6) = (4.6)-(4.7).
 
@@ -65,7 +66,7 @@ def two_track_body_forces(delta, f_x_fl, f_x_fr, f_x_rl, f_x_rr, f_y_fl, f_y_fr,
     return f_x, f_y
 
 
-@njit(cache=True)
+@kernel
 def two_track_yaw_moment(delta, f_x_fl, f_x_fr, f_x_rl, f_x_rr, f_y_fl, f_y_fr, f_y_rl, f_y_rr,
                          l_f, l_r, tw_f, tw_r):
     """Yaw moment about CG of (2.7) = (4.8), positive to the left.
@@ -82,7 +83,7 @@ def two_track_yaw_moment(delta, f_x_fl, f_x_fr, f_x_rl, f_x_rr, f_y_fl, f_y_fr, 
     return m_rear + m_front_track + m_front_lever
 
 
-@njit(cache=True)
+@kernel
 def two_track_derivatives(v_x, v_y, yaw_rate, delta, f_x_fl, f_x_fr, f_x_rl, f_x_rr,
                           f_y_fl, f_y_fr, f_y_rl, f_y_rr, mass, yaw_inertia, l_f, l_r, tw_f, tw_r):
     """(v_x', v_y', psi'') of the two-track model (2.5)-(2.7) = (4.6)-(4.8), ERRATA corrections."""
@@ -97,19 +98,19 @@ def two_track_derivatives(v_x, v_y, yaw_rate, delta, f_x_fl, f_x_fr, f_x_rl, f_x
 # Actuator lags (2.34)-(2.35)
 # --------------------------------------------------------------------------------------------
 
-@njit(cache=True)
+@kernel
 def steer_lag_derivative(delta, delta_ref, time_constant):
     """delta' from T_delta delta' + delta = delta_ref (2.34), (5.4)."""
     return (delta_ref - delta) / time_constant
 
 
-@njit(cache=True)
+@kernel
 def accel_lag_derivative(a_x, a_x_ref, time_constant):
     """a_x' from T_ax a_x' + a_x = a_x,ref (2.35)."""
     return (a_x_ref - a_x) / time_constant
 
 
-@njit(cache=True)
+@kernel
 def first_order_lag_step(y, y_ref, time_constant, dt):
     """Exact discretisation of a first-order lag over dt with y_ref held: (2.34), (2.35)."""
     return y_ref + (y - y_ref) * np.exp(-dt / time_constant)

@@ -8,18 +8,19 @@ about 100 MB of resident memory, which the clean streams of a well configured lo
 
 from __future__ import annotations
 
-import numba
 import numpy as np
+
+from evade.jit import kernel
 
 from evade.formats.ubx.messages import _HEADER, _OVERHEAD, SYNC1, SYNC2
 from evade.formats.ubx.scan import (_CRC24Q_POLY, _S_BAD_CK, _S_BAD_LEN, _S_NMEA_B, _S_NMEA_N, _S_RESUME,
                                     _S_RTCM_B, _S_RTCM_N, _S_TAIL, NMEA_MAX_BYTES, nmea_trailer_end)
 
 # the end of a sentence after its '*': one definition, shared with the Python scan
-_nmea_trailer_end = numba.njit(cache=True)(nmea_trailer_end)
+_nmea_trailer_end = kernel(nmea_trailer_end)
 
 
-@numba.njit(cache=True)
+@kernel
 def _nmea_end(buf, i, n):  # pragma: no cover - compiled
     """End (exclusive) of a valid NMEA sentence starting at buf[i] == '$'; 0 if none, -1 if the
     buffer ends before it could be decided."""
@@ -39,7 +40,7 @@ def _nmea_end(buf, i, n):  # pragma: no cover - compiled
     return _nmea_trailer_end(buf, j, n, x)
 
 
-@numba.njit(cache=True)
+@kernel
 def _rtcm3_end(buf, i, n):  # pragma: no cover - compiled
     """End (exclusive) of a valid RTCM 3 frame at buf[i] == 0xD3; 0 if none, -1 if undecided."""
     if i + 3 > n:
@@ -62,7 +63,7 @@ def _rtcm3_end(buf, i, n):  # pragma: no cover - compiled
     return end if crc == got else 0
 
 
-@numba.njit(cache=True)
+@kernel
 def _scan_frames(buf, final, max_payload, starts, lengths, stats):  # pragma: no cover - compiled
     """Walk ``buf`` once; returns the number of good UBX frames written to starts/lengths
     (payload length) and fills ``stats`` (see the _S_* indices).

@@ -29,7 +29,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 # source folder -> the package it installs as (pyproject.toml [tool.setuptools] package-dir)
 PACKAGE_DIRS = {"evade": "evade", "formats": "evade.formats", "reports": "evade.reports", "cli": "evade.cli"}
 
-ESTIMATORS = ("evade.tyre", "evade.vehicle", "evade.vse", "evade.nav", "evade.control")
+ESTIMATORS = ("evade.tyre", "evade.vehicle", "evade.vse", "evade.nav", "evade.control", "evade.linalg")
 
 # What cli/ may import from outside evade.cli. ARCHITECTURE.md: "runner.py: the library API the
 # CLI calls"; "cli/: click commands, thin: parse options, call the library". Besides these
@@ -233,10 +233,10 @@ RULES = (
          "evade.cli",
          _core, lambda imp, known: within(imp.target, "evade.formats", "evade.reports", "evade.cli")),
     Rule("sim-independent-of-estimators",
-         "evade.sim never imports evade.tyre, evade.vehicle, evade.vse, evade.nav, evade.control",
+         "evade.sim never imports evade.tyre, evade.vehicle, evade.vse, evade.nav, evade.control, evade.linalg",
          lambda name: within(name, "evade.sim"), lambda imp, known: within(imp.target, *ESTIMATORS)),
     Rule("estimators-independent-of-sim",
-         "evade.tyre, evade.vehicle, evade.vse, evade.nav, evade.control never import evade.sim",
+         "evade.tyre, evade.vehicle, evade.vse, evade.nav, evade.control, evade.linalg never import evade.sim",
          lambda name: within(name, *ESTIMATORS), lambda imp, known: within(imp.target, "evade.sim")),
     Rule("formats-below-reports-cli",
          "formats/ never imports evade.reports or evade.cli",

@@ -18,8 +18,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 
+from evade.jit import kernel
 from evade.control.qp import QP, QPResult
 from evade.linalg import matmul_small, matvec_small
 
@@ -126,7 +126,7 @@ def affine_term(f0: np.ndarray, a: np.ndarray, b: np.ndarray, e: np.ndarray,
     return f0 - a @ x0 - b @ u0 - e * z0
 
 
-@njit(cache=True)
+@kernel
 def expm_small(a):
     """Matrix exponential by scaling and squaring with a degree-16 Taylor polynomial.
 
@@ -209,7 +209,7 @@ def delayed_inputs_state(u_prev: np.ndarray, past: list[np.ndarray], delays: tup
     return np.array(out)
 
 
-@njit(cache=True)
+@kernel
 def _free_and_step_response(ad, bd, ed, gd, x0, u_prev, z, cz, piz):
     """Free response y_free_j (j=1..Hp) and step responses S_i = sum_{p<i} Cz Ad^p Bd (i=0..Hp)."""
     hp = z.shape[0]
@@ -228,7 +228,7 @@ def _free_and_step_response(ad, bd, ed, gd, x0, u_prev, z, cz, piz):
     return yf, s
 
 
-@njit(cache=True)
+@kernel
 def _toeplitz(s, hp, hu):
     """Theta[(j, row), (q, col)] = S_{j+1-q} for j+1 > q, the condensed prediction matrix."""
     p = s.shape[1]

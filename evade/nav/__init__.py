@@ -10,8 +10,8 @@ Public API (docs/dev/interfaces.md, section evade.nav)::
 
 Modules: ins (state layout, mechanisation, RK4), eskf (error-state layout, error model,
 measurements, update, numba kernels), delay (ring buffer for delayed GNSS), maneuver (m-frame, CG
-outputs), filter (the filter object and the replay), smoother (offline RTS), kernel_cache (numba's
-cache for kernels that inline other modules' functions).
+outputs), filter (the filter object and the replay), smoother (offline RTS). The kernels are
+built with evade.jit.kernel (numba's on-disk cache, stamped over every file they inline).
 
 Conventions and readings of the text (beyond ERRATA.md)
 - Height is the ellipsoidal height positive *up* (the thesis' altitude points down, ch. 3.3.1);

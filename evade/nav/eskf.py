@@ -36,7 +36,7 @@ from evade.geo import (OMEGA_IE_RAD_S, dcm_from_quat, earth_rate_n, mat_mul3, ma
                        wrap_pi)
 from evade.nav.ins import (I_BA, I_BW, I_HEIGHT, I_LAT, I_LON, I_Q, I_VEL, U_F, U_W, compensate_imu,
                            mechanise)
-from evade.nav.kernel_cache import nav_kernel
+from evade.jit import kernel
 
 # offsets into the error state dx, the rows/columns of P and the columns of H (module docstring)
 N_ERR = 15
@@ -47,7 +47,7 @@ N_NOISE = 12
 W_ACC, W_GYRO, W_BA, W_BW = 0, 3, 6, 9
 
 
-@nav_kernel
+@kernel
 def position_error_matrix(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
     """F_p,p (C.13), completed with the v_d and meridian-convergence terms of the same order.
 
@@ -67,7 +67,7 @@ def position_error_matrix(lat: float, height: float, vel_n: np.ndarray) -> np.nd
     return f
 
 
-@nav_kernel
+@kernel
 def earth_rate_lat_matrix(lat: float) -> np.ndarray:
     """F_1 = d omega_ie^n / d(lat, lon, h) (C.22)."""
     f = np.zeros((3, 3))
@@ -76,7 +76,7 @@ def earth_rate_lat_matrix(lat: float) -> np.ndarray:
     return f
 
 
-@nav_kernel
+@kernel
 def transport_rate_pos_matrix(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
     """F_2 = d omega_en^n / d(lat, lon, h) (C.23, garbled in the text; height up).
 
@@ -93,7 +93,7 @@ def transport_rate_pos_matrix(lat: float, height: float, vel_n: np.ndarray) -> n
     return f
 
 
-@nav_kernel
+@kernel
 def geodetic_rate_matrices(lat: float, height: float) -> tuple[np.ndarray, np.ndarray]:
     """(F_3, F_4): F_3 = d(lat, lon, h) / d(dp^n) (C.24), third entry -1 because evade's height
     points up, and F_4 = d omega_en^n / d v^n (C.25); both scale with the same radii at height."""
@@ -109,14 +109,14 @@ def geodetic_rate_matrices(lat: float, height: float) -> tuple[np.ndarray, np.nd
     return f3, f4
 
 
-@nav_kernel
+@kernel
 def _put3(F: np.ndarray, i0: int, j0: int, m: np.ndarray, scale: float) -> None:
     for i in range(3):
         for j in range(3):
             F[i0 + i, j0 + j] = scale * m[i, j]
 
 
-@nav_kernel
+@kernel
 def error_state_matrix(x: np.ndarray, f_star_b: np.ndarray, w_star_b: np.ndarray) -> np.ndarray:
     """System matrix F of the continuous error model (3.26), (C.11)-(C.25).
 
@@ -152,7 +152,7 @@ def error_state_matrix(x: np.ndarray, f_star_b: np.ndarray, w_star_b: np.ndarray
     return F
 
 
-@nav_kernel
+@kernel
 def noise_input_matrix(x: np.ndarray) -> np.ndarray:
     """G of (3.26)/(3.36): maps w = [n_a, n_w, n_ba, n_bw] (3.28) into the error rates."""
     r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
@@ -164,7 +164,7 @@ def noise_input_matrix(x: np.ndarray) -> np.ndarray:
     return G
 
 
-@nav_kernel
+@kernel
 def propagate_covariance(P: np.ndarray, F: np.ndarray, G: np.ndarray, q_psd: np.ndarray,
                          dt: float) -> np.ndarray:
     """P_k^- = F_k P F_k^T + G_k Q_k G_k^T (3.38) with F_k = I + F dt, G_k = G dt, Q_k = Q/dt.
@@ -176,7 +176,7 @@ def propagate_covariance(P: np.ndarray, F: np.ndarray, G: np.ndarray, q_psd: np.
                                     G[E_ATT:E_ATT + 3, W_GYRO:W_GYRO + 3].copy(), q_psd, dt)
 
 
-@nav_kernel
+@kernel
 def propagate_covariance_rot(P: np.ndarray, F: np.ndarray, r_acc: np.ndarray, r_gyro: np.ndarray,
                              q_psd: np.ndarray, dt: float) -> np.ndarray:
     """(3.38) written out as P + dt (F P + P F^T) + dt^2 F P F^T + dt G Q G^T, using that only the
@@ -228,7 +228,7 @@ def propagate_covariance_rot(P: np.ndarray, F: np.ndarray, r_acc: np.ndarray, r_
 
 # ---------------------------------------------------------------- measurements (3.29)-(3.35), (3.47)-(3.51)
 
-@nav_kernel
+@kernel
 def antenna_position_residual(x: np.ndarray, r_imu_ant_b: np.ndarray, lat_a: float, lon_a: float,
                               height_a: float, vel_ant_n: np.ndarray, tau_s: float) -> np.ndarray:
     """Position residual dp_A^n = (IMU position - measured antenna position) in NED + R_b^n r_A (3.34).
@@ -247,33 +247,33 @@ def antenna_position_residual(x: np.ndarray, r_imu_ant_b: np.ndarray, lat_a: flo
     return d + r @ r_imu_ant_b + vel_ant_n * tau_s
 
 
-@nav_kernel
+@kernel
 def antenna_velocity(x: np.ndarray, w_star_b: np.ndarray, r_imu_ant_b: np.ndarray) -> np.ndarray:
     """Antenna velocity v^n + R_b^n (w* x r_A) (3.35)."""
     r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
     return x[I_VEL:I_VEL + 3] + r @ np.cross(w_star_b, r_imu_ant_b)
 
 
-@nav_kernel
+@kernel
 def antenna_velocity_residual(x: np.ndarray, w_star_b: np.ndarray, r_imu_ant_b: np.ndarray,
                               vel_meas_n: np.ndarray, acc_n: np.ndarray, tau_s: float) -> np.ndarray:
     """Velocity residual dv_A^n = v^n + R_b^n (w* x r_A) - v~_A^n (3.35), extrapolated by acc*tau."""
     return antenna_velocity(x, w_star_b, r_imu_ant_b) + acc_n * tau_s - vel_meas_n
 
 
-@nav_kernel
+@kernel
 def yaw_of(x: np.ndarray) -> float:
     r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
     return math.atan2(r[1, 0], r[0, 0])
 
 
-@nav_kernel
+@kernel
 def course_residual(x: np.ndarray, course: float) -> float:
     """Yaw residual d psi = psi^ - psi~_course (3.51), wrapped to (-pi, pi]."""
     return wrap_pi(yaw_of(x) - course)
 
 
-@nav_kernel
+@kernel
 def position_jacobian(x: np.ndarray, r_imu_ant_b: np.ndarray) -> np.ndarray:
     """Rows of H for the antenna position: [I 0 H_p,eps 0 0], H_p,eps = -[R r_A x] (3.31), (C.26)."""
     r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
@@ -283,7 +283,7 @@ def position_jacobian(x: np.ndarray, r_imu_ant_b: np.ndarray) -> np.ndarray:
     return H
 
 
-@nav_kernel
+@kernel
 def velocity_jacobian(x: np.ndarray, w_star_b: np.ndarray, r_imu_ant_b: np.ndarray) -> np.ndarray:
     """Rows of H for the antenna velocity: [0 I H_v,eps 0 H_v,bw] (3.31), (C.27)-(C.29)."""
     r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
@@ -294,7 +294,7 @@ def velocity_jacobian(x: np.ndarray, w_star_b: np.ndarray, r_imu_ant_b: np.ndarr
     return H
 
 
-@nav_kernel
+@kernel
 def course_jacobian(x: np.ndarray) -> np.ndarray:
     """Row of H for the course-aided yaw (3.49), (3.50).
 
@@ -311,14 +311,14 @@ def course_jacobian(x: np.ndarray) -> np.ndarray:
     return H
 
 
-@nav_kernel
+@kernel
 def innovation_nis(P: np.ndarray, H: np.ndarray, R: np.ndarray, dy: np.ndarray) -> float:
     """Normalised innovation squared dy^T (H P H^T + R)^-1 dy, the chi-square gate statistic."""
     S = H @ P @ H.T + R
     return float(dy @ np.linalg.solve(S, dy))
 
 
-@nav_kernel
+@kernel
 def kalman_update(P: np.ndarray, H: np.ndarray, R: np.ndarray, dy: np.ndarray,
                   C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Measurement update (3.39)-(3.41) in Joseph form; with C != P the delayed form (3.43)-(3.45).
@@ -336,7 +336,7 @@ def kalman_update(P: np.ndarray, H: np.ndarray, R: np.ndarray, dy: np.ndarray,
     return dx, Pn
 
 
-@nav_kernel
+@kernel
 def correct_state(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
     """A posteriori state from the estimated error (3.52)-(3.60) (height up: h+ = h- + dp_d)."""
     out = x.copy()
@@ -355,7 +355,7 @@ def correct_state(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------- the propagation loop
 
-@nav_kernel
+@kernel
 def nav_step(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
              q_psd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """INS step (ch. 3.4) and covariance prediction (3.38) from sample u0 to u1 (u = [f_b, w_b])."""
@@ -368,7 +368,7 @@ def nav_step(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: f
     return xn, Pn
 
 
-@nav_kernel
+@kernel
 def nav_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
                  q_psd: np.ndarray, dt_nominal: float) -> tuple[np.ndarray, np.ndarray]:
     """Propagate over one IMU interval; an interval longer than 1.5 nominal periods (a small IMU
@@ -385,7 +385,7 @@ def nav_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, d
     return x, P
 
 
-@nav_kernel
+@kernel
 def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: float,
                     t: np.ndarray, u: np.ndarray, q_psd: np.ndarray, dt_nominal: float,
                     gap_max_s: float, k0: int, buf_t: np.ndarray, buf_x: np.ndarray,
@@ -431,7 +431,7 @@ def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: fl
     return i, gaps
 
 
-@nav_kernel
+@kernel
 def repropagate(k_from: int, k_to: int, q_psd: np.ndarray, dt_nominal: float,
                 buf_t: np.ndarray, buf_x: np.ndarray, buf_P: np.ndarray, buf_u: np.ndarray) -> None:
     """Full reprocessing (ch. 3.5.2.1): re-run mechanisation and covariance prediction from the
@@ -493,7 +493,7 @@ class GnssUpdate(NamedTuple):
     n_used: int                # number of measurement rows used
 
 
-@nav_kernel
+@kernel
 def _course_usable(x_v: np.ndarray, r_bn: np.ndarray, w_s: np.ndarray, setup: AidingSetup) -> bool:
     """Course aiding condition (3.47)-(3.48): straight driving, fast enough, forward."""
     yaw_rate_n = r_bn[2, 0] * w_s[0] + r_bn[2, 1] * w_s[1] + r_bn[2, 2] * w_s[2]
@@ -504,7 +504,7 @@ def _course_usable(x_v: np.ndarray, r_bn: np.ndarray, w_s: np.ndarray, setup: Ai
             and v_fwd > 0.0)
 
 
-@nav_kernel
+@kernel
 def _stack_rows(H_all: np.ndarray, R_all: np.ndarray, dy_all: np.ndarray, m: int, H: np.ndarray,
                 var: np.ndarray, dy: np.ndarray) -> int:
     """Append an accepted block's rows of H, diag(R) and dy at row m; returns the new row count."""
@@ -515,7 +515,7 @@ def _stack_rows(H_all: np.ndarray, R_all: np.ndarray, dy_all: np.ndarray, m: int
     return m + k
 
 
-@nav_kernel
+@kernel
 def gnss_update(x_v: np.ndarray, C: np.ndarray, u_v: np.ndarray, epoch: GnssEpoch,
                 setup: AidingSetup) -> GnssUpdate:
     """Residuals, Jacobians, chi-square gate and the Joseph update of one GNSS epoch.

@@ -22,7 +22,7 @@ import numpy as np
 from evade.geo import (dcm_from_quat, dcm_from_quat_into, earth_rate_n, mat_t_vec3, normal_gravity,
                        quat_from_rotvec_into, quat_mul, quat_mul_into, quat_normalise_inplace,
                        radii_of_curvature, transport_rate_n)
-from evade.nav.kernel_cache import nav_kernel
+from evade.jit import kernel
 
 # offsets into x (module docstring); a block is x[I_VEL:I_VEL + 3], the quaternion x[I_Q:I_Q + 4]
 N_STATE = 16
@@ -33,13 +33,13 @@ N_U = 6
 U_F, U_W = 0, 3
 
 
-@nav_kernel
+@kernel
 def compensate_imu(f_b: np.ndarray, w_b: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Bias-compensated specific force and rate f* = f~ - b_a, w* = w~ - b_w ((3.10), (3.11), (3.61), (3.62))."""
     return f_b - x[I_BA:I_BA + 3], w_b - x[I_BW:I_BW + 3]
 
 
-@nav_kernel
+@kernel
 def position_velocity_rate(height: float, v: np.ndarray, r_b_n: np.ndarray, f_s: np.ndarray,
                            r_n: float, r_e: float, tan_lat: float, cos_lat: float, w_ie: np.ndarray,
                            g: float, kp: np.ndarray, kv: np.ndarray) -> None:
@@ -64,13 +64,13 @@ def position_velocity_rate(height: float, v: np.ndarray, r_b_n: np.ndarray, f_s:
     kv[2] += g
 
 
-@nav_kernel
+@kernel
 def navigation_frame_rate_b(r_b_n: np.ndarray, lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
     """Rotation rate of the n-frame in body axes, R_b^n,T (omega_ie^n + omega_en^n) (3.12)."""
     return mat_t_vec3(r_b_n, earth_rate_n(lat) + transport_rate_n(lat, height, vel_n))
 
 
-@nav_kernel
+@kernel
 def attitude_increment_into(w_in_b: np.ndarray, w0_star: np.ndarray, w1_star: np.ndarray, dt: float,
                             d: np.ndarray) -> None:
     """Orientation-vector increment over one step (3.13) for a rate linear in time, into d.
@@ -86,7 +86,7 @@ def attitude_increment_into(w_in_b: np.ndarray, w0_star: np.ndarray, w1_star: np
     d[2] += (w0_star[0] * w1_star[1] - w0_star[1] * w1_star[0]) * k
 
 
-@nav_kernel
+@kernel
 def attitude_update_into(q0: np.ndarray, d: np.ndarray, r: np.ndarray, q: np.ndarray) -> None:
     """q = q0 o r(d), normalised ((3.14), (3.15)); r is scratch for the increment quaternion."""
     quat_from_rotvec_into(d, r)
@@ -94,7 +94,7 @@ def attitude_update_into(q0: np.ndarray, d: np.ndarray, r: np.ndarray, q: np.nda
     quat_normalise_inplace(q)
 
 
-@nav_kernel
+@kernel
 def mechanise(x: np.ndarray, f0_b: np.ndarray, w0_b: np.ndarray, f1_b: np.ndarray,
               w1_b: np.ndarray, dt: float) -> np.ndarray:
     """One INS step from t to t+dt with raw IMU samples (f0, w0) at t and (f1, w1) at t+dt.
@@ -157,7 +157,7 @@ def mechanise(x: np.ndarray, f0_b: np.ndarray, w0_b: np.ndarray, f1_b: np.ndarra
     return out
 
 
-@nav_kernel
+@kernel
 def state_derivative(x: np.ndarray, f_b: np.ndarray, w_b: np.ndarray) -> np.ndarray:
     """Continuous-time derivative of the full state for a constant raw input ((3.12), (3.16)-(3.19)).
 

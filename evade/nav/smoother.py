@@ -29,10 +29,10 @@ from evade.geo import dcm_from_quat, quat_mul, radii_of_curvature
 from evade.nav.eskf import (E_ATT, E_BA, E_BW, E_POS, E_VEL, N_ERR, correct_state, error_state_matrix,
                             propagate_covariance_rot)
 from evade.nav.ins import I_BA, I_BW, I_HEIGHT, I_LAT, I_LON, I_Q, I_VEL, U_F, U_W, compensate_imu, mechanise
-from evade.nav.kernel_cache import nav_kernel
+from evade.jit import kernel
 
 
-@nav_kernel
+@kernel
 def rts_step(P_plus_k: np.ndarray, P_minus_k1: np.ndarray, Phi_k1: np.ndarray, dx_k1: np.ndarray,
              e_k1: np.ndarray, P_s_k1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One RTS backward step k+1 -> k (module docstring): C_k = P_k^+ Phi^T (P_(k+1)^-)^-1,
@@ -62,7 +62,7 @@ def rts_backward(P_plus: np.ndarray, P_minus: np.ndarray, Phi: np.ndarray,
     return e, Ps
 
 
-@nav_kernel
+@kernel
 def transition_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
                         q_psd: np.ndarray, dt_nominal: float):
     """What the filter's propagation (eskf.nav_interval) does over one IMU interval, with the
@@ -86,7 +86,7 @@ def transition_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.nda
     return x, P, Phi
 
 
-@nav_kernel
+@kernel
 def error_between(x_minus: np.ndarray, x_plus: np.ndarray) -> np.ndarray:
     """The error-state correction dx with x_plus = correct_state(x_minus, dx): the inverse of
     (3.52)-(3.60) (height up; attitude q+ = q(-dx_att) o q-)."""
@@ -110,7 +110,7 @@ def error_between(x_minus: np.ndarray, x_plus: np.ndarray) -> np.ndarray:
     return dx
 
 
-@nav_kernel
+@kernel
 def smooth_segment(t: np.ndarray, x_plus: np.ndarray, P_plus: np.ndarray, u: np.ndarray,
                    q_psd: np.ndarray, dt_nominal: float) -> tuple[np.ndarray, np.ndarray, float]:
     """RTS over one initialisation segment of the final (reprocessed) filter history: samples

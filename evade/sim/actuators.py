@@ -23,10 +23,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from evade.jit import kernel
 
 
-@njit(cache=True)
+@kernel
 def steering_second_order(delta: float, delta_rate: float, delta_in: float, omega_n: float,
                           zeta: float, rate_max: float) -> tuple[float, float]:
     """d/dt of (delta, delta_rate) of the EPS: delta'' = w^2 (delta_in - delta) - 2 zeta w delta',
@@ -37,27 +38,27 @@ def steering_second_order(delta: float, delta_rate: float, delta_in: float, omeg
     return min(max(delta_rate, -rate_max), rate_max), acc
 
 
-@njit(cache=True)
+@kernel
 def first_order_lag_rate(y: float, y_in: float, time_constant: float) -> float:
     """dy/dt of T dy/dt + y = y_in (booster pressure, engine torque)."""
     return (y_in - y) / time_constant
 
 
-@njit(cache=True)
+@kernel
 def smooth_sign(omega: float, omega_eps: float) -> float:
     """tanh(omega/omega_eps): Coulomb friction (brake, rolling resistance) made Lipschitz so that a
     fixed-step integrator can hold a wheel at rest."""
     return math.tanh(omega / omega_eps)
 
 
-@njit(cache=True)
+@kernel
 def booster_dead_time_s(pressure_pa: float, built_pa: float, dead_init_s: float, dead_built_s: float) -> float:
     """Dead time of the brake pressure interface: long while the pressure must first be built (no
     pre-charge), short once it is (ch. 2.2.2.2: ~0.2 s, then ~0.1 s)."""
     return dead_init_s if pressure_pa < built_pa else dead_built_s
 
 
-@njit(cache=True)
+@kernel
 def pi_deceleration_controller(a_ref: float, a_meas: float, integ: float, dt: float, gain_ff: float,
                                kp: float, ki: float, p_max: float, integrate: bool) -> tuple[float, float]:
     """Low-level PI deceleration controller (Fig. 2.11): a_x,ref -> p_bc,ref [Pa].
@@ -75,7 +76,7 @@ def pi_deceleration_controller(a_ref: float, a_meas: float, integ: float, dt: fl
     return min(max(p, 0.0), p_max), integ
 
 
-@njit(cache=True)
+@kernel
 def abs_factor_update(factor: float, slip: float, slip_threshold: float, dump: float, rise: float,
                       v_x: float, v_min: float) -> float:
     """One 100 Hz step of a threshold ABS: the share of master pressure reaching a wheel is cut
@@ -89,7 +90,7 @@ def abs_factor_update(factor: float, slip: float, slip_threshold: float, dump: f
     return factor
 
 
-@njit(cache=True)
+@kernel
 def traction_factor_update(factor: float, slip: float, slip_threshold: float, cut: float, rise: float) -> float:
     """One 100 Hz step of traction control (ESC, which cannot be switched off on the test car):
     the drive torque share is cut while a driven wheel's slip exceeds the threshold."""
@@ -100,7 +101,7 @@ def traction_factor_update(factor: float, slip: float, slip_threshold: float, cu
     return factor
 
 
-@njit(cache=True)
+@kernel
 def delay_push(buf: np.ndarray, head: int, value: float) -> int:
     """Write ``value`` into the ring buffer at the next slot; returns the new head."""
     head = (head + 1) % buf.shape[0]
@@ -108,7 +109,7 @@ def delay_push(buf: np.ndarray, head: int, value: float) -> int:
     return head
 
 
-@njit(cache=True)
+@kernel
 def delay_read(buf: np.ndarray, head: int, delay_steps: int) -> float:
     """The value pushed ``delay_steps`` pushes ago (0 = the newest)."""
     n = buf.shape[0]
@@ -117,7 +118,7 @@ def delay_read(buf: np.ndarray, head: int, delay_steps: int) -> float:
     return buf[(head - delay_steps) % n]
 
 
-@njit(cache=True)
+@kernel
 def drive_torque_limit(v_x: float, torque_max: float, power_max: float, wheel_radius: float) -> float:
     """Largest total wheel torque: the traction limit of the gearbox/engine (constant torque at low
     speed, constant power above): min(T_max, P_max r / v)."""

@@ -15,10 +15,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from evade.jit import kernel
 
 
-@njit(cache=True)
+@kernel
 def path_nearest_index(px: float, py: float, idx: int, xs: np.ndarray, ys: np.ndarray, closed: bool,
                        window: int) -> int:
     """Index of the path point nearest to (px, py), searched around the previous index."""
@@ -34,7 +35,7 @@ def path_nearest_index(px: float, py: float, idx: int, xs: np.ndarray, ys: np.nd
     return best
 
 
-@njit(cache=True)
+@kernel
 def path_point_ahead(idx: int, dist: float, ss: np.ndarray, xs: np.ndarray, ys: np.ndarray,
                      closed: bool) -> tuple[float, float]:
     """Point at station s[idx] + dist, linearly interpolated (wraps on closed paths; beyond the end
@@ -55,7 +56,7 @@ def path_point_ahead(idx: int, dist: float, ss: np.ndarray, xs: np.ndarray, ys: 
     return xs[j] + f * (xs[j + 1] - xs[j]), ys[j] + f * (ys[j + 1] - ys[j])
 
 
-@njit(cache=True)
+@kernel
 def preview_steering(px: float, py: float, heading: float, v: float, target_x: float, target_y: float,
                      wheelbase: float, understeer_gain: float) -> float:
     """Pure-pursuit steering onto the target point: curvature 2 y_v / d^2 of the circle through
@@ -70,7 +71,7 @@ def preview_steering(px: float, py: float, heading: float, v: float, target_x: f
     return (wheelbase + understeer_gain * v * v) * kappa
 
 
-@njit(cache=True)
+@kernel
 def speed_reference(t: float, ts: np.ndarray, vs: np.ndarray) -> tuple[float, float]:
     """Piecewise-linear speed profile: (v_ref, dv_ref/dt) at time t (held beyond the ends)."""
     n = ts.shape[0]
@@ -84,7 +85,7 @@ def speed_reference(t: float, ts: np.ndarray, vs: np.ndarray) -> tuple[float, fl
     return vs[j] + slope * (t - ts[j]), slope
 
 
-@njit(cache=True)
+@kernel
 def speed_controller(v: float, v_ref: float, a_ff: float, integ: float, dt: float, kp: float,
                      ki: float, a_min: float, a_max: float) -> tuple[float, float]:
     """Driver's pedal demand: a = a_ff + kp (v_ref - v) + integral, clipped to [a_min, a_max];

@@ -30,8 +30,8 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 
+from evade.jit import kernel
 from evade.sim.actuators import first_order_lag_rate, smooth_sign, steering_second_order
 
 # ---------------------------------------------------------------------------------------------
@@ -190,7 +190,7 @@ class PlantParams(NamedTuple):
 # ---------------------------------------------------------------------------------------------
 # Earth
 # ---------------------------------------------------------------------------------------------
-@njit(cache=True)
+@kernel
 def earth_radii(lat: float) -> tuple[float, float]:
     """Meridian and prime-vertical radii of curvature (R_M, R_N) of the WGS84 ellipsoid [m]."""
     s2 = math.sin(lat) ** 2
@@ -198,7 +198,7 @@ def earth_radii(lat: float) -> tuple[float, float]:
     return WGS84_A * (1.0 - WGS84_E2) / (w * w * w), WGS84_A / w
 
 
-@njit(cache=True)
+@kernel
 def normal_gravity(lat: float, h: float) -> float:
     """Somigliana normal gravity with the second-order height correction [m/s^2]."""
     s2 = math.sin(lat) ** 2
@@ -210,14 +210,14 @@ def normal_gravity(lat: float, h: float) -> float:
 # ---------------------------------------------------------------------------------------------
 # Tyre: Magic Formula pure slip with load dependence, MF 2002 combined-slip weighting
 # ---------------------------------------------------------------------------------------------
-@njit(cache=True)
+@kernel
 def magic_formula(slip: float, b: float, c: float, d: float, e: float) -> float:
     """y = D sin(C atan(B s - E (B s - atan(B s)))) (Pacejka 2012, eq. 4.49)."""
     bs = b * slip
     return d * math.sin(c * math.atan(bs - e * (bs - math.atan(bs))))
 
 
-@njit(cache=True)
+@kernel
 def longitudinal_force_pure(kappa: float, fz: float, fz0: float, mu: float, c_lambda: float,
                             cx: float, ex: float, p_dx2: float, p_kx3: float) -> float:
     """F_x0(kappa): friction mu (1 + p_Dx2 dfz) falls with load; slip stiffness
@@ -230,7 +230,7 @@ def longitudinal_force_pure(kappa: float, fz: float, fz0: float, mu: float, c_la
     return magic_formula(kappa, k / (cx * d), cx, d, ex)
 
 
-@njit(cache=True)
+@kernel
 def lateral_force_pure(tan_alpha: float, fz: float, fz0: float, mu: float, c_alpha: float,
                        cy: float, ey: float, p_dy2: float, p_ky2: float) -> float:
     """F_y0(alpha): cornering stiffness saturating with load,
@@ -243,7 +243,7 @@ def lateral_force_pure(tan_alpha: float, fz: float, fz0: float, mu: float, c_alp
     return magic_formula(tan_alpha, k / (cy * d), cy, d, ey)
 
 
-@njit(cache=True)
+@kernel
 def weight_g_xa(tan_alpha: float, kappa: float, rbx1: float, rbx2: float, rcx1: float, rex1: float) -> float:
     """G_xa: reduction of F_x by side slip (MF 2002, Pacejka 2012 eqs. 4.E54-4.E57, S_Hxa = 0)."""
     b = rbx1 * math.cos(math.atan(rbx2 * kappa))
@@ -251,7 +251,7 @@ def weight_g_xa(tan_alpha: float, kappa: float, rbx1: float, rbx2: float, rcx1: 
     return max(math.cos(rcx1 * math.atan(ba - rex1 * (ba - math.atan(ba)))), 0.0)
 
 
-@njit(cache=True)
+@kernel
 def weight_g_yk(kappa: float, tan_alpha: float, rby1: float, rby2: float, rby3: float, rcy1: float,
                 rey1: float) -> float:
     """G_yk: reduction of F_y by longitudinal slip (MF 2002, Pacejka 2012 eqs. 4.E58-4.E64,
@@ -261,7 +261,7 @@ def weight_g_yk(kappa: float, tan_alpha: float, rby1: float, rby2: float, rby3: 
     return max(math.cos(rcy1 * math.atan(bk - rey1 * (bk - math.atan(bk)))), 0.0)
 
 
-@njit(cache=True)
+@kernel
 def slip_relaxation_rate(slip_state: float, slip_velocity: float, v_roll: float, sigma: float,
                          v_min: float, v_low: float) -> float:
     """First-order contact-patch lag sigma s' + |V_x| s = -V_s (Pacejka 2012, eq. 7.11):
@@ -287,7 +287,7 @@ def peak_curvature(stiffness: float, shape_c: float, d_peak: float, slip_peak: f
 # ---------------------------------------------------------------------------------------------
 # Vehicle body
 # ---------------------------------------------------------------------------------------------
-@njit(cache=True)
+@kernel
 def ackermann_angles(delta: float, ackermann: float, wheelbase: float, track: float) -> tuple[float, float]:
     """Left/right front wheel angles for the mean angle delta; ackermann = 0 parallel steering,
     1 full Ackermann geometry (the inner wheel steers more)."""
@@ -298,7 +298,7 @@ def ackermann_angles(delta: float, ackermann: float, wheelbase: float, track: fl
     return math.atan(wheelbase * t / (wheelbase - half * t)), math.atan(wheelbase * t / (wheelbase + half * t))
 
 
-@njit(cache=True)
+@kernel
 def vertical_loads(p: PlantParams, g: float, grade: float, roll: float, roll_rate: float, pitch: float,
                    pitch_rate: float, a_x: float, a_y: float, fz: np.ndarray) -> None:
     """Tyre loads from the static axle loads on the grade, the suspension moments of the roll and
@@ -325,7 +325,7 @@ def vertical_loads(p: PlantParams, g: float, grade: float, roll: float, roll_rat
     fz[3] = max(0.5 * fz_rear + d_lat_r, 0.0)
 
 
-@njit(cache=True)
+@kernel
 def wheel_force_and_slip_rates(i: int, x: np.ndarray, p: PlantParams, mu4: np.ndarray, fz: np.ndarray,
                                d_fl: float, d_fr: float, dx: np.ndarray,
                                aux: np.ndarray) -> tuple[float, float, float, float]:
@@ -371,7 +371,7 @@ def wheel_force_and_slip_rates(i: int, x: np.ndarray, p: PlantParams, mu4: np.nd
     return fxw * cd - fyw * sd, fxw * sd + fyw * cd, px, py
 
 
-@njit(cache=True)
+@kernel
 def wheel_spin_rate(i: int, x: np.ndarray, p: PlantParams, u: np.ndarray, fz_i: float, fxw: float) -> float:
     """omega' of wheel ``i``: I_w omega' = T_drive - T_brake - T_roll - r F_x, with the drive
     torque split by open differentials, the ABS-modulated brake and rolling resistance."""
@@ -386,7 +386,7 @@ def wheel_spin_rate(i: int, x: np.ndarray, p: PlantParams, u: np.ndarray, fz_i: 
     return (t_dr - t_br - t_rr - rw * fxw) / p.wheel_inertia_kgm2
 
 
-@njit(cache=True)
+@kernel
 def body_rates(x: np.ndarray, p: PlantParams, fx_sum: float, fy_sum: float, mz_sum: float, g: float,
                grade: float, dx: np.ndarray, aux: np.ndarray) -> tuple[float, float, float, float]:
     """Newton-Euler in the road plane (vehicle frame FLU) with aerodynamic drag and the grade:
@@ -407,7 +407,7 @@ def body_rates(x: np.ndarray, p: PlantParams, fx_sum: float, fy_sum: float, mz_s
     return dvx, dvy, a_x, a_y
 
 
-@njit(cache=True)
+@kernel
 def suspension_rates(x: np.ndarray, p: PlantParams, a_x: float, a_y: float, g: float, grade: float,
                      dx: np.ndarray) -> None:
     """Sprung-mass roll and pitch as spring/damper degrees of freedom about the roll and pitch
@@ -426,7 +426,7 @@ def suspension_rates(x: np.ndarray, p: PlantParams, a_x: float, a_y: float, g: f
                         - p.pitch_stiffness_nmprad * pitch - p.pitch_damping_nmsprad * x[X_PITCH_RATE]) / p.pitch_inertia_kgm2
 
 
-@njit(cache=True)
+@kernel
 def navigation_rates(x: np.ndarray, g: float, grade: float, grade_slope: float, dvx: float, dvy: float,
                      dx: np.ndarray, aux: np.ndarray) -> None:
     """Kinematics: heading rate from the yaw rate about the road normal, ground velocity and its
@@ -458,7 +458,7 @@ def navigation_rates(x: np.ndarray, g: float, grade: float, grade_slope: float, 
     dx[X_PE] = ve
 
 
-@njit(cache=True)
+@kernel
 def actuator_rates(x: np.ndarray, p: PlantParams, u: np.ndarray, dx: np.ndarray) -> None:
     """EPS second-order element with rate limit (2.34), booster and engine first-order lags (2.35)."""
     dx[X_DELTA], dx[X_DELTA_RATE] = steering_second_order(x[X_DELTA], x[X_DELTA_RATE], u[U_DELTA_IN],
@@ -467,7 +467,7 @@ def actuator_rates(x: np.ndarray, p: PlantParams, u: np.ndarray, dx: np.ndarray)
     dx[X_TDRIVE] = first_order_lag_rate(x[X_TDRIVE], u[U_T_DEM], p.engine_time_constant_s)
 
 
-@njit(cache=True)
+@kernel
 def plant_derivative(x: np.ndarray, p: PlantParams, u: np.ndarray, mu4: np.ndarray, grade: float,
                      grade_slope: float, a_prev: np.ndarray, dx: np.ndarray, aux: np.ndarray) -> None:
     """dx/dt of the plant state for held inputs ``u``; fills ``aux`` (forces, loads, accelerations).
@@ -501,7 +501,7 @@ def plant_derivative(x: np.ndarray, p: PlantParams, u: np.ndarray, mu4: np.ndarr
 # ---------------------------------------------------------------------------------------------
 # Outputs
 # ---------------------------------------------------------------------------------------------
-@njit(cache=True)
+@kernel
 def slip_ratio_2_8(v_wheel: float, v_free: float) -> float:
     """Longitudinal slip ratio (2.8): 1 - v_free/v_w when driving (v_w >= v_free), v_w/v_free - 1
     when braking; 0 when both speeds are below 0.1 m/s (undefined at rest)."""
@@ -514,7 +514,7 @@ def slip_ratio_2_8(v_wheel: float, v_free: float) -> float:
     return v_wheel / v_free - 1.0
 
 
-@njit(cache=True)
+@kernel
 def slip_angle_2_11(vxw: float, vyw: float) -> float:
     """Tyre side-slip angle (2.11), alpha = -atan(v_y^w / v_x^w); 0 below 0.1 m/s."""
     if abs(vxw) < 0.1:
@@ -522,7 +522,7 @@ def slip_angle_2_11(vxw: float, vyw: float) -> float:
     return -math.atan(vyw / abs(vxw))
 
 
-@njit(cache=True)
+@kernel
 def dcm_b_to_n(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """R_b^n = R_z(yaw) R_y(pitch) R_x(roll) (app. C, C.1 transposed).
 
@@ -545,7 +545,7 @@ def dcm_b_to_n(roll: float, pitch: float, yaw: float) -> np.ndarray:
     return R
 
 
-@njit(cache=True)
+@kernel
 def plant_output_row(x: np.ndarray, dx: np.ndarray, aux: np.ndarray, p: PlantParams, mu_cg: float,
                      t_sim: float, steer_ref: float, accel_ref: float, active: float, trigger: float,
                      row: np.ndarray) -> None:
@@ -634,7 +634,7 @@ def plant_output_row(x: np.ndarray, dx: np.ndarray, aux: np.ndarray, p: PlantPar
     row[C_MANEUVER_TRIGGER] = trigger
 
 
-@njit(cache=True)
+@kernel
 def mechanical_energy(x: np.ndarray, p: PlantParams, g: float) -> float:
     """Kinetic energy of the body (translation, yaw, roll, pitch), rotational energy of the wheels
     and the potential energy of the suspension springs [J] (level road, height excluded)."""

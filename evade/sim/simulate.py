@@ -21,8 +21,8 @@ from typing import Any, Callable, NamedTuple, Protocol
 
 import numpy as np
 import pandas as pd
-from numba import njit
 
+from evade.jit import kernel
 from evade.sim import plant as pl
 from evade.sim.actuators import (abs_factor_update, booster_dead_time_s, delay_push, delay_read,
                                  drive_torque_limit, pi_deceleration_controller, traction_factor_update)
@@ -93,7 +93,7 @@ D_TCS = 24                       # traction control torque share
 N_DS = 25
 
 
-@njit(cache=True)
+@kernel
 def _mu_at(x: float, y: float, mu0: float, mu_x: np.ndarray, mu_v: np.ndarray, patches: np.ndarray) -> float:
     mu = np.interp(x, mu_x, mu_v) if mu_x.shape[0] > 0 else mu0
     for k in range(patches.shape[0]):
@@ -102,7 +102,7 @@ def _mu_at(x: float, y: float, mu0: float, mu_x: np.ndarray, mu_v: np.ndarray, p
     return mu
 
 
-@njit(cache=True)
+@kernel
 def _grade_at(dist: float, gs: np.ndarray, gr: np.ndarray) -> tuple[float, float]:
     n = gs.shape[0]
     if n == 0:
@@ -118,7 +118,7 @@ def _grade_at(dist: float, gs: np.ndarray, gr: np.ndarray) -> tuple[float, float
     return gr[j] + slope * (dist - gs[j]), slope
 
 
-@njit(cache=True)
+@kernel
 def _driver_commands(t: float, gx: float, gy: float, gh: float, vx: float, ds: np.ndarray, p: PlantParams,
                      lp: LoopParams, path_s: np.ndarray, path_x: np.ndarray, path_y: np.ndarray,
                      speed_t: np.ndarray, speed_v: np.ndarray, ext_steer: float, ext_accel: float,
@@ -163,7 +163,7 @@ def _driver_commands(t: float, gx: float, gy: float, gh: float, vx: float, ds: n
     return autonomous
 
 
-@njit(cache=True)
+@kernel
 def _longitudinal_ecu(first_step: bool, vx: float, autonomous: bool, x: np.ndarray, ds: np.ndarray,
                       aux: np.ndarray, p: PlantParams, lp: LoopParams) -> None:
     """The 100 Hz longitudinal ECU tasks: engine torque for positive demands (drivers only), the PI
@@ -196,7 +196,7 @@ def _longitudinal_ecu(first_step: bool, vx: float, autonomous: bool, x: np.ndarr
     ds[D_T_DEM] *= ds[D_TCS]
 
 
-@njit(cache=True)
+@kernel
 def _eps_input(t: float, step: int, ext_active: bool, x: np.ndarray, ds: np.ndarray, steer_buf: np.ndarray,
                lp: LoopParams) -> float:
     """The steering angle handed to the EPS: the driver's reference directly, or the controller's
@@ -218,7 +218,7 @@ def _eps_input(t: float, step: int, ext_active: bool, x: np.ndarray, ds: np.ndar
     return delta_in
 
 
-@njit(cache=True)
+@kernel
 def _booster_input(x: np.ndarray, ds: np.ndarray, brake_buf: np.ndarray, lp: LoopParams) -> float:
     """The pressure demand reaching the booster after its dead time (long until pressure is built)."""
     head = delay_push(brake_buf, int(ds[D_BRAKE_HEAD]), ds[D_P_REF])
@@ -227,7 +227,7 @@ def _booster_input(x: np.ndarray, ds: np.ndarray, brake_buf: np.ndarray, lp: Loo
     return delay_read(brake_buf, head, int(round(tau / lp.dt)))
 
 
-@njit(cache=True)
+@kernel
 def _friction_under_wheels(gx: float, gy: float, gh: float, p: PlantParams, mu0: float, mu_x: np.ndarray,
                            mu_v: np.ndarray, patches: np.ndarray, mu4: np.ndarray) -> float:
     """Road friction at the four contact points (into ``mu4``); returns the friction under CG."""
@@ -239,7 +239,7 @@ def _friction_under_wheels(gx: float, gy: float, gh: float, p: PlantParams, mu0:
     return _mu_at(gx, gy, mu0, mu_x, mu_v, patches)
 
 
-@njit(cache=True)
+@kernel
 def _rk4_update(x: np.ndarray, k1: np.ndarray, p: PlantParams, u: np.ndarray, mu4: np.ndarray, grade: float,
                 slope: float, a_prev: np.ndarray, k2: np.ndarray, k3: np.ndarray, k4: np.ndarray,
                 xs: np.ndarray, aux_s: np.ndarray, dt: float) -> None:
@@ -257,7 +257,7 @@ def _rk4_update(x: np.ndarray, k1: np.ndarray, p: PlantParams, u: np.ndarray, mu
         x[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
 
 
-@njit(cache=True)
+@kernel
 def _brake_stiction(x: np.ndarray, u: np.ndarray, aux: np.ndarray, omega_old: np.ndarray, p: PlantParams) -> None:
     """A wheel whose brake can hold it against the other torques sticks at 0 (locked wheel while
     braking, held wheel at standstill) instead of creeping."""
@@ -273,7 +273,7 @@ def _brake_stiction(x: np.ndarray, u: np.ndarray, aux: np.ndarray, omega_old: np
             x[X_OMEGA + i] = 0.0
 
 
-@njit(cache=True)
+@kernel
 def run_steps(x: np.ndarray, ds: np.ndarray, steer_buf: np.ndarray, brake_buf: np.ndarray,
               p: PlantParams, lp: LoopParams, path_s: np.ndarray, path_x: np.ndarray, path_y: np.ndarray,
               speed_t: np.ndarray, speed_v: np.ndarray, mu0: float, mu_x: np.ndarray, mu_v: np.ndarray,

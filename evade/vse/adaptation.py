@@ -7,8 +7,8 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 
+from evade.jit import kernel
 from evade.vse.ekf import discrete_transition
 from evade.vse.layout import (NW, NX, NY, NY_NAV, X_THETA_FX, X_THETA_FY, Y_THETA_FX, Y_THETA_FY)
 from evade.vse.observability import assess_observability
@@ -35,7 +35,7 @@ class MeasurementStack(NamedTuple):
     s: np.ndarray        # (NW, m)
 
 
-@njit(cache=True, inline="always")
+@kernel(inline="always")
 def adaptation_gate(dfz, dhz, dt_obs, cfg):
     """(4.44)-(4.47) on the model linearised at the prior (df/dz, dh/dz); never observable when the
     estimator is not adaptive (cfg.adaptive false)."""
@@ -49,7 +49,7 @@ def adaptation_gate(dfz, dhz, dt_obs, cfg):
     return AdaptationGate(o_fx, o_fy, n_fxfy, n_fx, n_fy)
 
 
-@njit(cache=True, inline="always")
+@kernel(inline="always")
 def hold_virtual_measurements(hold, x, gate):
     """(4.27)-(4.28): hold the value a state had when it became unobservable (NaN while observable);
     hold[0] for theta_Fx, hold[1] for theta_Fy, updated in place."""
@@ -63,7 +63,7 @@ def hold_virtual_measurements(hold, x, gate):
         hold[1] = x[X_THETA_FY]
 
 
-@njit(cache=True, inline="always")
+@kernel(inline="always")
 def measurement_rows(gate):
     """The rows of y used in the update: the nav rows a_x, a_y, psi', v_CG, plus the virtual row of
     each adaptation state judged unobservable."""
@@ -80,7 +80,7 @@ def measurement_rows(gate):
     return rows[:m]
 
 
-@njit(cache=True, inline="always")
+@kernel(inline="always")
 def stack_measurements(idx, y_nav, hold, hval, dhz, r_diag, s_c):
     """y, h(x), H = dh/dx, R and S_k restricted to the rows ``idx``; the virtual rows measure
     the held values."""
@@ -103,7 +103,7 @@ def stack_measurements(idx, y_nav, hold, hval, dhz, r_diag, s_c):
     return MeasurementStack(y_meas, h_pred, hm, rm, sm)
 
 
-@njit(cache=True, inline="always")
+@kernel(inline="always")
 def clamp_adaptation_states(x, theta_min, theta_max):
     """theta_Fx, theta_Fy kept within [theta_min, theta_max] after the update (in place)."""
     x[X_THETA_FX] = min(max(x[X_THETA_FX], theta_min), theta_max)

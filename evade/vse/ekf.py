@@ -7,8 +7,8 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 
+from evade.jit import kernel
 from evade.linalg import matmul_small, solve_spd_right
 from evade.vse.layout import (NU, NW, NX, NY, W_AX, W_AY, W_STEER, W_THETA_FX, W_THETA_FY, X_THETA_FX,
                               X_THETA_FY, Y_AX, Y_AY, Z_U)
@@ -21,14 +21,14 @@ class NoiseMatrices(NamedTuple):
     r_diag: np.ndarray     # (NY,), Y_* layout
     s_unit: np.ndarray     # (NW, NY)
 
-@njit(cache=True)
+@kernel
 def discrete_transition(a_c, dt):
     """F_k = I + A T_s + (A T_s)^2 / 2 of the linearised model (4.34)."""
     ad = a_c * dt
     return np.eye(NX) + ad + 0.5 * matmul_small(ad, ad)
 
 
-@njit(cache=True)
+@kernel
 def noise_input_matrix(dfz, dt, theta_per_step):
     """G_k of (4.34): T_s df/du for the input noise (4.31), and for the random walks (4.16)-(4.17)
     either T_s (continuous white noise: theta variance T_s sigma^2 per step with Q_k = Q/T_s) or
@@ -43,7 +43,7 @@ def noise_input_matrix(dfz, dt, theta_per_step):
     return g
 
 
-@njit(cache=True)
+@kernel
 def kalman_update_cross(x, p, innov, h, r, g, s):
     """EKF update with cross-covariance S_k = E[w v^T] of input and measurement noise (4.38)-(4.40)."""
     gs = matmul_small(g, s)
@@ -76,7 +76,7 @@ def noise_matrices(profile) -> NoiseMatrices:
     return NoiseMatrices(np.diag(sq**2), sr**2, s)
 
 
-@njit(cache=True)
+@kernel
 def cross_covariance(s_unit: np.ndarray, dt: float) -> np.ndarray:
     """S_k = E[w_k v_k^T] with sigma_Qk = sigma_Q / sqrt(T_s), sigma_Rk = sigma_R (D.3)-(D.4)."""
     return s_unit / math.sqrt(dt)

@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 import pandas as pd
-from numba import njit
 
+from evade.jit import kernel
 from evade.runlog import RunLog
 from evade.vse.layout import U_STEER, U_WHEELS, Y_V_CG
 
@@ -50,13 +50,13 @@ def align_to(t_grid: np.ndarray, t_src: np.ndarray, values: np.ndarray, max_gap_
     return out
 
 
-@njit(cache=True)
+@kernel
 def speed_hysteresis(v_cg, v_off, v_on):
     """True where the speed gate is open: closes below v_off, opens again above v_on (ch. 4.6.1)."""
     return speed_gate(v_cg, v_off, v_on, False)[0]
 
 
-@njit(cache=True)
+@kernel
 def speed_gate(v_cg, v_off, v_on, on):
     """speed_hysteresis continuing from the gate state ``on``: (open per row, state after the last)."""
     n = v_cg.shape[0]

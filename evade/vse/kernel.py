@@ -13,8 +13,8 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 
+from evade.jit import kernel
 from evade.linalg import matmul_small
 from evade.vse.adaptation import (adaptation_gate, clamp_adaptation_states, hold_virtual_measurements,
                                   measurement_rows, stack_measurements)
@@ -110,14 +110,14 @@ class FilterState:
         self.clock = LoopClock(False, 0.0, False)
 
 
-@njit(cache=True)
+@kernel
 def _new_rows(n):
     return StepRows(np.full((n, NX), np.nan), np.full((n, NX), np.nan), np.full((n, 3), np.nan),
                     np.zeros((n, 2), dtype=np.bool_), np.full((n, 4), np.nan), np.full((n, 4), np.nan),
                     np.full((n, NY_NAV), np.nan), np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_))
 
 
-@njit(cache=True, inline="always")
+@kernel(inline="always")
 def _reinitialise(x, p, y, theta, theta_var, p0_diag, hold):
     """(Re-)initialisation: v_x from v_CG, v_y = 0, psi' measured, theta and its variance kept."""
     x[X_VX] = y[Y_V_CG]
@@ -133,7 +133,7 @@ def _reinitialise(x, p, y, theta, theta_var, p0_diag, hold):
     hold[:] = np.nan
 
 
-@njit(cache=True, inline="always")
+@kernel(inline="always")
 def _predict(x, p, u_prev, dfz_post, dt, par, tp, noise, theta_per_step, ws):
     """Prediction (4.36)-(4.37), linearised at the previous posterior (dfz_post): x, P, G_k and
     S_k (D.3)-(D.4) with this step's T_s."""
@@ -148,7 +148,7 @@ def _predict(x, p, u_prev, dfz_post, dt, par, tp, noise, theta_per_step, ws):
     return x, p, g, s_c
 
 
-@njit(cache=True, inline="always")
+@kernel(inline="always")
 def _diverged(x, p, v_off):
     """A state or variance not finite, a negative variance, or v_x below half the off speed."""
     for a in range(NX):
@@ -157,7 +157,7 @@ def _diverged(x, p, v_off):
     return x[X_VX] < 0.5 * v_off
 
 
-@njit(cache=True, inline="always")
+@kernel(inline="always")
 def _store_row(rows, k, x, p, gate, al, la, innov):
     rows.x[k] = x
     for a in range(NX):
@@ -173,7 +173,7 @@ def _store_row(rows, k, x, p, gate, al, la, innov):
     rows.active[k] = True
 
 
-@njit(cache=True)
+@kernel
 def run_steps(inp, par0, tp, noise, cfg, state, clock):
     """The estimator over the steps ``inp`` (StepInputs), continuing from ``state`` (FilterArrays,
     updated in place) and ``clock``: returns (StepRows, the LoopClock after the last step). One

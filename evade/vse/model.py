@@ -11,8 +11,8 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit
 
+from evade.jit import kernel
 from evade.tyre import (free_rolling_speed, friction_ellipse_factor, friction_ellipse_factor_slope,
                         pacejka_normalized, pacejka_normalized_slope, slip_angle, slip_angle_partials,
                         slip_ratio, slip_ratio_partials, tyre_params, wheel_hub_velocity,
@@ -45,7 +45,7 @@ class ModelParams(NamedTuple):
     tan_ay_m: float
 
 
-@njit(cache=True, inline="always")
+@kernel(inline="always")
 def with_angular_term(par, scale):
     """``par`` with the psi'' x r coefficients of h_1, h_2 scaled by ``scale`` (0 or 1 per step)."""
     return ModelParams(par.mass_kg, par.yaw_inertia_kgm2, par.l_f_m, par.l_r_m, par.track_front_m,
@@ -53,7 +53,7 @@ def with_angular_term(par, scale):
                        par.wheel_speed_along_travel, par.tan_ax_m * scale, par.tan_ay_m * scale)
 
 
-@njit(cache=True)
+@kernel
 def _lever(par, i):
     """(forward, left) position of wheel i relative to CG and whether it is steered."""
     if i == 0:
@@ -65,7 +65,7 @@ def _lever(par, i):
     return -par.l_r_m, -par.track_rear_m / 2.0, 0.0
 
 
-@njit(cache=True)
+@kernel
 def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy, work):
     """Tyre slips and forces of the four wheels (4.9)-(4.15); with ``jac`` their gradients over z.
 
@@ -143,13 +143,13 @@ def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy, work):
             dfy[i, THY] += mu * fz_i * f_y * g
 
 
-@njit(cache=True)
+@kernel
 def new_workspace():
     """Scratch array for model_eval: rows 0-3 dF_x/dz, 4-7 dF_y/dz, 8-11 work, 12 F_x, 13 F_y."""
     return np.zeros((14, NZ))
 
 
-@njit(cache=True)
+@kernel
 def model_eval(x, u, par, tp, jac, fdot, hval, dfz, dhz, alpha, lam, ws):
     """State derivative f (4.18) and measurement model h (4.23)-(4.28) at (x, u).
 
@@ -220,7 +220,7 @@ def model_eval(x, u, par, tp, jac, fdot, hval, dfz, dhz, alpha, lam, ws):
     dhz[Y_THETA_FY, THY] = 1.0
 
 
-@njit(cache=True)
+@kernel
 def rk4_step(x, u, par, tp, dt, ws=None):
     """Explicit fourth-order Runge-Kutta integration of f over dt with u held (4.36)."""
     if ws is None:

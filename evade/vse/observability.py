@@ -6,9 +6,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
-@njit(cache=True)
+from evade.jit import kernel
+
+@kernel
 def symmetric_eigenvalue_extremes(a):
     """(smallest, largest) eigenvalue of a small symmetric matrix by cyclic Jacobi rotations.
 
@@ -50,7 +51,7 @@ def symmetric_eigenvalue_extremes(a):
     return lo, hi
 
 
-@njit(cache=True)
+@kernel
 def observability_row_gramians(h, f):
     """Per measurement row r: sum_j (h_r F^j)^T (h_r F^j), j = 0..n-1, shape (rows, n, n).
 
@@ -84,7 +85,7 @@ def observability_row_gramians(h, f):
     return gram
 
 
-@njit(cache=True)
+@kernel
 def condition_from_gramian(oto):
     """cond(O) = sqrt(lambda_max / lambda_min) of O^T O (4.43); inf when O is rank deficient."""
     lo, hi = symmetric_eigenvalue_extremes(oto)
@@ -93,14 +94,14 @@ def condition_from_gramian(oto):
     return math.sqrt(hi / lo)
 
 
-@njit(cache=True)
+@kernel
 def observability_condition(h, f):
     """cond(O_LTI) (4.43) of O_LTI = [H; H F; ...; H F^(n-1)] (4.42)."""
     gram = observability_row_gramians(h, f)
     return condition_from_gramian(gram.sum(axis=0))
 
 
-@njit(cache=True)
+@kernel
 def assess_observability(h_full, f, c_fxfy, c_fx, c_fy):
     """Local observability of theta_Fx, theta_Fy (4.44)-(4.47).
 

@@ -7,7 +7,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2] / "evade"
-FORBIDDEN = ("evade.tyre", "evade.vehicle", "evade.vse", "evade.nav", "evade.control")
+FORBIDDEN = ("evade.tyre", "evade.vehicle", "evade.vse", "evade.nav", "evade.control", "evade.linalg")
 
 
 def _imports(path: Path) -> set[str]:

@@ -1,0 +1,153 @@
+"""numba kernels with an on-disk cache that knows what they inline.
+
+numba's ``cache=True`` keys a compiled function on its own source file only: the index carries a
+stamp of that file, the key adds the function's bytecode and signature (numba/core/caching.py,
+``_SourceFileBackedLocatorMixin.get_source_stamp``, ``Cache._index_key``). A kernel that calls a
+numba function of another module has that function's machine code compiled into it, so after an
+edit of the other module numba would still load the kernel compiled with the old code.
+
+:func:`kernel` is ``njit(cache=True, **options)`` (same files, same place) whose stamp also holds
+the SHA-256 of every source file whose numba functions the kernel calls, found by walking the
+names its code uses (directly, through a module attribute, and transitively), plus any ``sources``
+given by hand (a module whose constants it reads). After an edit of any of them numba's own
+index misses and the kernel is recompiled on its first call, then cached again. Nothing is deleted
+and nothing runs at import: the walk and the hashes happen when numba first reads or writes the
+cache of the kernel (its first call).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import types
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+from numba import njit
+from numba.core.caching import CompileResultCacheImpl, FunctionCache, _CacheLocator
+from numba.core.dispatcher import Dispatcher
+
+
+@functools.lru_cache(maxsize=None)
+def _file_hash(path: str, st_mtime: float, st_size: int) -> bytes:
+    return hashlib.sha256(Path(path).read_bytes()).digest()
+
+
+def _code_names(code: types.CodeType) -> set[str]:
+    """The global and attribute names a code object and its nested code objects use."""
+    names = set(code.co_names)
+    for const in code.co_consts:
+        if isinstance(const, types.CodeType):
+            names |= _code_names(const)
+    return names
+
+
+def _called_dispatchers(py_func: Callable[..., Any]) -> list[Dispatcher]:
+    names = _code_names(py_func.__code__)
+    found = []
+    for name in names:
+        obj = py_func.__globals__.get(name)
+        candidates = [getattr(obj, n, None) for n in names] if isinstance(obj, types.ModuleType) else [obj]
+        found += [c for c in candidates if isinstance(c, Dispatcher)]
+    return found
+
+
+def inlined_sources(py_func: Callable[..., Any]) -> tuple[str, ...]:
+    """The source files of every numba function ``py_func`` calls, transitively, besides its own."""
+    own = os.path.realpath(py_func.__code__.co_filename)
+    files: set[str] = set()
+    seen: set[int] = set()
+    stack = [py_func]
+    while stack:
+        f = stack.pop()
+        if id(f) in seen:
+            continue
+        seen.add(id(f))
+        files.add(os.path.realpath(f.__code__.co_filename))
+        stack += [d.py_func for d in _called_dispatchers(f)]
+    return tuple(sorted(files - {own}))
+
+
+class _LocatorWithSources(_CacheLocator):
+    """numba's locator of the function, with the hashes of further source files in its stamp."""
+
+    def __init__(self, base: _CacheLocator, sources: Callable[[], tuple[str, ...]]) -> None:
+        self._base = base
+        self._sources = sources
+
+    def ensure_cache_path(self) -> None:
+        self._base.ensure_cache_path()
+
+    def get_cache_path(self) -> str:
+        return self._base.get_cache_path()
+
+    def get_disambiguator(self) -> str:
+        return self._base.get_disambiguator()
+
+    def get_source_stamp(self):
+        stamps = []
+        for p in self._sources():
+            st = os.stat(p)
+            stamps.append(_file_hash(p, st.st_mtime, st.st_size))
+        return self._base.get_source_stamp(), tuple(stamps)
+
+    @classmethod
+    def from_function(cls, py_func, py_file):
+        return None          # built by _CacheWithSources only, never chosen by numba itself
+
+
+class _CacheWithSources(FunctionCache):
+    """numba's FunctionCache whose locator's stamp covers the kernel's inlined sources as well.
+    numba computes the stamp when the cache is built, i.e. when the kernel is decorated, before the
+    functions it calls need exist; the stamp is therefore taken again, with the inlined sources,
+    when the cache is first read or written (the first call), and never at import."""
+
+    def __init__(self, py_func, extra: tuple[str, ...]) -> None:
+        self.extra = extra
+        self._walked: tuple[str, ...] | None = None
+        super().__init__(py_func)
+
+    @property
+    def sources(self) -> tuple[str, ...]:
+        if self._walked is None:
+            self._walked = tuple(sorted(set(inlined_sources(self._py_func)) | set(self.extra)))
+        return self._walked
+
+    def _impl_class(self, py_func) -> CompileResultCacheImpl:   # FunctionCache calls it with py_func
+        impl = CompileResultCacheImpl(py_func)
+        impl._locator = _LocatorWithSources(impl.locator, lambda: self.sources if self._stamped else ())
+        return impl
+
+    _stamped = False
+
+    def _stamp_with_sources(self) -> None:
+        if not self._stamped:
+            self._stamped = True
+            self._cache_file._source_stamp = self._impl.locator.get_source_stamp()
+
+    def load_overload(self, sig, target_context):
+        self._stamp_with_sources()
+        return super().load_overload(sig, target_context)
+
+    def save_overload(self, sig, data):
+        self._stamp_with_sources()
+        return super().save_overload(sig, data)
+
+
+def kernel(func: Callable[..., Any] | None = None, *, sources: Iterable[str | os.PathLike] = (), **options: Any):
+    """``@kernel`` or ``@kernel(inline="always", sources=(path,))``: ``numba.njit(**options)`` with
+    an on-disk cache invalidated when the kernel's file, any file whose numba functions it calls,
+    or any of ``sources`` changes."""
+    extra = tuple(os.path.realpath(s) for s in sources)
+
+    def decorate(f: Callable[..., Any]) -> Dispatcher:
+        dispatcher = njit(**options)(f)
+        dispatcher._cache = _CacheWithSources(dispatcher.py_func, extra)   # what enable_caching does
+        return dispatcher
+    return decorate(func) if func is not None else decorate
+
+
+def njit_cached(*sources: str | os.PathLike) -> Callable[[Callable[..., Any]], Dispatcher]:
+    """``@njit_cached(path, ...)``: :func:`kernel` with ``sources`` given by hand."""
+    return kernel(sources=sources)
