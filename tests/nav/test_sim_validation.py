@@ -10,7 +10,7 @@ flag window, in the m-frame (position), n-frame (velocity at the IMU, yaw):
 Two parameter sets: the thesis' defaults (Tables C.1, C.2) and SIM_MATCHED, the simulated sample
 vehicle's tuning that the scenario files carry in [profile.nav] (and hence every sample drive's
 profile.toml; a test below keeps the two equal): the process noise of the simulated IMU's data sheet
-(evade/sim/sensors.py [imu], with a margin of 2-6), the initial gyro-bias sigma from its turn-on bias
+(evade/sim/sensors/imu.py, with a margin of 2-6), the initial gyro-bias sigma from its turn-on bias
 (2 x 0.01 deg/s), the receiver's accuracies for R_nom and a low-weight velocity of 0.1 m/s (the
 simulated velocity noise is white and unbiased, so LWM only needs to take the weight off the
 position). The simulated u-blox position error is a first-order Gauss-Markov process (sigma 2 m,
