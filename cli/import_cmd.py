@@ -35,10 +35,10 @@ def _head(path: Path, n: int = 4096) -> bytes:
 
 
 def _sniff(path: Path) -> str:
-    """``"mcap"``, ``"ubx"`` or ``"can"``: the extension where it is unambiguous (.mcap, .ubx,
-    .asc/.blf/.trc and their .gz), else the first bytes: the MCAP magic, candump/ASC/TRC/BLF
-    lines (by their line format, not a word such as ``can0`` anywhere in the text), UBX sync
-    bytes. ``.log`` is both candump's and gpsd's suffix: decided by the content."""
+    """``"mcap"``, ``"ubx"``, ``"can"`` or ``"ncom"``: the extension where it is unambiguous
+    (.mcap, .ubx, .asc/.blf/.trc and their .gz, .ncom), else the first bytes: the MCAP magic,
+    candump/ASC/TRC/BLF lines (by their line format, not a word such as ``can0`` anywhere in the
+    text), NCOM packets (sync byte and checksums), UBX sync bytes. ``.log`` is both candump's and gpsd's suffix: decided by the content."""
     from evade.formats.can import sniff_log_kind
 
     suffixes = [s.lower() for s in path.suffixes]
@@ -49,6 +49,8 @@ def _sniff(path: Path) -> str:
         return "ubx"
     if ext in (".asc", ".blf", ".trc"):
         return "can"
+    if ext == ".ncom":
+        return "ncom"
     head = _head(path)
     if not head:
         raise FormatError(f"{path}: empty file (0 bytes{' uncompressed' if path.suffix.lower() == '.gz' else ''}); "
@@ -57,6 +59,10 @@ def _sniff(path: Path) -> str:
         return "mcap"
     if sniff_log_kind(head) is not None:
         return "can"
+    from evade.formats.ncom import looks_like_ncom
+
+    if looks_like_ncom(head):
+        return "ncom"
     if b"\xb5\x62" in head:
         return "ubx"
     # NMEA sentences only (comment lines "# ..." as gpsd's test logs have allowed); the last line
@@ -66,8 +72,8 @@ def _sniff(path: Path) -> str:
         raise ConfigError(f"{path}: NMEA only (first line {lines[0][:40].decode('ascii', 'replace')!r}): evade decodes "
                           "UBX (binary u-blox protocol): enable UBX output (NAV-PVT, TIM-TP) on the receiver, or "
                           "give --format if this is another format")
-    raise ConfigError(f"{path}: cannot tell the format (not MCAP, UBX or a CAN log: candump -L .log, Vector "
-                      ".asc/.blf, PCAN .trc); give --format")
+    raise ConfigError(f"{path}: cannot tell the format (not MCAP, UBX, OxTS NCOM or a CAN log: candump -L "
+                      ".log, Vector .asc/.blf, PCAN .trc); give --format")
 
 
 def _can_kind(path: Path) -> str:
@@ -207,6 +213,39 @@ def _import_ubx(src: Path, dbcs: tuple[str, ...]) -> _Imported:
     return _Imported(tables, meta, {"ubx_not_decoded": skipped}, log)
 
 
+def _import_ncom(src: Path, dbcs: tuple[str, ...]) -> _Imported:
+    """A bare OxTS NCOM file: the ``reference`` table a drive's /oxts/ncom channel gives, with
+    gps_time_s and utc; no logger clock, so t is NaN. Damaged packets are skipped and counted."""
+    import numpy as np
+    import pandas as pd
+
+    from evade.formats import ncom
+    from evade.runlog import RunLog
+    from evade.timesync import leap_seconds_at_gps, utc_ns_from_gps_seconds
+
+    if dbcs:
+        raise ConfigError(f"{src}: --dbc applies to CAN logs and MCAP drives; this is NCOM input")
+    log = RunLog()
+    data = src.read_bytes()
+    res = ncom.decode_ncom([(0.0, data)])       # one chunk: the file has no logger clock
+    if not len(res.table):
+        damage = ", ".join(f"{v} {ncom.problem_text(k)}" for k, v in res.problems.items() if v)
+        raise FormatError(f"{src}: no NCOM packet in {len(data)} bytes" + (f" ({damage})" if damage else
+                          " (empty file)" if not data else ""))
+    gps_s = res.table["gps_time_s"].to_numpy(np.float64)
+    leap_s = leap_seconds_at_gps(gps_s)
+    table = res.table.assign(t=np.nan, utc=pd.to_datetime(utc_ns_from_gps_seconds(gps_s, leap_s), utc=True))
+    leaps = sorted(set(leap_s[np.isfinite(gps_s)].tolist()))
+    log.info("import", f"bare NCOM file: no logger clock; t is NaN, gps_time_s is GPS time since 1980-01-06 "
+             f"from the packets, utc = GPS - {'/'.join(map(str, leaps)) or '?'} s (the leap seconds at that date)",
+             key="ncom.bare")
+    for k, v in res.problems.items():
+        if v:
+            log.warning("formats.ncom", f"{src}: {v} {ncom.problem_text(k)}", key=f"ncom_{k}")
+    return _Imported({"reference": table}, {}, {"ncom": {"counts": dict(res.counts), "problems": dict(res.problems)}},
+                     log)
+
+
 def _log_ubx_problems(src: Path, data: bytes, res, log) -> None:
     """One counter and one warning per kind of damage in a UBX capture, with its byte offsets."""
     from evade.formats import ubx
@@ -321,7 +360,7 @@ def _write_tables(out: Path, got: _Imported, row_group: int) -> dict[str, int]:
 @click.option("-o", "--output", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Directory for the Parquet files (created).")
 @click.option("--raw", is_flag=True, help="Also write every decoded UBX message type and CAN message as its own table.")
-@click.option("--format", "fmt", type=click.Choice(["auto", "mcap", "ubx", "can"]), default="auto", show_default=True,
+@click.option("--format", "fmt", type=click.Choice(["auto", "mcap", "ubx", "can", "ncom"]), default="auto", show_default=True,
               help="Input format; auto looks at the extension and the first bytes.")
 @click.option("--row-group", default=65536, show_default=True, type=click.IntRange(min=1),
               help="Rows per Parquet row group (at least 1).")
@@ -345,7 +384,9 @@ def import_cmd(ctx: Ctx, source: str, out_dir: str, raw: bool, fmt: str, row_gro
     From a bare log: a UBX capture gives gnss and the raw message tables (u-blox field names,
     SI values; the unit and the message's own unit in the field metadata); a CAN log (candump -L
     .log, Vector .asc/.blf, PCAN .trc, also .gz) with --dbc BUS=FILE gives one table per DBC
-    message, t the log's timestamps, DBC units in the field metadata. --profile and --set apply
+    message, t the log's timestamps, DBC units in the field metadata; an OxTS NCOM file (.ncom, or
+    recognised by its sync byte and checksums) gives the reference table with gps_time_s and utc
+    (t NaN: a bare file has no logger clock). --profile and --set apply
     to MCAP drives only. Damaged lines, frames and a cut end are skipped and counted (warnings;
     in the --json document too).
 
@@ -353,6 +394,7 @@ def import_cmd(ctx: Ctx, source: str, out_dir: str, raw: bool, fmt: str, row_gro
     Examples:
       evade import sample_logs/dlc_manual_1g.mcap -o tables/
       evade import trace.asc --dbc vehicle=vw_pq.dbc -o tables/
+      evade import rt3003.ncom -o tables/
       evade import two_buses.log --dbc vehicle=vw_pq.dbc --channel can0 -o tables/
     """
     src = Path(source)
@@ -368,6 +410,8 @@ def import_cmd(ctx: Ctx, source: str, out_dir: str, raw: bool, fmt: str, row_gro
         got = _import_mcap(ctx, src, raw, dbcs, profiles, sets)
     elif kind == "ubx":
         got = _import_ubx(src, dbcs)
+    elif kind == "ncom":
+        got = _import_ncom(src, dbcs)
     else:
         got = _import_can_log(src, dbcs, channels)
     if not got.tables:

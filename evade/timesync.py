@@ -62,6 +62,29 @@ def utc_to_gps_seconds(year, month, day, hour, minute, sec, frac_s=0.0) -> np.nd
     return out + np.asarray(frac_s, np.float64)
 
 
+# UTC dates from which GPS - UTC was n seconds (IERS Bulletin C; none announced after 2017-01-01)
+LEAP_SECOND_DATES_UTC = ("1981-07-01", "1982-07-01", "1983-07-01", "1985-07-01", "1988-01-01", "1990-01-01",
+                         "1991-01-01", "1992-07-01", "1993-07-01", "1994-07-01", "1996-01-01", "1997-07-01",
+                         "1999-01-01", "2006-01-01", "2009-01-01", "2012-07-01", "2015-07-01", "2017-01-01")
+
+
+def leap_seconds_at_gps(gps_s) -> np.ndarray:
+    """GPS - UTC [s] at GPS times given as seconds since the GPS epoch (1980-01-06, GPS scale),
+    from :data:`LEAP_SECOND_DATES_UTC`: GPS - UTC is n from GPS time (the n-th date - GPS epoch) + n,
+    the end of the inserted second 23:59:60 (inside it, n - 1)."""
+    n = np.arange(1, len(LEAP_SECOND_DATES_UTC) + 1)
+    starts = (pd.to_datetime(list(LEAP_SECOND_DATES_UTC)) - pd.Timestamp("1980-01-06")).total_seconds().to_numpy() + n
+    return np.searchsorted(starts, np.asarray(gps_s, np.float64), side="right").astype(np.int64)
+
+
+def utc_ns_from_gps_seconds(gps_s, leap_s) -> np.ndarray:
+    """Seconds since the GPS epoch (1980-01-06T00:00Z, GPS scale) -> UTC as int64 ns since the
+    Unix epoch (NaN -> the int64 NaT value): UTC = GPS - leap seconds (a number or an array)."""
+    g = np.asarray(gps_s, np.float64)
+    ns = np.rint((g + GPS_EPOCH_UNIX_S - leap_s) * 1e9)
+    return np.where(np.isfinite(ns), ns, np.iinfo(np.int64).min).astype(np.int64)
+
+
 def _leap_from_utc_fields(itow_s, utc_since_gps_epoch_s) -> np.ndarray:
     """GPS - UTC [s] from a GPS time of week and the UTC time of the same instant (mod one week)."""
     d = np.asarray(itow_s, np.float64) - np.mod(utc_since_gps_epoch_s, WEEK_S)

@@ -100,6 +100,30 @@ MAX_WRAP_GAP_S = 30.0
 REFERENCE_COLUMNS = list(TABLES["reference"]) + ["gps_time_s"]
 
 
+# NCOM problem counters as a user reads them (the batches as the NCOM manual names them)
+NCOM_PROBLEMS = {
+    "bad_checksum": "packets dropped (checksum 1 of batch A failed, or no packet boundary)",
+    "batch_b_discarded": "packets with a damaged batch B (navigation, checksum 2): batch A kept (time, "
+                         "accelerations, angular rates), position/velocity/orientation NaN",
+    "batch_s_discarded": "packets with a damaged batch S (status channel, checksum 3): status channel ignored, "
+                         "batches A and B kept",
+    "resyncs": "resyncs (runs of bytes outside packets)",
+    "garbage_bytes": "bytes outside packets skipped",
+    "truncated_bytes": "bytes of a packet cut by the end of the data",
+    "no_gps_minute": "rows without a GPS minute (before the first status channel 0, or after a logger gap): "
+                     "gps_time_s NaN",
+    "minute_jumps": "GPS minutes of status channel 0 that contradict the minute counted from the previous one",
+    "no_data_packets": "packets whose navigation status carries no data skipped",
+}
+
+
+
+
+def problem_text(key: str) -> str:
+    """What an NcomResult.problems counter means, as a warning says it."""
+    return NCOM_PROBLEMS.get(key, key.replace("_", " "))
+
+
 @dataclasses.dataclass
 class NcomResult:
     table: pd.DataFrame  # canonical `reference` + gps_time_s, one row per regular packet
@@ -175,6 +199,22 @@ def _checksums_ok(buf: np.ndarray, pos: np.ndarray) -> np.ndarray:
         ok = (run[pos + stop - 1] - base) == buf[pos + stop]
         out |= np.where(ok, np.uint8(bit), np.uint8(0))
     return out
+
+
+def looks_like_ncom(head: bytes) -> bool:
+    """Whether ``head`` (the first bytes of a file) is an NCOM stream: three sync bytes one packet
+    length apart whose batch A checksums hold (a chance byte passes one such test with probability
+    1/256), or, in a head shorter than three packets, one packet with all three checksums."""
+    buf = np.frombuffer(head, dtype=np.uint8)
+    cand = np.flatnonzero(buf == SYNC)
+    cand = cand[cand + PACKET_LENGTH <= buf.size]
+    if cand.size == 0:
+        return False
+    ok = _checksums_ok(buf, cand)
+    if buf.size < 3 * PACKET_LENGTH:
+        return bool(np.any(ok == 7))
+    good = cand[(ok & 1) == 1]
+    return bool(np.any(np.isin(good + PACKET_LENGTH, good) & np.isin(good + 2 * PACKET_LENGTH, good)))
 
 
 def _select_packets(cand: np.ndarray, n_bytes: int) -> np.ndarray:
