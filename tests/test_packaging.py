@@ -55,3 +55,12 @@ def test_cli_help_runs_from_the_installed_package(repo_root, tmp_path, where):
                            "print(evade.formats.__file__)"], cwd=cwd, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert Path(proc.stdout.strip()).resolve().parent == repo_root.resolve() / "formats"
+
+
+def test_ci_runs_the_readmes_test_command(repo_root):
+    """.ci/run calls the README's test command, word for word."""
+    readme = (repo_root / "README.md").read_text()
+    test_cmd = [ln for ln in readme.splitlines() if "pytest" in ln and ln.startswith("python3 -m venv")]
+    assert len(test_cmd) == 1, test_cmd
+    ci = [ln for ln in (repo_root / ".ci" / "run").read_text().splitlines() if not ln.startswith("#")]
+    assert test_cmd[0] in ci
