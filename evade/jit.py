@@ -106,6 +106,7 @@ class _CacheWithSources(FunctionCache):
     def __init__(self, py_func, extra: tuple[str, ...]) -> None:
         self.extra = extra
         self._walked: tuple[str, ...] | None = None
+        self._stamped = False              # read by the locator while FunctionCache builds itself
         super().__init__(py_func)
 
     @property
@@ -118,8 +119,6 @@ class _CacheWithSources(FunctionCache):
         impl = CompileResultCacheImpl(py_func)
         impl._locator = _LocatorWithSources(impl.locator, lambda: self.sources if self._stamped else ())
         return impl
-
-    _stamped = False
 
     def _stamp_with_sources(self) -> None:
         if not self._stamped:
@@ -146,8 +145,3 @@ def kernel(func: Callable[..., Any] | None = None, *, sources: Iterable[str | os
         dispatcher._cache = _CacheWithSources(dispatcher.py_func, extra)   # what enable_caching does
         return dispatcher
     return decorate(func) if func is not None else decorate
-
-
-def njit_cached(*sources: str | os.PathLike) -> Callable[[Callable[..., Any]], Dispatcher]:
-    """``@njit_cached(path, ...)``: :func:`kernel` with ``sources`` given by hand."""
-    return kernel(sources=sources)

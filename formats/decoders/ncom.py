@@ -4,7 +4,6 @@ decoded block by block; every damaged or skipped packet counted by kind."""
 from __future__ import annotations
 
 from evade.formats import ncom as ncom_fmt
-from evade.formats.ncom import NCOM_PROBLEMS  # noqa: F401 - importable here as before
 from evade.formats.decoders.base import ChannelDecoder, DecodedTables, DecodeContext
 from evade.formats.decoders.payloads import Payloads, return_free_memory
 from evade.formats.decoders.registry import register
