@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -9,6 +10,31 @@ import click
 
 from evade import stages as stage_table
 from evade.cli.common import Ctx, drive_options, emit, parse_dbc_overrides, pass_ctx, progress, show_runlog
+
+NAVIGATION_KINDS = ("filter", "reference")
+REFERENCE_KINDS = ("auto", "oxts", "correvit", "gnss")
+
+
+def _table_set(key: str, value: str) -> str:
+    path = Path(value)
+    if not path.is_file():
+        raise click.BadParameter(f"{value}: neither one of the names nor a file (a Parquet or CSV table)",
+                                 param_hint=f"--{key}")
+    return f"replay.{key}_table={json.dumps(str(path.resolve()))}"
+
+
+def source_sets(navigation: str | None, reference: str | None) -> tuple[str, ...]:
+    """--navigation / --reference as profile assignments: a name sets replay.navigation /
+    replay.reference, a file sets "external" and the table's absolute path."""
+    out: list[str] = []
+    for key, value, kinds in (("navigation", navigation, NAVIGATION_KINDS), ("reference", reference, REFERENCE_KINDS)):
+        if value is None:
+            continue
+        if value in kinds:
+            out.append(f"replay.{key}={value}")
+        else:
+            out += [f"replay.{key}=external", _table_set(key, value)]
+    return tuple(out)
 
 
 @click.command("replay")
@@ -19,10 +45,18 @@ from evade.cli.common import Ctx, drive_options, emit, parse_dbc_overrides, pass
               help=f"Comma-separated stages to run, some of {', '.join(stage_table.names())}; later stages need the "
                    "earlier ones.")
 @click.option("--no-report", is_flag=True, help="Do not write report.md/report.html and plots.")
+@click.option("--navigation", "navigation", default=None, metavar="filter|reference|FILE",
+              help="What the state estimator and the MPC read: the navigation filter, the drive's OxTS "
+                   "(reference) or an external table FILE (Parquet/CSV, columns in docs/vse.md); sets "
+                   "replay.navigation (and replay.navigation_table).")
+@click.option("--reference", "reference", default=None, metavar="auto|oxts|correvit|gnss|FILE",
+              help="What the errors are computed against: auto, the OxTS, the Correvit, a second GNSS receiver "
+                   "(/gnss/ubx_reference) or an external table FILE; sets replay.reference (and "
+                   "replay.reference_table).")
 @drive_options
 @pass_ctx
-def replay(ctx: Ctx, drive: str, out_dir: str | None, stages: str, no_report: bool, dbcs: tuple[str, ...],
-           profiles: tuple[str, ...], sets: tuple[str, ...]) -> None:
+def replay(ctx: Ctx, drive: str, out_dir: str | None, stages: str, no_report: bool, navigation: str | None,
+           reference: str | None, dbcs: tuple[str, ...], profiles: tuple[str, ...], sets: tuple[str, ...]) -> None:
     """Replay navigation filter -> vehicle state estimator -> MPC on DRIVE, open loop.
 
     \b
@@ -46,11 +80,21 @@ def replay(ctx: Ctx, drive: str, out_dir: str | None, stages: str, no_report: bo
       evade replay drive.mcap -o runs/dr --set nav.maneuver_mode=dr
       evade replay drive.mcap -o runs/na --set vse.adaptive=false --stages nav,vse
       evade replay drive.mcap -o runs/rts --set nav.smoother=rts
+      evade replay drive.mcap -o runs/ins --navigation ins.parquet --stages vse,control
+      evade replay drive.mcap -o runs/ox --navigation reference
+      evade replay drive.mcap -o runs/rtk --reference gnss
+
+    \b
+    --navigation reference|FILE feeds the estimator and the MPC from the OxTS or from your own
+    INS table instead of the navigation filter (which then runs only when its stage is asked
+    for: leave nav out of --stages to skip it); metrics.json names the source
+    (navigation_source) and the reference the errors are computed against (reference_source).
     """
     from evade.cli.jobs import parse_stages
     from evade.runner import replay as replay_run
 
     stage_list = parse_stages(stages)
+    sets = tuple(sets) + source_sets(navigation, reference)
     out = Path(out_dir) if out_dir else Path("runs") / Path(drive).stem
 
     with progress(ctx, "replaying") as bar:

@@ -15,6 +15,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import pandas as pd
 
+from evade import sources
 from evade import stages as stage_table
 from evade.errors import DataError
 from evade.profile import Profile
@@ -36,10 +37,17 @@ class ReplayResult:
     missing: dict[str, str] = field(default_factory=dict)  # stage -> why it did not run
     nav_causal: pd.DataFrame | None = None  # the causal solution when nav.smoother smooths nav
     extra: dict[str, pd.DataFrame] = field(default_factory=dict)  # tables of stages without a field here
+    # replay.navigation other than "filter": the navigation the later stages read, and what it is
+    navigation: pd.DataFrame | None = None
+    navigation_source: Any = None     # evade.sources.NavigationSource (None: the filter)
+    reference_choice: Any = None      # evade.sources.ReferenceChoice (None: decided by the metrics)
 
     @property
     def nav_for_chain(self) -> pd.DataFrame | None:
-        """What the later stages read: always the causal navigation solution."""
+        """What the later stages read: the navigation of replay.navigation when it is not the
+        filter's, else always the causal navigation solution."""
+        if self.navigation is not None:
+            return self.navigation
         return self.nav_causal if self.nav_causal is not None else self.nav
 
     def get(self, table: str) -> pd.DataFrame | None:
@@ -133,7 +141,17 @@ def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profi
         result.drive_seconds = float(imu["t"].iloc[-1] - imu["t"].iloc[0])
     if truth is not None:
         result.references["truth"] = truth
+    result.reference_choice = sources.choose_reference(tables, truth, profile)
     to_run = stage_table.with_needs(stages)
+    chain_nav = sources.chain_navigation(tables, profile, log)
+    if chain_nav is not None:
+        result.navigation, result.navigation_source = chain_nav
+        # the later stages need only this table: the filter runs when it is asked for itself
+        to_run = tuple(s for s in to_run if s != "nav" or s in stages)
+        if "nav" not in to_run:
+            result.missing["nav"] = (f"not asked for: the later stages read the navigation of "
+                                     f"{result.navigation_source.table} (replay.navigation = "
+                                     f"{result.navigation_source.kind})")
     for stage in stage_table.all_stages():
         x = StageInput(tables, truth, profile, log, progress, _inputs(result, stage), stage.name in stages)
         if stage.table in cached:
@@ -141,7 +159,8 @@ def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profi
                 result.put(name, cached.get(name))
         elif stage.name in to_run:
             _run_stage(result, stage, x)
-        if stage.references is not None and result.get(stage.table) is not None:
+        if stage.references is not None and (result.get(stage.table) is not None
+                                             or (stage.table == "nav" and result.navigation is not None)):
             result.references.update(stage.references(x, result))
     if "vehicle" in tables:
         result.references["wheel_speed_vx"] = wheel_speed_baseline(tables["vehicle"])

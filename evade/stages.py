@@ -95,7 +95,7 @@ def _run_nav(x: StageInput) -> dict[str, pd.DataFrame | None]:
     if imu is None or "gnss" not in x.tables:
         why = "the drive has no " + " and no ".join(n for n, ok in (("imu", imu is not None), ("gnss", "gnss" in x.tables))
                                                     if not ok) + " table"
-        if x.requested:
+        if x.requested and x.profile["replay"]["navigation"] == "filter":
             raise DataError(f"navigation needs IMU and GNSS data: {why} (check the profile's [signals.imu_*] mapping "
                             "and `evade info`)")
         raise StageSkipped(why)
@@ -140,11 +140,15 @@ def _covers(table: pd.DataFrame, tcol: str, t0: float, what: str, log: RunLog) -
     return False
 
 
-def gnss_baseline(gnss: pd.DataFrame, nav: pd.DataFrame, t0: float, profile: Profile) -> pd.DataFrame | None:
+def gnss_baseline(gnss: pd.DataFrame, nav: pd.DataFrame, t0: float, profile: Profile,
+                  r_imu_antenna_b=None) -> pd.DataFrame | None:
     """The raw-sensor baseline for the navigation table: the receiver's own position moved from
     the antenna to CG with the filter's attitude and put through the same m-frame transformation,
-    and its velocity, at the epochs' validity times."""
-    from evade.nav.maneuver import reaches_origin, to_m_frame
+    and its velocity, at the epochs' validity times. ``r_imu_antenna_b`` (default
+    mounting.r_imu_antenna_b_m): another receiver's antenna, e.g. a reference receiver's, whose
+    velocity is then moved to the IMU as well (with the rates of the differentiated attitude),
+    comparable with nav.vel_n/vel_e."""
+    from evade.nav.maneuver import body_rate_from_euler, dcm_b_n_rows, move_velocity, reaches_origin, to_m_frame
 
     g = gnss[np.isfinite(gnss["t_valid"]) & gnss["valid"].astype(bool)].sort_values("t_valid")
     t = g["t_valid"].to_numpy(float)
@@ -154,22 +158,29 @@ def gnss_baseline(gnss: pd.DataFrame, nav: pd.DataFrame, t0: float, profile: Pro
         return None
     att = {c: np.interp(t, tn, np.unwrap(nav[c].to_numpy(float)[ok]), left=np.nan, right=np.nan)
            for c in ("roll", "pitch", "yaw")}
-    r_antenna_cg_b = np.subtract(profile["mounting"]["r_imu_cg_b_m"], profile["mounting"]["r_imu_antenna_b_m"])
+    antenna = profile["mounting"]["r_imu_antenna_b_m"] if r_imu_antenna_b is None else r_imu_antenna_b
+    r_antenna_cg_b = np.subtract(profile["mounting"]["r_imu_cg_b_m"], antenna)
     x_m, y_m, _ = to_m_frame(t, g["lat"].to_numpy(float), g["lon"].to_numpy(float), g["height"].to_numpy(float),
                              att["roll"], att["pitch"], att["yaw"], t0, r_antenna_cg_b, keep_before=1)
-    return pd.DataFrame({"t": t, "x_m": x_m, "y_m": y_m, "vel_n": g["vel_n"].to_numpy(float),
-                         "vel_e": g["vel_e"].to_numpy(float)})
+    vel = g[["vel_n", "vel_e", "vel_d"]].to_numpy(float)
+    if r_imu_antenna_b is not None:   # the baseline keeps the receiver's own velocity, as before
+        w_b = body_rate_from_euler(t, att["roll"], att["pitch"], att["yaw"])
+        r_bn = dcm_b_n_rows(att["roll"], att["pitch"], att["yaw"])
+        vel = move_velocity(vel, r_bn, w_b, -np.asarray(antenna, float))
+    return pd.DataFrame({"t": t, "x_m": x_m, "y_m": y_m, "vel_n": vel[:, 0], "vel_e": vel[:, 1]})
 
 
 def _nav_references(x: StageInput, result: Any) -> dict[str, pd.DataFrame]:
     """The reference frames that need the navigation solution: OxTS, truth and GNSS in the m-frame
-    of the solution's own origin time, and the Correvit moved to CG with its attitude."""
+    of the solution's own origin time, and the Correvit moved to CG with its attitude; the
+    references replay.reference names besides (evade.sources)."""
     from evade import nav as nav_stage
 
     refs: dict[str, pd.DataFrame] = {}
+    nav = result.nav if result.nav is not None else result.nav_for_chain
     # the origin time of the navigation solution's own m-frame, so that every m-frame shares it
     # exactly (10 ms are 0.17 m at 17 m/s); the window start when the drive has no manoeuvre
-    t0 = nav_stage.maneuver_origin_time(result.nav)
+    t0 = nav_stage.maneuver_origin_time(nav)
     if not np.isfinite(t0):
         t0 = result.window[0]
     tables, truth, profile = x.tables, x.truth, x.profile
@@ -177,7 +188,7 @@ def _nav_references(x: StageInput, result: Any) -> dict[str, pd.DataFrame]:
         refs["ref_m"] = nav_stage.reference_m_frame(tables["reference"], t0, profile)
     if truth is not None and np.isfinite(t0) and _covers(truth, "t", t0, "the truth", x.log):
         refs["truth_m"] = nav_stage.truth_m_frame(truth, t0, profile)
-    if "gnss" in tables and np.isfinite(t0):
+    if "gnss" in tables and np.isfinite(t0) and result.nav is not None:
         gnss_m = gnss_baseline(tables["gnss"], result.nav, t0, profile)
         if gnss_m is not None:
             refs["gnss_m"] = gnss_m
@@ -185,10 +196,44 @@ def _nav_references(x: StageInput, result: Any) -> dict[str, pd.DataFrame]:
         from evade import vse as vse_stage
 
         ref = vse_stage.correvit_at_cg(tables["correvit"], result.nav_for_chain, profile)
-        if "yaw_rate" not in ref and "reference" in tables and "w_z" in tables["reference"]:
+        choice = result.reference_choice
+        only_correvit = choice is not None and choice.chosen == "correvit"   # it judges v_x, v_y only
+        if "yaw_rate" not in ref and "reference" in tables and "w_z" in tables["reference"] and not only_correvit:
             oxts = tables["reference"]  # the Correvit has no yaw rate: the OxTS' (FRD -> FLU, (4.3))
             ref = ref.assign(yaw_rate=np.interp(ref["t"], oxts["t"], -oxts["w_z"], left=np.nan, right=np.nan))
         refs["correvit_cg"] = ref
+    if np.isfinite(t0):
+        refs.update(_chosen_references(x, result, nav, t0))
+    return refs
+
+
+def _chosen_references(x: StageInput, result: Any, nav: pd.DataFrame, t0: float) -> dict[str, pd.DataFrame]:
+    """The frames of the references only replay.reference brings in: the second GNSS receiver
+    (gnss_reference_m) and the external table (external_m, external_cg) in the m-frame, and the
+    OxTS at CG for the estimator (oxts_cg)."""
+    from evade import nav as nav_stage
+    from evade.nav.external import navigation_from_ins, vehicle_velocities
+
+    choice, tables, profile = result.reference_choice, x.tables, x.profile
+    if choice is None:
+        return {}
+    refs: dict[str, pd.DataFrame] = {}
+    kinds = {choice.nav, choice.vse}
+    m = profile["mounting"]
+    if "gnss" in kinds and "gnss_reference" in tables:
+        g = gnss_baseline(tables["gnss_reference"], nav, t0, profile, m["r_imu_gnss_reference_b_m"])
+        if g is not None:
+            refs["gnss_reference_m"] = g
+    if "external" in kinds and "external_reference" in tables:
+        ext = tables["external_reference"]
+        if _covers(ext, "t", t0, "the external reference", x.log):
+            refs["external_m"] = nav_stage.point_m_frame(ext, t0, profile, m["r_imu_external_reference_b_m"])
+        if choice.vse == "external" and {"f_x", "f_y", "f_z"} <= set(ext.columns):
+            refs["external_cg"] = vehicle_velocities(navigation_from_ins(
+                ext, m["r_imu_external_reference_b_m"], None, profile, RunLog(), "the external reference"))
+    if choice.vse == "oxts" and "reference" in tables:
+        refs["oxts_cg"] = vehicle_velocities(navigation_from_ins(tables["reference"], m["r_imu_oxts_b_m"], None,
+                                                                 profile, RunLog(), "the OxTS"))
     return refs
 
 

@@ -27,6 +27,7 @@ from evade.formats.decoders.payloads import Payloads as _Payloads  # noqa: F401 
 from evade.formats.decoders.payloads import return_free_memory
 from evade.formats.decoders.signals import signal_to_si as _signal_to_si  # noqa: F401  (old private name)
 from evade.formats.decoders.socketcan import format_can_id as _format_can_id  # noqa: F401  (old private name)
+from evade.formats.external import attach_external_tables
 from evade.profile import Profile, load_profile
 from evade.runlog import RunLog
 
@@ -296,6 +297,7 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
     out = _decode(ctx, registry, progress)
     truth, damaged_attachments = _truth(reader, path, log)
     out_tables = {k: v for k, v in out.tables.items() if k in tables} if tables is not None else out.tables
+    attach_external_tables(out_tables, profile, path, log)   # replay.navigation/reference = "external"
     info = out.info
     problems = reader.problems
     for k, v in ctx.problems.items():  # what the decoders found (e.g. cdr that does not decode)

@@ -127,6 +127,31 @@ def _window(result: Any) -> tuple[float, float] | None:
     return (t0, t1) if np.isfinite(t0) and np.isfinite(t1) else None
 
 
+# the reference frames of the nav section (evade.stages._nav_references) -> the name metrics.json gives
+NAV_REFERENCE_NAMES = {"ref_m": "oxts", "gnss_reference_m": "gnss", "external_m": "external", "truth_m": "truth"}
+_NAV_FRAME = {v: k for k, v in NAV_REFERENCE_NAMES.items()}
+VSE_REFERENCE_NAMES = {"correvit_cg": "correvit", "oxts_cg": "oxts", "external_cg": "external", "truth": "truth"}
+_VSE_FRAME = {v: k for k, v in VSE_REFERENCE_NAMES.items()}
+
+
+def _nav_primary(refs: Mapping[str, Any], choice: Any) -> str | None:
+    """The reference frame the nav section is computed against: replay.reference's choice
+    (evade.sources.ReferenceChoice), without one the OxTS, else the truth."""
+    if choice is None or choice.chosen == "auto":
+        return next((f for f in ("ref_m", "gnss_reference_m", "truth_m") if f in refs), None)
+    frame = _NAV_FRAME.get(choice.nav) if choice.nav else None
+    return frame if frame in refs else None
+
+
+def _vse_primary(refs: Mapping[str, Any], choice: Any) -> str | None:
+    """The reference the vse section is computed against: the chosen one, else (auto) the
+    Correvit, else the truth."""
+    if choice is None or choice.chosen == "auto":
+        return "correvit_cg" if "correvit_cg" in refs else ("truth" if "truth" in refs else None)
+    frame = _VSE_FRAME.get(choice.vse) if choice.vse else None
+    return frame if frame in refs else None
+
+
 def compute(result: Any, log: Any = None, tables: Mapping[str, pd.DataFrame] | None = None) -> dict[str, Any]:
     """metrics.json for a replay result (see docs/metrics.md). ``tables``: the drive's canonical
     tables; their ``commands`` (at the recording rate) tell a controller's demands from a
@@ -143,12 +168,18 @@ def compute(result: Any, log: Any = None, tables: Mapping[str, pd.DataFrame] | N
         out["stages"][stage] = {"seconds": sec,
                                 "real_time_factor": (result.drive_seconds / sec) if sec > 0 else None}
     refs = result.references
+    choice = getattr(result, "reference_choice", None)
+    source = getattr(result, "navigation_source", None)
+    if source is not None:
+        out["navigation_source"] = source.as_dict()
+    if choice is not None and not choice.is_default:
+        out["reference_source"] = choice.as_dict()
     if result.nav is not None:
         sec: dict[str, Any] = {}
-        primary = "ref_m" if "ref_m" in refs else ("truth_m" if "truth_m" in refs else None)
+        primary = _nav_primary(refs, choice)
         if primary:
             sec = nav_metrics(result.nav, refs[primary], win)
-            sec["reference"] = "oxts" if primary == "ref_m" else "truth"
+            sec["reference"] = NAV_REFERENCE_NAMES[primary]
         else:
             sec["reference"] = None
         if "truth_m" in refs and primary != "truth_m":
@@ -160,10 +191,10 @@ def compute(result: Any, log: Any = None, tables: Mapping[str, pd.DataFrame] | N
             sec["causal"] = nav_metrics(causal, refs[primary], win)
             if "truth_m" in refs and primary != "truth_m":
                 sec["causal"]["vs_truth"] = nav_metrics(causal, refs["truth_m"], win)
-        if "ref_m" in refs and "truth_m" in refs:
+        if primary and primary != "truth_m" and "truth_m" in refs:
             # the reference's own error (simulated drives): the part of every nav.* figure that
-            # is the OxTS', not the filter's
-            sec["reference_vs_truth"] = nav_metrics(refs["ref_m"], refs["truth_m"], win)
+            # is the OxTS' (or the other reference's), not the filter's
+            sec["reference_vs_truth"] = nav_metrics(refs[primary], refs["truth_m"], win)
         if "gnss_m" in refs and primary:
             sec["baseline_gnss"] = nav_metrics(refs["gnss_m"], refs[primary], win)
         if "gnss_update" in result.nav:
@@ -173,18 +204,15 @@ def compute(result: Any, log: Any = None, tables: Mapping[str, pd.DataFrame] | N
         out["nav"] = sec
     if result.vse is not None:
         sec = {}
-        if "correvit_cg" in refs:
-            sec = vse_metrics(result.vse, refs["correvit_cg"], win)
-            sec["reference"] = "correvit"
-        elif "truth" in refs:
-            sec = vse_metrics(result.vse, refs["truth"], win)
-            sec["reference"] = "truth"
+        ref_name = _vse_primary(refs, choice)
+        if ref_name:
+            sec = vse_metrics(result.vse, refs[ref_name], win)
+            sec["reference"] = VSE_REFERENCE_NAMES[ref_name]
         else:
             sec["reference"] = None
         if "truth" in refs and sec.get("reference") != "truth":
             sec["vs_truth"] = vse_metrics(result.vse, refs["truth"], win)
-        if "wheel_speed_vx" in refs and sec.get("reference"):
-            ref_name = "correvit_cg" if sec["reference"] == "correvit" else "truth"
+        if "wheel_speed_vx" in refs and ref_name:
             sec["baseline_wheel_speed"] = compare(refs["wheel_speed_vx"], refs[ref_name],
                                                   {"vx": ("v_x", "v_x", False)}, win)[0]
         sec["theta_fx"] = _at_end(result.vse, "theta_fx", win)

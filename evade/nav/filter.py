@@ -24,7 +24,7 @@ from evade.nav.delay import StateBuffer, buffer_capacity
 from evade.nav.eskf import (B_COURSE, B_POS, B_VEL, E_ATT, N_ERR, N_MEAS, AidingSetup, GnssEpoch, correct_state,
                             gnss_update, propagate_block)
 from evade.nav.ins import I_BA, I_BW, I_HEIGHT, I_LAT, I_LON, I_POS, I_Q, I_VEL, N_STATE, N_U, U_F, U_W
-from evade.nav.maneuver import cg_outputs_offline, dcm_b_n_rows, to_m_frame
+from evade.nav.maneuver import cg_outputs_offline, dcm_b_n_rows, m_frame_segments, maneuver_flag, maneuver_starts
 from evade.runlog import RunLog
 
 STAGE = "nav"
@@ -526,12 +526,7 @@ def _maneuver_flag(commands: pd.DataFrame | None, t: np.ndarray, log: RunLog) ->
         log.warning(STAGE, "no manoeuvre flag (commands.maneuver_active) in the drive: the whole drive "
                     "is run in nominal mode and no m-frame is produced", key="no_maneuver_flag")
         return np.zeros(len(t), bool)
-    c = commands.sort_values("t")
-    ct = c["t"].to_numpy(float)
-    cv = c["maneuver_active"].to_numpy()
-    cv = np.where(pd.isna(cv), False, cv).astype(bool)
-    idx = np.searchsorted(ct, t, side="right") - 1
-    flag = np.where(idx >= 0, cv[np.clip(idx, 0, None)], False).astype(bool)
+    flag = maneuver_flag(commands, t)
     if not flag.any():
         log.info(STAGE, "the manoeuvre flag is never set in this drive: nominal mode throughout, no m-frame",
                  key="no_maneuver")
@@ -715,15 +710,10 @@ def nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profil
         v = v.copy()
         v[~init] = np.nan
         df[c] = v
-    x_m, y_m, yaw_m = (np.full(len(t), np.nan) for _ in range(3))
-    starts = np.flatnonzero(flag & init & ~np.concatenate([[False], (flag & init)[:-1]]))
-    r_cg = profile["mounting"]["r_imu_cg_b_m"]
-    bounds = list(starts) + [len(t)]
-    for s, e in zip(bounds[:-1], bounds[1:]):
-        sl = slice(s, e)
-        xm, ym, ywm = to_m_frame(t[sl], out_x[sl, I_LAT], out_x[sl, I_LON], out_x[sl, I_HEIGHT], roll[sl], pitch[sl],
-                                 yaw[sl], t[s], r_cg)
-        x_m[sl], y_m[sl], yaw_m[sl] = xm, ym, ywm
+    starts = maneuver_starts(flag, init)
+    x_m, y_m, yaw_m = m_frame_segments(t, out_x[:, I_LAT], out_x[:, I_LON], out_x[:, I_HEIGHT], roll, pitch, yaw,
+                                       starts, profile["mounting"]["r_imu_cg_b_m"])
+    for s in starts:
         log.info(STAGE, f"manoeuvre start: m-frame origin at CG, heading {math.degrees(yaw[s]):.1f} deg",
                  t=float(t[s]), key="maneuver_start")
     df["x_m"], df["y_m"], df["yaw_m"] = x_m, y_m, yaw_m

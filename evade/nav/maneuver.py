@@ -235,16 +235,48 @@ def cg_outputs(f_b: np.ndarray, w_b: np.ndarray, bias_f: np.ndarray, bias_w: np.
 
 def cg_outputs_offline(t: np.ndarray, f_b: np.ndarray, w_b: np.ndarray, bias_f: np.ndarray,
                        bias_w: np.ndarray, vel_n: np.ndarray, r_bn: np.ndarray,
-                       profile: Any) -> dict[str, np.ndarray]:
+                       profile: Any, r_point_cg_b=None) -> dict[str, np.ndarray]:
     """:func:`cg_outputs` of a whole replayed drive (evade.nav.run_nav) with the angular
     acceleration from :func:`angular_acceleration_zero_phase` of the bias-compensated rates
     (vse.cg_angular_acceleration = "zero_phase", cutoff vse.cg_angular_acceleration_cutoff_hz),
-    or without it ("none", the thesis' (4.1))."""
+    or without it ("none", the thesis' (4.1)). ``r_point_cg_b``: the lever arm from the point
+    the samples were measured at to CG (default mounting.r_imu_cg_b_m: the IMU's samples)."""
     c = profile["vse"]
     w_dot = None
     if c["cg_angular_acceleration"] == "zero_phase":
         w_dot = angular_acceleration_zero_phase(t, w_b - bias_w, c["cg_angular_acceleration_cutoff_hz"])
-    return cg_outputs(f_b, w_b, bias_f, bias_w, vel_n, r_bn, profile["mounting"]["r_imu_cg_b_m"], w_dot)
+    r = profile["mounting"]["r_imu_cg_b_m"] if r_point_cg_b is None else r_point_cg_b
+    return cg_outputs(f_b, w_b, bias_f, bias_w, vel_n, r_bn, r, w_dot)
+
+
+def maneuver_flag(commands: pd.DataFrame | None, t: np.ndarray) -> np.ndarray:
+    """The commands' manoeuvre flag held onto ``t`` (False without one)."""
+    if commands is None or len(commands) == 0 or "maneuver_active" not in commands:
+        return np.zeros(len(t), bool)
+    c = commands.sort_values("t")
+    cv = c["maneuver_active"].to_numpy()
+    cv = np.where(pd.isna(cv), False, cv).astype(bool)
+    idx = np.searchsorted(c["t"].to_numpy(float), t, side="right") - 1
+    return np.where(idx >= 0, cv[np.clip(idx, 0, None)], False).astype(bool)
+
+
+def maneuver_starts(flag: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Row indices where a manoeuvre starts: the flag rises (or is set at the first valid row)."""
+    on = np.asarray(flag, bool) & np.asarray(valid, bool)
+    return np.flatnonzero(on & ~np.concatenate([[False], on[:-1]]))
+
+
+def m_frame_segments(t, lat, lon, height, roll, pitch, yaw, starts, r_b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x_m, y_m, yaw_m) of a whole table whose m-frame is re-origined at each row of ``starts``
+    (:func:`maneuver_starts`), NaN before the first (3.63)-(3.75); ``r_b``: measured point -> CG."""
+    n = len(t)
+    x_m, y_m, yaw_m = (np.full(n, np.nan) for _ in range(3))
+    bounds = list(starts) + [n]
+    for s, e in zip(bounds[:-1], bounds[1:]):
+        sl = slice(s, e)
+        x_m[sl], y_m[sl], yaw_m[sl] = to_m_frame(t[sl], lat[sl], lon[sl], height[sl], roll[sl], pitch[sl],
+                                                 yaw[sl], t[s], r_b)
+    return x_m, y_m, yaw_m
 
 
 def _frame_table(t, lat, lon, height, roll, pitch, yaw, vel_n, w_b, t0, r_point_cg_b,
@@ -266,8 +298,14 @@ def reference_m_frame(reference_df: pd.DataFrame, t0: float, profile: Any) -> pd
     vel_n, vel_e (moved to the IMU point with the OxTS
     rates, comparable with nav.vel_n), yaw (n-frame), vel_n_cg, vel_e_cg (at CG).
     """
+    return point_m_frame(reference_df, t0, profile, profile["mounting"]["r_imu_oxts_b_m"])
+
+
+def point_m_frame(reference_df: pd.DataFrame, t0: float, profile: Any, r_imu_point_b) -> pd.DataFrame:
+    """:func:`reference_m_frame` of any INS table with the reference columns (lat, lon, height,
+    vel_n/e/d, roll, pitch, heading, w_x..w_z; axes as the IMU's) measured at ``r_imu_point_b``."""
     m = profile["mounting"]
-    r_imu_oxts = np.asarray(m["r_imu_oxts_b_m"], float)
+    r_imu_oxts = np.asarray(r_imu_point_b, float)
     r_imu_cg = np.asarray(m["r_imu_cg_b_m"], float)
     df = reference_df.sort_values("t")
     w_b = df[["w_x", "w_y", "w_z"]].to_numpy(float)
