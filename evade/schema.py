@@ -40,6 +40,7 @@ TABLES: dict[str, dict[str, Col]] = {
         "num_sv": Col("-", "-", "satellites used"),
         "valid": Col("-", "-", "gnssFixOK (bool)"),
     },
+    "gnss_reference": {},   # a second (reference, RTK) receiver: the columns of gnss, filled in below
     "pps": {
         "t_log": Col("s", "logger clock", "logger time of the time-pulse edge"),
         "tow_pulse": Col("s", "GPS time of week", "GPS time of week of the pulse (from TIM-TP)"),
@@ -94,6 +95,8 @@ TABLES: dict[str, dict[str, Col]] = {
         "v_lat": Col("m/s", "sensor (left)", "lateral velocity at the sensor"),
     },
 }
+
+TABLES["gnss_reference"] = dict(TABLES["gnss"])
 
 # The simulator's truth table (attachment ``truth.parquet``), at the truth rate of the scenario.
 # Vehicle-dynamics quantities are at CG in the forward-left-up frame of ch. 4.2.

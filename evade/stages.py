@@ -164,9 +164,14 @@ def gnss_baseline(gnss: pd.DataFrame, nav: pd.DataFrame, t0: float, profile: Pro
                              att["roll"], att["pitch"], att["yaw"], t0, r_antenna_cg_b, keep_before=1)
     vel = g[["vel_n", "vel_e", "vel_d"]].to_numpy(float)
     if r_imu_antenna_b is not None:   # the baseline keeps the receiver's own velocity, as before
-        w_b = body_rate_from_euler(t, att["roll"], att["pitch"], att["yaw"])
-        r_bn = dcm_b_n_rows(att["roll"], att["pitch"], att["yaw"])
-        vel = move_velocity(vel, r_bn, w_b, -np.asarray(antenna, float))
+        ok = np.isfinite(att["roll"]) & np.isfinite(att["pitch"]) & np.isfinite(att["yaw"])
+        moved = np.full_like(vel, np.nan)
+        if ok.sum() >= 2:
+            a = {c: v[ok] for c, v in att.items()}
+            w_b = body_rate_from_euler(t[ok], a["roll"], a["pitch"], a["yaw"])
+            moved[ok] = move_velocity(vel[ok], dcm_b_n_rows(a["roll"], a["pitch"], a["yaw"]), w_b,
+                                      -np.asarray(antenna, float))
+        vel = moved
     return pd.DataFrame({"t": t, "x_m": x_m, "y_m": y_m, "vel_n": vel[:, 0], "vel_e": vel[:, 1]})
 
 

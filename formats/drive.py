@@ -32,7 +32,7 @@ from evade.profile import Profile, load_profile
 from evade.runlog import RunLog
 
 STAGE = "formats.drive"
-_TIME_COLUMN = {"gnss": "t_valid", "pps": "t_log"}  # the time column of a table (else "t")
+_TIME_COLUMN = {"gnss": "t_valid", "gnss_reference": "t_valid", "pps": "t_log"}  # the time column of a table (else "t")
 
 
 @dataclass

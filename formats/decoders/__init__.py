@@ -2,7 +2,8 @@
 
 Built in (each its own module): ``ubx`` (:mod:`.ubx`), ``pps`` (json ``evade.Pps``, :mod:`.pps`),
 ``socketcan`` (:mod:`.socketcan`, with the profile's signal mapping in :mod:`.signals`), ``ncom``
-(:mod:`.ncom`), ``ros2.can_frame`` and ``ros2.ncom`` (cdr, :mod:`.ros2`).
+(:mod:`.ncom`), ``ros2.can_frame`` and ``ros2.ncom`` (cdr, :mod:`.ros2`), ``gnss_reference`` (a second,
+reference receiver's UBX on ``/gnss/ubx_reference``, :mod:`.gnss_reference`).
 
 A new encoding is one module that subclasses :class:`ChannelDecoder` and calls :func:`register`
 with the encodings, (encoding, schema) pairs or topics it reads; once imported,
@@ -13,6 +14,6 @@ from evade.formats.decoders.base import ChannelDecoder, DecodeContext, DecodedTa
 from evade.formats.decoders.registry import REGISTRY, Registry, register
 
 # the built-in decoders register themselves in REGISTRY
-from evade.formats.decoders import ncom, pps, ros2, socketcan, ubx  # noqa: E402,F401  isort: skip
+from evade.formats.decoders import gnss_reference, ncom, pps, ros2, socketcan, ubx  # noqa: E402,F401  isort: skip
 
 __all__ = ["ChannelDecoder", "DecodeContext", "DecodedTables", "Registry", "REGISTRY", "register"]

@@ -60,7 +60,7 @@ def media_type_for(name: str) -> str:
 
 def drive_channel(topic: str) -> tuple[str, str, str, bytes]:
     """(message_encoding, schema_name, schema_encoding, schema_data) of a DRIVE-FORMAT topic."""
-    if topic == "/gnss/ubx":
+    if topic in ("/gnss/ubx", "/gnss/ubx_reference"):   # the receiver the filter reads; a reference receiver
         return "ubx", "", "", b""
     if topic == "/gnss/pps":
         return "json", PPS_SCHEMA_NAME, "jsonschema", PPS_SCHEMA
@@ -68,7 +68,8 @@ def drive_channel(topic: str) -> tuple[str, str, str, bytes]:
         return "ncom", "", "", b""
     if topic.startswith("/can/") and len(topic) > 5:
         return "socketcan", "", "", b""
-    raise ValueError(f"{topic!r} is not a topic of the drive layout (/gnss/ubx, /gnss/pps, /can/<bus>, /oxts/ncom)")
+    raise ValueError(f"{topic!r} is not a topic of the drive layout (/gnss/ubx, /gnss/ubx_reference, /gnss/pps, "
+                     "/can/<bus>, /oxts/ncom)")
 
 
 def yielded_encoding(message_encoding: str, schema_name: str) -> tuple[str, bool]:
