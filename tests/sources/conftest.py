@@ -115,3 +115,14 @@ def rtk_drive(tmp_path_factory, sample_drive) -> Path:
     frames = rtk_nav_pvt(sample_drive.truth, profile)
     return rewrite_drive(SAMPLE, tmp_path_factory.mktemp("rtk") / "rtk.mcap", drop_topics=("/oxts/ncom",),
                          add={"/gnss/ubx_reference": frames})
+
+
+@pytest.fixture(scope="session")
+def to_external():
+    """external_table as a fixture (the tests' modules do not import this conftest)."""
+    return external_table
+
+
+@pytest.fixture(scope="session")
+def rewrite():
+    return rewrite_drive
