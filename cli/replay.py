@@ -45,13 +45,13 @@ def source_sets(navigation: str | None, reference: str | None) -> tuple[str, ...
               help=f"Comma-separated stages to run, some of {', '.join(stage_table.names())}; later stages need the "
                    "earlier ones.")
 @click.option("--no-report", is_flag=True, help="Do not write report.md/report.html and plots.")
-@click.option("--navigation", "navigation", default=None, metavar="filter|reference|FILE",
-              help="What the state estimator and the MPC read: the navigation filter, the drive's OxTS "
-                   "(reference) or an external table FILE (Parquet/CSV, columns in docs/vse.md); sets "
+@click.option("--navigation", "navigation", default=None, metavar="NAME|FILE",
+              help="What the state estimator and the MPC read: filter (the navigation filter), reference (the "
+                   "drive's OxTS) or an external table FILE (Parquet/CSV, columns in docs/vse.md); sets "
                    "replay.navigation (and replay.navigation_table).")
-@click.option("--reference", "reference", default=None, metavar="auto|oxts|correvit|gnss|FILE",
-              help="What the errors are computed against: auto, the OxTS, the Correvit, a second GNSS receiver "
-                   "(/gnss/ubx_reference) or an external table FILE; sets replay.reference (and "
+@click.option("--reference", "reference", default=None, metavar="NAME|FILE",
+              help="What the errors are computed against: auto, oxts, correvit, gnss (a second receiver on "
+                   "/gnss/ubx_reference) or an external table FILE; sets replay.reference (and "
                    "replay.reference_table).")
 @drive_options
 @pass_ctx

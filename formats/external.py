@@ -113,8 +113,9 @@ def _column(df: pd.DataFrame, q: Quantity, path: Path) -> np.ndarray:
 
 def read_external_table(path: str | Path, navigation: bool = True) -> pd.DataFrame:
     """The table at ``path`` as canonical columns: the time column(s) it has (t, gps_time_s, utc),
-    lat, lon [rad], height [m], vel_n/e/d [m/s], roll, pitch, heading [rad], w_x..w_z [rad/s] and,
-    with ``navigation``, f_x..f_z [m/s^2] (FRD). ``attrs["source"]``: the file's name."""
+    lat, lon [rad], height [m], vel_n/e/d [m/s], roll, pitch, heading [rad], w_x..w_z [rad/s] and
+    f_x..f_z [m/s^2] (FRD; required with ``navigation``, else read when the file has them).
+    ``attrs["source"]``: the file's name."""
     path = Path(path)
     df = _read_frame(path)
     times = [c for c in TIME_COLUMNS if c in df.columns]
@@ -133,9 +134,10 @@ def read_external_table(path: str | Path, navigation: bool = True) -> pd.DataFra
                                   "timestamp column") from None
         else:
             out[c] = _column(df, Quantity(c, ((c, 1.0),), f"{c} [s]"), path)
-    for q in QUANTITIES + (FORCES if navigation else ()):
+    forces = navigation or any(c in df.columns for q in FORCES for c, _ in q.spellings)  # optional for a reference
+    for q in QUANTITIES + (FORCES if forces else ()):
         out[q.name] = _column(df, q, path)
-    if navigation:
+    if forces:
         _check_down_axis(out, path)
     out.attrs["source"] = path.name
     return out

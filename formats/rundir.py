@@ -33,7 +33,9 @@ from evade.schema import Col
 # below read the table when they are called
 STAGE_FILES = stage_table.table_files()
 OPTIONAL_FILES = stage_table.optional_files()
-REFERENCE_FILES = ("ref_m", "truth_m", "gnss_m", "correvit_cg", "wheel_speed_vx", "truth")
+REFERENCE_FILES = ("ref_m", "truth_m", "gnss_m", "correvit_cg", "wheel_speed_vx", "truth",
+                   # the references only replay.reference brings in (evade.sources)
+                   "gnss_reference_m", "external_m", "oxts_cg", "external_cg")
 
 
 # ------------------------------------------------------------------------------ column metadata
@@ -215,6 +217,26 @@ REFERENCE_COLUMNS: dict[str, dict[str, Col]] = {
         "v_x": Col("m/s", _CG, "Correvit velocity moved to CG, longitudinal"),
         "v_y": Col("m/s", _CG, "Correvit velocity moved to CG, lateral, positive to the left"),
         "yaw_rate": Col("rad/s", _CG, "OxTS yaw rate, positive to the left"),
+    },
+    "gnss_reference_m": {
+        "t": Col("s", _LC, "t_valid of the reference receiver's epoch"),
+        "x_m": Col("m", _M, "second (RTK) receiver's position moved to CG with the filter's attitude"),
+        "y_m": Col("m", _M, "second (RTK) receiver's position moved to CG, left"),
+        "vel_n": Col("m/s", _NED, "second receiver's north velocity moved to the IMU (comparable with nav.vel_n)"),
+        "vel_e": Col("m/s", _NED, "second receiver's east velocity moved to the IMU (comparable with nav.vel_e)"),
+    },
+    "external_m": {k: Col(c.unit, c.frame, "external reference table: " + c.description) for k, c in _REF_M.items()},
+    "oxts_cg": {
+        "t": Col("s", _LC, "logger time of the OxTS sample"),
+        "v_x": Col("m/s", _CG, "OxTS velocity moved to CG, longitudinal"),
+        "v_y": Col("m/s", _CG, "OxTS velocity moved to CG, lateral, positive to the left"),
+        "yaw_rate": Col("rad/s", _CG, "OxTS yaw rate about the vertical, positive to the left"),
+    },
+    "external_cg": {
+        "t": Col("s", _LC, "logger time of the external reference's row"),
+        "v_x": Col("m/s", _CG, "external reference velocity moved to CG, longitudinal"),
+        "v_y": Col("m/s", _CG, "external reference velocity moved to CG, lateral, positive to the left"),
+        "yaw_rate": Col("rad/s", _CG, "external reference yaw rate about the vertical, positive to the left"),
     },
     "wheel_speed_vx": {
         "t": Col("s", _LC, "logger time of the vehicle CAN sample"),

@@ -41,8 +41,9 @@ docs/nav.md lists the figures).
 """
 
 from evade.nav.filter import NavigationFilter, run_nav, run_nav_solutions
-from evade.nav.maneuver import (maneuver_origin_time, reaches_origin, reference_m_frame, to_m_frame,
-                                truth_at_imu, truth_m_frame)
+from evade.nav.maneuver import (maneuver_origin_time, point_m_frame, reaches_origin, reference_m_frame,
+                                to_m_frame, truth_at_imu, truth_m_frame)
 
-__all__ = ["NavigationFilter", "run_nav", "run_nav_solutions", "maneuver_origin_time", "reference_m_frame", "truth_m_frame",
+__all__ = ["NavigationFilter", "run_nav", "run_nav_solutions", "maneuver_origin_time", "reference_m_frame", "point_m_frame",
+           "truth_m_frame",
            "truth_at_imu", "to_m_frame", "reaches_origin"]

@@ -24,7 +24,7 @@ PROBLEMS_WARNED = ("bad_checksum", "bad_length", "truncated_bytes")
 
 class GnssReferenceDecoder(ChannelDecoder):
     name = "gnss_reference"
-    order = 12  # after ubx: the clock it fitted maps this receiver's GPS time too
+    order = 35  # after ubx (10): the clock it fitted maps this receiver's GPS time too
 
     def __init__(self, ctx: DecodeContext) -> None:
         super().__init__(ctx)

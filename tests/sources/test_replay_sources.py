@@ -187,3 +187,17 @@ def test_default_choices_change_nothing(tmp_path, filter_run):
     assert "navigation_source" not in m and "reference_source" not in m
     drop = ("stages", "run_log", "control")
     assert {k: v for k, v in m.items() if k not in drop} == {k: v for k, v in filter_run.items() if k not in drop}
+
+
+def test_external_reference_table(tmp_path, ins_files, filter_run):
+    """--reference FILE: the OxTS written as an external table (at the OxTS' lever arm) judges the
+    filter as the OxTS does, and the estimator too (moved to CG)."""
+    res, m = _replay([SAMPLE, "--reference", ins_files / "ins.parquet", "--stages", "nav,vse",
+                      "--set", f"mounting.r_imu_external_reference_b_m={OXTS_LEVER_ARM}"], tmp_path / "run")
+    assert res.exit_code == 0, res.output
+    assert m["nav"]["reference"] == "external" and m["vse"]["reference"] == "external"
+    assert m["reference_source"]["nav"]["sensor"] == "ins.parquet"
+    for q in ("pos_x", "pos_y", "vel_n", "vel_e", "yaw"):
+        assert m["nav"][q]["rmse"] == pytest.approx(filter_run["nav"][q]["rmse"], rel=2e-3, abs=1e-4), q
+    assert m["vse"]["vy"]["rmse"] < 0.15
+    assert (tmp_path / "run" / "reference_external_m.parquet").exists()
