@@ -219,7 +219,8 @@ def compute(result: Any, log: Any = None, tables: Mapping[str, pd.DataFrame] | N
         sec["theta_fy"] = _at_end(result.vse, "theta_fy", win)
         out["vse"] = sec
     if result.control is not None:
-        out["control"] = control_metrics(result.control, refs, win, nav=result.nav,
+        chain_nav = result.nav if result.nav is not None else getattr(result, "nav_for_chain", None)
+        out["control"] = control_metrics(result.control, refs, win, nav=chain_nav,
                                          commands=(tables or {}).get("commands"))
     from evade import stages as stage_table
 

@@ -80,6 +80,7 @@ def test_external_table_feeds_the_estimator_and_the_mpc(external_runs, filter_ru
         assert ext < limit and ext < 2.5 * fil, (q, ext, fil)
     assert m["control"]["steps"] == filter_run["control"]["steps"]
     assert abs(m["control"]["dy"]["rmse"] - filter_run["control"]["dy"]["rmse"]) < 0.05
+    assert m["control"]["a_y_peak"] == pytest.approx(filter_run["control"]["a_y_peak"], rel=0.1)
     csv = external_runs["ins.csv"]
     for q in ("vx", "vy", "yaw_rate"):
         assert csv["vse"]["vs_truth"][q]["rmse"] == pytest.approx(m["vse"]["vs_truth"][q]["rmse"], rel=1e-6)
