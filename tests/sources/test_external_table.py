@@ -37,12 +37,12 @@ def test_gps_time_and_utc_map_onto_the_logger_clock(tmp_path, sample_drive, oxts
     """The same rows timed in GPS seconds and in UTC land on the OxTS' own logger times (the clock
     fitted from the drive's tables), within a microsecond."""
     tables = sample_drive.tables
-    for col in ("gps_time_s", "utc"):
+    for col, suffix in (("gps_time_s", ".parquet"), ("utc", ".parquet"), ("utc", ".csv")):   # CSV: ISO 8601 text
         ext = external_table(oxts, time=col)
-        path = tmp_path / f"ins_{col}.parquet"
-        ext.to_parquet(path)
+        path = tmp_path / f"ins_{col}{suffix}"
+        ext.to_parquet(path) if suffix == ".parquet" else ext.to_csv(path, index=False)
         df = load_external(path, tables, navigation=True, log=RunLog())
-        assert np.max(np.abs(df["t"].to_numpy() - oxts["t"].to_numpy())) < 1e-6, col
+        assert np.max(np.abs(df["t"].to_numpy() - oxts["t"].to_numpy())) < 1e-6, (col, suffix)
 
 
 def _broken(tmp_path, oxts, change) -> str:
