@@ -170,9 +170,10 @@ def compute(result: Any, log: Any = None, tables: Mapping[str, pd.DataFrame] | N
     refs = result.references
     choice = getattr(result, "reference_choice", None)
     source = getattr(result, "navigation_source", None)
-    if source is not None:
-        out["navigation_source"] = source.as_dict()
-    if choice is not None and not choice.is_default:
+    out["navigation_source"] = (source.as_dict() if source is not None else
+                                {"kind": "filter", "table": "nav filter", "lever_arm_b_m": None,
+                                 "rows": None, "span_s": None})
+    if choice is not None:
         out["reference_source"] = choice.as_dict()
     if result.nav is not None:
         sec: dict[str, Any] = {}

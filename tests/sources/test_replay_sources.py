@@ -181,11 +181,12 @@ def test_reference_oxts_judges_the_estimator_too(tmp_path, filter_run):
 
 
 def test_default_choices_change_nothing(tmp_path, filter_run):
-    """--navigation filter --reference auto is the default: the same metrics.json, and no
-    navigation_source / reference_source entries (tests/regression holds the numbers)."""
+    """--navigation filter --reference auto is the default: the same metrics.json, which names
+    the filter and what auto chose (tests/regression holds the numbers)."""
     res, m = _replay([SAMPLE, "--navigation", "filter", "--reference", "auto"], tmp_path / "run")
     assert res.exit_code == 0, res.output
-    assert "navigation_source" not in m and "reference_source" not in m
+    assert m["navigation_source"]["kind"] == "filter"
+    assert m["reference_source"]["chosen"] == "auto" and m["reference_source"]["nav"]["kind"] == "oxts"
     drop = ("stages", "run_log", "control")
     assert {k: v for k, v in m.items() if k not in drop} == {k: v for k, v in filter_run.items() if k not in drop}
 
