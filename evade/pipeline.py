@@ -16,8 +16,8 @@ import numpy as np
 import pandas as pd
 
 from evade import stages as stage_table
-from evade.errors import DataError
-from evade.profile import Profile
+from evade.errors import DataError, ProfileError
+from evade.profile import REQUIRED_KEYS, SIGNAL_KEYS, Profile, is_unset, key_docs
 from evade.runlog import RunLog
 from evade.stages import Stage, StageInput, StageSkipped, gnss_baseline  # noqa: F401 - gnss_baseline: old home
 
@@ -106,6 +106,65 @@ def wheel_speed_baseline(vehicle: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame({"t": vehicle["t"].to_numpy(), "v_x": vehicle[cols].mean(axis=1).to_numpy()})
 
 
+@dataclass(frozen=True)
+class MissingValue:
+    """A car-specific profile key a stage to run needs and that is not set (NaN)."""
+
+    key: str
+    what: str                   # what it is, with its unit
+    stages: tuple[str, ...]     # the stages to run that read it
+    source: str                 # where it was left unset (the profile file, --set ..., defaults)
+    vector: bool = False        # a [forward, right, down] lever arm
+
+    def line(self) -> str:
+        where = self.source if self.source.endswith(".toml") else "your profile (--profile)"
+        value = "[x,y,z]" if self.vector else "..."
+        return (f"profile key {self.key} is not set (REQUIRED: {self.what}; read by stage"
+                f"{'s' if len(self.stages) > 1 else ''} {', '.join(self.stages)}); set it in {where} "
+                f"or with --set {self.key}={value}")
+
+
+def required_doc(key: str) -> str:
+    """What a car-specific key is, with its unit: REQUIRED_KEYS' text, else the defaults' comment."""
+    req = REQUIRED_KEYS.get(key)
+    if req is not None and req.what:
+        return req.what
+    if key.startswith("signals.") and key.count(".") == 2:
+        return SIGNAL_KEYS[key.rsplit(".", 1)[1]][2]
+    doc = key_docs().get(key)
+    return doc.doc if doc is not None else key
+
+
+def missing_values(tables: Mapping[str, Any], profile: Profile, stages: tuple[str, ...] | None = None
+                   ) -> list[MissingValue]:
+    """Every car-specific key a stage of ``stages`` (and the stages they need) reads on a drive with
+    ``tables`` and that ``profile`` leaves unset, in the table's order of stages."""
+    to_run = stage_table.with_needs(stage_table.names() if stages is None else tuple(stages))
+    readers: dict[str, list[str]] = {}
+    for stage in stage_table.all_stages():
+        if stage.name in to_run:
+            for key in stage.required_keys(tables):
+                readers.setdefault(key, []).append(stage.name)
+    out = []
+    for key, names in readers.items():
+        try:
+            value = profile.get(key)
+        except ProfileError:
+            continue   # e.g. a [signals.X] entry the profile does not have
+        if is_unset(value):
+            out.append(MissingValue(key, required_doc(key), tuple(names), profile.origins.get(key, "defaults"),
+                                    isinstance(value, list)))
+    return out
+
+
+def preflight(tables: Mapping[str, Any], profile: Profile, stages: tuple[str, ...] | None = None) -> None:
+    """Before any stage runs: a ProfileError naming every unset car-specific key the requested
+    stages need, one line each (``evade profile init --from`` leaves them NaN)."""
+    missing = missing_values(tables, profile, stages)
+    if missing:
+        raise ProfileError("\n".join(m.line() for m in missing))
+
+
 def _timed(result: ReplayResult, stage: str, fn: Callable[[], Any]) -> Any:
     t0 = time.perf_counter()
     out = fn()
@@ -125,6 +184,7 @@ def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profi
     unknown = [s for s in stages if s not in known]
     if unknown:
         raise DataError(f"unknown stage(s) {', '.join(unknown)}; expected some of {', '.join(known)}")
+    preflight(tables, profile, stages)
     cached = dict(cached or {})
     result = ReplayResult()
     result.window = maneuver_window(tables, profile, log)

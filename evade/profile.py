@@ -194,6 +194,71 @@ RANGE_RULES: tuple[tuple[str, str, str], ...] = (
     ("replay.window_margin_s", ">= 0", "a margin"),
 )
 
+
+
+@dataclass(frozen=True)
+class RequiredKey:
+    """A car-specific key: a stage reads it (evade/stages.py ``Stage.requires``) and its default,
+    the thesis' Passat CC value, would be wrong for another car."""
+
+    measure: str            # how to measure or find it
+    what: str = ""          # what it is, with its unit ("" = the key's documentation, key_docs())
+    thesis: str = ""        # the thesis' Passat CC value ("" = the built-in default)
+
+
+# The car-specific keys. `evade profile init --from DRIVE` writes them as NaN ("required but unset",
+# `key = nan  # REQUIRED: ...`); validation accepts NaN for exactly these keys (a lever arm: any of
+# its elements), and the replay's preflight (evade.pipeline.preflight) names every one of them a
+# requested stage needs before any stage runs. docs/user-guide.md lists them.
+REQUIRED_KEYS: dict[str, RequiredKey] = {
+    "vehicle.mass_kg": RequiredKey("weigh the car as driven (fuel, driver, measurement equipment), e.g. on "
+                                   "four wheel scales"),
+    "vehicle.yaw_inertia_kgm2": RequiredKey("from the manufacturer or a yaw swing test; first estimate "
+                                            "mass_kg * l_f_m * l_r_m (Passat CC: 3852)"),
+    "vehicle.l_f_m": RequiredKey("wheelbase * (rear axle load / total load), the axle loads from wheel scales"),
+    "vehicle.l_r_m": RequiredKey("wheelbase * (front axle load / total load), the axle loads from wheel scales"),
+    "vehicle.track_front_m": RequiredKey("distance between the centres of the front tyres' contact patches "
+                                         "(data sheet or tape measure)"),
+    "vehicle.track_rear_m": RequiredKey("distance between the centres of the rear tyres' contact patches "
+                                        "(data sheet or tape measure)"),
+    "vehicle.h_cg_m": RequiredKey("axle loads on a scale with one axle lifted (tilt method), or the "
+                                  "manufacturer's value"),
+    "vehicle.steer_time_constant_s": RequiredKey("fit a first-order lag to a steering step of the actuator "
+                                                 "(commanded vs measured wheel angle)"),
+    "vehicle.brake_time_constant_s": RequiredKey("fit a first-order lag to a deceleration step (commanded "
+                                                 "vs measured a_x)"),
+    "tyre.cornering_stiffness_front_npr": RequiredKey("tyre data sheet, or the slope of lateral force over "
+                                                      "slip angle from steady-state circular driving"),
+    "tyre.cornering_stiffness_rear_npr": RequiredKey("tyre data sheet, or the slope of lateral force over "
+                                                     "slip angle from steady-state circular driving"),
+    "tyre.long_stiffness_front_n": RequiredKey("tyre data sheet, or the slope of longitudinal force over "
+                                               "slip from gentle braking"),
+    "tyre.long_stiffness_rear_n": RequiredKey("tyre data sheet, or the slope of longitudinal force over "
+                                              "slip from gentle braking"),
+    "mounting.r_imu_cg_b_m": RequiredKey("tape-measure the IMU's position; CG from the axle loads (l_f_m) and "
+                                         "h_cg_m; forward, right, down from the IMU"),
+    "mounting.r_imu_antenna_b_m": RequiredKey("tape-measure from the IMU to the GNSS antenna's phase centre, "
+                                              "forward, right, down in the IMU's axes"),
+    "mounting.r_imu_oxts_b_m": RequiredKey("tape-measure from the IMU to the OxTS measurement point (its "
+                                           "configured output point), forward, right, down"),
+    "mounting.r_imu_correvit_b_m": RequiredKey("tape-measure from the IMU to the Correvit sensor head, "
+                                               "forward, right, down"),
+    "signals.steer_angle.factor": RequiredKey(
+        "turn the steering wheel to a few angles and measure the front wheels' angle (turntable plates or "
+        "alignment rig); set factor = 1 / steering ratio, or factor = 1 with lut_in/lut_out",
+        what="gain from the DBC's steering angle to the front wheel angle, 1 / steering ratio [-]",
+        thesis="a lookup table instead (Fig. 2.9, EPS bevel angle -> wheel angle, ratio about 15-16): "
+               "factor = 1.0 with the default lut_in/lut_out"),
+}
+
+
+def is_unset(value: Any) -> bool:
+    """A required value not set yet: NaN, or a vector with a NaN element."""
+    if isinstance(value, float):
+        return math.isnan(value)
+    return isinstance(value, list) and any(isinstance(v, float) and math.isnan(v) for v in value)
+
+
 # numeric lists whose length is free (tables); every other numeric list keeps its default's length
 VARIABLE_LENGTH = frozenset({"path.table_x_m", "path.table_y_m", "speed_profile.phase_start_s",
                              "speed_profile.phase_accel_mps2"})
@@ -219,7 +284,10 @@ def _check_range(dotted: str, value: Any, ref: Any, where: str) -> None:
         return
     rng = Range.parse(rule[1])
     items = value if isinstance(value, list) else [value]
+    unset_ok = dotted in REQUIRED_KEYS   # NaN = required but unset, named by the replay's preflight
     for i, v in enumerate(items):
+        if unset_ok and isinstance(v, float) and math.isnan(v):
+            continue
         if isinstance(v, (int, float)) and not isinstance(v, bool) and not rng.contains(float(v)):
             elem = f" (element {i} = {_fmt_num(v)})" if isinstance(value, list) else ""
             shown = "[" + ", ".join(_fmt_num(x) for x in value) + "]" if isinstance(value, list) else _fmt_num(value)

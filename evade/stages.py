@@ -79,6 +79,19 @@ class Stage:
     tuning: Tuning | None = None
     references: Callable[[StageInput, Any], dict[str, pd.DataFrame]] | None = None  # frames its result is compared in
     columns: Mapping[str, Any] = field(default_factory=dict)  # unit/frame/description (evade.schema.Col) by column
+    # the car-specific profile keys it reads (evade.profile.REQUIRED_KEYS): always, and only when
+    # the drive has a table (drive table -> keys); the replay's preflight refuses to run the stage
+    # while one of them is unset (NaN, as `evade profile init --from` leaves them)
+    requires: tuple[str, ...] = ()
+    requires_with: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+
+    def required_keys(self, tables: Any) -> tuple[str, ...]:
+        """The car-specific keys this stage reads on a drive with ``tables`` (names or a mapping)."""
+        keys = list(self.requires)
+        for table, more in self.requires_with.items():
+            if table in tables:
+                keys += [k for k in more if k not in keys]
+        return tuple(keys)
 
     @property
     def section(self) -> str:
@@ -201,6 +214,8 @@ TABLE: tuple[Stage, ...] = (
           metric_keys=(rf"nav{_NAV_SUB}\.(pos_x|pos_y|pos_hor|vel_n|vel_e|vel_hor|yaw)\.{_STAT}",
                        rf"nav{_NAV_SUB}\.pos_step_max", r"nav\.(gnss_updates|gnss_rejected)"),
           profile_sections=("nav",),
+          requires=("mounting.r_imu_antenna_b_m", "mounting.r_imu_cg_b_m"),
+          requires_with={"reference": ("mounting.r_imu_oxts_b_m",), "correvit": ("mounting.r_imu_correvit_b_m",)},
           tuning=Tuning("nav", ("nav",), "nav.pos_hor.rmse + nav.pos_hor.max",  # Table 3.1 criteria
                         "abs(log(consistency.nav.nees_pos)) + abs(log(consistency.nav.nis))"),
           references=_nav_references),
@@ -208,6 +223,12 @@ TABLE: tuple[Stage, ...] = (
           metric_keys=(rf"vse(\.vs_truth)?\.(vx|vy|yaw_rate)\.{_STAT}", rf"vse\.baseline_wheel_speed\.vx\.{_STAT}",
                        r"vse\.(theta_fx|theta_fy)"),
           profile_sections=("vse",),
+          # without a vehicle table the stage is skipped, so its keys are needed only with one
+          requires_with={"vehicle": ("vehicle.mass_kg", "vehicle.yaw_inertia_kgm2", "vehicle.l_f_m", "vehicle.l_r_m",
+                                     "vehicle.track_front_m", "vehicle.track_rear_m", "vehicle.h_cg_m",
+                                     "tyre.cornering_stiffness_front_npr", "tyre.cornering_stiffness_rear_npr",
+                                     "tyre.long_stiffness_front_n", "tyre.long_stiffness_rear_n",
+                                     "mounting.r_imu_cg_b_m", "signals.steer_angle.factor")},
           # ch. 4.7: v_y, the quantity no series sensor measures
           tuning=Tuning("vse", ("vse",), "vse.vy.rmse", "abs(log(consistency.vse.nees_vy))")),
     Stage("control", ("nav", "vse"), _run_control, "control",
@@ -217,6 +238,9 @@ TABLE: tuple[Stage, ...] = (
                        rf"control\.vs_recorded\.(steer_angle_ref|accel_ref)\.{_STAT}",
                        r"control\.(solve_ms|step_ms)\.(median|p99|max|first|max_after_first)"),
           profile_sections=("disturbance", "path", "mpc", "speed_profile"),
+          requires_with={"vehicle": ("vehicle.mass_kg", "vehicle.yaw_inertia_kgm2", "vehicle.l_f_m", "vehicle.l_r_m",
+                                     "vehicle.steer_time_constant_s", "vehicle.brake_time_constant_s",
+                                     "tyre.cornering_stiffness_front_npr", "tyre.cornering_stiffness_rear_npr")},
           tuning=Tuning("disturbance", ("disturbance", "mpc"), "control.dy.rmse")),
 )
 
