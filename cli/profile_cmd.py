@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from evade.cli.common import Ctx, emit, pass_ctx
+from evade.cli.common import Ctx, emit, parse_dbc_overrides, pass_ctx
 from evade.errors import ConfigError
 from evade.profile import defaults_toml, key_docs, load_profile
 
@@ -43,14 +43,59 @@ def show(ctx: Ctx, drive: str | None, profiles: tuple[str, ...], sets: tuple[str
 
 @profile.command("init")
 @click.argument("path", type=click.Path(dir_okay=False))
+@click.option("--from", "drive", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Fill the profile in from DRIVE: its DBC signals and ROS 2 topics, every value no drive "
+                   "can tell marked `nan  # REQUIRED`.")
+@click.option("--dbc", "dbcs", multiple=True, metavar="BUS=FILE",
+              help="With --from: use FILE as the DBC of bus BUS instead of the drive's attachment (repeatable).")
 @click.option("--force", is_flag=True, help="Overwrite an existing file.")
 @pass_ctx
-def init(ctx: Ctx, path: str, force: bool) -> None:
-    """Write a commented profile with the thesis defaults to PATH, to edit for your vehicle."""
+def init(ctx: Ctx, path: str, drive: str | None, dbcs: tuple[str, ...], force: bool) -> None:
+    """Write a profile to PATH, to edit for your vehicle.
+
+    \b
+    Without --from: every key with the thesis' default, commented.
+    With --from DRIVE: a skeleton of what the drive tells. [signals] maps each canonical signal
+    (wheel speeds, steering angle, brake pressure, IMU, commands, Correvit) to the DBC signal
+    that matches it by name and unit (English and German/VW names, sign bits), the other
+    candidates listed; [channels.topics] lists a ROS 2 bag's topics by message type. What no
+    drive can tell (lever arms, mass, yaw inertia, axle distances, steering ratio, tyre
+    stiffnesses) is written `key = nan  # REQUIRED: what, unit, how to measure, the thesis'
+    Passat CC value`; `evade replay` names each one still unset (exit 2) before any stage runs.
+
+    \b
+    Examples:
+      evade profile init car.toml
+      evade profile init car.toml --from drive.mcap
+      evade profile init car.toml --from bag.mcap --dbc vehicle=vw_pq.dbc
+      evade replay drive.mcap --profile car.toml --stages nav
+    """
     p = Path(path)
     if p.exists() and not force:
         raise ConfigError(f"{p}: exists; use --force to overwrite")
+    if dbcs and not drive:
+        raise ConfigError("--dbc needs --from DRIVE (the DBCs are matched against the drive's buses)")
+    skeleton = None
+    if drive:
+        from evade.runner import profile_skeleton
+
+        skeleton = profile_skeleton(drive, dbc=parse_dbc_overrides(dbcs))
+    text = skeleton.text if skeleton is not None else defaults_toml()
     tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(defaults_toml(), encoding="utf-8")
+    tmp.write_text(text, encoding="utf-8")
     tmp.replace(p)
-    emit(ctx, {"written": str(p)}, f"wrote {p}")
+    if skeleton is None:
+        emit(ctx, {"written": str(p)}, f"wrote {p}")
+        return
+    found = {c: f"{m.bus}: {m.message}.{m.signal}" for c, m in skeleton.signals.items()}
+    lines = [f"wrote {p}: {len(found)} canonical signals matched"
+             + (f" (no match: {', '.join(skeleton.missing_signals)})" if skeleton.missing_signals else ""),
+             f"{len(skeleton.required)} values REQUIRED (nan, set them before the stages that read them): "
+             + (", ".join(skeleton.required) or "none")]
+    if skeleton.topics:
+        lines.append(f"{len(skeleton.topics)} ROS 2 topics: "
+                     + ", ".join(f"{t.topic} -> {t.feeds}" for t in skeleton.topics))
+    emit(ctx, {"written": str(p), "signals": found, "required": list(skeleton.required),
+               "missing_signals": list(skeleton.missing_signals),
+               "topics": [{"topic": t.topic, "type": t.message_type, "feeds": t.feeds} for t in skeleton.topics]},
+         "\n".join(lines))

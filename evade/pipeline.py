@@ -17,7 +17,7 @@ import pandas as pd
 
 from evade import stages as stage_table
 from evade.errors import DataError, ProfileError
-from evade.profile import REQUIRED_KEYS, SIGNAL_KEYS, Profile, is_unset, key_docs
+from evade.profile import Profile, is_unset, required_doc
 from evade.runlog import RunLog
 from evade.stages import Stage, StageInput, StageSkipped, gnss_baseline  # noqa: F401 - gnss_baseline: old home
 
@@ -122,17 +122,6 @@ class MissingValue:
         return (f"profile key {self.key} is not set (REQUIRED: {self.what}; read by stage"
                 f"{'s' if len(self.stages) > 1 else ''} {', '.join(self.stages)}); set it in {where} "
                 f"or with --set {self.key}={value}")
-
-
-def required_doc(key: str) -> str:
-    """What a car-specific key is, with its unit: REQUIRED_KEYS' text, else the defaults' comment."""
-    req = REQUIRED_KEYS.get(key)
-    if req is not None and req.what:
-        return req.what
-    if key.startswith("signals.") and key.count(".") == 2:
-        return SIGNAL_KEYS[key.rsplit(".", 1)[1]][2]
-    doc = key_docs().get(key)
-    return doc.doc if doc is not None else key
 
 
 def missing_values(tables: Mapping[str, Any], profile: Profile, stages: tuple[str, ...] | None = None

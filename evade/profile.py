@@ -214,7 +214,7 @@ REQUIRED_KEYS: dict[str, RequiredKey] = {
     "vehicle.mass_kg": RequiredKey("weigh the car as driven (fuel, driver, measurement equipment), e.g. on "
                                    "four wheel scales"),
     "vehicle.yaw_inertia_kgm2": RequiredKey("from the manufacturer or a yaw swing test; first estimate "
-                                            "mass_kg * l_f_m * l_r_m (Passat CC: 3852)"),
+                                            "mass_kg * l_f_m * l_r_m (3852 for the Passat CC)"),
     "vehicle.l_f_m": RequiredKey("wheelbase * (rear axle load / total load), the axle loads from wheel scales"),
     "vehicle.l_r_m": RequiredKey("wheelbase * (front axle load / total load), the axle loads from wheel scales"),
     "vehicle.track_front_m": RequiredKey("distance between the centres of the front tyres' contact patches "
@@ -236,7 +236,9 @@ REQUIRED_KEYS: dict[str, RequiredKey] = {
     "tyre.long_stiffness_rear_n": RequiredKey("tyre data sheet, or the slope of longitudinal force over "
                                               "slip from gentle braking"),
     "mounting.r_imu_cg_b_m": RequiredKey("tape-measure the IMU's position; CG from the axle loads (l_f_m) and "
-                                         "h_cg_m; forward, right, down from the IMU"),
+                                         "h_cg_m; forward, right, down from the IMU",
+                                         what="vector IMU -> CG r^b_IMU,CG in the IMU's axes, forward, right, down "
+                                              "(Table B.2) [m]"),
     "mounting.r_imu_antenna_b_m": RequiredKey("tape-measure from the IMU to the GNSS antenna's phase centre, "
                                               "forward, right, down in the IMU's axes"),
     "mounting.r_imu_oxts_b_m": RequiredKey("tape-measure from the IMU to the OxTS measurement point (its "
@@ -257,6 +259,17 @@ def is_unset(value: Any) -> bool:
     if isinstance(value, float):
         return math.isnan(value)
     return isinstance(value, list) and any(isinstance(v, float) and math.isnan(v) for v in value)
+
+
+def required_doc(key: str) -> str:
+    """What a car-specific key is, with its unit: REQUIRED_KEYS' text, else the defaults' comment."""
+    req = REQUIRED_KEYS.get(key)
+    if req is not None and req.what:
+        return req.what
+    if key.startswith("signals.") and key.count(".") == 2:
+        return SIGNAL_KEYS[key.rsplit(".", 1)[1]][2]
+    doc = key_docs().get(key)
+    return doc.doc if doc is not None else key
 
 
 # numeric lists whose length is free (tables); every other numeric list keeps its default's length

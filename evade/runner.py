@@ -172,6 +172,17 @@ def replay_drive(drive: PathLike, out_dir: PathLike, *, profiles: Sequence[str] 
     return run.metrics, run.log
 
 
+def profile_skeleton(drive: PathLike, *, dbc: Mapping[str, str] | None = None) -> Any:
+    """The profile skeleton `evade profile init PATH --from DRIVE` writes: ``[signals]`` guessed
+    from the DBC signals of the drive's buses (attachments, or ``dbc`` = {bus: DBC file}) by name
+    and unit, ``[channels.topics]`` from a ROS 2 bag's topics, and every car-specific value the
+    stages read on this drive as ``nan  # REQUIRED: ...``. Returns an
+    evade.formats.profile_skeleton.Skeleton (``.text``, ``.signals``, ``.required``, ...)."""
+    from evade.formats.profile_skeleton import build_skeleton
+
+    return build_skeleton(drive, dbc)
+
+
 # ------------------------------------------------------------------------------------------ batch
 def expand_inputs(items: Sequence[str]) -> list[Path]:
     """Drives, directories (searched for *.mcap recursively) and globs -> sorted unique drive paths."""
