@@ -186,7 +186,7 @@ def _axis_of(toks: list[str], compact: str) -> set[str]:
     """The axes a name speaks of: tokens x/y/z (also fused, as in ``accelx`` or ``ay``) or words."""
     axes = {_NAMES_AXIS[t] for t in toks if t in _NAMES_AXIS}
     axes |= {t for t in toks if t in ("x", "y", "z")}
-    axes |= {t[-1] for t in toks if len(t) in (2, 3) and t[-1] in "xyz" and t[:-1] in ("a", "w", "f", "g", "ac", "om")}
+    axes |= {t[-1] for t in toks if len(t) in (2, 3) and t[-1] in "xyz" and t[:-1] in ("a", "w", "f", "g", "v", "ac", "om")}
     for word, axis in (("querbeschl", "y"), ("laengsbeschl", "x"), ("langsbeschl", "x"), ("giergeschw", "z"),
                        ("gierrate", "z"), ("yawrate", "z"), ("rollrate", "x"), ("pitchrate", "y"),
                        ("wankrate", "x"), ("nickrate", "y")):
@@ -271,7 +271,7 @@ def _candidate(canon: Canonical, s: _Signal) -> SignalMatch | None:
         score += 3.0
     if canon.quantity in ("accel", "rate") and not canon.reference:
         if "imu" in s.bus.lower() or "imu" in msg.name.lower():
-            score += 2.0   # a dedicated IMU before the ESP's signals
+            score += 4.0   # a dedicated IMU before the ESP's signals
     if sig.multiplexer_ids:
         notes.append(f"multiplexed (sent when the multiplexer is {', '.join(str(i) for i in sig.multiplexer_ids)})")
         score -= 0.5
