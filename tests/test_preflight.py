@@ -111,3 +111,10 @@ def test_preflight_passes_a_stage_that_does_not_read_the_key():
     with pytest.raises(ProfileError, match="vehicle.mass_kg"):
         pipeline.preflight(TABLES, prof, ("vse",))
     pipeline.preflight({"imu": None, "gnss": None}, prof, ("vse",))  # no vehicle table: vse would be skipped
+
+
+def test_user_guide_lists_every_required_key(repo_root):
+    text = (repo_root / "docs" / "user-guide.md").read_text(encoding="utf-8")
+    section = text[text.index("`evade profile init --from`"):text.index("## 4. Replay")]
+    for key in REQUIRED_KEYS:
+        assert f"`{key}`" in section, key
