@@ -102,8 +102,9 @@ def test_skeleton_marks_and_explains_the_required_values(skeletons):
     assert "lut_in = [-10.472" in text          # the Passat's steering table, offered as a comment
 
 
-def test_replay_with_the_skeleton_filled_in_equals_the_drives_own_profile(skeletons, tmp_path):
-    drive = REPO / "sample_logs" / "dlc_manual_1g.mcap"
+@pytest.mark.parametrize("stem", ["dlc_manual_1g", "evasion_brake_20"])
+def test_replay_with_the_skeleton_filled_in_equals_the_drives_own_profile(skeletons, tmp_path, stem):
+    drive = REPO / "sample_logs" / f"{stem}.mcap"
     filled = filled_overlay(skeletons[drive.stem], drive, tmp_path / "filled.toml")
     a = runner.replay(drive, report=False)
     b = runner.replay(drive, [skeletons[drive.stem], filled], report=False)
@@ -344,3 +345,32 @@ def test_ros2_bag_topics_and_types_in_the_skeleton(evade, tmp_path):
     assert "# check the sign: imu_* are in the IMU's axes forward-right-down" in block
     assert {"mounting.r_imu_antenna_b_m", "mounting.r_imu_oxts_b_m", "vehicle.mass_kg"} <= set(doc["required"])
     can_fmt.load_dbc(dbc.read_text(encoding="utf-8"))  # the DBC used is a valid one
+
+
+def test_init_without_from_still_writes_the_commented_defaults(evade, tmp_path):
+    from evade.profile import defaults_toml
+
+    r = evade("profile", "init", tmp_path / "defaults.toml")
+    assert r.code == 0 and (tmp_path / "defaults.toml").read_text(encoding="utf-8") == defaults_toml()
+
+
+def test_unmatched_signal_on_a_bus_of_the_drive_is_taken_off_it(evade, tmp_path):
+    """A DBC whose signals match no canonical signal on the bus the defaults map to: the skeleton
+    puts those signals on no bus, so the drive decodes (the defaults' Bremse_3 is not looked for)."""
+    from cantools.database.can import Database, Message, Signal
+
+    from evade.formats.drive import open_drive
+
+    dbc = tmp_path / "engine.dbc"
+    dbc.write_text(Database(messages=[Message(0x280, "Motor_1", 8, [Signal("Motordrehzahl", 16, 16, unit="U/min")])])
+                   .as_dbc_string(), encoding="utf-8")
+    drive = REPO / "sample_logs" / "accel_dlc.mcap"
+    sk = tmp_path / "car.toml"
+    r = evade("profile", "init", sk, "--from", drive, "--dbc", f"vehicle={dbc}")
+    assert r.code == 0, r.err
+    text = sk.read_text(encoding="utf-8")
+    assert "# [signals.wheel_speed_fl]: no DBC signal matches" in text
+    assert drive_profile(drive, sk)["signals"]["wheel_speed_fl"]["bus"] == ""
+    assert "vehicle.mass_kg" not in text          # no vehicle table: the estimator's keys are not asked for
+    d = open_drive(drive, profiles=[sk], dbc_overrides={"vehicle": str(dbc)})
+    assert "vehicle" not in d.tables and "imu" in d.tables
