@@ -43,7 +43,7 @@ def show(ctx: Ctx, drive: str | None, profiles: tuple[str, ...], sets: tuple[str
 
 @profile.command("init")
 @click.argument("path", type=click.Path(dir_okay=False))
-@click.option("--from", "drive", type=click.Path(exists=True, dir_okay=False), default=None,
+@click.option("--from", "drive", type=click.Path(exists=True, dir_okay=False), default=None, metavar="DRIVE",
               help="Fill the profile in from DRIVE: its DBC signals and ROS 2 topics, every value no drive "
                    "can tell marked `nan  # REQUIRED`.")
 @click.option("--dbc", "dbcs", multiple=True, metavar="BUS=FILE",

@@ -41,6 +41,11 @@ def replay(ctx: Ctx, drive: str, out_dir: str | None, stages: str, no_report: bo
     warning. The directory is only touched once the replay has succeeded.
 
     \b
+    Before any stage runs, every car-specific profile value the requested stages read and the
+    profile leaves unset (nan, as `evade profile init --from` writes them) is named, one line
+    each, and the replay stops (exit 2, nothing written); a stage that does not read it runs.
+
+    \b
     Examples:
       evade replay sample_logs/dlc_manual_1g.mcap -o runs/dlc
       evade replay drive.mcap -o runs/dr --set nav.maneuver_mode=dr
