@@ -137,11 +137,14 @@ def build_skeleton(path: str | Path, dbc_overrides: Mapping[str, str] | None = N
     """The profile skeleton of the drive at ``path`` (see the module docstring)."""
     contents = read_drive_contents(path, dbc_overrides)
     matches = match_signals(contents.dbcs)
+    imu_topics = [t.topic for t in contents.topics if t.feeds == "imu"]
+    if imu_topics:   # the IMU of a ROS 2 bag is its Imu topic: CAN candidates only listed (in the comment)
+        matches = {c: ms for c, ms in matches.items() if CANONICAL_SIGNALS[c][0] != "imu"}
     best = best_matches(matches)
     alternatives = {c: [m for m in matches[c] if m != best[c]] for c in best}
     required = required_for(drive_tables(contents, best), best)
     missing = tuple(c for c in CANONICAL_SIGNALS if c not in best)
-    text = render(contents, best, alternatives, required, missing)
+    text = render(contents, best, alternatives, required, missing, imu_topics)
     check_skeleton(text, f"skeleton of {contents.path}")
     return Skeleton(text, best, alternatives, required, contents.topics, missing)
 
@@ -207,12 +210,16 @@ def _signal_block(name: str, m: SignalMatch, others: list[SignalMatch], required
     return lines
 
 
-def _missing_block(name: str, contents: DriveContents) -> list[str]:
-    """A canonical signal no DBC signal matched: a comment, and an entry on no bus where the
-    default mapping would otherwise be looked for on one of the drive's buses."""
-    lines = [f"# [signals.{name}]: no DBC signal matches (buses: "
-             + (", ".join(f"{b} ({contents.dbc_source.get(b, 'no DBC')})" for b in sorted(contents.buses)) or "none")
-             + "); map it by hand: bus, message, signal, unit"]
+def _missing_block(name: str, contents: DriveContents, imu_topics: list[str]) -> list[str]:
+    """A canonical signal no DBC signal matched (or an IMU signal of a bag with an Imu topic): a
+    comment, and an entry on no bus where the default mapping would otherwise be looked for on one
+    of the drive's buses."""
+    if imu_topics and CANONICAL_SIGNALS[name][0] == "imu":
+        lines = [f"# [signals.{name}]: the IMU is topic {', '.join(imu_topics)} (see [channels.topics]), not CAN"]
+    else:
+        lines = [f"# [signals.{name}]: no DBC signal matches (buses: "
+                 + (", ".join(f"{b} ({contents.dbc_source.get(b, 'no DBC')})" for b in sorted(contents.buses))
+                    or "none") + "); map it by hand: bus, message, signal, unit"]
     if _default(f"signals.{name}.bus") in contents.buses:
         lines += [f"[signals.{name}]", '# bus "" (none): the default mapping is not looked for on this drive',
                   'bus = ""', 'message = ""', 'signal = ""', f"unit = {_toml_value(_default(f'signals.{name}.unit'))}",
@@ -234,7 +241,7 @@ def _topics_block(topics: tuple[Topic, ...]) -> list[str]:
 
 
 def render(contents: DriveContents, best: Mapping[str, SignalMatch], alternatives: Mapping[str, list[SignalMatch]],
-           required: tuple[str, ...], missing: tuple[str, ...]) -> str:
+           required: tuple[str, ...], missing: tuple[str, ...], imu_topics: list[str] = ()) -> str:
     """The skeleton's TOML text."""
     from evade import __version__
 
@@ -258,7 +265,7 @@ def render(contents: DriveContents, best: Mapping[str, SignalMatch], alternative
         if name in best:
             out += _signal_block(name, best[name], alternatives.get(name, []), required, contents.attached)
         else:
-            out += _missing_block(name, contents)
+            out += _missing_block(name, contents, list(imu_topics))
         out.append("")
     if contents.topics:
         out += _topics_block(contents.topics)

@@ -306,14 +306,14 @@ def _message(msgtype: str, k: int) -> dict:
     return {"data": f"hello {k}"}
 
 
-def write_bag(path: Path, n: int = 5) -> Path:
+def write_bag(path: Path, n: int = 5, topics: dict[str, str] = BAG_TOPICS) -> Path:
     from mcap_ros2.writer import Writer
 
     with open(path, "wb") as f:
         w = Writer(f)
-        schemas = {t: w.register_msgdef(mt, MSGDEFS[mt]) for t, mt in BAG_TOPICS.items()}
+        schemas = {t: w.register_msgdef(mt, MSGDEFS[mt]) for t, mt in topics.items()}
         for k in range(n):
-            for j, (topic, mt) in enumerate(BAG_TOPICS.items()):
+            for j, (topic, mt) in enumerate(topics.items()):
                 t = 1_700_000_000_000_000_000 + k * 10_000_000 + j * 1000
                 w.write_message(topic, schemas[topic], _message(mt, k), log_time=t, publish_time=t)
         w.finish()
@@ -338,13 +338,25 @@ def test_ros2_bag_topics_and_types_in_the_skeleton(evade, tmp_path):
     # the CAN topic's signals from --dbc; the IMU topic and the NCOM make the lever arms required
     data = tomllib.loads(text)
     assert data["signals"]["wheel_speed_fl"]["signal"] == "Radgeschw__VL_4_1"
-    # no IMU on CAN: the ESP's yaw rate, with its VW sign bit and a word on the axes
-    assert (data["signals"]["imu_w_z"]["signal"], data["signals"]["imu_w_z"]["sign_signal"]) == \
-        ("BR5_Giergeschw", "BR5_Vorzeichen")
-    block = text[text.index("[signals.imu_w_z]"):].split("\n\n")[0]
-    assert "# check the sign: imu_* are in the IMU's axes forward-right-down" in block
+    # the bag's IMU is its Imu topic: the ESP's yaw rate on CAN is not mapped to imu_w_z
+    assert "imu_w_z" not in data["signals"]
+    assert "# [signals.imu_w_z]: the IMU is topic /imu/data (see [channels.topics]), not CAN" in text
     assert {"mounting.r_imu_antenna_b_m", "mounting.r_imu_oxts_b_m", "vehicle.mass_kg"} <= set(doc["required"])
     can_fmt.load_dbc(dbc.read_text(encoding="utf-8"))  # the DBC used is a valid one
+
+
+def test_vehicle_bus_yaw_rate_as_the_imu_gets_a_word_on_the_axes(evade, tmp_path):
+    """A bag without an Imu topic: the ESP's yaw rate, with its VW sign bit, and the reminder that
+    imu_* are forward-right-down."""
+    bag = write_bag(tmp_path / "bag.mcap", topics={t: v for t, v in BAG_TOPICS.items() if t != "/imu/data"})
+    dbc = _vw_style_dbc(tmp_path / "vehicle.dbc")
+    r = evade("profile", "init", tmp_path / "car.toml", "--from", bag, "--dbc", f"vehicle={dbc}")
+    assert r.code == 0, r.err
+    text = (tmp_path / "car.toml").read_text(encoding="utf-8")
+    w_z = tomllib.loads(text)["signals"]["imu_w_z"]
+    assert (w_z["message"], w_z["signal"], w_z["sign_signal"]) == ("Bremse_5", "BR5_Giergeschw", "BR5_Vorzeichen")
+    block = text[text.index("[signals.imu_w_z]"):].split("\n\n")[0]
+    assert "# check the sign: imu_* are in the IMU's axes forward-right-down" in block
 
 
 def test_init_without_from_still_writes_the_commented_defaults(evade, tmp_path):
