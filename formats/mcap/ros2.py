@@ -52,8 +52,13 @@ def ros2_can_to_socketcan(msg: Any) -> bytes:
 
 
 def ros2_ncom_to_packet(msg: Any) -> bytes:
-    """A decoded oxts_msgs/msg/Ncom as its raw 72-byte NCOM packet."""
-    return bytes(bytearray(msg.raw_packet))
+    """A decoded oxts_msgs/msg/Ncom as its raw 72-byte NCOM packet. OxTS declares the field
+    ``char[72]``, which mcap-ros2-support decodes as signed int8 values (a list); ``uint8[72]``
+    and ``byte[72]`` come as bytes or unsigned values: each taken modulo 256."""
+    raw = msg.raw_packet
+    if isinstance(raw, (bytes, bytearray, memoryview)):
+        return bytes(raw)
+    return bytes(int(v) & 0xFF for v in raw)
 
 
 _CONVERSIONS: dict[str, Callable[[Any], bytes]] = {ROS2_CAN_FRAME: ros2_can_to_socketcan, ROS2_NCOM: ros2_ncom_to_packet}

@@ -16,11 +16,11 @@ from mcap_ros2.writer import Writer
 
 from evade.errors import FormatError
 from evade.formats import mcap as fm
+from evade.formats.mcap import ros2_msgs as rm
 from evade.formats.drive import open_drive
 
 SEP = "=" * 80 + "\n"
 TIME = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n"
-HEADER = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n"
 # the message definitions as ROS 2 (rosidl) publishes them in a bag's schema records
 SCHEMAS = {
     "test_msgs/msg/BasicTypes": (
@@ -33,16 +33,9 @@ SCHEMAS = {
     "rcl_interfaces/msg/Log": (
         "byte DEBUG=10\nbyte INFO=20\nbuiltin_interfaces/Time stamp\nuint8 level\nstring name\nstring msg\n"
         "string file\nstring function\nuint32 line\n" + SEP + TIME),
-    "sensor_msgs/msg/Imu": (
-        "std_msgs/Header header\ngeometry_msgs/Quaternion orientation\nfloat64[9] orientation_covariance\n"
-        "geometry_msgs/Vector3 angular_velocity\nfloat64[9] angular_velocity_covariance\n"
-        "geometry_msgs/Vector3 linear_acceleration\nfloat64[9] linear_acceleration_covariance\n"
-        + SEP + HEADER + SEP + TIME + SEP + "MSG: geometry_msgs/Quaternion\nfloat64 x\nfloat64 y\nfloat64 z\n"
-        "float64 w\n" + SEP + "MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z\n"),
-    "sensor_msgs/msg/NavSatFix": (
-        "std_msgs/Header header\nsensor_msgs/NavSatStatus status\nfloat64 latitude\nfloat64 longitude\n"
-        "float64 altitude\nfloat64[9] position_covariance\nuint8 position_covariance_type\n"
-        + SEP + HEADER + SEP + TIME + SEP + "MSG: sensor_msgs/NavSatStatus\nint8 status\nuint16 service\n"),
+    # the standard messages evade reads: formats.mcap.ros2_msgs, as rosbag2 writes them
+    rm.IMU: rm.definition(rm.IMU),
+    rm.NAV_SAT_FIX: rm.definition(rm.NAV_SAT_FIX),
 }
 
 
