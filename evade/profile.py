@@ -35,11 +35,11 @@ from typing import Any, Iterable, Mapping
 import tomli_w
 
 from evade.errors import ProfileError
-from evade.schema import CANONICAL_SIGNALS
+from evade.schema import CANONICAL_SIGNALS, CHANNEL_FEEDS
 
 SECTIONS = (
     "vehicle", "tyre", "mounting", "signals", "time", "nav", "vse", "disturbance",
-    "path", "mpc", "speed_profile", "replay",
+    "path", "mpc", "speed_profile", "replay", "channels",
 )
 
 # Sub-schema of one [signals.<canonical>] entry: key -> (type, default, doc)
@@ -123,6 +123,8 @@ RANGE_RULES: tuple[tuple[str, str, str], ...] = (
     ("time.pps_median_window", ">= 1", "a window of pulses"),
     ("time.pps_online_max_rejects", ">= 1", "a count of edges"),
     ("time.*_s", "> 0", "a time span or tolerance"),
+    # channels (ROS 2 topics)
+    ("channels.gnss_velocity_tolerance_s", "> 0", "a time tolerance"),
     # nav (ch. 3, Table C.1/C.2)
     ("nav.gate_probability", "(0, 1]", "a probability; 1 switches the gate off"),
     ("nav.gate_max_consecutive", ">= 1", "a count of rejected blocks"),
@@ -349,6 +351,20 @@ def _validate_signal(name: str, entry: Any, where: str) -> dict[str, Any]:
     return out
 
 
+def _validate_topics(value: Any, where: str) -> dict[str, str]:
+    """[channels.topics]: topic -> one of CHANNEL_FEEDS or "can:<bus>" (checked against the
+    drive's message types when a drive is read)."""
+    if not isinstance(value, Mapping):
+        raise ProfileError(f"{where}: [channels.topics] must be a table of topic = feed")
+    for topic, feed in value.items():
+        ok = isinstance(feed, str) and (feed in CHANNEL_FEEDS or (feed.startswith("can:") and len(feed) > 4))
+        if not ok:
+            raise ProfileError(f"{where}: 'channels.topics.\"{topic}\"' = {feed!r} must be one of "
+                               f"{', '.join(CHANNEL_FEEDS)} or \"can:<bus>\""
+                               + (_suggest(feed, CHANNEL_FEEDS) if isinstance(feed, str) else ""))
+    return dict(value)
+
+
 def _validate(doc: Mapping[str, Any], schema: Mapping[str, Any], docs: Mapping[str, KeyDoc],
               where: str, prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
@@ -358,6 +374,9 @@ def _validate(doc: Mapping[str, Any], schema: Mapping[str, Any], docs: Mapping[s
             if not isinstance(value, Mapping):
                 raise ProfileError(f"{where}: [signals] must be a table")
             out["signals"] = {n: _validate_signal(n, e, where) for n, e in value.items()}
+            continue
+        if dotted == "channels.topics":
+            out["topics"] = _validate_topics(value, where)
             continue
         if key not in schema:
             raise ProfileError(f"{where}: unknown key '{dotted}'{_suggest(key, schema, prefix)}"
@@ -394,6 +413,19 @@ def _validate(doc: Mapping[str, Any], schema: Mapping[str, Any], docs: Mapping[s
     return out
 
 
+def _dotted_parts(key: str) -> list[str]:
+    """A --set key's parts: TOML dotted-key syntax (``channels.topics."/imu/data"``), else split at dots."""
+    try:
+        node: Any = tomllib.loads(f"{key} = 0")
+    except tomllib.TOMLDecodeError:
+        return key.split(".")
+    parts = []
+    while isinstance(node, dict) and len(node) == 1:
+        k, node = next(iter(node.items()))
+        parts.append(k)
+    return parts
+
+
 def parse_set(assignment: str) -> dict[str, Any]:
     """``section.key=value`` (value in TOML syntax; bare words are strings) -> nested overlay."""
     if "=" not in assignment:
@@ -404,7 +436,7 @@ def parse_set(assignment: str) -> dict[str, Any]:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
-    parts = key.split(".")
+    parts = _dotted_parts(key)
     if len(parts) < 2 or not all(parts):
         raise ProfileError(f"--set {assignment!r}: key must be SECTION.KEY, e.g. vse.adaptive=false")
     overlay: dict[str, Any] = {parts[-1]: value}

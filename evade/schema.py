@@ -128,6 +128,10 @@ TRUTH: dict[str, Col] = {
     **{f"bias_w_{a}": Col("rad/s", "b (FRD)", f"IMU gyro bias {a}") for a in "xyz"},
 }
 
+# What a recorded channel can feed ([channels.topics] values, besides "can:<bus>"): the imu or
+# gnss table, the velocity of a NavSatFix gnss, a UBX byte stream (-> gnss), the reference, nothing
+CHANNEL_FEEDS = ("imu", "gnss", "gnss_velocity", "ubx", "reference", "ignore")
+
 CANONICAL_SIGNALS: dict[str, tuple[str, str]] = {
     # canonical signal -> (table, column); the keys of the profile's [signals] section
     "wheel_speed_fl": ("vehicle", "wheel_speed_fl"),

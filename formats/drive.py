@@ -116,7 +116,7 @@ def _read_messages(ctx: DecodeContext, registry: Registry, progress: Callable[..
     route: dict[int, Callable[[mcap_fmt.ChannelInfo, float, bytes], None] | None] = {}  # channel id -> add
 
     def decoder_of(ch: mcap_fmt.ChannelInfo) -> Callable[[mcap_fmt.ChannelInfo, float, bytes], None] | None:
-        name = registry.lookup(ch)
+        name = registry.lookup(ch) if not ctx.feeds.ignored(ch.topic) else None   # channels.topics: ignore
         dec: ChannelDecoder | None = ctx.decoders.get(name) if name is not None else None
         route[ch.id] = dec.add if dec is not None and dec.accepts(ch) else None
         return route[ch.id]
@@ -192,9 +192,10 @@ def _truth(reader: mcap_fmt.DriveReader, path: Path, log: RunLog) -> tuple[pd.Da
 
 
 def _channels_info(reader: mcap_fmt.DriveReader, channels: list[mcap_fmt.ChannelInfo],
-                   registry: Registry) -> list[dict[str, Any]]:
+                   registry: Registry, feeds: Mapping[str, str] | None = None) -> list[dict[str, Any]]:
     """Per channel: encodings, schema, the messages the file should hold (None when damage makes
-    it unknown), the messages read, and whether a decoder reads it."""
+    it unknown), the messages read, whether a decoder reads it and what it feeds (``feeds``:
+    topic -> imu, gnss, can:<bus>, ..., "ignored", "" for nothing)."""
     problems = reader.problems
     data_complete = bool(problems.get("data_end_seen")) or not problems.get("no_summary")
     lost_unknown = bool(problems.get("unterminated")) or bool(problems.get("bad_chunks"))
@@ -210,7 +211,8 @@ def _channels_info(reader: mcap_fmt.DriveReader, channels: list[mcap_fmt.Channel
         out.append({
             "topic": c.topic, "encoding": c.source_encoding or c.message_encoding,
             "decoded_as": c.message_encoding, "schema": c.schema_name, "messages": expected,
-            "messages_read": int(read_counts.get(c.id, 0)), "supported": _decoded(c, registry)})
+            "messages_read": int(read_counts.get(c.id, 0)), "supported": _decoded(c, registry),
+            "feeds": (feeds or {}).get(c.topic, "")})
     return out
 
 
@@ -263,8 +265,9 @@ def _report_skipped_and_damage(ctx: DecodeContext, info: Mapping[str, Any], regi
     """The run log's lines on skipped channels and container damage."""
     log, path, container = ctx.log, ctx.path, info["container"]
     for topic, k in ctx.skipped.items():
-        log.info(STAGE, f"channel {topic}: {k} messages skipped (not part of the drive layout or no decoder)",
-                 key="foreign_channel")
+        why = ("channels.topics: ignore" if ctx.feeds.ignored(topic)
+               else "not part of the drive layout or no decoder")
+        log.info(STAGE, f"channel {topic}: {k} messages skipped ({why})", key="foreign_channel")
     if container.get("unterminated"):
         log.warning("formats.mcap", _truncation_message(path, info["size_bytes"], container), key="mcap_truncated")
     for k, what in _DAMAGE.items():
@@ -293,6 +296,7 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
     profile = _profile_of(path, reader, profiles, sets, log)
     ctx = DecodeContext(path=path, reader=reader, profile=profile, log=log, raw=raw, channels=reader.channels,
                         dbc_overrides=dict(dbc_overrides or {}))
+    feeds = ctx.feeds   # which topic feeds which table: a bad [channels.topics] fails before any decoding
     out = _decode(ctx, registry, progress)
     truth, damaged_attachments = _truth(reader, path, log)
     out_tables = {k: v for k, v in out.tables.items() if k in tables} if tables is not None else out.tables
@@ -300,7 +304,7 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
     problems = reader.problems
     for k, v in ctx.problems.items():  # what the decoders found (e.g. cdr that does not decode)
         problems[k] = problems.get(k, 0) + v
-    info["channels"] = _channels_info(reader, ctx.channels, registry)
+    info["channels"] = _channels_info(reader, ctx.channels, registry, feeds.as_info())
     info["tables"] = _tables_info(out_tables)
     info["duration_s"] = _duration_s(reader, info["tables"])
     info["attachments"] = sorted(reader.attachments)

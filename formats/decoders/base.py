@@ -4,11 +4,13 @@ decoders, and the tables and info it adds its results to."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 from typing import Any, ClassVar
 
 import pandas as pd
 
+from evade.formats.decoders.channels import ChannelMap, channel_map
 from evade.formats.mcap import ChannelInfo, DriveReader
 from evade.profile import Profile
 from evade.runlog import RunLog
@@ -32,6 +34,12 @@ class DecodeContext:
     skipped: dict[str, int] = dataclasses.field(default_factory=dict)
     # container problems a decoder found (e.g. bad_cdr), added to the reader's
     problems: dict[str, int] = dataclasses.field(default_factory=dict)
+
+    @functools.cached_property
+    def feeds(self) -> ChannelMap:
+        """Which topic feeds which table ([channels.topics] over the defaults by message type);
+        built on first use, a ConfigError for a bad mapping or two sources of one table."""
+        return channel_map(self.channels, self.profile, str(self.path), self.log)
 
     def peer(self, name: str) -> "ChannelDecoder":
         return self.decoders[name]

@@ -127,7 +127,8 @@ class SocketcanDecoder(ChannelDecoder):
     def __init__(self, ctx: DecodeContext) -> None:
         super().__init__(ctx)
         # the bus of a CAN channel as add() names it: /can/<bus>, else the topic
-        self.bus_topic = {bus_of(c.topic): c.topic for c in ctx.channels if c.message_encoding == "socketcan"}
+        self.bus_topic = {self.bus(c.topic): c.topic for c in ctx.channels
+                          if c.message_encoding == "socketcan" and not ctx.feeds.ignored(c.topic)}
         buses = set(self.bus_topic)
         for bus in sorted(set(ctx.dbc_overrides) - buses):
             close = difflib.get_close_matches(bus, sorted(buses), n=1, cutoff=0.6)
@@ -148,11 +149,16 @@ class SocketcanDecoder(ChannelDecoder):
         self.unknown_ids: dict[str, set[int]] = defaultdict(set)
         self.bus_logs: dict[str, RunLog] = defaultdict(RunLog)  # per bus, merged once all blocks are decoded
 
+    def bus(self, topic: str) -> str:
+        """The bus of a CAN topic: the channel map's can:<bus> (channels.topics, or a ROS 2
+        topic's last segment), else :func:`bus_of`."""
+        return self.ctx.feeds.bus(topic) or bus_of(topic)
+
     def accepts(self, channel: ChannelInfo) -> bool:
-        return bus_of(channel.topic) in self.dbcs
+        return self.bus(channel.topic) in self.dbcs
 
     def add(self, channel: ChannelInfo, t: float, data: bytes) -> None:
-        bus = bus_of(channel.topic)
+        bus = self.bus(channel.topic)
         self.blocks[bus].append(t, data)
         self.frames_in_block[bus] += max(1, len(data) // 16)
         if self.frames_in_block[bus] >= CAN_BLOCK_FRAMES:

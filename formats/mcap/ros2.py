@@ -64,21 +64,52 @@ def ros2_ncom_to_packet(msg: Any) -> bytes:
 _CONVERSIONS: dict[str, Callable[[Any], bytes]] = {ROS2_CAN_FRAME: ros2_can_to_socketcan, ROS2_NCOM: ros2_ncom_to_packet}
 
 
+def cdr_decoder(schema: Schema | None) -> Callable[[bytes], Any] | None:
+    """cdr bytes -> the decoded message object (attributes named as the .msg fields) for a
+    channel of ``schema``; None when the schema is absent or not a ros2msg text that parses."""
+    if schema is None:
+        return None
+    from mcap_ros2.decoder import DecoderFactory
+
+    try:
+        return DecoderFactory().decoder_for("cdr", schema)
+    except _schema_errors():  # the schema text does not parse: every message counted as bad
+        return None
+
+
 def cdr_converter(schema: Schema | None) -> Callable[[bytes], bytes] | None:
     """cdr bytes -> the drive encoding's bytes for a channel of ``schema`` (None when the schema
     is absent, not ros2msg, not one of the converted messages, or does not parse)."""
     if schema is None or schema.name not in _CONVERSIONS:
         return None
-    from mcap_ros2.decoder import DecoderFactory
-
-    try:
-        decode = DecoderFactory().decoder_for("cdr", schema)
-    except _schema_errors():  # the schema text does not parse: every message counted as bad
-        return None
+    decode = cdr_decoder(schema)
     if decode is None:
         return None
     convert = _CONVERSIONS[schema.name]
     return lambda data: convert(decode(data))
+
+
+class CdrMessages:
+    """The decoders of one file's cdr channels (made on first use) and what they are turned
+    into: ``convert`` (default: the decoded message itself)."""
+
+    def __init__(self, convert: Callable[[Any], Any] | None = None) -> None:
+        self._dec: dict[int, Callable[[bytes], Any] | None] = {}
+        self._convert = convert
+
+    def decode(self, channel_id: int, schema: Schema | None, data: bytes) -> Any:
+        """The (converted) message, or None when it does not decode (or its schema does not
+        parse, or the conversion finds a field missing or of another type)."""
+        if channel_id not in self._dec:
+            self._dec[channel_id] = cdr_decoder(schema)
+        dec = self._dec[channel_id]
+        if dec is None:
+            return None
+        try:
+            msg = dec(data)
+            return self._convert(msg) if self._convert is not None else msg
+        except CDR_ERRORS:
+            return None
 
 
 class CdrChannels:

@@ -33,9 +33,15 @@ SCHEMAS = {
     "rcl_interfaces/msg/Log": (
         "byte DEBUG=10\nbyte INFO=20\nbuiltin_interfaces/Time stamp\nuint8 level\nstring name\nstring msg\n"
         "string file\nstring function\nuint32 line\n" + SEP + TIME),
-    # the standard messages evade reads: formats.mcap.ros2_msgs, as rosbag2 writes them
-    rm.IMU: rm.definition(rm.IMU),
-    rm.NAV_SAT_FIX: rm.definition(rm.NAV_SAT_FIX),
+    # sensor messages evade does not read (Imu, NavSatFix... are decoded: test_ros2_std.py);
+    # the nested definitions as rosbag2 writes them (formats.mcap.ros2_msgs)
+    "sensor_msgs/msg/Temperature": (
+        "std_msgs/Header header\nfloat64 temperature\nfloat64 variance\n" + SEP + "MSG: std_msgs/Header\n"
+        + rm.MSG_FILES["std_msgs/Header"] + SEP + TIME),
+    "sensor_msgs/msg/MagneticField": (
+        "std_msgs/Header header\ngeometry_msgs/Vector3 magnetic_field\nfloat64[9] magnetic_field_covariance\n"
+        + SEP + "MSG: geometry_msgs/Vector3\n" + rm.MSG_FILES["geometry_msgs/Vector3"]
+        + SEP + "MSG: std_msgs/Header\n" + rm.MSG_FILES["std_msgs/Header"] + SEP + TIME),
 }
 
 
@@ -57,14 +63,11 @@ def sample(schema: str, k: int) -> dict:
     if schema == "rcl_interfaces/msg/Log":
         return {"stamp": _stamp(k), "level": 20, "name": "talker", "msg": f"Publishing: {k}",
                 "file": "talker.cpp", "function": "on_timer", "line": 42}
-    header = {"stamp": _stamp(k), "frame_id": "imu" if "Imu" in schema else "gnss"}
-    if schema == "sensor_msgs/msg/Imu":
-        v = {"x": 0.1 * k, "y": -0.2, "z": 9.81}
-        return {"header": header, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
-                "orientation_covariance": [0.0] * 9, "angular_velocity": v, "angular_velocity_covariance": [0.0] * 9,
-                "linear_acceleration": v, "linear_acceleration_covariance": [0.0] * 9}
-    return {"header": header, "status": {"status": 0, "service": 1}, "latitude": 50.78, "longitude": 6.06,
-            "altitude": 181.0 + k, "position_covariance": [1.0] * 9, "position_covariance_type": 2}
+    header = {"stamp": _stamp(k), "frame_id": "imu" if "Magnetic" in schema else "thermometer"}
+    if schema == "sensor_msgs/msg/MagneticField":
+        return {"header": header, "magnetic_field": {"x": 2e-5, "y": -1e-6 * k, "z": 4e-5},
+                "magnetic_field_covariance": [0.0] * 9}
+    return {"header": header, "temperature": 21.5 + 0.1 * k, "variance": 0.01}
 
 
 # recordings like the rosbag2 test bags: (topic, schema, messages)
@@ -72,7 +75,7 @@ BAGS = {
     "cdr_test": [("/test_topic", "test_msgs/msg/BasicTypes", 3), ("/array_topic", "test_msgs/msg/Arrays", 4)],
     "talker": [("/rosout", "rcl_interfaces/msg/Log", 10), ("/topic", "std_msgs/msg/String", 10)],
     "wbag": [(f"/{c * 3}", "std_msgs/msg/String", 150 + 7 * i) for i, c in enumerate("ABCDEFGH")],
-    "sensors": [("/imu/data", "sensor_msgs/msg/Imu", 200), ("/gnss/fix", "sensor_msgs/msg/NavSatFix", 20),
+    "sensors": [("/imu/mag", "sensor_msgs/msg/MagneticField", 200), ("/temperature", "sensor_msgs/msg/Temperature", 20),
                 ("/rosout", "rcl_interfaces/msg/Log", 5)],
 }
 
