@@ -15,7 +15,9 @@ def info(ctx: Ctx, drive: str, dbcs: tuple[str, ...], profiles: tuple[str, ...],
     """Show what DRIVE (an MCAP recording) holds and whether it is sane.
 
     \b
-    Lists channels with the messages read (and, where they differ, the count the file's summary
+    Lists channels with what each feeds (imu, gnss, can:<bus>, ...: the profile's
+    [channels.topics] over the defaults by ROS 2 message type; "ignored" when mapped so) and the
+    messages read (and, where they differ, the count the file's summary
     gives; "total unknown" when a damaged file has no summary), the canonical tables that decode
     from them with rates and time spans, attachments (DBCs, profile, truth; damaged ones flagged),
     the GNSS time-sync quality (pulses used, residuals, clock drift, GNSS delay) and every decode
@@ -28,6 +30,7 @@ def info(ctx: Ctx, drive: str, dbcs: tuple[str, ...], profiles: tuple[str, ...],
     Example:
       evade info sample_logs/dlc_manual_1g.mcap
       evade --json info drive.mcap | jq .time_sync
+      evade info bag.mcap --set 'channels.topics."/imu/data_raw"=ignore'
     """
     from evade.formats.drive import open_drive
 
@@ -53,10 +56,13 @@ def _text(i: dict) -> str:
     w_topic = max([22] + [len(c["topic"]) for c in chans])
     w_enc = max([10] + [len(e) for e in enc])
     w_schema = max([24] + [len(c.get("schema") or "") for c in chans])
+    w_feed = max([6] + [len(_feed(c)) for c in chans])
     for c, e in zip(chans, enc):
         skipped = "" if c.get("supported", True) else "  (skipped: no decoder)"
+        if c.get("feeds") == "ignored":
+            skipped = "  (skipped: channels.topics)"
         lines.append(f"  {c['topic']:<{w_topic}} {e:<{w_enc}} {c.get('schema') or '':<{w_schema}} "
-                     f"{_count(c)}{skipped}")
+                     f"{_feed(c):<{w_feed}} {_count(c)}{skipped}")
     lines.append("tables:")
     for name, t in i["tables"].items():
         span = f"{t['start_s']:.2f}..{t['end_s']:.2f} s" if t["start_s"] is not None else "-"
@@ -80,6 +86,11 @@ def _text(i: dict) -> str:
         probs[k] = v
     lines.append("problems: " + (", ".join(f"{k}={v}" for k, v in probs.items()) if probs else "none"))
     return "\n".join(lines)
+
+
+def _feed(c: dict) -> str:
+    """'-> imu', '-> can:vehicle', '-> ignored' (the [channels.topics] mapping), '-' for nothing."""
+    return f"-> {c['feeds']}" if c.get("feeds") else "-"
 
 
 def _count(c: dict) -> str:

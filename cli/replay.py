@@ -41,11 +41,19 @@ def replay(ctx: Ctx, drive: str, out_dir: str | None, stages: str, no_report: bo
     warning. The directory is only touched once the replay has succeeded.
 
     \b
+    DRIVE may be a ROS 2 bag (MCAP, cdr) with sensor_msgs/msg/Imu, NavSatFix (+ a
+    TwistWithCovarianceStamped velocity) or ublox_msgs/msg/NavPVT, can_msgs/msg/Frame per bus
+    and oxts_msgs/msg/Ncom: the profile's [channels.topics] says which topic feeds what (`evade
+    info` shows it), --dbc BUS=FILE gives each bus its DBC. A drive with no IMU data is one
+    error line (exit 2), nothing written.
+
+    \b
     Examples:
       evade replay sample_logs/dlc_manual_1g.mcap -o runs/dlc
       evade replay drive.mcap -o runs/dr --set nav.maneuver_mode=dr
       evade replay drive.mcap -o runs/na --set vse.adaptive=false --stages nav,vse
       evade replay drive.mcap -o runs/rts --set nav.smoother=rts
+      evade replay bag.mcap --profile car.toml --dbc vehicle=vehicle.dbc -o runs/bag
     """
     from evade.cli.jobs import parse_stages
     from evade.runner import replay as replay_run

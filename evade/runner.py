@@ -114,6 +114,16 @@ def warn_tuned_base(profiles: Sequence[str], profile: Any, log: Any) -> None:
 
 
 
+def no_imu_message(drive: PathLike, info: Mapping[str, Any], profile: Any) -> str:
+    """The one line for a drive no channel gives an imu table: what it has, what would feed imu."""
+    feeds = {c["topic"]: c.get("feeds") or "nothing" for c in info.get("channels", [])}
+    shown = ", ".join(f"{t} ({f})" for t, f in feeds.items()) or "no channels"
+    buses = sorted({spec["bus"] for name, spec in profile["signals"].items() if name.startswith("imu_")})
+    return (f"{drive}: no IMU data, nothing replayed: no channel feeds the imu table (it has {shown}); "
+            f"expected a sensor_msgs/msg/Imu topic (or one mapped with channels.topics.\"<topic>\" = \"imu\") "
+            f"or the profile's [signals.imu_*] on CAN bus {', '.join(buses) or '(none mapped)'}")
+
+
 def replay(drive: PathLike, profile: PathLike | Sequence[PathLike] | None = (), stages: Sequence[str] | None = None,
            out_dir: PathLike | None = None, *, sets: Sequence[str] = (), dbc: Mapping[str, str] | None = None,
            report: bool = True, command_line: str | None = None, progress: Callable[..., None] | None = None,
@@ -133,6 +143,8 @@ def replay(drive: PathLike, profile: PathLike | Sequence[PathLike] | None = (), 
     stages = stage_table.names() if stages is None else tuple(stages)
     started = time.time()
     d = open_drive(drive, profiles=profiles, sets=sets, dbc_overrides=dbc, progress=progress)
+    if "imu" not in d.tables and "nav" in stage_table.with_needs(stages) and "nav" not in (cached or {}):
+        raise ConfigError(no_imu_message(drive, d.info, d.profile))
     result = pipeline.replay(d.tables, d.truth, d.profile, d.log, stages=stages, progress=progress, cached=cached)
     metrics = metrics_mod.compute(result, d.log, tables=d.tables)
     metrics["drive"] = {"file": str(drive), "duration_s": d.info.get("duration_s"), "time_sync": d.info.get("time_sync")}

@@ -123,7 +123,7 @@ def test_cdr_channels_long_schemas_and_extended_ids(builders, evade, tmp_path):
     assert len(ends) == 1, ch
     assert [ln for ln in r.err_lines if "frames with 1 ids not in the DBC skipped: 0x18EBFF00 (ext)" in ln], r.err
     assert not re.search(r"0x[0-9A-F]+x\b", r.err)
-    # the same frames on a ROS-style topic: the bus is the topic, named as it is in the messages
+    # the same frames on a ROS-style topic
     q = tmp_path / "ros_can_rx.mcap"
     with open(q, "wb") as f:
         w = Ros2Writer(f)
@@ -135,12 +135,16 @@ def test_cdr_channels_long_schemas_and_extended_ids(builders, evade, tmp_path):
     r = evade("info", q)
     assert r.code == 0, r.err
     assert [ln for ln in r.err_lines if "channel /vehicle/can_rx: no DBC attached" in ln], r.err
+    # the bus of a ROS 2 CAN topic is its last segment (docs/drive-format.md), or [channels.topics]
     r = evade("info", q, "--dbc", f"vehcle={dbc}")
-    assert r.code == 2 and "its buses: vehicle/can_rx" in r.err
-    r = evade("--json", "info", q, "--dbc", f"vehicle/can_rx={dbc}")
+    assert r.code == 2 and "its buses: can_rx" in r.err
+    r = evade("--json", "info", q, "--dbc", f"can_rx={dbc}")
     assert r.code == 0, r.err
     import json
-    assert json.loads(r.out)["can"]["vehicle/can_rx"]["frames"] == 5
+    assert json.loads(r.out)["can"]["can_rx"]["frames"] == 5
+    r = evade("--json", "info", q, "--dbc", f"vehicle={dbc}", "--set", 'channels.topics."/vehicle/can_rx"=can:vehicle')
+    assert r.code == 0, r.err
+    assert json.loads(r.out)["can"]["vehicle"]["frames"] == 5
 
 
 @pytest.mark.parametrize("name", ["profile.toml", "vehicle.dbc"])
