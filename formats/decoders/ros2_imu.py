@@ -9,10 +9,15 @@ b-frame is forward-right-down (FRD), a rotation of pi about x:
 included, +9.81 m/s^2 up at rest), so it is taken as it is; the orientation is ignored. The
 variances (covariance diagonals, unchanged by the axis flips) are kept as ``f_x_var``..``w_z_var``
 with ``channels.imu_covariance``: NaN where the driver reports none (element 0 = -1 or all zero).
-Time: header.stamp or log_time (``channels.time``), rows sorted by it."""
+Time: header.stamp or log_time (``channels.time``), rows sorted by it.
+
+A message in the layout every ROS 2 middleware writes (little-endian CDR, the 37 float64 after the
+header) is read with :func:`imu_from_cdr` (a few microseconds); any other goes through
+mcap-ros2-support's decoder (about 85 us a message)."""
 
 from __future__ import annotations
 
+import struct
 from typing import Any
 
 import numpy as np
@@ -42,6 +47,27 @@ def variances(cov: Any) -> tuple[float, float, float]:
     return tuple(c[i] for i in _DIAG)   # type: ignore[return-value]
 
 
+_CDR_LE = b"\x00\x01"          # encapsulation kind CDR_LE (XCDR1, little endian)
+_HEAD = struct.Struct("<iII")   # stamp.sec, stamp.nanosec, frame_id length (with its NUL)
+_BODY = struct.Struct("<37d")   # orientation 4, its covariance 9, angular velocity 3 + 9, acceleration 3 + 9
+
+
+def imu_from_cdr(data: bytes) -> tuple[float, ...] | None:
+    """:meth:`Ros2ImuDecoder.convert` of a sensor_msgs/msg/Imu read straight from its
+    little-endian CDR bytes; None when the message is not in that exact layout (then the generic
+    decoder reads it, or counts it as bad)."""
+    if len(data) < 16 or data[:2] != _CDR_LE:
+        return None
+    sec, nanosec, n = _HEAD.unpack_from(data, 4)
+    start = 16 + n
+    start += -(start - 4) % 8          # doubles align to 8 from the end of the encapsulation header
+    if len(data) != start + _BODY.size or n == 0 or data[15 + n] != 0:
+        return None
+    v = _BODY.unpack_from(data, start)
+    return (sec + nanosec * 1e-9, v[25], v[26], v[27], v[13], v[14], v[15],
+            *variances(v[28:37]), *variances(v[16:25]))
+
+
 class Ros2ImuDecoder(Ros2MessageDecoder):
     name = "ros2.imu"
     feed = "imu"
@@ -54,6 +80,14 @@ class Ros2ImuDecoder(Ros2MessageDecoder):
         a, w = msg.linear_acceleration, msg.angular_velocity
         return (stamp_s(msg.header), float(a.x), float(a.y), float(a.z), float(w.x), float(w.y), float(w.z),
                 *variances(msg.linear_acceleration_covariance), *variances(msg.angular_velocity_covariance))
+
+    def add(self, channel: ChannelInfo, t: float, data: bytes) -> None:
+        item = imu_from_cdr(data)
+        if item is None:
+            super().add(channel, t, data)
+        else:
+            self.topics[channel.topic] = self.topics.get(channel.topic, 0) + 1
+            self.take(channel, t, item)
 
     def take(self, channel: ChannelInfo, t: float, item: tuple[float, ...]) -> None:
         self.rows.append((t, *item))

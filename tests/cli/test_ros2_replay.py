@@ -42,16 +42,24 @@ def test_info_shows_which_topic_feeds_which_table(car, evade):
     assert "reference" not in r.out.split("tables:")[1].split("attachments:")[0]
 
 
-def test_replay_of_the_bag_matches_the_evade_layout_drive(car, evade, ros2_sample):
+@pytest.fixture(scope="module")
+def layout_metrics(ros2_sample):
+    """metrics of the evade-layout drive the bags were written from."""
+    return replay(ros2_sample.path, report=False).metrics
+
+
+@pytest.mark.parametrize("gnss", ["navsatfix", "navpvt"])
+def test_replay_of_the_bag_matches_the_evade_layout_drive(car, evade, ros2_sample, ros2_bags, layout_metrics, gnss):
     folder, bag, dbcs = car
-    out = folder / "run"
+    if gnss == "navpvt":
+        bag = ros2_bags.write(folder / "bag_pvt.mcap", ros2_sample, parts=("imu", "navpvt", "can", "ncom"))
+    out = folder / f"run_{gnss}"
     r = evade("replay", bag, "--profile", folder / "car.toml", *dbcs, "-o", out, "--no-report")
     assert r.code == 0, r.err
     got = json.loads((out / "metrics.json").read_text())
-    want = replay(ros2_sample.path, report=False).metrics
-    g, w = got["nav"], want["nav"]
+    g, w = got["nav"], layout_metrics["nav"]
     assert g["reference"] == w["reference"] == "oxts"
-    print(f"\nnav vs OxTS pos_hor rmse: bag {g['pos_hor']['rmse']:.4f} m, drive {w['pos_hor']['rmse']:.4f} m; "
+    print(f"\n{gnss}: nav vs OxTS pos_hor rmse: bag {g['pos_hor']['rmse']:.4f} m, drive {w['pos_hor']['rmse']:.4f} m; "
           f"vel_hor rmse: bag {g['vel_hor']['rmse']:.4f}, drive {w['vel_hor']['rmse']:.4f} m/s; yaw rmse: bag "
           f"{g['yaw']['rmse']:.5f}, drive {w['yaw']['rmse']:.5f} rad; n {g['pos_hor']['n']} / {w['pos_hor']['n']}")
     assert g["pos_hor"]["n"] == w["pos_hor"]["n"]                  # the same manoeuvre window (test rig flag)

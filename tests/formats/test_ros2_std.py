@@ -244,3 +244,38 @@ def _merge(out, *bags) -> None:
         for t, cid, data in sorted(msgs, key=lambda x: (x[0], x[1])):
             w.add_message(cid, log_time=t, data=data, publish_time=t)
         w.finish()
+
+
+def test_imu_fast_path_equals_the_generic_decoder(tmp_path):
+    """imu_from_cdr on every alignment of the doubles after frame_id (its length 0..11) gives what
+    mcap-ros2-support's decoder gives; bytes in another layout are left to that decoder."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from mcap_ros2.writer import Writer
+
+    from evade.formats.decoders.ros2_imu import Ros2ImuDecoder, imu_from_cdr
+    from evade.formats.mcap import ros2_msgs as rm
+
+    rng = np.random.default_rng(3)
+    p = tmp_path / "imu.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        s = w.register_msgdef(rm.IMU, rm.definition(rm.IMU))
+        for k in range(12):
+            r = rng.normal(size=37).tolist()
+            w.write_message("/imu", s, {
+                "header": {"stamp": {"sec": 1_700_000_000 + k, "nanosec": 7 * k}, "frame_id": "f" * k},
+                "orientation": dict(zip("xyzw", r[0:4])), "orientation_covariance": r[4:13],
+                "angular_velocity": dict(zip("xyz", r[13:16])), "angular_velocity_covariance": r[16:25],
+                "linear_acceleration": dict(zip("xyz", r[25:28])), "linear_acceleration_covariance": r[28:37]},
+                log_time=k)
+        w.finish()
+    with open(p, "rb") as f:
+        msgs = [(sc, m.data) for sc, _, m in make_reader(f).iter_messages()]
+    decode = DecoderFactory().decoder_for("cdr", msgs[0][0])
+    for _, data in msgs:
+        fast = imu_from_cdr(data)
+        assert fast is not None
+        assert fast == Ros2ImuDecoder.convert(None, decode(data))
+        assert imu_from_cdr(data[:-1]) is None and imu_from_cdr(data + b"\0" * 8) is None
+        assert imu_from_cdr(b"\x00\x00" + data[2:]) is None            # big endian: the generic decoder
