@@ -43,6 +43,9 @@ _TYPE_FEEDS: dict[str, tuple[str, ...]] = {
 _TABLE_OF_FEED = {"imu": "imu", "gnss": "gnss", "ubx": "gnss", "gnss_velocity": "gnss_velocity",
                   "reference": "reference", "pps": "pps"}
 KEY = "channels.topics"
+# which of two GNSS sources to suggest keeping: the receiver's own messages carry every accuracy
+# field, satellites and GPS time; NavSatFix none of those
+_RICHNESS = {"ubx": -3, rm.UINT8_MULTI_ARRAY: -3, rm.NAV_PVT: -2, rm.NAV_SAT_FIX: -1}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,7 +142,8 @@ def _one_source_each(feeds: Mapping[str, ChannelFeed], profile: Profile, where: 
             by_table.setdefault(table, []).append(topic)
     for table, topics in sorted(by_table.items()):
         if len(topics) > 1:
-            a, b = sorted(topics)[:2]
+            # the one to keep first: the richer GNSS source (a UBX stream or NavPVT over NavSatFix)
+            a, b = sorted(topics, key=lambda t: (_RICHNESS.get(feeds[t].kind, 0), t))[:2]
             what = f"CAN bus '{table[4:]}'" if table.startswith("can:") else f"the {table} table"
             raise ConfigError(f"{where}: topics {a} and {b} both feed {what}; keep one with "
                               f'{KEY}."{b}" = "ignore" (or "{KEY}."{a}" = "ignore")'

@@ -21,9 +21,11 @@ class UbxDecoder(ChannelDecoder):
     def __init__(self, ctx: DecodeContext) -> None:
         super().__init__(ctx)
         self.chunks: list[tuple[float, bytes]] = []
+        self.topic = "/gnss/ubx"   # the channel the chunks came from (a ROS 2 topic for NavPVT / UBX streams)
 
     def add(self, channel: ChannelInfo, t: float, data: bytes) -> None:
         self.chunks.append((t, data))
+        self.topic = channel.topic
 
     def _pulse_times(self) -> np.ndarray:
         pps = self.ctx.decoders.get("pps")
@@ -56,7 +58,7 @@ class UbxDecoder(ChannelDecoder):
                 out.raw[f"ubx_{msg.replace('-', '_')}"] = df
         for bad in PROBLEMS_WARNED:
             if res.problems.get(bad):
-                log.warning("formats.ubx", f"/gnss/ubx: {res.problems[bad]} {bad.replace('_', ' ')}", key=f"ubx_{bad}")
+                log.warning("formats.ubx", f"{self.topic}: {res.problems[bad]} {bad.replace('_', ' ')}", key=f"ubx_{bad}")
 
 
 register(UbxDecoder, encodings=("ubx",), topics=("/gnss/ubx",))

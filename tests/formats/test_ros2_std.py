@@ -279,3 +279,16 @@ def test_imu_fast_path_equals_the_generic_decoder(tmp_path):
         assert fast == Ros2ImuDecoder.convert(None, decode(data))
         assert imu_from_cdr(data[:-1]) is None and imu_from_cdr(data + b"\0" * 8) is None
         assert imu_from_cdr(b"\x00\x00" + data[2:]) is None            # big endian: the generic decoder
+
+
+def test_navsatfix_beside_navpvt_suggests_keeping_navpvt(tmp_path, ros2_sample, ros2_bags):
+    """What the u-blox ROS driver records by default: /fix and /navpvt both feed gnss."""
+    p = ros2_bags.write(tmp_path / "ublox.mcap", ros2_sample, parts=("imu", "navsatfix", "navpvt"),
+                        topics={"fix": "/zz/fix"})
+    with pytest.raises(ConfigError) as exc:
+        open_drive(p)
+    assert ('topics /ublox/navpvt and /zz/fix both feed the gnss table; keep one with '
+            'channels.topics."/zz/fix" = "ignore"') in str(exc.value)
+    d = open_drive(p, sets=['channels.topics."/zz/fix"=ignore'])
+    assert d.tables["gnss"]["num_sv"].notna().all()
+    assert any("GNSS velocity without a NavSatFix topic to join" in e.message for e in d.log.events)
