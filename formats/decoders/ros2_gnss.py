@@ -50,11 +50,10 @@ def enu_to_ned(v_enu: np.ndarray) -> np.ndarray:
     return np.stack([v[:, 1], v[:, 0], -v[:, 2]], axis=1)
 
 
-def speed_sigma(cov6: np.ndarray) -> np.ndarray:
-    """s_acc [m/s] from row-major 6x6 twist covariances (n, 36): sqrt((c_xx + c_yy) / 2); NaN
-    where those variances are not positive (not given)."""
-    c = np.asarray(cov6, np.float64)
-    s = 0.5 * (c[:, 0] + c[:, 7])
+def speed_sigma(c_xx: np.ndarray, c_yy: np.ndarray) -> np.ndarray:
+    """s_acc [m/s] from the linear x and y variances of twist covariances (elements 0 and 7 of
+    the row-major 6x6): sqrt((c_xx + c_yy) / 2); NaN where they are not positive (not given)."""
+    s = 0.5 * (np.asarray(c_xx, np.float64) + np.asarray(c_yy, np.float64))
     return np.where(s > 0, np.sqrt(np.where(s > 0, s, 0.0)), np.nan)
 
 
@@ -97,9 +96,8 @@ class Ros2GnssVelocityDecoder(Ros2MessageDecoder):
         r = np.array(self.rows, np.float64).reshape(-1, 7)
         t, _ = message_times(r[:, 1], r[:, 0], self.ctx.profile["channels"]["time"])
         v = enu_to_ned(r[:, 2:5])
-        cov = np.zeros((len(r), 36))
-        cov[:, 0], cov[:, 7] = r[:, 5], r[:, 6]
-        df = pd.DataFrame({"t": t, "vel_n": v[:, 0], "vel_e": v[:, 1], "vel_d": v[:, 2], "s_acc": speed_sigma(cov)})
+        df = pd.DataFrame({"t": t, "vel_n": v[:, 0], "vel_e": v[:, 1], "vel_d": v[:, 2],
+                           "s_acc": speed_sigma(r[:, 5], r[:, 6])})
         return df.sort_values("t", kind="stable").reset_index(drop=True)
 
     def finish(self, out: DecodedTables) -> None:

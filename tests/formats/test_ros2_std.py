@@ -292,3 +292,13 @@ def test_navsatfix_beside_navpvt_suggests_keeping_navpvt(tmp_path, ros2_sample, 
     d = open_drive(p, sets=['channels.topics."/zz/fix"=ignore'])
     assert d.tables["gnss"]["num_sv"].notna().all()
     assert any("GNSS velocity without a NavSatFix topic to join" in e.message for e in d.log.events)
+
+
+def test_speed_sigma_and_frames():
+    from evade.formats.decoders.ros2_gnss import course_of, enu_to_ned, speed_sigma
+    from evade.formats.decoders.ros2_imu import flu_to_frd
+
+    np.testing.assert_allclose(speed_sigma([0.04, 0.0, -1.0], [0.02, 0.0, -1.0]), [np.sqrt(0.03), np.nan, np.nan])
+    np.testing.assert_array_equal(enu_to_ned(np.array([[1.0, 2.0, 3.0]])), [[2.0, 1.0, -3.0]])
+    np.testing.assert_array_equal(flu_to_frd(np.array([[1.0, 2.0, 9.81]])), [[1.0, -2.0, -9.81]])
+    np.testing.assert_allclose(course_of(np.array([0.0, -1.0]), np.array([-1.0, 0.0])), [1.5 * np.pi, np.pi])
