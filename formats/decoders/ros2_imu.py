@@ -12,8 +12,8 @@ with ``channels.imu_covariance``: NaN where the driver reports none (element 0 =
 Time: header.stamp or log_time (``channels.time``), rows sorted by it.
 
 A message in the layout every ROS 2 middleware writes (little-endian CDR, the 37 float64 after the
-header) is read with :func:`imu_from_cdr` (a few microseconds); any other goes through
-mcap-ros2-support's decoder (about 85 us a message)."""
+header) on a channel whose schema has the definition's fields is read with :func:`imu_from_cdr`
+(a few microseconds); any other goes through mcap-ros2-support's decoder (about 85 us a message)."""
 
 from __future__ import annotations
 
@@ -28,6 +28,7 @@ from evade.formats.decoders.registry import register
 from evade.formats.decoders.ros2 import Ros2MessageDecoder, message_times, stamp_s
 from evade.formats.mcap import ChannelInfo
 from evade.formats.mcap import ros2_msgs as rm
+from evade.formats.mcap.ros2 import fast_reader
 
 FLU_TO_FRD = np.array([1.0, -1.0, -1.0])   # diag of the rotation by pi about x
 _DIAG = (0, 4, 8)                          # the diagonal of a row-major 3x3
@@ -75,6 +76,7 @@ class Ros2ImuDecoder(Ros2MessageDecoder):
     def __init__(self, ctx) -> None:
         super().__init__(ctx)
         self.rows: list[tuple[float, ...]] = []
+        self.fast: dict[int, bool] = {}   # channel id -> its schema has this module's layout
 
     def convert(self, msg: Any) -> tuple[float, ...]:
         a, w = msg.linear_acceleration, msg.angular_velocity
@@ -82,7 +84,9 @@ class Ros2ImuDecoder(Ros2MessageDecoder):
                 *variances(msg.linear_acceleration_covariance), *variances(msg.angular_velocity_covariance))
 
     def add(self, channel: ChannelInfo, t: float, data: bytes) -> None:
-        item = imu_from_cdr(data)
+        if channel.id not in self.fast:
+            self.fast[channel.id] = fast_reader(self.ctx.reader.schema(channel.id), {rm.IMU: imu_from_cdr}) is not None
+        item = imu_from_cdr(data) if self.fast[channel.id] else None
         if item is None:
             super().add(channel, t, data)
         else:

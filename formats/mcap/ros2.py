@@ -5,7 +5,7 @@ raw 72-byte NCOM packet. Decoded with mcap-ros2-support."""
 from __future__ import annotations
 
 import struct
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 from mcap.exceptions import McapError
 from mcap.records import Schema
@@ -63,6 +63,63 @@ def ros2_ncom_to_packet(msg: Any) -> bytes:
 
 _CONVERSIONS: dict[str, Callable[[Any], bytes]] = {ROS2_CAN_FRAME: ros2_can_to_socketcan, ROS2_NCOM: ros2_ncom_to_packet}
 
+_CDR_LE = b"\x00\x01"           # encapsulation kind CDR_LE (XCDR1, little endian)
+_CAN_BODY = struct.Struct("<I???B8s")   # id, is_rtr, is_extended, is_error, dlc, data[8]
+
+
+def _after_header(data: bytes) -> int | None:
+    """Offset just past a little-endian CDR message's std_msgs/Header (stamp, frame_id), or None
+    when the bytes are not little-endian CDR or the frame_id string does not fit."""
+    if len(data) < 16 or data[:2] != _CDR_LE:
+        return None
+    n = int.from_bytes(data[12:16], "little")
+    end = 16 + n
+    if n == 0 or end > len(data) or data[end - 1] != 0:
+        return None
+    return end
+
+
+def can_frame_from_cdr(data: bytes) -> bytes | None:
+    """:func:`ros2_can_to_socketcan` of a can_msgs/msg/Frame read straight from its
+    little-endian CDR bytes (a few microseconds instead of mcap-ros2-support's ~80); None when
+    the bytes are not in that exact layout (the generic decoder then reads them)."""
+    end = _after_header(data)
+    if end is None:
+        return None
+    start = end + (-(end - 4) % 4)      # uint32 id aligned to 4 from the end of the encapsulation header
+    if len(data) != start + _CAN_BODY.size:
+        return None
+    can_id, rtr, ext, err, dlc, payload = _CAN_BODY.unpack_from(data, start)
+    can_id &= CAN_EFF_MASK if ext else CAN_SFF_MASK
+    can_id |= (CAN_EFF_FLAG if ext else 0) | (CAN_RTR_FLAG if rtr else 0) | (CAN_ERR_FLAG if err else 0)
+    return _CAN_FRAME.pack(can_id, min(dlc, 8), 0, 0, 0, payload)
+
+
+def ncom_from_cdr(data: bytes) -> bytes | None:
+    """:func:`ros2_ncom_to_packet` of an oxts_msgs/msg/Ncom read straight from its little-endian
+    CDR bytes (the 72 bytes after the header); None when not in that exact layout."""
+    end = _after_header(data)
+    if end is None or len(data) != end + 72:
+        return None
+    return bytes(data[end:])
+
+
+_FAST: dict[str, Callable[[bytes], bytes | None]] = {ROS2_CAN_FRAME: can_frame_from_cdr, ROS2_NCOM: ncom_from_cdr}
+
+
+def fast_reader(schema: Schema | None, readers: Mapping[str, Callable[[bytes], Any]]) -> Callable[[bytes], Any] | None:
+    """The fixed-offset reader of ``readers`` for a channel of ``schema``: only when the schema's
+    text lays the type out as formats.mcap.ros2_msgs does (else None: the generic decoder)."""
+    from evade.formats.mcap.ros2_msgs import layout_matches
+
+    if schema is None or schema.name not in readers:
+        return None
+    try:
+        text = bytes(schema.data).decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    return readers[schema.name] if layout_matches(schema.name, text) else None
+
 
 def cdr_decoder(schema: Schema | None) -> Callable[[bytes], Any] | None:
     """cdr bytes -> the decoded message object (attributes named as the .msg fields) for a
@@ -117,15 +174,21 @@ class CdrChannels:
 
     def __init__(self) -> None:
         self._conv: dict[int, Callable[[bytes], bytes] | None] = {}
+        self._fast: dict[int, Callable[[bytes], bytes | None] | None] = {}
 
     def convert(self, channel_id: int, schema: Schema | None, data: bytes) -> bytes | None:
         """The message in the drive's encoding, or None when it does not decode (or its schema
         does not parse)."""
         if channel_id not in self._conv:
-            self._conv[channel_id] = cdr_converter(schema)
+            self._conv[channel_id] = conv = cdr_converter(schema)
+            self._fast[channel_id] = (fast_reader(schema, _FAST) if conv is not None else None)
         conv = self._conv[channel_id]
         if conv is None:
             return None
+        fast = self._fast[channel_id]
+        out = fast(data) if fast is not None else None
+        if out is not None:
+            return out
         try:
             return conv(data)
         except CDR_ERRORS:

@@ -252,3 +252,33 @@ def definition(type_name: str) -> str:
         return text
 
     return append(short_name(type_name))
+
+
+def _fields(text: str) -> dict[str, tuple[tuple[str, str], ...]]:
+    """Section name ("" for the top-level type) -> its (type, name) field pairs, comments,
+    constants and default values left out, type names as written without the package."""
+    out: dict[str, list[tuple[str, str]]] = {"": []}
+    section = ""
+    for line in text.splitlines():
+        if line.startswith("MSG: "):
+            section = short_name(line[5:].strip())
+            out[section] = []
+            continue
+        body = line.split("#", 1)[0].strip()
+        parts = body.split(None, 1)
+        if len(parts) < 2 or set(body) == {"="} or "=" in parts[1]:   # blank, delimiter, constant
+            continue
+        parts = [parts[0], parts[1].split()[0]]
+        out[section].append((parts[0].rsplit("/", 1)[-1], parts[1]))
+    return {k: tuple(v) for k, v in out.items()}
+
+
+def layout_matches(type_name: str, schema_text: str) -> bool:
+    """Whether a schema record's ros2msg text lays out ``type_name`` as this module's definition
+    does (the same fields in the same order in every section): the condition for reading its
+    cdr bytes at fixed offsets."""
+    try:
+        mine = _fields(definition(type_name))
+    except KeyError:
+        return False
+    return _fields(schema_text) == mine

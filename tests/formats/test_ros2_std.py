@@ -302,3 +302,36 @@ def test_speed_sigma_and_frames():
     np.testing.assert_array_equal(enu_to_ned(np.array([[1.0, 2.0, 3.0]])), [[2.0, 1.0, -3.0]])
     np.testing.assert_array_equal(flu_to_frd(np.array([[1.0, 2.0, 9.81]])), [[1.0, -2.0, -9.81]])
     np.testing.assert_allclose(course_of(np.array([0.0, -1.0]), np.array([-1.0, 0.0])), [1.5 * np.pi, np.pi])
+
+
+@pytest.mark.parametrize("frame_id", ["", "c", "can0", "vehicle_can_bus"])
+def test_can_and_ncom_fast_paths_equal_the_generic_converter(tmp_path, frame_id):
+    """can_frame_from_cdr / ncom_from_cdr give what mcap-ros2-support's decode + conversion give,
+    for every alignment after frame_id; a schema with other fields takes the generic path."""
+    from mcap.reader import make_reader
+    from mcap_ros2.writer import Writer
+
+    from evade.formats.mcap import ros2_msgs as rm
+    from evade.formats.mcap.ros2 import can_frame_from_cdr, cdr_converter, fast_reader, ncom_from_cdr
+
+    p = tmp_path / "x.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        sc, sn = (w.register_msgdef(t, rm.definition(t)) for t in (rm.CAN_FRAME, rm.NCOM))
+        hdr = {"stamp": {"sec": 5, "nanosec": 6}, "frame_id": frame_id}
+        for k, (ext, rtr, err) in enumerate([(False, False, False), (True, False, False), (False, True, False),
+                                             (True, False, True)]):
+            w.write_message("/can", sc, {"header": hdr, "id": 0x1ABCDEF0 + k, "is_rtr": rtr, "is_extended": ext,
+                                         "is_error": err, "dlc": 3 + k, "data": bytes(range(k, k + 8))}, log_time=k)
+            w.write_message("/ncom", sn, {"header": hdr, "raw_packet": [(-1) ** i * (i + k) for i in range(72)]},
+                            log_time=k)
+        w.finish()
+    with open(p, "rb") as f:
+        msgs = [(s, m.data) for s, _, m in make_reader(f).iter_messages()]
+    for schema, data in msgs:
+        fast = {rm.CAN_FRAME: can_frame_from_cdr, rm.NCOM: ncom_from_cdr}[schema.name]
+        assert fast(data) == cdr_converter(schema)(data)
+        assert fast(data[:-1]) is None
+        assert fast_reader(schema, {schema.name: fast}) is fast
+    other = type(msgs[0][0])(id=9, name=rm.NCOM, encoding="ros2msg", data=b"std_msgs/Header header\nuint8[72] raw_packet\n")
+    assert fast_reader(other, {rm.NCOM: ncom_from_cdr}) is None
