@@ -147,3 +147,14 @@ def test_ncom_char_array_converts_to_the_packet(tmp_path):
     with open(path, "rb") as f:
         ((schema, _, message),) = list(make_reader(f).iter_messages())
     assert cdr_converter(schema)(message.data) == ncom_bytes(3)
+
+
+def test_layout_matches_ignores_comments_constants_and_defaults_only():
+    text = rm.definition(rm.IMU)
+    assert rm.layout_matches(rm.IMU, text)
+    assert rm.layout_matches(rm.IMU, text.replace("float64 w 1", "float64 w").replace("# a free vector\n", ""))
+    assert rm.layout_matches(rm.NAV_SAT_FIX, rm.definition(rm.NAV_SAT_FIX).replace("int8 STATUS_GBAS_FIX = 2", ""))
+    assert rm.layout_matches(rm.IMU, text.replace("MSG: std_msgs/Header", "MSG: std_msgs/msg/Header"))
+    assert not rm.layout_matches(rm.IMU, text.replace("float64[9] orientation_covariance", "float32[9] orientation_covariance"))
+    assert not rm.layout_matches(rm.CAN_FRAME, rm.definition(rm.CAN_FRAME).replace("bool is_error\n", ""))
+    assert not rm.layout_matches("sensor_msgs/msg/Image", "uint32 height\n")
