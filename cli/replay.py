@@ -80,6 +80,13 @@ def replay(ctx: Ctx, drive: str, out_dir: str | None, stages: str, no_report: bo
     each, and the replay stops (exit 2, nothing written); a stage that does not read it runs.
 
     \b
+    DRIVE may be a ROS 2 bag (MCAP, cdr) with sensor_msgs/msg/Imu, NavSatFix (+ a
+    TwistWithCovarianceStamped velocity) or ublox_msgs/msg/NavPVT, can_msgs/msg/Frame per bus
+    and oxts_msgs/msg/Ncom: the profile's [channels.topics] says which topic feeds what (`evade
+    info` shows it), --dbc BUS=FILE gives each bus its DBC. A drive with no IMU data is one
+    error line (exit 2), nothing written.
+
+    \b
     Examples:
       evade replay sample_logs/dlc_manual_1g.mcap -o runs/dlc
       evade replay drive.mcap -o runs/dr --set nav.maneuver_mode=dr
@@ -88,6 +95,7 @@ def replay(ctx: Ctx, drive: str, out_dir: str | None, stages: str, no_report: bo
       evade replay drive.mcap -o runs/ins --navigation ins.parquet --stages vse,control
       evade replay drive.mcap -o runs/ox --navigation reference
       evade replay drive.mcap -o runs/rtk --reference gnss
+      evade replay bag.mcap --profile car.toml --dbc vehicle=vehicle.dbc -o runs/bag
 
     \b
     --navigation reference|FILE feeds the estimator and the MPC from the OxTS or from your own
