@@ -133,7 +133,7 @@ TRUTH: dict[str, Col] = {
 
 # What a recorded channel can feed ([channels.topics] values, besides "can:<bus>"): the imu or
 # gnss table, the velocity of a NavSatFix gnss, a UBX byte stream (-> gnss), the reference, nothing
-CHANNEL_FEEDS = ("imu", "gnss", "gnss_velocity", "ubx", "reference", "ignore")
+CHANNEL_FEEDS = ("imu", "gnss", "gnss_velocity", "ubx", "gnss_reference", "reference", "ignore")
 
 CANONICAL_SIGNALS: dict[str, tuple[str, str]] = {
     # canonical signal -> (table, column); the keys of the profile's [signals] section

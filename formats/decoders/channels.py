@@ -2,7 +2,8 @@
 defaults by message type (docs/drive-format.md, "ROS 2 recordings").
 
 A feed is one of ``imu``, ``gnss``, ``gnss_velocity`` (the velocity of a NavSatFix ``gnss``),
-``ubx`` (a UBX byte stream, decoded to ``gnss``), ``can:<bus>`` (frames of one CAN bus, decoded
+``ubx`` (a UBX byte stream, decoded to ``gnss``), ``gnss_reference`` (a second receiver's UBX,
+``/gnss/ubx_reference``), ``can:<bus>`` (frames of one CAN bus, decoded
 through ``<bus>.dbc``), ``reference`` (OxTS NCOM) or ``ignore``. A topic the profile does not name
 feeds what its message type does:
 
@@ -14,7 +15,7 @@ feeds what its message type does:
     can_msgs/msg/Frame                             can:<the topic's last segment>
     oxts_msgs/msg/Ncom                             reference
 
-and the drive layout's own channels: ``/gnss/ubx`` ubx, ``/can/<bus>`` can:<bus>, ``/oxts/ncom``
+and the drive layout's own channels: ``/gnss/ubx`` ubx, ``/gnss/ubx_reference`` gnss_reference, ``/can/<bus>`` can:<bus>, ``/oxts/ncom``
 reference, ``/gnss/pps`` pps. Two topics feeding one table (two Imu topics, a NavSatFix beside
 NavPVT, an Imu topic beside the profile's CAN IMU signals) are a ConfigError that names both and
 the key that resolves it, raised before any message is decoded.
@@ -37,10 +38,11 @@ FEEDS = CHANNEL_FEEDS   # and "can:<bus>"
 _TYPE_FEEDS: dict[str, tuple[str, ...]] = {
     rm.IMU: ("imu",), rm.NAV_SAT_FIX: ("gnss",), rm.TWIST_WITH_COVARIANCE_STAMPED: ("gnss_velocity",),
     rm.NAV_PVT: ("gnss",), rm.UINT8_MULTI_ARRAY: ("ubx",), rm.CAN_FRAME: ("can:",), rm.NCOM: ("reference",),
-    "ubx": ("ubx",), "socketcan": ("can:",), "ncom": ("reference",), "pps": ("pps",),
+    "ubx": ("ubx", "gnss_reference"), "socketcan": ("can:",), "ncom": ("reference",), "pps": ("pps",),
 }
 # the table a feed fills (one source each); can:<bus> fills its bus
 _TABLE_OF_FEED = {"imu": "imu", "gnss": "gnss", "ubx": "gnss", "gnss_velocity": "gnss_velocity",
+                  "gnss_reference": "gnss_reference",
                   "reference": "reference", "pps": "pps"}
 KEY = "channels.topics"
 # which of two GNSS sources to suggest keeping: the receiver's own messages carry every accuracy
@@ -101,6 +103,8 @@ def default_feed(channel: ChannelInfo) -> str:
     if kind == "socketcan":
         topic = channel.topic
         return "can:" + (topic[5:] if topic.startswith("/can/") and len(topic) > 5 else topic.strip("/"))
+    if kind == "ubx" and channel.topic == "/gnss/ubx_reference":
+        return "gnss_reference"
     feeds = _TYPE_FEEDS.get(kind)
     return feeds[0] if feeds else ""
 
