@@ -66,6 +66,10 @@ def _text(i: dict) -> str:
         where = f" at offset {a['offset']}" if a.get("offset") is not None else ""
         lines.append(f"  damaged: {a['name']}{where} ({a['reason']})")
     ts = i.get("time_sync")
+    if ts and ts.get("mode") == "gps time base":
+        lines.append("time base: GPS time (packed)" + (
+            f"; GNSS arrival times unknown: t_avail = t_valid + {ts['delay_s']:g} s (time.gnss_delay_fallback_s)"
+            if ts.get("gnss_arrival") == "unknown" else ""))
     if ts:
         lines.append("time sync: " + ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}" for k, v in ts.items()))
     probs = {}

@@ -21,6 +21,7 @@ from evade.errors import EvadeError
 COMMANDS: dict[str, str] = {
     "info": "evade.cli.info:info",
     "import": "evade.cli.import_cmd:import_cmd",
+    "pack": "evade.cli.pack:pack",
     "profile": "evade.cli.profile_cmd:profile",
     "simulate": "evade.cli.simulate:simulate",
     "replay": "evade.cli.replay:replay",

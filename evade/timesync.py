@@ -289,6 +289,87 @@ class ClockMap:
         return ns
 
 
+@dataclasses.dataclass(frozen=True)
+class GpsTimeBase:
+    """The clock of a drive written on GPS time (``evade pack``; metadata ``evade.drive`` with
+    ``time_base = "gps"``): log time t [s] is GPS time - ``gps_zero_s`` exactly, no drift, no
+    pulses. The same methods as :class:`ClockMap` (log_from_gps, gps_from_log, utc_ns, quality);
+    utc uses the leap seconds at each instant (:func:`leap_seconds_at_gps`).
+
+    ``gnss_arrival``: "unknown" when the UBX came from a capture without arrival times (then the
+    GNSS table's t_avail = t_valid + ``delay_s``, time.gnss_delay_fallback_s)."""
+
+    gps_zero_s: int              # GPS seconds since 1980-01-06 at log time 0 (a whole GPS minute)
+    gnss_arrival: str = "unknown"
+    delay_s: float = 0.18
+
+    def resolve_week(self, tow_s, week) -> np.ndarray:
+        """Weeks, with unknown ones (< 0) replaced by the week that puts tow nearest log time 0."""
+        tow_s = np.asarray(tow_s, np.float64)
+        week = np.broadcast_to(np.asarray(week, np.int64), tow_s.shape).copy()
+        unknown = week < 0
+        if unknown.any():
+            week[unknown] = np.rint((self.gps_zero_s - tow_s[unknown]) / WEEK_S).astype(np.int64)
+        return week
+
+    def log_from_gps(self, tow_s, week) -> np.ndarray:
+        """Log time [s] of GPS time (tow [s], week); week < 0 means unknown (nearest week)."""
+        tow_s = np.asarray(tow_s, np.float64)
+        week = self.resolve_week(tow_s, week)
+        return (week * int(WEEK_S) - self.gps_zero_s).astype(np.float64) + tow_s
+
+    def gps_from_log(self, t_log) -> tuple[np.ndarray, np.ndarray]:
+        """GPS (tow [s], week) of log time(s) t_log [s] (the exact inverse of log_from_gps)."""
+        t = np.asarray(t_log, np.float64)
+        week = np.floor((self.gps_zero_s + t) / WEEK_S).astype(np.int64)
+        tow = (self.gps_zero_s - week * int(WEEK_S)).astype(np.float64) + t
+        return tow, week
+
+    def gps_seconds(self, t_log) -> np.ndarray:
+        """GPS seconds since 1980-01-06 of log time(s) t_log [s]."""
+        return self.gps_zero_s + np.asarray(t_log, np.float64)
+
+    def utc_ns(self, t_log) -> np.ndarray:
+        """UTC of log time(s) as int64 ns since the Unix epoch (GPS - leap seconds at that time)."""
+        t = np.asarray(t_log, np.float64)
+        gps_ns = np.int64(self.gps_zero_s) * 1_000_000_000 + np.rint(t * 1e9).astype(np.int64)
+        leap = leap_seconds_at_gps(self.gps_zero_s + t)
+        return gps_ns + (GPS_EPOCH_UNIX_S - leap) * 1_000_000_000
+
+    def quality(self) -> dict[str, Any]:
+        """What ``evade info`` prints about the time base."""
+        return {"mode": "gps time base", "gps_time_at_log_zero_s": int(self.gps_zero_s),
+                "leap_s": int(leap_seconds_at_gps(self.gps_zero_s)), "gnss_arrival": self.gnss_arrival,
+                "delay_s": float(self.delay_s), "delay_source": "profile"}
+
+
+def gps_time_base(metadata: Mapping[str, Mapping[str, str]], profile) -> GpsTimeBase | None:
+    """The GPS time base a drive's metadata record ``evade.drive`` declares (None without
+    ``time_base = "gps"``)."""
+    rec = (metadata or {}).get("evade.drive") or {}
+    if rec.get("time_base") != "gps":
+        return None
+    zero = float(rec["gps_time_at_log_zero_s"])
+    return GpsTimeBase(gps_zero_s=int(round(zero)), gnss_arrival=rec.get("gnss_arrival", "unknown"),
+                       delay_s=float(profile["time"]["gnss_delay_fallback_s"]))
+
+
+def assign_t_valid_gps(gnss_df: pd.DataFrame, base: GpsTimeBase, log: RunLog) -> pd.DataFrame:
+    """A copy of the canonical gnss table of a drive on GPS time: t_valid from (itow, week)
+    exactly; with unknown arrival t_avail = t_valid + base.delay_s (time.gnss_delay_fallback_s)."""
+    out = gnss_df.copy()
+    if len(out) == 0:
+        out["t_valid"] = np.zeros(0)
+        return out
+    week = out["week"].to_numpy(np.int64) if "week" in out else np.full(len(out), -1)
+    out["t_valid"] = base.log_from_gps(out["itow"].to_numpy(np.float64), week)
+    if base.gnss_arrival == "unknown":
+        out["t_avail"] = out["t_valid"].to_numpy() + base.delay_s
+        log.info(STAGE, f"time base: GPS time (packed); GNSS arrival times unknown: t_avail = t_valid + "
+                 f"{base.delay_s:g} s (time.gnss_delay_fallback_s)", key="gnss_delay_fallback")
+    return out
+
+
 def fit_clock(tim_tp_df: pd.DataFrame, pps_t_log, profile, log: RunLog, *,
               messages: Mapping[str, pd.DataFrame] | None = None) -> ClockMap | None:
     """Fit the GPS -> logger clock map from TIM-TP announcements and PPS edges (ch. 3.5.2).

@@ -233,6 +233,16 @@ def _select_packets(cand: np.ndarray, n_bytes: int) -> np.ndarray:
     return np.asarray(out, dtype=np.int64)
 
 
+def packet_starts(buf: np.ndarray | bytes) -> np.ndarray:
+    """Byte offsets of the packets in an NCOM stream as the decoder frames them: sync bytes whose
+    batch A checksum holds, chosen greedily in order without overlap (what lies between is
+    skipped). ``evade pack`` cuts a bare NCOM file into its packets with it."""
+    buf = np.frombuffer(buf, np.uint8) if isinstance(buf, (bytes, bytearray, memoryview)) else buf
+    cand = np.flatnonzero(buf[: max(buf.size - PACKET_LENGTH + 1, 0)] == SYNC)
+    cand = cand[(_checksums_ok(buf, cand) & 1) == 1]
+    return cand[_select_packets(cand, buf.size)].astype(np.int64)
+
+
 def _concat_chunks(chunks: Iterable[tuple[float, bytes]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All chunk bytes as one stream, with the end offset and logger time of each chunk."""
     chunks = chunks if isinstance(chunks, list) else list(chunks)

@@ -52,3 +52,71 @@ def shared_data() -> Path:
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     return REPO_ROOT
+
+
+# --------------------------------------------------------------------------------------------
+# a logger's raw files built from a simulated drive (evade pack's input; tests/formats/test_pack.py)
+# --------------------------------------------------------------------------------------------
+PACK_SAMPLE = REPO_ROOT / "sample_logs" / "dlc_manual_1g.mcap"
+PACK_OFFSETS_S = {"drive.blf": 0.137, "vehicle.asc": -0.061}   # what the CAN traces' clocks are off by
+
+
+def build_raw_files(drive: Path, out: Path, offsets_s: dict[str, float] = PACK_OFFSETS_S) -> dict[str, Path]:
+    """The drive's raw data as a logger without pulses would leave it: a bare .ubx (the chunks
+    concatenated), a bare .ncom, a BLF (python-can BLFWriter, buses imu and testrig on channels
+    1 and 2) and an ASC (ASCWriter, bus vehicle) whose timestamps are the logger times mapped to
+    Unix UTC (through the drive's own GPS clock) plus ``offsets_s``; the DBCs and profile.toml."""
+    import can
+    import numpy as np
+
+    from evade.formats.can import parse_socketcan
+    from evade.formats.drive import open_drive
+    from evade.formats.mcap import DriveReader
+    from evade.timesync import GPS_EPOCH_UNIX_S, WEEK_S, leap_seconds_at_gps
+
+    out.mkdir(parents=True, exist_ok=True)
+    reader = DriveReader(drive)
+    payloads: dict[str, list[tuple[float, bytes]]] = {}
+    for ch, t_ns, data in reader.iter_messages():
+        payloads.setdefault(ch.topic, []).append((t_ns * 1e-9, data))
+    files = {"ubx": out / "gnss.ubx", "ncom": out / "rt3003.ncom", "blf": out / "drive.blf",
+             "asc": out / "vehicle.asc", "profile": out / "car.toml"}
+    files["ubx"].write_bytes(b"".join(d for _, d in payloads["/gnss/ubx"]))
+    files["ncom"].write_bytes(b"".join(d for _, d in payloads["/oxts/ncom"]))
+    for name, data in reader.attachments.items():
+        if name.endswith(".dbc"):
+            files[name] = out / name
+            files[name].write_bytes(data)
+    files["profile"].write_bytes(reader.attachments["profile.toml"])
+    # the drive's logger clock -> GPS seconds (its pulses fixed that map: t_valid of each epoch)
+    g = open_drive(drive, tables=("gnss",)).tables["gnss"]
+    gps = g["week"].to_numpy(np.float64) * WEEK_S + g["itow"].to_numpy(np.float64)
+    x0, y0 = float(g["t_valid"].iloc[0]), float(gps[0])
+    slope, icpt = np.polyfit(g["t_valid"].to_numpy() - x0, gps - y0, 1)
+
+    def unix_of(t_log: np.ndarray, offset_s: float) -> np.ndarray:
+        gps_rel = icpt + slope * (t_log - x0)
+        leap = leap_seconds_at_gps(y0 + gps_rel)
+        return (y0 + GPS_EPOCH_UNIX_S - leap) + gps_rel + offset_s
+
+    def write(writer, buses: dict[str, int], offset_s: float) -> None:
+        frames = [(bus, parse_socketcan(payloads[f"/can/{bus}"])) for bus in buses]
+        msgs = []
+        for bus, f in frames:
+            t = unix_of(f.t, offset_s)
+            for i in range(len(f)):
+                msgs.append(can.Message(timestamp=float(t[i]), arbitration_id=int(f.can_id[i]),
+                                        is_extended_id=bool(f.is_extended[i]), data=f.payload(i),
+                                        channel=buses[bus], is_fd=bool(f.is_fd[i])))
+        for m in sorted(msgs, key=lambda m: m.timestamp):
+            writer.on_message_received(m)
+        writer.stop()
+
+    write(can.BLFWriter(str(files["blf"])), {"imu": 0, "testrig": 1}, offsets_s["drive.blf"])
+    write(can.ASCWriter(str(files["asc"])), {"vehicle": 0}, offsets_s["vehicle.asc"])
+    return files
+
+
+@pytest.fixture(scope="session")
+def raw_drive_files(tmp_path_factory) -> dict[str, Path]:
+    return build_raw_files(PACK_SAMPLE, tmp_path_factory.mktemp("raw_drive"))

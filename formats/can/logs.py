@@ -10,6 +10,7 @@ tested against python-can). Frames keep the channel the file names.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import io
 import os
 import re
@@ -390,7 +391,7 @@ def _nothing_read(read: _LogRead) -> Frames:
     return Frames.empty()
 
 
-def read_can_log(path: str | os.PathLike, kind: str | None = None) -> Frames:
+def read_can_log(path: str | os.PathLike, kind: str | None = None, absolute_time: bool = False) -> Frames:
     """A candump ``.log``, Vector ``.asc``/``.blf`` or PCAN ``.trc`` file (optionally ``.gz``)
     -> :class:`Frames`, read with python-can's readers (candump -L lines of classic data frames in
     bulk, exactly as python-can reads them; tested against it). ``t`` is the file's timestamp
@@ -405,7 +406,10 @@ def read_can_log(path: str | os.PathLike, kind: str | None = None) -> Frames:
     stops the reader (``truncated_file_bytes``). Raises :class:`FormatError` naming the file for
     missing, unsupported or unreadable files (nothing readable at all). ``kind`` (``".log"``,
     ``".asc"``, ``".trc"``, ``".blf"``) reads a file whatever its name (e.g. ``trace.txt``); by
-    default the suffix decides (before a ``.gz``).
+    default the suffix decides (before a ``.gz``). ``absolute_time``: .asc timestamps on the
+    file's absolute clock (the ``Begin Triggerblock``/``date`` line, logger local time) instead of
+    python-can's default, seconds since the start of the measurement (BLF, TRC and candump
+    timestamps are absolute either way).
     """
     import can
 
@@ -413,6 +417,8 @@ def read_can_log(path: str | os.PathLike, kind: str | None = None) -> Frames:
     kind, gz = _log_kind(path, kind)
     readers = {".log": can.CanutilsLogReader, ".asc": can.ASCReader, ".trc": can.TRCReader,
                ".blf": can.BLFReader}
+    if absolute_time:
+        readers[".asc"] = functools.partial(can.ASCReader, relative_timestamp=False)
     read = _LogRead(path, kind, gz, _Sink(kind))
     if kind == ".log":
         _read_candump(read, readers[kind])

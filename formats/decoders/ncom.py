@@ -3,6 +3,7 @@ decoded block by block; every damaged or skipped packet counted by kind."""
 
 from __future__ import annotations
 
+from evade import timesync
 from evade.formats import ncom as ncom_fmt
 from evade.formats.decoders.base import ChannelDecoder, DecodedTables, DecodeContext
 from evade.formats.decoders.payloads import Payloads, return_free_memory
@@ -31,6 +32,10 @@ class NcomDecoder(ChannelDecoder):
         return_free_memory()
         if len(nres.table):
             out.tables["reference"] = nres.table
+        base = timesync.gps_time_base(self.ctx.reader.metadata, self.ctx.profile)
+        if base is not None and out.clock is None:   # a packed drive without UBX: utc from GPS time
+            out.clock = base
+            out.info["time_sync"] = base.quality()
         out.info["ncom"] = {"counts": dict(nres.counts), "problems": dict(nres.problems)}
         for k, v in nres.problems.items():
             if v:

@@ -41,22 +41,36 @@ class UbxDecoder(ChannelDecoder):
         pps_t = self._pulse_times()
         gnss = ubx_fmt.gnss_table(res)
         tim_tp = res.messages.get("TIM-TP")
-        clock = timesync.fit_clock(tim_tp, pps_t, profile, log,
-                                   messages=res.messages) if tim_tp is not None and len(pps_t) else None
-        if len(gnss):
-            out.tables["gnss"] = timesync.assign_t_valid(gnss, clock, profile, log)
-        if tim_tp is not None and len(pps_t):
-            out.tables["pps"] = timesync.pps_table(tim_tp, pps_t, clock)
-        out.clock = clock
+        base = timesync.gps_time_base(self.ctx.reader.metadata, profile)
+        if base is not None:   # a packed drive: log time is GPS time, no pulses needed
+            self._finish_gps_base(out, base, gnss, tim_tp, pps_t)
+        else:
+            clock = timesync.fit_clock(tim_tp, pps_t, profile, log,
+                                       messages=res.messages) if tim_tp is not None and len(pps_t) else None
+            if len(gnss):
+                out.tables["gnss"] = timesync.assign_t_valid(gnss, clock, profile, log)
+            if tim_tp is not None and len(pps_t):
+                out.tables["pps"] = timesync.pps_table(tim_tp, pps_t, clock)
+            out.clock = clock
+            out.info["time_sync"] = clock.quality() if clock is not None else {
+                "mode": "constant delay", "delay_s": profile["time"]["gnss_delay_fallback_s"]}
         out.info["ubx"] = {"counts": dict(res.counts), "problems": dict(res.problems)}
-        out.info["time_sync"] = clock.quality() if clock is not None else {
-            "mode": "constant delay", "delay_s": profile["time"]["gnss_delay_fallback_s"]}
         if self.ctx.raw:
             for msg, df in res.messages.items():
                 out.raw[f"ubx_{msg.replace('-', '_')}"] = df
         for bad in PROBLEMS_WARNED:
             if res.problems.get(bad):
                 log.warning("formats.ubx", f"/gnss/ubx: {res.problems[bad]} {bad.replace('_', ' ')}", key=f"ubx_{bad}")
+
+
+    def _finish_gps_base(self, out: DecodedTables, base: timesync.GpsTimeBase, gnss, tim_tp, pps_t) -> None:
+        """The gnss (and pps) tables of a drive on GPS time (docs/drive-format.md, "Packed drives")."""
+        if len(gnss):
+            out.tables["gnss"] = timesync.assign_t_valid_gps(gnss, base, self.ctx.log)
+        if tim_tp is not None and len(tim_tp) and len(pps_t):
+            out.tables["pps"] = timesync.pps_table(tim_tp, pps_t, None, self.ctx.profile, self.ctx.log)
+        out.clock = base
+        out.info["time_sync"] = base.quality()
 
 
 register(UbxDecoder, encodings=("ubx",), topics=("/gnss/ubx",))
