@@ -65,4 +65,4 @@ def sniff_format(path: Path, hint: str = "give --format") -> str:
                           "UBX (binary u-blox protocol): enable UBX output (NAV-PVT, TIM-TP) on the receiver, or "
                           f"{hint} if this is another format")
     raise ConfigError(f"{path}: cannot tell the format (not MCAP, UBX, OxTS NCOM or a CAN log: candump -L "
-                      ".log, Vector .asc/.blf, PCAN .trc); {hint}")
+                      f".log, Vector .asc/.blf, PCAN .trc); {hint}")

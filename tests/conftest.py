@@ -58,13 +58,13 @@ def repo_root() -> Path:
 # a logger's raw files built from a simulated drive (evade pack's input; tests/formats/test_pack.py)
 # --------------------------------------------------------------------------------------------
 PACK_SAMPLE = REPO_ROOT / "sample_logs" / "dlc_manual_1g.mcap"
-PACK_OFFSETS_S = {"drive.blf": 0.137, "vehicle.asc": -0.061}   # what the CAN traces' clocks are off by
+PACK_OFFSETS_S = {"drive.blf": 0.137, "testrig.asc": -0.061}   # what the CAN traces' clocks are off by
 
 
 def build_raw_files(drive: Path, out: Path, offsets_s: dict[str, float] = PACK_OFFSETS_S) -> dict[str, Path]:
     """The drive's raw data as a logger without pulses would leave it: a bare .ubx (the chunks
-    concatenated), a bare .ncom, a BLF (python-can BLFWriter, buses imu and testrig on channels
-    1 and 2) and an ASC (ASCWriter, bus vehicle) whose timestamps are the logger times mapped to
+    concatenated), a bare .ncom, a BLF (python-can BLFWriter, buses imu and vehicle on channels
+    1 and 2) and an ASC (ASCWriter, bus testrig) whose timestamps are the logger times mapped to
     Unix UTC (through the drive's own GPS clock) plus ``offsets_s``; the DBCs and profile.toml."""
     import can
     import numpy as np
@@ -80,7 +80,7 @@ def build_raw_files(drive: Path, out: Path, offsets_s: dict[str, float] = PACK_O
     for ch, t_ns, data in reader.iter_messages():
         payloads.setdefault(ch.topic, []).append((t_ns * 1e-9, data))
     files = {"ubx": out / "gnss.ubx", "ncom": out / "rt3003.ncom", "blf": out / "drive.blf",
-             "asc": out / "vehicle.asc", "profile": out / "car.toml"}
+             "asc": out / "testrig.asc", "profile": out / "car.toml"}
     files["ubx"].write_bytes(b"".join(d for _, d in payloads["/gnss/ubx"]))
     files["ncom"].write_bytes(b"".join(d for _, d in payloads["/oxts/ncom"]))
     for name, data in reader.attachments.items():
@@ -112,11 +112,14 @@ def build_raw_files(drive: Path, out: Path, offsets_s: dict[str, float] = PACK_O
             writer.on_message_received(m)
         writer.stop()
 
-    write(can.BLFWriter(str(files["blf"])), {"imu": 0, "testrig": 1}, offsets_s["drive.blf"])
-    write(can.ASCWriter(str(files["asc"])), {"vehicle": 0}, offsets_s["vehicle.asc"])
+    write(can.BLFWriter(str(files["blf"])), {"imu": 0, "vehicle": 1}, offsets_s["drive.blf"])
+    write(can.ASCWriter(str(files["asc"])), {"testrig": 0}, offsets_s["testrig.asc"])
     return files
 
 
 @pytest.fixture(scope="session")
 def raw_drive_files(tmp_path_factory) -> dict[str, Path]:
-    return build_raw_files(PACK_SAMPLE, tmp_path_factory.mktemp("raw_drive"))
+    """build_raw_files of sample_logs/dlc_manual_1g.mcap; also "drive" (the original) and the
+    introduced clock offsets under "offsets" (file name -> s)."""
+    files: dict = build_raw_files(PACK_SAMPLE, tmp_path_factory.mktemp("raw_drive"))
+    return {**files, "drive": PACK_SAMPLE, "offsets": dict(PACK_OFFSETS_S)}

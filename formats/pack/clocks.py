@@ -39,23 +39,22 @@ def _finite(source: str, quantity: str, t: np.ndarray, x: np.ndarray) -> Series 
 
 
 def reference_series(ubx_gnss: list[tuple[str, pd.DataFrame]], ncom_refs: list[tuple[str, pd.DataFrame]],
-                     zero_s: float) -> dict[str, Series]:
-    """The GPS-timed quantities: NCOM yaw rate and f_x, GNSS (else NCOM) ground speed."""
-    out: dict[str, Series] = {}
+                     zero_s: float) -> dict[str, list[Series]]:
+    """The GPS-timed quantities per quantity: NCOM yaw rate and f_x, GNSS and NCOM ground speed."""
+    out: dict[str, list[Series]] = {}
+
+    def add(s: Series | None) -> None:
+        if s is not None:
+            out.setdefault(s.quantity, []).append(s)
+
+    for name, gnss in ubx_gnss:
+        t = gnss["gps_s"].to_numpy(np.float64) - zero_s
+        add(_finite(name, "speed", t, np.hypot(gnss["vel_n"].to_numpy(np.float64), gnss["vel_e"].to_numpy(np.float64))))
     for name, ref in ncom_refs:
         t = ref["gps_time_s"].to_numpy(np.float64) - zero_s
         for q, col in (("yaw rate", "w_z"), ("longitudinal acceleration", "f_x")):
-            s = _finite(name, q, t, ref[col].to_numpy(np.float64))
-            if s is not None and q not in out:
-                out[q] = s
-        s = _finite(name, "speed", t, np.hypot(ref["vel_n"].to_numpy(np.float64), ref["vel_e"].to_numpy(np.float64)))
-        if s is not None and "speed" not in out:
-            out["speed"] = s
-    for name, gnss in ubx_gnss:
-        t = gnss["gps_s"].to_numpy(np.float64) - zero_s
-        s = _finite(name, "speed", t, np.hypot(gnss["vel_n"].to_numpy(np.float64), gnss["vel_e"].to_numpy(np.float64)))
-        if s is not None:
-            out["speed"] = s          # the GNSS ground speed first, as the brief of the quantity says
+            add(_finite(name, q, t, ref[col].to_numpy(np.float64)))
+        add(_finite(name, "speed", t, np.hypot(ref["vel_n"].to_numpy(np.float64), ref["vel_e"].to_numpy(np.float64))))
     return out
 
 
@@ -129,30 +128,43 @@ def combine(estimates: list[Any]):
     return combine_offsets(estimates) if len(estimates) > 1 else estimates[0]
 
 
-def estimate_source_offset(name: str, refs: Mapping[str, Series], cans: Mapping[str, Series],
+# The quantities in the order their offset is trusted. Yaw rate is the same at every point of a
+# rigid body; f_x differs between two mounting points by lever-arm terms (w x (w x r), dw/dt x r),
+# the mean rear wheel speed from the ground speed by slip and cornering. On the simulated sample
+# drive dlc_manual_1g (all sensors without latency) f_x gave an offset 15 ms and the wheel speed
+# 40 ms off the true one, yaw rate 0.4 ms: the best quantity a trace shares is used, the others
+# are reported beside it.
+QUANTITY_PRIORITY = ("yaw rate", "longitudinal acceleration", "speed")
+
+
+def estimate_source_offset(name: str, refs: Mapping[str, list[Series]], cans: Mapping[str, Series],
                            coarse_s: float, max_lag_s: float, gps_names: list[str]) -> SourceOffset:
-    """The residual offset of one CAN trace from every quantity it shares with a GPS-timed source."""
-    shared = [q for q in cans if q in refs]
+    """The residual offset of one CAN trace: every quantity it shares with a GPS-timed source is
+    cross-correlated and reported; the offset used combines the estimates of the best one."""
+    shared = [q for q in QUANTITY_PRIORITY if q in cans and q in refs]
     if not shared:
         gives = ", ".join(cans) or "no yaw rate, f_x or rear wheel speeds through the profile's [signals]"
         raise ConfigError(f"{name} and the GPS-timed sources ({', '.join(gps_names)}) share no quantity to align "
                           f"(the trace gives {gives}; the GPS-timed sources give {', '.join(refs) or 'none'}): "
                           f"give --offset {name}=SECONDS (0 keeps its own clock)")
-    pairs, ests = [], []
+    pairs: list[PairResult] = []
+    ests: dict[str, list[Any]] = {}
     for q in shared:
-        try:
-            e = estimate_pair(refs[q], cans[q], max_lag_s)
-        except DataError as exc:
-            pairs.append(PairResult(name, refs[q].source, q, None, None, None, 0, str(exc)))
-            continue
-        ests.append(e)
-        pairs.append(PairResult(name, refs[q].source, q, float(e.offset_s), float(e.sigma_s),
-                                float(e.correlation), int(e.n_samples)))
+        for ref in refs[q]:
+            try:
+                e = estimate_pair(ref, cans[q], max_lag_s)
+            except DataError as exc:
+                pairs.append(PairResult(name, ref.source, q, None, None, None, 0, str(exc)))
+                continue
+            ests.setdefault(q, []).append(e)
+            pairs.append(PairResult(name, ref.source, q, float(e.offset_s), float(e.sigma_s),
+                                    float(e.correlation), int(e.n_samples)))
     if not ests:
         why = "; ".join(f"{p.quantity} vs {p.reference}: {p.error}" for p in pairs)
         raise DataError(f"{name}: no clock offset could be estimated ({why}); give --offset {name}=SECONDS")
-    best = combine(ests)
-    return SourceOffset(name, float(best.offset_s), float(best.sigma_s), "estimated", coarse_s, tuple(pairs))
+    best = combine(ests[next(q for q in QUANTITY_PRIORITY if q in ests)])
+    return SourceOffset(name, float(best.offset_s), float(best.sigma_s), f"estimated ({best.quantity or 'combined'})",
+                        coarse_s, tuple(pairs))
 
 
 def offsets_from_pulses(edges_file_s: np.ndarray, coarse_s: float, path: Path) -> float:

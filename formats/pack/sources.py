@@ -109,14 +109,14 @@ def read_ncom(path: Path) -> NcomLog:
     starts = ncom.packet_starts(buf)
     if starts.size == 0:
         raise FormatError(f"{path}: no NCOM packet in {len(data)} bytes (expected 72-byte packets with sync 0xE7)")
-    # one "chunk" ending at each packet's end, stamped with the packet's start: a row's t is then
-    # the offset of the packet it came from
+    # one "chunk" ending at each packet's end, stamped with the packet's start (in ns, so the
+    # decoder sees a continuous stream, no logger gap): a row's t is then the packet's offset
     ends = np.unique(np.r_[starts + ncom.PACKET_LENGTH, buf.size])
     dec = ncom.NcomDecoder()
-    dec.feed_buffer(buf, ends, np.r_[starts, buf.size].astype(np.float64)[: ends.size])
+    dec.feed_buffer(buf, ends, np.r_[starts, buf.size].astype(np.float64)[: ends.size] * 1e-9)
     res = dec.finish()
     table = res.table
-    row_start = table["t"].to_numpy(np.float64).astype(np.int64)
+    row_start = np.rint(table["t"].to_numpy(np.float64) * 1e9).astype(np.int64)
     gps_s = table["gps_time_s"].to_numpy(np.float64)
     ok = np.isfinite(gps_s)
     idx = np.searchsorted(starts, row_start[ok])
