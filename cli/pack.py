@@ -67,6 +67,7 @@ def _table(doc: dict) -> str:
 @click.option("--format", "formats", multiple=True, metavar="FILE=KIND",
               help="Override the detected format of a file: ubx, can or ncom.")
 @click.option("--max-offset", "max_lag_s", default=2.0, show_default=True, type=click.FloatRange(min=0.01),
+              metavar="SECONDS",
               help="Largest residual clock offset [s] the cross-correlation searches.")
 @click.option("--force", is_flag=True, help="Replace OUTPUT if it exists.")
 @pass_ctx
@@ -87,16 +88,17 @@ def pack(ctx: Ctx, sources: tuple[str, ...], output: str, dbcs: tuple[str, ...],
 
     \b
     Examples:
-      evade pack gnss.ubx rt3003.ncom drive.blf vehicle.asc -o drive.mcap \\
-          --dbc imu=imu.dbc --dbc testrig=testrig.dbc --dbc vehicle=vehicle.dbc \\
-          --bus drive.blf:1=imu --bus drive.blf:2=testrig --profile car.toml
-      evade pack gnss.ubx vehicle.asc -o drive.mcap --dbc vehicle=vehicle.dbc --offset vehicle.asc=0.25
+      evade pack gnss.ubx rt3003.ncom drive.blf testrig.asc -o drive.mcap \\
+          --dbc imu=imu.dbc --dbc vehicle=vehicle.dbc --dbc testrig=testrig.dbc \\
+          --bus drive.blf:1=imu --bus drive.blf:2=vehicle --profile car.toml \\
+          --offset testrig.asc=0
+      evade pack gnss.ubx rt3003.ncom imu.blf -o drive.mcap --dbc imu=imu.dbc --pps pulses.txt:imu.blf
     """
     from evade.formats.pack import PackRequest, pack_drive, parse_bus_option
 
     pps_path, pps_source = None, None
     if pps:
-        p, _, src = pps.partition(":") if not Path(pps).exists() else (pps, "", "")
+        p, _, src = pps.rpartition(":") if ":" in pps and not Path(pps).exists() else (pps, "", "")
         pps_path, pps_source = Path(p), src or None
         if not pps_path.is_file():
             raise ConfigError(f"--pps {pps}: no such file")

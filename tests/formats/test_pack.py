@@ -188,3 +188,24 @@ def test_asc_is_read_on_its_absolute_clock(raw_drive_files):
     assert rel.t[0] == 0.0
     assert abs(ab.t[0] - read_can_log(raw_drive_files["blf"]).t[0] + 0.137 + 0.061) < 0.05   # 2013, Unix time
     np.testing.assert_allclose(ab.t - ab.t[0], rel.t - rel.t[0], atol=1e-6)
+
+
+def test_pulse_log_fixes_the_offset_exactly(raw_drive_files, tmp_path):
+    """--pps: edges on drive.blf's clock (UTC + its 0.137 s error), each a whole GPS second."""
+    f = raw_drive_files
+    zero = 1064750400                                           # the sample drive's GPS minute (2013)
+    gps_edges = zero + np.arange(1, 24)
+    utc_edges = gps_edges + 315964800 - 16                     # Unix seconds
+    pulses = tmp_path / "pulses.txt"
+    pulses.write_text("# rising edges, logger clock [s]\n"
+                      + "".join(f"{t + f['offsets']['drive.blf']:.6f}\n" for t in utc_edges))
+    out = tmp_path / "d.mcap"
+    res = pack_drive(_request(f, out, pps=pulses, pps_source="drive.blf"))
+    blf = next(o for o in res.offsets if o["source"] == "drive.blf")
+    assert blf["method"] == "pulses" and blf["pairs"] == []
+    assert abs(blf["offset_s"] + f["offsets"]["drive.blf"]) < 1e-6
+    drive = open_drive(out)
+    pps_ns = [t for _, t, _ in DriveReader(out).iter_messages(topics=["/gnss/pps"])]
+    assert pps_ns == ((gps_edges - res.gps_time_at_log_zero_s) * 10**9).tolist()
+    assert len(drive.tables["pps"]) == len(gps_edges)
+    assert drive.info["time_sync"]["mode"] == "gps time base"
