@@ -14,7 +14,6 @@ from evade.errors import ConfigError, DataError, FormatError
 if TYPE_CHECKING:
     from evade.runlog import RunLog
 
-_CAN_SUFFIXES = (".log", ".asc", ".blf", ".trc")
 
 
 def _head(path: Path, n: int = 4096) -> bytes:
@@ -32,21 +31,10 @@ def _sniff(path: Path) -> str:
 
 
 def _can_kind(path: Path) -> str:
-    """The CAN log reader for a file: its suffix if it is one of the CAN logs', else its content."""
-    from evade.formats.can import sniff_log_kind
+    """The CAN log reader for a file (:func:`evade.formats.sniff.can_log_kind`)."""
+    from evade.formats.sniff import can_log_kind
 
-    suffixes = [s.lower() for s in path.suffixes]
-    ext = suffixes[-2] if len(suffixes) > 1 and suffixes[-1] == ".gz" else path.suffix.lower()
-    head = _head(path)
-    if ext in _CAN_SUFFIXES and not (ext == ".log" and sniff_log_kind(head) not in (None, ".log")):
-        return ext
-    kind = sniff_log_kind(head)
-    if kind is None:
-        if not head:
-            raise FormatError(f"{path}: empty file (0 bytes); nothing to import")
-        raise FormatError(f"{path}: not a CAN log this reader knows (expected candump -L lines "
-                          "'(time) can0 123#1122', a Vector .asc/.blf or a PCAN .trc file)")
-    return kind
+    return can_log_kind(path)
 
 
 _UBX_PROBLEMS = {   # formats.ubx problem key -> what the warning says

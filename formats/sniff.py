@@ -9,6 +9,7 @@ from pathlib import Path
 from evade.errors import ConfigError, FormatError
 
 _NMEA_RE = re.compile(rb"^\$[A-Z]{2}[A-Z0-9]{2,5},")
+CAN_SUFFIXES = (".log", ".asc", ".blf", ".trc")
 
 
 def read_head(path: Path, n: int = 4096) -> bytes:
@@ -66,3 +67,21 @@ def sniff_format(path: Path, hint: str = "give --format") -> str:
                           f"{hint} if this is another format")
     raise ConfigError(f"{path}: cannot tell the format (not MCAP, UBX, OxTS NCOM or a CAN log: candump -L "
                       f".log, Vector .asc/.blf, PCAN .trc); {hint}")
+
+
+def can_log_kind(path: Path) -> str:
+    """The CAN log reader for a file: its suffix if it is one of the CAN logs', else its content."""
+    from evade.formats.can import sniff_log_kind
+
+    suffixes = [s.lower() for s in path.suffixes]
+    ext = suffixes[-2] if len(suffixes) > 1 and suffixes[-1] == ".gz" else path.suffix.lower()
+    head = read_head(path)
+    if ext in CAN_SUFFIXES and not (ext == ".log" and sniff_log_kind(head) not in (None, ".log")):
+        return ext
+    kind = sniff_log_kind(head)
+    if kind is None:
+        if not head:
+            raise FormatError(f"{path}: empty file (0 bytes); nothing to read")
+        raise FormatError(f"{path}: not a CAN log this reader knows (expected candump -L lines "
+                          "'(time) can0 123#1122', a Vector .asc/.blf or a PCAN .trc file)")
+    return kind

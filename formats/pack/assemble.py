@@ -173,8 +173,20 @@ def _zero_s(got: _Inputs, offsets: Mapping[str, clocks.SourceOffset]) -> int:
     return int(np.floor(min(firsts) / 60.0) * 60)
 
 
-def _messages(got: _Inputs, offsets: Mapping[str, clocks.SourceOffset], zero_s: int):
-    """(topic, log_time ns, payload) of every message, in log-time order (stable across sources)."""
+@dataclasses.dataclass(frozen=True)
+class _Messages:
+    """Every message to write: per stream its topic and payloads; in log-time order the log time
+    [ns], the stream and the payload's index in it."""
+
+    topics: list[str]
+    payloads: list[list[bytes]]
+    log_ns: np.ndarray
+    stream: np.ndarray
+    index: np.ndarray
+
+
+def _messages(got: _Inputs, offsets: Mapping[str, clocks.SourceOffset], zero_s: int) -> _Messages:
+    """Every message of every source, in log-time order (stable across sources)."""
     from evade.formats.can import Frames, to_socketcan
 
     topics: list[str] = []
@@ -204,7 +216,7 @@ def _messages(got: _Inputs, offsets: Mapping[str, clocks.SourceOffset], zero_s: 
     idx = np.concatenate([np.arange(len(t)) for t in times])
     t_all = np.concatenate(times)
     order = np.lexsort((idx, which, t_all))
-    return topics, t_all[order], which[order], idx[order], payloads
+    return _Messages(topics, payloads, t_all[order], which[order], idx[order])
 
 
 def _metadata(req: PackRequest, got: _Inputs, offsets: Mapping[str, clocks.SourceOffset], zero_s: int,
@@ -259,16 +271,16 @@ def pack_drive(req: PackRequest) -> PackResult:
     offsets = _source_offsets(req, got, dbcs, profile, log)
     zero_s = _zero_s(got, offsets)
     sources = _source_list(req, got, dbcs)
-    topics, t_all, which, idx, payloads = _messages(got, offsets, zero_s)
+    msgs = _messages(got, offsets, zero_s)
     pulses = _pulse_log_ns(req, got, offsets, zero_s)
     counts: dict[str, int] = {}
     req.output.parent.mkdir(parents=True, exist_ok=True)
     with DriveWriter(req.output) as w:
-        cids = [w.channel(topic) for topic in topics]
-        for t, i, j in zip(t_all.tolist(), which.tolist(), idx.tolist()):
-            w.write(cids[i], t, payloads[i][j])
-        for i, topic in enumerate(topics):
-            counts[topic] = counts.get(topic, 0) + len(payloads[i])
+        cids = [w.channel(topic) for topic in msgs.topics]
+        for t, i, j in zip(msgs.log_ns.tolist(), msgs.stream.tolist(), msgs.index.tolist()):
+            w.write(cids[i], t, msgs.payloads[i][j])
+        for i, topic in enumerate(msgs.topics):
+            counts[topic] = counts.get(topic, 0) + len(msgs.payloads[i])
         if pulses is not None and len(pulses):
             cid = w.channel("/gnss/pps")
             for t in np.sort(pulses[pulses >= 0]).tolist():

@@ -195,11 +195,11 @@ def _bus_of_channel(path: Path, channel: str, n_channels: int, assignments: list
 
 
 def read_can_trace(path: Path, assignments: list[BusAssignment], dbc_buses: list[str]) -> CanTrace:
-    import can as pycan  # noqa: F401  (python-can must be there: the readers are its)
-
     from evade.formats.can import read_can_log
+    from evade.formats.sniff import can_log_kind
 
-    frames = read_can_log(path, kind=_can_kind(path), absolute_time=True)
+    kind = can_log_kind(path)
+    frames = read_can_log(path, kind=kind, absolute_time=True)
     if len(frames) == 0:
         raise FormatError(f"{path}: no CAN frame in the file")
     seen = frames.channels() or {"": len(frames)}
@@ -219,22 +219,7 @@ def read_can_trace(path: Path, assignments: list[BusAssignment], dbc_buses: list
             raise ConfigError(f"{path}: bus {bus!r} has no DBC: give --dbc {bus}=FILE")
         buses.setdefault(bus, []).append(np.flatnonzero(chan == ch) if ch else np.arange(len(frames)))
     by_bus = {bus: frames.take(np.sort(np.concatenate(ix))) for bus, ix in buses.items()}
-    return CanTrace(path, _can_kind(path), by_bus, dict(frames.problems))
-
-
-def _can_kind(path: Path) -> str:
-    from evade.formats.can import sniff_log_kind
-    from evade.formats.sniff import read_head
-
-    suffixes = [s.lower() for s in path.suffixes]
-    ext = suffixes[-2] if len(suffixes) > 1 and suffixes[-1] == ".gz" else path.suffix.lower()
-    if ext in (".asc", ".blf", ".trc"):
-        return ext
-    kind = sniff_log_kind(read_head(path))
-    if kind is None:
-        raise FormatError(f"{path}: not a CAN log this reader knows (expected candump -L lines "
-                          "'(time) can0 123#1122', a Vector .asc/.blf or a PCAN .trc file)")
-    return kind
+    return CanTrace(path, kind, by_bus, dict(frames.problems))
 
 
 def check_dbc_matches(bus: str, dbc_name: str, db: Any, frames_by_source: Mapping[str, Any]) -> None:
