@@ -209,3 +209,27 @@ def test_pulse_log_fixes_the_offset_exactly(raw_drive_files, tmp_path):
     assert pps_ns == ((gps_edges - res.gps_time_at_log_zero_s) * 10**9).tolist()
     assert len(drive.tables["pps"]) == len(gps_edges)
     assert drive.info["time_sync"]["mode"] == "gps time base"
+
+
+def test_candump_log_named_for_its_bus(raw_drive_files, tmp_path):
+    """A candump -L log (python-can's CanutilsLogWriter: epoch seconds) whose stem names a --dbc bus
+    needs no --bus; its clock offset is estimated on its own."""
+    import can
+
+    from evade.formats.can import read_can_log
+
+    f = raw_drive_files
+    frames = read_can_log(f["blf"])
+    imu = frames.take(frames.channel.astype(str) == "1")
+    log = tmp_path / "imu.log"
+    w = can.CanutilsLogWriter(str(log), channel="can0")
+    for i in range(len(imu)):
+        w.on_message_received(can.Message(timestamp=float(imu.t[i]) + 0.25, arbitration_id=int(imu.can_id[i]),
+                                          is_extended_id=bool(imu.is_extended[i]), data=imu.payload(i)))
+    w.stop()
+    res = pack_drive(PackRequest(sources=(f["ubx"], f["ncom"], log), output=tmp_path / "d.mcap",
+                                 dbcs={"imu": f["imu.dbc"]}, profile=f["profile"]))
+    (o,) = res.offsets
+    print(f"imu.log: estimated {o['offset_s']:+.5f} s, introduced {f['offsets']['drive.blf'] + 0.25:+.3f} s")
+    assert abs(o["offset_s"] + f["offsets"]["drive.blf"] + 0.25) < 0.002
+    assert res.channels["/can/imu"] == 2400
