@@ -41,11 +41,35 @@ def info(ctx: Ctx, drive: str, dbcs: tuple[str, ...], profiles: tuple[str, ...],
         show_runlog(ctx, d.log)
 
 
+_PACKED_JSON = ("sources", "clock_offsets")   # evade pack's JSON metadata (docs/drive-format.md)
+
+
+def _packed_lines(packed: dict) -> list[str]:
+    """The source files and clock offsets of a packed drive, one line each (JSON in the metadata)."""
+    import json
+
+    lines = []
+    try:
+        if "sources" in packed:
+            lines.append("  sources: " + ", ".join(f"{s['file']} ({s['kind']}, sha256 {s['sha256'][:12]})"
+                                                   for s in json.loads(packed["sources"])))
+        if "clock_offsets" in packed:
+            used = ", ".join(f"{o['source']} {o['offset_s']:+.4f} s ({o['method']}"
+                             + (f", sigma {o['sigma_s'] * 1e3:.2f} ms" if o.get("sigma_s") is not None else "") + ")"
+                             for o in json.loads(packed["clock_offsets"]))
+            lines.append("  clock offsets: " + (used or "none (no CAN trace)"))
+    except (ValueError, KeyError, TypeError):     # not evade pack's JSON: shown as it is
+        lines = [f"  {k}: {v}" for k, v in packed.items()]
+    return lines
+
+
 def _text(i: dict) -> str:
     lines = [f"{i['file']}  ({i['size_bytes'] / 1e6:.2f} MB, {i['duration_s']:.1f} s)"]
     md = i.get("metadata", {}).get("evade.drive")
     if md:
-        lines.append("  drive: " + ", ".join(f"{k}={v}" for k, v in md.items()))
+        packed = {k: md[k] for k in _PACKED_JSON if k in md}
+        lines.append("  drive: " + ", ".join(f"{k}={v}" for k, v in md.items() if k not in packed))
+        lines.extend(_packed_lines(packed))
     lines.append("channels:")
     chans = i["channels"]
     enc = [c["encoding"] + (f"->{c['decoded_as']}" if c.get("decoded_as") not in (None, c["encoding"]) else "")

@@ -55,6 +55,8 @@ def test_info_names_the_gps_time_base(packed_cli, evade):
     assert r.code == 0, r.err
     assert ("time base: GPS time (packed); GNSS arrival times unknown: t_avail = t_valid + 0.18 s "
             "(time.gnss_delay_fallback_s)") in r.out
+    assert "clock offsets: drive.blf -0.13" in r.out and "testrig.asc +0.0610 s (set by hand)" in r.out
+    assert "sources: gnss.ubx (ubx, sha256 " in r.out
     doc = json.loads(evade("--json", "info", packed_cli).out)
     assert doc["time_sync"]["mode"] == "gps time base"
 
