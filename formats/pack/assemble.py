@@ -135,6 +135,28 @@ def _provisional_zero_s(got: _Inputs) -> float:
     return float(np.floor(min(firsts) / 60.0) * 60.0)
 
 
+def _utc_text(gps_s: float) -> str:
+    import datetime
+
+    from evade.timesync import GPS_EPOCH_UNIX_S, leap_seconds_at_gps
+
+    unix = gps_s + GPS_EPOCH_UNIX_S - int(leap_seconds_at_gps(gps_s))
+    return datetime.datetime.fromtimestamp(unix, datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S UTC")
+
+
+def _check_overlap(trace: CanTrace, coarse_s: float, got: _Inputs, max_lag_s: float) -> None:
+    """A trace whose clock puts it beside the GPS-timed sources cannot be cross-correlated: say so
+    (a wrong logger clock or time zone, e.g. an .asc date in another zone than this machine's)."""
+    t0 = trace.t0_unix() + coarse_s
+    t1 = max(float(f.t.max()) for f in trace.buses.values() if len(f)) + coarse_s
+    g0 = min([u.gps_ns[0] / NS for u in got.ubx] + [n.gps_ns[0] / NS for n in got.ncom])
+    g1 = max([u.gps_ns[-1] / NS for u in got.ubx] + [n.gps_ns[-1] / NS for n in got.ncom])
+    if t0 > g1 + max_lag_s or t1 < g0 - max_lag_s:
+        raise ConfigError(f"{trace.name}: its clock puts it at {_utc_text(t0)} .. {_utc_text(t1)}, the GPS-timed "
+                          f"sources are at {_utc_text(g0)} .. {_utc_text(g1)}: no overlap to align on (wrong "
+                          f"logger clock or time zone?); give --offset {trace.name}=SECONDS")
+
+
 def _source_offsets(req: PackRequest, got: _Inputs, dbcs: Mapping[str, Any], profile: Any,
                     log: RunLog) -> dict[str, clocks.SourceOffset]:
     """The offset of every CAN trace: by hand, from pulses, or estimated."""
@@ -153,6 +175,7 @@ def _source_offsets(req: PackRequest, got: _Inputs, dbcs: Mapping[str, Any], pro
             off = clocks.offsets_from_pulses(clocks.read_pulse_log(req.pps), coarse, req.pps)
             out[tr.name] = clocks.SourceOffset(tr.name, off, None, "pulses", coarse)
             continue
+        _check_overlap(tr, coarse, got, req.max_lag_s)
         series = clocks.can_series(tr.name, _can_tables(tr, dbcs, profile, log), coarse - zero)
         out[tr.name] = clocks.estimate_source_offset(tr.name, refs, series, coarse, req.max_lag_s, gps_names)
     return out

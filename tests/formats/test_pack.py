@@ -233,3 +233,22 @@ def test_candump_log_named_for_its_bus(raw_drive_files, tmp_path):
     print(f"imu.log: estimated {o['offset_s']:+.5f} s, introduced {f['offsets']['drive.blf'] + 0.25:+.3f} s")
     assert abs(o["offset_s"] + f["offsets"]["drive.blf"] + 0.25) < 0.002
     assert res.channels["/can/imu"] == 2400
+
+
+def test_trace_on_a_clock_beside_the_gps_sources(raw_drive_files, tmp_path):
+    """An hour off (a time zone): named with both time spans, --offset suggested."""
+    import can
+
+    from evade.formats.can import read_can_log
+
+    f = raw_drive_files
+    frames = read_can_log(f["blf"])
+    log = tmp_path / "imu.log"
+    w = can.CanutilsLogWriter(str(log), channel="can0")
+    for i in range(0, len(frames), 2):
+        w.on_message_received(can.Message(timestamp=float(frames.t[i]) + 3600.0, arbitration_id=int(frames.can_id[i]),
+                                          is_extended_id=False, data=frames.payload(i)))
+    w.stop()
+    req = PackRequest(sources=(f["ubx"], f["ncom"], log), output=tmp_path / "d.mcap", dbcs={"imu": f["imu.dbc"]},
+                      profile=f["profile"])
+    _refused(req, "imu.log: its clock puts it at 2013-10-02T12:59", "no overlap", "--offset imu.log=SECONDS")
