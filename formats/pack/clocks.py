@@ -123,9 +123,16 @@ def estimate_pair(ref: Series, can: Series, max_lag_s: float):
 
 
 def combine(estimates: list[Any]):
+    """One estimate from several of the same quantity (against several references); when they
+    contradict each other (combine_offsets' consistency check), the sharpest one (smallest sigma)."""
     from evade.timealign import combine_offsets
 
-    return combine_offsets(estimates) if len(estimates) > 1 else estimates[0]
+    if len(estimates) == 1:
+        return estimates[0]
+    try:
+        return combine_offsets(estimates)
+    except DataError:
+        return min(estimates, key=lambda e: e.sigma_s)
 
 
 # The quantities in the order their offset is trusted. Yaw rate is the same at every point of a
