@@ -123,39 +123,34 @@ def estimate_pair(ref: Series, can: Series, max_lag_s: float):
 
 
 def combine(estimates: list[Any]):
-    """One estimate from several of the same quantity (against several references); when they
-    contradict each other (combine_offsets' consistency check), the sharpest one (smallest sigma)."""
+    """One offset from several estimates (evade.timealign.combine_offsets: inverse variance, the
+    sigma inflated when they scatter more than their sigmas say)."""
     from evade.timealign import combine_offsets
 
-    if len(estimates) == 1:
-        return estimates[0]
-    try:
-        return combine_offsets(estimates)
-    except DataError:
-        return min(estimates, key=lambda e: e.sigma_s)
+    return estimates[0] if len(estimates) == 1 else combine_offsets(estimates)
 
 
-# The quantities in the order their offset is trusted. Yaw rate is the same at every point of a
-# rigid body; f_x differs between two mounting points by lever-arm terms (w x (w x r), dw/dt x r),
-# the mean rear wheel speed from the ground speed by slip and cornering. On the simulated sample
-# drive dlc_manual_1g (all sensors without latency) f_x gave an offset 15 ms and the wheel speed
-# 40 ms off the true one, yaw rate 0.4 ms: the best quantity a trace shares is used, the others
-# are reported beside it.
-QUANTITY_PRIORITY = ("yaw rate", "longitudinal acceleration", "speed")
+# The quantities a trace and a GPS-timed source may share, in the order they are reported. Yaw
+# rate is the same at every point of a rigid body; f_x differs between two mounting points by
+# lever-arm terms, the mean rear wheel speed from the ground speed by slip and cornering, so
+# their correlation peaks are wider and their sigmas larger (dlc_manual_1g: yaw rate 0.3 ms,
+# f_x 54 ms, wheel speed 41 ms against the GNSS): the inverse-variance combination of all of
+# them is the yaw rate's offset where the trace has one.
+QUANTITIES = ("yaw rate", "longitudinal acceleration", "speed")
 
 
 def estimate_source_offset(name: str, refs: Mapping[str, list[Series]], cans: Mapping[str, Series],
                            coarse_s: float, max_lag_s: float, gps_names: list[str]) -> SourceOffset:
     """The residual offset of one CAN trace: every quantity it shares with a GPS-timed source is
-    cross-correlated and reported; the offset used combines the estimates of the best one."""
-    shared = [q for q in QUANTITY_PRIORITY if q in cans and q in refs]
+    cross-correlated and reported; the offset used combines them (inverse variance)."""
+    shared = [q for q in QUANTITIES if q in cans and q in refs]
     if not shared:
         gives = ", ".join(cans) or "no yaw rate, f_x or rear wheel speeds through the profile's [signals]"
         raise ConfigError(f"{name} and the GPS-timed sources ({', '.join(gps_names)}) share no quantity to align "
                           f"(the trace gives {gives}; the GPS-timed sources give {', '.join(refs) or 'none'}): "
                           f"give --offset {name}=SECONDS (0 keeps its own clock)")
     pairs: list[PairResult] = []
-    ests: dict[str, list[Any]] = {}
+    ests: list[Any] = []
     for q in shared:
         for ref in refs[q]:
             try:
@@ -163,15 +158,16 @@ def estimate_source_offset(name: str, refs: Mapping[str, list[Series]], cans: Ma
             except DataError as exc:
                 pairs.append(PairResult(name, ref.source, q, None, None, None, 0, str(exc)))
                 continue
-            ests.setdefault(q, []).append(e)
+            ests.append(e)
             pairs.append(PairResult(name, ref.source, q, float(e.offset_s), float(e.sigma_s),
                                     float(e.correlation), int(e.n_samples)))
     if not ests:
         why = "; ".join(f"{p.quantity} vs {p.reference}: {p.error}" for p in pairs)
         raise DataError(f"{name}: no clock offset could be estimated ({why}); give --offset {name}=SECONDS")
-    best = combine(ests[next(q for q in QUANTITY_PRIORITY if q in ests)])
-    return SourceOffset(name, float(best.offset_s), float(best.sigma_s), f"estimated ({best.quantity or 'combined'})",
-                        coarse_s, tuple(pairs))
+    best = combine(ests)
+    used = ", ".join(dict.fromkeys(p.quantity for p in pairs if p.offset_s is not None))
+    return SourceOffset(name, float(best.offset_s), float(best.sigma_s), f"estimated ({used})", coarse_s,
+                        tuple(pairs))
 
 
 def offsets_from_pulses(edges_file_s: np.ndarray, coarse_s: float, path: Path) -> float:

@@ -32,7 +32,7 @@ def test_pack_prints_the_offsets_and_json(raw_drive_files, tmp_path, evade):
     r = evade(*_args(raw_drive_files, out, "--offset", "testrig.asc=0.061"))
     assert r.code == 0, r.err
     assert "yaw rate" in r.out and "rt3003.ncom" in r.out and "set by hand" in r.out
-    assert "drive.blf        offset used -0.13" in r.out
+    assert "drive.blf        offset used -0.137" in r.out
     r = evade("--json", *_args(raw_drive_files, out, "--offset", "testrig.asc=0.061", "--force"))
     assert r.code == 0, r.err
     doc = json.loads(r.out)
