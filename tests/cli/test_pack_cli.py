@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 
@@ -107,3 +108,18 @@ def test_packed_drive_replays_with_the_originals_navigation_figures(packed_cli, 
     assert abs(a["vel_hor"]["rmse"] - b["vel_hor"]["rmse"]) < 0.005        # m/s
     assert abs(a["yaw"]["rmse"] - b["yaw"]["rmse"]) < 2e-5                  # rad
     assert figures["packed"]["drive"]["time_sync"]["mode"] == "gps time base"
+
+
+def test_pulse_log_option(raw_drive_files, tmp_path, evade):
+    f = raw_drive_files
+    edges = 1064750400 + 315964800 - 16 + np.arange(1, 24) + f["offsets"]["drive.blf"]   # drive.blf's clock
+    pulses = tmp_path / "pulses.txt"
+    pulses.write_text("".join(f"{t:.6f}\n" for t in edges))
+    r = evade("--json", *_args(f, tmp_path / "d.mcap", "--offset", "testrig.asc=0.061", "--pps", f"{pulses}:drive.blf"))
+    assert r.code == 0, r.err
+    doc = json.loads(r.out)
+    blf = next(o for o in doc["clock_offsets"] if o["source"] == "drive.blf")
+    assert blf["method"] == "pulses" and abs(blf["offset_s"] + f["offsets"]["drive.blf"]) < 1e-6
+    assert doc["channels"]["/gnss/pps"] == 23
+    r = evade(*_args(f, tmp_path / "e.mcap", "--pps", f"{tmp_path / 'none.txt'}:drive.blf"))
+    assert r.code == 2 and "no such file" in r.err and not (tmp_path / "e.mcap").exists()
