@@ -252,3 +252,31 @@ def test_trace_on_a_clock_beside_the_gps_sources(raw_drive_files, tmp_path):
     req = PackRequest(sources=(f["ubx"], f["ncom"], log), output=tmp_path / "d.mcap", dbcs={"imu": f["imu.dbc"]},
                       profile=f["profile"])
     _refused(req, "imu.log: its clock puts it at 2013-10-02T12:59", "no overlap", "--offset imu.log=SECONDS")
+
+
+def test_without_ubx_the_ncom_gives_the_time_base(raw_drive_files, tmp_path):
+    """NCOM + CAN only: utc on every table from the GPS time base (no UBX clock)."""
+    f = raw_drive_files
+    out = tmp_path / "d.mcap"
+    res = pack_drive(_request(f, out, sources=(f["ncom"], f["blf"]), offsets={},
+                              dbcs={"imu": f["imu.dbc"], "vehicle": f["vehicle.dbc"]}))
+    assert abs(res.offsets[0]["offset_s"] + f["offsets"]["drive.blf"]) < 0.002
+    drive = open_drive(out)
+    assert "gnss" not in drive.tables and drive.info["time_sync"]["mode"] == "gps time base"
+    ref = drive.tables["reference"]
+    utc_s = ref["utc"].astype("int64").to_numpy() / 1e9
+    np.testing.assert_allclose(utc_s, ref["gps_time_s"] + 315964800 - 16, rtol=0, atol=1e-6)
+    assert "utc" in drive.tables["imu"]
+
+
+def test_a_capture_split_into_two_files(raw_drive_files, packed, tmp_path):
+    f = raw_drive_files
+    data = f["ubx"].read_bytes()
+    cut = data.index(b"\xb5\x62\x01\x07", len(data) // 2)          # a NAV-PVT frame in the middle
+    (tmp_path / "a.ubx").write_bytes(data[:cut])
+    (tmp_path / "b.ubx").write_bytes(data[cut:])
+    out = tmp_path / "d.mcap"
+    pack_drive(_request(f, out, sources=(tmp_path / "a.ubx", tmp_path / "b.ubx", f["ncom"], f["blf"], f["asc"])))
+    g, g_one = open_drive(out).tables["gnss"], packed[1].tables["gnss"]
+    np.testing.assert_array_equal(g["t_valid"], g_one["t_valid"])
+    np.testing.assert_array_equal(g["lat"], g_one["lat"])
