@@ -44,11 +44,35 @@ def info(ctx: Ctx, drive: str, dbcs: tuple[str, ...], profiles: tuple[str, ...],
         show_runlog(ctx, d.log)
 
 
+_PACKED_JSON = ("sources", "clock_offsets")   # evade pack's JSON metadata (docs/drive-format.md)
+
+
+def _packed_lines(packed: dict) -> list[str]:
+    """The source files and clock offsets of a packed drive, one line each (JSON in the metadata)."""
+    import json
+
+    lines = []
+    try:
+        if "sources" in packed:
+            lines.append("  sources: " + ", ".join(f"{s['file']} ({s['kind']}, sha256 {s['sha256'][:12]})"
+                                                   for s in json.loads(packed["sources"])))
+        if "clock_offsets" in packed:
+            used = ", ".join(f"{o['source']} {o['offset_s']:+.4f} s ({o['method']}"
+                             + (f", sigma {o['sigma_s'] * 1e3:.2f} ms" if o.get("sigma_s") is not None else "") + ")"
+                             for o in json.loads(packed["clock_offsets"]))
+            lines.append("  clock offsets: " + (used or "none (no CAN trace)"))
+    except (ValueError, KeyError, TypeError):     # not evade pack's JSON: shown as it is
+        lines = [f"  {k}: {v}" for k, v in packed.items()]
+    return lines
+
+
 def _text(i: dict) -> str:
     lines = [f"{i['file']}  ({i['size_bytes'] / 1e6:.2f} MB, {i['duration_s']:.1f} s)"]
     md = i.get("metadata", {}).get("evade.drive")
     if md:
-        lines.append("  drive: " + ", ".join(f"{k}={v}" for k, v in md.items()))
+        packed = {k: md[k] for k in _PACKED_JSON if k in md}
+        lines.append("  drive: " + ", ".join(f"{k}={v}" for k, v in md.items() if k not in packed))
+        lines.extend(_packed_lines(packed))
     lines.append("channels:")
     chans = i["channels"]
     enc = [c["encoding"] + (f"->{c['decoded_as']}" if c.get("decoded_as") not in (None, c["encoding"]) else "")
@@ -72,6 +96,10 @@ def _text(i: dict) -> str:
         where = f" at offset {a['offset']}" if a.get("offset") is not None else ""
         lines.append(f"  damaged: {a['name']}{where} ({a['reason']})")
     ts = i.get("time_sync")
+    if ts and ts.get("mode") == "gps time base":
+        lines.append("time base: GPS time (packed)" + (
+            f"; GNSS arrival times unknown: t_avail = t_valid + {ts['delay_s']:g} s (time.gnss_delay_fallback_s)"
+            if ts.get("gnss_arrival") == "unknown" else ""))
     if ts:
         lines.append("time sync: " + ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}" for k, v in ts.items()))
     probs = {}
