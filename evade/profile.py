@@ -118,6 +118,7 @@ RANGE_RULES: tuple[tuple[str, str, str], ...] = (
     ("mounting.r_*", "", "a lever arm"),
     # time (ch. 3.5.2)
     ("time.gnss_delay_fallback_s", ">= 0", "a delay"),
+    ("time.gnss_delay_min_speed_mps", ">= 0", "a speed"),
     ("time.leap_seconds_fallback", ">= 0", "GPS - UTC leap seconds"),
     ("time.pps_online_window", ">= 2", "pulses for a least-squares line"),
     ("time.pps_median_window", ">= 1", "a window of pulses"),

@@ -3,7 +3,8 @@
 :func:`open_drive` streams the MCAP once and hands each channel's messages to its decoder from
 the registry :mod:`evade.formats.decoders` (UBX, the time pulse, CAN through the bus' DBC, NCOM,
 their ROS 2 forms); after the last message each decoder makes its tables: GNSS validity times
-mapped onto the logger clock through the time pulse, the profile's ``[signals]`` as the canonical
+mapped onto the logger clock through the time pulse (without one, after every decoder, from a
+constant delay: :mod:`evade.formats.gnss_delay`), the profile's ``[signals]`` as the canonical
 ``imu``, ``vehicle``, ``commands`` and ``correvit`` tables, the OxTS ``reference``. It reports
 what it found and what it had to skip (``Drive.info``, ``Drive.log``). Only tables the drive
 actually carries are returned: a UBX-only drive gives ``gnss`` (and ``pps``) and nothing fails.
@@ -27,6 +28,7 @@ from evade.formats.decoders.payloads import Payloads as _Payloads  # noqa: F401 
 from evade.formats.decoders.payloads import return_free_memory
 from evade.formats.decoders.signals import signal_to_si as _signal_to_si  # noqa: F401  (old private name)
 from evade.formats.decoders.socketcan import format_can_id as _format_can_id  # noqa: F401  (old private name)
+from evade.formats.gnss_delay import assign_constant_delay
 from evade.profile import Profile, load_profile
 from evade.runlog import RunLog
 
@@ -156,6 +158,8 @@ def _decode(ctx: DecodeContext, registry: Registry, progress: Callable[..., None
     out = DecodedTables(info={"file": str(ctx.path), "size_bytes": ctx.path.stat().st_size})
     for cls in classes:
         ctx.decoders[cls.name].finish(out)
+    # GNSS known only by arrival (no pulse, no GPS time base; any decoder): t_valid = t_avail - d
+    assign_constant_delay(out.tables, out.info, ctx.profile, ctx.log)
     if out.clock is not None:
         for name, df in out.tables.items():
             tcol = _TIME_COLUMN.get(name, "t")

@@ -43,14 +43,13 @@ class UbxDecoder(ChannelDecoder):
         tim_tp = res.messages.get("TIM-TP")
         clock = timesync.fit_clock(tim_tp, pps_t, profile, log,
                                    messages=res.messages) if tim_tp is not None and len(pps_t) else None
-        if len(gnss):
-            out.tables["gnss"] = timesync.assign_t_valid(gnss, clock, profile, log)
+        if len(gnss):  # without a clock t_valid stays NaN: open_drive sets it (formats.gnss_delay)
+            out.tables["gnss"] = timesync.assign_t_valid(gnss, clock, profile, log) if clock is not None else gnss
         if tim_tp is not None and len(pps_t):
             out.tables["pps"] = timesync.pps_table(tim_tp, pps_t, clock)
         out.clock = clock
         out.info["ubx"] = {"counts": dict(res.counts), "problems": dict(res.problems)}
-        out.info["time_sync"] = clock.quality() if clock is not None else {
-            "mode": "constant delay", "delay_s": profile["time"]["gnss_delay_fallback_s"]}
+        out.info["time_sync"] = clock.quality() if clock is not None else {"mode": "constant delay"}
         if self.ctx.raw:
             for msg, df in res.messages.items():
                 out.raw[f"ubx_{msg.replace('-', '_')}"] = df
