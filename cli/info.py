@@ -10,16 +10,21 @@ from evade.cli.common import Ctx, drive_options, emit, parse_dbc_overrides, pass
 @click.command("info")
 @click.argument("drive", type=click.Path(dir_okay=False))
 @drive_options
+@click.option("--estimate-delay", is_flag=True,
+              help="For a drive without time pulses: estimate the GNSS delay from GNSS velocity vs the IMU, "
+                   "as replay does with --set time.gnss_delay=estimate, and show it.")
 @pass_ctx
-def info(ctx: Ctx, drive: str, dbcs: tuple[str, ...], profiles: tuple[str, ...], sets: tuple[str, ...]) -> None:
+def info(ctx: Ctx, drive: str, dbcs: tuple[str, ...], profiles: tuple[str, ...], sets: tuple[str, ...],
+         estimate_delay: bool) -> None:
     """Show what DRIVE (an MCAP recording) holds and whether it is sane.
 
     \b
     Lists channels with the messages read (and, where they differ, the count the file's summary
     gives; "total unknown" when a damaged file has no summary), the canonical tables that decode
     from them with rates and time spans, attachments (DBCs, profile, truth; damaged ones flagged),
-    the GNSS time-sync quality (pulses used, residuals, clock drift, GNSS delay) and every decode
-    problem: damaged frames, unknown ids, a damaged chunk (its offset, time range and the
+    the GNSS time-sync quality (pulses used, residuals, clock drift, GNSS delay; without time
+    pulses the constant delay replay uses, and with --estimate-delay or time.gnss_delay =
+    estimate the delay estimated from the drive) and every decode problem: damaged frames, unknown ids, a damaged chunk (its offset, time range and the
     messages it held), a truncated file (the offset from which the rest is missing).
     Exit code 1 when the file cannot be read at all, 2 for a bad option (e.g. --dbc for a bus
     the drive does not have).
@@ -28,12 +33,22 @@ def info(ctx: Ctx, drive: str, dbcs: tuple[str, ...], profiles: tuple[str, ...],
     Example:
       evade info sample_logs/dlc_manual_1g.mcap
       evade --json info drive.mcap | jq .time_sync
+      evade info --estimate-delay drive_without_pps.mcap
     """
-    from evade.formats.drive import open_drive
+    from evade.formats.drive import open_drive, read_profile_attachment
+    from evade.profile import load_profile
 
+    # what replay would use: the profile's time.gnss_delay before --estimate-delay
+    setting = load_profile(profiles, attachment=read_profile_attachment(drive), sets=sets)["time"]["gnss_delay"] \
+        if estimate_delay else None
+    extra = ("time.gnss_delay=estimate",) if estimate_delay else ()
     with progress(ctx, "decoding") as bar:
-        d = open_drive(drive, profiles=profiles, sets=sets, dbc_overrides=parse_dbc_overrides(dbcs), progress=bar)
+        d = open_drive(drive, profiles=profiles, sets=tuple(sets) + extra, dbc_overrides=parse_dbc_overrides(dbcs),
+                       progress=bar)
     data = dict(d.info)
+    if data.get("time_sync", {}).get("mode") == "constant delay":
+        data["time_sync"] = {**data["time_sync"], "replay_gnss_delay": setting or d.profile["time"]["gnss_delay"],
+                             "gnss_delay_fallback_s": d.profile["time"]["gnss_delay_fallback_s"]}
     data["warnings"] = [e.format() for e in d.log.warnings()]
     data["counters"] = dict(d.log.counters)
     emit(ctx, data, _text(data))
@@ -66,7 +81,9 @@ def _text(i: dict) -> str:
         where = f" at offset {a['offset']}" if a.get("offset") is not None else ""
         lines.append(f"  damaged: {a['name']}{where} ({a['reason']})")
     ts = i.get("time_sync")
-    if ts:
+    if ts and ts.get("mode") == "constant delay" and "delay_source" in ts:
+        lines.append("time sync: " + _delay_text(ts))
+    elif ts:
         lines.append("time sync: " + ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}" for k, v in ts.items()))
     probs = {}
     for src in ("ubx", "ncom"):
@@ -80,6 +97,22 @@ def _text(i: dict) -> str:
         probs[k] = v
     lines.append("problems: " + (", ".join(f"{k}={v}" for k, v in probs.items()) if probs else "none"))
     return "\n".join(lines)
+
+
+def _delay_text(ts: dict) -> str:
+    """'GNSS delay unknown (no time pulse): replay uses 0.18 s from time.gnss_delay_fallback_s ...'."""
+    head = "GNSS delay unknown (no time pulse): "
+    fallback = f"{ts['gnss_delay_fallback_s']:g} s from time.gnss_delay_fallback_s"
+    if ts["delay_source"] != "estimated":
+        tail = (f" (the estimate failed: {ts['estimate_error']})" if ts.get("estimate_error")
+                else " (evade info --estimate-delay estimates it from the drive)")
+        return head + "replay uses " + fallback + tail
+    parts = ", ".join(f"{q['quantity']} {q['offset_s']:.3f} +- {q['sigma_s']:.3f} s (r {q['correlation']:.2f})"
+                      for q in ts.get("quantities", []))
+    est = f"{ts['delay_s']:.3f} +- {ts['delay_sigma_s']:.3f} s estimated from GNSS velocity vs IMU [{parts}]"
+    if ts.get("replay_gnss_delay") == "estimate":
+        return head + "replay uses " + est + " (time.gnss_delay = estimate)"
+    return head + est + "; replay uses " + fallback + " (the estimate with --set time.gnss_delay=estimate)"
 
 
 def _count(c: dict) -> str:

@@ -593,7 +593,7 @@ def gnss_delay_details(gnss, imu, *, lever_arm_b_m: Sequence[float] = (0.0, 0.0,
             continue
         (found if q.combined else reported).append(est)
     if not found:
-        why = "; ".join(f"{k}: {v}" for k, v in skipped.items())
+        why = "; ".join(skipped.values())          # each message starts with its quantity
         raise DataError(f"GNSS delay: no GNSS acceleration correlates with the IMU while moving faster "
                         f"than {min_speed_mps:g} m/s ({why})")
     return GnssDelayResult(estimate=combine_offsets(found), reported=tuple(reported), skipped=skipped)

@@ -54,7 +54,7 @@ def _estimate(tables: dict[str, pd.DataFrame], profile: Any) -> tuple[dict[str, 
               "not_combined": [q.as_dict() for q in res.reported]}
     if est.chi2_dof is not None:
         fields["chi2_dof"] = float(est.chi2_dof)
-    notes = [f"{k}: {v}" for k, v in res.skipped.items()]
+    notes = list(res.skipped.values())           # each message starts with its quantity
     return fields, notes
 
 
@@ -73,6 +73,7 @@ def assign_constant_delay(tables: dict[str, pd.DataFrame], info: dict[str, Any],
         try:
             fields, notes = _estimate(tables, profile)
         except DataError as exc:
+            fields["estimate_error"] = str(exc)
             log.warning(STAGE, f"GNSS delay estimate failed ({exc}); using {d_profile:g} s from "
                         "time.gnss_delay_fallback_s", key="gnss_delay_estimate_failed")
         else:

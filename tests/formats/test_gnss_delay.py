@@ -99,3 +99,30 @@ def test_drive_with_pulses_is_untouched():
     ref = open_drive(SAMPLE, tables=("gnss",))
     np.testing.assert_array_equal(d.tables["gnss"]["t_valid"], ref.tables["gnss"]["t_valid"])
     assert not any(e.key and e.key.startswith("gnss_delay_e") for e in d.log.events)
+
+
+def test_replay_says_which_delay(no_pps, true_delay_s, tmp_path):
+    """The issue's "Show": the drive without pulses replays (navigation) with the profile's delay
+    and with the estimated one; metrics.json and run.log say which."""
+    import json
+
+    from evade.runner import replay
+
+    figures = {}
+    for name, sets in (("profile", ()), ("estimate", ("time.gnss_delay=estimate",))):
+        out = tmp_path / name
+        replay(no_pps, stages=("nav",), out_dir=out, sets=sets, report=False)
+        m = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+        ts = m["drive"]["time_sync"]
+        assert ts["mode"] == "constant delay"
+        log = (out / "run.log").read_text(encoding="utf-8")
+        if name == "profile":
+            assert ts["delay_source"] == "profile" and ts["delay_s"] == 0.18
+            assert "GNSS delay 0.18 s from time.gnss_delay_fallback_s: the drive has no time pulse" in log
+        else:
+            assert ts["delay_source"] == "estimated"
+            assert ts["delay_s"] == pytest.approx(true_delay_s, abs=0.020)
+            assert f"GNSS delay {ts['delay_s']:.3f} +- {ts['delay_sigma_s']:.3f} s estimated from GNSS velocity vs IMU" in log
+        figures[name] = m["nav"]["pos_hor"]["rmse"]
+    # both navigate: the horizontal position error against the OxTS stays at the decimetre level
+    assert all(0 < v < 0.3 for v in figures.values()), figures
