@@ -28,11 +28,15 @@ number to *add to b's times to put b on a's clock* (t_a = t_b + offset):
    linear coefficient of the same quartic over the same half-width, a Savitzky-Golay filter).
    For the aligned signal itself g_i is exactly zero (s' s - s s'), so g carries only the noise's
    part and Var(S') is the estimator's own scatter. The samples of g are not independent
-   (resampling, filtering, slow noise): Var(S') is estimated by batch means over n_b blocks of
-   B grid points, B = max(n/16, 10x the lag where the autocorrelation of g falls below 0.05),
-   Var(S') = n_b/(n_b - 1) sum_j (G_j - n_j g_bar)^2 with G_j the block sums; Var(S') =
-   n^2 Var(g) / N_eff defines the effective number N_eff of independent samples this accounts
-   for. tests/test_timealign.py checks over many noise realisations (white and coloured noise,
+   (resampling, filtering, slow noise): Var(S') is the Newey-West (Bartlett kernel) estimate
+   n sum_{|l| <= M} (1 - |l|/(M+1)) gamma_g(l), M = 10x the lag where g's autocorrelation falls
+   below 0.05 (>= 20 points); Var(S') = n^2 Var(g) / N_eff defines the effective number N_eff
+   of independent samples this accounts for. (Batch means over 16 blocks were as honest on
+   stationary noise but erratic on a short manoeuvre whose information sits in 3-4 blocks: on
+   24 simulated drives the normalised error's spread was 2.3 instead of 1.1 with this estimate.)
+   This is the estimator's scatter from noise; model differences between the two signals
+   (e.g. a lever arm left out) are not in it.
+   tests/test_timealign.py checks over many noise realisations (white and coloured noise,
    different rates) that the spread of the error matches sigma within a factor 1.5. Below a
    peak correlation of 0.5 the curve has bumps of similar height and the linearisation behind
    sigma fails: such a match is refused (DataError).
@@ -56,7 +60,7 @@ from evade.errors import DataError
 
 MIN_OVERLAP_LAGS = 3.0        # the overlap must be at least this many max_lag_s
 MIN_CORRELATION = 0.5         # below, the curve has bumps of similar height: no honest sigma
-N_BLOCKS = 16                 # batch means: blocks of at least 1/16 of the samples
+HAC_BANDWIDTH_FACTOR = 10     # the score variance sums autocovariances up to 10x g's decorrelation lag
 GAP_FACTOR = 2.5              # a gap of more than this many median sample intervals masks the grid
 
 
@@ -285,22 +289,16 @@ def _first_decorrelation_lag(g: np.ndarray, limit: int) -> int:
 
 
 def score_variance(g: np.ndarray, ok: np.ndarray) -> float:
-    """Var(sum g) over the points ``ok``, by batch means over blocks of B grid points (B = 10x
-    g's decorrelation lag, >= 20, <= n/8), the blocks taken as independent."""
-    n = g.size
-    B = max(n // N_BLOCKS, 10 * _first_decorrelation_lag(np.where(ok, g, 0.0), max(1, n // 80)))
-    B = min(B, max(1, n // 8))
-    nb = n // B
-    if nb < 2:
-        return float(np.sum(np.where(ok, g, 0.0) ** 2))
-    gs = np.where(ok, g, 0.0)[: nb * B].reshape(nb, B)
-    cnt = ok[: nb * B].reshape(nb, B).sum(axis=1)
-    G = gs.sum(axis=1)
-    g_bar = G.sum() / max(cnt.sum(), 1)
-    resid = G - cnt * g_bar
-    var = nb / (nb - 1) * float(np.sum(resid ** 2))
-    tail = np.where(ok, g, 0.0)[nb * B:]
-    return var * (1.0 + tail.size / (nb * B))
+    """Var(sum g) over the points ``ok``, g autocorrelated: the Bartlett-weighted (Newey-West) sum
+    of its autocovariances, n x sum_{|l| <= M} (1 - |l|/(M+1)) gamma(l), with the bandwidth M =
+    10x the lag where g's autocorrelation falls below 0.05 (at least 20 points, at most n/4)."""
+    gz = np.where(ok, g - g[ok].mean(), 0.0) if ok.any() else np.zeros_like(g)
+    n = gz.size
+    M = min(max(HAC_BANDWIDTH_FACTOR * _first_decorrelation_lag(gz, max(1, n // 8)), 20), max(1, n // 4))
+    f = np.fft.rfft(gz, 2 * n)
+    ac = np.fft.irfft(f * np.conj(f), 2 * n)[: M + 1]        # sum_i g_i g_(i+l), l = 0..M
+    w = 1.0 - np.arange(M + 1) / (M + 1.0)
+    return float(max(ac[0] + 2.0 * np.sum(w[1:] * ac[1:]), 0.0))
 
 
 def estimate_offset(t_a, x_a, t_b, x_b, *, max_lag_s: float, quantity: str = "",
@@ -369,7 +367,7 @@ def _peak_estimate(curve: _Curve, sb: _Series, grid, wa, a, h: float,
     if peak.curvature >= 0:
         raise DataError(f"{what}: the correlation has no peak at {curve.lags_s[k]:+.3f} s (flat)")
     offset = float(curve.lags_s[0] + peak.vertex * h)
-    # step 4: the score of b aligned at the estimate, its variance by batch means
+    # step 4: the score of b aligned at the estimate and its variance (Newey-West)
     u, wu = _resample(sb, grid - offset)
     w = wa & wu
     a_c = _detrended(grid, a, w, _line(grid, a, w))

@@ -239,3 +239,30 @@ def test_gnss_delay_of_the_sample_drives(path):
     assert est.offset_s == pytest.approx(true, abs=0.020)
     assert est.sigma_s < 0.02
     assert abs(est.offset_s - true) < 4 * est.sigma_s + 2e-3
+
+
+def test_gnss_delay_sigma_over_simulated_seeds(tmp_path):
+    """Four more noise realisations (evade simulate --seed 1..4) of three manoeuvres: every
+    estimate within 20 ms of the true mean delay, and the errors normalised by their sigma
+    scatter nearly like a unit normal. The sigma is the noise's part only: the GNSS-vs-IMU model
+    leaves a bias of a few ms on the double lane changes (+2.6 ms on dlc_manual_1g over 8 seeds),
+    so the bound on the rms of error/sigma is 1.75 (1.49 here; 1.25 over 8 seeds of each)."""
+    import subprocess
+    import sys
+
+    from evade.formats.drive import open_drive
+
+    z, err = [], []
+    for scenario in ("accel_dlc", "dlc_manual_1g", "sine_manual_1g"):
+        for seed in (1, 2, 3, 4):
+            out = tmp_path / f"{scenario}_{seed}.mcap"
+            subprocess.run([sys.executable, "-m", "evade.cli", "simulate",
+                            str(REPO / "sample_logs" / "scenarios" / f"{scenario}.toml"), "-o", str(out),
+                            "--seed", str(seed)], check=True, capture_output=True, timeout=300)
+            d = open_drive(out, tables=("gnss", "imu"))
+            g = d.tables["gnss"]
+            est = estimate_gnss_delay(g, d.tables["imu"], lever_arm_b_m=d.profile["mounting"]["r_imu_antenna_b_m"])
+            err.append(est.offset_s - float(np.mean(g["t_avail"] - g["t_valid"])))
+            z.append(err[-1] / est.sigma_s)
+    assert np.max(np.abs(err)) < 0.020, err
+    assert np.sqrt(np.mean(np.square(z))) < 1.75 and np.max(np.abs(z)) < 3.5, z
