@@ -13,7 +13,6 @@ from typing import Any, ClassVar
 import numpy as np
 import pandas as pd
 
-from evade import timesync
 from evade.formats.decoders.base import ChannelDecoder, DecodeContext
 from evade.formats.decoders.registry import register
 from evade.formats.mcap import ROS2_CAN_FRAME, ROS2_NCOM, ChannelInfo
@@ -68,11 +67,13 @@ def message_times(stamp: np.ndarray, log_time: np.ndarray, mode: str) -> tuple[n
     return np.where(zero, log_time, stamp), int(zero.sum())
 
 
-def validity_from_arrival(gnss: pd.DataFrame, ctx: DecodeContext) -> pd.DataFrame:
-    """t_valid of GNSS rows known only by their arrival (no time pulse, no GPS time base):
-    t_avail - time.gnss_delay_fallback_s, said in the run log. The post-decode delay step of
-    formats.drive (helper "align", time.gnss_delay) replaces it."""
-    return timesync.assign_t_valid(gnss, None, ctx.profile, ctx.log)
+def validity_from_arrival(gnss: pd.DataFrame, ctx: DecodeContext) -> pd.DataFrame:  # noqa: ARG001 (the decoders call it with their context)
+    """GNSS rows known only by their arrival (no time pulse, no GPS time base): t_valid left NaN
+    for the post-decode delay step of open_drive (formats.gnss_delay: time.gnss_delay, the
+    profile's delay or the one estimated from the drive), like the ubx decoder without a clock."""
+    out = gnss.copy()
+    out["t_valid"] = np.full(len(out), np.nan)
+    return out
 
 
 class Ros2MessageDecoder(ChannelDecoder):
