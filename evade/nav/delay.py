@@ -30,6 +30,7 @@ class StateBuffer:
     """Ring buffer of (t, x, P, u) per IMU sample; global sample counter ``k`` of the newest slot."""
 
     capacity: int
+    n_state: int = N_STATE   # N_STATE, or N_STATE + 1 with the wheel-speed scale factor (evade.nav.aid)
     t: np.ndarray = field(init=False)
     x: np.ndarray = field(init=False)
     P: np.ndarray = field(init=False)
@@ -39,8 +40,9 @@ class StateBuffer:
 
     def __post_init__(self) -> None:
         self.t = np.full(self.capacity, np.nan)
-        self.x = np.zeros((self.capacity, N_STATE))
-        self.P = np.zeros((self.capacity, N_ERR, N_ERR))
+        n_err = N_ERR + self.n_state - N_STATE
+        self.x = np.zeros((self.capacity, self.n_state))
+        self.P = np.zeros((self.capacity, n_err, n_err))
         self.u = np.zeros((self.capacity, N_U))
 
     def reset(self, k: int, t: float, x: np.ndarray, P: np.ndarray, u: np.ndarray) -> None:
@@ -80,10 +82,11 @@ class StateBuffer:
         self.x[s] = x
         self.P[s] = P
 
-    def reprocess_from(self, k_valid: int, q_psd: np.ndarray, dt_nominal: float) -> None:
-        """Re-run the filter from the (already updated) slot k_valid to the newest sample."""
-        if k_valid < self.k:
-            repropagate(k_valid, self.k, q_psd, dt_nominal, self.t, self.x, self.P, self.u)
+    def reprocess_from(self, k_valid: int, q_psd: np.ndarray, dt_nominal: float, k_to: int | None = None) -> None:
+        """Re-run the filter from the (already updated) slot k_valid to the newest sample (or to k_to)."""
+        k_to = self.k if k_to is None else k_to
+        if k_valid < k_to:
+            repropagate(k_valid, k_to, q_psd, dt_nominal, self.t, self.x, self.P, self.u)
 
 
 def buffer_capacity(delay_buffer_s: float, sample_time_s: float) -> int:

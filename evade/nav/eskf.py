@@ -7,6 +7,12 @@ Error state (3.27), 15 entries::
     E_ATT  dx[6:9]   delta eps   attitude error [rad]                           (3.25)
     E_BA   dx[9:12]  delta b_a   accelerometer bias error [m/s^2]
     E_BW   dx[12:15] delta b_w   gyro bias error [rad/s]
+    E_SW   dx[15]    delta s_w   rear-axle wheel-speed scale-factor error [-]  (only with
+                                 nav.wheel_aiding; evade.nav.aid, not in the thesis)
+
+The filter runs with 15 entries (the thesis' filter) or, with the wheel-speed scale factor, 16:
+every kernel takes the size from its arrays (``n_err_of(x) = len(x) - 1``, the quaternion holding
+four numbers for three errors), so the 15-state filter is the thesis' one exactly.
 
 The covariance P and the Jacobians use the same offsets (``P[E_VEL:E_VEL + 3, E_ATT:E_ATT + 3]``);
 the full state x uses those of evade.nav.ins (``I_*``).
@@ -34,17 +40,25 @@ import numpy as np
 from evade.geo import (OMEGA_IE_RAD_S, dcm_from_quat, earth_rate_n, mat_mul3, mat_vec3, normal_gravity_dh,
                        quat_from_rotvec, quat_mul, quat_normalise, radii_of_curvature, skew, transport_rate_n,
                        wrap_pi)
-from evade.nav.ins import (I_BA, I_BW, I_HEIGHT, I_LAT, I_LON, I_Q, I_VEL, U_F, U_W, compensate_imu,
+from evade.nav.ins import (I_BA, I_BW, I_HEIGHT, I_LAT, I_LON, I_Q, I_SW, I_VEL, U_F, U_W, compensate_imu,
                            mechanise)
 from evade.jit import kernel
 
 # offsets into the error state dx, the rows/columns of P and the columns of H (module docstring)
 N_ERR = 15
 E_POS, E_VEL, E_ATT, E_BA, E_BW = 0, 3, 6, 9, 12
+E_SW = 15                 # the wheel-speed scale factor, when the state has it (N_ERR + 1 entries)
 N_NAV_ERR = E_BA          # position, velocity and attitude: the error blocks with non-zero rows of F
 # offsets into the process noise w = [n_a, n_w, n_ba, n_bw] (3.28) and the diagonal of Q
 N_NOISE = 12
 W_ACC, W_GYRO, W_BA, W_BW = 0, 3, 6, 9
+W_SW = 12                 # the scale factor's random walk, when q_psd has N_NOISE + 1 entries
+
+
+@kernel
+def n_err_of(x: np.ndarray) -> int:
+    """Error-state size for a full state x: 15, or 16 with the wheel-speed scale factor."""
+    return x.shape[0] - 1
 
 
 @kernel
@@ -136,7 +150,8 @@ def error_state_matrix(x: np.ndarray, f_star_b: np.ndarray, w_star_b: np.ndarray
     f2 = transport_rate_pos_matrix(lat, height, v)
     f3, f4 = geodetic_rate_matrices(lat, height)
     sv = skew(v)
-    F = np.zeros((N_ERR, N_ERR))
+    n = n_err_of(x)
+    F = np.zeros((n, n))           # the scale factor E_SW, when present, is a random walk: zero row
     _put3(F, E_POS, E_POS, position_error_matrix(lat, height, v), 1.0)                  # (C.13)
     for i in range(3):
         F[E_POS + i, E_VEL + i] = 1.0
@@ -156,11 +171,14 @@ def error_state_matrix(x: np.ndarray, f_star_b: np.ndarray, w_star_b: np.ndarray
 def noise_input_matrix(x: np.ndarray) -> np.ndarray:
     """G of (3.26)/(3.36): maps w = [n_a, n_w, n_ba, n_bw] (3.28) into the error rates."""
     r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
-    G = np.zeros((N_ERR, N_NOISE))
+    n = n_err_of(x)
+    G = np.zeros((n, N_NOISE + n - N_ERR))
     G[E_VEL:E_VEL + 3, W_ACC:W_ACC + 3] = r
     G[E_ATT:E_ATT + 3, W_GYRO:W_GYRO + 3] = r
     G[E_BA:E_BA + 3, W_BA:W_BA + 3] = np.eye(3)
     G[E_BW:E_BW + 3, W_BW:W_BW + 3] = np.eye(3)
+    if n > N_ERR:
+        G[E_SW, W_SW] = 1.0
     return G
 
 
@@ -180,10 +198,11 @@ def propagate_covariance(P: np.ndarray, F: np.ndarray, G: np.ndarray, q_psd: np.
 def propagate_covariance_rot(P: np.ndarray, F: np.ndarray, r_acc: np.ndarray, r_gyro: np.ndarray,
                              q_psd: np.ndarray, dt: float) -> np.ndarray:
     """(3.38) written out as P + dt (F P + P F^T) + dt^2 F P F^T + dt G Q G^T, using that only the
-    first N_NAV_ERR rows of F (position, velocity, attitude) are non-zero (the biases are random
-    walks), skipping its zero entries, and G = blockdiag(0, r_acc, r_gyro, I, I); symmetrised.
+    first N_NAV_ERR rows of F (position, velocity, attitude) are non-zero (the biases and the
+    scale factor are random walks), skipping its zero entries, and G = blockdiag(0, r_acc, r_gyro,
+    I, I[, 1]); symmetrised. The size n comes from P (15, or 16 with the scale factor E_SW).
     """
-    n = N_ERR
+    n = P.shape[0]
     m = N_NAV_ERR
     fp = np.zeros((m, n))                      # F P, rows of the position, velocity, attitude errors
     for i in range(m):
@@ -218,6 +237,8 @@ def propagate_covariance_rot(P: np.ndarray, F: np.ndarray, r_acc: np.ndarray, r_
                 out[r0 + i, r0 + j] += s * dt
     for i in range(6):                         # bias random walks: E_BA, E_BW <- W_BA, W_BW
         out[E_BA + i, E_BA + i] += q_psd[W_BA + i] * dt
+    if n > N_ERR:                              # scale-factor random walk: E_SW <- W_SW
+        out[E_SW, E_SW] += q_psd[W_SW] * dt
     for i in range(n):
         for j in range(i + 1, n):
             m = 0.5 * (out[i, j] + out[j, i])
@@ -277,7 +298,7 @@ def course_residual(x: np.ndarray, course: float) -> float:
 def position_jacobian(x: np.ndarray, r_imu_ant_b: np.ndarray) -> np.ndarray:
     """Rows of H for the antenna position: [I 0 H_p,eps 0 0], H_p,eps = -[R r_A x] (3.31), (C.26)."""
     r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
-    H = np.zeros((3, N_ERR))
+    H = np.zeros((3, n_err_of(x)))
     H[:, E_POS:E_POS + 3] = np.eye(3)
     H[:, E_ATT:E_ATT + 3] = -skew(r @ r_imu_ant_b)
     return H
@@ -287,7 +308,7 @@ def position_jacobian(x: np.ndarray, r_imu_ant_b: np.ndarray) -> np.ndarray:
 def velocity_jacobian(x: np.ndarray, w_star_b: np.ndarray, r_imu_ant_b: np.ndarray) -> np.ndarray:
     """Rows of H for the antenna velocity: [0 I H_v,eps 0 H_v,bw] (3.31), (C.27)-(C.29)."""
     r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
-    H = np.zeros((3, N_ERR))
+    H = np.zeros((3, n_err_of(x)))
     H[:, E_VEL:E_VEL + 3] = np.eye(3)
     H[:, E_ATT:E_ATT + 3] = -skew(r @ np.cross(w_star_b, r_imu_ant_b))
     H[:, E_BW:E_BW + 3] = r @ skew(r_imu_ant_b)
@@ -304,7 +325,7 @@ def course_jacobian(x: np.ndarray) -> np.ndarray:
     """
     r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
     c2 = r[0, 0] ** 2 + r[1, 0] ** 2
-    H = np.zeros((1, N_ERR))
+    H = np.zeros((1, n_err_of(x)))
     H[0, E_ATT] = -r[2, 0] * r[0, 0] / c2
     H[0, E_ATT + 1] = -r[2, 0] * r[1, 0] / c2
     H[0, E_ATT + 2] = 1.0
@@ -350,6 +371,8 @@ def correct_state(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
     out[I_Q:I_Q + 4] = quat_normalise(quat_mul(qc, x[I_Q:I_Q + 4].copy()))       # (3.58)
     out[I_BA:I_BA + 3] = x[I_BA:I_BA + 3] - dx[E_BA:E_BA + 3]                    # (3.59)
     out[I_BW:I_BW + 3] = x[I_BW:I_BW + 3] - dx[E_BW:E_BW + 3]                    # (3.60)
+    if x.shape[0] > I_SW:                                                          # like (3.59)
+        out[I_SW] = x[I_SW] - dx[E_SW]
     return out
 
 
@@ -421,7 +444,7 @@ def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: fl
         buf_P[slot] = Pc
         buf_u[slot] = ui
         out_x[i] = xc
-        for j in range(N_ERR):
+        for j in range(Pc.shape[0]):
             out_sig[i, j] = math.sqrt(max(Pc[j, j], 0.0))
         up = ui
         tp = t[i]
@@ -535,7 +558,7 @@ def gnss_update(x_v: np.ndarray, C: np.ndarray, u_v: np.ndarray, epoch: GnssEpoc
     innov = np.full(N_MEAS, np.nan)
     nis_b = np.full(3, np.nan)
     acc = np.zeros(3, np.int64)
-    H_all = np.zeros((N_MEAS, N_ERR))
+    H_all = np.zeros((N_MEAS, C.shape[0]))
     R_all = np.zeros(N_MEAS)
     dy_all = np.zeros(N_MEAS)
     m = 0
@@ -568,7 +591,7 @@ def gnss_update(x_v: np.ndarray, C: np.ndarray, u_v: np.ndarray, epoch: GnssEpoc
             acc[B_COURSE] = 1
             m = _stack_rows(H_all, R_all, dy_all, m, H, var, dy)
     if m == 0:
-        return GnssUpdate(np.zeros(N_ERR), C.copy(), innov, nis_b, acc, np.nan, 0)
+        return GnssUpdate(np.zeros(C.shape[0]), C.copy(), innov, nis_b, acc, np.nan, 0)
     Hm = H_all[0:m].copy()
     Rm = np.diag(R_all[0:m].copy())
     dym = dy_all[0:m].copy()

@@ -20,29 +20,35 @@ from scipy.stats import chi2
 from evade.errors import ConfigError, DataError
 from evade.geo import (dcm_from_euler, earth_rate_n, geodetic_add_ned, normal_gravity,
                        quat_from_dcm)
+from evade.nav.aid import (A_NHC, A_WHEEL, WHEEL_COLUMNS, Prepared, VehicleAidSetup, prepare_measurement,
+                           vehicle_update)
 from evade.nav.delay import StateBuffer, buffer_capacity
-from evade.nav.eskf import (B_COURSE, B_POS, B_VEL, E_ATT, N_ERR, N_MEAS, AidingSetup, GnssEpoch, correct_state,
+from evade.nav.eskf import (B_COURSE, B_POS, B_VEL, E_ATT, E_SW, N_ERR, N_MEAS, AidingSetup, GnssEpoch, correct_state,
                             gnss_update, propagate_block)
-from evade.nav.ins import I_BA, I_BW, I_HEIGHT, I_LAT, I_LON, I_POS, I_Q, I_VEL, N_STATE, N_U, U_F, U_W
+from evade.nav.ins import I_BA, I_BW, I_HEIGHT, I_LAT, I_LON, I_POS, I_Q, I_SW, I_VEL, N_STATE, N_U, U_F, U_W
 from evade.nav.maneuver import cg_outputs_offline, dcm_b_n_rows, to_m_frame
 from evade.runlog import RunLog
 
 STAGE = "nav"
 ERR_NAMES = ("pos_n", "pos_e", "pos_d", "vel_n", "vel_e", "vel_d", "roll", "pitch", "yaw",
              "bias_f_x", "bias_f_y", "bias_f_z", "bias_w_x", "bias_w_y", "bias_w_z")
+SCALE_NAME = "wheel_scale"   # the 16th error state's name (nav.wheel_aiding; column wheel_scale, sigma_wheel_scale)
 
 
-def process_noise_psd(nav: Mapping[str, Any]) -> np.ndarray:
-    """Diagonal of Q (C.30): [n_a, n_w, n_ba, n_bw] variances per axis (Table C.1)."""
-    return np.repeat([nav["sigma_acc_noise"] ** 2, nav["sigma_gyro_noise"] ** 2,
-                      nav["sigma_acc_bias_noise"] ** 2, nav["sigma_gyro_bias_noise"] ** 2], 3).astype(float)
+def process_noise_psd(nav: Mapping[str, Any], scale_state: bool = False) -> np.ndarray:
+    """Diagonal of Q (C.30): [n_a, n_w, n_ba, n_bw] variances per axis (Table C.1), and with the
+    wheel-speed scale-factor state its random walk (W_SW)."""
+    q = np.repeat([nav["sigma_acc_noise"] ** 2, nav["sigma_gyro_noise"] ** 2,
+                   nav["sigma_acc_bias_noise"] ** 2, nav["sigma_gyro_bias_noise"] ** 2], 3).astype(float)
+    return np.append(q, float(nav["sigma_wheel_scale_noise"]) ** 2) if scale_state else q
 
 
-def initial_covariance(nav: Mapping[str, Any], static_aligned: bool) -> np.ndarray:
+def initial_covariance(nav: Mapping[str, Any], static_aligned: bool, scale_state: bool = False) -> np.ndarray:
     """P_0 from the profile's init_sigma_* keys (the thesis does not state its P_0)."""
     sig = np.concatenate([nav["init_sigma_pos_m"], [nav["init_sigma_vel_mps"]] * 3, nav["init_sigma_att_rad"],
                           [nav["init_sigma_acc_bias"]] * 3,
-                          [nav["init_sigma_gyro_bias_static" if static_aligned else "init_sigma_gyro_bias"]] * 3])
+                          [nav["init_sigma_gyro_bias_static" if static_aligned else "init_sigma_gyro_bias"]] * 3]
+                         + ([[nav["init_sigma_wheel_scale"]]] if scale_state else []))
     return np.diag(np.asarray(sig, float) ** 2)
 
 
@@ -76,16 +82,30 @@ class FilterSetup:
     gate: dict[int, float]        # chi-square gate per degrees of freedom (nav.gate_probability)
     delay_mode: str               # ignore | approx | reprocess (ch. 3.5.2)
     aiding: AidingSetup           # the part evade.nav.eskf.gnss_update reads
+    vehicle: VehicleAidSetup      # vehicle-motion aiding (evade.nav.aid)
+    scale_state: bool             # the state carries the wheel-speed scale factor (I_SW, E_SW)
+
+    @property
+    def n_state(self) -> int:
+        return N_STATE + int(self.scale_state)
+
+    @property
+    def n_err(self) -> int:
+        return N_ERR + int(self.scale_state)
 
     @classmethod
-    def from_profile(cls, profile: Any, sample_time_s: float | None = None) -> FilterSetup:
+    def from_profile(cls, profile: Any, sample_time_s: float | None = None,
+                     scale_state: bool | None = None) -> FilterSetup:
+        """``scale_state`` None: the scale factor is a state exactly when nav.wheel_aiding is on."""
         nav = profile["nav"]
         r_ant_b = np.asarray(profile["mounting"]["r_imu_antenna_b_m"], float)
         gate = {m: float(chi2.ppf(nav["gate_probability"], m)) for m in (1, 2, 3)}
         aiding = AidingSetup(r_ant_b, gate[1], gate[3], float(nav["course_yaw_rate_max_rad_s"]),
                              float(nav["course_speed_min_mps"]))
         dt = float(nav["sample_time_s"] if sample_time_s is None else sample_time_s)
-        return cls(nav, r_ant_b, dt, process_noise_psd(nav), gate, nav["delay_mode"], aiding)
+        scale = bool(nav["wheel_aiding"]) if scale_state is None else bool(scale_state)
+        return cls(nav, r_ant_b, dt, process_noise_psd(nav, scale), gate, nav["delay_mode"], aiding,
+                   VehicleAidSetup.from_profile(profile, gate), scale)
 
 
 @dataclass
@@ -124,6 +144,15 @@ class GnssBookkeeping:
     t_turning: float = -math.inf            # newest IMU time with |yaw rate| above course_yaw_rate_max
 
 
+@dataclass
+class VehicleBookkeeping:
+    """The vehicle-motion updates applied within the ring buffer (re-applied when a delayed GNSS
+    epoch is reprocessed before them) and the time of the newest one (nav.vehicle_aid_rate_hz)."""
+
+    applied: list[tuple[int, Any]] = field(default_factory=list)   # (global sample k, VehicleMeasurement)
+    last_t: float = -math.inf
+
+
 class NavigationFilter:
     """Streaming navigation filter: ``on_imu(t, f_b, w_b)``, ``on_gnss(row)``, ``state``.
 
@@ -134,13 +163,15 @@ class NavigationFilter:
     """
 
     def __init__(self, profile: Any, log: RunLog | None = None, record_history: bool = False,
-                 sample_time_s: float | None = None) -> None:
-        self.setup = FilterSetup.from_profile(profile, sample_time_s)
+                 sample_time_s: float | None = None, scale_state: bool | None = None) -> None:
+        self.setup = FilterSetup.from_profile(profile, sample_time_s, scale_state)
         self.log = log if log is not None else RunLog()
-        self.buf = StateBuffer(buffer_capacity(self.setup.nav["delay_buffer_s"], self.setup.dt_nominal))
-        self.sol = Solution()
+        self.buf = StateBuffer(buffer_capacity(self.setup.nav["delay_buffer_s"], self.setup.dt_nominal),
+                               self.setup.n_state)
+        self.sol = Solution(x=np.zeros(self.setup.n_state), P=np.zeros((self.setup.n_err, self.setup.n_err)))
         self.init = InitWindow()
         self.gnss = GnssBookkeeping()
+        self.veh = VehicleBookkeeping()
         # final (after all reprocessing) a-posteriori t, x, P, u per propagated sample, collected as
         # samples leave the ring buffer, with a segment number per initialisation (smoother input)
         self.history: dict[str, list[np.ndarray]] | None = (
@@ -174,7 +205,8 @@ class NavigationFilter:
     def history_arrays(self) -> dict[str, np.ndarray]:
         """The history as arrays: t (N,), x (N, N_STATE), P (N, N_ERR, N_ERR), u (N, N_U), seg (N,)."""
         h = self.history or {"t": [], "x": [], "P": [], "u": [], "seg": []}
-        shapes = {"t": (0,), "x": (0, N_STATE), "P": (0, N_ERR, N_ERR), "u": (0, N_U), "seg": (0,)}
+        ns, ne = self.setup.n_state, self.setup.n_err
+        shapes = {"t": (0,), "x": (0, ns), "P": (0, ne, ne), "u": (0, N_U), "seg": (0,)}
         return {k: np.concatenate(v) if v else np.zeros(shapes[k]) for k, v in h.items()}
 
     # ------------------------------------------------------------------ state
@@ -208,6 +240,7 @@ class NavigationFilter:
         self.sol.initialised = True
         self.gnss.last_applied_t_valid = -math.inf
         self.gnss.consecutive_rejects = 0
+        self.veh.applied.clear()
 
     # ------------------------------------------------------------------ IMU
     def on_imu(self, t: float, f_b, w_b) -> None:
@@ -225,8 +258,8 @@ class NavigationFilter:
         t = np.ascontiguousarray(t, float)
         u = np.ascontiguousarray(u, float)
         if out_x is None:
-            out_x = np.full((n, N_STATE), np.nan)
-            out_sig = np.full((n, N_ERR), np.nan)
+            out_x = np.full((n, self.setup.n_state), np.nan)
+            out_sig = np.full((n, self.setup.n_err), np.nan)
         i = 0
         while i < n:
             if not self.sol.initialised:
@@ -396,7 +429,7 @@ class NavigationFilter:
         self.log.count("nav.gnss_updates")
         if self.setup.delay_mode == "reprocess":
             self.buf.put(k_v, correct_state(x_v, res.dx), res.P)
-            self.buf.reprocess_from(k_v, self.setup.q_psd, self.setup.dt_nominal)
+            self._reprocess_from(k_v)
             s = self.buf.slot(self.sol.k)
             self.sol.x[:] = self.buf.x[s]
             self.sol.P[:, :] = self.buf.P[s]
@@ -406,6 +439,59 @@ class NavigationFilter:
             self.buf.put(self.sol.k, self.sol.x, self.sol.P)
         self.gnss.last_applied_t_valid = t_valid
         return report
+
+    # ------------------------------------------------------------------ vehicle motion (evade.nav.aid)
+    def _reprocess_from(self, k_v: int) -> None:
+        """Full reprocessing from the updated slot k_v (ch. 3.5.2.1), re-applying the vehicle-motion
+        updates made after it at their own samples (their residuals from the re-run states)."""
+        oldest = self.buf.oldest()
+        self.veh.applied = [(k, m) for k, m in self.veh.applied if k >= oldest]
+        k_from = k_v
+        for k, meas in self.veh.applied:
+            if k <= k_v:
+                continue
+            self.buf.reprocess_from(k_from, self.setup.q_psd, self.setup.dt_nominal, k_to=k)
+            s = self.buf.slot(k)
+            res = vehicle_update(self.buf.x[s].copy(), self.buf.P[s].copy(), self.buf.u[s].copy(),
+                                 self.setup.vehicle.r_ra_b_m, meas)
+            if res.n_used:
+                self.buf.put(k, correct_state(self.buf.x[s].copy(), res.dx), res.P)
+            k_from = k
+        self.buf.reprocess_from(k_from, self.setup.q_psd, self.setup.dt_nominal)
+
+    def on_vehicle(self, row: Mapping[str, Any]) -> dict[str, Any] | None:
+        """Process one ``vehicle`` row (t, wheel_speed_fl..rr [m/s], brake_pressure [Pa]) at the
+        newest IMU sample (pass it once the IMU samples up to its t have been passed): wheel speed,
+        non-holonomic constraint or zero-velocity update as switched on in [nav] (evade.nav.aid).
+        Returns the innovations and gate results, None when nothing was formed."""
+        vs = self.setup.vehicle
+        t_row = float(row["t"])
+        if not vs.any or not self.sol.initialised or t_row < self.veh.last_t + vs.period_s - 1e-9:
+            return None
+        tau = max(0.0, t_row - self.sol.t)
+        g = normal_gravity(self.sol.x[I_LAT], self.sol.x[I_HEIGHT])
+        prep: Prepared = prepare_measurement(vs, row, self.sol.x, self.sol.u, tau, g, self.sol.maneuver)
+        for r in prep.reasons:
+            self.log.count(f"nav.{r}")
+        if prep.meas is None:
+            return None
+        self.veh.last_t = t_row
+        meas = prep.meas
+        res = vehicle_update(self.sol.x.copy(), self.sol.P.copy(), self.sol.u.copy(), vs.r_ra_b_m, meas)
+        if meas.zupt:
+            self.log.count("nav.zupt_updates" if res.accepted[A_NHC] else "nav.zupt_rejected_gate")
+        else:
+            if meas.use_wheel:
+                self.log.count("nav.wheel_updates" if res.accepted[A_WHEEL] else "nav.wheel_rejected_gate")
+            if meas.use_nhc:
+                self.log.count("nav.nhc_updates" if res.accepted[A_NHC] else "nav.nhc_rejected_gate")
+        if res.n_used:
+            self.sol.x[:] = correct_state(self.sol.x, res.dx)
+            self.sol.P[:, :] = res.P
+            self.buf.put(self.sol.k, self.sol.x, self.sol.P)
+            if self.setup.delay_mode == "reprocess":
+                self.veh.applied.append((self.sol.k, meas))
+        return {"innov": res.innov, "nis_blocks": res.nis_blocks, "accepted": res.accepted, "zupt": meas.zupt}
 
     def _noise(self, row: Mapping[str, Any], mode: str) -> tuple[np.ndarray, np.ndarray, float]:
         """Standard deviations (position NED [3], velocity [3], course) of R_nom or R_lw (Table C.2)."""
@@ -456,7 +542,7 @@ class NavigationFilter:
         sig_a_y = speed * cfg["init_sigma_gyro_bias_static" if static else "init_sigma_gyro_bias"]
         roll, pitch = level_attitude(f_mean, np.array([a_x, a_y, 0.0]))
         g = normal_gravity(float(row["lat"]), float(row["height"]))
-        P0 = initial_covariance(cfg, static)
+        P0 = initial_covariance(cfg, static, self.setup.scale_state)
         # the levelling error the kinematic acceleration's uncertainty leaves (roll from a_y, pitch from a_x)
         P0[E_ATT, E_ATT] += (sig_a_y / g) ** 2                  # roll
         P0[E_ATT + 1, E_ATT + 1] += (sig_a_x / g) ** 2          # pitch
@@ -466,7 +552,7 @@ class NavigationFilter:
         v_imu = v_ant - r_bn @ np.cross(w_mean - bias_w, self.setup.r_ant_b)
         d_ned = -r_bn @ self.setup.r_ant_b + v_imu * (self.sol.t - t_valid)
         lat, lon, h = geodetic_add_ned(float(row["lat"]), float(row["lon"]), float(row["height"]), d_ned)
-        x = np.zeros(N_STATE)
+        x = np.zeros(self.setup.n_state)         # the wheel scale factor, if a state, starts at 0
         x[I_POS:I_POS + 3] = lat, lon, h
         x[I_VEL:I_VEL + 3] = v_imu
         x[I_Q:I_Q + 4] = quat_from_dcm(r_bn)
@@ -579,6 +665,45 @@ def _gnss_rows(gnss: pd.DataFrame | None, profile: Any, log: RunLog) -> list[dic
     return g[keep].to_dict("records")
 
 
+def _vehicle_rows(vehicle: pd.DataFrame | None, profile: Any, log: RunLog) -> list[dict[str, float]]:
+    """The ``vehicle`` rows the vehicle-motion aiding uses (t, wheel_speed_*, brake_pressure),
+    thinned to nav.vehicle_aid_rate_hz; [] when no aid is switched on or the table lacks the wheels."""
+    nav = profile["nav"]
+    if not (nav["wheel_aiding"] or nav["nhc_aiding"] or nav["zupt_aiding"]):
+        return []
+    need = ("t",) + (WHEEL_COLUMNS if nav["wheel_aiding"] else ())
+    if vehicle is None or len(vehicle) == 0 or any(c not in vehicle for c in need):
+        if nav["wheel_aiding"] or nav["zupt_aiding"]:
+            log.warning(STAGE, "nav.wheel_aiding / nav.zupt_aiding: the drive has no vehicle table with "
+                        f"{', '.join(need)} (wheel speeds [m/s] of the vehicle CAN, [signals]): "
+                        "no wheel-speed or zero-velocity updates", key="no_wheel_speeds")
+        if vehicle is None or "t" not in vehicle or not nav["nhc_aiding"]:
+            return []
+    cols = [c for c in ("t", "wheel_speed_fl", "wheel_speed_fr", "wheel_speed_rl", "wheel_speed_rr", "brake_pressure")
+            if c in vehicle]
+    v = vehicle[cols].apply(pd.to_numeric, errors="coerce").astype(float)
+    v = v[np.isfinite(v["t"])].sort_values("t", kind="stable")
+    tv = v["t"].to_numpy()
+    period = 1.0 / float(nav["vehicle_aid_rate_hz"])
+    keep = np.zeros(len(tv), bool)
+    last = -math.inf
+    for k, tk in enumerate(tv):                  # the first row at least one period after the kept one
+        if tk >= last + period - 1e-9:
+            keep[k] = True
+            last = tk
+    return v[keep].to_dict("records")
+
+
+def _event_order(t_gnss: np.ndarray, t_vehicle: np.ndarray) -> np.ndarray:
+    """Indices into GNSS rows (0..n_g-1) then vehicle rows (n_g..) in time order, GNSS first at a tie;
+    the GNSS rows alone keep their order."""
+    if len(t_vehicle) == 0:
+        return np.arange(len(t_gnss))
+    key = np.concatenate([t_gnss, t_vehicle])
+    kind = np.concatenate([np.zeros(len(t_gnss)), np.ones(len(t_vehicle))])
+    return np.lexsort((np.arange(len(key)), kind, key))
+
+
 def run_nav(tables: Mapping[str, pd.DataFrame], profile: Any, log: RunLog,
             progress: Callable[[int, int, str], None] | None = None,
             smoother: str | None = None) -> pd.DataFrame:
@@ -608,18 +733,22 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
         log.info(STAGE, f"IMU sample interval {dt_med * 1e3:.2f} ms differs from nav.sample_time_s = "
                  f"{dt_nominal * 1e3:.2f} ms: using the drive's for gap detection", key="imu_rate")
         dt_nominal = dt_med
-    nf = NavigationFilter(profile, log, record_history=smoother == "rts", sample_time_s=dt_nominal)
-    out_x = np.full((n, N_STATE), np.nan)
-    out_sig = np.full((n, N_ERR), np.nan)
+    vrows = _vehicle_rows(tables.get("vehicle"), profile, log)
+    scale_state = bool(profile["nav"]["wheel_aiding"]) and bool(vrows) and all(c in vrows[0] for c in WHEEL_COLUMNS)
+    nf = NavigationFilter(profile, log, record_history=smoother == "rts", sample_time_s=dt_nominal,
+                          scale_state=scale_state)
+    out_x = np.full((n, nf.setup.n_state), np.nan)
+    out_sig = np.full((n, nf.setup.n_err), np.nan)
     innov = np.full((n, N_MEAS), np.nan)
     nis = np.full(n, np.nan)
     gated = np.zeros(n, bool)
     upd = np.zeros(n, bool)
     course = np.zeros(n, bool)
     t_avail = np.array([r["t_avail"] for r in rows], float)
-    ends = np.searchsorted(t, t_avail, side="right")
+    events = _event_order(t_avail, np.array([r["t"] for r in vrows], float))
+    ends = np.searchsorted(t, np.concatenate([t_avail, [r["t"] for r in vrows]]), side="right")
     i = 0
-    for j, row in enumerate(rows):
+    for j in events:
         e = int(ends[j])
         if e > i:
             nf.feed_imu(t[i:e], u[i:e], out_x[i:e], out_sig[i:e])
@@ -627,6 +756,10 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
         if i == 0:
             continue
         nf.set_maneuver(bool(flag[i - 1]))
+        if j >= len(rows):
+            nf.on_vehicle(vrows[j - len(rows)])
+            continue
+        row = rows[j]
         rep = nf.on_gnss(row)
         if rep is not None:
             r = i - 1
@@ -699,6 +832,9 @@ def nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profil
         df[c] = out_x[:, I_BW + j]
     for j, c in enumerate(ERR_NAMES):
         df[f"sigma_{c}"] = out_sig[:, j]
+    if out_x.shape[1] > I_SW:                  # nav.wheel_aiding: the rear-axle scale factor
+        df[SCALE_NAME] = out_x[:, I_SW]
+        df[f"sigma_{SCALE_NAME}"] = out_sig[:, E_SW]
     df["mode"] = pd.Categorical(mode, categories=["init", "nominal", "lwm", "dr"])
     df["maneuver_active"] = flag
     df["gnss_update"] = upd

@@ -8,6 +8,9 @@ State vector (3.20)-(3.22), packed into one float array ``x`` of length 16::
     x[6:10]  q_b^n [a, b, c, d]
     x[10:13] b_a [m/s^2, b-frame]
     x[13:16] b_omega [rad/s, b-frame]
+    x[16]    s_w     rear-axle wheel-speed scale factor, measured = (1 + s_w) true [-]; only with
+             nav.wheel_aiding (evade.nav.aid): the state then has N_STATE + 1 entries, which the
+             mechanisation carries unchanged (a random walk)
 
 IMU samples are point samples of specific force and rate; between two samples the input is taken
 linear in time (first-order hold), which RK4 integrates at the start, middle and end of the step.
@@ -27,6 +30,7 @@ from evade.jit import kernel
 # offsets into x (module docstring); a block is x[I_VEL:I_VEL + 3], the quaternion x[I_Q:I_Q + 4]
 N_STATE = 16
 I_POS, I_VEL, I_Q, I_BA, I_BW = 0, 3, 6, 10, 13
+I_SW = 16                 # the wheel-speed scale factor, when the state has it
 I_LAT, I_LON, I_HEIGHT = I_POS, I_POS + 1, I_POS + 2
 # offsets into a raw IMU sample u = [f_b, w_b] (specific force, angular rate; b-frame)
 N_U = 6
@@ -170,7 +174,7 @@ def state_derivative(x: np.ndarray, f_b: np.ndarray, w_b: np.ndarray) -> np.ndar
     q = x[I_Q:I_Q + 4].copy()
     r = dcm_from_quat(q)
     r_n, r_e = radii_of_curvature(lat)
-    out = np.zeros(N_STATE)
+    out = np.zeros(x.shape[0])
     kp = np.empty(3)
     kv = np.empty(3)
     position_velocity_rate(height, v, r, fs, r_n, r_e, math.tan(lat), math.cos(lat), earth_rate_n(lat),

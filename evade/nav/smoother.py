@@ -26,9 +26,10 @@ import math
 import numpy as np
 
 from evade.geo import dcm_from_quat, quat_mul, radii_of_curvature
-from evade.nav.eskf import (E_ATT, E_BA, E_BW, E_POS, E_VEL, N_ERR, correct_state, error_state_matrix,
+from evade.nav.eskf import (E_ATT, E_BA, E_BW, E_POS, E_SW, E_VEL, correct_state, error_state_matrix,
                             propagate_covariance_rot)
-from evade.nav.ins import I_BA, I_BW, I_HEIGHT, I_LAT, I_LON, I_Q, I_VEL, U_F, U_W, compensate_imu, mechanise
+from evade.nav.ins import (I_BA, I_BW, I_HEIGHT, I_LAT, I_LON, I_Q, I_SW, I_VEL, U_F, U_W, compensate_imu,
+                           mechanise)
 from evade.jit import kernel
 
 
@@ -72,7 +73,8 @@ def transition_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.nda
         n_sub = int(math.ceil(dt / dt_nominal - 1e-9))
     h = dt / n_sub
     ua = u0.copy()
-    Phi = np.eye(N_ERR)
+    n_err = P.shape[0]
+    Phi = np.eye(n_err)
     for s in range(n_sub):
         ub = u0 + (u1 - u0) * ((s + 1.0) / n_sub)
         fa, wa = ua[U_F:U_F + 3].copy(), ua[U_W:U_W + 3].copy()
@@ -81,7 +83,7 @@ def transition_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.nda
         r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
         P = propagate_covariance_rot(P, F, r, r, q_psd, h)
         x = mechanise(x, fa, wa, ub[U_F:U_F + 3].copy(), ub[U_W:U_W + 3].copy(), h)
-        Phi = (np.eye(N_ERR) + F * h) @ Phi
+        Phi = (np.eye(n_err) + F * h) @ Phi
         ua = ub
     return x, P, Phi
 
@@ -90,7 +92,7 @@ def transition_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.nda
 def error_between(x_minus: np.ndarray, x_plus: np.ndarray) -> np.ndarray:
     """The error-state correction dx with x_plus = correct_state(x_minus, dx): the inverse of
     (3.52)-(3.60) (height up; attitude q+ = q(-dx_att) o q-)."""
-    dx = np.zeros(N_ERR)
+    dx = np.zeros(x_minus.shape[0] - 1)
     lat, height = x_minus[I_LAT], x_minus[I_HEIGHT]
     r_n, r_e = radii_of_curvature(lat)
     dx[E_POS] = (lat - x_plus[I_LAT]) * (r_n + height)                                      # (3.52)
@@ -107,6 +109,8 @@ def error_between(x_minus: np.ndarray, x_plus: np.ndarray) -> np.ndarray:
     dx[E_ATT:E_ATT + 3] = -rot                                                              # (3.56), (3.57)
     dx[E_BA:E_BA + 3] = x_minus[I_BA:I_BA + 3] - x_plus[I_BA:I_BA + 3]                     # (3.59)
     dx[E_BW:E_BW + 3] = x_minus[I_BW:I_BW + 3] - x_plus[I_BW:I_BW + 3]                     # (3.60)
+    if x_minus.shape[0] > I_SW:                                    # the wheel-speed scale factor
+        dx[E_SW] = x_minus[I_SW] - x_plus[I_SW]
     return dx
 
 
@@ -122,8 +126,9 @@ def smooth_segment(t: np.ndarray, x_plus: np.ndarray, P_plus: np.ndarray, u: np.
     an update (0 for an exact replay of the filter: a check of the history)."""
     N = len(t)
     xs = np.empty_like(x_plus)
-    sig = np.empty((N, N_ERR))
-    e = np.zeros(N_ERR)
+    n_err = P_plus.shape[1]
+    sig = np.empty((N, n_err))
+    e = np.zeros(n_err)
     P_s = P_plus[N - 1].copy()
     P_plus = np.ascontiguousarray(P_plus)
     xs[N - 1] = x_plus[N - 1]
@@ -149,7 +154,7 @@ def smooth_history(hist: dict[str, np.ndarray], q_psd: np.ndarray,
     :meth:`NavigationFilter.history_arrays` history -> smoothed x (N, 16), sigmas (N, 15) and the
     worst history mismatch."""
     xs = np.empty_like(hist["x"])
-    sig = np.empty((len(hist["t"]), N_ERR))
+    sig = np.empty((len(hist["t"]), hist["P"].shape[1]))
     worst = 0.0
     seg = hist["seg"]
     cuts = np.flatnonzero(np.diff(seg)) + 1

@@ -1,0 +1,270 @@
+"""Vehicle-motion aiding of the error-state filter (evade, beyond the thesis; issue 16).
+
+The car tells the filter more than GNSS does: its rear (non-driven) wheels roll along the body
+x axis, and its rear axle does not move sideways or vertically except by sideslip. All three are
+one measurement of the body-frame velocity of the rear-axle centre,
+
+    v_ra^b = R_b^n,T v^n + w* x r_ra^b                                              (A.1)
+
+(r_ra^b the lever arm IMU -> rear-axle centre, w* the bias-compensated rate; the earth rate's
+share of w*, below 1e-4 m/s at a lever arm of 1.5 m, is neglected), whose rows are
+
+    wheel speed    y_x = (v_rl + v_rr) / 2 = (1 + s_w) v_ra,x                        (A.2)
+    non-holonomic  y_y = 0 = v_ra,y,  y_z = 0 = v_ra,z                               (A.3)
+    zero velocity  y = 0 = v_ra^b (all three rows, standstill)                      (A.4)
+
+with s_w the rear-axle scale factor (the effective rolling radius unknown to 1-2 %), a random-walk
+state E_SW of the error state (evade.nav.eskf). The mean of the two rear wheels is the axle centre's
+speed in a turn as well (v_rl,rr = v_x -+ w_z t_r / 2 in the FRD b-frame). Error definition as in
+evade.nav.eskf (estimate = truth + error); the Jacobian of (A.1)-(A.2) at the estimate is
+
+    H = [0  (1+s) R^T  (1+s) R^T [v^n x]  0  (1+s) [r_ra x]  v_ra,x]    (wheel row)
+    H = [0        R^T        R^T [v^n x]  0        [r_ra x]  0     ]    (NHC/ZUPT rows)
+
+(columns E_POS, E_VEL, E_ATT, E_BA, E_BW, E_SW; tests/nav/test_aid.py checks it by finite
+differences). The prediction is extrapolated from the filter step t_k to the CAN sample's time by
+the body acceleration (as the GNSS residuals are, evade.nav.eskf).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping, NamedTuple
+
+import numpy as np
+
+from evade.geo import dcm_from_quat, skew
+from evade.nav.eskf import E_ATT, E_BW, E_SW, E_VEL, N_ERR, innovation_nis, kalman_update, n_err_of
+from evade.nav.ins import I_Q, I_SW, I_VEL, U_F, U_W, compensate_imu
+from evade.jit import kernel
+
+# the measurement blocks of a vehicle update, in the order of VehicleUpdate.nis_blocks / .accepted
+A_WHEEL, A_NHC = 0, 1
+
+
+@kernel
+def rear_axle_velocity_b(x: np.ndarray, w_star_b: np.ndarray, r_ra_b: np.ndarray) -> np.ndarray:
+    """Body-frame velocity of the rear-axle centre v_ra^b = R^T v^n + w* x r_ra (A.1)."""
+    r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
+    return r.T @ x[I_VEL:I_VEL + 3] + np.cross(w_star_b, r_ra_b)
+
+
+@kernel
+def wheel_scale_of(x: np.ndarray) -> float:
+    """The state's wheel-speed scale factor s_w (0 without the state)."""
+    return x[I_SW] if x.shape[0] > I_SW else 0.0
+
+
+@kernel
+def vehicle_velocity_prediction(x: np.ndarray, w_star_b: np.ndarray, r_ra_b: np.ndarray, acc_b: np.ndarray,
+                                tau_s: float, scaled: bool) -> np.ndarray:
+    """h(x) of (A.2)-(A.4): v_ra^b extrapolated by acc_b tau, its x row times (1 + s_w) when
+    ``scaled`` (the wheel-speed row; not at a zero-velocity update)."""
+    v = rear_axle_velocity_b(x, w_star_b, r_ra_b) + acc_b * tau_s
+    if scaled:
+        v[0] *= 1.0 + wheel_scale_of(x)
+    return v
+
+
+@kernel
+def vehicle_velocity_jacobian(x: np.ndarray, w_star_b: np.ndarray, r_ra_b: np.ndarray, scaled: bool) -> np.ndarray:
+    """Rows of H for (A.2)-(A.4) (module docstring); 3 x n_err."""
+    r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
+    rt = np.ascontiguousarray(r.T)
+    H = np.zeros((3, n_err_of(x)))
+    H[:, E_VEL:E_VEL + 3] = rt
+    H[:, E_ATT:E_ATT + 3] = rt @ skew(x[I_VEL:I_VEL + 3].copy())
+    H[:, E_BW:E_BW + 3] = skew(r_ra_b)
+    if scaled and H.shape[1] > N_ERR:
+        v_x = rear_axle_velocity_b(x, w_star_b, r_ra_b)[0]
+        for j in range(H.shape[1]):
+            H[0, j] *= 1.0 + x[I_SW]
+        H[0, E_SW] = v_x
+    return H
+
+
+@kernel
+def body_acceleration(x: np.ndarray, u: np.ndarray, gravity_mps2: float) -> np.ndarray:
+    """Kinematic acceleration in the b-frame, a^b = f* + R^T g^n (the IMU point; rotation terms dropped)."""
+    f_s, _ = compensate_imu(u[U_F:U_F + 3].copy(), u[U_W:U_W + 3].copy(), x)
+    r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
+    return f_s + gravity_mps2 * r[2, :]
+
+
+class VehicleMeasurement(NamedTuple):
+    """One vehicle-motion measurement as :func:`vehicle_update` uses it (a typed tuple in numba)."""
+
+    y: np.ndarray            # (3,) measured v_ra^b: [wheel speed or 0, 0, 0] [m/s]
+    var: np.ndarray          # (3,) variances of the rows [m^2/s^2]
+    use_wheel: bool          # row 0 is the wheel speed (A.2), scaled by 1 + s_w
+    use_nhc: bool            # rows 1, 2 are the non-holonomic constraint (A.3)
+    zupt: bool               # all three rows are a zero-velocity update (A.4)
+    tau_s: float             # t_measurement - t_k >= 0
+    gravity_mps2: float      # normal gravity at the state
+    gate_1dof: float         # chi-square gate of the wheel row
+    gate_2dof: float         # chi-square gate of the NHC rows
+    gate_3dof: float         # chi-square gate of the zero-velocity update
+
+
+class VehicleUpdate(NamedTuple):
+    """Result of :func:`vehicle_update`."""
+
+    dx: np.ndarray           # error-state estimate, zero when nothing is used
+    P: np.ndarray            # a-posteriori covariance
+    innov: np.ndarray        # (3,) residuals h(x) - y (NaN for rows not formed)
+    nis_blocks: np.ndarray   # (2,) NIS of the wheel row / NHC (or ZUPT) rows, offsets A_*
+    accepted: np.ndarray     # (2,) 1 where the block passed its gate
+    n_used: int              # measurement rows used
+
+
+@kernel
+def vehicle_update(x: np.ndarray, P: np.ndarray, u: np.ndarray, r_ra_b: np.ndarray,
+                   meas: VehicleMeasurement) -> VehicleUpdate:
+    """Residuals, Jacobian, chi-square gates and the Joseph update of one vehicle-motion
+    measurement at the filter step (x, P, raw IMU sample u). Blocks: the wheel row (1 dof) and the
+    NHC rows (2 dof) are gated separately; a zero-velocity update is one 3-dof block (A_NHC)."""
+    _, w_s = compensate_imu(u[U_F:U_F + 3].copy(), u[U_W:U_W + 3].copy(), x)
+    acc_b = body_acceleration(x, u, meas.gravity_mps2)
+    scaled = meas.use_wheel and not meas.zupt
+    h = vehicle_velocity_prediction(x, w_s, r_ra_b, acc_b, meas.tau_s, scaled)
+    H = vehicle_velocity_jacobian(x, w_s, r_ra_b, scaled)
+    dy = h - meas.y
+    innov = np.full(3, np.nan)
+    nis_b = np.full(2, np.nan)
+    acc = np.zeros(2, np.int64)
+    rows = np.zeros(3, np.bool_)
+    if meas.zupt:
+        innov[:] = dy
+        nis_b[A_NHC] = innovation_nis(P, H, np.diag(meas.var), dy)
+        if nis_b[A_NHC] <= meas.gate_3dof:
+            acc[A_NHC] = 1
+            rows[:] = True
+    else:
+        if meas.use_wheel:
+            innov[0] = dy[0]
+            nis_b[A_WHEEL] = innovation_nis(P, H[0:1].copy(), np.diag(meas.var[0:1].copy()), dy[0:1].copy())
+            if nis_b[A_WHEEL] <= meas.gate_1dof:
+                acc[A_WHEEL] = 1
+                rows[0] = True
+        if meas.use_nhc:
+            innov[1:3] = dy[1:3]
+            nis_b[A_NHC] = innovation_nis(P, H[1:3].copy(), np.diag(meas.var[1:3].copy()), dy[1:3].copy())
+            if nis_b[A_NHC] <= meas.gate_2dof:
+                acc[A_NHC] = 1
+                rows[1] = True
+                rows[2] = True
+    idx = np.flatnonzero(rows)
+    m = idx.shape[0]
+    if m == 0:
+        return VehicleUpdate(np.zeros(P.shape[0]), P.copy(), innov, nis_b, acc, 0)
+    Hm = np.ascontiguousarray(H[idx])
+    Rm = np.diag(meas.var[idx].copy())
+    dx, Pn = kalman_update(P, Hm, Rm, dy[idx].copy(), P)
+    return VehicleUpdate(dx, Pn, innov, nis_b, acc, m)
+
+
+# ---------------------------------------------------------------- configuration and the pre-checks
+
+WHEEL_COLUMNS = ("wheel_speed_rl", "wheel_speed_rr")
+ALL_WHEEL_COLUMNS = ("wheel_speed_fl", "wheel_speed_fr", "wheel_speed_rl", "wheel_speed_rr")
+
+
+def rear_axle_lever_arm_b(profile: Any) -> np.ndarray:
+    """Lever arm IMU -> rear-axle centre in the b-frame (forward, right, down) [m]: the IMU -> CG
+    arm (mounting.r_imu_cg_b_m) plus CG -> axle, l_r back and h_cg - wheel radius down (vehicle.*)."""
+    v = profile["vehicle"]
+    r_cg = np.asarray(profile["mounting"]["r_imu_cg_b_m"], float)
+    return r_cg + np.array([-float(v["l_r_m"]), 0.0, float(v["h_cg_m"]) - float(v["wheel_radius_m"])])
+
+
+@dataclass(frozen=True)
+class VehicleAidSetup:
+    """What the vehicle-motion aiding needs of the profile ([nav], [vehicle], [mounting])."""
+
+    wheel: bool                  # nav.wheel_aiding
+    nhc: bool                    # nav.nhc_aiding
+    zupt: bool                   # nav.zupt_aiding
+    nhc_in_maneuver: bool        # nav.nhc_in_maneuver
+    period_s: float              # 1 / nav.vehicle_aid_rate_hz
+    r_ra_b_m: np.ndarray         # lever arm IMU -> rear-axle centre
+    track_rear_m: float          # vehicle.track_rear_m
+    sigma_wheel_mps: float
+    brake_max_pa: float
+    accel_max_mps2: float
+    disagreement_max_mps: float
+    sigma_nhc_lat_mps: float
+    sigma_nhc_vert_mps: float
+    nhc_slip_rad_per_mps2: float
+    sigma_zupt_mps: float
+    zupt_speed_max_mps: float
+    gates: tuple[float, float, float]   # chi-square gates for 1, 2, 3 dof (nav.gate_probability)
+
+    @property
+    def any(self) -> bool:
+        return self.wheel or self.nhc or self.zupt
+
+    @classmethod
+    def from_profile(cls, profile: Any, gates: Mapping[int, float]) -> VehicleAidSetup:
+        n = profile["nav"]
+        return cls(bool(n["wheel_aiding"]), bool(n["nhc_aiding"]), bool(n["zupt_aiding"]), bool(n["nhc_in_maneuver"]),
+                   1.0 / float(n["vehicle_aid_rate_hz"]), rear_axle_lever_arm_b(profile),
+                   float(profile["vehicle"]["track_rear_m"]), float(n["sigma_wheel_speed_mps"]),
+                   float(n["wheel_brake_max_pa"]), float(n["wheel_accel_max_mps2"]),
+                   float(n["wheel_disagreement_max_mps"]), float(n["sigma_nhc_lat_mps"]),
+                   float(n["sigma_nhc_vert_mps"]), float(n["nhc_slip_rad_per_mps2"]), float(n["sigma_zupt_mps"]),
+                   float(n["zupt_speed_max_mps"]), (gates[1], gates[2], gates[3]))
+
+
+def nhc_lateral_sigma_mps(setup: VehicleAidSetup, speed_mps: float, a_y_mps2: float) -> float:
+    """sigma of the lateral NHC row (A.3): the floor and the rear-axle sideslip v beta_r, with the
+    slip angle linear in the lateral acceleration (single-track model: beta_r ~ m_r a_y / C_r)."""
+    return math.hypot(setup.sigma_nhc_lat_mps, setup.nhc_slip_rad_per_mps2 * abs(a_y_mps2) * abs(speed_mps))
+
+
+class Prepared(NamedTuple):
+    """What :func:`prepare_measurement` decided for one CAN row."""
+
+    meas: VehicleMeasurement | None   # None: nothing to update
+    reasons: tuple[str, ...]          # run-log counter suffixes of the rows left out (slip checks)
+
+
+def prepare_measurement(setup: VehicleAidSetup, row: Mapping[str, float], x: np.ndarray, u: np.ndarray,
+                        tau_s: float, gravity_mps2: float, maneuver: bool) -> Prepared:
+    """The measurement of one ``vehicle`` row (canonical units: m/s, Pa) at the filter step (x, u):
+    a zero-velocity update when all wheels read at most nav.zupt_speed_max_mps, else the wheel
+    row unless the wheels may slip (brake pressure, |a_x|, rear left-right disagreement beyond
+    w_z t_r) and the NHC rows unless inside the manoeuvre (nav.nhc_in_maneuver)."""
+    speeds = [row.get(c, math.nan) for c in ALL_WHEEL_COLUMNS]
+    rear = [row.get(c, math.nan) for c in WHEEL_COLUMNS]
+    g3 = setup.gates
+    finite_all = all(math.isfinite(s) for s in speeds)
+    if setup.zupt and finite_all and max(abs(s) for s in speeds) <= setup.zupt_speed_max_mps:
+        var = np.full(3, setup.sigma_zupt_mps ** 2)
+        return Prepared(VehicleMeasurement(np.zeros(3), var, False, False, True, tau_s, gravity_mps2, *g3), ())
+    acc_b = body_acceleration(x, u, gravity_mps2)
+    _, w_s = compensate_imu(u[U_F:U_F + 3].copy(), u[U_W:U_W + 3].copy(), x)
+    reasons: list[str] = []
+    use_wheel = False
+    v_wheel = math.nan
+    if setup.wheel and x.shape[0] > I_SW:
+        brake = row.get("brake_pressure", math.nan)
+        if not all(math.isfinite(s) for s in rear):
+            reasons.append("wheel_missing")
+        elif math.isfinite(brake) and brake > setup.brake_max_pa:
+            reasons.append("wheel_rejected_brake")
+        elif abs(acc_b[0]) > setup.accel_max_mps2:
+            reasons.append("wheel_rejected_accel")
+        elif abs((rear[0] - rear[1]) - w_s[2] * setup.track_rear_m) > setup.disagreement_max_mps:
+            reasons.append("wheel_rejected_disagreement")   # v_rl - v_rr = w_z t_r without slip
+        else:
+            use_wheel = True
+            v_wheel = 0.5 * (rear[0] + rear[1])
+    use_nhc = setup.nhc and (setup.nhc_in_maneuver or not maneuver)
+    if not use_wheel and not use_nhc:
+        return Prepared(None, tuple(reasons))
+    speed = v_wheel if use_wheel else float(rear_axle_velocity_b(x, w_s, setup.r_ra_b_m)[0])
+    sig_lat = nhc_lateral_sigma_mps(setup, speed, float(acc_b[1]))
+    y = np.array([v_wheel if use_wheel else 0.0, 0.0, 0.0])
+    var = np.array([setup.sigma_wheel_mps ** 2, sig_lat ** 2, setup.sigma_nhc_vert_mps ** 2])
+    return Prepared(VehicleMeasurement(y, var, use_wheel, use_nhc, False, tau_s, gravity_mps2, *g3), tuple(reasons))

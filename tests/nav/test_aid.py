@@ -1,0 +1,151 @@
+"""Vehicle-motion aiding (evade.nav.aid): the measurement model and its Jacobian against finite
+differences of the model under the filter's error definition, the update, and the pre-checks."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from evade.geo import dcm_from_quat
+from evade.nav.aid import (A_NHC, A_WHEEL, VehicleAidSetup, VehicleMeasurement, prepare_measurement,
+                           rear_axle_lever_arm_b, rear_axle_velocity_b, vehicle_update,
+                           vehicle_velocity_jacobian, vehicle_velocity_prediction)
+from evade.nav.eskf import E_SW, correct_state
+from evade.profile import defaults
+from tests.nav.test_eskf import inject, make_state
+
+R_RA = np.array([-0.2, 0.05, 0.3])
+GATES = (1e9, 1e9, 1e9)
+
+
+def make_state_sw(scale=0.013, **kw):
+    return np.append(make_state(**kw), scale)
+
+
+def inject_sw(x, dx):
+    """Estimate with error dx (16 entries): the 15-state injection plus s^ = s + ds."""
+    out = np.append(inject(x[:16], dx[:15]), x[16] + dx[15])
+    return out
+
+
+def prediction(x, w_meas, scaled):
+    w_s = w_meas - x[13:16]
+    return vehicle_velocity_prediction(x, w_s, R_RA, np.zeros(3), 0.0, scaled)
+
+
+@pytest.mark.parametrize("scaled", [True, False])
+def test_vehicle_velocity_jacobian_matches_finite_differences(scaled):
+    x = make_state_sw(vel=(12.0, -9.0, 0.4), euler=(0.04, -0.07, 2.5))
+    w_meas = np.array([0.05, -0.08, 0.4]) + x[13:16]
+    H = vehicle_velocity_jacobian(x, w_meas - x[13:16], R_RA, scaled)
+    steps = np.r_[[1.0] * 3, [0.1] * 3, [1e-3] * 3, [0.01] * 3, [1e-3] * 3, [1e-3]] * 1e-2
+    Hn = np.zeros_like(H)
+    for j in range(16):
+        d = np.zeros(16)
+        d[j] = steps[j]
+        Hn[:, j] = (prediction(inject_sw(x, d), w_meas, scaled) - prediction(inject_sw(x, -d), w_meas, scaled)) / (2 * d[j])
+    np.testing.assert_allclose(H, Hn, atol=2e-6, rtol=1e-4)
+    assert (H[0, E_SW] != 0.0) == scaled
+    assert np.abs(H[:, 0:3]).max() == 0.0            # the body velocity does not see the position
+
+
+def test_jacobian_without_scale_state_is_the_first_15_columns():
+    x = make_state_sw(vel=(12.0, -9.0, 0.4))
+    w_s = np.array([0.05, -0.08, 0.4])
+    H16 = vehicle_velocity_jacobian(x, w_s, R_RA, True)
+    H15 = vehicle_velocity_jacobian(x[:16].copy(), w_s, R_RA, True)
+    assert H15.shape == (3, 15)
+    np.testing.assert_allclose(H15, H16[:, :15] / np.array([[1 + x[16]], [1.0], [1.0]]), rtol=1e-12)
+
+
+def test_rear_axle_velocity_of_a_car_driving_straight_along_its_heading():
+    x = make_state_sw(vel=(0.0, 0.0, 0.0), euler=(0.0, 0.0, math.radians(30.0)))
+    x[3:6] = 10.0 * math.cos(math.radians(30.0)), 10.0 * math.sin(math.radians(30.0)), 0.0
+    v = rear_axle_velocity_b(x, np.zeros(3), R_RA)
+    np.testing.assert_allclose(v, [10.0, 0.0, 0.0], atol=1e-12)
+    # yawing right at 0.5 rad/s: the axle 0.2 m behind the IMU moves 0.1 m/s to the left (-y)
+    v = rear_axle_velocity_b(x, np.array([0.0, 0.0, 0.5]), R_RA)
+    np.testing.assert_allclose(v[1], -0.5 * 0.2, atol=1e-12)
+
+
+def _meas(y, var, wheel, nhc, zupt):
+    return VehicleMeasurement(np.asarray(y, float), np.asarray(var, float), wheel, nhc, zupt, 0.0, 9.81, *GATES)
+
+
+def test_wheel_update_estimates_the_scale_factor_and_corrects_velocity():
+    """A car at 15 m/s whose wheels read 1.5 % fast: with the velocity known (small P) the update
+    puts the difference into the scale factor; with the scale known, into the velocity."""
+    x = make_state_sw(scale=0.0, vel=(15.0, 0.0, 0.0), euler=(0.0, 0.0, 0.0), b_w=(0, 0, 0))
+    u = np.array([0.0, 0.0, -9.81, 0.0, 0.0, 0.0])
+    P = np.diag(np.r_[[1.0] * 3, [1e-6] * 3, [1e-8] * 3, [1e-4] * 3, [1e-8] * 3, [0.02 ** 2]])
+    m = _meas([15.0 * 1.015, 0.0, 0.0], [0.01 ** 2, 0.05 ** 2, 0.05 ** 2], True, True, False)
+    res = vehicle_update(x, P, u, R_RA, m)
+    assert res.accepted[A_WHEEL] == 1 and res.accepted[A_NHC] == 1 and res.n_used == 3
+    xc = correct_state(x, res.dx)
+    assert xc[16] == pytest.approx(0.015, rel=0.05)
+    assert abs(xc[3] - 15.0) < 1e-3
+    P2 = P.copy()
+    P2[3, 3] = 1.0
+    P2[15, 15] = 1e-10
+    xc = correct_state(x, vehicle_update(x, P2, u, R_RA, m).dx)
+    assert xc[3] == pytest.approx(15.0 * 1.015, abs=2e-3)
+    assert abs(xc[16]) < 1e-4
+
+
+def test_zupt_pulls_the_velocity_to_zero_and_the_gate_rejects_an_outlier():
+    x = make_state_sw(scale=0.0, vel=(0.3, -0.2, 0.05), euler=(0.0, 0.0, 1.0), b_w=(0, 0, 0))
+    u = np.array([0.0, 0.0, -9.81, 0.0, 0.0, 0.0])
+    P = np.diag(np.r_[[1.0] * 3, [0.5 ** 2] * 3, [1e-4] * 3, [1e-4] * 3, [1e-8] * 3, [0.02 ** 2]])
+    res = vehicle_update(x, P, u, R_RA, _meas([0, 0, 0], [1e-4] * 3, False, False, True))
+    assert res.accepted[A_NHC] == 1 and res.n_used == 3
+    assert np.abs(correct_state(x, res.dx)[3:6]).max() < 0.01
+    gated = VehicleMeasurement(np.zeros(3), np.full(3, 1e-4), False, False, True, 0.0, 9.81, 1.0, 1.0, 1.0)
+    x_far = x.copy()
+    x_far[3:6] = 20.0, 0.0, 0.0
+    res = vehicle_update(x_far, P, u, R_RA, gated)
+    assert res.accepted[A_NHC] == 0 and res.n_used == 0 and not res.dx.any()
+
+
+def _setup(**over):
+    prof = defaults()
+    nav = dict(prof["nav"], wheel_aiding=True, nhc_aiding=True, zupt_aiding=True, **over)
+    return VehicleAidSetup.from_profile({"nav": nav, "vehicle": prof["vehicle"], "mounting": prof["mounting"]},
+                                        {1: 10.0, 2: 15.0, 3: 20.0})
+
+
+def test_pre_checks_reject_braking_acceleration_and_disagreeing_wheels():
+    s = _setup()
+    x = make_state_sw(scale=0.0, vel=(10.0, 0.0, 0.0), euler=(0.0, 0.0, 0.0), b_a=(0, 0, 0), b_w=(0, 0, 0))
+    u = np.array([0.0, 0.0, -9.81, 0.0, 0.0, 0.0])
+    row = {"wheel_speed_fl": 10.0, "wheel_speed_fr": 10.0, "wheel_speed_rl": 10.0, "wheel_speed_rr": 10.0,
+           "brake_pressure": 0.0}
+    p = prepare_measurement(s, row, x, u, 0.0, 9.81, False)
+    assert p.meas.use_wheel and p.meas.use_nhc and not p.meas.zupt and p.reasons == ()
+    assert prepare_measurement(s, dict(row, brake_pressure=2e6), x, u, 0.0, 9.81, False).reasons == ("wheel_rejected_brake",)
+    braking = np.array([-5.0, 0.0, -9.81, 0.0, 0.0, 0.0])
+    assert prepare_measurement(s, row, x, braking, 0.0, 9.81, False).reasons == ("wheel_rejected_accel",)
+    locked = dict(row, wheel_speed_rl=9.0)
+    assert prepare_measurement(s, locked, x, u, 0.0, 9.81, False).reasons == ("wheel_rejected_disagreement",)
+    # a right turn at 0.3 rad/s: the left (outer) wheel is faster by w_z t_r, which is no slip
+    turning = np.array([0.0, 0.0, -9.81, 0.0, 0.0, 0.3])
+    d = 0.3 * s.track_rear_m
+    p = prepare_measurement(s, dict(row, wheel_speed_rl=10.0 + d / 2, wheel_speed_rr=10.0 - d / 2), x, turning,
+                            0.0, 9.81, False)
+    assert p.meas.use_wheel and p.meas.y[0] == pytest.approx(10.0)
+    # inside the manoeuvre the NHC is off (nav.nhc_in_maneuver = false), the wheel row stays
+    p = prepare_measurement(s, row, x, u, 0.0, 9.81, True)
+    assert p.meas.use_wheel and not p.meas.use_nhc
+    # standing: a zero-velocity update
+    still = {k: (0.0 if k.startswith("wheel") else v) for k, v in row.items()}
+    assert prepare_measurement(s, still, x, u, 0.0, 9.81, False).meas.zupt
+
+
+def test_rear_axle_lever_arm_from_the_profile():
+    prof = defaults()
+    r = rear_axle_lever_arm_b(prof)
+    r_cg = np.asarray(prof["mounting"]["r_imu_cg_b_m"])
+    assert r[0] == pytest.approx(r_cg[0] - prof["vehicle"]["l_r_m"])
+    assert r[2] == pytest.approx(r_cg[2] + prof["vehicle"]["h_cg_m"] - prof["vehicle"]["wheel_radius_m"])
