@@ -1,6 +1,7 @@
 """Navigation filter over many noise realisations of the manual double lane change (issue 4).
 
     python benchmarks/eval_nav_seeds.py [--seeds 20] [--first 1] [-j 2] [--work DIR] [--set KEY=VALUE ...]
+                                        [--sensor DEVICE.KEY=VALUE ...]
 
 Simulates ``sample_logs/scenarios/dlc_manual_1g.toml`` with ``evade simulate --seed N`` for N =
 first .. first+seeds-1 (each drive carries the scenario's [profile], i.e. the sample vehicle's
@@ -13,6 +14,11 @@ always the simulated OxTS itself against the truth (``nav.reference_vs_truth.*``
 the Table 3.1 budget the reference uses up on its own).
 
 Target (issue 4): at least 19 of 20 seeds within Table 3.1.
+
+``--sensor`` adds a ``[sensors.DEVICE]`` key to the scenario the drives are simulated from (issue 16:
+``--sensor vehicle.wheel_radius_error_max=0.015 --sensor vehicle.wheel_teeth=48`` for wheel speeds
+with per-seed radius errors and tooth-wheel quantisation, ``--sensor gnss.outage_start_s=9.9
+--sensor gnss.outage_duration_s=15`` for a GNSS outage); use a --work directory per sensor set.
 """
 
 from __future__ import annotations
@@ -66,6 +72,24 @@ def table(drives: list[dict], prefix: str, title: str) -> int:
     return n_ok
 
 
+def scenario_with_sensors(work: Path, sensors: list[str]) -> Path:
+    """SCENARIO, or a copy in ``work`` with ``[sensors.DEVICE] KEY = VALUE`` tables appended."""
+    if not sensors:
+        return SCENARIO
+    tables: dict[str, list[str]] = {}
+    for a in sensors:
+        key, sep, value = a.partition("=")
+        dev, dot, name = key.strip().partition(".")
+        if not sep or not dot:
+            raise SystemExit(f"--sensor {a!r}: expected DEVICE.KEY=VALUE, e.g. vehicle.wheel_teeth=48")
+        tables.setdefault(dev, []).append(f"{name} = {value.strip()}")
+    text = SCENARIO.read_text(encoding="utf-8") + "".join(
+        f"\n[sensors.{dev}]\n" + "\n".join(lines) + "\n" for dev, lines in tables.items())
+    path = work / SCENARIO.name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
 def run() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=20)
@@ -74,16 +98,19 @@ def run() -> None:
     ap.add_argument("--work", default=None, help="working directory (default: a new temporary one, kept)")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help="profile override passed to evade batch (e.g. for a tuning run)")
+    ap.add_argument("--sensor", dest="sensors", action="append", default=[], metavar="DEVICE.KEY=VALUE",
+                    help="[sensors] override of the simulated drives (e.g. vehicle.wheel_teeth=48)")
     args = ap.parse_args()
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="evade-nav-seeds-"))
     drives_dir = work / "drives"
     drives_dir.mkdir(parents=True, exist_ok=True)
+    scenario = scenario_with_sensors(work, args.sensors)
     t0 = time.perf_counter()
     seeds = list(range(args.first, args.first + args.seeds))
     for seed in seeds:
         path = drives_dir / f"dlc_manual_1g_s{seed:03d}.mcap"
         if not path.exists():
-            rc = main(["-q", "simulate", str(SCENARIO), "-o", str(path), "--seed", str(seed)])
+            rc = main(["-q", "simulate", str(scenario), "-o", str(path), "--seed", str(seed)])
             if rc:
                 raise SystemExit(f"evade simulate --seed {seed} failed (exit {rc})")
     t_sim = time.perf_counter()

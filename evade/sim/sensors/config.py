@@ -76,6 +76,14 @@ rate_hz = 100.0
 wheel_speed_noise_mps = 0.01
 # Slowest wheel speed the ABS sensor detects; slower wheels read 0 (assumption; active sensors) [km/h]
 wheel_speed_min_kph = 0.5
+# Effective rolling-radius error of each wheel, drawn once per drive uniformly within +- this (tyre wear, pressure, load: 1-2 %, docs/sim-wheel-speeds.md); 0 = none, the sample drives [-]
+wheel_radius_error_max = 0.0
+# Teeth of each wheel's ABS tooth wheel (typically 43-48); the wheel speed is then measured from the tooth edges (period method, docs/sim-wheel-speeds.md); 0 = the plant's speed sampled directly, the sample drives [-]
+wheel_teeth = 0
+# Tooth-wheel measurement: edges counted over this window before each CAN sample [s]
+wheel_edge_window_s = 0.02
+# Tooth-wheel measurement: no edge for this long reads 0 (standstill) [s]
+wheel_edge_timeout_s = 0.2
 # EPS bevel angle white noise, 1 sigma (assumption; below the 0.15 deg resolution) [deg]
 steer_bevel_noise_deg = 0.05
 # Brake pressure white noise, 1 sigma (assumption) [bar]

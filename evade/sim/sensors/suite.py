@@ -57,7 +57,7 @@ from evade.sim.sensors.vehicle_can import SteeringTable, VehicleCan
 # one child generator of the suite's rng per noise source, spawned in this order
 CHANNELS = ("imu_white", "imu_bias", "imu_walk", "gnss_pos", "gnss_vel", "gnss_course", "gnss_delay",
             "gnss_jump", "gnss_misc", "pps", "vehicle", "oxts_pos", "oxts_white", "correvit", "phase", "pps_qerr",
-            "oxts_att")
+            "oxts_att", "wheel_radius")
 
 
 def _mounting(scenario: Any) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -102,10 +102,20 @@ class SensorSuite:
         self.imu = Imu(c["imu"], self.d_imu, r["imu_bias"], r["imu_walk"], r["imu_white"])
         self.gnss = GnssReceiver(c["gnss"], self.d_antenna, r)
         self.oxts = OxtsRt3003(c["oxts"], self.d_oxts, r["oxts_pos"], r["oxts_att"], r["oxts_white"])
-        self.vehicle = VehicleCan(c["vehicle"], self.steering, r["vehicle"])
+        self.vehicle = VehicleCan(c["vehicle"], self.steering, r["vehicle"], r["wheel_radius"],
+                                  float(self._wheel_radius_m(scenario)))
         self.correvit = Correvit(c["correvit"], self.d_correvit, float(m.get("correvit_yaw_misalignment_rad", 0.0)),
                                  r["correvit"])
         self.history = PlantHistory()
+
+    @staticmethod
+    def _wheel_radius_m(scenario: Any) -> float:
+        """The vehicle profile's dynamic rolling radius (the tooth pitch 2 pi r / N)."""
+        prof = getattr(scenario, "profile", None)
+        if prof is None:
+            from evade.profile import defaults
+            prof = defaults()
+        return prof["vehicle"]["wheel_radius_m"]
 
     @property
     def lut_in(self) -> np.ndarray:
