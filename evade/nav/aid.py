@@ -33,11 +33,13 @@ from dataclasses import dataclass
 from typing import Any, Mapping, NamedTuple
 
 import numpy as np
+import pandas as pd
 
 from evade.geo import dcm_from_quat, skew
 from evade.nav.eskf import E_ATT, E_BW, E_SW, E_VEL, N_ERR, innovation_nis, kalman_update, n_err_of
 from evade.nav.ins import I_Q, I_SW, I_VEL, U_F, U_W, compensate_imu
 from evade.jit import kernel
+from evade.runlog import RunLog
 
 # the measurement blocks of a vehicle update, in the order of VehicleUpdate.nis_blocks / .accepted
 A_WHEEL, A_NHC = 0, 1
@@ -268,3 +270,42 @@ def prepare_measurement(setup: VehicleAidSetup, row: Mapping[str, float], x: np.
     y = np.array([v_wheel if use_wheel else 0.0, 0.0, 0.0])
     var = np.array([setup.sigma_wheel_mps ** 2, sig_lat ** 2, setup.sigma_nhc_vert_mps ** 2])
     return Prepared(VehicleMeasurement(y, var, use_wheel, use_nhc, False, tau_s, gravity_mps2, *g3), tuple(reasons))
+
+
+def vehicle_rows(vehicle: pd.DataFrame | None, profile: Any, log: RunLog, stage: str = "nav") -> list[dict[str, float]]:
+    """The ``vehicle`` rows the vehicle-motion aiding uses (t, wheel_speed_*, brake_pressure),
+    thinned to nav.vehicle_aid_rate_hz; [] when no aid is switched on or the table lacks the wheels."""
+    nav = profile["nav"]
+    if not (nav["wheel_aiding"] or nav["nhc_aiding"] or nav["zupt_aiding"]):
+        return []
+    need = ("t",) + (WHEEL_COLUMNS if nav["wheel_aiding"] else ())
+    if vehicle is None or len(vehicle) == 0 or any(c not in vehicle for c in need):
+        if nav["wheel_aiding"] or nav["zupt_aiding"]:
+            log.warning(stage, "nav.wheel_aiding / nav.zupt_aiding: the drive has no vehicle table with "
+                        f"{', '.join(need)} (wheel speeds [m/s] of the vehicle CAN, [signals]): "
+                        "no wheel-speed or zero-velocity updates", key="no_wheel_speeds")
+        if vehicle is None or "t" not in vehicle or not nav["nhc_aiding"]:
+            return []
+    cols = [c for c in ("t", "wheel_speed_fl", "wheel_speed_fr", "wheel_speed_rl", "wheel_speed_rr", "brake_pressure")
+            if c in vehicle]
+    v = vehicle[cols].apply(pd.to_numeric, errors="coerce").astype(float)
+    v = v[np.isfinite(v["t"])].sort_values("t", kind="stable")
+    tv = v["t"].to_numpy()
+    period = 1.0 / float(nav["vehicle_aid_rate_hz"])
+    keep = np.zeros(len(tv), bool)
+    last = -math.inf
+    for k, tk in enumerate(tv):                  # the first row at least one period after the kept one
+        if tk >= last + period - 1e-9:
+            keep[k] = True
+            last = tk
+    return v[keep].to_dict("records")
+
+
+def event_order(t_gnss: np.ndarray, t_vehicle: np.ndarray) -> np.ndarray:
+    """Indices into GNSS rows (0..n_g-1) then vehicle rows (n_g..) in time order, GNSS first at a tie;
+    the GNSS rows alone keep their order."""
+    if len(t_vehicle) == 0:
+        return np.arange(len(t_gnss))
+    key = np.concatenate([t_gnss, t_vehicle])
+    kind = np.concatenate([np.zeros(len(t_gnss)), np.ones(len(t_vehicle))])
+    return np.lexsort((np.arange(len(key)), kind, key))

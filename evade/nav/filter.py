@@ -20,8 +20,8 @@ from scipy.stats import chi2
 from evade.errors import ConfigError, DataError
 from evade.geo import (dcm_from_euler, earth_rate_n, geodetic_add_ned, normal_gravity,
                        quat_from_dcm)
-from evade.nav.aid import (A_NHC, A_WHEEL, WHEEL_COLUMNS, Prepared, VehicleAidSetup, prepare_measurement,
-                           vehicle_update)
+from evade.nav.aid import (A_NHC, A_WHEEL, WHEEL_COLUMNS, Prepared, VehicleAidSetup, event_order,
+                           prepare_measurement, vehicle_rows, vehicle_update)
 from evade.nav.delay import StateBuffer, buffer_capacity
 from evade.nav.eskf import (B_COURSE, B_POS, B_VEL, E_ATT, E_SW, N_ERR, N_MEAS, AidingSetup, GnssEpoch, correct_state,
                             gnss_update, propagate_block)
@@ -665,45 +665,6 @@ def _gnss_rows(gnss: pd.DataFrame | None, profile: Any, log: RunLog) -> list[dic
     return g[keep].to_dict("records")
 
 
-def _vehicle_rows(vehicle: pd.DataFrame | None, profile: Any, log: RunLog) -> list[dict[str, float]]:
-    """The ``vehicle`` rows the vehicle-motion aiding uses (t, wheel_speed_*, brake_pressure),
-    thinned to nav.vehicle_aid_rate_hz; [] when no aid is switched on or the table lacks the wheels."""
-    nav = profile["nav"]
-    if not (nav["wheel_aiding"] or nav["nhc_aiding"] or nav["zupt_aiding"]):
-        return []
-    need = ("t",) + (WHEEL_COLUMNS if nav["wheel_aiding"] else ())
-    if vehicle is None or len(vehicle) == 0 or any(c not in vehicle for c in need):
-        if nav["wheel_aiding"] or nav["zupt_aiding"]:
-            log.warning(STAGE, "nav.wheel_aiding / nav.zupt_aiding: the drive has no vehicle table with "
-                        f"{', '.join(need)} (wheel speeds [m/s] of the vehicle CAN, [signals]): "
-                        "no wheel-speed or zero-velocity updates", key="no_wheel_speeds")
-        if vehicle is None or "t" not in vehicle or not nav["nhc_aiding"]:
-            return []
-    cols = [c for c in ("t", "wheel_speed_fl", "wheel_speed_fr", "wheel_speed_rl", "wheel_speed_rr", "brake_pressure")
-            if c in vehicle]
-    v = vehicle[cols].apply(pd.to_numeric, errors="coerce").astype(float)
-    v = v[np.isfinite(v["t"])].sort_values("t", kind="stable")
-    tv = v["t"].to_numpy()
-    period = 1.0 / float(nav["vehicle_aid_rate_hz"])
-    keep = np.zeros(len(tv), bool)
-    last = -math.inf
-    for k, tk in enumerate(tv):                  # the first row at least one period after the kept one
-        if tk >= last + period - 1e-9:
-            keep[k] = True
-            last = tk
-    return v[keep].to_dict("records")
-
-
-def _event_order(t_gnss: np.ndarray, t_vehicle: np.ndarray) -> np.ndarray:
-    """Indices into GNSS rows (0..n_g-1) then vehicle rows (n_g..) in time order, GNSS first at a tie;
-    the GNSS rows alone keep their order."""
-    if len(t_vehicle) == 0:
-        return np.arange(len(t_gnss))
-    key = np.concatenate([t_gnss, t_vehicle])
-    kind = np.concatenate([np.zeros(len(t_gnss)), np.ones(len(t_vehicle))])
-    return np.lexsort((np.arange(len(key)), kind, key))
-
-
 def run_nav(tables: Mapping[str, pd.DataFrame], profile: Any, log: RunLog,
             progress: Callable[[int, int, str], None] | None = None,
             smoother: str | None = None) -> pd.DataFrame:
@@ -733,7 +694,7 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
         log.info(STAGE, f"IMU sample interval {dt_med * 1e3:.2f} ms differs from nav.sample_time_s = "
                  f"{dt_nominal * 1e3:.2f} ms: using the drive's for gap detection", key="imu_rate")
         dt_nominal = dt_med
-    vrows = _vehicle_rows(tables.get("vehicle"), profile, log)
+    vrows = vehicle_rows(tables.get("vehicle"), profile, log)
     scale_state = bool(profile["nav"]["wheel_aiding"]) and bool(vrows) and all(c in vrows[0] for c in WHEEL_COLUMNS)
     nf = NavigationFilter(profile, log, record_history=smoother == "rts", sample_time_s=dt_nominal,
                           scale_state=scale_state)
@@ -745,7 +706,7 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
     upd = np.zeros(n, bool)
     course = np.zeros(n, bool)
     t_avail = np.array([r["t_avail"] for r in rows], float)
-    events = _event_order(t_avail, np.array([r["t"] for r in vrows], float))
+    events = event_order(t_avail, np.array([r["t"] for r in vrows], float))
     ends = np.searchsorted(t, np.concatenate([t_avail, [r["t"] for r in vrows]]), side="right")
     i = 0
     for j in events:

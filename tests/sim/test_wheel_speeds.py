@@ -86,3 +86,11 @@ def test_tooth_wheel_lags_an_acceleration_by_about_half_its_window():
     lag = (5.0 + 5.0 * t[sel]) - v[sel]
     assert lag.mean() == pytest.approx(5.0 * 0.02, abs=0.03)
     assert np.abs(lag).max() < 0.3
+
+
+def test_one_long_block_keeps_the_edges_its_early_samples_need():
+    """The simulator may hand the whole drive as one block: every CAN sample in it reads the speed."""
+    can = VehicleCan(cfg(wheel_teeth=48), NO_LUT, np.random.default_rng(1))
+    out = run(can, lambda t: np.full(len(t), 17.0), block_s=4.0)
+    v = out["wheel_speed_fl_kph"].to_numpy() * KPH
+    assert np.abs(v[out["t"].to_numpy() > 0.05] - 17.0).max() < 0.01

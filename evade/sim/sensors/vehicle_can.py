@@ -78,7 +78,9 @@ class ToothWheel:
 
     def advance(self, t: np.ndarray, speed_mps: np.ndarray, keep_s: float) -> None:
         """Integrate |speed| over the plant samples (trapezoid, continuing the previous block) and
-        append the edges passed; edges older than ``keep_s`` before the block's end are dropped."""
+        append the edges passed; edges older than ``keep_s`` before the block's start are dropped
+        (the block's CAN samples still need the ones before it)."""
+        self.edges = self.edges[self.edges >= t[0] - keep_s]
         if np.isfinite(self.t_last):
             t = np.concatenate([[self.t_last], t])
             speed_mps = np.concatenate([[self.v_last], speed_mps])
@@ -88,7 +90,6 @@ class ToothWheel:
         if n1 >= n0:
             new = np.interp(np.arange(n0, n1 + 1) * self.pitch_m, s, t)
             self.edges = np.concatenate([self.edges, new])
-        self.edges = self.edges[self.edges >= t[-1] - keep_s]
         self.t_last, self.s_last, self.v_last = float(t[-1]), float(s[-1]), float(speed_mps[-1])
 
     def speed(self, ts: np.ndarray, window_s: float, timeout_s: float) -> np.ndarray:
