@@ -188,13 +188,16 @@ class VehicleAidSetup:
     nhc: bool                    # nav.nhc_aiding
     zupt: bool                   # nav.zupt_aiding
     nhc_in_maneuver: bool        # nav.nhc_in_maneuver
+    wheel_in_maneuver: bool      # nav.wheel_in_maneuver
     period_s: float              # 1 / nav.vehicle_aid_rate_hz
     r_ra_b_m: np.ndarray         # lever arm IMU -> rear-axle centre
     track_rear_m: float          # vehicle.track_rear_m
     sigma_wheel_mps: float
+    wheel_slip_per_mps2: float
     brake_max_pa: float
     accel_max_mps2: float
     disagreement_max_mps: float
+    disagreement_max_rel: float
     sigma_nhc_lat_mps: float
     sigma_nhc_vert_mps: float
     nhc_slip_rad_per_mps2: float
@@ -210,12 +213,30 @@ class VehicleAidSetup:
     def from_profile(cls, profile: Any, gates: Mapping[int, float]) -> VehicleAidSetup:
         n = profile["nav"]
         return cls(bool(n["wheel_aiding"]), bool(n["nhc_aiding"]), bool(n["zupt_aiding"]), bool(n["nhc_in_maneuver"]),
+                   bool(n["wheel_in_maneuver"]),
                    1.0 / float(n["vehicle_aid_rate_hz"]), rear_axle_lever_arm_b(profile),
                    float(profile["vehicle"]["track_rear_m"]), float(n["sigma_wheel_speed_mps"]),
+                   float(n["wheel_slip_per_mps2"]),
                    float(n["wheel_brake_max_pa"]), float(n["wheel_accel_max_mps2"]),
-                   float(n["wheel_disagreement_max_mps"]), float(n["sigma_nhc_lat_mps"]),
+                   float(n["wheel_disagreement_max_mps"]), float(n["wheel_disagreement_max_rel"]),
+                   float(n["sigma_nhc_lat_mps"]),
                    float(n["sigma_nhc_vert_mps"]), float(n["nhc_slip_rad_per_mps2"]), float(n["sigma_zupt_mps"]),
                    float(n["zupt_speed_max_mps"]), (gates[1], gates[2], gates[3]))
+
+
+def wheel_disagreement_bound_mps(setup: VehicleAidSetup, rear_mps: list[float]) -> float:
+    """Largest |v_rl - v_rr - w_z t_r| of rolling wheels: an absolute part and one relative to the
+    speed, for the two wheels' different rolling radii (up to twice the radius error)."""
+    return setup.disagreement_max_mps + setup.disagreement_max_rel * 0.5 * (abs(rear_mps[0]) + abs(rear_mps[1]))
+
+
+def wheel_sigma_mps(setup: VehicleAidSetup, speed_mps: float, a_x_mps2: float, a_y_mps2: float) -> float:
+    """sigma of the wheel row (A.2): the floor and the longitudinal tyre slip a change of the
+    wheels' longitudinal force brings (driven wheels: the drive force that holds the speed in a
+    turn or accelerates; braking), taken linear in the horizontal acceleration: lambda = k |a|.
+    The steady slip of cruising is part of the scale factor s_w."""
+    slip = setup.wheel_slip_per_mps2 * math.hypot(a_x_mps2, a_y_mps2)
+    return math.hypot(setup.sigma_wheel_mps, slip * abs(speed_mps))
 
 
 def nhc_lateral_sigma_mps(setup: VehicleAidSetup, speed_mps: float, a_y_mps2: float) -> float:
@@ -236,7 +257,8 @@ def prepare_measurement(setup: VehicleAidSetup, row: Mapping[str, float], x: np.
     """The measurement of one ``vehicle`` row (canonical units: m/s, Pa) at the filter step (x, u):
     a zero-velocity update when all wheels read at most nav.zupt_speed_max_mps, else the wheel
     row unless the wheels may slip (brake pressure, |a_x|, rear left-right disagreement beyond
-    w_z t_r) and the NHC rows unless inside the manoeuvre (nav.nhc_in_maneuver)."""
+    w_z t_r) unless inside the manoeuvre (nav.wheel_in_maneuver), and the NHC rows unless inside the
+    manoeuvre (nav.nhc_in_maneuver)."""
     speeds = [row.get(c, math.nan) for c in ALL_WHEEL_COLUMNS]
     rear = [row.get(c, math.nan) for c in WHEEL_COLUMNS]
     g3 = setup.gates
@@ -249,7 +271,9 @@ def prepare_measurement(setup: VehicleAidSetup, row: Mapping[str, float], x: np.
     reasons: list[str] = []
     use_wheel = False
     v_wheel = math.nan
-    if setup.wheel and x.shape[0] > I_SW:
+    if setup.wheel and x.shape[0] > I_SW and maneuver and not setup.wheel_in_maneuver:
+        reasons.append("wheel_off_in_maneuver")
+    elif setup.wheel and x.shape[0] > I_SW:
         brake = row.get("brake_pressure", math.nan)
         if not all(math.isfinite(s) for s in rear):
             reasons.append("wheel_missing")
@@ -257,7 +281,7 @@ def prepare_measurement(setup: VehicleAidSetup, row: Mapping[str, float], x: np.
             reasons.append("wheel_rejected_brake")
         elif abs(acc_b[0]) > setup.accel_max_mps2:
             reasons.append("wheel_rejected_accel")
-        elif abs((rear[0] - rear[1]) - w_s[2] * setup.track_rear_m) > setup.disagreement_max_mps:
+        elif abs((rear[0] - rear[1]) - w_s[2] * setup.track_rear_m) > wheel_disagreement_bound_mps(setup, rear):
             reasons.append("wheel_rejected_disagreement")   # v_rl - v_rr = w_z t_r without slip
         else:
             use_wheel = True
@@ -268,7 +292,8 @@ def prepare_measurement(setup: VehicleAidSetup, row: Mapping[str, float], x: np.
     speed = v_wheel if use_wheel else float(rear_axle_velocity_b(x, w_s, setup.r_ra_b_m)[0])
     sig_lat = nhc_lateral_sigma_mps(setup, speed, float(acc_b[1]))
     y = np.array([v_wheel if use_wheel else 0.0, 0.0, 0.0])
-    var = np.array([setup.sigma_wheel_mps ** 2, sig_lat ** 2, setup.sigma_nhc_vert_mps ** 2])
+    sig_wheel = wheel_sigma_mps(setup, speed, float(acc_b[0]), float(acc_b[1]))
+    var = np.array([sig_wheel ** 2, sig_lat ** 2, setup.sigma_nhc_vert_mps ** 2])
     return Prepared(VehicleMeasurement(y, var, use_wheel, use_nhc, False, tau_s, gravity_mps2, *g3), tuple(reasons))
 
 

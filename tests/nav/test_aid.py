@@ -127,16 +127,21 @@ def test_pre_checks_reject_braking_acceleration_and_disagreeing_wheels():
     assert prepare_measurement(s, dict(row, brake_pressure=2e6), x, u, 0.0, 9.81, False).reasons == ("wheel_rejected_brake",)
     braking = np.array([-5.0, 0.0, -9.81, 0.0, 0.0, 0.0])
     assert prepare_measurement(s, row, x, braking, 0.0, 9.81, False).reasons == ("wheel_rejected_accel",)
-    locked = dict(row, wheel_speed_rl=9.0)
+    locked = dict(row, wheel_speed_rl=9.0)      # 1 m/s > 0.15 + 0.04 x 9.5
     assert prepare_measurement(s, locked, x, u, 0.0, 9.81, False).reasons == ("wheel_rejected_disagreement",)
+    # rolling radii 3 % apart (two wheels at +-1.5 %) are no slip either
+    assert prepare_measurement(s, dict(row, wheel_speed_rl=10.15, wheel_speed_rr=9.85), x, u, 0.0, 9.81,
+                               False).meas.use_wheel
     # a right turn at 0.3 rad/s: the left (outer) wheel is faster by w_z t_r, which is no slip
     turning = np.array([0.0, 0.0, -9.81, 0.0, 0.0, 0.3])
     d = 0.3 * s.track_rear_m
     p = prepare_measurement(s, dict(row, wheel_speed_rl=10.0 + d / 2, wheel_speed_rr=10.0 - d / 2), x, turning,
                             0.0, 9.81, False)
     assert p.meas.use_wheel and p.meas.y[0] == pytest.approx(10.0)
-    # inside the manoeuvre the NHC is off (nav.nhc_in_maneuver = false), the wheel row stays
+    # inside the manoeuvre both are off by default (nav.nhc_in_maneuver, nav.wheel_in_maneuver)
     p = prepare_measurement(s, row, x, u, 0.0, 9.81, True)
+    assert p.meas is None and p.reasons == ("wheel_off_in_maneuver",)
+    p = prepare_measurement(_setup(wheel_in_maneuver=True), row, x, u, 0.0, 9.81, True)
     assert p.meas.use_wheel and not p.meas.use_nhc
     # standing: a zero-velocity update
     still = {k: (0.0 if k.startswith("wheel") else v) for k, v in row.items()}
