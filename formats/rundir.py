@@ -72,6 +72,9 @@ NAV_COLUMNS: dict[str, Col] = {
     **{f"sigma_{a}": _sig("rad", f"the attitude error, {a} component (in n)") for a in ("roll", "pitch", "yaw")},
     **{f"sigma_bias_f_{a}": _sig("m/s^2", f"the accelerometer bias, {a} axis (b)") for a in "xyz"},
     **{f"sigma_bias_w_{a}": _sig("rad/s", f"the gyro bias, {a} axis (b)") for a in "xyz"},
+    "wheel_scale": Col("-", "-", "estimated rear-axle wheel-speed scale factor s_w, measured = (1 + s_w) true (only "
+                                 "with nav.wheel_aiding and the drive's rear wheel speeds)"),
+    "sigma_wheel_scale": _sig("-", "the wheel-speed scale factor (only with nav.wheel_aiding)"),
     "mode": Col("-", "-", "filter mode: init, nominal, lwm (low-weight GNSS in the manoeuvre) or dr (dead "
                           "reckoning); categorical, read it as df[\"mode\"] (df.mode is a pandas method)"),
     "maneuver_active": Col("-", "-", "manoeuvre flag used by the filter (bool)"),

@@ -306,7 +306,7 @@ def vehicle_rows(vehicle: pd.DataFrame | None, profile: Any, log: RunLog, stage:
     need = ("t",) + (WHEEL_COLUMNS if nav["wheel_aiding"] else ())
     if vehicle is None or len(vehicle) == 0 or any(c not in vehicle for c in need):
         if nav["wheel_aiding"] or nav["zupt_aiding"]:
-            log.warning(stage, "nav.wheel_aiding / nav.zupt_aiding: the drive has no vehicle table with "
+            log.info(stage, "nav.wheel_aiding / nav.zupt_aiding: the drive has no vehicle table with "
                         f"{', '.join(need)} (wheel speeds [m/s] of the vehicle CAN, [signals]): "
                         "no wheel-speed or zero-velocity updates", key="no_wheel_speeds")
         if vehicle is None or "t" not in vehicle or not nav["nhc_aiding"]:
