@@ -163,7 +163,10 @@ class NavigationFilter:
     """
 
     def __init__(self, profile: Any, log: RunLog | None = None, record_history: bool = False,
-                 sample_time_s: float | None = None, scale_state: bool | None = None) -> None:
+                 sample_time_s: float | None = None, scale_state: bool = False) -> None:
+        """``scale_state``: carry the wheel-speed scale factor (I_SW, E_SW) for ``on_vehicle``'s
+        wheel row; run_nav passes it when nav.wheel_aiding is on and the drive has the rear wheel
+        speeds. Without it the filter is the thesis' 15-state one (the NHC and ZUPT rows still work)."""
         self.setup = FilterSetup.from_profile(profile, sample_time_s, scale_state)
         self.log = log if log is not None else RunLog()
         self.buf = StateBuffer(buffer_capacity(self.setup.nav["delay_buffer_s"], self.setup.dt_nominal),
@@ -232,8 +235,13 @@ class NavigationFilter:
         if self.sol.u is None:
             raise ValueError("NavigationFilter.initialise: pass at least one IMU sample first")
         self.flush_history()
-        self.sol.x = np.asarray(x, float).copy()
-        self.sol.P = np.asarray(P, float).copy()
+        x, P = np.asarray(x, float), np.asarray(P, float)
+        if self.setup.scale_state and len(x) == N_STATE:    # a 16-entry state: scale factor 0, P_0 of the profile
+            x = np.append(x, 0.0)
+            P = np.pad(P, ((0, 1), (0, 1)))
+            P[E_SW, E_SW] = float(self.setup.nav["init_sigma_wheel_scale"]) ** 2
+        self.sol.x = x.copy()
+        self.sol.P = P.copy()
         self.sol.k += 1
         self.sol.segment += 1
         self.buf.reset(self.sol.k, self.sol.t, self.sol.x, self.sol.P, self.sol.u)
