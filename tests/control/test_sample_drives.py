@@ -29,7 +29,11 @@ def _replay(repo_root, name):
     assert path.exists(), (f"{path} is a shipped sample drive; regenerate it with the command in "
                            "sample_logs/README.md")
     drive = open_drive(path)
-    res = pipeline.replay(drive.tables, drive.truth, drive.profile, drive.log)
+    # the recorded closed loop ran the streaming navigation filter, which is fed no vehicle rows
+    # (evade.closed_loop): replay it with the same GNSS/INS filter (the vehicle-motion aids of
+    # issue 16 are on by default in evade replay and would feed the MPC a different estimate)
+    profile = drive.profile.with_set(["nav.wheel_aiding=false", "nav.nhc_aiding=false"])
+    res = pipeline.replay(drive.tables, drive.truth, profile, drive.log)
     return drive, res, compute(res)
 
 

@@ -57,6 +57,8 @@ def test_scale_factor_estimated_and_aids_counted(trajectory_cls, drive_factory):
     assert abs(s - SCALE) < max(3 * sig, 1e-3) and sig < 0.002
     assert abs(smoothed["wheel_scale"].dropna().iloc[0] - SCALE) < 2e-3      # the smoother carries it back
     counts = log.counters
+    msgs = [e.message for e in log.events if e.key == "smoother"]
+    assert len(msgs) == 1 and "mismatch 0.0e+00" in msgs[0], msgs     # the history replays exactly
     assert counts["nav.wheel_updates"] > 400 and counts["nav.nhc_updates"] > 400
     assert not any(k.startswith("nav.wheel_rejected") for k in counts)
     # switched off: the thesis' 15 states, no scale column

@@ -75,6 +75,11 @@ def nees_vel_att(nav: pd.DataFrame, truth: pd.DataFrame, profile) -> float:
     return float(((np.column_stack([ev, ea]) / sig) ** 2).sum(axis=1).mean())
 
 
+# the thesis' filter: GNSS and IMU only (the vehicle-motion aids, on by default since issue 16, are
+# evaluated in docs/nav.md and tests/nav/test_aid*.py)
+GNSS_INS_ONLY = ["nav.wheel_aiding=false", "nav.nhc_aiding=false", "nav.zupt_aiding=false"]
+
+
 @pytest.fixture(scope="module")
 def dlc_drive():
     scen = sim.load_scenario(SCENARIO.read_text(), source=str(SCENARIO))
@@ -90,7 +95,7 @@ def results(dlc_drive):
     rows, navs = [], {}
     for tuning, extra in (("thesis", []), ("sim-matched", SIM_MATCHED)):
         for name, sets in CONFIGS.items():
-            prof = base.with_set(extra + sets)
+            prof = base.with_set(GNSS_INS_ONLY + extra + sets)
             nav = run_nav(tables, prof, RunLog())
             navs[(tuning, name)] = nav
             m = (nav["maneuver_active"] & (nav["mode"] != "init")).to_numpy()

@@ -131,12 +131,17 @@ def smoothed_drive():
     out = sim.simulate(scen, seed=3)
     tables = canonical_tables(out.streams)
     runs = {}
+    # the smoother over the thesis' GNSS/INS filter: with the vehicle-motion aids (the default since
+    # issue 16) the causal yaw in the manoeuvre is already as good as the smoothed one on this seed
+    # (0.059 vs 0.065 deg RMS); tests/nav/test_aid_filter.py runs the smoother over the aids
+    gnss_ins = ["nav.wheel_aiding=false", "nav.nhc_aiding=false"]
     for name in ("none", "rts"):
         log = RunLog()
-        prof = scen.profile.with_set([f"nav.smoother={name}"])
+        prof = scen.profile.with_set([f"nav.smoother={name}", *gnss_ins])
         runs[name] = (run_nav(tables, prof, log), log)
     # the override a caller that needs the causal solution passes (e.g. the MPC replay)
-    runs["override"] = (run_nav(tables, scen.profile.with_set(["nav.smoother=rts"]), RunLog(), smoother="none"), None)
+    runs["override"] = (run_nav(tables, scen.profile.with_set(["nav.smoother=rts", *gnss_ins]), RunLog(),
+                                smoother="none"), None)
     with pytest.raises(ConfigError, match="nav.smoother"):
         run_nav(tables, scen.profile, RunLog(), smoother="rtss")
     return runs, out.truth, scen.profile
