@@ -13,6 +13,7 @@ default.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +22,9 @@ from typing import Any, Mapping
 from evade import stages as stage_table
 from evade.errors import ConfigError, ProfileError
 from evade.formats import mcap as mcap_fmt
+from evade.formats.decoders.channels import SOURCE_RICHNESS, TABLE_OF_FEED
 from evade.formats.decoders.socketcan import bus_of, load_dbcs
+from evade.formats.mcap.ros2_msgs import NAV_SAT_FIX
 from evade.formats.profile_guess import SignalMatch, best_matches, match_signals
 from evade.profile import REQUIRED_KEYS, SECTIONS, default_data, flat_keys, load_toml_text, required_doc
 from evade.runlog import RunLog
@@ -50,6 +53,32 @@ class Topic:
     message_type: str
     count: int
     feeds: str
+    note: str = ""     # why a topic is ignored (another topic feeds its table)
+
+
+def one_source_per_table(topics: tuple[Topic, ...]) -> tuple[Topic, ...]:
+    """Two topics feeding one table are refused at replay (formats.decoders.channels): keep the
+    richer GNSS source (a UBX stream or NavPVT over NavSatFix, and NavSatFix's velocity topic only
+    with NavSatFix), the first of others, and write "ignore" for the rest with the reason."""
+    by_table: dict[str, list[Topic]] = {}
+    for t in topics:
+        table = t.feeds if t.feeds.startswith("can:") else TABLE_OF_FEED.get(t.feeds)
+        if table:
+            by_table.setdefault(table, []).append(t)
+    keep = {table: sorted(ts, key=lambda t: SOURCE_RICHNESS.get(t.message_type, 0))[0].topic
+            for table, ts in by_table.items()}
+    gnss_keep = next((t for t in topics if t.topic == keep.get("gnss")), None)
+    out = []
+    for t in topics:
+        table = t.feeds if t.feeds.startswith("can:") else TABLE_OF_FEED.get(t.feeds)
+        drop = (table is not None and keep[table] != t.topic) or (
+            t.feeds == "gnss_velocity" and gnss_keep is not None and gnss_keep.message_type != NAV_SAT_FIX)
+        if drop and keep.get(table) != t.topic:
+            t = dataclasses.replace(t, feeds="ignore", note=f"ignored: {keep[table]} feeds the {table} table")
+        elif drop:   # a NavSatFix velocity topic beside a receiver message with its own velocity
+            t = dataclasses.replace(t, feeds="ignore", note=f"ignored: {keep['gnss']} feeds the gnss table with its velocity")
+        out.append(t)
+    return tuple(out)
 
 
 @dataclass(frozen=True)
@@ -104,8 +133,8 @@ def read_drive_contents(path: str | Path, dbc_overrides: Mapping[str, str] | Non
                           + (", ".join(sorted(buses)) if buses else "none") + ")")
     dbcs = load_dbcs(reader, set(buses), overrides, RunLog())
     source = {b: (overrides[b] if b in overrides else f"attachment {b}.dbc") for b in dbcs}
-    topics = tuple(Topic(c.topic, c.schema_name, c.count, topic_feeds(c.topic, c.schema_name))
-                   for c in reader.channels if _is_ros2(c))
+    topics = one_source_per_table(tuple(Topic(c.topic, c.schema_name, c.count, topic_feeds(c.topic, c.schema_name))
+                                        for c in reader.channels if _is_ros2(c)))
     layout = frozenset(t for c in reader.channels if not _is_ros2(c)
                        for t in ({"ubx": ("gnss",), "ncom": ("reference",)}.get(c.message_encoding, ())))
     attached: dict[str, Any] = {}
@@ -236,7 +265,8 @@ def _topics_block(topics: tuple[Topic, ...]) -> list[str]:
     lines.append(f"{pre}[channels.topics]")
     for t in topics:
         count = f", {t.count} messages" if t.count >= 0 else ""
-        lines.append(f"{pre}{_toml_value(t.topic)} = {_toml_value(t.feeds)}  # {t.message_type or 'no schema'}{count}")
+        note = f"; {t.note}" if t.note else ""
+        lines.append(f"{pre}{_toml_value(t.topic)} = {_toml_value(t.feeds)}  # {t.message_type or 'no schema'}{count}{note}")
     return lines
 
 

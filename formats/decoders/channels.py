@@ -41,13 +41,13 @@ _TYPE_FEEDS: dict[str, tuple[str, ...]] = {
     "ubx": ("ubx", "gnss_reference"), "socketcan": ("can:",), "ncom": ("reference",), "pps": ("pps",),
 }
 # the table a feed fills (one source each); can:<bus> fills its bus
-_TABLE_OF_FEED = {"imu": "imu", "gnss": "gnss", "ubx": "gnss", "gnss_velocity": "gnss_velocity",
+TABLE_OF_FEED = {"imu": "imu", "gnss": "gnss", "ubx": "gnss", "gnss_velocity": "gnss_velocity",
                   "gnss_reference": "gnss_reference",
                   "reference": "reference", "pps": "pps"}
 KEY = "channels.topics"
 # which of two GNSS sources to suggest keeping: the receiver's own messages carry every accuracy
 # field, satellites and GPS time; NavSatFix none of those
-_RICHNESS = {"ubx": -3, rm.UINT8_MULTI_ARRAY: -3, rm.NAV_PVT: -2, rm.NAV_SAT_FIX: -1}
+SOURCE_RICHNESS = {"ubx": -3, rm.UINT8_MULTI_ARRAY: -3, rm.NAV_PVT: -2, rm.NAV_SAT_FIX: -1}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,13 +141,13 @@ def _one_source_each(feeds: Mapping[str, ChannelFeed], profile: Profile, where: 
     the profile's CAN IMU signals on a bus the drive has."""
     by_table: dict[str, list[str]] = {}
     for topic, f in feeds.items():
-        table = f.feed if f.feed.startswith("can:") else _TABLE_OF_FEED.get(f.feed)
+        table = f.feed if f.feed.startswith("can:") else TABLE_OF_FEED.get(f.feed)
         if table:
             by_table.setdefault(table, []).append(topic)
     for table, topics in sorted(by_table.items()):
         if len(topics) > 1:
             # the one to keep first: the richer GNSS source (a UBX stream or NavPVT over NavSatFix)
-            a, b = sorted(topics, key=lambda t: (_RICHNESS.get(feeds[t].kind, 0), t))[:2]
+            a, b = sorted(topics, key=lambda t: (SOURCE_RICHNESS.get(feeds[t].kind, 0), t))[:2]
             what = f"CAN bus '{table[4:]}'" if table.startswith("can:") else f"the {table} table"
             raise ConfigError(f"{where}: topics {a} and {b} both feed {what}; keep one with "
                               f'{KEY}."{b}" = "ignore" (or "{KEY}."{a}" = "ignore")'
