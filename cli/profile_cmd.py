@@ -5,10 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
+import tomli_w
 
 from evade.cli.common import Ctx, emit, parse_dbc_overrides, pass_ctx
 from evade.errors import ConfigError
-from evade.profile import defaults_toml, key_docs, load_profile
+from evade.profile import defaults_toml, key_docs, load_profile, profile_subset
 
 
 @click.group("profile")
@@ -22,9 +23,18 @@ def profile() -> None:
               help="Profile or overlay TOML applied on top (repeatable).")
 @click.option("--set", "sets", multiple=True, metavar="SECTION.KEY=VALUE", help="Override one key.")
 @click.option("--doc", is_flag=True, help="List every key with its value, documentation, unit and allowed range instead.")
+@click.option("--only", "only", default=None, metavar="SECTION[.TABLE],...",
+              help="Print only these sections or tables (e.g. vehicle,tyre,signals.steer_angle): an overlay to reuse.")
 @pass_ctx
-def show(ctx: Ctx, drive: str | None, profiles: tuple[str, ...], sets: tuple[str, ...], doc: bool) -> None:
-    """Print the effective profile: defaults, DRIVE's attached profile.toml, then overlays."""
+def show(ctx: Ctx, drive: str | None, profiles: tuple[str, ...], sets: tuple[str, ...], doc: bool,
+         only: str | None) -> None:
+    """Print the effective profile: defaults, DRIVE's attached profile.toml, then overlays.
+
+    \b
+    Examples:
+      evade profile show sample_logs/dlc_manual_1g.mcap
+      evade profile show --only vehicle,tyre,mounting,signals.steer_angle > my_car_values.toml
+    """
     attachment = None
     if drive:
         from evade.formats.drive import read_profile_attachment
@@ -37,6 +47,10 @@ def show(ctx: Ctx, drive: str | None, profiles: tuple[str, ...], sets: tuple[str
                        "choices": list(v.choices) or None} for k, v in docs.items()},
              "\n".join(f"{k:45s} {prof.get(k)!r:>14}  {v.doc}" + (f" (allowed: {v.range})" if v.range else "")
                        for k, v in docs.items()))
+        return
+    if only:
+        data = profile_subset(prof.data, [p.strip() for p in only.split(",") if p.strip()])
+        emit(ctx, {"sources": list(prof.sources), "profile": data}, tomli_w.dumps(data))
         return
     emit(ctx, {"sources": list(prof.sources), "hash": prof.hash(), "profile": prof.data}, prof.to_toml())
 

@@ -636,6 +636,25 @@ class Profile:
         return hashlib.sha256(json.dumps(self.data, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def profile_subset(data: Mapping[str, Any], paths: Iterable[str]) -> dict[str, Any]:
+    """The sections or tables of ``data`` named by dotted ``paths`` ("vehicle", "signals.steer_angle"),
+    nested as in the profile; ProfileError naming a path that is not there (with a did-you-mean)."""
+    out: dict[str, Any] = {}
+    for path in paths:
+        src, dst, parts = data, out, path.split(".")
+        for i, part in enumerate(parts):
+            if not isinstance(src, Mapping) or part not in src:
+                have = sorted(src) if isinstance(src, Mapping) else []
+                close = difflib.get_close_matches(part, have, n=1)
+                raise ProfileError(f"--only {path}: no '{'.'.join(parts[:i + 1])}' in the profile"
+                                   + (f"; did you mean '{'.'.join(parts[:i] + [close[0]])}'?" if close else ""))
+            src = src[part]
+            if i < len(parts) - 1:
+                dst = dst.setdefault(part, {})
+        dst[parts[-1]] = copy.deepcopy(src)
+    return out
+
+
 def defaults() -> Profile:
     return Profile(default_data())
 
