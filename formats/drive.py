@@ -44,6 +44,8 @@ class Drive:
     info: dict[str, Any]
     log: RunLog
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    # GPS time <-> logger clock (evade.timesync.ClockMap) fitted from the time pulse; None without
+    clock: Any = None
 
 
 def read_profile_attachment(path: str | Path) -> str | None:
@@ -313,4 +315,4 @@ def open_drive(path: str | Path, profiles: tuple[str, ...] | list[str] = (), set
     _report_skipped_and_damage(ctx, info, registry)
     info["profile"] = {"sources": list(profile.sources), "hash": profile.hash()}
     return Drive(path=path, profile=profile, tables=out_tables, truth=truth, raw=out.raw, info=info,
-                 log=log, metadata=reader.metadata)
+                 log=log, metadata=reader.metadata, clock=out.clock)
