@@ -27,6 +27,7 @@ COMMANDS: dict[str, str] = {
     "report": "evade.cli.report:report",
     "tune-covariances": "evade.cli.tune:tune_covariances",
     "batch": "evade.cli.batch:batch",
+    "export": "evade.cli.export:export",
 }
 
 HELP = """Decode, replay and evaluate recorded evasion-manoeuvre test drives.
