@@ -22,6 +22,7 @@ def _summary(result) -> str:  # noqa: ANN001 - an evade.formats.export.ExportRes
                     "rows" if "rows" in what else "edges")
             buses = ", ".join(f"{b} on channel {v['channel']}" for b, v in what.get("buses", {}).items())
             lines.append(f"  {name:16s} {n:>8} {unit}" + (f"  ({buses})" if buses else ""))
+        lines.append("to pack them into a drive again: cd " + str(result.out) + " && " + " ".join(m["pack_command"]))
     else:
         for topic, what in m["topics"].items():
             lines.append(f"  {topic:22s} {what['messages']:>7} msgs  {what['type']}")
@@ -40,8 +41,8 @@ def _summary(result) -> str:  # noqa: ANN001 - an evade.formats.export.ExportRes
               help="Error of the logger's wall clock: CAN/ROS times = UTC of the GPS time + S [s].")
 @click.option("--can-format", type=click.Choice(_CAN_FORMATS), default="blf", show_default=True,
               help="raw: CAN trace format (Vector BLF/ASC, PCAN TRC, candump -L .log).")
-@click.option("--can-layout", type=click.Choice(["per-bus", "single"]), default="per-bus", show_default=True,
-              help="raw: one trace per bus (<bus>.blf), or one trace can.blf with one channel per bus.")
+@click.option("--can-layout", type=click.Choice(["single", "per-bus"]), default="single", show_default=True,
+              help="raw: one trace can.blf with one channel per bus (one logger, one clock), or <bus>.blf each.")
 @click.option("--with-pps", is_flag=True,
               help="raw: also pps.txt, the time-pulse edges on the CAN logger clock (many cars log none).")
 @click.option("--with-ubx", is_flag=True, help="ros2: also the raw UBX byte stream on /ublox/ubx.")
@@ -55,9 +56,10 @@ def export(ctx: Ctx, drive: str, to: str, output: str, clock_offset: float, can_
 
     \b
     --to raw   a logger's directory: gnss.ubx (the receiver's byte stream, no arrival
-               times), <bus>.blf CAN traces stamped with the CAN logger's wall clock
-               (UTC of the GPS time + --clock-offset), rt3003.ncom, <bus>.dbc,
-               profile.toml, truth.parquet, pps.txt with --with-pps, export.json.
+               times), can.blf (one channel per bus) stamped with the CAN logger's wall
+               clock (UTC of the GPS time + --clock-offset), rt3003.ncom, <bus>.dbc,
+               profile.toml, truth.parquet, pps.txt with --with-pps, export.json (with
+               the `evade pack` command that assembles the files again).
     --to ros2  a ROS 2 bag: /imu/data (sensor_msgs/Imu, FLU), /ublox/fix (NavSatFix),
                /ublox/fix_velocity (TwistWithCovarianceStamped, ENU), /ublox/navpvt,
                /can/<bus> (can_msgs/Frame), /oxts/ncom; GNSS stamped at arrival.
@@ -79,7 +81,7 @@ def export(ctx: Ctx, drive: str, to: str, output: str, clock_offset: float, can_
             clock_offset_s=clock_offset, can_format=f".{can_format}", can_layout=can_layout, with_pps=with_pps,
             force=force))
     else:
-        if with_pps or can_format != "blf" or can_layout != "per-bus":
+        if with_pps or can_format != "blf" or can_layout != "single":
             raise click.UsageError("--with-pps, --can-format and --can-layout are options of --to raw")
         result = export_ros2(drive, Path(output), Ros2ExportOptions(
             clock_offset_s=clock_offset, with_ubx=with_ubx, attach=not no_attach, force=force))

@@ -3,14 +3,16 @@
 ============== ===============================================================================
 ``gnss.ubx``   the receiver's serial byte stream, the drive's ``/gnss/ubx`` chunks concatenated
                (a u-center / str2str capture: no arrival times)
-``<bus>.blf``  one CAN trace per bus (or ``can.blf`` with one channel per bus), ``.asc``, ``.trc``
-               or candump ``.log`` selectable, stamped with the CAN logger's wall clock: the GPS
-               time of the frame as UTC plus ``clock_offset_s`` (:mod:`.clock`)
+``can.blf``    one CAN trace with one channel per bus (buses in name order; or ``<bus>.blf`` per
+               bus), ``.asc``, ``.trc`` or candump ``.log`` selectable, stamped with the CAN
+               logger's wall clock: the GPS time of the frame as UTC plus ``clock_offset_s``
+               (:mod:`.clock`)
 ``rt3003.ncom`` the OxTS packets (they carry their own GPS time)
 ``<bus>.dbc``  the drive's DBC attachments; ``profile.toml``; ``truth.parquet`` (simulated drives:
                with ``gps_time_s``, seconds since 1980-01-06 on the GPS scale, to re-time it)
 ``pps.txt``    only with ``with_pps``: the time-pulse edges on the CAN logger clock
-``export.json`` what was written, the clock offset applied, the channel of each bus
+``export.json`` what was written, the clock offset applied, the channel of each bus, and the
+               ``evade pack`` command line that assembles the files into a drive again
 ============== ===============================================================================
 """
 
@@ -31,7 +33,7 @@ from evade.formats.export.output import atomic_path, check_target
 from evade.formats.export.source import DrivePayloads, read_payloads
 
 FORMAT_VERSION = 1
-CAN_LAYOUTS = ("per-bus", "single")
+CAN_LAYOUTS = ("single", "per-bus")
 UBX_FILE, NCOM_FILE, PPS_FILE, MANIFEST = "gnss.ubx", "rt3003.ncom", "pps.txt", "export.json"
 
 
@@ -39,7 +41,8 @@ UBX_FILE, NCOM_FILE, PPS_FILE, MANIFEST = "gnss.ubx", "rt3003.ncom", "pps.txt", 
 class RawExportOptions:
     clock_offset_s: float = 0.0     # CAN logger wall clock - UTC [s]
     can_format: str = ".blf"        # ".blf" | ".asc" | ".trc" | ".log"
-    can_layout: str = "per-bus"     # one trace per bus, or "single": one trace, one channel per bus
+    can_layout: str = "single"      # one trace can.blf with one channel per bus (one logger, one clock),
+                                    # or "per-bus": <bus>.blf each
     with_pps: bool = False          # write pps.txt (time-pulse edges on the CAN logger clock)
     force: bool = False             # replace an existing OUT
 
@@ -113,6 +116,23 @@ def _write_attachments(tmp: Path, payloads: DrivePayloads, drive: Any, clock: Wa
     return files
 
 
+def pack_command(files: dict[str, dict[str, Any]], with_pps: bool) -> list[str]:
+    """The ``evade pack`` arguments that assemble the exported files into a drive ``drive.mcap``."""
+    traces = [n for n, f in files.items() if "buses" in f]
+    args = ["evade", "pack", *[n for n in (UBX_FILE, NCOM_FILE) if n in files], *traces, "-o", "drive.mcap"]
+    for name in traces:
+        for bus, b in files[name]["buses"].items():
+            if b["dbc"]:
+                args += ["--dbc", f"{bus}={b['dbc']}"]
+            if len(files[name]["buses"]) > 1:
+                args += ["--bus", f"{name}:{b['channel']}={bus}"]
+    if "profile.toml" in files:
+        args += ["--profile", "profile.toml"]
+    if with_pps and traces:
+        args += ["--pps", f"{PPS_FILE}:{traces[0]}"]
+    return args
+
+
 def _manifest(path: Path, clock: WallClock, opts: RawExportOptions, files: dict[str, dict[str, Any]],
               payloads: DrivePayloads) -> dict[str, Any]:
     return {
@@ -122,7 +142,7 @@ def _manifest(path: Path, clock: WallClock, opts: RawExportOptions, files: dict[
                   "definition": "CAN trace (and pps.txt) times = UTC of the record's GPS time + offset_s; "
                                 "UTC = GPS - leap_s. gnss.ubx and rt3003.ncom carry GPS time only."},
         "can_format": check_kind(opts.can_format), "can_layout": opts.can_layout, "pps": opts.with_pps,
-        "files": files,
+        "files": files, "pack_command": pack_command(files, opts.with_pps),
     }
 
 

@@ -31,15 +31,23 @@ def test_raw_export_writes_the_logger_directory(evade, drive, tmp_path):
                 "--with-pps")
     assert res.code == 0, res.err
     assert f"wrote {out} (raw, clock offset +0.025000 s, leap seconds 16)" in res.out
-    assert "vehicle.asc" in res.out and "(vehicle on channel 1)" in res.out
+    assert "can.asc" in res.out and "(imu on channel 1, testrig on channel 2, vehicle on channel 3)" in res.out
+    assert f"to pack them into a drive again: cd {out} && evade pack gnss.ubx rt3003.ncom can.asc" in res.out
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["export.json", "gnss.ubx", "imu.asc", "imu.dbc", "pps.txt", "profile.toml", "rt3003.ncom",
-                     "testrig.asc", "testrig.dbc", "truth.parquet", "vehicle.asc", "vehicle.dbc"]
+    assert names == ["can.asc", "export.json", "gnss.ubx", "imu.dbc", "pps.txt", "profile.toml", "rt3003.ncom",
+                     "testrig.dbc", "truth.parquet", "vehicle.dbc"]
     manifest = json.loads((out / "export.json").read_text())
     assert manifest["clock"]["offset_s"] == 0.025 and manifest["can_format"] == ".asc"
-    msgs = list(can.ASCReader(str(out / "vehicle.asc"), relative_timestamp=False))
-    assert len(msgs) == manifest["files"]["vehicle.asc"]["frames"] == 7200
-    assert abs(msgs[0].timestamp - manifest["files"]["vehicle.asc"]["first_frame_unix_s"]) < 2e-6
+    msgs = list(can.ASCReader(str(out / "can.asc"), relative_timestamp=False))
+    assert len(msgs) == manifest["files"]["can.asc"]["frames"] == 16800
+    assert abs(msgs[0].timestamp - manifest["files"]["can.asc"]["first_frame_unix_s"]) < 2e-6
+
+
+def test_per_bus_layout(evade, drive, tmp_path):
+    out = tmp_path / "car"
+    assert evade("export", drive, "--to", "raw", "-o", out, "--can-layout", "per-bus").code == 0
+    assert {"imu.blf", "testrig.blf", "vehicle.blf"} <= {p.name for p in out.iterdir()}
+    assert not (out / "can.blf").exists() and not (out / "pps.txt").exists()
 
 
 def test_ros2_export_json_output(evade, drive, tmp_path):

@@ -54,7 +54,7 @@ def payloads(drive_path):
 @pytest.fixture(scope="module")
 def raw_dir(drive_path, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("raw") / "car"
-    export_raw(drive_path, out, RawExportOptions(clock_offset_s=OFFSET_S, with_pps=True))
+    export_raw(drive_path, out, RawExportOptions(clock_offset_s=OFFSET_S, with_pps=True, can_layout="per-bus"))
     return out
 
 
@@ -74,6 +74,10 @@ def test_raw_directory_holds_every_file_export_json_names(raw_dir):
     assert manifest["files"]["vehicle.blf"]["buses"] == {"vehicle": {"channel": "1", "frames": 7200,
                                                                     "dbc": "vehicle.dbc"}}
     assert not [p for p in raw_dir.parent.iterdir() if p.name.startswith(".")]   # no temporary left
+    assert manifest["pack_command"] == [
+        "evade", "pack", "gnss.ubx", "rt3003.ncom", "imu.blf", "testrig.blf", "vehicle.blf", "-o", "drive.mcap",
+        "--dbc", "imu=imu.dbc", "--dbc", "testrig=testrig.dbc", "--dbc", "vehicle=vehicle.dbc",
+        "--profile", "profile.toml", "--pps", "pps.txt:imu.blf"]
 
 
 def test_pps_edges_on_whole_utc_seconds_plus_the_offset(raw_dir, payloads):
@@ -115,7 +119,7 @@ def test_blf_per_bus_read_back_by_python_can(raw_dir, drive, payloads, bus):
 @pytest.mark.parametrize("kind", [".asc", ".trc", ".log", ".blf"])
 def test_single_multichannel_trace_every_format(drive_path, drive, payloads, tmp_path, kind):
     out = tmp_path / "car"
-    res = export_raw(drive_path, out, RawExportOptions(clock_offset_s=OFFSET_S, can_format=kind, can_layout="single"))
+    res = export_raw(drive_path, out, RawExportOptions(clock_offset_s=OFFSET_S, can_format=kind))   # single: default
     info = res.files[f"can{kind}"]
     buses = sorted(payloads.can)
     assert list(info["buses"]) == buses
@@ -173,7 +177,7 @@ def test_attachments_copied_and_truth_retimed(raw_dir, payloads, drive):
 
 def test_clock_offset_shifts_every_can_time_and_nothing_else(drive_path, raw_dir, tmp_path):
     out = tmp_path / "car0"
-    export_raw(drive_path, out, RawExportOptions(clock_offset_s=0.0))
+    export_raw(drive_path, out, RawExportOptions(clock_offset_s=0.0, can_layout="per-bus"))
     a = np.array([m.timestamp for m in can.BLFReader(str(out / "vehicle.blf"))])
     b = np.array([m.timestamp for m in can.BLFReader(str(raw_dir / "vehicle.blf"))])
     assert np.abs(b - a - OFFSET_S).max() < 1e-6
