@@ -1,0 +1,125 @@
+"""Issue #15's round trip: one simulated drive three ways, replayed by evade with the same figures.
+
+1. the evade layout (sample_logs/dlc_manual_1g.mcap: UBX with arrival times and time pulse);
+2. a logger's raw files (``evade export --to raw``: gnss.ubx without arrival times, one
+   multi-channel can.blf on a logger clock off by OFFSET_RAW_S, rt3003.ncom) assembled again with
+   ``evade pack`` (helper "pack": GPS time base, CAN clock offset estimated by cross-correlation);
+3. a ROS 2 bag (``evade export --to ros2``: Imu, NavSatFix + Twist stamped at arrival, NavPVT,
+   can_msgs/Frame, Ncom) read through helper "ros2std"'s decoders.
+
+What is lost, and what it explains: (2) keeps every GNSS validity time exactly (iTOW on the GPS
+time base) but not the arrival, which becomes t_valid + time.gnss_delay_fallback_s (0.18 s for a
+true 0.17-0.20 s), and the CAN times are only as good as the estimated offset; (3) keeps the
+arrival but not the validity, which becomes t_avail - 0.18 s, so each GNSS epoch is placed up to
+20 ms off (0.34 m at 17 m/s along the track). The navigation figures are compared against the
+same OxTS reference and the same truth, and must agree within the bounds stated per figure below.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from evade.formats.export import RawExportOptions, Ros2ExportOptions, export_raw, export_ros2
+
+DRIVE = "sample_logs/dlc_manual_1g.mcap"
+OFFSET_RAW_S = 0.037       # the CAN logger PC's clock error
+OFFSET_ROS_S = -0.021      # the ROS computer's
+OFFSET_TOL_S = 2e-3        # issue #15: the packer's estimate within 2 ms of the offset introduced
+# navigation figures compared (metrics.json nav section: errors vs the OxTS and vs the truth)
+FIGURES = ("pos_hor", "vel_hor", "yaw")
+# |figure(way) - figure(evade layout)| allowed [m, m/s, rad]; the GNSS timing errors the ways
+# introduce (above) move the RMS errors by a few cm and cm/s at most
+RMSE_TOL = {"pos_hor": 0.05, "vel_hor": 0.03, "yaw": 2e-3}
+
+
+def _replay(path: Path) -> dict:
+    from evade.runner import replay
+
+    return replay(path, stages=("nav",), report=False).metrics
+
+
+@pytest.fixture(scope="module")
+def drive_path(repo_root) -> Path:
+    return repo_root / DRIVE
+
+
+@pytest.fixture(scope="module")
+def layout_metrics(drive_path) -> dict:
+    return _replay(drive_path)
+
+
+@pytest.fixture(scope="module")
+def packed(drive_path, tmp_path_factory):
+    """The raw export packed again by `evade pack` with the command export.json gives."""
+    pytest.importorskip("evade.formats.pack", reason="needs helper pack's evade pack")
+    pytest.importorskip("evade.timealign", reason="needs helper align's evade.timealign (pack estimates with it)")
+    from evade.cli.main import main
+
+    raw = tmp_path_factory.mktemp("raw") / "car"
+    res = export_raw(drive_path, raw, RawExportOptions(clock_offset_s=OFFSET_RAW_S))
+    args = list(res.manifest["pack_command"][1:])
+    args[args.index("-o") + 1] = str(raw / "drive.mcap")
+    out_json = raw.parent / "pack.json"
+    import contextlib
+    import io
+    import os
+
+    cwd = os.getcwd()
+    buf = io.StringIO()
+    try:
+        os.chdir(raw)
+        with contextlib.redirect_stdout(buf):
+            code = main(["--json", *args])
+    finally:
+        os.chdir(cwd)
+    assert code == 0, buf.getvalue()
+    out_json.write_text(buf.getvalue())
+    return {"path": raw / "drive.mcap", "doc": json.loads(buf.getvalue()), "manifest": res.manifest}
+
+
+@pytest.fixture(scope="module")
+def bag(drive_path, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ros2") / "drive.mcap"
+    export_ros2(drive_path, out, Ros2ExportOptions(clock_offset_s=OFFSET_ROS_S))
+    from evade.formats.drive import open_drive
+
+    tables = open_drive(out).tables
+    if "imu" not in tables or "gnss" not in tables:
+        pytest.skip("needs helper ros2std's decoders of sensor_msgs/Imu and NavSatFix/NavPVT")
+    return out
+
+
+def _figure(metrics: dict, name: str, vs_truth: bool = False) -> float:
+    sec = metrics["nav"]["vs_truth"] if vs_truth else metrics["nav"]
+    return float(sec[name]["rmse"])
+
+
+def test_packer_recovers_the_can_clock_offset(packed):
+    (can_offset,) = [o for o in packed["doc"]["clock_offsets"] if o["source"] == "can.blf"]
+    assert can_offset["method"] == "estimated"
+    # the trace runs OFFSET_RAW_S ahead of UTC: the offset to add to its times is -OFFSET_RAW_S
+    assert abs(can_offset["offset_s"] + OFFSET_RAW_S) < OFFSET_TOL_S, can_offset
+    assert can_offset["sigma_s"] < OFFSET_TOL_S
+
+
+def test_packed_drive_replays_with_the_same_navigation_figures(packed, layout_metrics):
+    got = _replay(packed["path"])
+    assert got["drive"]["time_sync"]["mode"] == "gps time base"
+    for name in FIGURES:
+        a, b = _figure(layout_metrics, name), _figure(got, name)
+        assert abs(a - b) < RMSE_TOL[name], (name, a, b)
+
+
+def test_ros2_bag_replays_with_the_same_navigation_figures(bag, layout_metrics):
+    got = _replay(bag)
+    ts = got["drive"]["time_sync"]
+    assert ts["mode"] == "constant delay" and ts.get("delay_source", "profile") == "profile"
+    for name in FIGURES:
+        for vs_truth in (False, True):
+            a, b = _figure(layout_metrics, name, vs_truth), _figure(got, name, vs_truth)
+            assert abs(a - b) < RMSE_TOL[name], (name, vs_truth, a, b)
+    assert np.isfinite(_figure(got, "pos_hor"))
