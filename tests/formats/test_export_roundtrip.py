@@ -31,8 +31,11 @@ OFFSET_ROS_S = -0.021      # the ROS computer's
 OFFSET_TOL_S = 2e-3        # issue #15: the packer's estimate within 2 ms of the offset introduced
 # navigation figures compared (metrics.json nav section: errors vs the OxTS and vs the truth)
 FIGURES = ("pos_hor", "vel_hor", "yaw")
-# |figure(way) - figure(evade layout)| allowed [m, m/s, rad]; the GNSS timing errors the ways
-# introduce (above) move the RMS errors by a few cm and cm/s at most
+# |RMSE(way) - RMSE(evade layout)| allowed [m, m/s, rad]. Measured on 2026-12-23 (nav stage,
+# errors vs the OxTS; layout 0.0895 m / 0.0713 m/s / 2.05 mrad): packed with the offset set by
+# hand |d| = 1.0e-4 m / 4.4e-5 m/s / 1.8e-6 rad (only the GNSS arrival moved: the updates are
+# delay-compensated, so they land where they belong).
+PACKED_TOL = {"pos_hor": 0.01, "vel_hor": 0.005, "yaw": 2e-4}
 RMSE_TOL = {"pos_hor": 0.05, "vel_hor": 0.03, "yaw": 2e-3}
 
 
@@ -52,33 +55,48 @@ def layout_metrics(drive_path) -> dict:
     return _replay(drive_path)
 
 
-@pytest.fixture(scope="module")
-def packed(drive_path, tmp_path_factory):
-    """The raw export packed again by `evade pack` with the command export.json gives."""
-    pytest.importorskip("evade.formats.pack", reason="needs helper pack's evade pack")
-    pytest.importorskip("evade.timealign", reason="needs helper align's evade.timealign (pack estimates with it)")
-    from evade.cli.main import main
-
-    raw = tmp_path_factory.mktemp("raw") / "car"
-    res = export_raw(drive_path, raw, RawExportOptions(clock_offset_s=OFFSET_RAW_S))
-    args = list(res.manifest["pack_command"][1:])
-    args[args.index("-o") + 1] = str(raw / "drive.mcap")
-    out_json = raw.parent / "pack.json"
+def _pack(drive_path: Path, out: Path, with_pps: bool) -> dict:
+    """Export ``drive_path`` raw into ``out`` and pack it again with the command export.json gives."""
     import contextlib
     import io
     import os
 
-    cwd = os.getcwd()
-    buf = io.StringIO()
+    from evade.cli.main import main
+
+    res = export_raw(drive_path, out, RawExportOptions(clock_offset_s=OFFSET_RAW_S, with_pps=with_pps))
+    args = list(res.manifest["pack_command"][1:])
+    args[args.index("-o") + 1] = str(out / "drive.mcap")
+    cwd, buf = os.getcwd(), io.StringIO()
     try:
-        os.chdir(raw)
+        os.chdir(out)
         with contextlib.redirect_stdout(buf):
             code = main(["--json", *args])
     finally:
         os.chdir(cwd)
     assert code == 0, buf.getvalue()
-    out_json.write_text(buf.getvalue())
-    return {"path": raw / "drive.mcap", "doc": json.loads(buf.getvalue()), "manifest": res.manifest}
+    return {"path": out / "drive.mcap", "doc": json.loads(buf.getvalue()), "manifest": res.manifest}
+
+
+def _can_offset(doc: dict) -> dict:
+    (off,) = [o for o in doc["clock_offsets"] if o["source"] == "can.blf"]
+    return off
+
+
+@pytest.fixture(scope="module")
+def packed(drive_path, tmp_path_factory):
+    """The raw export (no pulse log) packed again: the CAN offset estimated by cross-correlation."""
+    pytest.importorskip("evade.formats.pack", reason="needs helper pack's evade pack")
+    pytest.importorskip("evade.timealign", reason="needs helper align's evade.timealign (pack estimates with it)")
+    return _pack(drive_path, tmp_path_factory.mktemp("raw") / "car", with_pps=False)
+
+
+def test_packer_with_the_pulse_log_aligns_exactly(drive_path, tmp_path):
+    """With --pps (the edges on the CAN logger clock, each a whole GPS second) no estimate is needed."""
+    pytest.importorskip("evade.formats.pack", reason="needs helper pack's evade pack")
+    got = _pack(drive_path, tmp_path / "car", with_pps=True)
+    off = _can_offset(got["doc"])
+    assert "--pps" in got["manifest"]["pack_command"]
+    assert abs(off["offset_s"] + OFFSET_RAW_S) < 1e-5, off
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +117,7 @@ def _figure(metrics: dict, name: str, vs_truth: bool = False) -> float:
 
 
 def test_packer_recovers_the_can_clock_offset(packed):
-    (can_offset,) = [o for o in packed["doc"]["clock_offsets"] if o["source"] == "can.blf"]
+    can_offset = _can_offset(packed["doc"])
     assert can_offset["method"] == "estimated"
     # the trace runs OFFSET_RAW_S ahead of UTC: the offset to add to its times is -OFFSET_RAW_S
     assert abs(can_offset["offset_s"] + OFFSET_RAW_S) < OFFSET_TOL_S, can_offset
@@ -111,7 +129,7 @@ def test_packed_drive_replays_with_the_same_navigation_figures(packed, layout_me
     assert got["drive"]["time_sync"]["mode"] == "gps time base"
     for name in FIGURES:
         a, b = _figure(layout_metrics, name), _figure(got, name)
-        assert abs(a - b) < RMSE_TOL[name], (name, a, b)
+        assert abs(a - b) < PACKED_TOL[name], (name, a, b)
 
 
 def test_ros2_bag_replays_with_the_same_navigation_figures(bag, layout_metrics):
