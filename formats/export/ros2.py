@@ -107,7 +107,9 @@ def _nav_pvt(payloads: DrivePayloads, clock: WallClock) -> Iterator[_Msg]:
     stream = b"".join(c for _, c in payloads.ubx)
     ns = clock.utc_ns(pvt["t_avail"].to_numpy(np.float64))
     for k, off in enumerate(pvt["offset"].to_numpy(np.int64)):
-        payload = stream[int(off) + 6:int(off) + 6 + rc.NAV_PVT_STRUCT.size].ljust(rc.NAV_PVT_STRUCT.size, b"\0")
+        start = int(off) + 6                                    # after sync, class, id, length
+        length = int.from_bytes(stream[start - 2:start], "little")   # 92, or 84 (older firmware)
+        payload = stream[start:start + min(length, rc.NAV_PVT_STRUCT.size)].ljust(rc.NAV_PVT_STRUCT.size, b"\0")
         yield _Msg(int(ns[k]), TOPICS["navpvt"], rm.NAV_PVT, rc.nav_pvt_message(payload))
 
 
