@@ -46,12 +46,15 @@ def _summary(result) -> str:  # noqa: ANN001 - an evade.formats.export.ExportRes
 @click.option("--with-pps", is_flag=True,
               help="raw: also pps.txt, the time-pulse edges on the CAN logger clock (many cars log none).")
 @click.option("--with-ubx", is_flag=True, help="ros2: also the raw UBX byte stream on /ublox/ubx.")
+@click.option("--gnss-from", type=click.Choice(["navpvt", "navsatfix", "ubx"]), default="navpvt", show_default=True,
+              help="ros2: the GNSS topics the attached profile feeds evade's gnss table from (the others "
+                   "ignored: the bag carries the fix several ways, as the u-blox driver publishes it).")
 @click.option("--no-attach", is_flag=True,
               help="ros2: attach no DBC, profile.toml or truth.parquet (a bag as ROS 2 records it).")
 @click.option("--force", is_flag=True, help="Replace an existing OUTPUT.")
 @pass_ctx
 def export(ctx: Ctx, drive: str, to: str, output: str, clock_offset: float, can_format: str, can_layout: str,
-           with_pps: bool, with_ubx: bool, no_attach: bool, force: bool) -> None:
+           with_pps: bool, with_ubx: bool, gnss_from: str, no_attach: bool, force: bool) -> None:
     """Write the evade DRIVE as the files a real test vehicle produces.
 
     \b
@@ -75,8 +78,8 @@ def export(ctx: Ctx, drive: str, to: str, output: str, clock_offset: float, can_
     from evade.formats.export import RawExportOptions, Ros2ExportOptions, export_raw, export_ros2
 
     if to == "raw":
-        if with_ubx or no_attach:
-            raise click.UsageError("--with-ubx and --no-attach are options of --to ros2")
+        if with_ubx or no_attach or gnss_from != "navpvt":
+            raise click.UsageError("--with-ubx, --gnss-from and --no-attach are options of --to ros2")
         result = export_raw(drive, Path(output), RawExportOptions(
             clock_offset_s=clock_offset, can_format=f".{can_format}", can_layout=can_layout, with_pps=with_pps,
             force=force))
@@ -84,5 +87,5 @@ def export(ctx: Ctx, drive: str, to: str, output: str, clock_offset: float, can_
         if with_pps or can_format != "blf" or can_layout != "single":
             raise click.UsageError("--with-pps, --can-format and --can-layout are options of --to raw")
         result = export_ros2(drive, Path(output), Ros2ExportOptions(
-            clock_offset_s=clock_offset, with_ubx=with_ubx, attach=not no_attach, force=force))
+            clock_offset_s=clock_offset, with_ubx=with_ubx, gnss_from=gnss_from, attach=not no_attach, force=force))
     emit(ctx, {"output": str(result.out), **result.manifest}, _summary(result))

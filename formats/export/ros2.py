@@ -19,7 +19,10 @@ Every time is on the ROS clock: UTC of the record's GPS time plus ``clock_offset
 validity time of each GNSS solution: the GNSS delay becomes unknown to a reader (ch. 3.5.2). The
 CAN bus that only carries the IMU is published as ``/imu/data`` instead of as frames. The DBCs,
 ``profile.toml`` and ``truth.parquet`` (``t`` re-timed onto the ROS clock) are attached unless
-``attach`` is off; a metadata record ``evade.export`` says what was written.
+``attach`` is off; a metadata record ``evade.export`` says what was written. The fix is in the
+bag twice (NavSatFix + Twist, NavPVT; and the UBX stream with ``with_ubx``) as u-blox drivers
+publish it, and evade reads one source per table: the attached profile's ``[channels.topics]``
+ignores all but ``gnss_from``.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from evade.errors import DataError
+from evade.errors import ConfigError, DataError
 from evade.formats.export import ros2_convert as rc
 from evade.formats.export.clock import WallClock, wall_clock
 from evade.formats.export.output import atomic_path, check_target
@@ -46,10 +49,16 @@ TOPICS = {"imu": "/imu/data", "fix": "/ublox/fix", "fix_velocity": "/ublox/fix_v
 FRAME_IDS = {"imu": "imu_link", "gnss": "gnss_link", "can": "can", "ncom": "oxts_link"}
 
 
+GNSS_SOURCES = ("navpvt", "navsatfix", "ubx")
+# the GNSS topics of each source; the attached profile maps the others to "ignore"
+_GNSS_TOPICS = {"navpvt": ("navpvt",), "navsatfix": ("fix", "fix_velocity"), "ubx": ("ubx",)}
+
+
 @dataclasses.dataclass(frozen=True)
 class Ros2ExportOptions:
     clock_offset_s: float = 0.0     # ROS clock - UTC [s]
     with_ubx: bool = False          # also the raw UBX byte stream on /ublox/ubx
+    gnss_from: str = "navpvt"       # the GNSS topics the attached profile feeds the gnss table from
     attach: bool = True             # DBCs, profile.toml, truth.parquet as MCAP attachments
     force: bool = False             # replace an existing OUT
 
@@ -157,9 +166,32 @@ def _truth_bytes(truth: Any, clock: WallClock) -> bytes:
     return buf.getvalue()
 
 
-def _attachments(payloads: DrivePayloads, drive: Any, clock: WallClock, buses: set[str]) -> dict[str, bytes]:
+def channel_mapping(profile_text: str, ignored: list[str]) -> str:
+    """``profile_text`` with a ``[channels.topics]`` table that ignores the ``ignored`` GNSS topics
+    (a u-blox driver publishes one fix several ways; evade reads one source per table). Unchanged
+    when the profile maps topics itself or this evade has no [channels] section."""
+    import tomllib
+
+    from evade.profile import SECTIONS
+
+    if "channels" not in SECTIONS or not ignored:
+        return profile_text
+    try:
+        if "topics" in tomllib.loads(profile_text).get("channels", {}):
+            return profile_text
+    except tomllib.TOMLDecodeError:
+        return profile_text      # open_drive names the damage when the bag is read
+    lines = ["", "# evade export: the bag carries the GNSS fix several ways, as the u-blox ROS driver publishes",
+             "# it; one source feeds the gnss table, the others are ignored", "[channels.topics]"]
+    return profile_text.rstrip("\n") + "\n" + "\n".join(lines + [f'"{t}" = "ignore"' for t in ignored]) + "\n"
+
+
+def _attachments(payloads: DrivePayloads, drive: Any, clock: WallClock, buses: set[str],
+                 ignored: list[str]) -> dict[str, bytes]:
     out = {n: d for n, d in sorted(payloads.attachments.items())
            if n == "profile.toml" or (n.endswith(".dbc") and n[:-4] in buses)}
+    if "profile.toml" in out:
+        out["profile.toml"] = channel_mapping(out["profile.toml"].decode("utf-8"), ignored).encode("utf-8")
     if drive.truth is not None and len(drive.truth):
         out["truth.parquet"] = _truth_bytes(drive.truth, clock)
     return out
@@ -191,6 +223,9 @@ def export_ros2(path: str | Path, out: str | Path, options: Ros2ExportOptions = 
     from evade.formats.drive import open_drive
 
     path, out = Path(path), Path(out)
+    if options.gnss_from not in GNSS_SOURCES:
+        raise ConfigError(f"GNSS source {options.gnss_from!r}: expected one of {', '.join(GNSS_SOURCES)}")
+    with_ubx = options.with_ubx or options.gnss_from == "ubx"
     check_target(out, options.force)
     drive = open_drive(path)
     clock = wall_clock(drive, options.clock_offset_s)
@@ -201,19 +236,22 @@ def export_ros2(path: str | Path, out: str | Path, options: Ros2ExportOptions = 
     counts: dict[str, int] = {}
     parts = [_imu(drive, clock), _gnss(drive, clock), _nav_pvt(payloads, clock), _can(payloads, clock, skip, counts),
              _ncom(payloads, clock)]
-    if options.with_ubx:
+    if with_ubx:
         parts.append(_ubx_stream(payloads, clock))
     msgs = sorted((m for part in parts for m in part), key=lambda m: m.log_ns)
     topics: dict[str, dict[str, Any]] = {}
     for m in msgs:
         topics.setdefault(m.topic, {"type": m.type_name, "messages": 0})["messages"] += 1
     buses = {b for b in payloads.can if b not in skip}
-    attachments = _attachments(payloads, drive, clock, buses) if options.attach else {}
+    ignored = [TOPICS[k] for src, keys in _GNSS_TOPICS.items() if src != options.gnss_from for k in keys
+               if TOPICS[k] in topics]
+    attachments = _attachments(payloads, drive, clock, buses, ignored) if options.attach else {}
     manifest = {"evade_export": FORMAT_VERSION, "to": "ros2", "source": str(path),
                 "clock": {"offset_s": clock.offset_s, "leap_s": clock.leap_s,
                           "definition": "ROS time = UTC of the record's GPS time + offset_s; GNSS messages "
                                         "stamped at their arrival"},
-                "topics": topics, "can_buses_as_imu": sorted(skip & set(payloads.can)),
+                "topics": topics, "gnss_from": options.gnss_from, "gnss_topics_ignored": ignored,
+                "can_buses_as_imu": sorted(skip & set(payloads.can)),
                 "attachments": sorted(attachments), "skipped": counts}
     metadata = {"evade.export": {k: v if isinstance(v, str) else json.dumps(v) for k, v in manifest.items()}}
     if "evade.drive" in payloads.metadata:

@@ -75,7 +75,7 @@ def test_existing_output_is_kept_exit_2(evade, drive, tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (("--to", "raw", "--with-ubx"), "--with-ubx and --no-attach are options of --to ros2"),
+    (("--to", "raw", "--with-ubx"), "--with-ubx, --gnss-from and --no-attach are options of --to ros2"),
     (("--to", "ros2", "--with-pps"), "--with-pps, --can-format and --can-layout are options of --to raw"),
     (("--to", "raw", "--can-format", "mf4"), "'mf4' is not one of"),
     (("--to", "zip",), "'zip' is not one of"),

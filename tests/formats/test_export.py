@@ -317,7 +317,8 @@ def test_bag_can_frames_ncom_and_ubx_bytes(bag, drive, payloads):
 
 def test_bag_attachments_metadata_and_evade_reads_its_can_and_ncom(bag, drive, payloads):
     assert sorted(bag["attachments"]) == ["profile.toml", "testrig.dbc", "truth.parquet", "vehicle.dbc"]
-    assert bag["attachments"]["profile.toml"] == payloads.attachments["profile.toml"]
+    # the drive's profile, plus (with [channels]) the mapping to one GNSS source
+    assert bag["attachments"]["profile.toml"].startswith(payloads.attachments["profile.toml"].rstrip(b"\n"))
     assert json.loads(bag["metadata"]["evade.export"]["clock"])["offset_s"] == OFFSET_S
     truth = pd.read_parquet(__import__("io").BytesIO(bag["attachments"]["truth.parquet"]))
     assert np.abs(truth["t"] - wall_s(drive, drive.truth["t"])).max() < 1e-6
@@ -341,3 +342,27 @@ def test_bag_without_attachments_and_refusals(drive_path, tmp_path):
         export_ros2(drive_path, out)
     assert out.read_bytes() == before
     assert math.isclose(res.manifest["clock"]["offset_s"], 0.0)
+
+
+def test_attached_profile_names_one_gnss_source(drive_path, tmp_path):
+    """The bag carries the fix as NavSatFix + Twist and as NavPVT; evade reads one source per
+    table, so the attached profile ignores the others (when this evade has [channels])."""
+    import tomllib
+
+    from evade.formats.export.ros2 import channel_mapping
+    from evade.profile import SECTIONS
+
+    text = "[vehicle]\nmass_kg = 1500.0\n"
+    mapped = channel_mapping(text, ["/ublox/fix", "/ublox/fix_velocity"])
+    if "channels" not in SECTIONS:
+        assert mapped == text
+        return
+    assert tomllib.loads(mapped)["channels"]["topics"] == {"/ublox/fix": "ignore", "/ublox/fix_velocity": "ignore"}
+    assert tomllib.loads(mapped)["vehicle"] == {"mass_kg": 1500.0}
+    own = '[channels.topics]\n"/ublox/navpvt" = "ignore"\n'
+    assert channel_mapping(own, ["/ublox/fix"]) == own          # the profile's own mapping is kept
+    res = export_ros2(drive_path, tmp_path / "b.mcap", Ros2ExportOptions(gnss_from="navsatfix", with_ubx=True))
+    assert res.manifest["gnss_topics_ignored"] == ["/ublox/navpvt", "/ublox/ubx"]
+    with pytest.raises(ConfigError, match="expected one of navpvt, navsatfix, ubx"):
+        export_ros2(drive_path, tmp_path / "c.mcap", Ros2ExportOptions(gnss_from="nmea"))
+    assert not (tmp_path / "c.mcap").exists()
