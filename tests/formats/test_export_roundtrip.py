@@ -10,9 +10,13 @@
 What is lost, and what it explains: (2) keeps every GNSS validity time exactly (iTOW on the GPS
 time base) but not the arrival, which becomes t_valid + time.gnss_delay_fallback_s (0.18 s for a
 true 0.17-0.20 s), and the CAN times are only as good as the estimated offset; (3) keeps the
-arrival but not the validity, which becomes t_avail - 0.18 s, so each GNSS epoch is placed up to
-20 ms off (0.34 m at 17 m/s along the track). The navigation figures are compared against the
-same OxTS reference and the same truth, and must agree within the bounds stated per figure below.
+arrival but not the validity, which becomes t_avail - 0.18 s, so each GNSS epoch is placed
+-10..+20 ms off, on average e = mean(t_avail - t_valid) - 0.18 = +5.2 ms late. The filter follows
+the positions it is given, so its position lags by v * e along the track (17 m/s * 5.2 ms = 0.088
+m) and its horizontal RMS error against the truth becomes hypot(RMSE of the evade layout, v * e)
+(0.065 m -> 0.110 m predicted, 0.108 m measured with NavPVT, 0.100 m with NavSatFix + Twist).
+The navigation figures are compared against the same OxTS reference and the same truth, within
+the bounds stated per figure below.
 """
 
 from __future__ import annotations
@@ -36,7 +40,11 @@ FIGURES = ("pos_hor", "vel_hor", "yaw")
 # hand |d| = 1.0e-4 m / 4.4e-5 m/s / 1.8e-6 rad (only the GNSS arrival moved: the updates are
 # delay-compensated, so they land where they belong).
 PACKED_TOL = {"pos_hor": 0.01, "vel_hor": 0.005, "yaw": 2e-4}
-RMSE_TOL = {"pos_hor": 0.05, "vel_hor": 0.03, "yaw": 2e-3}
+# The bag: vs the OxTS |d| = 0.017 / 0.012 m, 0.006 m/s, 0.01 / 0.09 mrad (NavPVT / NavSatFix);
+# vs the truth the position as predicted (module docstring) within 1.5 cm, velocity +0.010 m/s,
+# yaw +0.05 / -0.47 mrad.
+BAG_TOL = {"pos_hor": 0.03, "vel_hor": 0.02, "yaw": 1e-3}
+LAG_TOL_M = 0.015
 
 
 def _replay(path: Path) -> dict:
@@ -99,16 +107,31 @@ def test_packer_with_the_pulse_log_aligns_exactly(drive_path, tmp_path):
     assert abs(off["offset_s"] + OFFSET_RAW_S) < 1e-5, off
 
 
-@pytest.fixture(scope="module")
-def bag(drive_path, tmp_path_factory):
-    out = tmp_path_factory.mktemp("ros2") / "drive.mcap"
-    export_ros2(drive_path, out, Ros2ExportOptions(clock_offset_s=OFFSET_ROS_S))
+@pytest.fixture(scope="module", params=["navpvt", "navsatfix"])
+def bag(drive_path, tmp_path_factory, request):
+    """The ROS 2 bag, its gnss table fed from NavPVT or from NavSatFix + Twist."""
+    from evade.errors import EvadeError
     from evade.formats.drive import open_drive
 
-    tables = open_drive(out).tables
+    out = tmp_path_factory.mktemp("ros2") / f"drive_{request.param}.mcap"
+    export_ros2(drive_path, out, Ros2ExportOptions(clock_offset_s=OFFSET_ROS_S, gnss_from=request.param))
+    try:
+        tables = open_drive(out).tables
+    except EvadeError as exc:   # an evade without [channels]: two topics feed gnss
+        pytest.skip(f"needs helper ros2std's [channels] mapping ({exc})")
     if "imu" not in tables or "gnss" not in tables:
         pytest.skip("needs helper ros2std's decoders of sensor_msgs/Imu and NavSatFix/NavPVT")
     return out
+
+
+@pytest.fixture(scope="module")
+def lag_m(drive_path) -> float:
+    """v * e: how far the bag's GNSS positions lag (module docstring) [m]."""
+    from evade.formats.drive import open_drive
+
+    g = open_drive(drive_path).tables["gnss"]
+    e = float((g["t_avail"] - g["t_valid"]).mean()) - 0.18     # time.gnss_delay_fallback_s
+    return float(np.hypot(g["vel_n"], g["vel_e"]).mean()) * e
 
 
 def _figure(metrics: dict, name: str, vs_truth: bool = False) -> float:
@@ -132,12 +155,16 @@ def test_packed_drive_replays_with_the_same_navigation_figures(packed, layout_me
         assert abs(a - b) < PACKED_TOL[name], (name, a, b)
 
 
-def test_ros2_bag_replays_with_the_same_navigation_figures(bag, layout_metrics):
+def test_ros2_bag_replays_with_the_figures_the_lost_validity_times_explain(bag, layout_metrics, lag_m):
     got = _replay(bag)
     ts = got["drive"]["time_sync"]
-    assert ts["mode"] == "constant delay" and ts.get("delay_source", "profile") == "profile"
+    assert ts["mode"] == "constant delay" and ts["delay_s"] == 0.18
+    assert ts.get("delay_source") in (None, "profile")
     for name in FIGURES:
-        for vs_truth in (False, True):
-            a, b = _figure(layout_metrics, name, vs_truth), _figure(got, name, vs_truth)
-            assert abs(a - b) < RMSE_TOL[name], (name, vs_truth, a, b)
-    assert np.isfinite(_figure(got, "pos_hor"))
+        a, b = _figure(layout_metrics, name), _figure(got, name)
+        assert abs(a - b) < BAG_TOL[name], ("vs OxTS", name, a, b)
+    for name in ("vel_hor", "yaw"):
+        a, b = _figure(layout_metrics, name, vs_truth=True), _figure(got, name, vs_truth=True)
+        assert abs(a - b) < BAG_TOL[name], ("vs truth", name, a, b)
+    predicted = float(np.hypot(_figure(layout_metrics, "pos_hor", vs_truth=True), lag_m))
+    assert abs(_figure(got, "pos_hor", vs_truth=True) - predicted) < LAG_TOL_M, (predicted, got["nav"]["vs_truth"])
