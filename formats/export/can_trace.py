@@ -13,6 +13,7 @@ second before the first frame (an event line says so), which every reader reads 
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import math
 from pathlib import Path
 from typing import Any
@@ -72,19 +73,38 @@ def _messages(buses: list[TraceBus]) -> list[Any]:
     return out
 
 
-def write_trace(path: Path, kind: str, buses: list[TraceBus]) -> int:
+def _fix_text_header(path: Path, kind: str, shown_path: Path, start_unix_s: float) -> None:
+    """What python-can's text writers put in their header that is not the measurement's: TRC names
+    the file it was written to (the temporary one: name the final path), ASC dates the file with
+    the time of writing (date it with its trigger block, local time to the ms, as CANoe does)."""
+    data = path.read_bytes()          # bytes: TRC lines end in CR LF, kept as they are
+    if kind == ".trc":
+        data = data.replace(str(Path(path).absolute()).encode(), str(Path(shown_path).absolute()).encode(), 1)
+    elif kind == ".asc" and data.startswith(b"date "):
+        start = datetime.datetime.fromtimestamp(start_unix_s)
+        date = start.strftime(f"%a %b %d %H:%M:%S.{start.microsecond // 1000:03d} %Y")
+        data = f"date {date}".encode() + data[data.index(b"\n"):]
+    else:
+        return
+    path.write_bytes(data)
+
+
+def write_trace(path: Path, kind: str, buses: list[TraceBus], shown_path: Path | None = None) -> int:
     """Write the frames of ``buses`` to the trace ``path`` of format ``kind`` (".blf", ".asc",
-    ".trc", ".log"); returns the number of frames written."""
+    ".trc", ".log"); ``shown_path``: where the file will end up (named in a TRC header). Returns
+    the number of frames written."""
     import can
 
     kind = check_kind(kind)
     msgs = _messages(buses)
     writer = getattr(can, WRITERS[kind])(str(path))
+    start = float(math.floor(msgs[0].timestamp)) if msgs else 0.0
     try:
         if kind == ".asc" and msgs:
-            writer.log_event(ASC_START_EVENT, timestamp=float(math.floor(msgs[0].timestamp)))
+            writer.log_event(ASC_START_EVENT, timestamp=start)
         for m in msgs:
             writer.on_message_received(m)
     finally:
         writer.stop()
+    _fix_text_header(path, kind, shown_path or path, start)
     return len(msgs)

@@ -62,7 +62,7 @@ def ns_text(ns: int) -> str:
     return f"{ns // NS_PER_S}.{ns % NS_PER_S:09d}"
 
 
-def _write_can(tmp: Path, payloads: DrivePayloads, clock: WallClock, opts: RawExportOptions,
+def _write_can(tmp: Path, out: Path, payloads: DrivePayloads, clock: WallClock, opts: RawExportOptions,
                dbcs: set[str]) -> dict[str, dict[str, Any]]:
     kind = check_kind(opts.can_format)
     buses = [TraceBus(bus=bus, frames=fr, t_wall_s=clock.unix_s(fr.t), channel=k if opts.can_layout == "single" else 0)
@@ -72,7 +72,7 @@ def _write_can(tmp: Path, payloads: DrivePayloads, clock: WallClock, opts: RawEx
     for name, group in groups:
         if not any(len(b.frames.t) for b in group):
             continue
-        n = write_trace(tmp / name, kind, group)
+        n = write_trace(tmp / name, kind, group, shown_path=out / name)
         first = min(float(b.t_wall_s[0]) for b in group if len(b.t_wall_s))
         files[name] = {
             "what": "CAN trace on the CAN logger's wall clock (UTC + clock offset)", "frames": n,
@@ -166,7 +166,7 @@ def export_raw(path: str | Path, out: str | Path, options: RawExportOptions = Ra
             (tmp / UBX_FILE).write_bytes(data)
             files[UBX_FILE] = {"what": "UBX byte stream of the GNSS receiver (no arrival times)", "bytes": len(data)}
         dbcs = {n for n in payloads.attachments if n.endswith(".dbc")}
-        files.update(_write_can(tmp, payloads, clock, options, dbcs))
+        files.update(_write_can(tmp, out, payloads, clock, options, dbcs))
         if payloads.ncom:
             data = b"".join(c for _, c in payloads.ncom)
             (tmp / NCOM_FILE).write_bytes(data)

@@ -139,6 +139,24 @@ def test_single_multichannel_trace_every_format(drive_path, drive, payloads, tmp
         t = np.array([m.timestamp for m in got])
         assert np.abs(t - wall_s(drive, frames.t)).max() < TIME_TOL_S[kind]
     assert all(a.timestamp <= b.timestamp for a, b in zip(msgs, msgs[1:]))   # one time-ordered trace
+    head = (out / f"can{kind}").read_bytes()[:2000]
+    assert b".tmp" not in head                          # nothing of the temporary directory
+    if kind == ".trc":
+        assert str((out / "can.trc").absolute()).encode() in head and b"\r\n" in head
+    if kind == ".asc":    # dated with its measurement (local time, as CANoe), not with the time of writing
+        import datetime
+
+        start = datetime.datetime.fromtimestamp(math.floor(msgs[0].timestamp))
+        assert head.startswith(f"date {start:%a %b %d %H:%M:%S}.000 {start:%Y}\n".encode())
+
+
+def test_same_drive_same_bytes(drive_path, tmp_path):
+    for kind in (".blf", ".asc", ".log"):
+        a, b = tmp_path / f"a{kind}", tmp_path / f"b{kind}"
+        for out in (a, b):
+            export_raw(drive_path, out, RawExportOptions(clock_offset_s=OFFSET_S, can_format=kind, with_pps=True))
+        for name in (f"can{kind}", "gnss.ubx", "rt3003.ncom", "pps.txt", "export.json"):
+            assert (a / name).read_bytes() == (b / name).read_bytes().replace(str(b).encode(), str(a).encode()), name
 
 
 def test_gnss_ubx_parsed_by_pyubx2_equals_the_gnss_table(raw_dir, drive, payloads):
