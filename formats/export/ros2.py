@@ -78,7 +78,7 @@ def imu_only_buses(profile: Any) -> set[str]:
     tables: dict[str, set[str]] = {}
     for name, spec in profile["signals"].items():
         if name in CANONICAL_SIGNALS:
-            tables.setdefault(spec["bus"], set()).add(CANONICAL_SIGNALS[name][0])
+            tables.setdefault(spec.get("bus", ""), set()).add(CANONICAL_SIGNALS[name][0])
     return {bus for bus, t in tables.items() if t == {"imu"}}
 
 
