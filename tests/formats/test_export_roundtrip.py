@@ -37,8 +37,9 @@ OFFSET_TOL_S = 2e-3        # issue #15: the packer's estimate within 2 ms of the
 FIGURES = ("pos_hor", "vel_hor", "yaw")
 # |RMSE(way) - RMSE(evade layout)| allowed [m, m/s, rad]. Measured on 2026-12-23 (nav stage,
 # errors vs the OxTS; layout 0.0895 m / 0.0713 m/s / 2.05 mrad): packed with the offset set by
-# hand |d| = 1.0e-4 m / 4.4e-5 m/s / 1.8e-6 rad (only the GNSS arrival moved: the updates are
-# delay-compensated, so they land where they belong).
+# hand |d| = 1.0e-4 m / 4.4e-5 m/s / 1.8e-6 rad, with the estimated one (-0.0372 s, sigma 0.09 ms,
+# from the yaw rate vs the NCOM) 2.3e-4 m / 2.0e-4 m/s / 2.3e-6 rad: only the GNSS arrival moved,
+# and the updates are delay-compensated, so they land where they belong.
 PACKED_TOL = {"pos_hor": 0.01, "vel_hor": 0.005, "yaw": 2e-4}
 # The bag: vs the OxTS |d| = 0.017 / 0.012 m, 0.006 m/s, 0.01 / 0.09 mrad (NavPVT / NavSatFix);
 # vs the truth the position as predicted (module docstring) within 1.5 cm, velocity +0.010 m/s,
@@ -141,7 +142,7 @@ def _figure(metrics: dict, name: str, vs_truth: bool = False) -> float:
 
 def test_packer_recovers_the_can_clock_offset(packed):
     can_offset = _can_offset(packed["doc"])
-    assert can_offset["method"] == "estimated"
+    assert can_offset["method"].startswith("estimated")
     # the trace runs OFFSET_RAW_S ahead of UTC: the offset to add to its times is -OFFSET_RAW_S
     assert abs(can_offset["offset_s"] + OFFSET_RAW_S) < OFFSET_TOL_S, can_offset
     assert can_offset["sigma_s"] < OFFSET_TOL_S
@@ -168,3 +169,21 @@ def test_ros2_bag_replays_with_the_figures_the_lost_validity_times_explain(bag, 
         assert abs(a - b) < BAG_TOL[name], ("vs truth", name, a, b)
     predicted = float(np.hypot(_figure(layout_metrics, "pos_hor", vs_truth=True), lag_m))
     assert abs(_figure(got, "pos_hor", vs_truth=True) - predicted) < LAG_TOL_M, (predicted, got["nav"]["vs_truth"])
+
+
+def test_ros2_bag_gnss_delay_estimated_from_the_data(drive_path, tmp_path):
+    """The bag hides the GNSS delay; time.gnss_delay = "estimate" (helper align) finds it again
+    near the simulated one (mean t_avail - t_valid of the evade layout, 0.185 s)."""
+    from evade.errors import ProfileError
+    from evade.formats.drive import open_drive
+
+    out = tmp_path / "bag.mcap"
+    export_ros2(drive_path, out, Ros2ExportOptions(clock_offset_s=OFFSET_ROS_S))
+    try:
+        d = open_drive(out, sets=("time.gnss_delay=estimate",))
+    except ProfileError as exc:
+        pytest.skip(f"needs helper align's time.gnss_delay ({exc})")
+    g = open_drive(drive_path).tables["gnss"]
+    ts = d.info["time_sync"]
+    assert ts["delay_source"] == "estimated", ts
+    assert abs(ts["delay_s"] - float((g["t_avail"] - g["t_valid"]).mean())) < 0.02, ts
