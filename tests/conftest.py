@@ -231,6 +231,8 @@ def ros2_bags():
     import types
 
     return types.SimpleNamespace(write=write_ros2_bag, T0=ROS2_T0_S, PARTS=ROS2_PARTS)
+
+
 # --------------------------------------------------------------------------------------------
 # a logger's raw files built from a simulated drive (evade pack's input; tests/formats/test_pack.py)
 # --------------------------------------------------------------------------------------------
