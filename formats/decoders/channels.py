@@ -17,8 +17,10 @@ feeds what its message type does:
 
 and the drive layout's own channels: ``/gnss/ubx`` ubx, ``/gnss/ubx_reference`` gnss_reference, ``/can/<bus>`` can:<bus>, ``/oxts/ncom``
 reference, ``/gnss/pps`` pps. Two topics feeding one table (two Imu topics, a NavSatFix beside
-NavPVT, an Imu topic beside the profile's CAN IMU signals) are a ConfigError that names both and
-the key that resolves it, raised before any message is decoded.
+NavPVT mapped so by the profile, an Imu topic beside the profile's CAN IMU signals) are a
+ConfigError that names both and the key that resolves it, raised before any message is decoded.
+Several GNSS topics by default (a u-blox driver publishes the fix as NavPVT and as NavSatFix) are
+not: the richest feeds the gnss table, the others are ignored, and the run log says so.
 """
 
 from __future__ import annotations
@@ -181,5 +183,27 @@ def channel_map(channels: Iterable[ChannelInfo], profile: Profile, where: str, l
             close = difflib.get_close_matches(topic, sorted(by_topic), n=1, cutoff=0.6)
             log.warning("formats.drive", f'{KEY}."{topic}": the drive has no such topic'
                         + (f"; did you mean {close[0]}?" if close else ""), key="channels_topic_absent")
+    _richest_gnss_by_default(feeds, where, log)
     _one_source_each(feeds, profile, where)
     return ChannelMap(feeds)
+
+
+def _richest_gnss_by_default(feeds: dict[str, ChannelFeed], where: str, log: Any) -> None:
+    """A u-blox ROS 2 driver publishes one fix several ways (NavPVT, NavSatFix + its velocity, the
+    raw stream): when no GNSS topic is mapped by the profile, the richest feeds the gnss table
+    (SOURCE_RICHNESS) and the others are ignored, said in the run log; a NavSatFix velocity topic
+    goes with its NavSatFix. A GNSS table mapped twice by the profile stays an error."""
+    gnss = [f for f in feeds.values() if TABLE_OF_FEED.get(f.feed) == "gnss"]
+    if len(gnss) < 2 or any(f.origin == "profile" for f in gnss):
+        return
+    keep = sorted(gnss, key=lambda f: (SOURCE_RICHNESS.get(f.kind, 0), f.topic))[0]
+    drop = [f for f in gnss if f is not keep]
+    if keep.kind != rm.NAV_SAT_FIX:
+        drop += [f for f in feeds.values() if f.feed == "gnss_velocity" and f.origin == "type"]
+    for f in drop:
+        feeds[f.topic] = dataclasses.replace(f, feed="ignore")
+    if log is not None:
+        names = ", ".join(sorted(f.topic for f in drop))
+        log.warning("formats.drive", f"{where}: several topics carry the GNSS fix: {keep.topic} ({keep.kind}) feeds "
+                    f"the gnss table, {names} ignored; choose with {KEY} (evade profile init --from writes it)",
+                    key="channels_gnss_chosen")

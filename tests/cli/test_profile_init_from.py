@@ -281,7 +281,8 @@ MSGDEFS = {
 BAG_TOPICS = {"/imu/data": "sensor_msgs/msg/Imu", "/gnss/fix": "sensor_msgs/msg/NavSatFix",
               "/gnss/vel": "geometry_msgs/msg/TwistWithCovarianceStamped", "/gnss/ubx": "std_msgs/msg/UInt8MultiArray",
               "/can/vehicle": "can_msgs/msg/Frame", "/oxts/ncom": "oxts_msgs/msg/Ncom", "/chatter": "std_msgs/msg/String"}
-FEEDS = {"/imu/data": "imu", "/gnss/fix": "gnss", "/gnss/vel": "gnss_velocity", "/gnss/ubx": "ubx",
+# of the three GNSS topics the raw UBX stream is the richest: NavSatFix and its velocity are ignored
+FEEDS = {"/imu/data": "imu", "/gnss/fix": "ignore", "/gnss/vel": "ignore", "/gnss/ubx": "ubx",
          "/can/vehicle": "can:vehicle", "/oxts/ncom": "reference", "/chatter": "ignore"}
 
 
@@ -331,7 +332,7 @@ def test_ros2_bag_topics_and_types_in_the_skeleton(evade, tmp_path):
     text = (tmp_path / "car.toml").read_text(encoding="utf-8")
     # one line per topic: "topic" = "feeds"  # type, N messages (a comment until [channels] exists)
     rows = {m.group(1): (m.group(2), m.group(3)) for m in
-            re.finditer(r'^(?:# )?"([^"]+)" = "([^"]+)"  # (\S+), 5 messages$', text, re.M)}
+            re.finditer(r'^(?:# )?"([^"]+)" = "([^"]+)"  # (\S+), 5 messages(?:; ignored: .*)?$', text, re.M)}
     assert rows == {t: (FEEDS[t], BAG_TOPICS[t]) for t in BAG_TOPICS}
     if "channels" in SECTIONS:
         assert tomllib.loads(text)["channels"]["topics"] == FEEDS

@@ -281,17 +281,22 @@ def test_imu_fast_path_equals_the_generic_decoder(tmp_path):
         assert imu_from_cdr(b"\x00\x00" + data[2:]) is None            # big endian: the generic decoder
 
 
-def test_navsatfix_beside_navpvt_suggests_keeping_navpvt(tmp_path, ros2_sample, ros2_bags):
-    """What the u-blox ROS driver records by default: /fix and /navpvt both feed gnss."""
+def test_navsatfix_beside_navpvt_takes_navpvt(tmp_path, ros2_sample, ros2_bags):
+    """What the u-blox ROS driver records by default: /fix and /navpvt both carry the fix. By
+    default the richer NavPVT feeds gnss and the run log says so; mapping both to gnss in the
+    profile is the error that names the key."""
     p = ros2_bags.write(tmp_path / "ublox.mcap", ros2_sample, parts=("imu", "navsatfix", "navpvt"),
                         topics={"fix": "/zz/fix"})
+    d = open_drive(p)
+    assert d.tables["gnss"]["num_sv"].notna().all()                    # NavPVT's satellites: not NavSatFix
+    chosen = [e.message for e in d.log.events if "several topics carry the GNSS fix" in e.message]
+    assert chosen and "/ublox/navpvt (ublox_msgs/msg/NavPVT) feeds the gnss table, /gnss/fix_velocity, /zz/fix ignored" in chosen[0]
     with pytest.raises(ConfigError) as exc:
-        open_drive(p)
+        open_drive(p, sets=['channels.topics."/zz/fix"=gnss'])
     assert ('topics /ublox/navpvt and /zz/fix both feed the gnss table; keep one with '
             'channels.topics."/zz/fix" = "ignore"') in str(exc.value)
-    d = open_drive(p, sets=['channels.topics."/zz/fix"=ignore'])
-    assert d.tables["gnss"]["num_sv"].notna().all()
-    assert any("GNSS velocity without a NavSatFix topic to join" in e.message for e in d.log.events)
+    d = open_drive(p, sets=['channels.topics."/ublox/navpvt"=ignore'])
+    assert d.tables["gnss"]["num_sv"].isna().all()                      # the user chose NavSatFix
 
 
 def test_speed_sigma_and_frames():
