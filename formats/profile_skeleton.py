@@ -13,7 +13,6 @@ default.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,23 +21,13 @@ from typing import Any, Mapping
 from evade import stages as stage_table
 from evade.errors import ConfigError, ProfileError
 from evade.formats import mcap as mcap_fmt
-from evade.formats.decoders.channels import SOURCE_RICHNESS, TABLE_OF_FEED
+from evade.formats.decoders.channels import ChannelFeed, default_feed, kind_of, richest_gnss_by_default
 from evade.formats.decoders.socketcan import bus_of, load_dbcs
-from evade.formats.mcap.ros2_msgs import NAV_SAT_FIX
 from evade.formats.profile_guess import SignalMatch, best_matches, match_signals
 from evade.profile import REQUIRED_KEYS, SECTIONS, default_data, flat_keys, load_toml_text, required_doc
 from evade.runlog import RunLog
 from evade.schema import CANONICAL_SIGNALS
 
-# ROS 2 message type -> the table it feeds by default (docs: common interfaces, item 4)
-TOPIC_FEEDS: dict[str, str] = {
-    "sensor_msgs/msg/Imu": "imu",
-    "sensor_msgs/msg/NavSatFix": "gnss",
-    "geometry_msgs/msg/TwistWithCovarianceStamped": "gnss_velocity",
-    "ublox_msgs/msg/NavPVT": "gnss",
-    "can_msgs/msg/Frame": "can",
-    "oxts_msgs/msg/Ncom": "reference",
-}
 # what a fed table means for the drive's canonical tables (which stages' keys are required)
 _FEED_TABLES = {"imu": "imu", "gnss": "gnss", "gnss_velocity": "gnss", "ubx": "gnss", "reference": "reference"}
 # canonical signals whose axis flips between the IMU's forward-right-down and forward-left-up
@@ -56,29 +45,16 @@ class Topic:
     note: str = ""     # why a topic is ignored (another topic feeds its table)
 
 
-def one_source_per_table(topics: tuple[Topic, ...]) -> tuple[Topic, ...]:
-    """Two topics feeding one table are refused at replay (formats.decoders.channels): keep the
-    richer GNSS source (a UBX stream or NavPVT over NavSatFix, and NavSatFix's velocity topic only
-    with NavSatFix), the first of others, and write "ignore" for the rest with the reason."""
-    by_table: dict[str, list[Topic]] = {}
-    for t in topics:
-        table = t.feeds if t.feeds.startswith("can:") else TABLE_OF_FEED.get(t.feeds)
-        if table:
-            by_table.setdefault(table, []).append(t)
-    keep = {table: sorted(ts, key=lambda t: SOURCE_RICHNESS.get(t.message_type, 0))[0].topic
-            for table, ts in by_table.items()}
-    gnss_keep = next((t for t in topics if t.topic == keep.get("gnss")), None)
-    out = []
-    for t in topics:
-        table = t.feeds if t.feeds.startswith("can:") else TABLE_OF_FEED.get(t.feeds)
-        drop = (table is not None and keep[table] != t.topic) or (
-            t.feeds == "gnss_velocity" and gnss_keep is not None and gnss_keep.message_type != NAV_SAT_FIX)
-        if drop and keep.get(table) != t.topic:
-            t = dataclasses.replace(t, feeds="ignore", note=f"ignored: {keep[table]} feeds the {table} table")
-        elif drop:   # a NavSatFix velocity topic beside a receiver message with its own velocity
-            t = dataclasses.replace(t, feeds="ignore", note=f"ignored: {keep['gnss']} feeds the gnss table with its velocity")
-        out.append(t)
-    return tuple(out)
+def topic_feeds_of(channels: list[mcap_fmt.ChannelInfo]) -> tuple[Topic, ...]:
+    """The ROS 2 topics with what each feeds by default (formats.decoders.channels.default_feed,
+    as the replay maps them); of several GNSS topics the one the replay would take
+    (channels.richest_gnss_by_default), the others "ignore" with the reason in their comment."""
+    feeds = {c.topic: ChannelFeed(c.topic, kind_of(c), default_feed(c) or "ignore", "type") for c in channels}
+    keep, drop = richest_gnss_by_default(feeds)
+    dropped = {f.topic for f in drop}
+    return tuple(Topic(c.topic, c.schema_name, c.count, "ignore" if c.topic in dropped else feeds[c.topic].feed,
+                       f"ignored: {keep.topic} feeds the gnss table" if c.topic in dropped else "")
+                 for c in channels)
 
 
 @dataclass(frozen=True)
@@ -106,17 +82,6 @@ class Skeleton:
     missing_signals: tuple[str, ...]            # canonical signals no DBC signal matched
 
 
-def topic_feeds(topic: str, message_type: str) -> str:
-    """What a ROS 2 topic feeds by its message type (a UInt8MultiArray whose topic names "ubx" is a
-    raw UBX stream; can_msgs/msg/Frame feeds the bus named by the topic's last segment)."""
-    feeds = TOPIC_FEEDS.get(message_type, "")
-    if feeds == "can":
-        return f"can:{topic.rstrip('/').rsplit('/', 1)[-1]}"
-    if not feeds and message_type == "std_msgs/msg/UInt8MultiArray" and "ubx" in topic.lower():
-        return "ubx"
-    return feeds or "ignore"
-
-
 def _is_ros2(ch: mcap_fmt.ChannelInfo) -> bool:
     return "cdr" in (ch.source_encoding, ch.message_encoding) or ch.schema_encoding == "ros2msg"
 
@@ -133,8 +98,7 @@ def read_drive_contents(path: str | Path, dbc_overrides: Mapping[str, str] | Non
                           + (", ".join(sorted(buses)) if buses else "none") + ")")
     dbcs = load_dbcs(reader, set(buses), overrides, RunLog())
     source = {b: (overrides[b] if b in overrides else f"attachment {b}.dbc") for b in dbcs}
-    topics = one_source_per_table(tuple(Topic(c.topic, c.schema_name, c.count, topic_feeds(c.topic, c.schema_name))
-                                        for c in reader.channels if _is_ros2(c)))
+    topics = topic_feeds_of([c for c in reader.channels if _is_ros2(c)])
     layout = frozenset(t for c in reader.channels if not _is_ros2(c)
                        for t in ({"ubx": ("gnss",), "ncom": ("reference",)}.get(c.message_encoding, ())))
     attached: dict[str, Any] = {}

@@ -188,21 +188,28 @@ def channel_map(channels: Iterable[ChannelInfo], profile: Profile, where: str, l
     return ChannelMap(feeds)
 
 
-def _richest_gnss_by_default(feeds: dict[str, ChannelFeed], where: str, log: Any) -> None:
+def richest_gnss_by_default(feeds: Mapping[str, ChannelFeed]) -> tuple[ChannelFeed | None, list[ChannelFeed]]:
     """A u-blox ROS 2 driver publishes one fix several ways (NavPVT, NavSatFix + its velocity, the
     raw stream): when no GNSS topic is mapped by the profile, the richest feeds the gnss table
-    (SOURCE_RICHNESS) and the others are ignored, said in the run log; a NavSatFix velocity topic
-    goes with its NavSatFix. A GNSS table mapped twice by the profile stays an error."""
+    (SOURCE_RICHNESS) and the others are to be ignored; a NavSatFix velocity topic goes with its
+    NavSatFix. Returns (the topic kept, the feeds to ignore); (None, []) when there is nothing to
+    choose (one GNSS source, or the profile maps them: two mapped to gnss stay an error)."""
     gnss = [f for f in feeds.values() if TABLE_OF_FEED.get(f.feed) == "gnss"]
     if len(gnss) < 2 or any(f.origin == "profile" for f in gnss):
-        return
+        return None, []
     keep = sorted(gnss, key=lambda f: (SOURCE_RICHNESS.get(f.kind, 0), f.topic))[0]
     drop = [f for f in gnss if f is not keep]
     if keep.kind != rm.NAV_SAT_FIX:
         drop += [f for f in feeds.values() if f.feed == "gnss_velocity" and f.origin == "type"]
+    return keep, drop
+
+
+def _richest_gnss_by_default(feeds: dict[str, ChannelFeed], where: str, log: Any) -> None:
+    """Apply :func:`richest_gnss_by_default` to ``feeds`` and say so in the run log."""
+    keep, drop = richest_gnss_by_default(feeds)
     for f in drop:
         feeds[f.topic] = dataclasses.replace(f, feed="ignore")
-    if log is not None:
+    if keep is not None and log is not None:
         names = ", ".join(sorted(f.topic for f in drop))
         log.warning("formats.drive", f"{where}: several topics carry the GNSS fix: {keep.topic} ({keep.kind}) feeds "
                     f"the gnss table, {names} ignored; choose with {KEY} (evade profile init --from writes it)",
