@@ -11,7 +11,6 @@ from __future__ import annotations
 from typing import Any, ClassVar
 
 import numpy as np
-import pandas as pd
 
 from evade.formats.decoders.base import ChannelDecoder, DecodeContext
 from evade.formats.decoders.registry import register
@@ -65,15 +64,6 @@ def message_times(stamp: np.ndarray, log_time: np.ndarray, mode: str) -> tuple[n
         return log_time, 0
     zero = stamp == 0.0
     return np.where(zero, log_time, stamp), int(zero.sum())
-
-
-def validity_from_arrival(gnss: pd.DataFrame, ctx: DecodeContext) -> pd.DataFrame:  # noqa: ARG001 (the decoders call it with their context)
-    """GNSS rows known only by their arrival (no time pulse, no GPS time base): t_valid left NaN
-    for the post-decode delay step of open_drive (formats.gnss_delay: time.gnss_delay, the
-    profile's delay or the one estimated from the drive), like the ubx decoder without a clock."""
-    out = gnss.copy()
-    out["t_valid"] = np.full(len(out), np.nan)
-    return out
 
 
 class Ros2MessageDecoder(ChannelDecoder):

@@ -12,7 +12,7 @@ a ``geometry_msgs/msg/TwistWithCovarianceStamped`` topic -> the ``gnss`` table.
   vel_e = v_x, vel_d = -v_z, joined to the fix of nearest stamp within
   ``channels.gnss_velocity_tolerance_s`` (NaN without one); ``s_acc = sqrt((c_xx + c_yy) / 2)``
   from its covariance (NaN when not given); course = atan2(vel_e, vel_n) in [0, 2 pi);
-- t_valid from the arrival (no pulses): :func:`~evade.formats.decoders.ros2.validity_from_arrival`.
+- t_valid from the arrival (no pulses): left out here, set by open_drive's delay step (formats.gnss_delay).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import pandas as pd
 
 from evade.formats.decoders.base import DecodedTables
 from evade.formats.decoders.registry import register
-from evade.formats.decoders.ros2 import Ros2MessageDecoder, message_times, stamp_s, validity_from_arrival
+from evade.formats.decoders.ros2 import Ros2MessageDecoder, message_times, stamp_s
 from evade.formats.mcap import ChannelInfo
 from evade.formats.mcap import ros2_msgs as rm
 from evade.schema import TABLES
@@ -155,7 +155,7 @@ class Ros2NavSatFixDecoder(Ros2MessageDecoder):
             "valid": ok,
         })[list(TABLES["gnss"])]
         gnss = gnss.sort_values("t_avail", kind="stable").reset_index(drop=True)
-        out.tables["gnss"] = validity_from_arrival(gnss, self.ctx)
+        out.tables["gnss"] = gnss   # t_valid: open_drive's delay step (formats.gnss_delay)
         topic = next(iter(self.topics), "")
         if n_zero:
             self.ctx.log.warning("formats.ros2", f"{topic}: {n_zero} of {n} NavSatFix messages have a zero "
