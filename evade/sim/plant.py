@@ -509,11 +509,34 @@ def suspension_rates(x: np.ndarray, p: PlantParams, a_x: float, a_y: float, g: f
 
 
 @kernel
+def road_terms_and_position_rates(x: np.ndarray, g: float, grade: float, grade_dot: float, bank: float,
+                                  bank_dot: float, vn: float, ve: float, vd: float, yaw_dot: float,
+                                  speed: float, dx: np.ndarray, aux: np.ndarray) -> None:
+    """The part :func:`navigation_rates` and :func:`navigation_rates_banked` share: the road's
+    gravity, grade and bank into ``aux``; latitude/longitude/height rates on the WGS84 ellipsoid
+    from the NED ground velocity, heading rate, distance driven and the local N/E position rates."""
+    aux[A_G] = g
+    aux[A_GRADE] = grade
+    aux[A_GRADE_DOT] = grade_dot
+    aux[A_BANK] = bank
+    aux[A_BANK_DOT] = bank_dot
+    lat, h = x[X_LAT], x[X_H]
+    r_m, r_n = earth_radii(lat)
+    dx[X_LAT] = vn / (r_m + h)
+    dx[X_LON] = ve / ((r_n + h) * math.cos(lat))
+    dx[X_H] = -vd
+    dx[X_YAW] = yaw_dot
+    dx[X_DIST] = speed
+    dx[X_PN] = vn
+    dx[X_PE] = ve
+
+
+@kernel
 def navigation_rates(x: np.ndarray, g: float, grade: float, grade_slope: float, dvx: float, dvy: float,
                      dx: np.ndarray, aux: np.ndarray) -> None:
     """Kinematics: heading rate from the yaw rate about the road normal, ground velocity and its
     rate in NED, latitude/longitude/height rates on the WGS84 ellipsoid, distance driven."""
-    lat, h, yaw = x[X_LAT], x[X_H], x[X_YAW]
+    yaw = x[X_YAW]
     vx, vy, r = x[X_VX], x[X_VY], x[X_R]
     cg, sg = math.cos(grade), math.sin(grade)
     cy, sy = math.cos(yaw), math.sin(yaw)
@@ -527,19 +550,7 @@ def navigation_rates(x: np.ndarray, g: float, grade: float, grade_slope: float, 
     aux[A_AN] = -sy * yaw_dot * cg * vx - cy * sg * grade_dot * vx + cy * cg * dvx + cy * yaw_dot * vy + sy * dvy
     aux[A_AE] = cy * yaw_dot * cg * vx - sy * sg * grade_dot * vx + sy * cg * dvx + sy * yaw_dot * vy - cy * dvy
     aux[A_AD] = -cg * grade_dot * vx - sg * dvx
-    aux[A_G] = g
-    aux[A_GRADE] = grade
-    aux[A_GRADE_DOT] = grade_dot
-    aux[A_BANK] = 0.0
-    aux[A_BANK_DOT] = 0.0
-    r_m, r_n = earth_radii(lat)
-    dx[X_LAT] = vn / (r_m + h)
-    dx[X_LON] = ve / ((r_n + h) * math.cos(lat))
-    dx[X_H] = -vd
-    dx[X_YAW] = yaw_dot
-    dx[X_DIST] = speed
-    dx[X_PN] = vn
-    dx[X_PE] = ve
+    road_terms_and_position_rates(x, g, grade, grade_dot, 0.0, 0.0, vn, ve, vd, yaw_dot, speed, dx, aux)
 
 
 @kernel
@@ -555,7 +566,7 @@ def navigation_rates_banked(x: np.ndarray, g: float, grade: float, grade_slope: 
     """:func:`navigation_rates` on a road with bank and grade: v^n = R v^r and
     dv^n/dt = R (dv^r/dt + w^r x v^r), R the road plane's DCM (FRD -> NED, Euler angles bank,
     grade, yaw), v^r = (v_x, -v_y, 0) and w^r its angular rate from the Euler rates (ZYX)."""
-    lat, h, yaw = x[X_LAT], x[X_H], x[X_YAW]
+    yaw = x[X_YAW]
     vx, vy, r = x[X_VX], x[X_VY], x[X_R]
     speed = math.sqrt(vx * vx + vy * vy)
     grade_dot = grade_slope * speed
@@ -575,19 +586,7 @@ def navigation_rates_banked(x: np.ndarray, g: float, grade: float, grade_slope: 
     aux[A_AN] = R[0, 0] * a_rx + R[0, 1] * a_ry + R[0, 2] * a_rz
     aux[A_AE] = R[1, 0] * a_rx + R[1, 1] * a_ry + R[1, 2] * a_rz
     aux[A_AD] = R[2, 0] * a_rx + R[2, 1] * a_ry + R[2, 2] * a_rz
-    aux[A_G] = g
-    aux[A_GRADE] = grade
-    aux[A_GRADE_DOT] = grade_dot
-    aux[A_BANK] = bank
-    aux[A_BANK_DOT] = bank_dot
-    r_m, r_n = earth_radii(lat)
-    dx[X_LAT] = vn / (r_m + h)
-    dx[X_LON] = ve / ((r_n + h) * math.cos(lat))
-    dx[X_H] = -vd
-    dx[X_YAW] = yaw_dot
-    dx[X_DIST] = speed
-    dx[X_PN] = vn
-    dx[X_PE] = ve
+    road_terms_and_position_rates(x, g, grade, grade_dot, bank, bank_dot, vn, ve, vd, yaw_dot, speed, dx, aux)
 
 
 @kernel
