@@ -86,13 +86,58 @@ def vy_errors(drive: Path, sets: list[str]) -> dict:
     lo, hi = float(prof.get("theta_min", np.nan)), float(prof.get("theta_max", np.nan))
     at_clamp = (np.abs(theta - lo) <= 0.01 * abs(lo)) | (np.abs(theta - hi) <= 0.01 * abs(hi))
     obs_col = "obs_fy" if "obs_fy" in vse else None
-    return {"all": rmse(err[ok]), "high": rmse(err[high]), "zero_all": rmse(vy_true[ok]),
+    extra = _extra_errors(run.tables.get("nav"), vse, vy_true, ok, high)
+    return {**extra, "all": rmse(err[ok]), "high": rmse(err[high]), "zero_all": rmse(vy_true[ok]),
             "zero_high": rmse(vy_true[high]), "n_high": int(high.sum()), "n": int(ok.sum()),
             "theta_median": float(np.nanmedian(theta)) if len(theta) else math.nan,
             "theta_p5": float(np.nanpercentile(theta, 5)) if len(theta) else math.nan,
             "theta_p95": float(np.nanpercentile(theta, 95)) if len(theta) else math.nan,
             "theta_clamp_share": float(np.mean(at_clamp)) if len(theta) else math.nan,
             "observable_share": float(np.mean(vse[obs_col].to_numpy(bool)[ok])) if obs_col else math.nan}
+
+
+def _extra_errors(nav, vse, vy_true, ok, high) -> dict:
+    """v_y RMSE of nav's lateral velocity at CG alone (evade.vse.yardstick (Y1)), of the smoothed
+    columns (vse.smoother, RTS and with the pseudo-measurement), and the selector's share
+    (vse.adaptation = "yardstick"), where the run has them."""
+    from evade.vse.yardstick import nav_lateral_velocity
+    out = {}
+    if nav is not None and len(nav) == len(vse):
+        yard = nav_lateral_velocity(nav)
+        e = yard.v_y_mps - vy_true
+        out["nav_all"], out["nav_high"] = rmse(e[ok]), rmse(e[high])
+        out["nav_sigma_median"] = float(np.nanmedian(np.sqrt(yard.var_mps2[ok])))
+    for col, key in (("v_y_smoothed", "smoothed"), ("v_y_smoothed_rts", "rts")):
+        if col in vse:
+            e = vse[col].to_numpy() - vy_true
+            out[f"{key}_all"], out[f"{key}_high"] = rmse(e[ok]), rmse(e[high])
+    if "adaptive_selected" in vse:
+        out["selected_share"] = float(np.mean(vse["adaptive_selected"].to_numpy(bool)[ok]))
+        out["adapting_share"] = float(np.mean(vse["adapt_fy"].to_numpy(bool)[ok]))
+    return out
+
+
+def _print_extra(rows) -> None:
+    """The columns of _extra_errors, per seed (whole run | |a_y| > 9 m/s^2)."""
+    keys = [k for k in ("nav", "smoothed", "rts") if f"{k}_all" in rows[0]["adaptive"]]
+    if not keys and "selected_share" not in rows[0]["adaptive"]:
+        return
+    print("\nper seed, whole run | |a_y| > 9: " + ", ".join(
+        {"nav": "nav v_y at CG alone", "smoothed": "smoothed (adaptive / nominal run)",
+         "rts": "RTS only (adaptive / nominal run)"}[k] for k in keys)
+          + ("; adaptive rows chosen, theta_Fy adapting" if "selected_share" in rows[0]["adaptive"] else ""))
+    for r in rows:
+        a, n = r["adaptive"], r["nominal"]
+        parts = []
+        for k in keys:
+            if k == "nav":
+                parts.append(f"nav {a['nav_all']:.3f}|{a['nav_high']:.3f} (sigma {a['nav_sigma_median']:.3f})")
+            else:
+                parts.append(f"{k} {a[k + '_all']:.3f}|{a[k + '_high']:.3f} / {n.get(k + '_all', math.nan):.3f}|"
+                             f"{n.get(k + '_high', math.nan):.3f}")
+        if "selected_share" in a:
+            parts.append(f"chosen {a['selected_share']:.1%}, adapting {a['adapting_share']:.1%}")
+        print(f"{r['seed']:>4} " + "; ".join(parts))
 
 
 def run() -> None:
@@ -140,6 +185,7 @@ def run() -> None:
         print(f"{agg:>5} {col('adaptive', 'zero_all'):5.3f}|{col('adaptive', 'zero_high'):6.3f} "
               f"{col('nominal', 'all'):6.3f}|{col('nominal', 'high'):6.3f} "
               f"{col('adaptive', 'all'):6.3f}|{col('adaptive', 'high'):6.3f}")
+    _print_extra(rows)
     n_ok = sum(r["adaptive"]["all"] <= r["nominal"]["all"] and r["adaptive"]["high"] <= r["nominal"]["high"]
                for r in rows)
     print(f"adaptive <= nominal (both columns) on {n_ok} of {len(rows)} seeds; "

@@ -176,6 +176,8 @@ RANGE_RULES: tuple[tuple[str, str, str], ...] = (
     # vse (ch. 4, Table D.1/D.2)
     ("vse.*sigma*", "> 0", "a standard deviation"),
     ("vse.guard_*", "> 0", "a time constant, test threshold or bound of the guarded adaptation"),
+    ("vse.yardstick_*", "> 0", "a time constant or margin of the yardstick selector"),
+    ("vse.smoother_bias_rate_mps_per_sqrt_s", "> 0", "a random-walk rate"),
     ("vse.cond_threshold_*", ">= 1", "a condition number"),
     ("vse.theta_*", "> 0", "a bound of the tyre-force scaling"),
     ("vse.v_o*_mps", ">= 0", "a speed"),

@@ -19,6 +19,7 @@ from evade.vse.layout import (NU, U_AX, U_AY, U_STEER, X_THETA_FX, X_THETA_FY, X
                               Y_AY, Y_V_CG, Y_YAW_RATE)
 from evade.vse.model import pack_parameters
 from evade.vse.smoother import smooth_rows
+from evade.vse import yardstick as yd
 
 # the states the smoother's columns give (name in vse.parquet, index in x)
 SMOOTHED_STATES = (("v_x", X_VX), ("v_y", X_VY), ("yaw_rate", X_YAW_RATE), ("theta_fy", X_THETA_FY))
@@ -55,9 +56,12 @@ def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: Ru
     est = _Estimator(profile)
     if progress is not None:
         progress(0, t.size, STAGE)
-    out = est.run(t, u, y, reason, angular_term_rows(nav, profile))
+    out = est.run(t, u, y, reason, angular_term_rows(nav, profile), yd.nav_lateral_velocity(nav))
     if profile["vse"]["smoother"]:
-        out = with_smoothed_columns(out, est.last_rows)
+        out = with_smoothed_columns(out, est.last_rows, est.smoothed_choice())
+        if profile["vse"]["smoother_pseudo_v_y"] == "nav":
+            out = with_pseudo_measured_v_y(out, yd.nav_lateral_velocity(nav),
+                                           float(profile["vse"]["smoother_bias_rate_mps_per_sqrt_s"]))
     pauses = PauseLog(log)
     pauses.feed(t, reason)
     pauses.close()
@@ -68,16 +72,42 @@ def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: Ru
     return out
 
 
-def with_smoothed_columns(out: pd.DataFrame, rows) -> pd.DataFrame:
+def with_smoothed_columns(out: pd.DataFrame, rows, choice=None) -> pd.DataFrame:
     """vse rows plus the RTS-smoothed states (evade.vse.smoother): <state>_smoothed and
-    sigma_<state>_smoothed for v_x, v_y, yaw_rate, theta_fy."""
+    sigma_<state>_smoothed for v_x, v_y, yaw_rate, theta_fy. ``choice`` (vse.adaptation =
+    "yardstick"): (nominal filter's rows, per row whether the adaptive filter's is the output);
+    each row's smoothed states are those of the filter whose row it is."""
     sm = smooth_rows(rows)
+    if choice is not None:
+        nominal_rows, adaptive = choice
+        sn = smooth_rows(nominal_rows)
+        sm = type(sm)(np.where(adaptive[:, None], sm.x, sn.x), np.where(adaptive[:, None, None], sm.p, sn.p))
     cols = {}
     for name, i in SMOOTHED_STATES:
         cols[f"{name}_smoothed"] = sm.x[:, i]
     for name, i in SMOOTHED_STATES:
         cols[f"sigma_{name}_smoothed"] = np.sqrt(np.maximum(sm.p[:, i, i], 0.0))
     return pd.concat([out, pd.DataFrame(cols, index=out.index)], axis=1)
+
+
+def with_pseudo_measured_v_y(out: pd.DataFrame, yard: yd.NavLateralVelocity, rate: float) -> pd.DataFrame:
+    """vse.smoother_pseudo_v_y = "nav": v_y_smoothed and sigma_v_y_smoothed with the navigation
+    filter's lateral velocity as a pseudo-measurement (evade.vse.yardstick, (Y6)-(Y8)); the RTS
+    values move to v_y_smoothed_rts, sigma_v_y_smoothed_rts."""
+    base = out["v_y_smoothed"].to_numpy(np.float64)
+    ok = np.isfinite(base) & out["active"].to_numpy(bool)
+    start = ok & ~np.concatenate([[False], ok[:-1]])
+    t = out["t"].to_numpy(np.float64)
+    sb = yd.smooth_bias(t[ok], (base - yard.v_y_mps)[ok], yard.var_mps2[ok], start[ok], rate)
+    v_y, sig = np.full(len(out), np.nan), np.full(len(out), np.nan)
+    v_y[ok] = base[ok] - sb.bias                                                          # (Y8)
+    sig[ok] = np.sqrt(np.maximum(sb.var, 0.0))
+    out = out.copy()
+    out["v_y_smoothed_rts"] = base
+    out["sigma_v_y_smoothed_rts"] = out["sigma_v_y_smoothed"]
+    out["v_y_smoothed"] = v_y
+    out["sigma_v_y_smoothed"] = sig
+    return out
 
 
 def _check_columns(veh: pd.DataFrame | None, nav: pd.DataFrame | None) -> None:
@@ -110,18 +140,62 @@ class _Estimator:
         self.diverged_steps = 0
         self.guarded = self.cfg.guarded
         self.last_rows = None
+        # vse.adaptation = "yardstick": this filter follows the thesis rule, a nominal one runs
+        # beside it and nav's lateral velocity chooses per step (evade.vse.yardstick)
+        self.selector = (yd.selector_settings(profile["vse"])
+                         if self.cfg.adaptive and profile["vse"]["adaptation"] == "yardstick" else None)
+        self.selector_state = yd.new_selector_state()
+        self.last_choice = None
         # the guarded adaptation compares itself with a nominal filter on the same inputs (G7)
         self.nominal = (_Estimator(profile.overlay({"vse": {"adaptive": False, "adaptation": "thesis"}},
                                                    "the guarded adaptation's nominal filter"))
-                        if self.guarded else None)
+                        if self.guarded or self.selector is not None else None)
+
+    def smoothed_choice(self):
+        """(nominal filter's rows, adaptive chosen per row) of the last run for the smoother, or None."""
+        if self.selector is None or self.last_choice is None:
+            return None
+        return self.nominal.last_rows, self.last_choice
 
     def run(self, t: np.ndarray, u: np.ndarray, y: np.ndarray, reason: np.ndarray,
-            tan_on: np.ndarray) -> pd.DataFrame:
+            tan_on: np.ndarray, yard: yd.NavLateralVelocity | None = None) -> pd.DataFrame:
         """vse.parquet rows for the steps t; ``reason`` (input_reasons) gets R_DIVERGED where the
-        state diverged."""
+        state diverged; ``yard`` nav's lateral velocity (vse.adaptation = "yardstick")."""
+        if self.selector is not None:
+            return self._run_selected(t, u, y, reason, tan_on, yard)
+        return self._run_own(t, u, y, reason, tan_on)
+
+    def _run_selected(self, t, u, y, reason, tan_on, yard) -> pd.DataFrame:
+        """(Y3)-(Y5): the thesis-adaptive rows where the selector chooses them, the nominal
+        filter's elsewhere, with the selector's columns."""
+        if yard is None:
+            yard = yd.NavLateralVelocity(np.full(len(t), np.nan), np.full(len(t), np.nan))
+        reason_nom = reason.copy()
+        nom = self.nominal.run(t, u, y, reason_nom, tan_on)
+        own = self._run_own(t, u, y, reason, tan_on)
+        l_ada = yd.yardstick_nll(own["v_y"].to_numpy(), own["sigma_v_y"].to_numpy() ** 2, yard)
+        l_nom = yd.yardstick_nll(nom["v_y"].to_numpy(), nom["sigma_v_y"].to_numpy() ** 2, yard)
+        sel = yd.select_rows(t, l_ada, l_nom, self.selector, self.selector_state)
+        self.selector_state = sel.state
+        chosen = sel.adaptive & own["active"].to_numpy(bool)
+        self.last_choice = chosen
+        out = nom.copy()
+        out.loc[chosen] = own.loc[chosen]
+        reason[:] = np.where(chosen, reason, reason_nom)
+        out["adaptive_selected"] = chosen
+        out["adapt_fx"] = chosen & own["obs_fx"].to_numpy(bool)
+        out["adapt_fy"] = chosen & own["obs_fy"].to_numpy(bool)
+        out["theta_fy_adaptive"] = own["theta_fy"].to_numpy()
+        out["sigma_theta_fy_data"] = out["sigma_theta_fy"].to_numpy()
+        out["yardstick_v_y"] = yard.v_y_mps
+        out["sigma_yardstick_v_y"] = np.sqrt(yard.var_mps2)
+        out["yardstick_d"] = sel.d
+        return out
+
+    def _run_own(self, t, u, y, reason, tan_on) -> pd.DataFrame:
         inp = StepInputs(t, u, y, reason == R_OK, tan_on)
         nominal = no_nominal_rows()
-        if self.nominal is not None:
+        if self.guarded:
             self.nominal.run(t, u, y, reason.copy(), tan_on)
             nr = self.nominal.last_rows
             nominal = NominalRows(nr.x_prior, nr.p_prior, nr.nll, nr.active)
@@ -257,7 +331,7 @@ class StreamingVSE:
         t_span = (np.array([self._veh_t_first, np.nanmax(tv)]) if tv.size and np.isfinite(tv).any()
                   else None)
         reason, self._gate_on = _input_reasons(t, u, y, nav, self.profile, t_span, self._gate_on)
-        out = self._est.run(t, u, y, reason, angular_term_rows(nav, self.profile))
+        out = self._est.run(t, u, y, reason, angular_term_rows(nav, self.profile), yd.nav_lateral_velocity(nav))
         self._pauses.feed(t, reason)
         self.latest = out.iloc[-1]
         self._trim_vehicle(float(t[-1]))

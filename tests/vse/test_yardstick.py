@@ -1,0 +1,204 @@
+"""nav's lateral velocity as the estimator's yardstick (evade.vse.yardstick): its variance (Y2)
+against Monte Carlo, the selector (Y3)-(Y5) on constructed cases where the adaptation helps and
+where it hurts, and the pseudo-measurement smoother (Y6)-(Y8) against the closed-form batch
+solution of its linear-Gaussian model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from evade import vse
+from evade.profile import defaults
+from evade.runlog import RunLog
+from evade.tyre import distorted_profile
+from evade.vse import yardstick as yd
+
+from .conftest import truth_to_inputs
+
+SIGMA_V, SIGMA_YAW = 0.02, 0.001     # nav's velocity [m/s] and yaw [rad] standard deviations
+
+
+def _prof(**vse_keys):
+    return defaults().overlay({"vse": {"accel_without_angular_acceleration": False, **vse_keys}}, "test")
+
+
+def _rmse(a, b, sel):
+    return float(np.sqrt(np.mean((np.asarray(a)[sel] - np.asarray(b)[sel]) ** 2)))
+
+
+def _with_nav_velocity(truth, seed=3):
+    """Inputs with sensor-like noise and nav's velocity at CG in the n-frame, heading 30 deg,
+    with its errors (velocity SIGMA_V, yaw SIGMA_YAW as a slow random walk) and sigma columns."""
+    tables, nav = truth_to_inputs(truth)
+    rng = np.random.default_rng(seed)
+    n = len(nav)
+    nav = nav.copy()
+    nav["a_x_cg"] += rng.normal(0, 0.3, n)
+    nav["a_y_cg"] += rng.normal(0, 0.3, n)
+    nav["yaw_rate_cg"] += rng.normal(0, 0.003, n)
+    nav["v_cg"] += rng.normal(0, 0.05, n)
+    psi = np.deg2rad(30.0)
+    v_x, v_y = truth["v_x"].to_numpy(), truth["v_y"].to_numpy()
+    # (Y1) inverted: v_n = cos v_x + sin v_y, v_e = sin v_x - cos v_y (left-positive v_y, NED)
+    nav["vel_n_cg"] = np.cos(psi) * v_x + np.sin(psi) * v_y + rng.normal(0, SIGMA_V, n)
+    nav["vel_e_cg"] = np.sin(psi) * v_x - np.cos(psi) * v_y + rng.normal(0, SIGMA_V, n)
+    yaw_err = np.clip(np.cumsum(rng.normal(0, SIGMA_YAW / 20, n)), -2 * SIGMA_YAW, 2 * SIGMA_YAW)
+    nav["yaw"] = psi + yaw_err
+    nav["sigma_vel_n"] = SIGMA_V
+    nav["sigma_vel_e"] = SIGMA_V
+    nav["sigma_yaw"] = SIGMA_YAW
+    return tables, nav
+
+
+# --------------------------------------------------------------------------------- (Y1), (Y2)
+def test_lateral_velocity_and_its_variance_against_monte_carlo():
+    """(Y2) is the variance of (Y1) under independent errors of v_n, v_e and psi: 200 000 draws
+    at three headings and a 25 m/s car with 1 m/s sideslip, within 2 %."""
+    rng = np.random.default_rng(11)
+    m = 200_000
+    for psi in (0.3, 1.9, -2.6):
+        v_x, v_y = 25.0, 1.0
+        vn = np.cos(psi) * v_x + np.sin(psi) * v_y
+        ve = np.sin(psi) * v_x - np.cos(psi) * v_y
+        s_n, s_e, s_psi = 0.03, 0.05, 0.002
+        got = yd.nav_lateral_velocity_arrays(vn + rng.normal(0, s_n, m), ve + rng.normal(0, s_e, m),
+                                             psi + rng.normal(0, s_psi, m), s_n, s_e, s_psi)
+        assert abs(np.mean(got.v_y_mps) - v_y) < 1e-3
+        predicted = yd.nav_lateral_velocity_arrays(np.array([vn]), np.array([ve]), np.array([psi]),
+                                                   s_n, s_e, s_psi).var_mps2[0]
+        assert predicted == pytest.approx(np.var(got.v_y_mps), rel=0.02)
+        # the yaw term dominates at speed: |v| sigma_psi = 0.05 m/s against 0.03-0.05 of the velocity
+        assert predicted > (v_x * s_psi) ** 2
+
+
+def test_nav_without_velocity_columns_gives_no_yardstick():
+    nav = pd.DataFrame({"t": [0.0, 0.01], "vel_n_cg": [1.0, 1.0]})
+    got = yd.nav_lateral_velocity(nav)
+    assert np.isnan(got.v_y_mps).all() and np.isnan(got.var_mps2).all()
+
+
+# ------------------------------------------------------------------------------ (Y3)-(Y5)
+def test_selector_hysteresis():
+    """D falls below -margin: adaptive; it must rise above 0 to return; NaN steps hold."""
+    st = yd.SelectorSettings(window_s=1.0, margin=5.0)
+    t = np.arange(400) * 0.01
+    diff = np.r_[np.full(100, -1.0), np.full(100, 0.02), np.full(100, 1.0), np.full(100, np.nan)]
+    sel = yd.select_rows(t, diff, np.zeros(400), st, yd.new_selector_state())
+    assert not sel.adaptive[:4].any() and sel.adaptive[10]            # -5 after ~6 steps of -1
+    assert sel.adaptive[100:200].all()                                 # small positive: D stays < 0
+    assert not sel.adaptive[260]
+    assert (sel.adaptive[300:] == sel.adaptive[299]).all() and np.isfinite(sel.d[300:]).all()
+    # in two pieces the same choice
+    a = yd.select_rows(t[:150], diff[:150], np.zeros(150), st, yd.new_selector_state())
+    b = yd.select_rows(t[150:], diff[150:], np.zeros(250), st, a.state)
+    np.testing.assert_array_equal(np.r_[a.adaptive, b.adaptive], sel.adaptive)
+
+
+def test_yardstick_selects_the_adaptation_where_it_helps(sine_truth):
+    """Distorted tyres in the estimator (mu x2, C x1.5): the thesis adaptation is better than the
+    nominal filter, and the selector takes its rows (and is no worse than nominal)."""
+    tables, nav = _with_nav_velocity(sine_truth)
+    dist = distorted_profile(_prof(), 2.0, 1.5, "test")
+    nominal = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptive": False}}, "t"), RunLog())
+    thesis = vse.run_vse(tables, nav, dist, RunLog())
+    sel_run = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptation": "yardstick"}}, "t"), RunLog())
+    act = sel_run["active"].to_numpy() & (sel_run["t"].to_numpy() > 101.0)
+    v_true = sine_truth["v_y"].to_numpy()
+    e_nom, e_th, e_sel = (_rmse(d["v_y"], v_true, act) for d in (nominal, thesis, sel_run))
+    assert e_th < e_nom
+    assert e_sel <= e_nom
+    assert sel_run.loc[act, "adaptive_selected"].mean() > 0.5
+    assert (sel_run.loc[sel_run["adapt_fy"], "adaptive_selected"]).all()
+    rows = sel_run["adaptive_selected"].to_numpy()
+    np.testing.assert_array_equal(sel_run["v_y"].to_numpy()[rows], thesis["v_y"].to_numpy()[rows])
+    np.testing.assert_array_equal(sel_run["v_y"].to_numpy()[~rows & act], nominal["v_y"].to_numpy()[~rows & act])
+
+
+def test_yardstick_falls_back_where_the_adaptation_hurts(sine_truth):
+    """A structural mismatch one scalar theta_Fy cannot fix: the estimator's cornering stiffness
+    x1.4 on the front axle and x0.7 on the rear (the balance of the car is wrong). The thesis rule
+    fits theta_Fy and its v_y is worse than the nominal filter's (0.035 vs 0.023 m/s); the
+    selector keeps the nominal rows and is no worse than nominal."""
+    tables, nav = _with_nav_velocity(sine_truth)
+    axle = _prof().overlay({"tyre": {"cornering_stiffness_front_npr": 70000.0,
+                                     "cornering_stiffness_rear_npr": 35000.0}}, "axle-wise mismatch")
+    nominal = vse.run_vse(tables, nav, axle.overlay({"vse": {"adaptive": False}}, "t"), RunLog())
+    thesis = vse.run_vse(tables, nav, axle, RunLog())
+    sel_run = vse.run_vse(tables, nav, axle.overlay({"vse": {"adaptation": "yardstick"}}, "t"), RunLog())
+    act = sel_run["active"].to_numpy() & (sel_run["t"].to_numpy() > 101.0)
+    v_true = sine_truth["v_y"].to_numpy()
+    e_nom, e_th, e_sel = (_rmse(d["v_y"], v_true, act) for d in (nominal, thesis, sel_run))
+    assert e_th > 1.2 * e_nom
+    assert e_sel <= 1.02 * e_nom
+    assert sel_run.loc[act, "adaptive_selected"].mean() < 0.1
+
+
+def test_yardstick_streaming_equals_the_replay(sine_truth):
+    tables, nav = _with_nav_velocity(sine_truth)
+    prof = distorted_profile(_prof(adaptation="yardstick"), 2.0, 1.5, "test")
+    whole = vse.run_vse(tables, nav, prof, RunLog())
+    sv = vse.StreamingVSE(prof)
+    parts = []
+    veh = tables["vehicle"]
+    for lo in range(0, len(nav), 137):
+        parts.append(sv.feed(nav.iloc[lo:lo + 137], veh.iloc[lo:lo + 137]))
+    parts.append(sv.finish())
+    pieces = pd.concat([p for p in parts if len(p)], ignore_index=True)
+    for col in ("v_y", "theta_fy", "adaptive_selected", "yardstick_d"):
+        np.testing.assert_array_equal(pieces[col].to_numpy(), whole[col].to_numpy(), err_msg=col)
+
+
+# ------------------------------------------------------------------------------- (Y6)-(Y8)
+def test_bias_smoother_equals_the_batch_solution():
+    """The scalar Kalman filter and RTS pass (Y6)-(Y8) over a random-walk bias observed with
+    varying noise and a gap give the information-form solve of the whole stretch (diffuse
+    prior 1e6), mean and variance; a second stretch is independent of the first."""
+    rng = np.random.default_rng(12)
+    n, rate, dt = 80, 0.3, 0.01
+    t = np.arange(n) * dt
+    r = rng.uniform(0.5e-3, 2e-3, n)
+    z = np.cumsum(rng.normal(0, rate * np.sqrt(dt), n)) + rng.normal(0, np.sqrt(r))
+    z[20:25] = np.nan                                  # rows without a yardstick: only predicted
+    start = np.zeros(n, bool)
+    start[0] = True
+    got = yd.smooth_bias(t, z, r, start, rate)
+    q = rate ** 2 * dt
+    info = np.zeros((n, n))
+    rhs = np.zeros(n)
+    has = np.isfinite(z)
+    info[np.arange(n)[has], np.arange(n)[has]] += 1 / r[has]
+    rhs[has] = z[has] / r[has]
+    info[0, 0] += 1e-6
+    for k in range(1, n):
+        info[k, k] += 1 / q
+        info[k - 1, k - 1] += 1 / q
+        info[k, k - 1] -= 1 / q
+        info[k - 1, k] -= 1 / q
+    np.testing.assert_allclose(got.bias, np.linalg.solve(info, rhs), rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(got.var, np.diag(np.linalg.inv(info)), rtol=1e-6)
+    start2 = start.copy()
+    start2[40] = True
+    two = yd.smooth_bias(t, z, r, start2, rate)
+    alone = yd.smooth_bias(t[40:], z[40:], r[40:], start2[40:], rate)
+    np.testing.assert_allclose(two.bias[40:], alone.bias, rtol=1e-12)
+
+
+def test_pseudo_measured_smoother_removes_a_model_bias(sine_truth):
+    """Distorted tyres, nominal filter (a model bias in v_y): the smoother with nav's v_y as a
+    pseudo-measurement is far below the causal estimate and the RTS smoother; the causal columns
+    are unchanged."""
+    tables, nav = _with_nav_velocity(sine_truth)
+    dist = distorted_profile(_prof(adaptive=False), 2.0, 1.5, "test")
+    causal = vse.run_vse(tables, nav, dist, RunLog())
+    sm = vse.run_vse(tables, nav, dist.overlay({"vse": {"smoother": True, "smoother_pseudo_v_y": "nav"}}, "t"),
+                     RunLog())
+    np.testing.assert_array_equal(sm["v_y"].to_numpy(), causal["v_y"].to_numpy())
+    act = sm["active"].to_numpy() & (sm["t"].to_numpy() > 101.0)
+    v_true = sine_truth["v_y"].to_numpy()
+    e_c = _rmse(sm["v_y"], v_true, act)
+    e_rts = _rmse(sm["v_y_smoothed_rts"], v_true, act)
+    e_ps = _rmse(sm["v_y_smoothed"], v_true, act)
+    assert e_ps < 0.75 * min(e_c, e_rts), (e_ps, e_c, e_rts)
+    assert np.isfinite(sm.loc[act, "sigma_v_y_smoothed"]).all()
