@@ -2,6 +2,7 @@
 
     python benchmarks/eval_vse_seeds.py [--seeds 5] [--first 1] [--scenario PATH] [--work DIR]
                                         [--set KEY=VALUE ...] [--plant KEY=VALUE ...] [--duration S]
+                                        [--drives MCAP ...]
 
 Simulates ``sample_logs/scenarios/track_lap.toml`` (a lap of a circuit at up to 1.1 g on a plant
 that differs from the estimator's model in structure: per-axle tyre curves, roll and load
@@ -107,7 +108,7 @@ def _extra_errors(nav, vse, vy_true, ok, high) -> dict:
         e = yard.v_y_mps - vy_true
         out["nav_all"], out["nav_high"] = rmse(e[ok]), rmse(e[high])
         out["nav_sigma_median"] = float(np.nanmedian(np.sqrt(yard.var_mps2[ok])))
-    for col, key in (("v_y_smoothed", "smoothed"), ("v_y_smoothed_rts", "rts")):
+    for col, key in (("v_y_smoothed", "smoothed"), ("v_y_smoothed_rts", "rts"), ("v_y_fused", "fused")):
         if col in vse:
             e = vse[col].to_numpy() - vy_true
             out[f"{key}_all"], out[f"{key}_high"] = rmse(e[ok]), rmse(e[high])
@@ -119,12 +120,13 @@ def _extra_errors(nav, vse, vy_true, ok, high) -> dict:
 
 def _print_extra(rows) -> None:
     """The columns of _extra_errors, per seed (whole run | |a_y| > 9 m/s^2)."""
-    keys = [k for k in ("nav", "smoothed", "rts") if f"{k}_all" in rows[0]["adaptive"]]
+    keys = [k for k in ("nav", "smoothed", "rts", "fused") if f"{k}_all" in rows[0]["adaptive"]]
     if not keys and "selected_share" not in rows[0]["adaptive"]:
         return
     print("\nper seed, whole run | |a_y| > 9: " + ", ".join(
         {"nav": "nav v_y at CG alone", "smoothed": "smoothed (adaptive / nominal run)",
-         "rts": "RTS only (adaptive / nominal run)"}[k] for k in keys)
+         "rts": "RTS only (adaptive / nominal run)", "fused": "causal fused (adaptive / nominal run)"}[k]
+        for k in keys)
           + ("; adaptive rows chosen, theta_Fy adapting" if "selected_share" in rows[0]["adaptive"] else ""))
     for r in rows:
         a, n = r["adaptive"], r["nominal"]
@@ -152,6 +154,8 @@ def run() -> None:
                     help="scenario override of the simulated drives, JSON value (e.g. plant.steer_trail_m=0)")
     ap.add_argument("--duration", type=float, default=None, help="simulated time [s] (default: the scenario's)")
     ap.add_argument("--json", default=None, help="also write the per-seed figures to this file")
+    ap.add_argument("--drives", nargs="*", default=None, metavar="MCAP",
+                    help="replay these drives (with a truth table, e.g. sample_logs/*.mcap) instead of simulating seeds")
     args = ap.parse_args()
     scenario = Path(args.scenario)
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="evade-vse-seeds-"))
@@ -159,8 +163,13 @@ def run() -> None:
     drives.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     rows = []
-    for seed in range(args.first, args.first + args.seeds):
-        drive = simulate(scenario, drives, seed, args.plant, args.duration)
+    todo = ([(i, Path(p)) for i, p in enumerate(args.drives)] if args.drives else
+            [(seed, None) for seed in range(args.first, args.first + args.seeds)])
+    for seed, drive in todo:
+        if drive is None:
+            drive = simulate(scenario, drives, seed, args.plant, args.duration)
+        else:
+            print(f"drive {seed}: {drive}")
         ada = vy_errors(drive, args.sets)
         nom = vy_errors(drive, [*args.sets, "vse.adaptive=false"])
         rows.append({"seed": seed, "adaptive": ada, "nominal": nom})

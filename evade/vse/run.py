@@ -57,11 +57,14 @@ def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: Ru
     if progress is not None:
         progress(0, t.size, STAGE)
     out = est.run(t, u, y, reason, angular_term_rows(nav, profile), yd.nav_lateral_velocity(nav))
+    if profile["vse"]["fused_v_y"]:
+        out = with_fused_v_y(out, yd.nav_lateral_velocity(nav), nav["a_y_cg"].to_numpy(np.float64),
+                             yd.bias_model(profile["vse"]))
     if profile["vse"]["smoother"]:
         out = with_smoothed_columns(out, est.last_rows, est.smoothed_choice())
         if profile["vse"]["smoother_pseudo_v_y"] == "nav":
-            out = with_pseudo_measured_v_y(out, yd.nav_lateral_velocity(nav),
-                                           float(profile["vse"]["smoother_bias_rate_mps_per_sqrt_s"]))
+            out = with_pseudo_measured_v_y(out, yd.nav_lateral_velocity(nav), nav["a_y_cg"].to_numpy(np.float64),
+                                           yd.bias_model(profile["vse"]))
     pauses = PauseLog(log)
     pauses.feed(t, reason)
     pauses.close()
@@ -90,18 +93,37 @@ def with_smoothed_columns(out: pd.DataFrame, rows, choice=None) -> pd.DataFrame:
     return pd.concat([out, pd.DataFrame(cols, index=out.index)], axis=1)
 
 
-def with_pseudo_measured_v_y(out: pd.DataFrame, yard: yd.NavLateralVelocity, rate: float) -> pd.DataFrame:
-    """vse.smoother_pseudo_v_y = "nav": v_y_smoothed and sigma_v_y_smoothed with the navigation
-    filter's lateral velocity as a pseudo-measurement (evade.vse.yardstick, (Y6)-(Y8)); the RTS
-    values move to v_y_smoothed_rts, sigma_v_y_smoothed_rts."""
-    base = out["v_y_smoothed"].to_numpy(np.float64)
+def with_fused_v_y(out: pd.DataFrame, yard: yd.NavLateralVelocity, a_y: np.ndarray,
+                   model: yd.BiasModel) -> pd.DataFrame:
+    """vse.fused_v_y: v_y_fused, sigma_v_y_fused = the causal v_y less b_k|k of (Y6)-(Y8) on the
+    navigation filter's lateral velocity (evade.vse.yardstick.filter_bias)."""
+    v_y, sig = _bias_removed(out, out["v_y"].to_numpy(np.float64), yard, a_y, model, yd.filter_bias)
+    out = out.copy()
+    out["v_y_fused"] = v_y
+    out["sigma_v_y_fused"] = sig
+    return out
+
+
+def _bias_removed(out, base, yard, a_y, model, estimate):
+    """base - b of ``estimate`` (filter_bias or smooth_bias) over each stretch of active rows,
+    and sqrt(P_bb); NaN elsewhere."""
     ok = np.isfinite(base) & out["active"].to_numpy(bool)
     start = ok & ~np.concatenate([[False], ok[:-1]])
     t = out["t"].to_numpy(np.float64)
-    sb = yd.smooth_bias(t[ok], (base - yard.v_y_mps)[ok], yard.var_mps2[ok], start[ok], rate)
+    sb = estimate(t[ok], (base - yard.v_y_mps)[ok], yard.var_mps2[ok], a_y[ok], start[ok], model)
     v_y, sig = np.full(len(out), np.nan), np.full(len(out), np.nan)
-    v_y[ok] = base[ok] - sb.bias                                                          # (Y8)
+    v_y[ok] = base[ok] - sb.bias                                                          # (Y9)
     sig[ok] = np.sqrt(np.maximum(sb.var, 0.0))
+    return v_y, sig
+
+
+def with_pseudo_measured_v_y(out: pd.DataFrame, yard: yd.NavLateralVelocity, a_y: np.ndarray,
+                             model: yd.BiasModel) -> pd.DataFrame:
+    """vse.smoother_pseudo_v_y = "nav": v_y_smoothed and sigma_v_y_smoothed with the navigation
+    filter's lateral velocity as a pseudo-measurement (evade.vse.yardstick, (Y6)-(Y9)); the RTS
+    values move to v_y_smoothed_rts, sigma_v_y_smoothed_rts."""
+    base = out["v_y_smoothed"].to_numpy(np.float64)
+    v_y, sig = _bias_removed(out, base, yard, a_y, model, yd.smooth_bias)
     out = out.copy()
     out["v_y_smoothed_rts"] = base
     out["sigma_v_y_smoothed_rts"] = out["sigma_v_y_smoothed"]

@@ -26,14 +26,19 @@ Two uses, each stated as what it is:
 
   and the output is the adaptive filter's row from the step where D < -margin until D > 0
   (hysteresis, (Y5)); otherwise the nominal filter's. The estimator's filters stay the thesis'.
-* **An offline pseudo-measurement** of v_y (the smoother): the estimator's v_y error is a bias
-  that moves with the operating point (a model error, not noise); a random-walk state b with
-  rate sigma_b is estimated from the difference to the yardstick by a scalar Kalman filter and
-  RTS pass and removed:
+* **An offline pseudo-measurement** of v_y (the smoother). The estimator's v_y error is a
+  model bias that comes with the tyre load and goes with it (a model error, not noise); nav's
+  error is slow (its yaw error times the speed, correlated over seconds). Two Gauss-Markov
+  states, b (the estimator's bias) and c (nav's error), separate them by their time scales:
 
-      b_k+1 = b_k + w_k,  w_k ~ N(0, sigma_b^2 T_s)                                (Y6)
-      z_k = v_y,VSE,k - v_y,nav,k = b_k + e_k,  e_k ~ N(0, sigma_y,nav,k^2)           (Y7)
-      v_y,smoothed = v_y,VSE - b_k|n,  sigma^2 = P_b,k|n                            (Y8)
+      b_k+1 = a_b b_k + w_b,  a_b = exp(-T_s / tau_b),
+              var w_b = sigma_b,k^2 (1 - a_b^2),  sigma_b,k = s_0 + s_1 |a_y,k| / g          (Y6)
+      c_k+1 = a_c c_k + w_c,  a_c = exp(-T_s / tau_c),  var w_c = sigma_y,nav,k^2 (1 - a_c^2)  (Y7)
+      z_k = v_y,VSE,k - v_y,nav,k = b_k - c_k + e_k,  e_k ~ N(0, sigma_e^2)                (Y8)
+      v_y,smoothed = v_y,VSE - b_k|n,  sigma^2 = P_bb,k|n                                  (Y9)
+
+  (Kalman filter forwards, Rauch-Tung-Striebel (R1)-(R3) backwards over each stretch; tau_b,
+  s_0, s_1, tau_c, sigma_e are the vse.smoother_* keys.)
 """
 
 from __future__ import annotations
@@ -77,10 +82,20 @@ class SelectorSettings(NamedTuple):
 
 
 class BiasSmoothed(NamedTuple):
-    """(Y8): b_k|n and P_b,k|n per row (NaN outside the stretches the filter ran)."""
+    """(Y9): b_k|n and P_bb,k|n per row."""
 
     bias: np.ndarray
     var: np.ndarray
+
+
+class BiasModel(NamedTuple):
+    """The constants of (Y6)-(Y8) (vse.smoother_* keys)."""
+
+    tau_b_s: float
+    sigma_b0_mps: float
+    sigma_b_per_g_mps: float
+    tau_c_s: float
+    sigma_e_mps: float
 
 
 def nav_lateral_velocity_arrays(vel_n, vel_e, yaw, sigma_vn, sigma_ve, sigma_yaw) -> NavLateralVelocity:
@@ -142,37 +157,95 @@ def selector_settings(vse_section) -> SelectorSettings:
     return SelectorSettings(float(vse_section["yardstick_window_s"]), float(vse_section["yardstick_margin"]))
 
 
-def smooth_bias(t, z, r, stretch_start, rate) -> BiasSmoothed:
-    """(Y6)-(Y8): scalar Kalman filter and RTS pass of the bias b over the rows; ``z`` the
-    difference v_y,VSE - v_y,nav (NaN: no measurement, the row is only predicted; the VSE's
-    v_y NaN ends a stretch), ``r`` its variance, ``stretch_start`` rows where a new stretch
-    begins (b unknown there: a diffuse prior), ``rate`` sigma_b [m/s / sqrt(s)]."""
+def bias_model(vse_section) -> BiasModel:
+    c = vse_section
+    return BiasModel(float(c["fusion_bias_tau_s"]), float(c["fusion_bias_sigma_mps"]),
+                     float(c["fusion_bias_sigma_per_g_mps"]), float(c["fusion_nav_tau_s"]),
+                     float(c["fusion_sigma_e_mps"]))
+
+
+def _transition(dt, a_y, var_nav, m: BiasModel, g):
+    """(Y6), (Y7): the diagonal transition (a_b, a_c) and process variances (q_b, q_c) of one step."""
+    a_b = math.exp(-dt / m.tau_b_s)
+    a_c = math.exp(-dt / m.tau_c_s)
+    sigma_b = m.sigma_b0_mps + m.sigma_b_per_g_mps * abs(a_y) / g
+    return a_b, a_c, sigma_b * sigma_b * (1.0 - a_b * a_b), var_nav * (1.0 - a_c * a_c)
+
+
+def smooth_bias(t, z, var_nav, a_y, stretch_start, m: BiasModel, g=9.80665) -> BiasSmoothed:
+    """(Y6)-(Y9): Kalman filter and RTS pass over x = [b, c]; ``z`` the difference v_y,VSE -
+    v_y,nav (NaN: the row is only predicted), ``var_nav`` (Y2), ``a_y`` nav's lateral
+    acceleration [m/s^2], ``stretch_start`` rows where a new stretch begins (x from its
+    stationary prior)."""
+    post, prior, trans = _forward(t, z, var_nav, a_y, stretch_start, m, g)
+    return _rts_2x2(post, prior, trans, stretch_start)
+
+
+def filter_bias(t, z, var_nav, a_y, stretch_start, m: BiasModel, g=9.80665) -> BiasSmoothed:
+    """The forward (causal) half of smooth_bias: b_k|k and P_bb,k|k."""
+    post, _, _ = _forward(t, z, var_nav, a_y, stretch_start, m, g)
+    return BiasSmoothed(post[:, 0].copy(), post[:, 2].copy())
+
+
+def _forward(t, z, var_nav, a_y, stretch_start, m: BiasModel, g):
+    """The Kalman filter of (Y6)-(Y8) in plain 2 x 2 arithmetic (P = [[p_bb, p_bc], [p_bc, p_cc]]):
+    per row the posterior and prior (b, c, p_bb, p_bc, p_cc) and the transition into it."""
     n = len(t)
-    bias = np.full(n, np.nan)
-    var = np.full(n, np.nan)
-    x_post = np.full(n, np.nan)
-    p_post = np.full(n, np.nan)
-    x_prior = np.full(n, np.nan)
-    p_prior = np.full(n, np.nan)
-    running = False
-    x = p = 0.0
+    post = np.zeros((n, 5))      # b, c, p_bb, p_bc, p_cc after the update
+    prior = np.zeros((n, 5))     # the same before it
+    trans = np.ones((n, 2))      # a_b, a_c of the step into row k
+    x_b = x_c = p_bb = p_bc = p_cc = 0.0
     for k in range(n):
-        if stretch_start[k] or not running:
-            x, p = 0.0, 1e6                 # diffuse: the first measurement decides
-            running = True
+        vn = var_nav[k] if math.isfinite(var_nav[k]) else 0.0
+        ay = a_y[k] if math.isfinite(a_y[k]) else 0.0
+        if k == 0 or stretch_start[k]:
+            sigma_b = m.sigma_b0_mps + m.sigma_b_per_g_mps * abs(ay) / g
+            x_b, x_c, p_bb, p_bc, p_cc = 0.0, 0.0, sigma_b * sigma_b, 0.0, max(vn, 1e-12)
         else:
-            p = p + rate * rate * max(t[k] - t[k - 1], 0.0)                            # (Y6)
-        x_prior[k], p_prior[k] = x, p
-        if math.isfinite(z[k]) and r[k] > 0.0:
-            gain = p / (p + r[k])                                                     # (Y7)
-            x = x + gain * (z[k] - x)
-            p = (1.0 - gain) * p
-        x_post[k], p_post[k] = x, p
-    for k in range(n - 1, -1, -1):
-        if k == n - 1 or stretch_start[k + 1]:
-            bias[k], var[k] = x_post[k], p_post[k]
+            a_b, a_c, q_b, q_c = _transition(max(t[k] - t[k - 1], 0.0), ay, vn, m, g)
+            trans[k] = a_b, a_c
+            x_b, x_c = a_b * x_b, a_c * x_c
+            p_bb, p_bc, p_cc = a_b * a_b * p_bb + q_b, a_b * a_c * p_bc, a_c * a_c * p_cc + q_c
+        prior[k] = x_b, x_c, p_bb, p_bc, p_cc
+        if math.isfinite(z[k]):
+            # H = [1, -1] (Y8)
+            ph_b, ph_c = p_bb - p_bc, p_bc - p_cc          # P H^T
+            s = ph_b - ph_c + m.sigma_e_mps ** 2
+            k_b, k_c = ph_b / s, ph_c / s
+            nu = z[k] - (x_b - x_c)
+            x_b, x_c = x_b + k_b * nu, x_c + k_c * nu
+            p_bb, p_bc, p_cc = p_bb - k_b * ph_b, p_bc - k_b * ph_c, p_cc - k_c * ph_c
+        post[k] = x_b, x_c, p_bb, p_bc, p_cc
+    return post, prior, trans
+
+
+def _rts_2x2(post, prior, trans, stretch_start) -> BiasSmoothed:
+    """(R1)-(R3) for the diagonal transition of (Y6)-(Y7), backwards over each stretch."""
+    n = post.shape[0]
+    xs = post[:, 0:2].copy()
+    ps = post[:, 2:5].copy()
+    for k in range(n - 2, -1, -1):
+        if stretch_start[k + 1]:
             continue
-        c = p_post[k] / p_prior[k + 1]                                                  # (R1), scalar F = 1
-        bias[k] = x_post[k] + c * (bias[k + 1] - x_prior[k + 1])                       # (R2)
-        var[k] = p_post[k] + c * c * (var[k + 1] - p_prior[k + 1])                      # (R3)
-    return BiasSmoothed(bias, var)
+        pb, pc, pbb, pbc, pcc = prior[k + 1]
+        det = pbb * pcc - pbc * pbc
+        if not det > 0.0:
+            continue
+        ib, ibc, ic = pcc / det, -pbc / det, pbb / det           # P_k+1|k^-1
+        a_b, a_c = trans[k + 1]
+        qbb, qbc, qcc = post[k, 2], post[k, 3], post[k, 4]
+        # P_k|k F^T
+        m11, m12, m21, m22 = qbb * a_b, qbc * a_c, qbc * a_b, qcc * a_c
+        c11, c12 = m11 * ib + m12 * ibc, m11 * ibc + m12 * ic                          # (R1)
+        c21, c22 = m21 * ib + m22 * ibc, m21 * ibc + m22 * ic
+        db, dc = xs[k + 1, 0] - pb, xs[k + 1, 1] - pc
+        xs[k, 0] = post[k, 0] + c11 * db + c12 * dc                                     # (R2)
+        xs[k, 1] = post[k, 1] + c21 * db + c22 * dc
+        dbb, dbc, dcc = ps[k + 1, 0] - pbb, ps[k + 1, 1] - pbc, ps[k + 1, 2] - pcc
+        # C dP C^T                                                                       (R3)
+        t11, t12 = c11 * dbb + c12 * dbc, c11 * dbc + c12 * dcc
+        t21, t22 = c21 * dbb + c22 * dbc, c21 * dbc + c22 * dcc
+        ps[k, 0] = qbb + t11 * c11 + t12 * c12
+        ps[k, 1] = qbc + t11 * c21 + t12 * c22
+        ps[k, 2] = qcc + t21 * c21 + t22 * c22
+    return BiasSmoothed(xs[:, 0], ps[:, 0])

@@ -151,37 +151,57 @@ def test_yardstick_streaming_equals_the_replay(sine_truth):
 
 
 # ------------------------------------------------------------------------------- (Y6)-(Y8)
+def _batch_solution(t, z, var_nav, a_y, m, g=9.80665):
+    """The posterior of x_0..x_n-1 = [b, c]_k of (Y6)-(Y8) by one dense information-form solve:
+    prior x_0 ~ N(0, diag(sigma_b,0^2, var_nav_0)), transitions, measurements."""
+    n = len(t)
+    info = np.zeros((2 * n, 2 * n))
+    rhs = np.zeros(2 * n)
+    sb0 = m.sigma_b0_mps + m.sigma_b_per_g_mps * abs(a_y[0]) / g
+    info[0, 0] += 1 / sb0 ** 2
+    info[1, 1] += 1 / var_nav[0]
+    for k in range(1, n):
+        dt = t[k] - t[k - 1]
+        a_b, a_c = np.exp(-dt / m.tau_b_s), np.exp(-dt / m.tau_c_s)
+        sb = m.sigma_b0_mps + m.sigma_b_per_g_mps * abs(a_y[k]) / g
+        for j, (a, q) in enumerate(((a_b, sb ** 2 * (1 - a_b ** 2)), (a_c, var_nav[k] * (1 - a_c ** 2)))):
+            i0, i1 = 2 * (k - 1) + j, 2 * k + j          # (x_k - a x_k-1)^2 / q
+            info[i1, i1] += 1 / q
+            info[i0, i0] += a * a / q
+            info[i0, i1] -= a / q
+            info[i1, i0] -= a / q
+    h = np.array([1.0, -1.0])
+    for k in range(n):
+        if np.isfinite(z[k]):
+            sl = slice(2 * k, 2 * k + 2)
+            info[sl, sl] += np.outer(h, h) / m.sigma_e_mps ** 2
+            rhs[sl] += h * z[k] / m.sigma_e_mps ** 2
+    cov = np.linalg.inv(info)
+    return np.linalg.solve(info, rhs)[0::2], np.diag(cov)[0::2]
+
+
 def test_bias_smoother_equals_the_batch_solution():
-    """The scalar Kalman filter and RTS pass (Y6)-(Y8) over a random-walk bias observed with
-    varying noise and a gap give the information-form solve of the whole stretch (diffuse
-    prior 1e6), mean and variance; a second stretch is independent of the first."""
+    """The Kalman filter and RTS pass (Y6)-(Y9) over x = [b, c] with a lateral acceleration that
+    changes b's spread, nav variances that vary and rows without a yardstick give the dense
+    information-form solve of the whole stretch, mean and variance of b; a second stretch is
+    independent of the first."""
     rng = np.random.default_rng(12)
-    n, rate, dt = 80, 0.3, 0.01
-    t = np.arange(n) * dt
-    r = rng.uniform(0.5e-3, 2e-3, n)
-    z = np.cumsum(rng.normal(0, rate * np.sqrt(dt), n)) + rng.normal(0, np.sqrt(r))
+    n = 70
+    t = np.cumsum(rng.uniform(0.005, 0.02, n))
+    m = yd.BiasModel(tau_b_s=0.3, sigma_b0_mps=0.01, sigma_b_per_g_mps=0.2, tau_c_s=5.0, sigma_e_mps=0.01)
+    a_y = 9.0 * np.sin(t * 3.0)
+    var_nav = rng.uniform(0.03, 0.07, n) ** 2
+    z = rng.normal(0, 0.05, n)
     z[20:25] = np.nan                                  # rows without a yardstick: only predicted
     start = np.zeros(n, bool)
-    start[0] = True
-    got = yd.smooth_bias(t, z, r, start, rate)
-    q = rate ** 2 * dt
-    info = np.zeros((n, n))
-    rhs = np.zeros(n)
-    has = np.isfinite(z)
-    info[np.arange(n)[has], np.arange(n)[has]] += 1 / r[has]
-    rhs[has] = z[has] / r[has]
-    info[0, 0] += 1e-6
-    for k in range(1, n):
-        info[k, k] += 1 / q
-        info[k - 1, k - 1] += 1 / q
-        info[k, k - 1] -= 1 / q
-        info[k - 1, k] -= 1 / q
-    np.testing.assert_allclose(got.bias, np.linalg.solve(info, rhs), rtol=1e-7, atol=1e-9)
-    np.testing.assert_allclose(got.var, np.diag(np.linalg.inv(info)), rtol=1e-6)
+    got = yd.smooth_bias(t, z, var_nav, a_y, start, m)
+    mean, var = _batch_solution(t, z, var_nav, a_y, m)
+    np.testing.assert_allclose(got.bias, mean, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(got.var, var, rtol=1e-6)
     start2 = start.copy()
     start2[40] = True
-    two = yd.smooth_bias(t, z, r, start2, rate)
-    alone = yd.smooth_bias(t[40:], z[40:], r[40:], start2[40:], rate)
+    two = yd.smooth_bias(t, z, var_nav, a_y, start2, m)
+    alone = yd.smooth_bias(t[40:], z[40:], var_nav[40:], a_y[40:], start2[40:], m)
     np.testing.assert_allclose(two.bias[40:], alone.bias, rtol=1e-12)
 
 
@@ -202,3 +222,18 @@ def test_pseudo_measured_smoother_removes_a_model_bias(sine_truth):
     e_ps = _rmse(sm["v_y_smoothed"], v_true, act)
     assert e_ps < 0.75 * min(e_c, e_rts), (e_ps, e_c, e_rts)
     assert np.isfinite(sm.loc[act, "sigma_v_y_smoothed"]).all()
+
+
+def test_fused_v_y_is_causal_and_removes_a_model_bias(sine_truth):
+    """vse.fused_v_y: the forward half only, so a row's v_y_fused does not change when the rows
+    after it are cut off; below the causal estimate on distorted tyres; v_y itself unchanged."""
+    tables, nav = _with_nav_velocity(sine_truth)
+    dist = distorted_profile(_prof(adaptive=False), 2.0, 1.5, "test").overlay({"vse": {"fused_v_y": True}}, "t")
+    full = vse.run_vse(tables, nav, dist, RunLog())
+    cut = 600
+    part = vse.run_vse({"vehicle": tables["vehicle"].iloc[:cut]}, nav.iloc[:cut], dist, RunLog())
+    np.testing.assert_allclose(part["v_y_fused"].to_numpy()[:cut - 5], full["v_y_fused"].to_numpy()[:cut - 5],
+                               rtol=0, atol=1e-12)
+    act = full["active"].to_numpy() & (full["t"].to_numpy() > 101.0)
+    v_true = sine_truth["v_y"].to_numpy()
+    assert _rmse(full["v_y_fused"], v_true, act) < 0.75 * _rmse(full["v_y"], v_true, act)
