@@ -138,6 +138,16 @@ VSE_COLUMNS: dict[str, Col] = {
     "sigma_theta_fx_data": Col("-", "-", "guarded adaptation: the data's 1-sigma of theta_fx over the window, 1/sqrt(I) (G2)"),
     "sigma_theta_fy_data": Col("-", "-", "guarded adaptation: the data's 1-sigma of theta_fy over the window, 1/sqrt(I) (G2)"),
     "nominal_fallback": Col("-", "-", "guarded adaptation: restarted from the nominal filter at this row (G7) (bool)"),
+    # vse.adaptation = "yardstick", vse.fused_v_y, vse.smoother_pseudo_v_y (evade.vse.yardstick, docs/vse.md)
+    "adaptive_selected": Col("-", "-", "yardstick selector: this row is the thesis-adaptive filter's, not the nominal one's (Y5) (bool)"),
+    "theta_fy_adaptive": Col("-", "-", "yardstick selector: theta_fy of the thesis-adaptive filter run beside the nominal one"),
+    "yardstick_v_y": Col("m/s", _CG, "the navigation filter's lateral velocity at CG (Y1)"),
+    "sigma_yardstick_v_y": Col("m/s", "-", "1-sigma of yardstick_v_y from nav's velocity and yaw sigmas (Y2)"),
+    "yardstick_d": Col("-", "-", "yardstick selector: forgetting sum of -2 log-likelihood differences adaptive - nominal (Y4)"),
+    "v_y_fused": Col("m/s", _CG, "causal v_y less its bias estimated against nav's lateral velocity, b_k|k of (Y6)-(Y8)"),
+    "sigma_v_y_fused": _sig("m/s", "v_y_fused (sqrt P_bb,k|k)"),
+    "v_y_smoothed_rts": Col("m/s", _CG, "RTS-smoothed lateral velocity at CG (R2), when v_y_smoothed uses nav's v_y"),
+    "sigma_v_y_smoothed_rts": _sig("m/s", "v_y_smoothed_rts (R3)"),
     # vse.smoother = true (evade.vse.smoother): RTS-smoothed, offline (looks ahead)
     "v_x_smoothed": Col("m/s", _CG, "RTS-smoothed longitudinal velocity at CG (R2)"),
     "v_y_smoothed": Col("m/s", _CG, "RTS-smoothed lateral velocity at CG (R2)"),

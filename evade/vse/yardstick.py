@@ -22,10 +22,14 @@ Two uses, each stated as what it is:
   with the yardstick's variance added to each filter's own:
 
       l_j = (v_y,j - v_y,nav)^2 / (P_vy,j + sigma_y,nav^2) + ln(P_vy,j + sigma_y,nav^2)   (Y3)
-      D_k = lambda D_k-1 + (l_adaptive - l_nominal),  lambda = exp(-T_s / window)       (Y4)
+      D_k = lambda D_k-1 + (l_adaptive - l_nominal + kappa),  lambda = exp(-T_s / window)  (Y4)
 
   and the output is the adaptive filter's row from the step where D < -margin until D > 0
-  (hysteresis, (Y5)); otherwise the nominal filter's. The estimator's filters stay the thesis'.
+  (hysteresis, (Y5)); otherwise the nominal filter's. kappa (vse.yardstick_cost) is the price of
+  adapting per step: nav's error is correlated over seconds (not the white noise (Y3) treats it
+  as), so the adaptive filter must explain the yardstick better by kappa per step, i.e. the
+  nominal filter must be off it by about sqrt(kappa) of its sigma more than the adaptive one.
+  The estimator's filters stay the thesis'.
 * **An offline pseudo-measurement** of v_y (the smoother). The estimator's v_y error is a
   model bias that comes with the tyre load and goes with it (a model error, not noise); nav's
   error is slow (its yaw error times the speed, correlated over seconds). Two Gauss-Markov
@@ -79,6 +83,7 @@ class Selection(NamedTuple):
 class SelectorSettings(NamedTuple):
     window_s: float
     margin: float
+    cost: float = 0.0     # kappa of (Y4)
 
 
 class BiasSmoothed(NamedTuple):
@@ -135,7 +140,7 @@ def select_rows(t, nll_adaptive, nll_nominal, st: SelectorSettings, state: Selec
     d_out = np.full(n, np.nan)
     d, ada, t_last = state
     for k in range(n):
-        diff = nll_adaptive[k] - nll_nominal[k]
+        diff = nll_adaptive[k] - nll_nominal[k] + st.cost
         if math.isfinite(diff):
             dt = t[k] - t_last if math.isfinite(t_last) else 0.0
             d = math.exp(-max(dt, 0.0) / st.window_s) * d + diff                        # (Y4)
@@ -154,7 +159,8 @@ def new_selector_state() -> SelectorState:
 
 
 def selector_settings(vse_section) -> SelectorSettings:
-    return SelectorSettings(float(vse_section["yardstick_window_s"]), float(vse_section["yardstick_margin"]))
+    return SelectorSettings(float(vse_section["yardstick_window_s"]), float(vse_section["yardstick_margin"]),
+                            float(vse_section["yardstick_cost"]))
 
 
 def bias_model(vse_section) -> BiasModel:
