@@ -43,7 +43,9 @@ Modules: layout (the named indices of x, u, y, w and z = [x, u]), model (f, h an
 RK4; ModelParams), ekf (discretisation, noise, update), observability (condition numbers,
 (4.42)-(4.47)), adaptation (the gate, virtual measurements, rows of the update), kernel (the
 compiled loop, EstimatorConfig, FilterState), guard (the guarded adaptation, vse.adaptation =
-"guarded", (G1)-(G7)), smoother (the offline RTS smoother, vse.smoother), inputs
+"guarded", (G1)-(G7)), yardstick (nav's lateral velocity at CG: the selector vse.adaptation =
+"yardstick", the fused and pseudo-measured v_y, (Y1)-(Y9)), smoother (the offline RTS smoother,
+vse.smoother), inputs
 (alignment, plausibility, pauses), run (run_vse, StreamingVSE), reference (Correvit at CG, ideal
 navigation inputs).
 """
