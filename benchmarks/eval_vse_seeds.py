@@ -155,7 +155,8 @@ def run() -> None:
     ap.add_argument("--duration", type=float, default=None, help="simulated time [s] (default: the scenario's)")
     ap.add_argument("--json", default=None, help="also write the per-seed figures to this file")
     ap.add_argument("--drives", nargs="*", default=None, metavar="MCAP",
-                    help="replay these drives (with a truth table, e.g. sample_logs/*.mcap) instead of simulating seeds")
+                    help="replay these drives (with a truth table, e.g. sample_logs/*.mcap) instead of "
+                         "simulating seeds")
     args = ap.parse_args()
     scenario = Path(args.scenario)
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="evade-vse-seeds-"))

@@ -272,7 +272,7 @@ TABLE: tuple[Stage, ...] = (
                         "abs(log(consistency.nav.nees_pos)) + abs(log(consistency.nav.nis))"),
           references=_nav_references),
     Stage("vse", ("nav",), _run_vse, "vse", without_needs="no navigation solution",
-          metric_keys=(rf"vse(\.vs_truth|\.smoothed)?\.(vx|vy|yaw_rate)\.{_STAT}",
+          metric_keys=(rf"vse(\.vs_truth|\.smoothed)?\.(vx|vy|yaw_rate)\.{_STAT}", rf"vse\.fused\.vy\.{_STAT}",
                        rf"vse\.baseline_wheel_speed\.vx\.{_STAT}",
                        r"vse\.(theta_fx|theta_fy|theta_fy_adapting_share|theta_fy_sigma_data)"),
           profile_sections=("vse",),

@@ -241,6 +241,10 @@ def compute(result: Any, log: Any = None, tables: Mapping[str, pd.DataFrame] | N
             sm = result.vse.drop(columns=["v_x", "v_y", "yaw_rate"]).rename(
                 columns={"v_x_smoothed": "v_x", "v_y_smoothed": "v_y", "yaw_rate_smoothed": "yaw_rate"})
             sec["smoothed"] = vse_metrics(sm, refs[ref_name], win)
+        if ref_name and "v_y_fused" in result.vse:
+            # vse.fused_v_y: the causal v_y less its bias estimated against nav's (evade.vse.yardstick)
+            est = result.vse[result.vse["active"]] if "active" in result.vse else result.vse
+            sec["fused"] = compare(est, refs[ref_name], {"vy": ("v_y_fused", "v_y", False)}, win)[0]
         out["vse"] = sec
     if result.control is not None:
         chain_nav = result.nav if result.nav is not None else getattr(result, "nav_for_chain", None)

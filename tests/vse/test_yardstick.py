@@ -237,3 +237,14 @@ def test_fused_v_y_is_causal_and_removes_a_model_bias(sine_truth):
     act = full["active"].to_numpy() & (full["t"].to_numpy() > 101.0)
     v_true = sine_truth["v_y"].to_numpy()
     assert _rmse(full["v_y_fused"], v_true, act) < 0.75 * _rmse(full["v_y"], v_true, act)
+
+
+def test_yardstick_keys_are_checked():
+    """The choice and the ranges of the new keys: a negative price or a zero window is an error
+    naming the key."""
+    from evade.errors import ProfileError
+    _prof(adaptation="yardstick", smoother_pseudo_v_y="nav", fused_v_y=True).check()
+    for key, value in (("yardstick_cost", -1.0), ("yardstick_window_s", 0.0), ("fusion_nav_tau_s", 0.0),
+                       ("smoother_pseudo_v_y", "ins")):
+        with pytest.raises(ProfileError, match=key):
+            _prof(**{key: value}).check()
