@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -57,9 +57,6 @@ def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: Ru
     if progress is not None:
         progress(0, t.size, STAGE)
     out = est.run(t, u, y, reason, angular_term_rows(nav, profile), yd.nav_lateral_velocity(nav))
-    if profile["vse"]["fused_v_y"]:
-        out = with_fused_v_y(out, yd.nav_lateral_velocity(nav), nav["a_y_cg"].to_numpy(np.float64),
-                             yd.bias_model(profile["vse"]))
     if profile["vse"]["smoother"]:
         out = with_smoothed_columns(out, est.last_rows, est.smoothed_choice())
         if profile["vse"]["smoother_pseudo_v_y"] == "nav":
@@ -93,22 +90,44 @@ def with_smoothed_columns(out: pd.DataFrame, rows, choice=None) -> pd.DataFrame:
     return pd.concat([out, pd.DataFrame(cols, index=out.index)], axis=1)
 
 
-def with_fused_v_y(out: pd.DataFrame, yard: yd.NavLateralVelocity, a_y: np.ndarray,
-                   model: yd.BiasModel) -> pd.DataFrame:
+class FusionCarry(NamedTuple):
+    """vse.fused_v_y across the pieces of a drive: the forward filter's state and whether the
+    last row was active (a stretch continues only then)."""
+
+    state: yd.FusionState | None
+    last_ok: bool
+
+
+def with_fused_v_y(out: pd.DataFrame, yard: yd.NavLateralVelocity, a_y: np.ndarray, model: yd.BiasModel,
+                   carry: FusionCarry) -> tuple[pd.DataFrame, FusionCarry]:
     """vse.fused_v_y: v_y_fused, sigma_v_y_fused = the causal v_y less b_k|k of (Y6)-(Y8) on the
-    navigation filter's lateral velocity (evade.vse.yardstick.filter_bias)."""
-    v_y, sig = _bias_removed(out, out["v_y"].to_numpy(np.float64), yard, a_y, model, yd.filter_bias)
+    navigation filter's lateral velocity (evade.vse.yardstick.filter_bias), continuing ``carry``."""
+    base = out["v_y"].to_numpy(np.float64)
+    ok, start = _stretches(out, base, carry.last_ok)
+    t = out["t"].to_numpy(np.float64)
+    fb = yd.filter_bias(t[ok], (base - yard.v_y_mps)[ok], yard.var_mps2[ok], a_y[ok], start[ok], model,
+                        state=carry.state)
+    v_y, sig = np.full(len(out), np.nan), np.full(len(out), np.nan)
+    v_y[ok] = base[ok] - fb.bias                                                          # (Y9), causal
+    sig[ok] = np.sqrt(np.maximum(fb.var, 0.0))
     out = out.copy()
     out["v_y_fused"] = v_y
     out["sigma_v_y_fused"] = sig
-    return out
+    last_ok = bool(ok[-1]) if len(ok) else carry.last_ok
+    return out, FusionCarry(fb.state if ok.any() else carry.state, last_ok)
+
+
+def _stretches(out, base, last_ok=False):
+    """Rows the bias filter runs on (active, finite v_y) and where a new stretch begins."""
+    ok = np.isfinite(base) & out["active"].to_numpy(bool)
+    start = ok & ~np.concatenate([[last_ok], ok[:-1]])
+    return ok, start
 
 
 def _bias_removed(out, base, yard, a_y, model, estimate):
-    """base - b of ``estimate`` (filter_bias or smooth_bias) over each stretch of active rows,
-    and sqrt(P_bb); NaN elsewhere."""
-    ok = np.isfinite(base) & out["active"].to_numpy(bool)
-    start = ok & ~np.concatenate([[False], ok[:-1]])
+    """base - b of ``estimate`` (smooth_bias) over each stretch of active rows, and sqrt(P_bb);
+    NaN elsewhere."""
+    ok, start = _stretches(out, base)
     t = out["t"].to_numpy(np.float64)
     sb = estimate(t[ok], (base - yard.v_y_mps)[ok], yard.var_mps2[ok], a_y[ok], start[ok], model)
     v_y, sig = np.full(len(out), np.nan), np.full(len(out), np.nan)
@@ -168,8 +187,11 @@ class _Estimator:
                          if self.cfg.adaptive and profile["vse"]["adaptation"] == "yardstick" else None)
         self.selector_state = yd.new_selector_state()
         self.last_choice = None
+        # vse.fused_v_y: the forward filter of (Y6)-(Y8) on the output rows, carried across pieces
+        self.fusion = yd.bias_model(profile["vse"]) if profile["vse"]["fused_v_y"] else None
+        self.fusion_carry = FusionCarry(None, False)
         # the guarded adaptation compares itself with a nominal filter on the same inputs (G7)
-        self.nominal = (_Estimator(profile.overlay({"vse": {"adaptive": False, "adaptation": "thesis"}},
+        self.nominal = (_Estimator(profile.overlay({"vse": {"adaptive": False, "adaptation": "thesis", "fused_v_y": False}},
                                                    "the guarded adaptation's nominal filter"))
                         if self.guarded or self.selector is not None else None)
 
@@ -182,10 +204,16 @@ class _Estimator:
     def run(self, t: np.ndarray, u: np.ndarray, y: np.ndarray, reason: np.ndarray,
             tan_on: np.ndarray, yard: yd.NavLateralVelocity | None = None) -> pd.DataFrame:
         """vse.parquet rows for the steps t; ``reason`` (input_reasons) gets R_DIVERGED where the
-        state diverged; ``yard`` nav's lateral velocity (vse.adaptation = "yardstick")."""
+        state diverged; ``yard`` nav's lateral velocity (vse.adaptation = "yardstick", vse.fused_v_y)."""
+        if yard is None:
+            yard = yd.NavLateralVelocity(np.full(len(t), np.nan), np.full(len(t), np.nan))
         if self.selector is not None:
-            return self._run_selected(t, u, y, reason, tan_on, yard)
-        return self._run_own(t, u, y, reason, tan_on)
+            out = self._run_selected(t, u, y, reason, tan_on, yard)
+        else:
+            out = self._run_own(t, u, y, reason, tan_on)
+        if self.fusion is not None:
+            out, self.fusion_carry = with_fused_v_y(out, yard, u[:, U_AY], self.fusion, self.fusion_carry)
+        return out
 
     def _run_selected(self, t, u, y, reason, tan_on, yard) -> pd.DataFrame:
         """(Y3)-(Y5): the thesis-adaptive rows where the selector chooses them, the nominal

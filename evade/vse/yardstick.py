@@ -93,6 +93,22 @@ class BiasSmoothed(NamedTuple):
     var: np.ndarray
 
 
+class FusionState(NamedTuple):
+    """What the forward filter of (Y6)-(Y8) carries from one piece of a drive to the next: the
+    posterior b, c, p_bb, p_bc, p_cc of the last row and its time."""
+
+    x: tuple
+    t_last: float
+
+
+class BiasFiltered(NamedTuple):
+    """b_k|k and P_bb,k|k per row, and the state after the last row."""
+
+    bias: np.ndarray
+    var: np.ndarray
+    state: FusionState
+
+
 class BiasModel(NamedTuple):
     """The constants of (Y6)-(Y8) (vse.smoother_* keys)."""
 
@@ -183,32 +199,36 @@ def smooth_bias(t, z, var_nav, a_y, stretch_start, m: BiasModel, g=9.80665) -> B
     v_y,nav (NaN: the row is only predicted), ``var_nav`` (Y2), ``a_y`` nav's lateral
     acceleration [m/s^2], ``stretch_start`` rows where a new stretch begins (x from its
     stationary prior)."""
-    post, prior, trans = _forward(t, z, var_nav, a_y, stretch_start, m, g)
+    post, prior, trans, _ = _forward(t, z, var_nav, a_y, stretch_start, m, g, None)
     return _rts_2x2(post, prior, trans, stretch_start)
 
 
-def filter_bias(t, z, var_nav, a_y, stretch_start, m: BiasModel, g=9.80665) -> BiasSmoothed:
-    """The forward (causal) half of smooth_bias: b_k|k and P_bb,k|k."""
-    post, _, _ = _forward(t, z, var_nav, a_y, stretch_start, m, g)
-    return BiasSmoothed(post[:, 0].copy(), post[:, 2].copy())
+def filter_bias(t, z, var_nav, a_y, stretch_start, m: BiasModel, g=9.80665,
+                state: FusionState | None = None) -> BiasFiltered:
+    """The forward (causal) half of smooth_bias: b_k|k and P_bb,k|k; ``state`` continues a
+    previous piece (its first row then needs stretch_start false to continue)."""
+    post, _, _, end = _forward(t, z, var_nav, a_y, stretch_start, m, g, state)
+    return BiasFiltered(post[:, 0].copy(), post[:, 2].copy(), end)
 
 
-def _forward(t, z, var_nav, a_y, stretch_start, m: BiasModel, g):
+def _forward(t, z, var_nav, a_y, stretch_start, m: BiasModel, g, state: FusionState | None):
     """The Kalman filter of (Y6)-(Y8) in plain 2 x 2 arithmetic (P = [[p_bb, p_bc], [p_bc, p_cc]]):
-    per row the posterior and prior (b, c, p_bb, p_bc, p_cc) and the transition into it."""
+    per row the posterior and prior (b, c, p_bb, p_bc, p_cc) and the transition into it, and the
+    state after the last row."""
     n = len(t)
     post = np.zeros((n, 5))      # b, c, p_bb, p_bc, p_cc after the update
     prior = np.zeros((n, 5))     # the same before it
     trans = np.ones((n, 2))      # a_b, a_c of the step into row k
-    x_b = x_c = p_bb = p_bc = p_cc = 0.0
+    x_b, x_c, p_bb, p_bc, p_cc = state.x if state is not None else (0.0,) * 5
+    t_prev = state.t_last if state is not None else math.nan
     for k in range(n):
         vn = var_nav[k] if math.isfinite(var_nav[k]) else 0.0
         ay = a_y[k] if math.isfinite(a_y[k]) else 0.0
-        if k == 0 or stretch_start[k]:
+        if stretch_start[k] or not math.isfinite(t_prev):
             sigma_b = m.sigma_b0_mps + m.sigma_b_per_g_mps * abs(ay) / g
             x_b, x_c, p_bb, p_bc, p_cc = 0.0, 0.0, sigma_b * sigma_b, 0.0, max(vn, 1e-12)
         else:
-            a_b, a_c, q_b, q_c = _transition(max(t[k] - t[k - 1], 0.0), ay, vn, m, g)
+            a_b, a_c, q_b, q_c = _transition(max(t[k] - t_prev, 0.0), ay, vn, m, g)
             trans[k] = a_b, a_c
             x_b, x_c = a_b * x_b, a_c * x_c
             p_bb, p_bc, p_cc = a_b * a_b * p_bb + q_b, a_b * a_c * p_bc, a_c * a_c * p_cc + q_c
@@ -222,7 +242,8 @@ def _forward(t, z, var_nav, a_y, stretch_start, m: BiasModel, g):
             x_b, x_c = x_b + k_b * nu, x_c + k_c * nu
             p_bb, p_bc, p_cc = p_bb - k_b * ph_b, p_bc - k_b * ph_c, p_cc - k_c * ph_c
         post[k] = x_b, x_c, p_bb, p_bc, p_cc
-    return post, prior, trans
+        t_prev = t[k]
+    return post, prior, trans, FusionState((x_b, x_c, p_bb, p_bc, p_cc), t_prev)
 
 
 def _rts_2x2(post, prior, trans, stretch_start) -> BiasSmoothed:

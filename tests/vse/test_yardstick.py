@@ -136,8 +136,10 @@ def test_yardstick_falls_back_where_the_adaptation_hurts(sine_truth):
 
 
 def test_yardstick_streaming_equals_the_replay(sine_truth):
+    """The selector's sum and choice and the fused filter's state are carried across the pieces:
+    StreamingVSE gives run_vse's rows."""
     tables, nav = _with_nav_velocity(sine_truth)
-    prof = distorted_profile(_prof(adaptation="yardstick"), 2.0, 1.5, "test")
+    prof = distorted_profile(_prof(adaptation="yardstick", fused_v_y=True), 2.0, 1.5, "test")
     whole = vse.run_vse(tables, nav, prof, RunLog())
     sv = vse.StreamingVSE(prof)
     parts = []
@@ -146,7 +148,7 @@ def test_yardstick_streaming_equals_the_replay(sine_truth):
         parts.append(sv.feed(nav.iloc[lo:lo + 137], veh.iloc[lo:lo + 137]))
     parts.append(sv.finish())
     pieces = pd.concat([p for p in parts if len(p)], ignore_index=True)
-    for col in ("v_y", "theta_fy", "adaptive_selected", "yardstick_d"):
+    for col in ("v_y", "theta_fy", "adaptive_selected", "yardstick_d", "v_y_fused", "sigma_v_y_fused"):
         np.testing.assert_array_equal(pieces[col].to_numpy(), whole[col].to_numpy(), err_msg=col)
 
 
