@@ -191,8 +191,8 @@ class _Estimator:
         self.fusion = yd.bias_model(profile["vse"]) if profile["vse"]["fused_v_y"] else None
         self.fusion_carry = FusionCarry(None, False)
         # the guarded adaptation compares itself with a nominal filter on the same inputs (G7)
-        self.nominal = (_Estimator(profile.overlay({"vse": {"adaptive": False, "adaptation": "thesis", "fused_v_y": False}},
-                                                   "the guarded adaptation's nominal filter"))
+        nominal_keys = {"adaptive": False, "adaptation": "thesis", "fused_v_y": False}
+        self.nominal = (_Estimator(profile.overlay({"vse": nominal_keys}, "the nominal filter beside the adaptive one"))
                         if self.guarded or self.selector is not None else None)
 
     def smoothed_choice(self):
@@ -218,8 +218,6 @@ class _Estimator:
     def _run_selected(self, t, u, y, reason, tan_on, yard) -> pd.DataFrame:
         """(Y3)-(Y5): the thesis-adaptive rows where the selector chooses them, the nominal
         filter's elsewhere, with the selector's columns."""
-        if yard is None:
-            yard = yd.NavLateralVelocity(np.full(len(t), np.nan), np.full(len(t), np.nan))
         reason_nom = reason.copy()
         nom = self.nominal.run(t, u, y, reason_nom, tan_on)
         own = self._run_own(t, u, y, reason, tan_on)
