@@ -1,6 +1,6 @@
 """Vehicle-motion aids off and on, against the truth, with the m-frame error taken apart (issue 16).
 
-    python benchmarks/eval_nav_aid_decomposition.py                      # the six sample drives
+    python benchmarks/eval_nav_aid_decomposition.py [--set KEY=VALUE ...]   # the seven sample drives
     python benchmarks/eval_nav_aid_decomposition.py --decompose dlc_auto_15_5
     python benchmarks/eval_nav_aid_decomposition.py --drives 'W/drives/*.mcap' [--set KEY=VALUE ...]
 
@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-DRIVES = ("dlc_manual_1g", "sine_manual_1g", "accel_dlc", "dlc_auto_15_5", "dlc_auto_15_5_snow", "evasion_brake_20")
+DRIVES = ("dlc_manual_1g", "sine_manual_1g", "accel_dlc", "dlc_auto_15_5", "dlc_auto_15_5_snow", "evasion_brake_20",
+          "track_lap")
 OFF = ["nav.wheel_aiding=false", "nav.nhc_aiding=false", "nav.zupt_aiding=false"]
 BOUNDS = {"max": 0.24, "rmse": 0.15, "step": 0.07, "vel": 0.06, "yaw": math.radians(0.29)}   # Table 3.1
 EARTH_RADIUS_M = 6378137.0
@@ -88,19 +89,23 @@ def solutions(drive, sets):
     return prof, run_nav_solutions(drive.tables, prof, RunLog(), smoother="rts")
 
 
-def sample_drives() -> None:
+def sample_drives(sets: list[str]) -> None:
+    """The sample drives' table; with ``sets`` two more columns, aids on with the overrides."""
     from evade.formats.drive import open_drive
 
-    print("| drive | causal off | causal on | RTS off | RTS on |\n| --- | --- | --- | --- | --- |")
+    variants = [("off", OFF), ("on", [])] + ([("set", sets)] if sets else [])
+    keys = [(sol, label) for sol in ("c", "s") for label, _ in variants]
+    names = {"c": "causal", "s": "RTS", "off": "off", "on": "on", "set": "on " + " ".join(sets)}
+    print("| drive | " + " | ".join(f"{names[sol]} {names[lab]}" for sol, lab in keys) + " |\n|"
+          + " --- |" * (len(keys) + 1))
     for name in DRIVES:
         d = open_drive(ROOT / "sample_logs" / f"{name}.mcap")
         cells = {}
-        for label, sets in (("off", OFF), ("on", [])):
-            prof, (causal, smoothed) = solutions(d, sets)
+        for label, v in variants:
+            prof, (causal, smoothed) = solutions(d, v)
             cells[("c", label)] = window_errors(causal, d.truth, prof)
             cells[("s", label)] = window_errors(smoothed, d.truth, prof)
-        print(f"| {name} | " + " | ".join(f"{cells[k].max:.3f} / {cells[k].rmse:.3f}"
-                                          for k in (("c", "off"), ("c", "on"), ("s", "off"), ("s", "on"))) + " |")
+        print(f"| {name} | " + " | ".join(f"{cells[k].max:.3f} / {cells[k].rmse:.3f}" for k in keys) + " |", flush=True)
 
 
 def decompose(name: str) -> None:
@@ -172,7 +177,7 @@ def run() -> None:
     ap.add_argument("--decompose", metavar="DRIVE", default=None, help="a sample drive's name")
     ap.add_argument("--drives", metavar="GLOB", default=None, help="simulated drives (MCAP files with a truth)")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
-                    help="profile override of a third, aided variant (--drives)")
+                    help="profile override of a third, aided variant (--drives, and the sample drives' table)")
     ap.add_argument("--hor-bound", type=float, default=None, metavar="M",
                     help="also count the drives whose horizontal max is within M (--drives; issue 16's outage: 0.35)")
     args = ap.parse_args()
@@ -181,7 +186,7 @@ def run() -> None:
     elif args.drives:
         drives_table(args.drives, args.sets, args.hor_bound)
     else:
-        sample_drives()
+        sample_drives(args.sets)
 
 
 if __name__ == "__main__":
