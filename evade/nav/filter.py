@@ -157,6 +157,7 @@ class GnssBookkeeping:
     """Per-drive bookkeeping of the GNSS epochs: outages, the gate's reject streak, course aiding."""
 
     last_t: float | None = None             # validity time of the newest usable epoch
+    interval_s: float = math.inf            # time from the usable epoch before it to the newest one
     consecutive_rejects: int = 0            # position blocks rejected in a row
     reject_streak: int = 0                  # epochs with a rejected position or velocity block in a row
     last_clean_t: float = -math.inf         # validity time of the newest epoch without such a rejection
@@ -410,6 +411,7 @@ class NavigationFilter:
         if self.gnss.last_t is not None and t_valid - self.gnss.last_t > self.setup.nav["gnss_outage_s"]:
             self.log.warning(STAGE, f"GNSS outage of {t_valid - self.gnss.last_t:.2f} s (no usable epoch): "
                              "inertial navigation only", t=self.gnss.last_t, key="gnss_outage")
+        self.gnss.interval_s = math.inf if self.gnss.last_t is None else t_valid - self.gnss.last_t
         self.gnss.last_t = t_valid
         speed = math.hypot(row["vel_n"], row["vel_e"])
         if not self.sol.initialised or self.sol.standstill:
@@ -577,7 +579,7 @@ class NavigationFilter:
                 sv = np.full(3, max(s, c["receiver_min_vel_mps"]))
             if np.isfinite(ca):
                 sc = max(ca, c["receiver_min_course_rad"])
-        return sp, sv, sc
+        return sp * correlated_noise_factor(self.gnss.interval_s, float(c["gnss_pos_corr_time_s"])), sv, sc
 
     # ------------------------------------------------------------------ initialisation
     def _try_initialise(self, row: Mapping[str, Any], t_valid: float, speed: float) -> None:
@@ -677,6 +679,20 @@ class NavigationFilter:
             self.log.info(STAGE, f"static alignment: roll {math.degrees(roll):.2f} deg, pitch "
                           f"{math.degrees(pitch):.2f} deg, gyro bias {np.degrees(self.init.static_bias_w).round(4)} deg/s; "
                           "waiting for motion to take the heading", t=self.sol.t, key="static_alignment")
+
+
+def correlated_noise_factor(interval_s: float, corr_time_s: float) -> float:
+    """sqrt((1 + rho) / (1 - rho)), rho = exp(-interval / tau): the factor on the standard deviation
+    of a first-order Gauss-Markov measurement error (correlation time tau, sampled every interval)
+    that makes white-noise updates carry the information its samples really hold. The mean of N
+    samples of such an error has the variance sigma^2 / N (1 + rho) / (1 - rho) for N >> 1 (the
+    sum of its autocorrelation, 2 tau / interval for interval << tau), not sigma^2 / N as white
+    noise would (nav.gnss_pos_corr_time_s; 1 for tau = 0, the thesis' white R, or for the first
+    epoch, interval = inf)."""
+    if corr_time_s <= 0.0 or not math.isfinite(interval_s) or interval_s <= 0.0:
+        return 1.0
+    rho = math.exp(-interval_s / corr_time_s)
+    return math.sqrt((1.0 + rho) / (1.0 - rho))
 
 
 def yaw_rate_n_rows(x: np.ndarray, u: np.ndarray) -> np.ndarray:
