@@ -1,6 +1,6 @@
 """Horizontal error at the end of a 60-s GNSS outage, vehicle-motion aids off and on (issue 16).
 
-    python benchmarks/eval_nav_outage.py [--seeds 3] [--work DIR]
+    python benchmarks/eval_nav_outage.py [--seeds 3] [--work DIR] [--set KEY=VALUE ...]
     python benchmarks/eval_nav_outage.py --write-scenarios     # regenerate the two scenario files
 
 Simulates two drives at 20 m/s per seed from the scenario files
@@ -65,7 +65,7 @@ def scenario(kind: str) -> str:
             '[sensors.vehicle]\nwheel_radius_error_max = 0.015\nwheel_teeth = 48\n\n' + nav)
 
 
-def error_at_outage_end(drive: Path, aids: bool) -> tuple[float, float]:
+def error_at_outage_end(drive: Path, aids: bool, sets: tuple[str, ...] = ()) -> tuple[float, float]:
     """(horizontal error, the filter's own horizontal 1 sigma) at the outage's end [m]."""
     from evade.formats.drive import open_drive
     from evade.nav.replay import run_nav_solutions
@@ -74,7 +74,7 @@ def error_at_outage_end(drive: Path, aids: bool) -> tuple[float, float]:
 
     on = "true" if aids else "false"
     d = open_drive(drive, sets=[f"nav.wheel_aiding={on}", f"nav.nhc_aiding={on}", f"nav.zupt_aiding={on}",
-                                "nav.smoother=none"])
+                                "nav.smoother=none", *sets])
     nav, _ = run_nav_solutions(d.tables, d.profile, RunLog())
     tr = truth_at_imu(d.truth, d.profile)
     t_end = float(d.truth["t"].iloc[0]) + OUTAGE[0] + OUTAGE[1] - 0.05
@@ -90,6 +90,8 @@ def run() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--work", default=None)
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="profile override of both replays (e.g. nav.nhc_sideslip=model)")
     ap.add_argument("--write-scenarios", action="store_true", help=f"write the scenario files into {SCENARIOS}")
     args = ap.parse_args()
     if args.write_scenarios:
@@ -109,7 +111,7 @@ def run() -> None:
                 rc = main(["-q", "simulate", str(scen), "-o", str(drive), "--seed", str(seed)])
                 if rc:
                     raise SystemExit(f"evade simulate {scen} --seed {seed} failed (exit {rc})")
-            off, on = error_at_outage_end(drive, False), error_at_outage_end(drive, True)
+            off, on = error_at_outage_end(drive, False, tuple(args.sets)), error_at_outage_end(drive, True, tuple(args.sets))
             print(f"{kind:>9} {seed:>4} {off[0]:9.2f} {off[1]:9.2f} {on[0]:9.2f} {on[1]:9.2f}", flush=True)
 
 
