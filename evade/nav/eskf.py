@@ -14,6 +14,7 @@ Error state (3.27), 15 entries::
     E_MA   dx[22:25] delta m_a   accelerometer non-orthogonality [rad]          | (evade.nav.ins,
     E_MW   dx[25:31] delta m_w   gyro misalignment [rad]                        | docs/nav.md)
     E_LA   dx[31:34] delta r_A   GNSS antenna lever-arm correction [m]          | (= "all")
+    E_TO   dx[34]    delta t_G   IMU-GNSS time offset [s]                       | (= "all_time_offset")
 
 The filter runs with 15 entries (the thesis' filter) or, with the wheel-speed scale factor, 16,
 or with the IMU error states 22 (scale factors), 31 (and misalignment) or 34 (and lever arm; the wheel-speed slot is
@@ -56,7 +57,7 @@ import numpy as np
 from evade.geo import (OMEGA_IE_RAD_S, dcm_from_quat, earth_rate_n, mat_mul3, mat_vec3, normal_gravity_dh,
                        quat_from_rotvec, quat_mul, quat_normalise, radii_of_curvature, skew, transport_rate_n,
                        wrap_pi)
-from evade.nav.ins import (I_BA, I_BW, I_HEIGHT, I_LA, I_LAT, I_LON, I_MA, I_MW, I_Q, I_SFA, I_SFW, I_SW, I_VEL,
+from evade.nav.ins import (I_BA, I_BW, I_HEIGHT, I_LA, I_LAT, I_LON, I_MA, I_MW, I_Q, I_SFA, I_SFW, I_SW, I_TO, I_VEL,
                            MIS_COL, MIS_ROW, SYM_COL, SYM_ROW, U_F, U_W, compensate_imu, imu_error_matrix,
                            mechanise)
 from evade.jit import kernel
@@ -68,7 +69,8 @@ E_SW = 15                 # the wheel-speed scale factor, when the state has it 
 E_SFA, E_SFW = 16, 19     # accelerometer / gyro scale-factor errors (nav.imu_error_states)
 E_MA, E_MW = 22, 25       # accelerometer (3, symmetric) / gyro (6) misalignment errors
 E_LA = 31                 # antenna lever-arm correction (nav.imu_error_states = "all")
-N_ERR_SCALE, N_ERR_FULL, N_ERR_ALL = 22, 31, 34
+E_TO = 34                 # IMU-GNSS time offset (nav.imu_error_states = "all_time_offset")
+N_ERR_SCALE, N_ERR_FULL, N_ERR_ALL, N_ERR_TIME = 22, 31, 34, 35
 N_NAV_ERR = E_BA          # position, velocity and attitude: the error blocks with non-zero rows of F
 # offsets into the process noise w = [n_a, n_w, n_ba, n_bw] (3.28) and the diagonal of Q
 N_NOISE = 12
@@ -424,6 +426,24 @@ def lever_arm_b(x: np.ndarray, r_imu_ant_b: np.ndarray) -> np.ndarray:
 
 
 @kernel
+def time_offset_of(x: np.ndarray) -> float:
+    """The state's IMU-GNSS time offset dt_G [s] (0 without the state): a GNSS solution stamped
+    t_valid is valid at t_valid + dt_G on the IMU's clock."""
+    return x[I_TO] if x.shape[0] > I_TO else 0.0
+
+
+@kernel
+def time_offset_columns(H_pos: np.ndarray, H_vel: np.ndarray, vel_ant_n: np.ndarray, acc_n: np.ndarray) -> None:
+    """The time offset's column of the position and velocity rows, in place: the prediction is
+    extrapolated by v_A (tau + dt_G) and a^n (tau + dt_G), so d dp_A / d ddt_G = v_A and
+    d dv_A / d ddt_G = a^n (estimate = truth + error). Nothing without the state."""
+    if H_pos.shape[1] > E_TO:
+        for i in range(3):
+            H_pos[i, E_TO] = vel_ant_n[i]
+            H_vel[i, E_TO] = acc_n[i]
+
+
+@kernel
 def antenna_velocity(x: np.ndarray, w_star_b: np.ndarray, r_imu_ant_b: np.ndarray) -> np.ndarray:
     """Antenna velocity v^n + R_b^n (w* x r_A) (3.35)."""
     r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
@@ -722,7 +742,8 @@ def gnss_update(x_v: np.ndarray, C: np.ndarray, u_v: np.ndarray, epoch: GnssEpoc
     (3.47)-(3.51) when driving straight. Each block whose NIS exceeds its gate is rejected (the
     position block is accepted anyway when ``epoch.force_pos``).
     """
-    meas, r_ant_b, tau_s = epoch.meas, setup.r_ant_b_m, epoch.tau_s
+    meas, r_ant_b = epoch.meas, setup.r_ant_b_m
+    tau_s = epoch.tau_s + time_offset_of(x_v)     # to the validity time on the IMU's clock
     f_s, w_s = compensate_imu(u_v[U_F:U_F + 3].copy(), u_v[U_W:U_W + 3].copy(), x_v)
     r_bn = dcm_from_quat(x_v[I_Q:I_Q + 4].copy())
     v_ant = antenna_velocity(x_v, w_s, r_ant_b)
@@ -742,6 +763,8 @@ def gnss_update(x_v: np.ndarray, C: np.ndarray, u_v: np.ndarray, epoch: GnssEpoc
     # position (3.34), (C.26)
     dy = antenna_position_residual(x_v, r_ant_b, meas[M_LAT], meas[M_LON], meas[M_HEIGHT], v_ant, tau_s)
     H = position_jacobian(x_v, r_ant_b)
+    H_v = velocity_jacobian(x_v, w_s, r_ant_b)
+    time_offset_columns(H, H_v, v_ant, acc_n)
     var = epoch.sig_pos_m * epoch.sig_pos_m
     innov[M_LAT:M_LAT + 3] = dy
     nis_b[B_POS] = innovation_nis(C, H, np.diag(var), dy)
@@ -751,7 +774,7 @@ def gnss_update(x_v: np.ndarray, C: np.ndarray, u_v: np.ndarray, epoch: GnssEpoc
         m = _stack_rows(H_all, R_all, dy_all, m, H, var, dy)
     # velocity (3.35), (C.27)-(C.29)
     dy = antenna_velocity_residual(x_v, w_s, r_ant_b, meas[M_VEL:M_VEL + 3].copy(), acc_n, tau_s)
-    H = velocity_jacobian(x_v, w_s, r_ant_b)
+    H = H_v
     var = epoch.sig_vel_mps * epoch.sig_vel_mps
     innov[M_VEL:M_VEL + 3] = dy
     nis_b[B_VEL] = innovation_nis(C, H, np.diag(var), dy)

@@ -37,7 +37,7 @@ SCALE_NAME = "wheel_scale"   # the 16th error state's name (nav.wheel_aiding; co
 IMU_ERR_NAMES = (tuple(f"scale_{s}_{a}" for s in "fw" for a in "xyz")
                  + tuple(f"misalign_f_{a}" for a in ("xy", "xz", "yz"))
                  + tuple(f"misalign_w_{a}" for a in ("xy", "xz", "yx", "yz", "zx", "zy"))
-                 + tuple(f"lever_arm_corr_{a}" for a in "xyz"))
+                 + tuple(f"lever_arm_corr_{a}" for a in "xyz") + ("time_offset",))
 
 
 def process_noise_psd(nav: Mapping[str, Any], scale_state: bool = False) -> np.ndarray:

@@ -8,7 +8,8 @@ set to any other value) overrides it. ``nav.bias_model`` = "gauss_markov" makes 
 first-order Gauss-Markov processes (instability sigma_b, correlation time tau) instead of random
 walks; ``nav.imu_error_states`` adds the scale factors ("scale", 6 states) and the misalignment
 ("scale_misalignment", 6 + 3 + 6 states: the accelerometer's symmetric non-orthogonality, the gyro's
-six off-diagonal entries) and with "all" the correction of the GNSS antenna lever arm (3 more) after the wheel-speed slot of the state (evade.nav.ins).
+six off-diagonal entries) and with "all" the correction of the GNSS antenna lever arm (3 more) after the wheel-speed slot of the state (evade.nav.ins),
+with "all_time_offset" also the IMU-GNSS time offset (1 more, a random walk: evade.nav.eskf.time_offset_of).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ DEG = math.pi / 180.0
 MICRO_G = 9.80665e-6        # [m/s^2]
 
 # number of IMU error states per nav.imu_error_states (layout in evade.nav.ins / evade.nav.eskf)
-IMU_ERROR_STATES = {"none": 0, "scale": 6, "scale_misalignment": 15, "all": 18}
+IMU_ERROR_STATES = {"none": 0, "scale": 6, "scale_misalignment": 15, "all": 18, "all_time_offset": 19}
 
 # sensor profiles: the [nav] keys each one sets (noise densities in the profile's units, i.e. per
 # sqrt(Hz) with the thesis' Q_k = Q / T_s; bias instability = the Gauss-Markov sigma_b)
@@ -127,11 +128,11 @@ def bias_noise_psd(nav: Mapping[str, Any]) -> tuple[float, float]:
 
 def _per_state(nav: Mapping[str, Any], init: bool) -> np.ndarray:
     """The enabled IMU error states' initial sigmas (``init``) or random-walk noises, in the state
-    order s_a (3), s_w (3), m_a (3), m_w (6), lever arm (3)."""
+    order s_a (3), s_w (3), m_a (3), m_w (6), lever arm (3), time offset (1)."""
     def key(what: str) -> float:
         return float(nav[f"init_sigma_{what}" if init else f"sigma_{what}_noise"])
     vals = ([key("acc_scale")] * 3 + [key("gyro_scale")] * 3 + [key("acc_misalignment")] * 3
-            + [key("gyro_misalignment")] * 6 + [key("lever_arm")] * 3)
+            + [key("gyro_misalignment")] * 6 + [key("lever_arm")] * 3 + [key("time_offset")])
     return np.asarray(vals[:imu_state_count(nav)], float)
 
 

@@ -16,6 +16,8 @@ State vector (3.20)-(3.22), packed into one float array ``x`` of length 16::
     x[23:26] m_a     accelerometer non-orthogonality (symmetric off-diagonal of E_a) [rad] | (docs/nav.md
     x[26:32] m_w     gyro misalignment (off-diagonal of E_w) [rad]               | "IMU error model")
     x[32:35] d_r_A   correction of the lever arm IMU -> GNSS antenna, b-frame [m] | (= "all")
+    x[35]    dt_G    IMU-GNSS time offset: a GNSS solution stamped t_valid is valid at   | (= "all_time_offset")
+                     t_valid + dt_G on the IMU's clock [s]                               |
 
 The IMU error states come after the wheel-speed slot, which is then always present (unobserved
 without nav.wheel_aiding): the state has 16, 17, 23 (scale factors), 32 (scale factors and
@@ -50,6 +52,7 @@ I_SW = 16                 # the wheel-speed scale factor, when the state has it
 I_SFA, I_SFW = 17, 20     # accelerometer / gyro scale-factor errors (nav.imu_error_states)
 I_MA, I_MW = 23, 26       # accelerometer / gyro misalignment (nav.imu_error_states = "scale_misalignment")
 I_LA = 32                 # correction of the GNSS antenna lever arm (nav.imu_error_states = "all")
+I_TO = 35                 # IMU-GNSS time offset (nav.imu_error_states = "all_time_offset")
 N_STATE_SCALE, N_STATE_FULL, N_STATE_ALL = 23, 32, 35   # state sizes: scale factors / + misalignment / + lever arm
 # (row, column) of E for the gyro misalignment entries m[0..5] = xy, xz, yx, yz, zx, zy
 MIS_ROW = (0, 0, 1, 1, 2, 2)
