@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from evade import sources
+from evade.clockstep import repair_clock_steps
 from evade import stages as stage_table
 from evade.errors import DataError, ProfileError
 from evade.profile import Profile, is_unset, required_doc
@@ -182,6 +183,7 @@ def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profi
     if unknown:
         raise DataError(f"unknown stage(s) {', '.join(unknown)}; expected some of {', '.join(known)}")
     preflight(tables, profile, stages)
+    tables = repair_clock_steps(tables, profile["time"]["clock_step_back"], log)
     cached = dict(cached or {})
     result = ReplayResult()
     result.window = maneuver_window(tables, profile, log)

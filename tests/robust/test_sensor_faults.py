@@ -1,0 +1,159 @@
+"""Sensor faults the estimators must bound (issue #18, docs/reliability.md "Sensor faults"): each
+test writes its fault into a simulated drive's decoded tables itself, replays the navigation filter
+and the state estimator, and checks the error the fault adds after its end against a stated bound."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from evade.clockstep import repair_clock_steps, repair_times
+from evade.runlog import RunLog
+
+EARTH_R_M = 6_378_137.0
+DURATION_S = 60.0
+FAULT_AT_S = 18.0          # after the start of the drive: on the straight before the manoeuvre
+
+
+@dataclass(frozen=True)
+class Sim:
+    tables: dict
+    truth: pd.DataFrame
+    profile: object
+    t_start: float
+
+
+@dataclass(frozen=True)
+class Replayed:
+    nav: pd.DataFrame
+    vse: pd.DataFrame
+    log: RunLog
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory, repo_root):
+    """The manual double lane change scenario simulated for 60 s (seed 0), decoded as a replay does."""
+    from evade import sim as evsim
+    from evade.formats.drive import open_drive
+    from evade.formats.simdrive import write_drive
+
+    src = repo_root / "sample_logs" / "scenarios" / "dlc_manual_1g.toml"
+    scen = evsim.load_scenario(src.read_text(encoding="utf-8"), source=str(src),
+                               overrides={"sim.duration_s": DURATION_S})
+    path = write_drive(evsim.simulate(scen, seed=0), scen, tmp_path_factory.mktemp("faults") / "drive.mcap")
+    drive = open_drive(path)
+    return Sim(drive.tables, drive.truth, drive.profile, float(drive.tables["imu"]["t"].iloc[0]))
+
+
+def replay(sim: Sim, tables: dict, profile=None) -> Replayed:
+    from evade import pipeline
+
+    log = RunLog()
+    res = pipeline.replay(tables, sim.truth, profile or sim.profile, log, stages=("nav", "vse"))
+    return Replayed(res.nav, res.vse, log)
+
+
+@pytest.fixture(scope="module")
+def clean(sim):
+    return replay(sim, {k: v.copy() for k, v in sim.tables.items()})
+
+
+def position_error_m(nav: pd.DataFrame, truth: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    t = nav["t"].to_numpy(float)
+    lat = np.interp(t, truth["t"], truth["lat"])
+    lon = np.interp(t, truth["t"], truth["lon"])
+    dn = (nav["lat"].to_numpy(float) - lat) * EARTH_R_M
+    de = (nav["lon"].to_numpy(float) - lon) * EARTH_R_M * np.cos(lat)
+    return t, np.hypot(dn, de)
+
+
+def extra_errors_after(got: Replayed, clean: Replayed, truth: pd.DataFrame, t_end: float) -> tuple[float, float]:
+    """(worst position error [m], worst |v_y| error [m/s]) the fault adds to the undamaged replay's
+    at the same time, after t_end (docs/reliability.md's columns)."""
+    t, e = position_error_m(got.nav, truth)
+    tb, eb = position_error_m(clean.nav, truth)
+    after = t >= t_end
+    pos = float(np.nanmax(e[after] - np.interp(t[after], tb, eb)))
+    tv, tvb = got.vse["t"].to_numpy(float), clean.vse["t"].to_numpy(float)
+    ev = np.abs(got.vse["v_y"].to_numpy(float) - np.interp(tv, truth["t"], truth["v_y"]))
+    evb = np.abs(clean.vse["v_y"].to_numpy(float) - np.interp(tvb, truth["t"], truth["v_y"]))
+    ex = ev - np.interp(tv, tvb, evb)
+    m = (tv >= t_end) & np.isfinite(ex)
+    return pos, float(np.max(ex[m]))
+
+
+# ------------------------------------------------------------------- log_time jumping back
+def test_repair_times_restamps_a_step_drops_a_late_row_and_never_goes_back():
+    t = np.arange(0.0, 2.0, 0.01)
+    stepped = t.copy()
+    stepped[100:] -= 0.5                        # the logger clock steps back 0.5 s at t = 1 s
+    rep = repair_times("imu", stepped, "restamp")
+    assert [s.kind for s in rep.steps] == ["step"]
+    assert rep.steps[0].shift_s == pytest.approx(0.5)
+    assert rep.keep.all()
+    np.testing.assert_allclose(rep.t, t, atol=1e-12)     # a fixed-rate channel: its true times
+    dropped = repair_times("imu", stepped, "drop")
+    assert dropped.steps[0].rows_moved == 50             # the half second the clock repeats
+    assert np.all(np.diff(dropped.t[dropped.keep]) > 0.0)
+    late = t.copy()
+    late[50] = 0.2                                       # one row stamped 0.29 s late
+    rep = repair_times("imu", late, "restamp")
+    assert [(s.kind, s.row) for s in rep.steps] == [("late row", 50)]
+    assert rep.keep.sum() == t.size - 1 and np.all(np.diff(rep.t[rep.keep]) > 0.0)
+    twice = t.copy()
+    twice[60:] -= 0.3
+    twice[150:] -= 0.2
+    rep = repair_times("vehicle", twice, "restamp")
+    assert len(rep.steps) == 2
+    np.testing.assert_allclose(rep.t, t, atol=1e-12)
+
+
+def test_tables_without_a_backward_stamp_are_handed_on_as_they_are(sim):
+    log = RunLog()
+    out = repair_clock_steps(sim.tables, "restamp", log)
+    assert all(out[k] is sim.tables[k] for k in sim.tables)
+    assert not log.counters and not log.events
+
+
+def clock_jump_back(tables: dict, t0: float, back_s: float) -> dict:
+    """The IMU and vehicle tables with every stamp from t0 on back by back_s (the logger clock stepped
+    back), in their recorded row order (benchmarks/reliability.py's fault)."""
+    out = dict(tables)
+    for name in ("imu", "vehicle"):
+        df = tables[name].copy()
+        df.loc[df["t"].to_numpy(float) >= t0, "t"] -= back_s
+        out[name] = df
+    return out
+
+
+def test_a_logger_clock_stepping_back_half_a_second_adds_centimetres_at_most(sim, clean):
+    """log_time jumping back 0.5 s in the IMU and vehicle tables: before the repair this left 4.2 m of
+    position and 5.7 m/s of v_y error for the rest of the drive (docs/reliability.md, 5 seeds);
+    re-stamped, the replay is within 5 cm / 0.05 m/s of the undamaged one, and the run log names
+    the step per table with its time."""
+    t0 = sim.t_start + FAULT_AT_S
+    got = replay(sim, clock_jump_back(sim.tables, t0, 0.5))
+    pos, vy = extra_errors_after(got, clean, sim.truth, t0)
+    print(f"clock back 0.5 s, restamp: extra position {pos:.3f} m, extra v_y {vy:.3f} m/s")
+    assert pos < 0.05 and vy < 0.05
+    assert got.log.counters["time.clock_steps"] == 2                  # imu and vehicle
+    assert got.log.counters["time.rows_restamped"] == int((sim.tables["imu"]["t"] >= t0).sum()
+                                                          + (sim.tables["vehicle"]["t"] >= t0).sum())
+    warned = [e for e in got.log.events if e.key == "clock_step_back"]
+    assert len(warned) == 2 and all(abs(e.t - t0) < 0.02 for e in warned)
+    assert "nav.imu_non_monotonic" not in got.log.counters            # no negative dt reached the filter
+    assert np.all(np.diff(got.nav["t"].to_numpy(float)) > 0.0)
+
+
+def test_with_drop_the_repeated_half_second_is_dropped_and_no_time_goes_back(sim):
+    t0 = sim.t_start + FAULT_AT_S
+    profile = sim.profile.with_set(["time.clock_step_back=drop"])
+    got = replay(sim, clock_jump_back(sim.tables, t0, 0.5), profile)
+    assert got.log.counters["time.clock_steps"] == 2
+    # about 0.5 s of each 100-Hz table (the stamps jitter around the sample grid)
+    assert 95 <= got.log.counters["time.rows_dropped_out_of_order"] <= 100
+    assert np.all(np.diff(got.nav["t"].to_numpy(float)) > 0.0)
+    assert np.isfinite(got.vse["v_y"].to_numpy(float)[got.vse["active"].to_numpy(bool)]).all()
