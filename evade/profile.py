@@ -181,6 +181,7 @@ RANGE_RULES: tuple[tuple[str, str, str], ...] = (
     ("vse.v_o*_mps", ">= 0", "a speed"),
     ("vse.steer_max_rad", "(0, pi/2]", "a wheel steering angle"),
     ("vse.wheel_speed_max_rel_dev", "> 0", "a relative deviation"),
+    ("vse.diverged_sideslip_max_rad", "(0, pi/2)", "a sideslip angle below 90 deg"),
     ("vse.input_max_gap_s", "> 0", "a time span"),
     ("vse.*_s", ">= 0", "a time span"),
     ("vse.cg_angular_acceleration_cutoff_hz", "> 0", "a cutoff frequency"),

@@ -43,6 +43,9 @@ class EstimatorConfig(NamedTuple):
     p0_diag: np.ndarray            # (NX,) initial variances, X_* layout
     guarded: bool                  # vse.adaptation = "guarded": theta moves only where (G4)-(G6) hold
     guard: GuardSettings           # vse.guard_* (evade.vse.guard)
+    sideslip_max: float            # tan of vse.diverged_sideslip_max_rad: |v_y| beyond it * v_x diverged
+    theta_reset: bool              # vse.diverged_theta_reset: a re-initialisation after a divergence
+                                   # starts theta_Fx, theta_Fy from 1 with their initial variances
 
 
 def estimator_config(profile) -> EstimatorConfig:
@@ -52,7 +55,8 @@ def estimator_config(profile) -> EstimatorConfig:
     return EstimatorConfig(bool(c["adaptive"]), float(c["cond_threshold_fxfy"]), float(c["cond_threshold_fx"]),
                            float(c["cond_threshold_fy"]), float(c["theta_min"]), float(c["theta_max"]),
                            float(c["v_off_mps"]), c["theta_random_walk"] == "per_step", p0,
-                           c["adaptation"] == "guarded", guard_settings(c))
+                           c["adaptation"] == "guarded", guard_settings(c),
+                           math.tan(float(c["diverged_sideslip_max_rad"])), bool(c["diverged_theta_reset"]))
 
 
 class StepInputs(NamedTuple):
@@ -207,12 +211,25 @@ def _guarded_gate(gate, guard, x, innov_nav, s_nav, dhz, dt, st, stat):
 
 
 @kernel(inline="always")
-def _diverged(x, p, v_off):
-    """A state or variance not finite, a negative variance, or v_x below half the off speed."""
+def _diverged(x, p, v_off, sideslip_max):
+    """A state or variance not finite, a negative variance, v_x below half the off speed, or a
+    sideslip |v_y| / v_x beyond ``sideslip_max`` (tan of vse.diverged_sideslip_max_rad): v_CG (4.26)
+    measures sqrt(v_x^2 + v_y^2) only, and an estimator whose tyre model is off (a held theta far
+    from the road's) can turn the speed sideways; a car does not drive at such a sideslip."""
     for a in range(NX):
         if not np.isfinite(x[a]) or not np.isfinite(p[a, a]) or p[a, a] < 0.0:
             return True
-    return x[X_VX] < 0.5 * v_off
+    return x[X_VX] < 0.5 * v_off or abs(x[X_VY]) > sideslip_max * x[X_VX]
+
+
+@kernel(inline="always")
+def _reset_theta(theta, theta_var, p0_diag):
+    """After a divergence: the adaptation states back to the nominal tyre (1) and their initial
+    variances; the values that led into the divergence are not trusted."""
+    theta[0] = 1.0
+    theta[1] = 1.0
+    theta_var[0] = p0_diag[X_THETA_FX]
+    theta_var[1] = p0_diag[X_THETA_FY]
 
 
 @kernel(inline="always")
@@ -321,9 +338,11 @@ def run_steps(inp, par0, tp, noise, cfg, state, clock, nominal):
         innov = meas.y - meas.h
         x, p = kalman_update_cross(x, p, innov, meas.h_x, meas.r, g, meas.s)
         clamp_adaptation_states(x, cfg.theta_min, cfg.theta_max)
-        if _diverged(x, p, cfg.v_off_mps):
+        if _diverged(x, p, cfg.v_off_mps, cfg.sideslip_max):
             rows.diverged[k] = True
             running = False
+            if cfg.theta_reset:
+                _reset_theta(theta, theta_var, cfg.p0_diag)
             continue
         theta[0] = x[X_THETA_FX]
         theta[1] = x[X_THETA_FY]

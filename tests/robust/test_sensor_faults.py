@@ -14,8 +14,8 @@ from evade.clockstep import repair_clock_steps, repair_times
 from evade.runlog import RunLog
 
 EARTH_R_M = 6_378_137.0
-DURATION_S = 60.0
-FAULT_AT_S = 18.0          # after the start of the drive: on the straight before the manoeuvre
+DURATION_S = 90.0         # benchmarks/reliability.py's drive: its manoeuvre brakes hard from 17 m/s
+FAULT_AT_S = 27.0          # after the start of the drive: on the straight before the manoeuvre
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,7 @@ class Replayed:
 
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory, repo_root):
-    """The manual double lane change scenario simulated for 60 s (seed 0), decoded as a replay does."""
+    """The manual double lane change scenario simulated for 90 s (seed 0), decoded as a replay does."""
     from evade import sim as evsim
     from evade.formats.drive import open_drive
     from evade.formats.simdrive import write_drive
@@ -157,3 +157,46 @@ def test_with_drop_the_repeated_half_second_is_dropped_and_no_time_goes_back(sim
     assert 95 <= got.log.counters["time.rows_dropped_out_of_order"] <= 100
     assert np.all(np.diff(got.nav["t"].to_numpy(float)) > 0.0)
     assert np.isfinite(got.vse["v_y"].to_numpy(float)[got.vse["active"].to_numpy(bool)]).all()
+
+
+# ------------------------------------------------------------------- the state estimator's v_y
+def imu_dropout(tables: dict, t0: float, t1: float) -> dict:
+    imu = tables["imu"]
+    t = imu["t"].to_numpy(float)
+    return {**tables, "imu": imu[(t < t0) | (t >= t1)].reset_index(drop=True)}
+
+
+@pytest.fixture(scope="module")
+def dropout_2s(sim):
+    t0 = sim.t_start + FAULT_AT_S
+    return imu_dropout(sim.tables, t0, t0 + 2.0), t0 + 2.0
+
+
+def test_after_a_2_s_imu_dropout_the_estimators_sideslip_stays_bounded(sim, clean, dropout_2s):
+    """A 2-s IMU dropout re-initialises the navigation filter; its solution differs from the undamaged
+    one by centimetres, but in the hard braking of the manoeuvre 40 s later the thesis adaptation
+    (vse.adaptive) holds theta_Fy at 0.6 where the undamaged replay has 0.93, and the estimator turns
+    the measured speed sideways: v_y 7.5 m/s off (docs/reliability.md). The sideslip bound
+    (vse.diverged_sideslip_max_rad, 0.35 rad) declares such a state diverged and re-initialises it
+    with theta back at 1: |v_y| <= tan(0.35) v_x on every row, the divergence counted."""
+    tables, t_end = dropout_2s
+    got = replay(sim, tables)
+    v = got.vse[got.vse["active"].to_numpy(bool)]
+    assert np.all(np.abs(v["v_y"].to_numpy()) <= np.tan(0.35) * v["v_x"].to_numpy() + 1e-9)
+    _, vy = extra_errors_after(got, clean, sim.truth, t_end)
+    unbounded = sim.profile.with_set(["vse.diverged_sideslip_max_rad=1.5"])
+    _, vy_unbounded = extra_errors_after(replay(sim, tables, unbounded), replay(sim, dict(sim.tables), unbounded),
+                                         sim.truth, t_end)
+    print(f"2-s IMU dropout: extra v_y {vy:.2f} m/s with the sideslip bound, {vy_unbounded:.2f} m/s without")
+    assert got.log.counters.get("vse.diverged_steps", 0) >= 1
+    assert vy < 4.5 < vy_unbounded
+
+
+def test_without_the_thesis_adaptation_a_2_s_imu_dropout_adds_a_tenth_of_a_metre_per_second(sim, dropout_2s):
+    """The same fault with vse.adaptive = false (theta held at 1): the v_y the fault adds stays within
+    the 0.3 m/s of issue #18, so the divergence above is the adaptation's, not the fault's."""
+    tables, t_end = dropout_2s
+    fixed = sim.profile.with_set(["vse.adaptive=false"])
+    _, vy = extra_errors_after(replay(sim, tables, fixed), replay(sim, dict(sim.tables), fixed), sim.truth, t_end)
+    print(f"2-s IMU dropout, vse.adaptive = false: extra v_y {vy:.3f} m/s")
+    assert vy < 0.3
