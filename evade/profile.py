@@ -164,6 +164,7 @@ RANGE_RULES: tuple[tuple[str, str, str], ...] = (
     ("mpc.combined.q_v_under_margin_mps", ">= 0", "a speed shortfall"),
     ("mpc.lateral.steer_dead_time_s", ">= 0", "a dead time (0 = the thesis' lag-only model)"),
     ("nav.readmit_max_sigma_pos_m", "> 0", "a bound of a standard deviation"),
+    ("nav.readmit_tracking_epochs", ">= 2", "a count of rejected epochs (2: the second in a row)"),
     ("nav.*sigma*", "> 0", "a standard deviation"),
     ("nav.receiver_min_*", "> 0", "a lower bound of a standard deviation"),
     ("nav.init_speed_mps", "> 0", "a speed the heading is taken from"),

@@ -160,6 +160,7 @@ class GnssBookkeeping:
     consecutive_rejects: int = 0            # position blocks rejected in a row
     reject_streak: int = 0                  # epochs with a rejected position or velocity block in a row
     last_clean_t: float = -math.inf         # validity time of the newest epoch without such a rejection
+    last_epoch_t: float = -math.inf         # validity time of the newest epoch the gate tested
     last_applied_t_valid: float = -math.inf
     t_turning: float = -math.inf            # newest IMU time with |yaw rate| above course_yaw_rate_max
 
@@ -282,6 +283,7 @@ class NavigationFilter:
         self.gnss.consecutive_rejects = 0
         self.gnss.reject_streak = 0
         self.gnss.last_clean_t = -math.inf
+        self.gnss.last_epoch_t = -math.inf
         self.veh.applied.clear()
 
     # ------------------------------------------------------------------ IMU
@@ -482,7 +484,8 @@ class NavigationFilter:
         report["nis_formed"], report["n_formed"] = res.nis_formed, res.n_formed
         if acc[B_COURSE]:
             self.log.count("nav.course_updates")
-        due = readmit_due(self.gnss, res, t_valid, cfg["gate_readmit"], cfg["gnss_outage_s"])
+        due = readmit_due(self.gnss, res, t_valid, cfg["gate_readmit"], cfg["gnss_outage_s"],
+                          int(cfg["readmit_tracking_epochs"]))
         f = (capped_factor(readmit_factor(res, x_v, C, u_v, sp, sv, aiding.r_ant_b_m), C,
                            cfg["readmit_max_sigma_pos_m"]) if due else 1.0)
         report["inflation"] = f

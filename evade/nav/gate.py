@@ -90,14 +90,20 @@ def readmit_factor(res: GnssUpdate, x_v: np.ndarray, C: np.ndarray, u_v: np.ndar
     return f
 
 
-def readmit_due(book: Any, res: GnssUpdate, t_valid: float, mode: str, outage_s: float) -> bool:
+def readmit_due(book: Any, res: GnssUpdate, t_valid: float, mode: str, outage_s: float,
+                tracking_epochs: int = 2) -> bool:
     """Widen P after this epoch (nav.gate_readmit = "inflate")? A single rejected position or
-    velocity block while tracking is taken for an outlier; the second epoch in a row with one, or
-    the first after more than ``outage_s`` without a clean epoch (an outage), for the filter being
-    off. Updates ``book`` (the filter's GnssBookkeeping: reject_streak, last_clean_t)."""
+    velocity block while tracking is taken for an outlier; the ``tracking_epochs``-th epoch in a
+    row with one (nav.readmit_tracking_epochs, 2), or the first after more than ``outage_s``
+    without a clean epoch (an outage), for the filter being off. With ``tracking_epochs`` > 2 an
+    outage is a gap without any epoch (a stretch of rejected epochs is not one: a receiver that is
+    off for a while stays out for that many epochs). Updates ``book`` (the filter's
+    GnssBookkeeping: reject_streak, last_clean_t, last_epoch_t)."""
     rejected = any(np.isfinite(res.nis_blocks[j]) and not res.accepted[j] for j in (B_POS, B_VEL))
-    after_gap = t_valid - book.last_clean_t > outage_s
+    since = book.last_clean_t if tracking_epochs <= 2 else book.last_epoch_t
+    after_gap = t_valid - since > outage_s
+    book.last_epoch_t = t_valid
     book.reject_streak = book.reject_streak + 1 if rejected else 0
     if not rejected:
         book.last_clean_t = t_valid
-    return mode == "inflate" and rejected and (book.reject_streak >= 2 or after_gap)
+    return mode == "inflate" and rejected and (book.reject_streak >= tracking_epochs or after_gap)

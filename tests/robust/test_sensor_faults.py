@@ -200,3 +200,63 @@ def test_without_the_thesis_adaptation_a_2_s_imu_dropout_adds_a_tenth_of_a_metre
     _, vy = extra_errors_after(replay(sim, tables, fixed), replay(sim, dict(sim.tables), fixed), sim.truth, t_end)
     print(f"2-s IMU dropout, vse.adaptive = false: extra v_y {vy:.3f} m/s")
     assert vy < 0.3
+
+
+# ------------------------------------------------------------------- a receiver overstating its accuracy
+def overconfident_offset(tables: dict, t0: float, t1: float, metres: float, acc_m: float) -> dict:
+    """GNSS positions between t0 and t1 (t_avail) moved north by ``metres`` while the receiver reports
+    ``acc_m`` of accuracy (benchmarks/reliability.py's "GNSS 3 m off, reports 1 cm")."""
+    g = tables["gnss"].copy()
+    m = (g["t_avail"] >= t0) & (g["t_avail"] < t1)
+    g.loc[m, "lat"] += metres / EARTH_R_M
+    g.loc[m, ["h_acc", "v_acc"]] = acc_m
+    return {**tables, "gnss": g}
+
+
+def nav_extra_m(sim: Sim, tables: dict, profile, t0: float, t1: float) -> tuple[float, float]:
+    """(worst extra position error during [t0, t1), after t1) of the navigation filter alone."""
+    from evade.nav import run_nav
+
+    base = run_nav(sim.tables, profile, RunLog())
+    got = run_nav(tables, profile, RunLog())
+    t, e = position_error_m(got, sim.truth)
+    tb, eb = position_error_m(base, sim.truth)
+    ex = e - np.interp(t, tb, eb)
+    return float(np.nanmax(ex[(t >= t0) & (t < t1)])), float(np.nanmax(ex[t >= t1]))
+
+
+def test_a_receiver_reporting_1_cm_while_3_m_off_is_kept_out_for_readmit_tracking_epochs(sim):
+    """10 s of positions 3 m off reported at 1 cm, while tracking. With the default re-admission
+    (nav.readmit_tracking_epochs = 2) the second rejected epoch widens P, the 1-cm epochs are taken in
+    with full weight and the yaw and the biases they pull stay wrong with a covariance they shrank:
+    metres for the rest of the drive (docs/reliability.md). With 60 epochs (12 s at 5 Hz) and the
+    forced acceptance as late, the whole stretch is rejected: decimetres during and after it."""
+    t0 = sim.t_start + FAULT_AT_S
+    tables = overconfident_offset(sim.tables, t0, t0 + 10.0, 3.0, 0.01)
+    during, after = nav_extra_m(sim, tables, sim.profile, t0, t0 + 10.0)
+    held = sim.profile.with_set(["nav.readmit_tracking_epochs=60", "nav.gate_max_consecutive=60"])
+    during_held, after_held = nav_extra_m(sim, tables, held, t0, t0 + 10.0)
+    print(f"3 m off at 1 cm for 10 s: default {during:.2f} / {after:.2f} m, 60 epochs {during_held:.2f} / "
+          f"{after_held:.2f} m (during / after)")
+    assert after > 1.0                      # the limit of the default, stated in docs/reliability.md
+    assert during_held < 0.5 and after_held < 0.5
+
+
+def test_a_lasting_shift_is_still_readmitted_after_readmit_tracking_epochs():
+    """The 3.6-m shift of tests/nav/test_gate.py (a receiver's datum moving for good, 5-cm noise):
+    with nav.readmit_tracking_epochs = 60 it is followed after 60 rejected epochs instead of two."""
+    from tests.nav.conftest import Trajectory, make_drive
+    from tests.nav.test_gate import _profile, _reject_run, _shifted
+    from evade.nav import run_nav
+
+    tables, _ = make_drive(Trajectory(speed=15.0), duration=40.0, gnss_rate=5.0, seed=2,
+                           imu_noise=(0.002, 0.0002), gnss_noise=(0.05, 0.02, 0.005))
+    shifted = _shifted(tables, 25.0, (3.0, -2.0, 0.0))
+    log = RunLog()
+    nav = run_nav(shifted, _profile("inflate").with_set(["nav.readmit_tracking_epochs=60",
+                                                          "nav.gate_max_consecutive=60"]), log)
+    assert 58 <= _reject_run(nav) <= 61
+    assert log.counters.get("nav.gate_inflations", 0) >= 1
+    late = nav["t"].to_numpy() > 38.0
+    innov = np.abs(nav["innov_pos_n"].to_numpy(float)[late])
+    assert np.nanmax(innov) < 0.5           # following the shifted receiver again
