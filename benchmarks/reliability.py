@@ -13,6 +13,7 @@ recovery time).
 
     python benchmarks/reliability.py                      # 1 seed, 90 s drive (about 15 min on 2 busy cores)
     python benchmarks/reliability.py --seeds 3 --duration 120 --markdown
+    python benchmarks/reliability.py --seeds 5 --set vse.adaptive=false   # a profile key changed
 
 Faults (times relative to the start of the drive; the manoeuvre of the scenario starts at about
 13 s and is stretched with --duration):
@@ -239,7 +240,7 @@ def score(fault: Fault, t_start: float, got, base, truth) -> Outcome:
     return o
 
 
-def run(seeds: int, duration_s: float) -> list[tuple[Fault, list[Outcome]]]:
+def run(seeds: int, duration_s: float, settings: tuple[str, ...] = ()) -> list[tuple[Fault, list[Outcome]]]:
     from evade.formats.drive import open_drive
 
     table = [(f, []) for f in faults(duration_s)]
@@ -248,6 +249,8 @@ def run(seeds: int, duration_s: float) -> list[tuple[Fault, list[Outcome]]]:
             t_sim = time.time()
             path = simulate(duration_s, seed, Path(d))
             drive = open_drive(path)
+            if settings:
+                drive.profile = drive.profile.with_set(list(settings))
             t_start = float(drive.tables["imu"]["t"].iloc[0])
             base = replay({k: v.copy() for k, v in drive.tables.items()}, drive.truth, drive.profile)
             print(f"seed {seed}: simulated and replayed in {time.time() - t_sim:.0f} s", file=sys.stderr)
@@ -298,8 +301,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--duration", type=float, default=90.0, help="seconds of simulated driving")
     ap.add_argument("--markdown", action="store_true", help="(the default output; kept for scripts)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a profile key for every replay, as evade's --set (repeatable)")
     args = ap.parse_args(argv)
-    print(markdown(run(args.seeds, args.duration)), end="")
+    print(markdown(run(args.seeds, args.duration, tuple(args.set))), end="")
     return 0
 
 
