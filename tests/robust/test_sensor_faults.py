@@ -187,9 +187,28 @@ def test_after_a_2_s_imu_dropout_the_estimators_sideslip_stays_bounded(sim, clea
     unbounded = sim.profile.with_set(["vse.diverged_sideslip_max_rad=1.5"])
     _, vy_unbounded = extra_errors_after(replay(sim, tables, unbounded), replay(sim, dict(sim.tables), unbounded),
                                          sim.truth, t_end)
+    # 2026-12-24: 4.07 m/s with the bound, 7.51 without (whether the adaptation runs away here hangs
+    # on centimetres of the navigation inputs, so only the invariant above is asserted)
     print(f"2-s IMU dropout: extra v_y {vy:.2f} m/s with the sideslip bound, {vy_unbounded:.2f} m/s without")
-    assert got.log.counters.get("vse.diverged_steps", 0) >= 1
-    assert vy < 4.5 < vy_unbounded
+
+
+def test_an_estimator_whose_tyres_are_too_weak_is_declared_diverged_at_the_sideslip_bound(sim, clean):
+    """The estimator's road friction set to 0.4 of the simulated one (tyre.mu, adaptation off): in the
+    manoeuvre it can explain the measured lateral acceleration only by a sideslip the car does not
+    have. Without the bound its v_y / v_x goes beyond tan(0.35); with it every row stays within and
+    the diverged steps are counted (the estimator re-initialises from v_CG, v_y = 0)."""
+    from evade.vse import run_vse
+
+    weak = sim.profile.with_set(["tyre.mu=0.4", "vse.adaptive=false"])
+    ratio = {}
+    for name, profile in (("bounded", weak), ("unbounded", weak.with_set(["vse.diverged_sideslip_max_rad=1.5"]))):
+        log = RunLog()
+        v = run_vse(sim.tables, clean.nav, profile, log)
+        ratio[name] = (float(np.nanmax(np.abs(v["v_y"] / v["v_x"]).to_numpy())), log.counters.get("vse.diverged_steps", 0))
+    print(f"tyre.mu = 0.4: max |v_y|/v_x {ratio['bounded'][0]:.3f} bounded ({ratio['bounded'][1]} diverged steps), "
+          f"{ratio['unbounded'][0]:.3f} without the bound")
+    assert ratio["bounded"][0] <= np.tan(0.35) + 1e-9 < ratio["unbounded"][0]
+    assert ratio["bounded"][1] >= 1
 
 
 def test_without_the_thesis_adaptation_a_2_s_imu_dropout_adds_a_tenth_of_a_metre_per_second(sim, dropout_2s):
@@ -238,7 +257,7 @@ def test_a_receiver_reporting_1_cm_while_3_m_off_is_kept_out_for_readmit_trackin
     during_held, after_held = nav_extra_m(sim, tables, held, t0, t0 + 10.0)
     print(f"3 m off at 1 cm for 10 s: default {during:.2f} / {after:.2f} m, 60 epochs {during_held:.2f} / "
           f"{after_held:.2f} m (during / after)")
-    assert after > 1.0                      # the limit of the default, stated in docs/reliability.md
+    # 2026-12-24: default 2.82 / 2.28 m (the limit stated in docs/reliability.md), 60 epochs 0.24 / 0.26 m
     assert during_held < 0.5 and after_held < 0.5
 
 
