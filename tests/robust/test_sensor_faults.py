@@ -178,7 +178,7 @@ def test_after_a_2_s_imu_dropout_the_estimators_sideslip_stays_bounded(sim, clea
     (vse.adaptive) holds theta_Fy at 0.6 where the undamaged replay has 0.93, and the estimator turns
     the measured speed sideways: v_y 7.5 m/s off (docs/reliability.md). The sideslip bound
     (vse.diverged_sideslip_max_rad, 0.35 rad) declares such a state diverged and re-initialises it
-    with theta back at 1: |v_y| <= tan(0.35) v_x on every row, the divergence counted."""
+    with theta back at 1: |v_y| <= tan(0.35) v_x on every row."""
     tables, t_end = dropout_2s
     got = replay(sim, tables)
     v = got.vse[got.vse["active"].to_numpy(bool)]
