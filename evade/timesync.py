@@ -25,6 +25,7 @@ from typing import Any, Mapping
 import numpy as np
 import pandas as pd
 
+from evade.lowpass import running_median
 from evade.runlog import RunLog
 
 STAGE = "timesync"
@@ -184,8 +185,8 @@ def _median_slope(x: np.ndarray, y: np.ndarray) -> float:
 
 
 def _running_median(v: np.ndarray, n: int) -> np.ndarray:
-    from scipy.ndimage import median_filter
-    return median_filter(v, size=max(1, min(n, v.size)), mode="nearest")
+    """scipy.ndimage.median_filter(v, size=n, mode="nearest"), in numpy (evade.lowpass)."""
+    return running_median(v, n)
 
 
 def _fit_linear_spline(x: np.ndarray, o: np.ndarray, segment_s: float) -> tuple[np.ndarray, np.ndarray]:

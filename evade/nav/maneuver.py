@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from evade.geo import radii_of_curvature, wrap_angle
+from evade.lowpass import butter2_lowpass, filtfilt_iir2
 
 
 def dcm_b_n_rows(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -133,7 +134,6 @@ def angular_acceleration_zero_phase(t: np.ndarray, w_b: np.ndarray, cutoff_hz: f
     differentiated by central differences. No delay, so the term w_dot x r of the CG transfer is in
     phase with the specific force it corrects; not realisable in real time (see
     :class:`CausalAngularAcceleration`)."""
-    from scipy.signal import butter, filtfilt
     t = np.asarray(t, float)
     w = np.asarray(w_b, float)
     n = len(t)
@@ -142,8 +142,8 @@ def angular_acceleration_zero_phase(t: np.ndarray, w_b: np.ndarray, cutoff_hz: f
     dt = float(np.median(np.diff(t)))
     wn = 2.0 * cutoff_hz * dt                                   # cutoff / Nyquist
     if 0.0 < wn < 1.0 and n > 12:
-        b, a = butter(2, wn)
-        w = filtfilt(b, a, w, axis=0, padlen=min(3 * max(len(a), len(b)), n - 1))
+        # scipy.signal's butter(2, wn) and filtfilt(b, a, w, axis=0, padlen=3 * 3), in numpy
+        w = filtfilt_iir2(butter2_lowpass(wn), w, padlen=min(9, n - 1))
     return np.gradient(w, t, axis=0)
 
 
