@@ -23,7 +23,6 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
-from scipy import optimize
 
 from evade import stages as stage_table
 from evade.errors import ConfigError, EvadeError
@@ -253,6 +252,8 @@ def optimise(objective: Callable[[dict[str, float]], float], params: Sequence[Pa
         if callback:
             callback(ev, best[0])
         return val
+
+    from scipy import optimize   # here: the replay's metrics import this module, not the optimiser
 
     x0 = np.array([p.to_unit(p.start) for p in params])
     bounds = [(0.0, 1.0)] * len(params)

@@ -17,7 +17,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.sparse as sp
 
 from evade.errors import ConfigError
 
@@ -116,7 +115,10 @@ class OsqpSolver:
     def __init__(self, eps_abs: float = 1e-3, eps_rel: float = 1e-3, polish: bool = True,
                  warm_start: bool = True, max_iter: int = 4000, **_: object) -> None:
         import osqp
+        import scipy.sparse   # here: only OSQP needs it (about 0.1 s of every replay's start-up otherwise)
+
         self._osqp = osqp
+        self._sparse = scipy.sparse
         self.settings = dict(eps_abs=eps_abs, eps_rel=eps_rel, polishing=polish, warm_starting=warm_start,
                              max_iter=max_iter, verbose=False)
         self.warm_start_enabled = warm_start
@@ -143,8 +145,8 @@ class OsqpSolver:
         if self._prob is None or self._key != key:
             (ra, ca), (rp, cp) = self._patterns(qp)
             self._a_idx, self._p_idx = (ra, ca), (rp, cp)
-            a_csc = sp.csc_matrix((full_a[ra, ca], (ra, ca)), shape=full_a.shape)
-            p_csc = sp.csc_matrix((qp.h[rp, cp], (rp, cp)), shape=(nv, nv))
+            a_csc = self._sparse.csc_matrix((full_a[ra, ca], (ra, ca)), shape=full_a.shape)
+            p_csc = self._sparse.csc_matrix((qp.h[rp, cp], (rp, cp)), shape=(nv, nv))
             a_csc.sort_indices()
             p_csc.sort_indices()
             self._prob = self._osqp.OSQP()

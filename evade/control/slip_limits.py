@@ -11,9 +11,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from scipy.optimize import brentq
-
 from evade import tyre
+from evade.roots import brentq
 
 
 @dataclass(frozen=True)
@@ -93,5 +92,5 @@ def xi_alpha_bound(axle: AxleTyre, steer_max_rad: float) -> float:
     hi = axle.alpha_peak
     if c_delta(hi) >= 0.0:   # only if delta_max <= 0: no sign change before the peak
         return 1.0
-    root = brentq(c_delta, 0.0, hi, xtol=1e-12)
+    root = brentq(c_delta, 0.0, hi, xtol=1e-12)      # scipy.optimize.brentq's steps (evade.roots)
     return root / axle.alpha_peak
