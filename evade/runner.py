@@ -60,10 +60,10 @@ def _is_run_file(name: str) -> bool:
         return True
     if name.endswith(".png"):
         try:
-            from evade.reports.plots import FIGURES
+            from evade.reports import FIGURE_KEYS     # not evade.reports.plots: no matplotlib for this
         except ImportError:  # pragma: no cover - reports are part of evade
             return False
-        return name[:-4] in FIGURES
+        return name[:-4] in FIGURE_KEYS
     return False
 
 

@@ -42,3 +42,33 @@ def test_old_import_paths_of_cli_tune_still_resolve():
     assert tune.Objective is Objective and tune.evaluate_drive is evaluate_drive
     with pytest.raises(AttributeError):
         tune.no_such_name  # noqa: B018
+
+
+REPLAY_PROBE = """
+import json, sys
+from evade.cli.main import main
+codes = [main(["-q", "replay", {drive!r}, "-o", {out!r}, "--no-report"]) for _ in range(2)]   # the 2nd into a run dir
+print(json.dumps({{"codes": codes, "modules": sorted(m for m in sys.modules if m.startswith(("scipy.", "matplotlib")))}}))
+"""
+# what the replay's import path left behind (issue 19: about 2.5 s of each warm replay's
+# start-up on a quiet machine): scipy.signal (zero-phase Butterworth, now evade.lowpass), scipy.ndimage
+# (the time-pulse screen's running median, now evade.lowpass), scipy.optimize (the slip-angle
+# limit's root, now evade.roots; the tuner imports it when it tunes), scipy.stats (pulled in by
+# scipy.signal)
+NOT_ON_THE_REPLAY_PATH = ("scipy.signal", "scipy.ndimage", "scipy.optimize", "scipy.stats", "scipy.interpolate")
+
+
+def test_replay_imports_no_scipy_signal_ndimage_optimize(tmp_path):
+    """And with --no-report no matplotlib, also when the run directory of an earlier run is
+    cleared (its figure files are recognised by name, evade.reports.FIGURE_KEYS)."""
+    from pathlib import Path
+
+    drive = Path(__file__).resolve().parents[2] / "sample_logs" / "dlc_manual_1g.mcap"
+    proc = subprocess.run([sys.executable, "-c", REPLAY_PROBE.format(drive=str(drive), out=str(tmp_path / "run"))],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout.splitlines()[-1])
+    assert out["codes"] == [0, 0]
+    loaded = [m for m in NOT_ON_THE_REPLAY_PATH + ("matplotlib",) if m in out["modules"]]
+    assert loaded == [], f"evade replay imported {loaded}"
+    assert "scipy.special" in out["modules"]          # the probe sees scipy at all (the chi-square gate)

@@ -85,3 +85,11 @@ def test_read_run_rejects_a_non_run_directory(tmp_path):
 
     with pytest.raises(EvadeError, match="not a run directory|neither stage tables"):
         read_run(tmp_path)
+
+
+def test_figure_keys_are_the_figures_the_report_draws():
+    """evade.reports.FIGURE_KEYS (read when a run directory's files are recognised, without
+    matplotlib) lists exactly evade.reports.plots.FIGURES."""
+    from evade.reports import FIGURE_KEYS, plots
+
+    assert FIGURE_KEYS == tuple(plots.FIGURES)
