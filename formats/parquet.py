@@ -71,6 +71,14 @@ def to_arrow(df: pd.DataFrame, table: str, extra_meta: Mapping[str, Any] | None 
     return pa.Table.from_arrays(arrays, schema=pa.schema(fields, metadata=meta))
 
 
+def dictionary_columns(t: pa.Table) -> list[str]:
+    """The columns worth Parquet's dictionary encoding: all but the floating-point ones. A float
+    column of measurements has few repeated values, so the writer's attempt at a dictionary (its
+    default for every column) is wasted: on a one-hour run's nav table (360 k rows, 58 columns)
+    it doubled the writing time and made the file 10 % larger (issue 19)."""
+    return [f.name for f in t.schema if not pa.types.is_floating(f.type)]
+
+
 def write_table(df: pd.DataFrame, path: str | os.PathLike, table: str = "gnss",
                 extra_meta: Mapping[str, Any] | None = None,
                 columns_meta: Mapping[str, Any] | None = None) -> Path:
@@ -79,7 +87,8 @@ def write_table(df: pd.DataFrame, path: str | os.PathLike, table: str = "gnss",
     path = Path(path)
     tmp = _tmp_path(path)
     try:
-        pq.write_table(to_arrow(df, table, extra_meta, columns_meta), tmp, compression="zstd")
+        t = to_arrow(df, table, extra_meta, columns_meta)
+        pq.write_table(t, tmp, compression="zstd", use_dictionary=dictionary_columns(t))
         _fsync(tmp)
         os.replace(tmp, path)
     finally:

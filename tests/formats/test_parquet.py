@@ -98,3 +98,16 @@ def test_reading_something_else_names_the_file(tmp_path):
         fp.read_table(bad)
     with pytest.raises(FormatError, match="missing.parquet"):
         fp.read_table(tmp_path / "missing.parquet")
+
+
+def test_floats_are_written_without_dictionary_other_columns_with(tmp_path):
+    """write_table leaves Parquet's dictionary encoding to the non-float columns (issue 19: it
+    doubled the writing time of float tables), and the table reads back unchanged."""
+    df = pd.DataFrame({"t": np.linspace(0.0, 1.0, 500), "x_m": np.random.default_rng(1).normal(size=500),
+                       "mode": ["init", "ins"] * 250, "gnss_update": [True, False] * 250})
+    path = fp.write_table(df, tmp_path / "nav.parquet", table="nav")
+    meta = pq.ParquetFile(path).metadata.row_group(0)
+    encodings = {meta.column(i).path_in_schema: set(meta.column(i).encodings) for i in range(meta.num_columns)}
+    assert not {"PLAIN_DICTIONARY", "RLE_DICTIONARY"} & encodings["x_m"]
+    assert {"PLAIN_DICTIONARY", "RLE_DICTIONARY"} & encodings["mode"]
+    pd.testing.assert_frame_equal(fp.read_table(path), df, check_dtype=False)
