@@ -331,12 +331,17 @@ class RowThinner:
 AID_ROW_COLUMNS = ("t",) + ALL_WHEEL_COLUMNS + ("brake_pressure",)
 
 
-def vehicle_records(vehicle: pd.DataFrame) -> list[dict[str, float]]:
-    """The ``vehicle`` rows as the aids read them (t, wheel_speed_*, brake_pressure as floats), in time order."""
+def vehicle_frame(vehicle: pd.DataFrame) -> pd.DataFrame:
+    """The ``vehicle`` columns the aids read (t, wheel_speed_*, brake_pressure as floats), rows
+    with a finite t, in time order."""
     cols = [c for c in AID_ROW_COLUMNS if c in vehicle]
     v = vehicle[cols].apply(pd.to_numeric, errors="coerce").astype(float)
-    v = v[np.isfinite(v["t"])].sort_values("t", kind="stable")
-    return v.to_dict("records")
+    return v[np.isfinite(v["t"])].sort_values("t", kind="stable")
+
+
+def vehicle_records(vehicle: pd.DataFrame) -> list[dict[str, float]]:
+    """The ``vehicle`` rows as the aids read them (:func:`vehicle_frame`), one dict per row."""
+    return vehicle_frame(vehicle).to_dict("records")
 
 
 def vehicle_rows(vehicle: pd.DataFrame | None, profile: Any, log: RunLog, stage: str = "nav") -> list[dict[str, float]]:
@@ -360,7 +365,11 @@ def vehicle_rows(vehicle: pd.DataFrame | None, profile: Any, log: RunLog, stage:
                     "(set them, or the aids off)", key="aid_geometry_unset")
         return []
     thin = RowThinner(1.0 / float(nav["vehicle_aid_rate_hz"]))
-    return [r for r in vehicle_records(vehicle) if thin.keep(r["t"])]
+    v = vehicle_frame(vehicle)
+    # thinned on the time column first: only the kept rows become dicts (a one-hour drive's CAN
+    # rows as dicts took seconds)
+    kept = np.fromiter((thin.keep(t) for t in v["t"].tolist()), bool, len(v))
+    return v[kept].to_dict("records")
 
 
 GEOMETRY_KEYS = ("mounting.r_imu_cg_b_m", "vehicle.l_r_m", "vehicle.h_cg_m", "vehicle.wheel_radius_m",

@@ -190,3 +190,26 @@ def test_aids_switch_themselves_off_on_a_car_without_its_geometry():
     assert unset_geometry_keys(unset) == ["vehicle.l_r_m"]
     assert vehicle_rows(veh, unset, log) == []
     assert any(e.key == "aid_geometry_unset" and "vehicle.l_r_m" in e.message for e in log.warnings())
+
+
+def test_vehicle_rows_thin_the_records_as_the_streaming_feed_does():
+    """vehicle_rows thins on the time column before making dicts: the same rows as thinning the
+    dicts of vehicle_records one by one (the closed loop's streaming feed), out-of-order and
+    non-finite times included."""
+    import pandas as pd
+
+    from evade.nav.aid import ALL_WHEEL_COLUMNS, RowThinner, vehicle_records, vehicle_rows
+    from evade.runlog import RunLog
+
+    rng = np.random.default_rng(5)
+    t = np.round(np.cumsum(rng.uniform(0.002, 0.02, 3000)), 4)
+    t[[10, 500]] = np.nan
+    t[[100, 101]] = t[[101, 100]]
+    df = pd.DataFrame({"t": t, **{c: rng.uniform(0, 30, t.size) for c in ALL_WHEEL_COLUMNS},
+                       "brake_pressure": rng.uniform(0, 5, t.size), "other": 1})
+    prof = defaults()
+    prof["nav"]["wheel_aiding"] = True
+    thin = RowThinner(1.0 / float(prof["nav"]["vehicle_aid_rate_hz"]))
+    want = [r for r in vehicle_records(df) if thin.keep(r["t"])]
+    got = vehicle_rows(df, prof, RunLog())
+    assert 0 < len(got) < len(df) and got == want
