@@ -6,8 +6,8 @@ planner and the MPC run once) with `evade simulate` into the cache folder, then 
 fresh process, ``--repeat`` times, and prints the median per part: process start-up and imports,
 decoding the drive, each stage (navigation, state estimator, control), metrics and the run
 directory, the report, and the whole command's wall time, each as a real-time factor (drive
-seconds / wall seconds), with the peak resident memory (ru_maxrss) of the replaying process. The
-first replay of each drive is a warm-up (kernels loaded or compiled) and is not counted.
+seconds / wall seconds), with the CPU time (user + system) and the peak resident memory
+(ru_maxrss) of the replaying process. The first replay of each drive is a warm-up (kernels loaded or compiled) and is not counted.
 
     python benchmarks/bench_replay.py                       # 10 min and 1 h drives
     python benchmarks/bench_replay.py --four-hours          # and a 4 h one
@@ -58,6 +58,7 @@ run = evade.runner.replay(sys.argv[2], (), None, sys.argv[3], report=sys.argv[4]
 stages = {k: v["seconds"] for k, v in run.metrics.get("stages", {}).items()}
 print(json.dumps({"parts": parts, "stages": stages, "drive_s": run.metrics["drive"]["duration_s"],
                   "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+                  "cpu": resource.getrusage(resource.RUSAGE_SELF).ru_utime + resource.getrusage(resource.RUSAGE_SELF).ru_stime,
                   "boot": boot}))
 """
 
@@ -131,8 +132,8 @@ def main() -> None:
     print(f"# {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, load {os.getloadavg()[0]:.1f}, "
           f"{os.cpu_count()} cpus, python {sys.version.split()[0]}", flush=True)
     cols = ["start-up", "imports", "decode", "nav", "vse", "control", "stages", "metrics", "write", "report", "whole"]
-    print("| drive | " + " | ".join(cols) + " | peak RSS |")
-    print("|---|" + "---:|" * (len(cols) + 1))
+    print("| drive | " + " | ".join(cols) + " | whole, CPU | peak RSS |")
+    print("|---|" + "---:|" * (len(cols) + 2))
     for m in minutes:
         drive = drive_for(m * 60.0, evade)
         out = CACHE / f"run_{int(m * 60)}s"
@@ -156,9 +157,12 @@ def main() -> None:
             "whole": med(lambda r: r["wall"]),
         }
         cells = [f"{secs[c]:.2f} s ({dur / secs[c]:.0f}x)" if secs[c] > 0 else "–" for c in cols]
-        print(f"| {m:.0f} min | " + " | ".join(cells) + f" | {med(lambda r: r['rss_mb']):.0f} MB |", flush=True)
+        cpu = med(lambda r: r["cpu"])
+        print(f"| {m:.0f} min | " + " | ".join(cells) + f" | {cpu:.2f} s ({dur / cpu:.0f}x) | "
+              f"{med(lambda r: r['rss_mb']):.0f} MB |", flush=True)
     print(f"# load {os.getloadavg()[0]:.1f} at the end; start-up = process start and interpreter until the "
-          "first import; each cell: median seconds (real-time factor)")
+          "first import; each cell: median seconds (real-time factor); whole, CPU: user + system time "
+          "of the replaying process (the steadier figure on a shared machine)")
 
 
 if __name__ == "__main__":
