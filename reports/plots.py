@@ -359,10 +359,43 @@ FIGURES: dict[str, Callable[[Sequence[RunData]], Figure | None]] = {
 }
 
 
+# a line of more samples than this is thinned before drawing (issue 19: a one-hour drive's
+# 360 k IMU-rate rows per line cost the report seconds, and 800 pixels cannot show them)
+MAX_LINE_POINTS = 8000
+
+
+def envelope_indices(y: np.ndarray, buckets: int) -> np.ndarray:
+    """Indices into ``y`` that keep its shape when drawn: the first and last sample and, in each
+    of ``buckets`` runs of consecutive samples, the smallest and the largest (NaN counted as
+    neither: a run of only NaNs keeps a NaN, so gaps stay gaps). Sorted, unique."""
+    y = np.asarray(y, float)
+    n = y.size
+    k = max(1, -(-n // buckets))
+    pad = -n % k
+    low = np.concatenate([np.where(np.isnan(y), np.inf, y), np.full(pad, np.inf)]).reshape(-1, k)
+    high = np.concatenate([np.where(np.isnan(y), -np.inf, y), np.full(pad, -np.inf)]).reshape(-1, k)
+    start = np.arange(low.shape[0]) * k
+    idx = np.concatenate([[0, n - 1], start + np.argmin(low, axis=1), start + np.argmax(high, axis=1)])
+    return np.unique(np.clip(idx, 0, n - 1))
+
+
+def thin_lines(fig: Figure, max_points: int = MAX_LINE_POINTS) -> None:
+    """Thin every line of ``fig`` longer than ``max_points`` to its envelope
+    (:func:`envelope_indices`, about max_points samples): for drawing only, the run's tables
+    are not touched."""
+    for ax in fig.axes:
+        for line in ax.get_lines():
+            x, y = np.asarray(line.get_xdata(), float), np.asarray(line.get_ydata(), float)
+            if x.size > max_points and x.size == y.size:
+                keep = envelope_indices(y, max_points // 2)
+                line.set_data(x[keep], y[keep])
+
+
 def all_figures(runs: Sequence[RunData]) -> dict[str, Figure]:
     out = {}
     for key, fn in FIGURES.items():
         fig = fn(runs)
         if fig is not None:
+            thin_lines(fig)
             out[key] = fig
     return out

@@ -93,3 +93,27 @@ def test_figure_keys_are_the_figures_the_report_draws():
     from evade.reports import FIGURE_KEYS, plots
 
     assert FIGURE_KEYS == tuple(plots.FIGURES)
+
+
+def test_long_lines_are_thinned_to_their_envelope_for_drawing():
+    """reports.plots.thin_lines: a line of 100 k samples is drawn from about MAX_LINE_POINTS of
+    them, its extremes, ends and NaN gap kept; a short line is left as it is."""
+    import numpy as np
+
+    from evade.reports import plots
+
+    t = np.linspace(0.0, 3600.0, 100_000)
+    y = np.sin(t / 30.0) + 1e-3 * np.cos(7.0 * t)
+    y[54_321] = 5.0                                   # a one-sample spike
+    y[20_000:20_500] = np.nan                         # a gap
+    fig, ax = plots.plt.subplots()
+    long_line, = ax.plot(t, y)
+    short_line, = ax.plot(t[:100], y[:100])
+    plots.thin_lines(fig)
+    xs, ys = long_line.get_xdata(), long_line.get_ydata()
+    assert len(xs) <= plots.MAX_LINE_POINTS + 2
+    assert np.nanmax(ys) == 5.0 and np.nanmin(ys) == np.nanmin(y)
+    assert xs[0] == t[0] and xs[-1] == t[-1] and np.all(np.diff(xs) > 0)
+    assert np.isnan(ys[(xs > t[20_000]) & (xs < t[20_499])]).any()
+    assert len(short_line.get_xdata()) == 100
+    plots.plt.close(fig)
