@@ -115,31 +115,32 @@ def _profile_of(path: Path, reader: mcap_fmt.DriveReader, profiles: Any, sets: A
 
 
 def _read_messages(ctx: DecodeContext, registry: Registry, progress: Callable[..., None] | None) -> int:
-    """The one pass over the file: each message to the decoder of its channel (chosen once per
-    channel), the others counted as skipped. Returns the number of messages read."""
+    """The one pass over the file, chunk by chunk: each channel's messages of a chunk to the
+    decoder of the channel (chosen once per channel) as one batch, the others counted as skipped.
+    Returns the number of messages read."""
     reader = ctx.reader
-    route: dict[int, Callable[[mcap_fmt.ChannelInfo, float, bytes], None] | None] = {}  # channel id -> add
+    route: dict[int, ChannelDecoder | None] = {}  # channel id -> the decoder that reads it
 
-    def decoder_of(ch: mcap_fmt.ChannelInfo) -> Callable[[mcap_fmt.ChannelInfo, float, bytes], None] | None:
+    def decoder_of(ch: mcap_fmt.ChannelInfo) -> ChannelDecoder | None:
         name = registry.lookup(ch) if not ctx.feeds.ignored(ch.topic) else None   # channels.topics: ignore
         dec: ChannelDecoder | None = ctx.decoders.get(name) if name is not None else None
-        route[ch.id] = dec.add if dec is not None and dec.accepts(ch) else None
+        route[ch.id] = dec if dec is not None and dec.accepts(ch) else None
         return route[ch.id]
 
     total = reader.message_count_estimate()
     n = 0
     # file order: no merge of chunks across channels (every channel is decoded on its own; a
     # channel whose messages come out of log-time order is sorted by its decoder)
-    for ch, log_time_ns, data in reader.iter_messages(log_time_order=False, convert_cdr=False,
-                                                      include_foreign=lambda c: registry.lookup(c) is not None):
-        n += 1
-        if progress is not None and n % 20000 == 0:
-            progress(n, total, "reading")
-        add = route[ch.id] if ch.id in route else decoder_of(ch)
-        if add is None:
-            ctx.skip(ch.topic)
+    for ch, batch in reader.iter_batches(convert_cdr=False, include_foreign=lambda c: registry.lookup(c) is not None):
+        k = len(batch)
+        if progress is not None and (n + k) // 20000 > n // 20000:
+            progress(n + k, total, "reading")
+        n += k
+        dec = route[ch.id] if ch.id in route else decoder_of(ch)
+        if dec is None:
+            ctx.skip(ch.topic, k)
         else:
-            add(ch, log_time_ns * 1e-9, data)
+            dec.add_batch(ch, batch)
     return n
 
 

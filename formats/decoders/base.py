@@ -12,6 +12,7 @@ import pandas as pd
 
 from evade.formats.decoders.channels import ChannelMap, channel_map
 from evade.formats.mcap import ChannelInfo, DriveReader
+from evade.formats.mcap.batches import MessageBatch
 from evade.profile import Profile
 from evade.runlog import RunLog
 
@@ -81,6 +82,13 @@ class ChannelDecoder:
     def add(self, channel: ChannelInfo, t: float, data: bytes) -> None:
         """One message of ``channel`` at logger time ``t`` [s]."""
         raise NotImplementedError
+
+    def add_batch(self, channel: ChannelInfo, batch: MessageBatch) -> None:
+        """The messages of one chunk of ``channel`` (:class:`~evade.formats.mcap.batches.MessageBatch`,
+        in log-time order). By default :meth:`add` per message, at logger time
+        ``log_time_ns * 1e-9``; a decoder of many small messages adds them at once instead."""
+        for lt, data in batch.messages():
+            self.add(channel, lt * 1e-9, data)
 
     def end_of_messages(self) -> None:
         """The last message has been added (flush what is buffered)."""

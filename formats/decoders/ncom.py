@@ -9,6 +9,7 @@ from evade.formats.decoders.base import ChannelDecoder, DecodedTables, DecodeCon
 from evade.formats.decoders.payloads import Payloads, return_free_memory
 from evade.formats.decoders.registry import register
 from evade.formats.mcap import ChannelInfo
+from evade.formats.mcap.batches import MessageBatch
 
 class NcomDecoder(ChannelDecoder):
     name = "ncom"
@@ -20,6 +21,9 @@ class NcomDecoder(ChannelDecoder):
 
     def add(self, channel: ChannelInfo, t: float, data: bytes) -> None:
         self.payloads.append(t, data)
+
+    def add_batch(self, channel: ChannelInfo, batch: MessageBatch) -> None:
+        self.payloads.extend(batch)
 
     def finish(self, out: DecodedTables) -> None:
         if not len(self.payloads):

@@ -31,6 +31,23 @@ class Payloads:
             self.ordered = False
         self._last = t
 
+    def extend(self, batch: Any, start: int = 0, stop: int | None = None) -> None:
+        """Messages ``start:stop`` of a :class:`~evade.formats.mcap.batches.MessageBatch` (or any
+        object with ``times_s()``, ``payload_bytes()``, ``starts`` and ``ends``), as
+        :meth:`append` of each would add them."""
+        if start != 0 or (stop is not None and stop != len(batch)):
+            batch = _sliced(batch, start, stop)
+        if not len(batch):
+            return
+        t = batch.times_s()
+        data = batch.payload_bytes()
+        self.ends.frombytes((len(self.buf) + np.cumsum(batch.ends - batch.starts)).astype(np.int64).tobytes())
+        self.buf += memoryview(data)
+        self.times.frombytes(np.ascontiguousarray(t, dtype=np.float64).tobytes())
+        if self.ordered and (t[0] < self._last or (len(t) > 1 and (np.diff(t) < 0).any())):
+            self.ordered = False
+        self._last = float(t[-1])
+
     def __len__(self) -> int:
         return len(self.ends)
 
@@ -48,6 +65,12 @@ class Payloads:
         lengths = (ends - starts)[order]
         return buf, np.cumsum(lengths), times[order]
 
+
+def _sliced(batch: Any, start: int, stop: int | None) -> Any:
+    from evade.formats.mcap.batches import MessageBatch
+
+    sl = slice(start, stop)
+    return MessageBatch(batch.channel_id, batch.log_time_ns[sl], batch.buf, batch.starts[sl], batch.ends[sl])
 
 
 def return_free_memory() -> None:

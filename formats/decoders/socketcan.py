@@ -25,6 +25,7 @@ from evade.formats.decoders.payloads import Payloads, return_free_memory
 from evade.formats.decoders.registry import register
 from evade.formats.decoders.signals import canonical_from_signals
 from evade.formats.mcap import ChannelInfo
+from evade.formats.mcap.batches import MessageBatch
 from evade.runlog import Event, RunLog
 
 STAGE = "formats.drive"
@@ -163,6 +164,22 @@ class SocketcanDecoder(ChannelDecoder):
         self.frames_in_block[bus] += max(1, len(data) // 16)
         if self.frames_in_block[bus] >= CAN_BLOCK_FRAMES:
             self._flush(bus)
+
+    def add_batch(self, channel: ChannelInfo, batch: MessageBatch) -> None:
+        """:meth:`add` of each message, with the blocks flushed after the same messages."""
+        bus = self.bus(channel.topic)
+        frames = np.maximum(1, (batch.ends - batch.starts) // 16)
+        done, n = 0, len(batch)
+        while done < n:
+            room = CAN_BLOCK_FRAMES - self.frames_in_block[bus]
+            cum = np.cumsum(frames[done:])
+            k = int(np.searchsorted(cum, room, side="left"))   # the message that fills the block
+            stop = min(n, done + k + 1)
+            self.blocks[bus].extend(batch, done, stop)
+            self.frames_in_block[bus] += int(cum[stop - done - 1])
+            done = stop
+            if self.frames_in_block[bus] >= CAN_BLOCK_FRAMES:
+                self._flush(bus)
 
     def _flush(self, bus: str) -> None:
         chunk = self.blocks.pop(bus, None)

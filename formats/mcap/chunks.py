@@ -13,8 +13,9 @@ import numpy as np
 from mcap.opcode import Opcode
 
 from evade.formats.bounded import open_bounded
+from evade.formats.mcap.batches import MessageBatch, batches_of_messages, indexed_batches, parse_message_indexes
 from evade.formats.mcap.catalog import Catalog, select
-from evade.formats.mcap.records import REC_HDR, chunk_errors, parse_chunk_body
+from evade.formats.mcap.records import REC_HDR, ChunkRecords, chunk_errors, decompress_chunk_body, parse_chunk_body
 
 Message = tuple[int, int, bytes]  # channel id, log_time [ns], data
 
@@ -63,6 +64,52 @@ class ChunkIndexReader:
                 yield from msgs
                 del msgs
 
+    def file_order_batches(self, wanted: set[int] | None) -> Iterator[list[MessageBatch]]:
+        """The messages of :meth:`file_order`, chunk by chunk as one batch per channel
+        (:mod:`.batches`): the same messages, times and payloads, no Python object per message."""
+        chunks = sorted(self._chunks(wanted), key=lambda c: c.chunk_start_offset)
+        with open_bounded(self.path) as f:
+            for ci in chunks:
+                yield self.load_chunk_batches(f, ci, wanted)
+
+    def load_chunk_batches(self, f: BinaryIO, ci: Any, wanted: set[int] | None) -> list[MessageBatch]:
+        """:meth:`load_chunk` as batches: through the chunk's message indexes when they describe
+        its bytes exactly, else by walking its records; [] when the chunk is damaged."""
+        idx_len = int(getattr(ci, "message_index_length", 0) or 0)
+        idx_start = ci.chunk_start_offset + ci.chunk_length
+        offsets = ci.message_index_offsets or {}
+        use_index = bool(offsets) and idx_len > 0 and all(idx_start <= o < idx_start + idx_len for o in offsets.values())
+        try:
+            f.seek(ci.chunk_start_offset)
+            data = f.read(ci.chunk_length + (idx_len if use_index else 0))
+            op, length = REC_HDR.unpack_from(data, 0)
+            if op != Opcode.CHUNK or len(data) < 9 + length:
+                raise ValueError("not a chunk")
+            _, buf = decompress_chunk_body(data[9:9 + length], partial=False)
+            index = parse_message_indexes(data[ci.chunk_length:]) if use_index else None
+            found = indexed_batches(buf, index, wanted) if index else None
+            if found is None:
+                recs = ChunkRecords(buf)
+            del data
+        except chunk_errors():
+            self._bad(f, ci)
+            return []
+        if found is None:
+            self.catalog.register(recs)
+            return batches_of_messages(select(recs.messages, wanted))
+        batches, others = found
+        for recs in others:
+            self.catalog.register(recs)
+        return batches
+
+    def _bad(self, f: BinaryIO, ci: Any) -> None:
+        """Record the damaged chunk ``ci`` with what its message indexes say it held."""
+        cat = self.catalog
+        if ci.chunk_start_offset not in cat.bad_chunk_details:
+            detail = cat.bad_chunk(ci.chunk_start_offset, ci.message_start_time, ci.message_end_time)
+            detail["messages"].update(self.message_index_counts(f, ci))
+        cat.problems["bad_chunks"] = len(cat.bad_chunk_details)
+
     def load_chunk(self, f: BinaryIO, ci: Any, wanted: set[int] | None) -> list[Message]:
         """The (wanted) messages of the chunk ``ci`` indexes, sorted by log time; [] when the
         chunk is damaged (recorded in the catalog)."""
@@ -74,11 +121,7 @@ class ChunkIndexReader:
                 raise ValueError("not a chunk")
             _, recs = parse_chunk_body(raw[9:9 + length], partial=False)
         except chunk_errors():
-            cat = self.catalog
-            if ci.chunk_start_offset not in cat.bad_chunk_details:
-                detail = cat.bad_chunk(ci.chunk_start_offset, ci.message_start_time, ci.message_end_time)
-                detail["messages"].update(self.message_index_counts(f, ci))
-            cat.problems["bad_chunks"] = len(cat.bad_chunk_details)
+            self._bad(f, ci)
             return []
         self.catalog.register(recs)
         return select(recs.messages, wanted)

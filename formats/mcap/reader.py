@@ -29,6 +29,7 @@ from evade.errors import FormatError
 from evade.formats.bounded import open_bounded
 from evade.formats.mcap.attachments import Attachments, read_attachment, record_at
 from evade.formats.mcap.catalog import Catalog
+from evade.formats.mcap.batches import MessageBatch, batches_of_messages
 from evade.formats.mcap.chunks import ChunkIndexReader, Message
 from evade.formats.mcap.index import read_summary, summary_fits
 from evade.formats.mcap.layout import AttachmentInfo, ChannelInfo, yielded_encoding
@@ -264,6 +265,63 @@ class DriveReader:
                     yield ci, log_time, out
             elif action == _FOREIGN:
                 self._problems["foreign_messages_skipped"] += 1
+
+    def iter_batches(self, include_foreign: bool | Callable[[ChannelInfo], bool] = False,
+                     convert_cdr: bool = True) -> Iterator[tuple[ChannelInfo, MessageBatch]]:
+        """The messages of ``iter_messages(log_time_order=False)``, chunk by chunk as one
+        :class:`~.batches.MessageBatch` per channel (each channel's messages of a chunk in
+        log-time order; the channels of a chunk one after the other). The same messages, counts
+        and problems, without a Python object per message: at most one chunk is held."""
+        self._problems["foreign_messages_skipped"] = 0
+        plan: dict[int, tuple[ChannelInfo, int] | None] = {}
+
+        def plan_for(cid: int) -> tuple[ChannelInfo, int] | None:
+            if cid not in self._channels:
+                return None   # its Channel record was in a damaged chunk (not remembered: it may come later)
+            ci = self._info(cid)
+            if not ci.supported:
+                wanted = include_foreign(ci) if callable(include_foreign) else include_foreign
+                action = _PASS if wanted else _FOREIGN
+            else:
+                action = _CONVERT if ci.source_encoding == "cdr" and convert_cdr else _PASS
+            plan[cid] = (ci, action)
+            return plan[cid]
+
+        read = self.read_counts = {}
+        for batches in self._batch_source():
+            for batch in batches:
+                cid, n = batch.channel_id, len(batch)
+                read[cid] = read.get(cid, 0) + n
+                entry = plan.get(cid) or plan_for(cid)
+                if entry is None:
+                    self._catalog.count_problem("unknown_channel_messages", n)
+                    continue
+                ci, action = entry
+                if action == _PASS:
+                    yield ci, batch
+                elif action == _CONVERT:
+                    out = self._converted(ci, batch)
+                    if out is not None:
+                        yield ci, out
+                elif action == _FOREIGN:
+                    self._problems["foreign_messages_skipped"] += n
+
+    def _converted(self, ci: ChannelInfo, batch: MessageBatch) -> MessageBatch | None:
+        """A batch of cdr messages in the drive's own encoding (those that do not decode counted)."""
+        kept = []
+        for lt, data in batch.messages():
+            out = self._cdr.convert(ci.id, self.schema(ci.id), data)
+            if out is None:
+                self._problems["bad_cdr"] += 1
+            else:
+                kept.append((ci.id, lt, out))
+        return batches_of_messages(kept)[0] if kept else None
+
+    def _batch_source(self) -> Iterator[list[MessageBatch]]:
+        if self._summary is not None and self._index is not None:
+            return self._index.file_order_batches(None)
+        scan = RecordScan(self.path, self.size, self._catalog)
+        return (batches_of_messages(item) for kind, item in scan.records() if kind == "messages")
 
     def _message_source(self, topic_set: set[str] | None, log_time_order: bool) -> Iterator[Message]:
         if self._summary is not None and self._index is not None:

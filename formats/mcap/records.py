@@ -77,17 +77,19 @@ def read_record(body: bytes | memoryview, cls: type) -> Any:
 
 class ChunkRecords:
     """Records of one decompressed chunk: messages as (channel_id, log_time, data), plus channels
-    and schemas; parsing stops at the last complete record (for chunks cut by truncation)."""
+    and schemas; parsing stops at the last complete record (for chunks cut by truncation).
+    ``start``/``stop``: only the records of that byte range (``complete_bytes`` is then where
+    the last complete record of the range ends)."""
 
     __slots__ = ("messages", "channels", "schemas", "complete_bytes")
 
-    def __init__(self, buf: bytes) -> None:
+    def __init__(self, buf: bytes, start: int = 0, stop: int | None = None) -> None:
         self.messages: list[tuple[int, int, bytes]] = []
         self.channels: list[Channel] = []
         self.schemas: list[Schema] = []
         mv = memoryview(buf)
-        n = len(buf)
-        off = 0
+        n = len(buf) if stop is None else stop
+        off = start
         unpack_hdr = REC_HDR.unpack_from
         unpack_msg = MSG_HDR.unpack_from
         append = self.messages.append
@@ -111,6 +113,13 @@ class ChunkRecords:
 
 def parse_chunk_body(body: bytes, partial: bool) -> tuple[dict[str, Any], ChunkRecords]:
     """Chunk record body -> header fields and its records (as many as are complete)."""
+    head, raw = decompress_chunk_body(body, partial)
+    return head, ChunkRecords(raw)
+
+
+def decompress_chunk_body(body: bytes, partial: bool) -> tuple[dict[str, Any], bytes]:
+    """Chunk record body -> header fields and the decompressed records (CRC and size checked
+    unless ``partial``)."""
     start, end, usize, crc = CHUNK_FIXED.unpack_from(body, 0)
     (clen,) = struct.unpack_from("<I", body, 28)
     compression = bytes(body[32:32 + clen]).decode("utf-8", errors="replace")
@@ -121,7 +130,7 @@ def parse_chunk_body(body: bytes, partial: bool) -> tuple[dict[str, Any], ChunkR
     raw = decompress(compression, data, usize, partial=partial)
     if not partial and (len(raw) != usize or (crc and zlib.crc32(raw) != crc)):
         raise FormatError("chunk CRC/size mismatch")
-    return head, ChunkRecords(raw)
+    return head, raw
 
 
 def chunk_time_range(body: bytes) -> tuple[int | None, int | None]:
