@@ -1,10 +1,14 @@
 """Benchmark: `evade import` of a one-hour drive (~2.5 M CAN frames, 18 k NAV-PVT, 360 k NCOM).
 
 Writes a synthetic one-hour drive (with 1 Hz time pulses and TIM-TP) in the DRIVE-FORMAT layout with evade's own encoders (sample
-vehicle DBCs), then runs `evade import` on it in a fresh process and prints wall time and peak
-memory (VmHWM of that process). Targets (issue 2): <= 60 s and <= 500 MB on the 2-core machine.
+vehicle DBCs), then runs `evade import` on it ``--repeat`` times, each in a fresh process, and
+prints per run the wall time of the command (from the call of the CLI's main, so without the
+interpreter's start), its CPU time (user + system of that process), the MB/s of MCAP both give,
+and the peak memory (VmHWM of that process), then the medians and `uptime`'s load. Targets:
+issue 2 <= 60 s and <= 500 MB; issue 19 >= 50 MB/s. On a loaded machine the CPU figure is the
+steadier one.
 
-    python benchmarks/bench_import.py [--minutes 60] [--keep DIR]
+    python benchmarks/bench_import.py [--minutes 60] [--keep DIR] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -12,7 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -93,6 +97,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--minutes", type=float, default=60.0)
     ap.add_argument("--keep", type=Path, default=None)
+    ap.add_argument("--repeat", type=int, default=3, help="imports, each in a fresh process (median printed)")
     args = ap.parse_args()
     work = args.keep or Path(tempfile.mkdtemp(prefix="evade-bench-import-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -101,20 +106,34 @@ def main() -> None:
         t0 = time.perf_counter()
         counts = make_drive(drive, args.minutes)
         print(f"wrote {drive} ({drive.stat().st_size / 1e6:.0f} MB) in {time.perf_counter() - t0:.1f} s: {counts}")
-    # VmHWM of the child itself: ru_maxrss would include what the parent held when it forked
-    code = ("import sys,time;from evade.cli.main import main;t=time.perf_counter();"
-            "rc=main(['-q','import',sys.argv[1],'-o',sys.argv[2]]);"
-            "hwm=[l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1];"
-            "print('RESULT',rc,time.perf_counter()-t,int(hwm)/1024)")
-    out = subprocess.run([sys.executable, "-c", code, str(drive), str(work / "tables")], capture_output=True, text=True)
-    line = [l for l in out.stdout.splitlines() if l.startswith("RESULT")]
-    if not line:
-        print(out.stdout, out.stderr)
-        raise SystemExit(1)
-    _, rc, secs, mb = line[0].split()
-    print(f"evade import: exit {rc}, {float(secs):.1f} s wall, peak RSS {float(mb):.0f} MB "
-          f"(targets: <= 60 s, <= 500 MB); tables: {sorted(p.name for p in (work / 'tables').glob('*.parquet'))}")
+    size_mb = drive.stat().st_size / 1e6
+    runs = [import_once(drive, work / "tables") for _ in range(args.repeat)]
+    for r in runs:
+        print(f"evade import: exit {r['rc']}, {r['wall']:.2f} s wall ({size_mb / r['wall']:.1f} MB/s), "
+              f"{r['cpu']:.2f} s CPU ({size_mb / r['cpu']:.1f} MB/s), peak RSS {r['rss']:.0f} MB, load {r['load']:.1f}")
+    wall, cpu, rss = (statistics.median(r[k] for r in runs) for k in ("wall", "cpu", "rss"))
+    print(f"median of {len(runs)}: {size_mb:.1f} MB of MCAP in {wall:.2f} s wall = {size_mb / wall:.1f} MB/s, "
+          f"{cpu:.2f} s CPU = {size_mb / cpu:.1f} MB/s; peak RSS {rss:.0f} MB (targets: >= 50 MB/s, <= 500 MB); "
+          f"tables: {sorted(p.name for p in (work / 'tables').glob('*.parquet'))}")
+    print("uptime:", subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip())
 
+
+# VmHWM of the child itself: ru_maxrss would include what the parent held when it forked
+CHILD = ("import os,resource,sys,time;from evade.cli.main import main;t=time.perf_counter();"
+         "rc=main(['-q','import',sys.argv[1],'-o',sys.argv[2]]);w=time.perf_counter()-t;"
+         "u=resource.getrusage(resource.RUSAGE_SELF);"
+         "hwm=[l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1];"
+         "print('RESULT',rc,w,u.ru_utime+u.ru_stime,int(hwm)/1024,os.getloadavg()[0])")
+
+
+def import_once(drive: Path, out: Path) -> dict:
+    proc = subprocess.run([sys.executable, "-c", CHILD, str(drive), str(out)], capture_output=True, text=True)
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT")]
+    if not line:
+        print(proc.stdout, proc.stderr)
+        raise SystemExit(1)
+    _, rc, wall, cpu, rss, load = line[0].split()
+    return {"rc": int(rc), "wall": float(wall), "cpu": float(cpu), "rss": float(rss), "load": float(load)}
 
 if __name__ == "__main__":
     main()

@@ -13,7 +13,6 @@ Channels no decoder reads are listed and skipped, never an error.
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -184,7 +183,11 @@ def _truth(reader: mcap_fmt.DriveReader, path: Path, log: RunLog) -> tuple[pd.Da
     t_off = next((a.offset for a in reversed(reader.attachment_info) if a.name == "truth.parquet"), None)
     where = f" at offset {t_off}" if t_off is not None else ""
     try:
-        return pq.read_table(io.BytesIO(reader.attachments["truth.parquet"]), **SINGLE_THREADED).to_pandas(), []
+        # read in parts from the file and handed to pandas column by column: the attachment is
+        # never held whole and the Arrow table is freed as its columns are converted
+        with reader.open_attachment("truth.parquet") as f:
+            table = pq.read_table(f, **SINGLE_THREADED)
+        return table.to_pandas(self_destruct=True, split_blocks=True), []
     except FormatError as exc:  # the record is damaged or its CRC fails
         reason = "crc mismatch" if "crc mismatch" in str(exc) else "damaged record"
         log.warning(STAGE, f"{path}: attachment truth.parquet{where} damaged ({reason}), skipped "

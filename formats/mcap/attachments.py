@@ -4,6 +4,7 @@ of an attachment without its data, its data with the CRC checked, and the name -
 
 from __future__ import annotations
 
+import io
 import struct
 import zlib
 from collections.abc import Mapping
@@ -82,6 +83,93 @@ def read_attachment(path: Path, size: int, infos: list[AttachmentInfo], name: st
                                   f"(crc mismatch)")
             return rec.data
     raise KeyError(f"{path}: no attachment {name!r}")
+
+
+_CRC_BLOCK = 1 << 20
+
+
+def attachment_data_range(path: Path, size: int, infos: list[AttachmentInfo], name: str) -> tuple[int, int]:
+    """(offset, length) of the data of attachment ``name`` in the file, with the record's CRC
+    checked by reading it in blocks of 1 MiB (the data is never held whole: a four-hour drive's
+    truth.parquet is 400 MB). The same errors as :func:`read_attachment`."""
+    for info in reversed(infos):
+        if info.name != name:
+            continue
+        with open_bounded(path) as f:
+            if not len(MAGIC) <= info.offset < size:
+                raise FormatError(f"{path}: offset {info.offset}: ATTACHMENT record outside the file")
+            f.seek(info.offset)
+            hdr = f.read(9)
+            if len(hdr) < 9:
+                break
+            op, length = REC_HDR.unpack(hdr)
+            if op != Opcode.ATTACHMENT or info.offset + 9 + length > size:
+                raise FormatError(f"{path}: offset {info.offset}: expected ATTACHMENT record "
+                                  f"(summary index does not match the file)")
+            head = f.read(min(length, 20 + 4 + 4 + 8 + 4096))
+            try:
+                _lt, _ct, name_len = struct.unpack_from("<QQI", head, 0)
+                (media_len,) = struct.unpack_from("<I", head, 20 + name_len)
+                data_at = 20 + name_len + 4 + media_len
+                (data_len,) = struct.unpack_from("<Q", head, data_at)
+            except struct.error:
+                raise FormatError(f"{path}: attachment {name} at offset {info.offset} damaged "
+                                  "(the record does not parse)") from None
+            if data_at + 8 + data_len + 4 != length:
+                raise FormatError(f"{path}: attachment {name} at offset {info.offset} damaged "
+                                  "(the record does not parse)")
+            f.seek(info.offset + 9 + length - 4)
+            (crc_stored,) = struct.unpack("<I", f.read(4))
+            if crc_stored:
+                f.seek(info.offset + 9)
+                crc, left = 0, length - 4
+                while left > 0:
+                    block = f.read(min(left, _CRC_BLOCK))
+                    crc = zlib.crc32(block, crc)
+                    left -= len(block)
+                    if not block:
+                        break
+                if crc != crc_stored:
+                    raise FormatError(f"{path}: attachment {name} at offset {info.offset} damaged (crc mismatch)")
+        return info.offset + 9 + data_at + 8, data_len
+    raise KeyError(f"{path}: no attachment {name!r}")
+
+
+class FileWindow(io.RawIOBase):
+    """``length`` bytes of a file from ``offset``, as a seekable read-only file (what pyarrow's
+    Parquet reader needs to read only the parts it wants, without the whole attachment held)."""
+
+    def __init__(self, path: Path, offset: int, length: int) -> None:
+        super().__init__()
+        self._f = open(path, "rb")  # noqa: SIM115 - closed by close()
+        self._start, self._len, self._pos = offset, length, 0
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self._pos
+
+    def seek(self, pos: int, whence: int = 0) -> int:
+        base = {0: 0, 1: self._pos, 2: self._len}[whence]
+        self._pos = max(0, min(self._len, base + pos))
+        return self._pos
+
+    def readinto(self, b: Any) -> int:
+        n = min(len(b), self._len - self._pos)
+        if n <= 0:
+            return 0
+        self._f.seek(self._start + self._pos)
+        got = self._f.readinto(memoryview(b)[:n])
+        self._pos += got
+        return got
+
+    def close(self) -> None:
+        self._f.close()
+        super().close()
 
 
 class Attachments(Mapping):

@@ -27,7 +27,7 @@ from mcap.records import Metadata, Schema
 
 from evade.errors import FormatError
 from evade.formats.bounded import open_bounded
-from evade.formats.mcap.attachments import Attachments, read_attachment, record_at
+from evade.formats.mcap.attachments import Attachments, FileWindow, attachment_data_range, read_attachment, record_at
 from evade.formats.mcap.catalog import Catalog
 from evade.formats.mcap.batches import MessageBatch, batches_of_messages
 from evade.formats.mcap.chunks import ChunkIndexReader, Message
@@ -200,6 +200,13 @@ class DriveReader:
     def read_attachment(self, name: str) -> bytes:
         """The data of attachment ``name``; see :func:`.attachments.read_attachment`."""
         return read_attachment(self.path, self.size, self.attachment_info, name)
+
+    def open_attachment(self, name: str) -> FileWindow:
+        """The data of attachment ``name`` as a seekable file over its bytes in the drive (CRC
+        checked first, in blocks; the same errors as :meth:`read_attachment`): for a large one
+        that a reader reads in parts (the truth's Parquet file)."""
+        offset, length = attachment_data_range(self.path, self.size, self.attachment_info, name)
+        return FileWindow(self.path, offset, length)
 
     @property
     def bad_chunk_details(self) -> list[dict[str, Any]]:
