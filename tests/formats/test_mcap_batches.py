@@ -184,3 +184,31 @@ def test_import_reads_one_chunk_at_a_time_and_holds_bounded_blocks(tmp_path, mon
     ks = [k for k, _ in seen]
     assert all(b > a for a, b in zip(ks, ks[1:]))
     assert max(held) <= block and sum(held) == d.info["can"]["imu"]["frames"] + d.info["can"]["vehicle"]["frames"]
+
+
+def test_open_drive_tables_do_not_depend_on_how_the_chunks_are_split(tmp_path, monkeypatch):
+    """The drive's tables through the message indexes (whole chunks per batch) equal those of
+    the record walk, and those of batches of one message each (as the message-by-message
+    reading handed them), with CAN blocks of a few frames."""
+    from .test_drive_blocks import _assert_tables_equal
+
+    path = _write_drive(tmp_path / "d.mcap", seconds=3.0, shuffle_chunks=True)
+    monkeypatch.setattr(socketcan_dec, "CAN_BLOCK_FRAMES", 29)
+    indexed = drive_fmt.open_drive(path)
+    with monkeypatch.context() as m:
+        m.setattr(chunks_mod, "parse_message_indexes", lambda region: None)
+        walked = drive_fmt.open_drive(path)
+    real = mcap_fmt.DriveReader.iter_batches
+
+    def one_by_one(self, *a, **k):
+        for ch, b in real(self, *a, **k):
+            for i in range(len(b)):
+                yield ch, batches_mod.MessageBatch(b.channel_id, b.log_time_ns[i:i + 1], b.buf,
+                                                   b.starts[i:i + 1], b.ends[i:i + 1])
+
+    monkeypatch.setattr(mcap_fmt.DriveReader, "iter_batches", one_by_one)
+    single = drive_fmt.open_drive(path)
+    assert {"imu", "vehicle", "reference", "gnss"} <= set(indexed.tables)
+    for other in (walked, single):
+        _assert_tables_equal(other, indexed)
+        assert other.info["can"] == indexed.info["can"] and other.info["ncom"] == indexed.info["ncom"]
