@@ -331,12 +331,16 @@ class RowThinner:
 AID_ROW_COLUMNS = ("t",) + ALL_WHEEL_COLUMNS + ("brake_pressure",)
 
 
-def vehicle_records(vehicle: pd.DataFrame) -> list[dict[str, float]]:
-    """The ``vehicle`` rows as the aids read them (t, wheel_speed_*, brake_pressure as floats), in time order."""
+def _vehicle_frame(vehicle: pd.DataFrame) -> pd.DataFrame:
+    """The ``vehicle`` columns the aids read (t, wheel_speed_*, brake_pressure) as floats, in time order."""
     cols = [c for c in AID_ROW_COLUMNS if c in vehicle]
     v = vehicle[cols].apply(pd.to_numeric, errors="coerce").astype(float)
-    v = v[np.isfinite(v["t"])].sort_values("t", kind="stable")
-    return v.to_dict("records")
+    return v[np.isfinite(v["t"])].sort_values("t", kind="stable")
+
+
+def vehicle_records(vehicle: pd.DataFrame) -> list[dict[str, float]]:
+    """The ``vehicle`` rows as the aids read them (t, wheel_speed_*, brake_pressure as floats), in time order."""
+    return _vehicle_frame(vehicle).to_dict("records")
 
 
 def vehicle_rows(vehicle: pd.DataFrame | None, profile: Any, log: RunLog, stage: str = "nav") -> list[dict[str, float]]:
@@ -360,7 +364,9 @@ def vehicle_rows(vehicle: pd.DataFrame | None, profile: Any, log: RunLog, stage:
                     "(set them, or the aids off)", key="aid_geometry_unset")
         return []
     thin = RowThinner(1.0 / float(nav["vehicle_aid_rate_hz"]))
-    return [r for r in vehicle_records(vehicle) if thin.keep(r["t"])]
+    v = _vehicle_frame(vehicle)
+    # thinned before the rows become dicts: a four-hour drive has 1.4 M vehicle rows at 100 Hz
+    return v[[thin.keep(t) for t in v["t"].tolist()]].to_dict("records")
 
 
 GEOMETRY_KEYS = ("mounting.r_imu_cg_b_m", "vehicle.l_r_m", "vehicle.h_cg_m", "vehicle.wheel_radius_m",

@@ -190,3 +190,24 @@ def test_aids_switch_themselves_off_on_a_car_without_its_geometry():
     assert unset_geometry_keys(unset) == ["vehicle.l_r_m"]
     assert vehicle_rows(veh, unset, log) == []
     assert any(e.key == "aid_geometry_unset" and "vehicle.l_r_m" in e.message for e in log.warnings())
+
+
+def test_vehicle_rows_are_the_thinned_records_in_time_order():
+    """vehicle_rows thins before it makes dicts (memory of long drives): the same rows, values
+    and order as thinning every record, on rows out of order, with jitter and a NaN time."""
+    import pandas as pd
+
+    from evade.nav.aid import RowThinner, vehicle_records, vehicle_rows
+    from evade.runlog import RunLog
+
+    prof = defaults()
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 5.0, 0.01) + rng.normal(0, 2e-3, 500)
+    t[17] = np.nan
+    veh = pd.DataFrame({"t": t, **{f"wheel_speed_{w}": rng.normal(10, 1, 500) for w in ("fl", "fr", "rl", "rr")},
+                        "brake_pressure": rng.normal(0, 1e5, 500)}).iloc[rng.permutation(500)]
+    thin = RowThinner(1.0 / float(prof["nav"]["vehicle_aid_rate_hz"]))
+    expect = [r for r in vehicle_records(veh) if thin.keep(r["t"])]
+    got = vehicle_rows(veh, prof, RunLog())
+    assert got == expect and 40 <= len(got) <= 51
+    assert [r["t"] for r in got] == sorted(r["t"] for r in got)
