@@ -9,6 +9,7 @@ issue 2 <= 60 s and <= 500 MB; issue 19 >= 50 MB/s. On a loaded machine the CPU 
 steadier one.
 
     python benchmarks/bench_import.py [--minutes 60] [--keep DIR] [--repeat 3]
+    python benchmarks/bench_import.py --keep DIR --parts     # CPU seconds per part of one import
 """
 
 from __future__ import annotations
@@ -98,6 +99,7 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=60.0)
     ap.add_argument("--keep", type=Path, default=None)
     ap.add_argument("--repeat", type=int, default=3, help="imports, each in a fresh process (median printed)")
+    ap.add_argument("--parts", action="store_true", help="one import, CPU seconds per part")
     args = ap.parse_args()
     work = args.keep or Path(tempfile.mkdtemp(prefix="evade-bench-import-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -107,6 +109,11 @@ def main() -> None:
         counts = make_drive(drive, args.minutes)
         print(f"wrote {drive} ({drive.stat().st_size / 1e6:.0f} MB) in {time.perf_counter() - t0:.1f} s: {counts}")
     size_mb = drive.stat().st_size / 1e6
+    if args.parts:
+        proc = subprocess.run([sys.executable, "-c", PARTS, str(drive), str(work / "tables")],
+                              capture_output=True, text=True, check=True)
+        print(proc.stdout.splitlines()[-1], "| load", f"{os.getloadavg()[0]:.1f}")
+        return
     runs = [import_once(drive, work / "tables") for _ in range(args.repeat)]
     for r in runs:
         print(f"evade import: exit {r['rc']}, {r['wall']:.2f} s wall ({size_mb / r['wall']:.1f} MB/s), "
@@ -124,6 +131,41 @@ CHILD = ("import os,resource,sys,time;from evade.cli.main import main;t=time.per
          "u=resource.getrusage(resource.RUSAGE_SELF);"
          "hwm=[l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1];"
          "print('RESULT',rc,w,u.ru_utime+u.ru_stime,int(hwm)/1024,os.getloadavg()[0])")
+
+
+# CPU seconds of the parts of one import: the imports, reading the chunks (with the CAN blocks
+# decoded while reading), the CAN blocks, the NCOM decode, the whole decode, the Parquet writing
+PARTS = r"""
+import resource, sys
+def cpu():
+    u = resource.getrusage(resource.RUSAGE_SELF)
+    return u.ru_utime + u.ru_stime
+c0 = cpu()
+import pandas, pyarrow.parquet, cantools, zstandard
+import evade.formats.drive as drive, evade.formats.parquet, evade.cli.main, evade.cli.import_cmd
+import evade.formats.decoders.socketcan as sc, evade.formats.decoders.ncom as nc
+c1 = cpu()
+parts = {}
+def timed(owner, name, key):
+    fn = getattr(owner, name)
+    def wrapper(*a, **k):
+        c = cpu()
+        try:
+            return fn(*a, **k)
+        finally:
+            parts[key] = parts.get(key, 0.0) + cpu() - c
+    setattr(owner, name, wrapper)
+timed(drive, "_read_messages", "reading (CAN blocks included)")
+timed(sc.SocketcanDecoder, "_flush", "CAN blocks")
+timed(nc.NcomDecoder, "finish", "NCOM")
+timed(drive, "open_drive", "decode")
+timed(evade.formats.parquet.TableWriter, "write", "Parquet row groups")
+c2 = cpu()
+evade.cli.main.main(["-q", "import", sys.argv[1], "-o", sys.argv[2]])
+c3 = cpu()
+print(f"CPU s: imports {c1 - c0:.2f}, command {c3 - c2:.2f}: "
+      + ", ".join(f"{k} {v:.2f}" for k, v in parts.items()))
+"""
 
 
 def import_once(drive: Path, out: Path) -> dict:
