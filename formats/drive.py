@@ -178,16 +178,11 @@ def _truth(reader: mcap_fmt.DriveReader, path: Path, log: RunLog) -> tuple[pd.Da
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from evade.formats.parquet import SINGLE_THREADED
-
     t_off = next((a.offset for a in reversed(reader.attachment_info) if a.name == "truth.parquet"), None)
     where = f" at offset {t_off}" if t_off is not None else ""
     try:
-        # read in parts from the file and handed to pandas column by column: the attachment is
-        # never held whole and the Arrow table is freed as its columns are converted
         with reader.open_attachment("truth.parquet") as f:
-            table = pq.read_table(f, **SINGLE_THREADED)
-        return table.to_pandas(self_destruct=True, split_blocks=True), []
+            return _truth_frame(pq.ParquetFile(f, pre_buffer=False)), []
     except FormatError as exc:  # the record is damaged or its CRC fails
         reason = "crc mismatch" if "crc mismatch" in str(exc) else "damaged record"
         log.warning(STAGE, f"{path}: attachment truth.parquet{where} damaged ({reason}), skipped "
@@ -200,6 +195,17 @@ def _truth(reader: mcap_fmt.DriveReader, path: Path, log: RunLog) -> tuple[pd.Da
         log.warning(STAGE, f"{path}: attachment truth.parquet{where} damaged (not a readable Parquet file: "
                     f"{type(exc).__name__}: {exc}), skipped (no truth table)", key="attachment_damaged")
         return None, [{"name": "truth.parquet", "offset": t_off, "reason": "not a readable Parquet file"}]
+
+
+def _truth_frame(pf: Any) -> pd.DataFrame:
+    """The truth's Parquet file (read in parts from the drive) as a DataFrame, column by column:
+    a four-hour drive's truth is 500 MB of float64, and reading it whole held the compressed
+    pages, the Arrow table and the pandas frame at once (the Arrow pool keeps what it freed)."""
+    names = pf.schema_arrow.names
+    index = (pf.schema_arrow.pandas_metadata or {}).get("index_columns", [])
+    if not names or any(not isinstance(c, dict) for c in index):   # a stored index: as pandas wrote it
+        return pf.read(use_threads=False).to_pandas(self_destruct=True, split_blocks=True)
+    return pd.concat([pf.read(columns=[n], use_threads=False).to_pandas() for n in names], axis=1)
 
 
 def _channels_info(reader: mcap_fmt.DriveReader, channels: list[mcap_fmt.ChannelInfo],

@@ -18,14 +18,14 @@ from evade.formats import mcap as mcap_fmt
 from evade.runlog import RunLog
 
 
-def _drive(path, truth: pd.DataFrame, names=("a.txt",)):
+def _drive(path, truth: pd.DataFrame, names=("a.txt",), preserve_index=False):
     w = mcap_fmt.DriveWriter(path)
     ch = w.add_channel("/gnss/pps", "json", schema_name="evade.Pps")
     w.write(ch, 10**9, b"{}")
     for name in names:
         w.attach(name, name.encode() * 3)
     buf = io.BytesIO()
-    pq.write_table(pa.Table.from_pandas(truth, preserve_index=False), buf, row_group_size=700)
+    pq.write_table(pa.Table.from_pandas(truth, preserve_index=preserve_index), buf, row_group_size=700)
     w.attach("truth.parquet", buf.getvalue())
     w.close()
     return path
@@ -54,9 +54,11 @@ def test_the_window_reads_the_bytes_of_the_attachment(tmp_path):
         r.open_attachment("nothing")
 
 
-def test_the_truth_table_equals_the_one_shot_read(tmp_path):
-    truth = _truth()
-    r = mcap_fmt.DriveReader(_drive(tmp_path / "d.mcap", truth))
+@pytest.mark.parametrize("stored_index", [False, True])
+def test_the_truth_table_equals_the_one_shot_read(tmp_path, stored_index):
+    """Read column by column (or whole, when the file stores a pandas index)."""
+    truth = _truth().set_index("t") if stored_index else _truth()
+    r = mcap_fmt.DriveReader(_drive(tmp_path / "d.mcap", truth, preserve_index=stored_index))
     got, damaged = drive_fmt._truth(r, r.path, RunLog())
     assert damaged == []
     one_shot = pq.read_table(io.BytesIO(r.read_attachment("truth.parquet"))).to_pandas()
