@@ -13,7 +13,6 @@ Channels no decoder reads are listed and skipped, never an error.
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -115,31 +114,32 @@ def _profile_of(path: Path, reader: mcap_fmt.DriveReader, profiles: Any, sets: A
 
 
 def _read_messages(ctx: DecodeContext, registry: Registry, progress: Callable[..., None] | None) -> int:
-    """The one pass over the file: each message to the decoder of its channel (chosen once per
-    channel), the others counted as skipped. Returns the number of messages read."""
+    """The one pass over the file, chunk by chunk: each channel's messages of a chunk to the
+    decoder of the channel (chosen once per channel) as one batch, the others counted as skipped.
+    Returns the number of messages read."""
     reader = ctx.reader
-    route: dict[int, Callable[[mcap_fmt.ChannelInfo, float, bytes], None] | None] = {}  # channel id -> add
+    route: dict[int, ChannelDecoder | None] = {}  # channel id -> the decoder that reads it
 
-    def decoder_of(ch: mcap_fmt.ChannelInfo) -> Callable[[mcap_fmt.ChannelInfo, float, bytes], None] | None:
+    def decoder_of(ch: mcap_fmt.ChannelInfo) -> ChannelDecoder | None:
         name = registry.lookup(ch) if not ctx.feeds.ignored(ch.topic) else None   # channels.topics: ignore
         dec: ChannelDecoder | None = ctx.decoders.get(name) if name is not None else None
-        route[ch.id] = dec.add if dec is not None and dec.accepts(ch) else None
+        route[ch.id] = dec if dec is not None and dec.accepts(ch) else None
         return route[ch.id]
 
     total = reader.message_count_estimate()
     n = 0
     # file order: no merge of chunks across channels (every channel is decoded on its own; a
     # channel whose messages come out of log-time order is sorted by its decoder)
-    for ch, log_time_ns, data in reader.iter_messages(log_time_order=False, convert_cdr=False,
-                                                      include_foreign=lambda c: registry.lookup(c) is not None):
-        n += 1
-        if progress is not None and n % 20000 == 0:
-            progress(n, total, "reading")
-        add = route[ch.id] if ch.id in route else decoder_of(ch)
-        if add is None:
-            ctx.skip(ch.topic)
+    for ch, batch in reader.iter_batches(convert_cdr=False, include_foreign=lambda c: registry.lookup(c) is not None):
+        k = len(batch)
+        if progress is not None and (n + k) // 20000 > n // 20000:
+            progress(n + k, total, "reading")
+        n += k
+        dec = route[ch.id] if ch.id in route else decoder_of(ch)
+        if dec is None:
+            ctx.skip(ch.topic, k)
         else:
-            add(ch, log_time_ns * 1e-9, data)
+            dec.add_batch(ch, batch)
     return n
 
 
@@ -178,12 +178,11 @@ def _truth(reader: mcap_fmt.DriveReader, path: Path, log: RunLog) -> tuple[pd.Da
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from evade.formats.parquet import SINGLE_THREADED
-
     t_off = next((a.offset for a in reversed(reader.attachment_info) if a.name == "truth.parquet"), None)
     where = f" at offset {t_off}" if t_off is not None else ""
     try:
-        return pq.read_table(io.BytesIO(reader.attachments["truth.parquet"]), **SINGLE_THREADED).to_pandas(), []
+        with reader.open_attachment("truth.parquet") as f:
+            return _truth_frame(pq.ParquetFile(f, pre_buffer=False)), []
     except FormatError as exc:  # the record is damaged or its CRC fails
         reason = "crc mismatch" if "crc mismatch" in str(exc) else "damaged record"
         log.warning(STAGE, f"{path}: attachment truth.parquet{where} damaged ({reason}), skipped "
@@ -196,6 +195,17 @@ def _truth(reader: mcap_fmt.DriveReader, path: Path, log: RunLog) -> tuple[pd.Da
         log.warning(STAGE, f"{path}: attachment truth.parquet{where} damaged (not a readable Parquet file: "
                     f"{type(exc).__name__}: {exc}), skipped (no truth table)", key="attachment_damaged")
         return None, [{"name": "truth.parquet", "offset": t_off, "reason": "not a readable Parquet file"}]
+
+
+def _truth_frame(pf: Any) -> pd.DataFrame:
+    """The truth's Parquet file (read in parts from the drive) as a DataFrame, column by column:
+    a four-hour drive's truth is 500 MB of float64, and reading it whole held the compressed
+    pages, the Arrow table and the pandas frame at once (the Arrow pool keeps what it freed)."""
+    names = pf.schema_arrow.names
+    index = (pf.schema_arrow.pandas_metadata or {}).get("index_columns", [])
+    if not names or any(not isinstance(c, dict) for c in index):   # a stored index: as pandas wrote it
+        return pf.read(use_threads=False).to_pandas(self_destruct=True, split_blocks=True)
+    return pd.concat([pf.read(columns=[n], use_threads=False).to_pandas() for n in names], axis=1)
 
 
 def _channels_info(reader: mcap_fmt.DriveReader, channels: list[mcap_fmt.ChannelInfo],
