@@ -15,7 +15,8 @@ and nothing runs at import: the walk and the hashes happen when numba first read
 cache of the kernel (its first call).
 
 Where: evade's user cache directory (:mod:`evade.jitcache`), one folder per kernel module and hash
-of the files its stamp covers, so a reinstall, another virtual environment or a fresh checkout of
+of the files its stamp covers (seeded from the kernels a wheel was built with,
+:func:`evade.jitcache.seed_from_bundle`), so a reinstall, another virtual environment or a fresh checkout of
 the same sources finds the kernels compiled before (numba's default, the ``__pycache__`` beside
 the source, is lost with every reinstall and every clone). With ``NUMBA_CACHE_DIR`` set, or when
 evade's folder cannot be written, numba's own placement is used. Every compilation of a kernel
@@ -155,6 +156,10 @@ class _CacheWithSources(FunctionCache):
             except OSError:          # not writable: numba's own placement
                 folder = None
         if folder is not None:
+            try:
+                jitcache.seed_from_bundle(folder, self._impl.filename_base)
+            except OSError:          # bundle unreadable or user cache full: numba compiles
+                pass
             locator.path = folder
             self._cache_path = folder
             self._cache_file = IndexDataCacheFile(folder, self._impl.filename_base, stamp)

@@ -10,11 +10,17 @@ The cache is a user cache directory (platformdirs-style: ``$EVADE_CACHE_DIR``, e
 inlines, so one cache serves every installation, virtual environment and checkout of the same
 sources (a reinstall, a second clone, CI restoring the directory) and two versions of a file never
 evict each other. ``NUMBA_CACHE_DIR``, when set, keeps numba's own placement instead.
+
+A wheel built by evade's build backend (``_build/evade_build.py``, ``pip install .``) ships the
+kernels of a replay compiled at install, in ``evade/_kernels/`` below the installed package with
+the same layout; :func:`seed_from_bundle` copies a kernel from there into the user cache when the
+user cache does not have it (the package folder is only read).
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -62,6 +68,40 @@ def cache_location() -> str:
     if numba_places_cache():
         return f"{os.environ['NUMBA_CACHE_DIR']} (NUMBA_CACHE_DIR)"
     return str(kernel_cache_dir())
+
+
+BUNDLE_DIR = "_kernels"      # below the installed evade package: kernels compiled when the wheel was built
+
+
+def bundled_root() -> Path:
+    """The folder of the kernels compiled into the installed wheel (may not exist: editable
+    installs, ``EVADE_BUILD_KERNELS=0``), laid out as :func:`cache_root`."""
+    return Path(__file__).resolve().parent / BUNDLE_DIR
+
+
+def seed_from_bundle(folder: str | os.PathLike, filename_base: str, bundle: Path | None = None) -> bool:
+    """Copy one kernel's compiled signatures (numba's index ``<filename_base>.nbi`` and its
+    ``<filename_base>.<n>.nbc`` data files) from the wheel's bundle into the user cache
+    ``folder`` (below :func:`cache_root`) when the user cache has no index of that kernel. The
+    index is written last and atomically, so a process reading meanwhile sees all or nothing.
+    Returns whether anything was copied; numba still checks versions, CPU and sources on load."""
+    try:
+        rel = Path(folder).relative_to(cache_root())
+    except ValueError:           # not evade's cache folder (NUMBA_CACHE_DIR): nothing to seed
+        return False
+    src = (bundle if bundle is not None else bundled_root()) / rel
+    index = f"{filename_base}.nbi"
+    dst = Path(folder)
+    if not (src / index).is_file() or (dst / index).exists():
+        return False
+    for data in src.glob(f"{filename_base}.*.nbc"):
+        target = dst / data.name
+        if not target.exists():
+            shutil.copyfile(data, target)
+    tmp = dst / f".{index}.{os.getpid()}.tmp"
+    shutil.copyfile(src / index, tmp)
+    os.replace(tmp, dst / index)
+    return True
 
 
 @dataclass(frozen=True)
