@@ -67,8 +67,8 @@ def _record_line(name: str, data: bytes) -> str:
     return f"{name},sha256={digest},{len(data)}"
 
 
-def _add_to_wheel(wheel: Path, root: Path) -> int:
-    """Rewrite ``wheel`` with every file below ``root`` added under BUNDLE, RECORD updated."""
+def _add_to_wheel(wheel: Path, root: Path, prefix: str) -> int:
+    """Rewrite ``wheel`` with every file below ``root`` added below ``prefix``, RECORD updated."""
     files = sorted(p for p in root.rglob("*") if p.is_file())
     tmp = wheel.with_suffix(".tmp")
     with zipfile.ZipFile(wheel) as src, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as dst:
@@ -79,7 +79,7 @@ def _add_to_wheel(wheel: Path, root: Path) -> int:
             if info.filename != record_name:
                 dst.writestr(info, src.read(info))
         for p in files:
-            name = f"{BUNDLE}/{p.relative_to(root).as_posix()}"
+            name = f"{prefix}/{p.relative_to(root).as_posix()}"
             data = p.read_bytes()
             dst.writestr(name, data)
             record.append(_record_line(name, data))
@@ -104,7 +104,7 @@ def _compile_kernels(wheel: Path) -> None:
             _say(f"warm-up failed (exit {proc.returncode}); the wheel ships without kernels, the first run "
                  f"compiles them:\n{proc.stderr[-2000:]}")
             return
-        n = _add_to_wheel(wheel, cache / "numba")
+        n = _add_to_wheel(wheel, cache / "numba", f"{BUNDLE}/numba")     # the layout of the user cache
         _say(f"{n} kernel file(s) added to {wheel.name} in {time.time() - t0:.0f} s")
 
 

@@ -167,3 +167,71 @@ def test_a_replay_with_a_warm_cache_compiles_nothing(tmp_path):
     warm = run()
     assert warm["compiles"] == [] and warm["misses"] == 0, warm
     assert warm["loaded"] > 10
+
+
+# ------------------------------------------------------------- kernels compiled into the wheel
+CORE = ("__init__.py", "jit.py", "jitcache.py")        # all a toy kernel needs of evade
+RUN_INSTALLED = RUN.replace('"folder":', '"jitcache": jitcache.__file__, "folder":')
+
+
+def _installed_toy(site: Path, repo_root: Path) -> None:
+    """A stand-in for an installed wheel: evade's kernel machinery and the toy kernels in one folder."""
+    (site / "evade").mkdir(parents=True)
+    for name in CORE:
+        shutil.copyfile(repo_root / "evade" / name, site / "evade" / name)
+    _write_toy(site, "1.0")
+
+
+def _run_installed(site: Path, cache: Path) -> dict:
+    (site / "run.py").write_text(RUN_INSTALLED)
+    env = _env(cache, PYTHONPATH=str(site))
+    proc = subprocess.run([sys.executable, "run.py"], cwd=site, env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+
+def test_kernels_bundled_in_the_package_load_without_compiling(tmp_path, repo_root):
+    """What `pip install .` ships (evade/_kernels/, the layout of the user cache, compiled when the
+    wheel was built): a fresh process with an empty user cache loads the kernel from there and
+    compiles nothing, the user cache is seeded and the package folder left as it was; after an
+    edit of the inlined helper the bundled kernel is not used (compiled again)."""
+    site = tmp_path / "site"
+    _installed_toy(site, repo_root)
+    build_cache = tmp_path / "build-cache"
+    built = _run_installed(site, build_cache)
+    assert built["compiled"] == 2 and Path(built["jitcache"]).parent == site / "evade"
+    shutil.copytree(build_cache / "numba", site / "evade" / jitcache.BUNDLE_DIR / "numba")
+    bundle = _files(site / "evade" / jitcache.BUNDLE_DIR)
+    user = tmp_path / "user-cache"
+    seeded = _run_installed(site, user)
+    assert (seeded["value"], seeded["compiled"], seeded["loaded"], seeded["lines"]) == (2.0, 0, 1, [])
+    assert Path(seeded["folder"]).is_relative_to(user / "numba")
+    assert any(p.suffix == ".nbi" for p in Path(seeded["folder"]).iterdir())
+    assert _files(site / "evade" / jitcache.BUNDLE_DIR) == bundle
+    again = _run_installed(site, user)                         # from the user cache now
+    assert (again["compiled"], again["loaded"]) == (0, 1)
+    (site / "evade_toy_helper.py").write_text(HELPER.format("5.0"))
+    edited = _run_installed(site, tmp_path / "user-cache-2")
+    assert (edited["value"], edited["compiled"]) == (6.0, 2)
+
+
+def test_seed_from_bundle_copies_only_what_the_user_cache_lacks(tmp_path, monkeypatch):
+    monkeypatch.setenv(jitcache.CACHE_ENV, str(tmp_path / "user"))
+    rel = Path("numba", "py3-numba0", "mod", "abc")
+    src, dst = tmp_path / "bundle" / rel, tmp_path / "user" / rel
+    src.mkdir(parents=True)
+    dst.mkdir(parents=True)
+    for name, data in (("k-1.py3.nbi", b"i"), ("k-1.py3.0.nbc", b"d0"), ("k-1.py3.1.nbc", b"d1"),
+                       ("other-9.py3.nbi", b"o")):
+        (src / name).write_bytes(data)
+    assert jitcache.seed_from_bundle(dst, "k-1.py3", bundle=tmp_path / "bundle")
+    assert sorted(p.name for p in dst.iterdir()) == ["k-1.py3.0.nbc", "k-1.py3.1.nbc", "k-1.py3.nbi"]
+    (dst / "k-1.py3.nbi").write_bytes(b"user's own")
+    assert not jitcache.seed_from_bundle(dst, "k-1.py3", bundle=tmp_path / "bundle")
+    assert (dst / "k-1.py3.nbi").read_bytes() == b"user's own"
+    assert not jitcache.seed_from_bundle(dst, "missing-1.py3", bundle=tmp_path / "bundle")
+    assert not jitcache.seed_from_bundle(tmp_path / "elsewhere", "k-1.py3", bundle=tmp_path / "bundle")

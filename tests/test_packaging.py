@@ -3,6 +3,7 @@ evade.cli, never as top-level packages of their own."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import zipfile
@@ -15,7 +16,8 @@ import pytest
 def wheel(tmp_path_factory, repo_root) -> Path:
     out = tmp_path_factory.mktemp("wheel")
     proc = subprocess.run([sys.executable, "-m", "pip", "wheel", str(repo_root), "--no-deps", "--no-build-isolation",
-                           "-q", "-w", str(out)], capture_output=True, text=True)
+                           "-q", "-w", str(out)], capture_output=True, text=True,
+                          env={**os.environ, "EVADE_BUILD_KERNELS": "0"})     # no kernels: tests/test_build_backend.py
     assert proc.returncode == 0, proc.stderr
     (whl,) = out.glob("evade-*.whl")
     return whl
