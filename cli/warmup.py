@@ -29,6 +29,11 @@ def warmup(ctx: Ctx, drive: str | None, jobs: int, where: bool) -> None:
     same sources, so a reinstall, a new virtual environment or a CI job that restores the folder
     starts warm. Safe to delete at any time (the next run compiles again).
 
+    `pip install .` (any non-editable wheel build) already does this while it builds: the wheel
+    carries the kernels in evade/_kernels/ and the first run copies them into the cache folder;
+    EVADE_BUILD_KERNELS=0 builds a wheel without them. An editable install (`pip install -e .`)
+    or another CPU compiles on first use, or here.
+
     The warm-up replays DRIVE (default: the sample drive installed with evade) without writing
     anything; every command prints one line per kernel group it compiles and a summary on stderr.
 
