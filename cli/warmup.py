@@ -41,15 +41,17 @@ def warmup(ctx: Ctx, drive: str | None, jobs: int, where: bool) -> None:
     Examples:
       evade warmup                       compile for the sample drive, 2 processes
       evade warmup drive.mcap -j 1       on your own drive, in this process
-      evade warmup --where               where the cache is, how many kernels it holds
+      evade warmup --where               where the cache is, how many kernels it and the wheel hold
       EVADE_CACHE_DIR=.evade-cache evade warmup   a folder a CI job can cache and restore
     """
     if where:
         usage = jitcache.cache_usage()
+        bundled = jitcache.cache_usage(jitcache.bundled_root() / "numba")
         emit(ctx, {"cache": jitcache.cache_location(), "root": str(usage.path), "entries": usage.entries,
-                   "bytes": usage.bytes},
+                   "bytes": usage.bytes, "bundled": str(bundled.path), "bundled_entries": bundled.entries},
              f"kernel cache: {jitcache.cache_location()}\n"
-             f"{usage.path}: {usage.entries} compiled kernel signature(s), {usage.bytes / 2**20:.1f} MiB")
+             f"{usage.path}: {usage.entries} compiled kernel signature(s), {usage.bytes / 2**20:.1f} MiB\n"
+             f"compiled into the installed wheel: {bundled.entries} in {bundled.path}")
         return
     from evade.runner import warmup as warmup_run
 

@@ -29,6 +29,7 @@ def _evade(*args: str) -> dict:
 def test_where_names_the_cache_folder():
     out = _evade("warmup", "--where")
     assert "numba" in out["cache"] and out["entries"] >= 0 and out["bytes"] >= 0
+    assert out["bundled"].endswith("_kernels/numba") and out["bundled_entries"] >= 0
 
 
 def test_sample_drive_is_installed():
