@@ -53,10 +53,15 @@ def source_sets(navigation: str | None, reference: str | None) -> tuple[str, ...
               help="What the errors are computed against: auto, oxts, correvit, gnss (a second receiver on "
                    "/gnss/ubx_reference) or an external table FILE; sets replay.reference (and "
                    "replay.reference_table).")
+@click.option("--check-covariance", is_flag=True,
+              help="Check every step's covariance of the navigation filter and the state estimator (finite, "
+                   "symmetric, positive definite) and stop at the first that fails; sets "
+                   "debug.check_covariance=true. Slower; for debugging.")
 @drive_options
 @pass_ctx
 def replay(ctx: Ctx, drive: str, out_dir: str | None, stages: str, no_report: bool, navigation: str | None,
-           reference: str | None, dbcs: tuple[str, ...], profiles: tuple[str, ...], sets: tuple[str, ...]) -> None:
+           reference: str | None, check_covariance: bool, dbcs: tuple[str, ...], profiles: tuple[str, ...],
+           sets: tuple[str, ...]) -> None:
     """Replay navigation filter -> vehicle state estimator -> MPC on DRIVE, open loop.
 
     \b
@@ -92,6 +97,7 @@ def replay(ctx: Ctx, drive: str, out_dir: str | None, stages: str, no_report: bo
       evade replay drive.mcap -o runs/dr --set nav.maneuver_mode=dr
       evade replay drive.mcap -o runs/na --set vse.adaptive=false --stages nav,vse
       evade replay drive.mcap -o runs/rts --set nav.smoother=rts
+      evade replay drive.mcap -o runs/dbg --check-covariance
       evade replay drive.mcap -o runs/ins --navigation ins.parquet --stages vse,control
       evade replay drive.mcap -o runs/ox --navigation reference
       evade replay drive.mcap -o runs/rtk --reference gnss
@@ -107,7 +113,7 @@ def replay(ctx: Ctx, drive: str, out_dir: str | None, stages: str, no_report: bo
     from evade.runner import replay as replay_run
 
     stage_list = parse_stages(stages)
-    sets = tuple(sets) + source_sets(navigation, reference)
+    sets = tuple(sets) + source_sets(navigation, reference) + (("debug.check_covariance=true",) if check_covariance else ())
     out = Path(out_dir) if out_dir else Path("runs") / Path(drive).stem
 
     with progress(ctx, "replaying") as bar:

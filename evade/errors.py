@@ -42,3 +42,8 @@ class BatchPartialFailure(EvadeError):
     """Some drives of a batch could not be replayed (exit code 4)."""
 
     exit_code = 4
+
+
+class CovarianceError(EvadeError):
+    """A filter's covariance failed the debug check (debug.check_covariance): not finite, not
+    symmetric or not positive definite; names the stage, the time and the property."""

@@ -15,7 +15,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import pandas as pd
 
-from evade import sources
+from evade import faults, frozen, sources
 from evade import stages as stage_table
 from evade.errors import DataError, ProfileError
 from evade.profile import Profile, is_unset, required_doc
@@ -183,6 +183,8 @@ def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profi
         raise DataError(f"unknown stage(s) {', '.join(unknown)}; expected some of {', '.join(known)}")
     preflight(tables, profile, stages)
     cached = dict(cached or {})
+    log.add_faults(faults.scan_inputs(tables))      # faults visible in the input tables (evade.faults)
+    tables = frozen.mask_frozen(tables, profile, log)   # frozen signals treated as missing
     result = ReplayResult()
     result.window = maneuver_window(tables, profile, log)
     imu = tables.get("imu")
@@ -215,6 +217,7 @@ def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profi
         result.references["wheel_speed_vx"] = wheel_speed_baseline(tables["vehicle"])
     for stage, why in result.missing.items():
         log.info("pipeline", f"stage {stage} not run: {why}")
+    log.add_faults(faults.scan_results(result.tables()))
     return result
 
 

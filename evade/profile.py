@@ -39,7 +39,7 @@ from evade.schema import CANONICAL_SIGNALS, CHANNEL_FEEDS
 
 SECTIONS = (
     "vehicle", "tyre", "mounting", "signals", "time", "nav", "vse", "disturbance",
-    "path", "mpc", "speed_profile", "replay", "channels",
+    "path", "mpc", "speed_profile", "replay", "channels", "faults", "debug",
 )
 
 # Sub-schema of one [signals.<canonical>] entry: key -> (type, default, doc)
@@ -224,6 +224,9 @@ RANGE_RULES: tuple[tuple[str, str, str], ...] = (
     ("speed_profile.*_mps", ">= 0", "a speed"),
     # replay
     ("replay.window_margin_s", ">= 0", "a margin"),
+    # faults (evade.frozen)
+    ("faults.frozen_min_s", ">= 0", "a duration; 0 = off"),
+    ("faults.frozen_*", ">= 0", "a threshold"),
 )
 
 

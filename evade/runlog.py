@@ -11,6 +11,8 @@ import dataclasses
 from collections import Counter
 from typing import Any
 
+from evade.faults import FaultEvent, totals
+
 
 @dataclasses.dataclass(frozen=True)
 class Event:
@@ -31,6 +33,7 @@ class RunLog:
     def __init__(self) -> None:
         self.events: list[Event] = []
         self.counters: Counter[str] = Counter()
+        self.faults: list[FaultEvent] = []   # evade.faults: every fault met, with its time span
 
     def info(self, stage: str, message: str, t: float | None = None, key: str | None = None) -> None:
         self.events.append(Event(stage, "info", message, t, key))
@@ -41,6 +44,18 @@ class RunLog:
     def error(self, stage: str, message: str, t: float | None = None, key: str | None = None) -> None:
         self.events.append(Event(stage, "error", message, t, key))
 
+    def fault(self, fault: FaultEvent, level: str | None = None, key: str | None = None,
+              t: float | None = None) -> None:
+        """Record a fault with its span; with ``level`` also the one event line a stage logs for
+        it (key ``key``, default the fault's kind; at ``t``, default its start)."""
+        self.faults.append(fault)
+        if level is not None:
+            self.events.append(Event(fault.stage, level, fault.message, fault.t_start_s if t is None else t,
+                                     key or fault.kind))
+
+    def add_faults(self, faults: list[FaultEvent]) -> None:
+        self.faults.extend(faults)
+
     def count(self, key: str, n: int = 1) -> None:
         """Count an occurrence (e.g. ``nav.gnss_rejected``) without an event line per occurrence."""
         self.counters[key] += n
@@ -48,6 +63,7 @@ class RunLog:
     def extend(self, other: "RunLog") -> None:
         self.events.extend(other.events)
         self.counters.update(other.counters)
+        self.faults.extend(other.faults)
 
     def warnings(self) -> list[Event]:
         return [e for e in self.events if e.level in ("warning", "error")]
@@ -56,9 +72,15 @@ class RunLog:
         return {
             "events": [dataclasses.asdict(e) for e in self.events],
             "counters": dict(sorted(self.counters.items())),
+            "faults": [f.to_dict() for f in self.sorted_faults()],
+            "fault_totals": totals(self.faults),
         }
+
+    def sorted_faults(self) -> list[FaultEvent]:
+        return sorted(self.faults, key=lambda f: (f.t_start_s, f.kind, f.channel))
 
     def format(self) -> str:
         lines = [e.format() for e in self.events]
+        lines += [f.format() for f in self.sorted_faults()]
         lines += [f"[count] {k} = {v}" for k, v in sorted(self.counters.items())]
         return "\n".join(lines)

@@ -17,6 +17,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from evade.consistency import chi2_quantile
+from evade.covcheck import check_stack, covcheck_on
+from evade.faults import GNSS_FORCED, GNSS_OUTAGE, IMU_GAP, FaultEvent
 from evade.geo import dcm_from_euler, earth_rate_n, geodetic_add_ned, normal_gravity, quat_from_dcm
 from evade.nav.aid import A_NHC, A_WHEEL, Prepared, VehicleAidSetup, prepare_measurement, vehicle_update
 from evade.nav.delay import StateBuffer, buffer_capacity
@@ -195,6 +197,7 @@ class NavigationFilter:
         self.init = InitWindow()
         self.gnss = GnssBookkeeping()
         self.veh = VehicleBookkeeping()
+        self.check_cov = covcheck_on(profile)        # debug.check_covariance (evade.covcheck)
         warn = gauss_markov_warning(self.setup.nav)
         if warn:
             self.log.warning(STAGE, warn, key="bias_model")
@@ -325,6 +328,9 @@ class NavigationFilter:
                                            out_x[i:], out_sig[i:])
             if gaps:
                 self.log.count("nav.imu_gaps_bridged", gaps)
+            if self.check_cov and n_done:
+                sl = np.arange(k_old + 1, k_old + n_done + 1) % self.buf.capacity
+                check_stack(self.buf.P[sl], self.buf.t[sl], STAGE, "IMU propagation")
             if self.history is not None and hi >= lo:
                 m = min(hi, k_old + n_done - self.buf.capacity) - lo + 1
                 if m > 0:
@@ -349,9 +355,10 @@ class NavigationFilter:
                 self.sol.n_fed += 1
                 i += 1
             else:
-                self.log.warning(STAGE, f"IMU gap of {dt:.3f} s (> nav.imu_gap_max_s = "
-                                 f"{self.setup.nav['imu_gap_max_s']} s): re-initialising", t=float(t[i]),
-                                 key="imu_gap_reinit")
+                self.log.fault(FaultEvent(IMU_GAP, "imu", self.sol.t, float(t[i]), 1,
+                                          f"IMU gap of {dt:.3f} s (> nav.imu_gap_max_s = "
+                                          f"{self.setup.nav['imu_gap_max_s']} s): re-initialising", STAGE),
+                               level="warning", key="imu_gap_reinit", t=float(t[i]))
                 self.log.count("nav.reinit")
                 self.flush_history()
                 self.sol.initialised = False
@@ -408,8 +415,9 @@ class NavigationFilter:
             self.log.count("nav.gnss_unusable")
             return None
         if self.gnss.last_t is not None and t_valid - self.gnss.last_t > self.setup.nav["gnss_outage_s"]:
-            self.log.warning(STAGE, f"GNSS outage of {t_valid - self.gnss.last_t:.2f} s (no usable epoch): "
-                             "inertial navigation only", t=self.gnss.last_t, key="gnss_outage")
+            self.log.fault(FaultEvent(GNSS_OUTAGE, "gnss", self.gnss.last_t, t_valid, 0,
+                                      f"GNSS outage of {t_valid - self.gnss.last_t:.2f} s (no usable epoch): "
+                                      "inertial navigation only", STAGE), level="warning")
         self.gnss.last_t = t_valid
         speed = math.hypot(row["vel_n"], row["vel_e"])
         if not self.sol.initialised or self.sol.standstill:
@@ -441,6 +449,8 @@ class NavigationFilter:
             t_kv, x_v, P_v, u_v = self.buf.get(k_v)
             tau = max(0.0, t_valid - t_kv)
         report = self._update(row, mode, k_v, x_v, P_v, u_v, tau, t_valid)
+        if self.check_cov:
+            check_stack(self.sol.P[None], np.array([t_valid]), STAGE, "GNSS update")
         report["t_valid"], report["t_avail"] = t_valid, t_avail
         return report
 
@@ -467,9 +477,10 @@ class NavigationFilter:
                                   "course_aided": bool(acc[B_COURSE])}
         if nis_b[B_POS] > self.setup.gate[3]:
             if force:
-                self.log.warning(STAGE, f"{self.gnss.consecutive_rejects} consecutive GNSS positions rejected by the "
-                                 "gate: accepting this one (the filter, not the receiver, is assumed off)",
-                                 t=t_valid, key="gate_forced")
+                self.log.fault(FaultEvent(GNSS_FORCED, "gnss", t_valid, t_valid, self.gnss.consecutive_rejects,
+                                          f"{self.gnss.consecutive_rejects} consecutive GNSS positions rejected by "
+                                          "the gate: accepting this one (the filter, not the receiver, is assumed "
+                                          "off)", STAGE), level="warning", key="gate_forced")
                 self.gnss.consecutive_rejects = 0
             else:
                 self.gnss.consecutive_rejects += 1
@@ -558,6 +569,8 @@ class NavigationFilter:
             self.buf.put(self.sol.k, self.sol.x, self.sol.P)
             if self.setup.delay_mode == "reprocess":
                 self.veh.applied.append((self.sol.k, meas))
+            if self.check_cov:
+                check_stack(self.sol.P[None], np.array([t_row]), STAGE, "vehicle update")
         return {"innov": res.innov, "nis_blocks": res.nis_blocks, "accepted": res.accepted, "zupt": meas.zupt}
 
     def _noise(self, row: Mapping[str, Any], mode: str) -> tuple[np.ndarray, np.ndarray, float]:

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pandas as pd
 
+from evade.faults import VSE_DIVERGED, VSE_PAUSED, FaultEvent
 from evade.jit import kernel
 from evade.runlog import RunLog
 from evade.vse.layout import U_STEER, U_WHEELS, Y_V_CG
@@ -169,7 +170,9 @@ class PauseLog:
         if code in INFO_REASONS:
             self.log.info(STAGE, msg, t=self.t0, key=f"vse_{name}")
         else:
-            self.log.warning(STAGE, msg, t=self.t0, key=f"vse_{name}")
+            kind = VSE_DIVERGED if code == R_DIVERGED else VSE_PAUSED
+            self.log.fault(FaultEvent(kind, f"vse.{name}", self.t0, self.t1, self.steps, msg, STAGE),
+                           level="warning", key=f"vse_{name}")
 
 
 def angular_term_rows(nav: pd.DataFrame, profile) -> np.ndarray:

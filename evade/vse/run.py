@@ -8,6 +8,7 @@ from typing import Callable
 import numpy as np
 import pandas as pd
 
+from evade.covcheck import check_stack, covcheck_on
 from evade.errors import DataError
 from evade.runlog import RunLog
 from evade.tyre import WHEELS
@@ -99,6 +100,15 @@ def _nav_measurements(nav: pd.DataFrame, u: np.ndarray) -> np.ndarray:
     return np.column_stack([nav["a_x_cg"], nav["a_y_cg"], nav["yaw_rate_cg"], nav["v_cg"]]).astype(np.float64)
 
 
+def check_rows(t: np.ndarray, rows) -> None:
+    """debug.check_covariance: every prior and posterior covariance of the steps the estimator ran
+    (not those where it diverged: the divergence check re-initialises them, and says so)."""
+    ran = rows.active & ~rows.diverged
+    pred = ran & rows.predicted
+    check_stack(rows.p_prior[pred], t[pred], STAGE, "time update (prior)")
+    check_stack(rows.p_post[ran], t[ran], STAGE, "measurement update (posterior)")
+
+
 class _Estimator:
     """The profile's compiled parameters and the filter state: runs consecutive pieces of a drive."""
 
@@ -109,6 +119,7 @@ class _Estimator:
         self.state = FilterState(self.cfg.p0_diag)
         self.diverged_steps = 0
         self.guarded = self.cfg.guarded
+        self.check_cov = covcheck_on(profile)        # debug.check_covariance (evade.covcheck)
         self.last_rows = None
         # the guarded adaptation compares itself with a nominal filter on the same inputs (G7)
         self.nominal = (_Estimator(profile.overlay({"vse": {"adaptive": False, "adaptation": "thesis"}},
@@ -130,6 +141,8 @@ class _Estimator:
         xs, sig, conds, obs, alph, lams, innov = (rows.x, rows.sigma, rows.cond, rows.obs, rows.alpha,
                                                   rows.lam, rows.innov)
         self.last_rows = rows
+        if self.check_cov:
+            check_rows(t, rows)
         active, diverged = rows.active, rows.diverged
         reason[diverged] = R_DIVERGED
         self.diverged_steps += int(diverged.sum())

@@ -1,0 +1,158 @@
+"""Frozen vehicle signals: a wheel speed or steering angle that stops changing while the car moves.
+
+A CAN signal whose sender has hung keeps its last value: the decoded table shows it bit-identical
+(or within ``faults.frozen_tolerance``) for longer than ``faults.frozen_min_s`` while the IMU
+says the value cannot be right. That is decided per signal:
+
+- a wheel speed is frozen when it holds a value of at least ``faults.frozen_moving_mps`` (a
+  turning wheel's speed signal jitters by its quantisation), or when the IMU says the car turned
+  (the yaw rate's range over the span, smoothed over FILTER_S, above
+  ``faults.frozen_yaw_rate_change_rad_s``); a wheel speed frozen at zero while the car drives
+  straight at a constant speed is not told from a car at rest (the IMU's specific force does not
+  tell them apart without the navigation solution);
+- a steering angle is frozen when the IMU says the car's yaw rate changed over the span (the
+  same smoothed range): a held steering wheel on a straight or in a steady curve is not a fault.
+
+The signal is then treated as missing over the span: its values after the first one of the span
+are set to NaN in the vehicle table the stages read, so the navigation filter's wheel aid and the
+state estimator skip them (as they skip a CAN dropout), and one ``frozen_signal`` fault with the
+span is logged (evade.faults). ``faults.frozen_min_s = 0`` switches the detection off.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+import pandas as pd
+
+from evade.faults import FROZEN_SIGNAL, FaultEvent
+from evade.runlog import RunLog
+
+WHEEL_SIGNALS = ("wheel_speed_fl", "wheel_speed_fr", "wheel_speed_rl", "wheel_speed_rr")
+STEER_SIGNAL = "steer_angle"
+FILTER_S = 0.5          # moving average of the IMU yaw rate before its range is taken [s]
+
+
+@dataclass(frozen=True)
+class FrozenConfig:
+    """The [faults] keys of the detection."""
+
+    min_s: float
+    tolerance: float
+    moving_mps: float
+    yaw_rate_change_rad_s: float
+
+    @classmethod
+    def from_profile(cls, profile) -> "FrozenConfig":
+        f = profile["faults"]
+        return cls(float(f["frozen_min_s"]), float(f["frozen_tolerance"]), float(f["frozen_moving_mps"]),
+                   float(f["frozen_yaw_rate_change_rad_s"]))
+
+
+@dataclass(frozen=True)
+class Held:
+    """A span over which a signal held its value: first and last row of the vehicle table."""
+
+    first: int
+    last: int
+
+
+def held_spans(t: np.ndarray, x: np.ndarray, tolerance: float, min_s: float) -> list[Held]:
+    """Spans of at least ``min_s`` over which the finite values of ``x`` stay within ``tolerance``
+    of each other (max - min <= tolerance; 0: bit-identical)."""
+    out: list[Held] = []
+    n = x.size
+    if n < 2:
+        return out
+    if tolerance <= 0.0:
+        same = (x[1:] == x[:-1]) & np.isfinite(x[1:])
+        edges = np.diff(np.concatenate([[0], same.astype(np.int8), [0]]))
+        for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
+            if t[b] - t[a] >= min_s:        # rows a .. b hold the value of row a
+                out.append(Held(int(a), int(b)))
+        return out
+    start = 0
+    lo = hi = x[0]
+    for k in range(1, n + 1):
+        v = x[k] if k < n else np.nan
+        if k < n and np.isfinite(v) and max(hi, v) - min(lo, v) <= tolerance:
+            lo, hi = min(lo, v), max(hi, v)
+            continue
+        if k - 1 > start and t[k - 1] - t[start] >= min_s and np.isfinite(x[start]):
+            out.append(Held(start, k - 1))
+        start = k
+        lo = hi = v
+    return out
+
+
+@dataclass(frozen=True)
+class ImuMotion:
+    """What the IMU says over a span: the range of the smoothed yaw rate."""
+
+    yaw_rate_range_rad_s: float
+
+
+def imu_motion(imu: pd.DataFrame, t0: float, t1: float) -> ImuMotion:
+    t = imu["t"].to_numpy(float)
+    inside = (t >= t0) & (t <= t1)
+    if inside.sum() < 2:
+        return ImuMotion(0.0)
+    ti = t[inside]
+    wz = imu["w_z"].to_numpy(float)[inside]
+    dt = float(np.median(np.diff(ti))) if ti.size > 1 else 0.01
+    k = max(1, min(int(round(FILTER_S / max(dt, 1e-6))), wz.size))
+    smooth = np.convolve(wz, np.ones(k) / k, mode="valid")
+    return ImuMotion(float(np.nanmax(smooth) - np.nanmin(smooth)))
+
+
+def _implausible(col: str, value: float, motion: ImuMotion, cfg: FrozenConfig) -> str:
+    """Why a held value cannot be right ("" when it may be)."""
+    turned = motion.yaw_rate_range_rad_s > cfg.yaw_rate_change_rad_s
+    if col == STEER_SIGNAL:
+        return f"while the yaw rate changed by {motion.yaw_rate_range_rad_s:.3f} rad/s" if turned else ""
+    if abs(value) >= cfg.moving_mps:
+        return f"at {value:.2f} m/s"
+    if turned:
+        return f"while the yaw rate changed by {motion.yaw_rate_range_rad_s:.3f} rad/s"
+    return ""
+
+
+def frozen_faults(vehicle: pd.DataFrame, imu: pd.DataFrame | None, cfg: FrozenConfig) -> list[tuple[str, Held, FaultEvent]]:
+    """Every frozen span of the wheel speeds and the steering angle: (column, span, fault)."""
+    out = []
+    t = vehicle["t"].to_numpy(float)
+    for col in (STEER_SIGNAL,) + WHEEL_SIGNALS:
+        if col not in vehicle:
+            continue
+        x = vehicle[col].to_numpy(float)
+        for h in held_spans(t, x, cfg.tolerance, cfg.min_s):
+            motion = imu_motion(imu, t[h.first], t[h.last]) if imu is not None and len(imu) else ImuMotion(0.0)
+            why = _implausible(col, float(x[h.first]), motion, cfg)
+            if not why:
+                continue
+            msg = (f"{col} frozen at {x[h.first]:.4g} for {t[h.last] - t[h.first]:.2f} s {why}: "
+                   "treated as missing")
+            out.append((col, h, FaultEvent(FROZEN_SIGNAL, f"vehicle.{col}", float(t[h.first]), float(t[h.last]),
+                                           h.last - h.first + 1, msg, "faults")))
+    return out
+
+
+def mask_frozen(tables: Mapping[str, pd.DataFrame], profile, log: RunLog) -> Mapping[str, pd.DataFrame]:
+    """``tables`` with the frozen spans of the vehicle signals set to NaN (after each span's
+    first row), each span logged as a fault (a warning line and the fault record)."""
+    cfg = FrozenConfig.from_profile(profile)
+    vehicle = tables.get("vehicle")
+    if cfg.min_s <= 0.0 or vehicle is None or "t" not in vehicle or len(vehicle) < 2:
+        return tables
+    found = frozen_faults(vehicle, tables.get("imu"), cfg)
+    if not found:
+        return tables
+    vehicle = vehicle.copy()
+    for col, h, fault in found:
+        vehicle.iloc[h.first + 1:h.last + 1, vehicle.columns.get_loc(col)] = np.nan
+        log.fault(fault, level="warning")
+    out = dict(tables)
+    out["vehicle"] = vehicle
+    return out
