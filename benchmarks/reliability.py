@@ -13,6 +13,15 @@ recovery time).
 
     python benchmarks/reliability.py                      # 1 seed, 90 s drive (about 15 min on 2 busy cores)
     python benchmarks/reliability.py --seeds 3 --duration 120 --markdown
+    python benchmarks/reliability.py --seeds 5 --control --check-covariance   # + the MPC, the P check
+
+With --control the open-loop MPC (the control stage) is replayed as well, and the table gains the
+worst lateral-deviation error over the manoeuvre: |dy - dy_true| (the MPC's lateral deviation from
+the path, from the damaged estimates, against the simulator's true CG pose relative to the same
+path), beyond the undamaged replay's at the same time. With --check-covariance every replay runs
+with debug.check_covariance = true (evade.covcheck): a covariance that is not finite, symmetric
+and positive definite after any filter step is a crash. The last column lists the fault events
+(evade.faults kinds, with their number) the damaged replay's run log has beyond the undamaged one's.
 
 Faults (times relative to the start of the drive; the manoeuvre of the scenario starts at about
 13 s and is stretched with --duration):
@@ -176,6 +185,8 @@ class Outcome:
     worst_vy_mps: float = math.nan
     recovery_s: float = math.nan
     events: str = ""
+    worst_dy_m: float = math.nan     # --control: the extra lateral-deviation error over the manoeuvre
+    fault_kinds: str = ""            # evade.faults kinds (count) beyond the undamaged replay's
 
 
 def _pos_error(nav: pd.DataFrame, truth: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
@@ -196,13 +207,36 @@ def _bad_rows(df: pd.DataFrame, cols: list[str]) -> np.ndarray:
     return bad
 
 
+STAGES = ("nav", "vse")      # main() adds "control" with --control
+
+
 def replay(tables, truth, profile):
     from evade import pipeline
     from evade.runlog import RunLog
 
     log = RunLog()
-    res = pipeline.replay(tables, truth, profile, log, stages=("nav", "vse"))
+    res = pipeline.replay(tables, truth, profile, log, stages=STAGES)
     return res.tables(), log
+
+
+def lateral_deviation_error(control: pd.DataFrame, truth: pd.DataFrame, profile, t0: float) -> pd.Series:
+    """|dy - dy_true| per control row: the MPC's lateral deviation from the path against the true
+    CG pose's, both in the m-frame with its origin at the manoeuvre start t0 (evade.closed_loop)."""
+    from evade.closed_loop import true_displacement
+    from evade.control.chain import ControlChain
+
+    t = control["t"].to_numpy(float)
+    dy_true = true_displacement(truth, np.r_[t0, t], ControlChain(profile), profile)[1:]
+    return pd.Series(np.abs(control["dy"].to_numpy(float) - dy_true), index=t)
+
+
+def fault_kinds(log, base_log) -> str:
+    """The fault kinds of ``log`` (with their number) beyond those of the undamaged replay."""
+    from collections import Counter
+
+    extra = Counter(f.kind for f in log.faults)
+    extra.subtract(Counter(f.kind for f in base_log.faults))
+    return ", ".join(f"{k} {n}" for k, n in sorted(extra.items()) if n > 0)
 
 
 def score(fault: Fault, t_start: float, got, base, truth) -> Outcome:
@@ -233,6 +267,14 @@ def score(fault: Fault, t_start: float, got, base, truth) -> Outcome:
         vcols = [c for c in ("v_x", "v_y", "yaw_rate") if c in vse]
         o.nan_rows += int((_bad_rows(vse, vcols) & outside(vse)).sum()) - int(
             (_bad_rows(base[0]["vse"], vcols) & outside(base[0]["vse"])).sum())
+    control, bcontrol = tabs.get("control"), btabs.get("control")
+    if control is not None and len(control) and bcontrol is not None and len(bcontrol):
+        t_man = float(bcontrol["t"].iloc[0])
+        e = lateral_deviation_error(control, truth, PROFILE[0], t_man)
+        eb = lateral_deviation_error(bcontrol, truth, PROFILE[0], t_man)
+        extra_dy = e.to_numpy() - np.interp(e.index.to_numpy(), eb.index.to_numpy(), eb.to_numpy())
+        o.worst_dy_m = float(np.nanmax(extra_dy)) if np.isfinite(extra_dy).any() else math.nan
+    o.fault_kinds = fault_kinds(log, base[1])
     base_keys = {e.key for e in base[1].events if e.key}
     keys = sorted({e.key for e in log.events if e.key and e.level != "info"} - base_keys)
     o.events = ", ".join(keys[:4])     # warnings the undamaged replay does not have
@@ -242,14 +284,17 @@ def score(fault: Fault, t_start: float, got, base, truth) -> Outcome:
 def run(seeds: int, duration_s: float) -> list[tuple[Fault, list[Outcome]]]:
     from evade.formats.drive import open_drive
 
-    table = [(f, []) for f in faults(duration_s)]
+    table = [(f, []) for f in faults(duration_s)
+             if not ONLY or f.name.startswith("none") or f.name.startswith(ONLY)]
     with tempfile.TemporaryDirectory() as d:
         for seed in range(seeds):
             t_sim = time.time()
             path = simulate(duration_s, seed, Path(d))
             drive = open_drive(path)
             t_start = float(drive.tables["imu"]["t"].iloc[0])
-            base = replay({k: v.copy() for k, v in drive.tables.items()}, drive.truth, drive.profile)
+            profile = drive.profile.overlay(OVERLAY, "benchmarks/reliability.py") if OVERLAY else drive.profile
+            PROFILE[:] = [profile]
+            base = replay({k: v.copy() for k, v in drive.tables.items()}, drive.truth, profile)
             print(f"seed {seed}: simulated and replayed in {time.time() - t_sim:.0f} s", file=sys.stderr)
             for fault, outcomes in table:
                 t0 = time.time()
@@ -262,13 +307,18 @@ def run(seeds: int, duration_s: float) -> list[tuple[Fault, list[Outcome]]]:
                     else:
                         tables = {k: v.copy() for k, v in drive.tables.items()}
                         fault.apply(tables, t_start + fault.start_s, t_start + fault.start_s + fault.length_s)
-                    got = replay(tables, drive.truth, drive.profile)
+                    got = replay(tables, drive.truth, profile)
                 except Exception as exc:  # noqa: BLE001 - a benchmark counts every crash, whatever it is
                     outcomes.append(Outcome(crashed=f"{type(exc).__name__}: {exc}"[:120]))
                 else:
                     outcomes.append(score(fault, t_start, got, base, drive.truth))
                 print(f"  {fault.name}: {time.time() - t0:.0f} s", file=sys.stderr)
     return table
+
+
+PROFILE: list = []     # the drive's profile, for the lateral-deviation scoring
+OVERLAY: dict = {}     # --check-covariance: the profile overlay of every replay
+ONLY: tuple = ()       # --only: the faults to run (besides the undamaged replay)
 
 
 def _fmt(x: float, unit: str = "") -> str:
@@ -279,8 +329,10 @@ def _fmt(x: float, unit: str = "") -> str:
 
 def markdown(table) -> str:
     lines = ["| fault | cases | crashes | data lost beyond the span (rows) | worst extra position error after [m] "
-             "| worst extra v_y error after [m/s] | recovery [s] | run-log events |",
-             "|---|---:|---:|---:|---:|---:|---:|---|"]
+             "| worst extra v_y error after [m/s] | recovery [s] | run-log events |"
+             + (" worst extra lateral-deviation error [m] |" if "control" in STAGES else "")
+             + " fault events |",
+             "|---|---:|---:|---:|---:|---:|---:|---|" + ("---:|" if "control" in STAGES else "") + "---|"]
     for fault, outs in table:
         ok = [o for o in outs if not o.crashed]
         worst = lambda attr: max((getattr(o, attr) for o in ok if math.isfinite(getattr(o, attr))),  # noqa: E731
@@ -288,7 +340,9 @@ def markdown(table) -> str:
         rec = [o.recovery_s for o in ok if not math.isnan(o.recovery_s)]
         lines.append(f"| {fault.name} | {len(outs)} | {len(outs) - len(ok)} | {sum(max(o.nan_rows, 0) for o in ok)} "
                      f"| {_fmt(worst('worst_pos_m'))} | {_fmt(worst('worst_vy_mps'))} "
-                     f"| {_fmt(max(rec) if rec else math.nan)} | {'; '.join(sorted({o.events for o in ok if o.events}))} |")
+                     f"| {_fmt(max(rec) if rec else math.nan)} | {'; '.join(sorted({o.events for o in ok if o.events}))} |"
+                     + (f" {_fmt(worst('worst_dy_m'))} |" if "control" in STAGES else "")
+                     + f" {'; '.join(sorted({o.fault_kinds for o in ok if o.fault_kinds}))} |")
     crashes = [f"- {f.name}: {o.crashed}" for f, outs in table for o in outs if o.crashed]
     return "\n".join(lines + ([""] + crashes if crashes else [])) + "\n"
 
@@ -298,7 +352,18 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--duration", type=float, default=90.0, help="seconds of simulated driving")
     ap.add_argument("--markdown", action="store_true", help="(the default output; kept for scripts)")
+    ap.add_argument("--control", action="store_true",
+                    help="replay the open-loop MPC too: the lateral-deviation error column")
+    ap.add_argument("--check-covariance", action="store_true",
+                    help="debug.check_covariance = true in every replay (a failed check is a crash)")
+    ap.add_argument("--only", default="", help="comma-separated fault names (prefixes) to run, e.g. 'GNSS outage'")
     args = ap.parse_args(argv)
+    global STAGES, OVERLAY, ONLY
+    if args.control:
+        STAGES = ("nav", "vse", "control")
+    if args.check_covariance:
+        OVERLAY = {"debug": {"check_covariance": True}}
+    ONLY = tuple(x.strip() for x in args.only.split(",") if x.strip())
     print(markdown(run(args.seeds, args.duration)), end="")
     return 0
 

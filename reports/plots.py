@@ -55,6 +55,35 @@ def _shade_outages(ax: Any, nav: pd.DataFrame, t0: float) -> None:
         ax.axvspan(tu[g] - t0, tu[g + 1] - t0, color="tab:red", alpha=0.08, label="GNSS outage" if i == 0 else None)
 
 
+FAULT_COLOURS = {"gnss": "tab:red", "imu": "tab:purple", "vehicle": "tab:orange", "vse": "tab:brown",
+                 "control": "tab:olive", "pps": "tab:cyan"}
+
+
+def run_faults(run: RunData) -> list[Mapping[str, Any]]:
+    """The fault events of a run (metrics.json run_log.faults, evade.faults)."""
+    return list(((run.get("metrics") or {}).get("run_log") or {}).get("faults") or [])
+
+
+def _shade_faults(ax: Any, run: RunData) -> None:
+    """Shade the spans of the run's fault events that fall into the window, a line for an event
+    without a span; one legend entry per kind."""
+    w = _window(run)
+    if w is None:
+        return
+    seen: set[str] = set()
+    for f in run_faults(run):
+        a, b = max(float(f["t_start_s"]), w[0]), min(float(f["t_end_s"]), w[1])
+        if b < a:
+            continue
+        colour = FAULT_COLOURS.get(str(f["channel"]).split(".")[0], "tab:gray")
+        label = None if f["kind"] in seen else f"fault: {f['kind']}"
+        seen.add(f["kind"])
+        if b > a:
+            ax.axvspan(a - w[0], b - w[0], color=colour, alpha=0.12, label=label)
+        else:
+            ax.axvline(a - w[0], color=colour, alpha=0.5, linewidth=1.0, label=label)
+
+
 def _legend(ax: Any) -> None:
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="best")
@@ -121,6 +150,8 @@ def velocity_yaw_errors(runs: Sequence[RunData]) -> Figure | None:
             axes[2].fill_between(tr, 0, nav["course_aiding"].to_numpy(float)[m] * 0.1, step="post", alpha=0.2,
                                  label=f"{run['label']} heading aiding active")
         _shade_outages(axes[0], nav, (_window(run) or (t[0],))[0])
+        for ax in axes:
+            _shade_faults(ax, run)
         drawn = True
     if not drawn:
         plt.close(fig)
@@ -145,6 +176,7 @@ def vse_states(runs: Sequence[RunData]) -> Figure | None:
             if col in vse:
                 ax.plot(_rel_t(t[m], run), vse[col].to_numpy(float)[m] * k, label=f"{run['label']} estimate")
             ax.set_ylabel(f"{col} [{unit}]")
+            _shade_faults(ax, run)
         drawn = True
     run = runs[0]
     ref = run["references"].get("correvit_cg")

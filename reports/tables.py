@@ -299,7 +299,33 @@ def all_tables(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> list[Table]:
         out.append(vse_compare_table(runs) if several else vse_table(runs))
     if any("control" in m for _, m in runs):
         out.append(control_table(runs))
+    faults = fault_table(runs)
+    if faults.rows:
+        out.append(faults)
     return out
+
+
+MAX_FAULT_ROWS = 100
+
+
+def fault_table(runs: Sequence[tuple[str, Mapping[str, Any]]]) -> Table:
+    """The fault events of the runs (metrics.json run_log.faults, evade.faults), in time order."""
+    several = len(runs) > 1
+    cols = (["run"] if several else []) + ["kind", "channel", "start [s]", "end [s]", "length [s]", "count",
+                                           "message"]
+    t = Table("faults", "Fault events", cols)
+    for label, m in runs:
+        for f in (m.get("run_log") or {}).get("faults") or []:
+            row = [f["kind"], f["channel"], float(f["t_start_s"]), float(f["t_end_s"]),
+                   max(float(f["t_end_s"]) - float(f["t_start_s"]), 0.0), int(f["count"]), f["message"]]
+            t.rows.append(([label] if several else []) + row)
+    if len(t.rows) > MAX_FAULT_ROWS:
+        t.notes.append(f"{len(t.rows) - MAX_FAULT_ROWS} further events not listed (metrics.json run_log.faults "
+                       "has them all)")
+        t.rows = t.rows[:MAX_FAULT_ROWS]
+    if t.rows:
+        t.notes.append("times on the drive's logger clock; the time plots shade the spans inside the window")
+    return t
 
 
 def summary_lines(metrics: Mapping[str, Any]) -> list[str]:
