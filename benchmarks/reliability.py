@@ -34,6 +34,7 @@ lost for 30 s; the logger clock jumping back 0.5 s in the IMU and vehicle tables
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import tempfile
@@ -284,7 +285,7 @@ def score(fault: Fault, t_start: float, got, base, truth) -> Outcome:
 def run(seeds: int, duration_s: float) -> list[tuple[Fault, list[Outcome]]]:
     from evade.formats.drive import open_drive
 
-    table = [(f, []) for f in faults(duration_s)
+    table = [(f if START is None else dataclasses.replace(f, start_s=START), []) for f in faults(duration_s)
              if not ONLY or f.name.startswith("none") or f.name.startswith(ONLY)]
     with tempfile.TemporaryDirectory() as d:
         for seed in range(seeds):
@@ -319,6 +320,7 @@ def run(seeds: int, duration_s: float) -> list[tuple[Fault, list[Outcome]]]:
 PROFILE: list = []     # the drive's profile, for the lateral-deviation scoring
 OVERLAY: dict = {}     # --check-covariance: the profile overlay of every replay
 ONLY: tuple = ()       # --only: the faults to run (besides the undamaged replay)
+START: float | None = None   # --start: one start time for every fault
 
 
 def _fmt(x: float, unit: str = "") -> str:
@@ -356,9 +358,14 @@ def main(argv=None) -> int:
                     help="replay the open-loop MPC too: the lateral-deviation error column")
     ap.add_argument("--check-covariance", action="store_true",
                     help="debug.check_covariance = true in every replay (a failed check is a crash)")
+    ap.add_argument("--start", type=float, default=None,
+                    help="start every fault at this time [s after the drive's start] (default: 0.3 x --duration, "
+                         "and 10 s for the 60-s outage and the lost time pulse); the scenario's lane change is "
+                         "at 13-19 s, so e.g. --start 11 puts the faults into it, where the MPC acts")
     ap.add_argument("--only", default="", help="comma-separated fault names (prefixes) to run, e.g. 'GNSS outage'")
     args = ap.parse_args(argv)
-    global STAGES, OVERLAY, ONLY
+    global STAGES, OVERLAY, ONLY, START
+    START = args.start
     if args.control:
         STAGES = ("nav", "vse", "control")
     if args.check_covariance:
