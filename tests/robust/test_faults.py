@@ -170,3 +170,24 @@ def test_faults_in_the_replay_run_log_and_metrics(drive):
     inside = (vse["t"] > t_start + 4.2) & (vse["t"] < t_start + 6.8)
     assert (vse.loc[inside, "inactive_reason"] == "wheel speed dropout").all()
     assert any(f.kind == faults.VSE_PAUSED and f.channel == "vse.wheel_speed_dropout" for f in log.faults)
+
+
+def test_result_scans_give_rejected_gnss_runs_and_mpc_fallbacks():
+    t = np.arange(0.0, 3.0, 0.1)
+    gated = np.zeros(t.size, bool)
+    update = np.zeros(t.size, bool)
+    update[::2] = True                      # an epoch every 0.2 s
+    gated[[4, 6, 8]] = True                 # three consecutive epochs rejected (one partly: updated too)
+    update[[4, 8]] = False
+    gated[20] = True
+    nav = pd.DataFrame({"t": t, "gated": gated, "gnss_update": update})
+    status = np.array(["solved"] * t.size, dtype=object)
+    status[10:13] = "failed:infeasible"
+    status[13] = "failed:max_iter"
+    control = pd.DataFrame({"t": t, "status": status})
+    found = faults.scan_results({"nav": nav, "control": control})
+    rej = [f for f in found if f.kind == faults.GNSS_REJECTED]
+    assert [(f.t_start_s, f.t_end_s, f.count) for f in rej] == [(t[4], t[8], 3), (t[20], t[20], 1)]
+    (fb,) = [f for f in found if f.kind == faults.MPC_FALLBACK]
+    assert (fb.t_start_s, fb.t_end_s, fb.count) == (t[10], t[13], 4)
+    assert "failed:infeasible" in fb.message and "failed:max_iter" in fb.message
