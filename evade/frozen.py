@@ -16,7 +16,9 @@ says the value cannot be right. That is decided per signal:
 The signal is then treated as missing over the span: its values after the first one of the span
 are set to NaN in the vehicle table the stages read, so the navigation filter's wheel aid and the
 state estimator skip them (as they skip a CAN dropout), and one ``frozen_signal`` fault with the
-span is logged (evade.faults). ``faults.frozen_min_s = 0`` switches the detection off.
+span is logged (evade.faults). A value held beyond the physical range (evade.faults'
+WHEEL_SPEED_MAX_MPS, STEER_MAX_RAD) is a ``can_out_of_range`` fault instead, not a frozen one.
+``faults.frozen_min_s = 0`` switches the detection off.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from typing import Mapping
 import numpy as np
 import pandas as pd
 
-from evade.faults import FROZEN_SIGNAL, FaultEvent
+from evade.faults import FROZEN_SIGNAL, STEER_MAX_RAD, WHEEL_SPEED_MAX_MPS, FaultEvent
 from evade.runlog import RunLog
 
 WHEEL_SIGNALS = ("wheel_speed_fl", "wheel_speed_fr", "wheel_speed_rl", "wheel_speed_rr")
@@ -129,6 +131,8 @@ def frozen_faults(vehicle: pd.DataFrame, imu: pd.DataFrame | None, cfg: FrozenCo
         x = vehicle[col].to_numpy(float)
         for h in held_spans(t, x, cfg.tolerance, cfg.min_s):
             motion = imu_motion(imu, t[h.first], t[h.last]) if imu is not None and len(imu) else ImuMotion(0.0)
+            if abs(x[h.first]) > (STEER_MAX_RAD if col == STEER_SIGNAL else WHEEL_SPEED_MAX_MPS):
+                continue        # beyond the physical range: a can_out_of_range fault (evade.faults)
             why = _implausible(col, float(x[h.first]), motion, cfg)
             if not why:
                 continue

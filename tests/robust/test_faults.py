@@ -191,3 +191,13 @@ def test_result_scans_give_rejected_gnss_runs_and_mpc_fallbacks():
     (fb,) = [f for f in found if f.kind == faults.MPC_FALLBACK]
     assert (fb.t_start_s, fb.t_end_s, fb.count) == (t[10], t[13], 4)
     assert "failed:infeasible" in fb.message and "failed:max_iter" in fb.message
+
+
+def test_a_value_held_beyond_the_physical_range_is_out_of_range_not_frozen(drive):
+    tables = _copy(drive.tables)
+    v = tables["vehicle"]
+    t0 = float(v["t"].iloc[0]) + 3.0
+    v.loc[_span(v, t0, t0 + 4.0), "wheel_speed_fl"] = 1e4
+    log = RunLog()
+    assert frozen.mask_frozen(tables, drive.profile, log) is tables and not log.faults
+    assert [f.kind for f in faults.scan_inputs(tables)] == [faults.CAN_OUT_OF_RANGE]
