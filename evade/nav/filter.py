@@ -449,8 +449,12 @@ class NavigationFilter:
             t_kv, x_v, P_v, u_v = self.buf.get(k_v)
             tau = max(0.0, t_valid - t_kv)
         report = self._update(row, mode, k_v, x_v, P_v, u_v, tau, t_valid)
-        if self.check_cov:
-            check_stack(self.sol.P[None], np.array([t_valid]), STAGE, "GNSS update")
+        if self.check_cov:   # with reprocessing also every re-propagated step from the updated one on
+            ks = (np.arange(k_v, self.sol.k + 1) if self.setup.delay_mode == "reprocess" and k_v is not None
+                  else np.array([self.sol.k]))
+            sl = ks % self.buf.capacity
+            check_stack(np.concatenate([self.buf.P[sl], self.sol.P[None]]),
+                        np.concatenate([self.buf.t[sl], [t_valid]]), STAGE, "GNSS update")
         report["t_valid"], report["t_avail"] = t_valid, t_avail
         return report
 
