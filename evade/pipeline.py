@@ -15,7 +15,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import pandas as pd
 
-from evade import sources
+from evade import faults, frozen, sources
 from evade.clockstep import repair_clock_steps
 from evade import stages as stage_table
 from evade.errors import DataError, ProfileError
@@ -183,8 +183,10 @@ def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profi
     if unknown:
         raise DataError(f"unknown stage(s) {', '.join(unknown)}; expected some of {', '.join(known)}")
     preflight(tables, profile, stages)
+    log.add_faults(faults.scan_inputs(tables))      # faults visible in the input tables (evade.faults)
     tables = repair_clock_steps(tables, profile["time"]["clock_step_back"], log)
     cached = dict(cached or {})
+    tables = frozen.mask_frozen(tables, profile, log)   # frozen signals treated as missing
     result = ReplayResult()
     result.window = maneuver_window(tables, profile, log)
     imu = tables.get("imu")
@@ -217,6 +219,7 @@ def replay(tables: Mapping[str, pd.DataFrame], truth: pd.DataFrame | None, profi
         result.references["wheel_speed_vx"] = wheel_speed_baseline(tables["vehicle"])
     for stage, why in result.missing.items():
         log.info("pipeline", f"stage {stage} not run: {why}")
+    log.add_faults(faults.scan_results(result.tables()))
     return result
 
 
