@@ -114,3 +114,31 @@ def test_brake_dead_time_is_longer_until_the_pressure_is_built():
         assert ctl.mpc.delays == (0, d)
     thesis = SteeringBrakingController(defaults())
     assert thesis.brake_delay(0.0) == thesis.brake_delay(-6.0) == 0
+
+
+@pytest.mark.parametrize("a_x_br, delay", [(0.0, 5), (-4.0, 3)])
+def test_brake_step_response_is_delayed_by_the_dead_time_of_the_moment(a_x_br, delay):
+    """Pressure-dependent dead time (0.2 s until built, then 0.12 s; 0.04-s steps): the v_CG step
+    response to a brake move planned now is exactly zero for the first 5 (unbuilt) or 3 (built)
+    predictions and then follows the lag-only model's response shifted by that many steps."""
+    sets = ["mpc.combined.brake_dead_time_s=0.12", "mpc.combined.brake_dead_time_init_s=0.2"]
+    ctl = SteeringBrakingController(defaults().with_set(sets))
+    lag_only = SteeringBrakingController(defaults())
+    hp = ctl.prediction_horizon
+    kappa = np.zeros(hp)
+    v_ref = np.full(hp, 15.0)
+    x = np.array([18.0, 0.0, 0.0, 0.0, a_x_br, 0.0, 0.0, 0.0])
+    u_prev = np.array([0.0, a_x_br])
+    responses = []
+    for c in (ctl, lag_only):
+        c.step(x, u_prev, kappa, v_ref)
+        lin, alpha = c.linearise(x, u_prev, 0.0)
+        a_min, a_max = c.limits(x, alpha)
+        _, (_, th_y, _, _), _ = c.mpc.build_qp(lin, x, u_prev, kappa, np.column_stack([np.zeros(hp), v_ref]),
+                                               a_min, a_max)
+        responses.append(th_y[1::2, 1])        # d v_CG(k+j) / d (first brake move)
+    delayed, lag = responses
+    assert ctl.mpc.delays == (0, delay)
+    np.testing.assert_array_equal(delayed[:delay], 0.0)
+    assert lag[0] > 0.0 and delayed[delay] > 0.0        # less braking: faster
+    np.testing.assert_allclose(delayed[delay:], lag[:hp - delay], rtol=1e-9, atol=1e-12)
