@@ -123,3 +123,15 @@ def test_strided_velocity_slacks():
     j = ctl.mpc.under_steps
     np.testing.assert_allclose(sol.result.x[lay.under], np.maximum(y_ref[j, 1] - sol.y_pred[j, 1], 0.0), atol=1e-7)
     assert np.all(ctl.mpc.under_w == 5 * W_UNDER)
+
+
+def test_the_brake_dead_time_named_profile():
+    """--profile brake_dead_time: the pressure-dependent dead time (5 steps, then 3), nothing else."""
+    assert "brake_dead_time" in named_profiles()
+    prof = named_profile("brake_dead_time")
+    ctl = SteeringBrakingController(prof)
+    assert (ctl.brake_delay(0.0), ctl.brake_delay(-4.0)) == (5, 3)
+    base = defaults()
+    changed = {k for k, v in prof["mpc"]["combined"].items() if base["mpc"]["combined"][k] != v}
+    assert changed == {"brake_dead_time_s", "brake_dead_time_init_s"}
+    assert prof.data["mpc"]["lateral"] == base.data["mpc"]["lateral"]
