@@ -41,6 +41,13 @@ VOLATILE_COLUMNS = {
 }
 REL_TOL = 1e-9
 ABS_TOL = 1e-12
+# result columns (table, column pattern) -> (relative tolerance, why it is looser)
+LOOSE_COLUMNS = {
+    ("vse", r"^cond_"): (1e-5, "condition numbers of the observability test (4.44)-(4.45) of nearly "
+                               "singular matrices amplify round-off: numpy/LAPACK take CPU-specific "
+                               "SIMD paths, and on another CPU these sums move by up to 1e-6 relative "
+                               "while every other column stays within 1e-9"),
+}
 
 
 def _walk(obj, prefix=""):
@@ -79,12 +86,16 @@ def fingerprint(run_dir: Path) -> dict:
     return {"metrics": flat, "events": events, "tables": tables}
 
 
-def _close(a, b) -> bool:
+def _close(a, b, rel_tol: float = REL_TOL) -> bool:
     if isinstance(a, bool) or isinstance(b, bool) or not isinstance(a, (int, float)) or not isinstance(b, (int, float)):
         return a == b
     if math.isnan(a) and math.isnan(b):
         return True
-    return math.isclose(a, b, rel_tol=REL_TOL, abs_tol=ABS_TOL)
+    return math.isclose(a, b, rel_tol=rel_tol, abs_tol=ABS_TOL)
+
+
+def _column_tol(table: str, column: str) -> float:
+    return next((tol for (t, p), (tol, _) in LOOSE_COLUMNS.items() if t == table and re.search(p, column)), REL_TOL)
 
 
 def differences(base: dict, new: dict) -> list[str]:
@@ -111,7 +122,7 @@ def differences(base: dict, new: dict) -> list[str]:
         for c in sorted(set(bc) | set(nc)):
             if c not in bc or c not in nc:
                 out.append(f"table {t} column {c}: {'gone' if c not in nc else 'new'}")
-            elif not all(_close(x, y) for x, y in zip(bc[c], nc[c])):
+            elif not all(_close(x, y, _column_tol(t, c)) for x, y in zip(bc[c], nc[c])):
                 out.append(f"table {t} column {c}: (n, sum, sum of squares) {bc[c]} -> {nc[c]}")
     return out
 
