@@ -227,6 +227,12 @@ class NavChainController(TruthChainController):
         # converged to 0.83 / 0.44), so the VSE runs with the same mu and c_alpha factors
         from evade.tyre import distorted_profile
         self.vse_profile = distorted_profile(self.profile, self.spec.mu_factor, self.spec.stiffness_factor)
+        if self.vse_profile["vse"]["adaptation"] == "yardstick":
+            # the streaming nav rows (_nav_rows) carry no sigma columns, so the selector would have
+            # no yardstick and keep the nominal filter (theta_Fy = 1): the adaptive MPC of ch. 6.2.2
+            # would get no adaptation. The closed loop is the thesis' experiment: its rule.
+            self.vse_profile = self.vse_profile.overlay({"vse": {"adaptation": "thesis"}},
+                                                        "closed loop: no yardstick in the streaming nav rows")
         from evade.vse import StreamingVSE
         self.vse = StreamingVSE(self.vse_profile, self.log)
 

@@ -100,6 +100,8 @@ def test_the_thesis_named_profile():
     assert thesis["mpc"]["combined"]["brake_dead_time_s"] == 0.0
     assert thesis["mpc"]["combined"]["q_v_under"] == 0.0
     assert load_profile(["thesis"]).data == thesis.data
+    # the state estimator's adaptation by the thesis' rule alone; evade's default is the selector
+    assert (thesis["vse"]["adaptation"], defaults()["vse"]["adaptation"]) == ("thesis", "yardstick")
     with pytest.raises(ProfileError, match="named profiles: .*thesis"):
         load_profile(["no_such_profile_file.toml"])
     # Table 6.2 is what the thesis profile gives

@@ -23,8 +23,11 @@ def _inputs(truth):
 
 
 def _prof(**vse_keys):
-    """Defaults for inputs that are the truth at CG (they include the angular-acceleration term)."""
-    return defaults().overlay({"vse": {"accel_without_angular_acceleration": False, **vse_keys}}, "test")
+    """Defaults for inputs that are the truth at CG (they include the angular-acceleration term),
+    with the thesis' adaptation rule (ch. 4.4.3) these tests are about; these nav rows carry no
+    sigma columns, so the default selector (vse.adaptation = "yardstick") would stay nominal."""
+    keys = {"accel_without_angular_acceleration": False, "adaptation": "thesis", **vse_keys}
+    return defaults().overlay({"vse": keys}, "test")
 
 
 def _rmse(a, b):

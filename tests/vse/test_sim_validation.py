@@ -84,7 +84,7 @@ def test_adaptation_compensates_distorted_tyres(drive):
     tables, nav, corr, _, window = drive
     dist = _distorted(_prof())
     fixed = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptive": False}}, "t"), RunLog())
-    adapt = vse.run_vse(tables, nav, dist, RunLog())
+    adapt = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptation": "thesis"}}, "the thesis' rule"), RunLog())
     _assert_adaptation(adapt, fixed, corr, window)
 
 

@@ -17,7 +17,9 @@ WHEELS = ("fl", "fr", "rl", "rr")
 
 def _profile():
     """Distorted tyres (ch. 4.7.3) with adaptation, so theta_Fy moves and its hold matters."""
-    prof = defaults().overlay({"vse": {"accel_without_angular_acceleration": False}}, "test")
+    # the thesis' adaptation rule, as the closed loop runs it (these nav rows have no sigma columns,
+    # the default selector would stay nominal; its streaming is tests/vse/test_yardstick.py's)
+    prof = defaults().overlay({"vse": {"accel_without_angular_acceleration": False, "adaptation": "thesis"}}, "test")
     return distorted_profile(prof, 2.0, 1.5, "ch. 4.7.3")
 
 

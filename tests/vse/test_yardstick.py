@@ -102,7 +102,7 @@ def test_yardstick_selects_the_adaptation_where_it_helps(sine_truth):
     tables, nav = _with_nav_velocity(sine_truth)
     dist = distorted_profile(_prof(), 2.0, 1.5, "test")
     nominal = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptive": False}}, "t"), RunLog())
-    thesis = vse.run_vse(tables, nav, dist, RunLog())
+    thesis = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptation": "thesis"}}, "t"), RunLog())
     sel_run = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptation": "yardstick"}}, "t"), RunLog())
     act = sel_run["active"].to_numpy() & (sel_run["t"].to_numpy() > 101.0)
     v_true = sine_truth["v_y"].to_numpy()
@@ -125,7 +125,7 @@ def test_yardstick_falls_back_where_the_adaptation_hurts(sine_truth):
     axle = _prof().overlay({"tyre": {"cornering_stiffness_front_npr": 70000.0,
                                      "cornering_stiffness_rear_npr": 35000.0}}, "axle-wise mismatch")
     nominal = vse.run_vse(tables, nav, axle.overlay({"vse": {"adaptive": False}}, "t"), RunLog())
-    thesis = vse.run_vse(tables, nav, axle, RunLog())
+    thesis = vse.run_vse(tables, nav, axle.overlay({"vse": {"adaptation": "thesis"}}, "t"), RunLog())
     sel_run = vse.run_vse(tables, nav, axle.overlay({"vse": {"adaptation": "yardstick"}}, "t"), RunLog())
     act = sel_run["active"].to_numpy() & (sel_run["t"].to_numpy() > 101.0)
     v_true = sine_truth["v_y"].to_numpy()
