@@ -175,6 +175,7 @@ RANGE_RULES: tuple[tuple[str, str, str], ...] = (
     ("nav.imu_gap_max_s", "> 0", "a time span"),
     ("nav.*_s", ">= 0", "a time span"),
     # vse (ch. 4, Table D.1/D.2)
+    ("vse.yardstick_sigma_floor_mps", ">= 0", "a floor under a standard deviation (0: none)"),
     ("vse.*sigma*", "> 0", "a standard deviation"),
     ("vse.guard_*", "> 0", "a time constant, test threshold or bound of the guarded adaptation"),
     ("vse.yardstick_cost", ">= 0", "a price of adapting per step"),

@@ -232,8 +232,9 @@ class _Estimator:
         reason_nom = reason.copy()
         nom = self.nominal.run(t, u, y, reason_nom, tan_on)
         own = self._run_own(t, u, y, reason, tan_on)
-        l_ada = yd.yardstick_nll(own["v_y"].to_numpy(), own["sigma_v_y"].to_numpy() ** 2, yard)
-        l_nom = yd.yardstick_nll(nom["v_y"].to_numpy(), nom["sigma_v_y"].to_numpy() ** 2, yard)
+        floor = self.selector.sigma_floor_mps
+        l_ada = yd.yardstick_nll(own["v_y"].to_numpy(), own["sigma_v_y"].to_numpy() ** 2, yard, floor)
+        l_nom = yd.yardstick_nll(nom["v_y"].to_numpy(), nom["sigma_v_y"].to_numpy() ** 2, yard, floor)
         sel = yd.select_rows(t, l_ada, l_nom, self.selector, self.selector_state)
         self.selector_state = sel.state
         chosen = sel.adaptive & own["active"].to_numpy(bool)

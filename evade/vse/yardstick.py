@@ -21,14 +21,22 @@ Two uses, each stated as what it is:
   (theta = 1) run side by side on the same inputs; per step their v_y is compared with (Y1),
   with the yardstick's variance added to each filter's own:
 
-      l_j = (v_y,j - v_y,nav)^2 / (P_vy,j + sigma_y,nav^2) + ln(P_vy,j + sigma_y,nav^2)   (Y3)
-      D_k = lambda D_k-1 + (l_adaptive - l_nominal + kappa),  lambda = exp(-T_s / window)  (Y4)
+      l_j = (v_y,j - v_y,nav)^2 / S_j + ln S_j,
+            S_j = P_vy,j + max(sigma_y,nav^2, sigma_floor^2)                          (Y3)
+      D_k = clip(lambda D_k-1 + (l_adaptive - l_nominal + kappa), -D_max, D_max),
+            lambda = exp(-T_s / window)                                                (Y4)
 
   and the output is the adaptive filter's row from the step where D < -margin until D > 0
   (hysteresis, (Y5)); otherwise the nominal filter's. kappa (vse.yardstick_cost) is the price of
   adapting per step: nav's error is correlated over seconds (not the white noise (Y3) treats it
   as), so the adaptive filter must explain the yardstick better by kappa per step, i.e. the
   nominal filter must be off it by about sqrt(kappa) of its sigma more than the adaptive one.
+  sigma_floor (vse.yardstick_sigma_floor_mps) bounds the yardstick's sigma from below: (Y2)
+  leaves out the lever arm and the cross-covariances, and in hard braking and lane changes nav's
+  v_y is 0.2-0.3 m/s off the truth while (Y2) says 0.03 (docs/vse.md). D_max
+  (vse.yardstick_d_max) bounds the evidence either way, as a CUSUM test bounds its sum: without
+  it a filter that was far the better one a second ago keeps the output for as long as its lead
+  takes to decay, however far off it is now (D reached -10^4 and held a row 1.5 m/s off).
   The estimator's filters stay the thesis'.
 * **An offline pseudo-measurement** of v_y (the smoother). The estimator's v_y error is a
   model bias that comes with the tyre load and goes with it (a model error, not noise); nav's
@@ -84,6 +92,8 @@ class SelectorSettings(NamedTuple):
     window_s: float
     margin: float
     cost: float = 0.0     # kappa of (Y4)
+    d_max: float = math.inf      # D_max of (Y4)
+    sigma_floor_mps: float = 0.0  # sigma_floor of (Y3)
 
 
 class BiasSmoothed(NamedTuple):
@@ -142,9 +152,9 @@ def nav_lateral_velocity(nav: pd.DataFrame) -> NavLateralVelocity:
                                        col["sigma_vel_e"], col["sigma_yaw"])
 
 
-def yardstick_nll(v_y, var_own, yard: NavLateralVelocity) -> np.ndarray:
+def yardstick_nll(v_y, var_own, yard: NavLateralVelocity, sigma_floor_mps: float = 0.0) -> np.ndarray:
     """(Y3): -2 log-likelihood (+ const) of a filter's v_y against the yardstick, per step."""
-    s = var_own + yard.var_mps2
+    s = var_own + np.maximum(yard.var_mps2, sigma_floor_mps ** 2)
     return (v_y - yard.v_y_mps) ** 2 / s + np.log(s)
 
 
@@ -159,7 +169,7 @@ def select_rows(t, nll_adaptive, nll_nominal, st: SelectorSettings, state: Selec
         diff = nll_adaptive[k] - nll_nominal[k] + st.cost
         if math.isfinite(diff):
             dt = t[k] - t_last if math.isfinite(t_last) else 0.0
-            d = math.exp(-max(dt, 0.0) / st.window_s) * d + diff                        # (Y4)
+            d = min(max(math.exp(-max(dt, 0.0) / st.window_s) * d + diff, -st.d_max), st.d_max)  # (Y4)
             t_last = t[k]
             if ada and d > 0.0:                                                         # (Y5)
                 ada = False
@@ -176,7 +186,8 @@ def new_selector_state() -> SelectorState:
 
 def selector_settings(vse_section) -> SelectorSettings:
     return SelectorSettings(float(vse_section["yardstick_window_s"]), float(vse_section["yardstick_margin"]),
-                            float(vse_section["yardstick_cost"]))
+                            float(vse_section["yardstick_cost"]), float(vse_section["yardstick_d_max"]),
+                            float(vse_section["yardstick_sigma_floor_mps"]))
 
 
 def bias_model(vse_section) -> BiasModel:

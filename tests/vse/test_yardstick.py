@@ -96,6 +96,35 @@ def test_selector_hysteresis():
     np.testing.assert_array_equal(np.r_[a.adaptive, b.adaptive], sel.adaptive)
 
 
+def test_selector_evidence_is_bounded_so_a_lead_cannot_hold_a_filter_gone_wrong():
+    """(Y4) with D_max: after 3 s in which the adaptive filter was far the better one (-200 per
+    step), the nominal one becomes the better by 20 per step. Unbounded, D has to decay from about
+    -3e4 and the output stays on the adaptive filter for over a second; bounded at 30, it returns within
+    three steps. D never leaves [-D_max, D_max]."""
+    t = np.arange(1000) * 0.01
+    diff = np.r_[np.full(300, -200.0), np.full(700, 20.0)]
+    free = yd.select_rows(t, diff, np.zeros(1000), yd.SelectorSettings(2.0, 10.0), yd.new_selector_state())
+    bound = yd.select_rows(t, diff, np.zeros(1000), yd.SelectorSettings(2.0, 10.0, d_max=30.0),
+                           yd.new_selector_state())
+
+    def back(sel):      # steps from the turn until the output is the nominal filter's again
+        gone = np.flatnonzero(~sel.adaptive[300:])
+        return int(gone[0]) if len(gone) else 700
+    assert free.d.min() < -2e4 and back(free) > 100
+    assert back(bound) <= 3 and np.abs(bound.d).max() <= 30.0
+    assert bound.adaptive[2:300].all()
+
+
+def test_yardstick_sigma_floor_widens_only_an_overconfident_yardstick():
+    """(Y3) with sigma_floor: a yardstick sigma below the floor is raised to it, above it is kept."""
+    yard = yd.NavLateralVelocity(np.array([0.0, 0.0]), np.array([0.03 ** 2, 0.2 ** 2]))
+    v_y, var_own = np.array([0.3, 0.3]), np.array([0.0, 0.0])
+    plain = yd.yardstick_nll(v_y, var_own, yard)
+    floored = yd.yardstick_nll(v_y, var_own, yard, sigma_floor_mps=0.1)
+    np.testing.assert_allclose(floored, [0.09 / 0.01 + np.log(0.01), 0.09 / 0.04 + np.log(0.04)])
+    assert floored[1] == plain[1] and floored[0] < plain[0]
+
+
 def test_yardstick_selects_the_adaptation_where_it_helps(sine_truth):
     """Distorted tyres in the estimator (mu x2, C x1.5): the thesis adaptation is better than the
     nominal filter, and the selector takes its rows (and is no worse than nominal)."""
@@ -109,7 +138,10 @@ def test_yardstick_selects_the_adaptation_where_it_helps(sine_truth):
     e_nom, e_th, e_sel = (_rmse(d["v_y"], v_true, act) for d in (nominal, thesis, sel_run))
     assert e_th < e_nom
     assert e_sel <= e_nom
-    assert sel_run.loc[act, "adaptive_selected"].mean() > 0.5
+    # the yardstick's sigma floor (0.1 m/s against this yardstick's true 0.02) makes the selector
+    # slower to take the adaptive rows: about 40 % of the thesis rule's gain here (0.31 -> 0.29 / 0.26)
+    assert e_sel < e_nom - 0.3 * (e_nom - e_th)
+    assert sel_run.loc[act, "adaptive_selected"].mean() > 0.1
     assert (sel_run.loc[sel_run["adapt_fy"], "adaptive_selected"]).all()
     rows = sel_run["adaptive_selected"].to_numpy()
     np.testing.assert_array_equal(sel_run["v_y"].to_numpy()[rows], thesis["v_y"].to_numpy()[rows])
