@@ -228,9 +228,9 @@ class NavChainController(TruthChainController):
         from evade.tyre import distorted_profile
         self.vse_profile = distorted_profile(self.profile, self.spec.mu_factor, self.spec.stiffness_factor)
         if self.vse_profile["vse"]["adaptation"] == "yardstick":
-            # the streaming nav rows (_nav_rows) carry no sigma columns, so the selector would have
-            # no yardstick and keep the nominal filter (theta_Fy = 1): the adaptive MPC of ch. 6.2.2
-            # would get no adaptation. The closed loop is the thesis' experiment: its rule.
+            # the closed loop is the thesis' experiment (ch. 6.2.2, the adaptive MPC fed by theta_Fy):
+            # its rule. The streaming nav rows (_nav_rows) carry no sigma columns, so a selector would
+            # judge by nav's v_y at the floor sigma only; docs/control.md's figures are the thesis rule's.
             self.vse_profile = self.vse_profile.overlay({"vse": {"adaptation": "thesis"}},
                                                         "closed loop: no yardstick in the streaming nav rows")
         from evade.vse import StreamingVSE

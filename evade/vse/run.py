@@ -57,11 +57,12 @@ def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: Ru
     est = _Estimator(profile)
     if progress is not None:
         progress(0, t.size, STAGE)
-    out = est.run(t, u, y, reason, angular_term_rows(nav, profile), yd.nav_lateral_velocity(nav))
+    yard = yd.nav_lateral_velocity(nav, yd.sigma_unstated(profile["vse"]))
+    out = est.run(t, u, y, reason, angular_term_rows(nav, profile), yard)
     if profile["vse"]["smoother"]:
         out = with_smoothed_columns(out, est.last_rows, est.smoothed_choice())
         if profile["vse"]["smoother_pseudo_v_y"] == "nav":
-            out = with_pseudo_measured_v_y(out, yd.nav_lateral_velocity(nav), nav["a_y_cg"].to_numpy(np.float64),
+            out = with_pseudo_measured_v_y(out, yard, nav["a_y_cg"].to_numpy(np.float64),
                                            yd.bias_model(profile["vse"]))
     pauses = PauseLog(log)
     pauses.feed(t, reason)
@@ -393,7 +394,8 @@ class StreamingVSE:
         t_span = (np.array([self._veh_t_first, np.nanmax(tv)]) if tv.size and np.isfinite(tv).any()
                   else None)
         reason, self._gate_on = _input_reasons(t, u, y, nav, self.profile, t_span, self._gate_on)
-        out = self._est.run(t, u, y, reason, angular_term_rows(nav, self.profile), yd.nav_lateral_velocity(nav))
+        out = self._est.run(t, u, y, reason, angular_term_rows(nav, self.profile),
+                            yd.nav_lateral_velocity(nav, yd.sigma_unstated(self.profile["vse"])))
         self._pauses.feed(t, reason)
         self.latest = out.iloc[-1]
         self._trim_vehicle(float(t[-1]))

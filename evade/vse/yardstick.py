@@ -142,14 +142,28 @@ def has_nav_columns(nav: pd.DataFrame) -> bool:
     return all(c in nav.columns for c in NAV_COLUMNS)
 
 
-def nav_lateral_velocity(nav: pd.DataFrame) -> NavLateralVelocity:
-    """(Y1), (Y2) of a nav.parquet table; all NaN when it lacks a column (an external table)."""
+def nav_lateral_velocity(nav: pd.DataFrame, sigma_unstated_mps: float = math.nan) -> NavLateralVelocity:
+    """(Y1), (Y2) of a nav.parquet table; all NaN when it lacks a velocity or yaw column. A table
+    with them but without their sigmas (an external INS table, the OxTS) gets the 1 sigma
+    ``sigma_unstated_mps`` for (Y1) on every row (the callers pass vse.yardstick_sigma_floor_mps:
+    no better than the floor is assumed of a source that states nothing; NaN: no yardstick)."""
     if not has_nav_columns(nav):
         nan = np.full(len(nav), np.nan)
-        return NavLateralVelocity(nan, nan.copy())
+        if not all(c in nav.columns for c in NAV_COLUMNS[:3]) or not math.isfinite(sigma_unstated_mps):
+            return NavLateralVelocity(nan, nan.copy())
+        zero = np.zeros(len(nav))
+        v = nav_lateral_velocity_arrays(*(nav[c].to_numpy(np.float64) for c in NAV_COLUMNS[:3]), zero, zero, zero)
+        return NavLateralVelocity(v.v_y_mps, np.where(np.isfinite(v.v_y_mps), sigma_unstated_mps ** 2, np.nan))
     col = {c: nav[c].to_numpy(np.float64) for c in NAV_COLUMNS}
     return nav_lateral_velocity_arrays(col["vel_n_cg"], col["vel_e_cg"], col["yaw"], col["sigma_vel_n"],
                                        col["sigma_vel_e"], col["sigma_yaw"])
+
+
+def sigma_unstated(vse_section) -> float:
+    """The yardstick's 1 sigma for a navigation table that states none: the floor of (Y3), or NaN
+    (no yardstick) when the floor is 0."""
+    floor = float(vse_section["yardstick_sigma_floor_mps"])
+    return floor if floor > 0.0 else math.nan
 
 
 def yardstick_nll(v_y, var_own, yard: NavLateralVelocity, sigma_floor_mps: float = 0.0) -> np.ndarray:

@@ -79,6 +79,20 @@ def test_nav_without_velocity_columns_gives_no_yardstick():
     assert np.isnan(got.v_y_mps).all() and np.isnan(got.var_mps2).all()
 
 
+def test_a_navigation_table_without_sigmas_gets_the_stated_floor():
+    """An external INS table (velocity at CG and yaw, no sigma columns): (Y1) with the 1 sigma the
+    caller states (vse.yardstick_sigma_floor_mps), or no yardstick when it states NaN."""
+    psi = np.deg2rad(30.0)
+    nav = pd.DataFrame({"t": [0.0, 0.01], "vel_n_cg": [np.cos(psi) * 20 + np.sin(psi) * 0.5] * 2,
+                        "vel_e_cg": [np.sin(psi) * 20 - np.cos(psi) * 0.5] * 2, "yaw": [psi, psi]})
+    got = yd.nav_lateral_velocity(nav, 0.1)
+    np.testing.assert_allclose(got.v_y_mps, [0.5, 0.5], atol=1e-12)
+    np.testing.assert_allclose(got.var_mps2, [0.01, 0.01])
+    none = yd.nav_lateral_velocity(nav)
+    assert np.isnan(none.v_y_mps).all() and np.isnan(none.var_mps2).all()
+    assert yd.sigma_unstated({"yardstick_sigma_floor_mps": 0.0}) != yd.sigma_unstated({"yardstick_sigma_floor_mps": 0.0})
+
+
 # ------------------------------------------------------------------------------ (Y3)-(Y5)
 def test_selector_hysteresis():
     """D falls below -margin: adaptive; it must rise above 0 to return; NaN steps hold."""
