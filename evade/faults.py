@@ -2,7 +2,7 @@
 
 A stage that meets a fault (a GNSS outage, a rejected run of GNSS epochs, an IMU gap, NaN or
 out-of-range CAN values, a frozen signal, the logger clock jumping back, a diverged estimator, an
-MPC fallback) appends a :class:`FaultEvent` to the run log (:meth:`evade.runlog.RunLog.fault`).
+MPC fallback, an m-frame taken from an unconverged heading) appends a :class:`FaultEvent` to the run log (:meth:`evade.runlog.RunLog.fault`).
 The run log writes them to ``run.log`` (``[fault]`` lines), to ``metrics.json``
 (``run_log.faults``, ``run_log.fault_totals``) and the report lists them and shades their spans
 on the time plots. The scans below find the faults that are visible in the tables themselves
@@ -32,6 +32,7 @@ LOG_TIME_BACK = "log_time_back"
 VSE_DIVERGED = "vse_diverged"
 VSE_PAUSED = "vse_paused"
 MPC_FALLBACK = "mpc_fallback"
+M_FRAME_UNCONVERGED = "m_frame_unconverged"
 
 # physical bounds of the vehicle signals (beyond them a value is a decoding or sensor fault)
 WHEEL_SPEED_MAX_MPS = 150.0

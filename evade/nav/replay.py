@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 
 from evade.errors import ConfigError, DataError
+from evade.faults import M_FRAME_UNCONVERGED, FaultEvent
 from evade.nav.aid import WHEEL_COLUMNS, event_order, vehicle_rows
 from evade.nav.eskf import E_SW, N_MEAS
 from evade.nav.filter import ERR_NAMES, IMU_ERR_NAMES, SCALE_NAME, STAGE, NavigationFilter
@@ -204,6 +205,21 @@ def _rts_outputs(nf: NavigationFilter, t: np.ndarray, out_x: np.ndarray, out_sig
     return out_x, out_sig
 
 
+def _check_m_frame_heading(t0: float, sigma_yaw_rad: float, flag_before: bool, bound_rad: float, log: RunLog) -> None:
+    """A fault event when the m-frame's origin heading is not converged (nav.m_frame_max_sigma_yaw_rad):
+    every m-frame quantity (x_m, y_m, the MPC's lateral deviation) inherits that heading error."""
+    if not sigma_yaw_rad > bound_rad:
+        return
+    late = (" The manoeuvre flag was already set: the filter was (re-)initialising when the manoeuvre began, "
+            "so its m-frame starts late, at the first initialised row.") if flag_before else ""
+    msg = (f"m-frame origin at t = {t0:.2f} s with a heading 1 sigma of {math.degrees(sigma_yaw_rad):.2f} deg "
+           f"(> nav.m_frame_max_sigma_yaw_rad = {math.degrees(bound_rad):.2f} deg): 100 m on, its lateral axis is "
+           f"uncertain by {100.0 * math.tan(sigma_yaw_rad):.2f} m (1 sigma), and so is every m-frame figure of this "
+           f"manoeuvre.{late}")
+    log.fault(FaultEvent(M_FRAME_UNCONVERGED, "nav", t0, t0, 1, msg, STAGE), level="warning",
+              key="m_frame_unconverged", t=t0)
+
+
 def nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profile, log,
               epoch_nis: Mapping[str, np.ndarray] | None = None) -> pd.DataFrame:
     """Assemble nav.parquet: states, sigmas, modes, innovations, CG and m-frame outputs;
@@ -253,5 +269,7 @@ def nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profil
     for s in starts:
         log.info(STAGE, f"manoeuvre start: m-frame origin at CG, heading {math.degrees(yaw[s]):.1f} deg",
                  t=float(t[s]), key="maneuver_start")
+        _check_m_frame_heading(float(t[s]), float(out_sig[s, ERR_NAMES.index("yaw")]), bool(flag[s - 1]) if s else False,
+                               profile["nav"]["m_frame_max_sigma_yaw_rad"], log)
     df["x_m"], df["y_m"], df["yaw_m"] = x_m, y_m, yaw_m
     return df

@@ -175,16 +175,17 @@ def dropout_2s(sim):
 def test_after_a_2_s_imu_dropout_the_estimators_sideslip_stays_bounded(sim, clean, dropout_2s):
     """A 2-s IMU dropout re-initialises the navigation filter; its solution differs from the undamaged
     one by centimetres, but in the hard braking of the manoeuvre 40 s later the thesis adaptation
-    (vse.adaptive) holds theta_Fy at 0.6 where the undamaged replay has 0.93, and the estimator turns
+    (vse.adaptation = "thesis") holds theta_Fy at 0.6 where the undamaged replay has 0.93, and the estimator turns
     the measured speed sideways: v_y 7.5 m/s off (docs/reliability.md). The sideslip bound
     (vse.diverged_sideslip_max_rad, 0.35 rad) declares such a state diverged and re-initialises it
     with theta back at 1: |v_y| <= tan(0.35) v_x on every row."""
     tables, t_end = dropout_2s
-    got = replay(sim, tables)
+    thesis = sim.profile.with_set(["vse.adaptation=thesis"])     # the rule that runs away here
+    got = replay(sim, tables, thesis)
     v = got.vse[got.vse["active"].to_numpy(bool)]
     assert np.all(np.abs(v["v_y"].to_numpy()) <= np.tan(0.35) * v["v_x"].to_numpy() + 1e-9)
-    _, vy = extra_errors_after(got, clean, sim.truth, t_end)
-    unbounded = sim.profile.with_set(["vse.diverged_sideslip_max_rad=1.5"])
+    _, vy = extra_errors_after(got, replay(sim, dict(sim.tables), thesis), sim.truth, t_end)
+    unbounded = thesis.with_set(["vse.diverged_sideslip_max_rad=1.5"])
     _, vy_unbounded = extra_errors_after(replay(sim, tables, unbounded), replay(sim, dict(sim.tables), unbounded),
                                          sim.truth, t_end)
     # 2026-12-24: 4.07 m/s with the bound, 7.51 without (whether the adaptation runs away here hangs
@@ -279,3 +280,21 @@ def test_a_lasting_shift_is_still_readmitted_after_readmit_tracking_epochs():
     late = nav["t"].to_numpy() > 38.0
     innov = np.abs(nav["innov_pos_n"].to_numpy(float)[late])
     assert np.nanmax(innov) < 0.5           # following the shifted receiver again
+
+
+def test_a_filter_reinitialised_as_the_manoeuvre_begins_marks_its_m_frame_unconverged(sim, clean):
+    """A 2-s IMU dropout ending at the lane change (11-13 s; the flag rises at ~12.9 s) re-initialises
+    the navigation filter inside the manoeuvre: its m-frame starts at the first initialised row with a
+    heading ~7 deg off (1 sigma ~2.9 deg), and the MPC's lateral deviation inherits it (7 m,
+    docs/reliability.md). The replay says so: an m_frame_unconverged fault event at that row, naming
+    the sigma; the undamaged replay (0.085 deg) has none."""
+    t0 = sim.t_start + 11.0
+    got = replay(sim, imu_dropout(sim.tables, t0, t0 + 2.0))
+    kinds = [f.kind for f in got.log.faults]
+    assert "m_frame_unconverged" not in [f.kind for f in clean.log.faults]
+    assert kinds.count("m_frame_unconverged") == 1 and "imu_gap" in kinds
+    ev = next(f for f in got.log.faults if f.kind == "m_frame_unconverged")
+    t_m = float(got.nav.loc[np.isfinite(got.nav["x_m"].to_numpy()), "t"].iloc[0])
+    assert ev.t_start_s == pytest.approx(t_m) and t_m > t0 + 2.0
+    sigma_deg = np.rad2deg(got.nav.loc[got.nav["t"] == t_m, "sigma_yaw"].iloc[0])
+    assert sigma_deg > 0.5 and f"{sigma_deg:.2f} deg" in ev.message and "already set" in ev.message
