@@ -37,6 +37,12 @@ TOY = stages.Stage("toy", ("nav",), _run_toy, "toy", without_needs="no navigatio
 
 @pytest.fixture(scope="module")
 def toy_table():
+    # the commands' --stages defaults are made from the table when their modules are imported:
+    # import them before the toy is added, or a later module's replay would default to it
+    import importlib
+
+    for name in ("replay", "batch", "tune"):
+        importlib.import_module(f"evade.cli.{name}")
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(stages, "TABLE", stages.TABLE + (TOY,))
         yield
