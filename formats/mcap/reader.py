@@ -243,14 +243,7 @@ class DriveReader:
             if cid not in self._channels:
                 return None
             ci = self._info(cid)
-            if topic_set is not None and ci.topic not in topic_set:
-                action = _NOT_WANTED
-            elif not ci.supported:
-                wanted = include_foreign(ci) if callable(include_foreign) else include_foreign
-                action = _PASS if wanted else _FOREIGN
-            else:
-                action = _CONVERT if ci.source_encoding == "cdr" and convert_cdr else _PASS
-            plan[cid] = (ci, action)
+            plan[cid] = (ci, self._action(ci, topic_set, include_foreign, convert_cdr))
             return plan[cid]
 
         get = plan.get
@@ -286,12 +279,7 @@ class DriveReader:
             if cid not in self._channels:
                 return None   # its Channel record was in a damaged chunk (not remembered: it may come later)
             ci = self._info(cid)
-            if not ci.supported:
-                wanted = include_foreign(ci) if callable(include_foreign) else include_foreign
-                action = _PASS if wanted else _FOREIGN
-            else:
-                action = _CONVERT if ci.source_encoding == "cdr" and convert_cdr else _PASS
-            plan[cid] = (ci, action)
+            plan[cid] = (ci, self._action(ci, None, include_foreign, convert_cdr))
             return plan[cid]
 
         read = self.read_counts = {}
@@ -312,6 +300,17 @@ class DriveReader:
                         yield ci, out
                 elif action == _FOREIGN:
                     self._problems["foreign_messages_skipped"] += n
+
+    @staticmethod
+    def _action(ci: ChannelInfo, topic_set, include_foreign, convert_cdr: bool) -> int:
+        """What the readers do with a channel's messages: not wanted (outside ``topic_set``), passed
+        on, converted from cdr, or skipped as foreign (unless ``include_foreign`` accepts it)."""
+        if topic_set is not None and ci.topic not in topic_set:
+            return _NOT_WANTED
+        if not ci.supported:
+            wanted = include_foreign(ci) if callable(include_foreign) else include_foreign
+            return _PASS if wanted else _FOREIGN
+        return _CONVERT if ci.source_encoding == "cdr" and convert_cdr else _PASS
 
     def _converted(self, ci: ChannelInfo, batch: MessageBatch) -> MessageBatch | None:
         """A batch of cdr messages in the drive's own encoding (those that do not decode counted)."""
