@@ -191,13 +191,12 @@ class Outcome:
     fault_kinds: str = ""            # evade.faults kinds (count) beyond the undamaged replay's
 
 
-def _pos_error(nav: pd.DataFrame, truth: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
-    t = nav["t"].to_numpy(float)
-    lat = np.interp(t, truth["t"], truth["lat"])
-    lon = np.interp(t, truth["t"], truth["lon"])
-    dn = (nav["lat"].to_numpy(float) - lat) * EARTH_R_M
-    de = (nav["lon"].to_numpy(float) - lon) * EARTH_R_M * np.cos(lat)
-    return t, np.hypot(dn, de)
+def _pos_error(nav: pd.DataFrame, truth_imu: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """(t, horizontal position error at the IMU [m]) against the truth moved to the IMU."""
+    from evade.tuning import horizontal_error_n_m
+
+    d_n, d_e = horizontal_error_n_m(nav, truth_imu)
+    return nav["t"].to_numpy(float), np.hypot(d_n, d_e)
 
 
 def _bad_rows(df: pd.DataFrame, cols: list[str]) -> np.ndarray:
@@ -250,8 +249,11 @@ def score(fault: Fault, t_start: float, got, base, truth) -> Outcome:
     cols += [c for c in nav.columns if c.startswith("sigma_pos_") or c.startswith("sigma_vel_")]
     outside = lambda df: (df["t"].to_numpy(float) < t0) | (df["t"].to_numpy(float) >= t1 + 1.0)  # noqa: E731
     o.nan_rows = int((_bad_rows(nav, cols) & outside(nav)).sum()) - int((_bad_rows(bnav, cols) & outside(bnav)).sum())
-    t, err = _pos_error(nav, truth)
-    tb, berr = _pos_error(bnav, truth)
+    from evade.nav import truth_at_imu
+
+    truth_imu = truth_at_imu(truth, PROFILE[0])
+    t, err = _pos_error(nav, truth_imu)
+    tb, berr = _pos_error(bnav, truth_imu)
     extra = err - np.interp(t, tb, berr)          # the error the fault adds to the undamaged replay's
     after = t >= t1
     if after.any():

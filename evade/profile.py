@@ -179,6 +179,7 @@ RANGE_RULES: tuple[tuple[str, str, str], ...] = (
     ("vse.*sigma*", "> 0", "a standard deviation"),
     ("vse.guard_*", "> 0", "a time constant, test threshold or bound of the guarded adaptation"),
     ("vse.yardstick_cost", ">= 0", "a price of adapting per step"),
+    ("vse.yardstick_d_max", "> 0", "a bound on the selector's evidence (1e12: unbounded)"),
     ("vse.yardstick_*", "> 0", "a time constant or margin of the yardstick selector"),
     ("vse.fusion_bias_*", "> 0", "a correlation time or standard deviation of the yardstick's two-state bias model"),
     ("vse.fusion_nav_tau_s", "> 0", "a correlation time"),

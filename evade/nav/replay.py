@@ -269,7 +269,7 @@ def nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profil
     for s in starts:
         log.info(STAGE, f"manoeuvre start: m-frame origin at CG, heading {math.degrees(yaw[s]):.1f} deg",
                  t=float(t[s]), key="maneuver_start")
-        _check_m_frame_heading(float(t[s]), float(out_sig[s, ERR_NAMES.index("yaw")]), bool(flag[s - 1]) if s else False,
+        _check_m_frame_heading(float(t[s]), float(df["sigma_yaw"].iat[s]), bool(flag[s - 1]) if s else False,
                                profile["nav"]["m_frame_max_sigma_yaw_rad"], log)
     df["x_m"], df["y_m"], df["yaw_m"] = x_m, y_m, yaw_m
     return df

@@ -11,7 +11,9 @@ import pandas as pd
 import pytest
 
 from evade.clockstep import repair_clock_steps, repair_times
+from evade.nav import truth_at_imu
 from evade.runlog import RunLog
+from evade.tuning import horizontal_error_n_m
 
 EARTH_R_M = 6_378_137.0
 DURATION_S = 90.0         # benchmarks/reliability.py's drive: its manoeuvre brakes hard from 17 m/s
@@ -24,6 +26,7 @@ class Sim:
     truth: pd.DataFrame
     profile: object
     t_start: float
+    truth_imu: pd.DataFrame      # the truth moved to the IMU, where the navigation filter's position is
 
 
 @dataclass(frozen=True)
@@ -45,7 +48,8 @@ def sim(tmp_path_factory, repo_root):
                                overrides={"sim.duration_s": DURATION_S})
     path = write_drive(evsim.simulate(scen, seed=0), scen, tmp_path_factory.mktemp("faults") / "drive.mcap")
     drive = open_drive(path)
-    return Sim(drive.tables, drive.truth, drive.profile, float(drive.tables["imu"]["t"].iloc[0]))
+    return Sim(drive.tables, drive.truth, drive.profile, float(drive.tables["imu"]["t"].iloc[0]),
+               truth_at_imu(drive.truth, drive.profile))
 
 
 def replay(sim: Sim, tables: dict, profile=None) -> Replayed:
@@ -61,20 +65,18 @@ def clean(sim):
     return replay(sim, {k: v.copy() for k, v in sim.tables.items()})
 
 
-def position_error_m(nav: pd.DataFrame, truth: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
-    t = nav["t"].to_numpy(float)
-    lat = np.interp(t, truth["t"], truth["lat"])
-    lon = np.interp(t, truth["t"], truth["lon"])
-    dn = (nav["lat"].to_numpy(float) - lat) * EARTH_R_M
-    de = (nav["lon"].to_numpy(float) - lon) * EARTH_R_M * np.cos(lat)
-    return t, np.hypot(dn, de)
+def position_error_m(nav: pd.DataFrame, sim: Sim) -> tuple[np.ndarray, np.ndarray]:
+    """(t, horizontal position error at the IMU [m]) of a nav table against the simulator's truth."""
+    d_n, d_e = horizontal_error_n_m(nav, sim.truth_imu)
+    return nav["t"].to_numpy(float), np.hypot(d_n, d_e)
 
 
-def extra_errors_after(got: Replayed, clean: Replayed, truth: pd.DataFrame, t_end: float) -> tuple[float, float]:
+def extra_errors_after(got: Replayed, clean: Replayed, sim: Sim, t_end: float) -> tuple[float, float]:
     """(worst position error [m], worst |v_y| error [m/s]) the fault adds to the undamaged replay's
     at the same time, after t_end (docs/reliability.md's columns)."""
-    t, e = position_error_m(got.nav, truth)
-    tb, eb = position_error_m(clean.nav, truth)
+    truth = sim.truth
+    t, e = position_error_m(got.nav, sim)
+    tb, eb = position_error_m(clean.nav, sim)
     after = t >= t_end
     pos = float(np.nanmax(e[after] - np.interp(t[after], tb, eb)))
     tv, tvb = got.vse["t"].to_numpy(float), clean.vse["t"].to_numpy(float)
@@ -136,7 +138,7 @@ def test_a_logger_clock_stepping_back_half_a_second_adds_centimetres_at_most(sim
     the step per table with its time."""
     t0 = sim.t_start + FAULT_AT_S
     got = replay(sim, clock_jump_back(sim.tables, t0, 0.5))
-    pos, vy = extra_errors_after(got, clean, sim.truth, t0)
+    pos, vy = extra_errors_after(got, clean, sim, t0)
     print(f"clock back 0.5 s, restamp: extra position {pos:.3f} m, extra v_y {vy:.3f} m/s")
     assert pos < 0.05 and vy < 0.05
     assert got.log.counters["time.clock_steps"] == 2                  # imu and vehicle
@@ -184,10 +186,10 @@ def test_after_a_2_s_imu_dropout_the_estimators_sideslip_stays_bounded(sim, clea
     got = replay(sim, tables, thesis)
     v = got.vse[got.vse["active"].to_numpy(bool)]
     assert np.all(np.abs(v["v_y"].to_numpy()) <= np.tan(0.35) * v["v_x"].to_numpy() + 1e-9)
-    _, vy = extra_errors_after(got, replay(sim, dict(sim.tables), thesis), sim.truth, t_end)
+    _, vy = extra_errors_after(got, replay(sim, dict(sim.tables), thesis), sim, t_end)
     unbounded = thesis.with_set(["vse.diverged_sideslip_max_rad=1.5"])
     _, vy_unbounded = extra_errors_after(replay(sim, tables, unbounded), replay(sim, dict(sim.tables), unbounded),
-                                         sim.truth, t_end)
+                                         sim, t_end)
     # 2026-12-24: 4.07 m/s with the bound, 7.51 without (whether the adaptation runs away here hangs
     # on centimetres of the navigation inputs, so only the invariant above is asserted)
     print(f"2-s IMU dropout: extra v_y {vy:.2f} m/s with the sideslip bound, {vy_unbounded:.2f} m/s without")
@@ -217,7 +219,7 @@ def test_without_the_thesis_adaptation_a_2_s_imu_dropout_adds_a_tenth_of_a_metre
     the 0.3 m/s of issue #18, so the divergence above is the adaptation's, not the fault's."""
     tables, t_end = dropout_2s
     fixed = sim.profile.with_set(["vse.adaptive=false"])
-    _, vy = extra_errors_after(replay(sim, tables, fixed), replay(sim, dict(sim.tables), fixed), sim.truth, t_end)
+    _, vy = extra_errors_after(replay(sim, tables, fixed), replay(sim, dict(sim.tables), fixed), sim, t_end)
     print(f"2-s IMU dropout, vse.adaptive = false: extra v_y {vy:.3f} m/s")
     assert vy < 0.3
 
@@ -239,8 +241,8 @@ def nav_extra_m(sim: Sim, tables: dict, profile, t0: float, t1: float) -> tuple[
 
     base = run_nav(sim.tables, profile, RunLog())
     got = run_nav(tables, profile, RunLog())
-    t, e = position_error_m(got, sim.truth)
-    tb, eb = position_error_m(base, sim.truth)
+    t, e = position_error_m(got, sim)
+    tb, eb = position_error_m(base, sim)
     ex = e - np.interp(t, tb, eb)
     return float(np.nanmax(ex[(t >= t0) & (t < t1)])), float(np.nanmax(ex[t >= t1]))
 
