@@ -157,7 +157,7 @@ def test_navigation_cg_outputs_match_the_truth(nav_drive):
 def test_adaptation_with_the_navigation_filter(nav_drive):
     """ch. 4.7.3 through the full chain with the default estimator profile (c_Fy,thld = 300), the
     thesis rule; the default yardstick selector on the same drive keeps most of the gain (v_y RMSE
-    0.35 of the nominal filter's)."""
+    0.36 of the nominal filter's)."""
     can, nav, corr, _, window, prof = nav_drive
     dist = _distorted(prof)
     fixed = vse.run_vse({"vehicle": can["vehicle"]}, nav, dist.overlay({"vse": {"adaptive": False}}, "t"), RunLog())
@@ -165,7 +165,7 @@ def test_adaptation_with_the_navigation_filter(nav_drive):
     _assert_adaptation(adapt, fixed, corr, window)
     yard = vse.run_vse({"vehicle": can["vehicle"]}, nav, dist, RunLog())
     sel = window & yard["active"].to_numpy() & fixed["active"].to_numpy()
-    assert _rmse(yard["v_y"], corr["v_y"], sel) <= 0.5 * _rmse(fixed["v_y"], corr["v_y"], sel)   # 0.35 measured
+    assert _rmse(yard["v_y"], corr["v_y"], sel) <= 0.5 * _rmse(fixed["v_y"], corr["v_y"], sel)   # 0.36 measured
 
 
 def test_nominal_with_the_navigation_filter(nav_drive):

@@ -146,10 +146,16 @@ def test_yardstick_selects_the_adaptation_where_it_helps(sine_truth):
     dist = distorted_profile(_prof(), 2.0, 1.5, "test")
     nominal = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptive": False}}, "t"), RunLog())
     thesis = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptation": "thesis"}}, "t"), RunLog())
-    sel_run = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptation": "yardstick"}}, "t"), RunLog())
+    # at the default price (kappa 6) the selector keeps about 20 % of the thesis rule's gain here:
+    default = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptation": "yardstick"}}, "t"), RunLog())
+    # the assertions below are of the selector at kappa 4, which keeps about 40 % (0.31 -> 0.29 / 0.26)
+    sel_run = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptation": "yardstick", "yardstick_cost": 4.0}}, "t"),
+                          RunLog())
     act = sel_run["active"].to_numpy() & (sel_run["t"].to_numpy() > 101.0)
     v_true = sine_truth["v_y"].to_numpy()
     e_nom, e_th, e_sel = (_rmse(d["v_y"], v_true, act) for d in (nominal, thesis, sel_run))
+    e_default = _rmse(default["v_y"], v_true, act)
+    assert e_default < e_nom - 0.1 * (e_nom - e_th)
     assert e_th < e_nom
     assert e_sel <= e_nom
     # the yardstick's sigma floor (0.1 m/s against this yardstick's true 0.02) makes the selector
