@@ -37,6 +37,8 @@ CHILD = r"""
 import json, resource, sys, time
 boot = time.time() - float(sys.argv[1])        # process start and the interpreter until here
 t0 = time.perf_counter()
+import evade.cli.main
+evade.cli.main.collect_less_in_this_process()         # as the `evade` command's own process does
 import evade.runner, evade.pipeline, evade.formats.drive, evade.formats.rundir, evade.reports.report
 import evade.reports.metrics
 parts = {"imports": time.perf_counter() - t0}
@@ -60,6 +62,7 @@ print(json.dumps({"parts": parts, "stages": stages, "drive_s": run.metrics["driv
                   "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                   "cpu": resource.getrusage(resource.RUSAGE_SELF).ru_utime + resource.getrusage(resource.RUSAGE_SELF).ru_stime,
                   "boot": boot}))
+evade.cli.main.skip_the_collection_at_exit()
 """
 
 
@@ -126,17 +129,20 @@ def main() -> None:
     ap.add_argument("--four-hours", action="store_true", help="add a 240-minute drive")
     ap.add_argument("--repeat", type=int, default=3, help="timed replays per drive (median printed)")
     ap.add_argument("--no-report", action="store_true", help="replay without the report (figures)")
+    ap.add_argument("--drive", type=Path, nargs="*", default=[],
+                    help="recorded drives to replay instead of simulated ones (e.g. sample_logs/dlc_manual_1g.mcap)")
     a = ap.parse_args()
     evade = [sys.executable, "-m", "evade.cli"]
-    minutes = list(a.minutes) + ([240.0] if a.four_hours else [])
+    minutes = [] if a.drive else list(a.minutes) + ([240.0] if a.four_hours else [])
     print(f"# {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, load {os.getloadavg()[0]:.1f}, "
           f"{os.cpu_count()} cpus, python {sys.version.split()[0]}", flush=True)
     cols = ["start-up", "imports", "decode", "nav", "vse", "control", "stages", "metrics", "write", "report", "whole"]
     print("| drive | " + " | ".join(cols) + " | whole, CPU | peak RSS |")
     print("|---|" + "---:|" * (len(cols) + 2))
-    for m in minutes:
-        drive = drive_for(m * 60.0, evade)
-        out = CACHE / f"run_{int(m * 60)}s"
+    for m in [*minutes, *a.drive]:
+        drive = m if isinstance(m, Path) else drive_for(m * 60.0, evade)
+        out = CACHE / (f"run_{drive.stem}" if isinstance(m, Path) else f"run_{int(m * 60)}s")
+        label = drive.name if isinstance(m, Path) else f"{m:.0f} min"
         replay_once(drive, out, not a.no_report)                     # warm-up: kernels, OS file cache
         runs = [replay_once(drive, out, not a.no_report) for _ in range(a.repeat)]
         dur = runs[0]["drive_s"]
@@ -158,7 +164,7 @@ def main() -> None:
         }
         cells = [f"{secs[c]:.2f} s ({dur / secs[c]:.0f}x)" if secs[c] > 0 else "–" for c in cols]
         cpu = med(lambda r: r["cpu"])
-        print(f"| {m:.0f} min | " + " | ".join(cells) + f" | {cpu:.2f} s ({dur / cpu:.0f}x) | "
+        print(f"| {label} | " + " | ".join(cells) + f" | {cpu:.2f} s ({dur / cpu:.0f}x) | "
               f"{med(lambda r: r['rss_mb']):.0f} MB |", flush=True)
     print(f"# load {os.getloadavg()[0]:.1f} at the end; start-up = process start and interpreter until the "
           "first import; each cell: median seconds (real-time factor); whole, CPU: user + system time "

@@ -6,6 +6,7 @@ option, profile key, gates file); 3 quality gates failed; 4 some drives of a bat
 
 from __future__ import annotations
 
+import gc
 import importlib
 import importlib.util
 import sys
@@ -84,9 +85,39 @@ def _global_flag(args: list[str], names: tuple[str, ...]) -> bool:
     return False
 
 
+# The collector's thresholds for an ``evade`` process (CPython's default is 700, 10, 10).
+GC_THRESHOLDS_PROCESS = (50_000, 20, 20)
+
+
+def collect_less_in_this_process() -> None:
+    """Tune the cyclic garbage collector for one short command in its own process.
+
+    A replay allocates millions of small container objects that live until the process ends (the
+    numba dispatchers and their cached kernels, pandas' and matplotlib's objects): with CPython's
+    default thresholds the young-generation passes over them take about 0.15 s of the sample
+    drive's 2-s replay (docs/performance.md, "Garbage collection"). Only the process's own entry
+    point does this; ``main(argv)`` called from Python code (tests, notebooks) leaves the caller's
+    collector alone.
+    """
+    gc.set_threshold(*GC_THRESHOLDS_PROCESS)
+
+
+def skip_the_collection_at_exit() -> None:
+    """Move every object to the permanent generation before the interpreter ends.
+
+    At exit CPython traverses the whole heap once more to collect cycles the process is about to
+    drop anyway: 0.3-0.45 s after a replay of the sample drive. Frozen objects are not traversed;
+    atexit handlers and buffered streams are still run and flushed as usual.
+    """
+    gc.freeze()
+
+
 def main(argv: list[str] | None = None) -> int:
     import importlib.util  # noqa: F401  (used by LazyGroup)
 
+    own_process = argv is None
+    if own_process:
+        collect_less_in_this_process()
     args = argv if argv is not None else sys.argv[1:]
     debug = "--debug" in args
     from evade import jitcache
@@ -100,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
         if compiles is not None and compiles.summary():
             click.echo(compiles.summary(), err=True)
         jitcache.report_compiles(None)
+        if own_process:
+            skip_the_collection_at_exit()
 
 
 def _run(argv: list[str], debug: bool) -> int:
