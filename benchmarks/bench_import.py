@@ -125,9 +125,10 @@ def main() -> None:
     print("uptime:", subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip())
 
 
-# VmHWM of the child itself: ru_maxrss would include what the parent held when it forked
+# VmHWM of the child itself: ru_maxrss would include what the parent held when it forked; main()
+# without arguments reads sys.argv and tunes the collector as the `evade` command's process does
 CHILD = ("import os,resource,sys,time;from evade.cli.main import main;t=time.perf_counter();"
-         "rc=main(['-q','import',sys.argv[1],'-o',sys.argv[2]]);w=time.perf_counter()-t;"
+         "sys.argv=['evade','-q','import',sys.argv[1],'-o',sys.argv[2]];rc=main();w=time.perf_counter()-t;"
          "u=resource.getrusage(resource.RUSAGE_SELF);"
          "hwm=[l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1];"
          "print('RESULT',rc,w,u.ru_utime+u.ru_stime,int(hwm)/1024,os.getloadavg()[0])")
@@ -161,7 +162,8 @@ timed(nc.NcomDecoder, "finish", "NCOM")
 timed(drive, "open_drive", "decode")
 timed(evade.formats.parquet.TableWriter, "write", "Parquet row groups")
 c2 = cpu()
-evade.cli.main.main(["-q", "import", sys.argv[1], "-o", sys.argv[2]])
+sys.argv = ["evade", "-q", "import", sys.argv[1], "-o", sys.argv[2]]
+evade.cli.main.main()
 c3 = cpu()
 print(f"CPU s: imports {c1 - c0:.2f}, command {c3 - c2:.2f}: "
       + ", ".join(f"{k} {v:.2f}" for k, v in parts.items()))
