@@ -165,6 +165,7 @@ RANGE_RULES: tuple[tuple[str, str, str], ...] = (
     ("mpc.lateral.steer_dead_time_s", ">= 0", "a dead time (0 = the thesis' lag-only model)"),
     ("nav.readmit_max_sigma_pos_m", "> 0", "a bound of a standard deviation"),
     ("nav.readmit_tracking_epochs", ">= 2", "a count of rejected epochs (2: the second in a row)"),
+    ("nav.imu_gap_sigma_*", ">= 0", "a standard deviation of the unknown input over an IMU gap (0: white noise only)"),
     ("nav.*sigma*", "> 0", "a standard deviation"),
     ("nav.receiver_min_*", "> 0", "a lower bound of a standard deviation"),
     ("nav.init_speed_mps", "> 0", "a speed the heading is taken from"),
@@ -191,6 +192,7 @@ RANGE_RULES: tuple[tuple[str, str, str], ...] = (
     ("vse.wheel_speed_max_rel_dev", "> 0", "a relative deviation"),
     ("vse.diverged_sideslip_max_rad", "(0, pi/2)", "a sideslip angle below 90 deg"),
     ("vse.input_max_gap_s", "> 0", "a time span"),
+    ("vse.step_max_s", "> 0", "a time span one prediction may bridge"),
     ("vse.*_s", ">= 0", "a time span"),
     ("vse.cg_angular_acceleration_cutoff_hz", "> 0", "a cutoff frequency"),
     # disturbance (ch. 6.1, Table E.1)

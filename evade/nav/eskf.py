@@ -582,18 +582,38 @@ def nav_step(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: f
 
 
 @kernel
+def gap_noise_psd(q_psd: np.ndarray, dt: float, dt_nominal: float, gap_var: np.ndarray) -> np.ndarray:
+    """Q of (C.30) over an IMU interval; over a gap (at least two samples missing) the accelerometer
+    and gyro rows also carry the unknown input of the missed samples, which the linear
+    interpolation of nav_interval cannot know. An input error of standard deviation sigma held
+    over the whole gap T grows the attitude variance by sigma^2 T^2, as white noise of PSD
+    sigma^2 T does over T: gap_var = [sigma_f^2, sigma_w^2] (nav.imu_gap_sigma_acc_mps2,
+    nav.imu_gap_sigma_gyro_radps; evade's addition, docs/nav.md "IMU gaps")."""
+    if dt <= 2.5 * dt_nominal:
+        return q_psd
+    q = q_psd.copy()
+    for a in range(3):
+        q[a] += gap_var[0] * dt
+        q[3 + a] += gap_var[1] * dt
+    return q
+
+
+@kernel
 def nav_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
-                 q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt_nominal: float) -> tuple[np.ndarray, np.ndarray]:
+                 q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt_nominal: float,
+                 gap_var: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Propagate over one IMU interval; an interval longer than 1.5 nominal periods (a small IMU
-    gap) is split into nominal sub-steps with the input interpolated linearly."""
+    gap) is split into nominal sub-steps with the input interpolated linearly, and the noise of a
+    gap grown by the unknown input (gap_noise_psd)."""
     n_sub = 1
     if dt > 1.5 * dt_nominal:
         n_sub = int(math.ceil(dt / dt_nominal - 1e-9))
     h = dt / n_sub
+    q = gap_noise_psd(q_psd, dt, dt_nominal, gap_var)
     ua = u0.copy()
     for s in range(n_sub):
         ub = u0 + (u1 - u0) * ((s + 1.0) / n_sub)
-        x, P = nav_step(x, P, ua, ub, h, q_psd, bias_rate_per_s)
+        x, P = nav_step(x, P, ua, ub, h, q, bias_rate_per_s)
         ua = ub
     return x, P
 
@@ -601,8 +621,8 @@ def nav_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, d
 @kernel
 def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: float,
                     t: np.ndarray, u: np.ndarray, q_psd: np.ndarray, bias_rate_per_s: np.ndarray,
-                    dt_nominal: float, gap_max_s: float, k0: int, buf_t: np.ndarray, buf_x: np.ndarray,
-                    buf_P: np.ndarray, buf_u: np.ndarray, out_x: np.ndarray,
+                    dt_nominal: float, gap_var: np.ndarray, gap_max_s: float, k0: int, buf_t: np.ndarray,
+                    buf_x: np.ndarray, buf_P: np.ndarray, buf_u: np.ndarray, out_x: np.ndarray,
                     out_sig: np.ndarray) -> tuple[int, int]:
     """Run the filter over IMU samples t[i], u[i] (i = 0..n-1), starting from state (x, P) at
     t_prev with input u_prev. x and P are updated in place; each sample's state, covariance and
@@ -627,7 +647,7 @@ def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: fl
         if dt > 2.5 * dt_nominal:        # at least two samples missing (not timestamp jitter)
             gaps += 1
         ui = u[i].copy()
-        xc, Pc = nav_interval(xc, Pc, up, ui, dt, q_psd, bias_rate_per_s, dt_nominal)
+        xc, Pc = nav_interval(xc, Pc, up, ui, dt, q_psd, bias_rate_per_s, dt_nominal, gap_var)
         slot = (k0 + i) % nb
         buf_t[slot] = t[i]
         buf_x[slot] = xc
@@ -646,7 +666,7 @@ def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: fl
 
 @kernel
 def repropagate(k_from: int, k_to: int, q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt_nominal: float,
-                buf_t: np.ndarray, buf_x: np.ndarray, buf_P: np.ndarray, buf_u: np.ndarray) -> None:
+                gap_var: np.ndarray, buf_t: np.ndarray, buf_x: np.ndarray, buf_P: np.ndarray, buf_u: np.ndarray) -> None:
     """Full reprocessing (ch. 3.5.2.1): re-run mechanisation and covariance prediction from the
     (updated) ring-buffer slot k_from to k_to with the stored IMU samples, overwriting the buffer."""
     nb = buf_t.shape[0]
@@ -657,7 +677,7 @@ def repropagate(k_from: int, k_to: int, q_psd: np.ndarray, bias_rate_per_s: np.n
         sp = (k - 1) % nb
         s = k % nb
         xc, Pc = nav_interval(xc, Pc, buf_u[sp].copy(), buf_u[s].copy(), buf_t[s] - buf_t[sp],
-                              q_psd, bias_rate_per_s, dt_nominal)
+                              q_psd, bias_rate_per_s, dt_nominal, gap_var)
         buf_x[s] = xc
         buf_P[s] = Pc
 

@@ -99,6 +99,7 @@ class FilterSetup:
     scale_state: bool             # the state carries the wheel-speed scale factor (I_SW, E_SW)
     bias_rate_per_s: np.ndarray   # 1/tau of the Gauss-Markov biases, 0 for random walks (evade.nav.imu_model)
     n_imu: int                    # IMU error states after the wheel-speed slot (nav.imu_error_states)
+    gap_var: np.ndarray           # [sigma_f^2, sigma_w^2] of the unknown input over an IMU gap (eskf.gap_noise_psd)
 
     @property
     def n_state(self) -> int:
@@ -123,7 +124,8 @@ class FilterSetup:
         dt = float(nav["sample_time_s"] if sample_time_s is None else sample_time_s)
         scale = bool(nav["wheel_aiding"]) if scale_state is None else bool(scale_state)
         return cls(nav, r_ant_b, dt, process_noise_psd(nav, scale), gate, nav["delay_mode"], aiding,
-                   VehicleAidSetup.from_profile(profile, gate), scale, bias_rates_per_s(nav), imu_state_count(nav))
+                   VehicleAidSetup.from_profile(profile, gate), scale, bias_rates_per_s(nav), imu_state_count(nav),
+                   np.array([float(nav["imu_gap_sigma_acc_mps2"]) ** 2, float(nav["imu_gap_sigma_gyro_radps"]) ** 2]))
 
 
 @dataclass
@@ -325,12 +327,13 @@ class NavigationFilter:
                 sl = np.arange(lo, hi + 1) % self.buf.capacity
                 snap = (self.buf.t[sl].copy(), self.buf.x[sl].copy(), self.buf.P[sl].copy(), self.buf.u[sl].copy())
             n_done, gaps = propagate_block(self.sol.x, self.sol.P, self.sol.u, self.sol.t, t[i:], u[i:], self.setup.q_psd,
-                                           self.setup.bias_rate_per_s, self.setup.dt_nominal,
+                                           self.setup.bias_rate_per_s, self.setup.dt_nominal, self.setup.gap_var,
                                            self.setup.nav["imu_gap_max_s"], self.sol.k + 1,
                                            self.buf.t, self.buf.x, self.buf.P, self.buf.u,
                                            out_x[i:], out_sig[i:])
             if gaps:
                 self.log.count("nav.imu_gaps_bridged", gaps)
+                self._log_bridged_gaps(t[i:i + n_done])
             if self.check_cov and n_done:
                 sl = np.arange(k_old + 1, k_old + n_done + 1) % self.buf.capacity
                 check_stack(self.buf.P[sl], self.buf.t[sl], STAGE, "IMU propagation")
@@ -367,6 +370,18 @@ class NavigationFilter:
                 self.sol.initialised = False
                 self.sol.standstill = False
                 self.init = InitWindow(static_bias_w=self.init.static_bias_w)   # the static bias is kept
+
+    def _log_bridged_gaps(self, t: np.ndarray) -> None:
+        """A fault event per IMU gap propagate_block bridged in the samples ``t`` it has just run
+        (at least two samples missing, as it counts them), with its span."""
+        t_prev = self.sol.t
+        dt = np.diff(np.r_[t_prev, t])
+        for j in np.flatnonzero(dt > 2.5 * self.setup.dt_nominal):
+            t0 = t_prev if j == 0 else float(t[j - 1])
+            self.log.fault(FaultEvent(IMU_GAP, "imu", t0, float(t[j]), 1,
+                                      f"IMU gap of {t[j] - t0:.3f} s bridged (<= nav.imu_gap_max_s = "
+                                      f"{self.setup.nav['imu_gap_max_s']} s): the input interpolated, "
+                                      "the covariance grown by nav.imu_gap_sigma_*", STAGE))
 
     def _note_turning(self, t: np.ndarray, u: np.ndarray, x: np.ndarray) -> None:
         """Remember the newest sample whose yaw rate exceeds the course-aiding threshold (3.47)."""
@@ -537,14 +552,16 @@ class NavigationFilter:
         for k, meas in self.veh.applied:
             if k <= k_v:
                 continue
-            self.buf.reprocess_from(k_from, self.setup.q_psd, self.setup.bias_rate_per_s, self.setup.dt_nominal, k_to=k)
+            self.buf.reprocess_from(k_from, self.setup.q_psd, self.setup.bias_rate_per_s, self.setup.dt_nominal,
+                                        self.setup.gap_var, k_to=k)
             s = self.buf.slot(k)
             res = vehicle_update(self.buf.x[s].copy(), self.buf.P[s].copy(), self.buf.u[s].copy(),
                                  self.setup.vehicle.r_ra_b_m, meas)
             if res.n_used:
                 self.buf.put(k, correct_state(self.buf.x[s].copy(), res.dx), res.P)
             k_from = k
-        self.buf.reprocess_from(k_from, self.setup.q_psd, self.setup.bias_rate_per_s, self.setup.dt_nominal)
+        self.buf.reprocess_from(k_from, self.setup.q_psd, self.setup.bias_rate_per_s, self.setup.dt_nominal,
+                                self.setup.gap_var)
 
     def on_vehicle(self, row: Mapping[str, Any]) -> dict[str, Any] | None:
         """Process one ``vehicle`` row (t, wheel_speed_fl..rr [m/s], brake_pressure [Pa]) at the

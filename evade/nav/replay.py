@@ -189,7 +189,8 @@ def _rts_outputs(nf: NavigationFilter, t: np.ndarray, out_x: np.ndarray, out_sig
     if len(hist["t"]) == 0:
         log.warning(STAGE, "nav.smoother = rts: the filter never ran, nothing to smooth", key="smoother")
         return out_x, out_sig
-    xs, sig, worst = smooth_history(hist, nf.setup.q_psd, nf.setup.bias_rate_per_s, nf.setup.dt_nominal)
+    xs, sig, worst = smooth_history(hist, nf.setup.q_psd, nf.setup.bias_rate_per_s, nf.setup.dt_nominal,
+                                   nf.setup.gap_var)
     rows = np.isfinite(out_x[:, I_LAT])
     idx = np.searchsorted(hist["t"], t[rows], side="right") - 1
     ok = idx >= 0

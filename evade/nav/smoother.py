@@ -27,7 +27,7 @@ import numpy as np
 
 from evade.geo import dcm_from_quat, quat_mul, radii_of_curvature
 from evade.nav.eskf import (E_ATT, E_BA, E_BW, E_POS, E_VEL, correct_state, decay_biases, discrete_transition,
-                            error_state_matrix, propagate_covariance_rot)
+                            error_state_matrix, gap_noise_psd, propagate_covariance_rot)
 from evade.nav.ins import (I_BA, I_BW, I_HEIGHT, I_LAT, I_LON, I_Q, I_SW, I_VEL, U_F, U_W, compensate_imu,
                            mechanise)
 from evade.jit import kernel
@@ -65,7 +65,7 @@ def rts_backward(P_plus: np.ndarray, P_minus: np.ndarray, Phi: np.ndarray,
 
 @kernel
 def transition_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
-                        q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt_nominal: float):
+                        q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt_nominal: float, gap_var: np.ndarray):
     """What the filter's propagation (eskf.nav_interval) does over one IMU interval, with the
     transition it used: (x^-, P^-, Phi), Phi = prod of F_k = I + F h over the sub-steps (3.38)
     (bias rows scaled by phi for Gauss-Markov biases, eskf.discrete_transition)."""
@@ -73,6 +73,7 @@ def transition_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.nda
     if dt > 1.5 * dt_nominal:
         n_sub = int(math.ceil(dt / dt_nominal - 1e-9))
     h = dt / n_sub
+    q = gap_noise_psd(q_psd, dt, dt_nominal, gap_var)
     ua = u0.copy()
     n_err = P.shape[0]
     Phi = np.eye(n_err)
@@ -82,7 +83,7 @@ def transition_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.nda
         f_s, w_s = compensate_imu(fa, wa, x)
         F = error_state_matrix(x, f_s, w_s)
         r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
-        P = propagate_covariance_rot(P, F, r, r, q_psd, bias_rate_per_s, h)
+        P = propagate_covariance_rot(P, F, r, r, q, bias_rate_per_s, h)
         x = mechanise(x, fa, wa, ub[U_F:U_F + 3].copy(), ub[U_W:U_W + 3].copy(), h)
         decay_biases(x, bias_rate_per_s, h)
         Phi = discrete_transition(F, bias_rate_per_s, h) @ Phi
@@ -118,7 +119,8 @@ def error_between(x_minus: np.ndarray, x_plus: np.ndarray) -> np.ndarray:
 
 @kernel
 def smooth_segment(t: np.ndarray, x_plus: np.ndarray, P_plus: np.ndarray, u: np.ndarray,
-                   q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt_nominal: float) -> tuple[np.ndarray, np.ndarray, float]:
+                   q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt_nominal: float,
+                   gap_var: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """RTS over one initialisation segment of the final (reprocessed) filter history: samples
     t (N,), a-posteriori states x_plus (N, 16), covariances P_plus (N, 15, 15) and IMU inputs
     u (N, 6). Each step's transition, predicted covariance and correction are recomputed in the
@@ -140,7 +142,7 @@ def smooth_segment(t: np.ndarray, x_plus: np.ndarray, P_plus: np.ndarray, u: np.
     worst = 0.0
     for k in range(N - 2, -1, -1):
         xm, Pm, Phi = transition_interval(x_plus[k].copy(), P_plus[k].copy(), u[k].copy(), u[k + 1].copy(),
-                                          t[k + 1] - t[k], q_psd, bias_rate_per_s, dt_nominal)
+                                          t[k + 1] - t[k], q_psd, bias_rate_per_s, dt_nominal, gap_var)
         dx = error_between(xm, x_plus[k + 1].copy())
         if not np.any(dx != 0.0):        # no update at k+1: the history must be the replay
             worst = max(worst, np.abs(Pm - P_plus[k + 1]).max() / max(np.abs(P_plus[k + 1]).max(), 1e-300))
@@ -151,7 +153,7 @@ def smooth_segment(t: np.ndarray, x_plus: np.ndarray, P_plus: np.ndarray, u: np.
 
 
 def smooth_history(hist: dict[str, np.ndarray], q_psd: np.ndarray, bias_rate_per_s: np.ndarray,
-                   dt_nominal: float) -> tuple[np.ndarray, np.ndarray, float]:
+                   dt_nominal: float, gap_var: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """:func:`smooth_segment` over each initialisation segment of a
     :meth:`NavigationFilter.history_arrays` history -> smoothed x (N, 16), sigmas (N, 15) and the
     worst history mismatch."""
@@ -164,6 +166,6 @@ def smooth_history(hist: dict[str, np.ndarray], q_psd: np.ndarray, bias_rate_per
         if b <= a:
             continue
         xs[a:b], sig[a:b], w = smooth_segment(hist["t"][a:b], hist["x"][a:b], hist["P"][a:b], hist["u"][a:b],
-                                              q_psd, bias_rate_per_s, dt_nominal)
+                                              q_psd, bias_rate_per_s, dt_nominal, gap_var)
         worst = max(worst, w)
     return xs, sig, worst

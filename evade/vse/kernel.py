@@ -46,6 +46,7 @@ class EstimatorConfig(NamedTuple):
     sideslip_max: float            # tan of vse.diverged_sideslip_max_rad: |v_y| beyond it * v_x diverged
     theta_reset: bool              # vse.diverged_theta_reset: a re-initialisation after a divergence
                                    # starts theta_Fx, theta_Fy from 1 with their initial variances
+    step_max_s: float              # vse.step_max_s: a longer interval between two rows re-initialises
 
 
 def estimator_config(profile) -> EstimatorConfig:
@@ -56,7 +57,8 @@ def estimator_config(profile) -> EstimatorConfig:
                            float(c["cond_threshold_fy"]), float(c["theta_min"]), float(c["theta_max"]),
                            float(c["v_off_mps"]), c["theta_random_walk"] == "per_step", p0,
                            c["adaptation"] == "guarded", guard_settings(c),
-                           math.tan(float(c["diverged_sideslip_max_rad"])), bool(c["diverged_theta_reset"]))
+                           math.tan(float(c["diverged_sideslip_max_rad"])), bool(c["diverged_theta_reset"]),
+                           float(c["step_max_s"]))
 
 
 class StepInputs(NamedTuple):
@@ -297,6 +299,8 @@ def run_steps(inp, par0, tp, noise, cfg, state, clock, nominal):
         u = inp.u[k]
         y = inp.y[k]
         par = with_angular_term(par0, inp.tan_on[k])
+        if running and t[k] - t_last > cfg.step_max_s:
+            running = False          # one prediction (4.36) cannot bridge it: an IMU gap nav bridged
         if not running:
             _reinitialise(x, p, y, theta, theta_var, cfg.p0_diag, hold)
             g = np.zeros((NX, NW))

@@ -69,9 +69,19 @@ def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: Ru
     pauses.close()
     if est.diverged_steps:
         log.count("vse.diverged_steps", est.diverged_steps)
+    gaps = step_gaps(t, reason, float(profile["vse"]["step_max_s"]))
+    if gaps:
+        log.count("vse.step_gap_reinit", gaps)
     if progress is not None:
         progress(t.size, t.size, STAGE)
     return out
+
+
+def step_gaps(t: np.ndarray, reason: np.ndarray, step_max_s: float) -> int:
+    """Rows where the estimator re-initialises because the interval from the previous row, both
+    with good input, is longer than vse.step_max_s (see evade.vse.kernel.run_steps)."""
+    ok = reason == 0
+    return int(np.count_nonzero(ok[1:] & ok[:-1] & (np.diff(t) > step_max_s)))
 
 
 def with_smoothed_columns(out: pd.DataFrame, rows, choice=None) -> pd.DataFrame:

@@ -278,11 +278,17 @@ def test_imu_gaps_and_gnss_outage(delayed_drive):
     tables, truth = delayed_drive
     imu = tables["imu"]
     small = imu[~((imu["t"] > 6.0) & (imu["t"] < 6.08))]       # 80 ms missing: bridged
-    large = small[~((small["t"] > 10.0) & (small["t"] < 11.0))]  # 1 s missing: re-init
+    large = small[~((small["t"] > 10.0) & (small["t"] < 11.0))]  # 1 s missing: bridged by default, else re-init
     g = tables["gnss"]
     g = g[~((g["t_valid"] > 14.0) & (g["t_valid"] < 17.0))]       # 3 s GNSS outage
     log = RunLog()
     nav = run_nav({"imu": large, "gnss": g}, defaults(), log)
+    assert log.counters["nav.imu_gaps_bridged"] == 2 and "nav.reinit" not in log.counters
+    spans = [(round(f.t_start_s, 2), round(f.t_end_s, 2)) for f in log.faults if f.kind == "imu_gap"]
+    assert len(spans) == 2 and spans[1][1] - spans[1][0] > 0.99
+    assert (nav["mode"].to_numpy()[nav["t"].to_numpy() > 6.0] != "init").all()
+    log = RunLog()
+    nav = run_nav({"imu": large, "gnss": g}, defaults().with_set(["nav.imu_gap_max_s=0.2"]), log)
     assert len(nav) == len(large)
     assert log.counters["nav.imu_gaps_bridged"] == 1
     assert log.counters["nav.reinit"] == 1

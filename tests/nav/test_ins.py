@@ -8,7 +8,7 @@ import numpy as np
 
 from evade.geo import (dcm_from_euler, dcm_from_quat, earth_rate_n, euler_from_dcm, ned_offset,
                        normal_gravity, quat_from_dcm)
-from evade.nav.eskf import propagate_block
+from evade.nav.eskf import gap_noise_psd, propagate_block
 from evade.nav.ins import mechanise
 
 
@@ -20,8 +20,8 @@ def run_ins(x0, t, u):
     nb = 4
     bt, bx, bP, bu = np.zeros(nb), np.zeros((nb, 16)), np.zeros((nb, 15, 15)), np.zeros((nb, 6))
     ox, os_ = np.zeros((n, 16)), np.zeros((n, 15))
-    done, gaps = propagate_block(x, P, u[0].copy(), t[0], t[1:], u[1:], np.zeros(12), np.zeros(6), 0.01, 1.0, 0,
-                                 bt, bx, bP, bu, ox, os_)
+    done, gaps = propagate_block(x, P, u[0].copy(), t[0], t[1:], u[1:], np.zeros(12), np.zeros(6), 0.01,
+                                 np.zeros(2), 1.0, 0, bt, bx, bP, bu, ox, os_)
     assert done == n and gaps == 0
     return ox
 
@@ -79,3 +79,41 @@ def test_quaternion_stays_unit_under_large_rates():
         x = mechanise(x, f, w0, f, w1, 0.01)
         x[3:6] = 0.0
     assert abs(np.linalg.norm(x[6:10]) - 1.0) < 1e-14
+
+
+def test_a_bridged_imu_gap_grows_the_attitude_variance_by_the_unknown_input_held_over_it():
+    """gap_noise_psd: a gyro input unknown to sigma_w over a gap of T adds sigma_w^2 T^2 to the
+    heading variance; each horizontal velocity variance grows by sigma_f^2 T^2 and by the tilt
+    that the gyro PSD sigma_w^2 T integrates, seen through gravity: g^2 sigma_w^2 T^4 / 3 (the car
+    at rest, level, no sensor noise). An interval of nominal length adds nothing, so a drive
+    without gaps keeps its numbers."""
+    lat, lon, h = math.radians(50.78), math.radians(6.07), 200.0
+    R = dcm_from_euler(0.0, 0.0, 0.3)
+    f_b = -R.T @ np.array([0.0, 0.0, normal_gravity(lat, h)])
+    w_b = R.T @ earth_rate_n(lat)
+    x0 = np.zeros(16)
+    x0[0:3] = lat, lon, h
+    x0[6:10] = quat_from_dcm(R)
+    sigma_f, sigma_w, gap = 0.5, 0.02, 1.5
+    t = np.array([0.0, 0.01, 0.01 + gap, 0.02 + gap])
+    u = np.tile(np.concatenate([f_b, w_b]), (len(t), 1))
+
+    def variances(gap_var):
+        P = np.zeros((15, 15))
+        nb = 8
+        bt, bx, bP, bu = np.zeros(nb), np.zeros((nb, 16)), np.zeros((nb, 15, 15)), np.zeros((nb, 6))
+        ox, os_ = np.zeros((3, 16)), np.zeros((3, 15))
+        done, gaps = propagate_block(x0.copy(), P, u[0].copy(), t[0], t[1:], u[1:], np.zeros(12), np.zeros(6),
+                                     0.01, gap_var, 2.0, 0, bt, bx, bP, bu, ox, os_)
+        assert done == 3 and gaps == 1
+        return os_ ** 2
+
+    white = variances(np.zeros(2))
+    grown = variances(np.array([sigma_f ** 2, sigma_w ** 2]))
+    np.testing.assert_allclose(grown[0], white[0], atol=1e-18)                # the nominal interval before
+    np.testing.assert_allclose(grown[1, 8] - white[1, 8], sigma_w ** 2 * gap ** 2, rtol=0.02)   # yaw
+    g = normal_gravity(lat, h)
+    np.testing.assert_allclose(grown[1, 3:5] - white[1, 3:5],
+                               sigma_f ** 2 * gap ** 2 + g ** 2 * sigma_w ** 2 * gap ** 4 / 3.0, rtol=0.02)
+    q = np.arange(12.0)
+    np.testing.assert_array_equal(gap_noise_psd(q, 0.012, 0.01, np.array([sigma_f ** 2, sigma_w ** 2])), q)  # jitter

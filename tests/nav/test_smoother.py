@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 from evade.errors import ConfigError
 from evade.geo import radii_of_curvature
 from evade.nav import run_nav, truth_at_imu
+from evade.nav.replay import run_nav_solutions
 from evade.nav.eskf import correct_state
 from evade.nav.smoother import error_between, rts_backward
 from evade.runlog import RunLog
@@ -213,8 +214,9 @@ def test_rts_history_is_an_exact_replay_in_every_delay_mode(delay_mode):
 
 
 def test_rts_smooths_each_initialisation_segment_after_an_imu_gap():
-    """An IMU gap longer than nav.imu_gap_max_s re-initialises the filter: the smoother runs on the
-    two segments separately (no transition across the gap) and every initialised row is smoothed."""
+    """An IMU gap longer than nav.imu_gap_max_s (here 0.2 s) re-initialises the filter: the smoother
+    runs on the two segments separately (no transition across the gap) and every initialised row is
+    smoothed."""
     from evade.sim.sensors import canonical_tables
 
     scen = sim.load_scenario(SCENARIO.read_text(), source=str(SCENARIO), overrides={"sim.duration_s": 16.0})
@@ -225,7 +227,8 @@ def test_rts_smooths_each_initialisation_segment_after_an_imu_gap():
     navs = {}
     for name in ("none", "rts"):
         logs[name] = RunLog()
-        navs[name] = run_nav(tables, scen.profile.with_set([f"nav.smoother={name}"]), logs[name])
+        navs[name] = run_nav(tables, scen.profile.with_set([f"nav.smoother={name}", "nav.imu_gap_max_s=0.2"]),
+                             logs[name])
     assert logs["rts"].counters["nav.reinit"] == 1
     msgs = [e.message for e in logs["rts"].events if e.key == "smoother"]
     assert "2 segment(s)" in msgs[0] and "mismatch 0.0e+00" in msgs[0], msgs
@@ -235,3 +238,32 @@ def test_rts_smooths_each_initialisation_segment_after_an_imu_gap():
     # smoothed differs from causal before the gap (later measurements of segment 1 were used)
     before = init & (navs["none"]["t"].to_numpy() < imu["t"].iloc[0] + 7.0)
     assert np.abs(navs["rts"]["vel_n"].to_numpy()[before] - navs["none"]["vel_n"].to_numpy()[before]).max() > 1e-3
+
+
+def test_rts_smooths_across_a_bridged_imu_gap_with_the_filters_own_gap_noise():
+    """The same 0.5-s gap bridged (the default nav.imu_gap_max_s = 2.5 s): one segment, and the
+    backward pass recomputes the bridge's transition with the filter's own grown noise
+    (evade.nav.eskf.gap_noise_psd), so the history check finds no mismatch; the smoothed heading at
+    the gap is closer to the truth than the causal one."""
+    from evade.sim.sensors import canonical_tables
+
+    scen = sim.load_scenario(SCENARIO.read_text(), source=str(SCENARIO), overrides={"sim.duration_s": 16.0})
+    run = sim.simulate(scen, seed=2)
+    tables = dict(canonical_tables(run.streams))
+    imu = tables["imu"]
+    t_gap = imu["t"].iloc[0] + 8.5
+    tables["imu"] = imu[(imu["t"] < imu["t"].iloc[0] + 8.0) | (imu["t"] > t_gap)]
+    log = RunLog()
+    causal, smoothed = run_nav_solutions(tables, scen.profile.with_set(["nav.smoother=rts"]), log)
+    assert "nav.reinit" not in log.counters and log.counters["nav.imu_gaps_bridged"] == 1
+    msgs = [e.message for e in log.events if e.key == "smoother"]
+    assert "1 segment(s)" in msgs[0] and "mismatch 0.0e+00" in msgs[0], msgs
+    init = (smoothed["mode"] != "init").to_numpy()
+    assert np.isfinite(smoothed.loc[init, ["lat", "vel_n", "yaw"]].to_numpy()).all()
+    ti = truth_at_imu(run.truth, scen.profile).set_index("t").reindex(causal["t"], method="nearest")
+    after = (causal["t"].to_numpy() > t_gap) & (causal["t"].to_numpy() < t_gap + 0.5)
+    yaw_err = {name: np.abs(np.angle(np.exp(1j * (nav["yaw"].to_numpy() - ti["yaw"].to_numpy()))))[after].max()
+               for name, nav in (("causal", causal), ("smoothed", smoothed))}
+    print(f"heading error in the 0.5 s after a bridged 0.5-s gap: causal {np.rad2deg(yaw_err['causal']):.3f} deg, "
+          f"smoothed {np.rad2deg(yaw_err['smoothed']):.3f} deg")
+    assert yaw_err["smoothed"] < yaw_err["causal"]

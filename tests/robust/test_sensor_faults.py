@@ -175,8 +175,8 @@ def dropout_2s(sim):
 
 
 def test_after_a_2_s_imu_dropout_the_estimators_sideslip_stays_bounded(sim, clean, dropout_2s):
-    """A 2-s IMU dropout re-initialises the navigation filter; its solution differs from the undamaged
-    one by centimetres, but in the hard braking of the manoeuvre 40 s later the thesis adaptation
+    """A 2-s IMU dropout (bridged by the navigation filter; until 2026-12-24 it re-initialised): its
+    solution differs from the undamaged one by decimetres, but in the hard braking of the manoeuvre 40 s later the thesis adaptation
     (vse.adaptation = "thesis") holds theta_Fy at 0.6 where the undamaged replay has 0.93, and the estimator turns
     the measured speed sideways: v_y 7.5 m/s off (docs/reliability.md). The sideslip bound
     (vse.diverged_sideslip_max_rad, 0.35 rad) declares such a state diverged and re-initialises it
@@ -190,7 +190,7 @@ def test_after_a_2_s_imu_dropout_the_estimators_sideslip_stays_bounded(sim, clea
     unbounded = thesis.with_set(["vse.diverged_sideslip_max_rad=1.5"])
     _, vy_unbounded = extra_errors_after(replay(sim, tables, unbounded), replay(sim, dict(sim.tables), unbounded),
                                          sim, t_end)
-    # 2026-12-24: 4.07 m/s with the bound, 7.51 without (whether the adaptation runs away here hangs
+    # 2026-12-24: 4.07 m/s with the bound, 7.51 without after a re-initialisation; 3.86 / 11.36 bridged (whether the adaptation runs away here hangs
     # on centimetres of the navigation inputs, so only the invariant above is asserted)
     print(f"2-s IMU dropout: extra v_y {vy:.2f} m/s with the sideslip bound, {vy_unbounded:.2f} m/s without")
 
@@ -222,6 +222,29 @@ def test_without_the_thesis_adaptation_a_2_s_imu_dropout_adds_a_tenth_of_a_metre
     _, vy = extra_errors_after(replay(sim, tables, fixed), replay(sim, dict(sim.tables), fixed), sim, t_end)
     print(f"2-s IMU dropout, vse.adaptive = false: extra v_y {vy:.3f} m/s")
     assert vy < 0.3
+
+
+def test_after_an_imu_gap_the_navigation_filter_bridges_the_estimator_restarts_instead_of_one_long_prediction(
+        sim, dropout_2s):
+    """With nav.imu_gap_max_s = 2.5 the navigation filter bridges the 2-s dropout (its covariance
+    grown by the unknown input, evade.nav.eskf.gap_noise_psd) and its rows resume at once, 2 s after
+    the last: the state estimator re-initialises there (vse.step_max_s, counted as
+    vse.step_gap_reinit) and its v_y stays within 1 m/s of the undamaged replay's; one prediction
+    (4.36) across the 2 s instead (step_max_s = 5) runs the estimator into the sideslip bound."""
+    tables, t_end = dropout_2s
+    bridged = sim.profile.with_set(["nav.imu_gap_max_s=2.5"])
+    clean_b = replay(sim, dict(sim.tables), bridged)
+    got = replay(sim, tables, bridged)
+    assert got.log.counters.get("nav.reinit", 0) == 0 and got.log.counters["nav.imu_gaps_bridged"] == 1
+    assert got.log.counters["vse.step_gap_reinit"] == 1
+    pos, vy = extra_errors_after(got, clean_b, sim, t_end)
+    one_step = bridged.with_set(["vse.step_max_s=5"])
+    long = replay(sim, tables, one_step)
+    _, vy_long = extra_errors_after(long, replay(sim, dict(sim.tables), one_step), sim, t_end)
+    print(f"bridged 2-s IMU dropout: extra position {pos:.2f} m, v_y {vy:.2f} m/s; one prediction across it: "
+          f"v_y {vy_long:.2f} m/s, {long.log.counters.get('vse.diverged_steps', 0)} diverged steps")
+    assert vy < 1.0
+    assert long.log.counters.get("vse.diverged_steps", 0) >= 1 and "vse.step_gap_reinit" not in long.log.counters
 
 
 # ------------------------------------------------------------------- a receiver overstating its accuracy
@@ -289,9 +312,10 @@ def test_a_filter_reinitialised_as_the_manoeuvre_begins_marks_its_m_frame_unconv
     the navigation filter inside the manoeuvre: its m-frame starts at the first initialised row with a
     heading ~7 deg off (1 sigma ~2.9 deg), and the MPC's lateral deviation inherits it (7 m,
     docs/reliability.md). The replay says so: an m_frame_unconverged fault event at that row, naming
-    the sigma; the undamaged replay (0.085 deg) has none."""
+    the sigma; the undamaged replay (0.085 deg) has none. (The re-initialisation of nav.imu_gap_max_s
+    = 0.2 s, the default until 2026-12-24; the bridged gap of the default is the test below.)"""
     t0 = sim.t_start + 11.0
-    got = replay(sim, imu_dropout(sim.tables, t0, t0 + 2.0))
+    got = replay(sim, imu_dropout(sim.tables, t0, t0 + 2.0), sim.profile.with_set(["nav.imu_gap_max_s=0.2"]))
     kinds = [f.kind for f in got.log.faults]
     assert "m_frame_unconverged" not in [f.kind for f in clean.log.faults]
     assert kinds.count("m_frame_unconverged") == 1 and "imu_gap" in kinds
@@ -300,3 +324,24 @@ def test_a_filter_reinitialised_as_the_manoeuvre_begins_marks_its_m_frame_unconv
     assert ev.t_start_s == pytest.approx(t_m) and t_m > t0 + 2.0
     sigma_deg = np.rad2deg(got.nav.loc[got.nav["t"] == t_m, "sigma_yaw"].iloc[0])
     assert sigma_deg > 0.5 and f"{sigma_deg:.2f} deg" in ev.message and "already set" in ev.message
+
+
+def test_a_bridged_imu_gap_before_the_manoeuvre_keeps_the_heading_and_says_how_uncertain_it_is(sim, clean):
+    """The same 2-s dropout bridged (the default nav.imu_gap_max_s = 2.5 s): the m-frame starts at the
+    first row after the gap with the heading carried through it, its sigma grown by the unknown gyro
+    input (nav.imu_gap_sigma_gyro_radps, 0.02 rad/s over 2 s: ~2.3 deg) instead of the ~2.9 deg of a
+    re-alignment inside the manoeuvre, and the heading error itself within 2 sigma (the re-alignment:
+    7-8 deg, 2.5 sigma); the replay marks
+    the gap (imu_gap) and the m-frame (m_frame_unconverged, above 0.5 deg)."""
+    t0 = sim.t_start + 11.0
+    got = replay(sim, imu_dropout(sim.tables, t0, t0 + 2.0))
+    kinds = [f.kind for f in got.log.faults]
+    assert "imu_gap" in kinds and kinds.count("m_frame_unconverged") == 1 and "nav.reinit" not in got.log.counters
+    t_m = float(got.nav.loc[np.isfinite(got.nav["x_m"].to_numpy()), "t"].iloc[0])
+    row = got.nav.loc[got.nav["t"] == t_m].iloc[0]
+    sigma_deg = float(np.rad2deg(row["sigma_yaw"]))
+    truth_yaw = float(np.interp(t_m, sim.truth_imu["t"].to_numpy(float), np.unwrap(sim.truth_imu["yaw"].to_numpy(float))))
+    err_deg = float(np.rad2deg(np.angle(np.exp(1j * (row["yaw"] - truth_yaw)))))
+    print(f"bridged 2-s dropout before the lane change: heading at the m-frame origin {err_deg:+.2f} deg off, "
+          f"1 sigma {sigma_deg:.2f} deg")
+    assert 0.5 < sigma_deg < 2.9 and abs(err_deg) < 2.0 * sigma_deg
