@@ -47,9 +47,11 @@ class EstimatorConfig(NamedTuple):
     theta_reset: bool              # vse.diverged_theta_reset: a re-initialisation after a divergence
                                    # starts theta_Fx, theta_Fy from 1 with their initial variances
     step_max_s: float              # vse.step_max_s: a longer interval between two rows re-initialises
+    keep_covariances: bool         # StepRows.p_prior, f_k, p_post filled (the smoother, the covariance
+                                   # check, a guarded filter's nominal one), else empty: 600 B per step
 
 
-def estimator_config(profile) -> EstimatorConfig:
+def estimator_config(profile, keep_covariances: bool = True) -> EstimatorConfig:
     c = profile["vse"]
     p0 = np.array([c["sigma_p0_v_x_mps"], c["sigma_p0_v_y_mps"], c["sigma_p0_yaw_rate_radps"],
                    c["sigma_p0_theta_fx"], c["sigma_p0_theta_fy"]]) ** 2
@@ -58,7 +60,7 @@ def estimator_config(profile) -> EstimatorConfig:
                            float(c["v_off_mps"]), c["theta_random_walk"] == "per_step", p0,
                            c["adaptation"] == "guarded", guard_settings(c),
                            math.tan(float(c["diverged_sideslip_max_rad"])), bool(c["diverged_theta_reset"]),
-                           float(c["step_max_s"]))
+                           float(c["step_max_s"]), bool(keep_covariances))
 
 
 class StepInputs(NamedTuple):
@@ -149,12 +151,13 @@ class FilterState:
 
 
 @kernel
-def _new_rows(n):
+def _new_rows(n, n_cov):
+    """StepRows of n steps; the per-step covariances and transitions for n_cov (n or 0) of them."""
     return StepRows(np.full((n, NX), np.nan), np.full((n, NX), np.nan), np.full((n, 3), np.nan),
                     np.zeros((n, 2), dtype=np.bool_), np.full((n, 4), np.nan), np.full((n, 4), np.nan),
                     np.full((n, NY_NAV), np.nan), np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_),
                     np.zeros((n, 2), dtype=np.bool_), np.full((n, 4), np.nan), np.full((n, NX), np.nan),
-                    np.full((n, NX, NX), np.nan), np.full((n, NX, NX), np.nan), np.full((n, NX, NX), np.nan),
+                    np.full((n_cov, NX, NX), np.nan), np.full((n_cov, NX, NX), np.nan), np.full((n_cov, NX, NX), np.nan),
                     np.zeros(n, dtype=np.bool_), np.full(n, np.nan), np.zeros(n, dtype=np.bool_))
 
 
@@ -235,8 +238,9 @@ def _reset_theta(theta, theta_var, p0_diag):
 
 
 @kernel(inline="always")
-def _store_row(rows, k, x, p, gate, adapt, al, la, innov):
-    rows.p_post[k] = p
+def _store_row(rows, k, x, p, gate, adapt, al, la, innov, keep_cov):
+    if keep_cov:
+        rows.p_post[k] = p
     rows.adapt[k, 0] = adapt.obs_fx
     rows.adapt[k, 1] = adapt.obs_fy
     rows.x[k] = x
@@ -265,7 +269,7 @@ def run_steps(inp, par0, tp, noise, cfg, state, clock, nominal):
     ``noise``: NoiseMatrices, S_k = s_unit / sqrt(T_s) with the step's own T_s like Q_k = Q/T_s."""
     t = inp.t
     n = t.shape[0]
-    rows = _new_rows(n)
+    rows = _new_rows(n, n if cfg.keep_covariances else 0)
     x = state.x.copy()
     p = state.p.copy()
     g = np.zeros((NX, NW))
@@ -309,9 +313,11 @@ def run_steps(inp, par0, tp, noise, cfg, state, clock, nominal):
             x, p, g, s_c, f_k = _predict(x, p, u_prev, dfz_post, t[k] - t_last, par, tp, noise,
                                          cfg.theta_per_step, ws)
             rows.predicted[k] = True
-            rows.f_k[k] = f_k
+            if cfg.keep_covariances:
+                rows.f_k[k] = f_k
         rows.x_prior[k] = x
-        rows.p_prior[k] = p
+        if cfg.keep_covariances:
+            rows.p_prior[k] = p
         u_prev[:] = u
         # linearisation at the prior with the current input, the gate of the adaptation states
         model_eval(x, u, par, tp, True, fdot, hval, dfz, dhz, al, la, ws)
@@ -331,7 +337,8 @@ def run_steps(inp, par0, tp, noise, cfg, state, clock, nominal):
                 guard[:] = 0.0
                 rows.fallback[k] = True
                 rows.x_prior[k] = x
-                rows.p_prior[k] = p
+                if cfg.keep_covariances:
+                    rows.p_prior[k] = p
                 model_eval(x, u, par, tp, True, fdot, hval, dfz, dhz, al, la, ws)
                 gate = adaptation_gate(dfz, dhz, dt_obs, cfg)
                 innov_nav, s_nav = _nav_innovation(p, y, hval, dhz, g, s_c, noise.r_diag)
@@ -354,7 +361,7 @@ def run_steps(inp, par0, tp, noise, cfg, state, clock, nominal):
         theta_var[1] = p[X_THETA_FY, X_THETA_FY]
         # slips for the output and the linearisation for the next prediction, at the posterior
         model_eval(x, u, par, tp, True, fdot_post, hval_post, dfz_post, dhz_post, al, la, ws)
-        _store_row(rows, k, x, p, gate, adapt, al, la, innov)
+        _store_row(rows, k, x, p, gate, adapt, al, la, innov, cfg.keep_covariances)
     state.x[:] = x
     state.p[:, :] = p
     state.theta[:] = theta

@@ -194,14 +194,16 @@ def check_rows(t: np.ndarray, rows) -> None:
 class _Estimator:
     """The profile's compiled parameters and the filter state: runs consecutive pieces of a drive."""
 
-    def __init__(self, profile) -> None:
+    def __init__(self, profile, covariances_read_outside: bool = False) -> None:
         self.par, self.tp = pack_parameters(profile, angular_term=True)
         self.noise = noise_matrices(profile)
-        self.cfg = estimator_config(profile)
+        self.check_cov = covcheck_on(profile)        # debug.check_covariance (evade.covcheck)
+        # the per-step covariances (StepRows.p_prior, f_k, p_post) only where something reads them
+        keep = (bool(profile["vse"]["smoother"]) or self.check_cov or covariances_read_outside)
+        self.cfg = estimator_config(profile, keep_covariances=keep)
         self.state = FilterState(self.cfg.p0_diag)
         self.diverged_steps = 0
         self.guarded = self.cfg.guarded
-        self.check_cov = covcheck_on(profile)        # debug.check_covariance (evade.covcheck)
         self.last_rows = None
         # vse.adaptation = "yardstick": this filter follows the thesis rule, a nominal one runs
         # beside it and nav's lateral velocity chooses per step (evade.vse.yardstick)
@@ -214,7 +216,8 @@ class _Estimator:
         self.fusion_carry = FusionCarry(None, False)
         # the guarded adaptation compares itself with a nominal filter on the same inputs (G7)
         nominal_keys = {"adaptive": False, "adaptation": "thesis", "fused_v_y": False}
-        self.nominal = (_Estimator(profile.overlay({"vse": nominal_keys}, "the nominal filter beside the adaptive one"))
+        self.nominal = (_Estimator(profile.overlay({"vse": nominal_keys}, "the nominal filter beside the adaptive one"),
+                                   covariances_read_outside=self.guarded)
                         if self.guarded or self.selector is not None else None)
 
     def smoothed_choice(self):
