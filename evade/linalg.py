@@ -30,6 +30,34 @@ def matmul_small(a, b):
 
 
 @kernel
+def matmul_abt(a, b):
+    """a @ b.T for small matrices without the transposed copy: the same sums in the same order as
+    matmul_small(a, b.T.copy()), so the same bits."""
+    n, k = a.shape
+    m = b.shape[0]
+    out = np.zeros((n, m))
+    for i in range(n):
+        for l in range(k):
+            ail = a[i, l]
+            if ail != 0.0:
+                for j in range(m):
+                    out[i, j] += ail * b[j, l]
+    return out
+
+
+@kernel
+def symmetrise_in_place(s):
+    """s <- (s + s^T) / 2, element for element as 0.5 * (s + s.T) computes it."""
+    n = s.shape[0]
+    for i in range(n):
+        for j in range(i + 1, n):
+            v = 0.5 * (s[i, j] + s[j, i])
+            s[i, j] = v
+            s[j, i] = v
+    return s
+
+
+@kernel
 def matvec_small(a, x):
     """a @ x for a small matrix and vector."""
     n, k = a.shape

@@ -9,7 +9,7 @@ from typing import NamedTuple
 import numpy as np
 
 from evade.jit import kernel
-from evade.linalg import matmul_small, solve_spd_right
+from evade.linalg import matmul_abt, matmul_small, solve_spd_right, symmetrise_in_place
 from evade.vse.layout import (NU, NW, NX, NY, W_AX, W_AY, W_STEER, W_THETA_FX, W_THETA_FY, X_THETA_FX,
                               X_THETA_FY, Y_AX, Y_AY, Z_U)
 
@@ -25,7 +25,11 @@ class NoiseMatrices(NamedTuple):
 def discrete_transition(a_c, dt):
     """F_k = I + A T_s + (A T_s)^2 / 2 of the linearised model (4.34)."""
     ad = a_c * dt
-    return np.eye(NX) + ad + 0.5 * matmul_small(ad, ad)
+    f = matmul_small(ad, ad)
+    for i in range(NX):
+        for j in range(NX):
+            f[i, j] = ((1.0 if i == j else 0.0) + ad[i, j]) + 0.5 * f[i, j]
+    return f
 
 
 @kernel
@@ -45,18 +49,41 @@ def noise_input_matrix(dfz, dt, theta_per_step):
 
 @kernel
 def kalman_update_cross(x, p, innov, h, r, g, s):
-    """EKF update with cross-covariance S_k = E[w v^T] of input and measurement noise (4.38)-(4.40)."""
+    """EKF update with cross-covariance S_k = E[w v^T] of input and measurement noise (4.38)-(4.40).
+
+    Written for few temporaries (the estimator runs it at every step): the same sums in the same
+    order as the plain expressions in the comments, so the same bits."""
+    n, m = x.shape[0], h.shape[0]
     gs = matmul_small(g, s)
-    ht = h.T.copy()
-    k_num = matmul_small(p, ht) + gs
+    k_num = matmul_abt(p, h)                                 # P H^T + G S_k
+    for i in range(n):
+        for j in range(m):
+            k_num[i, j] += gs[i, j]
     hgs = matmul_small(h, gs)
-    s_innov = matmul_small(matmul_small(h, p), ht) + r + hgs + hgs.T
-    s_innov = 0.5 * (s_innov + s_innov.T)
+    s_innov = matmul_abt(matmul_small(h, p), h)              # H P H^T + R + H G S_k + (H G S_k)^T
+    for i in range(m):
+        for j in range(m):
+            s_innov[i, j] = ((s_innov[i, j] + r[i, j]) + hgs[i, j]) + hgs[j, i]
+    symmetrise_in_place(s_innov)
     k = solve_spd_right(k_num, s_innov)                      # (4.38)
-    x_new = x + matmul_small(k, innov.reshape(-1, 1))[:, 0]            # (4.39)
-    p_new = matmul_small(np.eye(x.shape[0]) - matmul_small(k, h), p) - matmul_small(k, gs.T.copy())   # (4.40)
-    p_new = 0.5 * (p_new + p_new.T)
-    return x_new, p_new
+    x_new = np.empty(n)
+    for i in range(n):                                       # (4.39) x + K innov
+        acc = 0.0
+        for j in range(m):
+            kij = k[i, j]
+            if kij != 0.0:
+                acc += kij * innov[j]
+        x_new[i] = x[i] + acc
+    ikh = matmul_small(k, h)                                 # (4.40) (I - K H) P - K (G S_k)^T
+    for i in range(n):
+        for j in range(n):
+            ikh[i, j] = (1.0 if i == j else 0.0) - ikh[i, j]
+    p_new = matmul_small(ikh, p)
+    kgs = matmul_abt(k, gs)
+    for i in range(n):
+        for j in range(n):
+            p_new[i, j] -= kgs[i, j]
+    return x_new, symmetrise_in_place(p_new)
 
 
 def noise_matrices(profile) -> NoiseMatrices:

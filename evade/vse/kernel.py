@@ -15,7 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 from evade.jit import kernel
-from evade.linalg import matmul_small
+from evade.linalg import matmul_abt, matmul_small
 from evade.vse.adaptation import (AdaptationGate, adaptation_gate, clamp_adaptation_states,
                                   hold_virtual_measurements, measurement_rows, stack_measurements)
 from evade.vse.ekf import cross_covariance, discrete_transition, kalman_update_cross, noise_input_matrix
@@ -186,9 +186,11 @@ def _predict(x, p, u_prev, dfz_post, dt, par, tp, noise, theta_per_step, ws):
     q_k = noise.q_c / dt
     s_c = cross_covariance(noise.s_unit, dt)
     x = rk4_step(x, u_prev, par, tp, dt, ws)
-    fpf = matmul_small(matmul_small(f_k, p), f_k.T.copy())
-    gqg = matmul_small(matmul_small(g, q_k), g.T.copy())
-    p = fpf + gqg                                                       # (4.37)
+    p = matmul_abt(matmul_small(f_k, p), f_k)                           # (4.37) F P F^T + G Q_k G^T
+    gqg = matmul_abt(matmul_small(g, q_k), g)
+    for i in range(NX):
+        for j in range(NX):
+            p[i, j] += gqg[i, j]
     return x, p, g, s_c, f_k
 
 

@@ -123,11 +123,12 @@ def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy, work):
             gvw[:] = 0.0
             if par.wheel_speed_along_travel:
                 gvw[VW0 + i] = math.cos(a)
-                gvw += -vw * math.sin(a) * ga
+                c_a = -vw * math.sin(a)
+                for j in range(NZ):
+                    gvw[j] += c_a * ga[j]
             else:
                 gvw[VW0 + i] = 1.0
             dl_vw, dl_vf = slip_ratio_partials(vwx, v_free)
-            gl = dl_vw * gvw + dl_vf * gvf
             # forces (4.9), (4.14), (4.15)
             gfz[:] = 0.0
             gfz[AX] = dfz_ax[i]
@@ -136,9 +137,10 @@ def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy, work):
             dfy_da = pacejka_normalized_slope(a, b_y, c_y, e_y)
             dg = friction_ellipse_factor_slope(f_x, floor)
             for j in range(NZ):
-                dfx[i, j] = th_x * mu * (fz_i * dfx_dl * gl[j] + f_x * gfz[j])
+                gl = dl_vw * gvw[j] + dl_vf * gvf[j]                        # slip ratio gradient (4.10)
+                dfx[i, j] = th_x * mu * (fz_i * dfx_dl * gl + f_x * gfz[j])
                 dfy[i, j] = th_y * mu * (gfz[j] * f_y * g + fz_i * dfy_da * ga[j] * g
-                                         + fz_i * f_y * dg * dfx_dl * gl[j])
+                                         + fz_i * f_y * dg * dfx_dl * gl)
             dfx[i, THX] += mu * fz_i * f_x
             dfy[i, THY] += mu * fz_i * f_y * g
 

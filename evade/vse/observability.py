@@ -15,8 +15,13 @@ def symmetric_eigenvalue_extremes(a):
 
     For the 5x5 Gramians of the observability test this is several times faster than LAPACK.
     """
-    n = a.shape[0]
-    m = a.copy()
+    return eigenvalue_extremes_in_place(a.copy())
+
+
+@kernel
+def eigenvalue_extremes_in_place(m):
+    """symmetric_eigenvalue_extremes on a scratch matrix it overwrites (no copy)."""
+    n = m.shape[0]
     for _sweep in range(50):
         off = 0.0
         diag = 0.0
@@ -95,6 +100,15 @@ def condition_from_gramian(oto):
 
 
 @kernel
+def condition_from_scratch_gramian(oto):
+    """condition_from_gramian of a scratch Gramian it overwrites."""
+    lo, hi = eigenvalue_extremes_in_place(oto)
+    if lo <= 0.0 or lo <= hi * 1e-30:
+        return np.inf
+    return math.sqrt(hi / lo)
+
+
+@kernel
 def observability_condition(h, f):
     """cond(O_LTI) (4.43) of O_LTI = [H; H F; ...; H F^(n-1)] (4.42)."""
     gram = observability_row_gramians(h, f)
@@ -111,10 +125,19 @@ def assess_observability(h_full, f, c_fxfy, c_fx, c_fy):
     (only theta_Fy: plus the row holding theta_Fx), normalised by their thresholds (4.45).
     """
     gram = observability_row_gramians(h_full, f)
-    g4 = gram[0] + gram[1] + gram[2] + gram[3]
-    n_fxfy = condition_from_gramian(g4) / c_fxfy
-    n_fx = condition_from_gramian(g4 + gram[5]) / c_fx
-    n_fy = condition_from_gramian(g4 + gram[4]) / c_fy
+    n = f.shape[0]
+    g4 = np.empty((n, n))             # case 1: the rows a_x, a_y, psi', v_CG
+    g_fx = np.empty((n, n))           # case 2: and the virtual row holding theta_Fy
+    g_fy = np.empty((n, n))           # case 3: and the one holding theta_Fx
+    for i in range(n):
+        for j in range(n):
+            v = ((gram[0, i, j] + gram[1, i, j]) + gram[2, i, j]) + gram[3, i, j]
+            g4[i, j] = v
+            g_fx[i, j] = v + gram[5, i, j]
+            g_fy[i, j] = v + gram[4, i, j]
+    n_fxfy = condition_from_scratch_gramian(g4) / c_fxfy
+    n_fx = condition_from_scratch_gramian(g_fx) / c_fx
+    n_fy = condition_from_scratch_gramian(g_fy) / c_fy
     if n_fxfy <= 1.0:                                          # (4.44)
         return True, True, n_fxfy, n_fx, n_fy
     obs_fx = n_fx < n_fy and n_fx <= 1.0                       # (4.46)
