@@ -37,3 +37,21 @@ def test_solve_spd_right_gives_nan_for_an_indefinite_matrix():
 def test_identity_is_neutral(n):
     a = np.arange(float(n * n)).reshape(n, n)
     np.testing.assert_array_equal(matmul_small(a, np.eye(n)), a)
+
+
+def test_matmul_abt_and_the_in_place_symmetrisation_give_the_bits_of_the_plain_expressions():
+    """The estimator's step uses them instead of matmul_small(a, b.T.copy()) and 0.5 * (s + s.T)
+    (evade.vse.ekf, evade.vse.kernel) on the promise that nothing changes but the temporaries."""
+    from evade.linalg import matmul_abt, matmul_small, symmetrise_in_place
+
+    rng = np.random.default_rng(3)
+    for n, k, m in ((5, 5, 5), (5, 9, 4), (6, 5, 5), (1, 3, 2)):
+        a = rng.normal(size=(n, k))
+        a[rng.random(a.shape) < 0.3] = 0.0                  # the sparse Jacobians skip zero entries
+        b = rng.normal(size=(m, k))
+        np.testing.assert_array_equal(matmul_abt(a, b), matmul_small(a, b.T.copy()))
+        s = rng.normal(size=(n, n)) * 10.0 ** rng.uniform(-3, 3, size=(n, n))
+        want = 0.5 * (s + s.T)
+        got = symmetrise_in_place(s.copy())
+        np.testing.assert_array_equal(got, want)
+        assert (got == got.T).all()

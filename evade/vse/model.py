@@ -65,12 +65,19 @@ def _lever(par, i):
     return -par.l_r_m, -par.track_rear_m / 2.0, 0.0
 
 
+# rows of the model's workspace (new_workspace): the wheel forces' gradients over z, the scratch
+# gradients of one wheel, and the wheel forces
+WS_DFX, WS_DFY = 0, 4                      # + wheel i: dF_x,i/dz, dF_y,i/dz
+WS_GA, WS_GVF, WS_GVW, WS_GFZ = 8, 9, 10, 11   # d alpha/dz, d v_free/dz, d v_wheel/dz, d F_z/dz
+WS_FX, WS_FY = 12, 13                      # F_x,i, F_y,i in columns 0-3
+
+
 @kernel
-def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy, work):
+def tyre_states(x, u, par, tp, ws, alpha, lam, jac):
     """Tyre slips and forces of the four wheels (4.9)-(4.15); with ``jac`` their gradients over z.
 
-    fx, fy, alpha, lam: (4,) outputs; dfx, dfy: (4, 12) gradients over z = [x, u];
-    work: (4, 12) scratch (no allocation in the per-step path).
+    Writes the forces and gradients into the rows WS_* of ws (new_workspace; no allocation and no
+    array views in the per-step path), alpha, lam: (4,) outputs.
     """
     v_x, v_y, r = x[X_VX], x[X_VY], x[X_YAW_RATE]
     th_x, th_y = x[X_THETA_FX], x[X_THETA_FY]
@@ -78,7 +85,6 @@ def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy, work):
     mu, floor = par.mu, par.ellipse_floor
     fz = wheel_loads(par.mass_kg, par.gravity_mps2, par.l_f_m, par.l_r_m, par.track_front_m, par.track_rear_m,
                      par.h_cg_m, a_x, a_y)
-    ga, gvf, gvw, gfz = work[0], work[1], work[2], work[3]
     if jac:
         dfz_ax, dfz_ay = wheel_loads_partials(par.mass_kg, par.gravity_mps2, par.l_f_m, par.l_r_m, par.track_front_m,
                                               par.track_rear_m, par.h_cg_m, a_x, a_y)
@@ -102,52 +108,54 @@ def tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy, work):
         fz_i = fz[i]
         alpha[i] = a
         lam[i] = lm
-        fx[i] = th_x * mu * fz_i * f_x                                      # (4.9)
-        fy[i] = th_y * mu * fz_i * f_y * g                                  # (4.14), (4.15)
+        ws[WS_FX, i] = th_x * mu * fz_i * f_x                               # (4.9)
+        ws[WS_FY, i] = th_y * mu * fz_i * f_y * g                           # (4.14), (4.15)
         if jac:
+            for j in range(NZ):
+                ws[WS_GA, j] = 0.0
+                ws[WS_GVF, j] = 0.0
+                ws[WS_GVW, j] = 0.0
+                ws[WS_GFZ, j] = 0.0
             # slip angle gradient (2.11) through the hub velocity
             da_hx, da_hy = slip_angle_partials(hx, hy)
-            ga[:] = 0.0
-            ga[VX] = da_hx
-            ga[VY] = da_hy
-            ga[YR] = -ly * da_hx + lx * da_hy
-            ga[DEL] = steered
+            ws[WS_GA, VX] = da_hx
+            ws[WS_GA, VY] = da_hy
+            ws[WS_GA, YR] = -ly * da_hx + lx * da_hy
+            ws[WS_GA, DEL] = steered
             # free rolling speed gradient (2.9)-(2.10)
             cs, sn = math.cos(steer), math.sin(steer)
-            gvf[:] = 0.0
-            gvf[VX] = cs
-            gvf[VY] = sn
-            gvf[YR] = -ly * cs + lx * sn
-            gvf[DEL] = steered * (-hx * sn + hy * cs)
+            ws[WS_GVF, VX] = cs
+            ws[WS_GVF, VY] = sn
+            ws[WS_GVF, YR] = -ly * cs + lx * sn
+            ws[WS_GVF, DEL] = steered * (-hx * sn + hy * cs)
             # wheel speed along the wheel axis (4.11)
-            gvw[:] = 0.0
             if par.wheel_speed_along_travel:
-                gvw[VW0 + i] = math.cos(a)
+                ws[WS_GVW, VW0 + i] = math.cos(a)
                 c_a = -vw * math.sin(a)
                 for j in range(NZ):
-                    gvw[j] += c_a * ga[j]
+                    ws[WS_GVW, j] += c_a * ws[WS_GA, j]
             else:
-                gvw[VW0 + i] = 1.0
+                ws[WS_GVW, VW0 + i] = 1.0
             dl_vw, dl_vf = slip_ratio_partials(vwx, v_free)
             # forces (4.9), (4.14), (4.15)
-            gfz[:] = 0.0
-            gfz[AX] = dfz_ax[i]
-            gfz[AY] = dfz_ay[i]
+            ws[WS_GFZ, AX] = dfz_ax[i]
+            ws[WS_GFZ, AY] = dfz_ay[i]
             dfx_dl = pacejka_normalized_slope(lm, b_x, c_x, e_x)
             dfy_da = pacejka_normalized_slope(a, b_y, c_y, e_y)
             dg = friction_ellipse_factor_slope(f_x, floor)
             for j in range(NZ):
-                gl = dl_vw * gvw[j] + dl_vf * gvf[j]                        # slip ratio gradient (4.10)
-                dfx[i, j] = th_x * mu * (fz_i * dfx_dl * gl + f_x * gfz[j])
-                dfy[i, j] = th_y * mu * (gfz[j] * f_y * g + fz_i * dfy_da * ga[j] * g
-                                         + fz_i * f_y * dg * dfx_dl * gl)
-            dfx[i, THX] += mu * fz_i * f_x
-            dfy[i, THY] += mu * fz_i * f_y * g
+                gl = dl_vw * ws[WS_GVW, j] + dl_vf * ws[WS_GVF, j]          # slip ratio gradient (4.10)
+                gfz_j = ws[WS_GFZ, j]
+                ws[WS_DFX + i, j] = th_x * mu * (fz_i * dfx_dl * gl + f_x * gfz_j)
+                ws[WS_DFY + i, j] = th_y * mu * (gfz_j * f_y * g + fz_i * dfy_da * ws[WS_GA, j] * g
+                                                 + fz_i * f_y * dg * dfx_dl * gl)
+            ws[WS_DFX + i, THX] += mu * fz_i * f_x
+            ws[WS_DFY + i, THY] += mu * fz_i * f_y * g
 
 
 @kernel
 def new_workspace():
-    """Scratch array for model_eval: rows 0-3 dF_x/dz, 4-7 dF_y/dz, 8-11 work, 12 F_x, 13 F_y."""
+    """Scratch array for model_eval: rows 0-3 dF_x/dz, 4-7 dF_y/dz, 8-11 work, 12 F_x, 13 F_y (WS_*)."""
     return np.zeros((14, NZ))
 
 
@@ -158,17 +166,15 @@ def model_eval(x, u, par, tp, jac, fdot, hval, dfz, dhz, alpha, lam, ws):
     fdot (5,), hval (6,); with ``jac`` also df/dz (5, 12) and dh/dz (6, 12) over z = [x, u].
     alpha, lam (4,) receive the tyre slip angles and slip ratios; ws from new_workspace().
     """
-    dfx = ws[0:4]
-    dfy = ws[4:8]
-    fx = ws[12, 0:4]
-    fy = ws[13, 0:4]
-    tyre_states(x, u, par, tp, fx, fy, alpha, lam, jac, dfx, dfy, ws[8:12])
+    tyre_states(x, u, par, tp, ws, alpha, lam, jac)
+    fx0, fx1, fx2, fx3 = ws[WS_FX, 0], ws[WS_FX, 1], ws[WS_FX, 2], ws[WS_FX, 3]
+    fy0, fy1, fy2, fy3 = ws[WS_FY, 0], ws[WS_FY, 1], ws[WS_FY, 2], ws[WS_FY, 3]
     v_x, v_y, r = x[X_VX], x[X_VY], x[X_YAW_RATE]
     delta = u[U_STEER]
     m, jz = par.mass_kg, par.yaw_inertia_kgm2
-    d = two_track_derivatives(v_x, v_y, r, delta, fx[0], fx[1], fx[2], fx[3], fy[0], fy[1], fy[2], fy[3],
+    d = two_track_derivatives(v_x, v_y, r, delta, fx0, fx1, fx2, fx3, fy0, fy1, fy2, fy3,
                               m, jz, par.l_f_m, par.l_r_m, par.track_front_m, par.track_rear_m)   # (4.6)-(4.8)
-    f_xb, f_yb = two_track_body_forces(delta, fx[0], fx[1], fx[2], fx[3], fy[0], fy[1], fy[2], fy[3])
+    f_xb, f_yb = two_track_body_forces(delta, fx0, fx1, fx2, fx3, fy0, fy1, fy2, fy3)
     fdot[X_VX], fdot[X_VY], fdot[X_YAW_RATE] = d[0], d[1], d[2]
     fdot[X_THETA_FX] = 0.0                                                            # (4.16)
     fdot[X_THETA_FY] = 0.0                                                            # (4.17)
@@ -195,14 +201,14 @@ def model_eval(x, u, par, tp, jac, fdot, hval, dfz, dhz, alpha, lam, ws):
         s_i = sn if steered > 0.5 else 0.0
         # gradient of the wheel force in the body frame; yaw moment = lx F_y,b - ly F_x,b ((4.8) corrected)
         for j in range(NZ):
-            gbx = c_i * dfx[i, j] - s_i * dfy[i, j]
-            gby = s_i * dfx[i, j] + c_i * dfy[i, j]
+            gbx = c_i * ws[WS_DFX + i, j] - s_i * ws[WS_DFY + i, j]
+            gby = s_i * ws[WS_DFX + i, j] + c_i * ws[WS_DFY + i, j]
             dfz[X_VX, j] += gbx / m
             dfz[X_VY, j] += gby / m
             dfz[X_YAW_RATE, j] += (lx * gby - ly * gbx) / jz
         if steered > 0.5:
-            gbx_d = -fx[i] * sn - fy[i] * cs
-            gby_d = fx[i] * cs - fy[i] * sn
+            gbx_d = -ws[WS_FX, i] * sn - ws[WS_FY, i] * cs
+            gby_d = ws[WS_FX, i] * cs - ws[WS_FY, i] * sn
             dfz[X_VX, DEL] += gbx_d / m
             dfz[X_VY, DEL] += gby_d / m
             dfz[X_YAW_RATE, DEL] += (lx * gby_d - ly * gbx_d) / jz
