@@ -1,8 +1,8 @@
 """Small dense linear algebra for the compiled kernels of the estimators and the controller.
 
 Explicit loops instead of BLAS calls: at 5x5 to 30x30 the call overhead of numpy's matmul and
-LAPACK dominates. Used by evade.vse and evade.control (never by evade.sim, which stays
-independent of both).
+LAPACK dominates. Used by evade.vse, evade.control and evade.nav (never by evade.sim, which stays
+independent of them).
 """
 
 from __future__ import annotations
@@ -31,18 +31,9 @@ def matmul_small(a, b):
 
 @kernel
 def matmul_abt(a, b):
-    """a @ b.T for small matrices without the transposed copy: the same sums in the same order as
-    matmul_small(a, b.T.copy()), so the same bits."""
-    n, k = a.shape
-    m = b.shape[0]
-    out = np.zeros((n, m))
-    for i in range(n):
-        for l in range(k):
-            ail = a[i, l]
-            if ail != 0.0:
-                for j in range(m):
-                    out[i, j] += ail * b[j, l]
-    return out
+    """a @ b.T for small matrices without the transposed copy (matmul_small on the transposed view):
+    the same sums in the same order as matmul_small(a, b.T.copy()), so the same bits."""
+    return matmul_small(a, b.T)
 
 
 @kernel

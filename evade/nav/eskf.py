@@ -61,6 +61,7 @@ from evade.nav.ins import (I_BA, I_BW, I_HEIGHT, I_LA, I_LAT, I_LON, I_MA, I_MW,
                            MIS_COL, MIS_ROW, SYM_COL, SYM_ROW, U_F, U_W, compensate_imu, imu_error_matrix,
                            mechanise)
 from evade.jit import kernel
+from evade.linalg import symmetrise_in_place
 
 # offsets into the error state dx, the rows/columns of P and the columns of H (module docstring)
 N_ERR = 15
@@ -387,12 +388,7 @@ def propagate_covariance_rot(P: np.ndarray, F: np.ndarray, r_acc: np.ndarray, r_
         out[e, e] += gauss_markov_variance(q_psd[W_BA + i], rate, dt)
     for e in range(N_ERR, n):                  # random walks of the scale factor and IMU error states
         out[e, e] += q_psd[N_NOISE + e - N_ERR] * dt
-    for i in range(n):
-        for j in range(i + 1, n):
-            m = 0.5 * (out[i, j] + out[j, i])
-            out[i, j] = m
-            out[j, i] = m
-    return out
+    return symmetrise_in_place(out)
 
 
 # ---------------------------------------------------------------- measurements (3.29)-(3.35), (3.47)-(3.51)

@@ -91,21 +91,19 @@ def observability_row_gramians(h, f):
 
 
 @kernel
-def condition_from_gramian(oto):
-    """cond(O) = sqrt(lambda_max / lambda_min) of O^T O (4.43); inf when O is rank deficient."""
-    lo, hi = symmetric_eigenvalue_extremes(oto)
+def condition_from_scratch_gramian(oto):
+    """cond(O) = sqrt(lambda_max / lambda_min) of O^T O (4.43), overwriting the Gramian ``oto``;
+    inf when O is rank deficient."""
+    lo, hi = eigenvalue_extremes_in_place(oto)
     if lo <= 0.0 or lo <= hi * 1e-30:
         return np.inf
     return math.sqrt(hi / lo)
 
 
 @kernel
-def condition_from_scratch_gramian(oto):
-    """condition_from_gramian of a scratch Gramian it overwrites."""
-    lo, hi = eigenvalue_extremes_in_place(oto)
-    if lo <= 0.0 or lo <= hi * 1e-30:
-        return np.inf
-    return math.sqrt(hi / lo)
+def condition_from_gramian(oto):
+    """cond(O) (4.43) of the Gramian O^T O, which is left as it is."""
+    return condition_from_scratch_gramian(oto.copy())
 
 
 @kernel
