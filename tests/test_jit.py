@@ -80,7 +80,7 @@ def test_every_evade_kernel_covers_the_files_it_inlines():
     assert len(kernels) > 100
     plain = [k for k in kernels if not isinstance(k._cache, _CacheWithSources)]
     assert not plain, f"kernels cached on their own file only (use evade.jit.kernel): {plain}"
-    eskf = next(k for k in kernels if k.py_func.__name__ == "gnss_update")
+    eskf = next(k for k in kernels if k.py_func.__name__ == "_gnss_update")
     assert any(s.endswith("geo.py") for s in inlined_sources(eskf.py_func))
     model = next(k for k in kernels if k.py_func.__name__ == "model_eval")
     assert {"tyre.py", "vehicle.py"} <= {s.rsplit("/", 1)[-1] for s in inlined_sources(model.py_func)}

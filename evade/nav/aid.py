@@ -120,12 +120,23 @@ class VehicleUpdate(NamedTuple):
     n_used: int              # measurement rows used
 
 
-@kernel
 def vehicle_update(x: np.ndarray, P: np.ndarray, u: np.ndarray, r_ra_b: np.ndarray,
                    meas: VehicleMeasurement) -> VehicleUpdate:
     """Residuals, Jacobian, chi-square gates and the Joseph update of one vehicle-motion
     measurement at the filter step (x, P, raw IMU sample u). Blocks: the wheel row (1 dof) and the
-    NHC rows (2 dof) are gated separately; a zero-velocity update is one 3-dof block (A_NHC)."""
+    NHC rows (2 dof) are gated separately; a zero-velocity update is one 3-dof block (A_NHC).
+
+    The compiled kernel returns a plain tuple and the named one is built here: numba boxes a
+    returned NamedTuple by unpickling its class in Python on every call, and a Ctrl-C landing in
+    that unpickling makes numba's wrapper call a NULL class (a segmentation fault instead of
+    "evade: interrupted"; tests/robust/test_interrupts.py, found with a core dump)."""
+    return VehicleUpdate(*_vehicle_update(x, P, u, r_ra_b, meas))
+
+
+@kernel
+def _vehicle_update(x: np.ndarray, P: np.ndarray, u: np.ndarray, r_ra_b: np.ndarray,
+                    meas: VehicleMeasurement):
+    """vehicle_update's compiled body: (dx, P, innov, nis_blocks, accepted, n_used)."""
     _, w_s = compensate_imu(u[U_F:U_F + 3].copy(), u[U_W:U_W + 3].copy(), x)
     acc_b = body_acceleration(x, u, meas.gravity_mps2)
     scaled = meas.use_wheel and not meas.zupt
@@ -159,11 +170,11 @@ def vehicle_update(x: np.ndarray, P: np.ndarray, u: np.ndarray, r_ra_b: np.ndarr
     idx = np.flatnonzero(rows)
     m = idx.shape[0]
     if m == 0:
-        return VehicleUpdate(np.zeros(P.shape[0]), P.copy(), innov, nis_b, acc, 0)
+        return np.zeros(P.shape[0]), P.copy(), innov, nis_b, acc, 0
     Hm = np.ascontiguousarray(H[idx])
     Rm = np.diag(meas.var[idx].copy())
     dx, Pn = kalman_update(P, Hm, Rm, dy[idx].copy(), P)
-    return VehicleUpdate(dx, Pn, innov, nis_b, acc, m)
+    return dx, Pn, innov, nis_b, acc, m
 
 
 # ---------------------------------------------------------------- configuration and the pre-checks

@@ -747,9 +747,15 @@ def _stack_rows(H_all: np.ndarray, R_all: np.ndarray, dy_all: np.ndarray, m: int
     return m + k
 
 
-@kernel
 def gnss_update(x_v: np.ndarray, C: np.ndarray, u_v: np.ndarray, epoch: GnssEpoch,
                 setup: AidingSetup) -> GnssUpdate:
+    """One GNSS epoch's update (_gnss_update) as a GnssUpdate; the kernel returns a plain tuple,
+    for the reason evade.nav.aid.vehicle_update gives (numba's NamedTuple boxing and Ctrl-C)."""
+    return GnssUpdate(*_gnss_update(x_v, C, u_v, epoch, setup))
+
+
+@kernel
+def _gnss_update(x_v: np.ndarray, C: np.ndarray, u_v: np.ndarray, epoch: GnssEpoch, setup: AidingSetup):
     """Residuals, Jacobians, chi-square gate and the Joseph update of one GNSS epoch.
 
     ``x_v``, ``u_v``: state and raw IMU sample at the filter step the measurement refers to;
@@ -811,10 +817,10 @@ def gnss_update(x_v: np.ndarray, C: np.ndarray, u_v: np.ndarray, epoch: GnssEpoc
             m = _stack_rows(H_all, R_all, dy_all, m, H, var, dy)
     nis_f = innovation_nis(C, H_f[0:m_f].copy(), np.diag(R_f[0:m_f].copy()), dy_f[0:m_f].copy())
     if m == 0:
-        return GnssUpdate(np.zeros(C.shape[0]), C.copy(), innov, nis_b, acc, np.nan, 0, nis_f, m_f)
+        return np.zeros(C.shape[0]), C.copy(), innov, nis_b, acc, np.nan, 0, nis_f, m_f
     Hm = H_all[0:m].copy()
     Rm = np.diag(R_all[0:m].copy())
     dym = dy_all[0:m].copy()
     nis = innovation_nis(C, Hm, Rm, dym)
     dx, Pn = kalman_update(C, Hm, Rm, dym, C)
-    return GnssUpdate(dx, Pn, innov, nis_b, acc, nis, m, nis_f, m_f)
+    return dx, Pn, innov, nis_b, acc, nis, m, nis_f, m_f
