@@ -150,8 +150,7 @@ class FilterState:
         self.clock = LoopClock(False, 0.0, False)
 
 
-@kernel
-def _new_rows(n, n_cov):
+def new_rows(n: int, n_cov: int) -> StepRows:
     """StepRows of n steps; the per-step covariances and transitions for n_cov (n or 0) of them."""
     return StepRows(np.full((n, NX), np.nan), np.full((n, NX), np.nan), np.full((n, 3), np.nan),
                     np.zeros((n, 2), dtype=np.bool_), np.full((n, 4), np.nan), np.full((n, 4), np.nan),
@@ -259,7 +258,6 @@ def _store_row(rows, k, x, p, gate, adapt, al, la, innov, keep_cov):
     rows.active[k] = True
 
 
-@kernel
 def run_steps(inp, par0, tp, noise, cfg, state, clock, nominal):
     """The estimator over the steps ``inp`` (StepInputs), continuing from ``state`` (FilterArrays,
     updated in place) and ``clock``: returns (StepRows, the LoopClock after the last step). One
@@ -268,10 +266,22 @@ def run_steps(inp, par0, tp, noise, cfg, state, clock, nominal):
     ``par0``: ModelParams with the psi'' x r coefficients, scaled per step by inp.tan_on;
     ``nominal``: NominalRows of the nominal filter on the same steps (guarded adaptation, (G7)),
     else no_nominal_rows();
-    ``noise``: NoiseMatrices, S_k = s_unit / sqrt(T_s) with the step's own T_s like Q_k = Q/T_s."""
+    ``noise``: NoiseMatrices, S_k = s_unit / sqrt(T_s) with the step's own T_s like Q_k = Q/T_s.
+
+    The rows are allocated here and filled by the compiled loop, which returns the clock as a plain
+    tuple: numba boxes a returned NamedTuple by unpickling its class in Python, where a Ctrl-C
+    ends in a segmentation fault (evade.nav.aid.vehicle_update)."""
+    n = inp.t.shape[0]
+    rows = new_rows(n, n if cfg.keep_covariances else 0)
+    running, t_prev, has_prev = _run_steps(inp, par0, tp, noise, cfg, state, clock, nominal, rows)
+    return rows, LoopClock(running, t_prev, has_prev)
+
+
+@kernel
+def _run_steps(inp, par0, tp, noise, cfg, state, clock, nominal, rows):
+    """run_steps' compiled loop, filling ``rows`` (StepRows) in place: (running, t_prev, has_prev)."""
     t = inp.t
     n = t.shape[0]
-    rows = _new_rows(n, n if cfg.keep_covariances else 0)
     x = state.x.copy()
     p = state.p.copy()
     g = np.zeros((NX, NW))
@@ -372,4 +382,4 @@ def run_steps(inp, par0, tp, noise, cfg, state, clock, nominal):
     state.dfz_post[:, :] = dfz_post
     state.u_prev[:] = u_prev
     state.guard[:] = guard
-    return rows, LoopClock(running, t_prev, has_prev)
+    return running, t_prev, has_prev
