@@ -577,6 +577,11 @@ def nav_step(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: f
     return xn, Pn
 
 
+# An IMU interval longer than this many nominal periods is a gap (at least two samples missing, not
+# timestamp jitter): counted by propagate_block, its Q grown by gap_noise_psd, a fault event each
+GAP_MIN_PERIODS = 2.5
+
+
 @kernel
 def gap_noise_psd(q_psd: np.ndarray, dt: float, dt_nominal: float, gap_var: np.ndarray) -> np.ndarray:
     """Q of (C.30) over an IMU interval; over a gap (at least two samples missing) the accelerometer
@@ -585,7 +590,7 @@ def gap_noise_psd(q_psd: np.ndarray, dt: float, dt_nominal: float, gap_var: np.n
     over the whole gap T grows the attitude variance by sigma^2 T^2, as white noise of PSD
     sigma^2 T does over T: gap_var = [sigma_f^2, sigma_w^2] (nav.imu_gap_sigma_acc_mps2,
     nav.imu_gap_sigma_gyro_radps; evade's addition, docs/nav.md "IMU gaps")."""
-    if dt <= 2.5 * dt_nominal:
+    if dt <= GAP_MIN_PERIODS * dt_nominal:
         return q_psd
     q = q_psd.copy()
     for a in range(3):
@@ -640,7 +645,7 @@ def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: fl
         dt = t[i] - tp
         if dt <= 0.0 or dt > gap_max_s:
             break
-        if dt > 2.5 * dt_nominal:        # at least two samples missing (not timestamp jitter)
+        if dt > GAP_MIN_PERIODS * dt_nominal:        # at least two samples missing (not timestamp jitter)
             gaps += 1
         ui = u[i].copy()
         xc, Pc = nav_interval(xc, Pc, up, ui, dt, q_psd, bias_rate_per_s, dt_nominal, gap_var)

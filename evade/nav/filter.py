@@ -22,8 +22,8 @@ from evade.faults import GNSS_FORCED, GNSS_OUTAGE, IMU_GAP, FaultEvent
 from evade.geo import dcm_from_euler, earth_rate_n, geodetic_add_ned, normal_gravity, quat_from_dcm
 from evade.nav.aid import A_NHC, A_WHEEL, Prepared, VehicleAidSetup, prepare_measurement, vehicle_update
 from evade.nav.delay import StateBuffer, buffer_capacity
-from evade.nav.eskf import (B_COURSE, B_POS, B_VEL, E_ATT, N_ERR, AidingSetup, GnssEpoch, correct_state, gnss_update,
-                            propagate_block)
+from evade.nav.eskf import (B_COURSE, B_POS, B_VEL, E_ATT, GAP_MIN_PERIODS, N_ERR, AidingSetup, GnssEpoch,
+                            correct_state, gnss_update, propagate_block)
 from evade.nav.gate import capped_factor, readmit_due, readmit_factor, scaled_nav_covariance
 from evade.nav.imu_model import (bias_noise_psd, bias_rates_per_s, gauss_markov_warning, imu_error_initial_sigma,
                                  imu_error_noise_psd, imu_model_overridden, imu_state_count, resolve_imu_model)
@@ -376,7 +376,7 @@ class NavigationFilter:
         (at least two samples missing, as it counts them), with its span."""
         t_prev = self.sol.t
         dt = np.diff(np.r_[t_prev, t])
-        for j in np.flatnonzero(dt > 2.5 * self.setup.dt_nominal):
+        for j in np.flatnonzero(dt > GAP_MIN_PERIODS * self.setup.dt_nominal):
             t0 = t_prev if j == 0 else float(t[j - 1])
             self.log.fault(FaultEvent(IMU_GAP, "imu", t0, float(t[j]), 1,
                                       f"IMU gap of {t[j] - t0:.3f} s bridged (<= nav.imu_gap_max_s = "

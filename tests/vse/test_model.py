@@ -184,3 +184,16 @@ def test_angular_term_adds_yaw_acceleration_times_the_lever_arm(x, u):
     assert h1[Y_AX] - h0[Y_AX] == pytest.approx(par.tan_ax_m * f0[X_YAW_RATE], rel=1e-12, abs=1e-12)
     assert h1[Y_AY] - h0[Y_AY] == pytest.approx(par.tan_ay_m * f0[X_YAW_RATE], rel=1e-12, abs=1e-12)
     np.testing.assert_array_equal(h1[[Y_YAW_RATE, Y_V_CG]], h0[[Y_YAW_RATE, Y_V_CG]])
+
+
+def test_discrete_transition_is_the_second_order_series_of_the_matrix_exponential():
+    """(4.34): F_k = I + A T_s + (A T_s)^2 / 2, against numpy on the model's A, and within the
+    third-order term of expm(A T_s) (a factor or sign wrong in either term fails both)."""
+    from scipy.linalg import expm
+    x, u = [20.0, 0.4, 0.3, 1.0, 1.0], [0.05, 20.3, 20.8, 20.6, 21.2, 1.2, 6.0]
+    a = np.ascontiguousarray(vse.estimator_model(x, u, PROF)["A"])
+    for dt in (0.01, 0.05):
+        ad = a * dt
+        np.testing.assert_allclose(vse.discrete_transition(a, dt), np.eye(5) + ad + 0.5 * ad @ ad, rtol=1e-14, atol=1e-15)
+        third = np.abs(np.linalg.matrix_power(ad, 3)).max()
+        assert np.abs(vse.discrete_transition(a, dt) - expm(ad)).max() < third
