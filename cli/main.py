@@ -9,7 +9,9 @@ from __future__ import annotations
 import gc
 import importlib
 import importlib.util
+import signal
 import sys
+import threading
 
 import click
 
@@ -112,12 +114,41 @@ def skip_the_collection_at_exit() -> None:
     gc.freeze()
 
 
+NUMBA_RUNTIME_CALLBACK = ("numba", "core", "serialize.py")   # numba_unpickle's Python half
+INTERRUPT_RETRY_S = 0.005
+
+
+def _in_numba_runtime_callback(frame) -> bool:
+    """Whether ``frame`` or a caller of it is the Python code numba's compiled wrappers call at run
+    time to unpickle a constant (the class of a returned value, an array's type, ...)."""
+    while frame is not None:
+        parts = frame.f_code.co_filename.replace("\\", "/").rsplit("/", 3)[-3:]
+        if tuple(parts) == NUMBA_RUNTIME_CALLBACK:
+            return True
+        frame = frame.f_back
+    return False
+
+
+def interrupt_outside_numba_callbacks(signum: int, frame) -> None:
+    """SIGINT handler of the ``evade`` process: KeyboardInterrupt, but never inside numba's run-time
+    unpickling callback. An exception raised there is not checked by numba's wrapper: it either
+    calls a NULL object (a segmentation fault) or comes out as another error, which a tuning run
+    took for a failed evaluation and went on (tests/robust/test_interrupts.py; docs/reliability.md
+    "Interrupted commands"). There the signal is raised again 5 ms later, outside the callback."""
+    if _in_numba_runtime_callback(frame):
+        threading.Timer(INTERRUPT_RETRY_S, signal.raise_signal, (signum,)).start()
+        return
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     import importlib.util  # noqa: F401  (used by LazyGroup)
 
     own_process = argv is None
     if own_process:
         collect_less_in_this_process()
+        if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            signal.signal(signal.SIGINT, interrupt_outside_numba_callbacks)
     args = argv if argv is not None else sys.argv[1:]
     debug = "--debug" in args
     from evade import jitcache
