@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from evade.control.combined import (SteeringBrakingController, acceleration_reference, braking_deceleration,
-                                    combined_axle_forces)
+                                    coasting_deceleration, combined_axle_forces)
 from evade.control.disturbance import DisturbanceEstimator
 from evade.control.lateral import SteeringController, lateral_axle_forces
 from evade.control.path import path_from_profile, plan
@@ -138,11 +138,12 @@ class ControlChain:
             m = self.ctrl.model.base.mass_kg
             x0 = np.array([est.v_x, est.v_y, est.yaw_rate, est.steer_angle, 0.0, xd[0], xd[1], xd[2]])
             fyf = combined_axle_forces(x0, self.ctrl.model)[0]
-            x0[4] = braking_deceleration(est.a_x, fyf, est.steer_angle, m)    # (5.45)
+            a_coast = coasting_deceleration(est.v_x, self.ctrl.model)[0]
+            x0[4] = braking_deceleration(est.a_x, fyf, est.steer_angle, m, a_coast)    # (5.45)
             v_ref = self.speed.horizon(t_rel, ts, hp)
             hold = self.speed.standstill_in_horizon(t_rel, ts, hp)
             cs = self.ctrl.step(x0, self.u_prev, pl.kappa, v_ref, hold_deceleration=hold)
-            self.accel_ref = acceleration_reference(float(cs.u[1]), fyf, est.steer_angle, m)  # (5.51)
+            self.accel_ref = acceleration_reference(float(cs.u[1]), fyf, est.steer_angle, m, a_coast)  # (5.51)
             row.update(v_ref=float(self.speed.reference(t_rel)), a_x_br=x0[4], a_x_br_ref=float(cs.u[1]),
                        stop_logic=hold)
         sol = cs.solution

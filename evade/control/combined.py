@@ -24,6 +24,7 @@ from evade.control.slip_limits import magic_formula_normalised, magic_formula_sl
 VX, VY, R, DELTA, AXBR, DPSI, DY, D = range(8)
 N_STATE = 8
 N_INPUT = 2
+G_MPS2 = 9.80665
 STATE_NAMES = ("v_x", "v_y", "yaw_rate", "delta", "a_x_br", "dpsi", "dy", "d_dy")
 
 
@@ -32,6 +33,10 @@ class CombinedModel:
     base: LateralModel         # mass, inertia, geometry, tyres, axle loads
     brake_time_constant_s: float
     xi_fx: float               # (5.36) xi_Fx > 1
+    # the coasting loss (not in (5.20)): rolling resistance f_r g and aerodynamic drag
+    rolling_resistance: float = 0.0     # f_r [-]
+    drag_area_m2: float = 0.0           # c_w A [m^2]
+    air_density_kgpm3: float = 1.2
 
     @property
     def brake_distribution(self) -> float:
@@ -41,8 +46,18 @@ class CombinedModel:
 
 def combined_model_from_profile(profile) -> CombinedModel:
     base = lateral_model_from_profile(profile, mu_factor=1.0, stiffness_factor=1.0)
-    return CombinedModel(base, profile["vehicle"]["brake_time_constant_s"],
-                         profile["mpc"]["combined"]["xi_fx"])
+    cfg = profile["mpc"]["combined"]
+    return CombinedModel(base, profile["vehicle"]["brake_time_constant_s"], cfg["xi_fx"],
+                         cfg["coast_rolling_resistance"], cfg["coast_drag_area_m2"], cfg["coast_air_density_kgpm3"])
+
+
+def coasting_deceleration(v_x_mps: float, model: CombinedModel) -> tuple[float, float]:
+    """Deceleration of the unbraked car by rolling resistance and aerodynamic drag,
+    f_r g + rho c_w A v_x |v_x| / (2 m), and its derivative w.r.t. v_x (evade's addition to
+    (5.20): the thesis' model coasts without loss, so with a_x,br,ref <= 0 (5.47g) it plans a
+    speed the car cannot hold)."""
+    k = 0.5 * model.air_density_kgpm3 * model.drag_area_m2 / model.base.mass_kg
+    return model.rolling_resistance * G_MPS2 + k * v_x_mps * abs(v_x_mps), 2.0 * k * abs(v_x_mps)
 
 
 def longitudinal_axle_forces(a_x_br: float, delta: float, mass_kg: float, i_br: float
@@ -102,9 +117,11 @@ def combined_rhs(x: np.ndarray, u: np.ndarray, kappa: float, model: CombinedMode
     fyr = fyr0 * redr
     gfyf = gfyf0 * redf + fyf0 * dredf * gfxf
     gfyr = gfyr0 * redr + fyr0 * dredr * gfxr
-    # (5.20) v_x_dot = psi_dot v_y - F_y,f sin(delta)/m + a_x,br
-    f[VX] = r * v_y - fyf * sd / m + axbr
+    # (5.20) v_x_dot = psi_dot v_y - F_y,f sin(delta)/m + a_x,br, minus the coasting loss
+    a_coast, da_coast = coasting_deceleration(v_x, model)
+    f[VX] = r * v_y - fyf * sd / m + axbr - a_coast
     a[VX] = -gfyf * sd / m
+    a[VX, VX] += -da_coast
     a[VX, VY] += r
     a[VX, R] += v_y
     a[VX, DELTA] += -fyf * cd / m
@@ -156,14 +173,16 @@ def combined_axle_forces(x: np.ndarray, model: CombinedModel, theta: float = 1.0
             mur * redr * float(magic_formula_normalised(ar, p.tyre_rear)), muf * redf, mur * redr)
 
 
-def braking_deceleration(a_x_cg: float, fy_front_n: float, delta: float, mass_kg: float) -> float:
-    # (5.45) a_x,br = a_x + F_y,f sin(delta) / m
-    return a_x_cg + fy_front_n * math.sin(delta) / mass_kg
+def braking_deceleration(a_x_cg: float, fy_front_n: float, delta: float, mass_kg: float,
+                         a_coast_mps2: float = 0.0) -> float:
+    # (5.45) a_x,br = a_x + F_y,f sin(delta) / m (+ the coasting loss, when the model has it)
+    return a_x_cg + fy_front_n * math.sin(delta) / mass_kg + a_coast_mps2
 
 
-def acceleration_reference(a_x_br_ref: float, fy_front_n: float, delta: float, mass_kg: float) -> float:
-    # (5.51) a_x,ref = a_x,br,ref - F_y,f sin(delta) / m
-    return a_x_br_ref - fy_front_n * math.sin(delta) / mass_kg
+def acceleration_reference(a_x_br_ref: float, fy_front_n: float, delta: float, mass_kg: float,
+                           a_coast_mps2: float = 0.0) -> float:
+    # (5.51) a_x,ref = a_x,br,ref - F_y,f sin(delta) / m (- the coasting loss, when the model has it)
+    return a_x_br_ref - fy_front_n * math.sin(delta) / mass_kg - a_coast_mps2
 
 
 def brake_delay_steps(dead_time_s: float, sample_time_s: float) -> int:

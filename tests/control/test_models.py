@@ -1,7 +1,10 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
-from evade.control.combined import (combined_model_from_profile, combined_rhs, ellipse_reduction,
+from evade.control.combined import (acceleration_reference, braking_deceleration, coasting_deceleration,
+                                    combined_model_from_profile, combined_rhs, ellipse_reduction,
                                     longitudinal_axle_forces)
 from evade.control.lateral import lateral_model_from_profile, lateral_rhs
 from evade.control.slip_limits import (magic_formula_normalised, magic_formula_slope, slip_angle_limits,
@@ -56,9 +59,19 @@ COMB_POINTS = [
 ]
 
 
+def thesis_combined_model():
+    """The thesis' (5.20): no coasting loss, whatever the defaults say."""
+    return dataclasses.replace(combined_model_from_profile(P), rolling_resistance=0.0, drag_area_m2=0.0)
+
+
+def coasting_combined_model():
+    return dataclasses.replace(combined_model_from_profile(P), rolling_resistance=0.012, drag_area_m2=0.68)
+
+
 @pytest.mark.parametrize("x", COMB_POINTS)
-def test_combined_jacobians_match_finite_differences(x):
-    model = combined_model_from_profile(P)
+@pytest.mark.parametrize("make_model", [thesis_combined_model, coasting_combined_model])
+def test_combined_jacobians_match_finite_differences(x, make_model):
+    model = make_model()
     u, z = np.array([0.07, -4.0]), -0.015
     f, a, b, e = combined_rhs(x, u, z, model)
     an, bn, en = fd_jacobians(combined_rhs, x, u, z, model)
@@ -68,12 +81,36 @@ def test_combined_jacobians_match_finite_differences(x):
 
 
 def test_combined_reduces_to_lateral_without_braking():
-    lat, comb = lateral_model_from_profile(P), combined_model_from_profile(P)
+    lat, comb = lateral_model_from_profile(P), thesis_combined_model()
     xl = np.array([15.0, 0.4, 0.3, 0.05, 0.05, 0.2, 0.01])
     xc = np.insert(xl, 4, 0.0)
     fl = lateral_rhs(xl, np.array([0.07]), 0.02, lat)[0]
     fc = combined_rhs(xc, np.array([0.07, 0.0]), 0.02, comb)[0]
     np.testing.assert_allclose(np.delete(fc, 4), fl, rtol=1e-12, atol=1e-12)
+
+
+def test_coasting_loss_of_the_unbraked_car_on_a_straight():
+    # straight, unbraked, unsteered: v_x_dot = -(f_r g + rho c_w A v^2 / (2 m)), closed form
+    model = coasting_combined_model()
+    m = model.base.mass_kg
+    for v in (5.0, 20.0, 30.0):
+        x = np.array([v, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+        f = combined_rhs(x, np.zeros(2), 0.0, model)[0]
+        expected = -(0.012 * 9.80665 + 0.5 * 1.2 * 0.68 * v * v / m)
+        assert f[0] == pytest.approx(expected, rel=1e-12)
+        assert coasting_deceleration(v, model)[0] == pytest.approx(-expected, rel=1e-12)
+    # at 20 m/s the Passat CC's loss is about 0.2 m/s^2 (0.12 rolling, 0.08 drag): the thesis' model has none
+    assert 0.18 < coasting_deceleration(20.0, model)[0] < 0.21
+    assert combined_rhs(np.array([20.0, 0, 0, 0, 0, 0, 0, 0.0]), np.zeros(2), 0.0, thesis_combined_model())[0][0] == 0.0
+
+
+def test_braking_deceleration_and_its_reference_are_inverse():
+    # (5.45) and (5.51) with the coasting loss: a_x,br is the brakes' share; a reference equal to the
+    # estimated a_x,br asks the deceleration controller for the a_x measured
+    for a_x, fyf, delta, a_coast in ((-4.0, 6000.0, 0.08, 0.23), (-0.23, 0.0, 0.0, 0.23), (-7.0, -3000.0, -0.1, 0.0)):
+        a_br = braking_deceleration(a_x, fyf, delta, 2098.0, a_coast)
+        assert acceleration_reference(a_br, fyf, delta, 2098.0, a_coast) == pytest.approx(a_x, abs=1e-12)
+    assert braking_deceleration(-0.23, 0.0, 0.0, 2098.0, 0.23) == pytest.approx(0.0, abs=1e-15)  # coasting: no brake
 
 
 def test_brake_forces_reproduce_deceleration():

@@ -99,6 +99,9 @@ def test_the_thesis_named_profile():
     thesis = named_profile("thesis")
     assert thesis["mpc"]["combined"]["brake_dead_time_s"] == 0.0
     assert thesis["mpc"]["combined"]["q_v_under"] == 0.0
+    # (5.20) as printed: the unbraked car coasts without loss
+    assert (thesis["mpc"]["combined"]["coast_rolling_resistance"], thesis["mpc"]["combined"]["coast_drag_area_m2"]) == (
+        0.0, 0.0)
     assert load_profile(["thesis"]).data == thesis.data
     # the state estimator's adaptation by the thesis' rule alone; evade's default is the selector
     assert (thesis["vse"]["adaptation"], defaults()["vse"]["adaptation"]) == ("thesis", "yardstick")
