@@ -37,8 +37,6 @@ class CombinedModel:
     rolling_resistance: float = 0.0     # f_r [-]
     drag_area_m2: float = 0.0           # c_w A [m^2]
     air_density_kgpm3: float = 1.2
-    # the longitudinal load transfer (not in (5.33)): CG height it is taken with, 0 = static loads
-    load_transfer_h_cg_m: float = 0.0
 
     @property
     def brake_distribution(self) -> float:
@@ -49,26 +47,8 @@ class CombinedModel:
 def combined_model_from_profile(profile) -> CombinedModel:
     base = lateral_model_from_profile(profile, mu_factor=1.0, stiffness_factor=1.0)
     cfg = profile["mpc"]["combined"]
-    h_cg = profile["vehicle"]["h_cg_m"] if cfg["load_transfer"] else 0.0
     return CombinedModel(base, profile["vehicle"]["brake_time_constant_s"], cfg["xi_fx"],
-                         cfg["coast_rolling_resistance"], cfg["coast_drag_area_m2"], cfg["coast_air_density_kgpm3"],
-                         h_cg)
-
-
-def axle_peak_forces(a_x_br: float, model: CombinedModel, theta: float = 1.0) -> tuple[float, float, float, float]:
-    """theta mu F_z of both axles with the longitudinal load transfer of the braking deceleration,
-    F_z,f = F_z,f0 - m h a_x,br / l, F_z,r = F_z,r0 + m h a_x,br / l (evade's addition to (5.33),
-    whose loads are static: braking at -6 m/s^2 moves a quarter of the rear axle's load to the
-    front, so the static model promises the rear a lateral force it does not have), and their
-    derivatives w.r.t. a_x,br. The normalised curve (5.34) keeps its shape: cornering stiffness
-    in proportion to load."""
-    p = model.base
-    muf0, mur0 = p.peak_force_front(theta), p.peak_force_rear(theta)
-    if model.load_transfer_h_cg_m == 0.0:
-        return muf0, mur0, 0.0, 0.0
-    k = p.mass_kg * model.load_transfer_h_cg_m / (p.l_f_m + p.l_r_m)    # [N / (m/s^2)]
-    dmuf, dmur = -theta * p.mu * k, theta * p.mu * k
-    return muf0 + dmuf * a_x_br, mur0 + dmur * a_x_br, dmuf, dmur
+                         cfg["coast_rolling_resistance"], cfg["coast_drag_area_m2"], cfg["coast_air_density_kgpm3"])
 
 
 def coasting_deceleration(v_x_mps: float, model: CombinedModel) -> tuple[float, float]:
@@ -96,18 +76,12 @@ def longitudinal_axle_forces(a_x_br: float, delta: float, mass_kg: float, i_br: 
 
 def ellipse_reduction(f_x: float, mu_fz: float, xi_fx: float) -> tuple[float, float]:
     """(5.35)-(5.36) sqrt(1 - (F_x / F_x,max)^2) and its derivative w.r.t. F_x."""
-    red, d_fx, _ = ellipse_reduction_partials(f_x, mu_fz, xi_fx)
-    return red, d_fx
-
-
-def ellipse_reduction_partials(f_x: float, mu_fz: float, xi_fx: float) -> tuple[float, float, float]:
-    """(5.35)-(5.36) sqrt(1 - (F_x / F_x,max)^2) and its derivatives w.r.t. F_x and mu F_z."""
     if abs(f_x) < mu_fz:
         ratio = f_x / mu_fz
         red = math.sqrt(1.0 - ratio * ratio)
-        return red, -ratio / (mu_fz * red), ratio * ratio / (mu_fz * red)
+        return red, -ratio / (mu_fz * red)
     # (5.36) F_x,max = xi_Fx |F_x|: the ratio is the constant 1/xi_Fx
-    return math.sqrt(1.0 - 1.0 / (xi_fx * xi_fx)), 0.0, 0.0
+    return math.sqrt(1.0 - 1.0 / (xi_fx * xi_fx)), 0.0
 
 
 def combined_rhs(x: np.ndarray, u: np.ndarray, kappa: float, model: CombinedModel, theta: float = 1.0
@@ -130,25 +104,19 @@ def combined_rhs(x: np.ndarray, u: np.ndarray, kappa: float, model: CombinedMode
     gfxf[DELTA], gfxf[AXBR] = dfxf_dd, dfxf_da
     gfxr = np.zeros(n)
     gfxr[DELTA], gfxr[AXBR] = dfxr_dd, dfxr_da
-    # (5.34) pure cornering forces, the peaks with the load transfer (axle_peak_forces)
-    muf, mur, dmuf, dmur = axle_peak_forces(axbr, model, theta)
-    mf_f = float(magic_formula_normalised(alpha_f, p.tyre_front))
-    mf_r = float(magic_formula_normalised(alpha_r, p.tyre_rear))
-    fyf0 = muf * mf_f
-    fyr0 = mur * mf_r
+    # (5.34) pure cornering forces
+    muf, mur = p.peak_force_front(theta), p.peak_force_rear(theta)
+    fyf0 = muf * float(magic_formula_normalised(alpha_f, p.tyre_front))
+    fyr0 = mur * float(magic_formula_normalised(alpha_r, p.tyre_rear))
     gfyf0 = muf * float(magic_formula_slope(alpha_f, p.tyre_front)) * ga_f
     gfyr0 = mur * float(magic_formula_slope(alpha_r, p.tyre_rear)) * ga_r
-    gfyf0[AXBR] += dmuf * mf_f
-    gfyr0[AXBR] += dmur * mf_r
     # (5.35)-(5.36) friction ellipse
-    redf, dredf, dredf_mu = ellipse_reduction_partials(fxf, muf, model.xi_fx)
-    redr, dredr, dredr_mu = ellipse_reduction_partials(fxr, mur, model.xi_fx)
+    redf, dredf = ellipse_reduction(fxf, muf, model.xi_fx)
+    redr, dredr = ellipse_reduction(fxr, mur, model.xi_fx)
     fyf = fyf0 * redf
     fyr = fyr0 * redr
     gfyf = gfyf0 * redf + fyf0 * dredf * gfxf
     gfyr = gfyr0 * redr + fyr0 * dredr * gfxr
-    gfyf[AXBR] += fyf0 * dredf_mu * dmuf
-    gfyr[AXBR] += fyr0 * dredr_mu * dmur
     # (5.20) v_x_dot = psi_dot v_y - F_y,f sin(delta)/m + a_x,br, minus the coasting loss
     a_coast, da_coast = coasting_deceleration(v_x, model)
     f[VX] = r * v_y - fyf * sd / m + axbr - a_coast
@@ -198,7 +166,7 @@ def combined_axle_forces(x: np.ndarray, model: CombinedModel, theta: float = 1.0
     p = model.base
     af, ar, _, _ = slip_angles_with_gradients(x, p.l_f_m, p.l_r_m, N_STATE, DELTA)
     fxf, fxr, *_ = longitudinal_axle_forces(x[AXBR], x[DELTA], p.mass_kg, model.brake_distribution)
-    muf, mur, _, _ = axle_peak_forces(float(x[AXBR]), model, theta)
+    muf, mur = p.peak_force_front(theta), p.peak_force_rear(theta)
     redf = ellipse_reduction(fxf, muf, model.xi_fx)[0]
     redr = ellipse_reduction(fxr, mur, model.xi_fx)[0]
     return (muf * redf * float(magic_formula_normalised(af, p.tyre_front)),

@@ -3,8 +3,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from evade.control.combined import (acceleration_reference, axle_peak_forces, braking_deceleration,
-                                    coasting_deceleration,
+from evade.control.combined import (acceleration_reference, braking_deceleration, coasting_deceleration,
                                     combined_model_from_profile, combined_rhs, ellipse_reduction,
                                     longitudinal_axle_forces)
 from evade.control.lateral import lateral_model_from_profile, lateral_rhs
@@ -62,20 +61,15 @@ COMB_POINTS = [
 
 def thesis_combined_model():
     """The thesis' (5.20): no coasting loss, whatever the defaults say."""
-    return dataclasses.replace(combined_model_from_profile(P), rolling_resistance=0.0, drag_area_m2=0.0,
-                               load_transfer_h_cg_m=0.0)
+    return dataclasses.replace(combined_model_from_profile(P), rolling_resistance=0.0, drag_area_m2=0.0)
 
 
 def coasting_combined_model():
     return dataclasses.replace(combined_model_from_profile(P), rolling_resistance=0.012, drag_area_m2=0.68)
 
 
-def load_transfer_combined_model():
-    return dataclasses.replace(coasting_combined_model(), load_transfer_h_cg_m=P["vehicle"]["h_cg_m"])
-
-
 @pytest.mark.parametrize("x", COMB_POINTS)
-@pytest.mark.parametrize("make_model", [thesis_combined_model, coasting_combined_model, load_transfer_combined_model])
+@pytest.mark.parametrize("make_model", [thesis_combined_model, coasting_combined_model])
 def test_combined_jacobians_match_finite_differences(x, make_model):
     model = make_model()
     u, z = np.array([0.07, -4.0]), -0.015
@@ -108,21 +102,6 @@ def test_coasting_loss_of_the_unbraked_car_on_a_straight():
     # at 20 m/s the Passat CC's loss is about 0.2 m/s^2 (0.12 rolling, 0.08 drag): the thesis' model has none
     assert 0.18 < coasting_deceleration(20.0, model)[0] < 0.21
     assert combined_rhs(np.array([20.0, 0, 0, 0, 0, 0, 0, 0.0]), np.zeros(2), 0.0, thesis_combined_model())[0][0] == 0.0
-
-
-def test_load_transfer_moves_peak_force_to_the_front_under_braking():
-    # F_z,f + F_z,r = m g whatever the deceleration; -6 m/s^2 moves m h a / l to the front axle
-    model = load_transfer_combined_model()
-    p = model.base
-    f0, r0, _, _ = axle_peak_forces(0.0, model)
-    f6, r6, dmuf, dmur = axle_peak_forces(-6.0, model)
-    assert (f0, r0) == pytest.approx((p.peak_force_front(), p.peak_force_rear()), rel=1e-12)
-    assert f6 + r6 == pytest.approx(f0 + r0, rel=1e-12)
-    shift = p.mu * p.mass_kg * P["vehicle"]["h_cg_m"] * 6.0 / (p.l_f_m + p.l_r_m)
-    assert (f6 - f0, r0 - r6) == pytest.approx((shift, shift), rel=1e-12)
-    assert r6 < 0.8 * r0    # a fifth or more of the rear axle's capacity gone at -6 m/s^2
-    # the static model of (5.33) is what the thesis profile and load_transfer = false give
-    assert axle_peak_forces(-6.0, thesis_combined_model())[:2] == (p.peak_force_front(), p.peak_force_rear())
 
 
 def test_braking_deceleration_and_its_reference_are_inverse():
