@@ -46,9 +46,18 @@ def evade(*args, timeout: float = 600) -> subprocess.CompletedProcess:
                           timeout=timeout)
 
 
+def sigint_as_in_a_terminal() -> None:
+    """preexec_fn of the commands these tests interrupt: SIGINT at its default, as in a terminal
+    where a user presses Ctrl-C. A job a non-interactive shell starts in the background (`.ci/run
+    &`, nohup) has SIGINT ignored, every child inherits that, and Python then installs no
+    KeyboardInterrupt handler: the test's SIGINT would be ignored and the command run on."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start_paused(target: str, ready: Path, *args) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, str(PAUSED), target, str(ready), "--", *map(str, args)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=sigint_as_in_a_terminal)
 
 
 def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 300) -> int:
@@ -264,7 +273,8 @@ def test_tune_interrupted_leaves_no_overlay_and_resumes_to_the_clean_result(tmp_
     out = tmp_path / "nav.toml"
     trace = tmp_path / "nav.toml.trace.jsonl"
     proc = subprocess.Popen([sys.executable, "-m", "evade.cli", *map(str, TUNE), "-o", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=sigint_as_in_a_terminal)
     t_end = time.monotonic() + 600
     while not (trace.exists() and trace.read_text().count("\n") >= 2):
         assert proc.poll() is None, "tuning ended before its second evaluation"
