@@ -24,7 +24,6 @@ from evade.control.slip_limits import magic_formula_normalised, magic_formula_sl
 VX, VY, R, DELTA, AXBR, DPSI, DY, D = range(8)
 N_STATE = 8
 N_INPUT = 2
-G_MPS2 = 9.80665
 STATE_NAMES = ("v_x", "v_y", "yaw_rate", "delta", "a_x_br", "dpsi", "dy", "d_dy")
 
 
@@ -37,6 +36,7 @@ class CombinedModel:
     rolling_resistance: float = 0.0     # f_r [-]
     drag_area_m2: float = 0.0           # c_w A [m^2]
     air_density_kgpm3: float = 1.2
+    gravity_mps2: float = 9.81          # the g of the axle loads (5.33), profile [vehicle]
 
     @property
     def brake_distribution(self) -> float:
@@ -48,7 +48,8 @@ def combined_model_from_profile(profile) -> CombinedModel:
     base = lateral_model_from_profile(profile, mu_factor=1.0, stiffness_factor=1.0)
     cfg = profile["mpc"]["combined"]
     return CombinedModel(base, profile["vehicle"]["brake_time_constant_s"], cfg["xi_fx"],
-                         cfg["coast_rolling_resistance"], cfg["coast_drag_area_m2"], cfg["coast_air_density_kgpm3"])
+                         cfg["coast_rolling_resistance"], cfg["coast_drag_area_m2"], cfg["coast_air_density_kgpm3"],
+                         profile["vehicle"]["gravity_mps2"])
 
 
 def coasting_deceleration(v_x_mps: float, model: CombinedModel) -> tuple[float, float]:
@@ -57,7 +58,7 @@ def coasting_deceleration(v_x_mps: float, model: CombinedModel) -> tuple[float, 
     (5.20): the thesis' model coasts without loss, so with a_x,br,ref <= 0 (5.47g) it plans a
     speed the car cannot hold)."""
     k = 0.5 * model.air_density_kgpm3 * model.drag_area_m2 / model.base.mass_kg
-    return model.rolling_resistance * G_MPS2 + k * v_x_mps * abs(v_x_mps), 2.0 * k * abs(v_x_mps)
+    return model.rolling_resistance * model.gravity_mps2 + k * v_x_mps * abs(v_x_mps), 2.0 * k * abs(v_x_mps)
 
 
 def longitudinal_axle_forces(a_x_br: float, delta: float, mass_kg: float, i_br: float

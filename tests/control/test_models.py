@@ -96,7 +96,7 @@ def test_coasting_loss_of_the_unbraked_car_on_a_straight():
     for v in (5.0, 20.0, 30.0):
         x = np.array([v, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
         f = combined_rhs(x, np.zeros(2), 0.0, model)[0]
-        expected = -(0.012 * 9.80665 + 0.5 * 1.2 * 0.68 * v * v / m)
+        expected = -(0.012 * P["vehicle"]["gravity_mps2"] + 0.5 * 1.2 * 0.68 * v * v / m)
         assert f[0] == pytest.approx(expected, rel=1e-12)
         assert coasting_deceleration(v, model)[0] == pytest.approx(-expected, rel=1e-12)
     # at 20 m/s the Passat CC's loss is about 0.2 m/s^2 (0.12 rolling, 0.08 drag): the thesis' model has none
