@@ -165,6 +165,7 @@ RANGE_RULES: tuple[tuple[str, str, str], ...] = (
     ("mpc.combined.coast_rolling_resistance", ">= 0", "a rolling resistance coefficient"),
     ("mpc.combined.coast_drag_area_m2", ">= 0", "a drag area"),
     ("mpc.combined.coast_air_density_kgpm3", "> 0", "an air density"),
+    ("mpc.combined.relinearise_stride", ">= 0", "a step count (0 = the thesis' one linearisation)"),
     ("mpc.lateral.steer_dead_time_s", ">= 0", "a dead time (0 = the thesis' lag-only model)"),
     ("nav.readmit_max_sigma_pos_m", "> 0", "a bound of a standard deviation"),
     ("nav.readmit_tracking_epochs", ">= 2", "a count of rejected epochs (2: the second in a row)"),

@@ -19,7 +19,9 @@ from evade.control import mpc, slip_limits as slip
 from evade.control.lateral import (ControlStep, LateralModel, first_order_lag_rows, lateral_model_from_profile,
                                    relative_kinematics, slip_angles_with_gradients)
 from evade.control.qp import make_solver
-from evade.control.slip_limits import magic_formula_normalised, magic_formula_slope
+from evade.control.slip_limits import magic_formula_normalised
+from evade.jit import kernel
+from evade.tyre import pacejka_normalized, pacejka_normalized_slope
 
 VX, VY, R, DELTA, AXBR, DPSI, DY, D = range(8)
 N_STATE = 8
@@ -57,12 +59,23 @@ def coasting_deceleration(v_x_mps: float, model: CombinedModel) -> tuple[float, 
     f_r g + rho c_w A v_x |v_x| / (2 m), and its derivative w.r.t. v_x (evade's addition to
     (5.20): the thesis' model coasts without loss, so with a_x,br,ref <= 0 (5.47g) it plans a
     speed the car cannot hold)."""
-    k = 0.5 * model.air_density_kgpm3 * model.drag_area_m2 / model.base.mass_kg
-    return model.rolling_resistance * model.gravity_mps2 + k * v_x_mps * abs(v_x_mps), 2.0 * k * abs(v_x_mps)
+    return coasting_loss(v_x_mps, *coasting_coefficients(model))
 
 
-def longitudinal_axle_forces(a_x_br: float, delta: float, mass_kg: float, i_br: float
-                             ) -> tuple[float, float, float, float, float, float]:
+def coasting_coefficients(model: CombinedModel) -> tuple[float, float]:
+    """(f_r g, rho c_w A / (2 m)) of the coasting loss."""
+    return (model.rolling_resistance * model.gravity_mps2,
+            0.5 * model.air_density_kgpm3 * model.drag_area_m2 / model.base.mass_kg)
+
+
+@kernel
+def coasting_loss(v_x_mps, rolling_g, drag_per_mass):
+    # f_r g + (rho c_w A / 2m) v_x |v_x| and its derivative w.r.t. v_x
+    return rolling_g + drag_per_mass * v_x_mps * abs(v_x_mps), 2.0 * drag_per_mass * abs(v_x_mps)
+
+
+@kernel
+def longitudinal_axle_forces(a_x_br, delta, mass_kg, i_br):
     """(5.31) F_x,f and F_x,r from a_x,br, with their partials (d/d delta, d/d a_x,br)."""
     kf = (1.0 - i_br) / i_br
     kr = i_br / (1.0 - i_br)
@@ -75,7 +88,8 @@ def longitudinal_axle_forces(a_x_br: float, delta: float, mass_kg: float, i_br: 
     return fxf, fxr, dfxf_dd, mass_kg / den_f, dfxr_dd, mass_kg / den_r
 
 
-def ellipse_reduction(f_x: float, mu_fz: float, xi_fx: float) -> tuple[float, float]:
+@kernel
+def ellipse_reduction(f_x, mu_fz, xi_fx):
     """(5.35)-(5.36) sqrt(1 - (F_x / F_x,max)^2) and its derivative w.r.t. F_x."""
     if abs(f_x) < mu_fz:
         ratio = f_x / mu_fz
@@ -85,41 +99,61 @@ def ellipse_reduction(f_x: float, mu_fz: float, xi_fx: float) -> tuple[float, fl
     return math.sqrt(1.0 - 1.0 / (xi_fx * xi_fx)), 0.0
 
 
+# model_parameters' layout for combined_rhs_kernel
+(P_M, P_JZ, P_LF, P_LR, P_T_STEER, P_T_BRAKE, P_I_BR, P_XI_FX, P_PEAK_F, P_PEAK_R, P_BF, P_CF, P_EF,
+ P_BR, P_CR, P_ER, P_ROLL_G, P_DRAG) = range(18)
+
+
+def model_parameters(model: CombinedModel, theta: float = 1.0) -> np.ndarray:
+    """The model's numbers in the order combined_rhs_kernel reads them (P_*)."""
+    p = model.base
+    tf, tr = p.tyre_front, p.tyre_rear
+    return np.array([p.mass_kg, p.yaw_inertia_kgm2, p.l_f_m, p.l_r_m, p.steer_time_constant_s,
+                     model.brake_time_constant_s, model.brake_distribution, model.xi_fx,
+                     p.peak_force_front(theta), p.peak_force_rear(theta), tf.b, tf.c, tf.e, tr.b, tr.c, tr.e,
+                     *coasting_coefficients(model)])
+
+
 def combined_rhs(x: np.ndarray, u: np.ndarray, kappa: float, model: CombinedModel, theta: float = 1.0
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(5.37) f(x, u, z) and the Jacobians A = df/dx, B = df/du, E = df/dz."""
-    p = model.base
+    return combined_rhs_kernel(np.asarray(x, float), np.asarray(u, float), float(kappa),
+                               model_parameters(model, theta))
+
+
+@kernel
+def combined_rhs_kernel(x, u, kappa, prm):
+    """combined_rhs on the model's numbers (model_parameters)."""
     n = N_STATE
     f = np.zeros(n)
     a = np.zeros((n, n))
     b = np.zeros((n, N_INPUT))
     e = np.zeros(n)
-    m, jz, lf, lr = p.mass_kg, p.yaw_inertia_kgm2, p.l_f_m, p.l_r_m
+    m, jz, lf, lr = prm[P_M], prm[P_JZ], prm[P_LF], prm[P_LR]
     v_x, v_y, r, delta, axbr = x[VX], x[VY], x[R], x[DELTA], x[AXBR]
     sd, cd = math.sin(delta), math.cos(delta)
     alpha_f, alpha_r, ga_f, ga_r = slip_angles_with_gradients(x, lf, lr, n, DELTA)
     # (5.31)
-    fxf, fxr, dfxf_dd, dfxf_da, dfxr_dd, dfxr_da = longitudinal_axle_forces(axbr, delta, m,
-                                                                            model.brake_distribution)
+    fxf, fxr, dfxf_dd, dfxf_da, dfxr_dd, dfxr_da = longitudinal_axle_forces(axbr, delta, m, prm[P_I_BR])
     gfxf = np.zeros(n)
     gfxf[DELTA], gfxf[AXBR] = dfxf_dd, dfxf_da
     gfxr = np.zeros(n)
     gfxr[DELTA], gfxr[AXBR] = dfxr_dd, dfxr_da
-    # (5.34) pure cornering forces
-    muf, mur = p.peak_force_front(theta), p.peak_force_rear(theta)
-    fyf0 = muf * float(magic_formula_normalised(alpha_f, p.tyre_front))
-    fyr0 = mur * float(magic_formula_normalised(alpha_r, p.tyre_rear))
-    gfyf0 = muf * float(magic_formula_slope(alpha_f, p.tyre_front)) * ga_f
-    gfyr0 = mur * float(magic_formula_slope(alpha_r, p.tyre_rear)) * ga_r
+    # (5.34) pure cornering forces: theta mu F_z,i times the normalised curve (2.21)
+    muf, mur = prm[P_PEAK_F], prm[P_PEAK_R]
+    fyf0 = muf * pacejka_normalized(alpha_f, prm[P_BF], prm[P_CF], prm[P_EF])
+    fyr0 = mur * pacejka_normalized(alpha_r, prm[P_BR], prm[P_CR], prm[P_ER])
+    gfyf0 = muf * pacejka_normalized_slope(alpha_f, prm[P_BF], prm[P_CF], prm[P_EF]) * ga_f
+    gfyr0 = mur * pacejka_normalized_slope(alpha_r, prm[P_BR], prm[P_CR], prm[P_ER]) * ga_r
     # (5.35)-(5.36) friction ellipse
-    redf, dredf = ellipse_reduction(fxf, muf, model.xi_fx)
-    redr, dredr = ellipse_reduction(fxr, mur, model.xi_fx)
+    redf, dredf = ellipse_reduction(fxf, muf, prm[P_XI_FX])
+    redr, dredr = ellipse_reduction(fxr, mur, prm[P_XI_FX])
     fyf = fyf0 * redf
     fyr = fyr0 * redr
     gfyf = gfyf0 * redf + fyf0 * dredf * gfxf
     gfyr = gfyr0 * redr + fyr0 * dredr * gfxr
     # (5.20) v_x_dot = psi_dot v_y - F_y,f sin(delta)/m + a_x,br, minus the coasting loss
-    a_coast, da_coast = coasting_deceleration(v_x, model)
+    a_coast, da_coast = coasting_loss(v_x, prm[P_ROLL_G], prm[P_DRAG])
     f[VX] = r * v_y - fyf * sd / m + axbr - a_coast
     a[VX] = -gfyf * sd / m
     a[VX, VX] += -da_coast
@@ -138,8 +172,8 @@ def combined_rhs(x: np.ndarray, u: np.ndarray, kappa: float, model: CombinedMode
     a[R] = (gfyf * cd * lf + gfxf * sd * lf - gfyr * lr) / jz
     a[R, DELTA] += (-fyf * sd * lf + fxf * cd * lf) / jz
     # (5.23) steering lag, (5.24) braking lag
-    first_order_lag_rows(x, u, DELTA, 0, p.steer_time_constant_s, f, a, b)
-    first_order_lag_rows(x, u, AXBR, 1, model.brake_time_constant_s, f, a, b)
+    first_order_lag_rows(x, u, DELTA, 0, prm[P_T_STEER], f, a, b)
+    first_order_lag_rows(x, u, AXBR, 1, prm[P_T_BRAKE], f, a, b)
     # (5.25)-(5.27)
     relative_kinematics(x, kappa, DPSI, D, f, a, e)
     return f, a, b, e
@@ -202,9 +236,11 @@ class SteeringBrakingController:
         cfg = profile["mpc"]["combined"]
         solver_cfg = profile["mpc"]["solver"]
         self.model = model or combined_model_from_profile(profile)
+        self.parameters = model_parameters(self.model)
         self.sample_time_s = cfg["sample_time_s"]
         self.prediction_horizon = cfg["prediction_horizon"]
         self.xi_alpha = cfg["xi_alpha"]
+        self.min_speed_mps = profile["mpc"]["min_speed_mps"]
         # ch. 2.2.2.2: the dead time is longer while the brake pressure is still to be built
         self.delay_built = brake_delay_steps(cfg["brake_dead_time_s"], cfg["sample_time_s"])
         init = cfg["brake_dead_time_init_s"]
@@ -220,7 +256,7 @@ class SteeringBrakingController:
             (-dmax, cfg["accel_step_min_mps2"]), (dmax, cfg["accel_step_max_mps2"]),
             input_delay_steps=(0, brake_delay_steps(cfg["brake_dead_time_s"], cfg["sample_time_s"])),
             under_weight=(0.0, cfg["q_v_under"]), under_stride=cfg["q_v_under_stride"],
-            under_margin=(0.0, cfg["q_v_under_margin_mps"]))
+            under_margin=(0.0, cfg["q_v_under_margin_mps"]), relinearise_stride=cfg["relinearise_stride"])
         self.backend = backend or solver_cfg["backend"]
         self.mpc = mpc.LtvMpc(self.setup, make_solver(self.backend, solver_cfg))
 
@@ -232,12 +268,20 @@ class SteeringBrakingController:
 
     def linearise(self, x: np.ndarray, u_prev: np.ndarray, kappa0: float):
         """(5.44) linearisation at (x_k, u_k-1, kappa_k), outputs (5.43) and slip angle rows."""
-        f0, a, b, e = combined_rhs(x, u_prev, kappa0, self.model)
+        f0, a, b, e = combined_rhs_kernel(x, u_prev, float(kappa0), self.parameters)
         _, c_out, pi_out = combined_outputs(x)
         alpha, ga = combined_slip_angles(x, self.model)
         lin = mpc.Linearisation(a, b, e, mpc.affine_term(f0, a, b, e, x, u_prev, kappa0), c_out, pi_out,
                                 ga, alpha - ga @ x)
         return lin, alpha
+
+    def linearise_on_plan(self, x: np.ndarray, u_prev: np.ndarray, kappa: float):
+        """The linearisation at a state the previous plan reaches (mpc.combined.relinearise_stride),
+        or None where the plan has the car below mpc.min_speed_mps (the slip angles and v_CG's row
+        of (5.43) are not defined at standstill): the MPC keeps the model before."""
+        if not np.all(np.isfinite(x)) or math.hypot(x[VX], x[VY]) < self.min_speed_mps or x[VX] <= 0.0:
+            return None
+        return self.linearise(x, u_prev, kappa)[0]
 
     def limits(self, x: np.ndarray, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(5.52)-(5.56) with the ellipse-reduced peak force of each axle (5.35)."""
@@ -262,7 +306,8 @@ class SteeringBrakingController:
         if hold_deceleration:
             self.mpc.setup = dataclasses.replace(setup, du_min=(setup.du_min[0], 0.0), du_max=(setup.du_max[0], 0.0))
         try:
-            sol = self.mpc.step(lin, x, u_prev, np.asarray(kappa, float), y_ref, a_min, a_max)
+            sol = self.mpc.step(lin, x, u_prev, np.asarray(kappa, float), y_ref, a_min, a_max,
+                                relinearise=lambda x_j, kappa_j: self.linearise_on_plan(x_j, u_prev, kappa_j))
         finally:
             self.mpc.setup = setup
         t2 = time.perf_counter()

@@ -15,6 +15,7 @@ import numpy as np
 
 from evade.control import mpc, slip_limits as slip
 from evade.control.qp import make_solver
+from evade.jit import kernel
 from evade.control.slip_limits import AxleTyre, magic_formula_normalised, magic_formula_slope
 
 # indices into the state vector (5.12)
@@ -72,6 +73,7 @@ def lateral_model_from_profile(profile, mu_factor: float | None = None,
                         veh["steer_time_constant_s"], mu, fz_f, fz_r, front, rear)
 
 
+@kernel
 def slip_angles_with_gradients(x: np.ndarray, l_f: float, l_r: float, n: int, i_delta: int
                                ) -> tuple[float, float, np.ndarray, np.ndarray]:
     """(2.12), (2.13) alpha_f, alpha_r and their gradients w.r.t. the state (length n)."""
@@ -94,6 +96,7 @@ def slip_angles_with_gradients(x: np.ndarray, l_f: float, l_r: float, n: int, i_
     return alpha_f, alpha_r, ga_f, ga_r
 
 
+@kernel
 def relative_kinematics(x: np.ndarray, kappa: float, i_dpsi: int, i_d: int,
                         f: np.ndarray, a: np.ndarray, e: np.ndarray) -> None:
     """(5.5)-(5.7) rows of f, A, E for dpsi, dy, d_dy (in place; dy is i_dpsi + 1)."""
@@ -116,6 +119,7 @@ def relative_kinematics(x: np.ndarray, kappa: float, i_dpsi: int, i_d: int,
     # (5.7) d_dy_dot = 0: row stays zero
 
 
+@kernel
 def first_order_lag_rows(x: np.ndarray, u: np.ndarray, i_state: int, i_input: int, time_constant_s: float,
                          f: np.ndarray, a: np.ndarray, b: np.ndarray) -> None:
     """Row i_state of f, A, B for an actuator lag x_dot = (u - x) / T (in place): the steering

@@ -57,6 +57,10 @@ class MpcSetup:
     under_stride: int = 1
     # shortfall allowed for free per output: the slack is s_j >= y_ref_j - margin - y_j
     under_margin: tuple[float, ...] = ()
+    # re-linearise along the previous plan (not in the thesis, which linearises once at the current
+    # operating point, (5.17)/(5.44)): every this-th prediction step the model is linearised again at
+    # the state that the previous plan, shifted by one step, reaches there; 0 = the thesis' one model
+    relinearise_stride: int = 0
 
 
 @dataclass(frozen=True)
@@ -177,8 +181,8 @@ def expm_small(a):
     return res
 
 
-def discretise_affine(a: np.ndarray, b: np.ndarray, e: np.ndarray, g: np.ndarray, ts: float
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+@kernel
+def discretise_affine(a, b, e, g, ts):
     """Exact ZOH discretisation: expm(T_s [[A, B, E, g], [0, 0, 0, 0]]) -> Ad, Bd, Ed, Gd (5.15)."""
     n, m = b.shape
     aug = np.zeros((n + m + 2, n + m + 2))
@@ -264,6 +268,50 @@ def _toeplitz(s, hp, hu):
                     for c in range(m):
                         th[j * p + r, q * m + c] = s[i, r, c]
     return th
+
+
+@kernel
+def _condense_varying(ads, bds, eds, gds, czs, pizs, seg, x0, u_prev, z, hu):
+    """Free outputs y_free_j and Theta of a time-varying model: step j uses model i = seg[j],
+    x_j+1 = Ad_i x_j + Bd_i u_j + Ed_i z_j + Gd_i with outputs Cz_i x_j+1 + piz_i. The sensitivities
+    X_j = dx_j/d du follow X_j+1 = Ad_i X_j + Bd_i [I for every q <= min(j, Hu-1)], and Theta's rows
+    j are Cz_i X_j+1; with one model for every step this is the Toeplitz form of
+    _free_and_step_response."""
+    hp = z.shape[0]
+    n = x0.shape[0]
+    m = bds.shape[2]
+    p = czs.shape[1]
+    yf = np.empty((hp, p))
+    th = np.zeros((hp * p, hu * m))
+    sens = np.zeros((n, hu * m))
+    x = x0.copy()
+    for j in range(hp):
+        i = seg[j]
+        x = matvec_small(ads[i], x) + matvec_small(bds[i], u_prev) + eds[i] * z[j] + gds[i]
+        yf[j] = matvec_small(czs[i], x) + pizs[i]
+        sens = matmul_small(ads[i], sens)
+        for q in range(min(j, hu - 1) + 1):
+            for r in range(n):
+                for c in range(m):
+                    sens[r, q * m + c] += bds[i, r, c]
+        th[j * p:(j + 1) * p] = matmul_small(czs[i], sens)
+    return yf, th
+
+
+@kernel
+def propagate(ad, bd, ed, gd, x, u_plan, z, j0, j1):
+    """x_j1 from x_j0 under x_j+1 = Ad x_j + Bd u_j + Ed z_j + Gd (the inputs u_plan[j])."""
+    for j in range(j0, j1):
+        x = matvec_small(ad, x) + matvec_small(bd, u_plan[j]) + ed * z[j] + gd
+    return x
+
+
+def condense_varying(ads, bds, eds, gds, czs, pizs, seg, x0, u_prev, kappa, hu):
+    """(free outputs (Hp, p), Theta (Hp*p, Hu*m)) of the models stacked along the first axis of
+    every matrix, model seg[j] at prediction step j."""
+    c = np.ascontiguousarray
+    return _condense_varying(c(ads), c(bds), c(eds), c(gds), c(czs), c(pizs), c(seg, dtype=np.int64),
+                             c(x0, dtype=float), c(u_prev, dtype=float), c(kappa, dtype=float), hu)
 
 
 def condense(ad, bd, ed, gd, x0, u_prev, kappa, c_z, pi_z, hu):
@@ -354,20 +402,66 @@ class LtvMpc:
             lower[rows] = y_ref[j, c] - self.under_margin[i] - y_free[j, c]
         return a, lower
 
-    def build_qp(self, lin: Linearisation, x0, u_prev, kappa, y_ref, alpha_min, alpha_max):
-        """Discretise, condense and assemble the QP; returns (qp, y_free, theta, timing)."""
-        s = self.setup
-        hp, hu, ny = s.prediction_horizon, s.control_horizon, s.n_output
-        t0 = time.perf_counter()
-        ad, bd, ed, gd = discretise_affine(lin.a, lin.b, lin.e, lin.g, s.sample_time_s)
+    def discrete_model(self, lin: Linearisation):
+        """(Ad, Bd, Ed, Gd, C_z, pi_z) of one linearisation, with the input delays' queue states
+        appended (delay_augmented); C_z stacks the tracked outputs and the slip angle rows."""
+        ad, bd, ed, gd = discretise_affine(lin.a, lin.b, lin.e, lin.g, self.setup.sample_time_s)
         c_z = np.vstack([lin.c_out, lin.c_alpha])
         pi_z = np.concatenate([lin.pi_out, lin.pi_alpha])
         if any(self.delays):
             ad, bd, ed, gd = delay_augmented(ad, bd, ed, gd, self.delays)
-            x0 = np.concatenate([np.asarray(x0, float), delayed_inputs_state(u_prev, self.past_inputs, self.delays)])
             c_z = np.hstack([c_z, np.zeros((c_z.shape[0], ad.shape[0] - c_z.shape[1]))])
-        t1 = time.perf_counter()
-        yf, theta = condense(ad, bd, ed, gd, x0, u_prev, kappa, c_z, pi_z, hu)
+        return ad, bd, ed, gd, c_z, pi_z
+
+    def planned_inputs(self, u_prev) -> np.ndarray:
+        """u_k+j, j = 0 .. Hp-1, of the previous plan shifted by one step (warm_guess), held after
+        H_u and clipped to the input limits (5.19f)-(5.19g)."""
+        s = self.setup
+        shifted = np.vstack([self.du_plan[1:], np.zeros((1, s.n_input))])
+        u = np.asarray(u_prev, float) + np.cumsum(shifted, axis=0)
+        u = np.vstack([u, np.repeat(u[-1:], max(s.prediction_horizon - s.control_horizon, 0), axis=0)])
+        return np.clip(u[:s.prediction_horizon], s.u_min, s.u_max)
+
+    def models_along_plan(self, lin: Linearisation, relinearise, x0_aug, kappa, u_prev):
+        """The discrete models along the horizon and the model of each prediction step: ``lin``
+        for the first relinearise_stride steps, then the linearisation ``relinearise(x, kappa_j)``
+        at the state x that the shifted previous plan reaches at step j (propagated with each
+        segment's own discrete model, which is exact for the affine model and a
+        local-linearisation step of the nonlinear one). ``relinearise`` returns None where the model
+        cannot be linearised; the one before is kept there."""
+        s = self.setup
+        hp, stride = s.prediction_horizon, max(int(s.relinearise_stride), 1)
+        n = lin.a.shape[0]
+        u_plan = self.planned_inputs(u_prev)
+        kappa = np.asarray(kappa, float)
+        models = [self.discrete_model(lin)]
+        seg = np.zeros(hp, dtype=np.int64)
+        x = np.asarray(x0_aug, float)
+        for j0 in range(stride, hp, stride):
+            x = propagate(*models[-1][:4], x, u_plan, kappa, j0 - stride, j0)
+            nxt = relinearise(x[:n].copy(), float(kappa[j0]))
+            if nxt is not None:
+                models.append(self.discrete_model(nxt))
+            seg[j0:] = len(models) - 1
+        return tuple(np.array(v) for v in zip(*models)), seg
+
+    def build_qp(self, lin: Linearisation, x0, u_prev, kappa, y_ref, alpha_min, alpha_max, relinearise=None):
+        """Discretise, condense and assemble the QP; returns (qp, y_free, theta, timing).
+        ``relinearise(x, kappa_j) -> Linearisation`` is used with ``setup.relinearise_stride``."""
+        s = self.setup
+        hp, hu, ny = s.prediction_horizon, s.control_horizon, s.n_output
+        t0 = time.perf_counter()
+        x0 = np.asarray(x0, float)
+        if any(self.delays):
+            x0 = np.concatenate([x0, delayed_inputs_state(u_prev, self.past_inputs, self.delays)])
+        if relinearise is not None and 0 < s.relinearise_stride < hp:
+            models, seg = self.models_along_plan(lin, relinearise, x0, kappa, u_prev)
+            t1 = time.perf_counter()
+            yf, theta = condense_varying(*models, seg, x0, u_prev, kappa, hu)
+        else:
+            ad, bd, ed, gd, c_z, pi_z = self.discrete_model(lin)
+            t1 = time.perf_counter()
+            yf, theta = condense(ad, bd, ed, gd, x0, u_prev, kappa, c_z, pi_z, hu)
         p = ny + 2
         rows = np.arange(hp * p).reshape(hp, p)
         th_y = theta[rows[:, :ny].ravel()]
@@ -406,11 +500,12 @@ class LtvMpc:
         shifted = np.vstack([self.du_plan[1:], np.zeros((1, self.setup.n_input))])
         return np.concatenate([shifted.ravel(), np.zeros(self.layout.n_slack + self.layout.n_under)])
 
-    def step(self, lin: Linearisation, x0, u_prev, kappa, y_ref, alpha_min, alpha_max) -> MpcSolution:
+    def step(self, lin: Linearisation, x0, u_prev, kappa, y_ref, alpha_min, alpha_max,
+             relinearise=None) -> MpcSolution:
         s = self.setup
         hp, hu, m, ny = s.prediction_horizon, s.control_horizon, s.n_input, s.n_output
         qp, (y_free, th_y, a_free, th_a), timing = self.build_qp(lin, x0, u_prev, kappa, y_ref,
-                                                                  alpha_min, alpha_max)
+                                                                  alpha_min, alpha_max, relinearise)
         guess = self.warm_guess()
         # failure: the previous plan shifted, then a hold (evade/control/fallback.py; counted by the caller)
         res, v, failed = (fb := self.fallback.solve(self.solver, qp, guess)).result, fb.v, fb.failed
