@@ -135,9 +135,11 @@ def test_steering_braking_evasion_to_standstill(evasion):
     # Table 6.3 on the deviation the controller works with (the OxTS-derived pose) ...
     est = ctl["dy"].to_numpy()
     assert np.abs(est).max() <= 0.41 and np.sqrt(np.mean(est ** 2)) <= 0.20
-    # ... and against truth, which adds the reference's own error: a 0.1 deg (1 sigma) correlated
-    # heading error of the simulated RT3003 rotates the m-frame, ~0.2-0.4 m after 80 m
-    assert m["dy_max_m"] <= 0.5 and m["dy_rmse_m"] <= 0.30
+    # ... and against truth, which adds the reference's own error (a 0.1 deg (1 sigma) correlated
+    # heading error of the simulated RT3003 rotates the m-frame, ~0.2-0.4 m after 80 m): within
+    # Table 6.3 since the prediction is re-linearised along the plan (0.27 / 0.11 m here; 0.50 /
+    # 0.30 m was the bound with the thesis' one linearisation)
+    assert m["dy_max_m"] <= 0.41 and m["dy_rmse_m"] <= 0.20
     # (5.45) takes a_x at CG: the RT3003's specific force moved from its mount to CG, level frame
     # (the raw f_x at the mount is 0.24 m/s^2 RMS off here, a_y 1.1 m/s^2)
     t = ctl["t"].to_numpy(float)
@@ -147,6 +149,16 @@ def test_steering_braking_evasion_to_standstill(evasion):
     assert ctl["accel_ref"].max() <= 0.5           # only decelerations are demanded (+ 5.51 term)
     assert ctl["v_cg"].iloc[-1] < 2.5              # ends by the stop logic (v < 2 m/s)
     assert ctl["stop_logic"].any()
+
+
+def test_steering_braking_within_table_6_3_on_the_seed_the_thesis_model_missed(evasion):
+    """OxTS-fed seed 9: 0.465 / 0.238 m against truth with the thesis' one linearisation (5.44),
+    the prediction re-linearised along the plan keeps it within Table 6.3 (0.31 / 0.15 m)."""
+    scen, prof = evasion
+    out, ctl = run(scen, "combined-truth", seed=9, profile=prof)
+    m = closed_loop_metrics(out, ctl, prof, speed_reference=True)
+    assert m["qp_failures"] == 0
+    assert m["dy_max_m"] <= 0.41 and m["dy_rmse_m"] <= 0.20 and m["v_rmse_mps"] <= 1.0
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ import pytest
 from evade.control.combined import SteeringBrakingController, combined_outputs, combined_rhs, combined_slip_angles
 from evade.control.mpc import condense, condense_varying
 from evade.errors import ProfileError
-from evade.profile import defaults
+from evade.profile import defaults, load_profile
 
 
 def _random_models(rng, count, n, m, p):
@@ -114,7 +114,7 @@ def test_the_prediction_along_the_plan_follows_the_nonlinear_model_closer():
 
 
 def test_stride_zero_is_the_thesis_one_linearisation():
-    prof = defaults()
+    prof = load_profile(["thesis"])
     assert prof["mpc"]["combined"]["relinearise_stride"] == 0
     ctl = SteeringBrakingController(prof)
     hp = ctl.prediction_horizon

@@ -102,6 +102,9 @@ def test_the_thesis_named_profile():
     # (5.20) as printed: the unbraked car coasts without loss
     assert (thesis["mpc"]["combined"]["coast_rolling_resistance"], thesis["mpc"]["combined"]["coast_drag_area_m2"]) == (
         0.0, 0.0)
+    # (5.44) as printed: one linearisation at the current operating point; evade's default
+    # re-linearises along the previous plan
+    assert (thesis["mpc"]["combined"]["relinearise_stride"], defaults()["mpc"]["combined"]["relinearise_stride"]) == (0, 5)
     assert load_profile(["thesis"]).data == thesis.data
     # the state estimator's adaptation by the thesis' rule alone; evade's default is the selector
     assert (thesis["vse"]["adaptation"], defaults()["vse"]["adaptation"]) == ("thesis", "yardstick")

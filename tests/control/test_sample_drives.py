@@ -157,10 +157,17 @@ def test_evasion_brake_20_brakes_from_20_mps_at_the_handling_limit(evasion):
 
 def test_evasion_brake_20_recomputed_commands_track_the_recorded_ones(evasion):
     _, res, _ = evasion
-    rms, mx, corr, a_rms, a_max = commands_vs_recorded(res.control)
-    # measured: steering RMS 2.2 deg, max 5.1 deg, correlation 0.88 (recorded RMS 3.0 deg);
-    # a_x,ref RMS 0.26 m/s^2, max 0.59 m/s^2
-    assert rms < 2.6 and mx < 6.0 and corr > 0.85
+    # above 8 m/s: measured steering RMS 1.97 deg, max 4.2 deg, correlation 0.89 (the thesis' one
+    # linearisation: 1.80 / 3.0 deg, 0.91). Below, the replay's low-cost navigation puts the car
+    # 0.2 m off the path where the OxTS-fed car that recorded the drive was on it, and the MPC,
+    # whose steering moves dy less per degree as the car slows, asks up to 10 deg at 4 m/s for it
+    # (4.8 deg with the one linearisation, which predicts the speed of now over the horizon)
+    fast = res.control["v_cg"].to_numpy(float) > 8.0
+    assert fast.sum() > 100
+    rms, mx, corr, _, _ = commands_vs_recorded(res.control[fast])
+    assert rms < 2.3 and mx < 5.0 and corr > 0.85
+    # a_x,ref over the whole window: RMS 0.25 m/s^2, max 0.54 m/s^2
+    _, _, _, a_rms, a_max = commands_vs_recorded(res.control)
     assert a_rms < 0.4 and a_max < 1.0
     # the controller that recomputed them is the drive's own: steering/braking, every 0.04 s
     dt = np.diff(res.control["t"].to_numpy(float))
