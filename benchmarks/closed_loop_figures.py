@@ -109,6 +109,15 @@ def summary(rows: list[dict]) -> list[str]:
                      f"(mean {100 * g_max.mean():.0f}), RMSE {100 * g_rms.min():.0f}..{100 * g_rms.max():.0f} % "
                      f"(mean {100 * g_rms.mean():.0f}); seeds under 17 %: "
                      f"{' '.join(str(s) for s, a, b in zip(seeds, g_max, g_rms) if min(a, b) < 0.17) or '-'}")
+        if all("dy_est_rmse_m" in by_seed[(c, s)] for c in (nom, ada) for s in seeds):
+            # the same gain on the deviation the controller saw (its fed pose): the navigation
+            # error, common to both runs of a seed, left out
+            e_max = np.array([1 - by_seed[(ada, s)]["dy_est_max_m"] / by_seed[(nom, s)]["dy_est_max_m"] for s in seeds])
+            e_rms = np.array([1 - by_seed[(ada, s)]["dy_est_rmse_m"] / by_seed[(nom, s)]["dy_est_rmse_m"] for s in seeds])
+            lines.append(f"  on the controller-seen deviation: max {100 * e_max.min():.0f}..{100 * e_max.max():.0f} % "
+                         f"(mean {100 * e_max.mean():.0f}), RMSE {100 * e_rms.min():.0f}..{100 * e_rms.max():.0f} % "
+                         f"(mean {100 * e_rms.mean():.0f}); seeds under 17 %: "
+                         f"{' '.join(str(s) for s, a, b in zip(seeds, e_max, e_rms) if min(a, b) < 0.17) or '-'}")
     return lines
 
 

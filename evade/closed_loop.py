@@ -503,6 +503,7 @@ def closed_loop_metrics(out, control: pd.DataFrame, profile, speed_reference: bo
         "qp_failures": int((control["status"] != "solved").sum()), "solve_ms_median": float(control["solve_ms"].median()),
         "step_ms_median": float(control["step_ms"].median()), "step_ms_p99": float(control["step_ms"].quantile(0.99)),
         "dy_est_max_m": float(control["dy"].abs().max()),
+        "dy_est_rmse_m": float(np.sqrt(np.mean(control["dy"].to_numpy(float) ** 2))),
     }
     e_pos = m_frame_position_error(tm, control)
     res["pose_err_max_m"] = float(e_pos.max())

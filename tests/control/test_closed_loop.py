@@ -159,6 +159,9 @@ def test_steering_braking_within_table_6_3_on_the_seed_the_thesis_model_missed(e
     m = closed_loop_metrics(out, ctl, prof, speed_reference=True)
     assert m["qp_failures"] == 0
     assert m["dy_max_m"] <= 0.41 and m["dy_rmse_m"] <= 0.20 and m["v_rmse_mps"] <= 1.0
+    # the controller-seen deviation (its fed pose) the benchmark's gain line also reports
+    assert 0.0 < m["dy_est_rmse_m"] <= m["dy_est_max_m"]
+    assert m["dy_est_rmse_m"] == pytest.approx(float(np.sqrt(np.mean(ctl["dy"].to_numpy(float) ** 2))), rel=1e-12)
 
 
 @pytest.fixture(scope="module")
