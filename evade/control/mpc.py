@@ -4,6 +4,9 @@ At each step k the nonlinear prediction model is linearised at (x_k, u_{k-1}, ka
 5.44) into ``x_dot = A x + B u + E z + g`` (g = f0 - A x0 - B u0 - E z0 makes it affine in the
 absolute variables). It is discretised exactly with the matrix exponential of the augmented
 matrix (zero-order hold on u and z), giving (5.15)/(5.42) ``x+ = Ad x + Bd u + Ed z + Gd``.
+With ``MpcSetup.relinearise_stride`` > 0 (evade's addition) the model is linearised again every so
+many prediction steps at the state the previous plan reaches there, and the QP is condensed over
+these time-varying models (``condense_varying``).
 
 The QP is condensed over the input moves: with ``u_{k+j} = u_{k-1} + sum_{i<=min(j,Hu-1)} du_i``
 every output is ``y_j = y_free_j + sum_q S_{j-q} du_q`` where ``S_i = sum_{p<i} C Ad^p Bd`` is the
