@@ -193,28 +193,34 @@ def _fit_linear_spline(x: np.ndarray, o: np.ndarray, segment_s: float) -> tuple[
     """Least-squares continuous piecewise-linear o(x) with knots every segment_s [s].
 
     A weak second-difference penalty bridges segments without pulses (there the map is the
-    straight continuation of its neighbours). Returns (knots, values)."""
-    from scipy.sparse import coo_matrix, diags
-    from scipy.sparse.linalg import spsolve
+    straight continuation of its neighbours). Returns (knots, values).
 
+    The normal equations (B'B + 1e-3 D'D) c = B'o are assembled and solved densely with numpy:
+    there is one unknown per knot (a 4-h drive has 241 at the default 60 s), and scipy.sparse's
+    import alone cost 0.2 s of every replay and import (the same c to round-off: tested against
+    scipy.sparse.linalg.spsolve)."""
     x0, x1 = float(x.min()), float(x.max())
     n_seg = max(1, int(np.ceil((x1 - x0) / segment_s)))
     knots = x0 + segment_s * np.arange(n_seg + 1) if n_seg > 1 else np.array([x0, max(x1, x0 + 1.0)])
-    h = np.diff(knots)
-    j = np.clip(np.searchsorted(knots, x, side="right") - 1, 0, len(knots) - 2)
-    w = (x - knots[j]) / h[j]
-    rows = np.concatenate([np.arange(x.size)] * 2)
-    cols = np.concatenate([j, j + 1])
-    vals = np.concatenate([1.0 - w, w])
-    B = coo_matrix((vals, (rows, cols)), shape=(x.size, len(knots))).tocsr()
-    A = (B.T @ B).tocsr()
-    if len(knots) > 2:
-        D = diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(len(knots) - 2, len(knots)))
-        A = A + 1e-3 * (D.T @ D)
     if x.size == 1 or np.ptp(x) == 0:                  # one epoch: an offset only
         return knots, np.full(len(knots), float(np.mean(o)))
-    c = spsolve(A.tocsc(), B.T @ o)
-    return knots, np.asarray(c, np.float64)
+    n = len(knots)
+    h = np.diff(knots)
+    j = np.clip(np.searchsorted(knots, x, side="right") - 1, 0, n - 2)
+    w = (x - knots[j]) / h[j]
+    # B has the two hat-function weights (1 - w, w) in columns j, j + 1 of each pair's row
+    a = np.zeros((n, n))
+    np.add.at(a, (j, j), (1.0 - w) ** 2)
+    np.add.at(a, (j + 1, j + 1), w ** 2)
+    np.add.at(a, (j, j + 1), (1.0 - w) * w)
+    np.add.at(a, (j + 1, j), (1.0 - w) * w)
+    rhs = np.bincount(j, (1.0 - w) * o, minlength=n) + np.bincount(j + 1, w * o, minlength=n)
+    if n > 2:
+        d = np.zeros((n - 2, n))
+        k = np.arange(n - 2)
+        d[k, k], d[k, k + 1], d[k, k + 2] = 1.0, -2.0, 1.0
+        a += 1e-3 * (d.T @ d)
+    return knots, np.linalg.solve(a, rhs)
 
 
 @dataclasses.dataclass

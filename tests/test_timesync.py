@@ -250,3 +250,40 @@ def test_leap_seconds_and_week_from_nav_pvt_utc_fields():
     np.testing.assert_array_equal(g["week"], [2300, 2300, 2300])   # even 0.4 s after the rollover
     res17 = ubx.decode_ubx(b"".join(ubx.encode_nav_pvt(_pvt_with_utc(1800, tows, 16))))
     assert timesync.leap_seconds(res17.messages, defaults(), log)[0] == 16
+
+
+def _spline_by_scipy_sparse(x, o, segment_s):
+    """The clock-offset spline's normal equations as scipy.sparse assembles and solves them (the
+    oracle of the dense numpy solve in evade.timesync)."""
+    from scipy.sparse import coo_matrix, diags
+    from scipy.sparse.linalg import spsolve
+    x0, x1 = float(x.min()), float(x.max())
+    n_seg = max(1, int(np.ceil((x1 - x0) / segment_s)))
+    knots = x0 + segment_s * np.arange(n_seg + 1) if n_seg > 1 else np.array([x0, max(x1, x0 + 1.0)])
+    j = np.clip(np.searchsorted(knots, x, side="right") - 1, 0, len(knots) - 2)
+    w = (x - knots[j]) / np.diff(knots)[j]
+    b = coo_matrix((np.concatenate([1.0 - w, w]), (np.concatenate([np.arange(x.size)] * 2), np.concatenate([j, j + 1]))),
+                   shape=(x.size, len(knots))).tocsr()
+    a = (b.T @ b).tocsr()
+    if len(knots) > 2:
+        d = diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(len(knots) - 2, len(knots)))
+        a = a + 1e-3 * (d.T @ d)
+    return knots, spsolve(a.tocsc(), b.T @ o)
+
+
+@pytest.mark.parametrize("span_s, gap", [(50.0, None), (3600.0, None), (4 * 3600.0, (1000.0, 1400.0)), (600.0, (60.0, 250.0))])
+def test_the_offset_spline_equals_the_sparse_solve(span_s, gap):
+    """One pulse per second with jitter and a drifting offset, optionally a gap without pulses
+    (knots there only held by the second-difference penalty)."""
+    rng = np.random.default_rng(3)
+    x = np.arange(0.0, span_s, 1.0) + rng.normal(0.0, 1e-3, int(span_s))
+    if gap is not None:
+        x = x[(x < gap[0]) | (x > gap[1])]
+    o = 0.3 + 2e-5 * x + 1e-4 * np.sin(x / 900.0) + rng.normal(0.0, 3e-8, x.size)
+    knots, c = timesync._fit_linear_spline(x, o, 60.0)
+    knots_s, c_s = _spline_by_scipy_sparse(x, o, 60.0)
+    np.testing.assert_array_equal(knots, knots_s)
+    # [s]: round-off; the knots inside a gap, held by the weak penalty alone, differ by 1e-12 s
+    np.testing.assert_allclose(c, c_s, rtol=0.0, atol=1e-10)
+    # and the spline fits the offsets it was given to their noise
+    assert np.abs(np.interp(x, knots, c) - o).max() < 2e-5

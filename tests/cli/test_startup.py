@@ -54,8 +54,9 @@ print(json.dumps({{"codes": codes, "modules": sorted(m for m in sys.modules if m
 # start-up on a quiet machine): scipy.signal (zero-phase Butterworth, now evade.lowpass), scipy.ndimage
 # (the time-pulse screen's running median, now evade.lowpass), scipy.optimize (the slip-angle
 # limit's root, now evade.roots; the tuner imports it when it tunes), scipy.stats (pulled in by
-# scipy.signal)
-NOT_ON_THE_REPLAY_PATH = ("scipy.signal", "scipy.ndimage", "scipy.optimize", "scipy.stats", "scipy.interpolate")
+# scipy.signal), scipy.sparse (the clock map's spline, now solved densely with numpy: 0.2 s)
+NOT_ON_THE_REPLAY_PATH = ("scipy.signal", "scipy.ndimage", "scipy.optimize", "scipy.stats", "scipy.interpolate",
+                          "scipy.sparse")
 
 
 def test_replay_imports_no_scipy_signal_ndimage_optimize(tmp_path):
