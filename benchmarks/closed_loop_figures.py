@@ -98,27 +98,29 @@ def summary(rows: list[dict]) -> list[str]:
         lines.append(f"{ctl:<34} {sum(ok):>2}/{len(rs):<3} {max(r['dy_max_m'] for r in rs):12.3f}  "
                      f"{max(r['dy_rmse_m'] for r in rs):13.3f}  {v}  {sum(r['qp_failures'] for r in rs):>5}  "
                      f"{max(r['step_ms_median'] for r in rs):13.3f}  {miss}")
+    by_seed = {(r["controller"], r["seed"]): r for r in rows}
     for nom, ada in PAIRS:
-        by_seed = {(r["controller"], r["seed"]): r for r in rows}
         seeds = sorted(s for (c, s) in by_seed if c == nom and (ada, s) in by_seed)
         if not seeds:
             continue
-        g_max = np.array([1 - by_seed[(ada, s)]["dy_max_m"] / by_seed[(nom, s)]["dy_max_m"] for s in seeds])
-        g_rms = np.array([1 - by_seed[(ada, s)]["dy_rmse_m"] / by_seed[(nom, s)]["dy_rmse_m"] for s in seeds])
-        lines.append(f"gain {ada} over {nom}: max {100 * g_max.min():.0f}..{100 * g_max.max():.0f} % "
-                     f"(mean {100 * g_max.mean():.0f}), RMSE {100 * g_rms.min():.0f}..{100 * g_rms.max():.0f} % "
-                     f"(mean {100 * g_rms.mean():.0f}); seeds under 17 %: "
-                     f"{' '.join(str(s) for s, a, b in zip(seeds, g_max, g_rms) if min(a, b) < 0.17) or '-'}")
+        lines.append(_gain_line(f"gain {ada} over {nom}", by_seed, nom, ada, seeds, "dy_max_m", "dy_rmse_m"))
         if all("dy_est_rmse_m" in by_seed[(c, s)] for c in (nom, ada) for s in seeds):
             # the same gain on the deviation the controller saw (its fed pose): the navigation
             # error, common to both runs of a seed, left out
-            e_max = np.array([1 - by_seed[(ada, s)]["dy_est_max_m"] / by_seed[(nom, s)]["dy_est_max_m"] for s in seeds])
-            e_rms = np.array([1 - by_seed[(ada, s)]["dy_est_rmse_m"] / by_seed[(nom, s)]["dy_est_rmse_m"] for s in seeds])
-            lines.append(f"  on the controller-seen deviation: max {100 * e_max.min():.0f}..{100 * e_max.max():.0f} % "
-                         f"(mean {100 * e_max.mean():.0f}), RMSE {100 * e_rms.min():.0f}..{100 * e_rms.max():.0f} % "
-                         f"(mean {100 * e_rms.mean():.0f}); seeds under 17 %: "
-                         f"{' '.join(str(s) for s, a, b in zip(seeds, e_max, e_rms) if min(a, b) < 0.17) or '-'}")
+            lines.append(_gain_line("  on the controller-seen deviation", by_seed, nom, ada, seeds,
+                                    "dy_est_max_m", "dy_est_rmse_m"))
     return lines
+
+
+def _gain_line(label: str, by_seed: dict, nom: str, ada: str, seeds: list[int], key_max: str, key_rms: str) -> str:
+    """Adaptive over nominal, 1 - adaptive / nominal per seed, of the maximum and the RMSE (the
+    thesis' 17.6 % / 17.1 %, ch. 6.2.2), with the seeds under 17 % in either."""
+    g_max = np.array([1 - by_seed[(ada, s)][key_max] / by_seed[(nom, s)][key_max] for s in seeds])
+    g_rms = np.array([1 - by_seed[(ada, s)][key_rms] / by_seed[(nom, s)][key_rms] for s in seeds])
+    under = " ".join(str(s) for s, a, b in zip(seeds, g_max, g_rms) if min(a, b) < 0.17) or "-"
+    return (f"{label}: max {100 * g_max.min():.0f}..{100 * g_max.max():.0f} % (mean {100 * g_max.mean():.0f}), "
+            f"RMSE {100 * g_rms.min():.0f}..{100 * g_rms.max():.0f} % (mean {100 * g_rms.mean():.0f}); "
+            f"seeds under 17 %: {under}")
 
 
 def main() -> None:
