@@ -15,8 +15,8 @@ import numpy as np
 
 from evade.control import mpc, slip_limits as slip
 from evade.control.qp import make_solver
-from evade.jit import kernel
 from evade.control.slip_limits import AxleTyre, magic_formula_normalised, magic_formula_slope
+from evade.jit import kernel
 
 # indices into the state vector (5.12)
 VX, VY, R, DELTA, DPSI, DY, D = range(7)

@@ -420,8 +420,7 @@ class LtvMpc:
         """u_k+j, j = 0 .. Hp-1, of the previous plan shifted by one step (warm_guess), held after
         H_u and clipped to the input limits (5.19f)-(5.19g)."""
         s = self.setup
-        shifted = np.vstack([self.du_plan[1:], np.zeros((1, s.n_input))])
-        u = np.asarray(u_prev, float) + np.cumsum(shifted, axis=0)
+        u = np.asarray(u_prev, float) + np.cumsum(self.shifted_moves(), axis=0)
         u = np.vstack([u, np.repeat(u[-1:], max(s.prediction_horizon - s.control_horizon, 0), axis=0)])
         return np.clip(u[:s.prediction_horizon], s.u_min, s.u_max)
 
@@ -498,10 +497,13 @@ class LtvMpc:
         timing = {"discretise_ms": (t1 - t0) * 1e3, "condense_ms": (t2 - t1) * 1e3}
         return qp, (y_free, th_y, a_free, th_a), timing
 
+    def shifted_moves(self) -> np.ndarray:
+        """The previous plan's moves shifted by one step, the last one zero: (H_u, m)."""
+        return np.vstack([self.du_plan[1:], np.zeros((1, self.setup.n_input))])
+
     def warm_guess(self) -> np.ndarray:
-        """The previous plan shifted by one step (last move repeated as zero), slacks zero."""
-        shifted = np.vstack([self.du_plan[1:], np.zeros((1, self.setup.n_input))])
-        return np.concatenate([shifted.ravel(), np.zeros(self.layout.n_slack + self.layout.n_under)])
+        """The previous plan shifted by one step (shifted_moves), slacks zero."""
+        return np.concatenate([self.shifted_moves().ravel(), np.zeros(self.layout.n_slack + self.layout.n_under)])
 
     def step(self, lin: Linearisation, x0, u_prev, kappa, y_ref, alpha_min, alpha_max,
              relinearise=None) -> MpcSolution:
