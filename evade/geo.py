@@ -72,36 +72,57 @@ def normal_gravity_dh(lat: float, height: float) -> float:
 
 
 @kernel
-def earth_rate_n(lat: float) -> np.ndarray:
-    """omega_ie^n = [Omega cos(lat), 0, -Omega sin(lat)] (C.20) [rad/s]."""
-    out = np.empty(3)
+def earth_rate_n_into(lat: float, out: np.ndarray) -> None:
+    """out = omega_ie^n = [Omega cos(lat), 0, -Omega sin(lat)] (C.20) [rad/s]."""
     out[0] = OMEGA_IE_RAD_S * math.cos(lat)
     out[1] = 0.0
     out[2] = -OMEGA_IE_RAD_S * math.sin(lat)
+
+
+@kernel
+def earth_rate_n(lat: float) -> np.ndarray:
+    """omega_ie^n (C.20) [rad/s] (:func:`earth_rate_n_into`)."""
+    out = np.empty(3)
+    earth_rate_n_into(lat, out)
     return out
+
+
+@kernel
+def transport_rate_n_into(lat: float, height: float, vel_n: np.ndarray, out: np.ndarray) -> None:
+    """out = omega_en^n = [v_e/(R_e+h), -v_n/(R_n+h), -v_e tan(lat)/(R_e+h)] (C.21, height up) [rad/s]."""
+    r_n, r_e = radii_of_curvature(lat)
+    out[0] = vel_n[1] / (r_e + height)
+    out[1] = -vel_n[0] / (r_n + height)
+    out[2] = -vel_n[1] * math.tan(lat) / (r_e + height)
 
 
 @kernel
 def transport_rate_n(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
-    """omega_en^n = [v_e/(R_e+h), -v_n/(R_n+h), -v_e tan(lat)/(R_e+h)] (C.21, height up) [rad/s]."""
-    r_n, r_e = radii_of_curvature(lat)
+    """omega_en^n (C.21, height up) [rad/s] (:func:`transport_rate_n_into`)."""
     out = np.empty(3)
-    out[0] = vel_n[1] / (r_e + height)
-    out[1] = -vel_n[0] / (r_n + height)
-    out[2] = -vel_n[1] * math.tan(lat) / (r_e + height)
+    transport_rate_n_into(lat, height, vel_n, out)
     return out
 
 
 @kernel
-def skew(a: np.ndarray) -> np.ndarray:
-    """[a x], so that a x b = [a x] b (C.9), (C.10)."""
-    out = np.zeros((3, 3))
+def skew_into(a: np.ndarray, out: np.ndarray) -> None:
+    """out = [a x], so that a x b = [a x] b (C.9), (C.10)."""
+    out[0, 0] = 0.0
     out[0, 1] = -a[2]
     out[0, 2] = a[1]
     out[1, 0] = a[2]
+    out[1, 1] = 0.0
     out[1, 2] = -a[0]
     out[2, 0] = -a[1]
     out[2, 1] = a[0]
+    out[2, 2] = 0.0
+
+
+@kernel
+def skew(a: np.ndarray) -> np.ndarray:
+    """[a x] (C.9), (C.10) (:func:`skew_into`)."""
+    out = np.empty((3, 3))
+    skew_into(a, out)
     return out
 
 
@@ -304,28 +325,46 @@ def wrap_angle(a):
 # with a call overhead that dominates a 3x3 product.
 
 @kernel
+def mat_vec3_into(r: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
+    """out = r @ v for a 3x3 matrix (``out`` must not alias ``v``)."""
+    for i in range(3):
+        out[i] = r[i, 0] * v[0] + r[i, 1] * v[1] + r[i, 2] * v[2]
+
+
+@kernel
 def mat_vec3(r: np.ndarray, v: np.ndarray) -> np.ndarray:
     """r @ v for a 3x3 matrix."""
     out = np.empty(3)
-    for i in range(3):
-        out[i] = r[i, 0] * v[0] + r[i, 1] * v[1] + r[i, 2] * v[2]
+    mat_vec3_into(r, v, out)
     return out
+
+
+@kernel
+def mat_t_vec3_into(r: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
+    """out = r.T @ v for a 3x3 matrix (``out`` must not alias ``v``)."""
+    for i in range(3):
+        out[i] = r[0, i] * v[0] + r[1, i] * v[1] + r[2, i] * v[2]
 
 
 @kernel
 def mat_t_vec3(r: np.ndarray, v: np.ndarray) -> np.ndarray:
     """r.T @ v for a 3x3 matrix."""
     out = np.empty(3)
-    for i in range(3):
-        out[i] = r[0, i] * v[0] + r[1, i] * v[1] + r[2, i] * v[2]
+    mat_t_vec3_into(r, v, out)
     return out
+
+
+@kernel
+def mat_mul3_into(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+    """out = a @ b for 3x3 matrices (``out`` must not alias ``a`` or ``b``)."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
 
 
 @kernel
 def mat_mul3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a @ b for 3x3 matrices."""
     out = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+    mat_mul3_into(a, b, out)
     return out

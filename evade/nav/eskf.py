@@ -54,12 +54,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from evade.geo import (OMEGA_IE_RAD_S, dcm_from_quat, earth_rate_n, mat_mul3, mat_vec3, normal_gravity_dh,
-                       quat_from_rotvec, quat_mul, quat_normalise, radii_of_curvature, skew, transport_rate_n,
-                       wrap_pi)
+from evade.geo import (OMEGA_IE_RAD_S, dcm_from_quat, dcm_from_quat_into, earth_rate_n_into, mat_mul3_into,
+                       mat_vec3, mat_vec3_into, normal_gravity_dh, quat_from_rotvec, quat_mul, quat_normalise,
+                       radii_of_curvature, skew, skew_into, transport_rate_n_into, wrap_pi)
 from evade.nav.ins import (I_BA, I_BW, I_HEIGHT, I_LA, I_LAT, I_LON, I_MA, I_MW, I_Q, I_SFA, I_SFW, I_SW, I_TO, I_VEL,
-                           MIS_COL, MIS_ROW, SYM_COL, SYM_ROW, U_F, U_W, compensate_imu, imu_error_matrix,
-                           mechanise)
+                           MIS_COL, MIS_ROW, N_U, SYM_COL, SYM_ROW, U_F, U_W, MechaniseWork, compensate_imu,
+                           compensate_imu_into, imu_error_matrix, mechanise_into, mechanise_work)
 from evade.jit import kernel
 from evade.linalg import symmetrise_in_place
 
@@ -88,8 +88,8 @@ def n_err_of(x: np.ndarray) -> int:
 
 
 @kernel
-def position_error_matrix(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
-    """F_p,p (C.13), completed with the v_d and meridian-convergence terms of the same order.
+def position_error_matrix_into(lat: float, height: float, vel_n: np.ndarray, f: np.ndarray) -> None:
+    """f = F_p,p (C.13), completed with the v_d and meridian-convergence terms of the same order.
 
     (C.13) keeps d(dp_n)/d(dp_d) = v_n/(R_n+h), d(dp_e)/d(dp_n) = v_e tan/(R_n+h) and
     d(dp_e)/d(dp_d) = v_e/(R_e+h); the terms -v_d/(R_n+h), -v_d/(R_e+h) - v_n tan/(R_n+h) that
@@ -98,54 +98,82 @@ def position_error_matrix(lat: float, height: float, vel_n: np.ndarray) -> np.nd
     r_n, r_e = radii_of_curvature(lat)
     rn, re = r_n + height, r_e + height
     t = math.tan(lat)
-    f = np.zeros((3, 3))
+    f[:, :] = 0.0
     f[0, 0] = -vel_n[2] / rn
     f[0, 2] = vel_n[0] / rn
     f[1, 0] = vel_n[1] * t / rn
     f[1, 1] = -vel_n[2] / re - vel_n[0] * t / rn
     f[1, 2] = vel_n[1] / re
+
+
+@kernel
+def position_error_matrix(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
+    """F_p,p (C.13) (:func:`position_error_matrix_into`)."""
+    f = np.empty((3, 3))
+    position_error_matrix_into(lat, height, vel_n, f)
     return f
+
+
+@kernel
+def earth_rate_lat_matrix_into(lat: float, f: np.ndarray) -> None:
+    """f = F_1 = d omega_ie^n / d(lat, lon, h) (C.22)."""
+    f[:, :] = 0.0
+    f[0, 0] = -OMEGA_IE_RAD_S * math.sin(lat)
+    f[2, 0] = -OMEGA_IE_RAD_S * math.cos(lat)
 
 
 @kernel
 def earth_rate_lat_matrix(lat: float) -> np.ndarray:
-    """F_1 = d omega_ie^n / d(lat, lon, h) (C.22)."""
-    f = np.zeros((3, 3))
-    f[0, 0] = -OMEGA_IE_RAD_S * math.sin(lat)
-    f[2, 0] = -OMEGA_IE_RAD_S * math.cos(lat)
+    """F_1 (C.22) (:func:`earth_rate_lat_matrix_into`)."""
+    f = np.empty((3, 3))
+    earth_rate_lat_matrix_into(lat, f)
     return f
 
 
 @kernel
-def transport_rate_pos_matrix(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
-    """F_2 = d omega_en^n / d(lat, lon, h) (C.23, garbled in the text; height up).
+def transport_rate_pos_matrix_into(lat: float, height: float, vel_n: np.ndarray, f: np.ndarray) -> None:
+    """f = F_2 = d omega_en^n / d(lat, lon, h) (C.23, garbled in the text; height up).
 
     The radii are held constant (their latitude derivative is of order e^2 and is dropped as in [28]).
     """
     r_n, r_e = radii_of_curvature(lat)
     rn, re = r_n + height, r_e + height
     c = math.cos(lat)
-    f = np.zeros((3, 3))
+    f[:, :] = 0.0
     f[0, 2] = -vel_n[1] / (re * re)
     f[1, 2] = vel_n[0] / (rn * rn)
     f[2, 0] = -vel_n[1] / (re * c * c)
     f[2, 2] = vel_n[1] * math.tan(lat) / (re * re)
+
+
+@kernel
+def transport_rate_pos_matrix(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
+    """F_2 (C.23) (:func:`transport_rate_pos_matrix_into`)."""
+    f = np.empty((3, 3))
+    transport_rate_pos_matrix_into(lat, height, vel_n, f)
     return f
 
 
 @kernel
-def geodetic_rate_matrices(lat: float, height: float) -> tuple[np.ndarray, np.ndarray]:
-    """(F_3, F_4): F_3 = d(lat, lon, h) / d(dp^n) (C.24), third entry -1 because evade's height
-    points up, and F_4 = d omega_en^n / d v^n (C.25); both scale with the same radii at height."""
+def geodetic_rate_matrices_into(lat: float, height: float, f3: np.ndarray, f4: np.ndarray) -> None:
+    """f3, f4 = (F_3, F_4): F_3 = d(lat, lon, h) / d(dp^n) (C.24), third entry -1 because evade's
+    height points up, and F_4 = d omega_en^n / d v^n (C.25); both scale with the same radii at height."""
     r_n, r_e = radii_of_curvature(lat)
-    f3 = np.zeros((3, 3))
+    f3[:, :] = 0.0
     f3[0, 0] = 1.0 / (r_n + height)
     f3[1, 1] = 1.0 / ((r_e + height) * math.cos(lat))
     f3[2, 2] = -1.0
-    f4 = np.zeros((3, 3))
+    f4[:, :] = 0.0
     f4[0, 1] = 1.0 / (r_e + height)
     f4[1, 0] = -1.0 / (r_n + height)
     f4[2, 1] = -math.tan(lat) / (r_e + height)
+
+
+@kernel
+def geodetic_rate_matrices(lat: float, height: float) -> tuple[np.ndarray, np.ndarray]:
+    """(F_3, F_4) (C.24), (C.25) (:func:`geodetic_rate_matrices_into`)."""
+    f3, f4 = np.empty((3, 3)), np.empty((3, 3))
+    geodetic_rate_matrices_into(lat, height, f3, f4)
     return f3, f4
 
 
@@ -156,9 +184,22 @@ def _put3(F: np.ndarray, i0: int, j0: int, m: np.ndarray, scale: float) -> None:
             F[i0 + i, j0 + j] = scale * m[i, j]
 
 
+class ErrorMatrixWork(NamedTuple):
+    """Scratch arrays of :func:`error_state_matrix_into` (:func:`error_matrix_work`)."""
+
+    mat: np.ndarray    # (9, 3, 3): R_b^n, F_1, F_2, F_3, F_4, [v x], three products
+    vec: np.ndarray    # (3, 3): omega_ie^n, omega_en^n, one more vector
+
+
 @kernel
-def error_state_matrix(x: np.ndarray, f_star_b: np.ndarray, w_star_b: np.ndarray) -> np.ndarray:
-    """System matrix F of the continuous error model (3.26), (C.11)-(C.25).
+def error_matrix_work() -> ErrorMatrixWork:
+    return ErrorMatrixWork(np.empty((9, 3, 3)), np.empty((3, 3)))
+
+
+@kernel
+def error_state_matrix_into(F: np.ndarray, x: np.ndarray, f_star_b: np.ndarray, w_star_b: np.ndarray,
+                            work: ErrorMatrixWork) -> None:
+    """F = system matrix of the continuous error model (3.26), (C.11)-(C.25) (every entry written).
 
     Rows/blocks (error definition in the module docstring):
       dp_dot   = F_pp dp + dv                                                     (C.13)
@@ -168,30 +209,60 @@ def error_state_matrix(x: np.ndarray, f_star_b: np.ndarray, w_star_b: np.ndarray
     plus the vertical gravity gradient (not in C.14; -2g/R for the height channel).
     """
     lat, height = x[I_LAT], x[I_HEIGHT]
-    v = x[I_VEL:I_VEL + 3].copy()
-    r = dcm_from_quat(x[I_Q:I_Q + 4].copy())
-    w_ie = earth_rate_n(lat)
-    w_en = transport_rate_n(lat, height, v)
-    f1 = earth_rate_lat_matrix(lat)
-    f2 = transport_rate_pos_matrix(lat, height, v)
-    f3, f4 = geodetic_rate_matrices(lat, height)
-    sv = skew(v)
-    n = n_err_of(x)
-    F = np.zeros((n, n))           # the scale factor E_SW, when present, is a random walk: zero row
-    _put3(F, E_POS, E_POS, position_error_matrix(lat, height, v), 1.0)                  # (C.13)
+    v = x[I_VEL:I_VEL + 3]
+    m = work.mat
+    r, f1, f2, f3, f4, sv, a, b, c = m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8]
+    w_ie, w_en, w = work.vec[0], work.vec[1], work.vec[2]
+    dcm_from_quat_into(x[I_Q:I_Q + 4], r)
+    earth_rate_n_into(lat, w_ie)
+    transport_rate_n_into(lat, height, v, w_en)
+    earth_rate_lat_matrix_into(lat, f1)
+    transport_rate_pos_matrix_into(lat, height, v, f2)
+    geodetic_rate_matrices_into(lat, height, f3, f4)
+    skew_into(v, sv)
+    F[:, :] = 0.0                  # the scale factor E_SW, when present, is a random walk: zero row
+    position_error_matrix_into(lat, height, v, a)
+    _put3(F, E_POS, E_POS, a, 1.0)                                                      # (C.13)
     for i in range(3):
         F[E_POS + i, E_VEL + i] = 1.0
-    _put3(F, E_VEL, E_POS, mat_mul3(sv, mat_mul3(2.0 * f1 + f2, f3)), 1.0)             # (C.14)
+    for i in range(3):
+        for j in range(3):
+            a[i, j] = 2.0 * f1[i, j] + f2[i, j]
+    mat_mul3_into(a, f3, b)
+    mat_mul3_into(sv, b, c)
+    _put3(F, E_VEL, E_POS, c, 1.0)                                                      # (C.14)
     F[E_VEL + 2, E_POS + 2] += -normal_gravity_dh(lat, height)   # dg_d = dg/dh * dh, dh = -dp_d
-    _put3(F, E_VEL, E_VEL, -(2.0 * skew(w_ie) + skew(w_en)) + mat_mul3(sv, f4), 1.0)   # (C.15), ERRATA
-    _put3(F, E_VEL, E_ATT, skew(mat_vec3(r, f_star_b)), -1.0)                           # (C.16)
+    skew_into(w_ie, a)
+    skew_into(w_en, b)
+    mat_mul3_into(sv, f4, c)
+    for i in range(3):
+        for j in range(3):
+            F[E_VEL + i, E_VEL + j] = -(2.0 * a[i, j] + b[i, j]) + c[i, j]             # (C.15), ERRATA
+    mat_vec3_into(r, f_star_b, w)
+    skew_into(w, a)
+    _put3(F, E_VEL, E_ATT, a, -1.0)                                                     # (C.16)
     _put3(F, E_VEL, E_BA, r, -1.0)
-    _put3(F, E_ATT, E_POS, mat_mul3(f1 + f2, f3), -1.0)                                 # (C.17)
+    for i in range(3):
+        for j in range(3):
+            a[i, j] = f1[i, j] + f2[i, j]
+    mat_mul3_into(a, f3, b)
+    _put3(F, E_ATT, E_POS, b, -1.0)                                                     # (C.17)
     _put3(F, E_ATT, E_VEL, f4, -1.0)                                                    # (C.18)
-    _put3(F, E_ATT, E_ATT, skew(w_ie + w_en), -1.0)                                     # (C.19)
+    for i in range(3):
+        w[i] = w_ie[i] + w_en[i]
+    skew_into(w, a)
+    _put3(F, E_ATT, E_ATT, a, -1.0)                                                     # (C.19)
     _put3(F, E_ATT, E_BW, r, -1.0)
-    if n > E_SFA:
+    if F.shape[0] > E_SFA:
         imu_error_columns(F, x, r, f_star_b, w_star_b)
+
+
+@kernel
+def error_state_matrix(x: np.ndarray, f_star_b: np.ndarray, w_star_b: np.ndarray) -> np.ndarray:
+    """System matrix F of the continuous error model (3.26) (:func:`error_state_matrix_into`)."""
+    n = n_err_of(x)
+    F = np.empty((n, n))
+    error_state_matrix_into(F, x, f_star_b, w_star_b, error_matrix_work())
     return F
 
 
@@ -334,33 +405,35 @@ def propagate_covariance(P: np.ndarray, F: np.ndarray, G: np.ndarray, q_psd: np.
 
 
 @kernel
-def propagate_covariance_rot(P: np.ndarray, F: np.ndarray, r_acc: np.ndarray, r_gyro: np.ndarray,
-                             q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt: float) -> np.ndarray:
-    """(3.38) written out as P + dt (F P + P F^T) + dt^2 F P F^T + dt G Q G^T, using that only the
-    first N_NAV_ERR rows of F (position, velocity, attitude) are non-zero (the biases, the
-    scale factor and the IMU error states are random walks), skipping its zero entries, and
+def propagate_covariance_rot_into(P: np.ndarray, F: np.ndarray, r_acc: np.ndarray, r_gyro: np.ndarray,
+                                  q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt: float, fp: np.ndarray,
+                                  fpf: np.ndarray, out: np.ndarray) -> None:
+    """out = P_k^- of (3.38), written out as P + dt (F P + P F^T) + dt^2 F P F^T + dt G Q G^T, using
+    that only the first N_NAV_ERR rows of F (position, velocity, attitude) are non-zero (the biases,
+    the scale factor and the IMU error states are random walks), skipping its zero entries, and
     G = blockdiag(0, r_acc, r_gyro, I, I[, 1, I]); symmetrised. The size n comes from P (module
-    docstring). Gauss-Markov biases (``bias_rate_per_s`` != 0): their rows and columns scaled by
+    docstring); fp (N_NAV_ERR x n) and fpf (N_NAV_ERR x N_NAV_ERR) are scratch, ``out`` must not
+    alias P. Gauss-Markov biases (``bias_rate_per_s`` != 0): their rows and columns scaled by
     phi and Q_d of :func:`gauss_markov_variance` (module docstring), i.e. F_k of
     :func:`discrete_transition`.
     """
     n = P.shape[0]
     m = N_NAV_ERR
-    fp = np.zeros((m, n))                      # F P, rows of the position, velocity, attitude errors
+    fp[:, :] = 0.0                             # F P, rows of the position, velocity, attitude errors
     for i in range(m):
         for k in range(n):
             a = F[i, k]
             if a != 0.0:
                 for j in range(n):
                     fp[i, j] += a * P[k, j]
-    fpf = np.zeros((m, m))                     # F P F^T
+    fpf[:, :] = 0.0                            # F P F^T
     for j in range(m):
         for k in range(n):
             a = F[j, k]
             if a != 0.0:
                 for i in range(m):
                     fpf[i, j] += fp[i, k] * a
-    out = P.copy()
+    out[:, :] = P
     for i in range(m):
         for j in range(n):
             out[i, j] += dt * fp[i, j]
@@ -388,7 +461,18 @@ def propagate_covariance_rot(P: np.ndarray, F: np.ndarray, r_acc: np.ndarray, r_
         out[e, e] += gauss_markov_variance(q_psd[W_BA + i], rate, dt)
     for e in range(N_ERR, n):                  # random walks of the scale factor and IMU error states
         out[e, e] += q_psd[N_NOISE + e - N_ERR] * dt
-    return symmetrise_in_place(out)
+    symmetrise_in_place(out)
+
+
+@kernel
+def propagate_covariance_rot(P: np.ndarray, F: np.ndarray, r_acc: np.ndarray, r_gyro: np.ndarray,
+                             q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt: float) -> np.ndarray:
+    """P_k^- of (3.38) as a new matrix (:func:`propagate_covariance_rot_into`)."""
+    n = P.shape[0]
+    out = np.empty((n, n))
+    propagate_covariance_rot_into(P, F, r_acc, r_gyro, q_psd, bias_rate_per_s, dt, np.empty((N_NAV_ERR, n)),
+                                  np.empty((N_NAV_ERR, N_NAV_ERR)), out)
+    return out
 
 
 # ---------------------------------------------------------------- measurements (3.29)-(3.35), (3.47)-(3.51)
@@ -562,18 +646,52 @@ def correct_state(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------- the propagation loop
 
+class StepWork(NamedTuple):
+    """Scratch arrays of one propagation step (:func:`nav_step_into`), allocated once per block
+    of samples (:func:`step_work`) instead of per sample: the replay's hot loop."""
+
+    F: np.ndarray          # (n, n) error-state system matrix
+    fp: np.ndarray         # (N_NAV_ERR, n) F P
+    fpf: np.ndarray        # (N_NAV_ERR, N_NAV_ERR) F P F^T
+    r: np.ndarray          # (3, 3) R_b^n
+    u_star: np.ndarray     # (2, 3) compensated f*, w*
+    u_sub: np.ndarray      # (2, N_U) the interpolated inputs of a sub-step
+    x_sub: np.ndarray      # (2, n_state) and the states
+    P_sub: np.ndarray      # (2, n, n) and covariances between sub-steps
+    mech: MechaniseWork
+    err: ErrorMatrixWork
+
+
+@kernel
+def step_work(n_state: int) -> StepWork:
+    n = n_state - 1
+    return StepWork(np.empty((n, n)), np.empty((N_NAV_ERR, n)), np.empty((N_NAV_ERR, N_NAV_ERR)), np.empty((3, 3)),
+                    np.empty((2, 3)), np.empty((2, N_U)), np.empty((2, n_state)), np.empty((2, n, n)),
+                    mechanise_work(), error_matrix_work())
+
+
+@kernel
+def nav_step_into(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
+                  q_psd: np.ndarray, bias_rate_per_s: np.ndarray, x_out: np.ndarray, P_out: np.ndarray,
+                  work: StepWork) -> None:
+    """INS step (ch. 3.4) and covariance prediction (3.38) from sample u0 to u1 (u = [f_b, w_b])
+    into x_out, P_out (which must not alias x, P); Gauss-Markov biases decay over the step
+    (module docstring)."""
+    f_s, w_s = work.u_star[0], work.u_star[1]
+    compensate_imu_into(u0[U_F:U_F + 3], u0[U_W:U_W + 3], x, f_s, w_s)
+    error_state_matrix_into(work.F, x, f_s, w_s, work.err)
+    dcm_from_quat_into(x[I_Q:I_Q + 4], work.r)    # G of noise_input_matrix: blockdiag(0, R, R, I, I)
+    propagate_covariance_rot_into(P, work.F, work.r, work.r, q_psd, bias_rate_per_s, dt, work.fp, work.fpf, P_out)
+    mechanise_into(x, u0[U_F:U_F + 3], u0[U_W:U_W + 3], u1[U_F:U_F + 3], u1[U_W:U_W + 3], dt, x_out, work.mech)
+    decay_biases(x_out, bias_rate_per_s, dt)
+
+
 @kernel
 def nav_step(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
              q_psd: np.ndarray, bias_rate_per_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """INS step (ch. 3.4) and covariance prediction (3.38) from sample u0 to u1 (u = [f_b, w_b]);
-    Gauss-Markov biases decay over the step (module docstring)."""
-    f0, w0 = u0[U_F:U_F + 3].copy(), u0[U_W:U_W + 3].copy()
-    f_s, w_s = compensate_imu(f0, w0, x)
-    F = error_state_matrix(x, f_s, w_s)
-    r = dcm_from_quat(x[I_Q:I_Q + 4].copy())   # G of noise_input_matrix: blockdiag(0, R, R, I, I)
-    Pn = propagate_covariance_rot(P, F, r, r, q_psd, bias_rate_per_s, dt)
-    xn = mechanise(x, f0, w0, u1[U_F:U_F + 3].copy(), u1[U_W:U_W + 3].copy(), dt)
-    decay_biases(xn, bias_rate_per_s, dt)
+    """One propagation step (:func:`nav_step_into`) as a new (x, P)."""
+    xn, Pn = np.empty_like(x), np.empty_like(P)
+    nav_step_into(x, P, u0, u1, dt, q_psd, bias_rate_per_s, xn, Pn, step_work(x.shape[0]))
     return xn, Pn
 
 
@@ -600,23 +718,37 @@ def gap_noise_psd(q_psd: np.ndarray, dt: float, dt_nominal: float, gap_var: np.n
 
 
 @kernel
-def nav_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
-                 q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt_nominal: float,
-                 gap_var: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Propagate over one IMU interval; an interval longer than 1.5 nominal periods (a small IMU
-    gap) is split into nominal sub-steps with the input interpolated linearly, and the noise of a
-    gap grown by the unknown input (gap_noise_psd)."""
+def nav_interval_into(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
+                      q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt_nominal: float,
+                      gap_var: np.ndarray, x_out: np.ndarray, P_out: np.ndarray, work: StepWork) -> None:
+    """Propagate over one IMU interval into x_out, P_out (not aliasing x, P); an interval longer
+    than 1.5 nominal periods (a small IMU gap) is split into nominal sub-steps with the input
+    interpolated linearly, and the noise of a gap grown by the unknown input (gap_noise_psd)."""
     n_sub = 1
     if dt > 1.5 * dt_nominal:
         n_sub = int(math.ceil(dt / dt_nominal - 1e-9))
     h = dt / n_sub
     q = gap_noise_psd(q_psd, dt, dt_nominal, gap_var)
-    ua = u0.copy()
+    xa, Pa, ua = x, P, u0
     for s in range(n_sub):
-        ub = u0 + (u1 - u0) * ((s + 1.0) / n_sub)
-        x, P = nav_step(x, P, ua, ub, h, q, bias_rate_per_s)
-        ua = ub
-    return x, P
+        ub = work.u_sub[s % 2]
+        for i in range(N_U):
+            ub[i] = u0[i] + (u1[i] - u0[i]) * ((s + 1.0) / n_sub)
+        last = s == n_sub - 1
+        xb = x_out if last else work.x_sub[s % 2]
+        Pb = P_out if last else work.P_sub[s % 2]
+        nav_step_into(xa, Pa, ua, ub, h, q, bias_rate_per_s, xb, Pb, work)
+        xa, Pa, ua = xb, Pb, ub
+
+
+@kernel
+def nav_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
+                 q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt_nominal: float,
+                 gap_var: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One IMU interval (:func:`nav_interval_into`) as a new (x, P)."""
+    xn, Pn = np.empty_like(x), np.empty_like(P)
+    nav_interval_into(x, P, u0, u1, dt, q_psd, bias_rate_per_s, dt_nominal, gap_var, xn, Pn, step_work(x.shape[0]))
+    return xn, Pn
 
 
 @kernel
@@ -628,6 +760,7 @@ def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: fl
     """Run the filter over IMU samples t[i], u[i] (i = 0..n-1), starting from state (x, P) at
     t_prev with input u_prev. x and P are updated in place; each sample's state, covariance and
     input go into the ring buffer slot (k0 + i) % len(buf_t), its state and sigmas into out_x/out_sig.
+    Each step reads the previous sample's slot and writes its own (the buffer holds at least two).
 
     Returns (n_done, n_gaps): stops before a sample whose interval is <= 0 (skipped by the caller)
     or > gap_max_s (re-initialisation), n_gaps counts the small gaps (>= 2 missing samples)
@@ -635,10 +768,10 @@ def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: fl
     """
     n = t.shape[0]
     nb = buf_t.shape[0]
+    work = step_work(x.shape[0])
     up = u_prev.copy()
     tp = t_prev
-    xc = x.copy()
-    Pc = P.copy()
+    xc, Pc = x, P
     gaps = 0
     i = 0
     while i < n:
@@ -647,21 +780,21 @@ def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: fl
             break
         if dt > GAP_MIN_PERIODS * dt_nominal:        # at least two samples missing (not timestamp jitter)
             gaps += 1
-        ui = u[i].copy()
-        xc, Pc = nav_interval(xc, Pc, up, ui, dt, q_psd, bias_rate_per_s, dt_nominal, gap_var)
         slot = (k0 + i) % nb
+        nav_interval_into(xc, Pc, up, u[i], dt, q_psd, bias_rate_per_s, dt_nominal, gap_var, buf_x[slot],
+                          buf_P[slot], work)
+        xc, Pc = buf_x[slot], buf_P[slot]
         buf_t[slot] = t[i]
-        buf_x[slot] = xc
-        buf_P[slot] = Pc
-        buf_u[slot] = ui
+        buf_u[slot] = u[i]
         out_x[i] = xc
         for j in range(Pc.shape[0]):
             out_sig[i, j] = math.sqrt(max(Pc[j, j], 0.0))
-        up = ui
+        up = buf_u[slot]
         tp = t[i]
         i += 1
-    x[:] = xc
-    P[:, :] = Pc
+    if i:
+        x[:] = xc
+        P[:, :] = Pc
     return i, gaps
 
 
@@ -671,16 +804,12 @@ def repropagate(k_from: int, k_to: int, q_psd: np.ndarray, bias_rate_per_s: np.n
     """Full reprocessing (ch. 3.5.2.1): re-run mechanisation and covariance prediction from the
     (updated) ring-buffer slot k_from to k_to with the stored IMU samples, overwriting the buffer."""
     nb = buf_t.shape[0]
-    s0 = k_from % nb
-    xc = buf_x[s0].copy()
-    Pc = buf_P[s0].copy()
+    work = step_work(buf_x.shape[1])
     for k in range(k_from + 1, k_to + 1):
         sp = (k - 1) % nb
         s = k % nb
-        xc, Pc = nav_interval(xc, Pc, buf_u[sp].copy(), buf_u[s].copy(), buf_t[s] - buf_t[sp],
-                              q_psd, bias_rate_per_s, dt_nominal, gap_var)
-        buf_x[s] = xc
-        buf_P[s] = Pc
+        nav_interval_into(buf_x[sp], buf_P[sp], buf_u[sp], buf_u[s], buf_t[s] - buf_t[sp],
+                          q_psd, bias_rate_per_s, dt_nominal, gap_var, buf_x[s], buf_P[s], work)
 
 
 # ---------------------------------------------------------------- one GNSS epoch

@@ -37,12 +37,13 @@ linear in time (first-order hold), which RK4 integrates at the start, middle and
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
-from evade.geo import (dcm_from_quat, dcm_from_quat_into, earth_rate_n, mat_t_vec3, normal_gravity,
-                       quat_from_rotvec_into, quat_mul, quat_mul_into, quat_normalise_inplace,
-                       radii_of_curvature, transport_rate_n)
+from evade.geo import (dcm_from_quat, dcm_from_quat_into, earth_rate_n, earth_rate_n_into, mat_t_vec3_into,
+                       normal_gravity, quat_from_rotvec_into, quat_mul, quat_mul_into, quat_normalise_inplace,
+                       radii_of_curvature, transport_rate_n, transport_rate_n_into)
 from evade.jit import kernel
 
 # offsets into x (module docstring); a block is x[I_VEL:I_VEL + 3], the quaternion x[I_Q:I_Q + 4]
@@ -96,13 +97,23 @@ def apply_error_matrix(e: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 @kernel
-def compensate_imu(f_b: np.ndarray, w_b: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Compensated specific force and rate f* = f~ - b_a, w* = w~ - b_w ((3.10), (3.11), (3.61),
-    (3.62)); with the IMU error states f* = (I - E_a)(f~ - b_a), w* = (I - E_w)(w~ - b_w)."""
-    f_s, w_s = f_b - x[I_BA:I_BA + 3], w_b - x[I_BW:I_BW + 3]
+def compensate_imu_into(f_b: np.ndarray, w_b: np.ndarray, x: np.ndarray, f_s: np.ndarray, w_s: np.ndarray) -> None:
+    """f_s, w_s = the compensated specific force and rate f* = f~ - b_a, w* = w~ - b_w ((3.10),
+    (3.11), (3.61), (3.62)); with the IMU error states f* = (I - E_a)(f~ - b_a),
+    w* = (I - E_w)(w~ - b_w)."""
+    for i in range(3):
+        f_s[i] = f_b[i] - x[I_BA + i]
+        w_s[i] = w_b[i] - x[I_BW + i]
     if x.shape[0] > I_SFA:
-        return (apply_error_matrix(imu_error_matrix(x, I_SFA, I_MA), f_s),
-                apply_error_matrix(imu_error_matrix(x, I_SFW, I_MW), w_s))
+        f_s[:] = apply_error_matrix(imu_error_matrix(x, I_SFA, I_MA), f_s)
+        w_s[:] = apply_error_matrix(imu_error_matrix(x, I_SFW, I_MW), w_s)
+
+
+@kernel
+def compensate_imu(f_b: np.ndarray, w_b: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Compensated specific force and rate (f*, w*) (:func:`compensate_imu_into`)."""
+    f_s, w_s = np.empty(3), np.empty(3)
+    compensate_imu_into(f_b, w_b, x, f_s, w_s)
     return f_s, w_s
 
 
@@ -132,9 +143,23 @@ def position_velocity_rate(height: float, v: np.ndarray, r_b_n: np.ndarray, f_s:
 
 
 @kernel
+def navigation_frame_rate_b_into(r_b_n: np.ndarray, lat: float, height: float, vel_n: np.ndarray,
+                                 out: np.ndarray, w_ie: np.ndarray, w_en: np.ndarray) -> None:
+    """out = rotation rate of the n-frame in body axes, R_b^n,T (omega_ie^n + omega_en^n) (3.12);
+    w_ie, w_en: scratch for the two rates."""
+    earth_rate_n_into(lat, w_ie)
+    transport_rate_n_into(lat, height, vel_n, w_en)
+    for i in range(3):
+        w_ie[i] += w_en[i]
+    mat_t_vec3_into(r_b_n, w_ie, out)
+
+
+@kernel
 def navigation_frame_rate_b(r_b_n: np.ndarray, lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
-    """Rotation rate of the n-frame in body axes, R_b^n,T (omega_ie^n + omega_en^n) (3.12)."""
-    return mat_t_vec3(r_b_n, earth_rate_n(lat) + transport_rate_n(lat, height, vel_n))
+    """R_b^n,T (omega_ie^n + omega_en^n) (3.12) (:func:`navigation_frame_rate_b_into`)."""
+    out = np.empty(3)
+    navigation_frame_rate_b_into(r_b_n, lat, height, vel_n, out, np.empty(3), np.empty(3))
+    return out
 
 
 @kernel
@@ -161,65 +186,88 @@ def attitude_update_into(q0: np.ndarray, d: np.ndarray, r: np.ndarray, q: np.nda
     quat_normalise_inplace(q)
 
 
+class MechaniseWork(NamedTuple):
+    """Scratch arrays of :func:`mechanise_into` (:func:`mechanise_work`), reused from step to step."""
+
+    f_star: np.ndarray    # (3, 3): f0*, f_mid*, f1* (3.10)
+    w_star: np.ndarray    # (3, 3): w0*, w1*, w_mid* (3.11)
+    q: np.ndarray         # (4, 4): the attitude at the start, middle and end of the step; the increment's quaternion
+    r: np.ndarray         # (3, 3, 3): their DCMs
+    k_pos: np.ndarray     # (4, 3): RK4 stage rates of the position
+    k_vel: np.ndarray     # (4, 3): and of the velocity
+    vec: np.ndarray       # (6, 3): stage position, stage velocity, w_in^b, increment, two rates
+
+
 @kernel
-def mechanise(x: np.ndarray, f0_b: np.ndarray, w0_b: np.ndarray, f1_b: np.ndarray,
-              w1_b: np.ndarray, dt: float) -> np.ndarray:
-    """One INS step from t to t+dt with raw IMU samples (f0, w0) at t and (f1, w1) at t+dt.
+def mechanise_work() -> MechaniseWork:
+    return MechaniseWork(np.empty((3, 3)), np.empty((3, 3)), np.empty((4, 4)), np.empty((3, 3, 3)),
+                         np.empty((4, 3)), np.empty((4, 3)), np.empty((6, 3)))
+
+
+@kernel
+def mechanise_into(x: np.ndarray, f0_b: np.ndarray, w0_b: np.ndarray, f1_b: np.ndarray,
+                   w1_b: np.ndarray, dt: float, out: np.ndarray, work: MechaniseWork) -> None:
+    """One INS step from t to t+dt with raw IMU samples (f0, w0) at t and (f1, w1) at t+dt, into
+    ``out`` (which must not alias x).
 
     Attitude by (3.13)-(3.15): q_k = q_{k-1} o r_k with r_k from the orientation-vector increment;
     velocity and position by classical RK4 of (3.16)-(3.19) with the attitude at the start, middle
     and end of the step. Biases (and the IMU error states) are constant over the step (3.8), (3.9); a
     Gauss-Markov bias's decay is applied by evade.nav.eskf.nav_step. The radii,
     earth rate and gravity are evaluated once per step (their change over 10 ms is below 1e-9
-    relative); the transport rate follows the velocity of each RK stage. Written with scratch
-    arrays (no temporaries): this is the hot loop of the replay.
+    relative); the transport rate follows the velocity of each RK stage. Written with the scratch
+    arrays of ``work`` (no temporaries): this is the hot loop of the replay.
     """
-    ws = np.empty((3, 3))     # w0*, w1*, w_mid* (3.11)
-    fs = np.empty((3, 3))     # f0*, f_mid*, f1* (3.10)
-    fs[0], ws[0] = compensate_imu(f0_b, w0_b, x)
-    fs[2], ws[1] = compensate_imu(f1_b, w1_b, x)
+    fs, ws, q, R = work.f_star, work.w_star, work.q, work.r
+    p, v, w_in_b, d, w_a, w_b = work.vec[0], work.vec[1], work.vec[2], work.vec[3], work.vec[4], work.vec[5]
+    compensate_imu_into(f0_b, w0_b, x, fs[0], ws[0])
+    compensate_imu_into(f1_b, w1_b, x, fs[2], ws[1])
     for i in range(3):
         ws[2, i] = 0.5 * (ws[0, i] + ws[1, i])
         fs[1, i] = 0.5 * (fs[0, i] + fs[2, i])
     lat, height = x[I_LAT], x[I_HEIGHT]
     r_n, r_e = radii_of_curvature(lat)
     tan_lat, cos_lat = math.tan(lat), math.cos(lat)
-    w_ie = earth_rate_n(lat)
+    earth_rate_n_into(lat, w_a)
     g = normal_gravity(lat, height)
     # attitude at the start, middle and end of the step (3.13)-(3.15)
-    q = np.empty((3, 4))
-    R = np.empty((3, 3, 3))
     for i in range(4):
         q[0, i] = x[I_Q + i]
     dcm_from_quat_into(q[0], R[0])
-    w_in_b = navigation_frame_rate_b(R[0], lat, height, x[I_VEL:I_VEL + 3])
-    d = np.empty(3)
-    rq = np.empty(4)
+    navigation_frame_rate_b_into(R[0], lat, height, x[I_VEL:I_VEL + 3], w_in_b, w_b, p)
     attitude_increment_into(w_in_b, ws[0], ws[2], 0.5 * dt, d)
-    attitude_update_into(q[0], d, rq, q[1])
+    attitude_update_into(q[0], d, q[3], q[1])
     attitude_increment_into(w_in_b, ws[0], ws[1], dt, d)
-    attitude_update_into(q[0], d, rq, q[2])
+    attitude_update_into(q[0], d, q[3], q[2])
     dcm_from_quat_into(q[1], R[1])
     dcm_from_quat_into(q[2], R[2])
     # RK4 of position and velocity (3.16)-(3.19); stage inputs: start, mid, mid, end
-    kp = np.empty((4, 3))
-    kv = np.empty((4, 3))
-    p = x[I_POS:I_POS + 3].copy()
-    v = x[I_VEL:I_VEL + 3].copy()
+    kp, kv = work.k_pos, work.k_vel
+    for i in range(3):
+        p[i] = x[I_POS + i]
+        v[i] = x[I_VEL + i]
     for st in range(4):
         k = 0 if st == 0 else (2 if st == 3 else 1)
-        position_velocity_rate(p[2], v, R[k], fs[k], r_n, r_e, tan_lat, cos_lat, w_ie, g, kp[st], kv[st])
+        position_velocity_rate(p[2], v, R[k], fs[k], r_n, r_e, tan_lat, cos_lat, w_a, g, kp[st], kv[st])
         if st < 3:
             h = dt if st == 2 else 0.5 * dt
             for i in range(3):
                 p[i] = x[I_POS + i] + h * kp[st, i]
                 v[i] = x[I_VEL + i] + h * kv[st, i]
-    out = x.copy()
+    out[:] = x
     for i in range(3):
         out[I_POS + i] = x[I_POS + i] + dt / 6.0 * (kp[0, i] + 2.0 * kp[1, i] + 2.0 * kp[2, i] + kp[3, i])
         out[I_VEL + i] = x[I_VEL + i] + dt / 6.0 * (kv[0, i] + 2.0 * kv[1, i] + 2.0 * kv[2, i] + kv[3, i])
     for i in range(4):
         out[I_Q + i] = q[2, i]
+
+
+@kernel
+def mechanise(x: np.ndarray, f0_b: np.ndarray, w0_b: np.ndarray, f1_b: np.ndarray,
+              w1_b: np.ndarray, dt: float) -> np.ndarray:
+    """One INS step (:func:`mechanise_into`), as a new state."""
+    out = np.empty_like(x)
+    mechanise_into(x, f0_b, w0_b, f1_b, w1_b, dt, out, mechanise_work())
     return out
 
 
