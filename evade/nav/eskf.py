@@ -61,7 +61,7 @@ from evade.nav.ins import (I_BA, I_BW, I_HEIGHT, I_LA, I_LAT, I_LON, I_MA, I_MW,
                            MIS_COL, MIS_ROW, N_U, SYM_COL, SYM_ROW, U_F, U_W, MechaniseWork, compensate_imu,
                            compensate_imu_into, imu_error_matrix, mechanise_into, mechanise_work)
 from evade.jit import kernel
-from evade.linalg import symmetrise_in_place
+from evade.linalg import matmul_abt, matmul_small, matvec_small, solve_spd_right, symmetrise_in_place
 
 # offsets into the error state dx, the rows/columns of P and the columns of H (module docstring)
 N_ERR = 15
@@ -601,10 +601,23 @@ def course_jacobian(x: np.ndarray) -> np.ndarray:
 
 
 @kernel
+def innovation_covariance(C: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """S = H C H^T + R (3.40), with explicit loops that skip the zero entries of H."""
+    return matmul_abt(matmul_small(H, C), H) + R
+
+
+@kernel
 def innovation_nis(P: np.ndarray, H: np.ndarray, R: np.ndarray, dy: np.ndarray) -> float:
     """Normalised innovation squared dy^T (H P H^T + R)^-1 dy, the chi-square gate statistic."""
-    S = H @ P @ H.T + R
-    return float(dy @ np.linalg.solve(S, dy))
+    S = innovation_covariance(P, H, R)
+    m = dy.shape[0]
+    w = solve_spd_right(dy.reshape((1, m)), S)          # dy^T S^-1 (Cholesky)
+    if not np.isfinite(w[0, 0]):                        # S not positive definite: the general solve
+        return float(dy @ np.linalg.solve(S, dy))
+    nis = 0.0
+    for i in range(m):
+        nis += w[0, i] * dy[i]
+    return nis
 
 
 @kernel
@@ -614,15 +627,20 @@ def kalman_update(P: np.ndarray, H: np.ndarray, R: np.ndarray, dy: np.ndarray,
 
     K = C H^T (H C H^T + R)^-1, dx = K dy, P+ = (I - K H) P (I - K H)^T + K R K^T, symmetrised.
     For C = P this is (3.39)-(3.41); the sub-optimal delayed update passes C = P (3.46) as well but
-    H and dy from the validity time.
+    H and dy from the validity time. Written for a few rows m and n ~ 16-35 states: with
+    A = (I - K H) P = P - K (H P), P+ = A - A H^T K^T + K R K^T = A + (K R - A H^T) K^T (about
+    3 m n^2 multiplications instead of the 2 n^3 of the dense products), the gain by a Cholesky
+    solve with S.
     """
-    S = H @ C @ H.T + R
-    K = np.linalg.solve(S, H @ C).T
-    dx = K @ dy
-    ikh = np.eye(P.shape[0]) - K @ H
-    Pn = ikh @ P @ ikh.T + K @ R @ K.T
-    Pn = 0.5 * (Pn + Pn.T)
-    return dx, Pn
+    HC = matmul_small(H, C)
+    S = matmul_abt(HC, H) + R                                   # (3.40)
+    K = solve_spd_right(HC.T, S)                                # C H^T S^-1 (C symmetric)
+    if not np.isfinite(K[0, 0]):                                # S not positive definite: the general solve
+        K = np.linalg.solve(S, HC).T.copy()
+    dx = matvec_small(K, dy)                                    # (3.41)
+    A = P - matmul_small(K, matmul_small(H, P))                 # (I - K H) P
+    B = matmul_small(K, R) - matmul_small(H, A.T).T             # K R - A H^T
+    return dx, symmetrise_in_place(A + matmul_abt(B, K))        # A (I - K H)^T + K R K^T = A + B K^T
 
 
 @kernel

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from evade.geo import dcm_from_euler, dcm_from_quat, quat_from_dcm, radii_of_curvature
 from evade.nav.eskf import (antenna_position_residual, antenna_velocity_residual, correct_state,
-                            course_jacobian, course_residual, error_state_matrix, kalman_update,
+                            course_jacobian, course_residual, error_state_matrix, innovation_nis, kalman_update,
                             position_jacobian, propagate_covariance, noise_input_matrix, velocity_jacobian)
 from evade.nav.ins import state_derivative
 
@@ -177,3 +177,27 @@ def test_joseph_update_equals_standard_form_and_stays_spd():
     np.testing.assert_allclose(Pn, (np.eye(15) - K @ H) @ P, rtol=1e-8, atol=1e-10)   # (3.41)
     assert np.array_equal(Pn, Pn.T)
     assert np.linalg.eigvalsh(Pn).min() > 0
+
+
+@pytest.mark.parametrize("m, n", [(1, 16), (3, 16), (7, 16), (3, 35)])
+def test_update_loops_equal_the_dense_joseph_form_with_a_sparse_h_and_a_delayed_c(m, n):
+    """kalman_update and innovation_nis are written as loops over the few rows of H (skipping its
+    zeros) and P - K (H P), A + (K R - A H^T) K^T: the same numbers as numpy's dense products of
+    (3.39)-(3.41) in Joseph form, also for the delayed form with C != P (3.43)-(3.45)."""
+    rng = np.random.default_rng(m * 100 + n)
+    A = rng.normal(size=(n, n))
+    P = A @ A.T + np.eye(n)
+    C = P + 0.1 * np.diag(rng.uniform(0.0, 1.0, n))        # a covariance other than P (3.46)
+    H = rng.normal(size=(m, n)) * (rng.uniform(size=(m, n)) < 0.4)   # sparse, as the Jacobians are
+    H[:, 0] += 1.0
+    R = np.diag(rng.uniform(0.1, 1.0, m))
+    dy = rng.normal(size=m)
+    for c in (P, C):
+        S = H @ c @ H.T + R
+        K = c @ H.T @ np.linalg.inv(S)
+        ikh = np.eye(n) - K @ H
+        dx, Pn = kalman_update(P, H, R, dy, c)
+        np.testing.assert_allclose(dx, K @ dy, rtol=1e-10, atol=1e-13)
+        np.testing.assert_allclose(Pn, ikh @ P @ ikh.T + K @ R @ K.T, rtol=1e-10, atol=1e-12)
+        assert np.array_equal(Pn, Pn.T)
+        assert innovation_nis(c, H, R, dy) == pytest.approx(float(dy @ np.linalg.solve(S, dy)), rel=1e-12)
