@@ -36,7 +36,8 @@ import numpy as np
 import pandas as pd
 
 from evade.geo import dcm_from_quat, skew
-from evade.nav.eskf import E_ATT, E_BW, E_SW, E_VEL, N_ERR, innovation_nis, kalman_update, n_err_of
+from evade.nav.eskf import (E_ATT, E_BW, E_SW, E_VEL, N_ERR, correct_state, innovation_nis, kalman_update, n_err_of,
+                             repropagate)
 from evade.nav.ins import I_Q, I_SW, I_VEL, U_F, U_W, compensate_imu
 from evade.jit import kernel
 from evade.runlog import RunLog
@@ -177,6 +178,77 @@ def _vehicle_update(x: np.ndarray, P: np.ndarray, u: np.ndarray, r_ra_b: np.ndar
     return dx, Pn, innov, nis_b, acc, m
 
 
+# ---------------------------------------------------------------- re-applied in the full reprocessing
+
+class VehicleUpdateLog:
+    """The vehicle-motion updates applied at buffered filter samples, in order, for the full
+    reprocessing of a delayed GNSS epoch (ch. 3.5.2.1) to re-apply after it at their own samples:
+    a ring of the newest ``capacity`` (at least the ring buffer's) as arrays the compiled
+    :func:`repropagate_with_vehicle_updates` reads."""
+
+    def __init__(self, capacity: int) -> None:
+        self.k = np.zeros(capacity, np.int64)       # global filter sample of the update
+        self.y = np.zeros((capacity, 3))
+        self.var = np.zeros((capacity, 3))
+        self.flags = np.zeros((capacity, 3), np.bool_)   # use_wheel, use_nhc, zupt
+        self.scalars = np.zeros((capacity, 5))      # tau_s, gravity_mps2, gate_1dof, gate_2dof, gate_3dof
+        self.n = 0                                  # updates logged since the last clear
+
+    def clear(self) -> None:
+        self.n = 0
+
+    def append(self, k: int, meas: VehicleMeasurement) -> None:
+        i = self.n % len(self.k)
+        self.k[i] = k
+        self.y[i] = meas.y
+        self.var[i] = meas.var
+        self.flags[i] = (meas.use_wheel, meas.use_nhc, meas.zupt)
+        self.scalars[i] = (meas.tau_s, meas.gravity_mps2, meas.gate_1dof, meas.gate_2dof, meas.gate_3dof)
+        self.n += 1
+
+    def window(self) -> tuple[int, int]:
+        """(first, count): the logged updates still in the ring, oldest first."""
+        count = min(self.n, len(self.k))
+        return self.n - count, count
+
+
+@kernel
+def logged_measurement(y: np.ndarray, var: np.ndarray, flags: np.ndarray, scalars: np.ndarray, i: int) -> VehicleMeasurement:
+    """Entry i of a VehicleUpdateLog's arrays as the VehicleMeasurement it was logged from."""
+    return VehicleMeasurement(y[i].copy(), var[i].copy(), flags[i, 0], flags[i, 1], flags[i, 2], scalars[i, 0],
+                              scalars[i, 1], scalars[i, 2], scalars[i, 3], scalars[i, 4])
+
+
+@kernel
+def repropagate_with_vehicle_updates(k_from: int, k_to: int, q_psd: np.ndarray, bias_rate_per_s: np.ndarray,
+                                     dt_nominal: float, gap_var: np.ndarray, buf_t: np.ndarray, buf_x: np.ndarray,
+                                     buf_P: np.ndarray, buf_u: np.ndarray, r_ra_b: np.ndarray, log_k: np.ndarray,
+                                     log_y: np.ndarray, log_var: np.ndarray, log_flags: np.ndarray,
+                                     log_scalars: np.ndarray, first: int, count: int) -> None:
+    """Full reprocessing (ch. 3.5.2.1, evade.nav.eskf.repropagate) from the updated ring-buffer
+    slot k_from to k_to, re-applying each logged vehicle-motion update after k_from (entries
+    first .. first + count - 1 of a VehicleUpdateLog) at its own sample, with its residual from
+    the re-run state."""
+    nb = buf_t.shape[0]
+    cap = log_k.shape[0]
+    k_prev = k_from
+    for e in range(count):
+        i = (first + e) % cap
+        k = log_k[i]
+        if k <= k_from:
+            continue
+        repropagate(k_prev, k, q_psd, bias_rate_per_s, dt_nominal, gap_var, buf_t, buf_x, buf_P, buf_u)
+        s = k % nb
+        meas = logged_measurement(log_y, log_var, log_flags, log_scalars, i)
+        dx, Pn, _, _, _, m = _vehicle_update(buf_x[s], buf_P[s], buf_u[s], r_ra_b, meas)
+        if m:
+            buf_x[s] = correct_state(buf_x[s], dx)
+            buf_P[s] = Pn
+        k_prev = k
+    if k_prev < k_to:
+        repropagate(k_prev, k_to, q_psd, bias_rate_per_s, dt_nominal, gap_var, buf_t, buf_x, buf_P, buf_u)
+
+
 # ---------------------------------------------------------------- configuration and the pre-checks
 
 WHEEL_COLUMNS = ("wheel_speed_rl", "wheel_speed_rr")
@@ -191,9 +263,9 @@ def rear_axle_lever_arm_b(profile: Any) -> np.ndarray:
     return r_cg + np.array([-float(v["l_r_m"]), 0.0, float(v["h_cg_m"]) - float(v["wheel_radius_m"])])
 
 
-@dataclass(frozen=True)
-class VehicleAidSetup:
-    """What the vehicle-motion aiding needs of the profile ([nav], [vehicle], [mounting])."""
+class VehicleAidSetup(NamedTuple):
+    """What the vehicle-motion aiding needs of the profile ([nav], [vehicle], [mounting]); a typed
+    tuple in the compiled :func:`prepare_measurement`."""
 
     wheel: bool                  # nav.wheel_aiding
     nhc: bool                    # nav.nhc_aiding
@@ -238,12 +310,14 @@ class VehicleAidSetup:
                    float(n["zupt_speed_max_mps"]), (gates[1], gates[2], gates[3]))
 
 
-def wheel_disagreement_bound_mps(setup: VehicleAidSetup, rear_mps: list[float]) -> float:
+@kernel
+def wheel_disagreement_bound_mps(setup: VehicleAidSetup, v_rl_mps: float, v_rr_mps: float) -> float:
     """Largest |v_rl - v_rr - w_z t_r| of rolling wheels: an absolute part and one relative to the
     speed, for the two wheels' different rolling radii (up to twice the radius error)."""
-    return setup.disagreement_max_mps + setup.disagreement_max_rel * 0.5 * (abs(rear_mps[0]) + abs(rear_mps[1]))
+    return setup.disagreement_max_mps + setup.disagreement_max_rel * 0.5 * (abs(v_rl_mps) + abs(v_rr_mps))
 
 
+@kernel
 def wheel_sigma_mps(setup: VehicleAidSetup, speed_mps: float, a_x_mps2: float, a_y_mps2: float) -> float:
     """sigma of the wheel row (A.2): the floor and the longitudinal tyre slip a change of the
     wheels' longitudinal force brings (driven wheels: the drive force that holds the speed in a
@@ -253,6 +327,7 @@ def wheel_sigma_mps(setup: VehicleAidSetup, speed_mps: float, a_x_mps2: float, a
     return math.hypot(setup.sigma_wheel_mps, slip * abs(speed_mps))
 
 
+@kernel
 def rear_axle_sideslip_velocity_mps(setup: VehicleAidSetup, speed_mps: float, a_y_mps2: float) -> float:
     """Lateral velocity of the rear-axle centre the single-track model expects (FRD b-frame):
     v_ra,y = -beta_r v with the rear slip angle linear in the lateral acceleration,
@@ -260,6 +335,7 @@ def rear_axle_sideslip_velocity_mps(setup: VehicleAidSetup, speed_mps: float, a_
     return -setup.nhc_slip_rad_per_mps2 * a_y_mps2 * speed_mps
 
 
+@kernel
 def nhc_lateral_sigma_mps(setup: VehicleAidSetup, speed_mps: float, a_y_mps2: float) -> float:
     """sigma of the lateral NHC row (A.3): the floor and the rear-axle sideslip v beta_r, with the
     slip angle linear in the lateral acceleration (single-track model: beta_r ~ m_r a_y / C_r);
@@ -278,6 +354,12 @@ class Prepared(NamedTuple):
     reasons: tuple[str, ...]          # run-log counter suffixes of the rows left out (slip checks)
 
 
+# why the wheel row of a CAN row is left out: the run-log counter suffixes, by the code
+# :func:`_prepare_measurement` returns (0: not left out)
+WHEEL_REASONS = ("", "wheel_off_in_maneuver", "wheel_missing", "wheel_rejected_brake", "wheel_rejected_accel",
+                 "wheel_rejected_disagreement")
+
+
 def prepare_measurement(setup: VehicleAidSetup, row: Mapping[str, float], x: np.ndarray, u: np.ndarray,
                         tau_s: float, gravity_mps2: float, maneuver: bool) -> Prepared:
     """The measurement of one ``vehicle`` row (canonical units: m/s, Pa) at the filter step (x, u):
@@ -285,43 +367,58 @@ def prepare_measurement(setup: VehicleAidSetup, row: Mapping[str, float], x: np.
     row unless the wheels may slip (brake pressure, |a_x|, rear left-right disagreement beyond
     w_z t_r) unless inside the manoeuvre (nav.wheel_in_maneuver), and the NHC rows unless inside the
     manoeuvre (nav.nhc_in_maneuver)."""
-    speeds = [row.get(c, math.nan) for c in ALL_WHEEL_COLUMNS]
-    rear = [row.get(c, math.nan) for c in WHEEL_COLUMNS]
-    g3 = setup.gates
-    finite_all = all(math.isfinite(s) for s in speeds)
-    if setup.zupt and finite_all and max(abs(s) for s in speeds) <= setup.zupt_speed_max_mps:
-        var = np.full(3, setup.sigma_zupt_mps ** 2)
-        return Prepared(VehicleMeasurement(np.zeros(3), var, False, False, True, tau_s, gravity_mps2, *g3), ())
+    nan = math.nan
+    reason, formed, y, var, use_wheel, use_nhc, zupt = _prepare_measurement(
+        setup, float(row.get("wheel_speed_fl", nan)), float(row.get("wheel_speed_fr", nan)),
+        float(row.get("wheel_speed_rl", nan)), float(row.get("wheel_speed_rr", nan)),
+        float(row.get("brake_pressure", nan)), x, u, gravity_mps2, bool(maneuver))
+    reasons = (WHEEL_REASONS[reason],) if reason else ()
+    if not formed:
+        return Prepared(None, reasons)
+    return Prepared(VehicleMeasurement(y, var, use_wheel, use_nhc, zupt, tau_s, gravity_mps2, *setup.gates), reasons)
+
+
+@kernel
+def _prepare_measurement(setup: VehicleAidSetup, v_fl: float, v_fr: float, v_rl: float, v_rr: float,
+                         brake_pa: float, x: np.ndarray, u: np.ndarray, gravity_mps2: float, maneuver: bool):
+    """prepare_measurement's compiled body: (wheel reason code of WHEEL_REASONS, formed, y, var,
+    use_wheel, use_nhc, zupt)."""
+    finite_all = math.isfinite(v_fl) and math.isfinite(v_fr) and math.isfinite(v_rl) and math.isfinite(v_rr)
+    if setup.zupt and finite_all and max(abs(v_fl), abs(v_fr), abs(v_rl), abs(v_rr)) <= setup.zupt_speed_max_mps:
+        return 0, True, np.zeros(3), np.full(3, setup.sigma_zupt_mps ** 2), False, False, True
     acc_b = body_acceleration(x, u, gravity_mps2)
-    _, w_s = compensate_imu(u[U_F:U_F + 3].copy(), u[U_W:U_W + 3].copy(), x)
-    reasons: list[str] = []
+    _, w_s = compensate_imu(u[U_F:U_F + 3], u[U_W:U_W + 3], x)
+    reason = 0
     use_wheel = False
     v_wheel = math.nan
     if setup.wheel and x.shape[0] > I_SW and maneuver and not setup.wheel_in_maneuver:
-        reasons.append("wheel_off_in_maneuver")
+        reason = 1
     elif setup.wheel and x.shape[0] > I_SW:
-        brake = row.get("brake_pressure", math.nan)
-        if not all(math.isfinite(s) for s in rear):
-            reasons.append("wheel_missing")
-        elif math.isfinite(brake) and brake > setup.brake_max_pa:
-            reasons.append("wheel_rejected_brake")
+        if not (math.isfinite(v_rl) and math.isfinite(v_rr)):
+            reason = 2
+        elif math.isfinite(brake_pa) and brake_pa > setup.brake_max_pa:
+            reason = 3
         elif abs(acc_b[0]) > setup.accel_max_mps2:
-            reasons.append("wheel_rejected_accel")
-        elif abs((rear[0] - rear[1]) - w_s[2] * setup.track_rear_m) > wheel_disagreement_bound_mps(setup, rear):
-            reasons.append("wheel_rejected_disagreement")   # v_rl - v_rr = w_z t_r without slip
+            reason = 4
+        elif abs((v_rl - v_rr) - w_s[2] * setup.track_rear_m) > wheel_disagreement_bound_mps(setup, v_rl, v_rr):
+            reason = 5                                    # v_rl - v_rr = w_z t_r without slip
         else:
             use_wheel = True
-            v_wheel = 0.5 * (rear[0] + rear[1])
+            v_wheel = 0.5 * (v_rl + v_rr)
     use_nhc = setup.nhc and (setup.nhc_in_maneuver or not maneuver)
     if not use_wheel and not use_nhc:
-        return Prepared(None, tuple(reasons))
-    speed = v_wheel if use_wheel else float(rear_axle_velocity_b(x, w_s, setup.r_ra_b_m)[0])
-    sig_lat = nhc_lateral_sigma_mps(setup, speed, float(acc_b[1]))
-    y_lat = rear_axle_sideslip_velocity_mps(setup, speed, float(acc_b[1])) if setup.nhc_slip_model else 0.0
-    y = np.array([v_wheel if use_wheel else 0.0, y_lat, 0.0])
-    sig_wheel = wheel_sigma_mps(setup, speed, float(acc_b[0]), float(acc_b[1]))
-    var = np.array([sig_wheel ** 2, sig_lat ** 2, setup.sigma_nhc_vert_mps ** 2])
-    return Prepared(VehicleMeasurement(y, var, use_wheel, use_nhc, False, tau_s, gravity_mps2, *g3), tuple(reasons))
+        return reason, False, np.zeros(3), np.zeros(3), False, False, False
+    speed = v_wheel if use_wheel else rear_axle_velocity_b(x, w_s, setup.r_ra_b_m)[0]
+    sig_lat = nhc_lateral_sigma_mps(setup, speed, acc_b[1])
+    y = np.zeros(3)
+    y[0] = v_wheel if use_wheel else 0.0
+    y[1] = rear_axle_sideslip_velocity_mps(setup, speed, acc_b[1]) if setup.nhc_slip_model else 0.0
+    sig_wheel = wheel_sigma_mps(setup, speed, acc_b[0], acc_b[1])
+    var = np.empty(3)
+    var[0] = sig_wheel ** 2
+    var[1] = sig_lat ** 2
+    var[2] = setup.sigma_nhc_vert_mps ** 2
+    return reason, True, y, var, use_wheel, use_nhc, False
 
 
 @dataclass

@@ -20,7 +20,8 @@ from evade.consistency import chi2_quantile
 from evade.covcheck import check_stack, covcheck_on
 from evade.faults import GNSS_FORCED, GNSS_OUTAGE, IMU_GAP, FaultEvent
 from evade.geo import dcm_from_euler, earth_rate_n, geodetic_add_ned, normal_gravity, quat_from_dcm
-from evade.nav.aid import A_NHC, A_WHEEL, Prepared, VehicleAidSetup, prepare_measurement, vehicle_update
+from evade.nav.aid import (A_NHC, A_WHEEL, Prepared, VehicleAidSetup, VehicleUpdateLog, prepare_measurement,
+                           repropagate_with_vehicle_updates, vehicle_update)
 from evade.nav.delay import StateBuffer, buffer_capacity
 from evade.nav.eskf import (B_COURSE, B_POS, B_VEL, E_ATT, GAP_MIN_PERIODS, N_ERR, AidingSetup, GnssEpoch,
                             correct_state, gnss_update, propagate_block)
@@ -175,7 +176,7 @@ class VehicleBookkeeping:
     """The vehicle-motion updates applied within the ring buffer (re-applied when a delayed GNSS
     epoch is reprocessed before them) and the time of the newest one (nav.vehicle_aid_rate_hz)."""
 
-    applied: list[tuple[int, Any]] = field(default_factory=list)   # (global sample k, VehicleMeasurement)
+    applied: VehicleUpdateLog                 # at their global samples k
     last_t: float = -math.inf
 
 
@@ -200,7 +201,7 @@ class NavigationFilter:
         self.sol = Solution(x=np.zeros(self.setup.n_state), P=np.zeros((self.setup.n_err, self.setup.n_err)))
         self.init = InitWindow()
         self.gnss = GnssBookkeeping()
-        self.veh = VehicleBookkeeping()
+        self.veh = VehicleBookkeeping(VehicleUpdateLog(self.buf.capacity + 8))
         self.check_cov = covcheck_on(profile)        # debug.check_covariance (evade.covcheck)
         warn = gauss_markov_warning(self.setup.nav)
         if warn:
@@ -546,22 +547,15 @@ class NavigationFilter:
     def _reprocess_from(self, k_v: int) -> None:
         """Full reprocessing from the updated slot k_v (ch. 3.5.2.1), re-applying the vehicle-motion
         updates made after it at their own samples (their residuals from the re-run states)."""
-        oldest = self.buf.oldest()
-        self.veh.applied = [(k, m) for k, m in self.veh.applied if k >= oldest]
-        k_from = k_v
-        for k, meas in self.veh.applied:
-            if k <= k_v:
-                continue
-            self.buf.reprocess_from(k_from, self.setup.q_psd, self.setup.bias_rate_per_s, self.setup.dt_nominal,
-                                        self.setup.gap_var, k_to=k)
-            s = self.buf.slot(k)
-            res = vehicle_update(self.buf.x[s].copy(), self.buf.P[s].copy(), self.buf.u[s].copy(),
-                                 self.setup.vehicle.r_ra_b_m, meas)
-            if res.n_used:
-                self.buf.put(k, correct_state(self.buf.x[s].copy(), res.dx), res.P)
-            k_from = k
-        self.buf.reprocess_from(k_from, self.setup.q_psd, self.setup.bias_rate_per_s, self.setup.dt_nominal,
-                                self.setup.gap_var)
+        b, a = self.buf, self.veh.applied
+        if a.n == 0:
+            b.reprocess_from(k_v, self.setup.q_psd, self.setup.bias_rate_per_s, self.setup.dt_nominal,
+                             self.setup.gap_var)
+            return
+        first, count = a.window()
+        repropagate_with_vehicle_updates(k_v, b.k, self.setup.q_psd, self.setup.bias_rate_per_s, self.setup.dt_nominal,
+                                         self.setup.gap_var, b.t, b.x, b.P, b.u, self.setup.vehicle.r_ra_b_m, a.k, a.y,
+                                         a.var, a.flags, a.scalars, first, count)
 
     def on_vehicle(self, row: Mapping[str, Any]) -> dict[str, Any] | None:
         """Process one ``vehicle`` row (t, wheel_speed_fl..rr [m/s], brake_pressure [Pa]) at the
@@ -594,7 +588,7 @@ class NavigationFilter:
             self.sol.P[:, :] = res.P
             self.buf.put(self.sol.k, self.sol.x, self.sol.P)
             if self.setup.delay_mode == "reprocess":
-                self.veh.applied.append((self.sol.k, meas))
+                self.veh.applied.append(self.sol.k, meas)
             if self.check_cov:
                 check_stack(self.sol.P[None], np.array([t_row]), STAGE, "vehicle update")
         return {"innov": res.innov, "nis_blocks": res.nis_blocks, "accepted": res.accepted, "zupt": meas.zupt}
