@@ -71,7 +71,7 @@ def normal_gravity_dh(lat: float, height: float) -> float:
     return g0 * (-2.0 / a * (1.0 + WGS84_F + m - 2.0 * WGS84_F * s2) + 6.0 / (a * a) * height)
 
 
-@kernel
+@kernel(inline="always")
 def earth_rate_n_into(lat: float, out: np.ndarray) -> None:
     """out = omega_ie^n = [Omega cos(lat), 0, -Omega sin(lat)] (C.20) [rad/s]."""
     out[0] = OMEGA_IE_RAD_S * math.cos(lat)
@@ -87,7 +87,7 @@ def earth_rate_n(lat: float) -> np.ndarray:
     return out
 
 
-@kernel
+@kernel(inline="always")
 def transport_rate_n_into(lat: float, height: float, vel_n: np.ndarray, out: np.ndarray) -> None:
     """out = omega_en^n = [v_e/(R_e+h), -v_n/(R_n+h), -v_e tan(lat)/(R_e+h)] (C.21, height up) [rad/s]."""
     r_n, r_e = radii_of_curvature(lat)
@@ -104,7 +104,7 @@ def transport_rate_n(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray
     return out
 
 
-@kernel
+@kernel(inline="always")
 def skew_into(a: np.ndarray, out: np.ndarray) -> None:
     """out = [a x], so that a x b = [a x] b (C.9), (C.10)."""
     out[0, 0] = 0.0
@@ -126,7 +126,7 @@ def skew(a: np.ndarray) -> np.ndarray:
     return out
 
 
-@kernel
+@kernel(inline="always")
 def quat_mul_into(q1: np.ndarray, q2: np.ndarray, out: np.ndarray) -> None:
     """out = q1 o q2 (C.6), (C.7); ``out`` must not alias the inputs."""
     a1, b1, c1, d1 = q1[0], q1[1], q1[2], q1[3]
@@ -145,7 +145,7 @@ def quat_mul(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     return out
 
 
-@kernel
+@kernel(inline="always")
 def quat_from_rotvec_into(sigma: np.ndarray, out: np.ndarray) -> None:
     """out = unit quaternion of the orientation vector sigma ((3.4), (3.14), (C.5)); series near 0."""
     angle = math.sqrt(sigma[0] ** 2 + sigma[1] ** 2 + sigma[2] ** 2)
@@ -173,14 +173,14 @@ def quat_normalise(q: np.ndarray) -> np.ndarray:
     return q / n
 
 
-@kernel
+@kernel(inline="always")
 def quat_normalise_inplace(q: np.ndarray) -> None:
     n = math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
     for i in range(4):
         q[i] /= n
 
 
-@kernel
+@kernel(inline="always")
 def dcm_from_quat_into(q: np.ndarray, r: np.ndarray) -> None:
     """r = R_i^j(q_i^j) (C.8)."""
     a, b, c, d = q[0], q[1], q[2], q[3]
@@ -324,7 +324,7 @@ def wrap_angle(a):
 # Small fixed-size products written out: inside numba kernels ``@`` on 3x3 arrays goes through BLAS
 # with a call overhead that dominates a 3x3 product.
 
-@kernel
+@kernel(inline="always")
 def mat_vec3_into(r: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
     """out = r @ v for a 3x3 matrix (``out`` must not alias ``v``)."""
     for i in range(3):
@@ -339,7 +339,7 @@ def mat_vec3(r: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
-@kernel
+@kernel(inline="always")
 def mat_t_vec3_into(r: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
     """out = r.T @ v for a 3x3 matrix (``out`` must not alias ``v``)."""
     for i in range(3):
@@ -354,7 +354,7 @@ def mat_t_vec3(r: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
-@kernel
+@kernel(inline="always")
 def mat_mul3_into(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
     """out = a @ b for 3x3 matrices (``out`` must not alias ``a`` or ``b``)."""
     for i in range(3):

@@ -87,7 +87,7 @@ def n_err_of(x: np.ndarray) -> int:
     return x.shape[0] - 1
 
 
-@kernel
+@kernel(inline="always")
 def position_error_matrix_into(lat: float, height: float, vel_n: np.ndarray, f: np.ndarray) -> None:
     """f = F_p,p (C.13), completed with the v_d and meridian-convergence terms of the same order.
 
@@ -114,7 +114,7 @@ def position_error_matrix(lat: float, height: float, vel_n: np.ndarray) -> np.nd
     return f
 
 
-@kernel
+@kernel(inline="always")
 def earth_rate_lat_matrix_into(lat: float, f: np.ndarray) -> None:
     """f = F_1 = d omega_ie^n / d(lat, lon, h) (C.22)."""
     f[:, :] = 0.0
@@ -130,7 +130,7 @@ def earth_rate_lat_matrix(lat: float) -> np.ndarray:
     return f
 
 
-@kernel
+@kernel(inline="always")
 def transport_rate_pos_matrix_into(lat: float, height: float, vel_n: np.ndarray, f: np.ndarray) -> None:
     """f = F_2 = d omega_en^n / d(lat, lon, h) (C.23, garbled in the text; height up).
 
@@ -154,7 +154,7 @@ def transport_rate_pos_matrix(lat: float, height: float, vel_n: np.ndarray) -> n
     return f
 
 
-@kernel
+@kernel(inline="always")
 def geodetic_rate_matrices_into(lat: float, height: float, f3: np.ndarray, f4: np.ndarray) -> None:
     """f3, f4 = (F_3, F_4): F_3 = d(lat, lon, h) / d(dp^n) (C.24), third entry -1 because evade's
     height points up, and F_4 = d omega_en^n / d v^n (C.25); both scale with the same radii at height."""
@@ -177,7 +177,7 @@ def geodetic_rate_matrices(lat: float, height: float) -> tuple[np.ndarray, np.nd
     return f3, f4
 
 
-@kernel
+@kernel(inline="always")
 def _put3(F: np.ndarray, i0: int, j0: int, m: np.ndarray, scale: float) -> None:
     for i in range(3):
         for j in range(3):
@@ -196,7 +196,7 @@ def error_matrix_work() -> ErrorMatrixWork:
     return ErrorMatrixWork(np.empty((9, 3, 3)), np.empty((3, 3)))
 
 
-@kernel
+@kernel(inline="always")
 def error_state_matrix_into(F: np.ndarray, x: np.ndarray, f_star_b: np.ndarray, w_star_b: np.ndarray,
                             work: ErrorMatrixWork) -> None:
     """F = system matrix of the continuous error model (3.26), (C.11)-(C.25) (every entry written).
@@ -335,13 +335,13 @@ def imu_error_columns(F: np.ndarray, x: np.ndarray, r: np.ndarray, f_star_b: np.
 
 # ---------------------------------------------------------------- Gauss-Markov biases
 
-@kernel
+@kernel(inline="always")
 def gauss_markov_transition(rate_per_s: float, dt: float) -> float:
     """phi = exp(-dt / tau) of a first-order Gauss-Markov process (rate = 1/tau; 1 for a random walk)."""
     return math.exp(-rate_per_s * dt)
 
 
-@kernel
+@kernel(inline="always")
 def gauss_markov_variance(q_c: float, rate_per_s: float, dt: float) -> float:
     """Q_d = integral_0^dt phi(s)^2 q_c ds = q_c (1 - exp(-2 dt/tau)) tau / 2 of a first-order
     Gauss-Markov process with driving-noise PSD q_c (= sigma_b^2 (1 - phi^2) for q_c = 2 sigma_b^2
@@ -357,7 +357,7 @@ def gauss_markov_psd(sigma_b: float, tau_s: float) -> float:
     return 2.0 * sigma_b * sigma_b / tau_s
 
 
-@kernel
+@kernel(inline="always")
 def decay_biases(x: np.ndarray, bias_rate_per_s: np.ndarray, dt: float) -> None:
     """Nominal Gauss-Markov biases over dt, in place: b <- phi b (the mean of b_dot = -b/tau)."""
     for i in range(6):
@@ -404,7 +404,7 @@ def propagate_covariance(P: np.ndarray, F: np.ndarray, G: np.ndarray, q_psd: np.
                                     G[E_ATT:E_ATT + 3, W_GYRO:W_GYRO + 3].copy(), q_psd, bias_rate_per_s, dt)
 
 
-@kernel
+@kernel(inline="always")
 def propagate_covariance_rot_into(P: np.ndarray, F: np.ndarray, r_acc: np.ndarray, r_gyro: np.ndarray,
                                   q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt: float, fp: np.ndarray,
                                   fpf: np.ndarray, out: np.ndarray) -> None:

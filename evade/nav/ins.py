@@ -96,7 +96,7 @@ def apply_error_matrix(e: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
-@kernel
+@kernel(inline="always")
 def compensate_imu_into(f_b: np.ndarray, w_b: np.ndarray, x: np.ndarray, f_s: np.ndarray, w_s: np.ndarray) -> None:
     """f_s, w_s = the compensated specific force and rate f* = f~ - b_a, w* = w~ - b_w ((3.10),
     (3.11), (3.61), (3.62)); with the IMU error states f* = (I - E_a)(f~ - b_a),
@@ -117,7 +117,7 @@ def compensate_imu(f_b: np.ndarray, w_b: np.ndarray, x: np.ndarray) -> tuple[np.
     return f_s, w_s
 
 
-@kernel
+@kernel(inline="always")
 def position_velocity_rate(height: float, v: np.ndarray, r_b_n: np.ndarray, f_s: np.ndarray,
                            r_n: float, r_e: float, tan_lat: float, cos_lat: float, w_ie: np.ndarray,
                            g: float, kp: np.ndarray, kv: np.ndarray) -> None:
@@ -142,7 +142,7 @@ def position_velocity_rate(height: float, v: np.ndarray, r_b_n: np.ndarray, f_s:
     kv[2] += g
 
 
-@kernel
+@kernel(inline="always")
 def navigation_frame_rate_b_into(r_b_n: np.ndarray, lat: float, height: float, vel_n: np.ndarray,
                                  out: np.ndarray, w_ie: np.ndarray, w_en: np.ndarray) -> None:
     """out = rotation rate of the n-frame in body axes, R_b^n,T (omega_ie^n + omega_en^n) (3.12);
@@ -162,7 +162,7 @@ def navigation_frame_rate_b(r_b_n: np.ndarray, lat: float, height: float, vel_n:
     return out
 
 
-@kernel
+@kernel(inline="always")
 def attitude_increment_into(w_in_b: np.ndarray, w0_star: np.ndarray, w1_star: np.ndarray, dt: float,
                             d: np.ndarray) -> None:
     """Orientation-vector increment over one step (3.13) for a rate linear in time, into d.
@@ -178,7 +178,7 @@ def attitude_increment_into(w_in_b: np.ndarray, w0_star: np.ndarray, w1_star: np
     d[2] += (w0_star[0] * w1_star[1] - w0_star[1] * w1_star[0]) * k
 
 
-@kernel
+@kernel(inline="always")
 def attitude_update_into(q0: np.ndarray, d: np.ndarray, r: np.ndarray, q: np.ndarray) -> None:
     """q = q0 o r(d), normalised ((3.14), (3.15)); r is scratch for the increment quaternion."""
     quat_from_rotvec_into(d, r)
@@ -204,7 +204,7 @@ def mechanise_work() -> MechaniseWork:
                          np.empty((4, 3)), np.empty((4, 3)), np.empty((6, 3)))
 
 
-@kernel
+@kernel(inline="always")
 def mechanise_into(x: np.ndarray, f0_b: np.ndarray, w0_b: np.ndarray, f1_b: np.ndarray,
                    w1_b: np.ndarray, dt: float, out: np.ndarray, work: MechaniseWork) -> None:
     """One INS step from t to t+dt with raw IMU samples (f0, w0) at t and (f1, w1) at t+dt, into
