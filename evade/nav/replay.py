@@ -229,8 +229,10 @@ def nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profil
     roll, pitch, yaw = quat_to_euler_rows(np.nan_to_num(out_x[:, I_Q:I_Q + 4], nan=0.0))
     for a in (roll, pitch, yaw):
         a[~init] = np.nan
+    modes = ["init", "nominal", "lwm", "dr"]
     mm = profile["nav"]["maneuver_mode"]
-    mode = np.where(~init, "init", np.where(flag & (mm in ("lwm", "dr")), mm, "nominal"))
+    in_mode = modes.index(mm) if mm in ("lwm", "dr") else 1
+    mode_code = np.where(~init, 0, np.where(flag, in_mode, 1)).astype(np.int8)
     df = pd.DataFrame({"t": t, "lat": out_x[:, I_LAT], "lon": out_x[:, I_LON], "height": out_x[:, I_HEIGHT],
                        "vel_n": out_x[:, I_VEL], "vel_e": out_x[:, I_VEL + 1], "vel_d": out_x[:, I_VEL + 2],
                        "roll": roll, "pitch": pitch, "yaw": yaw})
@@ -246,7 +248,7 @@ def nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profil
     for j in range(out_x.shape[1] - I_SFA):    # nav.imu_error_states (evade.nav.imu_model)
         df[IMU_ERR_NAMES[j]] = out_x[:, I_SFA + j]
         df[f"sigma_{IMU_ERR_NAMES[j]}"] = out_sig[:, I_SFA + j - 1]
-    df["mode"] = pd.Categorical(mode, categories=["init", "nominal", "lwm", "dr"])
+    df["mode"] = pd.Categorical.from_codes(mode_code, categories=modes)
     df["maneuver_active"] = flag
     df["gnss_update"] = upd
     df["course_aided"] = course
