@@ -35,10 +35,10 @@ from typing import Any, Mapping, NamedTuple
 import numpy as np
 import pandas as pd
 
-from evade.geo import dcm_from_quat, skew
+from evade.geo import dcm_from_quat, normal_gravity, skew
 from evade.nav.eskf import (E_ATT, E_BW, E_SW, E_VEL, N_ERR, correct_state, innovation_nis, kalman_update, n_err_of,
                              repropagate)
-from evade.nav.ins import I_Q, I_SW, I_VEL, U_F, U_W, compensate_imu
+from evade.nav.ins import I_HEIGHT, I_LAT, I_Q, I_SW, I_VEL, U_F, U_W, compensate_imu
 from evade.jit import kernel
 from evade.runlog import RunLog
 
@@ -197,19 +197,26 @@ class VehicleUpdateLog:
     def clear(self) -> None:
         self.n = 0
 
-    def append(self, k: int, meas: VehicleMeasurement) -> None:
-        i = self.n % len(self.k)
-        self.k[i] = k
-        self.y[i] = meas.y
-        self.var[i] = meas.var
-        self.flags[i] = (meas.use_wheel, meas.use_nhc, meas.zupt)
-        self.scalars[i] = (meas.tau_s, meas.gravity_mps2, meas.gate_1dof, meas.gate_2dof, meas.gate_3dof)
-        self.n += 1
+    def next_slot(self) -> int:
+        """The entry the next update goes into (:func:`log_measurement`, then ``n += 1``)."""
+        return self.n % len(self.k)
 
     def window(self) -> tuple[int, int]:
         """(first, count): the logged updates still in the ring, oldest first."""
         count = min(self.n, len(self.k))
         return self.n - count, count
+
+
+@kernel
+def log_measurement(log_k: np.ndarray, y: np.ndarray, var: np.ndarray, flags: np.ndarray, scalars: np.ndarray,
+                    i: int, k: int, meas: VehicleMeasurement) -> None:
+    """Entry i of a VehicleUpdateLog's arrays = the update ``meas`` applied at filter sample k."""
+    log_k[i] = k
+    y[i] = meas.y
+    var[i] = meas.var
+    flags[i, 0], flags[i, 1], flags[i, 2] = meas.use_wheel, meas.use_nhc, meas.zupt
+    scalars[i, 0], scalars[i, 1] = meas.tau_s, meas.gravity_mps2
+    scalars[i, 2], scalars[i, 3], scalars[i, 4] = meas.gate_1dof, meas.gate_2dof, meas.gate_3dof
 
 
 @kernel
@@ -360,6 +367,14 @@ WHEEL_REASONS = ("", "wheel_off_in_maneuver", "wheel_missing", "wheel_rejected_b
                  "wheel_rejected_disagreement")
 
 
+def row_values(row: Mapping[str, float]) -> tuple[float, float, float, float, float]:
+    """(v_fl, v_fr, v_rl, v_rr [m/s], brake pressure [Pa]) of a ``vehicle`` row, NaN where missing."""
+    nan = math.nan
+    return (float(row.get("wheel_speed_fl", nan)), float(row.get("wheel_speed_fr", nan)),
+            float(row.get("wheel_speed_rl", nan)), float(row.get("wheel_speed_rr", nan)),
+            float(row.get("brake_pressure", nan)))
+
+
 def prepare_measurement(setup: VehicleAidSetup, row: Mapping[str, float], x: np.ndarray, u: np.ndarray,
                         tau_s: float, gravity_mps2: float, maneuver: bool) -> Prepared:
     """The measurement of one ``vehicle`` row (canonical units: m/s, Pa) at the filter step (x, u):
@@ -367,11 +382,8 @@ def prepare_measurement(setup: VehicleAidSetup, row: Mapping[str, float], x: np.
     row unless the wheels may slip (brake pressure, |a_x|, rear left-right disagreement beyond
     w_z t_r) unless inside the manoeuvre (nav.wheel_in_maneuver), and the NHC rows unless inside the
     manoeuvre (nav.nhc_in_maneuver)."""
-    nan = math.nan
-    reason, formed, y, var, use_wheel, use_nhc, zupt = _prepare_measurement(
-        setup, float(row.get("wheel_speed_fl", nan)), float(row.get("wheel_speed_fr", nan)),
-        float(row.get("wheel_speed_rl", nan)), float(row.get("wheel_speed_rr", nan)),
-        float(row.get("brake_pressure", nan)), x, u, gravity_mps2, bool(maneuver))
+    reason, formed, y, var, use_wheel, use_nhc, zupt = _prepare_measurement(setup, *row_values(row), x, u,
+                                                                             gravity_mps2, bool(maneuver))
     reasons = (WHEEL_REASONS[reason],) if reason else ()
     if not formed:
         return Prepared(None, reasons)
@@ -419,6 +431,35 @@ def _prepare_measurement(setup: VehicleAidSetup, v_fl: float, v_fr: float, v_rl:
     var[1] = sig_lat ** 2
     var[2] = setup.sigma_nhc_vert_mps ** 2
     return reason, True, y, var, use_wheel, use_nhc, False
+
+
+@kernel
+def vehicle_aid_step(setup: VehicleAidSetup, v_fl: float, v_fr: float, v_rl: float, v_rr: float, brake_pa: float,
+                     x: np.ndarray, P: np.ndarray, u: np.ndarray, tau_s: float, maneuver: bool, buf_x: np.ndarray,
+                     buf_P: np.ndarray, slot: int, log_k: np.ndarray, log_y: np.ndarray, log_var: np.ndarray,
+                     log_flags: np.ndarray, log_scalars: np.ndarray, log_i: int, k: int, keep: bool):
+    """One ``vehicle`` row at the filter's newest sample k (state x, covariance P, raw IMU sample
+    u): the measurement of :func:`prepare_measurement` and the update of :func:`vehicle_update` in
+    one compiled call. The corrected state and covariance go into x, P (in place) and ring-buffer
+    slot ``slot``; with ``keep`` (the full reprocessing) the measurement into entry ``log_i`` of a
+    VehicleUpdateLog. Returns (wheel reason code, formed, use_wheel, use_nhc, zupt, innov,
+    nis_blocks, accepted, n_used)."""
+    g = normal_gravity(x[I_LAT], x[I_HEIGHT])
+    reason, formed, y, var, use_wheel, use_nhc, zupt = _prepare_measurement(setup, v_fl, v_fr, v_rl, v_rr, brake_pa,
+                                                                             x, u, g, maneuver)
+    if not formed:
+        return reason, False, False, False, False, np.full(3, np.nan), np.full(2, np.nan), np.zeros(2, np.int64), 0
+    meas = VehicleMeasurement(y, var, use_wheel, use_nhc, zupt, tau_s, g, setup.gates[0], setup.gates[1],
+                              setup.gates[2])
+    dx, Pn, innov, nis_b, acc, m = _vehicle_update(x, P, u, setup.r_ra_b_m, meas)
+    if m:
+        x[:] = correct_state(x, dx)
+        P[:, :] = Pn
+        buf_x[slot] = x
+        buf_P[slot] = P
+        if keep:
+            log_measurement(log_k, log_y, log_var, log_flags, log_scalars, log_i, k, meas)
+    return reason, True, use_wheel, use_nhc, zupt, innov, nis_b, acc, m
 
 
 @dataclass

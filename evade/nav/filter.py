@@ -20,8 +20,8 @@ from evade.consistency import chi2_quantile
 from evade.covcheck import check_stack, covcheck_on
 from evade.faults import GNSS_FORCED, GNSS_OUTAGE, IMU_GAP, FaultEvent
 from evade.geo import dcm_from_euler, earth_rate_n, geodetic_add_ned, normal_gravity, quat_from_dcm
-from evade.nav.aid import (A_NHC, A_WHEEL, Prepared, VehicleAidSetup, VehicleUpdateLog, prepare_measurement,
-                           repropagate_with_vehicle_updates, vehicle_update)
+from evade.nav.aid import (A_NHC, A_WHEEL, WHEEL_REASONS, VehicleAidSetup, VehicleUpdateLog,
+                           repropagate_with_vehicle_updates, row_values, vehicle_aid_step)
 from evade.nav.delay import StateBuffer, buffer_capacity
 from evade.nav.eskf import (B_COURSE, B_POS, B_VEL, E_ATT, GAP_MIN_PERIODS, N_ERR, AidingSetup, GnssEpoch,
                             correct_state, gnss_update, propagate_block)
@@ -566,32 +566,30 @@ class NavigationFilter:
         t_row = float(row["t"])
         if not vs.any or not self.sol.initialised or t_row < self.veh.last_t + vs.period_s - 1e-9:
             return None
-        tau = max(0.0, t_row - self.sol.t)
-        g = normal_gravity(self.sol.x[I_LAT], self.sol.x[I_HEIGHT])
-        prep: Prepared = prepare_measurement(vs, row, self.sol.x, self.sol.u, tau, g, self.sol.maneuver)
-        for r in prep.reasons:
-            self.log.count(f"nav.{r}")
-        if prep.meas is None:
+        a = self.veh.applied
+        keep = self.setup.delay_mode == "reprocess"
+        reason, formed, use_wheel, use_nhc, zupt, innov, nis_b, acc, m = vehicle_aid_step(
+            vs, *row_values(row), self.sol.x, self.sol.P, self.sol.u, max(0.0, t_row - self.sol.t),
+            bool(self.sol.maneuver), self.buf.x, self.buf.P, self.buf.slot(self.sol.k), a.k, a.y, a.var, a.flags,
+            a.scalars, a.next_slot(), self.sol.k, keep)
+        if reason:
+            self.log.count(f"nav.{WHEEL_REASONS[reason]}")
+        if not formed:
             return None
         self.veh.last_t = t_row
-        meas = prep.meas
-        res = vehicle_update(self.sol.x.copy(), self.sol.P.copy(), self.sol.u.copy(), vs.r_ra_b_m, meas)
-        if meas.zupt:
-            self.log.count("nav.zupt_updates" if res.accepted[A_NHC] else "nav.zupt_rejected_gate")
+        if zupt:
+            self.log.count("nav.zupt_updates" if acc[A_NHC] else "nav.zupt_rejected_gate")
         else:
-            if meas.use_wheel:
-                self.log.count("nav.wheel_updates" if res.accepted[A_WHEEL] else "nav.wheel_rejected_gate")
-            if meas.use_nhc:
-                self.log.count("nav.nhc_updates" if res.accepted[A_NHC] else "nav.nhc_rejected_gate")
-        if res.n_used:
-            self.sol.x[:] = correct_state(self.sol.x, res.dx)
-            self.sol.P[:, :] = res.P
-            self.buf.put(self.sol.k, self.sol.x, self.sol.P)
-            if self.setup.delay_mode == "reprocess":
-                self.veh.applied.append(self.sol.k, meas)
+            if use_wheel:
+                self.log.count("nav.wheel_updates" if acc[A_WHEEL] else "nav.wheel_rejected_gate")
+            if use_nhc:
+                self.log.count("nav.nhc_updates" if acc[A_NHC] else "nav.nhc_rejected_gate")
+        if m:
+            if keep:
+                a.n += 1
             if self.check_cov:
                 check_stack(self.sol.P[None], np.array([t_row]), STAGE, "vehicle update")
-        return {"innov": res.innov, "nis_blocks": res.nis_blocks, "accepted": res.accepted, "zupt": meas.zupt}
+        return {"innov": innov, "nis_blocks": nis_b, "accepted": acc, "zupt": zupt}
 
     def _noise(self, row: Mapping[str, Any], mode: str) -> tuple[np.ndarray, np.ndarray, float]:
         """Standard deviations (position NED [3], velocity [3], course) of R_nom or R_lw (Table C.2)."""

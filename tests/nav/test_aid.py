@@ -213,3 +213,55 @@ def test_vehicle_rows_thin_the_records_as_the_streaming_feed_does():
     want = [r for r in vehicle_records(df) if thin.keep(r["t"])]
     got = vehicle_rows(df, prof, RunLog())
     assert 0 < len(got) < len(df) and got == want
+
+
+@pytest.mark.parametrize("case", ["wheel_and_nhc", "braking", "in_maneuver", "zupt", "gated"])
+def test_fused_vehicle_step_equals_prepare_update_and_correct(case):
+    """vehicle_aid_step (the filter's one compiled call per CAN row) is prepare_measurement, then
+    vehicle_update, then correct_state, written into the state, covariance, ring-buffer slot and
+    VehicleUpdateLog entry: the same numbers bit for bit, and the measurement it logs is the one
+    prepare_measurement forms."""
+    from evade.nav.aid import VehicleUpdateLog, logged_measurement, row_values, vehicle_aid_step
+    from evade.geo import normal_gravity
+    s = _setup()
+    x = make_state_sw(scale=0.004, vel=(0.0, 0.0, 0.0) if case == "zupt" else (9.0, 0.05, 0.01),
+                      euler=(0.01, -0.02, 0.0), b_a=(0.01, -0.02, 0.0), b_w=(0.0, 0.001, 0.0))
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(16, 16)) * 0.05
+    P = a @ a.T + np.eye(16) * 1e-3
+    u = np.array([0.3, -0.4, -9.7, 0.01, -0.02, 0.05])
+    row = {"wheel_speed_fl": 9.1, "wheel_speed_fr": 9.0, "wheel_speed_rl": 9.05, "wheel_speed_rr": 8.95,
+           "brake_pressure": 0.0}
+    maneuver = case == "in_maneuver"
+    if case == "braking":
+        row["brake_pressure"] = 3e6
+    if case == "zupt":
+        row = {k: (0.0 if k.startswith("wheel") else v) for k, v in row.items()}
+    if case == "gated":
+        s = s._replace(gates=(1e-9, 1e-9, 1e-9))
+    g = normal_gravity(x[0], x[2])
+    prep = prepare_measurement(s, row, x, u, 0.004, g, maneuver)
+    log = VehicleUpdateLog(8)
+    buf_x, buf_P = np.zeros((4, 17)), np.zeros((4, 16, 16))
+    xs, Ps = x.copy(), P.copy()
+    reason, formed, use_wheel, use_nhc, zupt, innov, nis_b, acc, m = vehicle_aid_step(
+        s, *row_values(row), xs, Ps, u, 0.004, maneuver, buf_x, buf_P, 2, log.k, log.y, log.var, log.flags,
+        log.scalars, log.next_slot(), 11, True)
+    assert bool(reason) == bool(prep.reasons) and formed == (prep.meas is not None)
+    if prep.meas is None:
+        assert m == 0 and np.array_equal(xs, x) and np.array_equal(Ps, P)
+        return
+    res = vehicle_update(x, P, u, s.r_ra_b_m, prep.meas)
+    assert (use_wheel, use_nhc, zupt) == (prep.meas.use_wheel, prep.meas.use_nhc, prep.meas.zupt)
+    assert m == res.n_used and np.array_equal(acc, res.accepted)
+    assert np.array_equal(innov, res.innov, equal_nan=True) and np.array_equal(nis_b, res.nis_blocks, equal_nan=True)
+    if case == "gated":
+        assert m == 0 and np.array_equal(xs, x) and not buf_x.any()
+        return
+    assert m > 0
+    assert np.array_equal(xs, correct_state(x, res.dx)) and np.array_equal(Ps, res.P)
+    assert np.array_equal(buf_x[2], xs) and np.array_equal(buf_P[2], Ps)
+    logged = logged_measurement(log.y, log.var, log.flags, log.scalars, 0)
+    assert log.k[0] == 11
+    for got, want in zip(logged, prep.meas):
+        assert np.array_equal(np.asarray(got), np.asarray(want))
