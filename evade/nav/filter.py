@@ -428,7 +428,7 @@ class NavigationFilter:
         """Process one GNSS epoch; returns its innovations/NIS/gate report (None when not used)."""
         t_avail = float(row["t_avail"])
         t_valid = float(row.get("t_valid", np.nan))
-        if not np.isfinite(t_valid):
+        if not math.isfinite(t_valid):
             t_valid = t_avail
         if not self._gnss_usable(row):
             self.log.count("nav.gnss_unusable")
@@ -511,7 +511,7 @@ class NavigationFilter:
         else:
             self.gnss.consecutive_rejects = 0
         for j, name in ((B_POS, "pos"), (B_VEL, "vel"), (B_COURSE, "course")):
-            if np.isfinite(nis_b[j]) and not acc[j]:
+            if math.isfinite(nis_b[j]) and not acc[j]:
                 report["gated"] = True
                 self.log.count(f"nav.gnss_rejected_{name}")
         report["nis_formed"], report["n_formed"] = res.nis_formed, res.n_formed

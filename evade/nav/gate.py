@@ -99,7 +99,7 @@ def readmit_due(book: Any, res: GnssUpdate, t_valid: float, mode: str, outage_s:
     outage is a gap without any epoch (a stretch of rejected epochs is not one: a receiver that is
     off for a while stays out for that many epochs). Updates ``book`` (the filter's
     GnssBookkeeping: reject_streak, last_clean_t, last_epoch_t)."""
-    rejected = any(np.isfinite(res.nis_blocks[j]) and not res.accepted[j] for j in (B_POS, B_VEL))
+    rejected = any(math.isfinite(res.nis_blocks[j]) and not res.accepted[j] for j in (B_POS, B_VEL))
     since = book.last_clean_t if tracking_epochs <= 2 else book.last_epoch_t
     after_gap = t_valid - since > outage_s
     book.last_epoch_t = t_valid
