@@ -253,8 +253,9 @@ class _Estimator:
         self.selector_state = sel.state
         chosen = sel.adaptive & own["active"].to_numpy(bool)
         self.last_choice = chosen
-        out = nom.copy()
-        out.loc[chosen] = own.loc[chosen]
+        out = nom                     # the nominal filter's table, built for this call only
+        if chosen.any():
+            out.loc[chosen] = own.loc[chosen]
         reason[:] = np.where(chosen, reason, reason_nom)
         out["adaptive_selected"] = chosen
         out["adapt_fx"] = chosen & own["obs_fx"].to_numpy(bool)

@@ -61,6 +61,8 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
+from evade.jit import kernel
+
 NAV_COLUMNS = ("vel_n_cg", "vel_e_cg", "yaw", "sigma_vel_n", "sigma_vel_e", "sigma_yaw")
 
 
@@ -175,23 +177,32 @@ def yardstick_nll(v_y, var_own, yard: NavLateralVelocity, sigma_floor_mps: float
 def select_rows(t, nll_adaptive, nll_nominal, st: SelectorSettings, state: SelectorState) -> Selection:
     """(Y4), (Y5) over the steps t: where both likelihoods are finite D moves, otherwise it and the
     choice hold."""
-    n = len(t)
-    chosen = np.zeros(n, dtype=bool)
+    chosen, d_out, d, ada, t_last = _select_rows(np.ascontiguousarray(t, float), np.ascontiguousarray(nll_adaptive, float),
+                                                 np.ascontiguousarray(nll_nominal, float), float(st.window_s),
+                                                 float(st.margin), float(st.cost), float(st.d_max), float(state.d),
+                                                 bool(state.adaptive), float(state.t_last))
+    return Selection(chosen, d_out, SelectorState(d, ada, t_last))
+
+
+@kernel
+def _select_rows(t, nll_adaptive, nll_nominal, window_s, margin, cost, d_max, d, ada, t_last):
+    """select_rows' compiled loop: (chosen, D per step, D, adaptive, t_last at the end)."""
+    n = t.shape[0]
+    chosen = np.zeros(n, dtype=np.bool_)
     d_out = np.full(n, np.nan)
-    d, ada, t_last = state
     for k in range(n):
-        diff = nll_adaptive[k] - nll_nominal[k] + st.cost
+        diff = nll_adaptive[k] - nll_nominal[k] + cost
         if math.isfinite(diff):
             dt = t[k] - t_last if math.isfinite(t_last) else 0.0
-            d = min(max(math.exp(-max(dt, 0.0) / st.window_s) * d + diff, -st.d_max), st.d_max)  # (Y4)
+            d = min(max(math.exp(-max(dt, 0.0) / window_s) * d + diff, -d_max), d_max)       # (Y4)
             t_last = t[k]
             if ada and d > 0.0:                                                         # (Y5)
                 ada = False
-            elif not ada and d < -st.margin:
+            elif not ada and d < -margin:
                 ada = True
         chosen[k] = ada
         d_out[k] = d
-    return Selection(chosen, d_out, SelectorState(d, ada, t_last))
+    return chosen, d_out, d, ada, t_last
 
 
 def new_selector_state() -> SelectorState:
