@@ -167,7 +167,9 @@ def _decode(ctx: DecodeContext, registry: Registry, progress: Callable[..., None
         for name, df in out.tables.items():
             tcol = _TIME_COLUMN.get(name, "t")
             if tcol in df and len(df):
-                df["utc"] = pd.to_datetime(out.clock.utc_ns(df[tcol].to_numpy(np.float64)), utc=True)
+                # int64 ns viewed as datetime64 (pandas parses a plain int64 array element by element)
+                ns = np.asarray(out.clock.utc_ns(df[tcol].to_numpy(np.float64)), np.int64)
+                df["utc"] = pd.to_datetime(ns.view("M8[ns]"), utc=True)
     return out
 
 
