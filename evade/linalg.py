@@ -15,25 +15,50 @@ from evade.jit import kernel
 
 
 @kernel
-def matmul_small(a, b):
-    """a @ b for small matrices; zero entries of a are skipped (the Jacobians are sparse)."""
+def matmul_small_into(a, b, out):
+    """out <- a @ b for small matrices; zero entries of a are skipped (the Jacobians are sparse).
+    ``out`` (rows of a, columns of b) must not share memory with a or b."""
     n, k = a.shape
     m = b.shape[1]
-    out = np.zeros((n, m))
+    for i in range(n):
+        for j in range(m):
+            out[i, j] = 0.0
     for i in range(n):
         for l in range(k):
             ail = a[i, l]
             if ail != 0.0:
                 for j in range(m):
                     out[i, j] += ail * b[l, j]
+
+
+@kernel
+def matmul_small(a, b):
+    """a @ b for small matrices (matmul_small_into into a new array)."""
+    out = np.empty((a.shape[0], b.shape[1]))
+    matmul_small_into(a, b, out)
     return out
 
 
 @kernel
+def matmul_abt_into(a, b, out):
+    """out <- a @ b.T without the transposed copy (matmul_small_into on the transposed view): the
+    same sums in the same order as matmul_small(a, b.T.copy()), so the same bits."""
+    matmul_small_into(a, b.T, out)
+
+
+@kernel
 def matmul_abt(a, b):
-    """a @ b.T for small matrices without the transposed copy (matmul_small on the transposed view):
-    the same sums in the same order as matmul_small(a, b.T.copy()), so the same bits."""
-    return matmul_small(a, b.T)
+    """a @ b.T for small matrices (matmul_abt_into into a new array)."""
+    out = np.empty((a.shape[0], b.shape[0]))
+    matmul_abt_into(a, b, out)
+    return out
+
+
+@kernel(inline="always")
+def leading_block(flat, rows, cols):
+    """The first rows * cols entries of the 1-d scratch array ``flat`` as a C-contiguous (rows, cols)
+    matrix (a view, no copy): room for matrices whose size varies from call to call."""
+    return flat[:rows * cols].reshape((rows, cols))
 
 
 @kernel
@@ -62,10 +87,13 @@ def matvec_small(a, x):
 
 
 @kernel
-def solve_spd_right(b, s):
-    """b s^-1 for a symmetric positive definite s (Cholesky); all NaN when s is not positive definite."""
+def solve_spd_right_into(b, s, low, z, out):
+    """out <- b s^-1 for a symmetric positive definite s (Cholesky), with the scratch ``low``
+    (m, m) for the factor and ``z`` (m,); ``out`` all NaN when s is not positive definite."""
     m = s.shape[0]
-    low = np.zeros((m, m))
+    for i in range(m):
+        for j in range(m):
+            low[i, j] = 0.0
     for i in range(m):
         for j in range(i + 1):
             acc = s[i, j]
@@ -73,13 +101,12 @@ def solve_spd_right(b, s):
                 acc -= low[i, k] * low[j, k]
             if i == j:
                 if acc <= 0.0:
-                    return np.full(b.shape, np.nan)
+                    out[:, :] = np.nan
+                    return
                 low[i, i] = math.sqrt(acc)
             else:
                 low[i, j] = acc / low[j, j]
     n = b.shape[0]
-    out = np.empty((n, m))
-    z = np.empty(m)
     for r in range(n):
         # solve s x = b[r] (s symmetric): L z = b[r], L^T x = z
         for i in range(m):
@@ -92,4 +119,13 @@ def solve_spd_right(b, s):
             for k in range(i + 1, m):
                 acc -= low[k, i] * out[r, k]
             out[r, i] = acc / low[i, i]
+
+
+@kernel
+def solve_spd_right(b, s):
+    """b s^-1 for a symmetric positive definite s (solve_spd_right_into into a new array); all NaN
+    when s is not positive definite."""
+    m = s.shape[0]
+    out = np.empty((b.shape[0], m))
+    solve_spd_right_into(b, s, np.empty((m, m)), np.empty(m), out)
     return out

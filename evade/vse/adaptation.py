@@ -9,9 +9,10 @@ from typing import NamedTuple
 import numpy as np
 
 from evade.jit import kernel
-from evade.vse.ekf import discrete_transition
+from evade.linalg import leading_block
+from evade.vse.ekf import discrete_transition_into
 from evade.vse.layout import (NW, NX, NY, NY_NAV, X_THETA_FX, X_THETA_FY, Y_THETA_FX, Y_THETA_FY)
-from evade.vse.observability import assess_observability
+from evade.vse.observability import ObservabilityScratch, assess_observability_into, new_observability_scratch
 
 
 class AdaptationGate(NamedTuple):
@@ -35,14 +36,28 @@ class MeasurementStack(NamedTuple):
     s: np.ndarray        # (NW, m)
 
 
+class GateScratch(NamedTuple):
+    """The intermediates of adaptation_gate (new_gate_scratch)."""
+
+    ad: np.ndarray                       # (NX, NX) A T_s of (4.34)
+    f_obs: np.ndarray                    # (NX, NX) F of the observability test
+    obs: ObservabilityScratch
+
+
+@kernel
+def new_gate_scratch():
+    return GateScratch(np.empty((NX, NX)), np.empty((NX, NX)), new_observability_scratch(NY, NX))
+
+
 @kernel(inline="always")
-def adaptation_gate(dfz, dhz, dt_obs, cfg):
+def adaptation_gate(dfz, dhz, dt_obs, cfg, sc):
     """(4.44)-(4.47) on the model linearised at the prior (df/dz, dh/dz); never observable when the
-    estimator is not adaptive (cfg.adaptive false)."""
-    f_obs = discrete_transition(dfz[:, 0:NX], dt_obs)
-    h_full = dhz[:, 0:NX].copy()
-    o_fx, o_fy, n_fxfy, n_fx, n_fy = assess_observability(h_full, f_obs, cfg.cond_threshold_fxfy,
-                                                          cfg.cond_threshold_fx, cfg.cond_threshold_fy)
+    estimator is not adaptive (cfg.adaptive false). ``sc`` from new_gate_scratch."""
+    f_obs = sc.f_obs
+    discrete_transition_into(dfz[:, 0:NX], dt_obs, sc.ad, f_obs)
+    o_fx, o_fy, n_fxfy, n_fx, n_fy = assess_observability_into(dhz[:, 0:NX], f_obs, cfg.cond_threshold_fxfy,
+                                                               cfg.cond_threshold_fx, cfg.cond_threshold_fy,
+                                                               sc.obs)
     if not cfg.adaptive:
         o_fx = False
         o_fy = False
@@ -64,10 +79,9 @@ def hold_virtual_measurements(hold, x, gate):
 
 
 @kernel(inline="always")
-def measurement_rows(gate):
-    """The rows of y used in the update: the nav rows a_x, a_y, psi', v_CG, plus the virtual row of
-    each adaptation state judged unobservable."""
-    rows = np.empty(NY, dtype=np.int64)
+def measurement_rows_into(gate, rows):
+    """The rows of y used in the update into ``rows`` (NY,): the nav rows a_x, a_y, psi', v_CG,
+    plus the virtual row of each adaptation state judged unobservable; returns how many."""
     m = NY_NAV
     for a in range(NY_NAV):
         rows[a] = a
@@ -77,19 +91,40 @@ def measurement_rows(gate):
     if not gate.obs_fy:
         rows[m] = Y_THETA_FY
         m += 1
-    return rows[:m]
+    return m
+
+
+class MeasurementBuffers(NamedTuple):
+    """Room for the largest MeasurementStack (NY rows; new_measurement_buffers); R and S_k of m
+    rows are the leading m x m, NW x m of the flat ones (linalg.leading_block)."""
+
+    rows: np.ndarray     # (NY,) int64
+    y: np.ndarray        # (NY,)
+    h: np.ndarray        # (NY,)
+    h_x: np.ndarray      # (NY, NX)
+    r: np.ndarray        # (NY NY,)
+    s: np.ndarray        # (NW NY,)
+
+
+@kernel
+def new_measurement_buffers():
+    return MeasurementBuffers(np.empty(NY, dtype=np.int64), np.empty(NY), np.empty(NY), np.empty((NY, NX)),
+                              np.empty(NY * NY), np.empty(NW * NY))
 
 
 @kernel(inline="always")
-def stack_measurements(idx, y_nav, hold, hval, dhz, r_diag, s_c):
-    """y, h(x), H = dh/dx, R and S_k restricted to the rows ``idx``; the virtual rows measure
-    the held values."""
-    m = idx.shape[0]
-    y_meas = np.empty(m)
-    h_pred = np.empty(m)
-    hm = np.empty((m, NX))
-    rm = np.zeros((m, m))
-    sm = np.empty((NW, m))
+def stack_measurements_into(idx, m, y_nav, hold, hval, dhz, r_diag, s_c, buf):
+    """y, h(x), H = dh/dx, R and S_k restricted to the rows idx[:m], written into ``buf``
+    (MeasurementBuffers) and returned as a MeasurementStack of m rows (views of buf); the virtual
+    rows measure the held values."""
+    y_meas = buf.y[:m]
+    h_pred = buf.h[:m]
+    hm = buf.h_x[:m]
+    rm = leading_block(buf.r, m, m)
+    sm = leading_block(buf.s, NW, m)
+    for a in range(m):
+        for b in range(m):
+            rm[a, b] = 0.0
     for a in range(m):
         row = idx[a]
         if row < NY_NAV:
@@ -97,9 +132,11 @@ def stack_measurements(idx, y_nav, hold, hval, dhz, r_diag, s_c):
         else:
             y_meas[a] = hold[row - Y_THETA_FX]
         h_pred[a] = hval[row]
-        hm[a, :] = dhz[row, 0:NX]
+        for j in range(NX):
+            hm[a, j] = dhz[row, j]
         rm[a, a] = r_diag[row]
-        sm[:, a] = s_c[:, row]
+        for w in range(NW):
+            sm[w, a] = s_c[w, row]
     return MeasurementStack(y_meas, h_pred, hm, rm, sm)
 
 

@@ -48,8 +48,8 @@ from typing import NamedTuple
 import numpy as np
 
 from evade.jit import kernel
-from evade.linalg import matmul_small, solve_spd_right
-from evade.vse.layout import NY_NAV, THX, THY, X_THETA_FX, X_THETA_FY
+from evade.linalg import matmul_abt_into, matmul_small_into, solve_spd_right_into
+from evade.vse.layout import NX, NY_NAV, THX, THY, X_THETA_FX, X_THETA_FY
 
 # layout of the guard sums (FilterArrays.guard): per theta (fx, fy) G, I, I2 and the offset's
 # G_b, I_b; then E and N
@@ -82,30 +82,76 @@ class GuardDecision(NamedTuple):
     score_fy: float
 
 
+class NavInnovationScratch(NamedTuple):
+    """The intermediates of the nav rows' innovation covariance, its likelihood and the guard's
+    score sums (new_nav_innovation_scratch)."""
+
+    gs: np.ndarray         # (NX, NY_NAV) G S_k of the nav rows
+    hgs: np.ndarray        # (NY_NAV, NY_NAV) H G S_k
+    hp: np.ndarray         # (NY_NAV, NX) H P
+    s: np.ndarray          # (NY_NAV, NY_NAV) S before the symmetrisation
+    low: np.ndarray        # (NY_NAV, NY_NAV) Cholesky factor of S (G7)
+    z: np.ndarray          # (NY_NAV,)
+    b: np.ndarray          # (5, N_FORCE_ROWS) nu, h_Fx, h_Fy and the offsets of (G1)-(G6)
+    w: np.ndarray          # (5, N_FORCE_ROWS) the same times S^-1
+    low_force: np.ndarray  # (N_FORCE_ROWS, N_FORCE_ROWS) Cholesky factor of the force rows' S
+    z_force: np.ndarray    # (N_FORCE_ROWS,)
+
+
+@kernel
+def new_nav_innovation_scratch():
+    return NavInnovationScratch(np.empty((NX, NY_NAV)), np.empty((NY_NAV, NY_NAV)), np.empty((NY_NAV, NX)),
+                                np.empty((NY_NAV, NY_NAV)), np.empty((NY_NAV, NY_NAV)), np.empty(NY_NAV),
+                                np.empty((5, N_FORCE_ROWS)), np.empty((5, N_FORCE_ROWS)),
+                                np.empty((N_FORCE_ROWS, N_FORCE_ROWS)), np.empty(N_FORCE_ROWS))
+
+
 @kernel(inline="always")
-def nav_innovation_covariance(p, h_nav, r_diag, g, s_c):
-    """S = H P H^T + R + H G S_k + (H G S_k)^T of the nav rows (the innovation covariance of (4.38))."""
-    gs = matmul_small(g, s_c[:, 0:NY_NAV].copy())
-    hgs = matmul_small(h_nav, gs)
-    s = matmul_small(matmul_small(h_nav, p), h_nav.T.copy()) + hgs + hgs.T
+def nav_innovation_covariance_into(p, h_nav, r_diag, g, s_c, sc, out):
+    """out <- S = H P H^T + R + H G S_k + (H G S_k)^T of the nav rows (the innovation covariance of
+    (4.38)), symmetrised as 0.5 (S + S^T); ``sc`` from new_nav_innovation_scratch."""
+    gs = sc.gs
+    hgs = sc.hgs
+    hp = sc.hp
+    s = sc.s
+    matmul_small_into(g, s_c[:, 0:NY_NAV], gs)
+    matmul_small_into(h_nav, gs, hgs)
+    matmul_small_into(h_nav, p, hp)
+    matmul_abt_into(hp, h_nav, s)
+    for i in range(NY_NAV):
+        for j in range(NY_NAV):
+            s[i, j] = (s[i, j] + hgs[i, j]) + hgs[j, i]
     for a in range(NY_NAV):
         s[a, a] += r_diag[a]
-    return 0.5 * (s + s.T)
+    for i in range(NY_NAV):
+        for j in range(NY_NAV):
+            out[i, j] = 0.5 * (s[i, j] + s[j, i])
 
 
 @kernel(inline="always")
-def accumulate_guard(guard, innov_nav, s_nav, dhz, dt, window_s):
+def nav_innovation_covariance(p, h_nav, r_diag, g, s_c):
+    """S of the nav rows (nav_innovation_covariance_into into a new array)."""
+    out = np.empty((NY_NAV, NY_NAV))
+    nav_innovation_covariance_into(p, h_nav, r_diag, g, s_c, new_nav_innovation_scratch(), out)
+    return out
+
+
+@kernel(inline="always")
+def accumulate_guard_into(guard, innov_nav, s_nav, dhz, dt, window_s, sc):
     """(G1)-(G3) of this step on the force rows a_x, a_y added to the forgetting sums ``guard``
-    (in place); a step whose S is not positive definite adds nothing."""
+    (in place), the intermediates in ``sc`` (new_nav_innovation_scratch); a step whose S is not
+    positive definite adds nothing."""
     lam = math.exp(-dt / window_s)
-    b = np.zeros((5, N_FORCE_ROWS))
+    b = sc.b
+    b[:, :] = 0.0
     for a in range(N_FORCE_ROWS):
         b[0, a] = innov_nav[a]
         b[1, a] = dhz[a, THX]
         b[2, a] = dhz[a, THY]
     b[3, 0] = 1.0                     # an offset on a_x, the alternative to theta_Fx (G6)
     b[4, 1] = 1.0                     # an offset on a_y, the alternative to theta_Fy
-    w = solve_spd_right(b, s_nav[0:N_FORCE_ROWS, 0:N_FORCE_ROWS].copy())   # nu^T S^-1, h^T S^-1 ...
+    w = sc.w
+    solve_spd_right_into(b, s_nav[0:N_FORCE_ROWS, 0:N_FORCE_ROWS], sc.low_force, sc.z_force, w)  # nu^T S^-1, h^T S^-1 ...
     if not np.isfinite(w[0, 0]):
         return
     e = 0.0
@@ -132,11 +178,17 @@ def accumulate_guard(guard, innov_nav, s_nav, dhz, dt, window_s):
 
 
 @kernel(inline="always")
-def nav_nll(innov_nav, s_nav):
-    """-2 log p(nu) + const = nu^T S^-1 nu + log det S of the four nav rows (G7), by Cholesky;
-    0 when S is not positive definite."""
+def accumulate_guard(guard, innov_nav, s_nav, dhz, dt, window_s):
+    """(G1)-(G3) added to ``guard`` (accumulate_guard_into with its own scratch)."""
+    accumulate_guard_into(guard, innov_nav, s_nav, dhz, dt, window_s, new_nav_innovation_scratch())
+
+
+@kernel(inline="always")
+def nav_nll_into(innov_nav, s_nav, low, z):
+    """-2 log p(nu) + const = nu^T S^-1 nu + log det S of the four nav rows (G7), by Cholesky
+    with the scratch ``low`` (NY_NAV, NY_NAV) and ``z`` (NY_NAV,); 0 when S is not positive definite."""
     m = NY_NAV
-    low = np.zeros((m, m))
+    low[:, :] = 0.0
     log_det = 0.0
     for i in range(m):
         for j in range(i + 1):
@@ -150,7 +202,6 @@ def nav_nll(innov_nav, s_nav):
                 log_det += 2.0 * math.log(low[i, i])
             else:
                 low[i, j] = acc / low[j, j]
-    z = np.empty(m)
     nis = 0.0
     for i in range(m):
         acc = innov_nav[i]
@@ -159,6 +210,12 @@ def nav_nll(innov_nav, s_nav):
         z[i] = acc / low[i, i]
         nis += z[i] * z[i]
     return nis + log_det
+
+
+@kernel(inline="always")
+def nav_nll(innov_nav, s_nav):
+    """-2 log p(nu) + const of the four nav rows (G7) (nav_nll_into with its own scratch)."""
+    return nav_nll_into(innov_nav, s_nav, np.empty((NY_NAV, NY_NAV)), np.empty(NY_NAV))
 
 
 @kernel(inline="always")

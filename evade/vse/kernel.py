@@ -15,15 +15,18 @@ from typing import NamedTuple
 import numpy as np
 
 from evade.jit import kernel
-from evade.linalg import matmul_abt, matmul_small
+from evade.linalg import matmul_abt_into, matmul_small_into
 from evade.vse.adaptation import (AdaptationGate, adaptation_gate, clamp_adaptation_states,
-                                  hold_virtual_measurements, measurement_rows, stack_measurements)
-from evade.vse.ekf import cross_covariance, discrete_transition, kalman_update_cross, noise_input_matrix
-from evade.vse.guard import (GuardSettings, accumulate_guard, compare_with_nominal, guard_decision, guard_settings,
-                             nav_innovation_covariance, nav_nll, new_guard_sums)
+                                  hold_virtual_measurements, measurement_rows_into, new_gate_scratch,
+                                  new_measurement_buffers, stack_measurements_into)
+from evade.vse.ekf import (cross_covariance_into, discrete_transition_into, kalman_update_cross_into,
+                           new_prediction_scratch, new_update_scratch, noise_input_matrix_into)
+from evade.vse.guard import (GuardSettings, accumulate_guard_into, compare_with_nominal, guard_decision,
+                             guard_settings, nav_innovation_covariance_into, nav_nll_into, new_guard_sums,
+                             new_nav_innovation_scratch)
 from evade.vse.layout import (NU, NW, NX, NY, NY_NAV, NZ, X_THETA_FX, X_THETA_FY, X_VX, X_VY, X_YAW_RATE,
                               Y_V_CG, Y_YAW_RATE)
-from evade.vse.model import model_eval, new_workspace, rk4_step, with_angular_term
+from evade.vse.model import model_eval, new_rk4_scratch, new_workspace, rk4_step_into, with_angular_term
 
 # the first step after a start or a pause has no previous row: T_s of its observability test
 DT_OBS_FIRST_S = 0.01
@@ -177,36 +180,42 @@ def _reinitialise(x, p, y, theta, theta_var, p0_diag, hold):
 
 
 @kernel(inline="always")
-def _predict(x, p, u_prev, dfz_post, dt, par, tp, noise, theta_per_step, ws):
-    """Prediction (4.36)-(4.37), linearised at the previous posterior (dfz_post): x, P, G_k and
-    S_k (D.3)-(D.4) with this step's T_s."""
-    f_k = discrete_transition(dfz_post[:, 0:NX], dt)
-    g = noise_input_matrix(dfz_post, dt, theta_per_step)
-    q_k = noise.q_c / dt
-    s_c = cross_covariance(noise.s_unit, dt)
-    x = rk4_step(x, u_prev, par, tp, dt, ws)
-    p = matmul_abt(matmul_small(f_k, p), f_k)                           # (4.37) F P F^T + G Q_k G^T
-    gqg = matmul_abt(matmul_small(g, q_k), g)
+def _predict(x, p, u_prev, dfz_post, dt, par, tp, noise, theta_per_step, rk4, sc, g, s_c, f_k):
+    """Prediction (4.36)-(4.37), linearised at the previous posterior (dfz_post), in place: x, P,
+    and G_k, S_k (D.3)-(D.4), F_k (4.34) with this step's T_s; ``rk4`` from new_rk4_scratch, ``sc``
+    from new_prediction_scratch."""
+    discrete_transition_into(dfz_post[:, 0:NX], dt, sc.ad, f_k)
+    noise_input_matrix_into(dfz_post, dt, theta_per_step, g)
+    q_k = sc.q_k
+    for i in range(NW):
+        for j in range(NW):
+            q_k[i, j] = noise.q_c[i, j] / dt
+    cross_covariance_into(noise.s_unit, dt, s_c)
+    rk4_step_into(x, u_prev, par, tp, dt, rk4, x)
+    matmul_small_into(f_k, p, sc.fp)                                    # (4.37) F P F^T + G Q_k G^T
+    matmul_abt_into(sc.fp, f_k, p)
+    matmul_small_into(g, q_k, sc.gq)
+    gqg = sc.gqg
+    matmul_abt_into(sc.gq, g, gqg)
     for i in range(NX):
         for j in range(NX):
             p[i, j] += gqg[i, j]
-    return x, p, g, s_c, f_k
 
 
 @kernel(inline="always")
-def _nav_innovation(p, y, hval, dhz, g, s_c, r_diag):
-    """The innovation of the four nav rows at the prior and its covariance."""
-    innov_nav = np.empty(NY_NAV)
+def _nav_innovation(p, y, hval, dhz, g, s_c, r_diag, sc, innov_nav, s_nav):
+    """The innovation of the four nav rows at the prior and its covariance, into innov_nav, s_nav;
+    ``sc`` from new_nav_innovation_scratch."""
     for a in range(NY_NAV):
         innov_nav[a] = y[a] - hval[a]
-    return innov_nav, nav_innovation_covariance(p, dhz[0:NY_NAV, 0:NX].copy(), r_diag, g, s_c)
+    nav_innovation_covariance_into(p, dhz[0:NY_NAV, 0:NX], r_diag, g, s_c, sc, s_nav)
 
 
 @kernel(inline="always")
-def _guarded_gate(gate, guard, x, innov_nav, s_nav, dhz, dt, st, stat):
+def _guarded_gate(gate, guard, x, innov_nav, s_nav, dhz, dt, st, stat, sc):
     """The observability gate restricted by (G4)-(G6) of evade.vse.guard on the innovation of the
     prior; ``stat`` (4,) receives T_fx, T_fy and the data's 1/sqrt(I_fx), 1/sqrt(I_fy)."""
-    accumulate_guard(guard, innov_nav, s_nav, dhz, dt, st.window_s)
+    accumulate_guard_into(guard, innov_nav, s_nav, dhz, dt, st.window_s, sc)
     dec = guard_decision(guard, x, st)
     stat[0] = dec.score_fx
     stat[1] = dec.score_fy
@@ -304,6 +313,16 @@ def _run_steps(inp, par0, tp, noise, cfg, state, clock, nominal, rows):
     ws = new_workspace()
     guard = state.guard.copy()
     f_k = np.eye(NX)
+    # the intermediates of every step, allocated once
+    rk4 = new_rk4_scratch(ws)
+    pred = new_prediction_scratch()
+    gate_ws = new_gate_scratch()
+    meas_buf = new_measurement_buffers()
+    update_ws = new_update_scratch(NX, NY)
+    nav_ws = new_nav_innovation_scratch()
+    innov_nav = np.empty(NY_NAV)
+    s_nav = np.empty((NY_NAV, NY_NAV))
+    innov = np.empty(NY)
     for k in range(n):
         t_last = t_prev
         had_prev = has_prev
@@ -319,11 +338,11 @@ def _run_steps(inp, par0, tp, noise, cfg, state, clock, nominal, rows):
             running = False          # one prediction (4.36) cannot bridge it: an IMU gap nav bridged
         if not running:
             _reinitialise(x, p, y, theta, theta_var, cfg.p0_diag, hold)
-            g = np.zeros((NX, NW))
+            g[:, :] = 0.0
             running = True
         else:
-            x, p, g, s_c, f_k = _predict(x, p, u_prev, dfz_post, t[k] - t_last, par, tp, noise,
-                                         cfg.theta_per_step, ws)
+            _predict(x, p, u_prev, dfz_post, t[k] - t_last, par, tp, noise, cfg.theta_per_step, rk4, pred,
+                     g, s_c, f_k)
             rows.predicted[k] = True
             if cfg.keep_covariances:
                 rows.f_k[k] = f_k
@@ -334,17 +353,17 @@ def _run_steps(inp, par0, tp, noise, cfg, state, clock, nominal, rows):
         # linearisation at the prior with the current input, the gate of the adaptation states
         model_eval(x, u, par, tp, True, fdot, hval, dfz, dhz, al, la, ws)
         dt_obs = t[k] - t_last if had_prev else DT_OBS_FIRST_S
-        gate = adaptation_gate(dfz, dhz, dt_obs, cfg)
+        gate = adaptation_gate(dfz, dhz, dt_obs, cfg, gate_ws)
         adapt = gate
         if cfg.guarded or not cfg.adaptive:
             # the guarded filter, or a nominal one it may be compared with (G7)
-            innov_nav, s_nav = _nav_innovation(p, y, hval, dhz, g, s_c, noise.r_diag)
-            e_own = nav_nll(innov_nav, s_nav)
+            _nav_innovation(p, y, hval, dhz, g, s_c, noise.r_diag, nav_ws, innov_nav, s_nav)
+            e_own = nav_nll_into(innov_nav, s_nav, nav_ws.low, nav_ws.z)
             rows.nll[k] = e_own
         if cfg.guarded and nominal.nll.shape[0] == n and nominal.active[k] and rows.predicted[k]:
             if compare_with_nominal(guard, e_own, nominal.nll[k], dt_obs, cfg.guard):    # (G7)
-                x = nominal.x_prior[k].copy()
-                p = nominal.p_prior[k].copy()
+                x[:] = nominal.x_prior[k]
+                p[:, :] = nominal.p_prior[k]
                 hold[:] = np.nan
                 guard[:] = 0.0
                 rows.fallback[k] = True
@@ -352,14 +371,17 @@ def _run_steps(inp, par0, tp, noise, cfg, state, clock, nominal, rows):
                 if cfg.keep_covariances:
                     rows.p_prior[k] = p
                 model_eval(x, u, par, tp, True, fdot, hval, dfz, dhz, al, la, ws)
-                gate = adaptation_gate(dfz, dhz, dt_obs, cfg)
-                innov_nav, s_nav = _nav_innovation(p, y, hval, dhz, g, s_c, noise.r_diag)
+                gate = adaptation_gate(dfz, dhz, dt_obs, cfg, gate_ws)
+                _nav_innovation(p, y, hval, dhz, g, s_c, noise.r_diag, nav_ws, innov_nav, s_nav)
         if cfg.guarded:
-            adapt = _guarded_gate(gate, guard, x, innov_nav, s_nav, dhz, dt_obs, cfg.guard, rows.guard_stat[k])
+            adapt = _guarded_gate(gate, guard, x, innov_nav, s_nav, dhz, dt_obs, cfg.guard, rows.guard_stat[k],
+                                  nav_ws)
         hold_virtual_measurements(hold, x, adapt)
-        meas = stack_measurements(measurement_rows(adapt), y, hold, hval, dhz, noise.r_diag, s_c)
-        innov = meas.y - meas.h
-        x, p = kalman_update_cross(x, p, innov, meas.h_x, meas.r, g, meas.s)
+        m = measurement_rows_into(adapt, meas_buf.rows)
+        meas = stack_measurements_into(meas_buf.rows, m, y, hold, hval, dhz, noise.r_diag, s_c, meas_buf)
+        for a in range(m):
+            innov[a] = meas.y[a] - meas.h[a]
+        kalman_update_cross_into(x, p, innov[:m], meas.h_x, meas.r, g, meas.s, update_ws)
         clamp_adaptation_states(x, cfg.theta_min, cfg.theta_max)
         if _diverged(x, p, cfg.v_off_mps, cfg.sideslip_max):
             rows.diverged[k] = True

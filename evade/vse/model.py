@@ -228,30 +228,55 @@ def model_eval(x, u, par, tp, jac, fdot, hval, dfz, dhz, alpha, lam, ws):
     dhz[Y_THETA_FY, THY] = 1.0
 
 
+class Rk4Scratch(NamedTuple):
+    """The scratch arrays of rk4_step_into (new_rk4_scratch): the stages and what model_eval
+    writes besides f, which the integration does not read."""
+
+    stages: np.ndarray     # (5, NX): k1..k4 (rows 0-3) and the stage state (row RK4_XS)
+    h: np.ndarray          # (NY,)
+    alpha: np.ndarray      # (4,)
+    lam: np.ndarray        # (4,)
+    no_jac: np.ndarray     # (1, 1): stands for df/dz, dh/dz, untouched without the Jacobians
+    model: np.ndarray      # model_eval's workspace (new_workspace)
+
+
+RK4_XS = 4                 # row of the stage state in Rk4Scratch.stages
+
+
 @kernel
-def rk4_step(x, u, par, tp, dt, ws=None):
-    """Explicit fourth-order Runge-Kutta integration of f over dt with u held (4.36)."""
-    if ws is None:
-        ws = new_workspace()
-    k = np.empty((5, NX))            # k1..k4 and the stage state
-    h = np.empty(NY)
-    al = np.empty(4)
-    la = np.empty(4)
-    dummy = np.empty((1, 1))
-    xs = k[4]
-    model_eval(x, u, par, tp, False, k[0], h, dummy, dummy, al, la, ws)
+def new_rk4_scratch(ws):
+    """Rk4Scratch around the model workspace ``ws`` (new_workspace)."""
+    return Rk4Scratch(np.empty((5, NX)), np.empty(NY), np.empty(4), np.empty(4), np.empty((1, 1)), ws)
+
+
+@kernel
+def rk4_step_into(x, u, par, tp, dt, sc, out):
+    """out <- explicit fourth-order Runge-Kutta integration of f over dt from x with u held (4.36);
+    ``sc`` from new_rk4_scratch; ``out`` may be x itself."""
+    k = sc.stages
+    xs = k[RK4_XS]
+    model_eval(x, u, par, tp, False, k[0], sc.h, sc.no_jac, sc.no_jac, sc.alpha, sc.lam, sc.model)
     for a in range(NX):
         xs[a] = x[a] + 0.5 * dt * k[0, a]
-    model_eval(xs, u, par, tp, False, k[1], h, dummy, dummy, al, la, ws)
+    model_eval(xs, u, par, tp, False, k[1], sc.h, sc.no_jac, sc.no_jac, sc.alpha, sc.lam, sc.model)
     for a in range(NX):
         xs[a] = x[a] + 0.5 * dt * k[1, a]
-    model_eval(xs, u, par, tp, False, k[2], h, dummy, dummy, al, la, ws)
+    model_eval(xs, u, par, tp, False, k[2], sc.h, sc.no_jac, sc.no_jac, sc.alpha, sc.lam, sc.model)
     for a in range(NX):
         xs[a] = x[a] + dt * k[2, a]
-    model_eval(xs, u, par, tp, False, k[3], h, dummy, dummy, al, la, ws)
-    out = np.empty(NX)
+    model_eval(xs, u, par, tp, False, k[3], sc.h, sc.no_jac, sc.no_jac, sc.alpha, sc.lam, sc.model)
     for a in range(NX):
         out[a] = x[a] + dt / 6.0 * (k[0, a] + 2.0 * k[1, a] + 2.0 * k[2, a] + k[3, a])
+
+
+@kernel
+def rk4_step(x, u, par, tp, dt, ws=None):
+    """Explicit fourth-order Runge-Kutta integration of f over dt with u held (4.36)
+    (rk4_step_into into a new array)."""
+    if ws is None:
+        ws = new_workspace()
+    out = np.empty(NX)
+    rk4_step_into(x, u, par, tp, dt, new_rk4_scratch(ws), out)
     return out
 
 

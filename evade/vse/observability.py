@@ -4,6 +4,7 @@ observability matrices of the linearised model, from small Gramians by Jacobi ro
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -56,18 +57,36 @@ def eigenvalue_extremes_in_place(m):
     return lo, hi
 
 
+class ObservabilityScratch(NamedTuple):
+    """The intermediates of the observability test of ``rows`` measurement rows and n states
+    (new_observability_scratch)."""
+
+    hf: np.ndarray         # (rows, n) h_r F^j
+    tmp: np.ndarray        # (rows, n) h_r F^(j+1)
+    gram: np.ndarray       # (rows, n, n) the per-row Gramians
+    cases: np.ndarray      # (3, n, n) the Gramians of cases 1-3 (4.44)-(4.47), overwritten by the test
+
+
 @kernel
-def observability_row_gramians(h, f):
-    """Per measurement row r: sum_j (h_r F^j)^T (h_r F^j), j = 0..n-1, shape (rows, n, n).
+def new_observability_scratch(rows, n):
+    return ObservabilityScratch(np.empty((rows, n)), np.empty((rows, n)), np.empty((rows, n, n)),
+                                np.empty((3, n, n)))
+
+
+@kernel
+def observability_row_gramians_into(h, f, hf, tmp, gram):
+    """gram[r] <- sum_j (h_r F^j)^T (h_r F^j), j = 0..n-1, per measurement row r; ``hf``, ``tmp``
+    (rows, n) scratch.
 
     The Gramian O^T O of O_LTI = [H; H F; ...; H F^(n-1)] (4.42) for any choice of rows of H is
     the sum of these, so the three observability cases share one pass over the powers of F.
     """
     n = f.shape[0]
     rows = h.shape[0]
-    gram = np.zeros((rows, n, n))
-    hf = h.copy()
-    tmp = np.empty((rows, n))
+    gram[:, :, :] = 0.0
+    for r in range(rows):
+        for j in range(n):
+            hf[r, j] = h[r, j]
     for power in range(n):
         for r in range(rows):
             for i in range(n):
@@ -82,11 +101,23 @@ def observability_row_gramians(h, f):
                 for k in range(n):
                     acc += hf[r, k] * f[k, j]
                 tmp[r, j] = acc
-        hf[:, :] = tmp
+        for r in range(rows):
+            for j in range(n):
+                hf[r, j] = tmp[r, j]
     for r in range(rows):
         for i in range(n):
             for j in range(i):
                 gram[r, i, j] = gram[r, j, i]
+
+
+@kernel
+def observability_row_gramians(h, f):
+    """Per measurement row r: sum_j (h_r F^j)^T (h_r F^j), j = 0..n-1, shape (rows, n, n)
+    (observability_row_gramians_into into a new array)."""
+    n = f.shape[0]
+    rows = h.shape[0]
+    gram = np.empty((rows, n, n))
+    observability_row_gramians_into(h, f, np.empty((rows, n)), np.empty((rows, n)), gram)
     return gram
 
 
@@ -114,30 +145,38 @@ def observability_condition(h, f):
 
 
 @kernel
-def assess_observability(h_full, f, c_fxfy, c_fx, c_fy):
-    """Local observability of theta_Fx, theta_Fy (4.44)-(4.47).
+def assess_observability_into(h_full, f, c_fxfy, c_fx, c_fy, sc):
+    """Local observability of theta_Fx, theta_Fy (4.44)-(4.47), with the intermediates in ``sc``
+    (new_observability_scratch(6, n)).
 
     ``h_full``: the six rows of H (4.23)-(4.28). Returns (obs_fx, obs_fy, cond_fxfy/c_fxfy,
     cond_fx/c_fx, cond_fy/c_fy): the condition numbers of case 1 (both observable: rows a_x,
     a_y, psi', v_CG), case 2 (only theta_Fx: plus the virtual row holding theta_Fy) and case 3
     (only theta_Fy: plus the row holding theta_Fx), normalised by their thresholds (4.45).
     """
-    gram = observability_row_gramians(h_full, f)
+    gram = sc.gram
+    observability_row_gramians_into(h_full, f, sc.hf, sc.tmp, gram)
     n = f.shape[0]
-    g4 = np.empty((n, n))             # case 1: the rows a_x, a_y, psi', v_CG
-    g_fx = np.empty((n, n))           # case 2: and the virtual row holding theta_Fy
-    g_fy = np.empty((n, n))           # case 3: and the one holding theta_Fx
+    cases = sc.cases
     for i in range(n):
         for j in range(n):
             v = ((gram[0, i, j] + gram[1, i, j]) + gram[2, i, j]) + gram[3, i, j]
-            g4[i, j] = v
-            g_fx[i, j] = v + gram[5, i, j]
-            g_fy[i, j] = v + gram[4, i, j]
-    n_fxfy = condition_from_scratch_gramian(g4) / c_fxfy
-    n_fx = condition_from_scratch_gramian(g_fx) / c_fx
-    n_fy = condition_from_scratch_gramian(g_fy) / c_fy
+            cases[0, i, j] = v                 # case 1: the rows a_x, a_y, psi', v_CG
+            cases[1, i, j] = v + gram[5, i, j]  # case 2: and the virtual row holding theta_Fy
+            cases[2, i, j] = v + gram[4, i, j]  # case 3: and the one holding theta_Fx
+    n_fxfy = condition_from_scratch_gramian(cases[0]) / c_fxfy
+    n_fx = condition_from_scratch_gramian(cases[1]) / c_fx
+    n_fy = condition_from_scratch_gramian(cases[2]) / c_fy
     if n_fxfy <= 1.0:                                          # (4.44)
         return True, True, n_fxfy, n_fx, n_fy
     obs_fx = n_fx < n_fy and n_fx <= 1.0                       # (4.46)
     obs_fy = n_fy <= n_fx and n_fy <= 1.0                      # (4.47), ties go to theta_Fy
     return obs_fx, obs_fy, n_fxfy, n_fx, n_fy
+
+
+@kernel
+def assess_observability(h_full, f, c_fxfy, c_fx, c_fy):
+    """Local observability of theta_Fx, theta_Fy (4.44)-(4.47) (assess_observability_into with
+    its own scratch)."""
+    return assess_observability_into(h_full, f, c_fxfy, c_fx, c_fy,
+                                     new_observability_scratch(h_full.shape[0], f.shape[0]))
