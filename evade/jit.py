@@ -217,11 +217,21 @@ def compiled_from_source() -> int:
     return sum(sum(d.stats.cache_misses.values()) for d in KERNELS)
 
 
-def kernel(func: Callable[..., Any] | None = None, *, sources: Iterable[str | os.PathLike] = (), **options: Any):
+def kernel(func: Callable[..., Any] | None = None, *, sources: Iterable[str | os.PathLike] = (),
+           refcounted: bool = True, **options: Any):
     """``@kernel`` or ``@kernel(inline="always", sources=(path,))``: ``numba.njit(**options)`` with
     an on-disk cache invalidated when the kernel's file, any file whose numba functions it calls,
-    or any of ``sources`` changes."""
+    or any of ``sources`` changes.
+
+    ``refcounted=False``: compiled without numba's reference counting of arrays (njit's ``_nrt=False``;
+    the functions it calls inherit that unless they were compiled before with it). For a kernel
+    that allocates nothing (numba refuses to compile an allocation then: "NRT required but not
+    enabled", also for an array assigned to a slice, which may copy) and returns no array; it
+    only writes into the arrays it is given. Every array variable and NamedTuple field read
+    otherwise costs an atomic increment and decrement (NRT_incref/NRT_decref)."""
     extra = tuple(os.path.realpath(s) for s in sources)
+    if not refcounted:
+        options["_nrt"] = False
 
     def decorate(f: Callable[..., Any]) -> Dispatcher:
         dispatcher = njit(**options)(f)

@@ -14,7 +14,7 @@ import numpy as np
 from evade.jit import kernel
 
 
-@kernel
+@kernel(refcounted=False)
 def matmul_small_into(a, b, out):
     """out <- a @ b for small matrices; zero entries of a are skipped (the Jacobians are sparse).
     ``out`` (rows of a, columns of b) must not share memory with a or b."""
@@ -39,7 +39,7 @@ def matmul_small(a, b):
     return out
 
 
-@kernel
+@kernel(refcounted=False)
 def matmul_abt_into(a, b, out):
     """out <- a @ b.T without the transposed copy (matmul_small_into on the transposed view): the
     same sums in the same order as matmul_small(a, b.T.copy()), so the same bits."""
@@ -61,16 +61,38 @@ def leading_block(flat, rows, cols):
     return flat[:rows * cols].reshape((rows, cols))
 
 
-@kernel
-def symmetrise_in_place(s):
-    """s <- (s + s^T) / 2, element for element as 0.5 * (s + s.T) computes it."""
+@kernel(refcounted=False)
+def symmetrise(s):
+    """s <- (s + s^T) / 2 in place, element for element as 0.5 * (s + s.T) computes it."""
     n = s.shape[0]
     for i in range(n):
         for j in range(i + 1, n):
             v = 0.5 * (s[i, j] + s[j, i])
             s[i, j] = v
             s[j, i] = v
+
+
+@kernel
+def symmetrise_in_place(s):
+    """symmetrise(s), returning s."""
+    symmetrise(s)
     return s
+
+
+@kernel(inline="always")
+def copy_vector_into(src, out):
+    """out <- src (1-d) element by element: no temporary, unlike out[:] = src, which numba copies
+    first when the two might overlap."""
+    for i in range(src.shape[0]):
+        out[i] = src[i]
+
+
+@kernel(inline="always")
+def copy_matrix_into(src, out):
+    """out <- src (2-d) element by element (see copy_vector_into)."""
+    for i in range(src.shape[0]):
+        for j in range(src.shape[1]):
+            out[i, j] = src[i, j]
 
 
 @kernel
@@ -86,7 +108,7 @@ def matvec_small(a, x):
     return out
 
 
-@kernel
+@kernel(refcounted=False)
 def solve_spd_right_into(b, s, low, z, out):
     """out <- b s^-1 for a symmetric positive definite s (Cholesky), with the scratch ``low``
     (m, m) for the factor and ``z`` (m,); ``out`` all NaN when s is not positive definite."""

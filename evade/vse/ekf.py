@@ -9,7 +9,7 @@ from typing import NamedTuple
 import numpy as np
 
 from evade.jit import kernel
-from evade.linalg import leading_block, matmul_abt_into, matmul_small_into, solve_spd_right_into, symmetrise_in_place
+from evade.linalg import leading_block, matmul_abt_into, matmul_small_into, solve_spd_right_into, symmetrise
 from evade.vse.layout import (NU, NW, NX, NY, W_AX, W_AY, W_STEER, W_THETA_FX, W_THETA_FY, X_THETA_FX,
                               X_THETA_FY, Y_AX, Y_AY, Z_U)
 
@@ -62,7 +62,7 @@ def new_update_scratch(n, m_max):
                          np.empty((n, n)), np.empty((n, n)), np.empty((n, n)))
 
 
-@kernel
+@kernel(refcounted=False)
 def discrete_transition_into(a_c, dt, ad, out):
     """out <- F_k = I + A T_s + (A T_s)^2 / 2 of the linearised model (4.34); ``ad`` (n, n) scratch
     receives A T_s."""
@@ -86,7 +86,7 @@ def discrete_transition(a_c, dt):
     return f
 
 
-@kernel
+@kernel(refcounted=False)
 def noise_input_matrix_into(dfz, dt, theta_per_step, g):
     """g <- G_k of (4.34): T_s df/du for the input noise (4.31), and for the random walks
     (4.16)-(4.17) either T_s (continuous white noise: theta variance T_s sigma^2 per step with
@@ -109,7 +109,7 @@ def noise_input_matrix(dfz, dt, theta_per_step):
     return g
 
 
-@kernel
+@kernel(refcounted=False)
 def kalman_update_cross_into(x, p, innov, h, r, g, s, sc):
     """EKF update with cross-covariance S_k = E[w v^T] of input and measurement noise (4.38)-(4.40),
     x and p updated in place, the intermediates in ``sc`` (new_update_scratch, at least m = rows of
@@ -132,7 +132,7 @@ def kalman_update_cross_into(x, p, innov, h, r, g, s, sc):
     for i in range(m):
         for j in range(m):
             s_innov[i, j] = ((s_innov[i, j] + r[i, j]) + hgs[i, j]) + hgs[j, i]
-    symmetrise_in_place(s_innov)
+    symmetrise(s_innov)
     solve_spd_right_into(k_num, s_innov, leading_block(sc.low, m, m), sc.z[:m], k)   # (4.38)
     for i in range(n):                                       # (4.39) x + K innov
         acc = 0.0
@@ -153,7 +153,7 @@ def kalman_update_cross_into(x, p, innov, h, r, g, s, sc):
     for i in range(n):
         for j in range(n):
             p[i, j] = p_new[i, j] - kgs[i, j]
-    symmetrise_in_place(p)
+    symmetrise(p)
 
 
 @kernel
@@ -183,7 +183,7 @@ def noise_matrices(profile) -> NoiseMatrices:
     return NoiseMatrices(np.diag(sq**2), sr**2, s)
 
 
-@kernel
+@kernel(refcounted=False)
 def cross_covariance_into(s_unit, dt, out):
     """out <- S_k = E[w_k v_k^T] with sigma_Qk = sigma_Q / sqrt(T_s), sigma_Rk = sigma_R (D.3)-(D.4)."""
     sq = math.sqrt(dt)

@@ -15,18 +15,19 @@ from typing import NamedTuple
 import numpy as np
 
 from evade.jit import kernel
-from evade.linalg import matmul_abt_into, matmul_small_into
-from evade.vse.adaptation import (AdaptationGate, adaptation_gate, clamp_adaptation_states,
-                                  hold_virtual_measurements, measurement_rows_into, new_gate_scratch,
-                                  new_measurement_buffers, stack_measurements_into)
-from evade.vse.ekf import (cross_covariance_into, discrete_transition_into, kalman_update_cross_into,
-                           new_prediction_scratch, new_update_scratch, noise_input_matrix_into)
-from evade.vse.guard import (GuardSettings, accumulate_guard_into, compare_with_nominal, guard_decision,
-                             guard_settings, nav_innovation_covariance_into, nav_nll_into, new_guard_sums,
-                             new_nav_innovation_scratch)
+from evade.linalg import copy_matrix_into, copy_vector_into, matmul_abt_into, matmul_small_into
+from evade.vse.adaptation import (AdaptationGate, GateScratch, MeasurementBuffers, adaptation_gate,
+                                  clamp_adaptation_states, hold_virtual_measurements, measurement_rows_into,
+                                  new_gate_scratch, new_measurement_buffers, stack_measurements_into)
+from evade.vse.ekf import (PredictionScratch, UpdateScratch, cross_covariance_into, discrete_transition_into,
+                           kalman_update_cross_into, new_prediction_scratch, new_update_scratch,
+                           noise_input_matrix_into)
+from evade.vse.guard import (GuardSettings, NavInnovationScratch, accumulate_guard_into, compare_with_nominal,
+                             guard_decision, guard_settings, nav_innovation_covariance_into, nav_nll_into,
+                             new_guard_sums, new_nav_innovation_scratch)
 from evade.vse.layout import (NU, NW, NX, NY, NY_NAV, NZ, X_THETA_FX, X_THETA_FY, X_VX, X_VY, X_YAW_RATE,
                               Y_V_CG, Y_YAW_RATE)
-from evade.vse.model import model_eval, new_rk4_scratch, new_workspace, rk4_step_into, with_angular_term
+from evade.vse.model import Rk4Scratch, model_eval, new_rk4_scratch, new_workspace, rk4_step_into, with_angular_term
 
 # the first step after a start or a pause has no previous row: T_s of its observability test
 DT_OBS_FIRST_S = 0.01
@@ -250,10 +251,10 @@ def _reset_theta(theta, theta_var, p0_diag):
 @kernel(inline="always")
 def _store_row(rows, k, x, p, gate, adapt, al, la, innov, keep_cov):
     if keep_cov:
-        rows.p_post[k] = p
+        copy_matrix_into(p, rows.p_post[k])
     rows.adapt[k, 0] = adapt.obs_fx
     rows.adapt[k, 1] = adapt.obs_fy
-    rows.x[k] = x
+    copy_vector_into(x, rows.x[k])
     for a in range(NX):
         rows.sigma[k, a] = math.sqrt(p[a, a])
     rows.cond[k, 0] = gate.cond_fx
@@ -261,9 +262,9 @@ def _store_row(rows, k, x, p, gate, adapt, al, la, innov, keep_cov):
     rows.cond[k, 2] = gate.cond_fxfy
     rows.obs[k, 0] = gate.obs_fx
     rows.obs[k, 1] = gate.obs_fy
-    rows.alpha[k] = al
-    rows.lam[k] = la
-    rows.innov[k] = innov[0:NY_NAV]
+    copy_vector_into(al, rows.alpha[k])
+    copy_vector_into(la, rows.lam[k])
+    copy_vector_into(innov[0:NY_NAV], rows.innov[k])
     rows.active[k] = True
 
 
@@ -286,43 +287,79 @@ def run_steps(inp, par0, tp, noise, cfg, state, clock, nominal):
     return rows, LoopClock(running, t_prev, has_prev)
 
 
+class StepWorkspace(NamedTuple):
+    """What the compiled loop works in (new_step_workspace): the working copies of the filter
+    state's arrays, copied back after the loop, and every intermediate of a step, allocated once
+    per call so that the loop allocates nothing."""
+
+    filt: FilterArrays     # x, P, theta, ... as the loop updates them
+    g: np.ndarray          # (NX, NW) G_k (4.34)
+    s_c: np.ndarray        # (NW, NY) S_k (D.3)-(D.4)
+    f_k: np.ndarray        # (NX, NX) F_k (4.34)
+    fdot: np.ndarray       # (NX,) f, h and their Jacobians at the prior
+    hval: np.ndarray       # (NY,)
+    dfz: np.ndarray        # (NX, NZ)
+    dhz: np.ndarray        # (NY, NZ)
+    fdot_post: np.ndarray  # (NX,) the same at the posterior (df/dz in filt.dfz_post)
+    hval_post: np.ndarray  # (NY,)
+    dhz_post: np.ndarray   # (NY, NZ)
+    alpha: np.ndarray      # (4,) slip angles and ratios of the last model evaluation
+    lam: np.ndarray        # (4,)
+    model: np.ndarray      # model_eval's workspace (new_workspace)
+    rk4: Rk4Scratch
+    pred: PredictionScratch
+    gate: GateScratch
+    meas: MeasurementBuffers
+    update: UpdateScratch
+    nav: NavInnovationScratch
+    innov_nav: np.ndarray  # (NY_NAV,) the nav rows' innovation at the prior and its covariance
+    s_nav: np.ndarray      # (NY_NAV, NY_NAV)
+    innov: np.ndarray      # (NY,) the update's innovation, its first m entries
+
+
+@kernel
+def new_step_workspace(state):
+    """StepWorkspace with working copies of ``state`` (FilterArrays)."""
+    filt = FilterArrays(state.x.copy(), state.p.copy(), state.theta.copy(), state.theta_var.copy(),
+                        state.hold.copy(), state.dfz_post.copy(), state.u_prev.copy(), state.guard.copy())
+    model = new_workspace()
+    return StepWorkspace(filt, np.zeros((NX, NW)), np.zeros((NW, NY)), np.eye(NX), np.empty(NX), np.empty(NY),
+                         np.zeros((NX, NZ)), np.zeros((NY, NZ)), np.empty(NX), np.empty(NY), np.zeros((NY, NZ)),
+                         np.empty(4), np.empty(4), model, new_rk4_scratch(model), new_prediction_scratch(),
+                         new_gate_scratch(), new_measurement_buffers(), new_update_scratch(NX, NY),
+                         new_nav_innovation_scratch(), np.empty(NY_NAV), np.empty((NY_NAV, NY_NAV)), np.empty(NY))
+
+
 @kernel
 def _run_steps(inp, par0, tp, noise, cfg, state, clock, nominal, rows):
     """run_steps' compiled loop, filling ``rows`` (StepRows) in place: (running, t_prev, has_prev)."""
+    ws = new_step_workspace(state)
+    running, t_prev, has_prev = _steps(inp, par0, tp, noise, cfg, clock, nominal, rows, ws)
+    work = ws.filt
+    state.x[:] = work.x
+    state.p[:, :] = work.p
+    state.theta[:] = work.theta
+    state.theta_var[:] = work.theta_var
+    state.hold[:] = work.hold
+    state.dfz_post[:, :] = work.dfz_post
+    state.u_prev[:] = work.u_prev
+    state.guard[:] = work.guard
+    return running, t_prev, has_prev
+
+
+@kernel(refcounted=False)
+def _steps(inp, par0, tp, noise, cfg, clock, nominal, rows, ws):
+    """The steps of run_steps in the workspace ``ws`` (StepWorkspace), which holds the filter state
+    before and after them: (running, t_prev, has_prev). It allocates nothing, so it runs without
+    reference counting."""
     t = inp.t
     n = t.shape[0]
-    x = state.x.copy()
-    p = state.p.copy()
-    g = np.zeros((NX, NW))
-    s_c = np.zeros((NW, NY))
-    theta = state.theta.copy()
-    hold = state.hold.copy()
-    theta_var = state.theta_var.copy()
+    x, p, theta, theta_var, hold, dfz_post, u_prev, guard = ws.filt
+    g, s_c, f_k = ws.g, ws.s_c, ws.f_k
+    fdot, hval, dfz, dhz = ws.fdot, ws.hval, ws.dfz, ws.dhz
+    fdot_post, hval_post, dhz_post = ws.fdot_post, ws.hval_post, ws.dhz_post
+    al, la, innov, innov_nav, s_nav = ws.alpha, ws.lam, ws.innov, ws.innov_nav, ws.s_nav
     running, t_prev, has_prev = clock.running, clock.t_prev, clock.has_prev
-    u_prev = state.u_prev.copy()
-    fdot = np.empty(NX)
-    hval = np.empty(NY)
-    dfz = np.zeros((NX, NZ))
-    dhz = np.zeros((NY, NZ))
-    dfz_post = state.dfz_post.copy()
-    dhz_post = np.zeros((NY, NZ))
-    fdot_post = np.empty(NX)
-    hval_post = np.empty(NY)
-    al = np.empty(4)
-    la = np.empty(4)
-    ws = new_workspace()
-    guard = state.guard.copy()
-    f_k = np.eye(NX)
-    # the intermediates of every step, allocated once
-    rk4 = new_rk4_scratch(ws)
-    pred = new_prediction_scratch()
-    gate_ws = new_gate_scratch()
-    meas_buf = new_measurement_buffers()
-    update_ws = new_update_scratch(NX, NY)
-    nav_ws = new_nav_innovation_scratch()
-    innov_nav = np.empty(NY_NAV)
-    s_nav = np.empty((NY_NAV, NY_NAV))
-    innov = np.empty(NY)
     for k in range(n):
         t_last = t_prev
         had_prev = has_prev
@@ -341,47 +378,47 @@ def _run_steps(inp, par0, tp, noise, cfg, state, clock, nominal, rows):
             g[:, :] = 0.0
             running = True
         else:
-            _predict(x, p, u_prev, dfz_post, t[k] - t_last, par, tp, noise, cfg.theta_per_step, rk4, pred,
+            _predict(x, p, u_prev, dfz_post, t[k] - t_last, par, tp, noise, cfg.theta_per_step, ws.rk4, ws.pred,
                      g, s_c, f_k)
             rows.predicted[k] = True
             if cfg.keep_covariances:
-                rows.f_k[k] = f_k
-        rows.x_prior[k] = x
+                copy_matrix_into(f_k, rows.f_k[k])
+        copy_vector_into(x, rows.x_prior[k])
         if cfg.keep_covariances:
-            rows.p_prior[k] = p
-        u_prev[:] = u
+            copy_matrix_into(p, rows.p_prior[k])
+        copy_vector_into(u, u_prev)
         # linearisation at the prior with the current input, the gate of the adaptation states
-        model_eval(x, u, par, tp, True, fdot, hval, dfz, dhz, al, la, ws)
+        model_eval(x, u, par, tp, True, fdot, hval, dfz, dhz, al, la, ws.model)
         dt_obs = t[k] - t_last if had_prev else DT_OBS_FIRST_S
-        gate = adaptation_gate(dfz, dhz, dt_obs, cfg, gate_ws)
+        gate = adaptation_gate(dfz, dhz, dt_obs, cfg, ws.gate)
         adapt = gate
         if cfg.guarded or not cfg.adaptive:
             # the guarded filter, or a nominal one it may be compared with (G7)
-            _nav_innovation(p, y, hval, dhz, g, s_c, noise.r_diag, nav_ws, innov_nav, s_nav)
-            e_own = nav_nll_into(innov_nav, s_nav, nav_ws.low, nav_ws.z)
+            _nav_innovation(p, y, hval, dhz, g, s_c, noise.r_diag, ws.nav, innov_nav, s_nav)
+            e_own = nav_nll_into(innov_nav, s_nav, ws.nav.low, ws.nav.z)
             rows.nll[k] = e_own
         if cfg.guarded and nominal.nll.shape[0] == n and nominal.active[k] and rows.predicted[k]:
             if compare_with_nominal(guard, e_own, nominal.nll[k], dt_obs, cfg.guard):    # (G7)
-                x[:] = nominal.x_prior[k]
-                p[:, :] = nominal.p_prior[k]
+                copy_vector_into(nominal.x_prior[k], x)
+                copy_matrix_into(nominal.p_prior[k], p)
                 hold[:] = np.nan
                 guard[:] = 0.0
                 rows.fallback[k] = True
-                rows.x_prior[k] = x
+                copy_vector_into(x, rows.x_prior[k])
                 if cfg.keep_covariances:
-                    rows.p_prior[k] = p
-                model_eval(x, u, par, tp, True, fdot, hval, dfz, dhz, al, la, ws)
-                gate = adaptation_gate(dfz, dhz, dt_obs, cfg, gate_ws)
-                _nav_innovation(p, y, hval, dhz, g, s_c, noise.r_diag, nav_ws, innov_nav, s_nav)
+                    copy_matrix_into(p, rows.p_prior[k])
+                model_eval(x, u, par, tp, True, fdot, hval, dfz, dhz, al, la, ws.model)
+                gate = adaptation_gate(dfz, dhz, dt_obs, cfg, ws.gate)
+                _nav_innovation(p, y, hval, dhz, g, s_c, noise.r_diag, ws.nav, innov_nav, s_nav)
         if cfg.guarded:
             adapt = _guarded_gate(gate, guard, x, innov_nav, s_nav, dhz, dt_obs, cfg.guard, rows.guard_stat[k],
-                                  nav_ws)
+                                  ws.nav)
         hold_virtual_measurements(hold, x, adapt)
-        m = measurement_rows_into(adapt, meas_buf.rows)
-        meas = stack_measurements_into(meas_buf.rows, m, y, hold, hval, dhz, noise.r_diag, s_c, meas_buf)
+        m = measurement_rows_into(adapt, ws.meas.rows)
+        meas = stack_measurements_into(ws.meas.rows, m, y, hold, hval, dhz, noise.r_diag, s_c, ws.meas)
         for a in range(m):
             innov[a] = meas.y[a] - meas.h[a]
-        kalman_update_cross_into(x, p, innov[:m], meas.h_x, meas.r, g, meas.s, update_ws)
+        kalman_update_cross_into(x, p, innov[:m], meas.h_x, meas.r, g, meas.s, ws.update)
         clamp_adaptation_states(x, cfg.theta_min, cfg.theta_max)
         if _diverged(x, p, cfg.v_off_mps, cfg.sideslip_max):
             rows.diverged[k] = True
@@ -394,14 +431,6 @@ def _run_steps(inp, par0, tp, noise, cfg, state, clock, nominal, rows):
         theta_var[0] = p[X_THETA_FX, X_THETA_FX]
         theta_var[1] = p[X_THETA_FY, X_THETA_FY]
         # slips for the output and the linearisation for the next prediction, at the posterior
-        model_eval(x, u, par, tp, True, fdot_post, hval_post, dfz_post, dhz_post, al, la, ws)
+        model_eval(x, u, par, tp, True, fdot_post, hval_post, dfz_post, dhz_post, al, la, ws.model)
         _store_row(rows, k, x, p, gate, adapt, al, la, innov, cfg.keep_covariances)
-    state.x[:] = x
-    state.p[:, :] = p
-    state.theta[:] = theta
-    state.theta_var[:] = theta_var
-    state.hold[:] = hold
-    state.dfz_post[:, :] = dfz_post
-    state.u_prev[:] = u_prev
-    state.guard[:] = guard
     return running, t_prev, has_prev

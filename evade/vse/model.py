@@ -72,7 +72,7 @@ WS_GA, WS_GVF, WS_GVW, WS_GFZ = 8, 9, 10, 11   # d alpha/dz, d v_free/dz, d v_wh
 WS_FX, WS_FY = 12, 13                      # F_x,i, F_y,i in columns 0-3
 
 
-@kernel
+@kernel(refcounted=False)
 def tyre_states(x, u, par, tp, ws, alpha, lam, jac):
     """Tyre slips and forces of the four wheels (4.9)-(4.15); with ``jac`` their gradients over z.
 
@@ -159,7 +159,7 @@ def new_workspace():
     return np.zeros((14, NZ))
 
 
-@kernel
+@kernel(refcounted=False)
 def model_eval(x, u, par, tp, jac, fdot, hval, dfz, dhz, alpha, lam, ws):
     """State derivative f (4.18) and measurement model h (4.23)-(4.28) at (x, u).
 
@@ -249,7 +249,7 @@ def new_rk4_scratch(ws):
     return Rk4Scratch(np.empty((5, NX)), np.empty(NY), np.empty(4), np.empty(4), np.empty((1, 1)), ws)
 
 
-@kernel
+@kernel(refcounted=False)
 def rk4_step_into(x, u, par, tp, dt, sc, out):
     """out <- explicit fourth-order Runge-Kutta integration of f over dt from x with u held (4.36);
     ``sc`` from new_rk4_scratch; ``out`` may be x itself."""

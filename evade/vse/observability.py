@@ -19,7 +19,7 @@ def symmetric_eigenvalue_extremes(a):
     return eigenvalue_extremes_in_place(a.copy())
 
 
-@kernel
+@kernel(refcounted=False)
 def eigenvalue_extremes_in_place(m):
     """symmetric_eigenvalue_extremes on a scratch matrix it overwrites (no copy)."""
     n = m.shape[0]
@@ -73,7 +73,7 @@ def new_observability_scratch(rows, n):
                                 np.empty((3, n, n)))
 
 
-@kernel
+@kernel(refcounted=False)
 def observability_row_gramians_into(h, f, hf, tmp, gram):
     """gram[r] <- sum_j (h_r F^j)^T (h_r F^j), j = 0..n-1, per measurement row r; ``hf``, ``tmp``
     (rows, n) scratch.
@@ -144,7 +144,7 @@ def observability_condition(h, f):
     return condition_from_gramian(gram.sum(axis=0))
 
 
-@kernel
+@kernel(refcounted=False)
 def assess_observability_into(h_full, f, c_fxfy, c_fx, c_fy, sc):
     """Local observability of theta_Fx, theta_Fy (4.44)-(4.47), with the intermediates in ``sc``
     (new_observability_scratch(6, n)).
