@@ -146,6 +146,26 @@ def test_observability_condition_matches_svd():
         assert vse.observability_condition(np.ascontiguousarray(h), f) == pytest.approx(np.linalg.cond(o), rel=1e-6)
 
 
+def test_jacobi_of_a_stack_gives_the_bits_of_one_matrix_at_a_time():
+    """The observability test rotates its three Gramians in turn (eigenvalue_extremes_of_stack_in_place)
+    on the promise of the same rotations, so the same bits, as one call per matrix; here on
+    Gramians of condition up to 1e12, one already diagonal (converged before the first sweep)."""
+    from evade.vse.observability import eigenvalue_extremes_in_place, eigenvalue_extremes_of_stack_in_place
+
+    rng = np.random.default_rng(11)
+    for scale in (0.0, 3.0, 6.0, 12.0):
+        stack = np.empty((3, 5, 5))
+        for b in range(3):
+            q, _ = np.linalg.qr(rng.normal(size=(5, 5)))
+            stack[b] = (q * 10.0 ** rng.uniform(-scale, 0.0, 5)) @ q.T
+            stack[b] = 0.5 * (stack[b] + stack[b].T)
+        stack[2] = np.diag(rng.uniform(1.0, 2.0, 5))
+        want = [eigenvalue_extremes_in_place(stack[b].copy()) for b in range(3)]
+        lo, hi = np.empty(3), np.empty(3)
+        eigenvalue_extremes_of_stack_in_place(stack, lo, hi)
+        assert [(lo[b], hi[b]) for b in range(3)] == want
+
+
 def test_theta_fx_unobservable_without_longitudinal_force(slip_wheel_speeds):
     """No longitudinal slip: the theta_Fx column of O vanishes and (4.44), (4.46) fail; with
     drive slip the same operating point has theta_Fx observable."""
