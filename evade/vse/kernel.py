@@ -27,7 +27,8 @@ from evade.vse.guard import (GuardSettings, NavInnovationScratch, accumulate_gua
                              new_guard_sums, new_nav_innovation_scratch)
 from evade.vse.layout import (NU, NW, NX, NY, NY_NAV, NZ, X_THETA_FX, X_THETA_FY, X_VX, X_VY, X_YAW_RATE,
                               Y_V_CG, Y_YAW_RATE)
-from evade.vse.model import Rk4Scratch, model_eval, new_rk4_scratch, new_workspace, rk4_step_into, with_angular_term
+from evade.vse.model import (Rk4Scratch, model_eval, new_rk4_scratch, new_workspace, rk4_step_from_slope_into,
+                             rk4_step_into, with_angular_term)
 
 # the first step after a start or a pause has no previous row: T_s of its observability test
 DT_OBS_FIRST_S = 0.01
@@ -181,10 +182,13 @@ def _reinitialise(x, p, y, theta, theta_var, p0_diag, hold):
 
 
 @kernel(inline="always")
-def _predict(x, p, u_prev, dfz_post, dt, par, tp, noise, theta_per_step, rk4, sc, g, s_c, f_k):
+def _predict(x, p, u_prev, dfz_post, fdot_post, fdot_post_known, dt, par, tp, noise, theta_per_step, rk4, sc,
+             g, s_c, f_k):
     """Prediction (4.36)-(4.37), linearised at the previous posterior (dfz_post), in place: x, P,
     and G_k, S_k (D.3)-(D.4), F_k (4.34) with this step's T_s; ``rk4`` from new_rk4_scratch, ``sc``
-    from new_prediction_scratch."""
+    from new_prediction_scratch. With ``fdot_post_known``, fdot_post is f at (x, u_prev), the first
+    stage of the Runge-Kutta step (the posterior's model evaluation computed it; f does not depend
+    on the psi'' x r coefficients that ``par`` may change from one step to the next)."""
     discrete_transition_into(dfz_post[:, 0:NX], dt, sc.ad, f_k)
     noise_input_matrix_into(dfz_post, dt, theta_per_step, g)
     q_k = sc.q_k
@@ -192,7 +196,10 @@ def _predict(x, p, u_prev, dfz_post, dt, par, tp, noise, theta_per_step, rk4, sc
         for j in range(NW):
             q_k[i, j] = noise.q_c[i, j] / dt
     cross_covariance_into(noise.s_unit, dt, s_c)
-    rk4_step_into(x, u_prev, par, tp, dt, rk4, x)
+    if fdot_post_known:
+        rk4_step_from_slope_into(x, fdot_post, u_prev, par, tp, dt, rk4, x)
+    else:
+        rk4_step_into(x, u_prev, par, tp, dt, rk4, x)
     matmul_small_into(f_k, p, sc.fp)                                    # (4.37) F P F^T + G Q_k G^T
     matmul_abt_into(sc.fp, f_k, p)
     matmul_small_into(g, q_k, sc.gq)
@@ -360,7 +367,10 @@ def _steps(inp, par0, tp, noise, cfg, clock, nominal, rows, ws):
     fdot_post, hval_post, dhz_post = ws.fdot_post, ws.hval_post, ws.dhz_post
     al, la, innov, innov_nav, s_nav = ws.alpha, ws.lam, ws.innov, ws.innov_nav, ws.s_nav
     running, t_prev, has_prev = clock.running, clock.t_prev, clock.has_prev
+    fdot_post_known = False        # fdot_post is f at (x, u_prev): the last step ended at the posterior's evaluation
     for k in range(n):
+        slope_known = fdot_post_known
+        fdot_post_known = False
         t_last = t_prev
         had_prev = has_prev
         t_prev = t[k]
@@ -378,8 +388,8 @@ def _steps(inp, par0, tp, noise, cfg, clock, nominal, rows, ws):
             g[:, :] = 0.0
             running = True
         else:
-            _predict(x, p, u_prev, dfz_post, t[k] - t_last, par, tp, noise, cfg.theta_per_step, ws.rk4, ws.pred,
-                     g, s_c, f_k)
+            _predict(x, p, u_prev, dfz_post, fdot_post, slope_known, t[k] - t_last, par, tp, noise,
+                     cfg.theta_per_step, ws.rk4, ws.pred, g, s_c, f_k)
             rows.predicted[k] = True
             if cfg.keep_covariances:
                 copy_matrix_into(f_k, rows.f_k[k])
@@ -432,5 +442,6 @@ def _steps(inp, par0, tp, noise, cfg, clock, nominal, rows, ws):
         theta_var[1] = p[X_THETA_FY, X_THETA_FY]
         # slips for the output and the linearisation for the next prediction, at the posterior
         model_eval(x, u, par, tp, True, fdot_post, hval_post, dfz_post, dhz_post, al, la, ws.model)
+        fdot_post_known = True
         _store_row(rows, k, x, p, gate, adapt, al, la, innov, cfg.keep_covariances)
     return running, t_prev, has_prev

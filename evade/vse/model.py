@@ -254,10 +254,18 @@ def rk4_step_into(x, u, par, tp, dt, sc, out):
     """out <- explicit fourth-order Runge-Kutta integration of f over dt from x with u held (4.36);
     ``sc`` from new_rk4_scratch; ``out`` may be x itself."""
     k = sc.stages
-    xs = k[RK4_XS]
     model_eval(x, u, par, tp, False, k[0], sc.h, sc.no_jac, sc.no_jac, sc.alpha, sc.lam, sc.model)
+    rk4_step_from_slope_into(x, k[0], u, par, tp, dt, sc, out)
+
+
+@kernel(refcounted=False)
+def rk4_step_from_slope_into(x, f_x, u, par, tp, dt, sc, out):
+    """rk4_step_into given its first stage f_x = f(x, u), e.g. the f of a model evaluation at
+    (x, u) done already; ``f_x`` must not be a row of sc.stages other than the first."""
+    k = sc.stages
+    xs = k[RK4_XS]
     for a in range(NX):
-        xs[a] = x[a] + 0.5 * dt * k[0, a]
+        xs[a] = x[a] + 0.5 * dt * f_x[a]
     model_eval(xs, u, par, tp, False, k[1], sc.h, sc.no_jac, sc.no_jac, sc.alpha, sc.lam, sc.model)
     for a in range(NX):
         xs[a] = x[a] + 0.5 * dt * k[1, a]
@@ -266,7 +274,7 @@ def rk4_step_into(x, u, par, tp, dt, sc, out):
         xs[a] = x[a] + dt * k[2, a]
     model_eval(xs, u, par, tp, False, k[3], sc.h, sc.no_jac, sc.no_jac, sc.alpha, sc.lam, sc.model)
     for a in range(NX):
-        out[a] = x[a] + dt / 6.0 * (k[0, a] + 2.0 * k[1, a] + 2.0 * k[2, a] + k[3, a])
+        out[a] = x[a] + dt / 6.0 * (f_x[a] + 2.0 * k[1, a] + 2.0 * k[2, a] + k[3, a])
 
 
 @kernel
