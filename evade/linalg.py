@@ -21,14 +21,20 @@ def matmul_small_into(a, b, out):
     n, k = a.shape
     m = b.shape[1]
     for i in range(n):
-        for j in range(m):
-            out[i, j] = 0.0
-    for i in range(n):
+        first = True                   # out[i] still the 0.0 that the first term is added to
         for l in range(k):
             ail = a[i, l]
             if ail != 0.0:
-                for j in range(m):
-                    out[i, j] += ail * b[l, j]
+                if first:
+                    for j in range(m):
+                        out[i, j] = 0.0 + ail * b[l, j]
+                    first = False
+                else:
+                    for j in range(m):
+                        out[i, j] += ail * b[l, j]
+        if first:
+            for j in range(m):
+                out[i, j] = 0.0
 
 
 @kernel

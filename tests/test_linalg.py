@@ -55,3 +55,28 @@ def test_matmul_abt_and_the_in_place_symmetrisation_give_the_bits_of_the_plain_e
         got = symmetrise_in_place(s.copy())
         np.testing.assert_array_equal(got, want)
         assert (got == got.T).all()
+
+
+def test_matmul_small_gives_the_bits_of_zeros_plus_the_products_in_order():
+    """matmul_small_into writes the first product of each row onto 0.0 instead of zeroing the row
+    first: the same sums, down to the sign of a zero (0.0 + -0.0 is 0.0) and a NaN from inf * 0."""
+    def reference(a, b):
+        out = np.zeros((a.shape[0], b.shape[1]))
+        for i in range(a.shape[0]):
+            for l in range(a.shape[1]):
+                if a[i, l] != 0.0:
+                    out[i] += a[i, l] * b[l]
+        return out
+
+    rng = np.random.default_rng(5)
+    for n, k, m in ((5, 9, 9), (5, 5, 5), (4, 5, 4), (1, 3, 2)):
+        a = rng.normal(size=(n, k))
+        a[rng.random(a.shape) < 0.4] = 0.0
+        a[0] = 0.0                                    # a row without products
+        b = rng.normal(size=(k, m))
+        b[rng.random(b.shape) < 0.3] = -0.0
+        a[-1, -1], b[-1, 0] = np.inf, 0.0
+        with np.errstate(invalid="ignore"):
+            got, want = matmul_small(a, b), reference(a, b)
+        np.testing.assert_array_equal(got, want)
+        assert (np.signbit(got) == np.signbit(want)).all()
