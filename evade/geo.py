@@ -346,25 +346,9 @@ def mat_t_vec3_into(r: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
         out[i] = r[0, i] * v[0] + r[1, i] * v[1] + r[2, i] * v[2]
 
 
-@kernel
-def mat_t_vec3(r: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """r.T @ v for a 3x3 matrix."""
-    out = np.empty(3)
-    mat_t_vec3_into(r, v, out)
-    return out
-
-
 @kernel(inline="always")
 def mat_mul3_into(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
     """out = a @ b for 3x3 matrices (``out`` must not alias ``a`` or ``b``)."""
     for i in range(3):
         for j in range(3):
             out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
-
-
-@kernel
-def mat_mul3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a @ b for 3x3 matrices."""
-    out = np.empty((3, 3))
-    mat_mul3_into(a, b, out)
-    return out

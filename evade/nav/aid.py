@@ -272,7 +272,7 @@ def rear_axle_lever_arm_b(profile: Any) -> np.ndarray:
 
 class VehicleAidSetup(NamedTuple):
     """What the vehicle-motion aiding needs of the profile ([nav], [vehicle], [mounting]); a typed
-    tuple in the compiled :func:`prepare_measurement`."""
+    tuple in the compiled :func:`_prepare_measurement` and :func:`vehicle_aid_step`."""
 
     wheel: bool                  # nav.wheel_aiding
     nhc: bool                    # nav.nhc_aiding
@@ -369,10 +369,8 @@ WHEEL_REASONS = ("", "wheel_off_in_maneuver", "wheel_missing", "wheel_rejected_b
 
 def row_values(row: Mapping[str, float]) -> tuple[float, float, float, float, float]:
     """(v_fl, v_fr, v_rl, v_rr [m/s], brake pressure [Pa]) of a ``vehicle`` row, NaN where missing."""
-    nan = math.nan
-    return (float(row.get("wheel_speed_fl", nan)), float(row.get("wheel_speed_fr", nan)),
-            float(row.get("wheel_speed_rl", nan)), float(row.get("wheel_speed_rr", nan)),
-            float(row.get("brake_pressure", nan)))
+    v_fl, v_fr, v_rl, v_rr = (float(row.get(c, math.nan)) for c in ALL_WHEEL_COLUMNS)
+    return v_fl, v_fr, v_rl, v_rr, float(row.get("brake_pressure", math.nan))
 
 
 def prepare_measurement(setup: VehicleAidSetup, row: Mapping[str, float], x: np.ndarray, u: np.ndarray,

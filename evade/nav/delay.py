@@ -83,13 +83,13 @@ class StateBuffer:
         self.P[s] = P
 
     def reprocess_from(self, k_valid: int, q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt_nominal: float,
-                       gap_var: np.ndarray, k_to: int | None = None) -> None:
-        """Re-run the filter from the (already updated) slot k_valid to the newest sample (or to k_to);
+                       gap_var: np.ndarray) -> None:
+        """Re-run the filter from the (already updated) slot k_valid to the newest sample;
         ``bias_rate_per_s`` the Gauss-Markov bias rates, ``gap_var`` the input variances of a gap
-        (evade.nav.eskf.gap_noise_psd)."""
-        k_to = self.k if k_to is None else k_to
-        if k_valid < k_to:
-            repropagate(k_valid, k_to, q_psd, bias_rate_per_s, dt_nominal, gap_var, self.t, self.x, self.P, self.u)
+        (evade.nav.eskf.gap_noise_psd). With vehicle-motion updates to re-apply on the way:
+        evade.nav.aid.repropagate_with_vehicle_updates."""
+        if k_valid < self.k:
+            repropagate(k_valid, self.k, q_psd, bias_rate_per_s, dt_nominal, gap_var, self.t, self.x, self.P, self.u)
 
 
 def buffer_capacity(delay_buffer_s: float, sample_time_s: float) -> int:

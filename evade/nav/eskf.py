@@ -106,28 +106,12 @@ def position_error_matrix_into(lat: float, height: float, vel_n: np.ndarray, f: 
     f[1, 2] = vel_n[1] / re
 
 
-@kernel
-def position_error_matrix(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
-    """F_p,p (C.13) (:func:`position_error_matrix_into`)."""
-    f = np.empty((3, 3))
-    position_error_matrix_into(lat, height, vel_n, f)
-    return f
-
-
 @kernel(inline="always")
 def earth_rate_lat_matrix_into(lat: float, f: np.ndarray) -> None:
     """f = F_1 = d omega_ie^n / d(lat, lon, h) (C.22)."""
     f[:, :] = 0.0
     f[0, 0] = -OMEGA_IE_RAD_S * math.sin(lat)
     f[2, 0] = -OMEGA_IE_RAD_S * math.cos(lat)
-
-
-@kernel
-def earth_rate_lat_matrix(lat: float) -> np.ndarray:
-    """F_1 (C.22) (:func:`earth_rate_lat_matrix_into`)."""
-    f = np.empty((3, 3))
-    earth_rate_lat_matrix_into(lat, f)
-    return f
 
 
 @kernel(inline="always")
@@ -146,14 +130,6 @@ def transport_rate_pos_matrix_into(lat: float, height: float, vel_n: np.ndarray,
     f[2, 2] = vel_n[1] * math.tan(lat) / (re * re)
 
 
-@kernel
-def transport_rate_pos_matrix(lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
-    """F_2 (C.23) (:func:`transport_rate_pos_matrix_into`)."""
-    f = np.empty((3, 3))
-    transport_rate_pos_matrix_into(lat, height, vel_n, f)
-    return f
-
-
 @kernel(inline="always")
 def geodetic_rate_matrices_into(lat: float, height: float, f3: np.ndarray, f4: np.ndarray) -> None:
     """f3, f4 = (F_3, F_4): F_3 = d(lat, lon, h) / d(dp^n) (C.24), third entry -1 because evade's
@@ -167,14 +143,6 @@ def geodetic_rate_matrices_into(lat: float, height: float, f3: np.ndarray, f4: n
     f4[0, 1] = 1.0 / (r_e + height)
     f4[1, 0] = -1.0 / (r_n + height)
     f4[2, 1] = -math.tan(lat) / (r_e + height)
-
-
-@kernel
-def geodetic_rate_matrices(lat: float, height: float) -> tuple[np.ndarray, np.ndarray]:
-    """(F_3, F_4) (C.24), (C.25) (:func:`geodetic_rate_matrices_into`)."""
-    f3, f4 = np.empty((3, 3)), np.empty((3, 3))
-    geodetic_rate_matrices_into(lat, height, f3, f4)
-    return f3, f4
 
 
 @kernel(inline="always")
@@ -704,15 +672,6 @@ def nav_step_into(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, 
     decay_biases(x_out, bias_rate_per_s, dt)
 
 
-@kernel
-def nav_step(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
-             q_psd: np.ndarray, bias_rate_per_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """One propagation step (:func:`nav_step_into`) as a new (x, P)."""
-    xn, Pn = np.empty_like(x), np.empty_like(P)
-    nav_step_into(x, P, u0, u1, dt, q_psd, bias_rate_per_s, xn, Pn, step_work(x.shape[0]))
-    return xn, Pn
-
-
 # An IMU interval longer than this many nominal periods is a gap (at least two samples missing, not
 # timestamp jitter): counted by propagate_block, its Q grown by gap_noise_psd, a fault event each
 GAP_MIN_PERIODS = 2.5
@@ -722,7 +681,7 @@ GAP_MIN_PERIODS = 2.5
 def gap_noise_psd(q_psd: np.ndarray, dt: float, dt_nominal: float, gap_var: np.ndarray) -> np.ndarray:
     """Q of (C.30) over an IMU interval; over a gap (at least two samples missing) the accelerometer
     and gyro rows also carry the unknown input of the missed samples, which the linear
-    interpolation of nav_interval cannot know. An input error of standard deviation sigma held
+    interpolation of nav_interval_into cannot know. An input error of standard deviation sigma held
     over the whole gap T grows the attitude variance by sigma^2 T^2, as white noise of PSD
     sigma^2 T does over T: gap_var = [sigma_f^2, sigma_w^2] (nav.imu_gap_sigma_acc_mps2,
     nav.imu_gap_sigma_gyro_radps; evade's addition, docs/nav.md "IMU gaps")."""
@@ -757,16 +716,6 @@ def nav_interval_into(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarr
         Pb = P_out if last else work.P_sub[s % 2]
         nav_step_into(xa, Pa, ua, ub, h, q, bias_rate_per_s, xb, Pb, work)
         xa, Pa, ua = xb, Pb, ub
-
-
-@kernel
-def nav_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
-                 q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt_nominal: float,
-                 gap_var: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """One IMU interval (:func:`nav_interval_into`) as a new (x, P)."""
-    xn, Pn = np.empty_like(x), np.empty_like(P)
-    nav_interval_into(x, P, u0, u1, dt, q_psd, bias_rate_per_s, dt_nominal, gap_var, xn, Pn, step_work(x.shape[0]))
-    return xn, Pn
 
 
 @kernel

@@ -154,14 +154,6 @@ def navigation_frame_rate_b_into(r_b_n: np.ndarray, lat: float, height: float, v
     mat_t_vec3_into(r_b_n, w_ie, out)
 
 
-@kernel
-def navigation_frame_rate_b(r_b_n: np.ndarray, lat: float, height: float, vel_n: np.ndarray) -> np.ndarray:
-    """R_b^n,T (omega_ie^n + omega_en^n) (3.12) (:func:`navigation_frame_rate_b_into`)."""
-    out = np.empty(3)
-    navigation_frame_rate_b_into(r_b_n, lat, height, vel_n, out, np.empty(3), np.empty(3))
-    return out
-
-
 @kernel(inline="always")
 def attitude_increment_into(w_in_b: np.ndarray, w0_star: np.ndarray, w1_star: np.ndarray, dt: float,
                             d: np.ndarray) -> None:
@@ -213,7 +205,7 @@ def mechanise_into(x: np.ndarray, f0_b: np.ndarray, w0_b: np.ndarray, f1_b: np.n
     Attitude by (3.13)-(3.15): q_k = q_{k-1} o r_k with r_k from the orientation-vector increment;
     velocity and position by classical RK4 of (3.16)-(3.19) with the attitude at the start, middle
     and end of the step. Biases (and the IMU error states) are constant over the step (3.8), (3.9); a
-    Gauss-Markov bias's decay is applied by evade.nav.eskf.nav_step. The radii,
+    Gauss-Markov bias's decay is applied by evade.nav.eskf.nav_step_into. The radii,
     earth rate and gravity are evaluated once per step (their change over 10 ms is below 1e-9
     relative); the transport rate follows the velocity of each RK stage. Written with the scratch
     arrays of ``work`` (no temporaries): this is the hot loop of the replay.

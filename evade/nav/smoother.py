@@ -66,7 +66,7 @@ def rts_backward(P_plus: np.ndarray, P_minus: np.ndarray, Phi: np.ndarray,
 @kernel
 def transition_interval(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
                         q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt_nominal: float, gap_var: np.ndarray):
-    """What the filter's propagation (eskf.nav_interval) does over one IMU interval, with the
+    """What the filter's propagation (eskf.nav_interval_into) does over one IMU interval, with the
     transition it used: (x^-, P^-, Phi), Phi = prod of F_k = I + F h over the sub-steps (3.38)
     (bias rows scaled by phi for Gauss-Markov biases, eskf.discrete_transition)."""
     n_sub = 1
