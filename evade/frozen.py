@@ -13,10 +13,22 @@ says the value cannot be right. That is decided per signal:
 - a steering angle is frozen when the IMU says the car's yaw rate changed over the span (the
   same smoothed range): a held steering wheel on a straight or in a steady curve is not a fault.
 
-The signal is then treated as missing over the span: its values after the first one of the span
-are set to NaN in the vehicle table the stages read, so the navigation filter's wheel aid and the
-state estimator skip them (as they skip a CAN dropout), and one ``frozen_signal`` fault with the
-span is logged (evade.faults). A value held beyond the physical range (evade.faults'
+The signal is then treated as missing from the first row the evidence contradicts
+(:func:`first_contradicted_row`) to the span's end: those values are set to NaN in the vehicle
+table the stages read, so the navigation filter's wheel aid and the state estimator skip them (as
+they skip a CAN dropout), and one ``frozen_signal`` fault with the span is logged (evade.faults).
+Where the freeze began inside a held span nothing in the data says, so the rows that agree with
+the evidence are kept:
+
+- a steering angle, up to the moment the IMU yaw rate starts to move: the first time its
+  trailing FILTER_S average leaves a band of a quarter of ``faults.frozen_yaw_rate_change_rad_s``
+  around its value at the span's start, less FILTER_S and the car's yaw response YAW_RESPONSE_S.
+  A kept row's steering angle is then off by at most what turns the yaw rate by that quarter
+  (at 17 m/s and a 2.7-m wheelbase about 0.1 deg of road-wheel angle); before, a straight's
+  quantised zero held for a while before the freeze was thrown away with it;
+- a wheel speed, for as many rows as the signal repeats a value by itself elsewhere in the drive
+  while moving (:func:`natural_repeat_rows`, the 99th percentile of its run lengths): a turning
+  wheel's quantised speed may repeat for a sample or two, and the freeze is not told from that. A value held beyond the physical range (evade.faults'
 WHEEL_SPEED_MAX_MPS, STEER_MAX_RAD) is a ``can_out_of_range`` fault instead, not a frozen one.
 ``faults.frozen_min_s = 0`` switches the detection off.
 """
@@ -35,6 +47,9 @@ from evade.runlog import RunLog
 WHEEL_SIGNALS = ("wheel_speed_fl", "wheel_speed_fr", "wheel_speed_rl", "wheel_speed_rr")
 STEER_SIGNAL = "steer_angle"
 FILTER_S = 0.5          # moving average of the IMU yaw rate before its range is taken [s]
+YAW_RESPONSE_S = 0.3    # delay of a passenger car's yaw rate behind its steering (rise time, ~0.1-0.3 s) [s]
+ONSET_BAND = 0.25       # the yaw rate has started to move: its average left this share of the threshold
+NATURAL_QUANTILE = 99.0  # percentile of a signal's own run lengths that counts as its natural repeat
 
 
 @dataclass(frozen=True)
@@ -109,6 +124,56 @@ def imu_motion(imu: pd.DataFrame, t0: float, t1: float) -> ImuMotion:
     return ImuMotion(float(np.nanmax(smooth) - np.nanmin(smooth)))
 
 
+def steer_contradiction_onset_s(imu: pd.DataFrame, t0: float, t1: float, cfg: FrozenConfig) -> float:
+    """The time from which the IMU contradicts a steering angle held since t0 (see the module
+    docstring): the first time the trailing FILTER_S average of the yaw rate leaves a band of
+    ONSET_BAND x faults.frozen_yaw_rate_change_rad_s around its first value, less FILTER_S and
+    YAW_RESPONSE_S; t0 where the IMU cannot tell."""
+    t = imu["t"].to_numpy(float)
+    inside = (t >= t0) & (t <= t1)
+    wz = imu["w_z"].to_numpy(float)[inside]
+    ti = t[inside]
+    if wz.size < 2:
+        return t0
+    dt = float(np.median(np.diff(ti)))
+    k = max(1, min(int(round(FILTER_S / max(dt, 1e-6))), wz.size))
+    avg = np.convolve(wz, np.ones(k) / k, mode="valid")         # avg[i] covers ti[i] .. ti[i + k - 1]
+    moved = np.flatnonzero(np.abs(avg - avg[0]) > ONSET_BAND * cfg.yaw_rate_change_rad_s)
+    if not moved.size:
+        return t0
+    return max(t0, float(ti[moved[0] + k - 1]) - FILTER_S - YAW_RESPONSE_S)
+
+
+def natural_repeat_rows(x: np.ndarray, spans: list[Held], moving_mps: float, tolerance: float) -> int:
+    """How many rows a wheel speed repeats a value by itself while moving: the NATURAL_QUANTILE
+    percentile of the lengths of its runs of equal values (within ``tolerance``) at or above
+    ``moving_mps``, outside its held spans; 1 where it has none."""
+    keep = np.isfinite(x) & (np.abs(x) >= moving_mps)
+    for h in spans:
+        keep[h.first:h.last + 1] = False
+    idx = np.flatnonzero(keep)
+    if idx.size < 2:
+        return 1
+    v = x[idx]
+    new_run = np.r_[True, (np.diff(idx) != 1) | (np.abs(np.diff(v)) > tolerance)]
+    starts = np.flatnonzero(new_run)
+    lengths = np.diff(np.r_[starts, v.size])
+    return max(1, int(np.percentile(lengths, NATURAL_QUANTILE)))
+
+
+def first_contradicted_row(col: str, h: Held, t: np.ndarray, imu: pd.DataFrame | None, cfg: FrozenConfig,
+                           natural_rows: int) -> int:
+    """The first row of held span ``h`` of ``col`` that is treated as missing (module docstring):
+    the rows before it agree with the evidence. At least the span's second row, so the last good
+    value is kept, and at most its last row."""
+    if col == STEER_SIGNAL and imu is not None and len(imu):
+        onset = steer_contradiction_onset_s(imu, float(t[h.first]), float(t[h.last]), cfg)
+        k = h.first + int(np.searchsorted(t[h.first:h.last + 1], onset, side="left"))
+    else:
+        k = h.first + natural_rows
+    return int(min(max(k, h.first + 1), h.last))
+
+
 def _implausible(col: str, value: float, motion: ImuMotion, cfg: FrozenConfig) -> str:
     """Why a held value cannot be right ("" when it may be)."""
     turned = motion.yaw_rate_range_rad_s > cfg.yaw_rate_change_rad_s
@@ -121,31 +186,36 @@ def _implausible(col: str, value: float, motion: ImuMotion, cfg: FrozenConfig) -
     return ""
 
 
-def frozen_faults(vehicle: pd.DataFrame, imu: pd.DataFrame | None, cfg: FrozenConfig) -> list[tuple[str, Held, FaultEvent]]:
-    """Every frozen span of the wheel speeds and the steering angle: (column, span, fault)."""
+def frozen_faults(vehicle: pd.DataFrame, imu: pd.DataFrame | None,
+                  cfg: FrozenConfig) -> list[tuple[str, Held, int, FaultEvent]]:
+    """Every frozen span of the wheel speeds and the steering angle: (column, span, first row
+    treated as missing, fault)."""
     out = []
     t = vehicle["t"].to_numpy(float)
     for col in (STEER_SIGNAL,) + WHEEL_SIGNALS:
         if col not in vehicle:
             continue
         x = vehicle[col].to_numpy(float)
-        for h in held_spans(t, x, cfg.tolerance, cfg.min_s):
+        spans = held_spans(t, x, cfg.tolerance, cfg.min_s)
+        natural = natural_repeat_rows(x, spans, cfg.moving_mps, cfg.tolerance) if col != STEER_SIGNAL else 1
+        for h in spans:
             motion = imu_motion(imu, t[h.first], t[h.last]) if imu is not None and len(imu) else ImuMotion(0.0)
             if abs(x[h.first]) > (STEER_MAX_RAD if col == STEER_SIGNAL else WHEEL_SPEED_MAX_MPS):
                 continue        # beyond the physical range: a can_out_of_range fault (evade.faults)
             why = _implausible(col, float(x[h.first]), motion, cfg)
             if not why:
                 continue
+            k = first_contradicted_row(col, h, t, imu, cfg, natural)
             msg = (f"{col} frozen at {x[h.first]:.4g} for {t[h.last] - t[h.first]:.2f} s {why}: "
-                   "treated as missing")
-            out.append((col, h, FaultEvent(FROZEN_SIGNAL, f"vehicle.{col}", float(t[h.first]), float(t[h.last]),
+                   f"treated as missing from t={t[k]:.3f} s")
+            out.append((col, h, k, FaultEvent(FROZEN_SIGNAL, f"vehicle.{col}", float(t[h.first]), float(t[h.last]),
                                            h.last - h.first + 1, msg, "faults")))
     return out
 
 
 def mask_frozen(tables: Mapping[str, pd.DataFrame], profile, log: RunLog) -> Mapping[str, pd.DataFrame]:
-    """``tables`` with the frozen spans of the vehicle signals set to NaN (after each span's
-    first row), each span logged as a fault (a warning line and the fault record)."""
+    """``tables`` with the frozen spans of the vehicle signals set to NaN (from each span's first
+    contradicted row on), each span logged as a fault (a warning line and the fault record)."""
     cfg = FrozenConfig.from_profile(profile)
     vehicle = tables.get("vehicle")
     if cfg.min_s <= 0.0 or vehicle is None or "t" not in vehicle or len(vehicle) < 2:
@@ -154,8 +224,8 @@ def mask_frozen(tables: Mapping[str, pd.DataFrame], profile, log: RunLog) -> Map
     if not found:
         return tables
     vehicle = vehicle.copy()
-    for col, h, fault in found:
-        vehicle.iloc[h.first + 1:h.last + 1, vehicle.columns.get_loc(col)] = np.nan
+    for col, h, k, fault in found:
+        vehicle.iloc[k:h.last + 1, vehicle.columns.get_loc(col)] = np.nan
         log.fault(fault, level="warning")
     out = dict(tables)
     out["vehicle"] = vehicle

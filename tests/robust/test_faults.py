@@ -107,7 +107,12 @@ def test_frozen_wheel_speeds_are_detected_and_treated_as_missing(drive):
         assert f.seconds == pytest.approx(3.0, abs=0.05)
     for w in wheels:
         x = v[w].to_numpy()
-        assert np.isnan(x[held]).all() and np.isfinite(x[held[0] - 1]) and np.isfinite(x[~m]).all()
+        # kept: the last good value and as many rows as the signal repeats a value by itself
+        natural = frozen.natural_repeat_rows(drive.tables["vehicle"][w].to_numpy(float), [], 0.5, 0.0)
+        assert 1 <= natural <= 5
+        kept = held[:natural - 1]
+        assert np.isfinite(x[held[0] - 1]) and np.isfinite(x[kept]).all() and np.isnan(x[held[natural - 1:]]).all()
+        assert np.isfinite(x[~m]).all()
     assert tables["vehicle"][wheels[0]].notna().all()        # the caller's table is not changed
     assert len(log.warnings()) == len(wheels)
 
@@ -137,6 +142,37 @@ def test_steering_held_is_frozen_only_while_the_car_turns(drive):
     frozen.mask_frozen(turning, drive.profile, log)
     (f,) = log.faults
     assert f.channel == "vehicle.steer_angle" and "yaw rate changed" in f.message
+
+
+def test_a_frozen_steering_angle_is_missing_from_when_the_yaw_rate_contradicts_it(drive):
+    """Frozen 1.5 s before the lane change and held through it: the rows before the yaw rate moves
+    keep their (right) values, each within 0.1 deg of road-wheel angle of the true one, and the
+    mask starts before the true angle has moved by that much."""
+    cmd = drive.tables["commands"]
+    t_man = float(cmd["t"][cmd["maneuver_active"].astype(bool)].iloc[0])
+    tables, m = _frozen_tables(drive, ("steer_angle",), t_man - 1.5, t_man + 4.0)
+    log = RunLog()
+    out = frozen.mask_frozen(tables, drive.profile, log)
+    (f,) = log.faults
+    true = drive.tables["vehicle"]["steer_angle"].to_numpy(float)
+    held_value = tables["vehicle"]["steer_angle"].to_numpy(float)[np.flatnonzero(m)[0]]
+    x = out["vehicle"]["steer_angle"].to_numpy(float)
+    t = out["vehicle"]["t"].to_numpy(float)
+    k = int(np.flatnonzero(np.isnan(x))[0])
+    assert np.isnan(x[k:np.flatnonzero(m)[-1] + 1]).all() and f"from t={t[k]:.3f} s" in f.message
+    kept = np.flatnonzero(m & np.isfinite(x))
+    assert kept.size and np.abs(true[kept] - held_value).max() <= np.radians(0.1)
+    moved = np.flatnonzero(m & (np.abs(true - held_value) > np.radians(0.1)))
+    assert t[k] <= t[moved[0]]
+
+
+def test_natural_repeat_counts_a_wheel_speeds_own_runs_while_moving():
+    x = np.repeat(10.0 + 0.01 * np.arange(600), [1, 2] * 300)       # runs of 1 and 2 samples
+    x[:100] = 0.0                                                     # standing: not counted
+    held = frozen.Held(300, 420)
+    x[held.first:held.last + 1] = x[held.first]                        # a held span: not counted
+    assert frozen.natural_repeat_rows(x, [held], 0.5, 0.0) == 2
+    assert frozen.natural_repeat_rows(np.zeros(50), [], 0.5, 0.0) == 1
 
 
 def test_tolerance_counts_values_within_the_quantum_as_held():
