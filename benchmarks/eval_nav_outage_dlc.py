@@ -26,6 +26,25 @@ and the errors at t0 that the m-frame error is made of, each next to the filter'
 - ``end lon / lat``: the m-frame error at the window's end, split into its x and y parts.
 
 Variants are named profile overrides, e.g. ``--variant nhcwin=nav.nhc_in_maneuver=true,nav.nhc_sideslip=model``.
+
+``--information`` adds, per seed and variant, what the filter's own covariance says of the m-frame
+error at the window's end (the information argument of docs/nav.md "A 15-s GNSS outage"): with
+no update inside the window (the defaults: GNSS out, wheel and NHC rows off in the manoeuvre) the
+error at the end is linear in the error state at t0 and the one at the end,
+
+    e_m = M R0^T (dp(t1) - dp(t0)) + dpsi(t0) J p_m(t1),   J = [[0, -1], [1, 0]]
+
+(dp the NED position error, dpsi the yaw error, R0 the rotation by the filter's yaw at t0,
+M = diag(1, -1) for the m-frame's left-pointing y, p_m the m-frame position; the script checks the
+map on the achieved errors, "map check"), and their joint covariance is [[P0, P0 Phi^T], [Phi P0, P1]] with Phi the product of
+the filter's own transitions over the window (evade.nav.smoother.transition_interval). Printed:
+its 1-sigma along and across, the NEES of the achieved end error against it (2 on average for a
+consistent filter), and P(|e_m| > 0.35 m) for a Gaussian of that covariance, with the number of
+seeds that would then be expected within and the probability that all are. Once per run it also
+prints what the wheel speeds would tell inside the window (``wheel_slip_in_window``, from the
+simulator's truth: the plant, and so its slip, is the same on every seed): the rear axle's slip
+velocity there, and what a linear drive-force slip model with the profile's own tyre data predicts
+of it.
 """
 
 from __future__ import annotations
@@ -128,6 +147,105 @@ def diagnose(drive, sets: list[str]) -> OutageDiagnosis:
                            (math.degrees(-e_wz), math.degrees(row("sigma_bias_w_z"))), float(ex[-1]), float(ey[-1]))
 
 
+@dataclass(frozen=True)
+class EndInformation:
+    """The filter's own covariance of the m-frame error at the window's end, and the achieved error."""
+
+    sigma_lon_m: float
+    sigma_lat_m: float
+    nees: float
+    p_exceed: float            # P(|e_m(t1)| > BOUND_M) for N(0, cov)
+    p_exceed_lon: float        # P(|e_m,x(t1)| > BOUND_M): the along-track part alone
+    updates_in_window: int
+    map_error_m: float         # |the linear map applied to the achieved errors - the achieved m-frame error|
+
+
+def end_information(drive, sets: list[str]) -> EndInformation:
+    from evade.geo import radii_of_curvature
+    from evade.nav import truth_at_imu, truth_m_frame
+    from evade.nav.eskf import E_ATT, E_POS
+    from evade.nav.replay import run_nav_solutions
+    from evade.nav.smoother import transition_interval
+    from evade.runlog import RunLog
+
+    prof = drive.profile.with_set(["nav.smoother=none", *sets])
+    hist: dict = {}
+    nav, _ = run_nav_solutions(drive.tables, prof, RunLog(), history_out=hist)
+    t = nav["t"].to_numpy(float)
+    w = np.flatnonzero(nav["maneuver_active"].to_numpy(bool) & np.isfinite(nav["x_m"].to_numpy(float)))
+    k0, k1 = int(w[0]), int(w[-1])
+    th = hist["t"]
+    i0, i1 = (int(np.searchsorted(th, t[k])) for k in (k0, k1))
+    n = hist["P"].shape[1]
+    phi = np.eye(n)
+    updates = 0
+    for i in range(i0, i1):
+        _, p_pred, phi_i = transition_interval(hist["x"][i], hist["P"][i], hist["u"][i], hist["u"][i + 1],
+                                               th[i + 1] - th[i], hist["q_psd"], hist["bias_rate_per_s"],
+                                               hist["dt_nominal"], hist["gap_var"])
+        phi = phi_i @ phi
+        updates += int(np.abs(hist["P"][i + 1] - p_pred).max() > 1e-9 * np.abs(p_pred).max())
+    p0, p1 = hist["P"][i0], hist["P"][i1]
+    cov = np.block([[p0, p0 @ phi.T], [phi @ p0, p1]])
+    yaw0 = float(nav["yaw"].iloc[k0])
+    c, s = math.cos(yaw0), math.sin(yaw0)
+    m_r0t = np.array([[c, s], [s, -c]])                  # M R0^T
+    p_m = np.array([nav["x_m"].iloc[k1], nav["y_m"].iloc[k1]], float)
+    a = np.zeros((2, 2 * n))
+    a[:, E_POS:E_POS + 2] = -m_r0t
+    a[:, n + E_POS:n + E_POS + 2] = m_r0t
+    a[:, E_ATT + 2] = [-p_m[1], p_m[0]]                  # J p_m (yaw error = the attitude error's down part)
+    cov_e = a @ cov @ a.T
+    tm = truth_m_frame(drive.truth, t[k0], prof)
+    ok = np.isfinite(tm["x_m"].to_numpy(float))
+    e = np.array([nav["x_m"].iloc[k1] - np.interp(t[k1], tm["t"][ok], tm["x_m"][ok]),
+                  nav["y_m"].iloc[k1] - np.interp(t[k1], tm["t"][ok], tm["y_m"][ok])])
+    # the map on the achieved errors (estimate - truth at the IMU), against the achieved m-frame error
+    tr = truth_at_imu(drive.truth, prof)
+    yaw_t0 = float(np.interp(t[k0], tr["t"], np.unwrap(tr["yaw"].to_numpy(float))))
+    x_err = np.zeros(2 * n)
+    for off, k in ((0, k0), (n, k1)):
+        lat_t = float(np.interp(t[k], tr["t"], tr["lat"]))
+        r_n, r_e = radii_of_curvature(lat_t)
+        h = float(nav["height"].iloc[k])
+        x_err[off + E_POS] = (float(nav["lat"].iloc[k]) - lat_t) * (r_n + h)
+        x_err[off + E_POS + 1] = (float(nav["lon"].iloc[k]) - float(np.interp(t[k], tr["t"], tr["lon"]))) * (
+            (r_e + h) * math.cos(lat_t))
+    x_err[E_ATT + 2] = math.remainder(yaw0 - yaw_t0, 2 * math.pi)
+    map_error = float(np.abs(a @ x_err - e).max())
+    z = np.random.default_rng(0).multivariate_normal(np.zeros(2), cov_e, 400_000)
+    return EndInformation(math.sqrt(cov_e[0, 0]), math.sqrt(cov_e[1, 1]), float(e @ np.linalg.solve(cov_e, e)),
+                          float((np.hypot(z[:, 0], z[:, 1]) > BOUND_M).mean()),
+                          float(math.erfc(BOUND_M / (math.sqrt(2.0 * cov_e[0, 0])))), updates, map_error)
+
+
+REAR_DRIVE_SHARE = 0.4     # the simulated car's 4MOTION: evade/sim/scenario.py drive_split_front = 0.6
+
+
+def wheel_slip_in_window(drive) -> str:
+    """The rear axle's slip velocity lambda v_x in the manoeuvre window (the simulator's truth)
+    against the linear slip model lambda = F_x,r / (2 C_lambda) with the rear drive force
+    F_x,r = share m (a_x + l_r / l a_y delta) (the acceleration plus the front lateral force's
+    share along the body x axis) and C_lambda the profile's tyre.long_stiffness_rear_n; and the
+    model's gain fitted to the truth itself (what no filter has)."""
+    tr, v = drive.truth, drive.profile["vehicle"]
+    t, vx = tr["t"].to_numpy(float), tr["v_x"].to_numpy(float)
+    lam = 0.5 * (tr["lambda_rl"] + tr["lambda_rr"]).to_numpy(float)
+    wheelbase = float(v["l_f_m"]) + float(v["l_r_m"])
+    a_drive = tr["a_x"].to_numpy(float) + float(v["l_r_m"]) / wheelbase * (tr["a_y"] * tr["steer_angle"]).to_numpy(float)
+    win = tr["maneuver_active"].to_numpy(bool)
+    gain = REAR_DRIVE_SHARE * float(v["mass_kg"]) / (2.0 * float(drive.profile["tyre"]["long_stiffness_rear_n"]))
+    fit = t > t[0] + 3.0
+    gain_fit = float(np.linalg.lstsq(a_drive[fit, None], lam[fit], rcond=None)[0][0])
+    slip = lam * vx
+    res = (lam - gain * a_drive) * vx
+    res_fit = (lam - gain_fit * a_drive) * vx
+    return (f"rear-axle slip velocity in the window: mean {slip[win].mean():.3f} m/s, max {slip[win].max():.3f}; "
+            f"the profile's slip model (gain {gain:.4f} per m/s^2) leaves mean {res[win].mean():+.3f}, "
+            f"RMS {np.sqrt(np.mean(res[win] ** 2)):.3f} m/s; the gain fitted to the truth ({gain_fit:.4f}) "
+            f"mean {res_fit[win].mean():+.3f}, RMS {np.sqrt(np.mean(res_fit[win] ** 2)):.3f} m/s")
+
+
 def _fmt(pair, prec=3) -> str:
     return f"{pair[0]:+.{prec}f} ({pair[1]:.{prec}f})"
 
@@ -139,6 +257,8 @@ def run() -> None:
     ap.add_argument("--work", default=None)
     ap.add_argument("--variant", action="append", default=[], metavar="NAME=KEY=VALUE,...")
     ap.add_argument("--no-default", action="store_true", help="skip the default (aids on) variant")
+    ap.add_argument("--information", action="store_true",
+                    help="also the filter's own covariance of the m-frame error at the window's end (docstring)")
     args = ap.parse_args()
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="evade-nav-outage-dlc-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -153,6 +273,9 @@ def run() -> None:
     print(f"{'variant':>10} {'seed':>4} {'max [m]':>8} {'yaw [deg]':>16} {'v_lon [m/s]':>16} {'v_lat [m/s]':>16} "
           f"{'-v yaw':>7} {'f_x [m/s2]':>16} {'f_y [m/s2]':>16} {'w_z [deg/s]':>18} {'end x':>7} {'end y':>7}")
     res: dict[str, list[float]] = {}
+    info: dict[str, list[EndInformation]] = {}
+    if args.information:
+        print(wheel_slip_in_window(open_drive(drives[0])))
     for path in drives:
         d = open_drive(path)
         seed = int(path.stem.rsplit("_s", 1)[1])
@@ -163,9 +286,23 @@ def run() -> None:
                   f"{_fmt(r.v_lat_mps):>16} {r.v_lat_body_mps:+7.3f} {_fmt(r.f_x_mps2, 4):>16} "
                   f"{_fmt(r.f_y_mps2, 4):>16} {_fmt(r.w_z_dps, 4):>18} "
                   f"{r.end_lon_m:+7.3f} {r.end_lat_m:+7.3f}", flush=True)
+            if args.information:
+                e = end_information(d, sets)
+                info.setdefault(name, []).append(e)
+                print(f"{'':>10} {'':>4} own 1 sigma at the end: along {e.sigma_lon_m:.3f} across {e.sigma_lat_m:.3f} m, "
+                      f"NEES {e.nees:.2f}, P(> {BOUND_M} m) {e.p_exceed:.3f} (along alone {e.p_exceed_lon:.3f}), "
+                      f"updates in the window {e.updates_in_window}, map check {e.map_error_m:.4f} m", flush=True)
     for name, maxes in res.items():
         print(f"{name}: horizontal max <= {BOUND_M} m on {sum(m <= BOUND_M for m in maxes)}/{len(maxes)}; "
               "per seed " + " ".join(f"{m:.2f}" for m in maxes))
+        if name in info:
+            es = info[name]
+            p_in = [1.0 - e.p_exceed for e in es]
+            print(f"{name}: own covariance at the end: 1 sigma along {np.mean([e.sigma_lon_m for e in es]):.3f}, "
+                  f"across {np.mean([e.sigma_lat_m for e in es]):.3f} m; mean NEES {np.mean([e.nees for e in es]):.2f} "
+                  f"(2 if consistent); end within {BOUND_M} m expected on {sum(p_in):.1f}/{len(es)}, "
+                  f"all within with probability {np.prod(p_in):.3f} (along-track alone {np.prod([1 - e.p_exceed_lon for e in es]):.3f}); "
+                  f"map check worst {max(e.map_error_m for e in es):.4f} m")
 
 
 if __name__ == "__main__":

@@ -101,10 +101,14 @@ def run_nav(tables: Mapping[str, pd.DataFrame], profile: Any, log: RunLog,
 
 def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: RunLog,
                       progress: Callable[[int, int, str], None] | None = None,
-                      smoother: str | None = None) -> tuple[pd.DataFrame, pd.DataFrame | None]:
+                      smoother: str | None = None,
+                      history_out: dict[str, Any] | None = None) -> tuple[pd.DataFrame, pd.DataFrame | None]:
     """(causal, smoothed) nav.parquet tables of one filter pass: the causal solution a real-time
     filter publishes, and with ``nav.smoother = "rts"`` (or ``smoother``) the RTS-smoothed one of
-    the same pass (None otherwise)."""
+    the same pass (None otherwise). ``history_out``, for offline analysis of the filter's own
+    covariance (benchmarks/eval_nav_outage_dlc.py --information): filled with the filter's
+    per-sample posterior history (NavigationFilter.history_arrays: t, x, P, u, seg) and what its
+    propagation used (q_psd, bias_rate_per_s, dt_nominal, gap_var), as the RTS smoother gets them."""
     t, u = _imu_arrays(tables.get("imu"), log)
     rows = _gnss_rows(tables.get("gnss"), profile, log)
     flag = _maneuver_flag(tables.get("commands"), t, log)
@@ -120,8 +124,8 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
         dt_nominal = dt_med
     vrows = vehicle_rows(tables.get("vehicle"), profile, log)
     scale_state = bool(profile["nav"]["wheel_aiding"]) and bool(vrows) and all(c in vrows[0] for c in WHEEL_COLUMNS)
-    nf = NavigationFilter(profile, log, record_history=smoother == "rts", sample_time_s=dt_nominal,
-                          scale_state=scale_state)
+    nf = NavigationFilter(profile, log, record_history=smoother == "rts" or history_out is not None,
+                          sample_time_s=dt_nominal, scale_state=scale_state)
     out_x = np.full((n, nf.setup.n_state), np.nan)
     out_sig = np.full((n, nf.setup.n_err), np.nan)
     innov = np.full((n, N_MEAS), np.nan)
@@ -171,6 +175,11 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
     # the run log describes the evaluated solution (the smoothed one when there is one)
     causal = nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profile,
                        log if smoother != "rts" else RunLog(), epoch_nis)
+    if nf.history is not None:
+        nf.flush_history()
+    if history_out is not None:
+        history_out.update(nf.history_arrays(), q_psd=nf.setup.q_psd, bias_rate_per_s=nf.setup.bias_rate_per_s,
+                           dt_nominal=nf.setup.dt_nominal, gap_var=nf.setup.gap_var)
     if smoother != "rts":
         return causal, None
     out_x, out_sig = _rts_outputs(nf, t, out_x, out_sig, log)
@@ -180,11 +189,10 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
 def _rts_outputs(nf: NavigationFilter, t: np.ndarray, out_x: np.ndarray, out_sig: np.ndarray,
                  log: RunLog) -> tuple[np.ndarray, np.ndarray]:
     """nav.smoother = "rts": the rows' states and sigmas replaced by the RTS-smoothed ones
-    (evade.nav.smoother) of the filter's final history; rows without a propagated sample of their
+    (evade.nav.smoother) of the filter's final (flushed) history; rows without a propagated sample of their
     own (skipped IMU samples) take the previous sample's, as the causal output does."""
     from evade.nav.smoother import smooth_history
 
-    nf.flush_history()
     hist = nf.history_arrays()
     if len(hist["t"]) == 0:
         log.warning(STAGE, "nav.smoother = rts: the filter never ran, nothing to smooth", key="smoother")
