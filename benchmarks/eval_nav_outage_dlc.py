@@ -186,7 +186,10 @@ def end_information(drive, sets: list[str]) -> EndInformation:
         phi = phi_i @ phi
         updates += int(np.abs(hist["P"][i + 1] - p_pred).max() > 1e-9 * np.abs(p_pred).max())
     p0, p1 = hist["P"][i0], hist["P"][i1]
-    cov = np.block([[p0, p0 @ phi.T], [phi @ p0, p1]])
+    # the joint covariance of the two error states holds without an update inside the window; with
+    # one (a variant with the NHC or the wheel row in the manoeuvre) the cross term would need its
+    # gain, so the figures are not formed
+    cov = np.block([[p0, p0 @ phi.T], [phi @ p0, p1]]) if updates == 0 else np.full((2 * n, 2 * n), np.nan)
     yaw0 = float(nav["yaw"].iloc[k0])
     c, s = math.cos(yaw0), math.sin(yaw0)
     m_r0t = np.array([[c, s], [s, -c]])                  # M R0^T
@@ -213,6 +216,8 @@ def end_information(drive, sets: list[str]) -> EndInformation:
             (r_e + h) * math.cos(lat_t))
     x_err[E_ATT + 2] = math.remainder(yaw0 - yaw_t0, 2 * math.pi)
     map_error = float(np.abs(a @ x_err - e).max())
+    if updates:
+        return EndInformation(math.nan, math.nan, math.nan, math.nan, math.nan, updates, map_error)
     z = np.random.default_rng(0).multivariate_normal(np.zeros(2), cov_e, 400_000)
     return EndInformation(math.sqrt(cov_e[0, 0]), math.sqrt(cov_e[1, 1]), float(e @ np.linalg.solve(cov_e, e)),
                           float((np.hypot(z[:, 0], z[:, 1]) > BOUND_M).mean()),
@@ -295,7 +300,9 @@ def run() -> None:
     for name, maxes in res.items():
         print(f"{name}: horizontal max <= {BOUND_M} m on {sum(m <= BOUND_M for m in maxes)}/{len(maxes)}; "
               "per seed " + " ".join(f"{m:.2f}" for m in maxes))
-        if name in info:
+        if name in info and any(e.updates_in_window for e in info[name]):
+            print(f"{name}: updates inside the window: the end covariance is not formed for this variant")
+        elif name in info:
             es = info[name]
             p_in = [1.0 - e.p_exceed for e in es]
             print(f"{name}: own covariance at the end: 1 sigma along {np.mean([e.sigma_lon_m for e in es]):.3f}, "
