@@ -197,7 +197,7 @@ def frozen_faults(vehicle: pd.DataFrame, imu: pd.DataFrame | None,
             continue
         x = vehicle[col].to_numpy(float)
         spans = held_spans(t, x, cfg.tolerance, cfg.min_s)
-        natural = natural_repeat_rows(x, spans, cfg.moving_mps, cfg.tolerance) if col != STEER_SIGNAL else 1
+        natural = natural_repeat_rows(x, spans, cfg.moving_mps, cfg.tolerance) if spans and col != STEER_SIGNAL else 1
         for h in spans:
             motion = imu_motion(imu, t[h.first], t[h.last]) if imu is not None and len(imu) else ImuMotion(0.0)
             if abs(x[h.first]) > (STEER_MAX_RAD if col == STEER_SIGNAL else WHEEL_SPEED_MAX_MPS):
