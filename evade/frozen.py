@@ -28,9 +28,11 @@ the evidence are kept:
   quantised zero held for a while before the freeze was thrown away with it;
 - a wheel speed, for as many rows as the signal repeats a value by itself elsewhere in the drive
   while moving (:func:`natural_repeat_rows`, the 99th percentile of its run lengths): a turning
-  wheel's quantised speed may repeat for a sample or two, and the freeze is not told from that. A value held beyond the physical range (evade.faults'
-WHEEL_SPEED_MAX_MPS, STEER_MAX_RAD) is a ``can_out_of_range`` fault instead, not a frozen one.
-``faults.frozen_min_s = 0`` switches the detection off.
+  wheel's quantised speed may repeat for a sample or two, and the freeze is not told from that.
+
+A value held beyond the physical range (evade.faults' WHEEL_SPEED_MAX_MPS, STEER_MAX_RAD) is a
+``can_out_of_range`` fault instead, not a frozen one. ``faults.frozen_min_s = 0`` switches the
+detection off.
 """
 
 from __future__ import annotations
@@ -197,7 +199,8 @@ def frozen_faults(vehicle: pd.DataFrame, imu: pd.DataFrame | None,
             continue
         x = vehicle[col].to_numpy(float)
         spans = held_spans(t, x, cfg.tolerance, cfg.min_s)
-        natural = natural_repeat_rows(x, spans, cfg.moving_mps, cfg.tolerance) if spans and col != STEER_SIGNAL else 1
+        natural = (natural_repeat_rows(x, spans, cfg.moving_mps, cfg.tolerance)
+                   if spans and col != STEER_SIGNAL else 1)
         for h in spans:
             motion = imu_motion(imu, t[h.first], t[h.last]) if imu is not None and len(imu) else ImuMotion(0.0)
             if abs(x[h.first]) > (STEER_MAX_RAD if col == STEER_SIGNAL else WHEEL_SPEED_MAX_MPS):
