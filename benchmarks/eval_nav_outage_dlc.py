@@ -36,8 +36,9 @@ error at the end is linear in the error state at t0 and the one at the end,
 
 (dp the NED position error, dpsi the yaw error, R0 the rotation by the filter's yaw at t0,
 M = diag(1, -1) for the m-frame's left-pointing y, p_m the m-frame position; the script checks the
-map on the achieved errors, "map check"), and their joint covariance is [[P0, P0 Phi^T], [Phi P0, P1]] with Phi the product of
-the filter's own transitions over the window (evade.nav.smoother.transition_interval). Printed:
+map on the achieved errors, "map check"), and their joint covariance is
+[[P0, P0 Phi^T], [Phi P0, P1]] with Phi the product of the filter's own transitions over the
+window (evade.nav.smoother.transition_interval). Printed:
 its 1-sigma along and across, the NEES of the achieved end error against it (2 on average for a
 consistent filter), and P(|e_m| > 0.35 m) for a Gaussian of that covariance, with the number of
 seeds that would then be expected within and the probability that all are. Once per run it also
@@ -237,7 +238,8 @@ def wheel_slip_in_window(drive) -> str:
     t, vx = tr["t"].to_numpy(float), tr["v_x"].to_numpy(float)
     lam = 0.5 * (tr["lambda_rl"] + tr["lambda_rr"]).to_numpy(float)
     wheelbase = float(v["l_f_m"]) + float(v["l_r_m"])
-    a_drive = tr["a_x"].to_numpy(float) + float(v["l_r_m"]) / wheelbase * (tr["a_y"] * tr["steer_angle"]).to_numpy(float)
+    cornering = (tr["a_y"] * tr["steer_angle"]).to_numpy(float)        # a_y delta: the front force along x
+    a_drive = tr["a_x"].to_numpy(float) + float(v["l_r_m"]) / wheelbase * cornering
     win = tr["maneuver_active"].to_numpy(bool)
     gain = REAR_DRIVE_SHARE * float(v["mass_kg"]) / (2.0 * float(drive.profile["tyre"]["long_stiffness_rear_n"]))
     fit = t > t[0] + 3.0
@@ -294,7 +296,8 @@ def run() -> None:
             if args.information:
                 e = end_information(d, sets)
                 info.setdefault(name, []).append(e)
-                print(f"{'':>10} {'':>4} own 1 sigma at the end: along {e.sigma_lon_m:.3f} across {e.sigma_lat_m:.3f} m, "
+                print(f"{'':>10} {'':>4} own 1 sigma at the end: along {e.sigma_lon_m:.3f} "
+                      f"across {e.sigma_lat_m:.3f} m, "
                       f"NEES {e.nees:.2f}, P(> {BOUND_M} m) {e.p_exceed:.3f} (along alone {e.p_exceed_lon:.3f}), "
                       f"updates in the window {e.updates_in_window}, map check {e.map_error_m:.4f} m", flush=True)
     for name, maxes in res.items():
@@ -308,7 +311,8 @@ def run() -> None:
             print(f"{name}: own covariance at the end: 1 sigma along {np.mean([e.sigma_lon_m for e in es]):.3f}, "
                   f"across {np.mean([e.sigma_lat_m for e in es]):.3f} m; mean NEES {np.mean([e.nees for e in es]):.2f} "
                   f"(2 if consistent); end within {BOUND_M} m expected on {sum(p_in):.1f}/{len(es)}, "
-                  f"all within with probability {np.prod(p_in):.3f} (along-track alone {np.prod([1 - e.p_exceed_lon for e in es]):.3f}); "
+                  f"all within with probability {np.prod(p_in):.3f} "
+                  f"(along-track alone {np.prod([1 - e.p_exceed_lon for e in es]):.3f}); "
                   f"map check worst {max(e.map_error_m for e in es):.4f} m")
 
 
