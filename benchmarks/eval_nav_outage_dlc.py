@@ -101,14 +101,32 @@ def simulate(work: Path, seeds: list[int]) -> list[Path]:
     return out
 
 
-def diagnose(drive, sets: list[str]) -> OutageDiagnosis:
-    from evade import nav as nv
-    from evade.nav.maneuver import truth_at_imu
+@dataclass(frozen=True)
+class CausalReplay:
+    """One causal replay of a drive with a variant's overrides: its profile, nav table and the
+    filter's history (run_nav_solutions(history_out=...)), shared by diagnose and end_information."""
+
+    profile: object
+    nav: object
+    history: dict
+
+
+def replay_causal(drive, sets: list[str]) -> CausalReplay:
     from evade.nav.replay import run_nav_solutions
     from evade.runlog import RunLog
 
     prof = drive.profile.with_set(["nav.smoother=none", *sets])
-    nav, _ = run_nav_solutions(drive.tables, prof, RunLog())
+    hist: dict = {}
+    nav, _ = run_nav_solutions(drive.tables, prof, RunLog(), history_out=hist)
+    return CausalReplay(prof, nav, hist)
+
+
+def diagnose(drive, sets: list[str], replayed: CausalReplay | None = None) -> OutageDiagnosis:
+    from evade import nav as nv
+    from evade.nav.maneuver import truth_at_imu
+
+    r = replayed or replay_causal(drive, sets)
+    prof, nav = r.profile, r.nav
     tr = truth_at_imu(drive.truth, prof)
     t = nav["t"].to_numpy(float)
     w = np.flatnonzero(nav["maneuver_active"].to_numpy(bool) & np.isfinite(nav["x_m"].to_numpy(float)))
@@ -161,17 +179,14 @@ class EndInformation:
     map_error_m: float         # |the linear map applied to the achieved errors - the achieved m-frame error|
 
 
-def end_information(drive, sets: list[str]) -> EndInformation:
-    from evade.geo import radii_of_curvature
+def end_information(drive, sets: list[str], replayed: CausalReplay | None = None) -> EndInformation:
     from evade.nav import truth_at_imu, truth_m_frame
     from evade.nav.eskf import E_ATT, E_POS
-    from evade.nav.replay import run_nav_solutions
     from evade.nav.smoother import transition_interval
-    from evade.runlog import RunLog
+    from evade.tuning import horizontal_error_n_m
 
-    prof = drive.profile.with_set(["nav.smoother=none", *sets])
-    hist: dict = {}
-    nav, _ = run_nav_solutions(drive.tables, prof, RunLog(), history_out=hist)
+    r = replayed or replay_causal(drive, sets)
+    prof, nav, hist = r.profile, r.nav, r.history
     t = nav["t"].to_numpy(float)
     w = np.flatnonzero(nav["maneuver_active"].to_numpy(bool) & np.isfinite(nav["x_m"].to_numpy(float)))
     k0, k1 = int(w[0]), int(w[-1])
@@ -207,14 +222,10 @@ def end_information(drive, sets: list[str]) -> EndInformation:
     # the map on the achieved errors (estimate - truth at the IMU), against the achieved m-frame error
     tr = truth_at_imu(drive.truth, prof)
     yaw_t0 = float(np.interp(t[k0], tr["t"], np.unwrap(tr["yaw"].to_numpy(float))))
+    d_n, d_e = horizontal_error_n_m(nav, tr)
     x_err = np.zeros(2 * n)
     for off, k in ((0, k0), (n, k1)):
-        lat_t = float(np.interp(t[k], tr["t"], tr["lat"]))
-        r_n, r_e = radii_of_curvature(lat_t)
-        h = float(nav["height"].iloc[k])
-        x_err[off + E_POS] = (float(nav["lat"].iloc[k]) - lat_t) * (r_n + h)
-        x_err[off + E_POS + 1] = (float(nav["lon"].iloc[k]) - float(np.interp(t[k], tr["t"], tr["lon"]))) * (
-            (r_e + h) * math.cos(lat_t))
+        x_err[off + E_POS], x_err[off + E_POS + 1] = d_n[k], d_e[k]
     x_err[E_ATT + 2] = math.remainder(yaw0 - yaw_t0, 2 * math.pi)
     map_error = float(np.abs(a @ x_err - e).max())
     if updates:
@@ -287,14 +298,15 @@ def run() -> None:
         d = open_drive(path)
         seed = int(path.stem.rsplit("_s", 1)[1])
         for name, sets in variants:
-            r = diagnose(d, sets)
+            replayed = replay_causal(d, sets)
+            r = diagnose(d, sets, replayed)
             res.setdefault(name, []).append(r.hor_max_m)
             print(f"{name:>10} {seed:>4} {r.hor_max_m:8.3f} {_fmt(r.yaw_deg):>16} {_fmt(r.v_lon_mps):>16} "
                   f"{_fmt(r.v_lat_mps):>16} {r.v_lat_body_mps:+7.3f} {_fmt(r.f_x_mps2, 4):>16} "
                   f"{_fmt(r.f_y_mps2, 4):>16} {_fmt(r.w_z_dps, 4):>18} "
                   f"{r.end_lon_m:+7.3f} {r.end_lat_m:+7.3f}", flush=True)
             if args.information:
-                e = end_information(d, sets)
+                e = end_information(d, sets, replayed)
                 info.setdefault(name, []).append(e)
                 print(f"{'':>10} {'':>4} own 1 sigma at the end: along {e.sigma_lon_m:.3f} "
                       f"across {e.sigma_lat_m:.3f} m, "

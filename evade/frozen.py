@@ -113,17 +113,25 @@ class ImuMotion:
     yaw_rate_range_rad_s: float
 
 
-def imu_motion(imu: pd.DataFrame, t0: float, t1: float) -> ImuMotion:
+def smoothed_yaw_rate(imu: pd.DataFrame, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray, int] | None:
+    """The IMU yaw rate over [t0, t1] as a FILTER_S moving average: (times, average, window
+    length k), average[i] covering times[i] .. times[i + k - 1]; None with fewer than two samples."""
     t = imu["t"].to_numpy(float)
     inside = (t >= t0) & (t <= t1)
     if inside.sum() < 2:
-        return ImuMotion(0.0)
+        return None
     ti = t[inside]
     wz = imu["w_z"].to_numpy(float)[inside]
-    dt = float(np.median(np.diff(ti))) if ti.size > 1 else 0.01
+    dt = float(np.median(np.diff(ti)))
     k = max(1, min(int(round(FILTER_S / max(dt, 1e-6))), wz.size))
-    smooth = np.convolve(wz, np.ones(k) / k, mode="valid")
-    return ImuMotion(float(np.nanmax(smooth) - np.nanmin(smooth)))
+    return ti, np.convolve(wz, np.ones(k) / k, mode="valid"), k
+
+
+def imu_motion(imu: pd.DataFrame, t0: float, t1: float) -> ImuMotion:
+    sm = smoothed_yaw_rate(imu, t0, t1)
+    if sm is None:
+        return ImuMotion(0.0)
+    return ImuMotion(float(np.nanmax(sm[1]) - np.nanmin(sm[1])))
 
 
 def steer_contradiction_onset_s(imu: pd.DataFrame, t0: float, t1: float, cfg: FrozenConfig) -> float:
@@ -131,15 +139,10 @@ def steer_contradiction_onset_s(imu: pd.DataFrame, t0: float, t1: float, cfg: Fr
     docstring): the first time the trailing FILTER_S average of the yaw rate leaves a band of
     ONSET_BAND x faults.frozen_yaw_rate_change_rad_s around its first value, less FILTER_S and
     YAW_RESPONSE_S; t0 where the IMU cannot tell."""
-    t = imu["t"].to_numpy(float)
-    inside = (t >= t0) & (t <= t1)
-    wz = imu["w_z"].to_numpy(float)[inside]
-    ti = t[inside]
-    if wz.size < 2:
+    sm = smoothed_yaw_rate(imu, t0, t1)
+    if sm is None:
         return t0
-    dt = float(np.median(np.diff(ti)))
-    k = max(1, min(int(round(FILTER_S / max(dt, 1e-6))), wz.size))
-    avg = np.convolve(wz, np.ones(k) / k, mode="valid")         # avg[i] covers ti[i] .. ti[i + k - 1]
+    ti, avg, k = sm
     moved = np.flatnonzero(np.abs(avg - avg[0]) > ONSET_BAND * cfg.yaw_rate_change_rad_s)
     if not moved.size:
         return t0

@@ -189,8 +189,8 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
 def _rts_outputs(nf: NavigationFilter, t: np.ndarray, out_x: np.ndarray, out_sig: np.ndarray,
                  log: RunLog) -> tuple[np.ndarray, np.ndarray]:
     """nav.smoother = "rts": the rows' states and sigmas replaced by the RTS-smoothed ones
-    (evade.nav.smoother) of the filter's final (flushed) history; rows without a propagated sample of their
-    own (skipped IMU samples) take the previous sample's, as the causal output does."""
+    (evade.nav.smoother) of the filter's final (flushed) history; rows without a propagated sample
+    of their own (skipped IMU samples) take the previous sample's, as the causal output does."""
     from evade.nav.smoother import smooth_history
 
     hist = nf.history_arrays()
