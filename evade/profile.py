@@ -145,6 +145,7 @@ RANGE_RULES: tuple[tuple[str, str, str], ...] = (
     ("nav.gnss_min_num_sv", ">= 0", "a satellite count"),
     ("nav.course_speed_min_mps", ">= 0", "a speed"),
     ("nav.static_speed_mps", ">= 0", "a speed"),
+    ("nav.imu_bridge_min_speed_mps", ">= 0", "a speed"),
     ("nav.course_yaw_rate_max_rad_s", "> 0", "a yaw-rate threshold"),
     ("nav.course_straight_s", ">= 0", "a time span (0 = the thesis' one-sample check)"),
     ("nav.vehicle_aid_rate_hz", "> 0", "an update rate"),
@@ -178,6 +179,7 @@ RANGE_RULES: tuple[tuple[str, str, str], ...] = (
     ("nav.delay_buffer_s", "> 0", "a buffer length; the delayed GNSS updates need one"),
     ("nav.init_window_s", "> 0", "an averaging window"),
     ("nav.imu_gap_max_s", "> 0", "a time span"),
+    ("nav.imu_bridge_node_s", "> 0", "a node spacing"),
     ("nav.*_s", ">= 0", "a time span"),
     # vse (ch. 4, Table D.1/D.2)
     ("vse.yardstick_sigma_floor_mps", ">= 0", "a floor under a standard deviation (0: none)"),
@@ -607,6 +609,8 @@ def cross_key_problems(data: Mapping[str, Any]) -> list[tuple[tuple[str, ...], s
          f"a cutoff below the Nyquist frequency 0.5 / sample_time_s = {nyquist:.4g} Hz")
     need(get("nav.imu_gap_max_s") >= get("nav.sample_time_s"), ("nav.imu_gap_max_s", "nav.sample_time_s"),
          "imu_gap_max_s >= sample_time_s (else every IMU interval re-initialises)")
+    need(get("nav.imu_bridge_node_s") >= 5.0 * get("nav.sample_time_s"), ("nav.imu_bridge_node_s", "nav.sample_time_s"),
+         "imu_bridge_node_s >= 5 sample_time_s (a node interval must stay a gap, whose Q grows)")
     for kind in ("lateral", "combined"):
         need(get(f"mpc.{kind}.control_horizon") <= get(f"mpc.{kind}.prediction_horizon"),
              (f"mpc.{kind}.control_horizon", f"mpc.{kind}.prediction_horizon"), "H_u <= H_p")

@@ -212,6 +212,7 @@ class NavigationFilter:
             self.log.info(STAGE, f"nav.imu_model = {self.setup.nav['imu_model']}: sensor profile applied"
                           + (f"; kept from the profile (not at their defaults): {', '.join(kept)}" if kept else ""),
                           key="imu_model")
+        self.bridge_nodes = np.zeros(0)       # times of evade.nav.bridge's nodes in IMU gaps
         # final (after all reprocessing) a-posteriori t, x, P, u per propagated sample, collected as
         # samples leave the ring buffer, with a segment number per initialisation (smoother input)
         self.history: dict[str, list[np.ndarray]] | None = (
@@ -333,8 +334,9 @@ class NavigationFilter:
                                            self.buf.t, self.buf.x, self.buf.P, self.buf.u,
                                            out_x[i:], out_sig[i:])
             if gaps:
-                self.log.count("nav.imu_gaps_bridged", gaps)
-                self._log_bridged_gaps(t[i:i + n_done])
+                logged = self._log_bridged_gaps(t[i:i + n_done])
+                if logged:
+                    self.log.count("nav.imu_gaps_bridged", logged)
             if self.check_cov and n_done:
                 sl = np.arange(k_old + 1, k_old + n_done + 1) % self.buf.capacity
                 check_stack(self.buf.P[sl], self.buf.t[sl], STAGE, "IMU propagation")
@@ -372,17 +374,34 @@ class NavigationFilter:
                 self.sol.standstill = False
                 self.init = InitWindow(static_bias_w=self.init.static_bias_w)   # the static bias is kept
 
-    def _log_bridged_gaps(self, t: np.ndarray) -> None:
+    def set_bridge_nodes(self, t_nodes: np.ndarray) -> None:
+        """The times of the nodes evade.nav.bridge put into IMU gaps: the intervals that end or
+        start at one belong to a gap the bridge has already logged (one event per gap)."""
+        self.bridge_nodes = np.sort(np.asarray(t_nodes, float))
+
+    def _is_bridge_node(self, t: np.ndarray) -> np.ndarray:
+        nodes = self.bridge_nodes
+        if not len(nodes):
+            return np.zeros(len(t), bool)
+        j = np.minimum(np.searchsorted(nodes, t), len(nodes) - 1)
+        return nodes[j] == t
+
+    def _log_bridged_gaps(self, t: np.ndarray) -> int:
         """A fault event per IMU gap propagate_block bridged in the samples ``t`` it has just run
-        (at least two samples missing, as it counts them), with its span."""
+        (at least two samples missing, as it counts them), with its span; how many."""
         t_prev = self.sol.t
-        dt = np.diff(np.r_[t_prev, t])
-        for j in np.flatnonzero(dt > GAP_MIN_PERIODS * self.setup.dt_nominal):
+        ends = np.r_[t_prev, t]
+        dt = np.diff(ends)
+        gaps = np.flatnonzero(dt > GAP_MIN_PERIODS * self.setup.dt_nominal)
+        node = self._is_bridge_node(ends)
+        gaps = gaps[~(node[gaps] | node[gaps + 1])]
+        for j in gaps:
             t0 = t_prev if j == 0 else float(t[j - 1])
             self.log.fault(FaultEvent(IMU_GAP, "imu", t0, float(t[j]), 1,
                                       f"IMU gap of {t[j] - t0:.3f} s bridged (<= nav.imu_gap_max_s = "
                                       f"{self.setup.nav['imu_gap_max_s']} s): the input interpolated, "
                                       "the covariance grown by nav.imu_gap_sigma_*", STAGE))
+        return len(gaps)
 
     def _note_turning(self, t: np.ndarray, u: np.ndarray, x: np.ndarray) -> None:
         """Remember the newest sample whose yaw rate exceeds the course-aiding threshold (3.47)."""

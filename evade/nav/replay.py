@@ -14,8 +14,9 @@ import numpy as np
 import pandas as pd
 
 from evade.errors import ConfigError, DataError
-from evade.faults import M_FRAME_UNCONVERGED, FaultEvent
+from evade.faults import IMU_GAP, M_FRAME_UNCONVERGED, FaultEvent
 from evade.nav.aid import WHEEL_COLUMNS, event_order, vehicle_rows
+from evade.nav.bridge import Bridge, bridge_imu_gaps
 from evade.nav.eskf import E_SW, N_MEAS
 from evade.nav.filter import ERR_NAMES, IMU_ERR_NAMES, SCALE_NAME, STAGE, NavigationFilter
 from evade.nav.ins import I_BA, I_BW, I_HEIGHT, I_LAT, I_LON, I_Q, I_SFA, I_SW, I_VEL, U_F, U_W
@@ -111,8 +112,6 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
     propagation used (q_psd, bias_rate_per_s, dt_nominal, gap_var), as the RTS smoother gets them."""
     t, u = _imu_arrays(tables.get("imu"), log)
     rows = _gnss_rows(tables.get("gnss"), profile, log)
-    flag = _maneuver_flag(tables.get("commands"), t, log)
-    n = len(t)
     smoother = profile["nav"]["smoother"] if smoother is None else smoother
     if smoother not in ("none", "rts"):
         raise ConfigError(f"nav.smoother = {smoother!r}: expected one of none | rts")
@@ -122,10 +121,16 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
         log.info(STAGE, f"IMU sample interval {dt_med * 1e3:.2f} ms differs from nav.sample_time_s = "
                  f"{dt_nominal * 1e3:.2f} ms: using the drive's for gap detection", key="imu_rate")
         dt_nominal = dt_med
+    bridge = bridge_imu_gaps(t, u, tables.get("vehicle"), profile, dt_nominal)
+    _log_bridged_gaps(bridge, profile, log)
+    t, u = bridge.t, bridge.u
+    flag = _maneuver_flag(tables.get("commands"), t, log)
+    n = len(t)
     vrows = vehicle_rows(tables.get("vehicle"), profile, log)
     scale_state = bool(profile["nav"]["wheel_aiding"]) and bool(vrows) and all(c in vrows[0] for c in WHEEL_COLUMNS)
     nf = NavigationFilter(profile, log, record_history=smoother == "rts" or history_out is not None,
                           sample_time_s=dt_nominal, scale_state=scale_state)
+    nf.set_bridge_nodes(t[bridge.node])
     out_x = np.full((n, nf.setup.n_state), np.nan)
     out_sig = np.full((n, nf.setup.n_err), np.nan)
     innov = np.full((n, N_MEAS), np.nan)
@@ -172,6 +177,9 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
     if not nf.initialised and np.isnan(out_x[:, I_LAT]).all():
         log.warning(STAGE, "the navigation filter never initialised (GNSS never showed a valid fix at "
                     f"speed >= nav.init_speed_mps = {profile['nav']['init_speed_mps']} m/s)", key="never_initialised")
+    if bridge.node.any():          # nav.parquet has rows at the IMU's own samples only
+        t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, epoch_nis = _without_nodes(
+            bridge.node, t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, epoch_nis)
     # the run log describes the evaluated solution (the smoothed one when there is one)
     causal = nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profile,
                        log if smoother != "rts" else RunLog(), epoch_nis)
@@ -184,6 +192,34 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
         return causal, None
     out_x, out_sig = _rts_outputs(nf, t, out_x, out_sig, log)
     return causal, nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profile, log, epoch_nis)
+
+
+def _log_bridged_gaps(bridge: Bridge, profile: Any, log: RunLog) -> None:
+    """A fault event per IMU gap evade.nav.bridge put nodes into (the filter logs the others)."""
+    for g in bridge.gaps:
+        log.fault(FaultEvent(IMU_GAP, "imu", g.t0, g.t1, 1,
+                             f"IMU gap of {g.t1 - g.t0:.3f} s bridged (<= nav.imu_gap_max_s = "
+                             f"{profile['nav']['imu_gap_max_s']} s): the input interpolated and shaped by the "
+                             f"rear wheels' yaw rate ({g.nodes} nodes, gain {g.gain:.2f}, roll slope {g.roll_slope * 1e3:.2f} mrad/s per m/s^3), the covariance grown "
+                             "by nav.imu_gap_sigma_* per node interval", STAGE))
+        log.count("nav.imu_gaps_bridged")
+        log.count("nav.imu_gaps_bridged_by_wheels")
+
+
+def _without_nodes(node: np.ndarray, t, u, out_x, out_sig, flag, innov, nis, gated, upd, course,
+                   epoch_nis: dict[str, np.ndarray]):
+    """The per-sample arrays without the bridge's nodes; a GNSS epoch's report at a node moves to
+    the first IMU sample after it (as an epoch inside a plain gap reports at the sample before it)."""
+    keep = np.flatnonzero(~node)
+    at = np.flatnonzero(node & (np.isfinite(innov).any(axis=1) | gated | upd))
+    to = keep[np.minimum(np.searchsorted(keep, at), len(keep) - 1)]
+    for a, b in zip(at, to):
+        if not (np.isfinite(innov[b]).any() or gated[b] or upd[b]):
+            innov[b], nis[b], gated[b], upd[b], course[b] = innov[a], nis[a], gated[a], upd[a], course[a]
+            for v in epoch_nis.values():
+                v[b] = v[a]
+    return (t[keep], u[keep], out_x[keep], out_sig[keep], flag[keep], innov[keep], nis[keep], gated[keep],
+            upd[keep], course[keep], {k: v[keep] for k, v in epoch_nis.items()})
 
 
 def _rts_outputs(nf: NavigationFilter, t: np.ndarray, out_x: np.ndarray, out_sig: np.ndarray,

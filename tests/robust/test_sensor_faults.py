@@ -313,7 +313,7 @@ def test_a_filter_reinitialised_as_the_manoeuvre_begins_marks_its_m_frame_unconv
     heading ~7 deg off (1 sigma ~2.9 deg), and the MPC's lateral deviation inherits it (7 m,
     docs/reliability.md). The replay says so: an m_frame_unconverged fault event at that row, naming
     the sigma; the undamaged replay (0.085 deg) has none. (The re-initialisation of nav.imu_gap_max_s
-    = 0.2 s, the default until 2026-12-24; the bridged gap of the default is the test below.)"""
+    = 0.2 s, the default until 2026-12-24; the bridged gaps are the tests below.)"""
     t0 = sim.t_start + 11.0
     got = replay(sim, imu_dropout(sim.tables, t0, t0 + 2.0), sim.profile.with_set(["nav.imu_gap_max_s=0.2"]))
     kinds = [f.kind for f in got.log.faults]
@@ -326,22 +326,47 @@ def test_a_filter_reinitialised_as_the_manoeuvre_begins_marks_its_m_frame_unconv
     assert sigma_deg > 0.5 and f"{sigma_deg:.2f} deg" in ev.message and "already set" in ev.message
 
 
-def test_a_bridged_imu_gap_before_the_manoeuvre_keeps_the_heading_and_says_how_uncertain_it_is(sim, clean):
-    """The same 2-s dropout bridged (the default nav.imu_gap_max_s = 2.5 s): the m-frame starts at the
-    first row after the gap with the heading carried through it, its sigma grown by the unknown gyro
-    input (nav.imu_gap_sigma_gyro_radps, 0.02 rad/s over 2 s: ~2.3 deg) instead of the ~2.9 deg of a
-    re-alignment inside the manoeuvre, and the heading error itself within 2 sigma (the re-alignment:
-    7-8 deg, 2.5 sigma); the replay marks
-    the gap (imu_gap) and the m-frame (m_frame_unconverged, above 0.5 deg)."""
-    t0 = sim.t_start + 11.0
-    got = replay(sim, imu_dropout(sim.tables, t0, t0 + 2.0))
-    kinds = [f.kind for f in got.log.faults]
-    assert "imu_gap" in kinds and kinds.count("m_frame_unconverged") == 1 and "nav.reinit" not in got.log.counters
+def heading_at_the_m_frame_origin(got: Replayed, sim: Sim) -> tuple[float, float]:
+    """(heading error, its 1 sigma) [deg] at the first row with m-frame coordinates."""
     t_m = float(got.nav.loc[np.isfinite(got.nav["x_m"].to_numpy()), "t"].iloc[0])
     row = got.nav.loc[got.nav["t"] == t_m].iloc[0]
-    sigma_deg = float(np.rad2deg(row["sigma_yaw"]))
     truth_yaw = float(np.interp(t_m, sim.truth_imu["t"].to_numpy(float), np.unwrap(sim.truth_imu["yaw"].to_numpy(float))))
     err_deg = float(np.rad2deg(np.angle(np.exp(1j * (row["yaw"] - truth_yaw)))))
-    print(f"bridged 2-s dropout before the lane change: heading at the m-frame origin {err_deg:+.2f} deg off, "
-          f"1 sigma {sigma_deg:.2f} deg")
+    return err_deg, float(np.rad2deg(row["sigma_yaw"]))
+
+
+def test_a_plainly_bridged_imu_gap_before_the_manoeuvre_keeps_the_heading_and_says_how_uncertain_it_is(sim):
+    """The same 2-s dropout bridged by the interpolation alone (nav.imu_bridge = none): the m-frame
+    starts at the first row after the gap with the heading carried through it, its sigma grown by
+    the unknown gyro input (nav.imu_gap_sigma_gyro_radps, 0.02 rad/s over 2 s: ~2.3 deg) instead of
+    the ~2.9 deg of a re-alignment inside the manoeuvre, and the heading error itself within 2 sigma
+    (the re-alignment: 7-8 deg, 2.5 sigma); the replay marks the gap (imu_gap) and the m-frame
+    (m_frame_unconverged, above 0.5 deg)."""
+    t0 = sim.t_start + 11.0
+    got = replay(sim, imu_dropout(sim.tables, t0, t0 + 2.0), sim.profile.with_set(["nav.imu_bridge=none"]))
+    kinds = [f.kind for f in got.log.faults]
+    assert "imu_gap" in kinds and kinds.count("m_frame_unconverged") == 1 and "nav.reinit" not in got.log.counters
+    err_deg, sigma_deg = heading_at_the_m_frame_origin(got, sim)
+    print(f"plainly bridged 2-s dropout before the lane change: heading at the m-frame origin {err_deg:+.2f} deg "
+          f"off, 1 sigma {sigma_deg:.2f} deg")
     assert 0.5 < sigma_deg < 2.9 and abs(err_deg) < 2.0 * sigma_deg
+
+
+def test_an_imu_gap_the_rear_wheels_bridge_keeps_the_heading_of_the_turn_in(sim):
+    """The default bridge (nav.imu_bridge = wheels, evade.nav.bridge): the lane change's turn-in
+    inside the 2-s gap is in the nodes' yaw rate, so the heading at the m-frame origin is within
+    0.3 deg of the truth (the interpolation alone: 1.4 deg), with a sigma of a few tenths of a
+    degree (one event, no m_frame_unconverged)."""
+    t0 = sim.t_start + 11.0
+    damaged = imu_dropout(sim.tables, t0, t0 + 2.0)
+    got = replay(sim, damaged)
+    gaps = [f for f in got.log.faults if f.kind == "imu_gap"]
+    assert len(gaps) == 1 and "rear wheels' yaw rate" in gaps[0].message
+    assert got.log.counters["nav.imu_gaps_bridged"] == 1 and got.log.counters["nav.imu_gaps_bridged_by_wheels"] == 1
+    assert "m_frame_unconverged" not in [f.kind for f in got.log.faults]
+    err_deg, sigma_deg = heading_at_the_m_frame_origin(got, sim)
+    print(f"2-s dropout before the lane change bridged by the wheels: heading at the m-frame origin "
+          f"{err_deg:+.2f} deg off, 1 sigma {sigma_deg:.2f} deg")
+    assert abs(err_deg) < 0.3 and 0.1 < sigma_deg < 0.5
+    # the nodes are the filter's own: nav.parquet has a row per IMU sample and no other
+    np.testing.assert_array_equal(got.nav["t"].to_numpy(), damaged["imu"]["t"].to_numpy())
