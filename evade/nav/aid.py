@@ -15,7 +15,7 @@ share of w*, below 1e-4 m/s at a lever arm of 1.5 m, is neglected), whose rows a
 
 with s_w the rear-axle scale factor (the effective rolling radius unknown to 1-2 %), a random-walk
 state E_SW of the error state (evade.nav.eskf). The mean of the two rear wheels is the axle centre's
-speed in a turn as well (v_rl,rr = v_x -+ w_z t_r / 2 in the FRD b-frame). Error definition as in
+speed in a turn as well (v_rl,rr = v_x +- w_z t_r / 2 in the FRD b-frame, w_z > 0 turning right). Error definition as in
 evade.nav.eskf (estimate = truth + error); the Jacobian of (A.1)-(A.2) at the estimate is
 
     H = [0  (1+s) R^T  (1+s) R^T [v^n x]  0  (1+s) [r_ra x]  v_ra,x]    (wheel row)
