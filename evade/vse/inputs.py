@@ -111,13 +111,25 @@ def _input_reasons(t, u, y, nav, profile, t_vehicle, gate_on):
     wheels = u[:, U_WHEELS]
     mark(~np.all(np.isfinite(wheels), axis=1), R_WHEEL_DROPOUT)
     mark(np.any(wheels < 0.0, axis=1), R_REVERSE)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        rel = np.abs(wheels - v_cg[:, None]) / v_cg[:, None]
-    mark(np.any(rel > c["wheel_speed_max_rel_dev"], axis=1), R_WHEEL_IMPLAUSIBLE)
+    mark(wheel_speeds_implausible(wheels, v_cg, c["wheel_speed_max_rel_dev"]), R_WHEEL_IMPLAUSIBLE)
     steer = u[:, U_STEER]
     mark(~np.isfinite(steer), R_STEER)
     mark(np.abs(np.nan_to_num(steer)) > c["steer_max_rad"], R_STEER)
     return reason, bool(gate_on)
+
+
+def wheel_speeds_implausible(wheels_mps: np.ndarray, v_cg_mps: np.ndarray, max_rel_dev: float) -> np.ndarray:
+    """Rows where a wheel speed is off the median of the four by more than ``max_rel_dev`` of it (a
+    sensor against its peers: a stuck or spiking sensor), or the median is off the navigation's
+    v_CG by as much (all four wrong: a scaling of the CAN signal, a speed the navigation does not
+    share). Not in the thesis. The peers decide for one wheel, so a wheel that spins up or locks is
+    judged by the other wheels alone, whatever the navigation filter's speed is within its
+    millimetres per second."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        median = np.median(wheels_mps, axis=1)
+        off_peers = np.any(np.abs(wheels_mps - median[:, None]) > max_rel_dev * median[:, None], axis=1)
+        off_nav = np.abs(median - v_cg_mps) > max_rel_dev * v_cg_mps
+    return off_peers | off_nav
 
 
 class PauseLog:

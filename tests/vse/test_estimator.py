@@ -163,3 +163,26 @@ def test_angular_term_follows_the_nav_column(sine_truth):
     assert wrong["innov_a_y"].abs().max() > 1.0
     keyed = vse.run_vse(tables, thesis, _prof(accel_without_angular_acceleration=True), RunLog())
     np.testing.assert_allclose(keyed["v_y"], good["v_y"], atol=1e-12)
+
+
+def test_a_wheel_is_judged_by_its_peers_and_the_four_by_the_navigation_speed():
+    """evade.vse.inputs.wheel_speeds_implausible: a wheel spun up to the threshold (1.5 times its
+    peers) is flagged on the same rows while the navigation filter's v_CG moves by millimetres per
+    second (against v_CG it would flip rows there, as on the reliability drives); all
+    four scaled by 2 (a wrong CAN factor) are flagged against v_CG; wheels in a tight turn (3 %
+    apart) and a locked wheel's peers are not confused."""
+    from evade.vse.inputs import wheel_speeds_implausible
+
+    v = np.full(200, 14.0)
+    wheels = np.stack([v * 0.985, v * 1.015, v * 0.99, v * 1.01], axis=1)    # a turn: inner and outer
+    spin = wheels.copy()
+    spin[:, 1] = 21.0 + np.linspace(-0.02, 0.02, 200)     # spun up to 1.5 times the others, the threshold
+    flag = wheel_speeds_implausible(spin, v, 0.5)
+    for dv in (-0.005, 0.003):                                   # the navigation speed moves a little
+        np.testing.assert_array_equal(wheel_speeds_implausible(spin, v + dv, 0.5), flag)
+    assert flag.any() and not flag.all()
+    assert not wheel_speeds_implausible(wheels, v, 0.5).any()
+    assert wheel_speeds_implausible(2.0 * wheels, v, 0.5).all()
+    locked = wheels.copy()
+    locked[:, 0] = 0.0
+    assert wheel_speeds_implausible(locked, v, 0.5).all()        # one wheel at 0 while the others roll
