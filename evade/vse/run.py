@@ -249,7 +249,8 @@ class _Estimator:
         floor = self.selector.sigma_floor_mps
         l_ada = yd.yardstick_nll(own["v_y"].to_numpy(), own["sigma_v_y"].to_numpy() ** 2, yard, floor)
         l_nom = yd.yardstick_nll(nom["v_y"].to_numpy(), nom["sigma_v_y"].to_numpy() ** 2, yard, floor)
-        sel = yd.select_rows(t, l_ada, l_nom, self.selector, self.selector_state)
+        both = own["active"].to_numpy(bool) & nom["active"].to_numpy(bool)
+        sel = yd.select_rows(t, l_ada, l_nom, self.selector, self.selector_state, both)
         self.selector_state = sel.state
         chosen = sel.adaptive & own["active"].to_numpy(bool)
         self.last_choice = chosen

@@ -27,7 +27,10 @@ Two uses, each stated as what it is:
             lambda = exp(-T_s / window)                                                (Y4)
 
   and the output is the adaptive filter's row from the step where D < -margin until D > 0
-  (hysteresis, (Y5)); otherwise the nominal filter's. kappa (vse.yardstick_cost) is the price of
+  (hysteresis, (Y5)); otherwise the nominal filter's. Where the filters re-initialise (the first
+  step after a pause of either), D starts at 0 with the nominal filter's rows: the evidence was
+  about states the restart has dropped (evade's rule; before it, a D a hair below 0 carried the
+  adaptive filter's first row after a pause, 1.4 m/s off, where a hair above gave the nominal one's). kappa (vse.yardstick_cost) is the price of
   adapting per step: nav's error is correlated over seconds (not the white noise (Y3) treats it
   as), so the adaptive filter must explain the yardstick better by kappa per step, i.e. the
   nominal filter must be off it by about sqrt(kappa) of its sigma more than the adaptive one.
@@ -80,6 +83,7 @@ class SelectorState(NamedTuple):
     d: float              # (Y4)
     adaptive: bool        # the adaptive filter's rows are the output
     t_last: float         # time of the last step that added to D
+    active: bool = False  # both filters ran at the last step (a step after an inactive one restarts)
 
 
 class Selection(NamedTuple):
@@ -174,23 +178,32 @@ def yardstick_nll(v_y, var_own, yard: NavLateralVelocity, sigma_floor_mps: float
     return (v_y - yard.v_y_mps) ** 2 / s + np.log(s)
 
 
-def select_rows(t, nll_adaptive, nll_nominal, st: SelectorSettings, state: SelectorState) -> Selection:
+def select_rows(t, nll_adaptive, nll_nominal, st: SelectorSettings, state: SelectorState,
+                active: np.ndarray | None = None) -> Selection:
     """(Y4), (Y5) over the steps t: where both likelihoods are finite D moves, otherwise it and the
-    choice hold."""
+    choice hold. ``active`` (both filters ran at the step; None: every step) marks the restarts:
+    at a step after an inactive one, D starts at 0 and the output at the nominal filter's."""
+    act = np.ones(len(t), np.bool_) if active is None else np.ascontiguousarray(active, np.bool_)
+    restart = act & ~np.r_[state.active, act[:-1]] if len(act) else act
     chosen, d_out, d, ada, t_last = _select_rows(np.ascontiguousarray(t, float), np.ascontiguousarray(nll_adaptive, float),
-                                                 np.ascontiguousarray(nll_nominal, float), float(st.window_s),
-                                                 float(st.margin), float(st.cost), float(st.d_max), float(state.d),
-                                                 bool(state.adaptive), float(state.t_last))
-    return Selection(chosen, d_out, SelectorState(d, ada, t_last))
+                                                 np.ascontiguousarray(nll_nominal, float), restart,
+                                                 float(st.window_s), float(st.margin), float(st.cost),
+                                                 float(st.d_max), float(state.d), bool(state.adaptive),
+                                                 float(state.t_last))
+    return Selection(chosen, d_out, SelectorState(d, ada, t_last, bool(act[-1]) if len(act) else state.active))
 
 
 @kernel
-def _select_rows(t, nll_adaptive, nll_nominal, window_s, margin, cost, d_max, d, ada, t_last):
+def _select_rows(t, nll_adaptive, nll_nominal, restart, window_s, margin, cost, d_max, d, ada, t_last):
     """select_rows' compiled loop: (chosen, D per step, D, adaptive, t_last at the end)."""
     n = t.shape[0]
     chosen = np.zeros(n, dtype=np.bool_)
     d_out = np.full(n, np.nan)
     for k in range(n):
+        if restart[k]:                  # the filters re-initialised: no evidence yet, the nominal rows
+            d = 0.0
+            ada = False
+            t_last = math.nan
         diff = nll_adaptive[k] - nll_nominal[k] + cost
         if math.isfinite(diff):
             dt = t[k] - t_last if math.isfinite(t_last) else 0.0

@@ -302,3 +302,21 @@ def test_yardstick_keys_are_checked():
                        ("smoother_pseudo_v_y", "ins")):
         with pytest.raises(ProfileError, match=key):
             _prof(**{key: value}).check()
+
+
+def test_a_restart_of_the_filters_starts_the_evidence_anew_with_the_nominal_rows():
+    """(Y5) at a re-initialisation: the adaptive filter had earned the output (D near -30) before a
+    pause of 20 steps; its first row after the pause is worse by 26.9, which leaves D a hair below
+    0 if the old evidence still counted, and the output on it. After the restart the output is the
+    nominal filter's and D holds only the new step; in two pieces split at the pause, the same."""
+    st = yd.SelectorSettings(window_s=2.0, margin=10.0, d_max=30.0)
+    t = np.arange(300) * 0.01
+    diff = np.r_[np.full(200, -5.0), np.full(20, np.nan), [26.9], np.full(79, -0.01)]
+    active = np.isfinite(diff)
+    carried = yd.select_rows(t, diff, np.zeros(300), st, yd.new_selector_state())
+    assert carried.adaptive[199] and carried.adaptive[220]        # without the restart: kept
+    sel = yd.select_rows(t, diff, np.zeros(300), st, yd.new_selector_state(), active)
+    assert sel.adaptive[199] and not sel.adaptive[220:].any() and sel.d[220] == pytest.approx(26.9)
+    a = yd.select_rows(t[:210], diff[:210], np.zeros(210), st, yd.new_selector_state(), active[:210])
+    b = yd.select_rows(t[210:], diff[210:], np.zeros(90), st, a.state, active[210:])
+    np.testing.assert_array_equal(np.r_[a.adaptive, b.adaptive], sel.adaptive)
