@@ -22,8 +22,9 @@ so the nodes meet the samples around the gap and the wheels' offsets (rolling ra
 bias) cancel; k is the wheels' yaw-rate gain against the gyro, fitted on the IMU samples before the
 gap (least squares, where the yaw rate varied enough; else 1). The line u_lin of the nodes runs
 between least-squares lines through the IMU samples within END_FIT_S of either end, evaluated at
-the end (one sample's noise, held over 2 s, is a third of a degree; a mean would lag a ramp). The body rolls with the lateral force (quasi-static, the
-suspension's roll gradient c), and a roll the filter misses tilts gravity into f_y after the gap:
+the end (one sample's noise, held over 2 s, is a third of a degree; a mean would lag a ramp).
+The body rolls with the lateral force (quasi-static, the suspension's roll gradient c), and a
+roll the filter misses tilts gravity into f_y after the gap:
 
     w_x = w_x,lin + (rho - rho_lin),   rho = d/dt (c f_y,w / k)                      (B.4)
 

@@ -200,8 +200,9 @@ def _log_bridged_gaps(bridge: Bridge, profile: Any, log: RunLog) -> None:
         log.fault(FaultEvent(IMU_GAP, "imu", g.t0, g.t1, 1,
                              f"IMU gap of {g.t1 - g.t0:.3f} s bridged (<= nav.imu_gap_max_s = "
                              f"{profile['nav']['imu_gap_max_s']} s): the input interpolated and shaped by the "
-                             f"rear wheels' yaw rate ({g.nodes} nodes, gain {g.gain:.2f}, roll slope {g.roll_slope * 1e3:.2f} mrad/s per m/s^3), the covariance grown "
-                             "by nav.imu_gap_sigma_* per node interval", STAGE))
+                             f"rear wheels' yaw rate ({g.nodes} nodes, gain {g.gain:.2f}, roll slope "
+                             f"{g.roll_slope * 1e3:.2f} mrad/s per m/s^3), the covariance grown by "
+                             "nav.imu_gap_sigma_* per node interval", STAGE))
         log.count("nav.imu_gaps_bridged")
         log.count("nav.imu_gaps_bridged_by_wheels")
 

@@ -30,10 +30,11 @@ Two uses, each stated as what it is:
   (hysteresis, (Y5)); otherwise the nominal filter's. Where the filters re-initialise (the first
   step after a pause of either), D starts at 0 with the nominal filter's rows: the evidence was
   about states the restart has dropped (evade's rule; before it, a D a hair below 0 carried the
-  adaptive filter's first row after a pause, 1.4 m/s off, where a hair above gave the nominal one's). kappa (vse.yardstick_cost) is the price of
-  adapting per step: nav's error is correlated over seconds (not the white noise (Y3) treats it
-  as), so the adaptive filter must explain the yardstick better by kappa per step, i.e. the
-  nominal filter must be off it by about sqrt(kappa) of its sigma more than the adaptive one.
+  adaptive filter's first row after a pause, 1.4 m/s off, where a hair above gave the nominal
+  one's). kappa (vse.yardstick_cost) is the price of adapting per step: nav's error is
+  correlated over seconds (not the white noise (Y3) treats it as), so the adaptive filter must
+  explain the yardstick better by kappa per step, i.e. the nominal filter must be off it by about
+  sqrt(kappa) of its sigma more than the adaptive one.
   sigma_floor (vse.yardstick_sigma_floor_mps) bounds the yardstick's sigma from below: (Y2)
   leaves out the lever arm and the cross-covariances, and in hard braking and lane changes nav's
   v_y is 0.2-0.3 m/s off the truth while (Y2) says 0.03 (docs/vse.md). D_max
@@ -190,7 +191,8 @@ def select_rows(t, nll_adaptive, nll_nominal, st: SelectorSettings, state: Selec
                                                  float(st.window_s), float(st.margin), float(st.cost),
                                                  float(st.d_max), float(state.d), bool(state.adaptive),
                                                  float(state.t_last))
-    return Selection(chosen, d_out, SelectorState(d, ada, t_last, bool(act[-1]) if len(act) else state.active))
+    last_active = bool(act[-1]) if len(act) else state.active
+    return Selection(chosen, d_out, SelectorState(d, ada, t_last, last_active))
 
 
 @kernel
