@@ -19,7 +19,8 @@ recovery time).
 With --control the open-loop MPC (the control stage) is replayed as well, and the table gains the
 worst lateral-deviation error over the manoeuvre: |dy - dy_true| (the MPC's lateral deviation from
 the path, from the damaged estimates, against the simulator's true CG pose relative to the same
-path), beyond the undamaged replay's at the same time. With --check-covariance every replay runs
+path, in that replay's own m-frame: its origin at the replay's navigation's first row with
+m-frame coordinates), beyond the undamaged replay's at the same time. With --check-covariance every replay runs
 with debug.check_covariance = true (evade.covcheck): a covariance that is not finite, symmetric
 and positive definite after any filter step is a crash. The last column lists the fault events
 (evade.faults kinds, with their number) the damaged replay's run log has beyond the undamaged one's.
@@ -231,6 +232,16 @@ def lateral_deviation_error(control: pd.DataFrame, truth: pd.DataFrame, profile,
     return pd.Series(np.abs(control["dy"].to_numpy(float) - dy_true), index=t)
 
 
+def m_frame_origin_t(nav: pd.DataFrame, control: pd.DataFrame) -> float:
+    """The time of the m-frame origin the control rows are planned in: the last navigation row
+    with m-frame coordinates that starts a manoeuvre segment at or before the first control row."""
+    t = nav["t"].to_numpy(float)
+    inside = np.isfinite(nav["x_m"].to_numpy(float))
+    starts = t[inside & ~np.r_[False, inside[:-1]]]
+    before = starts[starts <= float(control["t"].iloc[0]) + 1e-9]
+    return float(before[-1]) if len(before) else float(control["t"].iloc[0])
+
+
 def fault_kinds(log, base_log) -> str:
     """The fault kinds of ``log`` (with their number) beyond those of the undamaged replay."""
     from collections import Counter
@@ -273,9 +284,11 @@ def score(fault: Fault, t_start: float, got, base, truth) -> Outcome:
             (_bad_rows(base[0]["vse"], vcols) & outside(base[0]["vse"])).sum())
     control, bcontrol = tabs.get("control"), btabs.get("control")
     if control is not None and len(control) and bcontrol is not None and len(bcontrol):
-        t_man = float(bcontrol["t"].iloc[0])
-        e = lateral_deviation_error(control, truth, PROFILE[0], t_man)
-        eb = lateral_deviation_error(bcontrol, truth, PROFILE[0], t_man)
+        # each replay's own m-frame origin (its navigation's first row with m-frame coordinates; the
+        # path is planned in that frame): after an IMU gap over the manoeuvre's start it is the first
+        # row after the gap, and the base's origin would shift the path by the gap's last metres
+        e = lateral_deviation_error(control, truth, PROFILE[0], m_frame_origin_t(nav, control))
+        eb = lateral_deviation_error(bcontrol, truth, PROFILE[0], m_frame_origin_t(bnav, bcontrol))
         extra_dy = e.to_numpy() - np.interp(e.index.to_numpy(), eb.index.to_numpy(), eb.to_numpy())
         o.worst_dy_m = float(np.nanmax(extra_dy)) if np.isfinite(extra_dy).any() else math.nan
     o.fault_kinds = fault_kinds(log, base[1])
