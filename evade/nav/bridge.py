@@ -20,9 +20,11 @@ linear interpolation between the gap's ends,
 
 so the nodes meet the samples around the gap and the wheels' offsets (rolling radii, the gyro's
 bias) cancel; k is the wheels' yaw-rate gain against the gyro, fitted on the IMU samples before the
-gap (least squares, where the yaw rate varied enough; else 1). The line u_lin of the nodes runs
-between least-squares lines through the IMU samples within END_FIT_S of either end, evaluated at
-the end (one sample's noise, held over 2 s, is a third of a degree; a mean would lag a ramp).
+gap (least squares, where the yaw rate varied enough; else 1). The line u_lin of the nodes starts
+at a least-squares line through the IMU samples of the END_FIT_S before the gap, evaluated at its
+start (one sample's noise, held over 2 s, is a third of a degree; a mean would lag a ramp), and
+ends at the first sample after it, as nav_interval_into's does: a fit there would need samples
+the filter has not got at that time, and the causal solution would not be causal.
 The body rolls with the lateral force (quasi-static, the suspension's roll gradient c), and a
 roll the filter misses tilts gravity into f_y after the gap:
 
@@ -54,7 +56,7 @@ FIT_MIN_STD_RADPS = 0.02     # the gain only where the yaw rate's standard devia
 GAIN_RANGE = (0.5, 1.5)      # a fitted gain outside is not trusted (1 instead)
 FIT_MIN_STD_JERK = 1.0       # the roll slope only where the derivative of f_y varied this much [m/s^3]
 ROLL_SLOPE_RANGE = (-0.02, 0.0)   # c of (B.4): the body rolls outwards, at most ~1 deg per m/s^2
-END_FIT_S = 0.2              # the line of the nodes runs between line fits of the IMU over this at either end
+END_FIT_S = 0.2              # the line of the nodes starts at a line fit of the IMU over this before the gap
 SMOOTH_S = 0.05              # the wheel rows are averaged over +- this around each node and end
 MAX_ROW_GAP_S = 0.1          # a longer pause between rows inside the gap: not covered
 
@@ -192,7 +194,7 @@ def bridge_imu_gaps(t: np.ndarray, u: np.ndarray, vehicle: pd.DataFrame | None, 
         grid = t0 + (t1 - t0) * np.arange(n_nodes + 2) / (n_nodes + 1)   # t0, the nodes, t1
         tn, s = grid[1:-1], (grid[1:-1] - t0) / (t1 - t0)
         u0 = end_value(t, u, slice(np.searchsorted(t, t0 - END_FIT_S), g + 1), t0)
-        u1 = end_value(t, u, slice(g + 1, np.searchsorted(t, t1 + END_FIT_S, side="right")), t1)
+        u1 = u[g + 1]                           # causal: the first sample after the gap, as nav_interval_into
         un = u0 + (u1 - u0) * s[:, None]                                # u_lin
         w_zw, _, f_yw = wheels.means(grid)
         un[:, w_z] += shape_over_line(w_zw[1:-1], w_zw[0], w_zw[-1], s) / k          # (B.3)
