@@ -31,10 +31,10 @@ roll the filter misses tilts gravity into f_y after the gap:
     w_x = w_x,lin + (rho - rho_lin),   rho = d/dt (c f_y,w / k)                      (B.4)
 
 with c the least-squares slope of the gyro's w_x on the derivative of f_y before the gap (0 where
-f_y did not vary). Between nodes the filter
-interpolates and grows Q per node interval as over any gap (evade.nav.eskf.gap_noise_psd), so the
-node spacing also sets how much less the filter is told it knows: 0.02 rad/s over 0.1-s intervals
-of a 2-s gap is 0.5 deg of heading instead of 2.3 deg. The nodes are the filter's own: nav.parquet
+f_y did not vary). Between nodes the filter interpolates and grows Q per node interval as over any
+gap (evade.nav.eskf.gap_noise_psd), so the node spacing also sets how much less the filter is told
+it knows: 0.02 rad/s over 0.1-s intervals of a 2-s gap grows the heading's sigma by 0.5 deg
+instead of 2.3 deg. The nodes are the filter's own: nav.parquet
 has rows only at the IMU's samples. A gap the rows do not cover with finite rear wheel speeds
 above ``nav.imu_bridge_min_speed_mps`` (a frozen or dropped signal, standstill) keeps the plain
 interpolation.
