@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from evade.nav.aid import vehicle_frame
 from evade.nav.eskf import GAP_MIN_PERIODS
 from evade.nav.ins import U_F, U_W
 
@@ -129,18 +130,19 @@ class Bridge:
 
 
 class _Wheels:
-    """The rear wheel rows as running sums, for the averages around a time."""
+    """The rear wheel rows (as the aids read them, evade.nav.aid.vehicle_frame) as running sums,
+    for the averages around a time."""
 
     def __init__(self, vehicle: pd.DataFrame, track_rear_m: float) -> None:
-        v = vehicle.sort_values("t", kind="stable")
-        self.t = v["t"].to_numpy(float)
-        rl, rr = v["wheel_speed_rl"].to_numpy(float), v["wheel_speed_rr"].to_numpy(float)
-        self.finite = np.isfinite(self.t) & np.isfinite(rl) & np.isfinite(rr)
+        v = vehicle_frame(vehicle)
+        self.t = v["t"].to_numpy()
+        rl, rr = v["wheel_speed_rl"].to_numpy(), v["wheel_speed_rr"].to_numpy()
+        self.finite = np.isfinite(rl) & np.isfinite(rr)
         w_z = np.where(self.finite, rear_axle_yaw_rate_b(rl, rr, track_rear_m), 0.0)
         v_ra = np.where(self.finite, 0.5 * (rl + rr), 0.0)
-        self.w_z_rows = np.where(self.finite, w_z, np.nan)
         self._sums = [np.r_[0.0, np.cumsum(a)] for a in (self.finite.astype(float), w_z, v_ra,
                                                          centripetal_specific_force_b(v_ra, w_z))]
+        self.t_finite, self.w_z_finite = self.t[self.finite], w_z[self.finite]
 
     def means(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(w_z,w, v_ra, f_y,w) averaged over the rows within +-SMOOTH_S of each t (NaN: none)."""
@@ -188,8 +190,7 @@ def bridge_imu_gaps(t: np.ndarray, u: np.ndarray, vehicle: pd.DataFrame | None, 
         if n_nodes < 1 or not wheels.cover(t0, t1, float(nav["imu_bridge_min_speed_mps"])):
             continue
         before = slice(np.searchsorted(t, t0 - FIT_WINDOW_S), g + 1)
-        k = wheel_gain(u[before, w_z], np.interp(t[before], wheels.t[wheels.finite],
-                                                 wheels.w_z_rows[wheels.finite]))
+        k = wheel_gain(u[before, w_z], np.interp(t[before], wheels.t_finite, wheels.w_z_finite))
         c = roll_slope(t[before], u[before, w_x], u[before, f_y])
         grid = t0 + (t1 - t0) * np.arange(n_nodes + 2) / (n_nodes + 1)   # t0, the nodes, t1
         tn, s = grid[1:-1], (grid[1:-1] - t0) / (t1 - t0)
