@@ -112,7 +112,8 @@ VSE_COLUMNS: dict[str, Col] = {
     "theta_fy": Col("-", "-", "adaptation state of the lateral tyre forces (1 = nominal tyres)"),
     "cond_fx": Col("-", "-", "condition number of O_LTI for theta_fx over its Table D.2 threshold (<= 1 observable)"),
     "cond_fy": Col("-", "-", "condition number of O_LTI for theta_fy over its Table D.2 threshold (<= 1 observable)"),
-    "cond_fxy": Col("-", "-", "condition number of O_LTI for both together over its threshold (4.44)"),
+    "cond_fxy": Col("-", "-", "condition number of O_LTI for both together over its threshold (4.44); cond_* are "
+                              "the adaptive filter's test on every row with the yardstick selector"),
     "obs_fx": Col("-", "-", "theta_fx judged observable and adapted (4.44-4.47) (bool)"),
     "obs_fy": Col("-", "-", "theta_fy judged observable and adapted (4.44-4.47) (bool)"),
     **{f"alpha_{w}": Col("rad", "wheel", f"tyre slip angle, {w.upper()} wheel, at the posterior (2.11)")

@@ -52,7 +52,10 @@ def new_gate_scratch():
 @kernel(inline="always")
 def adaptation_gate(dfz, dhz, dt_obs, cfg, sc):
     """(4.44)-(4.47) on the model linearised at the prior (df/dz, dh/dz); never observable when the
-    estimator is not adaptive (cfg.adaptive false). ``sc`` from new_gate_scratch."""
+    estimator is not adaptive (cfg.adaptive false); without cfg.observability_test the condition
+    numbers are NaN. ``sc`` from new_gate_scratch."""
+    if not cfg.observability_test:
+        return AdaptationGate(False, False, np.nan, np.nan, np.nan)
     f_obs = sc.f_obs
     discrete_transition_into(dfz[:, 0:NX], dt_obs, sc.ad, f_obs)
     o_fx, o_fy, n_fxfy, n_fx, n_fy = assess_observability_into(dhz[:, 0:NX], f_obs, cfg.cond_threshold_fxfy,

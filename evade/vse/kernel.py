@@ -54,10 +54,16 @@ class EstimatorConfig(NamedTuple):
     step_max_s: float              # vse.step_max_s: a longer interval between two rows re-initialises
     keep_covariances: bool         # StepRows.p_prior, f_k, p_post filled (the smoother, the covariance
                                    # check, a guarded filter's nominal one), else empty: 600 B per step
+    observability_test: bool       # (4.42)-(4.47) run at every step: off only for a nominal filter that
+                                   # runs beside an adaptive one, whose test its rows never use
 
 
-def estimator_config(profile, keep_covariances: bool = True) -> EstimatorConfig:
+def estimator_config(profile, keep_covariances: bool = True, observability_test: bool = True) -> EstimatorConfig:
+    """The [vse] settings of the compiled loop. ``observability_test`` false skips (4.42)-(4.47)
+    (cond_* NaN, never observable); only a non-adaptive filter may skip it."""
     c = profile["vse"]
+    if not observability_test and c["adaptive"]:
+        raise ValueError("an adaptive filter needs the observability test (4.44)-(4.47)")
     p0 = np.array([c["sigma_p0_v_x_mps"], c["sigma_p0_v_y_mps"], c["sigma_p0_yaw_rate_radps"],
                    c["sigma_p0_theta_fx"], c["sigma_p0_theta_fy"]]) ** 2
     return EstimatorConfig(bool(c["adaptive"]), float(c["cond_threshold_fxfy"]), float(c["cond_threshold_fx"]),
@@ -65,7 +71,7 @@ def estimator_config(profile, keep_covariances: bool = True) -> EstimatorConfig:
                            float(c["v_off_mps"]), c["theta_random_walk"] == "per_step", p0,
                            c["adaptation"] == "guarded", guard_settings(c),
                            math.tan(float(c["diverged_sideslip_max_rad"])), bool(c["diverged_theta_reset"]),
-                           float(c["step_max_s"]), bool(keep_covariances))
+                           float(c["step_max_s"]), bool(keep_covariances), bool(observability_test))
 
 
 class StepInputs(NamedTuple):

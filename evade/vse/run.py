@@ -194,13 +194,13 @@ def check_rows(t: np.ndarray, rows) -> None:
 class _Estimator:
     """The profile's compiled parameters and the filter state: runs consecutive pieces of a drive."""
 
-    def __init__(self, profile, covariances_read_outside: bool = False) -> None:
+    def __init__(self, profile, covariances_read_outside: bool = False, observability_test: bool = True) -> None:
         self.par, self.tp = pack_parameters(profile, angular_term=True)
         self.noise = noise_matrices(profile)
         self.check_cov = covcheck_on(profile)        # debug.check_covariance (evade.covcheck)
         # the per-step covariances (StepRows.p_prior, f_k, p_post) only where something reads them
         keep = (bool(profile["vse"]["smoother"]) or self.check_cov or covariances_read_outside)
-        self.cfg = estimator_config(profile, keep_covariances=keep)
+        self.cfg = estimator_config(profile, keep_covariances=keep, observability_test=observability_test)
         self.state = FilterState(self.cfg.p0_diag)
         self.diverged_steps = 0
         self.guarded = self.cfg.guarded
@@ -214,10 +214,12 @@ class _Estimator:
         # vse.fused_v_y: the forward filter of (Y6)-(Y8) on the output rows, carried across pieces
         self.fusion = yd.bias_model(profile["vse"]) if profile["vse"]["fused_v_y"] else None
         self.fusion_carry = FusionCarry(None, False)
-        # the guarded adaptation compares itself with a nominal filter on the same inputs (G7)
+        # the guarded adaptation compares itself with a nominal filter on the same inputs (G7); that
+        # filter never adapts and its rows never show its observability test (4.42)-(4.47): the
+        # adaptive filter's test, the one that decides, fills cond_* on every row (_run_selected)
         nominal_keys = {"adaptive": False, "adaptation": "thesis", "fused_v_y": False}
         self.nominal = (_Estimator(profile.overlay({"vse": nominal_keys}, "the nominal filter beside the adaptive one"),
-                                   covariances_read_outside=self.guarded)
+                                   covariances_read_outside=self.guarded, observability_test=False)
                         if self.guarded or self.selector is not None else None)
 
     def smoothed_choice(self):
@@ -258,6 +260,8 @@ class _Estimator:
         if chosen.any():
             out.loc[chosen] = own.loc[chosen]
         reason[:] = np.where(chosen, reason, reason_nom)
+        for c in ("cond_fx", "cond_fy", "cond_fxy"):     # the test that decides the adaptation
+            out[c] = own[c].to_numpy()
         out["adaptive_selected"] = chosen
         out["adapt_fx"] = chosen & own["obs_fx"].to_numpy(bool)
         out["adapt_fy"] = chosen & own["obs_fy"].to_numpy(bool)

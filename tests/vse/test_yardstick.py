@@ -168,6 +168,26 @@ def test_yardstick_selects_the_adaptation_where_it_helps(sine_truth):
     np.testing.assert_array_equal(sel_run["v_y"].to_numpy()[~rows & act], nominal["v_y"].to_numpy()[~rows & act])
 
 
+def test_the_nominal_filter_beside_the_adaptive_one_runs_no_observability_test(sine_truth):
+    """The nominal filter of the yardstick never adapts, so its observability test (4.42)-(4.47)
+    is skipped (it was half of its step); cond_* of every selected row are the adaptive filter's,
+    the test that decides the adaptation. A nominal filter of its own still runs the test."""
+    tables, nav = _with_nav_velocity(sine_truth)
+    dist = distorted_profile(_prof(), 2.0, 1.5, "test")
+    thesis = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptation": "thesis"}}, "t"), RunLog())
+    sel_run = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptation": "yardstick"}}, "t"), RunLog())
+    nominal = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptive": False}}, "t"), RunLog())
+    assert 0.05 < sel_run["adaptive_selected"].mean() < 0.95          # both filters' rows are in it
+    for c in ("cond_fx", "cond_fy", "cond_fxy"):
+        np.testing.assert_array_equal(sel_run[c].to_numpy(), thesis[c].to_numpy())
+        assert np.isfinite(nominal.loc[nominal["active"], c]).all()
+    assert not sel_run.loc[~sel_run["adaptive_selected"], "obs_fy"].any()   # the nominal rows never adapt
+    with pytest.raises(ValueError, match="observability test"):
+        vse.estimator_config(dist, observability_test=False)
+    cfg = vse.estimator_config(dist.overlay({"vse": {"adaptive": False}}, "t"), observability_test=False)
+    assert not cfg.observability_test
+
+
 def test_yardstick_falls_back_where_the_adaptation_hurts(sine_truth):
     """A structural mismatch one scalar theta_Fy cannot fix: the estimator's cornering stiffness
     x1.4 on the front axle and x0.7 on the rear (the balance of the car is wrong). The thesis rule
