@@ -37,7 +37,7 @@ import pandas as pd
 
 from evade.geo import dcm_from_quat, normal_gravity, skew
 from evade.nav.eskf import (E_ATT, E_BW, E_SW, E_VEL, N_ERR, correct_state, innovation_nis, kalman_update, n_err_of,
-                             repropagate)
+                             propagate_block, repropagate)
 from evade.nav.ins import I_HEIGHT, I_LAT, I_Q, I_SW, I_VEL, U_F, U_W, compensate_imu
 from evade.jit import kernel
 from evade.runlog import RunLog
@@ -460,6 +460,87 @@ def vehicle_aid_step(setup: VehicleAidSetup, v_fl: float, v_fr: float, v_rl: flo
     return reason, True, use_wheel, use_nhc, zupt, innov, nis_b, acc, m
 
 
+# the run-log counters of a batch of rows (propagate_with_vehicle_rows' ``counts``): the wheel
+# reasons at their WHEEL_REASONS codes, then the updates and gate rejections of each row kind
+AID_COUNTERS = WHEEL_REASONS + ("zupt_updates", "zupt_rejected_gate", "wheel_updates", "wheel_rejected_gate",
+                                "nhc_updates", "nhc_rejected_gate")
+C_ZUPT = len(WHEEL_REASONS)
+C_WHEEL = C_ZUPT + 2
+C_NHC = C_ZUPT + 4
+
+
+@kernel
+def propagate_with_vehicle_rows(setup: VehicleAidSetup, x: np.ndarray, P: np.ndarray, u_prev: np.ndarray,
+                                t_prev: float, k_prev: int, t: np.ndarray, u: np.ndarray, q_psd: np.ndarray,
+                                bias_rate_per_s: np.ndarray, dt_nominal: float, gap_var: np.ndarray,
+                                gap_max_s: float, buf_t: np.ndarray, buf_x: np.ndarray, buf_P: np.ndarray,
+                                buf_u: np.ndarray, out_x: np.ndarray, out_sig: np.ndarray, row_end: np.ndarray,
+                                row_t: np.ndarray, row_v: np.ndarray, maneuver: np.ndarray, last_t: float,
+                                log_k: np.ndarray, log_y: np.ndarray, log_var: np.ndarray, log_flags: np.ndarray,
+                                log_scalars: np.ndarray, log_n: int, keep: bool, counts: np.ndarray):
+    """The IMU samples t, u (propagate_block, from sample k_prev at t_prev with input u_prev) with
+    the ``vehicle`` rows j applied after the first row_end[j] samples, each as
+    NavigationFilter.on_vehicle applies it (vehicle_aid_step at the newest sample, rows closer than
+    nav.vehicle_aid_rate_hz to the last formed one skipped): one compiled call for the samples and
+    rows between two GNSS epochs. row_v (rows, 5): v_fl, v_fr, v_rl, v_rr [m/s], brake [Pa];
+    maneuver: the flag at each row. The run-log counters go into ``counts`` (AID_COUNTERS).
+
+    Returns (samples done, rows done, small gaps bridged, last_t, log_n): it stops, with the rows
+    after that sample not done, before a sample propagate_block stops at (an interval <= 0 or
+    beyond gap_max_s), which the caller handles."""
+    n = t.shape[0]
+    m = row_end.shape[0]
+    nb = buf_t.shape[0]
+    nl = log_k.shape[0]
+    up = u_prev.copy()
+    tp = t_prev
+    i = 0
+    gaps = 0
+    for j in range(m + 1):
+        e = row_end[j] if j < m else n
+        if e > i:
+            done, g = propagate_block(x, P, up, tp, t[i:e], u[i:e], q_psd, bias_rate_per_s, dt_nominal, gap_var,
+                                      gap_max_s, k_prev + i + 1, buf_t, buf_x, buf_P, buf_u, out_x[i:e], out_sig[i:e])
+            gaps += g
+            if done:
+                tp = t[i + done - 1]
+                up[:] = u[i + done - 1]
+            i += done
+            if i < e:
+                return i, j, gaps, last_t, log_n
+        if j == m:
+            break
+        t_row = row_t[j]
+        if t_row < last_t + setup.period_s - 1e-9:
+            continue
+        k = k_prev + i
+        reason, formed, use_wheel, use_nhc, zupt, _, _, acc, n_used = vehicle_aid_step(
+            setup, row_v[j, 0], row_v[j, 1], row_v[j, 2], row_v[j, 3], row_v[j, 4], x, P, up, max(0.0, t_row - tp),
+            maneuver[j], buf_x, buf_P, k % nb, log_k, log_y, log_var, log_flags, log_scalars, log_n % nl, k, keep)
+        if reason:
+            counts[reason] += 1
+        if not formed:
+            continue
+        last_t = t_row
+        if zupt:
+            counts[C_ZUPT + (0 if acc[A_NHC] else 1)] += 1
+        else:
+            if use_wheel:
+                counts[C_WHEEL + (0 if acc[A_WHEEL] else 1)] += 1
+            if use_nhc:
+                counts[C_NHC + (0 if acc[A_NHC] else 1)] += 1
+        if n_used and keep:
+            log_n += 1
+    return i, m, gaps, last_t, log_n
+
+
+def vehicle_row_arrays(rows: list[Mapping[str, float]]) -> tuple[np.ndarray, np.ndarray]:
+    """(t (n,), values (n, 5): row_values) of vehicle_rows' rows, for propagate_with_vehicle_rows."""
+    t = np.array([float(r["t"]) for r in rows], float)
+    v = np.array([row_values(r) for r in rows], float).reshape(len(rows), 5)
+    return t, v
+
+
 @dataclass
 class RowThinner:
     """nav.vehicle_aid_rate_hz: keep the first CAN row at least one period after the kept one (the
@@ -511,12 +592,22 @@ def vehicle_rows(vehicle: pd.DataFrame | None, profile: Any, log: RunLog, stage:
                     f"{', '.join(unset)}, unset in the profile: no vehicle-motion updates "
                     "(set them, or the aids off)", key="aid_geometry_unset")
         return []
-    thin = RowThinner(1.0 / float(nav["vehicle_aid_rate_hz"]))
     v = vehicle_frame(vehicle)
     # thinned on the time column first: only the kept rows become dicts (a one-hour drive's CAN
     # rows as dicts took seconds)
-    kept = np.fromiter((thin.keep(t) for t in v["t"].tolist()), bool, len(v))
-    return v[kept].to_dict("records")
+    return v.iloc[thinned_rows(v["t"].to_numpy(), 1.0 / float(nav["vehicle_aid_rate_hz"]))].to_dict("records")
+
+
+def thinned_rows(t: np.ndarray, period_s: float) -> np.ndarray:
+    """The indices of the rows of time-ordered ``t`` that RowThinner(period_s) keeps, each found by
+    a binary search from the one kept before it (a one-hour drive's 360 k CAN rows one by one
+    took 0.15 s)."""
+    kept = []
+    i, n = 0, len(t)
+    while i < n:
+        kept.append(i)
+        i = max(i + 1, int(np.searchsorted(t, t[i] + period_s - 1e-9, side="left")))
+    return np.array(kept, dtype=np.int64)
 
 
 GEOMETRY_KEYS = ("mounting.r_imu_cg_b_m", "vehicle.l_r_m", "vehicle.h_cg_m", "vehicle.wheel_radius_m",

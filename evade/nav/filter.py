@@ -20,7 +20,8 @@ from evade.consistency import chi2_quantile
 from evade.covcheck import check_stack, covcheck_on
 from evade.faults import GNSS_FORCED, GNSS_OUTAGE, IMU_GAP, FaultEvent
 from evade.geo import dcm_from_euler, earth_rate_n, geodetic_add_ned, normal_gravity, quat_from_dcm
-from evade.nav.aid import (A_NHC, A_WHEEL, WHEEL_REASONS, VehicleAidSetup, VehicleUpdateLog,
+from evade.nav.aid import (A_NHC, A_WHEEL, AID_COUNTERS, WHEEL_REASONS, VehicleAidSetup, VehicleUpdateLog,
+                            propagate_with_vehicle_rows,
                            repropagate_with_vehicle_updates, row_values, vehicle_aid_step)
 from evade.nav.delay import StateBuffer, buffer_capacity
 from evade.nav.eskf import (B_COURSE, B_POS, B_VEL, E_ATT, GAP_MIN_PERIODS, N_ERR, AidingSetup, GnssEpoch,
@@ -321,13 +322,8 @@ class NavigationFilter:
                 self.sol.t, self.sol.u = float(t[-1]), u[-1].copy()
                 self.sol.n_fed += n - i
                 return
-            # slots this block overwrites hold samples that have left the buffer window: final
             k_old = self.sol.k
-            lo = max(self.buf.k_first, k_old + 1 - self.buf.capacity)
-            hi = k_old + (n - i) - self.buf.capacity
-            if self.history is not None and hi >= lo:
-                sl = np.arange(lo, hi + 1) % self.buf.capacity
-                snap = (self.buf.t[sl].copy(), self.buf.x[sl].copy(), self.buf.P[sl].copy(), self.buf.u[sl].copy())
+            snap = self._history_snapshot(k_old, n - i)
             n_done, gaps = propagate_block(self.sol.x, self.sol.P, self.sol.u, self.sol.t, t[i:], u[i:], self.setup.q_psd,
                                            self.setup.bias_rate_per_s, self.setup.dt_nominal, self.setup.gap_var,
                                            self.setup.nav["imu_gap_max_s"], self.sol.k + 1,
@@ -340,20 +336,9 @@ class NavigationFilter:
             if self.check_cov and n_done:
                 sl = np.arange(k_old + 1, k_old + n_done + 1) % self.buf.capacity
                 check_stack(self.buf.P[sl], self.buf.t[sl], STAGE, "IMU propagation")
-            if self.history is not None and hi >= lo:
-                m = min(hi, k_old + n_done - self.buf.capacity) - lo + 1
-                if m > 0:
-                    for key, a in zip(("t", "x", "P", "u"), snap):
-                        self.history[key].append(a[:m])
-                    self.history["seg"].append(np.full(m, self.sol.segment))
-            if n_done and self.setup.nav["course_straight_s"] > 0.0:   # only the windowed course check needs it
-                self._note_turning(t[i:i + n_done], u[i:i + n_done], out_x[i:i + n_done])
-            if n_done:
-                self.sol.k += n_done
-                self.buf.k = self.sol.k
-                self.sol.t, self.sol.u = float(t[i + n_done - 1]), u[i + n_done - 1].copy()
-                self.sol.n_fed += n_done
-                i += n_done
+            self._history_commit(snap, k_old, n_done)
+            self._advance(t[i:], u[i:], out_x[i:], n_done)
+            i += n_done
             if i >= n:
                 break
             dt = t[i] - self.sol.t
@@ -373,6 +358,89 @@ class NavigationFilter:
                 self.sol.initialised = False
                 self.sol.standstill = False
                 self.init = InitWindow(static_bias_w=self.init.static_bias_w)   # the static bias is kept
+
+    def feed_imu_with_vehicle(self, t: np.ndarray, u: np.ndarray, out_x: np.ndarray, out_sig: np.ndarray,
+                              row_end: np.ndarray, row_t: np.ndarray, row_v: np.ndarray,
+                              maneuver: np.ndarray) -> tuple[int, int]:
+        """feed_imu(t, u) with the ``vehicle`` rows j passed to on_vehicle after the first
+        row_end[j] samples (row_t, row_v: evade.nav.aid.vehicle_row_arrays; maneuver: the
+        manoeuvre flag at each row), in one compiled call (propagate_with_vehicle_rows): the
+        samples and CAN rows between two GNSS epochs, with the same results as the calls one event
+        at a time. Returns (samples done, rows done). It does nothing, (0, 0), where only those
+        calls apply (:meth:`vehicle_batches`), and stops before an IMU gap or a sample out of
+        order, from where the caller goes on with feed_imu and on_vehicle."""
+        if not self.vehicle_batches():
+            return 0, 0
+        n = len(t)
+        if n >= self.buf.capacity:      # the history's snapshot holds one buffer's worth: fewer rows
+            r = int(np.searchsorted(row_end, self.buf.capacity - 1, side="right"))
+            if r == 0:
+                return 0, 0
+            row_end, row_t, row_v, maneuver = row_end[:r], row_t[:r], row_v[:r], maneuver[:r]
+            n = int(row_end[-1])
+            t, u, out_x, out_sig = t[:n], u[:n], out_x[:n], out_sig[:n]
+        k_old = self.sol.k
+        snap = self._history_snapshot(k_old, n)
+        a = self.veh.applied
+        counts = np.zeros(len(AID_COUNTERS), np.int64)
+        n_done, rows_done, gaps, self.veh.last_t, a.n = propagate_with_vehicle_rows(
+            self.setup.vehicle, self.sol.x, self.sol.P, self.sol.u, self.sol.t, k_old, t, u, self.setup.q_psd,
+            self.setup.bias_rate_per_s, self.setup.dt_nominal, self.setup.gap_var, self.setup.nav["imu_gap_max_s"],
+            self.buf.t, self.buf.x, self.buf.P, self.buf.u, out_x, out_sig, row_end, row_t, row_v, maneuver,
+            self.veh.last_t, a.k, a.y, a.var, a.flags, a.scalars, a.n, self.setup.delay_mode == "reprocess", counts)
+        if gaps:
+            logged = self._log_bridged_gaps(t[:n_done])
+            if logged:
+                self.log.count("nav.imu_gaps_bridged", logged)
+        self._history_commit(snap, k_old, n_done)
+        self._advance(t, u, out_x, n_done)
+        for name, c in zip(AID_COUNTERS, counts.tolist()):
+            if c:
+                self.log.count(f"nav.{name}", c)
+        if rows_done:
+            self.sol.maneuver = bool(maneuver[rows_done - 1])
+        return n_done, rows_done
+
+    def vehicle_batches(self) -> bool:
+        """Whether feed_imu_with_vehicle runs: an initialised filter, not at standstill (whose
+        initialisation window is fed sample by sample), the vehicle aids on, and no per-step
+        covariance check (debug.check_covariance checks after every vehicle update)."""
+        return (self.sol.initialised and not self.sol.standstill and not self.check_cov
+                and self.setup.vehicle.any)
+
+    def _history_snapshot(self, k_old: int, n: int):
+        """nav.smoother = rts: the buffer slots that n samples after sample k_old overwrite and that
+        hold samples which have left the buffer window (final): (lo, hi, copies), else None."""
+        if self.history is None:
+            return None
+        lo = max(self.buf.k_first, k_old + 1 - self.buf.capacity)
+        hi = k_old + n - self.buf.capacity
+        if hi < lo:
+            return None
+        sl = np.arange(lo, hi + 1) % self.buf.capacity
+        return lo, hi, (self.buf.t[sl].copy(), self.buf.x[sl].copy(), self.buf.P[sl].copy(), self.buf.u[sl].copy())
+
+    def _history_commit(self, snap, k_old: int, n_done: int) -> None:
+        """Append to the history the snapshot's samples that n_done samples have overwritten."""
+        if snap is None:
+            return
+        lo, hi, arrays = snap
+        m = min(hi, k_old + n_done - self.buf.capacity) - lo + 1
+        if m > 0:
+            for key, a in zip(("t", "x", "P", "u"), arrays):
+                self.history[key].append(a[:m])
+            self.history["seg"].append(np.full(m, self.sol.segment))
+
+    def _advance(self, t: np.ndarray, u: np.ndarray, out_x: np.ndarray, n_done: int) -> None:
+        """The solution's sample counter, time and input after the first n_done samples t, u."""
+        if not n_done:
+            return
+        if self.setup.nav["course_straight_s"] > 0.0:   # only the windowed course check needs it
+            self._note_turning(t[:n_done], u[:n_done], out_x[:n_done])
+        self.sol.k += n_done
+        self.buf.k = self.sol.k
+        self.sol.t, self.sol.u = float(t[n_done - 1]), u[n_done - 1].copy()
+        self.sol.n_fed += n_done
 
     def set_bridge_nodes(self, t_nodes: np.ndarray) -> None:
         """The times of the nodes evade.nav.bridge put into IMU gaps: the intervals that end or

@@ -15,7 +15,7 @@ import pandas as pd
 
 from evade.errors import ConfigError, DataError
 from evade.faults import IMU_GAP, M_FRAME_UNCONVERGED, FaultEvent
-from evade.nav.aid import WHEEL_COLUMNS, event_order, vehicle_rows
+from evade.nav.aid import WHEEL_COLUMNS, event_order, vehicle_row_arrays, vehicle_rows
 from evade.nav.bridge import Bridge, bridge_imu_gaps
 from evade.nav.eskf import E_SW, N_MEAS
 from evade.nav.filter import ERR_NAMES, IMU_ERR_NAMES, SCALE_NAME, STAGE, NavigationFilter
@@ -143,8 +143,30 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
     t_avail = np.array([r["t_avail"] for r in rows], float)
     events = event_order(t_avail, np.array([r["t"] for r in vrows], float))
     ends = np.searchsorted(t, np.concatenate([t_avail, [r["t"] for r in vrows]]), side="right")
+    # the CAN rows between two GNSS epochs go to the filter in one compiled call where it can take
+    # them (NavigationFilter.feed_imu_with_vehicle), else one event at a time
+    n_g = len(rows)
+    row_t, row_v = vehicle_row_arrays(vrows)
+    row_flag = flag[np.maximum(ends[n_g:] - 1, 0)] if len(vrows) else np.zeros(0, bool)
+    is_gnss = events < n_g
+    next_gnss = np.searchsorted(np.flatnonzero(is_gnss), np.arange(len(events)))
+    next_gnss = np.append(np.flatnonzero(is_gnss), len(events))[next_gnss]    # position of the next GNSS event
     i = 0
-    for j in events:
+    pos = 0
+    while pos < len(events):
+        j = int(events[pos])
+        if j >= n_g and i > 0 and nf.vehicle_batches():
+            batch = events[pos:next_gnss[pos]] - n_g
+            e_rows = ends[batch + n_g]
+            e = int(ends[events[next_gnss[pos]]]) if next_gnss[pos] < len(events) else n   # up to the epoch
+            done, rows_done = nf.feed_imu_with_vehicle(t[i:e], u[i:e], out_x[i:e], out_sig[i:e], e_rows - i,
+                                                       row_t[batch], row_v[batch], row_flag[batch])
+            i += done
+            pos += rows_done
+            if rows_done == len(batch):
+                continue
+            j = int(events[pos])
+        pos += 1
         e = int(ends[j])
         if e > i:
             nf.feed_imu(t[i:e], u[i:e], out_x[i:e], out_sig[i:e])
@@ -152,8 +174,8 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
         if i == 0:
             continue
         nf.set_maneuver(bool(flag[i - 1]))
-        if j >= len(rows):
-            nf.on_vehicle(vrows[j - len(rows)])
+        if j >= n_g:
+            nf.on_vehicle(vrows[j - n_g])
             continue
         row = rows[j]
         rep = nf.on_gnss(row)

@@ -205,6 +205,7 @@ def test_vehicle_rows_thin_the_records_as_the_streaming_feed_does():
     t = np.round(np.cumsum(rng.uniform(0.002, 0.02, 3000)), 4)
     t[[10, 500]] = np.nan
     t[[100, 101]] = t[[101, 100]]
+    t[[200, 201]] = t[199]                      # equal times
     df = pd.DataFrame({"t": t, **{c: rng.uniform(0, 30, t.size) for c in ALL_WHEEL_COLUMNS},
                        "brake_pressure": rng.uniform(0, 5, t.size), "other": 1})
     prof = defaults()
@@ -213,6 +214,11 @@ def test_vehicle_rows_thin_the_records_as_the_streaming_feed_does():
     want = [r for r in vehicle_records(df) if thin.keep(r["t"])]
     got = vehicle_rows(df, prof, RunLog())
     assert 0 < len(got) < len(df) and got == want
+    prof["nav"]["vehicle_aid_rate_hz"] = 1e6     # a period below the rows' spacing: all but equal times
+    thin = RowThinner(1e-6)
+    want = [r for r in vehicle_records(df) if thin.keep(r["t"])]
+    got = vehicle_rows(df, prof, RunLog())
+    assert len(got) == len(df) - 4 and got == want
 
 
 @pytest.mark.parametrize("case", ["wheel_and_nhc", "braking", "in_maneuver", "zupt", "gated"])

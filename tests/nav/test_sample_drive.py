@@ -37,3 +37,69 @@ def test_sample_drive_mcap_through_the_filter():
     assert r["hor_max"] <= 0.24 and r["hor_rms"] <= 0.15 and r["step"] <= 0.07 and r["yaw_rms"] <= 0.29
     r = val.window_metrics(nav, reference_m_frame(drive.tables["reference"], t0, prof))
     assert r["hor_rms"] <= 0.15 and r["yaw_rms"] <= 0.29
+
+
+def _damaged_imu(imu):
+    """The sample drive's IMU with a bridged 60-ms gap, a repeated time stamp and a 3-s gap that
+    re-initialises the filter (> nav.imu_gap_max_s = 2.5 s), all while the CAN rows go on."""
+    imu = imu.reset_index(drop=True)
+    t = imu["t"].to_numpy() - imu["t"].iat[0]
+    keep = np.ones(len(imu), bool)
+    keep[(t > 8.0) & (t < 8.06)] = False
+    keep[(t > 15.0) & (t < 18.0)] = False
+    imu = imu[keep].reset_index(drop=True)
+    k = int(np.searchsorted(imu["t"].to_numpy() - imu["t"].iat[0], 11.0))
+    imu.loc[k + 1, "t"] = imu.loc[k, "t"]                 # a repeated time stamp (the table is sorted)
+    return imu
+
+
+@pytest.mark.skipif(not DRIVE.is_file(), reason="sample_logs/dlc_manual_1g.mcap not present")
+@pytest.mark.parametrize("case", ["clean", "damaged", "rts", "lwm"])
+def test_batched_can_rows_give_the_one_event_at_a_time_filter(case, monkeypatch):
+    """run_nav_solutions hands the filter the IMU samples and CAN rows between two GNSS epochs
+    in one compiled call (NavigationFilter.feed_imu_with_vehicle): nav.parquet, the smoothed table
+    and the run log's counters and events equal those of feed_imu and on_vehicle one event at a
+    time, bit for bit, with IMU gaps, a repeated time stamp, the RTS history and the manoeuvre
+    mode's wheel rule."""
+    from evade.formats.drive import open_drive
+    from evade.nav.filter import NavigationFilter
+    from evade.nav.replay import run_nav_solutions
+
+    drive = open_drive(DRIVE)
+    tables, prof = dict(drive.tables), drive.profile
+    if case == "damaged":
+        tables["imu"] = _damaged_imu(tables["imu"])
+    if case == "rts":
+        prof = prof.with_set(["nav.smoother=rts"])
+    if case == "lwm":
+        prof = prof.with_set(["nav.maneuver_mode=lwm", "nav.wheel_in_maneuver=false", "nav.vehicle_aid_rate_hz=50"])
+
+    def run():
+        log = RunLog()
+        causal, smoothed = run_nav_solutions(tables, prof, log)
+        return causal, smoothed, log
+
+    batched = run()
+    calls = []
+    real = NavigationFilter.feed_imu_with_vehicle
+    monkeypatch.setattr(NavigationFilter, "feed_imu_with_vehicle",
+                        lambda self, *a: calls.append(1) or real(self, *a))
+    run()
+    assert len(calls) > 100                                   # the batched path ran
+    monkeypatch.setattr(NavigationFilter, "vehicle_batches", lambda self: False)
+    single = run()
+    for a, b in zip(batched[:2], single[:2]):
+        if b is None:
+            assert a is None
+            continue
+        assert list(a.columns) == list(b.columns)
+        for c in b.columns:
+            np.testing.assert_array_equal(a[c].to_numpy(), b[c].to_numpy(), err_msg=c)
+    assert batched[2].counters == single[2].counters
+    assert [(e.key, e.t) for e in batched[2].events] == [(e.key, e.t) for e in single[2].events]
+    assert batched[2].counters["nav.wheel_updates"] + batched[2].counters["nav.nhc_updates"] > 100
+    if case == "damaged":
+        assert batched[2].counters["nav.imu_gaps_bridged"] >= 1 and batched[2].counters["nav.reinit"] >= 1
+        assert batched[2].counters["nav.imu_non_monotonic"] >= 1
+    if case == "lwm":
+        assert batched[2].counters["nav.wheel_off_in_maneuver"] > 0
