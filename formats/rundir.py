@@ -25,7 +25,7 @@ import tomli_w
 from evade import __version__
 from evade import stages as stage_table
 from evade.errors import EvadeError
-from evade.formats.parquet import RUN_COMPRESSION, read_table, write_table
+from evade.formats.parquet import read_table, write_table
 from evade.formats.outdir import INCOMPLETE
 from evade.schema import Col
 
@@ -364,13 +364,11 @@ def write_run(out_dir: str | Path, *, tables: Mapping[str, pd.DataFrame], refere
     out.mkdir(parents=True, exist_ok=True)
     optional = stage_table.optional_files()
     for name, df in tables.items():
-        write_table(df, out / f"{name}.parquet", table=optional.get(name, name), columns_meta=columns_meta(name),
-                    compression=RUN_COMPRESSION)
+        write_table(df, out / f"{name}.parquet", table=optional.get(name, name), columns_meta=columns_meta(name))
     for name, df in references.items():
         if name == "truth":
             continue  # already in the drive; the m-frame version is what the metrics used
-        write_table(df, out / f"reference_{name}.parquet", table=name, columns_meta=columns_meta(f"reference_{name}"),
-                    compression=RUN_COMPRESSION)
+        write_table(df, out / f"reference_{name}.parquet", table=name, columns_meta=columns_meta(f"reference_{name}"))
     write_json(out / "metrics.json", metrics)
     meta = {"evade": {"version": __version__, **{k: v for k, v in run_meta.items() if v is not None}}}
     _atomic_text(out / "run.toml", tomli_w.dumps(meta) + "\n# effective profile\n" + profile_toml)

@@ -86,19 +86,3 @@ def test_run_directory_doc_names_every_column():
     for f in ("metrics.json", "run.log", "run.toml", "tables.json", "report.md", "report.html", "cache.json",
               "table_control.csv", "control_inputs.png", 'df["mode"]'):
         assert f in doc, f
-
-
-def test_run_tables_are_snappy_and_imported_tables_zstd(runs, tmp_path):
-    """The run directory's tables take RUN_COMPRESSION (snappy, rewritten by every replay); a
-    table written with write_table's default, as `evade import` writes, stays zstd."""
-    import pandas as pd
-    import pyarrow.parquet as pq
-
-    from evade.formats.parquet import RUN_COMPRESSION, write_table
-
-    assert RUN_COMPRESSION == "snappy"
-    for f in sorted(runs["dlc_manual_1g"].glob("*.parquet")):
-        md = pq.ParquetFile(f).metadata
-        assert {md.row_group(0).column(c).compression for c in range(md.num_columns)} == {"SNAPPY"}, f.name
-    path = write_table(pd.DataFrame({"t": [0.0, 0.01]}), tmp_path / "gnss.parquet")
-    assert pq.ParquetFile(path).metadata.row_group(0).column(0).compression == "ZSTD"
