@@ -144,7 +144,19 @@ def angular_acceleration_zero_phase(t: np.ndarray, w_b: np.ndarray, cutoff_hz: f
     if 0.0 < wn < 1.0 and n > 12:
         # scipy.signal's butter(2, wn) and filtfilt(b, a, w, axis=0, padlen=3 * 3), in numpy
         w = filtfilt_iir2(butter2_lowpass(wn), w, padlen=min(9, n - 1))
-    return np.gradient(w, t, axis=0)
+    return _gradient_over_distinct_times(w, t)
+
+
+def _gradient_over_distinct_times(w: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """np.gradient(w, t, axis=0) for time-ordered t, over the first row of each distinct time: a
+    repeated time stamp (a damaged IMU sample, counted as nav.imu_non_monotonic) takes the
+    derivative at its first occurrence instead of dividing by a zero interval."""
+    first = np.concatenate([[True], np.diff(t) > 0.0])
+    if first.all():
+        return np.gradient(w, t, axis=0)
+    if first.sum() < 2:
+        return np.zeros_like(w)
+    return np.gradient(w[first], t[first], axis=0)[np.cumsum(first) - 1]
 
 
 class CausalAngularAcceleration:

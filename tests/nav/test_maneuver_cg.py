@@ -121,3 +121,21 @@ def test_zero_phase_derivative_has_no_lag():
 def test_zero_phase_short_inputs(n):
     t = np.arange(n) * 0.01
     assert angular_acceleration_zero_phase(t, np.ones((n, 3)), 5.0).shape == (n, 3)
+
+
+def test_zero_phase_derivative_over_a_repeated_time_stamp():
+    """A repeated IMU time stamp (damaged data the filter counts as nav.imu_non_monotonic) takes
+    the derivative at its first occurrence: finite, and the rows without a repeat as without it
+    (np.gradient divided by the zero interval: inf and NaN in the CG columns)."""
+    t = np.arange(0.0, 5.0, 0.01)
+    w = np.column_stack([np.zeros_like(t), 0.1 * t, 0.5 * np.sin(2 * np.pi * 0.5 * t)])
+    k = 200
+    t_rep = np.insert(t, k + 1, t[k])
+    w_rep = np.insert(w, k + 1, w[k], axis=0)
+    with np.errstate(all="raise"):
+        d = angular_acceleration_zero_phase(t_rep, w_rep, cutoff_hz=50.0)   # above Nyquist: no filter
+    assert np.isfinite(d).all()
+    want = angular_acceleration_zero_phase(t, w, cutoff_hz=50.0)
+    np.testing.assert_array_equal(np.delete(d, k + 1, axis=0), want)
+    np.testing.assert_array_equal(d[k + 1], d[k])
+    np.testing.assert_allclose(d[50:-50, 1], 0.1, rtol=1e-9)
