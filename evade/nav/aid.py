@@ -431,25 +431,44 @@ def _prepare_measurement(setup: VehicleAidSetup, v_fl: float, v_fr: float, v_rl:
     return reason, True, y, var, use_wheel, use_nhc, False
 
 
+# the run-log counters of the vehicle rows (vehicle_aid_step's ``counts``, nav.<name>): the wheel
+# reasons at their WHEEL_REASONS codes, then the updates and gate rejections of each row kind
+AID_COUNTERS = WHEEL_REASONS + ("zupt_updates", "zupt_rejected_gate", "wheel_updates", "wheel_rejected_gate",
+                                "nhc_updates", "nhc_rejected_gate")
+C_ZUPT = len(WHEEL_REASONS)
+C_WHEEL = C_ZUPT + 2
+C_NHC = C_ZUPT + 4
+
+
 @kernel
 def vehicle_aid_step(setup: VehicleAidSetup, v_fl: float, v_fr: float, v_rl: float, v_rr: float, brake_pa: float,
                      x: np.ndarray, P: np.ndarray, u: np.ndarray, tau_s: float, maneuver: bool, buf_x: np.ndarray,
                      buf_P: np.ndarray, slot: int, log_k: np.ndarray, log_y: np.ndarray, log_var: np.ndarray,
-                     log_flags: np.ndarray, log_scalars: np.ndarray, log_i: int, k: int, keep: bool):
+                     log_flags: np.ndarray, log_scalars: np.ndarray, log_i: int, k: int, keep: bool,
+                     counts: np.ndarray):
     """One ``vehicle`` row at the filter's newest sample k (state x, covariance P, raw IMU sample
     u): the measurement of :func:`prepare_measurement` and the update of :func:`vehicle_update` in
     one compiled call. The corrected state and covariance go into x, P (in place) and ring-buffer
     slot ``slot``; with ``keep`` (the full reprocessing) the measurement into entry ``log_i`` of a
-    VehicleUpdateLog. Returns (wheel reason code, formed, use_wheel, use_nhc, zupt, innov,
-    nis_blocks, accepted, n_used)."""
+    VehicleUpdateLog; the row's run-log counters are added to ``counts`` (AID_COUNTERS). Returns
+    (wheel reason code, formed, use_wheel, use_nhc, zupt, innov, nis_blocks, accepted, n_used)."""
     g = normal_gravity(x[I_LAT], x[I_HEIGHT])
     reason, formed, y, var, use_wheel, use_nhc, zupt = _prepare_measurement(setup, v_fl, v_fr, v_rl, v_rr, brake_pa,
                                                                              x, u, g, maneuver)
+    if reason:
+        counts[reason] += 1
     if not formed:
         return reason, False, False, False, False, np.full(3, np.nan), np.full(2, np.nan), np.zeros(2, np.int64), 0
     meas = VehicleMeasurement(y, var, use_wheel, use_nhc, zupt, tau_s, g, setup.gates[0], setup.gates[1],
                               setup.gates[2])
     dx, Pn, innov, nis_b, acc, m = _vehicle_update(x, P, u, setup.r_ra_b_m, meas)
+    if zupt:
+        counts[C_ZUPT + (0 if acc[A_NHC] else 1)] += 1
+    else:
+        if use_wheel:
+            counts[C_WHEEL + (0 if acc[A_WHEEL] else 1)] += 1
+        if use_nhc:
+            counts[C_NHC + (0 if acc[A_NHC] else 1)] += 1
     if m:
         x[:] = correct_state(x, dx)
         P[:, :] = Pn
@@ -458,15 +477,6 @@ def vehicle_aid_step(setup: VehicleAidSetup, v_fl: float, v_fr: float, v_rl: flo
         if keep:
             log_measurement(log_k, log_y, log_var, log_flags, log_scalars, log_i, k, meas)
     return reason, True, use_wheel, use_nhc, zupt, innov, nis_b, acc, m
-
-
-# the run-log counters of a batch of rows (propagate_with_vehicle_rows' ``counts``): the wheel
-# reasons at their WHEEL_REASONS codes, then the updates and gate rejections of each row kind
-AID_COUNTERS = WHEEL_REASONS + ("zupt_updates", "zupt_rejected_gate", "wheel_updates", "wheel_rejected_gate",
-                                "nhc_updates", "nhc_rejected_gate")
-C_ZUPT = len(WHEEL_REASONS)
-C_WHEEL = C_ZUPT + 2
-C_NHC = C_ZUPT + 4
 
 
 @kernel
@@ -514,21 +524,13 @@ def propagate_with_vehicle_rows(setup: VehicleAidSetup, x: np.ndarray, P: np.nda
         if t_row < last_t + setup.period_s - 1e-9:
             continue
         k = k_prev + i
-        reason, formed, use_wheel, use_nhc, zupt, _, _, acc, n_used = vehicle_aid_step(
+        _, formed, _, _, _, _, _, _, n_used = vehicle_aid_step(
             setup, row_v[j, 0], row_v[j, 1], row_v[j, 2], row_v[j, 3], row_v[j, 4], x, P, up, max(0.0, t_row - tp),
-            maneuver[j], buf_x, buf_P, k % nb, log_k, log_y, log_var, log_flags, log_scalars, log_n % nl, k, keep)
-        if reason:
-            counts[reason] += 1
+            maneuver[j], buf_x, buf_P, k % nb, log_k, log_y, log_var, log_flags, log_scalars, log_n % nl, k, keep,
+            counts)
         if not formed:
             continue
         last_t = t_row
-        if zupt:
-            counts[C_ZUPT + (0 if acc[A_NHC] else 1)] += 1
-        else:
-            if use_wheel:
-                counts[C_WHEEL + (0 if acc[A_WHEEL] else 1)] += 1
-            if use_nhc:
-                counts[C_NHC + (0 if acc[A_NHC] else 1)] += 1
         if n_used and keep:
             log_n += 1
     return i, m, gaps, last_t, log_n

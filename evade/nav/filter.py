@@ -20,8 +20,7 @@ from evade.consistency import chi2_quantile
 from evade.covcheck import check_stack, covcheck_on
 from evade.faults import GNSS_FORCED, GNSS_OUTAGE, IMU_GAP, FaultEvent
 from evade.geo import dcm_from_euler, earth_rate_n, geodetic_add_ned, normal_gravity, quat_from_dcm
-from evade.nav.aid import (A_NHC, A_WHEEL, AID_COUNTERS, WHEEL_REASONS, VehicleAidSetup, VehicleUpdateLog,
-                            propagate_with_vehicle_rows,
+from evade.nav.aid import (AID_COUNTERS, VehicleAidSetup, VehicleUpdateLog, propagate_with_vehicle_rows,
                            repropagate_with_vehicle_updates, row_values, vehicle_aid_step)
 from evade.nav.delay import StateBuffer, buffer_capacity
 from evade.nav.eskf import (B_COURSE, B_POS, B_VEL, E_ATT, GAP_MIN_PERIODS, N_ERR, AidingSetup, GnssEpoch,
@@ -394,12 +393,16 @@ class NavigationFilter:
                 self.log.count("nav.imu_gaps_bridged", logged)
         self._history_commit(snap, k_old, n_done)
         self._advance(t, u, out_x, n_done)
-        for name, c in zip(AID_COUNTERS, counts.tolist()):
-            if c:
-                self.log.count(f"nav.{name}", c)
+        self._count_vehicle_rows(counts)
         if rows_done:
             self.sol.maneuver = bool(maneuver[rows_done - 1])
         return n_done, rows_done
+
+    def _count_vehicle_rows(self, counts: np.ndarray) -> None:
+        """The run-log counters vehicle_aid_step tallied (evade.nav.aid.AID_COUNTERS)."""
+        for name, c in zip(AID_COUNTERS, counts.tolist()):
+            if c:
+                self.log.count(f"nav.{name}", c)
 
     def vehicle_batches(self) -> bool:
         """Whether feed_imu_with_vehicle runs: an initialised filter, not at standstill (whose
@@ -655,22 +658,15 @@ class NavigationFilter:
             return None
         a = self.veh.applied
         keep = self.setup.delay_mode == "reprocess"
-        reason, formed, use_wheel, use_nhc, zupt, innov, nis_b, acc, m = vehicle_aid_step(
+        counts = np.zeros(len(AID_COUNTERS), np.int64)
+        _, formed, _, _, zupt, innov, nis_b, acc, m = vehicle_aid_step(
             vs, *row_values(row), self.sol.x, self.sol.P, self.sol.u, max(0.0, t_row - self.sol.t),
             bool(self.sol.maneuver), self.buf.x, self.buf.P, self.buf.slot(self.sol.k), a.k, a.y, a.var, a.flags,
-            a.scalars, a.next_slot(), self.sol.k, keep)
-        if reason:
-            self.log.count(f"nav.{WHEEL_REASONS[reason]}")
+            a.scalars, a.next_slot(), self.sol.k, keep, counts)
+        self._count_vehicle_rows(counts)
         if not formed:
             return None
         self.veh.last_t = t_row
-        if zupt:
-            self.log.count("nav.zupt_updates" if acc[A_NHC] else "nav.zupt_rejected_gate")
-        else:
-            if use_wheel:
-                self.log.count("nav.wheel_updates" if acc[A_WHEEL] else "nav.wheel_rejected_gate")
-            if use_nhc:
-                self.log.count("nav.nhc_updates" if acc[A_NHC] else "nav.nhc_rejected_gate")
         if m:
             if keep:
                 a.n += 1

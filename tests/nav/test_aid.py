@@ -227,7 +227,8 @@ def test_fused_vehicle_step_equals_prepare_update_and_correct(case):
     vehicle_update, then correct_state, written into the state, covariance, ring-buffer slot and
     VehicleUpdateLog entry: the same numbers bit for bit, and the measurement it logs is the one
     prepare_measurement forms."""
-    from evade.nav.aid import VehicleUpdateLog, logged_measurement, row_values, vehicle_aid_step
+    from evade.nav.aid import (AID_COUNTERS, WHEEL_REASONS, VehicleUpdateLog, logged_measurement, row_values,
+                               vehicle_aid_step)
     from evade.geo import normal_gravity
     s = _setup()
     x = make_state_sw(scale=0.004, vel=(0.0, 0.0, 0.0) if case == "zupt" else (9.0, 0.05, 0.01),
@@ -252,8 +253,9 @@ def test_fused_vehicle_step_equals_prepare_update_and_correct(case):
     xs, Ps = x.copy(), P.copy()
     reason, formed, use_wheel, use_nhc, zupt, innov, nis_b, acc, m = vehicle_aid_step(
         s, *row_values(row), xs, Ps, u, 0.004, maneuver, buf_x, buf_P, 2, log.k, log.y, log.var, log.flags,
-        log.scalars, log.next_slot(), 11, True)
+        log.scalars, log.next_slot(), 11, True, counts := np.zeros(len(AID_COUNTERS), np.int64))
     assert bool(reason) == bool(prep.reasons) and formed == (prep.meas is not None)
+    assert [AID_COUNTERS[i] for i in np.flatnonzero(counts) if i < len(WHEEL_REASONS)] == list(prep.reasons)
     if prep.meas is None:
         assert m == 0 and np.array_equal(xs, x) and np.array_equal(Ps, P)
         return
