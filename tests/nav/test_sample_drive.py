@@ -54,7 +54,7 @@ def _damaged_imu(imu):
 
 
 @pytest.mark.skipif(not DRIVE.is_file(), reason="sample_logs/dlc_manual_1g.mcap not present")
-@pytest.mark.parametrize("case", ["clean", "damaged", "rts", "lwm"])
+@pytest.mark.parametrize("case", ["clean", "damaged", "rts", "lwm", "gnss_outage"])
 def test_batched_can_rows_give_the_one_event_at_a_time_filter(case, monkeypatch):
     """run_nav_solutions hands the filter the IMU samples and CAN rows between two GNSS epochs
     in one compiled call (NavigationFilter.feed_imu_with_vehicle): nav.parquet, the smoothed table
@@ -73,6 +73,11 @@ def test_batched_can_rows_give_the_one_event_at_a_time_filter(case, monkeypatch)
         prof = prof.with_set(["nav.smoother=rts"])
     if case == "lwm":
         prof = prof.with_set(["nav.maneuver_mode=lwm", "nav.wheel_in_maneuver=false", "nav.vehicle_aid_rate_hz=50"])
+    if case == "gnss_outage":        # 3 s without GNSS: more samples between two epochs than the buffer holds,
+        prof = prof.with_set(["nav.smoother=rts"])          # whose overwritten slots go into the RTS history
+        g = tables["gnss"]
+        t_g = g["t_avail"].to_numpy() - g["t_avail"].iat[0]
+        tables["gnss"] = g[(t_g < 10.0) | (t_g > 13.0)].reset_index(drop=True)
 
     def run():
         log = RunLog()
@@ -83,9 +88,10 @@ def test_batched_can_rows_give_the_one_event_at_a_time_filter(case, monkeypatch)
     calls = []
     real = NavigationFilter.feed_imu_with_vehicle
     monkeypatch.setattr(NavigationFilter, "feed_imu_with_vehicle",
-                        lambda self, *a: calls.append(1) or real(self, *a))
+                        lambda self, *a: calls.append(len(a[0]) >= self.buf.capacity) or real(self, *a))
     run()
     assert len(calls) > 100                                   # the batched path ran
+    assert any(calls) == (case == "gnss_outage")              # and cut a batch at the buffer's length
     monkeypatch.setattr(NavigationFilter, "vehicle_batches", lambda self: False)
     single = run()
     for a, b in zip(batched[:2], single[:2]):
