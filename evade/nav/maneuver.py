@@ -63,13 +63,19 @@ def reaches_origin(t, t0: float) -> bool:
 
 
 def _at_time(t: np.ndarray, a: np.ndarray, t0: float, angle: bool = False) -> float:
-    """a(t0), linear between samples (angles unwrapped first)."""
-    v = np.unwrap(a) if angle else a
-    return float(np.interp(t0, t, v))
+    """a(t0), linear between the two samples around t0 (an angle's step between them taken as
+    the shorter way round, as np.unwrap would)."""
+    k = int(np.searchsorted(t, t0, side="right"))     # t[k - 1] <= t0 < t[k], as np.interp picks them
+    if k == 0 or k == len(t) or t[k - 1] == t0:
+        return float(a[max(k - 1, 0)])
+    a0, a1 = float(a[k - 1]), float(a[k])
+    if angle:
+        a1 = a0 + float(wrap_angle(a1 - a0))
+    return float(np.interp(t0, t[k - 1:k + 1], [a0, a1]))
 
 
-def to_m_frame(t, lat, lon, height, roll, pitch, yaw, t0: float, r_b,
-               keep_before: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def to_m_frame(t, lat, lon, height, roll, pitch, yaw, t0: float, r_b, keep_before: int = 0,
+               r_bn: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(x_m, y_m, yaw_m) of the point at ``r_b`` (b-frame vector from the measured point to CG) for
     every row, in the m-frame whose origin is CG at time t0 (3.63)-(3.75); NaN before t0 except
     for the last ``keep_before`` rows before it (references keep one, so that they can be
@@ -79,6 +85,7 @@ def to_m_frame(t, lat, lon, height, roll, pitch, yaw, t0: float, r_b,
     sample time, as for the navigation solution itself), so tables sampled at other instants get
     the same origin. yaw_m = psi_0 - psi (3.74) is wrapped to (-pi, pi] rather than [0, 2pi) as
     (3.75) does, so that it is continuous around 0, where it lives during a manoeuvre.
+    ``r_bn``: :func:`dcm_b_n_rows` of roll, pitch, yaw when the caller has it already.
     """
     t = np.asarray(t, float)
     lat, lon, height = (np.asarray(a, float) for a in (lat, lon, height))
@@ -91,8 +98,9 @@ def to_m_frame(t, lat, lon, height, roll, pitch, yaw, t0: float, r_b,
     lat0, lon0, h0 = (_at_time(tt, a[ok], t0) for a in (lat, lon, height))
     roll0, pitch0 = _at_time(tt, roll[ok], t0, True), _at_time(tt, pitch[ok], t0, True)
     psi0 = _at_time(tt, yaw[ok], t0, True)
-    r_bn = dcm_b_n_rows(roll, pitch, yaw)
-    lever_n = r_bn @ r_b                                              # R_b^n r_IMU,CG^b
+    if r_bn is None:
+        r_bn = dcm_b_n_rows(roll, pitch, yaw)
+    lever_n = np.einsum("nij,j->ni", r_bn, r_b)                       # R_b^n r_IMU,CG^b
     lever0 = dcm_b_n_rows(np.array([roll0]), np.array([pitch0]), np.array([psi0]))[0] @ r_b
     r_imu = ned_from_origin(lat, lon, height, lat0, lon0, h0)
     r_cg = r_imu + lever_n - lever0                                   # (3.65)-(3.68)
@@ -196,13 +204,19 @@ class CausalAngularAcceleration:
 def level_rotation_rows(r_bn: np.ndarray) -> np.ndarray:
     """R_y(theta) R_x(phi) = R_z(psi)^T R_b^n per row, (n, 3, 3): b-frame vectors into the level
     frame that turns with the heading (x forward and horizontal, z down)."""
-    yaw = np.arctan2(r_bn[:, 1, 0], r_bn[:, 0, 0])
-    c, s = np.cos(yaw), np.sin(yaw)
-    rz_t = np.zeros_like(r_bn)
-    rz_t[:, 0, 0], rz_t[:, 0, 1] = c, s
-    rz_t[:, 1, 0], rz_t[:, 1, 1] = -s, c
-    rz_t[:, 2, 2] = 1.0
-    return rz_t @ r_bn
+    r00, r10 = r_bn[:, 0, 0], r_bn[:, 1, 0]
+    cos_pitch = np.hypot(r00, r10)
+    vertical = cos_pitch == 0.0                # the heading undefined: psi = 0 (atan2(0, 0))
+    d = np.where(vertical, 1.0, cos_pitch)
+    c = np.where(vertical, 1.0, r00 / d)       # cos psi
+    s = np.where(vertical, 0.0, r10 / d)       # sin psi
+    out = np.empty_like(r_bn)
+    for j in range(3):                         # R_z(psi)^T R_b^n, column by column
+        a, b = r_bn[:, 0, j], r_bn[:, 1, j]
+        out[:, 0, j] = c * a + s * b
+        out[:, 1, j] = c * b - s * a
+        out[:, 2, j] = r_bn[:, 2, j]
+    return out
 
 
 def cg_outputs(f_b: np.ndarray, w_b: np.ndarray, bias_f: np.ndarray, bias_w: np.ndarray,
@@ -278,23 +292,25 @@ def maneuver_starts(flag: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.flatnonzero(on & ~np.concatenate([[False], on[:-1]]))
 
 
-def m_frame_segments(t, lat, lon, height, roll, pitch, yaw, starts, r_b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def m_frame_segments(t, lat, lon, height, roll, pitch, yaw, starts, r_b,
+                     r_bn: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(x_m, y_m, yaw_m) of a whole table whose m-frame is re-origined at each row of ``starts``
-    (:func:`maneuver_starts`), NaN before the first (3.63)-(3.75); ``r_b``: measured point -> CG."""
+    (:func:`maneuver_starts`), NaN before the first (3.63)-(3.75); ``r_b``: measured point -> CG;
+    ``r_bn``: :func:`dcm_b_n_rows` of the rows when the caller has it already."""
     n = len(t)
     x_m, y_m, yaw_m = (np.full(n, np.nan) for _ in range(3))
     bounds = list(starts) + [n]
     for s, e in zip(bounds[:-1], bounds[1:]):
         sl = slice(s, e)
         x_m[sl], y_m[sl], yaw_m[sl] = to_m_frame(t[sl], lat[sl], lon[sl], height[sl], roll[sl], pitch[sl],
-                                                 yaw[sl], t[s], r_b)
+                                                 yaw[sl], t[s], r_b, r_bn=None if r_bn is None else r_bn[sl])
     return x_m, y_m, yaw_m
 
 
 def _frame_table(t, lat, lon, height, roll, pitch, yaw, vel_n, w_b, t0, r_point_cg_b,
                  r_point_imu_b) -> pd.DataFrame:
     r_bn = dcm_b_n_rows(roll, pitch, yaw)
-    x_m, y_m, yaw_m = to_m_frame(t, lat, lon, height, roll, pitch, yaw, t0, r_point_cg_b, keep_before=1)
+    x_m, y_m, yaw_m = to_m_frame(t, lat, lon, height, roll, pitch, yaw, t0, r_point_cg_b, keep_before=1, r_bn=r_bn)
     v_imu = move_velocity(vel_n, r_bn, w_b, np.asarray(r_point_imu_b, float))
     v_cg = move_velocity(vel_n, r_bn, w_b, np.asarray(r_point_cg_b, float))
     return pd.DataFrame({"t": t, "x_m": x_m, "y_m": y_m, "yaw_m": yaw_m,

@@ -15,6 +15,7 @@ import pandas as pd
 
 from evade.errors import ConfigError, DataError
 from evade.faults import IMU_GAP, M_FRAME_UNCONVERGED, FaultEvent
+from evade.frames import frame_of_columns
 from evade.nav.aid import WHEEL_COLUMNS, event_order, vehicle_row_arrays, vehicle_rows
 from evade.nav.bridge import Bridge, bridge_imu_gaps
 from evade.nav.eskf import E_SW, N_MEAS
@@ -300,46 +301,50 @@ def nav_table(t, u, out_x, out_sig, flag, innov, nis, gated, upd, course, profil
     mm = profile["nav"]["maneuver_mode"]
     in_mode = modes.index(mm) if mm in ("lwm", "dr") else 1
     mode_code = np.where(~init, 0, np.where(flag, in_mode, 1)).astype(np.int8)
-    df = pd.DataFrame({"t": t, "lat": out_x[:, I_LAT], "lon": out_x[:, I_LON], "height": out_x[:, I_HEIGHT],
-                       "vel_n": out_x[:, I_VEL], "vel_e": out_x[:, I_VEL + 1], "vel_d": out_x[:, I_VEL + 2],
-                       "roll": roll, "pitch": pitch, "yaw": yaw})
+    cols = {"t": t, "lat": out_x[:, I_LAT], "lon": out_x[:, I_LON], "height": out_x[:, I_HEIGHT],
+            "vel_n": out_x[:, I_VEL], "vel_e": out_x[:, I_VEL + 1], "vel_d": out_x[:, I_VEL + 2],
+            "roll": roll, "pitch": pitch, "yaw": yaw}
     for j, c in enumerate(("bias_f_x", "bias_f_y", "bias_f_z")):
-        df[c] = out_x[:, I_BA + j]
+        cols[c] = out_x[:, I_BA + j]
     for j, c in enumerate(("bias_w_x", "bias_w_y", "bias_w_z")):
-        df[c] = out_x[:, I_BW + j]
+        cols[c] = out_x[:, I_BW + j]
     for j, c in enumerate(ERR_NAMES):
-        df[f"sigma_{c}"] = out_sig[:, j]
+        cols[f"sigma_{c}"] = out_sig[:, j]
     if out_x.shape[1] == I_SW + 1 or (out_x.shape[1] > I_SW and profile["nav"]["wheel_aiding"]):
-        df[SCALE_NAME] = out_x[:, I_SW]        # nav.wheel_aiding: the rear-axle scale factor
-        df[f"sigma_{SCALE_NAME}"] = out_sig[:, E_SW]
+        cols[SCALE_NAME] = out_x[:, I_SW]        # nav.wheel_aiding: the rear-axle scale factor
+        cols[f"sigma_{SCALE_NAME}"] = out_sig[:, E_SW]
     for j in range(out_x.shape[1] - I_SFA):    # nav.imu_error_states (evade.nav.imu_model)
-        df[IMU_ERR_NAMES[j]] = out_x[:, I_SFA + j]
-        df[f"sigma_{IMU_ERR_NAMES[j]}"] = out_sig[:, I_SFA + j - 1]
-    df["mode"] = pd.Categorical.from_codes(mode_code, categories=modes)
-    df["maneuver_active"] = flag
-    df["gnss_update"] = upd
-    df["course_aided"] = course
+        cols[IMU_ERR_NAMES[j]] = out_x[:, I_SFA + j]
+        cols[f"sigma_{IMU_ERR_NAMES[j]}"] = out_sig[:, I_SFA + j - 1]
+    cols["mode"] = pd.Categorical.from_codes(mode_code, categories=modes)
+    cols["maneuver_active"] = flag
+    cols["gnss_update"] = upd
+    cols["course_aided"] = course
     for j, c in enumerate(("innov_pos_n", "innov_pos_e", "innov_pos_d", "innov_vel_n", "innov_vel_e",
                            "innov_vel_d", "innov_course")):
-        df[c] = innov[:, j]
-    df["nis"] = nis
-    df["gated"] = gated
+        cols[c] = innov[:, j]
+    cols["nis"] = nis
+    cols["gated"] = gated
     for c, v in (epoch_nis or {}).items():
-        df[c] = v
+        cols[c] = v
     r_bn = dcm_b_n_rows(np.nan_to_num(roll), np.nan_to_num(pitch), np.nan_to_num(yaw))
     cg = cg_outputs_offline(t, u[:, U_F:U_F + 3], u[:, U_W:U_W + 3], np.nan_to_num(out_x[:, I_BA:I_BA + 3]),
                             np.nan_to_num(out_x[:, I_BW:I_BW + 3]), out_x[:, I_VEL:I_VEL + 3], r_bn, profile)
     for c, v in cg.items():
         v = v.copy()
         v[~init] = np.nan
-        df[c] = v
+        cols[c] = v
     starts = maneuver_starts(flag, init)
+    # r_bn of the rows before the initialisation is the identity's (NaN angles as 0): those rows'
+    # positions are NaN, and so are their m-frame coordinates either way
     x_m, y_m, yaw_m = m_frame_segments(t, out_x[:, I_LAT], out_x[:, I_LON], out_x[:, I_HEIGHT], roll, pitch, yaw,
-                                       starts, profile["mounting"]["r_imu_cg_b_m"])
+                                       starts, profile["mounting"]["r_imu_cg_b_m"], r_bn=r_bn)
+    sigma_yaw = out_sig[:, ERR_NAMES.index("yaw")]
     for s in starts:
         log.info(STAGE, f"manoeuvre start: m-frame origin at CG, heading {math.degrees(yaw[s]):.1f} deg",
                  t=float(t[s]), key="maneuver_start")
-        _check_m_frame_heading(float(t[s]), float(df["sigma_yaw"].iat[s]), bool(flag[s - 1]) if s else False,
+        _check_m_frame_heading(float(t[s]), float(sigma_yaw[s]), bool(flag[s - 1]) if s else False,
                                profile["nav"]["m_frame_max_sigma_yaw_rad"], log)
-    df["x_m"], df["y_m"], df["yaw_m"] = x_m, y_m, yaw_m
-    return df
+    cols["x_m"], cols["y_m"], cols["yaw_m"] = x_m, y_m, yaw_m
+    return frame_of_columns(cols, take=("roll", "pitch", "yaw", "mode", *cg, "x_m", "y_m", "yaw_m"))
+

@@ -10,6 +10,7 @@ import pandas as pd
 
 from evade.covcheck import check_stack, covcheck_on
 from evade.errors import DataError
+from evade.frames import frame_of_columns
 from evade.runlog import RunLog
 from evade.tyre import WHEELS
 from evade.vse.ekf import noise_matrices
@@ -314,7 +315,7 @@ class _Estimator:
             out["sigma_theta_fx_data"] = rows.guard_stat[:, 2]
             out["sigma_theta_fy_data"] = rows.guard_stat[:, 3]
             out["nominal_fallback"] = rows.fallback
-        return pd.DataFrame(out)
+        return frame_of_columns(out, take=("inactive_reason",))
 
 
 class StreamingVSE:

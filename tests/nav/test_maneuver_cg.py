@@ -139,3 +139,57 @@ def test_zero_phase_derivative_over_a_repeated_time_stamp():
     np.testing.assert_array_equal(np.delete(d, k + 1, axis=0), want)
     np.testing.assert_array_equal(d[k + 1], d[k])
     np.testing.assert_allclose(d[50:-50, 1], 0.1, rtol=1e-9)
+
+
+def _rx(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _ry(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def test_level_rotation_is_pitch_then_roll_whatever_the_heading():
+    """R_z(psi)^T R_b^n = R_y(theta) R_x(phi) for headings all round the circle (the rows are
+    formed from R_b^n alone, without the heading's angle); at pitch +-90 deg the heading is
+    undefined and taken as 0, as atan2(0, 0) gives."""
+    rng = np.random.default_rng(3)
+    n = 200
+    roll, pitch = rng.uniform(-0.6, 0.6, n), rng.uniform(-1.2, 1.2, n)
+    yaw = np.linspace(-np.pi, np.pi, n)
+    lev = level_rotation_rows(dcm_b_n_rows(roll, pitch, yaw))
+    want = np.stack([_ry(p) @ _rx(r) for r, p in zip(roll, pitch)])
+    np.testing.assert_allclose(lev, want, atol=1e-14)
+    up = dcm_b_n_rows(np.array([0.3]), np.array([np.pi / 2]), np.array([0.0]))
+    up[0, 0, 0] = up[0, 1, 0] = 0.0                       # exactly vertical
+    np.testing.assert_array_equal(level_rotation_rows(up), up)
+
+
+def test_m_frame_origin_heading_interpolated_across_the_wrap():
+    """A manoeuvre starting between two samples whose yaw crosses +-pi: the origin heading is
+    interpolated the short way round (3.179 rad, not the 0.0 of the two samples' plain mean),
+    so yaw_m is 0 at the origin and the car drives along x_m."""
+    from evade.nav.maneuver import to_m_frame
+    t = np.arange(0.0, 2.0, 0.01)
+    psi = 3.13 + 0.05 * t                                  # heading through pi at t = 0.23 s
+    yaw = (psi + np.pi) % (2 * np.pi) - np.pi
+    lat0, lon0 = 0.88, 0.11
+    r = 6.4e6
+    north = np.concatenate([[0.0], np.cumsum(20.0 * np.cos(psi[:-1]) * 0.01)])   # 20 m/s along the heading
+    east = np.concatenate([[0.0], np.cumsum(20.0 * np.sin(psi[:-1]) * 0.01)])
+    lat = lat0 + north / r
+    lon = lon0 + east / (r * np.cos(lat0))
+    t0 = 0.235                                             # between the samples around the wrap
+    z = np.zeros_like(t)
+    x_m, y_m, yaw_m = to_m_frame(t, lat, lon, z, z, z, yaw, t0, np.zeros(3))
+    after = t > t0
+    np.testing.assert_allclose(yaw_m[after], -0.05 * (t[after] - t0), atol=1e-6)
+    soon = after & (t < t0 + 0.5)                          # 10 m on, 0.125 m of arc at 0.05 rad/s
+    np.testing.assert_allclose(x_m[soon], 20.0 * (t[soon] - t0), atol=0.05)
+    assert np.all(np.abs(y_m[soon]) < 0.15)
+    r_bn = dcm_b_n_rows(z, z, yaw)
+    np.testing.assert_array_equal(np.stack(to_m_frame(t, lat, lon, z, z, z, yaw, t0, np.array([1.4, 0.0, 0.1]),
+                                                      r_bn=r_bn)),
+                                  np.stack(to_m_frame(t, lat, lon, z, z, z, yaw, t0, np.array([1.4, 0.0, 0.1]))))
