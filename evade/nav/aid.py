@@ -564,9 +564,23 @@ AID_ROW_COLUMNS = ("t",) + ALL_WHEEL_COLUMNS + ("brake_pressure",)
 def vehicle_frame(vehicle: pd.DataFrame) -> pd.DataFrame:
     """The ``vehicle`` columns the aids read (t, wheel_speed_*, brake_pressure as floats), rows
     with a finite t, in time order."""
-    cols = [c for c in AID_ROW_COLUMNS if c in vehicle]
-    v = vehicle[cols].apply(pd.to_numeric, errors="coerce").astype(float)
-    return v[np.isfinite(v["t"])].sort_values("t", kind="stable")
+    cols = {c: _float_column(vehicle[c]) for c in AID_ROW_COLUMNS if c in vehicle}
+    t = cols["t"]
+    keep = np.isfinite(t)
+    if not keep.all():
+        cols = {c: a[keep] for c, a in cols.items()}
+        t = cols["t"]
+    if len(t) > 1 and not (t[1:] >= t[:-1]).all():
+        order = np.argsort(t, kind="stable")
+        cols = {c: a[order] for c, a in cols.items()}
+    return pd.DataFrame(cols, copy=False)
+
+
+def _float_column(s: pd.Series) -> np.ndarray:
+    """A column as float64, what pd.to_numeric(errors="coerce") cannot read as NaN; a copy."""
+    if s.dtype.kind != "f":
+        s = pd.to_numeric(s, errors="coerce")
+    return s.to_numpy(np.float64, copy=True, na_value=np.nan)
 
 
 def vehicle_records(vehicle: pd.DataFrame) -> list[dict[str, float]]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -273,3 +274,23 @@ def test_fused_vehicle_step_equals_prepare_update_and_correct(case):
     assert log.k[0] == 11
     for got, want in zip(logged, prep.meas):
         assert np.array_equal(np.asarray(got), np.asarray(want))
+
+
+def test_vehicle_frame_coerces_drops_and_orders_as_the_aids_read_it():
+    """Nullable integers, numbers written as text (an unreadable one as NaN), booleans as 0/1,
+    rows without a finite time dropped, equal times kept in their order."""
+    from evade.nav.aid import vehicle_frame
+    raw = pd.DataFrame({"t": [0.3, np.nan, 0.1, 0.1, np.inf, 0.2],
+                        "wheel_speed_rl": pd.array([1, None, 3, 4, 5, None], dtype="Int64"),
+                        "wheel_speed_rr": ["1.5", "x", "2", "3", "4", "y"],
+                        "brake_pressure": [True, False, True, False, True, False],
+                        "steer_angle": np.zeros(6)})
+    v = vehicle_frame(raw)
+    assert list(v.columns) == ["t", "wheel_speed_rl", "wheel_speed_rr", "brake_pressure"]
+    assert all(v[c].dtype == np.float64 for c in v.columns)
+    np.testing.assert_array_equal(v["t"], [0.1, 0.1, 0.2, 0.3])
+    np.testing.assert_array_equal(v["wheel_speed_rl"], [3.0, 4.0, np.nan, 1.0])
+    np.testing.assert_array_equal(v["wheel_speed_rr"], [2.0, 3.0, np.nan, 1.5])
+    np.testing.assert_array_equal(v["brake_pressure"], [1.0, 0.0, 0.0, 1.0])
+    raw.loc[0, "t"] = 0.0                               # the frame is a copy
+    assert v["t"].iloc[-1] == 0.3
