@@ -1,4 +1,4 @@
-"""Small signal filters in numpy, so that the replay does not import scipy.signal or scipy.ndimage
+"""Small signal filters without scipy, so that the replay does not import scipy.signal or scipy.ndimage
 (about 1.4 s and 0.6 s of every `evade replay`'s start-up, issue 19).
 
 - :func:`butter2_lowpass`: the second-order digital Butterworth low-pass, in closed form (the
@@ -8,12 +8,10 @@
   the steady-state initial conditions of ``lfilter_zi`` scaled by the first sample of each pass);
 - :func:`running_median`: ``scipy.ndimage.median_filter(v, size, mode="nearest")`` of a 1-d array.
 
-The recursion y[n] = v[n] - a1 y[n-1] - a2 y[n-2] is evaluated through complex first-order
-recursions s[n] = p s[n-1] + u[n] (one per pole, by partial fractions; one for a conjugate
-pair), each by a doubling scan (about log2 of the impulse response's length in vectorised
-passes, each adding the recursion's terms shifted by 2^k), so there is no Python loop over
-samples. The sums are the recursion's own terms in another order: the result agrees with
-scipy's to round-off (tests/test_lowpass.py compares them).
+The recursion is a compiled loop in scipy's transposed direct form II, with scipy's order of
+operations (tests/test_lowpass.py compares them). A doubling scan in numpy (complex first-order
+recursions, log2 of the impulse response's length in vectorised passes) took 0.2 s for the three
+rates of a one-hour drive; the loop takes a few milliseconds.
 """
 
 from __future__ import annotations
@@ -22,6 +20,8 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+
+from evade.jit import kernel
 
 
 class IIR2(NamedTuple):
@@ -53,44 +53,28 @@ def steady_state_zi(f: IIR2) -> np.ndarray:
     return np.array([z0, r1 - a2 * z0])
 
 
-# a term p^j u[n-j] with |p^j| below this is left out of the scan: it changes s[n] by less than
-# 1e-18 of the largest |u|, far below the round-off of the sum
-NEGLIGIBLE_POWER = 1e-18
-
-
-def first_order_scan(u: np.ndarray, p: complex) -> np.ndarray:
-    """s[n] = p s[n-1] + u[n] along axis 0 with s[-1] = 0 (|p| < 1), by doubling: after the pass
-    with shift m, s[n] holds the terms p^j u[n-j] for j < 2m. Stops once |p^m| is negligible."""
-    s = np.array(u, dtype=complex)
-    n = s.shape[0]
-    pm, m = complex(p), 1
-    while m < n and abs(pm) > NEGLIGIBLE_POWER:
-        s[m:] += pm * s[:-m]
-        pm, m = pm * pm, 2 * m
-    return s
+@kernel(refcounted=False)
+def _lfilter_columns_into(b0: float, b1: float, b2: float, a1: float, a2: float, x: np.ndarray,
+                          zi: np.ndarray, y: np.ndarray) -> None:
+    """y = lfilter((b0, b1, b2), (1, a1, a2), x, axis=0, zi=zi) into y: the transposed direct form
+    II with scipy's own order of operations (scipy/signal/_lfilter.c), column by column."""
+    for k in range(x.shape[1]):
+        z0, z1 = zi[0, k], zi[1, k]
+        for n in range(x.shape[0]):
+            xn = x[n, k]
+            yn = z0 + b0 * xn
+            z0 = z1 + xn * b1 - yn * a1
+            z1 = xn * b2 - yn * a2
+            y[n, k] = yn
 
 
 def lfilter_iir2(f: IIR2, x: np.ndarray, zi: np.ndarray) -> np.ndarray:
-    """y = lfilter(b, a, x, axis=0, zi=zi) for a second-order filter, x (n, k), zi (2, k): the FIR
-    part b * x with the initial state added to its first two rows, then the all-pole part
-    1 / ((1 - p1 z^-1)(1 - p2 z^-1)) as two first-order scans."""
+    """y = lfilter(b, a, x, axis=0, zi=zi) for a second-order filter, x (n, k), zi (2, k)."""
     (b0, b1, b2), (_, a1, a2) = f.b, f.a
-    v = b0 * x
-    v[1:] += b1 * x[:-1]
-    v[2:] += b2 * x[:-2]
-    v[0] += zi[0]
-    if len(v) > 1:
-        v[1] += zi[1]
-    p1, p2 = np.roots([1.0, a1, a2])
-    if abs(p1 - p2) > 1e-3 * abs(p1):
-        # distinct poles: partial fractions, 1/((1 - p1 z^-1)(1 - p2 z^-1)) = sum_i c_i / (1 - p_i z^-1)
-        # with c1 = p1 / (p1 - p2), c2 = p2 / (p2 - p1); a conjugate pair (every Butterworth
-        # low-pass) needs one scan, y = 2 Re(c1 s1)
-        c1 = p1 / (p1 - p2)
-        if abs(p2 - np.conj(p1)) <= 1e-12 * abs(p1) and abs(p1.imag) > 0.0:
-            return 2.0 * (c1 * first_order_scan(v, p1)).real
-        return (c1 * first_order_scan(v, p1) + p2 / (p2 - p1) * first_order_scan(v, p2)).real
-    return first_order_scan(first_order_scan(v, p1), p2).real
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    y = np.empty_like(x)
+    _lfilter_columns_into(b0, b1, b2, a1, a2, x, np.ascontiguousarray(zi, dtype=np.float64), y)
+    return y
 
 
 def filtfilt_iir2(f: IIR2, x: np.ndarray, padlen: int) -> np.ndarray:

@@ -9,7 +9,7 @@ import pytest
 from scipy.ndimage import median_filter
 from scipy.signal import butter, filtfilt, lfilter, lfilter_zi
 
-from evade.lowpass import butter2_lowpass, filtfilt_iir2, first_order_scan, lfilter_iir2, running_median, steady_state_zi
+from evade.lowpass import butter2_lowpass, filtfilt_iir2, lfilter_iir2, running_median, steady_state_zi
 
 
 @pytest.mark.parametrize("wn", [0.002, 0.02, 0.1, 0.5, 0.95])
@@ -31,25 +31,14 @@ def test_butter2_unit_dc_gain_and_bad_cutoff():
             butter2_lowpass(wn)
 
 
-def test_first_order_scan_is_the_recursion():
-    rng = np.random.default_rng(2)
-    u = rng.normal(size=(300, 2))
-    p = 0.9 * np.exp(0.3j)
-    s = np.zeros((300, 2), complex)
-    prev = np.zeros(2, complex)
-    for n in range(300):
-        prev = p * prev + u[n]
-        s[n] = prev
-    np.testing.assert_allclose(first_order_scan(u, p), s, rtol=0, atol=1e-13)
-
-
 def test_lfilter_with_initial_state_is_scipys():
     rng = np.random.default_rng(4)
     f = butter2_lowpass(0.2)
     x = rng.normal(size=(50, 3))
     zi = rng.normal(size=(2, 3))
     want = lfilter(f.b, f.a, x, axis=0, zi=zi)[0]
-    np.testing.assert_allclose(lfilter_iir2(f, x.copy(), zi), want, rtol=0, atol=1e-13)
+    np.testing.assert_array_equal(lfilter_iir2(f, x, zi), want)     # scipy's operations in scipy's order
+    np.testing.assert_array_equal(lfilter_iir2(f, x[::2], zi), lfilter(f.b, f.a, x[::2], axis=0, zi=zi)[0])   # a strided view
 
 
 @pytest.mark.parametrize("wn", [0.01, 0.1, 0.5, 0.9])
