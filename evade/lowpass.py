@@ -9,7 +9,7 @@
 - :func:`running_median`: ``scipy.ndimage.median_filter(v, size, mode="nearest")`` of a 1-d array.
 
 The recursion is a compiled loop in scipy's transposed direct form II, with scipy's order of
-operations (tests/test_lowpass.py compares them). A doubling scan in numpy (complex first-order
+operations (:mod:`evade.iir`; tests/test_lowpass.py compares them). A doubling scan in numpy (complex first-order
 recursions, log2 of the impulse response's length in vectorised passes) took 0.2 s for the three
 rates of a one-hour drive; the loop takes a few milliseconds.
 """
@@ -20,8 +20,6 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-
-from evade.jit import kernel
 
 
 class IIR2(NamedTuple):
@@ -53,27 +51,14 @@ def steady_state_zi(f: IIR2) -> np.ndarray:
     return np.array([z0, r1 - a2 * z0])
 
 
-@kernel(refcounted=False)
-def _lfilter_columns_into(b0: float, b1: float, b2: float, a1: float, a2: float, x: np.ndarray,
-                          zi: np.ndarray, y: np.ndarray) -> None:
-    """y = lfilter((b0, b1, b2), (1, a1, a2), x, axis=0, zi=zi) into y: the transposed direct form
-    II with scipy's own order of operations (scipy/signal/_lfilter.c), column by column."""
-    for k in range(x.shape[1]):
-        z0, z1 = zi[0, k], zi[1, k]
-        for n in range(x.shape[0]):
-            xn = x[n, k]
-            yn = z0 + b0 * xn
-            z0 = z1 + xn * b1 - yn * a1
-            z1 = xn * b2 - yn * a2
-            y[n, k] = yn
-
-
 def lfilter_iir2(f: IIR2, x: np.ndarray, zi: np.ndarray) -> np.ndarray:
     """y = lfilter(b, a, x, axis=0, zi=zi) for a second-order filter, x (n, k), zi (2, k)."""
+    from evade.iir import lfilter_columns_into   # compiled; evade.lowpass itself loads no numba (evade import)
+
     (b0, b1, b2), (_, a1, a2) = f.b, f.a
     x = np.ascontiguousarray(x, dtype=np.float64)
     y = np.empty_like(x)
-    _lfilter_columns_into(b0, b1, b2, a1, a2, x, np.ascontiguousarray(zi, dtype=np.float64), y)
+    lfilter_columns_into(b0, b1, b2, a1, a2, x, np.ascontiguousarray(zi, dtype=np.float64), y)
     return y
 
 

@@ -207,7 +207,8 @@ def _truth_frame(pf: Any) -> pd.DataFrame:
     index = (pf.schema_arrow.pandas_metadata or {}).get("index_columns", [])
     if not names or any(not isinstance(c, dict) for c in index):   # a stored index: as pandas wrote it
         return pf.read(use_threads=False).to_pandas(self_destruct=True, split_blocks=True)
-    return pd.concat([pf.read(columns=[n], use_threads=False).to_pandas() for n in names], axis=1)
+    # one block per column, as read: no concatenation copying them into one block
+    return pd.DataFrame({n: pf.read(columns=[n], use_threads=False).to_pandas()[n] for n in names}, copy=False)
 
 
 def _channels_info(reader: mcap_fmt.DriveReader, channels: list[mcap_fmt.ChannelInfo],
