@@ -344,13 +344,7 @@ def _report(stage: str, obj: Objective, plist: Sequence[Any], start: Mapping[str
 
 
 def _trace_plot(result: Any, path: Path, expr: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from evade.reports.plots import tune_trace
 
-    fig = tune_trace([e.objective for e in result.trace], expr, result.method)
+    fig = tune_trace([e.objective for e in result.trace], expr, result.method)   # a Figure of its own (Agg)
     fig.savefig(path, bbox_inches="tight", dpi=100, metadata={"Software": None})
-    plt.close(fig)

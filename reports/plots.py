@@ -12,8 +12,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import matplotlib
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+matplotlib.use("Agg")      # for whoever imports pyplot after us (the figures here need no backend)
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
@@ -89,9 +88,18 @@ def _legend(ax: Any) -> None:
         ax.legend(loc="best")
 
 
+def _figure(nrows: int = 1, sharex: bool = False, squeeze: bool = True, **figure_kw: Any) -> tuple[Figure, Any]:
+    """A Figure in the report's STYLE and its axes (Figure.subplots, one column). A Figure of its
+    own, not pyplot's: the report imports no pyplot (0.1 s of every replay's start) and keeps no
+    figure registry, so a figure not returned is simply dropped; savefig draws with Agg."""
+    with matplotlib.rc_context(STYLE):
+        fig = Figure(**figure_kw)
+        axes = fig.subplots(nrows, 1, sharex=sharex, squeeze=squeeze)
+    return fig, axes
+
+
 def _new(nrows: int = 1, title: str = "", sharex: bool = True) -> tuple[Figure, Any]:
-    with plt.rc_context(STYLE):
-        fig, axes = plt.subplots(nrows, 1, sharex=sharex and nrows > 1, figsize=(8.0, 2.6 * nrows + 1.0), squeeze=False)
+    fig, axes = _figure(nrows, sharex=sharex and nrows > 1, squeeze=False, figsize=(8.0, 2.6 * nrows + 1.0))
     fig.suptitle(title)
     return fig, axes[:, 0]
 
@@ -121,7 +129,6 @@ def position_m_frame(runs: Sequence[RunData]) -> Figure | None:
         m = window_mask(ref["t"].to_numpy(float), _window(ref_run))
         ax.plot(ref["x_m"][m], ref["y_m"][m], label="reference", **REF_STYLE)
     if not drawn:
-        plt.close(fig)
         return None
     ax.set_xlabel("x^m [m]"); ax.set_ylabel("y^m [m]"); _legend(ax)
     axe.set_xlabel("time in window [s]"); axe.set_ylabel("horizontal error [m]"); _legend(axe)
@@ -154,7 +161,6 @@ def velocity_yaw_errors(runs: Sequence[RunData]) -> Figure | None:
             _shade_faults(ax, run)
         drawn = True
     if not drawn:
-        plt.close(fig)
         return None
     axes[2].set_ylabel("yaw error [deg]"); axes[2].set_xlabel("time in window [s]")
     for ax in axes:
@@ -187,7 +193,6 @@ def vse_states(runs: Sequence[RunData]) -> Figure | None:
             if col in ref:
                 ax.plot(_rel_t(t[m], run), ref[col].to_numpy(float)[m] * k, label="Correvit at CG" if col != "yaw_rate" else "OxTS", **REF_STYLE)
     if not drawn:
-        plt.close(fig)
         return None
     axes[-1].set_xlabel("time in window [s]")
     for ax in axes:
@@ -220,7 +225,6 @@ def vse_adaptation(runs: Sequence[RunData]) -> Figure | None:
             axes[2].plot(_rel_t(tn[mn], run), nav["a_y_cg"].to_numpy(float)[mn], label=f"{run['label']} a_y")
         drawn = True
     if not drawn:
-        plt.close(fig)
         return None
     axes[2].set_ylabel("acceleration at CG [m/s^2]")
     axes[-1].set_xlabel("time in window [s]")
@@ -321,7 +325,6 @@ def slip_angles(runs: Sequence[RunData]) -> Figure | None:
             axes[1].plot(tn, np.hypot(ax_, ay_), label=f"{run['label']} horizontal")
         drawn = True
     if not drawn:
-        plt.close(fig)
         return None
     axes[0].set_ylabel("slip angle [deg]"); axes[1].set_ylabel("acceleration [m/s^2]")
     axes[1].set_xlabel("time in window [s]")
@@ -332,8 +335,7 @@ def slip_angles(runs: Sequence[RunData]) -> Figure | None:
 
 def top_view(runs: Sequence[RunData]) -> Figure | None:
     """Top view of path, reference and estimate over the manoeuvre."""
-    with plt.rc_context(STYLE):
-        fig, ax = plt.subplots()
+    fig, ax = _figure()
     drawn = False
     for run in runs:
         nav = run["tables"].get("nav")
@@ -349,7 +351,6 @@ def top_view(runs: Sequence[RunData]) -> Figure | None:
         ok = np.isfinite(ref["x_m"].to_numpy(float))
         ax.plot(ref["x_m"][ok], ref["y_m"][ok], label="reference", **REF_STYLE)
     if not drawn:
-        plt.close(fig)
         return None
     ax.set_xlabel("x^m [m]"); ax.set_ylabel("y^m [m]"); ax.set_title("Top view (m-frame)"); _legend(ax)
     return fig
@@ -365,8 +366,7 @@ def tune_trace(objectives: Sequence[float], expr: str = "objective", method: str
     vals = np.asarray(objectives, dtype=float).copy()
     vals[~np.isfinite(vals) | (vals >= 1e12)] = np.nan
     n = np.arange(1, len(vals) + 1)
-    with plt.rc_context(STYLE):
-        fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = _figure(figsize=(7, 4))
     ax.plot(n, vals, ".", label="evaluation")
     if len(vals):
         ax.plot(n, np.fmin.accumulate(vals), drawstyle="steps-post", label="best so far")

@@ -67,7 +67,6 @@ def write_report(run_dirs: Sequence[Path], out_dir: Path, formats: Sequence[str]
         for key, fig in plots.all_figures(run_data).items():
             buf = io.BytesIO()
             fig.savefig(buf, format="png", dpi=100, metadata={"Software": None})
-            plots.plt.close(fig)
             images[key] = buf.getvalue()
             _atomic_write(out_dir / f"{key}.png", images[key])
             written.append(f"{key}.png")

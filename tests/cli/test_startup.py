@@ -73,3 +73,25 @@ def test_replay_imports_no_scipy_signal_ndimage_optimize(tmp_path):
     loaded = [m for m in NOT_ON_THE_REPLAY_PATH + ("matplotlib",) if m in out["modules"]]
     assert loaded == [], f"evade replay imported {loaded}"
     assert "scipy.special" in out["modules"]          # the probe sees scipy at all (the chi-square gate)
+
+
+REPORT_PROBE = """
+import json, sys
+from evade.cli.main import main
+code = main(["-q", "replay", {drive!r}, "-o", {out!r}])
+print(json.dumps({{"code": code, "modules": sorted(m for m in sys.modules if m.startswith("matplotlib"))}}))
+"""
+
+
+def test_the_report_draws_its_figures_without_pyplot(tmp_path):
+    """The report's figures are matplotlib Figures of their own (reports.plots._figure): pyplot,
+    with its figure registry and backend machinery, costs 0.1 s of each replay's start-up."""
+    from pathlib import Path
+
+    drive = Path(__file__).resolve().parents[2] / "sample_logs" / "dlc_manual_1g.mcap"
+    proc = subprocess.run([sys.executable, "-c", REPORT_PROBE.format(drive=str(drive), out=str(tmp_path / "run"))],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout.splitlines()[-1])
+    assert out["code"] == 0 and (tmp_path / "run" / "top_view.png").stat().st_size > 10_000
+    assert "matplotlib.figure" in out["modules"] and "matplotlib.pyplot" not in out["modules"]

@@ -122,7 +122,6 @@ def test_control_inputs_of_the_steering_braking_controller(replays):
     rec = next(line for line in accel.get_lines() if line.get_label() == "eb a_x,ref (recorded)")
     assert np.nanmin(rec.get_ydata()) < -5                         # the recorded braking is drawn
     assert speed.get_ylabel() == "speed [m/s]" and accel.get_ylabel() == "acceleration [m/s^2]"
-    plots.plt.close(fig)
 
 
 def test_control_inputs_of_the_steering_only_controller_has_no_flat_accel_panel(replays):
@@ -134,7 +133,6 @@ def test_control_inputs_of_the_steering_only_controller_has_no_flat_accel_panel(
     assert len(fig.axes) == 2
     assert not any("a_x,ref" in lab for ax in fig.axes for lab in _labels(ax))
     assert "dm δ_ref (recorded: the driver's demand)" in _labels(fig.axes[0])
-    plots.plt.close(fig)
 
 
 def test_tune_trace_best_so_far_is_a_step_function_on_integer_ticks():
@@ -150,13 +148,11 @@ def test_tune_trace_best_so_far_is_a_step_function_on_integer_ticks():
     fig.canvas.draw()
     ticks = [t for t in ax.get_xticks() if ax.get_xlim()[0] <= t <= ax.get_xlim()[1]]
     assert ticks and all(float(t).is_integer() for t in ticks)
-    plots.plt.close(fig)
     # few evaluations: still integer ticks, no 0.5 steps
     fig = plots.tune_trace([2.0, 1.0], "x")
     fig.canvas.draw()
     ax = fig.axes[0]
     assert all(float(t).is_integer() for t in ax.get_xticks())
-    plots.plt.close(fig)
 
 
 def test_undecided_drive_gets_no_table_6_3_column(replays):

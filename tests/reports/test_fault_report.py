@@ -61,7 +61,6 @@ def test_the_time_plots_shade_the_spans_inside_the_window():
     xs = sorted(_x_extent(p) for p in ax.patches)
     assert xs == [(0.0, 1.0), (2.0, 5.0)]                     # the outage cut at the window start
     assert ax.get_xlim()[1] < 10.5                            # nothing beyond the window added
-    plots.plt.close(fig)
 
 
 def test_a_replay_writes_its_faults_into_metrics_and_run_log(tmp_path):

@@ -8,6 +8,7 @@ import re
 import numpy as np
 import pandas as pd
 import pytest
+from matplotlib.figure import Figure
 
 from evade.formats.rundir import read_run, write_run
 from evade.reports import plots
@@ -106,7 +107,8 @@ def test_long_lines_are_thinned_to_their_envelope_for_drawing():
     y = np.sin(t / 30.0) + 1e-3 * np.cos(7.0 * t)
     y[54_321] = 5.0                                   # a one-sample spike
     y[20_000:20_500] = np.nan                         # a gap
-    fig, ax = plots.plt.subplots()
+    fig = Figure()
+    ax = fig.subplots()
     long_line, = ax.plot(t, y)
     short_line, = ax.plot(t[:100], y[:100])
     plots.thin_lines(fig)
@@ -116,4 +118,3 @@ def test_long_lines_are_thinned_to_their_envelope_for_drawing():
     assert xs[0] == t[0] and xs[-1] == t[-1] and np.all(np.diff(xs) > 0)
     assert np.isnan(ys[(xs > t[20_000]) & (xs < t[20_499])]).any()
     assert len(short_line.get_xdata()) == 100
-    plots.plt.close(fig)
