@@ -205,6 +205,9 @@ class _Estimator:
         self.state = FilterState(self.cfg.p0_diag)
         self.diverged_steps = 0
         self.guarded = self.cfg.guarded
+        # the last run's StepRows, for the smoother or a guarded filter's look at its nominal one;
+        # else not kept: two filters' rows are about 170 MB for an hour, held beside their tables
+        self.keep_rows = bool(profile["vse"]["smoother"]) or covariances_read_outside
         self.last_rows = None
         # vse.adaptation = "yardstick": this filter follows the thesis rule, a nominal one runs
         # beside it and nav's lateral velocity chooses per step (evade.vse.yardstick)
@@ -284,7 +287,7 @@ class _Estimator:
                                            self.state.clock, nominal)
         xs, sig, conds, obs, alph, lams, innov = (rows.x, rows.sigma, rows.cond, rows.obs, rows.alpha,
                                                   rows.lam, rows.innov)
-        self.last_rows = rows
+        self.last_rows = rows if self.keep_rows else None
         if self.check_cov:
             check_rows(t, rows)
         active, diverged = rows.active, rows.diverged

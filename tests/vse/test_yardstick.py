@@ -340,3 +340,32 @@ def test_a_restart_of_the_filters_starts_the_evidence_anew_with_the_nominal_rows
     a = yd.select_rows(t[:210], diff[:210], np.zeros(210), st, yd.new_selector_state(), active[:210])
     b = yd.select_rows(t[210:], diff[210:], np.zeros(90), st, a.state, active[210:])
     np.testing.assert_array_equal(np.r_[a.adaptive, b.adaptive], sel.adaptive)
+
+
+def test_the_filters_keep_their_step_rows_only_for_the_smoother(sine_truth, monkeypatch):
+    """The StepRows of a run (about 85 MB per filter and hour) are kept only where something reads
+    them after the run: the smoother (the adaptive filter's rows and the nominal one's, for the
+    rows each was chosen on) or a guarded filter's look at its nominal one."""
+    import evade.vse.run as run_mod
+
+    made = []
+
+    class Recorded(run_mod._Estimator):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            made.append(self)
+
+    monkeypatch.setattr(run_mod, "_Estimator", Recorded)
+    tables, nav = _with_nav_velocity(sine_truth)
+    dist = distorted_profile(_prof(), 2.0, 1.5, "test")
+    for smoother in (False, True):
+        made.clear()
+        out = vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptation": "yardstick", "smoother": smoother}}, "t"),
+                          RunLog())
+        assert len(made) == 2                                  # the adaptive filter and its nominal one
+        assert all((e.last_rows is not None) == smoother for e in made)
+        assert ("v_y_smoothed" in out) == smoother
+    made.clear()
+    vse.run_vse(tables, nav, dist.overlay({"vse": {"adaptation": "guarded"}}, "t"), RunLog())
+    (guarded,) = [e for e in made if e.nominal is not None]
+    assert guarded.last_rows is None and guarded.nominal.last_rows is not None
