@@ -614,16 +614,20 @@ def vehicle_rows(vehicle: pd.DataFrame | None, profile: Any, log: RunLog, stage:
     return v.iloc[thinned_rows(v["t"].to_numpy(), 1.0 / float(nav["vehicle_aid_rate_hz"]))].to_dict("records")
 
 
+@kernel
 def thinned_rows(t: np.ndarray, period_s: float) -> np.ndarray:
-    """The indices of the rows of time-ordered ``t`` that RowThinner(period_s) keeps, each found by
-    a binary search from the one kept before it (a one-hour drive's 360 k CAN rows one by one
-    took 0.15 s)."""
-    kept = []
-    i, n = 0, len(t)
-    while i < n:
-        kept.append(i)
-        i = max(i + 1, int(np.searchsorted(t, t[i] + period_s - 1e-9, side="left")))
-    return np.array(kept, dtype=np.int64)
+    """The indices of the rows of time-ordered ``t`` that RowThinner(period_s) keeps, RowThinner's
+    rule in a compiled loop (a one-hour drive's 360 k CAN rows: 0.15 s one by one in Python, 0.07 s
+    by a binary search per kept row)."""
+    out = np.empty(t.shape[0], np.int64)
+    m = 0
+    last_t = -np.inf
+    for i in range(t.shape[0]):
+        if t[i] >= last_t + period_s - 1e-9:
+            out[m] = i
+            m += 1
+            last_t = t[i]
+    return out[:m].copy()
 
 
 GEOMETRY_KEYS = ("mounting.r_imu_cg_b_m", "vehicle.l_r_m", "vehicle.h_cg_m", "vehicle.wheel_radius_m",
