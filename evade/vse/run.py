@@ -248,39 +248,49 @@ class _Estimator:
 
     def _run_selected(self, t, u, y, reason, tan_on, yard) -> pd.DataFrame:
         """(Y3)-(Y5): the thesis-adaptive rows where the selector chooses them, the nominal
-        filter's elsewhere, with the selector's columns."""
+        filter's elsewhere, with the selector's columns. The nominal filter's columns are copied
+        out of its rows (which then go), the adaptive filter's chosen rows written into them, and
+        one table made of them: the adaptive filter's rows are never a table of their own (about
+        115 MB for an hour, at the estimator's peak)."""
         reason_nom = reason.copy()
-        nom = self.nominal.run(t, u, y, reason_nom, tan_on)
-        own = self._run_own(t, u, y, reason, tan_on)
+        out = {c: np.array(v) for c, v in self.nominal._own_columns(t, u, y, reason_nom, tan_on).items()}
+        own = self._own_columns(t, u, y, reason, tan_on)
         floor = self.selector.sigma_floor_mps
-        l_ada = yd.yardstick_nll(own["v_y"].to_numpy(), own["sigma_v_y"].to_numpy() ** 2, yard, floor)
-        l_nom = yd.yardstick_nll(nom["v_y"].to_numpy(), nom["sigma_v_y"].to_numpy() ** 2, yard, floor)
-        both = own["active"].to_numpy(bool) & nom["active"].to_numpy(bool)
+        l_ada = yd.yardstick_nll(own["v_y"], own["sigma_v_y"] ** 2, yard, floor)
+        l_nom = yd.yardstick_nll(out["v_y"], out["sigma_v_y"] ** 2, yard, floor)
+        both = own["active"] & out["active"]
         sel = yd.select_rows(t, l_ada, l_nom, self.selector, self.selector_state, both)
         self.selector_state = sel.state
-        chosen = sel.adaptive & own["active"].to_numpy(bool)
+        chosen = sel.adaptive & own["active"]
         self.last_choice = chosen
-        out = nom                     # the nominal filter's table, built for this call only
         if chosen.any():
-            out.loc[chosen] = own.loc[chosen]
+            for c, v in out.items():
+                v[chosen] = own[c][chosen]
+        nominal_columns = tuple(out)
         reason[:] = np.where(chosen, reason, reason_nom)
         for c in ("cond_fx", "cond_fy", "cond_fxy"):     # the test that decides the adaptation
-            out[c] = own[c].to_numpy()
+            out[c] = own[c]
         out["adaptive_selected"] = chosen
-        out["adapt_fx"] = chosen & own["obs_fx"].to_numpy(bool)
-        out["adapt_fy"] = chosen & own["obs_fy"].to_numpy(bool)
-        out["theta_fy_adaptive"] = own["theta_fy"].to_numpy()
-        out["sigma_theta_fy_data"] = out["sigma_theta_fy"].to_numpy()
+        out["adapt_fx"] = chosen & own["obs_fx"]
+        out["adapt_fy"] = chosen & own["obs_fy"]
+        out["theta_fy_adaptive"] = own["theta_fy"]
+        out["sigma_theta_fy_data"] = out["sigma_theta_fy"]
         out["yardstick_v_y"] = yard.v_y_mps
         out["sigma_yardstick_v_y"] = np.sqrt(yard.var_mps2)
         out["yardstick_d"] = sel.d
-        return out
+        take = [c for c in nominal_columns if not c.startswith("cond_")]
+        return frame_of_columns(out, take=take + ["adaptive_selected", "adapt_fx", "adapt_fy", "sigma_yardstick_v_y"])
 
     def _run_own(self, t, u, y, reason, tan_on) -> pd.DataFrame:
+        return frame_of_columns(self._own_columns(t, u, y, reason, tan_on), take=("inactive_reason",))
+
+    def _own_columns(self, t, u, y, reason, tan_on) -> dict[str, np.ndarray]:
+        """This filter's vse.parquet columns over the steps t, as arrays (most of them views of
+        its StepRows)."""
         inp = StepInputs(t, u, y, reason == R_OK, tan_on)
         nominal = no_nominal_rows()
         if self.guarded:
-            self.nominal.run(t, u, y, reason.copy(), tan_on)
+            self.nominal._own_columns(t, u, y, reason.copy(), tan_on)
             nr = self.nominal.last_rows
             nominal = NominalRows(nr.x_prior, nr.p_prior, nr.nll, nr.active)
         rows, self.state.clock = run_steps(inp, self.par, self.tp, self.noise, self.cfg, self.state.arrays,
@@ -318,7 +328,7 @@ class _Estimator:
             out["sigma_theta_fx_data"] = rows.guard_stat[:, 2]
             out["sigma_theta_fy_data"] = rows.guard_stat[:, 3]
             out["nominal_fallback"] = rows.fallback
-        return frame_of_columns(out, take=("inactive_reason",))
+        return out
 
 
 class StreamingVSE:

@@ -166,6 +166,14 @@ def test_yardstick_selects_the_adaptation_where_it_helps(sine_truth):
     rows = sel_run["adaptive_selected"].to_numpy()
     np.testing.assert_array_equal(sel_run["v_y"].to_numpy()[rows], thesis["v_y"].to_numpy()[rows])
     np.testing.assert_array_equal(sel_run["v_y"].to_numpy()[~rows & act], nominal["v_y"].to_numpy()[~rows & act])
+    # every column of the filters' own, row by row (the observability test's columns aside: the
+    # nominal filter beside the adaptive one runs none)
+    for c in nominal.columns:
+        if c.startswith(("cond_", "obs_")):
+            continue
+        got = sel_run[c].to_numpy()
+        np.testing.assert_array_equal(got[rows], thesis[c].to_numpy()[rows], err_msg=c)
+        np.testing.assert_array_equal(got[~rows], nominal[c].to_numpy()[~rows], err_msg=c)
 
 
 def test_the_nominal_filter_beside_the_adaptive_one_runs_no_observability_test(sine_truth):
