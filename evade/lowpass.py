@@ -74,7 +74,7 @@ def filtfilt_iir2(f: IIR2, x: np.ndarray, padlen: int) -> np.ndarray:
         ext = x
     zi = steady_state_zi(f)[:, None]
     y = lfilter_iir2(f, ext, zi * ext[0])
-    y = lfilter_iir2(f, y[::-1].copy(), zi * y[-1])[::-1]
+    y = lfilter_iir2(f, y[::-1], zi * y[-1])[::-1]
     return y[padlen:len(y) - padlen] if padlen > 0 else y
 
 

@@ -10,6 +10,7 @@ All functions here are vectorised numpy over rows.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -64,7 +65,10 @@ def reaches_origin(t, t0: float) -> bool:
 
 def _at_time(t: np.ndarray, a: np.ndarray, t0: float, angle: bool = False) -> float:
     """a(t0), linear between the two samples around t0 (an angle's step between them taken as
-    the shorter way round, as np.unwrap would)."""
+    the shorter way round, as np.unwrap would); NaN without samples (a table with no finite
+    position: its m-frame columns are NaN, not an error)."""
+    if len(t) == 0:
+        return math.nan
     k = int(np.searchsorted(t, t0, side="right"))     # t[k - 1] <= t0 < t[k], as np.interp picks them
     if k == 0 or k == len(t) or t[k - 1] == t0:
         return float(a[max(k - 1, 0)])

@@ -193,3 +193,14 @@ def test_m_frame_origin_heading_interpolated_across_the_wrap():
     np.testing.assert_array_equal(np.stack(to_m_frame(t, lat, lon, z, z, z, yaw, t0, np.array([1.4, 0.0, 0.1]),
                                                       r_bn=r_bn)),
                                   np.stack(to_m_frame(t, lat, lon, z, z, z, yaw, t0, np.array([1.4, 0.0, 0.1]))))
+
+
+def test_m_frame_of_a_table_without_a_finite_position_is_nan():
+    """A reference whose positions are all missing (a damaged OxTS log) gives NaN m-frame columns,
+    not an exception from the origin's interpolation."""
+    from evade.nav.maneuver import to_m_frame
+    t = np.arange(0.0, 2.0, 0.01)
+    nan, z = np.full_like(t, np.nan), np.zeros_like(t)
+    with np.errstate(invalid="ignore"):
+        out = to_m_frame(t, nan, nan, nan, z, z, z, 1.0, np.array([1.4, 0.0, 0.1]), keep_before=1)
+    assert all(np.isnan(a).all() for a in out)
