@@ -22,6 +22,12 @@ the source, is lost with every reinstall and every clone). With ``NUMBA_CACHE_DI
 evade's folder cannot be written, numba's own placement is used. Every compilation of a kernel
 called from Python is reported to :func:`evade.jitcache.report_compiles`' callback (the CLI's
 stderr line), and :data:`KERNELS` lists every kernel built here (for ``evade warmup`` and tests).
+
+Loading: numba stores with each kernel its machine code and, for linking it into kernels compiled
+later, its LLVM bitcode, which a load parses (``CPUCodeLibrary._unserialize``). A kernel loaded
+from the cache is only ever linked into another when that one compiles; the bitcode (5 MB for the
+sample replay's kernels, a third of their loading time) is parsed then, not at load
+(:class:`_LinkingOnDemandImpl`), and the symbols numba looks up are stored beside it.
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ import types
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
+import llvmlite.binding as llvm
 from numba import njit
 from numba.core import event
 from numba.core.caching import CompileResultCacheImpl, FunctionCache, IndexDataCacheFile, _CacheLocator
@@ -41,6 +48,8 @@ from numba.core.dispatcher import Dispatcher
 from evade import jitcache
 
 KERNELS: list[Dispatcher] = []     # every dispatcher kernel() built, in decoration order
+_LINKING_ON_DEMAND = "evade-object, linking bitcode parsed on demand"   # the library's serialization kind
+CACHE_FORMAT = 2      # in every entry's stamp: an older evade never reads an entry it cannot rebuild
 
 
 @functools.lru_cache(maxsize=None)
@@ -113,11 +122,76 @@ class _LocatorWithSources(_CacheLocator):
         for p in self._sources():
             st = os.stat(p)
             stamps.append(_file_hash(p, st.st_mtime, st.st_size))
-        return self._base.get_source_stamp(), tuple(stamps)
+        return self._base.get_source_stamp(), tuple(stamps), CACHE_FORMAT
 
     @classmethod
     def from_function(cls, py_func, py_file):
         return None          # built by _CacheWithSources only, never chosen by numba itself
+
+
+def _defined_symbols(module: llvm.ModuleRef) -> frozenset[str]:
+    """The names numba's JIT engine records as defined when it loads a library from the cache
+    (``JitEngine._load_defined_symbols``): every function and global variable with a body."""
+    return frozenset(v.name for values in (module.functions, module.global_variables)
+                     for v in values if not v.is_declaration)
+
+
+class _LinkingBitcodeOnDemand:
+    """Mixin of numba's JIT code library: the module for linking is parsed from the cached
+    bitcode when a kernel compiled later links this library in, not when it is loaded."""
+
+    _linking_bitcode: bytes | None = None
+
+    def _get_module_for_linking(self):
+        if self._shared_module is None and self._linking_bitcode is not None:
+            self._shared_module = llvm.parse_bitcode(self._linking_bitcode)
+            self._linking_bitcode = None
+        return super()._get_module_for_linking()
+
+
+@functools.lru_cache(maxsize=None)
+def _library_class(base: type) -> type:
+    return type(f"LinkingOnDemand{base.__name__}", (_LinkingBitcodeOnDemand, base), {})
+
+
+def _unserialize_linking_on_demand(codegen, state):
+    """numba's ``CPUCodeLibrary._unserialize`` of an object-code library, but the bitcode for
+    linking is kept unparsed and the defined symbols come from the cache entry."""
+    name, kind, (object_code, linking_bitcode, symbols) = state
+    library = _library_class(codegen._library_class)(codegen, name)
+    library.enable_object_caching()
+    library._set_compiled_object(object_code)
+    library._linking_bitcode = linking_bitcode
+    library._finalize_final_module()
+    codegen._engine._defined_symbols |= symbols
+    return library
+
+
+class _LinkingOnDemandImpl(CompileResultCacheImpl):
+    """numba's cache of compile results, whose entries carry the kernel's defined symbols so that
+    a load need not parse the linking bitcode (:class:`_LinkingBitcodeOnDemand`). Entries of the
+    plain kind (written before) are rebuilt by numba as before."""
+
+    def reduce(self, cres):
+        libdata, *rest = cres._reduce()
+        name, kind, data = libdata
+        if kind != "object":
+            return (libdata, *rest)
+        object_code, linking_bitcode = data
+        symbols = _defined_symbols(cres.library._get_module_for_linking())
+        return ((name, _LINKING_ON_DEMAND, (object_code, linking_bitcode, symbols)), *rest)
+
+    def rebuild(self, target_context, payload):
+        if payload[0][1] != _LINKING_ON_DEMAND:
+            return super().rebuild(target_context, payload)
+        codegen = target_context.codegen()
+        # numba's CompileResult._rebuild calls codegen.unserialize_library(libdata); shadowed on
+        # the instance for this call only (numba holds its compiler lock while it loads)
+        codegen.unserialize_library = functools.partial(_unserialize_linking_on_demand, codegen)
+        try:
+            return super().rebuild(target_context, payload)
+        finally:
+            del codegen.unserialize_library
 
 
 class _CacheWithSources(FunctionCache):
@@ -139,7 +213,7 @@ class _CacheWithSources(FunctionCache):
         return self._walked
 
     def _impl_class(self, py_func) -> CompileResultCacheImpl:   # FunctionCache calls it with py_func
-        impl = CompileResultCacheImpl(py_func)
+        impl = _LinkingOnDemandImpl(py_func)
         impl._locator = _LocatorWithSources(impl.locator, lambda: self.sources if self._stamped else ())
         return impl
 
@@ -177,12 +251,14 @@ class _CacheWithSources(FunctionCache):
 
 
 def _content_folder(py_func: Callable[..., Any], stamp: Any) -> str:
-    """evade's cache folder of a kernel: its module, then the hash of the content of its own file
-    and of the stamp's inlined sources (numba before 0.6x stamped its own file by mtime and size:
-    the folder follows the content all the same), below the folder of this Python and numba."""
+    """evade's cache folder of a kernel: its module, then the hash of the content of its own file,
+    of the stamp's inlined sources and its :data:`CACHE_FORMAT` (numba before 0.6x stamped its own
+    file by mtime and size: the folder follows the content all the same), below the folder of this
+    Python and numba."""
     own = os.path.realpath(py_func.__code__.co_filename)
     st = os.stat(own)
-    digest = hashlib.sha256(repr((_file_hash(own, st.st_mtime, st.st_size), stamp[1])).encode()).hexdigest()[:16]
+    content = (_file_hash(own, st.st_mtime, st.st_size), *stamp[1:])
+    digest = hashlib.sha256(repr(content).encode()).hexdigest()[:16]
     return str(jitcache.kernel_cache_dir() / py_func.__module__ / digest)
 
 

@@ -98,6 +98,85 @@ def test_cache_is_keyed_on_the_sources_not_their_place(tmp_path):
     assert (again["value"], again["compiled"], again["loaded"]) == (2.0, 0, 1)
 
 
+LINK = textwrap.dedent("""
+    import json
+    import numba
+    from evade import jit
+    import evade_toy, evade_toy_helper
+    kernels = {"shifted": evade_toy.shifted, "offset": evade_toy_helper.offset}
+    values = {"shifted": evade_toy.shifted(1.0), "offset": evade_toy_helper.offset()}
+    libraries = {name: k.overloads[k.signatures[0]].library for name, k in kernels.items()}
+    unparsed = {name: lib._shared_module is None and lib._linking_bitcode is not None
+                for name, lib in libraries.items()}
+
+    @numba.njit
+    def doubled(x):                   # compiled in this process: links the loaded helper in
+        return 2.0 * x + evade_toy_helper.offset()
+
+    linked = doubled(1.0)
+    helper = libraries["offset"]
+    print(json.dumps({"values": values, "unparsed": unparsed, "linked": linked,
+                      "parsed_when_linked": helper._shared_module is not None and helper._linking_bitcode is None,
+                      "compiled": jit.compiled_from_source()}))
+""")
+
+
+def test_a_loaded_kernel_parses_its_linking_bitcode_only_when_a_new_kernel_links_it(tmp_path):
+    """A kernel loaded from the cache keeps the bitcode numba needs to link it into another kernel
+    unparsed (a third of the loading time); a kernel compiled later in the process that calls it
+    gets it parsed, links and computes right."""
+    where, cache = tmp_path / "src", tmp_path / "cache"
+    _write_toy(where, "1.0")
+    assert _run_toy(where, cache)["compiled"] == 2
+    (where / "link.py").write_text(LINK)
+    proc = subprocess.run([sys.executable, "link.py"], cwd=where, env=_env(cache), capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["compiled"] == 0
+    assert out["values"] == {"shifted": 2.0, "offset": 1.0}
+    assert out["unparsed"] == {"shifted": True, "offset": True}
+    assert out["linked"] == 3.0
+    assert out["parsed_when_linked"]
+
+
+REBUILD = textwrap.dedent("""
+    import json
+    from numba.core.caching import CompileResultCacheImpl
+    from evade import jit
+    import evade_toy
+    kernel = evade_toy.shifted
+    kernel(1.0)
+    cres = kernel.overloads[kernel.signatures[0]]
+    out = {}
+    for name, impl in (("numba", CompileResultCacheImpl(kernel.py_func)), ("evade", jit._LinkingOnDemandImpl(kernel.py_func))):
+        payload = impl.reduce(cres)
+        rebuilt = jit._LinkingOnDemandImpl(kernel.py_func).rebuild(cres.target_context, payload)
+        out[name] = {"kind": payload[0][1], "value": rebuilt.entry_point(2.0),
+                     "symbols_defined": all(rebuilt.library.get_pointer_to_function(f.name) != 0
+                                            for f in cres.library._get_module_for_linking().functions
+                                            if not f.is_declaration)}
+    print(json.dumps(out))
+""")
+
+
+def test_cache_entries_of_either_kind_rebuild_to_a_working_kernel(tmp_path):
+    """An entry as numba writes it (plain object code) and one as evade writes it (with the defined
+    symbols, the linking bitcode unparsed) both rebuild into a callable kernel whose every symbol
+    the JIT engine finds."""
+    where = tmp_path / "src"
+    _write_toy(where, "1.0")
+    (where / "rebuild.py").write_text(REBUILD)
+    proc = subprocess.run([sys.executable, "rebuild.py"], cwd=where, env=_env(tmp_path / "cache"),
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["numba"]["kind"] == "object"
+    assert out["evade"]["kind"] != "object"
+    for rebuilt in out.values():
+        assert rebuilt["value"] == 3.0
+        assert rebuilt["symbols_defined"]
+
+
 def test_a_first_run_says_what_it_compiles(tmp_path):
     """One line when a kernel group starts compiling (whatever stderr is) and a summary; nothing
     when the cache is warm."""
