@@ -9,6 +9,7 @@ atomically: a temporary file in the same folder, renamed when complete.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from pathlib import Path
@@ -71,12 +72,22 @@ def to_arrow(df: pd.DataFrame, table: str, extra_meta: Mapping[str, Any] | None 
     return pa.Table.from_arrays(arrays, schema=pa.schema(fields, metadata=meta))
 
 
-def dictionary_columns(t: pa.Table) -> list[str]:
+def dictionary_columns(t: pa.Table | pa.Schema) -> list[str]:
     """The columns worth Parquet's dictionary encoding: all but the floating-point ones. A float
     column of measurements has few repeated values, so the writer's attempt at a dictionary (its
     default for every column) is wasted: on a one-hour run's nav table (360 k rows, 58 columns)
-    it doubled the writing time and made the file 10 % larger (issue 19)."""
-    return [f.name for f in t.schema if not pa.types.is_floating(f.type)]
+    it doubled the writing time and made the file 10 % larger; a one-hour truth attachment read
+    3-4x slower for it and was 10 % larger (issue 19)."""
+    schema = t if isinstance(t, pa.Schema) else t.schema
+    return [f.name for f in schema if not pa.types.is_floating(f.type)]
+
+
+def table_bytes(t: pa.Table) -> bytes:
+    """``t`` as the bytes of a Parquet file (an attachment such as a drive's truth.parquet):
+    zstd, dictionaries for the columns of :func:`dictionary_columns` only."""
+    buf = io.BytesIO()
+    pq.write_table(t, buf, compression="zstd", use_dictionary=dictionary_columns(t))
+    return buf.getvalue()
 
 
 def write_table(df: pd.DataFrame, path: str | os.PathLike, table: str = "gnss",
@@ -125,7 +136,8 @@ class TableWriter:
         t = to_arrow(df, self.table, self._extra, self._columns_meta)
         if self._writer is None:
             self._schema = t.schema
-            self._writer = pq.ParquetWriter(self._tmp, self._schema, compression="zstd")
+            self._writer = pq.ParquetWriter(self._tmp, self._schema, compression="zstd",
+                                            use_dictionary=dictionary_columns(self._schema))
         elif t.schema.names != self._schema.names:
             raise ValueError(f"{self.path}: row group columns {t.schema.names} differ from the first "
                              f"row group's {self._schema.names}")

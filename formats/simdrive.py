@@ -21,7 +21,6 @@ The same streams and seed give the same bytes.
 
 from __future__ import annotations
 
-import io
 import os
 from importlib import resources
 from pathlib import Path
@@ -167,17 +166,9 @@ def _truth_with_bias(truth: pd.DataFrame, streams: Mapping[str, Any]) -> pd.Data
 
 
 def _parquet_bytes(df: pd.DataFrame) -> bytes:
-    import pyarrow.parquet as pq
+    from evade.formats.parquet import table_bytes, to_arrow
 
-    try:
-        from evade.formats.parquet import to_arrow
-        table = to_arrow(df, "truth")
-    except ImportError:  # pragma: no cover - formats.parquet is part of the package
-        import pyarrow as pa
-        table = pa.Table.from_pandas(df, preserve_index=False)
-    buf = io.BytesIO()
-    pq.write_table(table, buf, compression="zstd")
-    return buf.getvalue()
+    return table_bytes(to_arrow(df, "truth"))
 
 
 def _drive_date(streams: Mapping[str, Any]) -> str:

@@ -19,7 +19,6 @@
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 from pathlib import Path
 from typing import Any
@@ -89,13 +88,12 @@ def _write_can(tmp: Path, out: Path, payloads: DrivePayloads, clock: WallClock, 
 def _truth_bytes(truth: Any, clock: WallClock) -> bytes:
     """truth.parquet with ``gps_time_s`` (GPS seconds since 1980-01-06 of its logger times ``t``)."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
+
+    from evade.formats.parquet import table_bytes
 
     df = truth.copy()
     df["gps_time_s"] = clock.gps_seconds(df["t"].to_numpy(np.float64))
-    buf = io.BytesIO()
-    pq.write_table(pa.Table.from_pandas(df, preserve_index=False), buf, compression="zstd")
-    return buf.getvalue()
+    return table_bytes(pa.Table.from_pandas(df, preserve_index=False))
 
 
 def _write_pps(path: Path, pps_t: np.ndarray, clock: WallClock) -> dict[str, Any]:

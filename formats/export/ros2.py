@@ -28,7 +28,6 @@ ignores all but ``gnss_from``.
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 from pathlib import Path
 from typing import Any, Iterator
@@ -155,15 +154,14 @@ def _ncom(payloads: DrivePayloads, clock: WallClock) -> Iterator[_Msg]:
 def _truth_bytes(truth: Any, clock: WallClock) -> bytes:
     """truth.parquet with ``t`` on the ROS clock [Unix s] and ``gps_time_s``."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
+
+    from evade.formats.parquet import table_bytes
 
     df = truth.copy()
     t = df["t"].to_numpy(np.float64)
     df["gps_time_s"] = clock.gps_seconds(t)
     df["t"] = clock.unix_s(t)
-    buf = io.BytesIO()
-    pq.write_table(pa.Table.from_pandas(df, preserve_index=False), buf, compression="zstd")
-    return buf.getvalue()
+    return table_bytes(pa.Table.from_pandas(df, preserve_index=False))
 
 
 def channel_mapping(profile_text: str, ignored: list[str]) -> str:

@@ -111,3 +111,34 @@ def test_floats_are_written_without_dictionary_other_columns_with(tmp_path):
     assert not {"PLAIN_DICTIONARY", "RLE_DICTIONARY"} & encodings["x_m"]
     assert {"PLAIN_DICTIONARY", "RLE_DICTIONARY"} & encodings["mode"]
     pd.testing.assert_frame_equal(fp.read_table(path), df, check_dtype=False)
+
+
+def _encodings(source) -> dict[str, set[str]]:
+    meta = pq.ParquetFile(source).metadata
+    out: dict[str, set[str]] = {}
+    for g in range(meta.num_row_groups):
+        for i in range(meta.num_columns):
+            c = meta.row_group(g).column(i)
+            out.setdefault(c.path_in_schema, set()).update(c.encodings)
+    return out
+
+
+DICTIONARY = {"PLAIN_DICTIONARY", "RLE_DICTIONARY"}
+
+
+def test_streamed_tables_and_attachments_encode_floats_without_dictionary(tmp_path):
+    """TableWriter (evade import's tables, row group by row group) and table_bytes (a drive's
+    truth.parquet attachment) leave the dictionary to the non-float columns too: a one-hour truth
+    attachment read 3-4x slower with dictionaries on its floats (issue 19)."""
+    df = pd.DataFrame({"t": np.linspace(0.0, 1.0, 500), "x_m": np.random.default_rng(2).normal(size=500),
+                       "mode": ["init", "ins"] * 250, "maneuver_active": [True, False] * 250})
+    with fp.TableWriter(tmp_path / "imu.parquet", table="imu") as w:
+        w.write(df.iloc[:200])
+        w.write(df.iloc[200:])
+    streamed = _encodings(tmp_path / "imu.parquet")
+    attached = _encodings(pa.BufferReader(fp.table_bytes(pa.Table.from_pandas(df, preserve_index=False))))
+    for enc in (streamed, attached):
+        assert not DICTIONARY & enc["t"] and not DICTIONARY & enc["x_m"]
+        assert DICTIONARY & enc["mode"]                # (Parquet never makes one for booleans)
+    pd.testing.assert_frame_equal(fp.read_table(tmp_path / "imu.parquet"), df, check_dtype=False)
+    assert pq.read_table(pa.BufferReader(fp.table_bytes(pa.Table.from_pandas(df, preserve_index=False)))).to_pandas().equals(df)

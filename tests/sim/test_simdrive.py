@@ -175,6 +175,11 @@ def test_ncom_round_trip(drive):
 def test_truth_lines_up_with_the_sensors(drive):
     truth = pq.read_table(io.BytesIO(drive.reader.attachments["truth.parquet"])).to_pandas()
     assert {"t", "lat", "yaw", "bias_f_x", "bias_w_z"} <= set(truth.columns)
+    # float columns without Parquet's dictionary (read 3-4x faster)
+    meta = pq.ParquetFile(io.BytesIO(drive.reader.attachments["truth.parquet"])).metadata.row_group(0)
+    dictionary = {meta.column(i).path_in_schema: bool({"PLAIN_DICTIONARY", "RLE_DICTIONARY"} & set(meta.column(i).encodings))
+                  for i in range(meta.num_columns)}
+    assert not any(dictionary[c] for c in truth.columns if truth[c].dtype == np.float64)
     # brake pressure steps (10 bar for 2 s every 10 s) on CAN and in the truth at the same logger time
     _, _, dec = _decode_bus(drive, "vehicle")
     p_can = dec["Bremse_5"]["BR5_Bremsdruck"].to_numpy() * 1e5
