@@ -74,10 +74,11 @@ def to_arrow(df: pd.DataFrame, table: str, extra_meta: Mapping[str, Any] | None 
 
 def dictionary_columns(t: pa.Table | pa.Schema) -> list[str]:
     """The columns worth Parquet's dictionary encoding: all but the floating-point ones. A float
-    column of measurements has few repeated values, so the writer's attempt at a dictionary (its
-    default for every column) is wasted: on a one-hour run's nav table (360 k rows, 58 columns)
-    it doubled the writing time and made the file 10 % larger; a one-hour truth attachment read
-    3-4x slower for it and was 10 % larger (issue 19)."""
+    column of estimates or of a simulated plant has few repeated values, so the writer's attempt
+    at a dictionary (its default for every column) is wasted: on a one-hour run's nav table (360 k
+    rows, 58 columns) it doubled the writing time and made the file 10 % larger; a one-hour truth
+    attachment read 2-3x slower for it and was 10 % larger (issue 19). Not for decoded CAN
+    signals, quantised floats that repeat (TableWriter)."""
     schema = t if isinstance(t, pa.Schema) else t.schema
     return [f.name for f in schema if not pa.types.is_floating(f.type)]
 
@@ -136,8 +137,9 @@ class TableWriter:
         t = to_arrow(df, self.table, self._extra, self._columns_meta)
         if self._writer is None:
             self._schema = t.schema
-            self._writer = pq.ParquetWriter(self._tmp, self._schema, compression="zstd",
-                                            use_dictionary=dictionary_columns(self._schema))
+            # dictionaries on every column: evade import's tables are decoded CAN signals, quantised
+            # floats that repeat (without them the one-hour drive's imu.parquet was 34 % larger)
+            self._writer = pq.ParquetWriter(self._tmp, self._schema, compression="zstd")
         elif t.schema.names != self._schema.names:
             raise ValueError(f"{self.path}: row group columns {t.schema.names} differ from the first "
                              f"row group's {self._schema.names}")

@@ -126,19 +126,21 @@ def _encodings(source) -> dict[str, set[str]]:
 DICTIONARY = {"PLAIN_DICTIONARY", "RLE_DICTIONARY"}
 
 
-def test_streamed_tables_and_attachments_encode_floats_without_dictionary(tmp_path):
-    """TableWriter (evade import's tables, row group by row group) and table_bytes (a drive's
-    truth.parquet attachment) leave the dictionary to the non-float columns too: a one-hour truth
-    attachment read 3-4x slower with dictionaries on its floats (issue 19)."""
-    df = pd.DataFrame({"t": np.linspace(0.0, 1.0, 500), "x_m": np.random.default_rng(2).normal(size=500),
+def test_attachments_encode_floats_without_dictionary_streamed_tables_with(tmp_path):
+    """table_bytes (a drive's truth.parquet attachment) leaves the dictionary to the non-float
+    columns: a one-hour truth attachment read 2-3x slower with dictionaries on its floats. The
+    TableWriter of evade import keeps them on every column: its tables are quantised CAN signals
+    that repeat (issue 19)."""
+    rng = np.random.default_rng(2)
+    df = pd.DataFrame({"t": np.linspace(0.0, 1.0, 500), "x_m": rng.normal(size=500),
                        "mode": ["init", "ins"] * 250, "maneuver_active": [True, False] * 250})
-    with fp.TableWriter(tmp_path / "imu.parquet", table="imu") as w:
-        w.write(df.iloc[:200])
-        w.write(df.iloc[200:])
-    streamed = _encodings(tmp_path / "imu.parquet")
     attached = _encodings(pa.BufferReader(fp.table_bytes(pa.Table.from_pandas(df, preserve_index=False))))
-    for enc in (streamed, attached):
-        assert not DICTIONARY & enc["t"] and not DICTIONARY & enc["x_m"]
-        assert DICTIONARY & enc["mode"]                # (Parquet never makes one for booleans)
-    pd.testing.assert_frame_equal(fp.read_table(tmp_path / "imu.parquet"), df, check_dtype=False)
+    assert not DICTIONARY & attached["t"] and not DICTIONARY & attached["x_m"]
+    assert DICTIONARY & attached["mode"]                # (Parquet never makes one for booleans)
     assert pq.read_table(pa.BufferReader(fp.table_bytes(pa.Table.from_pandas(df, preserve_index=False)))).to_pandas().equals(df)
+    quantised = pd.DataFrame({"t": np.linspace(0.0, 1.0, 500), "a_y": np.round(rng.normal(size=500), 2)})
+    with fp.TableWriter(tmp_path / "imu.parquet", table="imu") as w:
+        w.write(quantised.iloc[:200])
+        w.write(quantised.iloc[200:])
+    assert DICTIONARY & _encodings(tmp_path / "imu.parquet")["a_y"]
+    pd.testing.assert_frame_equal(fp.read_table(tmp_path / "imu.parquet"), quantised, check_dtype=False)
