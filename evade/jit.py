@@ -167,6 +167,23 @@ def _unserialize_linking_on_demand(codegen, state):
     return library
 
 
+def _teach_linking_on_demand(codegen) -> None:
+    """Let numba's ``codegen.unserialize_library`` (called by ``CompileResult._rebuild``) rebuild
+    evade's kind of library too; every other kind still goes to numba's own. Once per codegen,
+    on the instance (numba keeps one per target)."""
+    if getattr(codegen, "_evade_linking_on_demand", False):
+        return
+    numbas = codegen.unserialize_library
+
+    def unserialize_library(state):
+        if state[1] == _LINKING_ON_DEMAND:
+            return _unserialize_linking_on_demand(codegen, state)
+        return numbas(state)
+
+    codegen.unserialize_library = unserialize_library
+    codegen._evade_linking_on_demand = True
+
+
 class _LinkingOnDemandImpl(CompileResultCacheImpl):
     """numba's cache of compile results, whose entries carry the kernel's defined symbols so that
     a load need not parse the linking bitcode (:class:`_LinkingBitcodeOnDemand`). Entries of the
@@ -182,16 +199,8 @@ class _LinkingOnDemandImpl(CompileResultCacheImpl):
         return ((name, _LINKING_ON_DEMAND, (object_code, linking_bitcode, symbols)), *rest)
 
     def rebuild(self, target_context, payload):
-        if payload[0][1] != _LINKING_ON_DEMAND:
-            return super().rebuild(target_context, payload)
-        codegen = target_context.codegen()
-        # numba's CompileResult._rebuild calls codegen.unserialize_library(libdata); shadowed on
-        # the instance for this call only (numba holds its compiler lock while it loads)
-        codegen.unserialize_library = functools.partial(_unserialize_linking_on_demand, codegen)
-        try:
-            return super().rebuild(target_context, payload)
-        finally:
-            del codegen.unserialize_library
+        _teach_linking_on_demand(target_context.codegen())
+        return super().rebuild(target_context, payload)
 
 
 class _CacheWithSources(FunctionCache):
