@@ -158,6 +158,8 @@ def _unserialize_linking_on_demand(codegen, state):
     """numba's ``CPUCodeLibrary._unserialize`` of an object-code library, but the bitcode for
     linking is kept unparsed and the defined symbols come from the cache entry."""
     name, kind, (object_code, linking_bitcode, symbols) = state
+    if not isinstance(getattr(codegen._engine, "_defined_symbols", None), set):   # a numba without it: its own way
+        return codegen._library_class._unserialize(codegen, (name, "object", (object_code, linking_bitcode)))
     library = _library_class(codegen._library_class)(codegen, name)
     library.enable_object_caching()
     library._set_compiled_object(object_code)

@@ -314,3 +314,25 @@ def test_seed_from_bundle_copies_only_what_the_user_cache_lacks(tmp_path, monkey
     assert (dst / "k-1.py3.nbi").read_bytes() == b"user's own"
     assert not jitcache.seed_from_bundle(dst, "missing-1.py3", bundle=tmp_path / "bundle")
     assert not jitcache.seed_from_bundle(tmp_path / "elsewhere", "k-1.py3", bundle=tmp_path / "bundle")
+
+
+def test_a_numba_without_the_engines_symbol_set_rebuilds_evades_entries_its_own_way():
+    """Should a numba's JIT engine keep its defined symbols otherwise, evade's entry goes to
+    numba's own unserializer as the plain kind it extends (object code and linking bitcode)."""
+    from evade import jit
+
+    seen = []
+
+    class Library:
+        @staticmethod
+        def _unserialize(codegen, state):
+            seen.append(state)
+            return "numba's library"
+
+    class Codegen:
+        _library_class = Library
+        _engine = object()            # no _defined_symbols
+
+    state = ("kernel", jit._LINKING_ON_DEMAND, (b"elf", b"bitcode", frozenset({"f"})))
+    assert jit._unserialize_linking_on_demand(Codegen(), state) == "numba's library"
+    assert seen == [("kernel", "object", (b"elf", b"bitcode"))]
