@@ -1,9 +1,10 @@
-"""evade's build backend: setuptools' own, plus the numba kernels a replay needs compiled into the
-wheel (issue #19: a first ``evade replay`` after ``pip install .`` in seconds, not minutes).
+"""evade's build backend: setuptools' own, plus the numba kernels a replay and a simulation need
+compiled into the wheel (issue #19: a first ``evade replay`` after ``pip install .`` in seconds,
+not minutes).
 
 ``build_wheel`` (``pip install .``, ``pip wheel .``, ``python -m build``) builds the wheel with
 setuptools, unpacks it into a temporary folder, runs ``evade warmup -j 2`` from there (the
-sample drive, two processes) with a temporary ``EVADE_CACHE_DIR``, and adds the compiled kernels
+sample drive and two simulated seconds, two processes) with a temporary ``EVADE_CACHE_DIR``, and adds the compiled kernels
 to the wheel as ``evade/_kernels/numba/py<ver>-numba<ver>/...``. At run time
 :mod:`evade.jitcache` copies a kernel from there into the user's cache the first time the user's
 cache misses it (the installed package stays read-only); numba's index still checks the Python
@@ -97,7 +98,7 @@ def _compile_kernels(wheel: Path) -> None:
         env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "NUMBA_DISABLE_JIT")}
         env["EVADE_CACHE_DIR"] = str(cache)
         env["PYTHONPATH"] = os.pathsep.join([str(site)] + [p for p in sys.path if p])
-        _say(f"compiling the numba kernels of a replay into the wheel (2 processes; {OPT_OUT}=0 skips it) ...")
+        _say(f"compiling the numba kernels of a replay and a simulation into the wheel (2 processes; {OPT_OUT}=0 skips it) ...")
         t0 = time.time()
         proc = subprocess.run([sys.executable, "-c", WARMUP], cwd=tmpdir, env=env, capture_output=True, text=True)
         if proc.returncode != 0 or not (cache / "numba").is_dir():

@@ -16,7 +16,7 @@ from evade.cli.common import Ctx, emit, pass_ctx
 @click.option("--where", is_flag=True, help="Only say where the compiled kernels are cached and how much is there.")
 @pass_ctx
 def warmup(ctx: Ctx, drive: str | None, jobs: int, where: bool) -> None:
-    """Compile every numba kernel `evade replay` needs, so the first replay does not wait for it.
+    """Compile every numba kernel `evade replay` and `evade simulate` need, so that their first run does not wait for it.
 
     \b
     evade's filters are numba kernels, compiled to machine code on first use (about a minute of
@@ -34,8 +34,9 @@ def warmup(ctx: Ctx, drive: str | None, jobs: int, where: bool) -> None:
     EVADE_BUILD_KERNELS=0 builds a wheel without them. An editable install (`pip install -e .`)
     or another CPU compiles on first use, or here.
 
-    The warm-up replays DRIVE (default: the sample drive installed with evade) without writing
-    anything; every command prints one line per kernel group it compiles and a summary on stderr.
+    The warm-up replays DRIVE (default: the sample drive installed with evade) and simulates two
+    seconds of the default scenario, without writing anything; every command prints one line per
+    kernel group it compiles and a summary on stderr.
 
     \b
     Examples:

@@ -838,6 +838,22 @@ class WarmupResult:
     cache: str
 
 
+# `evade simulate`'s kernels: the plant and its sensors over a short drive of the default scenario
+# (every sample scenario's kernels, the structural plant's and the preview driver's included)
+WARMUP_SIMULATION = "[sim]\nduration_s = 2.0\nseed = 1\n"
+
+
+def _warmup_simulation() -> tuple[int, int]:
+    """The simulator's part of the warm-up (in its own process): :data:`WARMUP_SIMULATION`
+    simulated, nothing written; returns the kernel signatures this process compiled and loaded."""
+    from evade import jit
+    from evade.sim import load_scenario, simulate
+
+    simulate(load_scenario(WARMUP_SIMULATION, source="evade warmup"), seed=1)
+    loaded = sum(sum(d.stats.cache_hits.values()) for d in jit.KERNELS)
+    return jit.compiled_from_source(), loaded
+
+
 def _warmup_part(drive: str, stages: Sequence[str] | None, sets: Sequence[str]) -> tuple[int, int]:
     """One part of the warm-up (in its own process): the replay of ``stages`` without a run
     directory; returns the kernel signatures this process compiled and loaded."""
@@ -849,10 +865,12 @@ def _warmup_part(drive: str, stages: Sequence[str] | None, sets: Sequence[str]) 
 
 
 def warmup(drive: PathLike | None = None, *, jobs: int = 2) -> WarmupResult:
-    """Compile (or load from the cache) every kernel `evade replay` needs, by replaying ``drive``
-    (default: :func:`sample_drive`) without writing anything: in ``jobs`` > 1 processes as the
-    parts of :data:`WARMUP_PARTS` side by side, else in one. A part that cannot run on this drive
-    (no reference for the estimator's part) is replaced by the whole replay in this process."""
+    """Compile (or load from the cache) every kernel `evade replay` and `evade simulate` need, by
+    replaying ``drive`` (default: :func:`sample_drive`) and simulating a short drive
+    (:data:`WARMUP_SIMULATION`) without writing anything: in ``jobs`` > 1 processes as the parts of
+    :data:`WARMUP_PARTS` and the simulation side by side, else in one. A part that cannot run on
+    this drive (no reference for the estimator's part) is replaced by the whole replay in this
+    process."""
     from evade import jitcache
 
     path = str(drive if drive is not None else sample_drive())
@@ -860,16 +878,24 @@ def warmup(drive: PathLike | None = None, *, jobs: int = 2) -> WarmupResult:
         raise ConfigError(f"{path}: no such drive to warm up on")
     started = time.time()
     counts: list[tuple[int, int]] = []
+    simulation: tuple[int, int] | None = None
+    parallel = False
     if jobs > 1:
-        with cf.ProcessPoolExecutor(max_workers=min(jobs, len(WARMUP_PARTS))) as pool:
+        with cf.ProcessPoolExecutor(max_workers=min(jobs, len(WARMUP_PARTS) + 1)) as pool:
             futures = [pool.submit(_warmup_part, path, stages, sets) for stages, sets in WARMUP_PARTS]
+            sim_future = pool.submit(_warmup_simulation)
             for fut in futures:
                 try:
                     counts.append(fut.result())
                 except EvadeError:
                     counts = []
                     break
+            simulation = sim_future.result()
+            parallel = bool(counts)
     if not counts:
         counts = [_warmup_part(path, None, ())]
-    return WarmupResult(path, jobs if len(counts) > 1 else 1, sum(c for c, _ in counts), sum(h for _, h in counts),
+    if simulation is None:
+        simulation = _warmup_simulation()
+    counts.append(simulation)
+    return WarmupResult(path, jobs if parallel else 1, sum(c for c, _ in counts), sum(h for _, h in counts),
                         time.time() - started, jitcache.cache_location())
