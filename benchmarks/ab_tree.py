@@ -28,10 +28,9 @@ import shutil
 import subprocess
 import sys
 import tarfile
+import tomllib
 from pathlib import Path
 
-# the installed package's layout (pyproject.toml, [tool.setuptools] package-dir)
-SUBPACKAGES = {"formats": "formats", "reports": "reports", "cli": "cli", "samples": "sample_logs"}
 PROBE = ("import evade, evade.formats.drive, evade.reports.report, evade.cli.main, json; "
          "print(json.dumps([m.__file__ for m in (evade, evade.formats.drive, evade.reports.report, evade.cli.main)]))")
 
@@ -47,11 +46,18 @@ def export(repo: Path, rev: str, dest: Path) -> None:
             tar.extractall(dest)
 
 
+def subpackages(src: Path) -> dict[str, str]:
+    """The installed package's layout as the commit's own pyproject.toml maps it ([tool.setuptools]
+    package-dir): subpackage of evade -> its folder in the repository."""
+    mapping = tomllib.loads((src / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
+    return {name.removeprefix("evade."): folder for name, folder in mapping.items() if name.startswith("evade.")}
+
+
 def lay_out(src: Path, tree: Path) -> None:
     """``tree/evade``: the core's files, the other top-level folders linked in as subpackages."""
     pkg = tree / "evade"
     shutil.copytree(src / "evade", pkg, symlinks=True)
-    for name, folder in SUBPACKAGES.items():
+    for name, folder in subpackages(src).items():
         if (src / folder).is_dir():
             os.symlink(src / folder, pkg / name)
 
@@ -66,6 +72,11 @@ def main(argv: list[str] | None = None) -> int:
     if out.exists() and any(out.iterdir()):
         ap.error(f"{out} is not empty: give a new folder")
     src, tree = out / "src", out / "tree"
+    try:
+        subprocess.run(["git", "-C", str(repo), "rev-parse", "--verify", "--quiet", f"{args.rev}^{{commit}}"],
+                       check=True, capture_output=True)
+    except subprocess.CalledProcessError:
+        ap.error(f"{args.rev}: not a commit of {repo}")
     src.mkdir(parents=True)
     export(repo, args.rev, src)
     lay_out(src, tree)

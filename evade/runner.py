@@ -846,22 +846,24 @@ WARMUP_SIMULATION = "[sim]\nduration_s = 2.0\nseed = 1\n"
 def _warmup_simulation() -> tuple[int, int]:
     """The simulator's part of the warm-up (in its own process): :data:`WARMUP_SIMULATION`
     simulated, nothing written; returns the kernel signatures this process compiled and loaded."""
-    from evade import jit
     from evade.sim import load_scenario, simulate
 
     simulate(load_scenario(WARMUP_SIMULATION, source="evade warmup"), seed=1)
-    loaded = sum(sum(d.stats.cache_hits.values()) for d in jit.KERNELS)
-    return jit.compiled_from_source(), loaded
+    return _kernel_counts()
+
+
+def _kernel_counts() -> tuple[int, int]:
+    """(compiled, loaded): the kernel signatures this process compiled and loaded from the cache."""
+    from evade import jit
+
+    return jit.compiled_from_source(), sum(sum(d.stats.cache_hits.values()) for d in jit.KERNELS)
 
 
 def _warmup_part(drive: str, stages: Sequence[str] | None, sets: Sequence[str]) -> tuple[int, int]:
     """One part of the warm-up (in its own process): the replay of ``stages`` without a run
     directory; returns the kernel signatures this process compiled and loaded."""
-    from evade import jit
-
     replay(drive, (), stages, None, sets=sets)
-    loaded = sum(sum(d.stats.cache_hits.values()) for d in jit.KERNELS)
-    return jit.compiled_from_source(), loaded
+    return _kernel_counts()
 
 
 def warmup(drive: PathLike | None = None, *, jobs: int = 2) -> WarmupResult:
