@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 
 from evade.formats.rundir import write_run
 from evade.reports.metrics import control_metrics, recorded_drive
@@ -145,12 +146,12 @@ def test_tune_trace_best_so_far_is_a_step_function_on_integer_ticks():
     assert list(best.get_ydata()) == [3.0, 2.0, 2.0, 2.0, 1.5, 1.5, 1.5]   # the failed replay is not a best
     evals = next(line for line in ax.get_lines() if line.get_label() == "evaluation")
     assert np.isnan(evals.get_ydata()[3])
-    fig.canvas.draw()
+    FigureCanvasAgg(fig).draw()          # the report's own figures have no backend canvas of their own
     ticks = [t for t in ax.get_xticks() if ax.get_xlim()[0] <= t <= ax.get_xlim()[1]]
     assert ticks and all(float(t).is_integer() for t in ticks)
     # few evaluations: still integer ticks, no 0.5 steps
     fig = plots.tune_trace([2.0, 1.0], "x")
-    fig.canvas.draw()
+    FigureCanvasAgg(fig).draw()          # the report's own figures have no backend canvas of their own
     ax = fig.axes[0]
     assert all(float(t).is_integer() for t in ax.get_xticks())
 
