@@ -305,20 +305,24 @@ def compiled_from_source() -> int:
 
 
 def kernel(func: Callable[..., Any] | None = None, *, sources: Iterable[str | os.PathLike] = (),
-           refcounted: bool = True, **options: Any):
+           refcounted: bool | None = None, **options: Any):
     """``@kernel`` or ``@kernel(inline="always", sources=(path,))``: ``numba.njit(**options)`` with
     an on-disk cache invalidated when the kernel's file, any file whose numba functions it calls,
     or any of ``sources`` changes.
 
     ``refcounted=False``: compiled without numba's reference counting of arrays (njit's ``_nrt=False``;
-    the functions it calls inherit that unless they were compiled before with it). For a kernel
-    that allocates nothing (numba refuses to compile an allocation then: "NRT required but not
-    enabled", also for an array assigned to a slice, which may copy) and returns no array; it
-    only writes into the arrays it is given. Every array variable and NamedTuple field read
-    otherwise costs an atomic increment and decrement (NRT_incref/NRT_decref)."""
+    the kernels it calls inherit that unless they say ``refcounted=True`` or were compiled before
+    with it). For a kernel that allocates nothing (numba refuses to compile an allocation then:
+    "NRT required but not enabled", also for an array assigned to a slice, which may copy) and
+    returns no array; it only writes into the arrays it is given. Every array variable and
+    NamedTuple field read otherwise costs an atomic increment and decrement
+    (NRT_incref/NRT_decref). ``refcounted=True``: always with reference counting (njit's
+    ``_nrt=True``), also when called from a kernel without: for a kernel that allocates its own
+    temporaries and returns no array, called on a rare branch of such a loop. The default (None)
+    inherits the caller's."""
     extra = tuple(os.path.realpath(s) for s in sources)
-    if not refcounted:
-        options["_nrt"] = False
+    if refcounted is not None:
+        options["_nrt"] = bool(refcounted)
 
     def decorate(f: Callable[..., Any]) -> Dispatcher:
         dispatcher = njit(**options)(f)

@@ -84,3 +84,43 @@ def test_every_evade_kernel_covers_the_files_it_inlines():
     assert any(s.endswith("geo.py") for s in inlined_sources(eskf.py_func))
     model = next(k for k in kernels if k.py_func.__name__ == "model_eval")
     assert {"tyre.py", "vehicle.py"} <= {s.rsplit("/", 1)[-1] for s in inlined_sources(model.py_func)}
+
+
+REFCOUNTING = textwrap.dedent("""
+    import numpy as np
+    from evade.jit import kernel
+
+    @kernel(refcounted=True)
+    def total_of_copy(x, out):                 # allocates a temporary
+        out[0] = np.sum(x.copy())
+
+    @kernel
+    def total_of_copy_inheriting(x, out):
+        out[0] = np.sum(x.copy())
+
+    @kernel(refcounted=False)
+    def loop(x, out):                          # array views, no reference counting
+        for i in range(out.shape[0]):
+            total_of_copy(x[i:], out[i:i + 1])
+
+    @kernel(refcounted=False)
+    def loop_inheriting(x, out):
+        total_of_copy_inheriting(x, out)
+
+    out = np.zeros(3)
+    loop(np.arange(4.0), out)
+    print(out.tolist())
+    try:
+        loop_inheriting(np.arange(4.0), np.zeros(1))
+        print("compiled")
+    except Exception as e:                     # numba's TypingError around NumbaRuntimeError
+        print("refused" if "NRT required but not enabled" in str(e) else repr(e))
+""")
+
+
+def test_a_refcounted_kernel_may_allocate_under_a_loop_without_reference_counting(tmp_path):
+    """kernel(refcounted=True) keeps numba's reference counting when called from a
+    refcounted=False kernel (the navigation step calls the IMU error states' allocating helpers
+    so); a kernel without the option inherits the caller's, and numba refuses its allocation."""
+    (tmp_path / "run.py").write_text(REFCOUNTING)
+    assert _run(tmp_path) == ["[6.0,", "6.0,", "5.0]", "refused"]

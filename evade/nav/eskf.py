@@ -61,7 +61,8 @@ from evade.nav.ins import (I_BA, I_BW, I_HEIGHT, I_LA, I_LAT, I_LON, I_MA, I_MW,
                            MIS_COL, MIS_ROW, N_U, SYM_COL, SYM_ROW, U_F, U_W, MechaniseWork, compensate_imu,
                            compensate_imu_into, imu_error_matrix, mechanise_into, mechanise_work)
 from evade.jit import kernel
-from evade.linalg import matmul_abt, matmul_small, matvec_small, solve_spd_right, symmetrise_in_place
+from evade.linalg import (copy_matrix_into, copy_vector_into, matmul_abt, matmul_small, matvec_small,
+                          solve_spd_right, symmetrise, symmetrise_in_place)
 
 # offsets into the error state dx, the rows/columns of P and the columns of H (module docstring)
 N_ERR = 15
@@ -274,7 +275,7 @@ def compensation_jacobian(x: np.ndarray, v_star: np.ndarray, accel: bool) -> np.
     return J
 
 
-@kernel
+@kernel(refcounted=True)      # allocates; called by error_state_matrix_into in the NRT-free step
 def imu_error_columns(F: np.ndarray, x: np.ndarray, r: np.ndarray, f_star_b: np.ndarray,
                       w_star_b: np.ndarray) -> None:
     """The velocity and attitude rows of F for the IMU error states (docs/nav.md "IMU error model"):
@@ -401,7 +402,7 @@ def propagate_covariance_rot_into(P: np.ndarray, F: np.ndarray, r_acc: np.ndarra
             if a != 0.0:
                 for i in range(m):
                     fpf[i, j] += fp[i, k] * a
-    out[:, :] = P
+    copy_matrix_into(P, out)
     for i in range(m):
         for j in range(n):
             out[i, j] += dt * fp[i, j]
@@ -429,7 +430,7 @@ def propagate_covariance_rot_into(P: np.ndarray, F: np.ndarray, r_acc: np.ndarra
         out[e, e] += gauss_markov_variance(q_psd[W_BA + i], rate, dt)
     for e in range(N_ERR, n):                  # random walks of the scale factor and IMU error states
         out[e, e] += q_psd[N_NOISE + e - N_ERR] * dt
-    symmetrise_in_place(out)
+    symmetrise(out)
 
 
 @kernel
@@ -644,19 +645,20 @@ class StepWork(NamedTuple):
     u_sub: np.ndarray      # (2, N_U) the interpolated inputs of a sub-step
     x_sub: np.ndarray      # (2, n_state) and the states
     P_sub: np.ndarray      # (2, n, n) and covariances between sub-steps
+    q: np.ndarray          # (len(q_psd),) the interval's noise PSD (gap_noise_psd_into)
     mech: MechaniseWork
     err: ErrorMatrixWork
 
 
 @kernel
-def step_work(n_state: int) -> StepWork:
+def step_work(n_state: int, n_noise: int) -> StepWork:
     n = n_state - 1
     return StepWork(np.empty((n, n)), np.empty((N_NAV_ERR, n)), np.empty((N_NAV_ERR, N_NAV_ERR)), np.empty((3, 3)),
                     np.empty((2, 3)), np.empty((2, N_U)), np.empty((2, n_state)), np.empty((2, n, n)),
-                    mechanise_work(), error_matrix_work())
+                    np.empty(n_noise), mechanise_work(), error_matrix_work())
 
 
-@kernel
+@kernel(refcounted=False)
 def nav_step_into(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
                   q_psd: np.ndarray, bias_rate_per_s: np.ndarray, x_out: np.ndarray, P_out: np.ndarray,
                   work: StepWork) -> None:
@@ -677,35 +679,45 @@ def nav_step_into(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, 
 GAP_MIN_PERIODS = 2.5
 
 
-@kernel
-def gap_noise_psd(q_psd: np.ndarray, dt: float, dt_nominal: float, gap_var: np.ndarray) -> np.ndarray:
-    """Q of (C.30) over an IMU interval; over a gap (at least two samples missing) the accelerometer
-    and gyro rows also carry the unknown input of the missed samples, which the linear
-    interpolation of nav_interval_into cannot know. An input error of standard deviation sigma held
-    over the whole gap T grows the attitude variance by sigma^2 T^2, as white noise of PSD
-    sigma^2 T does over T: gap_var = [sigma_f^2, sigma_w^2] (nav.imu_gap_sigma_acc_mps2,
+@kernel(inline="always")
+def gap_noise_psd_into(q_psd: np.ndarray, dt: float, dt_nominal: float, gap_var: np.ndarray, q: np.ndarray) -> None:
+    """q = Q of (C.30) over an IMU interval; over a gap (at least two samples missing) the
+    accelerometer and gyro rows also carry the unknown input of the missed samples, which the
+    linear interpolation of nav_interval_into cannot know. An input error of standard deviation
+    sigma held over the whole gap T grows the attitude variance by sigma^2 T^2, as white noise of
+    PSD sigma^2 T does over T: gap_var = [sigma_f^2, sigma_w^2] (nav.imu_gap_sigma_acc_mps2,
     nav.imu_gap_sigma_gyro_radps; evade's addition, docs/nav.md "IMU gaps")."""
+    for i in range(q_psd.shape[0]):
+        q[i] = q_psd[i]
     if dt <= GAP_MIN_PERIODS * dt_nominal:
-        return q_psd
-    q = q_psd.copy()
+        return
     for a in range(3):
         q[a] += gap_var[0] * dt
         q[3 + a] += gap_var[1] * dt
-    return q
 
 
 @kernel
+def gap_noise_psd(q_psd: np.ndarray, dt: float, dt_nominal: float, gap_var: np.ndarray) -> np.ndarray:
+    """Q of (C.30) over an IMU interval as a new array (:func:`gap_noise_psd_into`)."""
+    q = np.empty_like(q_psd)
+    gap_noise_psd_into(q_psd, dt, dt_nominal, gap_var, q)
+    return q
+
+
+@kernel(refcounted=False)
 def nav_interval_into(x: np.ndarray, P: np.ndarray, u0: np.ndarray, u1: np.ndarray, dt: float,
                       q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt_nominal: float,
                       gap_var: np.ndarray, x_out: np.ndarray, P_out: np.ndarray, work: StepWork) -> None:
     """Propagate over one IMU interval into x_out, P_out (not aliasing x, P); an interval longer
     than 1.5 nominal periods (a small IMU gap) is split into nominal sub-steps with the input
-    interpolated linearly, and the noise of a gap grown by the unknown input (gap_noise_psd)."""
+    interpolated linearly, and the noise of a gap grown by the unknown input (gap_noise_psd).
+    Allocates nothing (the scratch is ``work``), so it runs without reference counting."""
     n_sub = 1
     if dt > 1.5 * dt_nominal:
         n_sub = int(math.ceil(dt / dt_nominal - 1e-9))
     h = dt / n_sub
-    q = gap_noise_psd(q_psd, dt, dt_nominal, gap_var)
+    q = work.q
+    gap_noise_psd_into(q_psd, dt, dt_nominal, gap_var, q)
     xa, Pa, ua = x, P, u0
     for s in range(n_sub):
         ub = work.u_sub[s % 2]
@@ -733,35 +745,51 @@ def propagate_block(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: fl
     or > gap_max_s (re-initialisation), n_gaps counts the small gaps (>= 2 missing samples)
     bridged by sub-steps.
     """
+    return _propagate_steps(x, P, u_prev.copy(), t_prev, t, u, q_psd, bias_rate_per_s, dt_nominal, gap_var,
+                            gap_max_s, k0, buf_t, buf_x, buf_P, buf_u, out_x, out_sig,
+                            step_work(x.shape[0], q_psd.shape[0]))
+
+
+@kernel(refcounted=False)
+def _propagate_steps(x: np.ndarray, P: np.ndarray, u_prev: np.ndarray, t_prev: float,
+                     t: np.ndarray, u: np.ndarray, q_psd: np.ndarray, bias_rate_per_s: np.ndarray,
+                     dt_nominal: float, gap_var: np.ndarray, gap_max_s: float, k0: int, buf_t: np.ndarray,
+                     buf_x: np.ndarray, buf_P: np.ndarray, buf_u: np.ndarray, out_x: np.ndarray,
+                     out_sig: np.ndarray, work: StepWork) -> tuple[int, int]:
+    """propagate_block's loop in the scratch ``work``, from a copy ``u_prev`` of the input (the
+    buffer slot it came from may be overwritten). It allocates nothing, so it runs without
+    reference counting: each array view and NamedTuple field would otherwise cost an atomic
+    increment and decrement (more than half of a step's time, docs/performance.md)."""
     n = t.shape[0]
     nb = buf_t.shape[0]
-    work = step_work(x.shape[0])
-    up = u_prev.copy()
     tp = t_prev
-    xc, Pc = x, P
     gaps = 0
     i = 0
+    slot = -1
     while i < n:
         dt = t[i] - tp
         if dt <= 0.0 or dt > gap_max_s:
             break
         if dt > GAP_MIN_PERIODS * dt_nominal:        # at least two samples missing (not timestamp jitter)
             gaps += 1
-        slot = (k0 + i) % nb
-        nav_interval_into(xc, Pc, up, u[i], dt, q_psd, bias_rate_per_s, dt_nominal, gap_var, buf_x[slot],
-                          buf_P[slot], work)
-        xc, Pc = buf_x[slot], buf_P[slot]
+        s = (k0 + i) % nb
+        if slot < 0:
+            nav_interval_into(x, P, u_prev, u[i], dt, q_psd, bias_rate_per_s, dt_nominal, gap_var, buf_x[s],
+                              buf_P[s], work)
+        else:
+            nav_interval_into(buf_x[slot], buf_P[slot], buf_u[slot], u[i], dt, q_psd, bias_rate_per_s, dt_nominal,
+                              gap_var, buf_x[s], buf_P[s], work)
+        slot = s
         buf_t[slot] = t[i]
-        buf_u[slot] = u[i]
-        out_x[i] = xc
-        for j in range(Pc.shape[0]):
-            out_sig[i, j] = math.sqrt(max(Pc[j, j], 0.0))
-        up = buf_u[slot]
+        copy_vector_into(u[i], buf_u[slot])
+        copy_vector_into(buf_x[slot], out_x[i])
+        for j in range(buf_P.shape[1]):
+            out_sig[i, j] = math.sqrt(max(buf_P[slot, j, j], 0.0))
         tp = t[i]
         i += 1
     if i:
-        x[:] = xc
-        P[:, :] = Pc
+        copy_vector_into(buf_x[slot], x)
+        copy_matrix_into(buf_P[slot], P)
     return i, gaps
 
 
@@ -770,8 +798,16 @@ def repropagate(k_from: int, k_to: int, q_psd: np.ndarray, bias_rate_per_s: np.n
                 gap_var: np.ndarray, buf_t: np.ndarray, buf_x: np.ndarray, buf_P: np.ndarray, buf_u: np.ndarray) -> None:
     """Full reprocessing (ch. 3.5.2.1): re-run mechanisation and covariance prediction from the
     (updated) ring-buffer slot k_from to k_to with the stored IMU samples, overwriting the buffer."""
+    _repropagate_steps(k_from, k_to, q_psd, bias_rate_per_s, dt_nominal, gap_var, buf_t, buf_x, buf_P, buf_u,
+                       step_work(buf_x.shape[1], q_psd.shape[0]))
+
+
+@kernel(refcounted=False)
+def _repropagate_steps(k_from: int, k_to: int, q_psd: np.ndarray, bias_rate_per_s: np.ndarray, dt_nominal: float,
+                       gap_var: np.ndarray, buf_t: np.ndarray, buf_x: np.ndarray, buf_P: np.ndarray,
+                       buf_u: np.ndarray, work: StepWork) -> None:
+    """repropagate's loop in the scratch ``work``; allocates nothing (no reference counting)."""
     nb = buf_t.shape[0]
-    work = step_work(buf_x.shape[1])
     for k in range(k_from + 1, k_to + 1):
         sp = (k - 1) % nb
         s = k % nb

@@ -45,6 +45,7 @@ from evade.geo import (dcm_from_quat, dcm_from_quat_into, earth_rate_n, earth_ra
                        normal_gravity, quat_from_rotvec_into, quat_mul, quat_mul_into, quat_normalise_inplace,
                        radii_of_curvature, transport_rate_n, transport_rate_n_into)
 from evade.jit import kernel
+from evade.linalg import copy_vector_into
 
 # offsets into x (module docstring); a block is x[I_VEL:I_VEL + 3], the quaternion x[I_Q:I_Q + 4]
 N_STATE = 16
@@ -105,8 +106,15 @@ def compensate_imu_into(f_b: np.ndarray, w_b: np.ndarray, x: np.ndarray, f_s: np
         f_s[i] = f_b[i] - x[I_BA + i]
         w_s[i] = w_b[i] - x[I_BW + i]
     if x.shape[0] > I_SFA:
-        f_s[:] = apply_error_matrix(imu_error_matrix(x, I_SFA, I_MA), f_s)
-        w_s[:] = apply_error_matrix(imu_error_matrix(x, I_SFW, I_MW), w_s)
+        compensate_imu_errors_into(x, f_s, w_s)
+
+
+@kernel(refcounted=True)     # allocates; called by compensate_imu_into in the NRT-free propagation step
+def compensate_imu_errors_into(x: np.ndarray, f_s: np.ndarray, w_s: np.ndarray) -> None:
+    """f_s, w_s (bias-free) = (I - E_a) f_s, (I - E_w) w_s: the IMU error states' part of
+    :func:`compensate_imu_into` ((3.61), (3.62))."""
+    f_s[:] = apply_error_matrix(imu_error_matrix(x, I_SFA, I_MA), f_s)
+    w_s[:] = apply_error_matrix(imu_error_matrix(x, I_SFW, I_MW), w_s)
 
 
 @kernel
@@ -246,7 +254,7 @@ def mechanise_into(x: np.ndarray, f0_b: np.ndarray, w0_b: np.ndarray, f1_b: np.n
             for i in range(3):
                 p[i] = x[I_POS + i] + h * kp[st, i]
                 v[i] = x[I_VEL + i] + h * kv[st, i]
-    out[:] = x
+    copy_vector_into(x, out)
     for i in range(3):
         out[I_POS + i] = x[I_POS + i] + dt / 6.0 * (kp[0, i] + 2.0 * kp[1, i] + 2.0 * kp[2, i] + kp[3, i])
         out[I_VEL + i] = x[I_VEL + i] + dt / 6.0 * (kv[0, i] + 2.0 * kv[1, i] + 2.0 * kv[2, i] + kv[3, i])
