@@ -36,10 +36,11 @@ import numpy as np
 import pandas as pd
 
 from evade.geo import dcm_from_quat, normal_gravity, skew
-from evade.nav.eskf import (E_ATT, E_BW, E_SW, E_VEL, N_ERR, correct_state, innovation_nis, kalman_update, n_err_of,
-                             propagate_block, repropagate)
+from evade.nav.eskf import (E_ATT, E_BW, E_SW, E_VEL, N_ERR, UpdateWork, correct_state, innovation_nis_into,
+                             kalman_update_into, n_err_of, propagate_block, repropagate, update_work)
 from evade.nav.ins import I_HEIGHT, I_LAT, I_Q, I_SW, I_VEL, U_F, U_W, compensate_imu
 from evade.jit import kernel
+from evade.linalg import copy_matrix_into
 from evade.runlog import RunLog
 
 # the measurement blocks of a vehicle update, in the order of VehicleUpdate.nis_blocks / .accepted
@@ -134,48 +135,113 @@ def vehicle_update(x: np.ndarray, P: np.ndarray, u: np.ndarray, r_ra_b: np.ndarr
     return VehicleUpdate(*_vehicle_update(x, P, u, r_ra_b, meas))
 
 
+class VehicleWork(NamedTuple):
+    """Scratch arrays and results of :func:`vehicle_update_into` (:func:`vehicle_work`), allocated
+    once per block of CAN rows instead of per row."""
+
+    h: np.ndarray        # (3,) h(x) of (A.2)-(A.4)
+    H: np.ndarray        # (3, n) its Jacobian
+    dy: np.ndarray       # (3,) h(x) - y
+    R: np.ndarray        # (3, 3) diag of the rows' variances, for the blocks' gates
+    Hm: np.ndarray       # (3, n) the rows used, then
+    Rm: np.ndarray       # (3, 3) their variances
+    dym: np.ndarray      # (3,) and residuals
+    innov: np.ndarray    # (3,) VehicleUpdate.innov
+    nis_b: np.ndarray    # (2,) VehicleUpdate.nis_blocks
+    acc: np.ndarray      # (2,) VehicleUpdate.accepted
+    dx: np.ndarray       # (n,) VehicleUpdate.dx
+    P: np.ndarray        # (n, n) VehicleUpdate.P
+    upd: UpdateWork      # the gates' and the update's scratch, 3 rows
+
+
+@kernel
+def vehicle_work(n_err: int) -> VehicleWork:
+    return VehicleWork(np.empty(3), np.empty((3, n_err)), np.empty(3), np.empty((3, 3)), np.empty((3, n_err)),
+                       np.empty((3, 3)), np.empty(3), np.empty(3), np.empty(2), np.empty(2, np.int64), np.empty(n_err),
+                       np.empty((n_err, n_err)), update_work(3, n_err))
+
+
 @kernel
 def _vehicle_update(x: np.ndarray, P: np.ndarray, u: np.ndarray, r_ra_b: np.ndarray,
                     meas: VehicleMeasurement):
     """vehicle_update's compiled body: (dx, P, innov, nis_blocks, accepted, n_used)."""
+    w = vehicle_work(P.shape[0])
+    m = vehicle_update_into(x, P, u, r_ra_b, meas, w)
+    return w.dx, w.P, w.innov, w.nis_b, w.acc, m
+
+
+@kernel(refcounted=True)      # allocates; called by the NRT-free vehicle_update_into
+def vehicle_rows_into(x: np.ndarray, u: np.ndarray, r_ra_b: np.ndarray, meas: VehicleMeasurement,
+                      h: np.ndarray, H: np.ndarray) -> None:
+    """h(x) (3,) and its Jacobian H (3, n) of (A.2)-(A.4) at the filter step (x, raw IMU sample u):
+    the wheel row scaled by 1 + s_w unless at a zero-velocity update."""
     _, w_s = compensate_imu(u[U_F:U_F + 3].copy(), u[U_W:U_W + 3].copy(), x)
     acc_b = body_acceleration(x, u, meas.gravity_mps2)
     scaled = meas.use_wheel and not meas.zupt
-    h = vehicle_velocity_prediction(x, w_s, r_ra_b, acc_b, meas.tau_s, scaled)
-    H = vehicle_velocity_jacobian(x, w_s, r_ra_b, scaled)
-    dy = h - meas.y
-    innov = np.full(3, np.nan)
-    nis_b = np.full(2, np.nan)
-    acc = np.zeros(2, np.int64)
-    rows = np.zeros(3, np.bool_)
+    h[:] = vehicle_velocity_prediction(x, w_s, r_ra_b, acc_b, meas.tau_s, scaled)
+    H[:, :] = vehicle_velocity_jacobian(x, w_s, r_ra_b, scaled)
+
+
+@kernel(refcounted=False)
+def vehicle_update_into(x: np.ndarray, P: np.ndarray, u: np.ndarray, r_ra_b: np.ndarray,
+                        meas: VehicleMeasurement, w: VehicleWork) -> int:
+    """:func:`vehicle_update` into the scratch ``w`` (its dx, P, innov, nis_b, acc); returns the
+    number of measurement rows used. P is not overwritten (the result is w.P). Allocates nothing
+    but in vehicle_rows_into, so it runs without reference counting."""
+    vehicle_rows_into(x, u, r_ra_b, meas, w.h, w.H)
+    H, R, dy = w.H, w.R, w.dy
+    for i in range(3):
+        dy[i] = w.h[i] - meas.y[i]
+        w.innov[i] = np.nan
+        for j in range(3):
+            R[i, j] = 0.0
+    w.nis_b[0], w.nis_b[1] = np.nan, np.nan
+    w.acc[0], w.acc[1] = 0, 0
+    use0 = use1 = use2 = False
     if meas.zupt:
-        innov[:] = dy
-        nis_b[A_NHC] = innovation_nis(P, H, np.diag(meas.var), dy)
-        if nis_b[A_NHC] <= meas.gate_3dof:
-            acc[A_NHC] = 1
-            rows[:] = True
+        for i in range(3):
+            w.innov[i] = dy[i]
+            R[i, i] = meas.var[i]
+        w.nis_b[A_NHC] = innovation_nis_into(P, H, R, dy, w.upd)
+        if w.nis_b[A_NHC] <= meas.gate_3dof:
+            w.acc[A_NHC] = 1
+            use0 = use1 = use2 = True
     else:
         if meas.use_wheel:
-            innov[0] = dy[0]
-            nis_b[A_WHEEL] = innovation_nis(P, H[0:1].copy(), np.diag(meas.var[0:1].copy()), dy[0:1].copy())
-            if nis_b[A_WHEEL] <= meas.gate_1dof:
-                acc[A_WHEEL] = 1
-                rows[0] = True
+            w.innov[0] = dy[0]
+            R[0, 0] = meas.var[0]
+            w.nis_b[A_WHEEL] = innovation_nis_into(P, H[0:1], R[0:1, 0:1], dy[0:1], w.upd)
+            if w.nis_b[A_WHEEL] <= meas.gate_1dof:
+                w.acc[A_WHEEL] = 1
+                use0 = True
         if meas.use_nhc:
-            innov[1:3] = dy[1:3]
-            nis_b[A_NHC] = innovation_nis(P, H[1:3].copy(), np.diag(meas.var[1:3].copy()), dy[1:3].copy())
-            if nis_b[A_NHC] <= meas.gate_2dof:
-                acc[A_NHC] = 1
-                rows[1] = True
-                rows[2] = True
-    idx = np.flatnonzero(rows)
-    m = idx.shape[0]
+            w.innov[1], w.innov[2] = dy[1], dy[2]
+            R[1, 1], R[2, 2] = meas.var[1], meas.var[2]
+            w.nis_b[A_NHC] = innovation_nis_into(P, H[1:3], R[1:3, 1:3], dy[1:3], w.upd)
+            if w.nis_b[A_NHC] <= meas.gate_2dof:
+                w.acc[A_NHC] = 1
+                use1 = use2 = True
+    use = (use0, use1, use2)
+    m = 0
+    for i in range(3):              # the used rows (np.flatnonzero order), their R = diag(var)
+        if use[i]:
+            for j in range(H.shape[1]):
+                w.Hm[m, j] = H[i, j]
+            w.dym[m] = dy[i]
+            m += 1
     if m == 0:
-        return np.zeros(P.shape[0]), P.copy(), innov, nis_b, acc, 0
-    Hm = np.ascontiguousarray(H[idx])
-    Rm = np.diag(meas.var[idx].copy())
-    dx, Pn = kalman_update(P, Hm, Rm, dy[idx].copy(), P)
-    return dx, Pn, innov, nis_b, acc, m
+        for i in range(P.shape[0]):
+            w.dx[i] = 0.0
+        copy_matrix_into(P, w.P)
+        return 0
+    k = 0
+    for i in range(3):
+        if use[i]:
+            for j in range(m):
+                w.Rm[k, j] = meas.var[i] if j == k else 0.0
+            k += 1
+    kalman_update_into(P, w.Hm[:m], w.Rm[:m, :m], w.dym[:m], P, w.dx, w.P, w.upd)
+    return m
 
 
 # ---------------------------------------------------------------- re-applied in the full reprocessing
@@ -238,6 +304,7 @@ def repropagate_with_vehicle_updates(k_from: int, k_to: int, q_psd: np.ndarray, 
     the re-run state."""
     nb = buf_t.shape[0]
     cap = log_k.shape[0]
+    work = vehicle_work(buf_P.shape[1])
     k_prev = k_from
     for e in range(count):
         i = (first + e) % cap
@@ -247,10 +314,9 @@ def repropagate_with_vehicle_updates(k_from: int, k_to: int, q_psd: np.ndarray, 
         repropagate(k_prev, k, q_psd, bias_rate_per_s, dt_nominal, gap_var, buf_t, buf_x, buf_P, buf_u)
         s = k % nb
         meas = logged_measurement(log_y, log_var, log_flags, log_scalars, i)
-        dx, Pn, _, _, _, m = _vehicle_update(buf_x[s], buf_P[s], buf_u[s], r_ra_b, meas)
-        if m:
-            buf_x[s] = correct_state(buf_x[s], dx)
-            buf_P[s] = Pn
+        if vehicle_update_into(buf_x[s], buf_P[s], buf_u[s], r_ra_b, meas, work):
+            buf_x[s] = correct_state(buf_x[s], work.dx)
+            copy_matrix_into(work.P, buf_P[s])
         k_prev = k
     if k_prev < k_to:
         repropagate(k_prev, k_to, q_psd, bias_rate_per_s, dt_nominal, gap_var, buf_t, buf_x, buf_P, buf_u)
@@ -446,12 +512,26 @@ def vehicle_aid_step(setup: VehicleAidSetup, v_fl: float, v_fr: float, v_rl: flo
                      buf_P: np.ndarray, slot: int, log_k: np.ndarray, log_y: np.ndarray, log_var: np.ndarray,
                      log_flags: np.ndarray, log_scalars: np.ndarray, log_i: int, k: int, keep: bool,
                      counts: np.ndarray):
+    """One ``vehicle`` row at the filter's newest sample (:func:`vehicle_aid_step_in`, in a scratch
+    of its own; the arrays returned are new)."""
+    return vehicle_aid_step_in(setup, v_fl, v_fr, v_rl, v_rr, brake_pa, x, P, u, tau_s, maneuver, buf_x, buf_P, slot,
+                               log_k, log_y, log_var, log_flags, log_scalars, log_i, k, keep, counts,
+                               vehicle_work(P.shape[0]))
+
+
+@kernel
+def vehicle_aid_step_in(setup: VehicleAidSetup, v_fl: float, v_fr: float, v_rl: float, v_rr: float, brake_pa: float,
+                        x: np.ndarray, P: np.ndarray, u: np.ndarray, tau_s: float, maneuver: bool, buf_x: np.ndarray,
+                        buf_P: np.ndarray, slot: int, log_k: np.ndarray, log_y: np.ndarray, log_var: np.ndarray,
+                        log_flags: np.ndarray, log_scalars: np.ndarray, log_i: int, k: int, keep: bool,
+                        counts: np.ndarray, work: VehicleWork):
     """One ``vehicle`` row at the filter's newest sample k (state x, covariance P, raw IMU sample
     u): the measurement of :func:`prepare_measurement` and the update of :func:`vehicle_update` in
     one compiled call. The corrected state and covariance go into x, P (in place) and ring-buffer
     slot ``slot``; with ``keep`` (the full reprocessing) the measurement into entry ``log_i`` of a
     VehicleUpdateLog; the row's run-log counters are added to ``counts`` (AID_COUNTERS). Returns
-    (wheel reason code, formed, use_wheel, use_nhc, zupt, innov, nis_blocks, accepted, n_used)."""
+    (wheel reason code, formed, use_wheel, use_nhc, zupt, innov, nis_blocks, accepted, n_used),
+    the arrays those of the scratch ``work`` (:func:`vehicle_work`) once the row is formed."""
     g = normal_gravity(x[I_LAT], x[I_HEIGHT])
     reason, formed, y, var, use_wheel, use_nhc, zupt = _prepare_measurement(setup, v_fl, v_fr, v_rl, v_rr, brake_pa,
                                                                              x, u, g, maneuver)
@@ -461,7 +541,8 @@ def vehicle_aid_step(setup: VehicleAidSetup, v_fl: float, v_fr: float, v_rl: flo
         return reason, False, False, False, False, np.full(3, np.nan), np.full(2, np.nan), np.zeros(2, np.int64), 0
     meas = VehicleMeasurement(y, var, use_wheel, use_nhc, zupt, tau_s, g, setup.gates[0], setup.gates[1],
                               setup.gates[2])
-    dx, Pn, innov, nis_b, acc, m = _vehicle_update(x, P, u, setup.r_ra_b_m, meas)
+    m = vehicle_update_into(x, P, u, setup.r_ra_b_m, meas, work)
+    acc = work.acc
     if zupt:
         counts[C_ZUPT + (0 if acc[A_NHC] else 1)] += 1
     else:
@@ -470,13 +551,13 @@ def vehicle_aid_step(setup: VehicleAidSetup, v_fl: float, v_fr: float, v_rl: flo
         if use_nhc:
             counts[C_NHC + (0 if acc[A_NHC] else 1)] += 1
     if m:
-        x[:] = correct_state(x, dx)
-        P[:, :] = Pn
+        x[:] = correct_state(x, work.dx)
+        copy_matrix_into(work.P, P)
         buf_x[slot] = x
         buf_P[slot] = P
         if keep:
             log_measurement(log_k, log_y, log_var, log_flags, log_scalars, log_i, k, meas)
-    return reason, True, use_wheel, use_nhc, zupt, innov, nis_b, acc, m
+    return reason, True, use_wheel, use_nhc, zupt, work.innov, work.nis_b, acc, m
 
 
 @kernel
@@ -506,6 +587,7 @@ def propagate_with_vehicle_rows(setup: VehicleAidSetup, x: np.ndarray, P: np.nda
     tp = t_prev
     i = 0
     gaps = 0
+    work = vehicle_work(P.shape[0])
     for j in range(m + 1):
         e = row_end[j] if j < m else n
         if e > i:
@@ -524,10 +606,10 @@ def propagate_with_vehicle_rows(setup: VehicleAidSetup, x: np.ndarray, P: np.nda
         if t_row < last_t + setup.period_s - 1e-9:
             continue
         k = k_prev + i
-        _, formed, _, _, _, _, _, _, n_used = vehicle_aid_step(
+        _, formed, _, _, _, _, _, _, n_used = vehicle_aid_step_in(
             setup, row_v[j, 0], row_v[j, 1], row_v[j, 2], row_v[j, 3], row_v[j, 4], x, P, up, max(0.0, t_row - tp),
             maneuver[j], buf_x, buf_P, k % nb, log_k, log_y, log_var, log_flags, log_scalars, log_n % nl, k, keep,
-            counts)
+            counts, work)
         if not formed:
             continue
         last_t = t_row

@@ -61,8 +61,8 @@ from evade.nav.ins import (I_BA, I_BW, I_HEIGHT, I_LA, I_LAT, I_LON, I_MA, I_MW,
                            MIS_COL, MIS_ROW, N_U, SYM_COL, SYM_ROW, U_F, U_W, MechaniseWork, compensate_imu,
                            compensate_imu_into, imu_error_matrix, mechanise_into, mechanise_work)
 from evade.jit import kernel
-from evade.linalg import (copy_matrix_into, copy_vector_into, matmul_abt, matmul_small, matvec_small,
-                          solve_spd_right, symmetrise, symmetrise_in_place)
+from evade.linalg import (copy_matrix_into, copy_vector_into, matmul_abt, matmul_abt_into, matmul_small,
+                          matmul_small_into, solve_spd_right_into, symmetrise)
 
 # offsets into the error state dx, the rows/columns of P and the columns of H (module docstring)
 N_ERR = 15
@@ -577,39 +577,125 @@ def innovation_covariance(C: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.nda
 
 @kernel
 def innovation_nis(P: np.ndarray, H: np.ndarray, R: np.ndarray, dy: np.ndarray) -> float:
-    """Normalised innovation squared dy^T (H P H^T + R)^-1 dy, the chi-square gate statistic."""
-    S = innovation_covariance(P, H, R)
+    """Normalised innovation squared dy^T (H P H^T + R)^-1 dy, the chi-square gate statistic
+    (:func:`innovation_nis_into` in a scratch of its own)."""
+    return innovation_nis_into(P, H, R, dy, update_work(dy.shape[0], P.shape[0]))
+
+
+@kernel(refcounted=True)       # numpy's general solve allocates; the NRT-free NIS's rare branch
+def general_nis(S: np.ndarray, dy: np.ndarray) -> float:
+    """dy^T S^-1 dy by numpy's general solve (S not positive definite)."""
+    return float(dy @ np.linalg.solve(S, dy))
+
+
+@kernel(refcounted=False)
+def innovation_nis_into(P: np.ndarray, H: np.ndarray, R: np.ndarray, dy: np.ndarray, w: UpdateWork) -> float:
+    """Normalised innovation squared dy^T (H P H^T + R)^-1 dy, the chi-square gate statistic, in the
+    leading rows of the scratch ``w`` (:class:`UpdateWork` for at least len(dy) rows): S of
+    :func:`innovation_covariance`, dy^T S^-1 by Cholesky. Allocates nothing."""
     m = dy.shape[0]
-    w = solve_spd_right(dy.reshape((1, m)), S)          # dy^T S^-1 (Cholesky)
-    if not np.isfinite(w[0, 0]):                        # S not positive definite: the general solve
-        return float(dy @ np.linalg.solve(S, dy))
+    HC, S = w.HC[:m], w.S[:m, :m]
+    matmul_small_into(H, P, HC)
+    matmul_abt_into(HC, H, S)                           # (3.40)
+    for i in range(m):
+        for j in range(m):
+            S[i, j] = S[i, j] + R[i, j]
+        w.b[0, i] = dy[i]
+    solve_spd_right_into(w.b[:, :m], S, w.low[:m, :m], w.z[:m], w.bs[:, :m])   # dy^T S^-1 (Cholesky)
+    if not np.isfinite(w.bs[0, 0]):                     # S not positive definite: the general solve
+        return general_nis(S, dy)
     nis = 0.0
     for i in range(m):
-        nis += w[0, i] * dy[i]
+        nis += w.bs[0, i] * dy[i]
     return nis
+
+
+class UpdateWork(NamedTuple):
+    """Scratch arrays of :func:`kalman_update_into` for m rows and n error states
+    (:func:`update_work`)."""
+
+    HC: np.ndarray     # (m, n) H C
+    S: np.ndarray      # (m, m) H C H^T + R
+    K: np.ndarray      # (n, m) the gain
+    low: np.ndarray    # (m, m) Cholesky factor of S
+    z: np.ndarray      # (m,)
+    HP: np.ndarray     # (m, n) H P, then H A^T
+    A: np.ndarray      # (n, n) K H P, then (I - K H) P
+    KR: np.ndarray     # (n, m) K R, then K R - A H^T
+    BK: np.ndarray     # (n, n) (K R - A H^T) K^T
+    b: np.ndarray      # (1, m) dy^T (innovation_nis_into)
+    bs: np.ndarray     # (1, m) dy^T S^-1
+
+
+@kernel
+def update_work(m: int, n: int) -> UpdateWork:
+    return UpdateWork(np.empty((m, n)), np.empty((m, m)), np.empty((n, m)), np.empty((m, m)), np.empty(m),
+                      np.empty((m, n)), np.empty((n, n)), np.empty((n, m)), np.empty((n, n)), np.empty((1, m)),
+                      np.empty((1, m)))
 
 
 @kernel
 def kalman_update(P: np.ndarray, H: np.ndarray, R: np.ndarray, dy: np.ndarray,
                   C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Measurement update (3.39)-(3.41) in Joseph form; with C != P the delayed form (3.43)-(3.45).
+    """Measurement update (3.39)-(3.41) in Joseph form as new arrays (dx, P+)
+    (:func:`kalman_update_into`)."""
+    n = P.shape[0]
+    dx = np.empty(n)
+    P_out = np.empty((n, n))
+    kalman_update_into(P, H, R, dy, C, dx, P_out, update_work(H.shape[0], n))
+    return dx, P_out
+
+
+@kernel(refcounted=True)       # numpy's general solve allocates; called on the NRT-free update's rare branch
+def general_gain_into(S: np.ndarray, HC: np.ndarray, K: np.ndarray) -> None:
+    """K = C H^T S^-1 by numpy's general solve (S symmetric, not positive definite)."""
+    K[:, :] = np.linalg.solve(S, HC).T
+
+
+@kernel(refcounted=False)
+def kalman_update_into(P: np.ndarray, H: np.ndarray, R: np.ndarray, dy: np.ndarray, C: np.ndarray,
+                       dx: np.ndarray, P_out: np.ndarray, w: UpdateWork) -> None:
+    """Measurement update (3.39)-(3.41) in Joseph form into dx, P_out (not aliasing P or C), in the
+    scratch ``w``; with C != P the delayed form (3.43)-(3.45).
 
     K = C H^T (H C H^T + R)^-1, dx = K dy, P+ = (I - K H) P (I - K H)^T + K R K^T, symmetrised.
     For C = P this is (3.39)-(3.41); the sub-optimal delayed update passes C = P (3.46) as well but
     H and dy from the validity time. Written for a few rows m and n ~ 16-35 states: with
     A = (I - K H) P = P - K (H P), P+ = A - A H^T K^T + K R K^T = A + (K R - A H^T) K^T (about
     3 m n^2 multiplications instead of the 2 n^3 of the dense products), the gain by a Cholesky
-    solve with S.
+    solve with S. ``w``: an :class:`UpdateWork` for at least m rows (its leading rows are used).
+    Allocates nothing (no reference counting).
     """
-    HC = matmul_small(H, C)
-    S = matmul_abt(HC, H) + R                                   # (3.40)
-    K = solve_spd_right(HC.T, S)                                # C H^T S^-1 (C symmetric)
+    m, n = H.shape
+    HC, S, K, HP, KR = w.HC[:m], w.S[:m, :m], w.K[:, :m], w.HP[:m], w.KR[:, :m]
+    matmul_small_into(H, C, HC)
+    matmul_abt_into(HC, H, S)                                   # (3.40)
+    for i in range(m):
+        for j in range(m):
+            S[i, j] = S[i, j] + R[i, j]
+    solve_spd_right_into(HC.T, S, w.low[:m, :m], w.z[:m], K)    # C H^T S^-1 (C symmetric)
     if not np.isfinite(K[0, 0]):                                # S not positive definite: the general solve
-        K = np.linalg.solve(S, HC).T.copy()
-    dx = matvec_small(K, dy)                                    # (3.41)
-    A = P - matmul_small(K, matmul_small(H, P))                 # (I - K H) P
-    B = matmul_small(K, R) - matmul_small(H, A.T).T             # K R - A H^T
-    return dx, symmetrise_in_place(A + matmul_abt(B, K))        # A (I - K H)^T + K R K^T = A + B K^T
+        general_gain_into(S, HC, K)
+    for i in range(n):                                          # (3.41)
+        acc = 0.0
+        for p in range(m):
+            acc += K[i, p] * dy[p]
+        dx[i] = acc
+    matmul_small_into(H, P, HP)
+    matmul_small_into(K, HP, w.A)
+    for i in range(n):                                          # (I - K H) P
+        for j in range(n):
+            w.A[i, j] = P[i, j] - w.A[i, j]
+    matmul_small_into(K, R, KR)
+    matmul_small_into(H, w.A.T, HP)
+    for i in range(n):                                          # K R - A H^T
+        for j in range(m):
+            KR[i, j] = KR[i, j] - HP[j, i]
+    matmul_abt_into(KR, K, w.BK)
+    for i in range(n):                                          # A (I - K H)^T + K R K^T = A + B K^T
+        for j in range(n):
+            P_out[i, j] = w.A[i, j] + w.BK[i, j]
+    symmetrise(P_out)
 
 
 @kernel
