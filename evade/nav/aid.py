@@ -171,7 +171,7 @@ def _vehicle_update(x: np.ndarray, P: np.ndarray, u: np.ndarray, r_ra_b: np.ndar
 
 
 @kernel(refcounted=True)      # allocates; called by the NRT-free vehicle_update_into
-def vehicle_rows_into(x: np.ndarray, u: np.ndarray, r_ra_b: np.ndarray, meas: VehicleMeasurement,
+def vehicle_measurement_model_into(x: np.ndarray, u: np.ndarray, r_ra_b: np.ndarray, meas: VehicleMeasurement,
                       h: np.ndarray, H: np.ndarray) -> None:
     """h(x) (3,) and its Jacobian H (3, n) of (A.2)-(A.4) at the filter step (x, raw IMU sample u):
     the wheel row scaled by 1 + s_w unless at a zero-velocity update."""
@@ -187,8 +187,8 @@ def vehicle_update_into(x: np.ndarray, P: np.ndarray, u: np.ndarray, r_ra_b: np.
                         meas: VehicleMeasurement, w: VehicleWork) -> int:
     """:func:`vehicle_update` into the scratch ``w`` (its dx, P, innov, nis_b, acc); returns the
     number of measurement rows used. P is not overwritten (the result is w.P). Allocates nothing
-    but in vehicle_rows_into, so it runs without reference counting."""
-    vehicle_rows_into(x, u, r_ra_b, meas, w.h, w.H)
+    but in vehicle_measurement_model_into, so it runs without reference counting."""
+    vehicle_measurement_model_into(x, u, r_ra_b, meas, w.h, w.H)
     H, R, dy = w.H, w.R, w.dy
     for i in range(3):
         dy[i] = w.h[i] - meas.y[i]
@@ -618,13 +618,6 @@ def propagate_with_vehicle_rows(setup: VehicleAidSetup, x: np.ndarray, P: np.nda
     return i, m, gaps, last_t, log_n
 
 
-def vehicle_row_arrays(rows: list[Mapping[str, float]]) -> tuple[np.ndarray, np.ndarray]:
-    """(t (n,), values (n, 5): row_values) of vehicle_rows' rows, for propagate_with_vehicle_rows."""
-    t = np.array([float(r["t"]) for r in rows], float)
-    v = np.array([row_values(r) for r in rows], float).reshape(len(rows), 5)
-    return t, v
-
-
 @dataclass
 class RowThinner:
     """nav.vehicle_aid_rate_hz: keep the first CAN row at least one period after the kept one (the
@@ -671,11 +664,20 @@ def vehicle_records(vehicle: pd.DataFrame) -> list[dict[str, float]]:
 
 
 def vehicle_rows(vehicle: pd.DataFrame | None, profile: Any, log: RunLog, stage: str = "nav") -> list[dict[str, float]]:
-    """The ``vehicle`` rows the vehicle-motion aiding uses (t, wheel_speed_*, brake_pressure),
-    thinned to nav.vehicle_aid_rate_hz; [] when no aid is switched on or the table lacks the wheels."""
+    """The ``vehicle`` rows the vehicle-motion aiding uses (:func:`vehicle_row_table`), one dict per
+    row; [] when no aid is switched on or the table lacks the wheels."""
+    table = vehicle_row_table(vehicle, profile, log, stage)
+    return [] if table is None else table.to_dict("records")
+
+
+def vehicle_row_table(vehicle: pd.DataFrame | None, profile: Any, log: RunLog,
+                      stage: str = "nav") -> pd.DataFrame | None:
+    """The ``vehicle`` rows the vehicle-motion aiding uses (t, wheel_speed_*, brake_pressure as
+    floats, :func:`vehicle_frame`), thinned to nav.vehicle_aid_rate_hz; None when no aid is
+    switched on or the table lacks the wheels (the reason in the run log)."""
     nav = profile["nav"]
     if not (nav["wheel_aiding"] or nav["nhc_aiding"] or nav["zupt_aiding"]):
-        return []
+        return None
     need = ("t",) + (WHEEL_COLUMNS if nav["wheel_aiding"] else ())
     if vehicle is None or len(vehicle) == 0 or any(c not in vehicle for c in need):
         if nav["wheel_aiding"] or nav["zupt_aiding"]:
@@ -683,17 +685,36 @@ def vehicle_rows(vehicle: pd.DataFrame | None, profile: Any, log: RunLog, stage:
                         f"{', '.join(need)} (wheel speeds [m/s] of the vehicle CAN, [signals]): "
                         "no wheel-speed or zero-velocity updates", key="no_wheel_speeds")
         if vehicle is None or "t" not in vehicle or not nav["nhc_aiding"]:
-            return []
+            return None
     unset = unset_geometry_keys(profile)
     if unset:
         log.warning(stage, "nav.wheel_aiding / nhc_aiding / zupt_aiding: the rear-axle lever arm needs "
                     f"{', '.join(unset)}, unset in the profile: no vehicle-motion updates "
                     "(set them, or the aids off)", key="aid_geometry_unset")
-        return []
+        return None
     v = vehicle_frame(vehicle)
-    # thinned on the time column first: only the kept rows become dicts (a one-hour drive's CAN
-    # rows as dicts took seconds)
-    return v.iloc[thinned_rows(v["t"].to_numpy(), 1.0 / float(nav["vehicle_aid_rate_hz"]))].to_dict("records")
+    return v.iloc[thinned_rows(v["t"].to_numpy(), 1.0 / float(nav["vehicle_aid_rate_hz"]))]
+
+
+def vehicle_table_arrays(table: pd.DataFrame | None) -> tuple[np.ndarray, np.ndarray]:
+    """(t (n,), values (n, 5)) of :func:`vehicle_row_table`'s rows, the columns of
+    :func:`row_values` (NaN for a column the table lacks), column by column: for
+    propagate_with_vehicle_rows."""
+    if table is None or len(table) == 0:
+        return np.zeros(0), np.zeros((0, 5))
+    n = len(table)
+    v = np.full((n, 5), np.nan)
+    for j, c in enumerate(ALL_WHEEL_COLUMNS + ("brake_pressure",)):
+        if c in table:
+            v[:, j] = table[c].to_numpy(np.float64)
+    return table["t"].to_numpy(np.float64).copy(), v
+
+
+def vehicle_row(t: np.ndarray, values: np.ndarray, i: int) -> dict[str, float]:
+    """Row i of :func:`vehicle_table_arrays` as the dict NavigationFilter.on_vehicle reads."""
+    row = {"t": float(t[i])}
+    row.update(zip(ALL_WHEEL_COLUMNS + ("brake_pressure",), map(float, values[i])))
+    return row
 
 
 @kernel

@@ -362,7 +362,7 @@ class NavigationFilter:
                               row_end: np.ndarray, row_t: np.ndarray, row_v: np.ndarray,
                               maneuver: np.ndarray) -> tuple[int, int]:
         """feed_imu(t, u) with the ``vehicle`` rows j passed to on_vehicle after the first
-        row_end[j] samples (row_t, row_v: evade.nav.aid.vehicle_row_arrays; maneuver: the
+        row_end[j] samples (row_t, row_v: evade.nav.aid.vehicle_table_arrays; maneuver: the
         manoeuvre flag at each row), in one compiled call (propagate_with_vehicle_rows): the
         samples and CAN rows between two GNSS epochs, with the same results as the calls one event
         at a time. Returns (samples done, rows done). It does nothing, (0, 0), where only those

@@ -16,7 +16,7 @@ import pandas as pd
 from evade.errors import ConfigError, DataError
 from evade.faults import IMU_GAP, M_FRAME_UNCONVERGED, FaultEvent
 from evade.frames import frame_of_columns
-from evade.nav.aid import WHEEL_COLUMNS, event_order, vehicle_row_arrays, vehicle_rows
+from evade.nav.aid import WHEEL_COLUMNS, event_order, vehicle_row, vehicle_row_table, vehicle_table_arrays
 from evade.nav.bridge import Bridge, bridge_imu_gaps
 from evade.nav.eskf import E_SW, N_MEAS
 from evade.nav.filter import ERR_NAMES, IMU_ERR_NAMES, SCALE_NAME, STAGE, NavigationFilter
@@ -127,8 +127,10 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
     t, u = bridge.t, bridge.u
     flag = _maneuver_flag(tables.get("commands"), t, log)
     n = len(t)
-    vrows = vehicle_rows(tables.get("vehicle"), profile, log)
-    scale_state = bool(profile["nav"]["wheel_aiding"]) and bool(vrows) and all(c in vrows[0] for c in WHEEL_COLUMNS)
+    vtab = vehicle_row_table(tables.get("vehicle"), profile, log)
+    row_t, row_v = vehicle_table_arrays(vtab)     # the CAN rows the aids read, as arrays (vehicle_row: one as a dict)
+    scale_state = (bool(profile["nav"]["wheel_aiding"]) and len(row_t) > 0
+                   and all(c in vtab.columns for c in WHEEL_COLUMNS))
     nf = NavigationFilter(profile, log, record_history=smoother == "rts" or history_out is not None,
                           sample_time_s=dt_nominal, scale_state=scale_state)
     nf.set_bridge_nodes(t[bridge.node])
@@ -142,13 +144,12 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
     upd = np.zeros(n, bool)
     course = np.zeros(n, bool)
     t_avail = np.array([r["t_avail"] for r in rows], float)
-    events = event_order(t_avail, np.array([r["t"] for r in vrows], float))
-    ends = np.searchsorted(t, np.concatenate([t_avail, [r["t"] for r in vrows]]), side="right")
+    events = event_order(t_avail, row_t)
+    ends = np.searchsorted(t, np.concatenate([t_avail, row_t]), side="right")
     # the CAN rows between two GNSS epochs go to the filter in one compiled call where it can take
     # them (NavigationFilter.feed_imu_with_vehicle), else one event at a time
     n_g = len(rows)
-    row_t, row_v = vehicle_row_arrays(vrows)
-    row_flag = flag[np.maximum(ends[n_g:] - 1, 0)] if len(vrows) else np.zeros(0, bool)
+    row_flag = flag[np.maximum(ends[n_g:] - 1, 0)] if len(row_t) else np.zeros(0, bool)
     is_gnss = events < n_g
     next_gnss = np.searchsorted(np.flatnonzero(is_gnss), np.arange(len(events)))
     next_gnss = np.append(np.flatnonzero(is_gnss), len(events))[next_gnss]    # position of the next GNSS event
@@ -176,7 +177,7 @@ def run_nav_solutions(tables: Mapping[str, pd.DataFrame], profile: Any, log: Run
             continue
         nf.set_maneuver(bool(flag[i - 1]))
         if j >= n_g:
-            nf.on_vehicle(vrows[j - n_g])
+            nf.on_vehicle(vehicle_row(row_t, row_v, j - n_g))
             continue
         row = rows[j]
         rep = nf.on_gnss(row)

@@ -222,6 +222,40 @@ def test_vehicle_rows_thin_the_records_as_the_streaming_feed_does():
     assert len(got) == len(df) - 4 and got == want
 
 
+def test_the_replays_row_arrays_are_the_rows_values():
+    """The replay reads the thinned CAN rows as arrays (vehicle_table_arrays): each row equals
+    row_values of vehicle_rows' dict, NaN for a column the table lacks (here the front wheels and
+    the brake), and vehicle_row gives the dict NavigationFilter.on_vehicle reads back."""
+    import math
+
+    import pandas as pd
+
+    from evade.nav.aid import row_values, vehicle_row, vehicle_row_table, vehicle_rows, vehicle_table_arrays
+    from evade.runlog import RunLog
+
+    rng = np.random.default_rng(3)
+    t = np.cumsum(rng.uniform(0.005, 0.015, 500))
+    df = pd.DataFrame({"t": t, "wheel_speed_rl": rng.uniform(0, 30, t.size),
+                       "wheel_speed_rr": rng.uniform(0, 30, t.size)})
+    df.loc[7, "wheel_speed_rl"] = np.nan
+    prof = defaults()
+    prof["nav"]["wheel_aiding"] = True
+    rows = vehicle_rows(df, prof, RunLog())
+    row_t, row_v = vehicle_table_arrays(vehicle_row_table(df, prof, RunLog()))
+    assert row_v.shape == (len(rows), 5)
+    assert np.array_equal(row_t, [r["t"] for r in rows])
+    assert np.array_equal(row_v, np.array([row_values(r) for r in rows]), equal_nan=True)
+    assert np.isnan(row_v[:, [0, 1, 4]]).all()
+    for i in (0, 3, len(rows) - 1):
+        back = vehicle_row(row_t, row_v, i)
+        assert back["t"] == rows[i]["t"]
+        assert all(a == b or (math.isnan(a) and math.isnan(b)) for a, b in zip(row_values(back), row_values(rows[i])))
+    prof["nav"].update(wheel_aiding=False, nhc_aiding=False, zupt_aiding=False)
+    assert vehicle_row_table(df, prof, RunLog()) is None
+    t0, v0 = vehicle_table_arrays(None)
+    assert t0.shape == (0,) and v0.shape == (0, 5)
+
+
 @pytest.mark.parametrize("case", ["wheel_and_nhc", "braking", "in_maneuver", "zupt", "gated"])
 def test_fused_vehicle_step_equals_prepare_update_and_correct(case):
     """vehicle_aid_step (the filter's one compiled call per CAN row) is prepare_measurement, then
