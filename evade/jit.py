@@ -35,6 +35,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import sys
 import types
 from pathlib import Path
 from typing import Any, Callable, Iterable
@@ -254,11 +255,42 @@ class _CacheWithSources(FunctionCache):
     def load_overload(self, sig, target_context):
         self._stamp_with_sources()
         _listen_to_compiles()
-        return super().load_overload(sig, target_context)
+        try:
+            return super().load_overload(sig, target_context)
+        except Exception as exc:       # noqa: BLE001 - a damaged entry: compile the kernel again
+            self._forget_damaged_entry(exc)
+            return None
 
     def save_overload(self, sig, data):
         self._stamp_with_sources()
-        return super().save_overload(sig, data)
+        try:
+            return super().save_overload(sig, data)
+        except OSError as exc:         # cache full or not writable: the compiled kernel still runs
+            _say(f"evade: could not cache the compiled kernel {self._kernel_name()} in {self._cache_path} ({exc}): "
+                 "it is compiled again in the next process")
+
+    def _kernel_name(self) -> str:
+        return f"{self._py_func.__module__}.{self._py_func.__qualname__}"
+
+    def _forget_damaged_entry(self, exc: Exception) -> None:
+        """A cache entry numba cannot read (cut short by a full disk or a killed process, written by
+        something else): say which, and remove its index when that is the unreadable part, so that
+        the kernel compiles and its new entry replaces the old one (numba's save re-reads the index)."""
+        index = self._cache_file._index_path
+        try:
+            self._cache_file._load_index()
+        except Exception:              # noqa: BLE001 - the index itself is damaged
+            try:
+                os.remove(index)
+            except OSError:
+                pass
+        _say(f"evade: the cached kernel {self._kernel_name()} in {self._cache_path} could not be read "
+             f"({type(exc).__name__}: {exc}): compiling it again")
+
+
+def _say(message: str) -> None:
+    """One line on stderr (the CLI's compile report goes there too)."""
+    print(message, file=sys.stderr, flush=True)
 
 
 def _content_folder(py_func: Callable[..., Any], stamp: Any) -> str:

@@ -336,3 +336,54 @@ def test_a_numba_without_the_engines_symbol_set_rebuilds_evades_entries_its_own_
     state = ("kernel", jit._LINKING_ON_DEMAND, (b"elf", b"bitcode", frozenset({"f"})))
     assert jit._unserialize_linking_on_demand(Codegen(), state) == "numba's library"
     assert seen == [("kernel", "object", (b"elf", b"bitcode"))]
+
+
+def _run_toy_raw(where: Path, cache: Path, script: str = "run.py") -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, script], cwd=where, env=_env(cache), capture_output=True, text=True)
+
+
+@pytest.mark.parametrize("part", ["data", "index"])
+def test_a_damaged_cache_entry_is_compiled_again_and_replaced(tmp_path, part):
+    """A cache entry cut short (a full disk, a killed process) is not a numba traceback: the
+    replay says which kernel and folder, compiles it again and the new entry replaces the
+    damaged one, so the next process loads it."""
+    cache = tmp_path / "cache"
+    _write_toy(tmp_path / "src", "2.0")
+    first = _run_toy(tmp_path / "src", cache)
+    assert first["compiled"] == 2
+    folder = Path(first["folder"])
+    files = sorted(folder.glob("evade_toy.shifted-*" + (".nbc" if part == "data" else ".nbi")))
+    assert files
+    for f in files:
+        f.write_bytes(f.read_bytes()[:40])
+    proc = _run_toy_raw(tmp_path / "src", cache)
+    assert proc.returncode == 0, proc.stderr
+    again = json.loads(proc.stdout)
+    assert again["value"] == 3.0 and again["compiled"] == 1          # the helper still loads
+    assert "evade: the cached kernel evade_toy.shifted in " in proc.stderr
+    assert "could not be read (UnpicklingError" in proc.stderr and "compiling it again" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    healed = _run_toy(tmp_path / "src", cache)
+    assert healed["value"] == 3.0 and healed["compiled"] == 0
+
+
+def test_a_cache_that_cannot_be_written_still_runs_the_kernel(tmp_path):
+    """Saving a compiled kernel that fails (here numba's write raising ENOSPC) is one line on
+    stderr; the kernel runs all the same, and the next process compiles it again."""
+    cache = tmp_path / "cache"
+    _write_toy(tmp_path / "src", "2.0")
+    (tmp_path / "src" / "full.py").write_text(textwrap.dedent("""
+        import errno
+        from numba.core.caching import IndexDataCacheFile
+        def no_space(self, key, data):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        IndexDataCacheFile.save = no_space
+        exec(open("run.py").read())
+    """))
+    proc = _run_toy_raw(tmp_path / "src", cache, "full.py")
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["value"] == 3.0 and out["compiled"] == 2
+    assert "evade: could not cache the compiled kernel evade_toy.shifted in " in proc.stderr
+    assert "No space left on device" in proc.stderr and "Traceback" not in proc.stderr
+    assert _run_toy(tmp_path / "src", cache)["compiled"] == 2
