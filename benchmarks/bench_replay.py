@@ -111,10 +111,16 @@ def drive_for(seconds: float, evade: list[str]) -> Path:
     return path
 
 
+# The replaying process reads evade's modules from their cached bytecode, as an installed evade
+# does (pip compiles it at install): with PYTHONDONTWRITEBYTECODE set, as on the project's VM,
+# an editable install would compile its 80-odd modules from source at every start (0.13-0.25 s).
+CHILD_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
 def replay_once(drive: Path, out: Path, report: bool) -> dict:
     t = time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", CHILD, str(time.time()), str(drive), str(out), "1" if report else "0"],
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, env=CHILD_ENV)
     wall = time.perf_counter() - t
     if proc.returncode != 0:
         raise SystemExit(f"replay of {drive} failed:\n{proc.stderr[-3000:]}")
