@@ -172,7 +172,7 @@ def _vehicle_update(x: np.ndarray, P: np.ndarray, u: np.ndarray, r_ra_b: np.ndar
 
 @kernel(refcounted=True)      # allocates; called by the NRT-free vehicle_update_into
 def vehicle_measurement_model_into(x: np.ndarray, u: np.ndarray, r_ra_b: np.ndarray, meas: VehicleMeasurement,
-                      h: np.ndarray, H: np.ndarray) -> None:
+                                   h: np.ndarray, H: np.ndarray) -> None:
     """h(x) (3,) and its Jacobian H (3, n) of (A.2)-(A.4) at the filter step (x, raw IMU sample u):
     the wheel row scaled by 1 + s_w unless at a zero-velocity update."""
     _, w_s = compensate_imu(u[U_F:U_F + 3].copy(), u[U_W:U_W + 3].copy(), x)

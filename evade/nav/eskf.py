@@ -61,8 +61,8 @@ from evade.nav.ins import (I_BA, I_BW, I_HEIGHT, I_LA, I_LAT, I_LON, I_MA, I_MW,
                            MIS_COL, MIS_ROW, N_U, SYM_COL, SYM_ROW, U_F, U_W, MechaniseWork, compensate_imu,
                            compensate_imu_into, imu_error_matrix, mechanise_into, mechanise_work)
 from evade.jit import kernel
-from evade.linalg import (copy_matrix_into, copy_vector_into, matmul_abt, matmul_abt_into, matmul_small,
-                          matmul_small_into, solve_spd_right_into, symmetrise)
+from evade.linalg import (copy_matrix_into, copy_vector_into, matmul_abt_into, matmul_small_into, solve_spd_right_into,
+                          symmetrise)
 
 # offsets into the error state dx, the rows/columns of P and the columns of H (module docstring)
 N_ERR = 15
@@ -572,7 +572,21 @@ def course_jacobian(x: np.ndarray) -> np.ndarray:
 @kernel
 def innovation_covariance(C: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:
     """S = H C H^T + R (3.40), with explicit loops that skip the zero entries of H."""
-    return matmul_abt(matmul_small(H, C), H) + R
+    m = H.shape[0]
+    HC = np.empty((m, C.shape[0]))
+    S = np.empty((m, m))
+    matmul_small_into(H, C, HC)
+    innovation_covariance_into(HC, H, R, S)
+    return S
+
+
+@kernel(inline="always")
+def innovation_covariance_into(HC: np.ndarray, H: np.ndarray, R: np.ndarray, S: np.ndarray) -> None:
+    """S = (H C) H^T + R (3.40) from the product H C."""
+    matmul_abt_into(HC, H, S)
+    for i in range(S.shape[0]):
+        for j in range(S.shape[1]):
+            S[i, j] = S[i, j] + R[i, j]
 
 
 @kernel
@@ -596,10 +610,8 @@ def innovation_nis_into(P: np.ndarray, H: np.ndarray, R: np.ndarray, dy: np.ndar
     m = dy.shape[0]
     HC, S = w.HC[:m], w.S[:m, :m]
     matmul_small_into(H, P, HC)
-    matmul_abt_into(HC, H, S)                           # (3.40)
+    innovation_covariance_into(HC, H, R, S)             # (3.40)
     for i in range(m):
-        for j in range(m):
-            S[i, j] = S[i, j] + R[i, j]
         w.b[0, i] = dy[i]
     solve_spd_right_into(w.b[:, :m], S, w.low[:m, :m], w.z[:m], w.bs[:, :m])   # dy^T S^-1 (Cholesky)
     if not np.isfinite(w.bs[0, 0]):                     # S not positive definite: the general solve
@@ -669,10 +681,7 @@ def kalman_update_into(P: np.ndarray, H: np.ndarray, R: np.ndarray, dy: np.ndarr
     m, n = H.shape
     HC, S, K, HP, KR = w.HC[:m], w.S[:m, :m], w.K[:, :m], w.HP[:m], w.KR[:, :m]
     matmul_small_into(H, C, HC)
-    matmul_abt_into(HC, H, S)                                   # (3.40)
-    for i in range(m):
-        for j in range(m):
-            S[i, j] = S[i, j] + R[i, j]
+    innovation_covariance_into(HC, H, R, S)                     # (3.40)
     solve_spd_right_into(HC.T, S, w.low[:m, :m], w.z[:m], K)    # C H^T S^-1 (C symmetric)
     if not np.isfinite(K[0, 0]):                                # S not positive definite: the general solve
         general_gain_into(S, HC, K)
