@@ -1014,6 +1014,7 @@ def _gnss_update(x_v: np.ndarray, C: np.ndarray, u_v: np.ndarray, epoch: GnssEpo
     R_f = np.zeros(N_MEAS)
     dy_f = np.zeros(N_MEAS)
     m_f = 0
+    w = update_work(N_MEAS, C.shape[0])      # the blocks' NIS and the update, in its leading rows
     # position (3.34), (C.26)
     dy = antenna_position_residual(x_v, r_ant_b, meas[M_LAT], meas[M_LON], meas[M_HEIGHT], v_ant, tau_s)
     H = position_jacobian(x_v, r_ant_b)
@@ -1021,7 +1022,7 @@ def _gnss_update(x_v: np.ndarray, C: np.ndarray, u_v: np.ndarray, epoch: GnssEpo
     time_offset_columns(H, H_v, v_ant, acc_n)
     var = epoch.sig_pos_m * epoch.sig_pos_m
     innov[M_LAT:M_LAT + 3] = dy
-    nis_b[B_POS] = innovation_nis(C, H, np.diag(var), dy)
+    nis_b[B_POS] = innovation_nis_into(C, H, np.diag(var), dy, w)
     m_f = _stack_rows(H_f, R_f, dy_f, m_f, H, var, dy)
     if nis_b[B_POS] <= setup.gate_3dof or epoch.force_pos:
         acc[B_POS] = 1
@@ -1031,7 +1032,7 @@ def _gnss_update(x_v: np.ndarray, C: np.ndarray, u_v: np.ndarray, epoch: GnssEpo
     H = H_v
     var = epoch.sig_vel_mps * epoch.sig_vel_mps
     innov[M_VEL:M_VEL + 3] = dy
-    nis_b[B_VEL] = innovation_nis(C, H, np.diag(var), dy)
+    nis_b[B_VEL] = innovation_nis_into(C, H, np.diag(var), dy, w)
     m_f = _stack_rows(H_f, R_f, dy_f, m_f, H, var, dy)
     if nis_b[B_VEL] <= setup.gate_3dof:
         acc[B_VEL] = 1
@@ -1042,17 +1043,18 @@ def _gnss_update(x_v: np.ndarray, C: np.ndarray, u_v: np.ndarray, epoch: GnssEpo
         H = course_jacobian(x_v)
         var = np.array([epoch.sig_course_rad * epoch.sig_course_rad])
         innov[M_COURSE] = dy[0]
-        nis_b[B_COURSE] = innovation_nis(C, H, np.diag(var), dy)
+        nis_b[B_COURSE] = innovation_nis_into(C, H, np.diag(var), dy, w)
         m_f = _stack_rows(H_f, R_f, dy_f, m_f, H, var, dy)
         if nis_b[B_COURSE] <= setup.gate_1dof:
             acc[B_COURSE] = 1
             m = _stack_rows(H_all, R_all, dy_all, m, H, var, dy)
-    nis_f = innovation_nis(C, H_f[0:m_f].copy(), np.diag(R_f[0:m_f].copy()), dy_f[0:m_f].copy())
+    nis_f = innovation_nis_into(C, H_f[0:m_f].copy(), np.diag(R_f[0:m_f].copy()), dy_f[0:m_f].copy(), w)
     if m == 0:
         return np.zeros(C.shape[0]), C.copy(), innov, nis_b, acc, np.nan, 0, nis_f, m_f
     Hm = H_all[0:m].copy()
     Rm = np.diag(R_all[0:m].copy())
     dym = dy_all[0:m].copy()
-    nis = innovation_nis(C, Hm, Rm, dym)
-    dx, Pn = kalman_update(C, Hm, Rm, dym, C)
+    nis = innovation_nis_into(C, Hm, Rm, dym, w)
+    dx, Pn = np.empty(C.shape[0]), np.empty(C.shape)
+    kalman_update_into(C, Hm, Rm, dym, C, dx, Pn, w)
     return dx, Pn, innov, nis_b, acc, nis, m, nis_f, m_f

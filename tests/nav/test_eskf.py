@@ -201,3 +201,33 @@ def test_update_loops_equal_the_dense_joseph_form_with_a_sparse_h_and_a_delayed_
         np.testing.assert_allclose(Pn, ikh @ P @ ikh.T + K @ R @ K.T, rtol=1e-10, atol=1e-12)
         assert np.array_equal(Pn, Pn.T)
         assert innovation_nis(c, H, R, dy) == pytest.approx(float(dy @ np.linalg.solve(S, dy)), rel=1e-12)
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_the_update_in_the_leading_rows_of_a_larger_scratch_equals_its_own(m):
+    """The vehicle and GNSS updates run kalman_update_into and innovation_nis_into in the leading
+    rows of one scratch for the most rows (UpdateWork of 7 rows here): the same bits as a scratch
+    of exactly m rows (the wrappers), and the dense Joseph form; the scratch's stale contents from
+    an earlier, larger update do not leak in."""
+    from evade.nav.eskf import innovation_nis_into, kalman_update_into, update_work
+    n = 16
+    rng = np.random.default_rng(m)
+    A = rng.normal(size=(n, n))
+    P = A @ A.T + np.eye(n)
+    H = rng.normal(size=(m, n)) * (rng.uniform(size=(m, n)) < 0.4)
+    H[:, 0] += 1.0
+    R = np.diag(rng.uniform(0.1, 1.0, m))
+    dy = rng.normal(size=m)
+    w = update_work(7, n)
+    H7, R7 = rng.normal(size=(7, n)), np.diag(rng.uniform(0.1, 1.0, 7))
+    kalman_update_into(P, H7, R7, rng.normal(size=7), P, np.empty(n), np.empty((n, n)), w)   # stale rows
+    dx, Pn = np.empty(n), np.empty((n, n))
+    kalman_update_into(P, H, R, dy, P, dx, Pn, w)
+    dx_own, Pn_own = kalman_update(P, H, R, dy, P)
+    assert np.array_equal(dx, dx_own) and np.array_equal(Pn, Pn_own)
+    assert innovation_nis_into(P, H, R, dy, w) == innovation_nis(P, H, R, dy)
+    S = H @ P @ H.T + R
+    K = P @ H.T @ np.linalg.inv(S)
+    ikh = np.eye(n) - K @ H
+    np.testing.assert_allclose(Pn, ikh @ P @ ikh.T + K @ R @ K.T, rtol=1e-10, atol=1e-12)
+    assert innovation_nis_into(P, H, R, dy, w) == pytest.approx(float(dy @ np.linalg.solve(S, dy)), rel=1e-12)
