@@ -101,10 +101,13 @@ def _compile_kernels(wheel: Path) -> None:
         _say(f"compiling the numba kernels of a replay and a simulation into the wheel (2 processes; {OPT_OUT}=0 skips it) ...")
         t0 = time.time()
         proc = subprocess.run([sys.executable, "-c", WARMUP], cwd=tmpdir, env=env, capture_output=True, text=True)
-        if proc.returncode != 0 or not (cache / "numba").is_dir():
+        if not (cache / "numba").is_dir():
             _say(f"warm-up failed (exit {proc.returncode}); the wheel ships without kernels, the first run "
                  f"compiles them:\n{proc.stderr[-2000:]}")
             return
+        if proc.returncode != 0:       # the kernels it did compile are whole entries (numba writes atomically)
+            _say(f"warm-up failed part-way (exit {proc.returncode}); the wheel ships the kernels it compiled, "
+                 f"the first run compiles the others:\n{proc.stderr[-2000:]}")
         n = _add_to_wheel(wheel, cache / "numba", f"{BUNDLE}/numba")     # the layout of the user cache
         _say(f"{n} kernel file(s) added to {wheel.name} in {time.time() - t0:.0f} s")
 

@@ -81,6 +81,36 @@ def test_kernels_are_added_to_the_wheel_with_its_record(backend, tmp_path):
     assert "toy/__init__.py" in names
 
 
+def _toy_wheel(tmp_path: Path) -> Path:
+    whl = tmp_path / "toy-1.0-py3-none-any.whl"
+    with zipfile.ZipFile(whl, "w") as zf:
+        data = b"x = 1\n"
+        zf.writestr("toy/__init__.py", data)
+        digest = base64.urlsafe_b64encode(hashlib.sha256(data).digest()).rstrip(b"=").decode()
+        zf.writestr("toy-1.0.dist-info/RECORD", f"toy/__init__.py,sha256={digest},6\ntoy-1.0.dist-info/RECORD,,\n")
+    return whl
+
+
+@pytest.mark.parametrize("compiled_some", [True, False])
+def test_a_warm_up_that_fails_part_way_still_ships_what_it_compiled(backend, tmp_path, monkeypatch, compiled_some):
+    """Should the build's warm-up fail (a part that raises, exit 1), the wheel keeps the kernels it
+    did compile and says so; with nothing compiled it ships none. Either way the wheel is whole."""
+    write = ("import os, pathlib; p = pathlib.Path(os.environ['EVADE_CACHE_DIR'], 'numba', 'py311-numba0', 'm', 'h'); "
+             "p.mkdir(parents=True); (p / 'm.f-3.py311.nbi').write_bytes(b'index'); ") if compiled_some else ""
+    monkeypatch.setattr(backend, "WARMUP", write + "import sys; print('a part raised', file=sys.stderr); sys.exit(1)")
+    said = []
+    monkeypatch.setattr(backend, "_say", said.append)
+    whl = _toy_wheel(tmp_path)
+    backend._compile_kernels(whl)
+    names = _check_record(whl)
+    bundled = [n for n in names if n.startswith("evade/_kernels/")]
+    if compiled_some:
+        assert bundled == ["evade/_kernels/numba/py311-numba0/m/h/m.f-3.py311.nbi"]
+        assert any("failed part-way (exit 1)" in s and "a part raised" in s for s in said)
+    else:
+        assert bundled == [] and any("ships without kernels" in s for s in said)
+
+
 REPLAY = textwrap.dedent("""
     import json
     from evade import jit, jitcache
