@@ -7,7 +7,7 @@ fresh process, ``--repeat`` times, and prints the median per part: process start
 decoding the drive, each stage (navigation, state estimator, control), metrics and the run
 directory, the report, and the whole command's wall time, each as a real-time factor (drive
 seconds / wall seconds), with the CPU time (user + system) and the peak resident memory
-(ru_maxrss) of the replaying process. The first replay of each drive is a warm-up (kernels loaded or compiled) and is not counted.
+(ru_maxrss), its system time and its minor page faults. The first replay of each drive is a warm-up (kernels loaded or compiled) and is not counted.
 
     python benchmarks/bench_replay.py                       # 10 min and 1 h drives
     python benchmarks/bench_replay.py --four-hours          # and a 4 h one
@@ -61,6 +61,8 @@ stages = {k: v["seconds"] for k, v in run.metrics.get("stages", {}).items()}
 print(json.dumps({"parts": parts, "stages": stages, "drive_s": run.metrics["drive"]["duration_s"],
                   "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                   "cpu": resource.getrusage(resource.RUSAGE_SELF).ru_utime + resource.getrusage(resource.RUSAGE_SELF).ru_stime,
+                  "sys": resource.getrusage(resource.RUSAGE_SELF).ru_stime,
+                  "minflt": resource.getrusage(resource.RUSAGE_SELF).ru_minflt,
                   "boot": boot}))
 evade.cli.main.skip_the_collection_at_exit()
 """
@@ -143,8 +145,8 @@ def main() -> None:
     print(f"# {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, load {os.getloadavg()[0]:.1f}, "
           f"{os.cpu_count()} cpus, python {sys.version.split()[0]}", flush=True)
     cols = ["start-up", "imports", "decode", "nav", "vse", "control", "stages", "metrics", "write", "report", "whole"]
-    print("| drive | " + " | ".join(cols) + " | whole, CPU | peak RSS |")
-    print("|---|" + "---:|" * (len(cols) + 2))
+    print("| drive | " + " | ".join(cols) + " | whole, CPU | of which system | page faults | peak RSS |")
+    print("|---|" + "---:|" * (len(cols) + 4))
     for m in [*minutes, *a.drive]:
         drive = m if isinstance(m, Path) else drive_for(m * 60.0, evade)
         out = CACHE / (f"run_{drive.stem}" if isinstance(m, Path) else f"run_{int(m * 60)}s")
@@ -171,10 +173,13 @@ def main() -> None:
         cells = [f"{secs[c]:.2f} s ({dur / secs[c]:.0f}x)" if secs[c] > 0 else "–" for c in cols]
         cpu = med(lambda r: r["cpu"])
         print(f"| {label} | " + " | ".join(cells) + f" | {cpu:.2f} s ({dur / cpu:.0f}x) | "
+              f"{med(lambda r: r['sys']):.2f} s | {med(lambda r: r['minflt']) / 1000:.0f} k | "
               f"{med(lambda r: r['rss_mb']):.0f} MB |", flush=True)
     print(f"# load {os.getloadavg()[0]:.1f} at the end; start-up = process start and interpreter until the "
           "first import; each cell: median seconds (real-time factor); whole, CPU: user + system time "
-          "of the replaying process (the steadier figure on a shared machine)")
+          "of the replaying process (the steadier figure on a shared machine); of which system: the "
+          "kernel's share, mostly page faults (first touch of fresh memory); page faults: minor faults "
+          "of the replaying process (ru_minflt)")
 
 
 if __name__ == "__main__":
