@@ -39,6 +39,7 @@ boot = time.time() - float(sys.argv[1])        # process start and the interpret
 t0 = time.perf_counter()
 import evade.cli.main
 evade.cli.main.collect_less_in_this_process()         # as the `evade` command's own process does
+getattr(evade.cli.main, "keep_freed_memory_in_this_process", lambda: None)()   # (older evades: none)
 import evade.runner, evade.pipeline, evade.formats.drive, evade.formats.rundir, evade.reports.report
 import evade.reports.metrics
 parts = {"imports": time.perf_counter() - t0}

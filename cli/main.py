@@ -104,6 +104,36 @@ def collect_less_in_this_process() -> None:
     gc.set_threshold(*GC_THRESHOLDS_PROCESS)
 
 
+# glibc's malloc for an ``evade`` process (mallopt(3)): arrays up to 32 MiB come from the heap, and
+# up to 1 GiB freed at its top stays there for the next ones instead of going back to the kernel.
+M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD = -1, -2, -3
+MALLOC_PROCESS = ((M_MMAP_THRESHOLD, 32 << 20), (M_TRIM_THRESHOLD, 1 << 30), (M_TOP_PAD, 64 << 20))
+
+
+def keep_freed_memory_in_this_process() -> bool:
+    """Let glibc's malloc keep the memory numpy and pandas free for their next arrays.
+
+    By default, an array above malloc's mmap threshold (128 KiB at first, then the largest freed
+    one) is mapped for itself and unmapped when freed, and the heap's free top beyond twice that is
+    returned to the kernel: the next array of that size is fresh memory again, and its first touch
+    costs a page fault per 4 KiB. A one-hour replay makes about 230 k of them, 1.2-1.9 s of kernel
+    time; with these settings about 160 k (docs/performance.md, nineteenth session). The peak RSS
+    does not change (the freed memory is reused, not added). Only the process's own entry point
+    does this, as with the collector. Returns whether glibc took the settings (False elsewhere:
+    musl, macOS, Windows)."""
+    import ctypes
+    import platform
+
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    return all(mallopt(param, value) == 1 for param, value in MALLOC_PROCESS)
+
+
 def skip_the_collection_at_exit() -> None:
     """Move every object to the permanent generation before the interpreter ends.
 
@@ -147,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     own_process = argv is None
     if own_process:
         collect_less_in_this_process()
+        keep_freed_memory_in_this_process()
         if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
             signal.signal(signal.SIGINT, interrupt_outside_numba_callbacks)
     args = argv if argv is not None else sys.argv[1:]
