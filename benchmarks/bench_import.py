@@ -110,7 +110,7 @@ def main() -> None:
         print(f"wrote {drive} ({drive.stat().st_size / 1e6:.0f} MB) in {time.perf_counter() - t0:.1f} s: {counts}")
     size_mb = drive.stat().st_size / 1e6
     if args.parts:
-        proc = subprocess.run([sys.executable, "-c", PARTS, str(drive), str(work / "tables")],
+        proc = subprocess.run([sys.executable, "-c", PARTS, str(drive), str(work / "tables")], env=CHILD_ENV,
                               capture_output=True, text=True, check=True)
         print(proc.stdout.splitlines()[-1], "| load", f"{os.getloadavg()[0]:.1f}")
         return
@@ -124,6 +124,11 @@ def main() -> None:
           f"tables: {sorted(p.name for p in (work / 'tables').glob('*.parquet'))}")
     print("uptime:", subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip())
 
+
+# The importing process reads evade's modules from their cached bytecode, as an installed evade
+# does: with PYTHONDONTWRITEBYTECODE set (as on the project's VM) an editable install would compile
+# its modules from source in every process (about 0.24 s of a 2-3 s import).
+CHILD_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
 
 # VmHWM of the child itself: ru_maxrss would include what the parent held when it forked; main()
 # without arguments reads sys.argv and tunes the collector as the `evade` command's process does
@@ -171,7 +176,8 @@ print(f"CPU s: imports {c1 - c0:.2f}, command {c3 - c2:.2f}: "
 
 
 def import_once(drive: Path, out: Path) -> dict:
-    proc = subprocess.run([sys.executable, "-c", CHILD, str(drive), str(out)], capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-c", CHILD, str(drive), str(out)], capture_output=True, text=True,
+                          env=CHILD_ENV)
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT")]
     if not line:
         print(proc.stdout, proc.stderr)
