@@ -41,10 +41,12 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import llvmlite.binding as llvm
+import numba
 from numba import njit
 from numba.core import event
 from numba.core.caching import CompileResultCacheImpl, FunctionCache, IndexDataCacheFile, _CacheLocator
 from numba.core.dispatcher import Dispatcher
+from numba.core.runtime import rtsys
 
 from evade import jitcache
 
@@ -253,10 +255,14 @@ class _CacheWithSources(FunctionCache):
             self._cache_file._source_stamp = stamp
 
     def load_overload(self, sig, target_context):
+        """numba's Cache.load_overload, with :func:`prepare_to_load` instead of its
+        ``target_context.refresh()`` where that is known to suffice."""
         self._stamp_with_sources()
         _listen_to_compiles()
+        prepare_to_load(target_context)
         try:
-            return super().load_overload(sig, target_context)
+            with self._guard_against_spurious_io_errors():
+                return self._load_overload(sig, target_context)
         except Exception as exc:       # noqa: BLE001 - a damaged entry: compile the kernel again
             self._forget_damaged_entry(exc)
             return None
@@ -286,6 +292,38 @@ class _CacheWithSources(FunctionCache):
                 pass
         _say(f"evade: the cached kernel {self._kernel_name()} in {self._cache_path} could not be read "
              f"({type(exc).__name__}: {exc}): compiling it again")
+
+
+# numba versions whose target_context.refresh() was read for prepare_to_load (numba/core/cpu.py,
+# CPUContext.load_additional_registries): the LLVM symbols it defines are the NRT's and the hash
+# secrets'; elsewhere the full refresh runs
+LIGHT_LOAD_NUMBA = ((0, 68),)
+
+
+def light_load() -> bool:
+    """Whether cached kernels are loaded after :func:`prepare_to_load`'s two steps only."""
+    return tuple(int(p) for p in numba.__version__.split(".")[:2]) in LIGHT_LOAD_NUMBA
+
+
+def prepare_to_load(target_context: Any) -> None:
+    """What a cached kernel needs of numba's target context before its object code is linked.
+
+    numba's Cache.load_overload refreshes the whole context first: it imports and installs every
+    lowering registry (arrays, linalg, random generators, strings, typed containers, jitclass,
+    ...) and refreshes the typing context. Only a compilation reads those, and numba's compiler
+    refreshes the context itself before it compiles (CompilerBase.__init__,
+    BaseContext.get_function). Linking cached code needs the LLVM symbols the refresh defines:
+    the NRT's functions (rtsys.initialize) and the hash secrets numba.cpython.hashing registers
+    when it is imported. The sample replay's 31 kernel loads ran the refresh 282 times: its
+    stages took 0.60-0.87 s (median 0.71) with it and 0.57-0.77 s (median 0.60) without
+    (docs/performance.md, nineteenth session); the modules themselves are still imported where
+    a cached kernel's environment names them. On a numba not in LIGHT_LOAD_NUMBA the full
+    refresh runs, as numba does it."""
+    if not light_load():
+        target_context.refresh()
+        return
+    rtsys.initialize(target_context)
+    import numba.cpython.hashing  # noqa: F401  (its import adds the _numba_hashsecret_* symbols)
 
 
 def _say(message: str) -> None:

@@ -387,3 +387,78 @@ def test_a_cache_that_cannot_be_written_still_runs_the_kernel(tmp_path):
     assert "evade: could not cache the compiled kernel evade_toy.shifted in " in proc.stderr
     assert "No space left on device" in proc.stderr and "Traceback" not in proc.stderr
     assert _run_toy(tmp_path / "src", cache)["compiled"] == 2
+
+
+LIGHT = textwrap.dedent("""
+    from evade.jit import kernel
+    import numpy as np
+
+    @kernel
+    def distinct(keys):                # a set: the NRT's and the hash secrets' symbols
+        return float(len(set(keys)))
+
+    @kernel
+    def norm_of(a):                    # numpy's linalg: a lowering registry of its own
+        return np.linalg.norm(a @ a)
+""")
+LIGHT_RUN = textwrap.dedent("""
+    import json, sys
+    import numpy as np
+    import numba.core.base as base
+    calls = []
+    refresh = base.BaseContext.refresh
+    base.BaseContext.refresh = lambda self: (calls.append(1), refresh(self))[1]
+    from evade import jit
+    import evade_light
+    a = evade_light.distinct(np.array([3, 1, 3, 2, 3]))
+    b = evade_light.norm_of(np.eye(2) * 2.0)
+    loaded_refreshes = len(calls)
+
+    import numba
+
+    @numba.njit                        # compiled after the loads, in the same process, never cached
+    def later(x):
+        return np.sum(np.cumsum(x))
+    c = later(np.arange(4.0))
+    print(json.dumps({"values": [a, b, c], "refreshes_while_loading": loaded_refreshes,
+                      "compiled": jit.compiled_from_source(), "light": jit.light_load()}))
+""")
+
+
+def test_cached_kernels_load_without_numbas_full_refresh_and_compile_after(tmp_path):
+    """A warm cache: the kernels (a set, numpy's linalg) load and compute right without
+    numba's target_context.refresh() on the numba versions prepare_to_load was read for, and a
+    kernel compiled afterwards in that process (numba's compiler refreshes then) is right too."""
+    cache = tmp_path / "cache"
+    (tmp_path / "evade_light.py").write_text(LIGHT)
+    (tmp_path / "run.py").write_text(LIGHT_RUN)
+
+    def run() -> dict:
+        proc = subprocess.run([sys.executable, "run.py"], cwd=tmp_path, env=_env(cache), capture_output=True,
+                              text=True)
+        assert proc.returncode == 0, proc.stderr
+        return json.loads(proc.stdout)
+
+    cold = run()
+    warm = run()
+    assert cold["values"] == warm["values"] == [3.0, 4.0 * 2 ** 0.5, 10.0]
+    assert cold["compiled"] == 2 and warm["compiled"] == 0   # evade's kernels: compiled, then loaded
+    if warm["light"]:
+        assert warm["refreshes_while_loading"] == 0
+    else:
+        assert warm["refreshes_while_loading"] > 0
+
+
+def test_prepare_to_load_runs_numbas_refresh_on_other_numba_versions(monkeypatch):
+    from evade import jit
+
+    calls = []
+
+    class Context:
+        def refresh(self):
+            calls.append("refresh")
+
+    monkeypatch.setattr(jit.numba, "__version__", "0.59.1")
+    assert jit.light_load() is False
+    jit.prepare_to_load(Context())
+    assert calls == ["refresh"]
