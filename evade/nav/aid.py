@@ -663,13 +663,6 @@ def vehicle_records(vehicle: pd.DataFrame) -> list[dict[str, float]]:
     return vehicle_frame(vehicle).to_dict("records")
 
 
-def vehicle_rows(vehicle: pd.DataFrame | None, profile: Any, log: RunLog, stage: str = "nav") -> list[dict[str, float]]:
-    """The ``vehicle`` rows the vehicle-motion aiding uses (:func:`vehicle_row_table`), one dict per
-    row; [] when no aid is switched on or the table lacks the wheels."""
-    table = vehicle_row_table(vehicle, profile, log, stage)
-    return [] if table is None else table.to_dict("records")
-
-
 def vehicle_row_table(vehicle: pd.DataFrame | None, profile: Any, log: RunLog,
                       stage: str = "nav") -> pd.DataFrame | None:
     """The ``vehicle`` rows the vehicle-motion aiding uses (t, wheel_speed_*, brake_pressure as

@@ -175,10 +175,18 @@ def test_sideslip_model_row_measures_the_single_track_rear_axle_drift():
     assert math.sqrt(mod.var[1]) == pytest.approx(math.hypot(mod_s.sigma_nhc_lat_mps, 0.25 * k * a_y * v), rel=1e-6)
 
 
+def vehicle_rows(vehicle, profile, log):
+    """The rows of evade.nav.aid.vehicle_row_table as dicts, [] where it gives none."""
+    from evade.nav.aid import vehicle_row_table
+
+    table = vehicle_row_table(vehicle, profile, log)
+    return [] if table is None else table.to_dict("records")
+
+
 def test_aids_switch_themselves_off_on_a_car_without_its_geometry():
     import pandas as pd
 
-    from evade.nav.aid import unset_geometry_keys, vehicle_rows
+    from evade.nav.aid import unset_geometry_keys
     from evade.runlog import RunLog
 
     prof = defaults()
@@ -194,12 +202,12 @@ def test_aids_switch_themselves_off_on_a_car_without_its_geometry():
 
 
 def test_vehicle_rows_thin_the_records_as_the_streaming_feed_does():
-    """vehicle_rows thins on the time column before making dicts: the same rows as thinning the
+    """vehicle_row_table thins on the time column: its rows as dicts are the same as thinning the
     dicts of vehicle_records one by one (the closed loop's streaming feed), out-of-order and
     non-finite times included."""
     import pandas as pd
 
-    from evade.nav.aid import ALL_WHEEL_COLUMNS, RowThinner, vehicle_records, vehicle_rows
+    from evade.nav.aid import ALL_WHEEL_COLUMNS, RowThinner, vehicle_records
     from evade.runlog import RunLog
 
     rng = np.random.default_rng(5)
@@ -224,13 +232,13 @@ def test_vehicle_rows_thin_the_records_as_the_streaming_feed_does():
 
 def test_the_replays_row_arrays_are_the_rows_values():
     """The replay reads the thinned CAN rows as arrays (vehicle_table_arrays): each row equals
-    row_values of vehicle_rows' dict, NaN for a column the table lacks (here the front wheels and
+    row_values of the table's row as a dict, NaN for a column the table lacks (here the front wheels and
     the brake), and vehicle_row gives the dict NavigationFilter.on_vehicle reads back."""
     import math
 
     import pandas as pd
 
-    from evade.nav.aid import row_values, vehicle_row, vehicle_row_table, vehicle_rows, vehicle_table_arrays
+    from evade.nav.aid import row_values, vehicle_row, vehicle_row_table, vehicle_table_arrays
     from evade.runlog import RunLog
 
     rng = np.random.default_rng(3)
@@ -240,7 +248,7 @@ def test_the_replays_row_arrays_are_the_rows_values():
     df.loc[7, "wheel_speed_rl"] = np.nan
     prof = defaults()
     prof["nav"]["wheel_aiding"] = True
-    rows = vehicle_rows(df, prof, RunLog())
+    rows = vehicle_row_table(df, prof, RunLog()).to_dict("records")
     row_t, row_v = vehicle_table_arrays(vehicle_row_table(df, prof, RunLog()))
     assert row_v.shape == (len(rows), 5)
     assert np.array_equal(row_t, [r["t"] for r in rows])
