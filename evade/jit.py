@@ -35,6 +35,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import re
 import sys
 import types
 from pathlib import Path
@@ -301,8 +302,11 @@ LIGHT_LOAD_NUMBA = ((0, 68),)
 
 
 def light_load() -> bool:
-    """Whether cached kernels are loaded after :func:`prepare_to_load`'s two steps only."""
-    return tuple(int(p) for p in numba.__version__.split(".")[:2]) in LIGHT_LOAD_NUMBA
+    """Whether cached kernels are loaded after :func:`prepare_to_load`'s two steps only (a numba
+    whose version does not start with major.minor, e.g. "0+untagged" from a source build, gets
+    the full refresh)."""
+    found = re.match(r"(\d+)\.(\d+)", numba.__version__)
+    return found is not None and (int(found[1]), int(found[2])) in LIGHT_LOAD_NUMBA
 
 
 def prepare_to_load(target_context: Any) -> None:

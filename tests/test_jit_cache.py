@@ -462,3 +462,8 @@ def test_prepare_to_load_runs_numbas_refresh_on_other_numba_versions(monkeypatch
     assert jit.light_load() is False
     jit.prepare_to_load(Context())
     assert calls == ["refresh"]
+    for version in ("0+untagged.1.gabcdef", "", "dev"):      # a source build's version: no traceback
+        monkeypatch.setattr(jit.numba, "__version__", version)
+        assert jit.light_load() is False
+    monkeypatch.setattr(jit.numba, "__version__", "0.68.2rc1")
+    assert jit.light_load() is True
