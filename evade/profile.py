@@ -22,6 +22,7 @@ from __future__ import annotations
 import copy
 import difflib
 import fnmatch
+import functools
 import hashlib
 import json
 import math
@@ -329,8 +330,10 @@ VARIABLE_LENGTH = frozenset({"path.table_x_m", "path.table_y_m", "speed_profile.
                              "speed_profile.phase_accel_mps2"})
 
 
+@functools.cache
 def range_rule(dotted: str) -> tuple[str, str, str] | None:
-    """The first RANGE_RULES entry matching ``dotted`` (None: no rule)."""
+    """The first RANGE_RULES entry matching ``dotted`` (None: no rule); remembered per key, since
+    every profile overlay checks every key it sets against the rules."""
     for rule in RANGE_RULES:
         if fnmatch.fnmatchcase(dotted, rule[0]):
             return rule
@@ -370,7 +373,15 @@ _CHOICES = re.compile(r"one of:\s*([A-Za-z0-9_|\s-]+)")
 
 
 def key_docs() -> dict[str, KeyDoc]:
-    """Dotted key -> its documentation, parsed from the comments of the defaults files."""
+    """Dotted key -> its documentation, parsed from the comments of the defaults files (a fresh
+    dict of the shared, frozen entries)."""
+    return dict(_key_docs())
+
+
+@functools.cache
+def _key_docs() -> dict[str, KeyDoc]:
+    """key_docs, parsed once per process: every overlay of a profile validates against it, and a
+    replay lays five over the defaults (13 ms each to parse)."""
     docs: dict[str, KeyDoc] = {}
     for section in SECTIONS:
         table = section
@@ -400,6 +411,21 @@ def key_docs() -> dict[str, KeyDoc]:
 
 def default_data() -> dict[str, Any]:
     """The built-in defaults as one nested dict (a fresh copy)."""
+    return _copy_tree(_default_data())
+
+
+def _copy_tree(node: Any) -> Any:
+    """A copy of parsed TOML: its tables and arrays new, its scalars (immutable) shared."""
+    if isinstance(node, dict):
+        return {k: _copy_tree(v) for k, v in node.items()}
+    if isinstance(node, list):
+        return [_copy_tree(v) for v in node]
+    return node
+
+
+@functools.cache
+def _default_data() -> dict[str, Any]:
+    """The defaults, parsed once per process and never changed: read-only, default_data copies."""
     data: dict[str, Any] = {}
     for section in SECTIONS:
         doc = tomllib.loads(_defaults_text(section))
@@ -666,7 +692,7 @@ class Profile:
             doc = dict(doc)
             doc["signals"] = {n: ({**self.data["signals"].get(n, {}), **e} if isinstance(e, Mapping) else e)
                               for n, e in doc["signals"].items()}
-        valid = _validate(doc, default_data(), key_docs(), source)
+        valid = _validate(doc, _default_data(), _key_docs(), source)
         origins = {**self.origins, **{k: source for k in _leaf_keys(valid)}}
         return Profile(deep_merge(self.data, valid), self.sources + (source,), origins)
 
