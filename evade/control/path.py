@@ -55,19 +55,38 @@ class TanhPath(Path):
         k1, k2 = self.z11 / self.z12, self.z21 / self.z22
         return k1 * (x - self.z13) - self.z14, k2 * (x - self.z23) - self.z24, k1, k2
 
+    # each of y, dy, d2y is written once over a namespace with tanh and cosh: numpy's for arrays,
+    # the math module's for one station (the planner's Newton steps and horizon recurrence call
+    # them one float at a time, ~30 times per controller step, where numpy's 0-d overhead was 3 us)
     def y(self, x):
-        # (6.1) with the ERRATA correction
-        z1, z2, _, _ = self._z(np.asarray(x, dtype=float))
-        return 0.5 * self.dy1 * (1.0 + np.tanh(z1)) - 0.5 * self.dy2 * (1.0 + np.tanh(z2))
+        return self._y(*_operand(x))
 
     def dy(self, x):
-        z1, z2, k1, k2 = self._z(np.asarray(x, dtype=float))
-        return 0.5 * self.dy1 * k1 / np.cosh(z1) ** 2 - 0.5 * self.dy2 * k2 / np.cosh(z2) ** 2
+        return self._dy(*_operand(x))
 
     def d2y(self, x):
-        z1, z2, k1, k2 = self._z(np.asarray(x, dtype=float))
-        return (-self.dy1 * k1 * k1 * np.tanh(z1) / np.cosh(z1) ** 2
-                + self.dy2 * k2 * k2 * np.tanh(z2) / np.cosh(z2) ** 2)
+        return self._d2y(*_operand(x))
+
+    def _y(self, x, m):
+        # (6.1) with the ERRATA correction
+        z1, z2, _, _ = self._z(x)
+        return 0.5 * self.dy1 * (1.0 + m.tanh(z1)) - 0.5 * self.dy2 * (1.0 + m.tanh(z2))
+
+    def _dy(self, x, m):
+        z1, z2, k1, k2 = self._z(x)
+        return 0.5 * self.dy1 * k1 / m.cosh(z1) ** 2 - 0.5 * self.dy2 * k2 / m.cosh(z2) ** 2
+
+    def _d2y(self, x, m):
+        z1, z2, k1, k2 = self._z(x)
+        return (-self.dy1 * k1 * k1 * m.tanh(z1) / m.cosh(z1) ** 2
+                + self.dy2 * k2 * k2 * m.tanh(z2) / m.cosh(z2) ** 2)
+
+
+def _operand(x):
+    """(x, the namespace to evaluate with): a Python float with the math module, else an array with numpy."""
+    if isinstance(x, float):
+        return x, math
+    return np.asarray(x, dtype=float), np
 
 
 class TablePath(Path):

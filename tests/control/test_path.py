@@ -28,6 +28,18 @@ def test_path_derivatives_against_finite_differences():
     np.testing.assert_allclose(PATH.d2y(x), (PATH.dy(x + h) - PATH.dy(x - h)) / (2 * h), atol=1e-7)
 
 
+def test_one_station_gives_what_the_array_gives():
+    """The planner evaluates the path one float at a time (the math module), the figures and the
+    curvature vector over arrays (numpy): the same (6.1) and its derivatives, to rounding."""
+    x = np.linspace(-10.0, 90.0, 1001)
+    for f in (PATH.y, PATH.dy, PATH.d2y):
+        one = np.array([f(float(v)) for v in x])
+        assert all(isinstance(f(float(v)), float) for v in x[:3])
+        np.testing.assert_allclose(one, f(x), rtol=1e-13, atol=1e-15)
+    assert isinstance(PATH.dy(np.float64(20.0)), float)       # numpy's scalar is a float too
+    assert PATH.dy(np.array([20.0])).shape == (1,)
+
+
 def test_table_path_circle_curvature_and_errors():
     r = 100.0
     xs = np.linspace(0.0, 60.0, 241)
