@@ -13,6 +13,10 @@ from evade.profile import flat_keys
 from evade.reports import html as html_mod
 from evade.reports import plots, tables
 
+# zlib level of the figures' PNGs: 3 encodes the seven figures of a replay in 0.095 s instead of
+# level 6's (Pillow's default) 0.137 s, for files 7 % larger (604 kB instead of 562 kB)
+PNG_COMPRESS_LEVEL = 3
+
 
 def _atomic_write(path: Path, data: bytes) -> None:
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
@@ -66,7 +70,8 @@ def write_report(run_dirs: Sequence[Path], out_dir: Path, formats: Sequence[str]
                     for lab, r in zip(labels, runs)]
         for key, fig in plots.all_figures(run_data).items():
             buf = io.BytesIO()
-            fig.savefig(buf, format="png", dpi=100, metadata={"Software": None})
+            fig.savefig(buf, format="png", dpi=100, metadata={"Software": None},
+                        pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
             images[key] = buf.getvalue()
             _atomic_write(out_dir / f"{key}.png", images[key])
             written.append(f"{key}.png")
