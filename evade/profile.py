@@ -381,7 +381,7 @@ def key_docs() -> dict[str, KeyDoc]:
 @functools.cache
 def _key_docs() -> dict[str, KeyDoc]:
     """key_docs, parsed once per process: every overlay of a profile validates against it, and a
-    replay lays five over the defaults (13 ms each to parse)."""
+    replay of the sample drive lays three over the defaults (13 ms each to parse)."""
     docs: dict[str, KeyDoc] = {}
     for section in SECTIONS:
         table = section
