@@ -14,10 +14,12 @@ re-admission, a paused estimator) where they see them.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
-import pandas as pd
+
+if TYPE_CHECKING:      # the tables' type only: every command's set-up imports this module (through
+    import pandas as pd   # evade.runlog), and `evade --help` need not wait 0.25 s for pandas
 
 # kinds (the machine keys of docs/metrics.md "Fault events")
 GNSS_OUTAGE = "gnss_outage"

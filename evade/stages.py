@@ -17,10 +17,12 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import TYPE_CHECKING, Any, Callable, Mapping
 
 import numpy as np
-import pandas as pd
+
+if TYPE_CHECKING:      # the CLI reads this table to build its options: `evade --help` need not import pandas
+    import pandas as pd
 
 from evade.errors import DataError
 from evade.profile import Profile
@@ -185,6 +187,8 @@ def gnss_baseline(gnss: pd.DataFrame, nav: pd.DataFrame, t0: float, profile: Pro
             moved[ok] = move_velocity(vel[ok], dcm_b_n_rows(a["roll"], a["pitch"], a["yaw"]), w_b,
                                       -np.asarray(antenna, float))
         vel = moved
+    import pandas as pd
+
     return pd.DataFrame({"t": t, "x_m": x_m, "y_m": y_m, "vel_n": vel[:, 0], "vel_e": vel[:, 1]})
 
 

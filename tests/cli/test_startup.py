@@ -1,6 +1,7 @@
 """Process start-up: `evade --help` and every command's --help load neither the numerical stack's
-heavy parts (scipy, matplotlib, numba) nor compile anything; the command modules are imported
-only to show their help."""
+heavy parts (scipy, matplotlib, numba, pandas, pyarrow) nor compile anything; the command modules
+are imported only to show their help. (With pandas, through evade.faults and evade.stages, a help
+text took 0.5-0.75 s on the project's VM; without it 0.17-0.26 s.)"""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import sys
 
 import pytest
 
-HEAVY = ("scipy", "matplotlib", "numba")
+HEAVY = ("scipy", "matplotlib", "numba", "pandas", "pyarrow")
 PROBE = """
 import json, sys
 from evade.cli.main import main
@@ -26,9 +27,19 @@ def _probe(args: list[str]) -> dict:
     return json.loads(proc.stdout.splitlines()[-1])
 
 
-@pytest.mark.parametrize("args", [["--help"], ["replay", "--help"], ["tune-covariances", "--help"],
-                                  ["warmup", "--help"], ["warmup", "--where"]])
-def test_help_imports_no_scipy_matplotlib_numba(args):
+COMMANDS = ("info", "import", "pack", "profile", "simulate", "replay", "report", "tune-covariances",
+            "identify-tyres", "batch", "export", "warmup")
+
+
+def test_the_commands_are_all_probed():
+    from evade.cli.main import cli
+
+    assert tuple(cli.list_commands(None)) == COMMANDS
+
+
+@pytest.mark.parametrize("args", [["--help"], ["--version"], ["warmup", "--where"],
+                                  *([c, "--help"] for c in COMMANDS)])
+def test_help_imports_no_scipy_matplotlib_numba_pandas(args):
     out = _probe(args)
     assert out["code"] == 0
     assert out["heavy"] == [], f"evade {' '.join(args)} imported {out['heavy']}"
