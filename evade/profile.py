@@ -321,7 +321,7 @@ def required_doc(key: str) -> str:
         return req.what
     if key.startswith("signals.") and key.count(".") == 2:
         return SIGNAL_KEYS[key.rsplit(".", 1)[1]][2]
-    doc = key_docs().get(key)
+    doc = _key_docs().get(key)
     return doc.doc if doc is not None else key
 
 
@@ -411,16 +411,7 @@ def _key_docs() -> dict[str, KeyDoc]:
 
 def default_data() -> dict[str, Any]:
     """The built-in defaults as one nested dict (a fresh copy)."""
-    return _copy_tree(_default_data())
-
-
-def _copy_tree(node: Any) -> Any:
-    """A copy of parsed TOML: its tables and arrays new, its scalars (immutable) shared."""
-    if isinstance(node, dict):
-        return {k: _copy_tree(v) for k, v in node.items()}
-    if isinstance(node, list):
-        return [_copy_tree(v) for v in node]
-    return node
+    return copy.deepcopy(_default_data())
 
 
 @functools.cache

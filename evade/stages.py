@@ -21,12 +21,12 @@ from typing import TYPE_CHECKING, Any, Callable, Mapping
 
 import numpy as np
 
-if TYPE_CHECKING:      # the CLI reads this table to build its options: `evade --help` need not import pandas
-    import pandas as pd
-
 from evade.errors import DataError
 from evade.profile import Profile
 from evade.runlog import RunLog
+
+if TYPE_CHECKING:      # the CLI reads this table to build its options: `evade --help` need not import pandas
+    import pandas as pd
 
 
 class StageSkipped(Exception):
