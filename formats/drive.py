@@ -24,11 +24,11 @@ from evade.errors import ConfigError, FormatError, ProfileError
 from evade.formats import mcap as mcap_fmt
 from evade.formats.decoders import REGISTRY, ChannelDecoder, DecodeContext, DecodedTables, Registry
 from evade.formats.decoders.payloads import Payloads as _Payloads  # noqa: F401  (old private name)
-from evade.formats.decoders.payloads import return_free_memory
 from evade.formats.decoders.signals import signal_to_si as _signal_to_si  # noqa: F401  (old private name)
 from evade.formats.decoders.socketcan import format_can_id as _format_can_id  # noqa: F401  (old private name)
 from evade.formats.external import attach_external_tables
 from evade.formats.gnss_delay import assign_constant_delay
+from evade.formats.heap import return_free_memory
 from evade.profile import Profile, load_profile
 from evade.runlog import RunLog
 

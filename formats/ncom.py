@@ -52,6 +52,7 @@ from typing import Iterable
 import numpy as np
 import pandas as pd
 
+from evade.formats.heap import return_free_memory
 from evade.schema import TABLES
 
 PACKET_LENGTH = 72  # NOUTPUT_PACKET_LENGTH
@@ -424,6 +425,9 @@ class NcomDecoder:
             parts = self._columns[c]
             cols[c] = parts[0] if len(parts) == 1 else np.concatenate(parts)
             self._columns[c] = [cols[c]]
+            if len(parts) > 1:
+                del parts
+                return_free_memory(cols[c].nbytes)   # the blocks' small holes cannot hold the next column
         table = pd.DataFrame(cols, columns=REFERENCE_COLUMNS, copy=False)
         status = {ch: (parts[0] if len(parts) == 1 else pd.concat(parts, ignore_index=True))
                   for ch, parts in sorted(self._status.items())}

@@ -6,10 +6,15 @@ from __future__ import annotations
 from evade import timesync
 from evade.formats import ncom as ncom_fmt
 from evade.formats.decoders.base import ChannelDecoder, DecodedTables, DecodeContext
-from evade.formats.decoders.payloads import Payloads, return_free_memory
+from evade.formats.decoders.payloads import PayloadSegments
 from evade.formats.decoders.registry import register
+from evade.formats.heap import return_free_memory
 from evade.formats.mcap import ChannelInfo
 from evade.formats.mcap.batches import MessageBatch
+
+# The packets are held in segments of this many bytes, each let go once it is decoded.
+NCOM_SEGMENT_BYTES = 8 * 2**20
+
 
 class NcomDecoder(ChannelDecoder):
     name = "ncom"
@@ -17,7 +22,7 @@ class NcomDecoder(ChannelDecoder):
 
     def __init__(self, ctx: DecodeContext) -> None:
         super().__init__(ctx)
-        self.payloads = Payloads()
+        self.payloads = PayloadSegments(NCOM_SEGMENT_BYTES)
 
     def add(self, channel: ChannelInfo, t: float, data: bytes) -> None:
         self.payloads.append(t, data)
@@ -29,8 +34,9 @@ class NcomDecoder(ChannelDecoder):
         if not len(self.payloads):
             return
         dec = ncom_fmt.NcomDecoder()       # decodes block by block
-        dec.feed_buffer(*self.payloads.arrays())
-        self.payloads = Payloads()
+        for arrays in self.payloads.drain():   # each segment freed once it is decoded
+            dec.feed_buffer(*arrays)
+            del arrays
         nres = dec.finish()
         del dec
         return_free_memory()

@@ -1,9 +1,9 @@
 """Message payloads held between the read loop and the decode: back to back in one buffer (no
-Python object per message), and the C heap handed back after a large decode."""
+Python object per message), whole or in segments that the decode lets go one by one."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -66,29 +66,67 @@ class Payloads:
         return buf, np.cumsum(lengths), times[order]
 
 
+class PayloadSegments:
+    """One channel's payloads as :class:`Payloads` of about ``segment_bytes`` each, so that a
+    decoder fed one segment after the other (:meth:`drain`) lets each go once it is decoded: the
+    payloads and the table they decode to are then never held whole at the same time (four hours
+    of NCOM: 127 MB of packets, 207 MB of table)."""
+
+    __slots__ = ("segments", "segment_bytes")
+
+    def __init__(self, segment_bytes: int = 8 * 2**20) -> None:
+        self.segments = [Payloads()]
+        self.segment_bytes = segment_bytes
+
+    def _open(self) -> Payloads:
+        seg = self.segments[-1]
+        if len(seg.buf) >= self.segment_bytes:
+            seg = Payloads()
+            self.segments.append(seg)
+        return seg
+
+    def append(self, t: float, data: bytes) -> None:
+        self._open().append(t, data)
+
+    def extend(self, batch: Any) -> None:
+        self._open().extend(batch)
+
+    def __len__(self) -> int:
+        return sum(len(s) for s in self.segments)
+
+    def _ordered(self) -> bool:
+        """Log times never go backwards, within a segment nor from one to the next."""
+        last = -np.inf
+        for seg in self.segments:
+            if not len(seg):
+                continue
+            if not seg.ordered or seg.times[0] < last:
+                return False
+            last = seg.times[-1]
+        return True
+
+    def drain(self) -> Iterator[tuple[bytearray, np.ndarray, np.ndarray]]:
+        """(buf, ends, times) of each segment in turn, in log-time order, each segment dropped
+        before the next is given; the payloads stably sorted by log time as one segment when the
+        file had them out of order (what :meth:`Payloads.arrays` of them all would give)."""
+        if not self._ordered():
+            whole = Payloads()
+            for seg in self.segments:
+                whole.buf += seg.buf
+                base = len(whole.ends) and whole.ends[-1]
+                whole.ends.frombytes((np.frombuffer(seg.ends, np.int64) + base).tobytes())
+                whole.times.extend(seg.times)
+            whole.ordered = False
+            self.segments = [whole]
+        while self.segments:
+            seg = self.segments.pop(0)
+            if len(seg):
+                yield seg.arrays()
+            del seg
+
+
 def _sliced(batch: Any, start: int, stop: int | None) -> Any:
     from evade.formats.mcap.batches import MessageBatch
 
     sl = slice(start, stop)
     return MessageBatch(batch.channel_id, batch.log_time_ns[sl], batch.buf, batch.starts[sl], batch.ends[sl])
-
-
-def return_free_memory() -> None:
-    """Give the C heap's free pages back to the OS (glibc ``malloc_trim``; nothing elsewhere).
-
-    Reading a drive allocates and frees millions of small objects and one decompressed chunk
-    after the other; glibc keeps the freed heap (its mmap threshold grows with the chunk size),
-    about 50 MB of resident memory for a one-hour drive that the next phase would not reuse."""
-    global _MALLOC_TRIM
-    if _MALLOC_TRIM is None:
-        try:
-            import ctypes
-
-            _MALLOC_TRIM = ctypes.CDLL("libc.so.6").malloc_trim
-        except (OSError, AttributeError):  # not glibc
-            _MALLOC_TRIM = False
-    if _MALLOC_TRIM:
-        _MALLOC_TRIM(0)
-
-
-_MALLOC_TRIM: Any = None

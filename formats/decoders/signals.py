@@ -21,10 +21,12 @@ STAGE = "formats.drive"
 
 def signal_to_si(values: np.ndarray, sign: np.ndarray | None, spec: Mapping[str, Any]) -> np.ndarray:
     """DBC physical value -> canonical SI value: factor, offset, sign bit, unit, lookup table."""
-    v = values.astype(np.float64) * spec["factor"] + spec["offset"]
+    v = values.astype(np.float64)      # a copy: scaled in place, one array per signal
+    v *= spec["factor"]
+    v += spec["offset"]
     if sign is not None:
-        v = np.where(sign.astype(np.float64) > 0.5, -v, v)
-    v = v * UNIT_TO_SI[spec["unit"]]
+        np.negative(v, out=v, where=sign.astype(np.float64) > 0.5)
+    v *= UNIT_TO_SI[spec["unit"]]
     if spec["lut_in"]:
         lut_in = np.asarray(spec["lut_in"], dtype=float)
         lut_out = np.asarray(spec["lut_out"], dtype=float)
@@ -59,70 +61,92 @@ def _aligned(t_base: np.ndarray, t_src: np.ndarray, values: np.ndarray, period: 
 
 
 def canonical_from_signals(profile: Profile, decoded: Mapping[str, Mapping[str, pd.DataFrame]],
-                            dbcs: Mapping[str, Any], log: RunLog) -> dict[str, pd.DataFrame]:
-    """The profile's [signals] -> canonical CAN-borne tables (imu, vehicle, commands, correvit)."""
+                            dbcs: Mapping[str, Any], log: RunLog, consume: bool = False) -> dict[str, pd.DataFrame]:
+    """The profile's [signals] -> canonical CAN-borne tables (imu, vehicle, commands, correvit).
+
+    ``consume``: ``decoded`` is the caller's to give up (a dict of dicts); each message is removed
+    from it once the last table that reads it is built, so that a long drive does not hold every
+    decoded message and every canonical table at once (four hours of a VW drive: 290 MB of
+    messages beside 265 MB of tables)."""
     by_table: dict[str, list[tuple[str, str, dict[str, Any]]]] = defaultdict(list)
+    last_reader: dict[tuple[str, str], str] = {}   # (bus, message) -> the last table that reads it
     for name, spec in profile["signals"].items():
         table, column = CANONICAL_SIGNALS[name]
         by_table[table].append((name, column, spec))
+        last_reader[spec["bus"], spec["message"]] = table
     out: dict[str, pd.DataFrame] = {}
     for table, entries in by_table.items():
-        present = []
-        for name, column, spec in entries:
-            bus, msg, sig = spec["bus"], spec["message"], spec["signal"]
-            if bus not in dbcs:
-                continue  # the bus is absent from this drive (checked by the caller)
-            db = dbcs[bus]
-            try:
-                message = db.get_message_by_name(msg)
-            except KeyError:
-                raise ProfileError(f"signals.{name}: message '{msg}' is not in the DBC of bus '{bus}'"
-                                   f" ({close_match(msg, [m.name for m in db.messages])})") from None
-            names = [s.name for s in message.signals]
-            for s in (sig, spec["sign_signal"]):
-                if s and s not in names:
-                    raise ProfileError(f"signals.{name}: signal '{s}' is not in message '{msg}' of bus "
-                                       f"'{bus}' ({close_match(s, names)})")
-            dbc_unit = message.get_signal_by_name(sig).unit or ""
-            known = _DBC_UNITS.get(dbc_unit.strip().lower())
-            if known is not None and UNIT_TO_SI[known] != UNIT_TO_SI[spec["unit"]]:
-                log.warning(STAGE, f"signals.{name}.unit = '{spec['unit']}' but the DBC of bus '{bus}' gives "
-                            f"'{dbc_unit}' for {msg}.{sig}; converted as '{spec['unit']}' (fix the one that is wrong)",
-                            key="signal_unit_mismatch")
-            df = decoded.get(bus, {}).get(msg)
-            if df is None or df.empty:
-                log.warning(STAGE, f"signals.{name}: no '{msg}' frames on /can/{bus}; column {table}.{column} missing",
-                            key="signal_missing")
-                continue
-            present.append((name, column, spec, df))
-        if not present:
-            continue
-        # time base: the message of the first mapped signal (e.g. IMU_Accel for imu)
-        base_df = present[0][3]
-        t_base = base_df["t"].to_numpy(np.float64)
-        period = float(np.median(np.diff(t_base))) if len(t_base) > 2 else 0.01
-        cols: dict[str, np.ndarray] = {"t": t_base}
-        for name, column, spec, df in present:
-            raw = df[spec["signal"]].to_numpy()
-            sign = df[spec["sign_signal"]].to_numpy() if spec["sign_signal"] else None
-            si = signal_to_si(raw, sign, spec)
-            if df is base_df:
-                cols[column] = si
-            else:
-                cols[column] = _aligned(t_base, df["t"].to_numpy(np.float64), si, period)
-        frame = pd.DataFrame(cols)
-        if table == "commands" and "maneuver_active" in frame:
-            frame["maneuver_active"] = frame["maneuver_active"].fillna(0).to_numpy() > 0.5
-        value_cols = [c for c in frame.columns if c not in ("t", "maneuver_active")]
-        bad = frame[value_cols].isna().any(axis=1).to_numpy() if value_cols else np.zeros(len(frame), bool)
-        if table == "imu" and bad.any():
-            log.warning(STAGE, f"imu: {int(bad.sum())} samples dropped (a signal missing in their cycle)",
-                        key="imu_incomplete")
-            frame = frame.loc[~bad].reset_index(drop=True)
-        elif bad.any():
-            log.count(f"{table}.incomplete_rows", int(bad.sum()))
-        out[table] = frame
+        frame = _canonical_table(table, entries, decoded, dbcs, log)
+        if frame is not None:
+            out[table] = frame
+        if consume:
+            for (bus, msg), last in last_reader.items():
+                if last == table and bus in decoded:
+                    decoded[bus].pop(msg, None)   # type: ignore[attr-defined]
     return out
+
+
+def _canonical_table(table: str, entries: list[tuple[str, str, dict[str, Any]]],
+                     decoded: Mapping[str, Mapping[str, pd.DataFrame]], dbcs: Mapping[str, Any],
+                     log: RunLog) -> pd.DataFrame | None:
+    """One canonical table from its profile entries (None when none of its messages is there)."""
+    present = []
+    for name, column, spec in entries:
+        bus, msg, sig = spec["bus"], spec["message"], spec["signal"]
+        if bus not in dbcs:
+            continue  # the bus is absent from this drive (checked by the caller)
+        db = dbcs[bus]
+        try:
+            message = db.get_message_by_name(msg)
+        except KeyError:
+            raise ProfileError(f"signals.{name}: message '{msg}' is not in the DBC of bus '{bus}'"
+                               f" ({close_match(msg, [m.name for m in db.messages])})") from None
+        names = [s.name for s in message.signals]
+        for s in (sig, spec["sign_signal"]):
+            if s and s not in names:
+                raise ProfileError(f"signals.{name}: signal '{s}' is not in message '{msg}' of bus "
+                                   f"'{bus}' ({close_match(s, names)})")
+        dbc_unit = message.get_signal_by_name(sig).unit or ""
+        known = _DBC_UNITS.get(dbc_unit.strip().lower())
+        if known is not None and UNIT_TO_SI[known] != UNIT_TO_SI[spec["unit"]]:
+            log.warning(STAGE, f"signals.{name}.unit = '{spec['unit']}' but the DBC of bus '{bus}' gives "
+                        f"'{dbc_unit}' for {msg}.{sig}; converted as '{spec['unit']}' (fix the one that is wrong)",
+                        key="signal_unit_mismatch")
+        df = decoded.get(bus, {}).get(msg)
+        if df is None or df.empty:
+            log.warning(STAGE, f"signals.{name}: no '{msg}' frames on /can/{bus}; column {table}.{column} missing",
+                        key="signal_missing")
+            continue
+        present.append((name, column, spec, df))
+    if not present:
+        return None
+    # time base: the message of the first mapped signal (e.g. IMU_Accel for imu)
+    base_df = present[0][3]
+    t_base = base_df["t"].to_numpy(np.float64)
+    period = float(np.median(np.diff(t_base))) if len(t_base) > 2 else 0.01
+    cols: dict[str, np.ndarray] = {"t": np.array(t_base)}   # its own copy: the message may be kept (raw)
+    for name, column, spec, df in present:
+        raw = df[spec["signal"]].to_numpy()
+        sign = df[spec["sign_signal"]].to_numpy() if spec["sign_signal"] else None
+        si = signal_to_si(raw, sign, spec)
+        if df is base_df:
+            cols[column] = si
+        else:
+            cols[column] = _aligned(t_base, df["t"].to_numpy(np.float64), si, period)
+    if table == "commands" and "maneuver_active" in cols:
+        cols["maneuver_active"] = cols["maneuver_active"] > 0.5   # NaN (no sample): not active
+    bad = np.zeros(len(t_base), bool)   # a row with a value missing (every value column is float64)
+    for c, v in cols.items():
+        if c not in ("t", "maneuver_active"):
+            bad |= np.isnan(v)
+    frame = pd.DataFrame(cols, copy=False)   # one block per column: no copy into a 2-D block
+    if table == "imu" and bad.any():
+        log.warning(STAGE, f"imu: {int(bad.sum())} samples dropped (a signal missing in their cycle)",
+                    key="imu_incomplete")
+        frame = frame.loc[~bad].reset_index(drop=True)
+    elif bad.any():
+        log.count(f"{table}.incomplete_rows", int(bad.sum()))
+    return frame
 
 
 # DBC unit strings (lower case) -> the profile's unit names, to catch a profile unit that

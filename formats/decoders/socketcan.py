@@ -21,9 +21,10 @@ import pandas as pd
 from evade.errors import ConfigError, FormatError
 from evade.formats import can as can_fmt
 from evade.formats.decoders.base import ChannelDecoder, DecodedTables, DecodeContext
-from evade.formats.decoders.payloads import Payloads, return_free_memory
+from evade.formats.decoders.payloads import Payloads
 from evade.formats.decoders.registry import register
 from evade.formats.decoders.signals import canonical_from_signals
+from evade.formats.heap import return_free_memory
 from evade.formats.mcap import ChannelInfo
 from evade.formats.mcap.batches import MessageBatch
 from evade.runlog import Event, RunLog
@@ -231,9 +232,11 @@ class SocketcanDecoder(ChannelDecoder):
             log.warning("formats.can", f"{self.bus_topic.get(bus, '/can/' + bus)}: {n_unk} frames with {len(ids)} ids "
                         f"not in the DBC skipped: {shown}{f' (+{len(ids) - 8} more)' if len(ids) > 8 else ''}",
                         key="can.unknown_id_frames")
-        out.tables.update(canonical_from_signals(self.ctx.profile, decoded, self.dbcs, log))
+        messages = {bus: {m: len(df) for m, df in msgs.items()} for bus, msgs in decoded.items()}
+        # each message goes once its last table is built (raw: out.raw keeps them)
+        out.tables.update(canonical_from_signals(self.ctx.profile, decoded, self.dbcs, log, consume=True))
         out.info["can"] = {bus: {"frames": self.frame_counts[bus],
-                                 "messages": {m: len(df) for m, df in decoded.get(bus, {}).items()},
+                                 "messages": messages.get(bus, {}),
                                  "unknown_id_frames": self.unknown_frames.get(bus, 0)}
                            for bus in sorted(self.bus_topic)}
         del decoded  # the canonical tables hold what is needed (raw tables the rest with raw)
@@ -253,6 +256,7 @@ def concat_parts(parts: list[pd.DataFrame]) -> pd.DataFrame:
             cols[c] = np.concatenate([p[c].to_numpy() for p in parts])
             for p in parts:
                 del p[c]
+            return_free_memory(cols[c].nbytes)   # the blocks' small holes cannot hold the next column
         del parts
         df = pd.DataFrame(cols, copy=False)
         df.attrs.update(attrs)

@@ -150,3 +150,78 @@ def test_file_order_reading_yields_every_message_once(tmp_path):
     assert sorted(first, key=first.get) == ["/can/imu", "/can/vehicle", "/gnss/ubx", "/oxts/ncom"]
     only = [(c.topic, t) for c, t, _ in r.iter_messages(topics=["/oxts/ncom"], log_time_order=False)]
     assert only == [(m[0], m[1]) for m in filed if m[0] == "/oxts/ncom"]
+
+
+def test_ncom_in_segments_equals_one_buffer(tmp_path, monkeypatch):
+    """The NCOM packets held in segments, each decoded and let go in turn, give the tables one
+    buffer gives, in log-time order or not."""
+    from evade.formats.decoders import ncom as ncom_dec
+
+    for name, shuffle in (("a.mcap", False), ("b.mcap", True)):
+        path = _write_drive(tmp_path / name, shuffle_chunks=shuffle)
+        whole = drive_fmt.open_drive(path)
+        with monkeypatch.context() as m:
+            m.setattr(ncom_dec, "NCOM_SEGMENT_BYTES", 1000)   # 14 packets a segment, 31 segments
+            segmented = drive_fmt.open_drive(path)
+        _assert_tables_equal(segmented, whole)
+        assert segmented.info["ncom"] == whole.info["ncom"]
+
+
+def test_payload_segments_drain_as_one_payloads_gives():
+    rng = np.random.default_rng(2)
+    for disorder in (False, True):
+        times = np.round(np.cumsum(rng.uniform(0.0, 0.02, 300)), 3)   # with ties
+        if disorder:
+            times[150:160] = times[150:160][::-1]
+        datas = [bytes(rng.integers(0, 256, int(k), dtype=np.uint8)) for k in rng.integers(0, 40, 300)]
+        whole, segs = payloads_mod.Payloads(), payloads_mod.PayloadSegments(segment_bytes=256)
+        for t, d in zip(times, datas):
+            whole.append(float(t), d)
+            segs.append(float(t), d)
+        assert len(segs.segments) > 10 and len(segs) == 300
+        buf, ends, t_all = whole.arrays()
+        drained = list(segs.drain())
+        assert len(drained) == (1 if disorder else len(drained)) and not segs.segments
+        assert b"".join(bytes(b) for b, _, _ in drained) == bytes(buf)
+        assert np.array_equal(np.concatenate([t for _, _, t in drained]), t_all)
+        offsets = np.cumsum([0] + [len(b) for b, _, _ in drained[:-1]])
+        assert np.array_equal(np.concatenate([e + o for (_, e, _), o in zip(drained, offsets)]), ends)
+
+
+def test_canonical_tables_let_each_message_go_after_its_last_table(monkeypatch):
+    """consume=True gives the tables consume=False gives, and removes each message only once the
+    last table that reads it is built (here Bremse_3 feeds vehicle and, by the profile, correvit)."""
+    from evade.formats.decoders import signals as signals_mod
+    from evade.profile import load_profile
+    from evade.runlog import RunLog
+
+    rng = np.random.default_rng(3)
+    t = 100.0 + 0.01 * np.arange(400)
+    dbs = {bus: can_fmt.load_dbc(dbc_text(bus), name=bus) for bus in ("imu", "vehicle")}
+    kept = {bus: {m.name: pd.DataFrame({"t": t + 3e-4 * k, **{s.name: rng.uniform(0.0, 5.0, len(t)) for s in m.signals}})
+                  for k, m in enumerate(db.messages)} for bus, db in dbs.items()}
+    given = {bus: dict(msgs) for bus, msgs in kept.items()}   # the same frames, in dicts to give up
+    profile = load_profile(sets=['signals.correvit_v_long.bus="vehicle"', 'signals.correvit_v_long.message="Bremse_3"',
+                                 'signals.correvit_v_long.signal="Radgeschw__VL_4_1"',
+                                 'signals.correvit_v_long.unit="km/h"', 'signals.correvit_v_lat.bus="absent"'])
+    there_when_built: dict[str, set[str]] = {}
+    build = signals_mod._canonical_table
+
+    def watched(table, entries, decoded, dbcs, log):
+        there_when_built[table] = {m for msgs in decoded.values() for m in msgs}
+        return build(table, entries, decoded, dbcs, log)
+
+    monkeypatch.setattr(signals_mod, "_canonical_table", watched)
+    consumed = signals_mod.canonical_from_signals(profile, given, dbs, RunLog(), consume=True)
+    monkeypatch.setattr(signals_mod, "_canonical_table", build)
+    whole = signals_mod.canonical_from_signals(profile, kept, dbs, RunLog())
+    assert sorted(consumed) == sorted(whole) == ["correvit", "imu", "vehicle"]
+    for name in whole:
+        pd.testing.assert_frame_equal(consumed[name], whole[name])
+    np.testing.assert_array_equal(whole["correvit"]["v_long"], whole["vehicle"]["wheel_speed_fl"])
+    # correvit, the last table, was built with Bremse_3 still there and the others gone
+    assert "Bremse_3" in there_when_built["correvit"]
+    assert not {"IMU_Accel", "IMU_Rate", "Lenkhilfe_3", "Bremse_5"} & there_when_built["correvit"]
+    mapped = {"IMU_Accel", "IMU_Rate", "Bremse_3", "Lenkhilfe_3", "Bremse_5"}
+    assert not mapped & {m for msgs in given.values() for m in msgs}          # all let go at the end
+    assert mapped <= {m for msgs in kept.values() for m in msgs}              # without consume: kept
