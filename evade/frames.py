@@ -21,3 +21,23 @@ def frame_of_columns(columns: Mapping[str, Any], take: Collection[str] = ()) -> 
     """
     return pd.DataFrame({k: v if k in take else (np.array(v) if isinstance(v, np.ndarray) else v.copy())
                          for k, v in columns.items()}, copy=False)
+
+
+def frame_of_pieces(pieces: list[pd.DataFrame]) -> pd.DataFrame:
+    """The consecutive row pieces of one table (same columns, same dtypes) as one frame, joined
+    column by column: each column of the pieces is let go once it is joined (``pd.concat`` would
+    hold every piece and the whole table at once). The pieces are emptied; a single piece is
+    returned as it is."""
+    if len(pieces) == 1:
+        return pieces[0]
+    cols: dict[str, Any] = {}
+    for c in list(pieces[0].columns):
+        parts = [p[c] for p in pieces]
+        if all(isinstance(p.dtype, np.dtype) for p in parts):
+            cols[c] = np.concatenate([p.to_numpy() for p in parts])
+        else:                                # a pandas dtype (strings, categories): pandas joins it
+            cols[c] = pd.concat(parts, ignore_index=True).array
+        del parts
+        for p in pieces:
+            del p[c]
+    return pd.DataFrame(cols, copy=False)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from evade.frames import frame_of_columns
+from evade.frames import frame_of_columns, frame_of_pieces
 
 
 def test_columns_are_copies_in_blocks_of_their_own_but_the_taken_ones():
@@ -25,3 +25,20 @@ def test_columns_are_copies_in_blocks_of_their_own_but_the_taken_ones():
     assert np.shares_memory(df["made"].to_numpy(), made)
     df.loc[df.index[0], "t"] = 99.0               # and a write into the frame leaves the inputs alone
     assert t[0] == -1.0
+
+
+def test_pieces_joined_column_by_column_equal_pandas_concat():
+    rng = np.random.default_rng(0)
+
+    def piece(n):
+        return pd.DataFrame({"t": rng.normal(size=n), "active": rng.random(n) > 0.5,
+                             "reason": pd.array(rng.choice(["", "low speed"], n), dtype="str"),
+                             "mode": pd.Categorical.from_codes(rng.integers(0, 2, n), categories=["a", "b"])})
+
+    pieces = [piece(n) for n in (5, 0, 7, 3)]
+    expected = pd.concat(pieces, ignore_index=True)
+    joined = frame_of_pieces(pieces)
+    pd.testing.assert_frame_equal(joined, expected, check_exact=True)
+    assert all(p.shape[1] == 0 for p in pieces)          # the pieces' columns went as they were joined
+    one = piece(4)
+    assert frame_of_pieces([one]) is one

@@ -10,7 +10,7 @@ import pandas as pd
 
 from evade.covcheck import check_stack, covcheck_on
 from evade.errors import DataError
-from evade.frames import frame_of_columns
+from evade.frames import frame_of_columns, frame_of_pieces
 from evade.runlog import RunLog
 from evade.tyre import WHEELS
 from evade.vse.ekf import noise_matrices
@@ -22,6 +22,10 @@ from evade.vse.layout import (NU, U_AX, U_AY, U_STEER, X_THETA_FX, X_THETA_FY, X
 from evade.vse.model import pack_parameters
 from evade.vse.smoother import smooth_rows
 from evade.vse import yardstick as yd
+
+# run_vse's filters run over pieces of this many steps (11 min at 100 Hz): per piece, their
+# per-step rows are 14 MB a filter; over a four-hour drive's 1.44 M steps they were 311 MB
+VSE_PIECE_STEPS = 65536
 
 # the states the smoother's columns give (name in vse.parquet, index in x)
 SMOOTHED_STATES = (("v_x", X_VX), ("v_y", X_VY), ("yaw_rate", X_YAW_RATE), ("theta_fy", X_THETA_FY))
@@ -59,7 +63,19 @@ def run_vse(tables: dict[str, pd.DataFrame], nav: pd.DataFrame, profile, log: Ru
     if progress is not None:
         progress(0, t.size, STAGE)
     yard = yd.nav_lateral_velocity(nav, yd.sigma_unstated(profile["vse"]))
-    out = est.run(t, u, y, reason, angular_term_rows(nav, profile), yard)
+    tan_on = angular_term_rows(nav, profile)
+    # the filters run over consecutive pieces of the drive (their state carried from one to the
+    # next, the same numbers as one call): their per-step rows, 27 columns each, are then held for
+    # one piece, not for the whole drive; the smoother reads the whole drive's rows at once
+    piece = t.size if profile["vse"]["smoother"] else VSE_PIECE_STEPS
+    pieces = []
+    for i0 in range(0, max(t.size, 1), max(piece, 1)):
+        s = slice(i0, i0 + piece)
+        pieces.append(est.run(t[s], u[s], y[s], reason[s], tan_on[s],
+                              yd.NavLateralVelocity(yard.v_y_mps[s], yard.var_mps2[s])))
+        if progress is not None and t.size > piece:
+            progress(min(i0 + piece, t.size), t.size, STAGE)
+    out = frame_of_pieces(pieces)
     if profile["vse"]["smoother"]:
         out = with_smoothed_columns(out, est.last_rows, est.smoothed_choice())
         if profile["vse"]["smoother_pseudo_v_y"] == "nav":

@@ -114,3 +114,28 @@ def test_input_order_errors_name_the_input(drive):
         sv.feed(nav.iloc[40:60], None)
     with pytest.raises(DataError, match="vehicle table lacks column"):
         sv.feed(None, veh.iloc[20:30].drop(columns="steer_angle"))
+
+
+@pytest.mark.parametrize("vse_keys", [{"adaptation": "thesis"}, {"adaptation": "yardstick"},
+                                      {"adaptation": "guarded"}, {"adaptive": False},
+                                      {"adaptation": "thesis", "fused_v_y": True}],
+                         ids=["thesis", "yardstick", "guarded", "nominal", "fused_v_y"])
+def test_run_vse_over_pieces_equals_one_piece(drive, monkeypatch, vse_keys):
+    """run_vse runs its filters over pieces of vse.run.VSE_PIECE_STEPS steps (their per-step rows
+    held for one piece): pieces of 97 steps (every pause, the re-initialisation and the adaptation
+    cut across) give the one piece's table, run log and counters bit for bit."""
+    from evade.vse import run as vse_run
+
+    nav, veh = drive
+    nav = nav.assign(sigma_vel_n=0.05, sigma_vel_e=0.05, sigma_yaw=0.002)   # for the yardstick's variance
+    prof = _profile().overlay({"vse": vse_keys}, "test")
+    monkeypatch.setattr(vse_run, "VSE_PIECE_STEPS", 10**9)
+    log_one = RunLog()
+    one = vse.run_vse({"vehicle": veh}, nav, prof, log_one)
+    monkeypatch.setattr(vse_run, "VSE_PIECE_STEPS", 97)
+    log_pieces, done = RunLog(), []
+    pieces = vse.run_vse({"vehicle": veh}, nav, prof, log_pieces, progress=lambda i, n, what: done.append(i))
+    assert len(nav) > 10 * 97 and done[-1] == len(nav) and len(done) > 10
+    pd.testing.assert_frame_equal(pieces, one, check_exact=True)
+    assert [e.message for e in log_pieces.events] == [e.message for e in log_one.events]
+    assert log_pieces.counters == log_one.counters

@@ -232,6 +232,22 @@ def test_yardstick_streaming_equals_the_replay(sine_truth):
         np.testing.assert_array_equal(pieces[col].to_numpy(), whole[col].to_numpy(), err_msg=col)
 
 
+
+def test_run_vse_over_pieces_carries_the_selector(sine_truth, monkeypatch):
+    """run_vse's filters over pieces of 67 steps (vse.run.VSE_PIECE_STEPS): the selector's sum and
+    choice, which switch inside this drive, and the fused filter's state are carried across them."""
+    from evade.vse import run as vse_run
+
+    tables, nav = _with_nav_velocity(sine_truth)
+    prof = distorted_profile(_prof(adaptation="yardstick", yardstick_cost=4.0, fused_v_y=True), 2.0, 1.5, "test")
+    monkeypatch.setattr(vse_run, "VSE_PIECE_STEPS", 10**9)
+    whole = vse.run_vse(tables, nav, prof, RunLog())
+    monkeypatch.setattr(vse_run, "VSE_PIECE_STEPS", 67)
+    pieces = vse.run_vse(tables, nav, prof, RunLog())
+    chosen = whole["adaptive_selected"].to_numpy()
+    assert len(nav) > 10 * 67 and chosen.any() and not chosen.all()
+    pd.testing.assert_frame_equal(pieces, whole, check_exact=True)
+
 # ------------------------------------------------------------------------------- (Y6)-(Y8)
 def _batch_solution(t, z, var_nav, a_y, m, g=9.80665):
     """The posterior of x_0..x_n-1 = [b, c]_k of (Y6)-(Y8) by one dense information-form solve:
