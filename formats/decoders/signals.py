@@ -66,8 +66,8 @@ def canonical_from_signals(profile: Profile, decoded: Mapping[str, Mapping[str, 
 
     ``consume``: ``decoded`` is the caller's to give up (a dict of dicts); each message is removed
     from it once the last table that reads it is built, so that a long drive does not hold every
-    decoded message and every canonical table at once (four hours of a VW drive: 290 MB of
-    messages beside 265 MB of tables)."""
+    decoded message and every canonical table at once (four hours of benchmarks/bench_import.py's
+    drive, seven VW PQ messages: 290 MB of messages beside 265 MB of tables)."""
     by_table: dict[str, list[tuple[str, str, dict[str, Any]]]] = defaultdict(list)
     last_reader: dict[tuple[str, str], str] = {}   # (bus, message) -> the last table that reads it
     for name, spec in profile["signals"].items():
