@@ -5,8 +5,8 @@ the table's first mapped message."""
 from __future__ import annotations
 
 import difflib
-from collections import defaultdict
-from typing import Any, Mapping
+from collections import Counter, defaultdict
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import pandas as pd
@@ -64,19 +64,32 @@ def canonical_from_signals(profile: Profile, decoded: Mapping[str, Mapping[str, 
                             dbcs: Mapping[str, Any], log: RunLog, consume: bool = False) -> dict[str, pd.DataFrame]:
     """The profile's [signals] -> canonical CAN-borne tables (imu, vehicle, commands, correvit).
 
-    ``consume``: ``decoded`` is the caller's to give up (a dict of dicts); each message is removed
-    from it once the last table that reads it is built, so that a long drive does not hold every
-    decoded message and every canonical table at once (four hours of benchmarks/bench_import.py's
-    drive, seven VW PQ messages: 290 MB of messages beside 265 MB of tables)."""
+    ``consume``: ``decoded`` and its frames are the caller's to give up (a dict of dicts of frames
+    no one else holds); each signal column is dropped once the last entry that reads it is
+    converted, each message once the last table that reads it is built, so that a long drive does
+    not hold every decoded message and every canonical table at once (four hours of
+    benchmarks/bench_import.py's drive, seven VW PQ messages: 290 MB of messages beside 265 MB of
+    tables)."""
     by_table: dict[str, list[tuple[str, str, dict[str, Any]]]] = defaultdict(list)
     last_reader: dict[tuple[str, str], str] = {}   # (bus, message) -> the last table that reads it
+    readers: Counter[tuple[str, str, str]] = Counter()   # (bus, message, signal) -> entries reading it
     for name, spec in profile["signals"].items():
         table, column = CANONICAL_SIGNALS[name]
         by_table[table].append((name, column, spec))
         last_reader[spec["bus"], spec["message"]] = table
+        readers.update((spec["bus"], spec["message"], s) for s in _read_signals(spec))
+
+    def converted(spec: Mapping[str, Any], df: pd.DataFrame) -> None:
+        """The entry ``spec`` has read its signals from ``df``: drop those no later entry reads."""
+        for s in _read_signals(spec):
+            key = (spec["bus"], spec["message"], s)
+            readers[key] -= 1
+            if readers[key] == 0 and s in df:
+                del df[s]
+
     out: dict[str, pd.DataFrame] = {}
     for table, entries in by_table.items():
-        frame = _canonical_table(table, entries, decoded, dbcs, log)
+        frame = _canonical_table(table, entries, decoded, dbcs, log, converted if consume else None)
         if frame is not None:
             out[table] = frame
         if consume:
@@ -86,10 +99,17 @@ def canonical_from_signals(profile: Profile, decoded: Mapping[str, Mapping[str, 
     return out
 
 
+def _read_signals(spec: Mapping[str, Any]) -> tuple[str, ...]:
+    """The DBC signals a [signals] entry reads: the signal and its sign bit, if any."""
+    return (spec["signal"], spec["sign_signal"]) if spec["sign_signal"] else (spec["signal"],)
+
+
 def _canonical_table(table: str, entries: list[tuple[str, str, dict[str, Any]]],
                      decoded: Mapping[str, Mapping[str, pd.DataFrame]], dbcs: Mapping[str, Any],
-                     log: RunLog) -> pd.DataFrame | None:
-    """One canonical table from its profile entries (None when none of its messages is there)."""
+                     log: RunLog, converted: Callable[[Mapping[str, Any], pd.DataFrame], None] | None = None
+                     ) -> pd.DataFrame | None:
+    """One canonical table from its profile entries (None when none of its messages is there);
+    ``converted(spec, df)`` after each entry's signal is in SI (canonical_from_signals' consume)."""
     present = []
     for name, column, spec in entries:
         bus, msg, sig = spec["bus"], spec["message"], spec["signal"]
@@ -129,6 +149,9 @@ def _canonical_table(table: str, entries: list[tuple[str, str, dict[str, Any]]],
         raw = df[spec["signal"]].to_numpy()
         sign = df[spec["sign_signal"]].to_numpy() if spec["sign_signal"] else None
         si = signal_to_si(raw, sign, spec)
+        del raw, sign
+        if converted is not None:
+            converted(spec, df)
         if df is base_df:
             cols[column] = si
         else:

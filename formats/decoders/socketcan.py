@@ -233,8 +233,9 @@ class SocketcanDecoder(ChannelDecoder):
                         f"not in the DBC skipped: {shown}{f' (+{len(ids) - 8} more)' if len(ids) > 8 else ''}",
                         key="can.unknown_id_frames")
         messages = {bus: {m: len(df) for m, df in msgs.items()} for bus, msgs in decoded.items()}
-        # each message goes once its last table is built (raw: out.raw keeps them)
-        out.tables.update(canonical_from_signals(self.ctx.profile, decoded, self.dbcs, log, consume=True))
+        # each signal goes once converted, each message once its last table is built (not with
+        # raw: out.raw holds the same frames)
+        out.tables.update(canonical_from_signals(self.ctx.profile, decoded, self.dbcs, log, consume=not self.ctx.raw))
         out.info["can"] = {bus: {"frames": self.frame_counts[bus],
                                  "messages": messages.get(bus, {}),
                                  "unknown_id_frames": self.unknown_frames.get(bus, 0)}

@@ -189,8 +189,9 @@ def test_payload_segments_drain_as_one_payloads_gives():
 
 
 def test_canonical_tables_let_each_message_go_after_its_last_table(monkeypatch):
-    """consume=True gives the tables consume=False gives, and removes each message only once the
-    last table that reads it is built (here Bremse_3 feeds vehicle and, by the profile, correvit)."""
+    """consume=True gives the tables consume=False gives, drops each signal once its last reader is
+    converted and each message once the last table that reads it is built (here Bremse_3 feeds
+    vehicle and, by the profile, correvit); without it the frames are left as they were."""
     from evade.formats.decoders import signals as signals_mod
     from evade.profile import load_profile
     from evade.runlog import RunLog
@@ -200,16 +201,19 @@ def test_canonical_tables_let_each_message_go_after_its_last_table(monkeypatch):
     dbs = {bus: can_fmt.load_dbc(dbc_text(bus), name=bus) for bus in ("imu", "vehicle")}
     kept = {bus: {m.name: pd.DataFrame({"t": t + 3e-4 * k, **{s.name: rng.uniform(0.0, 5.0, len(t)) for s in m.signals}})
                   for k, m in enumerate(db.messages)} for bus, db in dbs.items()}
-    given = {bus: dict(msgs) for bus, msgs in kept.items()}   # the same frames, in dicts to give up
+    given = {bus: {m: df.copy() for m, df in msgs.items()} for bus, msgs in kept.items()}   # to give up
     profile = load_profile(sets=['signals.correvit_v_long.bus="vehicle"', 'signals.correvit_v_long.message="Bremse_3"',
                                  'signals.correvit_v_long.signal="Radgeschw__VL_4_1"',
                                  'signals.correvit_v_long.unit="km/h"', 'signals.correvit_v_lat.bus="absent"'])
     there_when_built: dict[str, set[str]] = {}
+    bremse_3_columns: dict[str, list[str]] = {}
     build = signals_mod._canonical_table
 
-    def watched(table, entries, decoded, dbcs, log):
+    def watched(table, entries, decoded, dbcs, log, converted=None):
         there_when_built[table] = {m for msgs in decoded.values() for m in msgs}
-        return build(table, entries, decoded, dbcs, log)
+        if "Bremse_3" in decoded.get("vehicle", {}):
+            bremse_3_columns[table] = list(decoded["vehicle"]["Bremse_3"].columns)
+        return build(table, entries, decoded, dbcs, log, converted)
 
     monkeypatch.setattr(signals_mod, "_canonical_table", watched)
     consumed = signals_mod.canonical_from_signals(profile, given, dbs, RunLog(), consume=True)
@@ -219,9 +223,14 @@ def test_canonical_tables_let_each_message_go_after_its_last_table(monkeypatch):
     for name in whole:
         pd.testing.assert_frame_equal(consumed[name], whole[name])
     np.testing.assert_array_equal(whole["correvit"]["v_long"], whole["vehicle"]["wheel_speed_fl"])
-    # correvit, the last table, was built with Bremse_3 still there and the others gone
+    # correvit, the last table, was built with Bremse_3 still there and the others gone, and of
+    # Bremse_3 only the column it reads (the other wheels went once vehicle had converted them)
     assert "Bremse_3" in there_when_built["correvit"]
+    assert bremse_3_columns["correvit"] == ["t", "Radgeschw__VL_4_1"]
+    assert "Radgeschw__VR_4_1" in bremse_3_columns["vehicle"]
     assert not {"IMU_Accel", "IMU_Rate", "Lenkhilfe_3", "Bremse_5"} & there_when_built["correvit"]
     mapped = {"IMU_Accel", "IMU_Rate", "Bremse_3", "Lenkhilfe_3", "Bremse_5"}
     assert not mapped & {m for msgs in given.values() for m in msgs}          # all let go at the end
     assert mapped <= {m for msgs in kept.values() for m in msgs}              # without consume: kept
+    assert all(len(df.columns) == len(m.signals) + 1 for bus, db in dbs.items() for m in db.messages
+               for df in [kept[bus][m.name]])                                 # ... with every column
