@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Collection, Mapping
+from typing import Any, Callable, Collection, Mapping
 
 import numpy as np
 import pandas as pd
@@ -23,11 +23,11 @@ def frame_of_columns(columns: Mapping[str, Any], take: Collection[str] = ()) -> 
                          for k, v in columns.items()}, copy=False)
 
 
-def frame_of_pieces(pieces: list[pd.DataFrame]) -> pd.DataFrame:
+def frame_of_pieces(pieces: list[pd.DataFrame], joined: Callable[[int], None] | None = None) -> pd.DataFrame:
     """The consecutive row pieces of one table (same columns, same dtypes) as one frame, joined
     column by column: each column of the pieces is let go once it is joined (``pd.concat`` would
-    hold every piece and the whole table at once). The pieces are emptied; a single piece is
-    returned as it is."""
+    hold every piece and the whole table at once); ``joined(nbytes)`` after each joined column
+    (e.g. a heap trim). The pieces are emptied; a single piece is returned as it is."""
     if len(pieces) == 1:
         return pieces[0]
     cols: dict[str, Any] = {}
@@ -40,4 +40,6 @@ def frame_of_pieces(pieces: list[pd.DataFrame]) -> pd.DataFrame:
         del parts
         for p in pieces:
             del p[c]
+        if joined is not None:
+            joined(cols[c].nbytes)
     return pd.DataFrame(cols, copy=False)

@@ -37,7 +37,9 @@ def test_pieces_joined_column_by_column_equal_pandas_concat():
 
     pieces = [piece(n) for n in (5, 0, 7, 3)]
     expected = pd.concat(pieces, ignore_index=True)
-    joined = frame_of_pieces(pieces)
+    sizes: list[int] = []
+    joined = frame_of_pieces(pieces, joined=sizes.append)
+    assert sizes == [15 * 8, 15 * 1, joined["reason"].array.nbytes, joined["mode"].array.nbytes]
     pd.testing.assert_frame_equal(joined, expected, check_exact=True)
     assert all(p.shape[1] == 0 for p in pieces)          # the pieces' columns went as they were joined
     one = piece(4)

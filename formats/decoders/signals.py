@@ -122,8 +122,8 @@ def _canonical_table(table: str, entries: list[tuple[str, str, dict[str, Any]]],
             raise ProfileError(f"signals.{name}: message '{msg}' is not in the DBC of bus '{bus}'"
                                f" ({close_match(msg, [m.name for m in db.messages])})") from None
         names = [s.name for s in message.signals]
-        for s in (sig, spec["sign_signal"]):
-            if s and s not in names:
+        for s in _read_signals(spec):
+            if s not in names:
                 raise ProfileError(f"signals.{name}: signal '{s}' is not in message '{msg}' of bus "
                                    f"'{bus}' ({close_match(s, names)})")
         dbc_unit = message.get_signal_by_name(sig).unit or ""

@@ -27,6 +27,7 @@ from evade.formats.decoders.signals import canonical_from_signals
 from evade.formats.heap import return_free_memory
 from evade.formats.mcap import ChannelInfo
 from evade.formats.mcap.batches import MessageBatch
+from evade.frames import frame_of_pieces
 from evade.runlog import Event, RunLog
 
 STAGE = "formats.drive"
@@ -248,19 +249,10 @@ def concat_parts(parts: list[pd.DataFrame]) -> pd.DataFrame:
     """The decoded blocks of one CAN message as one table, in log-time order, built column by
     column so that the blocks are freed as their columns are joined (pd.concat would hold all
     blocks and the result at once)."""
-    if len(parts) == 1:
-        df = parts[0]
-    else:
-        attrs = dict(parts[0].attrs)
-        cols: dict[str, np.ndarray] = {}
-        for c in list(parts[0].columns):
-            cols[c] = np.concatenate([p[c].to_numpy() for p in parts])
-            for p in parts:
-                del p[c]
-            return_free_memory(cols[c].nbytes)   # the blocks' small holes cannot hold the next column
-        del parts
-        df = pd.DataFrame(cols, copy=False)
-        df.attrs.update(attrs)
+    attrs = dict(parts[0].attrs)
+    # the heap trimmed after each column: the blocks' small holes cannot hold the next one
+    df = frame_of_pieces(parts, joined=return_free_memory)
+    df.attrs.update(attrs)
     t = df["t"].to_numpy()
     if len(t) > 1 and (np.diff(t) < 0).any():  # the file had this bus out of log-time order
         attrs = dict(df.attrs)
