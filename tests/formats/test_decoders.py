@@ -295,3 +295,20 @@ def test_ros2_schema_that_does_not_parse_is_counted_not_raised(tmp_path):
     assert [e.key for e in d.log.warnings()] == ["mcap_bad_cdr"]
     r = DriveReader(path)                 # the reader's own conversion counts them alike
     assert list(r.iter_messages()) == [] and r.problems["bad_cdr"] == 4
+
+
+def test_signal_to_si_scales_then_offsets_then_signs_then_converts():
+    """The DBC physical value times the profile's factor plus its offset, negated where the sign
+    bit is set, then in SI (km/h / 3.6), then the lookup table: a closed-form case of each."""
+    import numpy as np
+
+    from evade.formats.decoders.signals import signal_to_si
+
+    spec = {"factor": 0.5, "offset": 1.0, "unit": "km/h", "lut_in": [], "lut_out": []}
+    got = signal_to_si(np.array([1, 2, 4], np.int16), np.array([0, 1, 0]), spec)
+    np.testing.assert_allclose(got, [1.5 / 3.6, -2.0 / 3.6, 3.0 / 3.6], rtol=0, atol=1e-15)
+    lut = {**spec, "factor": 1.0, "offset": 0.0, "unit": "m/s", "lut_in": [0.0, 2.0], "lut_out": [0.0, 1.0]}
+    np.testing.assert_allclose(signal_to_si(np.array([1.0, 3.0]), None, lut), [0.5, np.nan])
+    raw = np.array([1.0, 2.0])
+    signal_to_si(raw, np.array([1, 1]), spec)
+    assert raw.tolist() == [1.0, 2.0]               # scaled in a copy, the decoded column untouched
